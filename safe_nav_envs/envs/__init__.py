@@ -1,0 +1,7 @@
+"""The Gymnasium environments, one per module."""
+
+from safe_nav_envs.envs.base import SafeNavEnv
+from safe_nav_envs.envs.quadrotor import QuadrotorRoomEnv
+from safe_nav_envs.envs.unicycle import UnicycleEnv
+
+__all__ = ["QuadrotorRoomEnv", "SafeNavEnv", "UnicycleEnv"]

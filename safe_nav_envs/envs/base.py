@@ -1,0 +1,147 @@
+"""Shared Gymnasium shell around a task model: validation, stepping, info, rendering."""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+from typing import Any, ClassVar, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from safe_nav_envs.rendering import Renderer
+from safe_nav_envs.tasks.base import TaskModel
+
+__all__ = ["SafeNavEnv"]
+
+_OPTION_KEYS = frozenset({"initial_state", "goal"})
+
+
+class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
+    """One task model stepped one state at a time, numpy at the boundary.
+
+    Subclasses build ``self.task`` and the observation bounds and draw the
+    scene; everything else (validation, Euler step, reward, info, rendering
+    loop) lives here so both envs behave the same.
+
+    Attributes:
+        task: The public task model (``env.unwrapped.task``) shared with
+            planners and the CBF filter.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 20}
+
+    def __init__(
+        self,
+        task: TaskModel,
+        obs_high: np.ndarray,
+        terminate_on_collision: bool,
+        collision_penalty: float,
+        render_mode: str | None,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        if not np.isfinite(collision_penalty) or collision_penalty < 0:
+            raise ValueError(f"collision_penalty must be finite and >= 0, got {collision_penalty!r}")
+        self.task = task
+        self.terminate_on_collision = bool(terminate_on_collision)
+        self.collision_penalty = float(collision_penalty)
+        self.render_mode = render_mode
+        obs_high = obs_high.astype(np.float32)
+        self.observation_space = spaces.Box(-obs_high, obs_high, dtype=np.float32)
+        self.action_space = spaces.Box(
+            task.u_low.numpy().astype(np.float32), task.u_high.numpy().astype(np.float32), dtype=np.float32
+        )
+        self._state = np.zeros(task.nx)
+        self._trajectory: list[np.ndarray] = []
+        self._renderer: Renderer | None = None
+
+    # --- Gymnasium API ------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        options = {} if options is None else dict(options)
+        unknown = set(options) - _OPTION_KEYS
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: {sorted(_OPTION_KEYS)}")
+        if "goal" in options:
+            self.task.set_goal(options["goal"])  # type: ignore[attr-defined]
+        if "initial_state" in options:
+            state = self.task.validate_state(options["initial_state"])
+            state = self.task.wrap_angles(torch.as_tensor(state)).numpy()
+            if not self.observation_space.contains(state.astype(np.float32)):
+                raise ValueError(f"initial_state {state.tolist()} lies outside the observation space")
+        else:
+            state = self.task.wrap_angles(torch.as_tensor(self.task.sample_initial_state(self.np_random))).numpy()
+        self._state = state
+        self._trajectory = [state.copy()]
+        margin = self._margin(state)
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), self._info(margin, clipped=False)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        u = self._check_action(action)
+        clipped_u = np.clip(u, self.task.u_low.numpy(), self.task.u_high.numpy())
+        clipped = bool(np.any(clipped_u != u))
+        x = torch.as_tensor(self._state)
+        ut = torch.as_tensor(clipped_u)
+        cost = float(self.task.running_cost(x, ut)) * self.task.dt
+        self._state = self.task.wrap_angles(self.task.step(x, ut)).numpy()
+        self._trajectory.append(self._state.copy())
+        margin = self._margin(self._state)
+        collided = margin <= 0.0
+        reward = -cost - (self.collision_penalty if collided else 0.0)
+        terminated = collided and self.terminate_on_collision
+        out_of_bounds = not self.observation_space.contains(self._obs())
+        info = self._info(margin, clipped)
+        info["out_of_bounds"] = out_of_bounds
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), reward, terminated, out_of_bounds and not terminated, info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human' to gym.make")
+            return None
+        if self._renderer is None:
+            self._renderer = Renderer(self.render_mode, self.metadata["render_fps"])
+        return self._renderer.draw(self.draw_scene, np.asarray(self._trajectory))
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # --- helpers ------------------------------------------------------------
+    def _check_action(self, action: Any) -> np.ndarray:
+        u = np.asarray(action, dtype=np.float64)
+        if u.shape == () and self.task.nu == 1:
+            u = u.reshape(1)
+        if u.shape != (self.task.nu,):
+            raise ValueError(f"action must have shape ({self.task.nu},), got {u.shape}")
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"action must be finite, got {u.tolist()}")
+        return u
+
+    def _margin(self, state: np.ndarray) -> float:
+        return float(self.task.safety(torch.as_tensor(state)))
+
+    def _obs(self) -> np.ndarray:
+        return self._state.astype(np.float32)
+
+    def _info(self, margin: float, clipped: bool) -> dict[str, Any]:
+        x = torch.as_tensor(self._state)
+        return {
+            "state": self._state.copy(),
+            "cost": 1.0 if margin <= 0.0 else 0.0,
+            "safety_margin": margin,
+            "distance_to_goal": float(self.task.distance_to_goal(x)),
+            "action_clipped": clipped,
+        }
+
+    @abstractmethod
+    def draw_scene(self, ax: Any, trajectory: np.ndarray) -> None:
+        """Draw the scene, the trajectory ``(T, nx)`` and the vehicle on a matplotlib ``ax``."""

@@ -1,0 +1,138 @@
+"""``SafeNav/QuadrotorRoom-v0``: a planar quadrotor that must stay inside a room."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from matplotlib.patches import Rectangle
+
+from safe_nav_envs.envs.base import SafeNavEnv
+from safe_nav_envs.tasks.quadrotor import BarrierForm, QuadrotorRoomTask
+
+__all__ = ["QuadrotorRoomEnv"]
+
+
+class QuadrotorRoomEnv(SafeNavEnv):
+    """Fly a planar quadrotor to the room centre without touching walls, floor or ceiling.
+
+    ## Description
+    The quadrotor task of the paper (section IV-B). State
+    ``(x, z, theta, x_dot, z_dot, theta_dot)``, inputs thrust ``F`` and torque
+    ``M``, with the paper's dynamics exactly::
+
+        m x_ddot = F cos(theta),   m z_ddot = F sin(theta) - m g,   J theta_ddot = -M
+
+    The thrust points along ``theta``: **hover is at theta = pi/2** with
+    ``F = m g`` (not at 0 as in most planar-quadrotor papers). The public task
+    model ``env.unwrapped.task`` (a
+    :class:`~safe_nav_envs.tasks.QuadrotorRoomTask`) holds the dynamics, costs,
+    walls and barriers; one step is one explicit Euler step of it
+    (``task.step``, then ``task.wrap_angles``).
+
+    Parameters (the paper gives none): ``m = 1`` kg (so eq. 10 holds as printed,
+    without ``1/m``), ``J = 0.1`` kg m^2, ``g = 9.81`` m/s^2.
+
+    ## Action Space
+    ``Box((0, -1), (2 m g, 1), (2,), float32)``: thrust ``F in [0, 2 m g]`` N (a
+    thrust-to-weight ratio of 2) and torque ``M in [-1, 1]`` N m (angular
+    acceleration up to 10 rad/s^2). Out-of-box actions are clipped and flagged
+    in ``info["action_clipped"]``; NaN/inf or a wrong shape raises ``ValueError``.
+
+    ## Observation Space
+    ``Box`` of the full state in float32 with bounds ``|x|, |z| <= 10`` m,
+    ``|x_dot|, |z_dot| <= 50`` m/s, ``|theta_dot| <= 200`` rad/s and
+    ``theta`` wrapped into ``[-pi, pi)`` after every step.
+
+    ## Rewards
+    ``-||(x, z) - goal|| * dt`` of the state before the step, minus
+    ``collision_penalty`` (default 10) on a step that ends in a wall.
+
+    ## Starting State
+    Position uniform in the room shrunk by 0.25 m, ``theta = pi/2 + U(-0.3, 0.3)``,
+    a velocity of speed ``U(0.5, 2.0)`` m/s in a uniformly random direction (so
+    many starts are carried at a wall), ``theta_dot ~ U(-1, 1)``; draws outside
+    the barrier safe set (every wall distance ``b > 0`` and
+    ``psi_1 = b_dot + alpha b >= 0``) are redrawn. ``reset(options=...)``
+    accepts ``initial_state`` and ``goal`` (validated).
+
+    ## Episode End
+    Terminated on touching a wall, the floor or the ceiling (``l(x) <= 0``) if
+    ``terminate_on_collision`` (default); truncated after 60 steps (3 s) or
+    when the state leaves the observation box.
+
+    ## Arguments
+    ``gym.make("SafeNav/QuadrotorRoom-v0", goal=(0.0, 1.0), mass=1.0, inertia=0.1,
+    gravity=9.81, thrust_max=None (= 2 m g), torque_max=1.0,
+    room=(-0.9, 0.9, 0.1, 1.9), dt=0.05, barrier_form="paper", barrier_alpha=3.0,
+    terminate_on_collision=True, collision_penalty=10.0, render_mode=None)``.
+    The paper's goal ``(0, 0)`` lies inside its own floor (``z > 0.1``); the
+    default goal is the room centre ``(0, 1)``. A goal outside the room, a
+    degenerate room or non-positive physical parameters raise ``ValueError``.
+
+    ## Info keys
+    As for ``SafeNav/Unicycle-v0``: ``state``, ``cost``, ``safety_margin``,
+    ``distance_to_goal``, ``action_clipped`` and, every step, ``out_of_bounds``.
+
+    ## Constraints
+    Four, ``(ceiling, floor, right, left) = (1.9 - z, z - 0.1, 0.9 - x, 0.9 + x)``;
+    ``l(x)`` is their minimum. Barriers: one per wall, either the paper's eq. 10
+    (relative degree 3, thrust held constant) or the exact HOCBF (relative
+    degree 2 in ``F``), see :class:`~safe_nav_envs.tasks.QuadrotorRoomTask`.
+    """
+
+    def __init__(
+        self,
+        goal: Sequence[float] = (0.0, 1.0),
+        mass: float = 1.0,
+        inertia: float = 0.1,
+        gravity: float = 9.81,
+        thrust_max: float | None = None,
+        torque_max: float = 1.0,
+        room: tuple[float, float, float, float] = (-0.9, 0.9, 0.1, 1.9),
+        dt: float = 0.05,
+        barrier_form: BarrierForm = "paper",
+        barrier_alpha: float | tuple[float, ...] = 3.0,
+        terminate_on_collision: bool = True,
+        collision_penalty: float = 10.0,
+        render_mode: str | None = None,
+    ) -> None:
+        task = QuadrotorRoomTask(
+            goal=goal,
+            mass=mass,
+            inertia=inertia,
+            gravity=gravity,
+            thrust_max=thrust_max,
+            torque_max=torque_max,
+            room=room,
+            dt=dt,
+            barrier_form=barrier_form,
+            barrier_alpha=barrier_alpha,
+        )
+        high = np.array([10.0, 10.0, np.pi, 50.0, 50.0, 200.0])
+        super().__init__(task, high, terminate_on_collision, collision_penalty, render_mode)
+        self.task: QuadrotorRoomTask = task
+
+    def draw_scene(self, ax: Any, trajectory: np.ndarray) -> None:
+        x_min, x_max, z_min, z_max = self.task.room
+        pad = 0.15
+        shade = {"color": "0.3", "zorder": 1}
+        ax.add_patch(Rectangle((x_min - pad, z_min - pad), x_max - x_min + 2 * pad, pad, **shade))
+        ax.add_patch(Rectangle((x_min - pad, z_max), x_max - x_min + 2 * pad, pad, **shade))
+        ax.add_patch(Rectangle((x_min - pad, z_min), pad, z_max - z_min, **shade))
+        ax.add_patch(Rectangle((x_max, z_min), pad, z_max - z_min, **shade))
+        goal = self.task.goal.numpy()
+        ax.plot(goal[0], goal[1], "o", color="tab:green", markersize=8, zorder=2)
+        ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="tab:blue", lw=1.5, zorder=3)
+        x, z, th = trajectory[-1, :3]
+        # The body is perpendicular to the thrust direction theta.
+        bx, bz = 0.08 * math.sin(th), -0.08 * math.cos(th)
+        ax.plot([x - bx, x + bx], [z - bz, z + bz], "-", color="tab:red", lw=3, zorder=4)
+        ax.arrow(x, z, 0.06 * math.cos(th), 0.06 * math.sin(th), width=0.008, color="tab:red", zorder=4)
+        ax.set_xlim(x_min - pad, x_max + pad)
+        ax.set_ylim(z_min - pad, z_max + pad)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("z [m]")

@@ -1,0 +1,122 @@
+"""``SafeNav/Unicycle-v0``: a Dubins car that must pass a circular obstacle."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from matplotlib.patches import Circle
+
+from safe_nav_envs.envs.base import SafeNavEnv
+from safe_nav_envs.tasks.unicycle import UnicycleTask
+
+__all__ = ["UnicycleEnv"]
+
+
+class UnicycleEnv(SafeNavEnv):
+    """Drive a constant-speed Dubins car to a goal behind a circular obstacle.
+
+    ## Description
+    The unicycle task of "Integrating Gradient-Based MPC and Control Barrier
+    Functions for Safe and Performant Control" (section IV-A). The car moves at
+    constant speed ``v`` and steers with its turn rate; it starts left of an
+    obstacle, heading roughly at it, and must reach the goal right of it. The
+    dynamics, costs, safety function and barrier live in the public task model
+    ``env.unwrapped.task`` (a :class:`~safe_nav_envs.tasks.UnicycleTask`), which
+    planners and the CBF filter use directly. One step is one explicit Euler
+    step of that model (``task.step``, then ``task.wrap_angles``)::
+
+        x' = x + v cos(theta) dt,  y' = y + v sin(theta) dt,  theta' = theta + u dt
+
+    ## Action Space
+    ``Box(-u_max, u_max, (1,), float32)``: the turn rate ``u = theta_dot`` in
+    rad/s (default ``u_max = 4``, a turning radius of 0.25 m at 1 m/s, tight
+    enough to pass the 0.2 m obstacle from most starts, loose enough that late
+    turns fail). Actions outside the box are clipped and flagged in
+    ``info["action_clipped"]``; NaN/inf or a wrong shape raises ``ValueError``.
+
+    ## Observation Space
+    ``Box((-10, -10, -pi), (10, 10, pi), (3,), float32)``: the full state
+    ``(x, y, theta)`` in m, m, rad. ``theta`` is wrapped into ``[-pi, pi)``
+    after every step (the model uses it only through its cosine and sine).
+
+    ## Rewards
+    ``-||(x, y) - goal|| * dt`` of the state before the step (the integrand of
+    the paper's eq. 1), minus ``collision_penalty`` (default 10) on a step that
+    ends inside the obstacle. The terminal cost is zero.
+
+    ## Starting State
+    Centre distance ``d ~ U(0.55, 1.0)`` m, bearing ``pi + U(-0.35, 0.35)`` rad
+    from the obstacle centre, heading at the centre plus ``U(-0.25, 0.25)`` rad;
+    draws outside the CBF safe set (``b > 0`` and ``psi_1 >= 0`` for the default
+    gains ``alpha = (4, 4)``) are redrawn, so the filter's guarantee applies to
+    every start. ``reset(options={"initial_state": ..., "goal": ...})`` overrides
+    the start and the goal (validated; unknown keys raise ``ValueError``).
+
+    ## Episode End
+    Terminated when the car enters the obstacle (``l(x) <= 0``) if
+    ``terminate_on_collision`` (the default); truncated after 40 steps (2 s, by
+    ``max_episode_steps`` in the registration) or when the state leaves the
+    observation box. Reaching the goal does not end the episode: the car
+    cannot stop, so it circles near the goal.
+
+    ## Arguments
+    ``gym.make("SafeNav/Unicycle-v0", goal=(0.5, 0.0), obstacle_center=(0.0, 0.0),
+    obstacle_radius=0.2, speed=1.0, u_max=4.0, dt=0.05, barrier_alpha=(4.0, 4.0),
+    terminate_on_collision=True, collision_penalty=10.0, render_mode=None)``.
+    Impossible values (non-positive radius, speed, ``u_max`` or ``dt``, a goal
+    inside the obstacle) raise ``ValueError``.
+
+    ## Info keys
+    At reset and every step: ``state`` (float64 copy of the state), ``cost``
+    (1.0 inside the failure set, else 0.0, the safety-gymnasium convention),
+    ``safety_margin`` (``l(x)``), ``distance_to_goal``, ``action_clipped``;
+    every step also ``out_of_bounds``.
+
+    ## Constraints
+    One: ``l(x) = ||(x, y) - c|| - r_obs > 0``. Barrier for the CBF filter
+    (paper eq. 9): ``b = ||(x, y) - c||^2 - r_obs^2`` with relative degree 2,
+    i.e. ``psi_1 = 2 (x - cx) v cos(theta) + 2 (y - cy) v sin(theta) + alpha_1 b``
+    of relative degree 1 in ``u``.
+    """
+
+    def __init__(
+        self,
+        goal: Sequence[float] = (0.5, 0.0),
+        obstacle_center: Sequence[float] = (0.0, 0.0),
+        obstacle_radius: float = 0.2,
+        speed: float = 1.0,
+        u_max: float = 4.0,
+        dt: float = 0.05,
+        barrier_alpha: tuple[float, float] = (4.0, 4.0),
+        terminate_on_collision: bool = True,
+        collision_penalty: float = 10.0,
+        render_mode: str | None = None,
+    ) -> None:
+        task = UnicycleTask(
+            goal=goal,
+            obstacle_center=obstacle_center,
+            obstacle_radius=obstacle_radius,
+            speed=speed,
+            u_max=u_max,
+            dt=dt,
+            barrier_alpha=barrier_alpha,
+        )
+        super().__init__(task, np.array([10.0, 10.0, np.pi]), terminate_on_collision, collision_penalty, render_mode)
+        self.task: UnicycleTask = task
+
+    def draw_scene(self, ax: Any, trajectory: np.ndarray) -> None:
+        task = self.task
+        c = task.obstacle_center.numpy()
+        ax.add_patch(Circle(tuple(c), task.obstacle_radius, color="0.3", zorder=1))
+        goal = task.goal.numpy()
+        ax.plot(goal[0], goal[1], "o", color="tab:green", markersize=8, zorder=2)
+        ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="tab:blue", lw=1.5, zorder=3)
+        x, y, th = trajectory[-1]
+        ax.arrow(x, y, 0.08 * np.cos(th), 0.08 * np.sin(th), width=0.012, color="tab:red", zorder=4)
+        ax.set_xlim(-1.2, 1.0)
+        ax.set_ylim(-1.1, 1.1)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")

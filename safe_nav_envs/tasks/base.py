@@ -1,0 +1,175 @@
+"""The task-model interface shared by the envs, the planners and the filter.
+
+A task model is the single source of truth for one task: control-affine
+dynamics, costs, safety constraints, barriers, the goal and the initial-state
+distribution. Everything is batch first (states ``(..., nx)``, inputs
+``(..., nu)``), differentiable, and works in float32 or float64 and under
+``torch.func``.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from wrappers.barrier import Barrier, psi_sequence
+
+__all__ = ["TaskModel", "check_finite_vector"]
+
+
+def check_finite_vector(name: str, value: Sequence[float] | np.ndarray | Tensor, size: int) -> np.ndarray:
+    """Validate a finite float vector of a given size and return it as float64.
+
+    Raises:
+        ValueError: naming ``name`` if the shape is wrong or an entry is NaN/inf.
+    """
+    arr = np.asarray(value.detach().cpu() if isinstance(value, Tensor) else value, dtype=np.float64)
+    if arr.shape != (size,):
+        raise ValueError(f"{name} must have shape ({size},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    return arr
+
+
+def _positive(name: str, value: float) -> float:
+    if not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    return float(value)
+
+
+class TaskModel(ABC):
+    """A control-affine task ``x_dot = f(x) + g(x) u`` with costs and constraints.
+
+    Subclasses set ``nx``, ``nu``, ``dt``, the input box and the goal, and
+    implement ``f``, ``g``, ``running_cost``, ``constraints``, ``barriers`` and
+    ``sample_initial_state``.
+
+    Attributes:
+        nx: State dimension.
+        nu: Input dimension.
+        dt: Euler step in seconds.
+        u_low: Lower input bound, float64 tensor ``(nu,)``.
+        u_high: Upper input bound, float64 tensor ``(nu,)``.
+        goal: Goal position, float64 tensor ``(2,)``.
+        state_names: One label per state coordinate.
+        constraint_names: One label per entry of ``constraints(x)``.
+    """
+
+    nx: int
+    nu: int
+    #: Indices of the state coordinates that are angles (wrapped by ``wrap_angles``).
+    angle_indices: tuple[int, ...] = ()
+    state_names: tuple[str, ...]
+    constraint_names: tuple[str, ...]
+
+    def __init__(self, dt: float, u_low: Sequence[float], u_high: Sequence[float], goal: Sequence[float]) -> None:
+        self.dt = _positive("dt", dt)
+        low = check_finite_vector("u_low", u_low, self.nu)
+        high = check_finite_vector("u_high", u_high, self.nu)
+        if np.any(low > high):
+            raise ValueError(f"u_low must be <= u_high elementwise, got u_low={low.tolist()}, u_high={high.tolist()}")
+        self.u_low = torch.as_tensor(low)
+        self.u_high = torch.as_tensor(high)
+        self.goal = torch.as_tensor(check_finite_vector("goal", goal, 2))
+
+    # --- dynamics -----------------------------------------------------------
+    @abstractmethod
+    def f(self, x: Tensor) -> Tensor:
+        """Drift ``(..., nx) -> (..., nx)``."""
+
+    @abstractmethod
+    def g(self, x: Tensor) -> Tensor:
+        """Input matrix ``(..., nx) -> (..., nx, nu)``."""
+
+    def xdot(self, x: Tensor, u: Tensor) -> Tensor:
+        """``f(x) + g(x) u`` for ``x (..., nx)``, ``u (..., nu)`` -> ``(..., nx)``."""
+        return self.f(x) + (self.g(x) @ u.unsqueeze(-1)).squeeze(-1)
+
+    def step(self, x: Tensor, u: Tensor) -> Tensor:
+        """One explicit Euler step ``x + (f(x) + g(x) u) dt`` -> ``(..., nx)``.
+
+        ``u`` is used as given (no clipping): callers keep it inside the box.
+        """
+        return x + self.xdot(x, u) * self.dt
+
+    def wrap_angles(self, x: Tensor) -> Tensor:
+        """Wrap the angle coordinates of ``x (..., nx)`` into ``[-pi, pi)``.
+
+        The dynamics, costs and barriers use angles only through their cosine
+        and sine, so wrapping changes nothing but the representation.
+        """
+        if not self.angle_indices:
+            return x
+        x = x.clone()
+        idx = list(self.angle_indices)
+        x[..., idx] = torch.remainder(x[..., idx] + math.pi, 2 * math.pi) - math.pi
+        return x
+
+    def clip_action(self, u: Tensor) -> Tensor:
+        """Clamp ``u (..., nu)`` into ``[u_low, u_high]``."""
+        return torch.minimum(torch.maximum(u, self.u_low.to(u)), self.u_high.to(u))
+
+    # --- costs --------------------------------------------------------------
+    def position(self, x: Tensor) -> Tensor:
+        """The planar position ``(..., 2)`` that the goal and costs refer to."""
+        return x[..., :2]
+
+    def distance_to_goal(self, x: Tensor) -> Tensor:
+        """``||position(x) - goal||`` -> ``(...)``."""
+        return torch.linalg.vector_norm(self.position(x) - self.goal.to(x), dim=-1)
+
+    def running_cost(self, x: Tensor, u: Tensor) -> Tensor:
+        """Running cost ``r(x, u) -> (...)``; the default is the distance to the goal."""
+        del u
+        return self.distance_to_goal(x)
+
+    def terminal_cost(self, x: Tensor) -> Tensor:
+        """Terminal cost ``phi(x) -> (...)``; zero for both SafeNav tasks."""
+        return torch.zeros(x.shape[:-1], dtype=x.dtype, device=x.device)
+
+    # --- safety -------------------------------------------------------------
+    @abstractmethod
+    def constraints(self, x: Tensor) -> Tensor:
+        """The individual safety constraints ``(..., nx) -> (..., nc)``; each ``> 0`` is safe."""
+
+    def safety(self, x: Tensor) -> Tensor:
+        """The safety function ``l(x) = min_i constraints(x)_i -> (...)``; ``l <= 0`` is failure."""
+        return self.constraints(x).min(dim=-1).values
+
+    @abstractmethod
+    def barriers(self) -> list[Barrier]:
+        """The barrier functions the CBF filter enforces, with their relative degrees."""
+
+    def in_barrier_safe_set(self, x: Tensor, barriers: Sequence[Barrier] | None = None) -> Tensor:
+        """Whether every input-free ``psi_i`` of every barrier is ``>= 0`` -> bool ``(...)``.
+
+        For ``frozen_input`` barriers only the orders that cannot depend on the
+        input are checked (``psi_0``, ``psi_1``): their later orders are
+        conditions on the input, not on the state.
+        """
+        barriers = self.barriers() if barriers is None else barriers
+        x = torch.as_tensor(x, dtype=torch.float64)
+        ok = torch.ones(x.shape[:-1], dtype=torch.bool)
+        with torch.enable_grad():
+            for barrier in barriers:
+                if barrier.frozen_input:
+                    probe = Barrier(barrier.h, min(barrier.relative_degree, 2), barrier.alphas[:2], barrier.name)  # type: ignore[index]
+                else:
+                    probe = barrier
+                for psi in psi_sequence(probe, self.f, x):
+                    ok &= psi.detach() >= 0
+        return ok
+
+    # --- starts -------------------------------------------------------------
+    @abstractmethod
+    def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        """Draw one start ``(nx,)`` float64 from the task's documented distribution."""
+
+    def validate_state(self, x: np.ndarray | Sequence[float]) -> np.ndarray:
+        """Check a user-supplied state and return it as float64 ``(nx,)``."""
+        return check_finite_vector("initial_state", x, self.nx)

@@ -1,0 +1,170 @@
+"""The planar quadrotor in a closed room task model."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from safe_nav_envs.tasks.base import TaskModel, _positive, check_finite_vector
+from wrappers.barrier import Barrier
+
+__all__ = ["BarrierForm", "QuadrotorRoomTask"]
+
+BarrierForm = Literal["paper", "exact"]
+
+
+class QuadrotorRoomTask(TaskModel):
+    """Planar quadrotor inside a box-shaped room (paper section IV-B).
+
+    State ``x = (px, pz, theta, vx, vz, omega)``, inputs ``u = (F, M)``, with the
+    paper's equations exactly::
+
+        m vx_dot = F cos(theta),   m vz_dot = F sin(theta) - m g,   J omega_dot = -M
+
+    In this convention the thrust points along ``theta``, so **hover is at
+    theta = pi/2** (with ``F = m g``), and a positive torque turns the body
+    clockwise.
+
+    Costs: ``r(x, u) = ||(px, pz) - goal||``, ``phi = 0``. Safety:
+    ``l(x) = min(z_max - pz, pz - z_min, x_max - px, px - x_min)`` with the
+    paper's room ``z in [0.1, 1.9]``, ``x in [-0.9, 0.9]``.
+
+    Barriers, one per wall ``b_w`` (the wall distance), selected by ``barrier_form``:
+
+    - ``"paper"``: eq. 10, relative degree 3 with the thrust held constant over
+      the derivatives (``F_dot = 0``), all gains ``alpha``; the condition is
+      affine in ``F`` and free of ``M``. (The printed eq. 10 has two sign slips,
+      see design.md; the autograd construction has neither.)
+    - ``"exact"``: the exact HOCBF of relative degree 2 in ``F``; it loses
+      authority when ``cos`` (side walls) or ``sin`` (floor, ceiling) of
+      ``theta`` vanishes.
+
+    Initial states (``sample_initial_state``): position uniform in the room
+    shrunk by ``start_margin``, ``theta = pi/2 + U(-0.3, 0.3)``, a velocity of
+    speed ``U(0.5, max_start_speed)`` in a uniformly random direction, and
+    ``omega ~ U(-1, 1)``; draws outside the barrier safe set (``b_w > 0`` and
+    ``psi_1 = b_w_dot + alpha_1 b_w >= 0`` for every wall) are redrawn.
+
+    Args:
+        goal: Goal position ``(2,)``; must lie strictly inside the room. The
+            paper's ``(0, 0)`` lies in its own floor, so the default is the
+            room centre ``(0, 1)``.
+        mass: ``m`` in kg.
+        inertia: ``J`` in kg m^2.
+        gravity: ``g`` in m/s^2.
+        thrust_max: Thrust bound, ``0 <= F <= thrust_max`` (default ``2 m g``).
+        torque_max: Torque bound, ``|M| <= torque_max`` in N m.
+        room: ``(x_min, x_max, z_min, z_max)``.
+        dt: Euler step in s.
+        barrier_form: ``"paper"`` or ``"exact"``, see above.
+        barrier_alpha: Class-K gain(s): one gain for every order, or one per order.
+        start_margin: Distance from the walls within which no start is drawn.
+        max_start_speed: Largest initial speed in m/s.
+    """
+
+    nx = 6
+    nu = 2
+    angle_indices = (2,)
+    state_names = ("x", "z", "theta", "x_dot", "z_dot", "theta_dot")
+    constraint_names = ("ceiling", "floor", "right", "left")
+
+    def __init__(
+        self,
+        goal: Sequence[float] = (0.0, 1.0),
+        mass: float = 1.0,
+        inertia: float = 0.1,
+        gravity: float = 9.81,
+        thrust_max: float | None = None,
+        torque_max: float = 1.0,
+        room: tuple[float, float, float, float] = (-0.9, 0.9, 0.1, 1.9),
+        dt: float = 0.05,
+        barrier_form: BarrierForm = "paper",
+        barrier_alpha: float | tuple[float, ...] = 3.0,
+        start_margin: float = 0.25,
+        max_start_speed: float = 2.0,
+    ) -> None:
+        self.mass = _positive("mass", mass)
+        self.inertia = _positive("inertia", inertia)
+        self.gravity = _positive("gravity", gravity)
+        thrust_max = 2.0 * self.mass * self.gravity if thrust_max is None else _positive("thrust_max", thrust_max)
+        torque_max = _positive("torque_max", torque_max)
+        room_arr = check_finite_vector("room", room, 4)
+        if not (room_arr[0] < room_arr[1] and room_arr[2] < room_arr[3]):
+            raise ValueError(f"room must be (x_min, x_max, z_min, z_max) with x_min < x_max and z_min < z_max, got {room}")
+        self.room = tuple(float(v) for v in room_arr)
+        super().__init__(dt, (0.0, -torque_max), (thrust_max, torque_max), goal)
+        if barrier_form not in ("paper", "exact"):
+            raise ValueError(f"barrier_form must be 'paper' or 'exact', got {barrier_form!r}")
+        self.barrier_form: BarrierForm = barrier_form
+        self.barrier_alpha = barrier_alpha
+        self.barriers()  # validates the gains
+        x_min, x_max, z_min, z_max = self.room
+        self.start_margin = float(start_margin)
+        if not (0 <= self.start_margin < min(x_max - x_min, z_max - z_min) / 2):
+            raise ValueError(f"start_margin must be >= 0 and leave room to start in, got {start_margin}")
+        self.max_start_speed = float(max_start_speed)
+        if not (self.max_start_speed >= 0.5 and math.isfinite(self.max_start_speed)):
+            raise ValueError(f"max_start_speed must be finite and >= 0.5, got {max_start_speed}")
+        self._check_goal(self.goal)
+
+    def _check_goal(self, goal: Tensor) -> None:
+        x_min, x_max, z_min, z_max = self.room
+        if not (x_min < float(goal[0]) < x_max and z_min < float(goal[1]) < z_max):
+            raise ValueError(f"goal {goal.tolist()} lies outside the room {self.room}")
+
+    def set_goal(self, goal: Sequence[float] | np.ndarray) -> None:
+        """Move the goal; it must lie strictly inside the room."""
+        new = torch.as_tensor(check_finite_vector("goal", goal, 2))
+        self._check_goal(new)
+        self.goal = new
+
+    def f(self, x: Tensor) -> Tensor:
+        zero = torch.zeros_like(x[..., 0])
+        return torch.stack((x[..., 3], x[..., 4], x[..., 5], zero, zero - self.gravity, zero), dim=-1)
+
+    def g(self, x: Tensor) -> Tensor:
+        theta = x[..., 2]
+        out = torch.zeros(x.shape[:-1] + (6, 2), dtype=x.dtype, device=x.device)
+        out[..., 3, 0] = torch.cos(theta) / self.mass
+        out[..., 4, 0] = torch.sin(theta) / self.mass
+        out[..., 5, 1] = -1.0 / self.inertia
+        return out
+
+    def constraints(self, x: Tensor) -> Tensor:
+        x_min, x_max, z_min, z_max = self.room
+        px, pz = x[..., 0], x[..., 1]
+        return torch.stack((z_max - pz, pz - z_min, x_max - px, px - x_min), dim=-1)
+
+    def _wall(self, index: int):  # noqa: ANN202 - a closure over the wall index
+        def h(x: Tensor) -> Tensor:
+            return self.constraints(x)[..., index]
+
+        return h
+
+    def barriers(self) -> list[Barrier]:
+        rho = 3 if self.barrier_form == "paper" else 2
+        frozen = self.barrier_form == "paper"
+        alphas = self.barrier_alpha
+        return [
+            Barrier(self._wall(i), rho, alphas, name=name, frozen_input=frozen)
+            for i, name in enumerate(self.constraint_names)
+        ]
+
+    def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        x_min, x_max, z_min, z_max = self.room
+        m = self.start_margin
+        while True:
+            px = rng.uniform(x_min + m, x_max - m)
+            pz = rng.uniform(z_min + m, z_max - m)
+            theta = math.pi / 2 + rng.uniform(-0.3, 0.3)
+            speed = rng.uniform(0.5, self.max_start_speed)
+            direction = rng.uniform(-math.pi, math.pi)
+            omega = rng.uniform(-1.0, 1.0)
+            x = np.array([px, pz, theta, speed * math.cos(direction), speed * math.sin(direction), omega])
+            if bool(self.in_barrier_safe_set(torch.as_tensor(x))):
+                return x

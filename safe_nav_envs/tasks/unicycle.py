@@ -1,0 +1,121 @@
+"""The unicycle (3-D Dubins car) task model."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from safe_nav_envs.tasks.base import TaskModel, _positive, check_finite_vector
+from wrappers.barrier import Barrier
+
+__all__ = ["UnicycleTask"]
+
+
+class UnicycleTask(TaskModel):
+    """Dubins car at constant speed around one circular obstacle (paper section IV-A).
+
+    Dynamics, state ``x = (px, py, theta)``, input ``u = theta_dot``::
+
+        px_dot = v cos(theta),  py_dot = v sin(theta),  theta_dot = u,  |u| <= u_max
+
+    Costs: ``r(x, u) = ||(px, py) - goal||``, ``phi = 0``. Safety:
+    ``l(x) = ||(px, py) - c|| - r_obs`` (one constraint).
+
+    Barrier (paper eq. 9): ``b = ||p - c||^2 - r_obs^2`` of relative degree 2,
+    so ``psi_1 = b_dot + alpha_1 b = 2 (px - cx) v cos(theta) + 2 (py - cy) v sin(theta)
+    + alpha_1 b``, which has relative degree 1 in ``u``; the filter enforces
+    ``psi_1_dot + alpha_2 psi_1 >= 0``.
+
+    Initial states (``sample_initial_state``): the car starts left of the
+    obstacle at centre distance ``d ~ U(d_min, d_max)`` and bearing
+    ``pi + U(-0.35, 0.35)`` rad from the centre, heading at the obstacle centre
+    plus ``U(-0.25, 0.25)`` rad, so that driving straight hits the obstacle on
+    most starts. Draws outside the barrier safe set (``b > 0`` and ``psi_1 >= 0``
+    for the default gains) are rejected and redrawn.
+
+    Args:
+        goal: Goal position ``(2,)``; must lie outside the obstacle.
+        obstacle_center: Obstacle centre ``(2,)``.
+        obstacle_radius: Obstacle radius, ``> 0``.
+        speed: Constant forward speed ``v > 0`` in m/s.
+        u_max: Turn-rate bound in rad/s, ``> 0``.
+        dt: Euler step in s.
+        barrier_alpha: The class-K gains ``(alpha_1, alpha_2)`` of the eq. 9 barrier.
+        start_distance: ``(d_min, d_max)`` of the start's centre distance.
+    """
+
+    nx = 3
+    nu = 1
+    angle_indices = (2,)
+    state_names = ("x", "y", "theta")
+    constraint_names = ("obstacle",)
+
+    def __init__(
+        self,
+        goal: Sequence[float] = (0.5, 0.0),
+        obstacle_center: Sequence[float] = (0.0, 0.0),
+        obstacle_radius: float = 0.2,
+        speed: float = 1.0,
+        u_max: float = 4.0,
+        dt: float = 0.05,
+        barrier_alpha: tuple[float, float] = (4.0, 4.0),
+        start_distance: tuple[float, float] = (0.55, 1.0),
+    ) -> None:
+        u_max = _positive("u_max", u_max)
+        super().__init__(dt, (-u_max,), (u_max,), goal)
+        self.speed = _positive("speed", speed)
+        self.obstacle_radius = _positive("obstacle_radius", obstacle_radius)
+        self.obstacle_center = torch.as_tensor(check_finite_vector("obstacle_center", obstacle_center, 2))
+        self.barrier_alpha = (_positive("barrier_alpha[0]", barrier_alpha[0]), _positive("barrier_alpha[1]", barrier_alpha[1]))
+        d_min, d_max = (float(v) for v in start_distance)
+        if not (self.obstacle_radius < d_min <= d_max and math.isfinite(d_max)):
+            raise ValueError(f"start_distance must satisfy obstacle_radius < d_min <= d_max, got {start_distance}")
+        self.start_distance = (d_min, d_max)
+        self._check_goal(self.goal)
+
+    def _check_goal(self, goal: Tensor) -> None:
+        if float(torch.linalg.vector_norm(goal - self.obstacle_center)) <= self.obstacle_radius:
+            raise ValueError(f"goal {goal.tolist()} lies inside the obstacle")
+
+    def set_goal(self, goal: Sequence[float] | np.ndarray) -> None:
+        """Move the goal; it must lie outside the obstacle."""
+        new = torch.as_tensor(check_finite_vector("goal", goal, 2))
+        self._check_goal(new)
+        self.goal = new
+
+    def f(self, x: Tensor) -> Tensor:
+        theta = x[..., 2]
+        v = self.speed
+        return torch.stack((v * torch.cos(theta), v * torch.sin(theta), torch.zeros_like(theta)), dim=-1)
+
+    def g(self, x: Tensor) -> Tensor:
+        col = torch.zeros(x.shape[:-1] + (3, 1), dtype=x.dtype, device=x.device)
+        col[..., 2, 0] = 1.0
+        return col
+
+    def constraints(self, x: Tensor) -> Tensor:
+        d = torch.linalg.vector_norm(x[..., :2] - self.obstacle_center.to(x), dim=-1)
+        return (d - self.obstacle_radius).unsqueeze(-1)
+
+    def barrier_h(self, x: Tensor) -> Tensor:
+        """``b(x) = ||p - c||^2 - r_obs^2 -> (...)``."""
+        diff = x[..., :2] - self.obstacle_center.to(x)
+        return (diff * diff).sum(-1) - self.obstacle_radius**2
+
+    def barriers(self) -> list[Barrier]:
+        return [Barrier(self.barrier_h, 2, self.barrier_alpha, name="obstacle")]
+
+    def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        c = self.obstacle_center.numpy()
+        while True:
+            d = rng.uniform(*self.start_distance)
+            bearing = math.pi + rng.uniform(-0.35, 0.35)
+            pos = c + d * np.array([math.cos(bearing), math.sin(bearing)])
+            heading = bearing - math.pi + rng.uniform(-0.25, 0.25)
+            x = np.array([pos[0], pos[1], heading])
+            if bool(self.in_barrier_safe_set(torch.as_tensor(x))):
+                return x
