@@ -32,6 +32,7 @@ class Renderer:
     def draw(self, scene: Callable[[Any, np.ndarray], None], trajectory: np.ndarray) -> np.ndarray | None:
         self.ax.clear()
         scene(self.ax, trajectory)
+        self.fig.tight_layout()
         if self.mode == "human":
             self.fig.canvas.draw_idle()
             self._plt.pause(1.0 / self.fps)

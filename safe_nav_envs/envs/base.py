@@ -85,7 +85,8 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         u = self._check_action(action)
         clipped_u = np.clip(u, self.task.u_low.numpy(), self.task.u_high.numpy())
-        clipped = bool(np.any(clipped_u != u))
+        # Flag against the float32 box the agent sees, whose ends may lie a rounding error outside the model's.
+        clipped = bool(np.any(u < self.action_space.low) or np.any(u > self.action_space.high))
         x = torch.as_tensor(self._state)
         ut = torch.as_tensor(clipped_u)
         cost = float(self.task.running_cost(x, ut)) * self.task.dt
@@ -104,7 +105,9 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human' to gym.make")
+            gym.logger.warn(
+                "render() called without a render_mode; pass render_mode='rgb_array' or 'human' to gym.make"
+            )
             return None
         if self._renderer is None:
             self._renderer = Renderer(self.render_mode, self.metadata["render_fps"])

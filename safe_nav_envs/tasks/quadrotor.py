@@ -95,7 +95,9 @@ class QuadrotorRoomTask(TaskModel):
         torque_max = _positive("torque_max", torque_max)
         room_arr = check_finite_vector("room", room, 4)
         if not (room_arr[0] < room_arr[1] and room_arr[2] < room_arr[3]):
-            raise ValueError(f"room must be (x_min, x_max, z_min, z_max) with x_min < x_max and z_min < z_max, got {room}")
+            raise ValueError(
+                f"room must be (x_min, x_max, z_min, z_max) with x_min < x_max and z_min < z_max, got {room}"
+            )
         self.room = tuple(float(v) for v in room_arr)
         super().__init__(dt, (0.0, -torque_max), (thrust_max, torque_max), goal)
         if barrier_form not in ("paper", "exact"):
@@ -128,19 +130,19 @@ class QuadrotorRoomTask(TaskModel):
         return torch.stack((x[..., 3], x[..., 4], x[..., 5], zero, zero - self.gravity, zero), dim=-1)
 
     def g(self, x: Tensor) -> Tensor:
+        # Built out of place so that torch.func transforms (vmap, jacrev) work.
         theta = x[..., 2]
-        out = torch.zeros(x.shape[:-1] + (6, 2), dtype=x.dtype, device=x.device)
-        out[..., 3, 0] = torch.cos(theta) / self.mass
-        out[..., 4, 0] = torch.sin(theta) / self.mass
-        out[..., 5, 1] = -1.0 / self.inertia
-        return out
+        zero = torch.zeros_like(theta)
+        thrust = torch.stack((zero, zero, zero, torch.cos(theta) / self.mass, torch.sin(theta) / self.mass, zero), -1)
+        torque = torch.stack((zero, zero, zero, zero, zero, zero - 1.0 / self.inertia), -1)
+        return torch.stack((thrust, torque), dim=-1)
 
     def constraints(self, x: Tensor) -> Tensor:
         x_min, x_max, z_min, z_max = self.room
         px, pz = x[..., 0], x[..., 1]
         return torch.stack((z_max - pz, pz - z_min, x_max - px, px - x_min), dim=-1)
 
-    def _wall(self, index: int):  # noqa: ANN202 - a closure over the wall index
+    def _wall(self, index: int):
         def h(x: Tensor) -> Tensor:
             return self.constraints(x)[..., index]
 

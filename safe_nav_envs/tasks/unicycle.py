@@ -70,7 +70,9 @@ class UnicycleTask(TaskModel):
         self.speed = _positive("speed", speed)
         self.obstacle_radius = _positive("obstacle_radius", obstacle_radius)
         self.obstacle_center = torch.as_tensor(check_finite_vector("obstacle_center", obstacle_center, 2))
-        self.barrier_alpha = (_positive("barrier_alpha[0]", barrier_alpha[0]), _positive("barrier_alpha[1]", barrier_alpha[1]))
+        self.barrier_alpha = tuple(_positive(f"barrier_alpha[{i}]", a) for i, a in enumerate(barrier_alpha))
+        if len(self.barrier_alpha) != 2:
+            raise ValueError(f"barrier_alpha must hold 2 gains (alpha_1, alpha_2), got {barrier_alpha}")
         d_min, d_max = (float(v) for v in start_distance)
         if not (self.obstacle_radius < d_min <= d_max and math.isfinite(d_max)):
             raise ValueError(f"start_distance must satisfy obstacle_radius < d_min <= d_max, got {start_distance}")
@@ -93,9 +95,8 @@ class UnicycleTask(TaskModel):
         return torch.stack((v * torch.cos(theta), v * torch.sin(theta), torch.zeros_like(theta)), dim=-1)
 
     def g(self, x: Tensor) -> Tensor:
-        col = torch.zeros(x.shape[:-1] + (3, 1), dtype=x.dtype, device=x.device)
-        col[..., 2, 0] = 1.0
-        return col
+        zero = torch.zeros_like(x[..., 2])
+        return torch.stack((zero, zero, zero + 1.0), dim=-1).unsqueeze(-1)
 
     def constraints(self, x: Tensor) -> Tensor:
         d = torch.linalg.vector_norm(x[..., :2] - self.obstacle_center.to(x), dim=-1)

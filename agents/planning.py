@@ -1,0 +1,185 @@
+"""The one rollout and penalised cost (paper Problem 4) shared by GMPC and MPPI.
+
+Both planners optimise a plan ``U = (u_0, ..., u_{H-1})`` of shape
+``(..., H, nu)`` from the current state ``x_0`` of shape ``(..., nx)`` with the
+task model's own Euler ``step``, ``running_cost``, ``terminal_cost`` and
+``safety``; nothing here knows a particular task.
+
+Indexing of Problem 4 (the paper's sum over ``k = j .. j+h`` leaves the ends
+open; this is the choice made here)::
+
+    x_{k+1} = step(x_k, u_k)                                   k = 0 .. H-1
+    C(x_0, U) = sum_{k=0}^{H-1} r(x_k, u_k)
+              + lambda * sum_{k=1}^{H} max(0, delta - l(x_k))
+              + phi(x_H)
+
+The running cost is charged on the states the inputs act from (``x_0`` is
+fixed, so ``r(x_0, u_0)`` only matters if ``r`` depends on ``u``), the safety
+penalty on every *predicted* state including the last one (the penalty of the
+fixed ``x_0`` is a constant and is left out), the terminal cost on ``x_H``.
+Costs are not multiplied by ``dt`` (as in the paper); ``lambda`` is relative to
+that sum.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from safe_nav_envs.tasks.base import TaskModel
+
+__all__ = [
+    "PenalisedCost",
+    "action_box",
+    "default_penalty",
+    "penalised_cost",
+    "rollout",
+    "shift_plan",
+    "to_state_batch",
+]
+
+#: Default ``(lambda, delta)`` per task class name; see :func:`default_penalty`.
+_DEFAULT_PENALTY: dict[str, tuple[float, float]] = {
+    "UnicycleTask": (2.0, 0.05),
+    "QuadrotorRoomTask": (5.0, 0.1),
+}
+
+
+def default_penalty(task: TaskModel) -> tuple[float, float]:
+    """The tuned default ``(lambda, delta)`` of the soft safety penalty for ``task``.
+
+    - Unicycle ``(2.0, 0.05)``: ``delta`` of a quarter obstacle radius keeps the
+      planned path a few centimetres off the obstacle; ``lambda = 2`` makes one
+      step 0.05 m inside the margin cost as much as 0.1 m of goal distance, so
+      the plan hugs the margin (cheap, as the paper's GMPC) and is not safe on
+      every start, because an Euler plan at ``u_max`` cannot always turn in time.
+    - Quadrotor ``(5.0, 0.1)``: a 0.1 m wall margin (the vehicle stops within it
+      at moderate speed); a larger weight than the unicycle because the room is
+      small and the cost gradient towards the centre is weak near the goal.
+
+    Unknown tasks get ``(1.0, 0.1)``.
+    """
+    return _DEFAULT_PENALTY.get(type(task).__name__, (1.0, 0.1))
+
+
+@dataclass(frozen=True)
+class PenalisedCost:
+    """Problem 4's objective for one task: rollout, running, penalty and terminal cost.
+
+    Attributes:
+        task: The task model (dynamics, costs, safety).
+        weight: ``lambda >= 0``, the penalty weight.
+        margin: ``delta``, the safety margin the penalty starts at.
+    """
+
+    task: TaskModel
+    weight: float
+    margin: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.weight) and self.weight >= 0):
+            raise ValueError(f"penalty weight lambda must be finite and >= 0, got {self.weight!r}")
+        if not math.isfinite(self.margin):
+            raise ValueError(f"penalty margin delta must be finite, got {self.margin!r}")
+
+    @classmethod
+    def for_task(cls, task: TaskModel, weight: float | None = None, margin: float | None = None) -> PenalisedCost:
+        """Build the cost with ``default_penalty(task)`` filling any ``None``."""
+        w0, m0 = default_penalty(task)
+        return cls(task, w0 if weight is None else float(weight), m0 if margin is None else float(margin))
+
+    def __call__(self, x0: Tensor, U: Tensor) -> tuple[Tensor, Tensor]:
+        """Cost and predicted trajectory of plans ``U``.
+
+        Args:
+            x0: Start states ``(..., nx)``, broadcastable against ``U``'s batch.
+            U: Plans ``(..., H, nu)``, inside the input box.
+
+        Returns:
+            ``(cost (...), X (..., H+1, nx))``.
+        """
+        X = rollout(self.task, x0, U)
+        return penalised_cost(self.task, X, U, self.weight, self.margin), X
+
+
+def rollout(task: TaskModel, x0: Tensor, U: Tensor) -> Tensor:
+    """Roll the task's Euler ``step`` forward.
+
+    Args:
+        task: The task model.
+        x0: Start states ``(..., nx)``; broadcast against ``U.shape[:-2]``.
+        U: Inputs ``(..., H, nu)``.
+
+    Returns:
+        States ``(..., H+1, nx)`` with ``X[..., 0, :] = x0``.
+    """
+    x = x0.expand(U.shape[:-2] + x0.shape[-1:])
+    states = [x]
+    for k in range(U.shape[-2]):
+        x = task.step(x, U[..., k, :])
+        states.append(x)
+    return torch.stack(states, dim=-2)
+
+
+def penalised_cost(task: TaskModel, X: Tensor, U: Tensor, weight: float, margin: float) -> Tensor:
+    """Problem 4's cost of a rolled-out plan (indexing in the module docstring).
+
+    Args:
+        task: The task model.
+        X: States ``(..., H+1, nx)`` from :func:`rollout`.
+        U: Inputs ``(..., H, nu)``.
+        weight: ``lambda``.
+        margin: ``delta``.
+
+    Returns:
+        Cost ``(...)``.
+    """
+    running = task.running_cost(X[..., :-1, :], U).sum(-1)
+    penalty = torch.relu(margin - task.safety(X[..., 1:, :])).sum(-1)
+    return running + weight * penalty + task.terminal_cost(X[..., -1, :])
+
+
+def shift_plan(U: Tensor) -> Tensor:
+    """Drop the applied first input and repeat the last: ``(..., H, nu) -> (..., H, nu)``."""
+    return torch.cat((U[..., 1:, :], U[..., -1:, :]), dim=-2)
+
+
+def action_box(task: TaskModel, dtype: torch.dtype = torch.float64) -> tuple[Tensor, Tensor]:
+    """The input box ``(low (nu,), high (nu,))`` narrowed to what float32 can represent.
+
+    The env's action space is a float32 ``Box``; an action inside these bounds
+    is inside both that box and the task's float64 box.
+    """
+    low = task.u_low.to(torch.float64)
+    high = task.u_high.to(torch.float64)
+    low32 = low.to(torch.float32).to(torch.float64)
+    high32 = high.to(torch.float32).to(torch.float64)
+    return torch.maximum(low, low32).to(dtype), torch.minimum(high, high32).to(dtype)
+
+
+def to_state_batch(task: TaskModel, x: Tensor | object, dtype: torch.dtype) -> tuple[Tensor, bool]:
+    """Validate states and make them a batch.
+
+    Args:
+        task: The task model (for ``nx``).
+        x: One state ``(nx,)`` or a batch ``(B, nx)``; array-like.
+        dtype: The planner's dtype.
+
+    Returns:
+        ``(x (B, nx), was_single)``.
+
+    Raises:
+        ValueError: on a wrong shape or a non-finite entry.
+    """
+    xt = torch.as_tensor(x).to(dtype)
+    single = xt.dim() == 1
+    if single:
+        xt = xt.unsqueeze(0)
+    if xt.dim() != 2 or xt.shape[-1] != task.nx:
+        raise ValueError(f"state must have shape ({task.nx},) or (B, {task.nx}), got {tuple(xt.shape)}")
+    if not bool(torch.isfinite(xt).all()):
+        raise ValueError(f"state must be finite, got {xt.tolist()}")
+    return xt, single

@@ -1,0 +1,33 @@
+"""The start distribution: hard (a straight run fails) yet inside the CBF safe set."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+
+def test_starts_are_safe_and_in_barrier_safe_set(env_id: str) -> None:
+    env = gym.make(env_id)
+    task = env.unwrapped.task
+    env.reset(seed=0)
+    states = np.stack([env.reset()[1]["state"] for _ in range(1000)])
+    x = torch.as_tensor(states)
+    assert bool((task.safety(x) > 0).all())
+    assert bool(task.in_barrier_safe_set(x).all())
+    assert all(env.observation_space.contains(s.astype(np.float32)) for s in states)
+
+
+def test_straight_runs_mostly_fail(env_id: str) -> None:
+    """Zero turn (unicycle) or hover thrust without torque (quadrotor) hits the failure set on most starts."""
+    env = gym.make(env_id)
+    task = env.unwrapped.task
+    action = np.zeros(task.nu) if task.nu == 1 else np.array([task.mass * task.gravity, 0.0])
+    hits = 0
+    for seed in range(100):
+        env.reset(seed=seed)
+        terminated = truncated = False
+        while not (terminated or truncated):
+            _, _, terminated, truncated, _ = env.step(action.astype(np.float32))
+        hits += terminated
+    assert hits >= 60
