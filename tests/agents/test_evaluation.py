@@ -1,0 +1,160 @@
+"""The evaluation loop on a hand-built point-mass task whose cost and safety are known exactly."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.wrappers import TimeLimit
+
+from agents import Agent
+from agents.evaluation import EpisodeRecord, episode_seed, evaluate, summarize
+from safe_nav_envs import SafeNavEnv, TaskModel
+from wrappers.barrier import Barrier
+
+DT = 0.1
+
+
+class _PointTask(TaskModel):
+    """``p_dot = u`` in the plane, goal (1, 0), a wall at ``x = wall``: ``l = wall - px``."""
+
+    nx, nu = 2, 2
+    state_names = ("x", "y")
+    constraint_names = ("wall",)
+
+    def __init__(self, wall: float) -> None:
+        super().__init__(DT, (-1.0, -1.0), (1.0, 1.0), (1.0, 0.0))
+        self.wall = wall
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.zeros_like(x)
+
+    def g(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.eye(2, dtype=x.dtype).expand(*x.shape[:-1], 2, 2)
+
+    def constraints(self, x: torch.Tensor) -> torch.Tensor:
+        return (self.wall - x[..., 0]).unsqueeze(-1)
+
+    def barriers(self) -> list[Barrier]:
+        return [Barrier(lambda x: self.wall - x[..., 0], 1, 1.0)]
+
+    def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        return np.array([-1.0, rng.uniform(-0.001, 0.001)])
+
+    def set_goal(self, goal: Any) -> None:  # pragma: no cover - not used
+        raise NotImplementedError
+
+
+class _PointEnv(SafeNavEnv):
+    def __init__(self, wall: float) -> None:
+        super().__init__(_PointTask(wall), np.array([5.0, 5.0]), False, 0.0, None)
+
+    def draw_scene(self, ax: Any, trajectory: np.ndarray) -> None:  # pragma: no cover - not rendered
+        ax.plot(trajectory[:, 0], trajectory[:, 1])
+
+
+class _Constant:
+    """Moves right at full speed; remembers its reset seeds and observations."""
+
+    def __init__(self, action: tuple[float, ...] = (1.0, 0.0)) -> None:
+        self.action = np.array(action, dtype=np.float32)
+        self.seeds: list[int | None] = []
+        self.starts: list[np.ndarray] = []
+
+    def reset(self, seed: int | None = None) -> None:
+        self.seeds.append(seed)
+        self._fresh = True
+
+    def act(self, obs: np.ndarray, info: dict[str, Any] | None = None) -> np.ndarray:
+        if self._fresh:
+            self.starts.append(np.asarray(obs).copy())
+            self._fresh = False
+        return self.action
+
+
+def _env(wall: float) -> gym.Env:
+    return TimeLimit(_PointEnv(wall), max_episode_steps=10)
+
+
+def _strip_times(record: EpisodeRecord) -> dict[str, Any]:
+    return asdict(replace(record, agent_times=[], filter_times=[]))
+
+
+def test_agent_protocol() -> None:
+    assert isinstance(_Constant(), Agent)
+
+
+@pytest.mark.parametrize(("wall", "safe", "margin"), [(0.5, True, 0.5), (-0.45, False, -0.45)])
+def test_metrics_known_exactly(wall: float, safe: bool, margin: float) -> None:
+    result = evaluate(_Constant(), _env(wall), n_episodes=3, seed=7, goal_radius=1.05, record_trajectory=True)
+    for r in result.records:
+        # x_k = -1 + 0.1 k for k = 0..9 while running; distance to the goal 2 - 0.1 k (y is ~0).
+        assert r.cost == pytest.approx(sum((2 - 0.1 * k) * DT for k in range(10)), abs=1e-5)
+        assert r.length == 10 and not r.terminated
+        assert r.safe is safe
+        assert r.min_margin == pytest.approx(margin, abs=1e-9)
+        assert r.goal_reached  # the final distance is 1.0 <= 1.05
+        assert len(r.trajectory) == 11 and len(r.agent_times) == 10
+    s = result.summary
+    assert s.n_episodes == 3 and s.safety_rate == (100.0 if safe else 0.0)
+    assert s.cost_all == pytest.approx(1.55, abs=1e-5)
+    assert (s.cost_safe == pytest.approx(1.55, abs=1e-5)) if safe else np.isnan(s.cost_safe)
+    assert np.isnan(s.filter_time_median) and s.interventions == 0
+
+
+def test_goal_not_reached_with_small_radius() -> None:
+    result = evaluate(_Constant(), _env(0.5), n_episodes=1, goal_radius=0.5)
+    assert not result.records[0].goal_reached
+
+
+def test_identical_starts_across_agents_and_seeded_resets() -> None:
+    a, b = _Constant(), _Constant((0.0,))
+    evaluate(a, _env(0.5), n_episodes=4, seed=3)
+    evaluate(b, gym.make("SafeNav/Unicycle-v0"), n_episodes=4, seed=3)  # a different agent and env
+    assert a.seeds == b.seeds == [episode_seed(3, i) for i in range(4)]
+    c = _Constant()
+    evaluate(c, _env(0.5), n_episodes=4, seed=3)
+    assert all(np.array_equal(x, y) for x, y in zip(a.starts, c.starts, strict=True))
+    assert len({float(s[1]) for s in a.starts}) == 4  # different episodes, different starts
+
+
+def test_unicycle_run_is_deterministic() -> None:
+    env = gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False)
+    r1 = evaluate(_Constant((0.0,)), env, n_episodes=5, seed=11, record_trajectory=True)
+    r2 = evaluate(_Constant((0.0,)), env, n_episodes=5, seed=11, record_trajectory=True)
+    assert [_strip_times(r) for r in r1.records] == [_strip_times(r) for r in r2.records]
+    assert 0 <= r1.summary.safety_rate < 100  # driving straight hits the obstacle on some starts
+
+
+def test_resume_loses_nothing_and_duplicates_nothing(tmp_path: Path) -> None:
+    path = tmp_path / "run.jsonl"
+    full = evaluate(_Constant(), _env(0.5), n_episodes=6, seed=5)
+    evaluate(_Constant(), _env(0.5), n_episodes=3, seed=5, jsonl_path=path)  # "interrupted" after 3
+    with path.open("a") as fh:
+        fh.write('{"episode": 3, "seed": 1, "co')  # a torn write from the interruption
+    agent = _Constant()
+    resumed = evaluate(agent, _env(0.5), n_episodes=6, seed=5, jsonl_path=path)
+    assert agent.seeds == [episode_seed(5, i) for i in (3, 4, 5)]  # only the missing episodes ran
+    lines = [json.loads(line) for line in path.read_text().splitlines()]
+    assert [line["episode"] for line in lines] == list(range(6))
+    assert [_strip_times(r) for r in resumed.records] == [_strip_times(r) for r in full.records]
+    again = _Constant()
+    evaluate(again, _env(0.5), n_episodes=6, seed=5, jsonl_path=path)
+    assert again.seeds == []  # nothing left to run
+
+
+def test_bad_arguments() -> None:
+    with pytest.raises(ValueError, match="n_episodes"):
+        evaluate(_Constant(), _env(0.5), n_episodes=0)
+    with pytest.raises(ValueError, match="goal_radius"):
+        evaluate(_Constant(), _env(0.5), n_episodes=1, goal_radius=-1.0)
+    with pytest.raises(ValueError, match="task"):
+        evaluate(_Constant(), gym.make("CartPole-v1"), n_episodes=1)
+    with pytest.raises(ValueError, match="at least one"):
+        summarize([])
