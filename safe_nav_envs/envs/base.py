@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from abc import abstractmethod
-from typing import Any, ClassVar, SupportsFloat
+from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -30,7 +30,7 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
             planners and the CBF filter.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 20}
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array", "human"], "render_fps": 20}  # noqa: RUF012
 
     def __init__(
         self,
@@ -50,7 +50,7 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         self.render_mode = render_mode
         obs_high = obs_high.astype(np.float32)
         self.observation_space = spaces.Box(-obs_high, obs_high, dtype=np.float32)
-        self.action_space = spaces.Box(
+        self.action_space: spaces.Box = spaces.Box(
             task.u_low.numpy().astype(np.float32), task.u_high.numpy().astype(np.float32), dtype=np.float32
         )
         self._state = np.zeros(task.nx)

@@ -118,11 +118,14 @@ class QuadrotorRoomEnv(SafeNavEnv):
     def draw_scene(self, ax: Any, trajectory: np.ndarray) -> None:
         x_min, x_max, z_min, z_max = self.task.room
         pad = 0.15
-        shade = {"color": "0.3", "zorder": 1}
-        ax.add_patch(Rectangle((x_min - pad, z_min - pad), x_max - x_min + 2 * pad, pad, **shade))
-        ax.add_patch(Rectangle((x_min - pad, z_max), x_max - x_min + 2 * pad, pad, **shade))
-        ax.add_patch(Rectangle((x_min - pad, z_min), pad, z_max - z_min, **shade))
-        ax.add_patch(Rectangle((x_max, z_min), pad, z_max - z_min, **shade))
+        width, height = x_max - x_min + 2 * pad, z_max - z_min
+        for corner, w, h in [
+            ((x_min - pad, z_min - pad), width, pad),  # floor
+            ((x_min - pad, z_max), width, pad),  # ceiling
+            ((x_min - pad, z_min), pad, height),  # left wall
+            ((x_max, z_min), pad, height),  # right wall
+        ]:
+            ax.add_patch(Rectangle(corner, w, h, color="0.3", zorder=1))
         goal = self.task.goal.numpy()
         ax.plot(goal[0], goal[1], "o", color="tab:green", markersize=8, zorder=2)
         ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="tab:blue", lw=1.5, zorder=3)
