@@ -145,6 +145,16 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
             "action_clipped": clipped,
         }
 
-    @abstractmethod
     def draw_scene(self, ax: Any, trajectory: np.ndarray) -> None:
-        """Draw the scene, the trajectory ``(T, nx)`` and the vehicle on a matplotlib ``ax``."""
+        """Draw the scene, the trajectory ``(T, nx)`` and the vehicle at its end on a matplotlib ``ax``."""
+        self.draw_background(ax)
+        ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="tab:blue", lw=1.5, zorder=3)
+        self.draw_vehicle(ax, trajectory[-1], "tab:red")
+
+    @abstractmethod
+    def draw_background(self, ax: Any) -> None:
+        """Draw the failure set, the goal, limits and labels on ``ax``."""
+
+    @abstractmethod
+    def draw_vehicle(self, ax: Any, state: np.ndarray, color: str) -> None:
+        """Draw the vehicle at ``state (nx,)`` on ``ax``."""

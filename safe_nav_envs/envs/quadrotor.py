@@ -115,7 +115,7 @@ class QuadrotorRoomEnv(SafeNavEnv):
         super().__init__(task, high, terminate_on_collision, collision_penalty, render_mode)
         self.task: QuadrotorRoomTask = task
 
-    def draw_scene(self, ax: Any, trajectory: np.ndarray) -> None:
+    def draw_background(self, ax: Any) -> None:
         x_min, x_max, z_min, z_max = self.task.room
         pad = 0.15
         width, height = x_max - x_min + 2 * pad, z_max - z_min
@@ -128,14 +128,15 @@ class QuadrotorRoomEnv(SafeNavEnv):
             ax.add_patch(Rectangle(corner, w, h, color="0.3", zorder=1))
         goal = self.task.goal.numpy()
         ax.plot(goal[0], goal[1], "o", color="tab:green", markersize=8, zorder=2)
-        ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="tab:blue", lw=1.5, zorder=3)
-        x, z, th = trajectory[-1, :3]
-        # The body is perpendicular to the thrust direction theta.
-        bx, bz = 0.08 * math.sin(th), -0.08 * math.cos(th)
-        ax.plot([x - bx, x + bx], [z - bz, z + bz], "-", color="tab:red", lw=3, zorder=4)
-        ax.arrow(x, z, 0.06 * math.cos(th), 0.06 * math.sin(th), width=0.008, color="tab:red", zorder=4)
         ax.set_xlim(x_min - pad, x_max + pad)
         ax.set_ylim(z_min - pad, z_max + pad)
         ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("z [m]")
+
+    def draw_vehicle(self, ax: Any, state: np.ndarray, color: str) -> None:
+        x, z, th = state[:3]
+        # The body is perpendicular to the thrust direction theta.
+        bx, bz = 0.08 * math.sin(th), -0.08 * math.cos(th)
+        ax.plot([x - bx, x + bx], [z - bz, z + bz], "-", color=color, lw=3, zorder=4)
+        ax.arrow(x, z, 0.06 * math.cos(th), 0.06 * math.sin(th), width=0.008, color=color, zorder=4)

@@ -106,17 +106,18 @@ class UnicycleEnv(SafeNavEnv):
         super().__init__(task, np.array([10.0, 10.0, np.pi]), terminate_on_collision, collision_penalty, render_mode)
         self.task: UnicycleTask = task
 
-    def draw_scene(self, ax: Any, trajectory: np.ndarray) -> None:
+    def draw_background(self, ax: Any) -> None:
         task = self.task
         c = task.obstacle_center.numpy()
-        ax.add_patch(Circle(tuple(c), task.obstacle_radius, color="0.3", zorder=1))
+        ax.add_patch(Circle((float(c[0]), float(c[1])), task.obstacle_radius, color="0.3", zorder=1))
         goal = task.goal.numpy()
         ax.plot(goal[0], goal[1], "o", color="tab:green", markersize=8, zorder=2)
-        ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="tab:blue", lw=1.5, zorder=3)
-        x, y, th = trajectory[-1]
-        ax.arrow(x, y, 0.08 * np.cos(th), 0.08 * np.sin(th), width=0.012, color="tab:red", zorder=4)
         ax.set_xlim(-1.2, 1.0)
         ax.set_ylim(-1.1, 1.1)
         ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
+
+    def draw_vehicle(self, ax: Any, state: np.ndarray, color: str) -> None:
+        x, y, th = state
+        ax.arrow(x, y, 0.08 * np.cos(th), 0.08 * np.sin(th), width=0.012, color=color, zorder=4)
