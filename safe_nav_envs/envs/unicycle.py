@@ -89,7 +89,7 @@ class UnicycleEnv(SafeNavEnv):
         speed: float = 1.0,
         u_max: float = 4.0,
         dt: float = 0.05,
-        barrier_alpha: tuple[float, float] = (4.0, 4.0),
+        barrier_alpha: float | tuple[float, float] = (4.0, 4.0),
         terminate_on_collision: bool = True,
         collision_penalty: float = 10.0,
         render_mode: str | None = None,

@@ -13,7 +13,10 @@ from torch import Tensor
 from safe_nav_envs.tasks.base import TaskModel, _positive, check_finite_vector
 from wrappers.barrier import Barrier
 
-__all__ = ["BarrierForm", "QuadrotorRoomTask"]
+__all__ = ["START_ALPHA", "BarrierForm", "QuadrotorRoomTask"]
+
+#: Default class-K gain of the wall barriers; the start distribution is cut to their safe set.
+START_ALPHA: float = 3.0
 
 BarrierForm = Literal["paper", "exact"]
 
@@ -48,7 +51,9 @@ class QuadrotorRoomTask(TaskModel):
     shrunk by ``start_margin``, ``theta = pi/2 + U(-0.3, 0.3)``, a velocity of
     speed ``U(0.5, max_start_speed)`` in a uniformly random direction, and
     ``omega ~ U(-1, 1)``; draws outside the barrier safe set (``b_w > 0`` and
-    ``psi_1 = b_w_dot + alpha_1 b_w >= 0`` for every wall) are redrawn.
+    ``psi_1 = b_w_dot + alpha_1 b_w >= 0`` for every wall) of the default gain
+    ``START_ALPHA`` are redrawn (independent of ``barrier_alpha``, so that a
+    sweep over the gains keeps the starts).
 
     Args:
         goal: Goal position ``(2,)``; must lie strictly inside the room. The
@@ -84,7 +89,7 @@ class QuadrotorRoomTask(TaskModel):
         room: tuple[float, float, float, float] = (-0.9, 0.9, 0.1, 1.9),
         dt: float = 0.05,
         barrier_form: BarrierForm = "paper",
-        barrier_alpha: float | tuple[float, ...] = 3.0,
+        barrier_alpha: float | tuple[float, ...] = START_ALPHA,
         start_margin: float = 0.25,
         max_start_speed: float = 2.0,
     ) -> None:
@@ -149,9 +154,11 @@ class QuadrotorRoomTask(TaskModel):
         return h
 
     def barriers(self) -> list[Barrier]:
+        return self._barriers(self.barrier_alpha)
+
+    def _barriers(self, alphas: float | tuple[float, ...]) -> list[Barrier]:
         rho = 3 if self.barrier_form == "paper" else 2
         frozen = self.barrier_form == "paper"
-        alphas = self.barrier_alpha
         return [
             Barrier(self._wall(i), rho, alphas, name=name, frozen_input=frozen)
             for i, name in enumerate(self.constraint_names)
@@ -168,5 +175,5 @@ class QuadrotorRoomTask(TaskModel):
             direction = rng.uniform(-math.pi, math.pi)
             omega = rng.uniform(-1.0, 1.0)
             x = np.array([px, pz, theta, speed * math.cos(direction), speed * math.sin(direction), omega])
-            if bool(self.in_barrier_safe_set(torch.as_tensor(x))):
+            if bool(self.in_barrier_safe_set(torch.as_tensor(x), self._barriers(START_ALPHA))):
                 return x

@@ -12,7 +12,10 @@ from torch import Tensor
 from safe_nav_envs.tasks.base import TaskModel, _positive, check_finite_vector
 from wrappers.barrier import Barrier
 
-__all__ = ["UnicycleTask"]
+__all__ = ["START_ALPHA", "UnicycleTask"]
+
+#: Default class-K gains of the obstacle barrier; the start distribution is cut to their safe set.
+START_ALPHA: tuple[float, float] = (4.0, 4.0)
 
 
 class UnicycleTask(TaskModel):
@@ -34,8 +37,9 @@ class UnicycleTask(TaskModel):
     obstacle at centre distance ``d ~ U(d_min, d_max)`` and bearing
     ``pi + U(-0.35, 0.35)`` rad from the centre, heading at the obstacle centre
     plus ``U(-0.25, 0.25)`` rad, so that driving straight hits the obstacle on
-    most starts. Draws outside the barrier safe set (``b > 0`` and ``psi_1 >= 0``
-    for the default gains) are rejected and redrawn.
+    most starts. Draws outside the barrier safe set (``b > 0`` and ``psi_1 >= 0``)
+    of the default gains ``START_ALPHA`` are rejected and redrawn; the test does
+    not use ``barrier_alpha``, so that a sweep over the gains keeps the starts.
 
     Args:
         goal: Goal position ``(2,)``; must lie outside the obstacle.
@@ -44,7 +48,8 @@ class UnicycleTask(TaskModel):
         speed: Constant forward speed ``v > 0`` in m/s.
         u_max: Turn-rate bound in rad/s, ``> 0``.
         dt: Euler step in s.
-        barrier_alpha: The class-K gains ``(alpha_1, alpha_2)`` of the eq. 9 barrier.
+        barrier_alpha: The class-K gains ``(alpha_1, alpha_2)`` of the eq. 9 barrier
+            (one number sets both).
         start_distance: ``(d_min, d_max)`` of the start's centre distance.
     """
 
@@ -62,7 +67,7 @@ class UnicycleTask(TaskModel):
         speed: float = 1.0,
         u_max: float = 4.0,
         dt: float = 0.05,
-        barrier_alpha: tuple[float, float] = (4.0, 4.0),
+        barrier_alpha: float | tuple[float, float] = START_ALPHA,
         start_distance: tuple[float, float] = (0.55, 1.0),
     ) -> None:
         u_max = _positive("u_max", u_max)
@@ -70,7 +75,8 @@ class UnicycleTask(TaskModel):
         self.speed = _positive("speed", speed)
         self.obstacle_radius = _positive("obstacle_radius", obstacle_radius)
         self.obstacle_center = torch.as_tensor(check_finite_vector("obstacle_center", obstacle_center, 2))
-        self.barrier_alpha = tuple(_positive(f"barrier_alpha[{i}]", a) for i, a in enumerate(barrier_alpha))
+        alphas = (barrier_alpha, barrier_alpha) if isinstance(barrier_alpha, int | float) else tuple(barrier_alpha)
+        self.barrier_alpha = tuple(_positive(f"barrier_alpha[{i}]", a) for i, a in enumerate(alphas))
         if len(self.barrier_alpha) != 2:
             raise ValueError(f"barrier_alpha must hold 2 gains (alpha_1, alpha_2), got {barrier_alpha}")
         d_min, d_max = (float(v) for v in start_distance)
@@ -108,7 +114,10 @@ class UnicycleTask(TaskModel):
         return (diff * diff).sum(-1) - self.obstacle_radius**2
 
     def barriers(self) -> list[Barrier]:
-        return [Barrier(self.barrier_h, 2, self.barrier_alpha, name="obstacle")]
+        return self._barriers(self.barrier_alpha)
+
+    def _barriers(self, alpha: tuple[float, ...]) -> list[Barrier]:
+        return [Barrier(self.barrier_h, 2, alpha, name="obstacle")]
 
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
         c = self.obstacle_center.numpy()
@@ -118,5 +127,5 @@ class UnicycleTask(TaskModel):
             pos = c + d * np.array([math.cos(bearing), math.sin(bearing)])
             heading = bearing - math.pi + rng.uniform(-0.25, 0.25)
             x = np.array([pos[0], pos[1], heading])
-            if bool(self.in_barrier_safe_set(torch.as_tensor(x))):
+            if bool(self.in_barrier_safe_set(torch.as_tensor(x), self._barriers(START_ALPHA))):
                 return x

@@ -31,3 +31,10 @@ def test_straight_runs_mostly_fail(env_id: str) -> None:
             _, _, terminated, truncated, _ = env.step(action.astype(np.float32))
         hits += terminated
     assert hits >= 60
+
+
+def test_starts_do_not_depend_on_filter_gains(env_id: str) -> None:
+    """A sweep over the barrier gains compares methods on the same starts."""
+    default = gym.make(env_id).reset(seed=5)[1]["state"]
+    other = gym.make(env_id, barrier_alpha=1.5).reset(seed=5)[1]["state"]
+    np.testing.assert_array_equal(default, other)
