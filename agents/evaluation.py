@@ -29,7 +29,16 @@ import torch
 
 from agents.base import Agent
 
-__all__ = ["EpisodeRecord", "EvaluationResult", "Summary", "episode_seed", "evaluate", "summarize"]
+__all__ = [
+    "EpisodeRecord",
+    "EvaluationResult",
+    "Summary",
+    "episode_seed",
+    "evaluate",
+    "load_records",
+    "run_episode",
+    "summarize",
+]
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -143,7 +152,7 @@ class EvaluationResult:
         return summarize(self.records)
 
 
-def _read_jsonl(path: Path) -> dict[int, EpisodeRecord]:
+def load_records(path: Path) -> dict[int, EpisodeRecord]:
     """Finished episodes in ``path``; a torn last line (an interrupted write) is dropped."""
     done: dict[int, EpisodeRecord] = {}
     if not path.exists():
@@ -269,7 +278,7 @@ def evaluate(
     done: dict[int, EpisodeRecord] = {}
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        done = {i: r for i, r in _read_jsonl(path).items() if i < n_episodes}
+        done = {i: r for i, r in load_records(path).items() if i < n_episodes}
         _rewrite_jsonl(path, (done[i] for i in sorted(done)))
     todo: Iterable[int] = [i for i in range(n_episodes) if i not in done]
     if progress is True:

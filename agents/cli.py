@@ -1,0 +1,331 @@
+"""``safe-nav``: the comparison (Table I), figures, single evaluations and parameter sweeps.
+
+Sub-commands::
+
+    safe-nav compare  [--episodes 100] [--seed 0] [--out results] [--methods ...] [--envs ...] [--quick]
+    safe-nav figures  [--results results] [--quick]
+    safe-nav evaluate --env ID --agent NAME [--cbf] [--shielded] [--episodes N] [--seed S] [--out FILE]
+    safe-nav sweep    --env ID --method NAME --param P --values V1,V2,... [--episodes N] [--seed S] [--out DIR]
+
+Every long run shows a progress bar and streams per-episode records to JSON
+Lines as episodes finish, so an interrupted run resumes where it stopped when
+started again with the same output folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import inspect
+import json
+import math
+import sys
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from agents.comparison import (
+    DEFAULT_METHODS,
+    TASKS,
+    Method,
+    build,
+    method_names,
+    parse_method,
+    run_comparison,
+    step_time,
+    table_markdown,
+    write_csv,
+)
+from agents.evaluation import EpisodeRecord, Summary, evaluate, load_records, run_episode, summarize
+
+__all__ = ["main"]
+
+_QUICK_EPISODES = 2
+
+
+def _progress(label: str) -> Callable[[Iterable[int]], Iterable[int]]:
+    from tqdm.auto import tqdm
+
+    def wrap(it: Iterable[int]) -> Iterable[int]:
+        items = list(it)
+        return tqdm(items, desc=label, total=len(items), leave=False, file=sys.stderr)
+
+    return wrap
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {value}")
+    return value
+
+
+def _env_id(text: str) -> str:
+    if text in TASKS:
+        return text
+    short = {v: k for k, v in TASKS.items()}
+    if text.lower() in short:
+        return short[text.lower()]
+    raise argparse.ArgumentTypeError(f"unknown env {text!r}; known: {', '.join(TASKS)} (or {', '.join(short)})")
+
+
+def _method(text: str) -> Method:
+    try:
+        return parse_method(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _float_list(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected finite comma-separated numbers, got {text!r}")
+    return values
+
+
+def _records_dir(results: Path) -> Path:
+    return results / "records"
+
+
+def _load_summaries(results: Path) -> dict[str, dict[str, Summary]]:
+    """Summaries of every ``records/TASK/METHOD.jsonl`` below ``results``, in the default method order."""
+    summaries: dict[str, dict[str, Summary]] = {}
+    order = {parse_method(m).slug: i for i, m in enumerate(method_names())}
+    for env_id, short in TASKS.items():
+        folder = _records_dir(results) / short
+        if not folder.is_dir():
+            continue
+        found = {}
+        for path in folder.glob("*.jsonl"):
+            records = load_records(path)
+            if records:
+                found[path.stem] = [records[i] for i in sorted(records)]
+        by_method: dict[str, Summary] = {}
+        for slug in sorted(found, key=lambda s: order.get(s, len(order))):
+            by_method[_name_of(slug)] = summarize(found[slug])
+        if by_method:
+            summaries[env_id] = by_method
+    return summaries
+
+
+def _name_of(slug: str) -> str:
+    for name in method_names():
+        if parse_method(name).slug == slug:
+            return parse_method(name).name
+    return slug
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    methods = [parse_method(m) for m in DEFAULT_METHODS] if args.methods is None else args.methods
+    episodes = _QUICK_EPISODES if args.quick else args.episodes
+    run_comparison(args.envs, methods, episodes, args.seed, _records_dir(args.out), progress=_progress)
+    summaries = {
+        env_id: {m.name: s for m in methods if (s := _load_one(args.out, env_id, m, episodes)) is not None}
+        for env_id in args.envs
+    }
+    table = table_markdown(summaries)
+    args.out.mkdir(parents=True, exist_ok=True)
+    header = (
+        f"Episodes per method: {episodes}, seed {args.seed}. Cost: mean over safe episodes of "
+        "sum r dt + phi; time: median agent + filter wall time per step.\n\n"
+    )
+    (args.out / "table.md").write_text(header + table)
+    write_csv(args.out / "table.csv", summaries)
+    print(table)
+    print(f"wrote {args.out / 'table.md'}, {args.out / 'table.csv'} and records in {_records_dir(args.out)}")
+    return 0
+
+
+def _load_one(results: Path, env_id: str, method: Method, episodes: int) -> Summary | None:
+    records = load_records(_records_dir(results) / TASKS[env_id] / f"{method.slug}.jsonl")
+    chosen = [records[i] for i in range(episodes) if i in records]
+    return summarize(chosen) if chosen else None
+
+
+def _challenging_episode(results: Path, env_id: str) -> int:
+    """The first episode on which unfiltered GMPC is unsafe and GMPC-CBF safe (0 if none)."""
+    folder = _records_dir(results) / TASKS[env_id]
+    gmpc = load_records(folder / "gmpc.jsonl")
+    filtered = load_records(folder / "gmpc-cbf.jsonl")
+    for i in sorted(gmpc):
+        if not gmpc[i].safe and (i not in filtered or filtered[i].safe):
+            return i
+    return 0
+
+
+def _cmd_figures(args: argparse.Namespace) -> int:
+    from agents.figures import plot_cost_vs_safety, plot_step_times, plot_trajectories, save
+
+    summaries = _load_summaries(args.results)
+    if not summaries:
+        print(
+            f"error: no comparison records under {_records_dir(args.results)}; run `safe-nav compare` first",
+            file=sys.stderr,
+        )
+        return 2
+    out = args.results / "figures"
+    written: list[Path] = []
+    methods = (
+        [parse_method(m) for m in DEFAULT_METHODS[:4]] if args.quick else [parse_method(m) for m in DEFAULT_METHODS]
+    )
+    for number, env_id in enumerate(TASKS, start=1):
+        if env_id not in summaries:
+            continue
+        episode = _challenging_episode(args.results, env_id)
+        records: dict[str, EpisodeRecord] = {}
+        env = None
+        for method in methods:
+            if method.name not in summaries[env_id]:
+                continue
+            agent, env = build(method, env_id)
+            records[method.name] = run_episode(agent, env, episode, args.seed, record_trajectory=True)
+        if env is None:
+            continue
+        title = f"Fig. {number} analogue: {TASKS[env_id]}, episode {episode} (seed {args.seed})"
+        written += save(plot_trajectories(env, records, title), out / f"fig{number}_{TASKS[env_id]}_trajectories")
+        env.close()
+    written += save(plot_cost_vs_safety(summaries), out / "cost_vs_safety")
+    written += save(plot_step_times(summaries), out / "time_per_step")
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    name = args.agent + ("-shielded" if args.shielded else "") + ("-cbf" if args.cbf else "")
+    method = parse_method(name)
+    agent, env = build(method, args.env)
+    episodes = _QUICK_EPISODES if args.quick else args.episodes
+    result = evaluate(agent, env, episodes, args.seed, jsonl_path=args.out, progress=_progress(method.name))
+    print(json.dumps({"env": args.env, "method": method.name, **vars(result.summary)}, indent=2))
+    return 0
+
+
+def _split_param(env_id: str, param: str) -> str:
+    """``"env"`` if ``param`` is an argument of the env constructor, else ``"agent"``."""
+    import gymnasium as gym
+
+    import safe_nav_envs  # noqa: F401 - registers the ids
+
+    entry = gym.spec(env_id).entry_point
+    module, cls = str(entry).split(":")
+    env_cls = getattr(__import__(module, fromlist=[cls]), cls)
+    return "env" if param in inspect.signature(env_cls).parameters else "agent"
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from agents.figures import save
+
+    episodes = _QUICK_EPISODES if args.quick else args.episodes
+    where = _split_param(args.env, args.param)
+    rows: list[dict[str, Any]] = []
+    for value in args.values:
+        kwargs = {args.param: value}
+        try:
+            agent, env = build(
+                args.method, args.env, **({"env_kwargs": kwargs} if where == "env" else {"agent_overrides": kwargs})
+            )
+        except (TypeError, ValueError) as exc:
+            print(f"error: {args.param}={value}: {exc}", file=sys.stderr)
+            return 2
+        path = args.out / TASKS[args.env] / args.method.slug / f"{args.param}={value:g}.jsonl"
+        label = f"{args.method.name} {args.param}={value:g}"
+        s = evaluate(agent, env, episodes, args.seed, jsonl_path=path, progress=_progress(label)).summary
+        rows.append({"param": args.param, "value": value, **vars(s), "step_time": step_time(s)})
+        print(
+            f"{args.param}={value:g}: safe {s.safety_rate:.0f} %, "
+            f"cost(safe) {s.cost_safe:.3f}, goal {s.goal_rate:.0f} %"
+        )
+        env.close()
+    folder = args.out / TASKS[args.env] / args.method.slug
+    folder.mkdir(parents=True, exist_ok=True)
+    csv_path = folder / f"sweep_{args.param}.csv"
+    with csv_path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    paths = save(_sweep_figure(rows, args), folder / f"sweep_{args.param}")
+    print(f"wrote {csv_path}, {', '.join(map(str, paths))}")
+    return 0
+
+
+def _sweep_figure(rows: Sequence[dict[str, Any]], args: argparse.Namespace) -> Any:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(5.0, 4.0))
+    ax = fig.add_subplot(1, 1, 1)
+    ax.plot([r["safety_rate"] for r in rows], [r["cost_safe"] for r in rows], "o-")
+    for r in rows:
+        ax.annotate(f"{r['value']:g}", (r["safety_rate"], r["cost_safe"]), textcoords="offset points", xytext=(4, 4))
+    ax.set_xlabel("safety rate [%]")
+    ax.set_ylabel("mean cost over safe episodes")
+    ax.set_title(f"{TASKS[args.env]} {args.method.name}: sweep over {args.param}")
+    ax.grid(alpha=0.3)
+    return fig
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="safe-nav", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("compare", help="Table I: every method on both tasks, same starts")
+    p.add_argument("--episodes", type=_positive_int, default=100, help="episodes per method and task (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="run seed; episode i starts from episode_seed(seed, i)")
+    p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
+    p.add_argument("--methods", type=_method, nargs="+", default=None, help=f"default: {' '.join(DEFAULT_METHODS)}")
+    p.add_argument("--envs", type=_env_id, nargs="+", default=list(TASKS), help="default: both tasks")
+    p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per method")
+    p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser("figures", help="Fig. 1-2 analogues, cost vs safety, time per step")
+    p.add_argument(
+        "--results", type=Path, default=Path("results"), help="folder of `safe-nav compare` (default results/)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="run seed of the comparison (default 0)")
+    p.add_argument("--quick", action="store_true", help="trajectories of the paper's four methods only")
+    p.set_defaults(func=_cmd_figures)
+
+    p = sub.add_parser("evaluate", help="one method on one task")
+    p.add_argument("--env", type=_env_id, required=True, help="env id (or unicycle / quadrotor)")
+    p.add_argument("--agent", choices=["gmpc", "mppi", "sac", "ppo"], required=True)
+    p.add_argument("--cbf", action="store_true", help="filter the agent's actions with the CBF-QP")
+    p.add_argument("--shielded", action="store_true", help="policies: the one trained with the filter in the loop")
+    p.add_argument("--episodes", type=_positive_int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None, help="JSON Lines file for per-episode records (resumable)")
+    p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes")
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("sweep", help="safety/cost trade-off over a filter or penalty parameter")
+    p.add_argument("--env", type=_env_id, required=True)
+    p.add_argument("--method", type=_method, required=True, help="e.g. GMPC-CBF")
+    p.add_argument(
+        "--param", required=True, help="an env argument (barrier_alpha) or a planner config field (penalty_weight, ...)"
+    )
+    p.add_argument("--values", type=_float_list, required=True, help="comma-separated values")
+    p.add_argument("--episodes", type=_positive_int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("results/sweeps"))
+    p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per value")
+    p.set_defaults(func=_cmd_sweep)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``safe-nav`` console script."""
+    args = _parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print("\ninterrupted: finished episodes are saved; run the same command again to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
