@@ -1,0 +1,91 @@
+"""The ``safe-nav`` command line, run through ``subprocess`` with tiny budgets."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from agents.comparison import parse_method
+
+
+def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "agents", *args], cwd=cwd, capture_output=True, text=True, timeout=600, check=False
+    )
+
+
+def test_parse_method() -> None:
+    m = parse_method("sac-shielded-cbf")
+    assert (m.name, m.agent, m.filtered, m.shielded) == ("SAC-shielded-CBF", "sac", True, True)
+    assert parse_method("GMPC-CBF").filtered and not parse_method("MPPI").filtered
+    for bad in ("gmpc-shielded", "foo", "cbf", "gmpc-cbf-cbf"):
+        with pytest.raises(ValueError, match="method"):
+            parse_method(bad)
+
+
+def test_compare_figures_and_resume(tmp_path: Path) -> None:
+    out = tmp_path / "results"
+    methods = ["GMPC", "GMPC-CBF", "MPPI-CBF", "SAC-CBF"]
+    done = _run("compare", "--quick", "--out", str(out), "--methods", *methods, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    table = (out / "table.md").read_text()
+    for m in methods:
+        assert f"| {m} |" in table
+    rows = list(csv.DictReader((out / "table.csv").open()))
+    assert {(r["task"], r["method"]) for r in rows} == {(t, m) for t in ("unicycle", "quadrotor") for m in methods}
+    records = out / "records" / "unicycle" / "gmpc-cbf.jsonl"
+    lines = records.read_text().splitlines()
+    assert [json.loads(line)["episode"] for line in lines] == [0, 1]
+    assert all(json.loads(line)["safe"] for line in lines)
+    # A second run finds every episode done and rewrites the same table.
+    again = _run("compare", "--quick", "--out", str(out), "--methods", *methods, cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert records.read_text().splitlines() == lines
+    figs = _run("figures", "--quick", "--results", str(out), cwd=tmp_path)
+    assert figs.returncode == 0, figs.stderr
+    for stem in ("fig1_unicycle_trajectories", "fig2_quadrotor_trajectories", "cost_vs_safety", "time_per_step"):
+        for ext in (".png", ".pdf"):
+            assert (out / "figures" / (stem + ext)).stat().st_size > 1000
+
+
+def test_evaluate_and_sweep(tmp_path: Path) -> None:
+    done = _run("evaluate", "--env", "unicycle", "--agent", "gmpc", "--cbf", "--quick", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    summary = json.loads(done.stdout)
+    assert summary["method"] == "GMPC-CBF" and summary["n_episodes"] == 2 and summary["safety_rate"] == 100.0
+    out = tmp_path / "sweeps"
+    args = ["--env", "unicycle", "--method", "GMPC-CBF", "--quick", "--out", str(out)]
+    sweep = _run("sweep", *args, "--param", "barrier_alpha", "--values", "2,4", cwd=tmp_path)
+    assert sweep.returncode == 0, sweep.stderr
+    rows = list(csv.DictReader((out / "unicycle" / "gmpc-cbf" / "sweep_barrier_alpha.csv").open()))
+    assert [float(r["value"]) for r in rows] == [2.0, 4.0]
+    assert (out / "unicycle" / "gmpc-cbf" / "sweep_barrier_alpha.png").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["compare", "--episodes", "-3"], "--episodes"),
+        (["compare", "--methods", "nope"], "unknown method"),
+        (["evaluate", "--env", "Cart-v9", "--agent", "gmpc"], "unknown env"),
+        (
+            ["sweep", "--env", "unicycle", "--method", "GMPC-CBF", "--param", "barrier_alpha", "--values", "a,b"],
+            "numbers",
+        ),
+        (
+            ["sweep", "--env", "unicycle", "--method", "GMPC", "--param", "no_such", "--values", "1", "--quick"],
+            "no_such",
+        ),
+        (["figures", "--results", "nowhere"], "run `safe-nav compare` first"),
+    ],
+)
+def test_bad_arguments_fail_cleanly(tmp_path: Path, args: list[str], message: str) -> None:
+    done = _run(*args, cwd=tmp_path)
+    assert done.returncode == 2
+    assert message in done.stderr
+    assert "Traceback" not in done.stderr
