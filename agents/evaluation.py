@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
@@ -30,11 +31,13 @@ import torch
 from agents.base import Agent
 
 __all__ = [
+    "BatchPlanner",
     "EpisodeRecord",
     "EvaluationResult",
     "Summary",
     "episode_seed",
     "evaluate",
+    "evaluate_batched",
     "load_records",
     "run_episode",
     "summarize",
@@ -179,6 +182,59 @@ def _append_jsonl(path: Path, record: EpisodeRecord) -> None:
         os.fsync(fh.fileno())
 
 
+class _Recorder:
+    """Accumulates one episode's measurements; shared by the sequential and batched loops."""
+
+    def __init__(
+        self, task: Any, episode: int, seed: int, info: dict[str, Any], goal_radius: float, keep: bool
+    ) -> None:
+        self.task, self.episode, self.seed = task, episode, seed
+        self.goal_radius, self.keep = goal_radius, keep
+        self.states = [info["state"]]
+        self.margins = [float(info["safety_margin"])]
+        self.reached = float(info["distance_to_goal"]) <= goal_radius
+        self.cost = 0.0
+        self.agent_times: list[float] = []
+        self.filter_times: list[float] = []
+        self.interventions = self.infeasible = 0
+        self.terminated = self.done = False
+
+    def step(
+        self, action: np.ndarray, agent_time: float, info: dict[str, Any], terminated: bool, truncated: bool
+    ) -> None:
+        task = self.task
+        self.agent_times.append(agent_time)
+        applied = info.get("action_filtered", action)
+        u = task.clip_action(torch.as_tensor(np.asarray(applied, dtype=np.float64)))
+        self.cost += float(task.running_cost(torch.as_tensor(self.states[-1]), u)) * task.dt
+        if "cbf_solve_time" in info:
+            self.filter_times.append(float(info["cbf_solve_time"]))
+            self.interventions += bool(info["cbf_active"])
+            self.infeasible += bool(info["cbf_infeasible"])
+        self.states.append(info["state"])
+        self.margins.append(float(info["safety_margin"]))
+        self.reached = self.reached or float(info["distance_to_goal"]) <= self.goal_radius
+        self.terminated = bool(terminated)
+        self.done = bool(terminated or truncated)
+
+    def record(self) -> EpisodeRecord:
+        return EpisodeRecord(
+            episode=self.episode,
+            seed=self.seed,
+            cost=self.cost + float(self.task.terminal_cost(torch.as_tensor(self.states[-1]))),
+            safe=min(self.margins) > 0.0,
+            goal_reached=self.reached,
+            min_margin=min(self.margins),
+            length=len(self.states) - 1,
+            terminated=self.terminated,
+            agent_times=self.agent_times,
+            filter_times=self.filter_times,
+            interventions=self.interventions,
+            infeasible=self.infeasible,
+            trajectory=[list(map(float, s)) for s in self.states] if self.keep else None,
+        )
+
+
 def run_episode(
     agent: Agent,
     env: gym.Env,
@@ -192,50 +248,44 @@ def run_episode(
     The env must expose its task model as ``env.unwrapped.task`` (for the cost)
     and put ``state``, ``safety_margin`` and ``distance_to_goal`` in ``info``.
     """
-    task = env.unwrapped.task  # type: ignore[attr-defined]
     reset_seed = episode_seed(seed, episode)
     obs, info = env.reset(seed=reset_seed)
     agent.reset(seed=reset_seed)
-    states = [info["state"]]
-    margins = [float(info["safety_margin"])]
-    reached = float(info["distance_to_goal"]) <= goal_radius
-    cost = 0.0
-    agent_times: list[float] = []
-    filter_times: list[float] = []
-    interventions = infeasible = 0
-    terminated = truncated = False
-    while not (terminated or truncated):
+    rec = _Recorder(env.unwrapped.task, episode, reset_seed, info, goal_radius, record_trajectory)  # type: ignore[attr-defined]
+    while not rec.done:
         start = time.perf_counter()
         action = agent.act(obs, info)
-        agent_times.append(time.perf_counter() - start)
-        state = info["state"]
+        elapsed = time.perf_counter() - start
         obs, _, terminated, truncated, info = env.step(action)
-        applied = info.get("action_filtered", action)
-        u = task.clip_action(torch.as_tensor(np.asarray(applied, dtype=np.float64)))
-        cost += float(task.running_cost(torch.as_tensor(state), u)) * task.dt
-        if "cbf_solve_time" in info:
-            filter_times.append(float(info["cbf_solve_time"]))
-            interventions += bool(info["cbf_active"])
-            infeasible += bool(info["cbf_infeasible"])
-        states.append(info["state"])
-        margins.append(float(info["safety_margin"]))
-        reached = reached or float(info["distance_to_goal"]) <= goal_radius
-    cost += float(task.terminal_cost(torch.as_tensor(states[-1])))
-    return EpisodeRecord(
-        episode=episode,
-        seed=reset_seed,
-        cost=cost,
-        safe=min(margins) > 0.0,
-        goal_reached=reached,
-        min_margin=min(margins),
-        length=len(states) - 1,
-        terminated=bool(terminated),
-        agent_times=agent_times,
-        filter_times=filter_times,
-        interventions=interventions,
-        infeasible=infeasible,
-        trajectory=[list(map(float, s)) for s in states] if record_trajectory else None,
-    )
+        rec.step(action, elapsed, info, terminated, truncated)
+    return rec.record()
+
+
+def _prepare(
+    env: gym.Env, n_episodes: int, goal_radius: float, jsonl_path: str | Path | None
+) -> tuple[Path | None, dict[int, EpisodeRecord]]:
+    """Validate the arguments and read back the episodes a previous run already finished."""
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, int) or n_episodes < 1:
+        raise ValueError(f"n_episodes must be an int >= 1, got {n_episodes!r}")
+    if not (math.isfinite(goal_radius) and goal_radius > 0):
+        raise ValueError(f"goal_radius must be finite and > 0, got {goal_radius!r}")
+    if not hasattr(env.unwrapped, "task"):
+        raise ValueError("evaluate needs an env whose unwrapped env exposes its task model as .task")
+    if jsonl_path is None:
+        return None, {}
+    path = Path(jsonl_path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    done = {i: r for i, r in load_records(path).items() if i < n_episodes}
+    _rewrite_jsonl(path, (done[i] for i in sorted(done)))
+    return path, done
+
+
+def _progress(todo: list[int], progress: bool | Callable[[Iterable[int]], Iterable[int]]) -> Iterable[int]:
+    if progress is True:
+        from tqdm.auto import tqdm
+
+        return tqdm(todo, desc="episodes", leave=False)
+    return progress(todo) if callable(progress) else todo
 
 
 def evaluate(
@@ -268,28 +318,91 @@ def evaluate(
     Returns:
         The records of episodes ``0 .. n_episodes - 1`` in order.
     """
-    if isinstance(n_episodes, bool) or not isinstance(n_episodes, int) or n_episodes < 1:
-        raise ValueError(f"n_episodes must be an int >= 1, got {n_episodes!r}")
-    if not (math.isfinite(goal_radius) and goal_radius > 0):
-        raise ValueError(f"goal_radius must be finite and > 0, got {goal_radius!r}")
-    if not hasattr(env.unwrapped, "task"):
-        raise ValueError("evaluate needs an env whose unwrapped env exposes its task model as .task")
-    path = None if jsonl_path is None else Path(jsonl_path)
-    done: dict[int, EpisodeRecord] = {}
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        done = {i: r for i, r in load_records(path).items() if i < n_episodes}
-        _rewrite_jsonl(path, (done[i] for i in sorted(done)))
-    todo: Iterable[int] = [i for i in range(n_episodes) if i not in done]
-    if progress is True:
-        from tqdm.auto import tqdm
-
-        todo = tqdm(todo, desc="episodes", leave=False)
-    elif callable(progress):
-        todo = progress(todo)
+    path, done = _prepare(env, n_episodes, goal_radius, jsonl_path)
+    todo = _progress([i for i in range(n_episodes) if i not in done], progress)
     for i in todo:
         record = run_episode(agent, env, i, seed, goal_radius, record_trajectory)
         done[i] = record
         if path is not None:
             _append_jsonl(path, record)
+    return EvaluationResult([done[i] for i in range(n_episodes)])
+
+
+@runtime_checkable
+class BatchPlanner(Protocol):
+    """A planner that solves independent problems for a batch of states at once (GMPC, MPPI)."""
+
+    def reset(self, seed: int | None = None) -> None:
+        """Forget warm starts; reseed samplers."""
+        ...
+
+    def plan(self, x: torch.Tensor) -> torch.Tensor:
+        """First inputs ``(B, nu)`` for states ``(B, nx)``, warm-started from the previous call."""
+        ...
+
+
+def evaluate_batched(
+    planner: BatchPlanner,
+    make_env: Callable[[], gym.Env],
+    n_episodes: int,
+    seed: int = 0,
+    *,
+    batch_size: int = 100,
+    goal_radius: float = 0.1,
+    record_trajectory: bool = False,
+    jsonl_path: str | Path | None = None,
+    progress: bool | Callable[[Iterable[int]], Iterable[int]] = False,
+) -> EvaluationResult:
+    """:func:`evaluate` with up to ``batch_size`` episodes stepped in lockstep and planned in one call.
+
+    Each episode gets its own env from ``make_env`` (filtered or not) and the
+    same start as in :func:`evaluate`; the planner solves all of them in one
+    batched ``plan``. An episode that ends early keeps its last state in the
+    batch (its input is ignored), so the batch, and with it every warm start,
+    keeps its shape. ``agent_times`` hold the batched solve's wall time divided
+    by the batch size (the amortised cost per episode step). For a planner
+    whose batched solve equals its single solves (GMPC), the records equal
+    those of :func:`evaluate` to solver tolerance.
+
+    Args:
+        planner: A :class:`BatchPlanner`.
+        make_env: Builds one env; called ``min(batch_size, episodes to run)`` times.
+        n_episodes: Number of episodes, ``>= 1``.
+        seed: Run seed, as in :func:`evaluate`.
+        batch_size: Episodes per batch, ``>= 1``.
+        goal_radius: Distance to the goal that counts as reached, in m.
+        record_trajectory: Keep every episode's visited states.
+        jsonl_path: JSON Lines file, as in :func:`evaluate` (resumable).
+        progress: True for a tqdm bar over batches, or a callable wrapping the batch start indices.
+    """
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+    first = make_env()
+    path, done = _prepare(first, n_episodes, goal_radius, jsonl_path)
+    todo = [i for i in range(n_episodes) if i not in done]
+    envs = [first] + [make_env() for _ in range(min(batch_size, len(todo)) - 1)]
+    chunks = [todo[k : k + batch_size] for k in range(0, len(todo), batch_size)]
+    for k in _progress(list(range(len(chunks))), progress):
+        chunk = chunks[k]
+        planner.reset(seed=episode_seed(seed, chunk[0]))
+        recorders, infos = [], []
+        for env, i in zip(envs, chunk, strict=False):
+            _, info = env.reset(seed=episode_seed(seed, i))
+            infos.append(info)
+            task = env.unwrapped.task  # type: ignore[attr-defined]
+            recorders.append(_Recorder(task, i, episode_seed(seed, i), info, goal_radius, record_trajectory))
+        while not all(r.done for r in recorders):
+            x = torch.as_tensor(np.stack([info["state"] for info in infos]))
+            start = time.perf_counter()
+            actions = planner.plan(x).numpy()
+            elapsed = (time.perf_counter() - start) / len(chunk)
+            for j, (env, rec) in enumerate(zip(envs, recorders, strict=False)):
+                if rec.done:
+                    continue
+                _, _, terminated, truncated, infos[j] = env.step(actions[j])
+                rec.step(actions[j], elapsed, infos[j], terminated, truncated)
+        for rec in recorders:
+            done[rec.episode] = rec.record()
+            if path is not None:
+                _append_jsonl(path, done[rec.episode])
     return EvaluationResult([done[i] for i in range(n_episodes)])

@@ -14,7 +14,7 @@ import torch
 from gymnasium.wrappers import TimeLimit
 
 from agents import Agent
-from agents.evaluation import EpisodeRecord, episode_seed, evaluate, summarize
+from agents.evaluation import EpisodeRecord, episode_seed, evaluate, evaluate_batched, summarize
 from safe_nav_envs import SafeNavEnv, TaskModel
 from wrappers.barrier import Barrier
 
@@ -158,3 +158,40 @@ def test_bad_arguments() -> None:
         evaluate(_Constant(), gym.make("CartPole-v1"), n_episodes=1)
     with pytest.raises(ValueError, match="at least one"):
         summarize([])
+
+
+class _ConstantPlanner:
+    """A batch planner: full speed right for every state."""
+
+    def reset(self, seed: int | None = None) -> None:
+        pass
+
+    def plan(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tensor([[1.0, 0.0]], dtype=x.dtype).expand(x.shape[0], 2)
+
+
+def test_batched_equals_sequential_on_known_task(tmp_path: Path) -> None:
+    seq = evaluate(_Constant(), _env(-0.45), n_episodes=7, seed=2)
+    bat = evaluate_batched(_ConstantPlanner(), lambda: _env(-0.45), n_episodes=7, seed=2, batch_size=3)
+    assert [_strip_times(r) for r in bat.records] == [_strip_times(r) for r in seq.records]
+    path = tmp_path / "b.jsonl"
+    evaluate_batched(_ConstantPlanner(), lambda: _env(-0.45), n_episodes=4, seed=2, batch_size=3, jsonl_path=path)
+    resumed = evaluate_batched(_ConstantPlanner(), lambda: _env(-0.45), 7, seed=2, batch_size=3, jsonl_path=path)
+    assert [_strip_times(r) for r in resumed.records] == [_strip_times(r) for r in seq.records]
+    assert [json.loads(line)["episode"] for line in path.read_text().splitlines()] == list(range(7))
+    with pytest.raises(ValueError, match="batch_size"):
+        evaluate_batched(_ConstantPlanner(), lambda: _env(0.5), 1, batch_size=0)
+
+
+def test_batched_gmpc_equals_sequential() -> None:
+    from agents.gmpc import GMPC, GMPCConfig
+
+    def make() -> gym.Env:
+        return gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False)
+
+    config = GMPCConfig(max_iterations=5)
+    seq = evaluate(GMPC.from_env(make(), config), make(), n_episodes=3, seed=4)
+    bat = evaluate_batched(GMPC.from_env(make(), config), make, n_episodes=3, seed=4, batch_size=3)
+    for a, b in zip(seq.records, bat.records, strict=True):
+        assert a.safe == b.safe and a.length == b.length
+        assert a.cost == pytest.approx(b.cost, rel=1e-9)
