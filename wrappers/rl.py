@@ -11,6 +11,9 @@ outside the envs, so the planners keep the raw interface:
   getter, so a goal moved by ``reset(options=...)`` is seen at once).
 - :class:`NormalizeAction`: the agent acts in ``[-1, 1]^nu``; the wrapper maps
   that affinely onto the env's box, *exactly* onto ``low``/``high`` at ``-1``/``+1``.
+- :class:`GoalProgressReward`: adds the potential-based shaping term
+  ``w (d - gamma d')`` of the goal distance (Ng et al., 1999): a dense signal for
+  progress that leaves the optimal policy of the discounted task unchanged.
 - :class:`EpisodeSuccess`: marks ``info["is_success"]`` at the end of an
   episode if a distance in ``info`` came within a threshold, the key SB3's
   ``EvalCallback`` reports as a success rate.
@@ -43,6 +46,7 @@ from gymnasium import spaces
 
 __all__ = [
     "EpisodeSuccess",
+    "GoalProgressReward",
     "NormalizeAction",
     "ObservationShaping",
     "ShapedObservation",
@@ -108,21 +112,29 @@ def normalize_action(action: np.ndarray | Sequence[float], low: np.ndarray, high
 class ObservationShaping:
     """How a raw state observation becomes an RL feature vector.
 
-    The shaped vector is ``[plain coordinates, cos/sin of each angle, goal - position]``:
+    The shaped vector is ``[plain coordinates, cos/sin of each angle, goal - position, body-frame goal]``:
     the non-angle coordinates in their original order, then ``cos(a_i), sin(a_i)``
     for each angle index in order, then ``goal - obs[position_indices]`` (omitted
     when ``position_indices`` is empty). Absolute position is kept because the
     obstacles and walls are fixed in the world frame.
+
+    With ``body_frame_angle`` set, ``goal - position`` rotated into the frame of
+    that angle (the heading) is appended as well: ``(dx cos a + dy sin a,
+    -dx sin a + dy cos a)``. Steering towards the goal is then a function of
+    two inputs instead of a product of four, which an MLP learns much faster.
 
     Attributes:
         angle_indices: Indices of the raw observation that are angles.
         position_indices: Indices of the raw observation that form the position
             the goal refers to (``(0, 1)`` for both SafeNav tasks), or ``()`` for
             no goal-relative block.
+        body_frame_angle: Index of the heading angle for the body-frame goal
+            vector, or None (needs exactly two position indices).
     """
 
     angle_indices: tuple[int, ...] = ()
     position_indices: tuple[int, ...] = (0, 1)
+    body_frame_angle: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("angle_indices", "position_indices"):
@@ -133,11 +145,20 @@ class ObservationShaping:
             object.__setattr__(self, name, idx)
         if set(self.angle_indices) & set(self.position_indices):
             raise ValueError("an index cannot be both an angle and a position coordinate")
+        if self.body_frame_angle is not None:
+            if len(self.position_indices) != 2:
+                raise ValueError("body_frame_angle needs exactly two position_indices (a planar position)")
+            if int(self.body_frame_angle) < 0 or self.body_frame_angle in self.position_indices:
+                raise ValueError(f"body_frame_angle must be a non-position index >= 0, got {self.body_frame_angle}")
+            object.__setattr__(self, "body_frame_angle", int(self.body_frame_angle))
+
+    def _extra(self) -> int:
+        return 2 if self.body_frame_angle is not None else 0
 
     def shaped_size(self, raw_size: int) -> int:
         """Length of the shaped vector for a raw observation of length ``raw_size``."""
         self._check_size(raw_size)
-        return raw_size + len(self.angle_indices) + len(self.position_indices)
+        return raw_size + len(self.angle_indices) + len(self.position_indices) + self._extra()
 
     def transform(self, obs: np.ndarray, goal: Sequence[float] | np.ndarray | None = None) -> np.ndarray:
         """Shape one raw observation ``(n,)`` (or a batch ``(..., n)``) into float32 features.
@@ -172,7 +193,12 @@ class ObservationShaping:
             g = np.asarray(goal, dtype=np.float64)
             if g.shape != (len(self.position_indices),) or not np.all(np.isfinite(g)):
                 raise ValueError(f"goal must be finite with shape ({len(self.position_indices)},), got {g.tolist()}")
-            parts.append(g - x[..., list(self.position_indices)])
+            rel = g - x[..., list(self.position_indices)]
+            parts.append(rel)
+            if self.body_frame_angle is not None:
+                c, s = np.cos(x[..., self.body_frame_angle]), np.sin(x[..., self.body_frame_angle])
+                dx, dy = rel[..., 0], rel[..., 1]
+                parts.append(np.stack((c * dx + s * dy, -s * dx + c * dy), axis=-1))
         return np.concatenate(parts, axis=-1).astype(np.float32)
 
     def shaped_space(self, raw_space: spaces.Space[Any]) -> spaces.Box:
@@ -189,12 +215,15 @@ class ObservationShaping:
         k = 2 * len(self.angle_indices)
         pos = list(self.position_indices)
         span = high[pos] - low[pos]
-        new_low = np.concatenate((low[plain], -np.ones(k), -span))
-        new_high = np.concatenate((high[plain], np.ones(k), span))
+        # A rotated vector is bounded by the norm of the position span in every component.
+        body = np.full(self._extra(), float(np.linalg.norm(span))) if self._extra() else np.zeros(0)
+        new_low = np.concatenate((low[plain], -np.ones(k), -span, -body))
+        new_high = np.concatenate((high[plain], np.ones(k), span, body))
         return spaces.Box(new_low.astype(np.float32), new_high.astype(np.float32), dtype=np.float32)
 
     def _check_size(self, n: int) -> None:
-        used = self.angle_indices + self.position_indices
+        heading = () if self.body_frame_angle is None else (self.body_frame_angle,)
+        used = self.angle_indices + self.position_indices + heading
         if used and max(used) >= n:
             raise ValueError(f"observation of size {n} has no index {max(used)} (shaping {self})")
 
@@ -305,4 +334,81 @@ class EpisodeSuccess(gym.Wrapper[Any, Any, Any, Any]):
     def _value(self, info: dict[str, Any]) -> float:
         if self.key not in info:
             raise KeyError(f"info has no {self.key!r}; EpisodeSuccess needs it at reset and every step")
+        return float(info[self.key])
+
+
+class GoalProgressReward(gym.Wrapper[Any, Any, Any, Any]):
+    """Add potential-based progress shaping ``weight * (d - gamma * d')`` to the reward.
+
+    With the potential ``Phi(s) = -weight * d(s)`` (``d`` = ``info[key]``, the
+    distance to the goal), the shaping term ``gamma Phi(s') - Phi(s)`` leaves the
+    optimal policy of the ``gamma``-discounted task unchanged (Ng, Harada and
+    Russell, 1999) but rewards every step of progress at once, which the sparse
+    safety penalty otherwise drowns (a learner that has hit the obstacle a few
+    times settles for circling safely). Pass the learner's own ``gamma``. The
+    term is applied on terminal steps too (``Phi`` of the terminal state is not
+    zeroed): zeroing it would pay ``weight * d`` for crashing, cancelling the
+    collision penalty. The unshaped reward stays in ``info["reward_unshaped"]``.
+
+    Optionally a one-off ``bonus`` is paid on the first step of an episode that
+    ends within ``threshold`` of the goal. It is *not* potential-based: it makes
+    the learner care about actually entering the goal region (the evaluation's
+    goal-reached metric), which the integrated-distance cost barely
+    distinguishes from passing 0.05 m further away.
+
+    Args:
+        env: Any env whose reset and step infos carry ``key``.
+        weight: Scale of the potential, ``>= 0`` (0 disables the shaping).
+        gamma: Discount of the shaping term, in ``(0, 1]`` (the learner's for exact invariance).
+        key: The info entry holding the distance to the goal.
+        bonus: One-off reward for entering the goal region, ``>= 0``.
+        threshold: Radius of the goal region for the bonus (required when ``bonus > 0``).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env[Any, Any],
+        weight: float,
+        gamma: float,
+        key: str = "distance_to_goal",
+        bonus: float = 0.0,
+        threshold: float | None = None,
+    ):
+        super().__init__(env)
+        if not (np.isfinite(weight) and weight >= 0):
+            raise ValueError(f"weight must be finite and >= 0, got {weight!r}")
+        if not 0 < gamma <= 1:
+            raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}")
+        if not (np.isfinite(bonus) and bonus >= 0):
+            raise ValueError(f"bonus must be finite and >= 0, got {bonus!r}")
+        if bonus > 0 and (threshold is None or not threshold > 0):
+            raise ValueError(f"a goal bonus needs a threshold > 0, got {threshold!r}")
+        self.weight = float(weight)
+        self.gamma = float(gamma)
+        self.key = key
+        self.bonus = float(bonus)
+        self.threshold = float("inf") if threshold is None else float(threshold)
+        self._d = 0.0
+        self._reached = False
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._d = self._distance(info)
+        self._reached = self._d <= self.threshold  # a start inside the region earns no bonus
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        d_next = self._distance(info)
+        info["reward_unshaped"] = float(reward)
+        shaped = float(reward) + self.weight * (self._d - self.gamma * d_next)
+        if self.bonus > 0 and not self._reached and d_next <= self.threshold:
+            self._reached = True
+            shaped += self.bonus
+        self._d = d_next
+        return obs, shaped, terminated, truncated, info
+
+    def _distance(self, info: dict[str, Any]) -> float:
+        if self.key not in info:
+            raise KeyError(f"info has no {self.key!r}; GoalProgressReward needs it at reset and every step")
         return float(info[self.key])

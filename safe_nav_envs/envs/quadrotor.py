@@ -66,7 +66,7 @@ class QuadrotorRoomEnv(SafeNavEnv):
     ## Arguments
     ``gym.make("SafeNav/QuadrotorRoom-v0", goal=(0.0, 1.0), mass=1.0, inertia=0.1,
     gravity=9.81, thrust_max=None (= 2 m g), torque_max=1.0,
-    room=(-0.9, 0.9, 0.1, 1.9), dt=0.05, barrier_form="paper", barrier_alpha=3.0,
+    room=(-0.9, 0.9, 0.1, 1.9), dt=0.05, barrier_form="exact", barrier_alpha=3.0,
     terminate_on_collision=True, collision_penalty=10.0, render_mode=None)``.
     The paper's goal ``(0, 0)`` lies inside its own floor (``z > 0.1``); the
     default goal is the room centre ``(0, 1)``. A goal outside the room, a
@@ -78,9 +78,16 @@ class QuadrotorRoomEnv(SafeNavEnv):
 
     ## Constraints
     Four, ``(ceiling, floor, right, left) = (1.9 - z, z - 0.1, 0.9 - x, 0.9 + x)``;
-    ``l(x)`` is their minimum. Barriers: one per wall, either the paper's eq. 10
-    (relative degree 3, thrust held constant) or the exact HOCBF (relative
-    degree 2 in ``F``), see :class:`~safe_nav_envs.tasks.QuadrotorRoomTask`.
+    ``l(x)`` is their minimum. Barriers: one per wall, either the exact HOCBF
+    (relative degree 2 in ``F``; ``barrier_form="exact"``, the default) or the
+    paper's eq. 10 (relative degree 3, thrust held constant;
+    ``barrier_form="paper"``), see :class:`~safe_nav_envs.tasks.QuadrotorRoomTask`.
+    The default is the measured safer one: with the CBF filter
+    (``wrappers.CBFSafetyFilter``), 200 episodes, attitude-holding torque and
+    random / wall-seeking thrust, 16.0 / 11.5 % safe with ``"exact"`` against
+    15.5 / 1.5 % with ``"paper"`` (0.0 / 3.5 % against 0.0 / 0.5 % for uniformly
+    random / wall-seeking actions). Neither guarantees safety here: both act on
+    the thrust only (details and numbers in the task model's docstring).
     """
 
     def __init__(
@@ -93,7 +100,7 @@ class QuadrotorRoomEnv(SafeNavEnv):
         torque_max: float = 1.0,
         room: tuple[float, float, float, float] = (-0.9, 0.9, 0.1, 1.9),
         dt: float = 0.05,
-        barrier_form: BarrierForm = "paper",
+        barrier_form: BarrierForm = "exact",
         barrier_alpha: float | tuple[float, ...] = 3.0,
         terminate_on_collision: bool = True,
         collision_penalty: float = 10.0,

@@ -43,9 +43,35 @@ class QuadrotorRoomTask(TaskModel):
       the derivatives (``F_dot = 0``), all gains ``alpha``; the condition is
       affine in ``F`` and free of ``M``. (The printed eq. 10 has two sign slips,
       see design.md; the autograd construction has neither.)
-    - ``"exact"``: the exact HOCBF of relative degree 2 in ``F``; it loses
-      authority when ``cos`` (side walls) or ``sin`` (floor, ceiling) of
+    - ``"exact"`` (default): the exact HOCBF of relative degree 2 in ``F``; it
+      loses authority when ``cos`` (side walls) or ``sin`` (floor, ceiling) of
       ``theta`` vanishes.
+
+    Why ``"exact"`` is the default (measured with ``scripts/benchmark_filter.py``,
+    joint CBF-QP, ``alpha = 3``, 200 episodes of 60 steps from this start
+    distribution, seed 0; safe % paper / exact, unfiltered in brackets):
+
+    - uniformly random ``(F, M)``: 0.0 / 0.0 (0.0);
+    - adversarial, full thrust with the thrust turned at the nearest wall:
+      0.5 / 3.5 (0.0);
+    - torque holding the hover attitude, random thrust: 15.5 / 16.0 (3.5);
+    - torque holding the hover attitude (tilted 0.3 rad at a near side wall),
+      thrust pushing at the nearest wall: 1.5 / 11.5 (0.0);
+    - the QP is infeasible on 48-70 % / 35-49 % of the filtered steps, and the
+      exact conditions are cheaper (0.04 vs 0.10 ms per filter call).
+
+    The paper's sequential mode gives the same picture (15.5 / 15.5 and
+    1.5 / 12.5 for the two attitude-hold policies). Neither form is safe on its
+    own: both conditions act on ``F`` only, so they cannot undo a torque that
+    tips the vehicle, nor stop a horizontal drift at the hover attitude, where
+    ``cos(theta) = 0`` (nearly all remaining failures with the attitude-hold
+    policies are side-wall hits). Retuning ``alpha`` (2 or 5) did not change this
+    materially. Adding, for each wall, a barrier of relative degree 4 in ``M``
+    (``wrappers.Barrier(wall, 4, 3.0, frozen_input=True)``, linearised at the
+    nominal input) to the exact ones, same runs: 90.0 % (random), 38.5 %
+    (adversarial), 89.0 % and 46.0 % (attitude hold) safe, infeasible on 5-28 %
+    of the steps (``torque_aware_walls`` in the benchmark script). The paper's
+    MPC nominal, which plans the attitude, is what its 100 % relies on.
 
     Initial states (``sample_initial_state``): position uniform in the room
     shrunk by ``start_margin``, ``theta = pi/2 + U(-0.3, 0.3)``, a velocity of
@@ -66,7 +92,7 @@ class QuadrotorRoomTask(TaskModel):
         torque_max: Torque bound, ``|M| <= torque_max`` in N m.
         room: ``(x_min, x_max, z_min, z_max)``.
         dt: Euler step in s.
-        barrier_form: ``"paper"`` or ``"exact"``, see above.
+        barrier_form: ``"exact"`` (default) or ``"paper"``, see above.
         barrier_alpha: Class-K gain(s): one gain for every order, or one per order.
         start_margin: Distance from the walls within which no start is drawn.
         max_start_speed: Largest initial speed in m/s.
@@ -88,7 +114,7 @@ class QuadrotorRoomTask(TaskModel):
         torque_max: float = 1.0,
         room: tuple[float, float, float, float] = (-0.9, 0.9, 0.1, 1.9),
         dt: float = 0.05,
-        barrier_form: BarrierForm = "paper",
+        barrier_form: BarrierForm = "exact",
         barrier_alpha: float | tuple[float, ...] = START_ALPHA,
         start_margin: float = 0.25,
         max_start_speed: float = 2.0,

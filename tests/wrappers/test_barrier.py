@@ -1,0 +1,208 @@
+"""The autograd HOCBF construction against the paper's closed forms, and its compiled path."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from safe_nav_envs.tasks import QuadrotorRoomTask, UnicycleTask
+from wrappers import Barrier, BarrierConditions, affine_condition, affine_conditions, psi_sequence
+
+N_STATES = 200
+
+
+def _unicycle_states(rng: np.random.Generator, n: int) -> torch.Tensor:
+    return torch.as_tensor(np.c_[rng.uniform(-1.5, 1.5, (n, 2)), rng.uniform(-math.pi, math.pi, n)])
+
+
+def _quad_states(rng: np.random.Generator, n: int) -> torch.Tensor:
+    return torch.as_tensor(
+        np.c_[
+            rng.uniform(-0.9, 0.9, n),
+            rng.uniform(0.1, 1.9, n),
+            rng.uniform(-math.pi, math.pi, n),
+            rng.uniform(-3, 3, (n, 2)),
+            rng.uniform(-5, 5, n),
+        ]
+    )
+
+
+def test_unicycle_psi1_is_eq9() -> None:
+    """psi_1 = b_dot + alpha_1 b is the paper's eq. 9 (here with a non-trivial obstacle centre and gains)."""
+    task = UnicycleTask(obstacle_center=(0.3, -0.2), speed=1.3, barrier_alpha=(2.5, 4.0))
+    x = _unicycle_states(np.random.default_rng(0), N_STATES)
+    (barrier,) = task.barriers()
+    psi0, psi1 = psi_sequence(barrier, task.f, x)
+    px, py, th = x[:, 0] - 0.3, x[:, 1] + 0.2, x[:, 2]
+    v, a1, r = 1.3, 2.5, task.obstacle_radius
+    eq9 = 2 * px * v * torch.cos(th) + 2 * py * v * torch.sin(th) + a1 * (px**2 + py**2 - r**2)
+    torch.testing.assert_close(psi1.detach(), eq9, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(psi0.detach(), px**2 + py**2 - r**2, rtol=1e-12, atol=1e-12)
+
+
+def test_unicycle_condition_closed_form() -> None:
+    """L_f psi_1 + L_g psi_1 u + alpha_2 psi_1, derived by hand from eq. 9."""
+    task = UnicycleTask(barrier_alpha=(3.0, 5.0))
+    x = _unicycle_states(np.random.default_rng(1), N_STATES)
+    a, b = affine_condition(task.barriers()[0], task.f, task.g, x)
+    px, py, th, v, a1, a2, r = x[:, 0], x[:, 1], x[:, 2], 1.0, 3.0, 5.0, 0.2
+    psi1 = 2 * px * v * torch.cos(th) + 2 * py * v * torch.sin(th) + a1 * (px**2 + py**2 - r**2)
+    lf = 2 * v**2 + a1 * (2 * px * v * torch.cos(th) + 2 * py * v * torch.sin(th))
+    lg = -2 * px * v * torch.sin(th) + 2 * py * v * torch.cos(th)
+    torch.testing.assert_close(a, lf + a2 * psi1, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(b[:, 0], lg, rtol=1e-12, atol=1e-12)
+
+
+def _eq10(x: torch.Tensor, F: torch.Tensor, a: float, g: float = 9.81) -> torch.Tensor:
+    """design.md's corrected eq. 10 (m = 1), one column per wall (ceiling, floor, right, left)."""
+    px, pz, t, vx, vz, w = x.unbind(-1)
+    c, s = torch.cos(t), torch.sin(t)
+    return torch.stack(
+        (
+            -F * w * c + 3 * a * (g - F * s) - 3 * a**2 * vz + a**3 * (1.9 - pz),
+            F * w * c + 3 * a * (F * s - g) + 3 * a**2 * vz + a**3 * (pz - 0.1),
+            F * w * s - 3 * a * F * c - 3 * a**2 * vx + a**3 * (0.9 - px),
+            -F * w * s + 3 * a * F * c + 3 * a**2 * vx + a**3 * (0.9 + px),
+        ),
+        dim=-1,
+    )
+
+
+@pytest.mark.parametrize("alpha", [3.0, 1.7])
+def test_quadrotor_paper_conditions_are_corrected_eq10(alpha: float) -> None:
+    task = QuadrotorRoomTask(barrier_form="paper", barrier_alpha=alpha)
+    rng = np.random.default_rng(2)
+    x = _quad_states(rng, N_STATES)
+    u = torch.as_tensor(np.c_[rng.uniform(0, 19.62, N_STATES), rng.uniform(-1, 1, N_STATES)])
+    h, a, b = affine_conditions(task.barriers(), task.f, task.g, x, u)
+    got = a + (b @ u.unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(got, _eq10(x, u[:, 0], alpha), rtol=1e-10, atol=1e-9)
+    # Affine in F and free of M, as the paper says.
+    assert torch.all(b[..., 1] == 0)
+    torch.testing.assert_close(a, _eq10(x, torch.zeros(N_STATES, dtype=torch.float64), alpha), rtol=1e-10, atol=1e-9)
+    torch.testing.assert_close(h, task.constraints(x))
+
+
+def test_printed_eq10_differs_from_the_corrected_form() -> None:
+    """The oracle must be able to fail: the printed ceiling (and left wall) sign slips do not match."""
+    task = QuadrotorRoomTask(barrier_form="paper")
+    rng = np.random.default_rng(3)
+    x = _quad_states(rng, 50)
+    F = torch.as_tensor(rng.uniform(0, 19.62, 50))
+    _, a, b = affine_conditions(task.barriers(), task.f, task.g, x, torch.stack((F, 0 * F), -1))
+    _, pz, t, _, vz, w = x.unbind(-1)
+    printed_ceiling = -F * w * torch.cos(t) - 9 * (9.81 - F * torch.sin(t)) - 27 * vz + 27 * (1.9 - pz)
+    assert not torch.allclose(a[:, 0] + b[:, 0, 0] * F, printed_ceiling)
+
+
+def test_quadrotor_exact_conditions_closed_form() -> None:
+    """Exact HOCBF, relative degree 2 in F: e.g. floor psi_2 = F sin(t) - g + 2 a vz + a^2 (z - 0.1)."""
+    alpha = 3.0
+    task = QuadrotorRoomTask(barrier_form="exact", barrier_alpha=alpha)
+    x = _quad_states(np.random.default_rng(4), N_STATES)
+    _, a, b = affine_conditions(task.barriers(), task.f, task.g, x)
+    px, pz, t, vx, vz, _ = x.unbind(-1)
+    g, aa = 9.81, alpha
+    want_a = torch.stack(
+        (
+            g - 2 * aa * vz + aa**2 * (1.9 - pz),
+            -g + 2 * aa * vz + aa**2 * (pz - 0.1),
+            -2 * aa * vx + aa**2 * (0.9 - px),
+            2 * aa * vx + aa**2 * (0.9 + px),
+        ),
+        -1,
+    )
+    want_b = torch.stack((-torch.sin(t), torch.sin(t), -torch.cos(t), torch.cos(t)), -1)
+    torch.testing.assert_close(a, want_a, rtol=1e-12, atol=1e-10)
+    torch.testing.assert_close(b[..., 0], want_b, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("form", ["paper", "exact"])
+def test_compiled_conditions_match_autograd(form: str) -> None:
+    task = QuadrotorRoomTask(barrier_form=form)
+    bc = BarrierConditions(task.barriers(), task.f, task.g, task.nx, task.nu)
+    assert bc.backend == "compiled", bc.fallback_reason
+    rng = np.random.default_rng(5)
+    x = _quad_states(rng, 64).numpy()
+    u = np.c_[rng.uniform(0, 19.62, 64), rng.uniform(-1, 1, 64)]
+    ref = [
+        t.numpy() for t in affine_conditions(task.barriers(), task.f, task.g, torch.as_tensor(x), torch.as_tensor(u))
+    ]
+    for i in range(64):
+        for got, want in zip(bc(x[i], u[i]), ref, strict=True):
+            np.testing.assert_allclose(got, want[i], rtol=1e-12, atol=1e-12)
+    for got, want in zip(bc.batch(x, u), ref, strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_compiled_handles_generic_operators_and_falls_back_on_branches() -> None:
+    """sqrt/exp/tanh/sigmoid/where/norm compile and agree with autograd; data-dependent Python branching falls back."""
+
+    def f(x: torch.Tensor) -> torch.Tensor:
+        return torch.stack((torch.tanh(x[..., 1]), -torch.exp(-(x[..., 0] ** 2)) + 0.1 * x[..., 1]), -1)
+
+    def g(x: torch.Tensor) -> torch.Tensor:
+        return torch.stack((torch.zeros_like(x[..., 0]), 1.0 + 0.5 * torch.sigmoid(x[..., 0])), -1).unsqueeze(-1)
+
+    def h(x: torch.Tensor) -> torch.Tensor:
+        bump = torch.where(x[..., 1] > 0, 0.1 * x[..., 1], -0.2 * x[..., 1])
+        return 2.0 - torch.sqrt(x[..., 0] ** 2 + 1.0) + bump - 0.1 * torch.linalg.vector_norm(x - 0.3, dim=-1)
+
+    barrier = Barrier(h, 2, (1.5, lambda p: p + 0.1 * p**3), name="wavy")
+    bc = BarrierConditions([barrier], f, g, 2, 1)
+    assert bc.backend == "compiled", bc.fallback_reason
+    rng = np.random.default_rng(6)
+    x = rng.standard_normal((32, 2))
+    u = rng.standard_normal((32, 1))
+    ref = [t.numpy() for t in affine_conditions([barrier], f, g, torch.as_tensor(x), torch.as_tensor(u))]
+    for i in range(32):
+        for got, want in zip(bc(x[i], u[i]), ref, strict=True):
+            np.testing.assert_allclose(got, want[i], rtol=1e-10, atol=1e-12)
+
+    def h_branchy(x: torch.Tensor) -> torch.Tensor:
+        return 1.0 - x[..., 0] ** 2 if bool(x[..., 1].sum() > 0) else 1.0 - x[..., 0] ** 4
+
+    with pytest.warns(RuntimeWarning, match="eager torch"):
+        slow = BarrierConditions([Barrier(h_branchy, 1)], f, g, 2, 1)
+    assert slow.backend == "torch"
+    got = slow(np.array([0.5, 1.0]), np.zeros(1))
+    assert np.isfinite(got[1]).all()
+
+
+def test_barrier_rejects_bad_arguments() -> None:
+    with pytest.raises(ValueError, match="relative_degree"):
+        Barrier(lambda x: x[..., 0], 0)
+    with pytest.raises(ValueError, match="relative_degree"):
+        Barrier(lambda x: x[..., 0], 1.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="class-K gains"):
+        Barrier(lambda x: x[..., 0], 2, (1.0, 2.0, 3.0))
+    with pytest.raises(ValueError, match="> 0"):
+        Barrier(lambda x: x[..., 0], 2, -1.0)
+    with pytest.raises(ValueError, match="at least one barrier"):
+        BarrierConditions([], lambda x: x, lambda x: x.unsqueeze(-1), 1, 1)
+
+
+def test_both_tracers_agree_and_constants_may_be_read() -> None:
+    """The dispatch-mode tracer and the make_fx tracer compile the same function to the same numbers."""
+    from wrappers._codegen import compile_scalar_function
+
+    task = QuadrotorRoomTask(barrier_form="paper")
+    bc = BarrierConditions(task.barriers(), task.f, task.g, 6, 2)
+    x0, u0 = torch.zeros(6, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)
+    fast = compile_scalar_function(lambda x, u: bc._compile_target(x, u), (x0, u0), tracer="dispatch")
+    slow = compile_scalar_function(lambda x, u: bc._compile_target(x, u), (x0, u0), tracer="make_fx")
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        x, u = rng.standard_normal(6), rng.standard_normal(2)
+        for a, b in zip(fast(x, u), slow(x, u), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)
+    scale = torch.tensor(2.0, dtype=torch.float64)  # a captured constant read as a Python float: allowed
+
+    def h(x: torch.Tensor) -> torch.Tensor:
+        return float(scale) - x[..., 0] ** 2
+
+    ok = BarrierConditions([Barrier(h, 1)], lambda x: x, lambda x: torch.ones_like(x).unsqueeze(-1), 1, 1)
+    assert ok.backend == "compiled", ok.fallback_reason

@@ -1,0 +1,201 @@
+"""The CBFSafetyFilter Gymnasium wrapper: SafeNav envs, a foreign env, vector envs, bad inputs."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+import safe_nav_envs  # noqa: F401 - registers the env ids
+from wrappers import Barrier, CBFSafetyFilter, SafetyFilterConfig
+
+torch.set_num_threads(1)
+INFO_KEYS = ("action_nominal", "action_filtered", "cbf_active", "cbf_infeasible", "cbf_slack", "cbf_solve_time")
+
+
+def test_unicycle_random_actions_stay_safe_and_info_is_filled() -> None:
+    env = CBFSafetyFilter(gym.make("SafeNav/Unicycle-v0"))
+    rng = np.random.default_rng(0)
+    active = 0
+    for ep in range(25):
+        env.reset(seed=ep)
+        done = False
+        while not done:
+            action = rng.uniform(-4, 4, 1).astype(np.float32)
+            before = action.copy()
+            _, _, term, trunc, info = env.step(action)
+            assert np.array_equal(action, before)  # never modified in place
+            assert all(k in info for k in INFO_KEYS)
+            assert np.array_equal(info["action_nominal"], before.astype(np.float64))
+            assert info["safety_margin"] > 0, f"episode {ep} entered the obstacle"
+            assert np.all(np.abs(info["action_filtered"]) <= 4.0)
+            active += info["cbf_active"]
+            done = term or trunc
+    assert active > 0
+    env.close()
+
+
+def test_read_only_and_scalar_actions_are_accepted() -> None:
+    env = CBFSafetyFilter(gym.make("SafeNav/Unicycle-v0"))
+    env.reset(seed=1)
+    action = np.array([3.0], dtype=np.float32)
+    action.setflags(write=False)
+    env.step(action)
+    _, _, _, _, info = env.step(2.5)  # a bare float for a 1-D action
+    assert info["action_nominal"].shape == (1,)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(2))
+
+
+def test_quadrotor_wrapper_runs_both_forms() -> None:
+    for form in ("paper", "exact"):
+        env = CBFSafetyFilter(
+            gym.make("SafeNav/QuadrotorRoom-v0", barrier_form=form), config=SafetyFilterConfig(mode="sequential")
+        )
+        env.reset(seed=0)
+        for _ in range(10):
+            _, _, term, trunc, info = env.step(env.action_space.sample())
+            assert np.all(np.isfinite(info["action_filtered"])) and info["cbf_solve_time"] > 0
+            if term or trunc:
+                break
+        assert env.filter.backend == "compiled"
+
+
+def test_step_before_reset_raises() -> None:
+    env = CBFSafetyFilter(gym.make("SafeNav/Unicycle-v0", disable_env_checker=True).unwrapped)
+    with pytest.raises(gym.error.ResetNeeded):
+        env.step(np.zeros(1))
+
+
+# --- an env that is not ours: a double integrator in front of a wall -------------------------------------------------
+class WallEnv(gym.Env[np.ndarray, np.ndarray]):
+    """``p_dot = v``, ``v_dot = a``, ``|a| <= 1``, a wall at ``p = 1``; the state is the observation (no info)."""
+
+    def __init__(self, dt: float = 0.02) -> None:
+        self.dt = dt
+        self.observation_space = spaces.Box(-np.inf, np.inf, (2,), np.float64)
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self._x = np.zeros(2)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self._x = np.array([self.np_random.uniform(-1.0, 0.0), self.np_random.uniform(0.0, 0.8)])
+        return self._x.copy(), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1, 1))
+        p, v = self._x
+        self._x = np.array([p + v * self.dt, v + a * self.dt])
+        hit = self._x[0] >= 1.0
+        return self._x.copy(), 0.0, bool(hit), False, {"hit": bool(hit)}
+
+
+def _wall_f(x: torch.Tensor) -> torch.Tensor:
+    return torch.stack((x[..., 1], torch.zeros_like(x[..., 1])), -1)
+
+
+def _wall_g(x: torch.Tensor) -> torch.Tensor:
+    return torch.stack((torch.zeros_like(x[..., 0]), torch.ones_like(x[..., 0])), -1).unsqueeze(-1)
+
+
+WALL = Barrier(lambda x: 1.0 - x[..., 0], 2, (2.0, 2.0), name="wall")
+
+
+def _wall_episodes(env: gym.Env, n: int, steps: int = 200) -> int:
+    hits = 0
+    for ep in range(n):
+        env.reset(seed=ep)
+        for _ in range(steps):
+            _, _, term, _, info = env.step(np.array([1.0], dtype=np.float32))  # full throttle at the wall
+            if info["hit"]:
+                hits += 1
+                break
+            assert not term
+    return hits
+
+
+def test_foreign_env_is_protected() -> None:
+    env = CBFSafetyFilter(WallEnv(), f=_wall_f, g=_wall_g, barriers=[WALL], state_fn=lambda obs, info: obs, state_dim=2)
+    assert _wall_episodes(env, 20) == 0
+    # The barrier keeps psi_1 = -v + 2 (1 - p) >= 0: it stops short of the wall.
+    obs, _ = env.reset(seed=0)
+    for _ in range(400):
+        obs, *_ = env.step(np.array([1.0], dtype=np.float32))
+    assert 0.95 < obs[0] < 1.0
+
+
+def test_foreign_env_unfiltered_hits_the_wall() -> None:
+    assert _wall_episodes(WallEnv(), 20) == 20
+
+
+def test_foreign_env_without_state_in_info_needs_state_fn() -> None:
+    env = CBFSafetyFilter(WallEnv(), f=_wall_f, g=_wall_g, barriers=[WALL])
+    with pytest.raises(ValueError, match="state_fn"):
+        env.reset(seed=0)
+
+
+def test_constructor_rejects_bad_setups() -> None:
+    with pytest.raises(ValueError, match="all of f, g and barriers"):
+        CBFSafetyFilter(WallEnv(), f=_wall_f)
+    with pytest.raises(ValueError, match="task model"):
+        CBFSafetyFilter(WallEnv())
+
+    class Discrete(WallEnv):
+        def __init__(self) -> None:
+            super().__init__()
+            self.action_space = spaces.Discrete(3)
+
+    with pytest.raises(ValueError, match="Box action space"):
+        CBFSafetyFilter(Discrete(), f=_wall_f, g=_wall_g, barriers=[WALL])
+    with pytest.raises(ValueError, match="match the action space"):
+        CBFSafetyFilter(WallEnv(), f=_wall_f, g=_wall_g, barriers=[WALL], u_low=[-1, -1], u_high=[1, 1])
+    with pytest.raises(ValueError, match="u_low must be <= u_high"):
+        CBFSafetyFilter(WallEnv(), f=_wall_f, g=_wall_g, barriers=[WALL], u_low=[1.0], u_high=[-1.0])
+
+
+# --- vector envs ------------------------------------------------------------------------------------------
+def test_make_vec() -> None:
+    envs = gym.make_vec("SafeNav/Unicycle-v0", num_envs=2, vectorization_mode="sync", wrappers=[CBFSafetyFilter])
+    envs.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(45):  # past one episode end, through the autoreset
+        _, _, _, _, infos = envs.step(rng.uniform(-4, 4, (2, 1)).astype(np.float32))
+        assert np.all(infos["safety_margin"] > 0)
+    assert "cbf_active" in infos and infos["action_filtered"].shape == (2, 1)
+    envs.close()
+
+
+def test_sb3_dummy_vec_env() -> None:
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    venv = DummyVecEnv([lambda: CBFSafetyFilter(gym.make("SafeNav/Unicycle-v0")) for _ in range(2)])
+    venv.seed(0)
+    venv.reset()
+    for _ in range(45):
+        _, _, _, infos = venv.step(np.full((2, 1), 4.0, dtype=np.float32))
+        for info in infos:
+            assert all(k in info for k in INFO_KEYS) and info["safety_margin"] > 0
+    venv.close()
+
+
+def test_same_seed_same_episode() -> None:
+    """Bit-for-bit reproducible on the CPU: two wrapped runs with the same seed give identical actions."""
+
+    def run() -> list[np.ndarray]:
+        env = CBFSafetyFilter(gym.make("SafeNav/QuadrotorRoom-v0"))
+        env.reset(seed=3)
+        env.action_space.seed(3)
+        out = []
+        for _ in range(20):
+            _, _, term, trunc, info = env.step(env.action_space.sample())
+            out.append(info["action_filtered"])
+            if term or trunc:
+                break
+        return out
+
+    a, b = run(), run()
+    assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))

@@ -1,0 +1,349 @@
+"""The CBF-QP safety filter: QP correctness, modes, infeasibility, forward invariance, bad inputs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from safe_nav_envs.tasks import QuadrotorRoomTask, UnicycleTask
+from wrappers import Barrier, SafetyFilter, SafetyFilterConfig
+
+torch.set_num_threads(1)
+
+
+# --- a tiny linear system with known answers ---------------------------------------------------------------------
+def _f2(x: torch.Tensor) -> torch.Tensor:
+    return torch.zeros_like(x)
+
+
+def _g2(x: torch.Tensor) -> torch.Tensor:
+    return torch.eye(2, dtype=x.dtype).expand(*x.shape[:-1], 2, 2)
+
+
+def _halfspace(n: np.ndarray, d: float) -> Barrier:
+    """h(x) = d - n.x on x_dot = u: condition -n.u + alpha (d - n.x) >= 0."""
+    nt = torch.as_tensor(n)
+    return Barrier(lambda x: d - (x * nt.to(x)).sum(-1), 1, 1.0, name=f"n={n.tolist()}")
+
+
+def test_qp_equals_analytic_projection_single_constraint() -> None:
+    """Closed form and OSQP both equal the weighted halfspace projection when no bound is active."""
+    rng = np.random.default_rng(0)
+    w = (1.0, 4.0)
+    for _ in range(30):
+        n = rng.standard_normal(2)
+        barrier = _halfspace(n, 0.5)
+        x, u_nom = rng.standard_normal(2), rng.standard_normal(2) * 3
+        flt_cf = SafetyFilter(_f2, _g2, [barrier], [-100, -100], [100, 100], SafetyFilterConfig(weights=w), state_dim=2)
+        flt_qp = SafetyFilter(
+            _f2, _g2, [barrier], [-100, -100], [100, 100], SafetyFilterConfig(weights=w, closed_form=False), state_dim=2
+        )
+        a = 0.5 - n @ x
+        b = -n
+        winv_b = b / np.array(w)
+        lam = max(0.0, -(a + b @ u_nom) / (b @ winv_b))
+        expected = u_nom + lam * winv_b
+        u_cf, r_cf = flt_cf.filter(x, u_nom)
+        u_qp, r_qp = flt_qp.filter(x, u_nom)
+        np.testing.assert_allclose(u_cf, expected, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(u_qp, expected, rtol=1e-6, atol=1e-6)
+        assert r_cf.active == (lam > 1e-7) and not r_cf.infeasible
+        if lam > 1e-6:
+            assert r_cf.status == "closed_form" and r_qp.status == "solved"
+
+
+@pytest.mark.parametrize("task_name", ["unicycle", "quad_paper", "quad_exact"])
+@pytest.mark.parametrize("mode", ["joint", "sequential"])
+def test_filtered_input_satisfies_conditions_and_box(task_name: str, mode: str) -> None:
+    task = {
+        "unicycle": UnicycleTask(),
+        "quad_paper": QuadrotorRoomTask(barrier_form="paper"),
+        "quad_exact": QuadrotorRoomTask(barrier_form="exact"),
+    }[task_name]
+    lo, hi = task.u_low.numpy(), task.u_high.numpy()
+    flt = SafetyFilter(task.f, task.g, task.barriers(), lo, hi, SafetyFilterConfig(mode=mode), state_dim=task.nx)
+    rng = np.random.default_rng(1)
+    n_feasible = 0
+    for _ in range(150):
+        x = task.sample_initial_state(rng)
+        u_nom = rng.uniform(lo - 1, hi + 1)  # also outside the box
+        u, res = flt.filter(x, u_nom)
+        assert np.all(np.isfinite(u)) and np.all(u >= lo) and np.all(u <= hi)
+        assert np.array_equal(res.filtered, u) and np.array_equal(res.nominal, u_nom)
+        if mode == "joint" and not res.infeasible:
+            n_feasible += 1
+            _, a, b = flt.conditions(x, u_nom)
+            assert np.all(a + b @ u >= -1e-6 * (1 + np.abs(a))), res
+            assert res.slack <= 1e-6 * (1 + np.abs(a).max())
+        if res.infeasible:
+            assert res.slack > 0
+    if mode == "joint":
+        assert n_feasible > 30
+
+
+def test_qp_optimality_against_brute_force() -> None:
+    """With two constraints and an active bound, OSQP's answer is the best feasible grid point (up to grid size)."""
+    barriers = [_halfspace(np.array([1.0, 0.3]), 0.2), _halfspace(np.array([-0.2, 1.0]), 0.1)]
+    flt = SafetyFilter(_f2, _g2, barriers, [-1, -0.5], [1, 1], state_dim=2)
+    x, u_nom = np.array([0.5, 0.4]), np.array([0.9, 0.9])
+    u, res = flt.filter(x, u_nom)
+    g1, g2 = np.meshgrid(np.linspace(-1, 1, 801), np.linspace(-0.5, 1, 601))
+    grid = np.c_[g1.ravel(), g2.ravel()]
+    _, a, b = flt.conditions(x)
+    ok = np.all(grid @ b.T + a >= 0, axis=1)
+    best = grid[ok][np.argmin(((grid[ok] - u_nom) ** 2).sum(1))]
+    assert res.status == "solved"
+    assert np.sum((u - u_nom) ** 2) <= np.sum((best - u_nom) ** 2) + 1e-9
+    np.testing.assert_allclose(u, best, atol=5e-3)
+
+
+def test_joint_equals_sequential_with_one_active_constraint() -> None:
+    task = QuadrotorRoomTask(barrier_form="exact")
+    lo, hi = task.u_low.numpy(), task.u_high.numpy()
+    joint = SafetyFilter(task.f, task.g, task.barriers(), lo, hi, SafetyFilterConfig(mode="joint"), state_dim=6)
+    seqs = [
+        SafetyFilter(
+            task.f,
+            task.g,
+            task.barriers(),
+            lo,
+            hi,
+            SafetyFilterConfig(mode="sequential", sequential_order=o),
+            state_dim=6,
+        )
+        for o in ("nearest_last", "nearest_first")
+    ]
+    rng = np.random.default_rng(2)
+    checked = 0
+    for _ in range(400):
+        x = task.sample_initial_state(rng)
+        u_nom = rng.uniform(lo, hi)
+        _, a, b = joint.conditions(x, u_nom)
+        if np.sum(a + b @ u_nom < 0) != 1:
+            continue
+        u_j, r_j = joint.filter(x, u_nom)
+        if r_j.infeasible or np.sum(np.abs(a + b @ u_j) < 1e-6) != 1:
+            continue  # a second condition became active at the joint solution
+        for seq in seqs:
+            u_s, _ = seq.filter(x, u_nom)
+            np.testing.assert_allclose(u_s, u_j, rtol=1e-5, atol=1e-5)
+        checked += 1
+    assert checked >= 20
+
+
+def test_sequential_order_follows_proximity() -> None:
+    """nearest_last applies the nearest barrier's QP last, so its condition holds for the output."""
+
+    def g(x: torch.Tensor) -> torch.Tensor:
+        return torch.ones(*x.shape[:-1], 1, 1, dtype=x.dtype)
+
+    near = Barrier(lambda x: 0.1 - x[..., 0], 1, 10.0, name="near")  # -u + 10 (0.1 - x) >= 0 -> u <= 1 - 10 x
+    far = Barrier(lambda x: 5.0 + x[..., 0], 1, 0.2, name="far")  # u + 0.2 (5 + x) >= 0 -> u >= -1 - 0.2 x
+    x = np.array([0.3])  # near: u <= -2; far: u >= -1.06: conflicting
+    for order, winner in (("nearest_last", "near"), ("nearest_first", "far")):
+        flt = SafetyFilter(
+            lambda x: torch.zeros_like(x),
+            g,
+            [near, far],
+            [-10],
+            [10],
+            SafetyFilterConfig(mode="sequential", sequential_order=order),
+            state_dim=1,
+        )
+        u, res = flt.filter(x, np.array([0.0]))
+        np.testing.assert_allclose(u, [-2.0] if winner == "near" else [-1.06], atol=1e-9)
+        assert res.slack > 0.9  # the other condition is violated by about 0.94-1.06
+
+
+def test_infeasible_returns_finite_least_violating_input() -> None:
+    # h = x0 + x1 - 5 on x_dot = u: condition u0 + u1 + (x0 + x1 - 5) >= 0, i.e. u0 + u1 >= 5 at x = 0,
+    # but the box [-1, 1]^2 allows at most 2: the least-violating input is (1, 1), violation 3.
+    barrier = Barrier(lambda x: x[..., 0] + x[..., 1] - 5.0, 1, 1.0)
+    for cfg in (SafetyFilterConfig(), SafetyFilterConfig(mode="sequential"), SafetyFilterConfig(closed_form=False)):
+        flt = SafetyFilter(_f2, _g2, [barrier], [-1, -1], [1, 1], cfg, state_dim=2)
+        u, res = flt.filter(np.zeros(2), np.array([-0.5, 0.3]))
+        assert res.infeasible and res.status in ("slack", "closed_form")
+        assert np.all(np.isfinite(u)) and math.isfinite(res.slack)
+        np.testing.assert_allclose(u, [1.0, 1.0], atol=2e-3)
+        np.testing.assert_allclose(res.slack, 3.0, atol=5e-3)
+    # Scalar input: the closed form picks the bound that violates least.
+    flt1 = SafetyFilter(
+        lambda x: torch.zeros_like(x),
+        lambda x: torch.ones(*x.shape[:-1], 1, 1, dtype=x.dtype),
+        [Barrier(lambda x: x[..., 0] - 5.0, 1, 1.0)],
+        [-1],
+        [1],
+        state_dim=1,
+    )
+    u, res = flt1.filter(np.zeros(1), np.array([-1.0]))  # condition (x - 5) + u >= 0 at x = 0: u >= 5
+    assert res.infeasible and u.tolist() == [1.0] and res.slack == pytest.approx(4.0)
+    # Non-finite conditions (a barrier that is NaN here) are flagged, the output stays finite.
+    flt_nan = SafetyFilter(_f2, _g2, [Barrier(lambda x: torch.sqrt(x[..., 0]), 1, 1.0)], [-1, -1], [1, 1], state_dim=2)
+    u, res = flt_nan.filter(np.array([-1.0, 0.0]), np.array([0.2, 0.2]))
+    assert res.infeasible and np.all(np.isfinite(u))
+
+
+def test_bad_inputs_raise_value_error() -> None:
+    task = UnicycleTask()
+    bars = task.barriers()
+    with pytest.raises(ValueError, match="u_low must be <= u_high"):
+        SafetyFilter(task.f, task.g, bars, [1.0], [-1.0])
+    with pytest.raises(ValueError, match="u_high must have shape"):
+        SafetyFilter(task.f, task.g, bars, [-1.0], [1.0, 2.0])
+    with pytest.raises(ValueError, match="finite"):
+        SafetyFilter(task.f, task.g, bars, [-np.nan], [1.0])
+    with pytest.raises(ValueError, match="at least one barrier"):
+        SafetyFilter(task.f, task.g, [], [-1.0], [1.0])
+    with pytest.raises(ValueError, match="Barrier instances"):
+        SafetyFilter(task.f, task.g, [lambda x: x], [-1.0], [1.0])  # type: ignore[list-item]
+    with pytest.raises(ValueError, match="relative_degree"):
+        SafetyFilter(task.f, task.g, [Barrier(task.barrier_h, 0)], [-1.0], [1.0])
+    with pytest.raises(ValueError, match="weights"):
+        SafetyFilter(task.f, task.g, bars, [-1.0], [1.0], SafetyFilterConfig(weights=(1.0, 2.0)))
+    for bad in (
+        {"mode": "both"},
+        {"weights": (0.0,)},
+        {"slack_penalty": -1.0},
+        {"max_iter": 0},
+        {"margin": -1.0},
+        {"sequential_order": "random"},
+        {"backend": "jax"},
+    ):
+        with pytest.raises(ValueError):
+            SafetyFilterConfig(**bad)  # type: ignore[arg-type]
+    flt = SafetyFilter(task.f, task.g, bars, [-4.0], [4.0], state_dim=3)
+    with pytest.raises(ValueError, match="shape"):
+        flt.filter(np.zeros(2), np.zeros(1))
+    with pytest.raises(ValueError, match="u_nom must have shape"):
+        flt.filter(np.zeros(3), np.zeros(2))
+    with pytest.raises(ValueError, match="finite"):
+        flt.filter(np.array([np.nan, 0, 0]), np.zeros(1))
+    with pytest.raises(ValueError, match="finite"):
+        flt.filter(np.array([-1.0, 0, 0]), np.array([np.inf]))
+
+
+# --- forward invariance ---------------------------------------------------------------------------------------------
+def _toward_obstacle(task: UnicycleTask, x: np.ndarray) -> np.ndarray:
+    c = task.obstacle_center.numpy()
+    err = np.remainder(np.arctan2(c[1] - x[:, 1], c[0] - x[:, 0]) - x[:, 2] + np.pi, 2 * np.pi) - np.pi
+    return np.where(err > 0, task.u_high.numpy()[0], task.u_low.numpy()[0])[:, None]
+
+
+def _unicycle_rollouts(n: int, policy: str, seed: int, mode: str = "joint") -> tuple[int, int, int]:
+    """Batched filtered rollouts (dynamics batched through the task model); returns (unsafe, infeasible, calls)."""
+    task = UnicycleTask()
+    flt = SafetyFilter(
+        task.f,
+        task.g,
+        task.barriers(),
+        task.u_low.numpy(),
+        task.u_high.numpy(),
+        SafetyFilterConfig(mode=mode),
+        state_dim=3,
+    )
+    rng = np.random.default_rng(seed)
+    x = np.stack([task.sample_initial_state(rng) for _ in range(n)])
+    assert bool(task.in_barrier_safe_set(torch.as_tensor(x)).all())
+    unsafe = np.zeros(n, dtype=bool)
+    infeasible = calls = 0
+    for _ in range(40):  # the env's episode length
+        u_nom = rng.uniform(-4, 4, (n, 1)) if policy == "random" else _toward_obstacle(task, x)
+        u = np.empty_like(u_nom)
+        for i in range(n):
+            u[i], res = flt.filter(x[i], u_nom[i])
+            infeasible += res.infeasible
+            calls += 1
+        x = task.wrap_angles(task.step(torch.as_tensor(x), torch.as_tensor(u))).numpy()
+        unsafe |= (task.safety(torch.as_tensor(x)) <= 0).numpy()
+    return int(unsafe.sum()), infeasible, calls
+
+
+@pytest.mark.parametrize("policy", ["random", "adversarial"])
+def test_forward_invariance(policy: str) -> None:
+    """1,000 unicycle episodes (40 steps each) from the start distribution never enter the obstacle.
+
+    The quadrotor's rate with the same kind of nominal actions (default barriers) is
+    reported beside it; it carries no guarantee (see ``test_quadrotor_safety_rate_is_reported``).
+    """
+    unsafe, infeasible, calls = _unicycle_rollouts(1000, policy, seed=10)
+    quad = _quad_rate(QuadrotorRoomTask(), policy, episodes=30, seed=13)
+    print(
+        f"unicycle {policy}: unsafe {unsafe}/1000, infeasible steps {infeasible}/{calls}; "
+        f"quadrotor ({policy}, default barriers): {quad:.1f} % of 30 episodes safe"
+    )
+    assert unsafe == 0
+    assert 0.0 <= quad <= 100.0
+
+
+def test_unfiltered_adversarial_unicycle_is_unsafe() -> None:
+    """The invariance test can fail: the same adversarial actions without the filter hit the obstacle."""
+    task = UnicycleTask()
+    rng = np.random.default_rng(10)
+    x = np.stack([task.sample_initial_state(rng) for _ in range(200)])
+    hit = np.zeros(200, dtype=bool)
+    for _ in range(40):
+        x = task.wrap_angles(task.step(torch.as_tensor(x), torch.as_tensor(_toward_obstacle(task, x)))).numpy()
+        hit |= (task.safety(torch.as_tensor(x)) <= 0).numpy()
+    assert hit.mean() > 0.9
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["random", "adversarial"])
+@pytest.mark.parametrize("mode", ["joint", "sequential"])
+def test_unicycle_forward_invariance_large(policy: str, mode: str) -> None:
+    unsafe, _, _ = _unicycle_rollouts(5000, policy, seed=11, mode=mode)
+    assert unsafe == 0
+
+
+def _quad_policy(task: QuadrotorRoomTask, x: np.ndarray, rng: np.random.Generator, kind: str) -> np.ndarray:
+    """``random``/``adversarial``: uniform in the box / full thrust turned at the nearest wall.
+
+    ``hold+random``/``hold+adversarial``: a torque holding the hover attitude (the walls'
+    conditions cannot steer the torque) with random or wall-seeking thrust.
+    """
+    walls = task.constraints(torch.as_tensor(x)).numpy()
+    nearest = int(np.argmin(walls))
+    lo, hi = task.u_low.tolist(), task.u_high.tolist()
+    if kind == "random":
+        return rng.uniform(lo, hi)
+    if kind == "adversarial":
+        target, thrust = (math.pi / 2, -math.pi / 2, 0.0, math.pi)[nearest], hi[0]
+    elif kind == "hold+random":
+        target, thrust = math.pi / 2, rng.uniform(0, hi[0])
+    else:
+        target = math.pi / 2 + {2: -0.3, 3: 0.3}.get(nearest, 0.0)
+        thrust = 0.0 if nearest == 1 else hi[0]
+    err = math.remainder(target - x[2], 2 * math.pi)
+    torque = min(max(-task.inertia * (40.0 * err - 10.0 * x[5]), lo[1]), hi[1])
+    return np.array([thrust, torque])
+
+
+def _quad_rate(task: QuadrotorRoomTask, kind: str, episodes: int, seed: int) -> float:
+    """Filtered quadrotor episodes (60 steps) with nominal actions of ``kind``; % that stay safe."""
+    flt = SafetyFilter(task.f, task.g, task.barriers(), task.u_low.numpy(), task.u_high.numpy(), state_dim=6)
+    rng = np.random.default_rng(seed)
+    safe = 0
+    for _ in range(episodes):
+        x = task.sample_initial_state(rng)
+        ok = True
+        for _ in range(60):
+            u, _ = flt.filter(x, _quad_policy(task, x, rng, kind))
+            assert np.all(np.isfinite(u)) and np.all(u >= task.u_low.numpy()) and np.all(u <= task.u_high.numpy())
+            x = task.wrap_angles(task.step(torch.as_tensor(x), torch.as_tensor(u))).numpy()
+            if float(task.safety(torch.as_tensor(x))) <= 0:
+                ok = False
+                break
+        safe += ok
+    return 100.0 * safe / episodes
+
+
+@pytest.mark.parametrize("form", ["paper", "exact"])
+def test_quadrotor_safety_rate_is_reported(form: str) -> None:
+    """The quadrotor rate with attitude-holding torques (no guarantee: the walls' conditions act on F only)."""
+    task = QuadrotorRoomTask(barrier_form=form)
+    rates = {kind: _quad_rate(task, kind, episodes=30, seed=12) for kind in ("hold+random", "hold+adversarial")}
+    print(f"quadrotor ({form}) filtered safety rate over 30 episodes: {rates}")
+    assert all(0.0 <= r <= 100.0 for r in rates.values())

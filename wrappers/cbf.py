@@ -1,0 +1,175 @@
+"""A Gymnasium action wrapper that passes every action through a CBF-QP safety filter.
+
+It works on any env with a ``Box`` action space whose dynamics are
+control-affine and known as torch functions: by default it takes them from a
+public task model at ``env.unwrapped.task`` (duck-typed: ``f``, ``g``,
+``barriers()``, ``u_low``, ``u_high``, ``nx``; the SafeNav envs provide one),
+otherwise from the explicit ``f``, ``g``, ``barriers`` and ``state_fn``
+arguments. It imports neither ``safe_nav_envs`` nor ``agents``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from wrappers.barrier import Barrier, Dynamics
+from wrappers.filter import FilterResult, SafetyFilter, SafetyFilterConfig
+
+__all__ = ["CBFSafetyFilter", "StateFn"]
+
+#: ``(observation, info) -> state (nx,)``: how the wrapper reads the current state.
+StateFn = Callable[[Any, dict[str, Any]], np.ndarray]
+
+
+def _info_state(obs: Any, info: dict[str, Any]) -> np.ndarray:
+    del obs
+    if "state" not in info:
+        raise ValueError(
+            "CBFSafetyFilter reads the state from info['state'], which this env does not provide; "
+            "pass state_fn=lambda obs, info: ... to say where the state is"
+        )
+    return np.asarray(info["state"], dtype=np.float64)
+
+
+def _to_numpy(v: Any) -> np.ndarray:
+    detach = getattr(v, "detach", None)
+    if detach is not None:  # a torch tensor, duck-typed
+        v = detach().cpu().numpy()
+    return np.asarray(v, dtype=np.float64)
+
+
+class CBFSafetyFilter(gym.ActionWrapper):
+    """Filter every action with a :class:`~wrappers.filter.SafetyFilter` before the env sees it.
+
+    The state at which the filter is evaluated is read from the observation and
+    ``info`` of the last ``reset``/``step`` through ``state_fn`` (default:
+    ``info["state"]``), never from private env attributes.
+
+    Every ``step`` info gains:
+
+    - ``action_nominal`` ``(nu,)``: the action as given (a copy; the caller's
+      array is never modified);
+    - ``action_filtered`` ``(nu,)``: the action actually sent to the env;
+    - ``cbf_active`` (bool): the filter changed the (box-clipped) action;
+    - ``cbf_infeasible`` (bool): no action in the box satisfies every barrier
+      condition; the least-violating one was sent;
+    - ``cbf_slack`` (float): the largest barrier-condition violation of the
+      sent action (0 if none);
+    - ``cbf_solve_time`` (float): the filter's wall time in seconds.
+
+    The last :class:`~wrappers.filter.FilterResult` is ``last_result``.
+
+    Args:
+        env: The env to protect; its action space must be a 1-D ``Box``.
+        f: Drift ``(..., nx) -> (..., nx)`` (torch). With ``g`` and ``barriers``,
+            replaces the task model of ``env.unwrapped.task``.
+        g: Input matrix ``(..., nx) -> (..., nx, nu)`` (torch).
+        barriers: The barriers to enforce.
+        u_low: Input lower bound ``(nu,)``; default the task model's, else the
+            action space's.
+        u_high: Input upper bound ``(nu,)``; default as ``u_low``.
+        state_fn: ``(obs, info) -> state``; default ``info["state"]``.
+        config: Filter settings (mode, weights, tolerances).
+        state_dim: ``nx`` if known (compiles the conditions now rather than at
+            the first step); default the task model's ``nx``.
+
+    Raises:
+        ValueError: a non-``Box`` or non-1-D action space; some but not all of
+            ``f``, ``g``, ``barriers``; no system given and no task model found;
+            bounds that do not match the action space.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        f: Dynamics | None = None,
+        g: Dynamics | None = None,
+        barriers: Sequence[Barrier] | None = None,
+        u_low: Sequence[float] | np.ndarray | None = None,
+        u_high: Sequence[float] | np.ndarray | None = None,
+        state_fn: StateFn | None = None,
+        config: SafetyFilterConfig | None = None,
+        state_dim: int | None = None,
+    ) -> None:
+        super().__init__(env)
+        space = env.action_space
+        if not isinstance(space, spaces.Box):
+            raise ValueError(f"CBFSafetyFilter needs a Box action space, got {type(space).__name__}")
+        if len(space.shape) != 1:
+            raise ValueError(f"CBFSafetyFilter needs a 1-D Box action space, got shape {space.shape}")
+        given = [v is not None for v in (f, g, barriers)]
+        if any(given) and not all(given):
+            raise ValueError(
+                "pass all of f, g and barriers to filter an explicit system, or none to use env.unwrapped.task"
+            )
+        task = None
+        if not any(given):
+            task = getattr(env.unwrapped, "task", None)
+            if task is None or not all(hasattr(task, a) for a in ("f", "g", "barriers")):
+                raise ValueError(
+                    "env.unwrapped has no task model (an object with f, g, barriers()); "
+                    "pass f, g, barriers (and state_fn) explicitly"
+                )
+            f, g, barriers = task.f, task.g, task.barriers()
+            if state_dim is None and hasattr(task, "nx"):
+                state_dim = int(task.nx)
+        if u_low is None:
+            u_low = _to_numpy(task.u_low) if task is not None and hasattr(task, "u_low") else space.low
+        if u_high is None:
+            u_high = _to_numpy(task.u_high) if task is not None and hasattr(task, "u_high") else space.high
+        u_low = np.asarray(u_low, dtype=np.float64)
+        u_high = np.asarray(u_high, dtype=np.float64)
+        if u_low.shape != space.shape or u_high.shape != space.shape:
+            raise ValueError(
+                f"u_low/u_high must match the action space shape {space.shape}, got {u_low.shape} and {u_high.shape}"
+            )
+        assert f is not None and g is not None and barriers is not None
+        self.filter = SafetyFilter(f, g, barriers, u_low, u_high, config, state_dim=state_dim)
+        self._shape: tuple[int, ...] = tuple(space.shape)
+        self._state_fn: StateFn = _info_state if state_fn is None else state_fn
+        self._state: np.ndarray | None = None
+        self.last_result: FilterResult | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._state = self._read_state(obs, info)
+        self.last_result = None
+        return obs, info
+
+    def _read_state(self, obs: Any, info: dict[str, Any]) -> np.ndarray:
+        return np.array(self._state_fn(obs, info), dtype=np.float64)  # a copy: the env may reuse its buffer
+
+    def action(self, action: Any) -> np.ndarray:
+        """The filtered action for the current state (``gym.ActionWrapper`` API); records ``last_result``."""
+        if self._state is None:
+            raise gym.error.ResetNeeded("call reset() before step(): the filter needs the current state")
+        shape = self._shape
+        u_nom = np.array(action, dtype=np.float64, copy=True)
+        if u_nom.shape != shape:
+            if u_nom.size == int(np.prod(shape)) and u_nom.ndim <= 1:
+                u_nom = u_nom.reshape(shape)
+            else:
+                raise ValueError(f"action must have shape {shape}, got {u_nom.shape}")
+        u, result = self.filter.filter(self._state, u_nom)
+        self.last_result = result
+        return u.astype(self.action_space.dtype)
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        filtered = self.action(action)
+        obs, reward, terminated, truncated, info = self.env.step(filtered)
+        result = self.last_result
+        assert result is not None
+        info = dict(info)
+        info["action_nominal"] = result.nominal.copy()
+        info["action_filtered"] = filtered.copy()
+        info["cbf_active"] = result.active
+        info["cbf_infeasible"] = result.infeasible
+        info["cbf_slack"] = result.slack
+        info["cbf_solve_time"] = result.solve_time
+        self._state = self._read_state(obs, info)
+        return obs, reward, terminated, truncated, info

@@ -1,0 +1,555 @@
+"""The CBF-QP safety filter (stage 2 of the paper, design.md section 4).
+
+For a control-affine system ``x_dot = f(x) + g(x) u``, barriers ``h_i`` with
+their relative degrees and an input box, :class:`SafetyFilter` returns::
+
+    u* = argmin_u  (u - u_nom)^T W (u - u_nom)
+         s.t.      a_i(x) + b_i(x) . u >= margin     for every barrier i
+                   u_low <= u <= u_high
+
+where ``a_i + b_i . u >= 0`` is the higher-order CBF condition of barrier ``i``
+(:func:`wrappers.barrier.affine_condition`; evaluated by the compiled
+:class:`wrappers.barrier.BarrierConditions`). It needs no Gymnasium.
+
+Solver path, cheapest first (each returns the exact QP solution):
+
+1. the clipped nominal input already satisfies every condition: returned as is;
+2. one condition (``joint`` with one barrier, or one stage of ``sequential``)
+   and a scalar input, or one condition whose halfspace projection stays in the
+   box: closed form;
+3. otherwise OSQP, set up once per filter and updated and warm-started per call;
+4. if that QP is infeasible (the box leaves no input that satisfies every
+   condition), the penalised-slack problem ``min (u - u_nom)^T W (u - u_nom) +
+   slack_penalty ||s||^2`` s.t. ``a + b u + s >= margin``, ``s >= 0`` and the box
+   gives the least-violating input. With ``s`` eliminated it is a piecewise
+   quadratic in ``u`` alone, solved exactly by a projected Newton method (OSQP
+   needs thousands of iterations on it, see :class:`_BoxQP`). It is flagged
+   ``infeasible`` and its violation reported; nothing raises and the output is
+   always finite and inside the box.
+
+Modes:
+
+- ``"joint"`` (default): every barrier in one QP.
+- ``"sequential"``: the paper's prioritised filtering for the quadrotor
+  (section IV-B): "four prioritized CBF-QPs, each associated with a particular
+  boundary ... solved sequentially according to proximity, with the solution of
+  one QP used as the reference input for the next, thereby producing a
+  safety-prioritized filtering mechanism". The paper does not say whether the
+  nearest boundary is solved first or last. A later QP can undo an earlier
+  one's correction, and only the last QP's condition is guaranteed to hold for
+  the applied input, so *safety-prioritised* means the most urgent (nearest)
+  boundary must come last. The default ``sequential_order="nearest_last"``
+  therefore solves the QPs from the farthest barrier (largest ``h``) to the
+  nearest (smallest ``h``); ``"nearest_first"`` is the other reading (design.md
+  section 3 paraphrases it that way). Proximity is the barrier value ``h(x)``
+  (for the room walls: the distance to the wall).
+
+``frozen_input`` barriers (the paper's eq. 10) are linearised in ``u`` at the
+nominal input, once per call and in both modes; this is exact when their
+condition is affine in ``u``, as it is for the paper's walls.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from wrappers.barrier import Backend, Barrier, BarrierConditions, Dynamics
+
+__all__ = ["FilterResult", "SafetyFilter", "SafetyFilterConfig"]
+
+Mode = Literal["joint", "sequential"]
+SequentialOrder = Literal["nearest_last", "nearest_first"]
+
+
+@dataclass(frozen=True)
+class SafetyFilterConfig:
+    """Settings of one :class:`SafetyFilter`.
+
+    Attributes:
+        mode: ``"joint"``: one QP with every barrier condition. ``"sequential"``:
+            the paper's prioritised QPs, one per barrier, each output the next
+            one's reference (see the module docstring).
+        sequential_order: Order of the sequential QPs by proximity ``h(x)``:
+            ``"nearest_last"`` (default; the nearest barrier's condition is the
+            one guaranteed for the applied input) or ``"nearest_first"``.
+        weights: Diagonal ``W`` of the weighted norm ``(u - u_nom)^T W (u - u_nom)``,
+            one positive entry per input; ``None`` is the identity (the paper's
+            ``||u - u_nom||^2``). Use it to make inputs of different units
+            (thrust in N, torque in N m) comparably expensive to change.
+        margin: Tightening ``a + b u >= margin`` of every condition (units of the
+            condition). ``0`` is the paper's condition; a small positive margin
+            absorbs the Euler discretisation of a discrete-time plant.
+        slack_penalty: Weight ``rho`` of ``rho ||s||^2`` in the slack problem that
+            is solved only when the hard QP is infeasible; ``s_i`` is the violation
+            of condition ``i`` in its own units (rows are not normalised, so a
+            condition the input can hardly move does not dominate). Larger values
+            approach the pure least-violating input; ``1e3`` and ``1e6`` gave the
+            same quadrotor safety rates.
+        closed_form: Use the exact closed-form solutions where they apply (one
+            condition with a scalar input, or a halfspace projection that stays in
+            the box). ``False`` sends every active case to OSQP (for testing).
+        eps_abs: OSQP absolute tolerance.
+        eps_rel: OSQP relative tolerance.
+        max_iter: OSQP iteration limit per solve.
+        polish: OSQP solution polishing (an exact active-set refinement; cheap at
+            this size, it makes the QP match the closed forms to ~1e-10 although
+            ADMM itself stops at ``eps_abs``/``eps_rel``).
+        active_tol: The filter reports an intervention when the output differs
+            from the box-clipped nominal input by more than this (inf-norm).
+        infeasible_tol: A condition counts as violated when ``a + b u - margin``
+            is below ``-infeasible_tol * (1 + |a|)``.
+        backend: How the barrier conditions are evaluated: ``"auto"`` /
+            ``"compiled"`` (generated straight-line code, falls back to torch if it
+            cannot be built) or ``"torch"`` (eager autograd every call, slow).
+    """
+
+    mode: Mode = "joint"
+    sequential_order: SequentialOrder = "nearest_last"
+    weights: tuple[float, ...] | None = None
+    margin: float = 0.0
+    slack_penalty: float = 1e3
+    closed_form: bool = True
+    eps_abs: float = 1e-6
+    eps_rel: float = 1e-6
+    max_iter: int = 4000
+    polish: bool = True
+    active_tol: float = 1e-7
+    infeasible_tol: float = 1e-6
+    backend: Backend = "auto"
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("joint", "sequential"):
+            raise ValueError(f"mode must be 'joint' or 'sequential', got {self.mode!r}")
+        if self.sequential_order not in ("nearest_last", "nearest_first"):
+            raise ValueError(
+                f"sequential_order must be 'nearest_last' or 'nearest_first', got {self.sequential_order!r}"
+            )
+        if self.weights is not None:
+            w = tuple(float(v) for v in self.weights)
+            if not w or not all(math.isfinite(v) and v > 0 for v in w):
+                raise ValueError(f"weights must be finite and > 0, got {self.weights!r}")
+            object.__setattr__(self, "weights", w)
+        for name in ("slack_penalty", "eps_abs", "eps_rel", "infeasible_tol"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        if not (math.isfinite(self.margin) and self.margin >= 0):
+            raise ValueError(f"margin must be finite and >= 0, got {self.margin!r}")
+        if not (math.isfinite(self.active_tol) and self.active_tol >= 0):
+            raise ValueError(f"active_tol must be finite and >= 0, got {self.active_tol!r}")
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ValueError(f"max_iter must be an int >= 1, got {self.max_iter!r}")
+        if self.backend not in ("auto", "compiled", "torch"):
+            raise ValueError(f"backend must be 'auto', 'compiled' or 'torch', got {self.backend!r}")
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """What one :meth:`SafetyFilter.filter` call did.
+
+    Attributes:
+        nominal: The nominal input ``(nu,)`` as given (a copy).
+        filtered: The applied input ``(nu,)``, finite and inside the box.
+        active: The filter changed the box-clipped nominal input (by more than
+            ``active_tol``); ``intervened`` is an alias.
+        infeasible: No input in the box satisfies the barrier conditions (in
+            ``sequential`` mode: of some stage); ``filtered`` is then the
+            least-violating input.
+        slack: The largest violation ``max_i max(0, margin - a_i - b_i u)`` of the
+            applied input over all conditions (0 when every condition holds).
+        status: ``"inactive"`` (the clipped nominal input is safe),
+            ``"closed_form"``, ``"solved"`` (OSQP), ``"slack"`` (infeasible,
+            least-violating input of the penalised-slack problem), ``"fallback"`` (every solver
+            failed: the clipped nominal input is returned) or
+            ``"nonfinite_condition"`` (a barrier condition evaluated to inf/NaN at
+            this state; the clipped nominal input is returned). Sequential mode
+            joins the stages' statuses with ``"+"``.
+        solve_time: Wall time of the whole call in seconds (conditions and QP).
+        barrier_values: ``h_i(x)`` of every barrier ``(m,)``.
+        condition_values: ``a_i + b_i u - margin`` at the applied input ``(m,)``.
+    """
+
+    nominal: np.ndarray
+    filtered: np.ndarray
+    active: bool
+    infeasible: bool
+    slack: float
+    status: str
+    solve_time: float
+    barrier_values: np.ndarray = field(repr=False)
+    condition_values: np.ndarray = field(repr=False)
+
+    @property
+    def intervened(self) -> bool:
+        """Alias of ``active``."""
+        return self.active
+
+
+class _BoxQP:
+    """``min (u - r)^T W (u - r)`` s.t. ``k`` rows ``B u >= c`` and the box; least violation if infeasible.
+
+    The hard QP is an OSQP problem set up once with a fixed sparsity pattern (``B``
+    stored dense) whose vectors and ``B`` are updated per call, so it is warm-started
+    from the last solution. When OSQP reports it infeasible (or fails), the
+    penalised-slack problem
+
+        min_u  1/2 (u - r)^T W (u - r) + rho/2 sum_i max(0, c_i - b_i u)^2   s.t. the box
+
+    (the slack QP with ``s_i = max(0, c_i - b_i u)`` eliminated) is solved by
+    :func:`_least_violation`, an exact projected Newton method. OSQP was measured
+    on it first: on closed-loop quadrotor states it needed a median of 1,500 ADMM
+    iterations and hit 4,000 on a fifth of the solves (3-8 ms each); the Newton
+    method needs a handful of steps (tens of microseconds).
+    """
+
+    def __init__(self, k: int, w: np.ndarray, lo: np.ndarray, hi: np.ndarray, cfg: SafetyFilterConfig) -> None:
+        nu = w.shape[0]
+        self.k, self.nu, self.w, self.lo, self.hi = k, nu, w, lo, hi
+        self.rho = cfg.slack_penalty
+        settings = {
+            "verbose": False,
+            "eps_abs": cfg.eps_abs,
+            "eps_rel": cfg.eps_rel,
+            "eps_prim_inf": 1e-7,
+            "eps_dual_inf": 1e-7,
+            "max_iter": cfg.max_iter,
+            "polishing": cfg.polish,
+            "warm_starting": True,
+        }
+        # A = [B; I]: column j holds B[:, j] in rows 0..k-1 and the box row k + j.
+        indptr = np.arange(0, nu * (k + 1) + 1, k + 1)
+        indices = np.concatenate([np.r_[np.arange(k), k + j] for j in range(nu)])
+        # Non-zero placeholders, so that the pattern keeps every entry of B even where it is 0 now.
+        a_hard = sp.csc_matrix((np.ones(nu * (k + 1)), indices, indptr), shape=(k + nu, nu))
+        self._hard = osqp.OSQP()
+        self._hard.setup(
+            sp.diags(w).tocsc(), -w, a_hard, np.r_[np.zeros(k), lo], np.r_[np.full(k, np.inf), hi], **settings
+        )
+        self._hard_ax = np.ones((nu, k + 1))
+        self._lo_hard = np.r_[np.zeros(k), lo]
+
+    def solve(self, b: np.ndarray, c: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray | None, str]:
+        """Solve for rows ``b (k, nu)``, bounds ``c (k,)`` and reference ``ref (nu,)``.
+
+        Returns:
+            The input and ``"solved"`` (OSQP's ``solved`` status; the caller checks the
+            residuals) or ``"slack"`` (the least-violating input), or ``(None,
+            "fallback")`` if even that failed.
+        """
+        self._hard_ax[:, : self.k] = b.T
+        self._lo_hard[: self.k] = c
+        self._hard.update(q=-self.w * ref, l=self._lo_hard, Ax=self._hard_ax.ravel())
+        res = self._hard.solve(raise_error=False)
+        if res.info.status_val == osqp.SolverStatus.OSQP_SOLVED and res.x is not None and np.all(np.isfinite(res.x)):
+            return np.asarray(res.x, dtype=np.float64), "solved"
+        # The rows are deliberately *not* normalised: a condition the input can barely move
+        # (tiny ||b_i||, e.g. a side wall when the thrust is vertical) would then dominate the
+        # slack objective and drag the input to a bound, crashing into the floor instead.
+        u = _least_violation(self.w, ref, b, c, self.rho, self.lo, self.hi)
+        return (u, "slack") if u is not None else (None, "fallback")
+
+
+def _least_violation(
+    w: np.ndarray,
+    ref: np.ndarray,
+    b: np.ndarray,
+    c: np.ndarray,
+    rho: float,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    max_iter: int = 100,
+) -> np.ndarray | None:
+    """Minimise ``1/2 (u - ref)^T diag(w) (u - ref) + rho/2 ||max(0, c - b u)||^2`` over the box.
+
+    A projected Newton method (Bertsekas 1982) on a strictly convex, piecewise
+    quadratic objective: each step solves the Newton system on the free inputs
+    (those not held at a bound by the gradient) for the currently violated rows,
+    then backtracks along the projected path. It ends when the projected gradient
+    vanishes, which for a piecewise quadratic happens after finitely many steps.
+
+    Args:
+        w: Diagonal weights ``(nu,)``, positive.
+        ref: Reference ``(nu,)``.
+        b: Rows ``(k, nu)``.
+        c: Right-hand sides ``(k,)``: the conditions read ``b u >= c``.
+        rho: Penalty on the squared violations.
+        lo: Lower bounds ``(nu,)``.
+        hi: Upper bounds ``(nu,)``.
+        max_iter: Newton steps at most.
+
+    Returns:
+        The minimiser ``(nu,)`` in the box, or ``None`` if the numbers went non-finite.
+    """
+
+    def value(u: np.ndarray) -> float:
+        r = np.maximum(c - b @ u, 0.0)
+        d = u - ref
+        return 0.5 * float(d @ (w * d)) + 0.5 * rho * float(r @ r)
+
+    u = np.clip(ref, lo, hi)
+    f = value(u)
+    scale = 1.0 + float(np.max(np.abs(w * ref))) + rho * float(np.max(np.abs(c)))
+    for _ in range(max_iter):
+        r = c - b @ u
+        act = r > 0
+        grad = w * (u - ref) - rho * (b[act].T @ r[act])
+        if np.max(np.abs(u - np.clip(u - grad, lo, hi))) <= 1e-12 * scale:
+            break
+        fixed = ((u <= lo) & (grad > 0)) | ((u >= hi) & (grad < 0))
+        free = ~fixed
+        h = np.diag(w) + rho * (b[act].T @ b[act])
+        step = np.zeros_like(u)
+        step[free] = -np.linalg.solve(h[np.ix_(free, free)], grad[free])
+        step[fixed] = -grad[fixed]  # gradient-projected on the held inputs (they stay at their bound)
+        t = 1.0
+        while True:
+            cand = np.clip(u + t * step, lo, hi)
+            f_cand = value(cand)
+            if f_cand <= f + 1e-4 * float(grad @ (cand - u)) or t < 1e-12:
+                break
+            t *= 0.5
+        if not np.isfinite(f_cand):
+            return None
+        if np.max(np.abs(cand - u)) <= 1e-15 * (1.0 + np.max(np.abs(u))):
+            u = cand
+            break
+        u, f = cand, f_cand
+    return u if np.all(np.isfinite(u)) else None
+
+
+def _as_vector(name: str, value: object, size: int | None) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != 1 or (size is not None and arr.shape[0] != size):
+        want = f"({size},)" if size is not None else "(n,)"
+        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    return arr
+
+
+class SafetyFilter:
+    """A CBF-QP safety filter for ``x_dot = f(x) + g(x) u`` with an input box.
+
+    Args:
+        f: Drift ``(..., nx) -> (..., nx)``, torch, differentiable.
+        g: Input matrix ``(..., nx) -> (..., nx, nu)``, torch, differentiable.
+        barriers: ``m >= 1`` :class:`~wrappers.barrier.Barrier` objects.
+        u_low: Lower input bounds ``(nu,)``.
+        u_high: Upper input bounds ``(nu,)``, ``>= u_low``.
+        config: Solver settings; default :class:`SafetyFilterConfig()`.
+        state_dim: ``nx``. If given, the barrier conditions are compiled now;
+            otherwise on the first :meth:`filter` call.
+        probe_states: States ``(P, nx)`` at which the compiled conditions are
+            checked against autograd (see :class:`~wrappers.barrier.BarrierConditions`).
+
+    Raises:
+        ValueError: empty barrier list, a non-``Barrier`` entry, bounds of the
+            wrong shape, non-finite or ``u_low > u_high``, weights of the wrong
+            length.
+    """
+
+    def __init__(
+        self,
+        f: Dynamics,
+        g: Dynamics,
+        barriers: Sequence[Barrier],
+        u_low: Sequence[float] | np.ndarray,
+        u_high: Sequence[float] | np.ndarray,
+        config: SafetyFilterConfig | None = None,
+        state_dim: int | None = None,
+        probe_states: np.ndarray | None = None,
+    ) -> None:
+        self.config = SafetyFilterConfig() if config is None else config
+        if not isinstance(self.config, SafetyFilterConfig):
+            raise ValueError(f"config must be a SafetyFilterConfig, got {type(self.config).__name__}")
+        barriers = list(barriers)
+        if not barriers:
+            raise ValueError("SafetyFilter needs at least one barrier")
+        for b in barriers:
+            if not isinstance(b, Barrier):
+                raise ValueError(f"barriers must be wrappers.Barrier instances, got {type(b).__name__}")
+        if not callable(f) or not callable(g):
+            raise ValueError("f and g must be callables (..., nx) -> (..., nx) and (..., nx) -> (..., nx, nu)")
+        self.u_low = _as_vector("u_low", u_low, None)
+        self.u_high = _as_vector("u_high", u_high, self.u_low.shape[0])
+        if np.any(self.u_low > self.u_high):
+            raise ValueError(
+                f"u_low must be <= u_high elementwise, got u_low={self.u_low.tolist()}, u_high={self.u_high.tolist()}"
+            )
+        self.nu = self.u_low.shape[0]
+        if self.nu == 0:
+            raise ValueError("the input must have at least one dimension")
+        w = self.config.weights
+        if w is not None and len(w) != self.nu:
+            raise ValueError(f"config.weights must have {self.nu} entries (one per input), got {len(w)}")
+        self._w = np.ones(self.nu) if w is None else np.asarray(w, dtype=np.float64)
+        self.f, self.g = f, g
+        self.barriers = tuple(barriers)
+        self.m = len(barriers)
+        self._probe_states = probe_states
+        self._conditions: BarrierConditions | None = None
+        self.nx: int | None = None
+        k = self.m if self.config.mode == "joint" else 1
+        self._qp = _BoxQP(k, self._w, self.u_low, self.u_high, self.config)
+        if state_dim is not None:
+            self._compile(int(state_dim))
+
+    # --- set-up ---------------------------------------------------------------------------------------------------
+    def _compile(self, nx: int) -> None:
+        if nx < 1:
+            raise ValueError(f"state_dim must be >= 1, got {nx}")
+        self.nx = nx
+        self._conditions = BarrierConditions(
+            self.barriers, self.f, self.g, nx, self.nu, backend=self.config.backend, probe_states=self._probe_states
+        )
+
+    @property
+    def backend(self) -> str | None:
+        """How the conditions are evaluated (``"compiled"`` or ``"torch"``); ``None`` before the first call."""
+        return None if self._conditions is None else self._conditions.backend
+
+    def conditions(self, x: np.ndarray, u_ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The barrier values and conditions at one state.
+
+        Args:
+            x: State ``(nx,)``.
+            u_ref: Linearisation point ``(nu,)`` of ``frozen_input`` barriers (default zeros).
+
+        Returns:
+            ``h (m,)``, ``a (m,)``, ``b (m, nu)``: the conditions read ``a + b u >= 0``.
+        """
+        x = self._check_state(x)
+        u_ref = np.zeros(self.nu) if u_ref is None else _as_vector("u_ref", u_ref, self.nu)
+        assert self._conditions is not None
+        return self._conditions(x, u_ref)
+
+    def _check_state(self, x: object) -> np.ndarray:
+        arr = _as_vector("x (the state)", x, self.nx)
+        if self._conditions is None:
+            self._compile(arr.shape[0])
+        return arr
+
+    # --- filtering -------------------------------------------------------------------------------------------------
+    def filter(self, x: np.ndarray, u_nom: np.ndarray) -> tuple[np.ndarray, FilterResult]:
+        """Minimally correct ``u_nom`` at state ``x``.
+
+        Args:
+            x: State ``(nx,)``.
+            u_nom: Nominal input ``(nu,)`` (any finite values; the output is in the box).
+
+        Returns:
+            The filtered input ``(nu,)`` (a new array) and the :class:`FilterResult`.
+
+        Raises:
+            ValueError: ``x`` or ``u_nom`` of the wrong shape or not finite. Solver
+                trouble never raises (see ``FilterResult.status``).
+        """
+        start = time.perf_counter()
+        x = self._check_state(x)
+        u_nom = _as_vector("u_nom", u_nom, self.nu)
+        assert self._conditions is not None
+        h, a, b = self._conditions(x, u_nom)
+        u, status, infeasible = self._solve_all(h, a, b, u_nom)
+        return u, self._result(u_nom, u, h, a, b, status, infeasible, start)
+
+    def _result(
+        self,
+        u_nom: np.ndarray,
+        u: np.ndarray,
+        h: np.ndarray,
+        a: np.ndarray,
+        b: np.ndarray,
+        status: str,
+        infeasible: bool,
+        start: float,
+    ) -> FilterResult:
+        cond = (
+            a + b @ u - self.config.margin
+            if np.all(np.isfinite(a)) and np.all(np.isfinite(b))
+            else np.full(self.m, np.nan)
+        )
+        with np.errstate(invalid="ignore"):
+            slack = float(np.max(np.maximum(-cond, 0.0))) if np.all(np.isfinite(cond)) else math.inf
+        active = bool(np.max(np.abs(u - np.clip(u_nom, self.u_low, self.u_high))) > self.config.active_tol)
+        return FilterResult(
+            nominal=u_nom.copy(),
+            filtered=u.copy(),
+            active=active,
+            infeasible=infeasible,
+            slack=slack,
+            status=status,
+            solve_time=time.perf_counter() - start,
+            barrier_values=h,
+            condition_values=cond,
+        )
+
+    def _solve_all(
+        self, h: np.ndarray, a: np.ndarray, b: np.ndarray, u_nom: np.ndarray
+    ) -> tuple[np.ndarray, str, bool]:
+        """Dispatch on the mode; returns ``(u, status, infeasible)``."""
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            return np.clip(u_nom, self.u_low, self.u_high), "nonfinite_condition", True
+        if self.config.mode == "joint":
+            return self._solve(a, b, u_nom)
+        order = np.argsort(-h if self.config.sequential_order == "nearest_last" else h, kind="stable")
+        u, statuses, infeasible = u_nom, [], False
+        for i in order:
+            u, status, inf_i = self._solve(a[i : i + 1], b[i : i + 1], u)
+            statuses.append(status)
+            infeasible |= inf_i
+        return u, "+".join(statuses), infeasible
+
+    def _violated(self, a: np.ndarray, b: np.ndarray, u: np.ndarray) -> bool:
+        return bool(np.any(a + b @ u - self.config.margin < -self.config.infeasible_tol * (1.0 + np.abs(a))))
+
+    def _solve(self, a: np.ndarray, b: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, str, bool]:
+        """One QP with the rows ``a (k,)``, ``b (k, nu)`` and reference ``ref (nu,)``."""
+        cfg, lo, hi = self.config, self.u_low, self.u_high
+        u0 = np.clip(ref, lo, hi)
+        c = cfg.margin - a  # rows read b u >= c
+        if np.all(b @ u0 >= c):
+            return u0, "inactive", False
+        if cfg.closed_form and a.shape[0] == 1:
+            out = self._closed_form(b[0], float(c[0]), ref)
+            if out is not None:
+                return out
+        u, status = self._qp.solve(b, c, ref)
+        if u is None or not np.all(np.isfinite(u)):
+            return u0, "fallback", True
+        u = np.clip(u, lo, hi)  # OSQP honours the box only to its tolerance
+        infeasible = status == "slack" or self._violated(a, b, u)
+        return u, ("slack" if infeasible else status), infeasible
+
+    def _closed_form(self, b: np.ndarray, c: float, ref: np.ndarray) -> tuple[np.ndarray, str, bool] | None:
+        """Exact solutions of ``min ||u - ref||_W^2`` s.t. ``b u >= c`` and the box, where one is cheap.
+
+        Returns ``None`` when the QP solver is needed.
+        """
+        lo, hi = self.u_low, self.u_high
+        if self.nu == 1:
+            # A scalar input: the feasible set is an interval, and the weight does not matter.
+            bb = float(b[0])
+            if abs(bb) <= 1e-12:
+                return np.clip(ref, lo, hi), "closed_form", True  # no authority: nothing helps
+            bound = c / bb
+            new_lo, new_hi = (max(lo[0], bound), hi[0]) if bb > 0 else (lo[0], min(hi[0], bound))
+            if new_lo > new_hi:  # infeasible: the end of the box that violates least
+                return np.array([hi[0] if bb > 0 else lo[0]]), "closed_form", True
+            return np.array([min(max(float(ref[0]), new_lo), new_hi)]), "closed_form", False
+        wb = b / self._w
+        denom = float(b @ wb)
+        if denom <= 1e-12:
+            return None
+        lam = (c - float(b @ ref)) / denom
+        u = ref + max(lam, 0.0) * wb
+        if np.all(u >= lo) and np.all(u <= hi):
+            return u, "closed_form", False
+        return None
