@@ -1,5 +1,10 @@
 """Controllers behind one :class:`Agent` protocol, and the evaluation loop."""
 
 from agents.base import Agent
+from agents.gmpc import GMPC, GMPCConfig, GMPCStats
+from agents.mppi import MPPI, MPPIConfig, MPPIStats
+from agents.policy import PolicyAgent, PolicySpec, list_policies, load_policy, load_policy_file, load_run
 
 __all__ = ["Agent"]
+__all__ += ["PolicyAgent", "PolicySpec", "list_policies", "load_policy", "load_policy_file", "load_run"]
+__all__ += ["GMPC", "MPPI", "GMPCConfig", "GMPCStats", "MPPIConfig", "MPPIStats"]

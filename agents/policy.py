@@ -1,0 +1,342 @@
+"""RL policies behind the :class:`~agents.Agent` protocol, and the shipped trained policies.
+
+:class:`PolicyAgent` wraps any stable-baselines3 model or policy (or any object
+with SB3's ``predict(obs, deterministic=...)``) trained on the shaped,
+normalised env of ``scripts/train_rl.py``. It applies the same transforms
+itself, so it takes the env's **raw** observation and returns an action in
+the env's **own** box: it drops into the evaluation loop like a planner, with
+or without the CBF filter around the env::
+
+    import gymnasium as gym
+    import safe_nav_envs
+    from agents import load_policy
+    from agents.evaluation import evaluate
+    from wrappers import CBFSafetyFilter
+
+    env = CBFSafetyFilter(gym.make("SafeNav/Unicycle-v0"))
+    agent = load_policy("sac", "SafeNav/Unicycle-v0", env=env)
+    print(evaluate(agent, env, n_episodes=100).summary)
+
+Shipped policies live in ``agents/policies/`` with a ``manifest.json``
+(algorithm, task, timesteps, seed, shielded training or not, training wall
+time, evaluation scores and the command that reproduces each file);
+:func:`list_policies` reads it, :func:`load_policy` loads one.
+
+**Security**: a policy file is a pickle (``torch.load(..., weights_only=False)``,
+needed because SB3 stores the policy's constructor arguments, gymnasium spaces
+included). Unpickling runs arbitrary code: load only files you trust, such as
+the ones shipped with this package or produced by your own training runs.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+
+from wrappers.rl import ObservationShaping, denormalize_action
+
+__all__ = [
+    "PolicyAgent",
+    "PolicySpec",
+    "SupportsPredict",
+    "list_policies",
+    "load_policy",
+    "load_policy_file",
+    "load_run",
+]
+
+GoalGetter = Callable[[], Sequence[float] | np.ndarray]
+
+#: Manifest file name inside the policies directory.
+MANIFEST = "manifest.json"
+
+
+@runtime_checkable
+class SupportsPredict(Protocol):
+    """Anything with stable-baselines3's ``predict``: models, policies, or your own."""
+
+    def predict(self, observation: np.ndarray, *args: Any, deterministic: bool = False, **kwargs: Any) -> Any:
+        """Return ``(action, state)`` (SB3) or just the action for one observation."""
+        ...
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """The transforms a policy was trained with (``config.json["transform"]`` of a run).
+
+    Attributes:
+        action_low: The env's lower action bounds ``(nu,)``.
+        action_high: The env's upper action bounds ``(nu,)``.
+        shaping: Observation shaping applied before ``predict``; None feeds the raw observation.
+        action_normalized: The policy acts in ``[-1, 1]`` (mapped onto the box); if False its
+            output is already in physical units and is only clipped to the box.
+        goal: The goal used when no goal getter is given (the training default).
+        action_dtype: dtype of the returned action (the env's action-space dtype).
+    """
+
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
+    shaping: ObservationShaping | None = None
+    action_normalized: bool = True
+    goal: tuple[float, ...] | None = None
+    action_dtype: str = "float32"
+
+    def __post_init__(self) -> None:
+        low = np.asarray(self.action_low, dtype=np.float64)
+        high = np.asarray(self.action_high, dtype=np.float64)
+        if low.ndim != 1 or low.shape != high.shape or low.size == 0:
+            raise ValueError(f"action_low/high must be equal-length 1-D, got {self.action_low}, {self.action_high}")
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(low < high)):
+            raise ValueError(f"need finite action_low < action_high, got {self.action_low}, {self.action_high}")
+        object.__setattr__(self, "action_low", tuple(low.tolist()))
+        object.__setattr__(self, "action_high", tuple(high.tolist()))
+        if self.goal is not None:
+            object.__setattr__(self, "goal", tuple(float(g) for g in self.goal))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicySpec:
+        """Build from the ``transform`` dict that ``train_rl.py`` writes."""
+        obs = data.get("observation")
+        shaping = None
+        if obs is not None:
+            shaping = ObservationShaping(
+                tuple(obs["angle_indices"]), tuple(obs["position_indices"]), obs.get("body_frame_angle")
+            )
+        return cls(
+            action_low=tuple(data["action_low"]),
+            action_high=tuple(data["action_high"]),
+            shaping=shaping,
+            action_normalized=bool(data.get("action_normalized", True)),
+            goal=None if data.get("goal") is None else tuple(data["goal"]),
+            action_dtype=str(data.get("action_dtype", "float32")),
+        )
+
+    @classmethod
+    def for_env(cls, env: Any, shaping: ObservationShaping | None = None, action_normalized: bool = True) -> PolicySpec:
+        """The spec of a policy trained with ``scripts/train_rl.py`` on ``env`` (any SafeNav env, wrapped or not).
+
+        ``shaping`` defaults to the training script's: the task's angle indices, position
+        ``(0, 1)`` and the body-frame goal in the frame of the first angle.
+        """
+        task = env.unwrapped.task
+        if shaping is None:
+            angles = tuple(task.angle_indices)
+            shaping = ObservationShaping(angles, (0, 1), body_frame_angle=angles[0] if angles else None)
+        space = env.unwrapped.action_space
+        return cls(
+            action_low=tuple(np.asarray(space.low, dtype=np.float64).tolist()),
+            action_high=tuple(np.asarray(space.high, dtype=np.float64).tolist()),
+            shaping=shaping,
+            action_normalized=action_normalized,
+            goal=tuple(task.goal.tolist()),
+            action_dtype=str(space.dtype),
+        )
+
+
+def _env_goal_getter(env: Any) -> GoalGetter:
+    task = env.unwrapped.task
+    # Read the goal on every call: reset(options={"goal": ...}) moves it.
+    return lambda: task.goal.detach().cpu().numpy()
+
+
+class PolicyAgent:
+    """An RL policy as an :class:`~agents.Agent`: raw observation in, action in the env's box out.
+
+    Each ``act`` shapes the observation (angles -> cos/sin, ``goal - position``),
+    calls ``model.predict(obs, deterministic=...)``, and maps the normalised
+    action in ``[-1, 1]`` onto the env's box (``-1 -> low`` and ``+1 -> high``
+    exactly). The result has shape ``(nu,)`` and the env's action dtype, and
+    always lies inside the box.
+
+    Args:
+        model: An SB3 algorithm (``SAC``, ``PPO``, ``TD3``, ...), an SB3 policy, or any object
+            with ``predict(obs, deterministic=...)`` returning ``(action, state)`` or an action.
+        spec: The transforms the model was trained with.
+        goal_fn: Returns the current goal (e.g. from the env's task, so a goal moved at reset is
+            followed); defaults to ``spec.goal``.
+        deterministic: Use the policy's mean/mode action (default). A stochastic agent reseeds
+            torch's global generator in ``reset(seed)`` (SB3 samples from it) so episodes repeat.
+    """
+
+    def __init__(
+        self,
+        model: SupportsPredict,
+        spec: PolicySpec,
+        goal_fn: GoalGetter | None = None,
+        deterministic: bool = True,
+    ) -> None:
+        if not callable(getattr(model, "predict", None)):
+            raise TypeError(f"model must have a predict(obs, deterministic=...) method, got {type(model).__name__}")
+        if spec.shaping is not None and spec.shaping.position_indices and goal_fn is None and spec.goal is None:
+            raise ValueError("the policy's observation needs a goal: pass goal_fn or a spec with a goal")
+        self.model = model
+        self.spec = spec
+        self.deterministic = bool(deterministic)
+        self._goal_fn = goal_fn
+        self._low = np.asarray(spec.action_low, dtype=np.float64)
+        self._high = np.asarray(spec.action_high, dtype=np.float64)
+        self._dtype = np.dtype(spec.action_dtype)
+
+    @classmethod
+    def for_env(cls, model: SupportsPredict, env: Any, deterministic: bool = True) -> PolicyAgent:
+        """Wrap a model trained by ``scripts/train_rl.py`` for ``env``; the goal is read live from the env."""
+        return cls(model, PolicySpec.for_env(env), goal_fn=_env_goal_getter(env), deterministic=deterministic)
+
+    @property
+    def nu(self) -> int:
+        """Action dimension."""
+        return self._low.size
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode. The policies are memoryless; a stochastic agent reseeds torch."""
+        if not self.deterministic and seed is not None:
+            torch.manual_seed(int(seed))
+
+    def observe(self, obs: np.ndarray) -> np.ndarray:
+        """The model's input for one raw observation (the training-time shaping)."""
+        x = np.asarray(obs, dtype=np.float64)
+        if x.ndim != 1:
+            raise ValueError(f"observation must be 1-D (one env), got shape {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"observation must be finite, got {x.tolist()}")
+        if self.spec.shaping is None:
+            return x.astype(np.float32)
+        goal = self._goal_fn() if self._goal_fn is not None else self.spec.goal
+        return self.spec.shaping.transform(x, goal)
+
+    def act(self, obs: np.ndarray, info: dict[str, Any] | None = None) -> np.ndarray:
+        """Return the action ``(nu,)`` for the raw observation ``obs``, inside the env's box."""
+        del info  # the policy sees only the observation it was trained on
+        out = self.model.predict(self.observe(obs), deterministic=self.deterministic)
+        action = np.asarray(out[0] if isinstance(out, tuple) else out, dtype=np.float64).reshape(-1)
+        if action.shape != (self.nu,):
+            raise ValueError(f"model returned an action of shape {action.shape}, expected ({self.nu},)")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"model returned a non-finite action {action.tolist()}")
+        if self.spec.action_normalized:
+            u = denormalize_action(action, self._low, self._high)
+        else:
+            u = np.clip(action, self._low, self._high)
+        # Casting to the box dtype could round a value just outside a float32 bound; clip again in that dtype.
+        return np.clip(u.astype(self._dtype), self._low.astype(self._dtype), self._high.astype(self._dtype))
+
+
+# --- loading -----------------------------------------------------------------------
+def _policy_class(algo: str) -> Any:
+    from stable_baselines3 import PPO, SAC, TD3
+
+    classes: dict[str, Any] = {"sac": SAC, "ppo": PPO, "td3": TD3}
+    if algo not in classes:
+        raise ValueError(f"unknown algo {algo!r}; known: {sorted(classes)}")
+    return classes[algo].policy_aliases["MlpPolicy"]
+
+
+def load_policy_file(
+    path: str | Path,
+    algo: str,
+    spec: PolicySpec,
+    *,
+    env: Any | None = None,
+    deterministic: bool = True,
+) -> PolicyAgent:
+    """Load an SB3 policy file (``policy.save``) and wrap it as a :class:`PolicyAgent`.
+
+    **Loading unpickles the file: only load files you trust.**
+
+    Args:
+        path: A ``policy.pt`` written by ``scripts/train_rl.py`` (SB3 ``BasePolicy.save``).
+        algo: ``"sac"``, ``"ppo"`` or ``"td3"`` (selects the policy class).
+        spec: The transforms the policy was trained with.
+        env: If given, the goal is read live from ``env.unwrapped.task`` (else ``spec.goal``),
+            and the env's action box must equal the spec's.
+        deterministic: Act with the mean/mode action.
+
+    Returns:
+        The agent.
+    """
+    policy = _policy_class(algo).load(str(path), device="cpu")
+    policy.set_training_mode(False)
+    goal_fn = None
+    if env is not None:
+        space = env.unwrapped.action_space
+        if not (np.allclose(space.low, spec.action_low) and np.allclose(space.high, spec.action_high)):
+            raise ValueError(
+                f"env action box [{space.low}, {space.high}] differs from the policy's "
+                f"[{spec.action_low}, {spec.action_high}]"
+            )
+        goal_fn = _env_goal_getter(env)
+    return PolicyAgent(policy, spec, goal_fn=goal_fn, deterministic=deterministic)
+
+
+def load_run(run_dir: str | Path, *, env: Any | None = None, deterministic: bool = True) -> PolicyAgent:
+    """Load the policy of a ``scripts/train_rl.py`` run directory (``config.json`` + ``policy.pt``).
+
+    **Loading unpickles the file: only load runs you trust.**
+    """
+    run = Path(run_dir)
+    config = json.loads((run / "config.json").read_text())
+    spec = PolicySpec.from_dict(config["transform"])
+    return load_policy_file(run / "policy.pt", config["algo"], spec, env=env, deterministic=deterministic)
+
+
+def _policies_dir(directory: str | Path | None) -> Path:
+    if directory is not None:
+        return Path(directory)
+    return Path(str(resources.files("agents") / "policies"))
+
+
+def list_policies(directory: str | Path | None = None) -> list[dict[str, Any]]:
+    """The manifest entries of the shipped policies (or of ``directory``'s manifest)."""
+    path = _policies_dir(directory) / MANIFEST
+    if not path.exists():
+        return []
+    return list(json.loads(path.read_text())["policies"])
+
+
+def load_policy(
+    algo: str,
+    env_id: str,
+    cbf_trained: bool = False,
+    *,
+    env: Any | None = None,
+    deterministic: bool = True,
+    directory: str | Path | None = None,
+) -> PolicyAgent:
+    """Load a shipped policy as an agent for ``env_id``'s raw observations and action box.
+
+    **Loading unpickles the policy file: only load files you trust** (the shipped ones are
+    trained and written by ``scripts/train_rl.py``; see the manifest for how).
+
+    Args:
+        algo: ``"sac"`` or ``"ppo"`` (see :func:`list_policies` for what is shipped).
+        env_id: ``"SafeNav/Unicycle-v0"`` or ``"SafeNav/QuadrotorRoom-v0"``.
+        cbf_trained: The policy trained with the CBF filter in the loop (shielded training).
+        env: Optional env to act in (raw or CBF-wrapped): the goal is then read live from
+            its task, so ``reset(options={"goal": ...})`` is followed; otherwise the
+            training goal is used.
+        deterministic: Act with the mean/mode action (default).
+        directory: Another directory with a ``manifest.json`` (default: the shipped policies).
+
+    Returns:
+        A :class:`PolicyAgent`.
+
+    Raises:
+        KeyError: If no such policy is in the manifest (the message lists what is).
+    """
+    root = _policies_dir(directory)
+    entries = list_policies(root)
+    for entry in entries:
+        if entry["algo"] == algo and entry["env_id"] == env_id and bool(entry["cbf_trained"]) == bool(cbf_trained):
+            if env is not None and getattr(env.unwrapped.spec, "id", env_id) != env_id:
+                raise ValueError(f"policy is for {env_id}, env is {env.unwrapped.spec.id}")
+            spec = PolicySpec.from_dict(entry["transform"])
+            return load_policy_file(root / entry["file"], algo, spec, env=env, deterministic=deterministic)
+    have = [(e["algo"], e["env_id"], e["cbf_trained"]) for e in entries]
+    raise KeyError(f"no shipped policy ({algo!r}, {env_id!r}, cbf_trained={cbf_trained}); available: {have}")

@@ -1,0 +1,166 @@
+"""End-to-end tests of ``scripts/train_rl.py`` (tiny budgets) and ``scripts/ship_policy.py``."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import safe_nav_envs  # noqa: F401 - registers the envs
+from agents import load_policy, load_run
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = ROOT / "scripts" / "train_rl.py"
+TINY_SAC = ["--hparams", json.dumps({"learning_starts": 100, "batch_size": 32})]
+
+
+def _module(name: str, path: Path) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses resolve string annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), *args], cwd=ROOT, capture_output=True, text=True, timeout=300, check=False
+    )
+
+
+def _curve_steps(out: Path) -> list[int]:
+    with (out / "learning_curve.csv").open(newline="") as fh:
+        return [int(row["timesteps"]) for row in csv.DictReader(fh)]
+
+
+def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    common = ["--env", "SafeNav/Unicycle-v0", "--algo", "sac", "--timesteps", "600", "--seed", "3", "--out", str(out)]
+    common += ["--eval-freq", "300", "--eval-episodes", "2", "--checkpoint-freq", "200", "--no-progress", *TINY_SAC]
+    done = _run(*common)
+    assert done.returncode == 0, done.stderr
+
+    config = json.loads((out / "config.json").read_text())
+    assert config["seed"] == 3 and config["algo"] == "sac" and config["cbf"] is False
+    assert config["command"].startswith("python scripts/train_rl.py --env SafeNav/Unicycle-v0")
+    assert config["hparams"]["batch_size"] == 32
+    for name in ("model.zip", "policy.pt", "best_policy.pt", "best.json", "result.json", "evaluations.npz"):
+        assert (out / name).exists(), name
+    assert _curve_steps(out) == [300, 600]
+    ckpt = out / "checkpoints"
+    assert (ckpt / "rl_model_400_steps.zip").exists()
+    assert (ckpt / "rl_model_replay_buffer_400_steps.pkl").exists()
+    assert json.loads((ckpt / "rl_model_state_400_steps.json").read_text())["num_timesteps"] == 400
+    assert (out / "policy.pt").stat().st_size < 2_000_000
+
+    # A second run into the same directory without --resume is refused (checked in-process: cheaper).
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_rl = _module("train_rl_refuse", SCRIPT)
+        train_rl.train(train_rl.parse_args(common)[0])
+
+    # Simulate an interruption after the 400-step checkpoint, then resume.
+    for p in [out / "model.zip", out / "result.json", *ckpt.glob("*_600_steps.*")]:
+        p.unlink()
+    resumed = _run(*common, "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming from" in resumed.stdout and "at 400 timesteps (replay buffer: True)" in resumed.stdout
+    result = json.loads((out / "result.json").read_text())
+    assert result["num_timesteps"] == 600
+    assert _curve_steps(out) == [300, 600]  # the row past the checkpoint was replaced, not duplicated
+    config = json.loads((out / "config.json").read_text())
+    assert len(config["resumed_commands"]) == 1 and config["command"].startswith("python scripts/train_rl.py")
+
+    # The run directory loads as an agent in the raw env's box.
+    env = gym.make("SafeNav/Unicycle-v0")
+    agent = load_run(out, env=env)
+    obs, _ = env.reset(seed=0)
+    assert env.action_space.contains(agent.act(obs))
+
+
+def test_ppo_shielded_run_on_the_quadrotor(tmp_path: Path) -> None:
+    out = tmp_path / "ppo"
+    hp = json.dumps({"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 1})
+    done = _run(
+        "--env", "SafeNav/QuadrotorRoom-v0", "--algo", "ppo", "--timesteps", "256", "--seed", "0", "--cbf",
+        "--out", str(out), "--eval-freq", "128", "--eval-episodes", "1", "--checkpoint-freq", "128",
+        "--progress-weight", "2", "--no-progress", "--hparams", hp,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    config = json.loads((out / "config.json").read_text())
+    assert config["trained_action"] == "nominal"
+    assert "CBFSafetyFilter" in config["env_stack"]
+    assert config["progress_weight"] == 2.0
+    assert _curve_steps(out) == [128, 256]
+    assert (out / "train_1.monitor.csv").exists()  # one monitor file per parallel env
+    assert not list((out / "checkpoints").glob("*replay_buffer*"))  # on-policy: no buffer
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--algo", "a2c"], "invalid choice"),
+        (["--hparams", '{"nope": 1}'], "unknown sac hparams"),
+        (["--hparams", "[1]"], "JSON object"),
+        (["--timesteps", "0"], "timesteps must be > 0"),
+        (["--progress-weight", "-1"], "progress_weight must be >= 0"),
+    ],
+)
+def test_bad_arguments_fail_with_a_clear_message(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], message: str
+) -> None:
+    train_rl = _module("train_rl_args", SCRIPT)
+    base = {"--env": "SafeNav/Unicycle-v0", "--algo": "sac", "--timesteps": "100", "--out": str(tmp_path / "x")}
+    for key, value in zip(args[::2], args[1::2], strict=True):
+        base[key] = value
+    try:
+        code = train_rl.main([t for kv in base.items() for t in kv])
+    except SystemExit as exit_:  # argparse's own errors
+        code = exit_.code
+    assert code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_same_seed_same_policy_bit_for_bit(tmp_path: Path) -> None:
+    train_rl = _module("train_rl_under_test", SCRIPT)
+    weights = []
+    for name in ("a", "b"):
+        argv = ["--env", "SafeNav/Unicycle-v0", "--algo", "sac", "--timesteps", "300", "--seed", "7"]
+        argv += ["--out", str(tmp_path / name), "--eval-freq", "300", "--eval-episodes", "1", "--no-progress"]
+        argv += TINY_SAC
+        cfg, resume = train_rl.parse_args(argv)
+        train_rl.train(cfg, resume=resume)
+        weights.append(torch.load(tmp_path / name / "policy.pt", weights_only=False)["state_dict"])
+    assert weights[0].keys() == weights[1].keys()
+    for key in weights[0]:
+        assert torch.equal(weights[0][key], weights[1][key]), key
+
+
+def test_ship_policy_writes_a_manifest_that_load_policy_reads(tmp_path: Path) -> None:
+    train_rl = _module("train_rl_for_ship", SCRIPT)
+    ship_policy = _module("ship_policy_under_test", ROOT / "scripts" / "ship_policy.py")
+    run = tmp_path / "run"
+    argv = ["--env", "SafeNav/Unicycle-v0", "--algo", "sac", "--timesteps", "200", "--out", str(run)]
+    argv += ["--eval-freq", "200", "--eval-episodes", "1", "--no-progress", *TINY_SAC]
+    cfg, _ = train_rl.parse_args(argv)
+    train_rl.train(cfg)
+    dest = tmp_path / "policies"
+    assert ship_policy.main([str(run), "--dest", str(dest), "--episodes", "3"]) == 0
+    manifest = json.loads((dest / "manifest.json").read_text())
+    (entry,) = manifest["policies"]
+    assert entry["file"] == "unicycle_sac.pt" and entry["timesteps"] == 200
+    assert entry["evaluation"]["unfiltered"]["episodes"] == 3
+    assert entry["selected"]["which"] == "best periodic evaluation"
+    assert entry["evaluation"]["cbf_filtered"]["safety_rate"] == 100.0
+    agent = load_policy("sac", "SafeNav/Unicycle-v0", directory=dest)
+    obs, _ = gym.make("SafeNav/Unicycle-v0").reset(seed=0)
+    assert np.all(np.abs(agent.act(obs)) <= 4.0)
