@@ -24,6 +24,8 @@ that sum.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -35,6 +37,7 @@ __all__ = [
     "PenalisedCost",
     "action_box",
     "default_penalty",
+    "num_threads",
     "penalised_cost",
     "rollout",
     "shift_plan",
@@ -43,7 +46,7 @@ __all__ = [
 
 #: Default ``(lambda, delta)`` per task class name; see :func:`default_penalty`.
 _DEFAULT_PENALTY: dict[str, tuple[float, float]] = {
-    "UnicycleTask": (2.0, 0.05),
+    "UnicycleTask": (5.0, 0.02),
     "QuadrotorRoomTask": (5.0, 0.1),
 }
 
@@ -51,14 +54,18 @@ _DEFAULT_PENALTY: dict[str, tuple[float, float]] = {
 def default_penalty(task: TaskModel) -> tuple[float, float]:
     """The tuned default ``(lambda, delta)`` of the soft safety penalty for ``task``.
 
-    - Unicycle ``(2.0, 0.05)``: ``delta`` of a quarter obstacle radius keeps the
-      planned path a few centimetres off the obstacle; ``lambda = 2`` makes one
-      step 0.05 m inside the margin cost as much as 0.1 m of goal distance, so
-      the plan hugs the margin (cheap, as the paper's GMPC) and is not safe on
-      every start, because an Euler plan at ``u_max`` cannot always turn in time.
-    - Quadrotor ``(5.0, 0.1)``: a 0.1 m wall margin (the vehicle stops within it
-      at moderate speed); a larger weight than the unicycle because the room is
-      small and the cost gradient towards the centre is weak near the goal.
+    Chosen by a sweep of GMPC in closed loop over the first 100 starts of each
+    env (``reset(seed=i)``), ``lambda in {1, 2, 5, 10}`` x ``delta in {0.02, 0.05,
+    0.1}`` (unicycle) and ``lambda in {2, 5, 10, 20}`` x ``delta in {0.05, 0.1,
+    0.2}`` (quadrotor), for the lowest mean cost over safe episodes:
+
+    - Unicycle ``(5, 0.02)``: 100/100 safe, cost 1.097 (the best cost of the
+      sweep). Weaker penalties are cheaper per step but crash: ``(2, 0.05)`` 95 %
+      safe, cost 1.103; ``(2, 0.02)`` 85 % (the paper's rate); ``lambda = 1``
+      5-49 %. Larger ``delta`` only adds cost (``(5, 0.1)``: 1.127).
+    - Quadrotor ``(5, 0.1)``: 87-94 % safe whatever the penalty (the failures are
+      spin-ups the local solver does not escape, not a too-weak penalty); cost
+      0.33, flat across the sweep within noise.
 
     Unknown tasks get ``(1.0, 0.1)``.
     """
@@ -183,3 +190,20 @@ def to_state_batch(task: TaskModel, x: Tensor | object, dtype: torch.dtype) -> t
     if not bool(torch.isfinite(xt).all()):
         raise ValueError(f"state must be finite, got {xt.tolist()}")
     return xt, single
+
+
+@contextmanager
+def num_threads(n: int | None) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads, restoring the previous count (``None``: unchanged)."""
+    if n is None:
+        yield
+        return
+    previous = torch.get_num_threads()
+    if previous == n:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)

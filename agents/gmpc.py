@@ -1,0 +1,395 @@
+"""Gradient-based MPC (paper Problem 4, Algorithm 1 without the filter) solved with L-BFGS.
+
+The plan ``U (B, H, nu)`` is reparametrised as ``U = mid + half * tanh(Z)``
+(``mid``/``half`` the centre and half-width of the input box), so every plan
+the optimiser can produce is inside the box (``reparam="sin"`` is the
+alternative); L-BFGS runs on ``Z`` with autograd gradients of the shared
+penalised cost (:mod:`agents.planning`): ``torch.autograd.grad`` eagerly,
+``torch.func.grad_and_value`` when compiled. Each control step warm-starts from
+the previous ``Z`` shifted by one step (last input repeated, ``|Z|`` clamped to
+``warm_start_clamp``); a failed solve (non-finite cost or gradient) falls back
+to the unclamped shifted plan and is counted in ``stats.fallbacks``.
+
+Two optimisers:
+
+- ``"batched"`` (default): :mod:`agents.lbfgs`, per-problem curvature and step
+  sizes, one value-and-gradient call per iteration (parallel line search over
+  ``line_search_steps``), optionally compiled with ``torch.compile``.
+- ``"torch"``: ``torch.optim.LBFGS`` with the strong-Wolfe line search, one
+  problem at a time (the paper-style reference, used by the benchmark's
+  baseline).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from agents.lbfgs import LBFGSState, lbfgs_init, lbfgs_iteration
+from agents.planning import PenalisedCost, action_box, num_threads, shift_plan, to_state_batch
+from safe_nav_envs.tasks.base import TaskModel
+
+__all__ = ["GMPC", "GMPCConfig", "GMPCStats"]
+
+
+@dataclass(frozen=True)
+class GMPCConfig:
+    """Settings of :class:`GMPC`.
+
+    Attributes:
+        horizon: Planning horizon ``H`` in steps (the paper: 20).
+        penalty_weight: ``lambda`` of the soft safety penalty; ``None`` takes the
+            task default of :func:`agents.planning.default_penalty`.
+        penalty_margin: ``delta`` of the soft safety penalty; ``None`` takes the
+            task default.
+        max_iterations: L-BFGS iteration budget per control step.
+        history: L-BFGS memory (number of curvature pairs).
+        tol_grad: A problem is converged when its gradient max norm (w.r.t.
+            the tanh variables) is at most this.
+        tol_change: ... or when one iteration changes its cost by at most
+            ``tol_change * (1 + |cost|)``. The speed/quality knob; measured on
+            the unicycle (100 starts, mean closed-loop cost; warm-started
+            evaluations per step, mean): 1e-4 -> 1.098, 3.9; 1e-5 -> 1.091, 4.7;
+            1e-6 -> 1.080, 7.7; a cold 40-iteration solve -> 1.081.
+        line_search_steps: Trial step sizes along the L-BFGS direction, all
+            evaluated in one batched call ("batched" optimiser only).
+        armijo_c1: Sufficient-decrease constant of the line search.
+        warm_start: Start each solve from the previous plan shifted by one step
+            (else from the box centre every time, the cold start).
+        warm_start_clamp: Bound on ``|Z|`` of the shifted warm start (and of a
+            given initial plan), so that a saturated input (``tanh`` near +-1)
+            keeps a usable gradient (``1 - tanh(1.5)^2 = 0.18``). The fallback
+            plan is the unclamped shift. Measured on the quadrotor (100 starts):
+            clamp 3.0 -> 87 % safe, cost 0.327; 2.0 -> 91 %, 0.329; 1.5 -> 94 %,
+            0.333; 1.0 -> 96 %, 0.346 (a plan stuck at a saturated torque spins
+            the vehicle up; a lower clamp frees it but costs bang-bang optimality).
+        reparam: Box reparametrisation, ``"tanh"`` (``U = mid + half tanh(Z)``)
+            or ``"sin"`` (``U = mid + half sin(Z)``, no saturation plateau;
+            measured no better: quadrotor 92 % safe, cost 0.330).
+        optimizer: ``"batched"`` (:mod:`agents.lbfgs`) or ``"torch"``
+            (``torch.optim.LBFGS``, strong Wolfe, one problem at a time).
+        compile: Compile the L-BFGS iterations with ``torch.compile`` ("batched"
+            only). The first solve per batch size pays the compile (about a
+            minute cold on 2 cores, a few seconds from inductor's on-disk
+            cache); afterwards an iteration is ~20x cheaper than eager.
+        unroll: Iterations per compiled call (compiled path only); finished
+            problems stay frozen, so this changes the result of neither path
+            (the budget is rounded up to a multiple of ``unroll`` in both).
+            Measured on the unicycle (2 loaded cores): 1 -> 1.35 ms per step,
+            2 -> 2.2 ms, 3 -> 5.0 ms; the larger graphs compile and run slower.
+        num_threads: Intra-op threads while solving (set and restored around
+            each solve); ``None`` leaves torch's setting. The tensors are tiny,
+            so threads only add synchronisation, and on a shared machine they
+            contend (measured: eager solves ~2x slower with 2 threads).
+        dtype: Floating dtype of the optimisation.
+    """
+
+    horizon: int = 20
+    penalty_weight: float | None = None
+    penalty_margin: float | None = None
+    max_iterations: int = 20
+    history: int = 8
+    tol_grad: float = 1e-4
+    tol_change: float = 1e-5
+    line_search_steps: tuple[float, ...] = (4.0, 2.0, 1.0, 0.5, 0.25, 0.1, 0.03, 0.01)
+    armijo_c1: float = 1e-4
+    warm_start: bool = True
+    warm_start_clamp: float = 1.5
+    optimizer: Literal["batched", "torch"] = "batched"
+    reparam: Literal["tanh", "sin"] = "tanh"
+    compile: bool = False
+    unroll: int = 1
+    num_threads: int | None = 1
+    dtype: torch.dtype = torch.float64
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if self.max_iterations < 0:
+            raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}")
+        if self.history < 1:
+            raise ValueError(f"history must be >= 1, got {self.history}")
+        if not self.line_search_steps or any(not (s > 0 and math.isfinite(s)) for s in self.line_search_steps):
+            raise ValueError(f"line_search_steps must be non-empty and positive, got {self.line_search_steps}")
+        if self.optimizer not in ("batched", "torch"):
+            raise ValueError(f"optimizer must be 'batched' or 'torch', got {self.optimizer!r}")
+        if self.compile and self.optimizer != "batched":
+            raise ValueError("compile=True needs optimizer='batched'")
+        if self.unroll < 1:
+            raise ValueError(f"unroll must be >= 1, got {self.unroll}")
+        if not self.warm_start_clamp > 0:
+            raise ValueError(f"warm_start_clamp must be > 0, got {self.warm_start_clamp}")
+
+
+@dataclass
+class GMPCStats:
+    """Counters since the last :meth:`GMPC.reset` (the batch counts as one solve).
+
+    Attributes:
+        solves: Calls of :meth:`GMPC.plan`.
+        evaluations: Value-and-gradient calls, summed over solves (one call
+            evaluates a whole batch and, for the batched optimiser, all line
+            search trials).
+        iterations: L-BFGS iterations summed over solves (the max over the batch).
+        fallbacks: Problems whose solve failed (non-finite cost or gradient) and
+            fell back to the shifted previous plan.
+        last_evaluations: Evaluations of the latest solve.
+        last_iterations: Per-problem iterations of the latest solve, ``(B,)``.
+    """
+
+    solves: int = 0
+    evaluations: int = 0
+    iterations: int = 0
+    fallbacks: int = 0
+    last_evaluations: int = 0
+    last_iterations: list[int] = field(default_factory=list)
+
+
+class GMPC:
+    """Receding-horizon gradient-based MPC on the soft-penalty cost of Problem 4.
+
+    Args:
+        task: The task model (dynamics, costs, safety).
+        config: Settings; the defaults are the tuned ones.
+
+    Attributes:
+        task: The task model.
+        config: The settings.
+        cost: The shared penalised cost (``lambda``, ``delta`` resolved).
+        stats: Counters, reset by :meth:`reset`.
+    """
+
+    def __init__(self, task: TaskModel, config: GMPCConfig | None = None) -> None:
+        self.task = task
+        self.config = GMPCConfig() if config is None else config
+        cfg = self.config
+        self.cost = PenalisedCost.for_task(task, cfg.penalty_weight, cfg.penalty_margin)
+        low, high = action_box(task, cfg.dtype)
+        self._low, self._high = low, high
+        self._mid = (high + low) / 2
+        self._half = (high - low) / 2
+        self._steps = torch.tensor(cfg.line_search_steps, dtype=cfg.dtype)
+        self._fg = torch.func.grad_and_value(self._objective, has_aux=True)
+        self._iteration: Callable[..., LBFGSState] = functools.partial(
+            lbfgs_iteration, self._value_and_grad, c1=cfg.armijo_c1, tol_grad=cfg.tol_grad, tol_change=cfg.tol_change
+        )
+        self._first_chunk = min(cfg.unroll, cfg.max_iterations)
+        self._start: Callable[[Tensor, Tensor, Tensor], LBFGSState] = functools.partial(
+            self._start_chunk, iterations=self._first_chunk
+        )
+        self._chunk: Callable[[LBFGSState, Tensor, Tensor], LBFGSState] = functools.partial(
+            self._iterate_chunk, iterations=cfg.unroll
+        )
+        if cfg.compile:
+            self._start = torch.compile(self._start, dynamic=False, fullgraph=True)
+            self._chunk = torch.compile(self._chunk, dynamic=False, fullgraph=True)
+        self.stats = GMPCStats()
+        self._z_prev: Tensor | None = None
+        self._last_x: Tensor | None = None
+        self._last_cost: Tensor | None = None
+
+    @classmethod
+    def from_env(cls, env: Any, config: GMPCConfig | None = None) -> GMPC:
+        """Build from a SafeNav env (its public ``env.unwrapped.task``)."""
+        return cls(env.unwrapped.task, config)
+
+    # --- the objective in tanh variables ------------------------------------
+    def _to_plan(self, z: Tensor) -> Tensor:
+        """``Z (..., H*nu)`` -> ``U (..., H, nu)`` inside the box."""
+        z = z.reshape((*z.shape[:-1], self.config.horizon, self.task.nu))
+        squash = torch.sin(z) if self.config.reparam == "sin" else torch.tanh(z)
+        return self._mid + self._half * squash
+
+    def _to_latent(self, U: Tensor) -> Tensor:
+        """``U (..., H, nu)`` -> ``Z (..., H*nu)``, ``|Z|`` clamped to ``warm_start_clamp``."""
+        ratio = ((U - self._mid) / self._half).clamp(-1.0, 1.0)
+        c = self.config.warm_start_clamp
+        if self.config.reparam == "sin":
+            return torch.asin(ratio.clamp(-math.sin(min(c, math.pi / 2)), math.sin(min(c, math.pi / 2)))).flatten(-2)
+        return torch.atanh(ratio.clamp(-math.tanh(c), math.tanh(c))).flatten(-2)
+
+    def _objective(self, z: Tensor, x0: Tensor) -> tuple[Tensor, Tensor]:
+        cost, _ = self.cost(x0, self._to_plan(z))
+        return cost.sum(), cost
+
+    def _value_and_grad(self, z: Tensor, x0: Tensor) -> tuple[Tensor, Tensor]:
+        """``z (..., H*nu)``, ``x0 (..., nx)`` -> ``(cost (...), d cost / d z (..., H*nu))``.
+
+        Eager: ``torch.autograd.grad`` (fewer dispatches than ``torch.func``);
+        compiled: ``torch.func.grad_and_value`` (traced into one graph).
+        """
+        if self.config.compile:
+            grad, (_, cost) = self._fg(z, x0)
+            return cost, grad
+        with torch.enable_grad():
+            zr = z.detach().requires_grad_(True)
+            cost, _ = self.cost(x0, self._to_plan(zr))
+            (grad,) = torch.autograd.grad(cost.sum(), zr)
+        return cost.detach(), grad
+
+    # --- Agent protocol -----------------------------------------------------
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the warm start and the counters (``seed`` is unused: GMPC is deterministic)."""
+        del seed
+        self._z_prev = None
+        self._last_x = None
+        self._last_cost = None
+        self.stats = GMPCStats()
+
+    def act(self, obs: np.ndarray, info: dict[str, Any] | None = None) -> np.ndarray:
+        """First input of the plan from ``info["state"]`` (or ``obs``), float64 ``(nu,)`` in the box."""
+        state = info["state"] if info is not None and "state" in info else obs
+        return self.plan(torch.as_tensor(np.asarray(state, dtype=np.float64)))[0].numpy()
+
+    # --- planning -----------------------------------------------------------
+    def plan(self, x: Tensor | np.ndarray) -> Tensor:
+        """Solve from states ``x (B, nx)`` (or ``(nx,)``), warm-started; returns first inputs ``(B, nu)``.
+
+        Keeps the solution as the next warm start; ``last_plan`` and
+        ``last_trajectory`` show it. A batch of a different size than the
+        previous one starts cold.
+        """
+        xb, _ = to_state_batch(self.task, x, self.config.dtype)
+        B = xb.shape[0]
+        H, nu = self.config.horizon, self.task.nu
+        cold = xb.new_zeros(B, H * nu)
+        if self._z_prev is not None and self._z_prev.shape[0] == B:
+            fallback = shift_plan(self._z_prev.view(B, H, nu)).reshape(B, H * nu)
+            c = self.config.warm_start_clamp
+            z0 = fallback.clamp(-c, c) if self.config.warm_start else cold
+        else:
+            fallback = z0 = cold
+        with num_threads(self.config.num_threads):
+            z, cost, evaluations, iterations = self._solve(xb, z0)
+        failed = ~torch.isfinite(cost) | ~torch.isfinite(z).all(-1)
+        if bool(failed.any()):
+            z = torch.where(failed.unsqueeze(-1), fallback, z)
+            self.stats.fallbacks += int(failed.sum())
+        self._z_prev = z
+        self._last_x = xb
+        self._last_cost = cost
+        st = self.stats
+        st.solves += 1
+        st.evaluations += evaluations
+        st.iterations += int(iterations.max()) if iterations.numel() else 0
+        st.last_evaluations = evaluations
+        st.last_iterations = iterations.tolist()
+        u0 = self._to_plan(z)[:, 0, :]
+        return torch.minimum(torch.maximum(u0, self._low), self._high)
+
+    def solve(self, x: Tensor, U0: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """One stateless solve (no warm-start bookkeeping, no fallback).
+
+        Args:
+            x: States ``(B, nx)``.
+            U0: Initial plans ``(B, H, nu)`` inside the box; ``None`` is the box centre.
+
+        Returns:
+            ``(U (B, H, nu), cost (B,))``.
+        """
+        xb, _ = to_state_batch(self.task, x, self.config.dtype)
+        if U0 is None:
+            z0 = xb.new_zeros(xb.shape[0], self.config.horizon * self.task.nu)
+        else:
+            z0 = self._to_latent(U0.to(self.config.dtype))
+        with num_threads(self.config.num_threads):
+            z, cost, _, _ = self._solve(xb, z0)
+        return self._to_plan(z), cost
+
+    def _solve(self, x: Tensor, z0: Tensor) -> tuple[Tensor, Tensor, int, Tensor]:
+        """Minimise from ``z0 (B, H*nu)``; returns ``(z, cost (B,), evaluations, iterations (B,))``."""
+        if self.config.optimizer == "torch":
+            return self._solve_torch(x, z0)
+        cfg = self.config
+        budget = -(-cfg.max_iterations // cfg.unroll) * cfg.unroll  # rounded up to whole chunks
+        with torch.no_grad():
+            if cfg.compile:
+                # Chunks of `unroll` iterations per compiled call; rows that are done stay frozen,
+                # so the result equals the eager path's, which stops as soon as every row is done.
+                state = self._start(z0, x, self._steps)
+                iterations, evaluations = self._first_chunk, 1 + self._first_chunk
+                while iterations < budget and not bool(state.done.all()):
+                    state = self._chunk(state, x, self._steps)
+                    iterations += cfg.unroll
+                    evaluations += cfg.unroll
+            else:
+                state = self._start_chunk(z0, x, self._steps, iterations=0)
+                evaluations = 1
+                for _ in range(budget):
+                    if bool(state.done.all()):
+                        break
+                    state = self._iteration(state, x, self._steps)
+                    evaluations += 1
+        cost = torch.where(state.failed, torch.full_like(state.f, float("nan")), state.f)
+        return state.z, cost, evaluations, state.iterations
+
+    def _start_chunk(self, z0: Tensor, x: Tensor, steps: Tensor, iterations: int) -> LBFGSState:
+        """Evaluate ``z0 (B, H*nu)``, initialise L-BFGS and run ``iterations`` iterations."""
+        f, g = self._value_and_grad(z0, x)
+        state = lbfgs_init(z0, f, g, self.config.history, self.config.tol_grad)
+        return self._iterate_chunk(state, x, steps, iterations)
+
+    def _iterate_chunk(self, state: LBFGSState, x: Tensor, steps: Tensor, iterations: int) -> LBFGSState:
+        """``iterations`` L-BFGS iterations (done rows unchanged)."""
+        for _ in range(iterations):
+            state = self._iteration(state, x, steps)
+        return state
+
+    def _solve_torch(self, x: Tensor, z0: Tensor) -> tuple[Tensor, Tensor, int, Tensor]:
+        """``torch.optim.LBFGS`` (strong Wolfe), one problem after the other."""
+        cfg = self.config
+        zs, costs, iters = [], [], []
+        evaluations = 0
+        for b in range(x.shape[0]):
+            z = z0[b].clone().requires_grad_(True)
+            opt = torch.optim.LBFGS(
+                [z],
+                lr=1.0,
+                max_iter=max(cfg.max_iterations, 1),
+                history_size=cfg.history,
+                tolerance_grad=cfg.tol_grad,
+                tolerance_change=cfg.tol_change,
+                line_search_fn="strong_wolfe",
+            )
+
+            def closure(z: Tensor = z, xb: Tensor = x[b], opt: torch.optim.LBFGS = opt) -> Tensor:
+                opt.zero_grad()
+                c, _ = self.cost(xb, self._to_plan(z))
+                c.backward()
+                return c
+
+            if cfg.max_iterations > 0:
+                opt.step(closure)
+            state = opt.state[opt._params[0]]
+            evaluations += int(state.get("func_evals", 0))
+            iters.append(int(state.get("n_iter", 0)))
+            with torch.no_grad():
+                zs.append(z.detach())
+                costs.append(self.cost(x[b], self._to_plan(z.detach()))[0])
+        return torch.stack(zs), torch.stack(costs), evaluations, torch.tensor(iters)
+
+    # --- inspection ---------------------------------------------------------
+    @property
+    def last_plan(self) -> Tensor | None:
+        """The latest solution ``U (B, H, nu)`` (before the shift), or None."""
+        return None if self._z_prev is None else self._to_plan(self._z_prev)
+
+    @property
+    def last_trajectory(self) -> Tensor | None:
+        """The trajectory ``(B, H+1, nx)`` the latest plan predicts, or None."""
+        if self._z_prev is None or self._last_x is None:
+            return None
+        with torch.no_grad():
+            return self.cost(self._last_x, self._to_plan(self._z_prev))[1]
+
+    @property
+    def last_cost(self) -> Tensor | None:
+        """The penalised cost ``(B,)`` of the latest solve (NaN where it failed and fell back), or None."""
+        return self._last_cost

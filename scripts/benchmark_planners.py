@@ -1,0 +1,229 @@
+"""Per-step solve time of GMPC and MPPI against the paper-style baseline, and batched throughput.
+
+Per task (unicycle, quadrotor), in one run:
+
+- GMPC as configured (batched L-BFGS, warm start, ``torch.compile`` unless
+  ``--no-compile``): median / p95 wall time of ``act`` per control step over
+  closed-loop episodes, and value-and-gradient evaluations per step;
+- the paper-style baseline measured beside it: eager torch,
+  ``torch.optim.LBFGS`` (strong Wolfe line search, history 100, torch's default
+  tolerances), cold start every step, 20 iterations; and the speed-up ratio of
+  the medians;
+- MPPI with 1024 samples (compiled like GMPC, and eager);
+- batched throughput: 100 unicycle episodes planned as one batch (GMPC and
+  MPPI), wall time of the whole closed loop.
+
+The first solve of each compiled shape pays the compile; it is reported
+separately and excluded from the per-step statistics.
+
+Usage::
+
+    python scripts/benchmark_planners.py            # full run, a few minutes on 2 cores
+    python scripts/benchmark_planners.py --quick    # smoke run, eager, a few seconds
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import safe_nav_envs
+from agents.gmpc import GMPC, GMPCConfig
+from agents.mppi import MPPI, MPPIConfig
+
+__all__ = ["BASELINE", "StepTiming", "batched_episodes", "main", "time_agent"]
+
+TASKS = {"unicycle": "SafeNav/Unicycle-v0", "quadrotor": "SafeNav/QuadrotorRoom-v0"}
+
+#: The paper-style baseline: eager torch.optim.LBFGS, cold start, 20 iterations.
+BASELINE = GMPCConfig(
+    optimizer="torch", warm_start=False, max_iterations=20, history=100, tol_grad=1e-7, tol_change=1e-9
+)
+
+
+@dataclass
+class StepTiming:
+    """Per-step statistics of one planner on one task.
+
+    Attributes:
+        median_ms: Median wall time of ``act`` in ms.
+        p95_ms: 95th percentile in ms.
+        evaluations: Mean value(-and-gradient) evaluations per step.
+        steps: Number of timed steps.
+        first_ms: Wall time of the first (untimed) step, which includes any compile.
+    """
+
+    median_ms: float
+    p95_ms: float
+    evaluations: float
+    steps: int
+    first_ms: float
+
+
+def time_agent(env_id: str, make_agent: Callable[[gym.Env], GMPC | MPPI], episodes: int, max_steps: int) -> StepTiming:
+    """Time ``agent.act`` in closed loop on ``episodes`` starts (``env.reset(seed=i)``).
+
+    The very first call (compile, caches) is reported as ``first_ms`` and not
+    counted in the statistics.
+    """
+    env = gym.make(env_id)
+    agent = make_agent(env)
+    times: list[float] = []
+    evals: list[int] = []
+    first_ms = float("nan")
+    for ep in range(episodes):
+        obs, info = env.reset(seed=ep)
+        agent.reset(ep)
+        for _ in range(max_steps):
+            t0 = time.perf_counter()
+            action = agent.act(obs, info)
+            dt = time.perf_counter() - t0
+            if np.isnan(first_ms):
+                first_ms = dt * 1e3
+            else:
+                times.append(dt)
+                evals.append(agent.stats.last_evaluations)
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+    env.close()
+    arr = np.asarray(times) * 1e3
+    return StepTiming(float(np.median(arr)), float(np.percentile(arr, 95)), float(np.mean(evals)), len(times), first_ms)
+
+
+def batched_episodes(
+    env_id: str, planner: GMPC | MPPI, n: int, max_steps: int | None = None
+) -> tuple[float, float, float]:
+    """Run ``n`` episodes of ``env_id`` as one batch with ``planner.plan``.
+
+    The starts are the env's (``env.reset(seed=i)``); the batch is stepped with
+    the env's own model (``task.step`` then ``task.wrap_angles``) for the env's
+    episode length (or ``max_steps``). Returns ``(wall seconds, safety rate, mean cost)`` where the
+    cost is ``sum r dt`` up to the first collision.
+    """
+    env = gym.make(env_id)
+    x = torch.as_tensor(np.stack([env.reset(seed=i)[1]["state"] for i in range(n)]))
+    task = env.unwrapped.task  # type: ignore[attr-defined]
+    alive = torch.ones(n, dtype=torch.bool)
+    cost = torch.zeros(n, dtype=torch.float64)
+    t0 = time.perf_counter()
+    for _ in range(min(safe_nav_envs.ENV_IDS[env_id], max_steps or 10**9)):
+        u = planner.plan(x)
+        cost += torch.where(alive, task.running_cost(x, u) * task.dt, 0.0)
+        x = task.wrap_angles(task.step(x, u))
+        alive &= task.safety(x) > 0
+    wall = time.perf_counter() - t0
+    env.close()
+    return wall, float(alive.double().mean()), float(cost.mean())
+
+
+def _row(name: str, t: StepTiming) -> str:
+    return (
+        f"  {name:<28} median {t.median_ms:8.2f} ms   p95 {t.p95_ms:8.2f} ms   evals/step {t.evaluations:5.1f}"
+        f"   (n={t.steps}, first {t.first_ms:.0f} ms)"
+    )
+
+
+def main(argv: list[str] | None = None) -> dict[str, object]:
+    """Run the benchmark and print it; returns the numbers (also written to ``--json``)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="smoke run: eager, few steps, small batch")
+    parser.add_argument(
+        "--compile",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="compile GMPC (default: on; off with --quick)",
+    )
+    parser.add_argument("--episodes", type=int, default=None, help="timed episodes per planner and task")
+    parser.add_argument("--batch", type=int, default=None, help="episodes in the batched throughput run (default 100)")
+    parser.add_argument("--tasks", nargs="+", choices=sorted(TASKS), default=sorted(TASKS, reverse=True))
+    parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
+    args = parser.parse_args(argv)
+    compile_ = (not args.quick) if args.compile is None else args.compile
+    episodes = args.episodes or (1 if args.quick else 5)
+    steps = 4 if args.quick else 10_000
+    baseline_steps = 2 if args.quick else 20
+    batch = args.batch or (4 if args.quick else 100)
+    batch_steps = 5 if args.quick else None
+
+    gmpc_cfg = GMPCConfig(compile=compile_)
+    mppi_eager = MPPIConfig(samples=64) if args.quick else MPPIConfig()
+    mppi_cfg = replace(mppi_eager, compile=compile_)
+    threads = torch.get_num_threads()
+    print(f"torch {torch.__version__}, {threads} threads, GMPC compile={compile_}, MPPI K={mppi_cfg.samples}")
+    results: dict[str, object] = {"compile": compile_, "quick": args.quick}
+    for name in args.tasks:
+        env_id = TASKS[name]
+        print(f"{name} ({env_id})")
+        g = time_agent(env_id, lambda e: GMPC.from_env(e, gmpc_cfg), episodes, steps)
+        print(_row("GMPC", g))
+        b = time_agent(env_id, lambda e: GMPC.from_env(e, BASELINE), 1, baseline_steps + 1)
+        print(_row("baseline (paper-style)", b))
+        speedup = b.median_ms / g.median_ms
+        print(f"  speed-up GMPC vs baseline    {speedup:.1f}x")
+        m = time_agent(env_id, lambda e: MPPI.from_env(e, mppi_cfg), episodes, steps)
+        print(_row(f"MPPI K={mppi_cfg.samples}" + (" compiled" if compile_ else ""), m))
+        task_results: dict[str, object] = {
+            "gmpc": asdict(g),
+            "baseline": asdict(b),
+            "speedup": speedup,
+            "mppi": asdict(m),
+        }
+        if compile_:
+            me = time_agent(env_id, lambda e: MPPI.from_env(e, mppi_eager), episodes, steps)
+            print(_row(f"MPPI K={mppi_eager.samples} eager", me))
+            task_results["mppi_eager"] = asdict(me)
+        results[name] = task_results
+
+    env_id = TASKS["unicycle"]
+    env = gym.make(env_id)
+    gmpc = GMPC.from_env(env, gmpc_cfg)
+    t0 = time.perf_counter()
+    gmpc.plan(torch.as_tensor(np.stack([env.reset(seed=i)[1]["state"] for i in range(batch)])))
+    warmup = time.perf_counter() - t0
+    gmpc.reset()
+    wall, safe, cost = batched_episodes(env_id, gmpc, batch, batch_steps)
+    what = f"{batch} episodes" + (f", {batch_steps} steps only" if batch_steps else "")
+    print(f"batched unicycle, {what} (first batched GMPC solve incl. compile: {warmup:.1f} s, not counted)")
+    print(f"  GMPC  {wall:6.2f} s  ({batch / wall:6.1f} episodes/s)  safe {safe:.0%}  cost {cost:.3f}")
+    mppi = MPPI.from_env(env, mppi_cfg)
+    t0 = time.perf_counter()
+    mppi.plan(torch.as_tensor(np.stack([env.reset(seed=i)[1]["state"] for i in range(batch)])))
+    mwarmup = time.perf_counter() - t0
+    mppi.reset(0)
+    mwall, msafe, mcost = batched_episodes(env_id, mppi, batch, batch_steps)
+    print(f"  MPPI  {mwall:6.2f} s  ({batch / mwall:6.1f} episodes/s)  safe {msafe:.0%}  cost {mcost:.3f}")
+    results["batched"] = {
+        "episodes": batch,
+        "gmpc_s": wall,
+        "gmpc_safe": safe,
+        "gmpc_cost": cost,
+        "gmpc_warmup_s": warmup,
+        "mppi_s": mwall,
+        "mppi_warmup_s": mwarmup,
+        "mppi_safe": msafe,
+        "mppi_cost": mcost,
+    }
+    results["configs"] = {"gmpc": _cfg(gmpc_cfg), "baseline": _cfg(BASELINE), "mppi": _cfg(mppi_cfg)}
+    results["load_average"] = os.getloadavg()
+    print(f"load average (1, 5, 15 min): {results['load_average']}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(results, indent=2))
+    return results
+
+
+def _cfg(cfg: GMPCConfig | MPPIConfig) -> dict[str, object]:
+    return {k: str(v) if isinstance(v, torch.dtype) else v for k, v in asdict(replace(cfg)).items()}
+
+
+if __name__ == "__main__":
+    main()

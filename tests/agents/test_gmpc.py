@@ -1,0 +1,174 @@
+"""GMPC: known optimum, closed loop on both tasks, bounds, warm start, batching, fallback."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import safe_nav_envs
+from agents import Agent
+from agents.gmpc import GMPC, GMPCConfig
+from agents.planning import shift_plan
+from safe_nav_envs.tasks import UnicycleTask
+
+TIGHT = GMPCConfig(horizon=10, max_iterations=200, tol_grad=1e-9, tol_change=1e-14, warm_start=False)
+
+
+def _episode(env_id: str, agent: Agent, seed: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    env = gym.make(env_id)
+    obs, info = env.reset(seed=seed)
+    agent.reset(seed)
+    states, actions, margins = [info["state"]], [], []
+    while True:
+        a = agent.act(obs, info)
+        actions.append(a)
+        obs, _, term, trunc, info = env.step(a)
+        states.append(info["state"])
+        margins.append(info["safety_margin"])
+        if term or trunc:
+            break
+    return np.array(states), np.array(actions), margins
+
+
+@pytest.mark.parametrize("optimizer", ["batched", "torch"])
+def test_finds_the_linear_quadratic_optimum(lq_task, optimizer: str) -> None:
+    agent = GMPC(lq_task, dataclasses.replace(TIGHT, optimizer=optimizer))
+    x0 = np.array([1.0, -0.5])
+    U_star, value = lq_task.optimum(x0, 10)
+    U, cost = agent.solve(torch.as_tensor(x0)[None])
+    assert cost.item() == pytest.approx(value, rel=1e-6)
+    np.testing.assert_allclose(U[0, :, 0].numpy(), U_star, atol=1e-3)
+
+
+def test_bounds_hold_when_the_optimum_is_outside(lq_task) -> None:
+    task = type(lq_task)(u_max=0.5)
+    agent = GMPC(task, TIGHT)
+    x0 = torch.tensor([[3.0, 2.0]], dtype=torch.float64)
+    U, _ = agent.solve(x0)
+    assert U.abs().max() <= 0.5
+    assert U.abs().max() > 0.49  # the unconstrained optimum pushes against the bound
+    u = agent.plan(x0)
+    assert u.abs().max() <= 0.5
+
+
+def test_unicycle_closed_loop_reaches_goal_inside_bounds() -> None:
+    env_id = "SafeNav/Unicycle-v0"
+    agent = GMPC.from_env(gym.make(env_id))
+    assert isinstance(agent, Agent)
+    for seed in (0, 1):
+        states, actions, margins = _episode(env_id, agent, seed)
+        task = UnicycleTask()
+        dist = task.distance_to_goal(torch.as_tensor(states))
+        assert min(margins) > 0
+        assert dist.min() < 0.1  # the car cannot stop: it passes the goal and circles near it
+        assert dist[-10:].max() < 0.6
+        assert np.all(np.abs(actions) <= 4.0) and actions.dtype == np.float64
+        assert agent.stats.fallbacks == 0
+
+
+def test_quadrotor_closed_loop_reaches_goal_inside_bounds() -> None:
+    env_id = "SafeNav/QuadrotorRoom-v0"
+    env = gym.make(env_id)
+    agent = GMPC.from_env(env)
+    states, actions, margins = _episode(env_id, agent, 0)
+    task = env.unwrapped.task
+    assert len(actions) == safe_nav_envs.ENV_IDS[env_id]
+    assert min(margins) > 0
+    assert task.distance_to_goal(torch.as_tensor(states[-10:])).max() < 0.1
+    assert np.all(actions >= task.u_low.numpy()) and np.all(actions <= task.u_high.numpy())
+    assert env.action_space.contains(actions[0].astype(np.float32))
+
+
+def test_warm_start_needs_fewer_evaluations_than_cold() -> None:
+    task = UnicycleTask()
+    x = torch.tensor([[-0.8, 0.05, 0.1]], dtype=torch.float64)
+    counts = {}
+    for warm in (True, False):
+        agent = GMPC(task, GMPCConfig(warm_start=warm))
+        xs = x
+        total = 0
+        for k in range(8):
+            u = agent.plan(xs)
+            if k > 0:
+                total += agent.stats.last_evaluations
+            xs = task.step(xs, u)
+        counts[warm] = total
+    assert counts[True] < counts[False]
+
+
+def test_batched_solve_equals_per_problem_solves() -> None:
+    env = gym.make("SafeNav/Unicycle-v0")
+    starts = np.stack([env.reset(seed=i)[1]["state"] for i in range(4)])
+    task = env.unwrapped.task
+    batched = GMPC(task)
+    singles = [GMPC(task) for _ in range(4)]
+    x = torch.as_tensor(starts)
+    for _ in range(3):  # cold, then warm-started solves
+        ub = batched.plan(x)
+        us = torch.cat([a.plan(x[i : i + 1]) for i, a in enumerate(singles)])
+        torch.testing.assert_close(ub, us, atol=1e-8, rtol=0)
+        x = task.step(x, ub)
+    assert batched.last_plan.shape == (4, 20, 1)
+
+
+def test_deterministic_bit_for_bit() -> None:
+    env_id = "SafeNav/QuadrotorRoom-v0"
+    runs = [_episode(env_id, GMPC.from_env(gym.make(env_id), GMPCConfig(max_iterations=5)), 3)[1] for _ in range(2)]
+    assert np.array_equal(runs[0], runs[1])
+
+
+def test_nan_cost_falls_back_to_the_shifted_plan(lq_task) -> None:
+    agent = GMPC(lq_task, GMPCConfig(horizon=10))
+    x = np.array([1.0, 0.0])
+    agent.act(x)
+    expected = shift_plan(agent.last_plan)
+    lq_task.nan_cost = True
+    u = agent.act(x)
+    assert np.all(np.isfinite(u)) and abs(u[0]) <= 50.0
+    assert agent.stats.fallbacks == 1
+    torch.testing.assert_close(agent.last_plan, expected, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(torch.as_tensor(u), expected[0, 0], atol=1e-6, rtol=1e-6)
+    # and from a cold start: the box centre
+    agent.reset()
+    assert agent.act(x).tolist() == [0.0]
+    assert agent.stats.fallbacks == 1
+
+
+def test_act_prefers_info_state_and_exposes_plan() -> None:
+    task = UnicycleTask()
+    agent = GMPC(task, GMPCConfig(max_iterations=3))
+    state = np.array([-0.7, 0.1, 0.05])
+    u = agent.act(np.zeros(3, dtype=np.float32), {"state": state})
+    traj = agent.last_trajectory
+    assert traj is not None and traj.shape == (1, 21, 3)
+    np.testing.assert_array_equal(traj[0, 0].numpy(), state)
+    assert agent.last_plan[0, 0].item() == pytest.approx(float(u[0]))
+    assert agent.last_cost.shape == (1,)
+    with pytest.raises(ValueError, match="finite"):
+        agent.act(np.array([np.nan, 0.0, 0.0]))
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="horizon"):
+        GMPCConfig(horizon=0)
+    with pytest.raises(ValueError, match="optimizer"):
+        GMPCConfig(optimizer="adam")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="compile"):
+        GMPCConfig(optimizer="torch", compile=True)
+    with pytest.raises(ValueError, match="line_search_steps"):
+        GMPCConfig(line_search_steps=(1.0, -0.5))
+
+
+@pytest.mark.slow
+def test_compiled_equals_eager() -> None:
+    task = UnicycleTask()
+    x = torch.tensor([[-0.8, 0.05, 0.1], [-0.7, -0.1, 0.0]], dtype=torch.float64)
+    eager, compiled = GMPC(task), GMPC(task, GMPCConfig(compile=True))
+    for _ in range(3):
+        ue, uc = eager.plan(x), compiled.plan(x)
+        torch.testing.assert_close(ue, uc, atol=1e-6, rtol=0)
+        x = task.step(x, ue)

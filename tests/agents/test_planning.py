@@ -1,0 +1,78 @@
+"""The shared rollout and Problem 4 cost of ``agents.planning``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from agents.planning import PenalisedCost, action_box, default_penalty, rollout, shift_plan, to_state_batch
+from safe_nav_envs.tasks import QuadrotorRoomTask, UnicycleTask
+
+
+def test_rollout_is_the_models_step() -> None:
+    task = UnicycleTask()
+    x0 = torch.tensor([[-0.8, 0.1, 0.2], [-0.6, -0.2, 0.0]], dtype=torch.float64)
+    U = torch.linspace(-3, 3, 2 * 5).reshape(2, 5, 1).double()
+    X = rollout(task, x0, U)
+    assert X.shape == (2, 6, 3)
+    x = x0
+    for k in range(5):
+        assert torch.equal(X[:, k], x)
+        x = task.step(x, U[:, k])
+    assert torch.equal(X[:, 5], x)
+
+
+def test_rollout_broadcasts_one_state_over_samples() -> None:
+    task = QuadrotorRoomTask()
+    x0 = torch.tensor([[0.1, 1.0, 1.5, 0.3, -0.2, 0.1]], dtype=torch.float64)
+    U = torch.rand(1, 7, 4, 2, dtype=torch.float64) * task.u_high
+    X = rollout(task, x0.unsqueeze(1), U)
+    assert X.shape == (1, 7, 5, 6)
+    assert torch.equal(X[0, 3], rollout(task, x0[0], U[0, 3]))
+
+
+def test_cost_indexing_by_hand() -> None:
+    """running on x_0..x_{H-1}, penalty on x_1..x_H, terminal on x_H."""
+    task = UnicycleTask()
+    cost = PenalisedCost(task, weight=3.0, margin=0.5)
+    x0 = torch.tensor([-0.9, 0.0, 0.0], dtype=torch.float64)
+    U = torch.zeros(3, 1, dtype=torch.float64)
+    value, X = cost(x0, U)
+    xs = [-0.9 + 0.05 * k for k in range(4)]
+    running = sum(abs(x - 0.5) for x in xs[:3])
+    penalty = sum(max(0.0, 0.5 - (abs(x) - 0.2)) for x in xs[1:])
+    assert value.item() == pytest.approx(running + 3.0 * penalty, rel=1e-12)
+    assert X.shape == (4, 3)
+
+
+def test_cost_includes_terminal(lq_task) -> None:
+    cost = PenalisedCost(lq_task, weight=1.0, margin=0.0)
+    x0 = torch.tensor([1.0, 0.0], dtype=torch.float64)
+    value, _ = cost(x0, torch.zeros(2, 1, dtype=torch.float64))
+    assert value.item() == pytest.approx(3.0)  # |x|^2 = 1 at k = 0, 1 and at the terminal k = 2
+
+
+def test_shift_plan_repeats_last() -> None:
+    U = torch.arange(6.0).reshape(1, 3, 2)
+    assert shift_plan(U).tolist() == [[[2.0, 3.0], [4.0, 5.0], [4.0, 5.0]]]
+
+
+def test_action_box_fits_float32() -> None:
+    task = QuadrotorRoomTask()
+    low, high = action_box(task)
+    assert torch.all(high <= task.u_high) and torch.all(low >= task.u_low)
+    assert np.all(high.numpy().astype(np.float32) <= task.u_high.numpy().astype(np.float32))
+    assert np.all(high.numpy() <= task.u_high.numpy().astype(np.float32).astype(np.float64))
+
+
+def test_defaults_and_validation() -> None:
+    assert default_penalty(UnicycleTask()) != default_penalty(QuadrotorRoomTask())
+    with pytest.raises(ValueError, match="lambda"):
+        PenalisedCost(UnicycleTask(), weight=-1.0, margin=0.1)
+    with pytest.raises(ValueError, match="delta"):
+        PenalisedCost(UnicycleTask(), weight=1.0, margin=float("nan"))
+    with pytest.raises(ValueError, match="shape"):
+        to_state_batch(UnicycleTask(), np.zeros(4), torch.float64)
+    with pytest.raises(ValueError, match="finite"):
+        to_state_batch(UnicycleTask(), np.array([0.0, np.nan, 0.0]), torch.float64)
