@@ -124,7 +124,10 @@ def _name_of(slug: str) -> str:
 def _cmd_compare(args: argparse.Namespace) -> int:
     methods = [parse_method(m) for m in DEFAULT_METHODS] if args.methods is None else args.methods
     episodes = _QUICK_EPISODES if args.quick else args.episodes
-    run_comparison(args.envs, methods, episodes, args.seed, _records_dir(args.out), progress=_progress)
+    compile_ = not (args.quick or args.eager)
+    run_comparison(
+        args.envs, methods, episodes, args.seed, _records_dir(args.out), progress=_progress, compile=compile_
+    )
     summaries = {
         env_id: {m.name: s for m in methods if (s := _load_one(args.out, env_id, m, episodes)) is not None}
         for env_id in args.envs
@@ -149,13 +152,18 @@ def _load_one(results: Path, env_id: str, method: Method, episodes: int) -> Summ
 
 
 def _challenging_episode(results: Path, env_id: str) -> int:
-    """The first episode on which unfiltered GMPC is unsafe and GMPC-CBF safe (0 if none)."""
+    """A start where the filter matters: unfiltered GMPC unsafe (else any unfiltered method), GMPC-CBF safe.
+
+    Falls back to episode 0 when no recorded start qualifies.
+    """
     folder = _records_dir(results) / TASKS[env_id]
-    gmpc = load_records(folder / "gmpc.jsonl")
     filtered = load_records(folder / "gmpc-cbf.jsonl")
-    for i in sorted(gmpc):
-        if not gmpc[i].safe and (i not in filtered or filtered[i].safe):
-            return i
+    unfiltered = [p for p in sorted(folder.glob("*.jsonl")) if not p.stem.endswith("cbf") and p.stem != "gmpc"]
+    for path in [folder / "gmpc.jsonl", *unfiltered]:
+        records = load_records(path)
+        for i in sorted(records):
+            if not records[i].safe and (i not in filtered or filtered[i].safe):
+                return i
     return 0
 
 
@@ -280,7 +288,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
     p.add_argument("--methods", type=_method, nargs="+", default=None, help=f"default: {' '.join(DEFAULT_METHODS)}")
     p.add_argument("--envs", type=_env_id, nargs="+", default=list(TASKS), help="default: both tasks")
-    p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per method")
+    p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per method, eager")
+    p.add_argument(
+        "--eager", action="store_true", help="no torch.compile of the planners (slower steps, no compile wait)"
+    )
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("figures", help="Fig. 1-2 analogues, cost vs safety, time per step")

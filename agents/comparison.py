@@ -110,6 +110,7 @@ def build(
     env_id: str,
     env_kwargs: Mapping[str, Any] | None = None,
     agent_overrides: Mapping[str, Any] | None = None,
+    compile: bool = False,
 ) -> tuple[Agent, gym.Env]:
     """Make the env (filtered if the method says so) and the agent for ``method``.
 
@@ -118,6 +119,8 @@ def build(
         env_id: A registered SafeNav id.
         env_kwargs: Extra ``gym.make`` arguments (e.g. ``barrier_alpha``).
         agent_overrides: Planner config fields to replace (e.g. ``penalty_weight``).
+        compile: Planners: ``torch.compile`` the solver (fast steps after a one-off
+            compile, cached on disk by torch); ignored for policies.
 
     Returns:
         ``(agent, env)``.
@@ -131,6 +134,8 @@ def build(
     if method.filtered:
         env = CBFSafetyFilter(env)
     overrides = dict(agent_overrides or {})
+    if compile and method.agent in _PLANNERS:
+        overrides.setdefault("compile", True)
     agent: Agent
     if method.agent in _PLANNERS:
         if method.agent == "gmpc":
@@ -146,7 +151,7 @@ def build(
             raise ValueError(f"method {method.name}: policies take no planner overrides, got {sorted(overrides)}")
         from agents.policy import load_policy
 
-        agent = load_policy(method.agent, env_id, cbf_trained=method.shielded)
+        agent = load_policy(method.agent, env_id, cbf_trained=method.shielded, env=env)
     return agent, env
 
 
@@ -166,11 +171,12 @@ def run_comparison(
     out_dir: Path,
     progress: Callable[[str], Callable[[Iterable[int]], Iterable[int]]] | None = None,
     record_trajectory: bool = False,
+    compile: bool = False,
 ) -> dict[str, dict[str, EvaluationResult]]:
     """Evaluate every method on every task, streaming records to ``out_dir/TASK/METHOD.jsonl``.
 
     A rerun with the same ``out_dir`` resumes: finished episodes are read back,
-    not run again.
+    not run again. ``compile`` is passed to :func:`build`.
 
     Returns:
         ``results[env_id][method.name]``.
@@ -179,7 +185,7 @@ def run_comparison(
     for env_id in env_ids:
         results[env_id] = {}
         for method in methods:
-            agent, env = build(method, env_id)
+            agent, env = build(method, env_id, compile=compile)
             path = out_dir / TASKS[env_id] / f"{method.slug}.jsonl"
             label = f"{TASKS[env_id]} {method.name}"
             results[env_id][method.name] = evaluate(

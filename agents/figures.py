@@ -15,7 +15,7 @@ from agents.evaluation import EpisodeRecord, Summary
 
 __all__ = ["plot_cost_vs_safety", "plot_step_times", "plot_trajectories", "save"]
 
-_COLORS = ("tab:orange", "tab:purple", "tab:cyan", "tab:blue", "tab:olive", "tab:pink", "tab:brown", "tab:gray")
+_COLORS = tuple(f"C{i}" for i in range(10))  # matplotlib's ten distinct default colours
 
 
 def save(fig: Figure, stem: Path) -> list[Path]:
@@ -37,7 +37,7 @@ def plot_trajectories(env: gym.Env, records: Mapping[str, EpisodeRecord], title:
         title: Figure title.
     """
     base = env.unwrapped
-    fig = Figure(figsize=(6.0, 5.5))
+    fig = Figure(figsize=(8.5, 5.5))
     ax = fig.add_subplot(1, 1, 1)
     base.draw_background(ax)  # type: ignore[attr-defined]
     for i, (name, record) in enumerate(records.items()):
@@ -54,7 +54,7 @@ def plot_trajectories(env: gym.Env, records: Mapping[str, EpisodeRecord], title:
                 ax.plot(*traj[margins, :2], "x", color=color, markersize=10, mew=2, zorder=5)
     start = np.asarray(next(iter(records.values())).trajectory)[0]
     ax.plot(start[0], start[1], "s", color="black", markersize=6, label="start", zorder=5)
-    ax.legend(loc="upper left", fontsize=7, framealpha=0.9)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, framealpha=0.9)
     ax.set_title(title, fontsize=10)
     return fig
 
