@@ -51,6 +51,8 @@ class UnicycleTask(TaskModel):
         barrier_alpha: The class-K gains ``(alpha_1, alpha_2)`` of the eq. 9 barrier
             (one number sets both).
         start_distance: ``(d_min, d_max)`` of the start's centre distance.
+        start_bearing: Half-width of the start's bearing around ``pi``, in rad.
+        start_heading: Half-width of the heading offset from the obstacle centre, in rad.
     """
 
     nx = 3
@@ -69,6 +71,8 @@ class UnicycleTask(TaskModel):
         dt: float = 0.05,
         barrier_alpha: float | tuple[float, float] = START_ALPHA,
         start_distance: tuple[float, float] = (0.55, 1.0),
+        start_bearing: float = 0.35,
+        start_heading: float = 0.25,
     ) -> None:
         u_max = _positive("u_max", u_max)
         super().__init__(dt, (-u_max,), (u_max,), goal)
@@ -83,6 +87,10 @@ class UnicycleTask(TaskModel):
         if not (self.obstacle_radius < d_min <= d_max and math.isfinite(d_max)):
             raise ValueError(f"start_distance must satisfy obstacle_radius < d_min <= d_max, got {start_distance}")
         self.start_distance = (d_min, d_max)
+        self.start_bearing = float(start_bearing)
+        self.start_heading = float(start_heading)
+        if not (0 <= self.start_bearing <= math.pi and 0 <= self.start_heading <= math.pi):
+            raise ValueError(f"start_bearing and start_heading must lie in [0, pi], got {start_bearing}, {start_heading}")
         self._check_goal(self.goal)
 
     def _check_goal(self, goal: Tensor) -> None:
@@ -123,9 +131,9 @@ class UnicycleTask(TaskModel):
         c = self.obstacle_center.numpy()
         while True:
             d = rng.uniform(*self.start_distance)
-            bearing = math.pi + rng.uniform(-0.35, 0.35)
+            bearing = math.pi + rng.uniform(-self.start_bearing, self.start_bearing)
             pos = c + d * np.array([math.cos(bearing), math.sin(bearing)])
-            heading = bearing - math.pi + rng.uniform(-0.25, 0.25)
+            heading = bearing - math.pi + rng.uniform(-self.start_heading, self.start_heading)
             x = np.array([pos[0], pos[1], heading])
             if bool(self.in_barrier_safe_set(torch.as_tensor(x), self._barriers(START_ALPHA))):
                 return x
