@@ -1,12 +1,16 @@
-"""Shared fixtures for the planner tests: a linear-quadratic task with a known optimum."""
+"""Shared fixtures for the planner tests: a linear-quadratic task with a known optimum, a closed loop."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from torch import Tensor
 
+from agents import Agent
 from safe_nav_envs.tasks.base import TaskModel
 
 
@@ -73,3 +77,28 @@ class LinearQuadraticTask(TaskModel):
 @pytest.fixture
 def lq_task() -> LinearQuadraticTask:
     return LinearQuadraticTask()
+
+
+#: ``(env_id, agent, seed) -> (states (T+1, nx), actions (T, nu), margins (T,))`` of one episode.
+ClosedLoop = Callable[[str, Agent, int], tuple[np.ndarray, np.ndarray, list[float]]]
+
+
+def _closed_loop(env_id: str, agent: Agent, seed: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    env = gym.make(env_id)
+    obs, info = env.reset(seed=seed)
+    agent.reset(seed)
+    states, actions, margins = [info["state"]], [], []
+    terminated = truncated = False
+    while not (terminated or truncated):
+        a = agent.act(obs, info)
+        actions.append(a)
+        obs, _, terminated, truncated, info = env.step(a)
+        states.append(info["state"])
+        margins.append(info["safety_margin"])
+    return np.array(states), np.array(actions), margins
+
+
+@pytest.fixture
+def closed_loop() -> ClosedLoop:
+    """Runs one episode of an agent on a registered env."""
+    return _closed_loop

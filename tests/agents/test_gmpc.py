@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -16,22 +18,6 @@ from agents.planning import shift_plan
 from safe_nav_envs.tasks import UnicycleTask
 
 TIGHT = GMPCConfig(horizon=10, max_iterations=200, tol_grad=1e-9, tol_change=1e-14, warm_start=False)
-
-
-def _episode(env_id: str, agent: Agent, seed: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
-    env = gym.make(env_id)
-    obs, info = env.reset(seed=seed)
-    agent.reset(seed)
-    states, actions, margins = [info["state"]], [], []
-    while True:
-        a = agent.act(obs, info)
-        actions.append(a)
-        obs, _, term, trunc, info = env.step(a)
-        states.append(info["state"])
-        margins.append(info["safety_margin"])
-        if term or trunc:
-            break
-    return np.array(states), np.array(actions), margins
 
 
 @pytest.mark.parametrize("optimizer", ["batched", "torch"])
@@ -55,12 +41,12 @@ def test_bounds_hold_when_the_optimum_is_outside(lq_task) -> None:
     assert u.abs().max() <= 0.5
 
 
-def test_unicycle_closed_loop_reaches_goal_inside_bounds() -> None:
+def test_unicycle_closed_loop_reaches_goal_inside_bounds(closed_loop: Callable[..., Any]) -> None:
     env_id = "SafeNav/Unicycle-v0"
     agent = GMPC.from_env(gym.make(env_id))
     assert isinstance(agent, Agent)
     for seed in (0, 1):
-        states, actions, margins = _episode(env_id, agent, seed)
+        states, actions, margins = closed_loop(env_id, agent, seed)
         task = UnicycleTask()
         dist = task.distance_to_goal(torch.as_tensor(states))
         assert min(margins) > 0
@@ -70,11 +56,11 @@ def test_unicycle_closed_loop_reaches_goal_inside_bounds() -> None:
         assert agent.stats.fallbacks == 0
 
 
-def test_quadrotor_closed_loop_reaches_goal_inside_bounds() -> None:
+def test_quadrotor_closed_loop_reaches_goal_inside_bounds(closed_loop: Callable[..., Any]) -> None:
     env_id = "SafeNav/QuadrotorRoom-v0"
     env = gym.make(env_id)
     agent = GMPC.from_env(env)
-    states, actions, margins = _episode(env_id, agent, 0)
+    states, actions, margins = closed_loop(env_id, agent, 0)
     task = env.unwrapped.task
     assert len(actions) == safe_nav_envs.ENV_IDS[env_id]
     assert min(margins) > 0
@@ -115,9 +101,9 @@ def test_batched_solve_equals_per_problem_solves() -> None:
     assert batched.last_plan.shape == (4, 20, 1)
 
 
-def test_deterministic_bit_for_bit() -> None:
+def test_deterministic_bit_for_bit(closed_loop: Callable[..., Any]) -> None:
     env_id = "SafeNav/QuadrotorRoom-v0"
-    runs = [_episode(env_id, GMPC.from_env(gym.make(env_id), GMPCConfig(max_iterations=5)), 3)[1] for _ in range(2)]
+    runs = [closed_loop(env_id, GMPC.from_env(gym.make(env_id), GMPCConfig(max_iterations=5)), 3)[1] for _ in range(2)]
     assert np.array_equal(runs[0], runs[1])
 
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -13,29 +16,13 @@ from agents.planning import shift_plan
 from safe_nav_envs.tasks import QuadrotorRoomTask, UnicycleTask
 
 
-def _episode(env_id: str, agent: Agent, seed: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
-    env = gym.make(env_id)
-    obs, info = env.reset(seed=seed)
-    agent.reset(seed)
-    states, actions, margins = [info["state"]], [], []
-    while True:
-        a = agent.act(obs, info)
-        actions.append(a)
-        obs, _, term, trunc, info = env.step(a)
-        states.append(info["state"])
-        margins.append(info["safety_margin"])
-        if term or trunc:
-            break
-    return np.array(states), np.array(actions), margins
-
-
 @pytest.mark.parametrize("env_id", ["SafeNav/Unicycle-v0", "SafeNav/QuadrotorRoom-v0"])
-def test_closed_loop_reaches_goal_inside_bounds(env_id: str) -> None:
+def test_closed_loop_reaches_goal_inside_bounds(env_id: str, closed_loop: Callable[..., Any]) -> None:
     env = gym.make(env_id)
     agent = MPPI.from_env(env)
     assert isinstance(agent, Agent)
     task = env.unwrapped.task
-    states, actions, margins = _episode(env_id, agent, 0)
+    states, actions, margins = closed_loop(env_id, agent, 0)
     dist = task.distance_to_goal(torch.as_tensor(states))
     assert min(margins) > 0
     # Goal region 0.15 m: the car moves 0.05 m per step and cannot stop, MPPI's plan is sampled.
@@ -57,13 +44,13 @@ def test_bounds_hold_with_wild_noise() -> None:
         x = task.step(x, u)
 
 
-def test_seeded_determinism_and_own_generator() -> None:
+def test_seeded_determinism_and_own_generator(closed_loop: Callable[..., Any]) -> None:
     env_id = "SafeNav/Unicycle-v0"
     global_state = torch.random.get_rng_state()
-    a = _episode(env_id, MPPI.from_env(gym.make(env_id), MPPIConfig(samples=128)), 5)[1]
+    a = closed_loop(env_id, MPPI.from_env(gym.make(env_id), MPPIConfig(samples=128)), 5)[1]
     assert torch.equal(torch.random.get_rng_state(), global_state)
     torch.manual_seed(123)  # the global RNG must not matter
-    b = _episode(env_id, MPPI.from_env(gym.make(env_id), MPPIConfig(samples=128)), 5)[1]
+    b = closed_loop(env_id, MPPI.from_env(gym.make(env_id), MPPIConfig(samples=128)), 5)[1]
     assert np.array_equal(a, b)
     agent = MPPI(UnicycleTask(), MPPIConfig(samples=128))
     x = torch.tensor([-0.8, 0.0, 0.0], dtype=torch.float64)
