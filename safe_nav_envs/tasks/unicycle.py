@@ -90,7 +90,9 @@ class UnicycleTask(TaskModel):
         self.start_bearing = float(start_bearing)
         self.start_heading = float(start_heading)
         if not (0 <= self.start_bearing <= math.pi and 0 <= self.start_heading <= math.pi):
-            raise ValueError(f"start_bearing and start_heading must lie in [0, pi], got {start_bearing}, {start_heading}")
+            raise ValueError(
+                f"start_bearing and start_heading must lie in [0, pi], got {start_bearing}, {start_heading}"
+            )
         self._check_goal(self.goal)
 
     def _check_goal(self, goal: Tensor) -> None:
