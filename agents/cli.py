@@ -236,9 +236,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     for value in args.values:
         kwargs = {args.param: value}
         try:
-            agent, env = build(
-                args.method, args.env, **({"env_kwargs": kwargs} if where == "env" else {"agent_overrides": kwargs})
-            )
+            env_kwargs, overrides = (kwargs, None) if where == "env" else (None, kwargs)
+            agent, env = build(args.method, args.env, env_kwargs=env_kwargs, agent_overrides=overrides)
         except (TypeError, ValueError) as exc:
             print(f"error: {args.param}={value}: {exc}", file=sys.stderr)
             return 2
