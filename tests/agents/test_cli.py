@@ -89,3 +89,23 @@ def test_bad_arguments_fail_cleanly(tmp_path: Path, args: list[str], message: st
     assert done.returncode == 2
     assert message in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_compare_is_deterministic(tmp_path: Path) -> None:
+    """Two fresh runs of the same small comparison give the same records (times aside)."""
+
+    def records(out: Path) -> list[dict]:
+        done = _run(
+            "compare", "--quick", "--envs", "unicycle", "--methods", "GMPC", "MPPI-CBF", "--out", str(out), cwd=tmp_path
+        )
+        assert done.returncode == 0, done.stderr
+        rows = []
+        for path in sorted((out / "records" / "unicycle").glob("*.jsonl")):
+            for line in path.read_text().splitlines():
+                row = json.loads(line)
+                row.pop("agent_times"), row.pop("filter_times")
+                rows.append(row)
+        return rows
+
+    first, second = records(tmp_path / "a"), records(tmp_path / "b")
+    assert len(first) == 4 and first == second
