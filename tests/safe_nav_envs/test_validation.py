@@ -61,10 +61,12 @@ def test_unicycle_bad_goal_and_arguments() -> None:
         ({"u_max": -1.0}, "u_max"),
         ({"goal": (0.0, 0.1)}, "inside the obstacle"),
         ({"collision_penalty": -1.0}, "collision_penalty"),
-        ({"render_mode": "ansi"}, "render_mode"),
     ]:
         with pytest.raises(ValueError, match=match):
             gym.make("SafeNav/Unicycle-v0", **kwargs)
+    # gym.make warns about the unknown mode before the env itself refuses it.
+    with pytest.warns(UserWarning, match="render_mode"), pytest.raises(ValueError, match="render_mode"):
+        gym.make("SafeNav/Unicycle-v0", render_mode="ansi")
 
 
 def test_quadrotor_bad_goal_and_arguments() -> None:
