@@ -55,7 +55,10 @@ class QuadrotorRoomEnv(SafeNavEnv):
     a velocity of speed ``U(0.5, 2.0)`` m/s in a uniformly random direction (so
     many starts are carried at a wall), ``theta_dot ~ U(-1, 1)``; draws outside
     the barrier safe set (every wall distance ``b > 0`` and
-    ``psi_1 = b_dot + alpha b >= 0``) are redrawn. ``reset(options=...)``
+    ``psi_1 = b_dot + alpha b >= 0``) are redrawn, and so are draws from which a
+    simple braking controller (``task.braking_input``) hits a wall within 2 s:
+    the barrier safe set alone admits starts no controller can save under the
+    input bounds. ``reset(options=...)``
     accepts ``initial_state`` and ``goal`` (validated).
 
     ## Episode End

@@ -79,7 +79,12 @@ class QuadrotorRoomTask(TaskModel):
     ``omega ~ U(-1, 1)``; draws outside the barrier safe set (``b_w > 0`` and
     ``psi_1 = b_w_dot + alpha_1 b_w >= 0`` for every wall) of the default gain
     ``START_ALPHA`` are redrawn (independent of ``barrier_alpha``, so that a
-    sweep over the gains keeps the starts).
+    sweep over the gains keeps the starts), and so are draws from which the
+    braking controller :meth:`braking_input` hits a wall within
+    ``BRAKE_STEPS`` steps. The HOCBF safe set alone admits starts that no
+    controller can save under the input bounds (measured: 5 of 100 starts were
+    lost by every planner and policy, filtered or not); with the braking test
+    every start is recoverable, so a failure is the controller's, not the start's.
 
     Args:
         goal: Goal position ``(2,)``; must lie strictly inside the room. The
@@ -190,6 +195,38 @@ class QuadrotorRoomTask(TaskModel):
             for i, name in enumerate(self.constraint_names)
         ]
 
+    #: Horizon of the recoverability test of the start distribution, in steps (2 s).
+    BRAKE_STEPS = 40
+
+    def braking_input(self, x: Tensor) -> Tensor:
+        """A simple stabilising controller: decelerate to rest, attitude by PD.
+
+        It asks for the acceleration ``-4 v`` (plus gravity compensation), points
+        the thrust along it with a saturated PD torque and clips to the input
+        box. Used only to keep unrecoverable states out of the start distribution.
+
+        Args:
+            x: One state ``(nx,)``.
+
+        Returns:
+            The input ``(nu,)`` inside the box.
+        """
+        theta, vx, vz, omega = (float(v) for v in x[2:6])
+        ax, az = -4.0 * vx, -4.0 * vz + self.gravity
+        thrust = self.mass * math.hypot(ax, az)
+        error = math.remainder(math.atan2(az, ax) - theta, 2 * math.pi)
+        # J theta_ddot = -M: a positive angular acceleration needs a negative torque.
+        torque = -self.inertia * (60.0 * error - 12.0 * omega)
+        return self.clip_action(torch.tensor([thrust, torque], dtype=x.dtype))
+
+    def _recoverable(self, x0: np.ndarray) -> bool:
+        x = torch.as_tensor(x0)
+        for _ in range(self.BRAKE_STEPS):
+            x = self.step(x, self.braking_input(x))
+            if float(self.safety(x)) <= 0:
+                return False
+        return True
+
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
         x_min, x_max, z_min, z_max = self.room
         m = self.start_margin
@@ -201,5 +238,5 @@ class QuadrotorRoomTask(TaskModel):
             direction = rng.uniform(-math.pi, math.pi)
             omega = rng.uniform(-1.0, 1.0)
             x = np.array([px, pz, theta, speed * math.cos(direction), speed * math.sin(direction), omega])
-            if bool(self.in_barrier_safe_set(torch.as_tensor(x), self._barriers(START_ALPHA))):
+            if bool(self.in_barrier_safe_set(torch.as_tensor(x), self._barriers(START_ALPHA))) and self._recoverable(x):
                 return x

@@ -38,3 +38,15 @@ def test_starts_do_not_depend_on_filter_gains(env_id: str) -> None:
     default = gym.make(env_id).reset(seed=5)[1]["state"]
     other = gym.make(env_id, barrier_alpha=1.5).reset(seed=5)[1]["state"]
     np.testing.assert_array_equal(default, other)
+
+
+def test_quadrotor_starts_are_recoverable() -> None:
+    """The braking controller that the start distribution is cut with keeps every start out of the walls."""
+    env = gym.make("SafeNav/QuadrotorRoom-v0", terminate_on_collision=False)
+    task = env.unwrapped.task
+    for seed in range(30):
+        _, info = env.reset(seed=seed)
+        for _ in range(task.BRAKE_STEPS):
+            action = task.braking_input(torch.as_tensor(info["state"])).numpy().astype(np.float32)
+            _, _, _, _, info = env.step(action)
+            assert info["safety_margin"] > 0
