@@ -1,7 +1,7 @@
 """The one evaluation loop for every agent and every env (design.md section 5).
 
 Per episode it measures, on the environment's own clock: the cumulative cost
-``sum_k r(x_k, u_k) dt + phi(x_K)`` from the env's public task model, whether
+``sum_k r(x_k, u_k) dt + phi(x_K)`` (the env's ``info["step_cost"]`` plus the task model's ``phi``), whether
 the trajectory stayed out of the failure set, whether it reached the goal, the
 minimum safety margin, the length, the agent's wall time per ``act`` and,
 when the env is wrapped in the CBF filter, the filter's solve time,
@@ -199,14 +199,10 @@ class _Recorder:
         self.interventions = self.infeasible = 0
         self.terminated = self.done = False
 
-    def step(
-        self, action: np.ndarray, agent_time: float, info: dict[str, Any], terminated: bool, truncated: bool
-    ) -> None:
-        task = self.task
+    def step(self, agent_time: float, info: dict[str, Any], terminated: bool, truncated: bool) -> None:
         self.agent_times.append(agent_time)
-        applied = info.get("action_filtered", action)
-        u = task.clip_action(torch.as_tensor(np.asarray(applied, dtype=np.float64)))
-        self.cost += float(task.running_cost(torch.as_tensor(self.states[-1]), u)) * task.dt
+        # The env charges r(x_k, u_k) dt on the input it applied (filtered, clipped): one home for the cost.
+        self.cost += float(info["step_cost"])
         if "cbf_solve_time" in info:
             self.filter_times.append(float(info["cbf_solve_time"]))
             self.interventions += bool(info["cbf_active"])
@@ -246,7 +242,7 @@ def run_episode(
     """Run one episode from :func:`episode_seed` ``(seed, episode)`` and measure it.
 
     The env must expose its task model as ``env.unwrapped.task`` (for the cost)
-    and put ``state``, ``safety_margin`` and ``distance_to_goal`` in ``info``.
+    and put ``state``, ``safety_margin``, ``distance_to_goal`` and ``step_cost`` in ``info``.
     """
     reset_seed = episode_seed(seed, episode)
     obs, info = env.reset(seed=reset_seed)
@@ -257,7 +253,7 @@ def run_episode(
         action = agent.act(obs, info)
         elapsed = time.perf_counter() - start
         obs, _, terminated, truncated, info = env.step(action)
-        rec.step(action, elapsed, info, terminated, truncated)
+        rec.step(elapsed, info, terminated, truncated)
     return rec.record()
 
 
@@ -400,7 +396,7 @@ def evaluate_batched(
                 if rec.done:
                     continue
                 _, _, terminated, truncated, infos[j] = env.step(actions[j])
-                rec.step(actions[j], elapsed, infos[j], terminated, truncated)
+                rec.step(elapsed, infos[j], terminated, truncated)
         for rec in recorders:
             done[rec.episode] = rec.record()
             if path is not None:

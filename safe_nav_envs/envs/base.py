@@ -99,6 +99,7 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         out_of_bounds = not self.observation_space.contains(self._obs())
         info = self._info(margin, clipped)
         info["out_of_bounds"] = out_of_bounds
+        info["step_cost"] = cost
         if self.render_mode == "human":
             self.render()
         return self._obs(), reward, terminated, out_of_bounds and not terminated, info

@@ -77,7 +77,8 @@ class QuadrotorRoomEnv(SafeNavEnv):
 
     ## Info keys
     As for ``SafeNav/Unicycle-v0``: ``state``, ``cost``, ``safety_margin``,
-    ``distance_to_goal``, ``action_clipped`` and, every step, ``out_of_bounds``.
+    ``distance_to_goal``, ``action_clipped`` and, every step, ``out_of_bounds`` and
+    ``step_cost`` (``r(x_k, u_k) dt`` of the applied input).
 
     ## Constraints
     Four, ``(ceiling, floor, right, left) = (1.9 - z, z - 0.1, 0.9 - x, 0.9 + x)``;

@@ -72,7 +72,8 @@ class UnicycleEnv(SafeNavEnv):
     At reset and every step: ``state`` (float64 copy of the state), ``cost``
     (1.0 inside the failure set, else 0.0, the safety-gymnasium convention),
     ``safety_margin`` (``l(x)``), ``distance_to_goal``, ``action_clipped``;
-    every step also ``out_of_bounds``.
+    every step also ``out_of_bounds`` and ``step_cost`` (``r(x_k, u_k) dt`` of the
+    applied, clipped input: the increment of the cumulative cost).
 
     ## Constraints
     One: ``l(x) = ||(x, y) - c|| - r_obs > 0``. Barrier for the CBF filter
