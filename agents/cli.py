@@ -125,13 +125,10 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     methods = [parse_method(m) for m in DEFAULT_METHODS] if args.methods is None else args.methods
     episodes = _QUICK_EPISODES if args.quick else args.episodes
     compile_ = not (args.quick or args.eager)
-    run_comparison(
+    results = run_comparison(
         args.envs, methods, episodes, args.seed, _records_dir(args.out), progress=_progress, compile=compile_
     )
-    summaries = {
-        env_id: {m.name: s for m in methods if (s := _load_one(args.out, env_id, m, episodes)) is not None}
-        for env_id in args.envs
-    }
+    summaries = {env_id: {name: r.summary for name, r in by_method.items()} for env_id, by_method in results.items()}
     table = table_markdown(summaries)
     args.out.mkdir(parents=True, exist_ok=True)
     header = (
@@ -143,12 +140,6 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     print(table)
     print(f"wrote {args.out / 'table.md'}, {args.out / 'table.csv'} and records in {_records_dir(args.out)}")
     return 0
-
-
-def _load_one(results: Path, env_id: str, method: Method, episodes: int) -> Summary | None:
-    records = load_records(_records_dir(results) / TASKS[env_id] / f"{method.slug}.jsonl")
-    chosen = [records[i] for i in range(episodes) if i in records]
-    return summarize(chosen) if chosen else None
 
 
 def _challenging_episode(results: Path, env_id: str) -> int:
