@@ -33,7 +33,7 @@ import torch
 from torch import Tensor
 
 from agents.lbfgs import LBFGSState, lbfgs_init, lbfgs_iteration
-from agents.planning import PenalisedCost, action_box, num_threads, shift_plan, to_state_batch
+from agents.planning import PenalisedCost, action_box, compile_solver, num_threads, shift_plan, to_state_batch
 from safe_nav_envs.tasks.base import TaskModel
 
 __all__ = ["GMPC", "GMPCConfig", "GMPCStats"]
@@ -188,8 +188,8 @@ class GMPC:
             self._iterate_chunk, iterations=cfg.unroll
         )
         if cfg.compile:
-            self._start = torch.compile(self._start, dynamic=False, fullgraph=True)
-            self._chunk = torch.compile(self._chunk, dynamic=False, fullgraph=True)
+            self._start = compile_solver(self._start)
+            self._chunk = compile_solver(self._chunk)
         self.stats = GMPCStats()
         self._z_prev: Tensor | None = None
         self._last_x: Tensor | None = None

@@ -23,10 +23,12 @@ that sum.
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Any, TypeVar, cast
 
 import torch
 from torch import Tensor
@@ -36,6 +38,7 @@ from safe_nav_envs.tasks.base import TaskModel
 __all__ = [
     "PenalisedCost",
     "action_box",
+    "compile_solver",
     "default_penalty",
     "num_threads",
     "penalised_cost",
@@ -44,9 +47,14 @@ __all__ = [
     "to_state_batch",
 ]
 
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+#: Compiled variants allowed per code object while a planner compiles (dynamo's default: 8).
+_RECOMPILE_LIMIT = 1024
+
 #: Default ``(lambda, delta)`` per task class name; see :func:`default_penalty`.
 _DEFAULT_PENALTY: dict[str, tuple[float, float]] = {
-    "UnicycleTask": (5.0, 0.02),
+    "UnicycleTask": (10.0, 0.02),
     "QuadrotorRoomTask": (5.0, 0.1),
 }
 
@@ -54,18 +62,19 @@ _DEFAULT_PENALTY: dict[str, tuple[float, float]] = {
 def default_penalty(task: TaskModel) -> tuple[float, float]:
     """The tuned default ``(lambda, delta)`` of the soft safety penalty for ``task``.
 
-    Chosen by a sweep of GMPC in closed loop over the first 100 starts of each
-    env (``reset(seed=i)``), ``lambda in {1, 2, 5, 10}`` x ``delta in {0.02, 0.05,
-    0.1}`` (unicycle) and ``lambda in {2, 5, 10, 20}`` x ``delta in {0.05, 0.1,
-    0.2}`` (quadrotor), for the lowest mean cost over safe episodes:
+    Chosen by sweeps of GMPC in closed loop, unfiltered, for the lowest mean cost
+    over safe episodes:
 
-    - Unicycle ``(5, 0.02)``: 100/100 safe, cost 1.097 (the best cost of the
-      sweep). Weaker penalties are cheaper per step but crash: ``(2, 0.05)`` 95 %
-      safe, cost 1.103; ``(2, 0.02)`` 85 % (the paper's rate); ``lambda = 1``
-      5-49 %. Larger ``delta`` only adds cost (``(5, 0.1)``: 1.127).
-    - Quadrotor ``(5, 0.1)``: 87-94 % safe whatever the penalty (the failures are
-      spin-ups the local solver does not escape, not a too-weak penalty); cost
-      0.33, flat across the sweep within noise.
+    - Unicycle ``(10, 0.02)``, 100 episodes from the evaluation loop's starts
+      ``episode_seed(0, i)`` (``safe-nav sweep --param penalty_weight``):
+      ``lambda`` 1 -> 1 % safe (cost 0.921), 2 -> 64 % (0.940), 5 -> 97 % (0.924),
+      10 -> 100 % (0.916), 20 -> 100 % (0.924); ``(10, 0.05)`` -> 100 % (0.927).
+      A weaker penalty crashes on the hard starts; a stronger one only adds cost.
+    - Quadrotor ``(5, 0.1)``, first 100 starts ``reset(seed=i)`` of a wider,
+      earlier start distribution, ``lambda in {2, 5, 10, 20}`` x ``delta in {0.05,
+      0.1, 0.2}``: 87-94 % safe whatever the penalty (the failures are spin-ups the
+      local solver does not escape, not a too-weak penalty); cost 0.33, flat
+      across the sweep within noise.
 
     Unknown tasks get ``(1.0, 0.1)``.
     """
@@ -147,6 +156,39 @@ def penalised_cost(task: TaskModel, X: Tensor, U: Tensor, weight: float, margin:
     running = task.running_cost(X[..., :-1, :], U).sum(-1)
     penalty = torch.relu(margin - task.safety(X[..., 1:, :])).sum(-1)
     return running + weight * penalty + task.terminal_cost(X[..., -1, :])
+
+
+def compile_solver(fn: _F) -> _F:
+    """``torch.compile`` as both planners use it: static shapes, one graph, inductor's C++ wrapper.
+
+    The compiled graph of one GMPC iteration is a single fused CPU kernel plus
+    about 200 small buffer allocations, so it is bound by the wrapper code that
+    allocates them, not by arithmetic. Inductor's ``cpp_wrapper`` does that in
+    C++ instead of Python: measured on the unicycle (one core, 8 line-search
+    trials) 188 -> 113 us per value-and-gradient call, GMPC 1.70 -> 1.26 ms and
+    MPPI 1.21 -> 1.15 ms per control step, for 7 s more compile from a cold cache.
+
+    Every planner instance (and batch size) is one more compiled variant of the
+    same code object, and dynamo refuses a ninth (``recompile_limit``, a hard
+    error with ``fullgraph=True``): a sweep or a comparison builds more planners
+    than that in one process. So the calls that compile (the first one per set
+    of input shapes) run with the limit raised to :data:`_RECOMPILE_LIMIT`; the
+    others go straight to the compiled code (the patch costs ~25 us per call).
+    """
+    compiled = torch.compile(fn, dynamic=False, fullgraph=True, options={"cpp_wrapper": True})
+    seen: set[tuple[tuple[int, ...], ...]] = set()
+
+    @functools.wraps(fn)
+    def call(*args: Any) -> Any:
+        key = tuple(tuple(a.shape) for a in args if isinstance(a, Tensor))
+        if key in seen:
+            return compiled(*args)
+        with torch._dynamo.config.patch(recompile_limit=_RECOMPILE_LIMIT):
+            out = compiled(*args)
+        seen.add(key)
+        return out
+
+    return cast(_F, call)
 
 
 def shift_plan(U: Tensor) -> Tensor:

@@ -9,7 +9,7 @@ import numpy as np
 from matplotlib.patches import Circle
 
 from safe_nav_envs.envs.base import SafeNavEnv
-from safe_nav_envs.tasks.unicycle import UnicycleTask
+from safe_nav_envs.tasks.unicycle import START_ALPHA, UnicycleTask
 
 __all__ = ["UnicycleEnv"]
 
@@ -47,11 +47,14 @@ class UnicycleEnv(SafeNavEnv):
     ends inside the obstacle. The terminal cost is zero.
 
     ## Starting State
-    Centre distance ``d ~ U(0.55, 1.0)`` m, bearing ``pi + U(-0.35, 0.35)`` rad
-    from the obstacle centre, heading at the centre plus ``U(-0.25, 0.25)`` rad;
-    draws outside the CBF safe set (``b > 0`` and ``psi_1 >= 0`` for the default
-    gains ``alpha = (4, 4)``) are redrawn, so the filter's guarantee applies to
-    every start. ``reset(options={"initial_state": ..., "goal": ...})`` overrides
+    Centre distance ``d ~ U(0.35, 0.8)`` m, bearing ``pi + U(-0.35, 0.35)`` rad
+    from the obstacle centre, heading at the centre plus ``U(-0.25, 0.25)`` rad.
+    A draw is redrawn if it lies outside the CBF safe set (``b > 0`` and
+    ``psi_1 >= 0`` for the default gains ``alpha = (8, 8)``), so the filter's
+    condition holds at every start, or if the full turn away from the obstacle
+    (``task.recovery_input``) comes within 2 cm of it in 40 steps, so that every
+    start can be saved. Many starts need a hard turn at once: a planner
+    that hesitates hits the obstacle. ``reset(options={"initial_state": ..., "goal": ...})`` overrides
     the start and the goal (validated; unknown keys raise ``ValueError``).
 
     ## Episode End
@@ -63,7 +66,7 @@ class UnicycleEnv(SafeNavEnv):
 
     ## Arguments
     ``gym.make("SafeNav/Unicycle-v0", goal=(0.5, 0.0), obstacle_center=(0.0, 0.0),
-    obstacle_radius=0.2, speed=1.0, u_max=4.0, dt=0.05, barrier_alpha=(4.0, 4.0),
+    obstacle_radius=0.2, speed=1.0, u_max=4.0, dt=0.05, barrier_alpha=(8.0, 8.0),
     terminate_on_collision=True, collision_penalty=10.0, render_mode=None)``.
     Impossible values (non-positive radius, speed, ``u_max`` or ``dt``, a goal
     inside the obstacle) raise ``ValueError``.
@@ -90,7 +93,7 @@ class UnicycleEnv(SafeNavEnv):
         speed: float = 1.0,
         u_max: float = 4.0,
         dt: float = 0.05,
-        barrier_alpha: float | tuple[float, float] = (4.0, 4.0),
+        barrier_alpha: float | tuple[float, float] = START_ALPHA,
         terminate_on_collision: bool = True,
         collision_penalty: float = 10.0,
         render_mode: str | None = None,

@@ -15,7 +15,7 @@ from wrappers.barrier import Barrier
 __all__ = ["START_ALPHA", "UnicycleTask"]
 
 #: Default class-K gains of the obstacle barrier; the start distribution is cut to their safe set.
-START_ALPHA: tuple[float, float] = (4.0, 4.0)
+START_ALPHA: tuple[float, float] = (8.0, 8.0)
 
 
 class UnicycleTask(TaskModel):
@@ -37,9 +37,21 @@ class UnicycleTask(TaskModel):
     obstacle at centre distance ``d ~ U(d_min, d_max)`` and bearing
     ``pi + U(-0.35, 0.35)`` rad from the centre, heading at the obstacle centre
     plus ``U(-0.25, 0.25)`` rad, so that driving straight hits the obstacle on
-    most starts. Draws outside the barrier safe set (``b > 0`` and ``psi_1 >= 0``)
-    of the default gains ``START_ALPHA`` are rejected and redrawn; the test does
-    not use ``barrier_alpha``, so that a sweep over the gains keeps the starts.
+    most starts. A draw is rejected and redrawn if it lies outside the barrier
+    safe set (``b > 0`` and ``psi_1 >= 0``) of the default gains ``START_ALPHA``
+    (the test does not use ``barrier_alpha``, so that a sweep over the gains
+    keeps the starts), or if the full turn away from the obstacle
+    (:meth:`recovery_input`) comes within ``RECOVERY_CLEARANCE`` of it within
+    ``RECOVERY_STEPS`` steps. Why both: with gains ``(4, 4)`` the safe set
+    starts head-on approaches at 0.57 m from the centre, where any planner
+    turns away in time (measured: GMPC and MPPI 100 % safe unfiltered); the
+    gains ``(8, 8)`` admit 0.36 m, closer than the 0.37 m a full turn needs
+    head-on, so their safe set holds starts nobody can save (measured: 7 of 100
+    lost by both filtered planners). The turn-away test removes them; its
+    clearance guards against the filter turning later than a full turn under the
+    input bound (filtered random and adversarial nominal actions lost: clearance
+    0 -> 1 of 300 each, 0.01 m -> 0 of 900, 0.02 m -> 0 of 1,500, and 0 of 500
+    GMPC-CBF and MPPI-CBF episodes).
 
     Args:
         goal: Goal position ``(2,)``; must lie outside the obstacle.
@@ -70,7 +82,7 @@ class UnicycleTask(TaskModel):
         u_max: float = 4.0,
         dt: float = 0.05,
         barrier_alpha: float | tuple[float, float] = START_ALPHA,
-        start_distance: tuple[float, float] = (0.55, 1.0),
+        start_distance: tuple[float, float] = (0.35, 0.8),
         start_bearing: float = 0.35,
         start_heading: float = 0.25,
     ) -> None:
@@ -129,6 +141,32 @@ class UnicycleTask(TaskModel):
     def _barriers(self, alpha: tuple[float, ...]) -> list[Barrier]:
         return [Barrier(self.barrier_h, 2, alpha, name="obstacle")]
 
+    #: Steps of the full turn away from the obstacle that a start must survive.
+    RECOVERY_STEPS = 40
+    #: Clearance in m that the full turn away must keep from the obstacle.
+    RECOVERY_CLEARANCE = 0.02
+
+    def recovery_input(self, x: Tensor) -> Tensor:
+        """The full turn away from the obstacle: ``-u_max`` if it lies to the car's left, else ``+u_max``.
+
+        Args:
+            x: States ``(..., nx)``.
+
+        Returns:
+            Inputs ``(..., nu)`` on the box's bounds.
+        """
+        to_obstacle = self.obstacle_center.to(x) - x[..., :2]
+        left = torch.cos(x[..., 2]) * to_obstacle[..., 1] - torch.sin(x[..., 2]) * to_obstacle[..., 0]
+        return torch.where(left.unsqueeze(-1) > 0, self.u_low.to(x), self.u_high.to(x))
+
+    def _recoverable(self, x0: np.ndarray) -> bool:
+        x = torch.as_tensor(x0)
+        for _ in range(self.RECOVERY_STEPS):
+            x = self.step(x, self.recovery_input(x))
+            if float(self.safety(x)) <= self.RECOVERY_CLEARANCE:
+                return False
+        return True
+
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
         c = self.obstacle_center.numpy()
         while True:
@@ -137,5 +175,5 @@ class UnicycleTask(TaskModel):
             pos = c + d * np.array([math.cos(bearing), math.sin(bearing)])
             heading = bearing - math.pi + rng.uniform(-self.start_heading, self.start_heading)
             x = np.array([pos[0], pos[1], heading])
-            if bool(self.in_barrier_safe_set(torch.as_tensor(x), self._barriers(START_ALPHA))):
+            if bool(self.in_barrier_safe_set(torch.as_tensor(x), self._barriers(START_ALPHA))) and self._recoverable(x):
                 return x

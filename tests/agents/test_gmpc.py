@@ -50,7 +50,7 @@ def test_unicycle_closed_loop_reaches_goal_inside_bounds(closed_loop: Callable[.
         task = UnicycleTask()
         dist = task.distance_to_goal(torch.as_tensor(states))
         assert min(margins) > 0
-        assert dist.min() < 0.1  # the car cannot stop: it passes the goal and circles near it
+        assert dist.min() < 0.15  # the car cannot stop: it passes the goal and circles near it
         assert dist[-10:].max() < 0.6
         assert np.all(np.abs(actions) <= 4.0) and actions.dtype == np.float64
         assert agent.stats.fallbacks == 0

@@ -76,3 +76,23 @@ def test_defaults_and_validation() -> None:
         to_state_batch(UnicycleTask(), np.zeros(4), torch.float64)
     with pytest.raises(ValueError, match="finite"):
         to_state_batch(UnicycleTask(), np.array([0.0, np.nan, 0.0]), torch.float64)
+
+
+def test_many_compiled_planners_in_one_process(lq_task, monkeypatch: pytest.MonkeyPatch) -> None:
+    """More compiled planners than dynamo's recompile limit still compile (a sweep builds dozens).
+
+    The limit is lowered to 1 here so that the second instance of each planner would be
+    refused without ``compile_solver``'s raised limit.
+    """
+    import torch._dynamo
+
+    from agents import GMPC, MPPI, GMPCConfig, MPPIConfig
+
+    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 1)
+    x = torch.tensor([[1.0, -0.5]], dtype=torch.float64)
+    for weight in (1.0, 2.0):
+        gmpc = GMPC(lq_task, GMPCConfig(horizon=3, max_iterations=2, compile=True, penalty_weight=weight))
+        mppi = MPPI(lq_task, MPPIConfig(horizon=3, samples=8, compile=True, penalty_weight=weight))
+        mppi.reset(seed=0)
+        assert bool(torch.isfinite(gmpc.plan(x)).all())
+        assert bool(torch.isfinite(mppi.plan(x)).all())
