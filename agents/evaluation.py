@@ -67,6 +67,8 @@ class EpisodeRecord:
         interventions: Steps on which the filter changed the action.
         infeasible: Steps on which the filter's QP was infeasible (slack used).
         trajectory: The visited states ``(length + 1, nx)`` as lists, if recorded.
+        start: The start state ``(nx,)``; a resumed run checks that the env still
+            starts the episode there (``None`` in records of older versions).
     """
 
     episode: int
@@ -82,6 +84,7 @@ class EpisodeRecord:
     interventions: int = 0
     infeasible: int = 0
     trajectory: list[list[float]] | None = None
+    start: list[float] | None = None
 
 
 @dataclass(frozen=True)
@@ -228,6 +231,7 @@ class _Recorder:
             interventions=self.interventions,
             infeasible=self.infeasible,
             trajectory=[list(map(float, s)) for s in self.states] if self.keep else None,
+            start=[float(v) for v in self.states[0]],
         )
 
 
@@ -258,9 +262,15 @@ def run_episode(
 
 
 def _prepare(
-    env: gym.Env, n_episodes: int, goal_radius: float, jsonl_path: str | Path | None
+    env: gym.Env, agent: object, n_episodes: int, seed: int, goal_radius: float, jsonl_path: str | Path | None
 ) -> tuple[Path | None, dict[int, EpisodeRecord]]:
-    """Validate the arguments and read back the episodes a previous run already finished."""
+    """Validate the arguments and read back the episodes a previous run already finished.
+
+    Resuming is refused (``ValueError``) when the finished episodes cannot belong
+    to this run: another run seed, another agent, env or goal radius (recorded in
+    the sidecar ``PATH.meta.json``), or a start state the env no longer produces
+    (the start distribution changed). Records past ``n_episodes`` stay in the file.
+    """
     if isinstance(n_episodes, bool) or not isinstance(n_episodes, int) or n_episodes < 1:
         raise ValueError(f"n_episodes must be an int >= 1, got {n_episodes!r}")
     if not (math.isfinite(goal_radius) and goal_radius > 0):
@@ -271,9 +281,58 @@ def _prepare(
         return None, {}
     path = Path(jsonl_path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    done = {i: r for i, r in load_records(path).items() if i < n_episodes}
-    _rewrite_jsonl(path, (done[i] for i in sorted(done)))
+    records = load_records(path)
+    _check_run(path, records, {"agent": _describe(agent), "env": _describe(env), "goal_radius": repr(goal_radius)})
+    done = {i: r for i, r in records.items() if i < n_episodes}
+    for i, r in done.items():
+        _check_episode(path, env, seed, i, r)
+    _rewrite_jsonl(path, (records[i] for i in sorted(records)))
     return path, done
+
+
+def _describe(obj: object) -> str:
+    """What identifies an agent or env for resuming: its type (wrapper chain), arguments and config."""
+    if isinstance(obj, gym.Env):
+        text = str(obj)
+        spec = obj.spec
+        if spec is not None:
+            text += f" max_episode_steps={spec.max_episode_steps} kwargs={sorted(spec.kwargs.items())!r}"
+    else:
+        text = type(obj).__qualname__
+        spec = getattr(obj, "spec", None)
+        text += f" spec={spec!r}" if spec is not None else ""
+    config = getattr(obj, "config", None)
+    return text + (f" config={config!r}" if config is not None else "")
+
+
+def _check_run(path: Path, records: dict[int, EpisodeRecord], meta: dict[str, str]) -> None:
+    meta_path = path.with_name(path.name + ".meta.json")
+    if records and meta_path.exists():
+        old = json.loads(meta_path.read_text())
+        changed = sorted(k for k in meta if old.get(k) != meta[k])
+        if changed:
+            detail = "; ".join(f"{k}: was {old.get(k)!r}, now {meta[k]!r}" for k in changed)
+            raise ValueError(
+                f"{path} holds episodes of another run ({detail}); delete it or write to another path"
+            )
+    meta_path.write_text(json.dumps(meta, indent=1) + "\n")
+
+
+def _check_episode(path: Path, env: gym.Env, seed: int, i: int, record: EpisodeRecord) -> None:
+    expected = episode_seed(seed, i)
+    if record.seed != expected:
+        raise ValueError(
+            f"{path}: episode {i} was run with reset seed {record.seed}, this run (seed {seed}) uses "
+            f"{expected}; delete the file or write to another path"
+        )
+    if record.start is None:
+        return
+    state = np.asarray(env.reset(seed=expected)[1]["state"], dtype=np.float64)
+    if state.shape != (len(record.start),) or not np.array_equal(state, np.asarray(record.start)):
+        raise ValueError(
+            f"{path}: episode {i} started from {record.start}, the env now starts it from {state.tolist()} "
+            "(the env or its start distribution changed); delete the file or write to another path"
+        )
 
 
 def _progress(todo: list[int], progress: bool | Callable[[Iterable[int]], Iterable[int]]) -> Iterable[int]:
@@ -314,7 +373,7 @@ def evaluate(
     Returns:
         The records of episodes ``0 .. n_episodes - 1`` in order.
     """
-    path, done = _prepare(env, n_episodes, goal_radius, jsonl_path)
+    path, done = _prepare(env, agent, n_episodes, seed, goal_radius, jsonl_path)
     todo = _progress([i for i in range(n_episodes) if i not in done], progress)
     for i in todo:
         record = run_episode(agent, env, i, seed, goal_radius, record_trajectory)
@@ -374,7 +433,7 @@ def evaluate_batched(
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
     first = make_env()
-    path, done = _prepare(first, n_episodes, goal_radius, jsonl_path)
+    path, done = _prepare(first, planner, n_episodes, seed, goal_radius, jsonl_path)
     todo = [i for i in range(n_episodes) if i not in done]
     envs = [first] + [make_env() for _ in range(min(batch_size, len(todo)) - 1)]
     chunks = [todo[k : k + batch_size] for k in range(0, len(todo), batch_size)]

@@ -149,6 +149,52 @@ def test_resume_loses_nothing_and_duplicates_nothing(tmp_path: Path) -> None:
     assert again.seeds == []  # nothing left to run
 
 
+def test_resume_keeps_episodes_past_the_requested_count(tmp_path: Path) -> None:
+    """A shorter rerun on the same file reads what it needs and deletes nothing."""
+    path = tmp_path / "run.jsonl"
+    evaluate(_Constant(), _env(0.5), n_episodes=6, seed=5, jsonl_path=path)
+    agent = _Constant()
+    short = evaluate(agent, _env(0.5), n_episodes=3, seed=5, jsonl_path=path)
+    assert agent.seeds == [] and len(short.records) == 3
+    assert [json.loads(line)["episode"] for line in path.read_text().splitlines()] == list(range(6))
+
+
+class _Configured(_Constant):
+    def __init__(self, gain: float) -> None:
+        super().__init__()
+        self.config = {"gain": gain}
+
+
+def test_resume_refuses_records_of_another_run(tmp_path: Path) -> None:
+    """Another seed, agent config, env or start distribution: a clear error instead of stale records."""
+    path = tmp_path / "run.jsonl"
+    evaluate(_Configured(1.0), _env(0.5), n_episodes=3, seed=5, jsonl_path=path)
+    with pytest.raises(ValueError, match="reset seed"):
+        evaluate(_Configured(1.0), _env(0.5), n_episodes=3, seed=6, jsonl_path=path)
+    with pytest.raises(ValueError, match=r"another run.*agent.*gain"):
+        evaluate(_Configured(2.0), _env(0.5), n_episodes=3, seed=5, jsonl_path=path)
+    with pytest.raises(ValueError, match=r"another run.*env"):
+        evaluate(_Configured(1.0), gym.wrappers.ClipAction(_env(0.5)), n_episodes=3, seed=5, jsonl_path=path)
+    moved = _env(0.5)
+    moved.unwrapped.task.sample_initial_state = lambda rng: np.array([-0.9, rng.uniform(-0.001, 0.001)])
+    with pytest.raises(ValueError, match="start distribution changed"):
+        evaluate(_Configured(1.0), moved, n_episodes=3, seed=5, jsonl_path=path)
+    agent = _Configured(1.0)
+    evaluate(agent, _env(0.5), n_episodes=4, seed=5, jsonl_path=path)  # the same run resumes
+    assert agent.seeds == [episode_seed(5, 3)]
+
+
+def test_resume_refuses_other_env_arguments(tmp_path: Path) -> None:
+    """``gym.make`` arguments that leave the starts alone (the filter gains) are caught by the sidecar."""
+    import safe_nav_envs  # noqa: F401
+
+    path = tmp_path / "run.jsonl"
+    make = lambda **kw: gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False, **kw)  # noqa: E731
+    evaluate(_Constant((0.0,)), make(), n_episodes=1, seed=0, jsonl_path=path)
+    with pytest.raises(ValueError, match="barrier_alpha"):
+        evaluate(_Constant((0.0,)), make(barrier_alpha=4.0), n_episodes=1, seed=0, jsonl_path=path)
+
+
 def test_bad_arguments() -> None:
     with pytest.raises(ValueError, match="n_episodes"):
         evaluate(_Constant(), _env(0.5), n_episodes=0)
