@@ -87,7 +87,8 @@ class GMPCConfig:
         num_threads: Intra-op threads while solving (set and restored around
             each solve); ``None`` leaves torch's setting. The tensors are tiny,
             so threads only add synchronisation, and on a shared machine they
-            contend (measured: eager solves ~2x slower with 2 threads).
+            contend (measured on 2 cores: eager solves ~2x slower with 2 threads,
+            one compiled iteration 4.1 ms instead of 0.16 ms).
         dtype: Floating dtype of the optimisation.
     """
 
