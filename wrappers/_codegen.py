@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 import operator
+import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -112,7 +113,9 @@ class _Builder:
         return found
 
 
-_BUILDER: _Builder | None = None  # the table of the compilation in progress (compilation is single-threaded)
+_BUILDER: _Builder | None = None  # the table of the compilation in progress, guarded by _COMPILE_LOCK
+# One compilation at a time per process: the builder is module state that the dispatch mode's ops reach.
+_COMPILE_LOCK = threading.RLock()
 
 
 def _mk(op: str, *args: _Scalar) -> _Expr:
@@ -231,6 +234,19 @@ def _py_log(a: float) -> float:
     return -math.inf if a == 0 else math.nan
 
 
+def _py_cos(a: float) -> float:
+    # math.cos raises on +-inf where torch gives NaN; NaN sends the caller to its eager fallback.
+    return math.cos(a) if math.isfinite(a) else math.nan
+
+
+def _py_sin(a: float) -> float:
+    return math.sin(a) if math.isfinite(a) else math.nan
+
+
+def _py_tan(a: float) -> float:
+    return math.tan(a) if math.isfinite(a) else math.nan
+
+
 def _py_exp(a: float) -> float:
     try:
         return math.exp(a)
@@ -268,9 +284,9 @@ def _py_sigmoid(a: float) -> float:
 
 _UNARY_CONST.update(
     {
-        "cos": math.cos,
-        "sin": math.sin,
-        "tan": math.tan,
+        "cos": _py_cos,
+        "sin": _py_sin,
+        "tan": _py_tan,
         "tanh": math.tanh,
         "atan": math.atan,
         "exp": _py_exp,
@@ -636,9 +652,9 @@ _PY_CALL = {
     "minimum": "_min",
 }
 _PY_GLOBALS: dict[str, Any] = {
-    "_cos": math.cos,
-    "_sin": math.sin,
-    "_tan": math.tan,
+    "_cos": _py_cos,
+    "_sin": _py_sin,
+    "_tan": _py_tan,
     "_tanh": math.tanh,
     "_atan": math.atan,
     "_exp": _py_exp,
@@ -880,6 +896,27 @@ def _trace_make_fx(fn: Callable[..., Any], example_inputs: Sequence[Tensor], arr
     return list(result) if isinstance(result, tuple | list) else [result]
 
 
+def _build_sources(
+    fn: Callable[..., Any], example_inputs: Sequence[Tensor], tracer: str
+) -> tuple[str, str, int, list[np.ndarray]]:
+    """Trace ``fn`` into the table of ``_BUILDER``; returns (python source, numpy source, ops, outputs)."""
+    try:
+        inputs = _symbolic_inputs(example_inputs)
+        use_dispatch = tracer == "dispatch" and TorchDispatchMode is not object
+        trace = _trace_dispatch if use_dispatch else _trace_make_fx
+        outs = trace(fn, example_inputs, [a for a, _ in inputs])
+        out_arrs = [_obj(o) for o in outs]
+        flat_outs = [v for o in out_arrs for v in o.reshape(-1).tolist()]
+        syms = [s for _, s in inputs]
+        py_src = _emit(flat_outs, syms, vectorised=False)
+        vec_src = _emit(flat_outs, syms, vectorised=True)
+    except UnsupportedGraphError:
+        raise
+    except Exception as exc:
+        raise UnsupportedGraphError(f"compilation failed: {type(exc).__name__}: {exc}") from exc
+    return py_src, vec_src, py_src.count("\n    t"), out_arrs
+
+
 def compile_scalar_function(
     fn: Callable[..., Any], example_inputs: Sequence[Tensor], tracer: str = "dispatch"
 ) -> CompiledScalarFunction:
@@ -901,24 +938,12 @@ def compile_scalar_function(
             (any tracing error is reported as this).
     """
     global _BUILDER
-    _BUILDER = _Builder()
-    try:
-        inputs = _symbolic_inputs(example_inputs)
-        use_dispatch = tracer == "dispatch" and TorchDispatchMode is not object
-        trace = _trace_dispatch if use_dispatch else _trace_make_fx
-        outs = trace(fn, example_inputs, [a for a, _ in inputs])
-        out_arrs = [_obj(o) for o in outs]
-        flat_outs = [v for o in out_arrs for v in o.reshape(-1).tolist()]
-        syms = [s for _, s in inputs]
-        py_src = _emit(flat_outs, syms, vectorised=False)
-        vec_src = _emit(flat_outs, syms, vectorised=True)
-        num_ops = py_src.count("\n    t")
-    except UnsupportedGraphError:
-        raise
-    except Exception as exc:
-        raise UnsupportedGraphError(f"compilation failed: {type(exc).__name__}: {exc}") from exc
-    finally:
-        _BUILDER = None
+    with _COMPILE_LOCK:
+        outer, _BUILDER = _BUILDER, _Builder()  # a nested compilation restores the outer table
+        try:
+            py_src, vec_src, num_ops, out_arrs = _build_sources(fn, example_inputs, tracer)
+        finally:
+            _BUILDER = outer
     py_ns: dict[str, Any] = dict(_PY_GLOBALS)
     exec(compile(py_src, "<cbf-compiled>", "exec"), py_ns)
     vec_ns: dict[str, Any] = dict(_NP_GLOBALS)

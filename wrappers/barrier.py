@@ -307,7 +307,11 @@ class BarrierConditions:
         us = rng.standard_normal((xs.shape[0], self.nu))
         ref = [t.numpy() for t in self._torch_fn(torch.as_tensor(xs), torch.as_tensor(us))]
         for i in range(xs.shape[0]):
-            got = self._compiled(xs[i], us[i])
+            try:
+                got = self._compiled(xs[i], us[i])
+            except (ArithmeticError, ValueError) as exc:
+                where = f"probe state {xs[i].tolist()}"
+                raise UnsupportedGraphError(f"compiled conditions raise at {where}: {exc}") from exc
             for r, c in zip(ref, got, strict=True):
                 r_i = r[i]
                 fin = np.isfinite(r_i)
@@ -327,10 +331,15 @@ class BarrierConditions:
         Returns:
             ``h (m,)``, ``a (m,)``, ``b (m, nu)`` as float64 numpy arrays. If the
             compiled code yields a non-finite number, eager torch is asked
-            instead (``0 * inf`` is folded differently by the two).
+            instead (``0 * inf`` is folded differently by the two), and so it is if
+            the compiled code raises (Python's float math raises where torch
+            returns inf or NaN).
         """
         if self._compiled is not None:
-            flat = self._compiled.flat(x.tolist(), u_ref.tolist())
+            try:
+                flat = self._compiled.flat(x.tolist(), u_ref.tolist())
+            except (ArithmeticError, ValueError):
+                flat = (math.nan,)
             m = self.m
             out = np.asarray(flat, dtype=np.float64)
             if np.isfinite(out).all():

@@ -109,6 +109,13 @@ class SafetyFilterConfig:
         backend: How the barrier conditions are evaluated: ``"auto"`` /
             ``"compiled"`` (generated straight-line code, falls back to torch if it
             cannot be built) or ``"torch"`` (eager autograd every call, slow).
+            The compiled code captures every number the barriers and dynamics
+            read besides the state, such as an obstacle centre or a mass, by
+            value when the filter is built: after changing such a parameter,
+            build a new filter (or use ``"torch"``). Values taken out of torch
+            inside ``h``, ``f`` or ``g`` (``.item()`` on data, ``.numpy()``) are
+            frozen too; the probe-state check against autograd catches most
+            such cases, not all.
     """
 
     mode: Mode = "joint"
