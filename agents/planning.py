@@ -170,10 +170,11 @@ def compile_solver(fn: _F) -> _F:
 
     Every planner instance (and batch size) is one more compiled variant of the
     same code object, and dynamo refuses a ninth (``recompile_limit``, a hard
-    error with ``fullgraph=True``): a sweep or a comparison builds more planners
-    than that in one process. So the calls that compile (the first one per set
-    of input shapes) run with the limit raised to :data:`_RECOMPILE_LIMIT`; the
-    others go straight to the compiled code (the patch costs ~25 us per call).
+    error with ``fullgraph=True``; measured: the fifth compiled GMPC in one
+    process, each holds two compiled functions): a sweep builds more than that.
+    So the calls that compile (the first one per set of input shapes) run with
+    the limit raised to :data:`_RECOMPILE_LIMIT`; the others go straight to the
+    compiled code (the patch costs ~25 us per call).
     """
     compiled = torch.compile(fn, dynamic=False, fullgraph=True, options={"cpp_wrapper": True})
     seen: set[tuple[tuple[int, ...], ...]] = set()
