@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -166,6 +166,18 @@ class TaskModel(ABC):
         return ok
 
     # --- starts -------------------------------------------------------------
+    def survives(self, x0: np.ndarray, backup: Callable[[Tensor], Tensor], steps: int, clearance: float = 0.0) -> bool:
+        """Whether the controller ``backup`` keeps ``l(x) > clearance`` for ``steps`` steps from ``x0 (nx,)``.
+
+        The tasks cut their start distributions with it, so that every start can be saved.
+        """
+        x = torch.as_tensor(x0, dtype=torch.float64)
+        for _ in range(steps):
+            x = self.step(x, backup(x))
+            if float(self.safety(x)) <= clearance:
+                return False
+        return True
+
     @abstractmethod
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
         """Draw one start ``(nx,)`` float64 from the task's documented distribution."""

@@ -220,12 +220,7 @@ class QuadrotorRoomTask(TaskModel):
         return self.clip_action(torch.tensor([thrust, torque], dtype=x.dtype))
 
     def _recoverable(self, x0: np.ndarray) -> bool:
-        x = torch.as_tensor(x0)
-        for _ in range(self.BRAKE_STEPS):
-            x = self.step(x, self.braking_input(x))
-            if float(self.safety(x)) <= 0:
-                return False
-        return True
+        return self.survives(x0, self.braking_input, self.BRAKE_STEPS)
 
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
         x_min, x_max, z_min, z_max = self.room

@@ -160,12 +160,7 @@ class UnicycleTask(TaskModel):
         return torch.where(left.unsqueeze(-1) > 0, self.u_low.to(x), self.u_high.to(x))
 
     def _recoverable(self, x0: np.ndarray) -> bool:
-        x = torch.as_tensor(x0)
-        for _ in range(self.RECOVERY_STEPS):
-            x = self.step(x, self.recovery_input(x))
-            if float(self.safety(x)) <= self.RECOVERY_CLEARANCE:
-                return False
-        return True
+        return self.survives(x0, self.recovery_input, self.RECOVERY_STEPS, self.RECOVERY_CLEARANCE)
 
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
         c = self.obstacle_center.numpy()
