@@ -41,6 +41,9 @@ from torch import Tensor
 
 from wrappers._codegen import CompiledScalarFunction, UnsupportedGraphError, compile_scalar_function
 
+#: What Python float arithmetic in the compiled code raises where torch returns inf or NaN.
+_FLOAT_ERRORS = (ArithmeticError, ValueError)
+
 __all__ = [
     "Barrier",
     "BarrierConditions",
@@ -309,7 +312,7 @@ class BarrierConditions:
         for i in range(xs.shape[0]):
             try:
                 got = self._compiled(xs[i], us[i])
-            except (ArithmeticError, ValueError) as exc:
+            except _FLOAT_ERRORS as exc:
                 where = f"probe state {xs[i].tolist()}"
                 raise UnsupportedGraphError(f"compiled conditions raise at {where}: {exc}") from exc
             for r, c in zip(ref, got, strict=True):
@@ -337,12 +340,11 @@ class BarrierConditions:
         """
         if self._compiled is not None:
             try:
-                flat = self._compiled.flat(x.tolist(), u_ref.tolist())
-            except (ArithmeticError, ValueError):
-                flat = (math.nan,)
-            m = self.m
-            out = np.asarray(flat, dtype=np.float64)
-            if np.isfinite(out).all():
+                out = np.asarray(self._compiled.flat(x.tolist(), u_ref.tolist()), dtype=np.float64)
+            except _FLOAT_ERRORS:
+                out = None
+            if out is not None and np.isfinite(out).all():
+                m = self.m
                 return out[:m], out[m : 2 * m], out[2 * m :].reshape(m, self.nu)
         ht, at, bt = self._torch_fn(
             torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(u_ref, dtype=torch.float64)
