@@ -33,7 +33,15 @@ import torch
 from torch import Tensor
 
 from agents.lbfgs import LBFGSState, lbfgs_init, lbfgs_iteration
-from agents.planning import PenalisedCost, action_box, compile_solver, num_threads, shift_plan, to_state_batch
+from agents.planning import (
+    PenalisedCost,
+    action_box,
+    check_count,
+    compile_solver,
+    num_threads,
+    shift_plan,
+    to_state_batch,
+)
 from safe_nav_envs.tasks.base import TaskModel
 
 __all__ = ["GMPC", "GMPCConfig", "GMPCStats"]
@@ -111,20 +119,18 @@ class GMPCConfig:
     dtype: torch.dtype = torch.float64
 
     def __post_init__(self) -> None:
-        if self.horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
-        if self.max_iterations < 0:
-            raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}")
-        if self.history < 1:
-            raise ValueError(f"history must be >= 1, got {self.history}")
+        check_count("horizon", self.horizon, 1)
+        check_count("max_iterations", self.max_iterations, 0)
+        check_count("history", self.history, 1)
+        check_count("unroll", self.unroll, 1)
+        if self.num_threads is not None:
+            check_count("num_threads", self.num_threads, 1)
         if not self.line_search_steps or any(not (s > 0 and math.isfinite(s)) for s in self.line_search_steps):
             raise ValueError(f"line_search_steps must be non-empty and positive, got {self.line_search_steps}")
         if self.optimizer not in ("batched", "torch"):
             raise ValueError(f"optimizer must be 'batched' or 'torch', got {self.optimizer!r}")
         if self.compile and self.optimizer != "batched":
             raise ValueError("compile=True needs optimizer='batched'")
-        if self.unroll < 1:
-            raise ValueError(f"unroll must be >= 1, got {self.unroll}")
         if not self.warm_start_clamp > 0:
             raise ValueError(f"warm_start_clamp must be > 0, got {self.warm_start_clamp}")
 

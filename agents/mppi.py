@@ -27,7 +27,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from agents.planning import PenalisedCost, action_box, compile_solver, num_threads, shift_plan, to_state_batch
+from agents.planning import (
+    PenalisedCost,
+    action_box,
+    check_count,
+    compile_solver,
+    num_threads,
+    shift_plan,
+    to_state_batch,
+)
 from safe_nav_envs.tasks.base import TaskModel
 
 __all__ = ["MPPI", "MPPIConfig", "MPPIStats"]
@@ -91,18 +99,18 @@ class MPPIConfig:
     dtype: torch.dtype = torch.float64
 
     def __post_init__(self) -> None:
-        if self.horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
-        if self.samples < 1:
-            raise ValueError(f"samples must be >= 1, got {self.samples}")
+        check_count("horizon", self.horizon, 1)
+        check_count("samples", self.samples, 1)
+        check_count("iterations", self.iterations, 1)
+        check_count("seed", self.seed, 0)
+        if self.num_threads is not None:
+            check_count("num_threads", self.num_threads, 1)
         if not (self.temperature > 0 and math.isfinite(self.temperature)):
             raise ValueError(f"temperature must be finite and > 0, got {self.temperature}")
         if not (self.noise_scale > 0 and math.isfinite(self.noise_scale)):
             raise ValueError(f"noise_scale must be finite and > 0, got {self.noise_scale}")
         if self.noise_sigma is not None and any(not (s > 0 and math.isfinite(s)) for s in self.noise_sigma):
             raise ValueError(f"noise_sigma entries must be finite and > 0, got {self.noise_sigma}")
-        if self.iterations < 1:
-            raise ValueError(f"iterations must be >= 1, got {self.iterations}")
 
 
 @dataclass

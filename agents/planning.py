@@ -38,6 +38,7 @@ from safe_nav_envs.tasks.base import TaskModel
 __all__ = [
     "PenalisedCost",
     "action_box",
+    "check_count",
     "compile_solver",
     "default_penalty",
     "num_threads",
@@ -75,6 +76,11 @@ def default_penalty(task: TaskModel) -> tuple[float, float]:
       0.1, 0.2}``: 87-94 % safe whatever the penalty (the failures are spin-ups the
       local solver does not escape, not a too-weak penalty); cost 0.33, flat
       across the sweep within noise.
+
+    These are the planners' own defaults, tuned without a filter. Under the CBF
+    filter a weaker penalty can be cheaper (the filter corrects the few steps that
+    need it): the comparison's unicycle GMPC-CBF uses ``lambda = 0.5``
+    (:data:`agents.comparison.TUNED` documents that sweep).
 
     Unknown tasks get ``(1.0, 0.1)``.
     """
@@ -233,6 +239,16 @@ def to_state_batch(task: TaskModel, x: Tensor | object, dtype: torch.dtype) -> t
     if not bool(torch.isfinite(xt).all()):
         raise ValueError(f"state must be finite, got {xt.tolist()}")
     return xt, single
+
+
+def check_count(name: str, value: object, minimum: int) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is an ``int >= minimum`` (bools refused).
+
+    Config counts (horizon, samples, iterations) are used in ``range`` and as
+    tensor sizes, where a float such as ``8.0`` would fail far from its cause.
+    """
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
 
 
 @contextmanager

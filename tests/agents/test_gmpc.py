@@ -147,6 +147,12 @@ def test_config_validation() -> None:
         GMPCConfig(optimizer="torch", compile=True)
     with pytest.raises(ValueError, match="line_search_steps"):
         GMPCConfig(line_search_steps=(1.0, -0.5))
+    # Counts must be ints: a float would fail later inside range() or a tensor shape.
+    for field in ("max_iterations", "history", "unroll", "num_threads"):
+        with pytest.raises(ValueError, match=f"{field} must be an int"):
+            GMPCConfig(**{field: 8.0})
+    with pytest.raises(ValueError, match="max_iterations must be an int >= 0"):
+        GMPCConfig(max_iterations=True)
 
 
 @pytest.mark.slow

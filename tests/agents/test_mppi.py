@@ -101,5 +101,8 @@ def test_config_validation() -> None:
         MPPIConfig(temperature=0.0)
     with pytest.raises(ValueError, match="samples"):
         MPPIConfig(samples=0)
+    for field in ("horizon", "samples", "iterations", "seed", "num_threads"):
+        with pytest.raises(ValueError, match=f"{field} must be an int"):
+            MPPIConfig(**{field: 4.0})
     with pytest.raises(ValueError, match="noise_sigma"):
         MPPI(UnicycleTask(), MPPIConfig(noise_sigma=(1.0, 2.0)))
