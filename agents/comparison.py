@@ -27,6 +27,7 @@ from agents.evaluation import EvaluationResult, Summary, evaluate
 __all__ = [
     "DEFAULT_METHODS",
     "TASKS",
+    "TUNED",
     "Method",
     "build",
     "method_names",
@@ -105,6 +106,24 @@ DEFAULT_METHODS: tuple[str, ...] = (
 )
 
 
+#: Planner settings a method uses instead of its config defaults, per ``(env id,
+#: method name)``. Each planner row had its own penalty sweep (``safe-nav sweep
+#: --method M --param penalty_weight``, 100 episodes, lowest cost over safe
+#: episodes at no loss of safety); an entry exists only where the best value beats
+#: the config default by more than 0.5 % on seed 0 and keeps that order on seed 1.
+#: The other rows' best values are within 0.5 % of their defaults, which they keep.
+#:
+#: - Unicycle GMPC-CBF, ``lambda`` 0 / 0.5 / 1 / 2 / 5 / 10 (default) / 20 ->
+#:   0.905 / 0.901 / 0.905 / 0.913 / 0.917 / 0.920 / 0.917, all 100 % safe (seed 1:
+#:   0.5 -> 0.915, 10 -> 0.927; 500 starts: 0.912 vs 0.926, 100 % safe). Under the
+#:   filter a weak penalty is cheaper: the filter corrects only the steps that need
+#:   it, a strong penalty keeps the whole plan ``delta`` away. Unfiltered GMPC at
+#:   ``lambda = 0.5`` is safe on none of the 100 starts (its own best is 10).
+TUNED: dict[tuple[str, str], dict[str, Any]] = {
+    ("SafeNav/Unicycle-v0", "GMPC-CBF"): {"penalty_weight": 0.5},
+}
+
+
 def build(
     method: Method,
     env_id: str,
@@ -118,7 +137,8 @@ def build(
         method: The method.
         env_id: A registered SafeNav id.
         env_kwargs: Extra ``gym.make`` arguments (e.g. ``barrier_alpha``).
-        agent_overrides: Planner config fields to replace (e.g. ``penalty_weight``).
+        agent_overrides: Planner config fields to replace (e.g. ``penalty_weight``),
+            on top of the method's :data:`TUNED` settings.
         compile: Planners: ``torch.compile`` the solver (fast steps after a one-off
             compile, cached on disk by torch); ignored for policies.
 
@@ -133,7 +153,7 @@ def build(
     env: gym.Env = gym.make(env_id, terminate_on_collision=False, **dict(env_kwargs or {}))
     if method.filtered:
         env = CBFSafetyFilter(env)
-    overrides = dict(agent_overrides or {})
+    overrides = {**TUNED.get((env_id, method.name), {}), **dict(agent_overrides or {})}
     if compile and method.agent in _PLANNERS:
         overrides.setdefault("compile", True)
     agent: Agent
@@ -160,7 +180,15 @@ def _config(cls: Callable[..., Any], overrides: dict[str, Any]) -> Any:
     unknown = set(overrides) - {f.name for f in dataclasses.fields(base)}
     if unknown:
         raise ValueError(f"{cls.__name__} has no field(s) {sorted(unknown)}")
-    return dataclasses.replace(base, **overrides)
+    return dataclasses.replace(base, **{k: _like(getattr(base, k), v) for k, v in overrides.items()})
+
+
+def _like(default: Any, value: Any) -> Any:
+    # Sweep values arrive as floats; an integral one may set a count (max_iterations=8).
+    is_count = isinstance(default, int) and not isinstance(default, bool)
+    if is_count and isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
 
 
 def run_comparison(
