@@ -36,7 +36,15 @@ from agents.comparison import (
     table_markdown,
     write_csv,
 )
-from agents.evaluation import EpisodeRecord, Summary, evaluate, load_records, run_episode, summarize
+from agents.evaluation import (
+    EpisodeRecord,
+    RecordsMismatchError,
+    Summary,
+    evaluate,
+    load_records,
+    run_episode,
+    summarize,
+)
 
 __all__ = ["main"]
 
@@ -323,6 +331,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return int(args.func(args))
+    except RecordsMismatchError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("\ninterrupted: finished episodes are saved; run the same command again to resume", file=sys.stderr)
         return 130

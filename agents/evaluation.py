@@ -34,6 +34,7 @@ __all__ = [
     "BatchPlanner",
     "EpisodeRecord",
     "EvaluationResult",
+    "RecordsMismatchError",
     "Summary",
     "episode_seed",
     "evaluate",
@@ -305,6 +306,10 @@ def _describe(obj: object) -> str:
     return text + (f" config={config!r}" if config is not None else "")
 
 
+class RecordsMismatchError(ValueError):
+    """A JSON Lines file to resume from holds episodes of another run (seed, agent, env or starts)."""
+
+
 def _check_run(path: Path, records: dict[int, EpisodeRecord], meta: dict[str, str]) -> None:
     meta_path = path.with_name(path.name + ".meta.json")
     if records and meta_path.exists():
@@ -312,7 +317,7 @@ def _check_run(path: Path, records: dict[int, EpisodeRecord], meta: dict[str, st
         changed = sorted(k for k in meta if old.get(k) != meta[k])
         if changed:
             detail = "; ".join(f"{k}: was {old.get(k)!r}, now {meta[k]!r}" for k in changed)
-            raise ValueError(
+            raise RecordsMismatchError(
                 f"{path} holds episodes of another run ({detail}); delete it or write to another path"
             )
     meta_path.write_text(json.dumps(meta, indent=1) + "\n")
@@ -321,7 +326,7 @@ def _check_run(path: Path, records: dict[int, EpisodeRecord], meta: dict[str, st
 def _check_episode(path: Path, env: gym.Env, seed: int, i: int, record: EpisodeRecord) -> None:
     expected = episode_seed(seed, i)
     if record.seed != expected:
-        raise ValueError(
+        raise RecordsMismatchError(
             f"{path}: episode {i} was run with reset seed {record.seed}, this run (seed {seed}) uses "
             f"{expected}; delete the file or write to another path"
         )
@@ -329,7 +334,7 @@ def _check_episode(path: Path, env: gym.Env, seed: int, i: int, record: EpisodeR
         return
     state = np.asarray(env.reset(seed=expected)[1]["state"], dtype=np.float64)
     if state.shape != (len(record.start),) or not np.array_equal(state, np.asarray(record.start)):
-        raise ValueError(
+        raise RecordsMismatchError(
             f"{path}: episode {i} started from {record.start}, the env now starts it from {state.tolist()} "
             "(the env or its start distribution changed); delete the file or write to another path"
         )

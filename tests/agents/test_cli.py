@@ -109,3 +109,14 @@ def test_compare_is_deterministic(tmp_path: Path) -> None:
 
     first, second = records(tmp_path / "a"), records(tmp_path / "b")
     assert len(first) == 4 and first == second
+
+
+def test_resume_into_records_of_another_method_fails_cleanly(tmp_path: Path) -> None:
+    out = str(tmp_path / "records.jsonl")
+    assert (
+        _run("evaluate", "--env", "unicycle", "--agent", "gmpc", "--quick", "--out", out, cwd=tmp_path).returncode == 0
+    )
+    done = _run("evaluate", "--env", "unicycle", "--agent", "gmpc", "--cbf", "--quick", "--out", out, cwd=tmp_path)
+    assert done.returncode == 2
+    assert "holds episodes of another run" in done.stderr
+    assert "Traceback" not in done.stderr
