@@ -1,5 +1,5 @@
 """``python -m agents`` runs the ``safe-nav`` command line."""
 
-from agents.cli import main
+from agents.harness.cli import main
 
 raise SystemExit(main())

@@ -80,7 +80,7 @@ def default_penalty(task: TaskModel) -> tuple[float, float]:
     These are the planners' own defaults, tuned without a filter. Under the CBF
     filter a weaker penalty can be cheaper (the filter corrects the few steps that
     need it): the comparison's unicycle GMPC-CBF uses ``lambda = 0.5``
-    (:data:`agents.comparison.TUNED` documents that sweep).
+    (:data:`agents.harness.comparison.TUNED` documents that sweep).
 
     Unknown tasks get ``(1.0, 0.1)``.
     """

@@ -10,7 +10,7 @@ or without the CBF filter around the env::
     import gymnasium as gym
     import safe_nav_envs
     from agents import load_policy
-    from agents.evaluation import evaluate
+    from agents.harness.episodes import evaluate
     from wrappers import CBFSafetyFilter
 
     env = CBFSafetyFilter(gym.make("SafeNav/Unicycle-v0"))

@@ -15,7 +15,7 @@ filter at deployment, then copies the policy to ``DEST/<task>_<algo>[_cbf].pt``
 and writes its entry into ``DEST/manifest.json`` (replacing an older entry for
 the same algorithm, task and shielding).
 
-Metrics per episode (those of ``agents.evaluation``): cumulative cost
+Metrics per episode (those of ``agents.harness.episodes``): cumulative cost
 ``sum_k r(x_k) dt`` (the evaluation score, lower is better), the env return,
 safe (no visited state with ``l(x) <= 0``), goal reached (distance to the goal
 ``<= --goal-threshold`` at some step, default 0.1 m).

@@ -1,16 +1,21 @@
-"""Gymnasium wrappers and the CBF safety filter; independent of ``safe_nav_envs`` and ``agents``."""
+"""Gymnasium wrappers and the CBF safety filter; independent of ``safe_nav_envs`` and ``agents``.
 
-from wrappers.barrier import (
+The gym-free CBF math lives in :mod:`wrappers.cbf`; the Gymnasium wrappers beside it are
+:class:`CBFSafetyFilter` (:mod:`wrappers.safety_filter`) and the RL shaping of :mod:`wrappers.rl`.
+"""
+
+from wrappers.cbf import (
     Barrier,
     BarrierConditions,
     ClassK,
     Dynamics,
+    FilterResult,
+    SafetyFilter,
+    SafetyFilterConfig,
     affine_condition,
     affine_conditions,
     psi_sequence,
 )
-from wrappers.cbf import CBFSafetyFilter, StateFn
-from wrappers.filter import FilterResult, SafetyFilter, SafetyFilterConfig
 from wrappers.rl import (
     EpisodeSuccess,
     GoalProgressReward,
@@ -20,6 +25,7 @@ from wrappers.rl import (
     denormalize_action,
     normalize_action,
 )
+from wrappers.safety_filter import CBFSafetyFilter, StateFn
 
 __all__ = [
     "Barrier",

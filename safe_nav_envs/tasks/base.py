@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from wrappers.barrier import Barrier, psi_sequence
+from wrappers.cbf.barrier import Barrier, psi_sequence
 
 __all__ = ["TaskModel", "check_finite_vector"]
 

@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 from safe_nav_envs.tasks.base import TaskModel, _positive, check_finite_vector
-from wrappers.barrier import Barrier
+from wrappers.cbf.barrier import Barrier
 
 __all__ = ["START_ALPHA", "BarrierForm", "QuadrotorRoomTask"]
 

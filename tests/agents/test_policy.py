@@ -13,7 +13,7 @@ import torch
 
 import safe_nav_envs  # noqa: F401 - registers the envs
 from agents import Agent, PolicyAgent, PolicySpec, list_policies, load_policy
-from agents.evaluation import evaluate
+from agents.harness.episodes import evaluate
 from agents.policy import MANIFEST, _policies_dir
 from wrappers import NormalizeAction, ObservationShaping, ShapedObservation, denormalize_action
 

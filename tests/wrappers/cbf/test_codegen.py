@@ -1,4 +1,4 @@
-"""The tracer behind the compiled CBF conditions (``wrappers._codegen``): concurrency and float edge cases."""
+"""The tracer behind the compiled CBF conditions (``wrappers.cbf.codegen``): concurrency and float edge cases."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from wrappers import Barrier, SafetyFilter
-from wrappers._codegen import compile_scalar_function
+from wrappers.cbf.codegen import compile_scalar_function
 
 
 def test_concurrent_compilations_do_not_mix() -> None:

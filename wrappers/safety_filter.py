@@ -17,8 +17,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from wrappers.barrier import Barrier, Dynamics
-from wrappers.filter import FilterResult, SafetyFilter, SafetyFilterConfig
+from wrappers.cbf.barrier import Barrier, Dynamics
+from wrappers.cbf.filter import FilterResult, SafetyFilter, SafetyFilterConfig
 
 __all__ = ["CBFSafetyFilter", "StateFn"]
 
@@ -44,7 +44,7 @@ def _to_numpy(v: Any) -> np.ndarray:
 
 
 class CBFSafetyFilter(gym.ActionWrapper):
-    """Filter every action with a :class:`~wrappers.filter.SafetyFilter` before the env sees it.
+    """Filter every action with a :class:`~wrappers.cbf.filter.SafetyFilter` before the env sees it.
 
     The state at which the filter is evaluated is read from the observation and
     ``info`` of the last ``reset``/``step`` through ``state_fn`` (default:
@@ -62,7 +62,7 @@ class CBFSafetyFilter(gym.ActionWrapper):
       sent action (0 if none);
     - ``cbf_solve_time`` (float): the filter's wall time in seconds.
 
-    The last :class:`~wrappers.filter.FilterResult` is ``last_result``.
+    The last :class:`~wrappers.cbf.filter.FilterResult` is ``last_result``.
 
     Args:
         env: The env to protect; its action space must be a 1-D ``Box``.

@@ -10,8 +10,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from agents.comparison import TASKS, step_time
-from agents.evaluation import EpisodeRecord, Summary
+from agents.harness.comparison import TASKS, step_time
+from agents.harness.episodes import EpisodeRecord, Summary
 
 __all__ = ["plot_cost_vs_safety", "plot_step_times", "plot_trajectories", "save"]
 

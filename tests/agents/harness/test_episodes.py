@@ -14,9 +14,9 @@ import torch
 from gymnasium.wrappers import TimeLimit
 
 from agents import Agent
-from agents.evaluation import EpisodeRecord, episode_seed, evaluate, evaluate_batched, summarize
+from agents.harness.episodes import EpisodeRecord, episode_seed, evaluate, evaluate_batched, summarize
 from safe_nav_envs import SafeNavEnv, TaskModel
-from wrappers.barrier import Barrier
+from wrappers.cbf.barrier import Barrier
 
 DT = 0.1
 

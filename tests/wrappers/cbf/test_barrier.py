@@ -187,7 +187,7 @@ def test_barrier_rejects_bad_arguments() -> None:
 
 def test_both_tracers_agree_and_constants_may_be_read() -> None:
     """The dispatch-mode tracer and the make_fx tracer compile the same function to the same numbers."""
-    from wrappers._codegen import compile_scalar_function
+    from wrappers.cbf.codegen import compile_scalar_function
 
     task = QuadrotorRoomTask(barrier_form="paper")
     bc = BarrierConditions(task.barriers(), task.f, task.g, 6, 2)

@@ -3,7 +3,7 @@
 A *method* is an agent plus whether the CBF filter sits between it and the
 env: the paper's four (GMPC, MPPI, MPPI-CBF, GMPC-CBF) and the shipped RL
 policies with and without the filter. Every method of a task is evaluated by
-:func:`agents.evaluation.evaluate` on the same episode starts, in an env made
+:func:`agents.harness.episodes.evaluate` on the same episode starts, in an env made
 with ``terminate_on_collision=False`` so that unsafe episodes run to the end
 and their cost is comparable (the paper's Table I reads the cost of safe
 episodes).
@@ -22,7 +22,7 @@ from typing import Any
 import gymnasium as gym
 
 from agents.base import Agent
-from agents.evaluation import EvaluationResult, Summary, evaluate
+from agents.harness.episodes import EvaluationResult, Summary, evaluate
 
 __all__ = [
     "DEFAULT_METHODS",

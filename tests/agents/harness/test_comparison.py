@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from agents.comparison import TUNED, build, parse_method
+from agents.harness.comparison import TUNED, build, parse_method
 
 UNICYCLE = "SafeNav/Unicycle-v0"
 QUADROTOR = "SafeNav/QuadrotorRoom-v0"

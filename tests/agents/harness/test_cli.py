@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from agents.comparison import parse_method
+from agents.harness.comparison import parse_method
 
 
 def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:

@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from agents.comparison import (
+from agents.harness.comparison import (
     DEFAULT_METHODS,
     TASKS,
     Method,
@@ -36,7 +36,7 @@ from agents.comparison import (
     table_markdown,
     write_csv,
 )
-from agents.evaluation import (
+from agents.harness.episodes import (
     EpisodeRecord,
     RecordsMismatchError,
     Summary,
@@ -167,7 +167,7 @@ def _challenging_episode(results: Path, env_id: str) -> int:
 
 
 def _cmd_figures(args: argparse.Namespace) -> int:
-    from agents.figures import plot_cost_vs_safety, plot_step_times, plot_trajectories, save
+    from agents.harness.figures import plot_cost_vs_safety, plot_step_times, plot_trajectories, save
 
     summaries = _load_summaries(args.results)
     if not summaries:
@@ -227,7 +227,7 @@ def _split_param(env_id: str, param: str) -> str:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from agents.figures import save
+    from agents.harness.figures import save
 
     episodes = _QUICK_EPISODES if args.quick else args.episodes
     where = _split_param(args.env, args.param)

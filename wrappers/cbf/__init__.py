@@ -1,0 +1,29 @@
+"""The gym-free CBF math: barriers and their higher-order conditions, their compiled evaluation, the QP filter.
+
+Nothing here imports Gymnasium, ``safe_nav_envs`` or ``agents``: any
+differentiable control-affine system given as torch functions ``f``, ``g`` works.
+
+- :mod:`wrappers.cbf.barrier`: :class:`Barrier` and the HOCBF construction by autograd;
+- :mod:`wrappers.cbf.conditions`: :class:`BarrierConditions`, the same conditions traced once
+  into straight-line code (:mod:`wrappers.cbf.codegen`);
+- :mod:`wrappers.cbf.qp`: the small box QP and its least-violation fallback;
+- :mod:`wrappers.cbf.filter`: :class:`SafetyFilter`, the CBF-QP.
+"""
+
+from wrappers.cbf.barrier import Barrier, ClassK, Dynamics, affine_condition, affine_conditions, psi_sequence
+from wrappers.cbf.conditions import Backend, BarrierConditions
+from wrappers.cbf.filter import FilterResult, SafetyFilter, SafetyFilterConfig
+
+__all__ = [
+    "Backend",
+    "Barrier",
+    "BarrierConditions",
+    "ClassK",
+    "Dynamics",
+    "FilterResult",
+    "SafetyFilter",
+    "SafetyFilterConfig",
+    "affine_condition",
+    "affine_conditions",
+    "psi_sequence",
+]

@@ -1,0 +1,190 @@
+"""Barrier functions and the higher-order CBF construction.
+
+A barrier ``h(x) >= 0`` of relative degree ``rho`` on ``x_dot = f(x) + g(x) u``
+is turned into one affine input condition (design.md section 4)::
+
+    psi_0 = h
+    psi_i = d/dt psi_{i-1} + kappa_i(psi_{i-1})              (1 <= i < rho)
+    L_f psi_{rho-1} + L_g psi_{rho-1} u + kappa_rho(psi_{rho-1}) >= 0
+
+All Lie derivatives come from torch autograd of the supplied ``f`` and ``g``, so
+any differentiable control-affine system works. This module imports neither
+``safe_nav_envs`` nor ``agents``.
+
+:func:`affine_condition` / :func:`affine_conditions` evaluate it with eager
+torch autograd, batch first: the reference, and the fallback of the compiled
+:class:`wrappers.cbf.conditions.BarrierConditions`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "Barrier",
+    "ClassK",
+    "Dynamics",
+    "affine_condition",
+    "affine_conditions",
+    "psi_sequence",
+]
+
+#: An extended class-K function: a positive gain ``a`` (meaning ``a * psi``) or a
+#: callable ``psi -> kappa(psi)`` acting elementwise on a tensor.
+ClassK = float | Callable[[Tensor], Tensor]
+#: ``f(x) -> (..., nx)`` or ``g(x) -> (..., nx, nu)`` for states ``(..., nx)``.
+Dynamics = Callable[[Tensor], Tensor]
+
+
+@dataclass(frozen=True)
+class Barrier:
+    """A control barrier function candidate with its relative degree.
+
+    Attributes:
+        h: Batch-first barrier ``(..., nx) -> (...)``; ``h(x) >= 0`` is safe.
+            Must be differentiable ``rho`` times along the dynamics.
+        relative_degree: ``rho >= 1``, the number of time derivatives of ``h``
+            until the input appears.
+        alphas: The class-K functions ``kappa_1 .. kappa_rho``: one gain or
+            callable used at every order, or a tuple of exactly ``rho`` of them.
+            Gains must be finite and positive.
+        name: Label used in filter reports.
+        frozen_input: If True, the derivatives are taken along
+            ``f(x) + g(x) u`` with ``u`` held constant (the paper's eq. 10, which
+            treats the thrust as constant, ``F_dot = 0``); the resulting
+            ``psi_rho(x, u)`` is linearised in ``u`` at the reference input,
+            which is exact when it is affine in ``u`` (as for the paper's walls).
+    """
+
+    h: Callable[[Tensor], Tensor]
+    relative_degree: int
+    alphas: ClassK | tuple[ClassK, ...] = 1.0
+    name: str = "barrier"
+    frozen_input: bool = False
+
+    def __post_init__(self) -> None:
+        rho = self.relative_degree
+        if isinstance(rho, bool) or not isinstance(rho, int) or rho < 1:
+            raise ValueError(f"Barrier {self.name!r}: relative_degree must be an int >= 1, got {rho!r}")
+        alphas = self.alphas if isinstance(self.alphas, tuple) else (self.alphas,) * rho
+        if len(alphas) != rho:
+            raise ValueError(f"Barrier {self.name!r}: expected {rho} class-K gains (one per order), got {len(alphas)}")
+        for a in alphas:
+            if callable(a):
+                continue
+            if not isinstance(a, int | float) or not math.isfinite(a) or a <= 0:
+                raise ValueError(f"Barrier {self.name!r}: class-K gain must be finite and > 0, got {a!r}")
+        object.__setattr__(self, "alphas", tuple(alphas))
+
+    def kappa(self, order: int, psi: Tensor) -> Tensor:
+        """Apply the class-K function of ``order`` (1-based) to ``psi``."""
+        a = self.alphas[order - 1]  # type: ignore[index]
+        return a(psi) if callable(a) else a * psi
+
+
+def _lie(psi: Tensor, x: Tensor, direction: Tensor) -> Tensor:
+    """``d psi / dx . direction`` for batch-first ``psi (...)``, ``x, direction (..., nx)``."""
+    (grad,) = torch.autograd.grad(psi.sum(), x, create_graph=True)
+    return (grad * direction).sum(-1)
+
+
+def psi_sequence(
+    barrier: Barrier, f: Dynamics, x: Tensor, g: Dynamics | None = None, u: Tensor | None = None
+) -> list[Tensor]:
+    """The HOCBF functions ``psi_0 .. psi_{rho-1}`` at ``x``.
+
+    Args:
+        barrier: The barrier.
+        f: Drift ``(..., nx) -> (..., nx)``.
+        x: States ``(..., nx)``.
+        g: Input matrix ``(..., nx) -> (..., nx, nu)``; needed only when
+            ``barrier.frozen_input``.
+        u: Inputs ``(..., nu)`` held constant; needed only when ``barrier.frozen_input``.
+
+    Returns:
+        ``rho`` tensors of shape ``(...)``, each with a graph back to ``x``
+        (and ``u``). ``{x : psi_i(x) >= 0 for all i}`` is the HOCBF safe set.
+    """
+    if barrier.frozen_input and (g is None or u is None):
+        raise ValueError(f"Barrier {barrier.name!r} has frozen_input=True: psi_sequence needs g and u")
+    if not x.requires_grad:
+        x = x.detach().requires_grad_(True)
+    if barrier.frozen_input:
+        assert g is not None and u is not None
+        xdot = f(x) + (g(x) @ u.unsqueeze(-1)).squeeze(-1)
+    else:
+        xdot = f(x)
+    psis = [barrier.h(x)]
+    for i in range(1, barrier.relative_degree):
+        psis.append(_lie(psis[-1], x, xdot) + barrier.kappa(i, psis[-1]))
+    return psis
+
+
+def affine_condition(
+    barrier: Barrier, f: Dynamics, g: Dynamics, x: Tensor, u_ref: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """The barrier's input condition ``a(x) + b(x) . u >= 0``.
+
+    Args:
+        barrier: The barrier.
+        f: Drift ``(..., nx) -> (..., nx)``.
+        g: Input matrix ``(..., nx) -> (..., nx, nu)``.
+        x: States ``(..., nx)``.
+        u_ref: Linearisation point ``(..., nu)`` for ``frozen_input`` barriers
+            (default zero); unused otherwise.
+
+    Returns:
+        ``a`` of shape ``(...)`` and ``b`` of shape ``(..., nu)``, detached.
+    """
+    x = x.detach().requires_grad_(True)
+    with torch.enable_grad():
+        gx = g(x)
+        if barrier.frozen_input:
+            u = torch.zeros(gx.shape[:-2] + gx.shape[-1:], dtype=x.dtype) if u_ref is None else u_ref
+            u = u.detach().to(x.dtype).requires_grad_(True)
+            psis = psi_sequence(barrier, f, x, g, u)
+            xdot = f(x) + (gx @ u.unsqueeze(-1)).squeeze(-1)
+            last = _lie(psis[-1], x, xdot) + barrier.kappa(barrier.relative_degree, psis[-1])
+            (b,) = torch.autograd.grad(last.sum(), u)
+            a = last - (b * u).sum(-1)
+            return a.detach(), b.detach()
+        psis = psi_sequence(barrier, f, x)
+        (grad,) = torch.autograd.grad(psis[-1].sum(), x, create_graph=False, retain_graph=True)
+        lf = (grad * f(x)).sum(-1)
+        lg = (grad.unsqueeze(-2) @ gx).squeeze(-2)
+        a = lf + barrier.kappa(barrier.relative_degree, psis[-1])
+        return a.detach(), lg.detach()
+
+
+def affine_conditions(
+    barriers: Sequence[Barrier], f: Dynamics, g: Dynamics, x: Tensor, u_ref: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Every barrier's value and input condition at once (eager torch).
+
+    Args:
+        barriers: ``m >= 1`` barriers.
+        f: Drift ``(..., nx) -> (..., nx)``.
+        g: Input matrix ``(..., nx) -> (..., nx, nu)``.
+        x: States ``(..., nx)``.
+        u_ref: Linearisation point ``(..., nu)`` for ``frozen_input`` barriers.
+
+    Returns:
+        ``h (..., m)`` (the barrier values ``psi_0``), ``a (..., m)`` and
+        ``b (..., m, nu)`` with ``a + b u >= 0`` the conditions; detached.
+    """
+    x = x.detach()
+    hs, as_, bs = [], [], []
+    for barrier in barriers:
+        with torch.no_grad():
+            hs.append(barrier.h(x))
+        a, b = affine_condition(barrier, f, g, x, u_ref)
+        as_.append(a)
+        bs.append(b)
+    return torch.stack(hs, -1), torch.stack(as_, -1), torch.stack(bs, -2)
+
+
