@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -242,8 +242,8 @@ class GMPC:
         return cost.detach(), grad
 
     # --- Agent protocol -----------------------------------------------------
-    def reset(self, seed: int | None = None) -> None:
-        """Forget the warm start and the counters (``seed`` is unused: GMPC is deterministic)."""
+    def reset(self, seed: int | Sequence[int] | None = None) -> None:
+        """Forget the warm start and the counters; ``seed`` (one, or one per problem) is unused (deterministic)."""
         del seed
         self._z_prev = None
         self._last_x = None

@@ -19,7 +19,7 @@ at once.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -163,7 +163,7 @@ class MPPI:
             self._sigma = torch.tensor(cfg.noise_sigma, dtype=cfg.dtype)
         else:
             self._sigma = cfg.noise_scale * half
-        self._generator = torch.Generator().manual_seed(cfg.seed)
+        self._generators = [torch.Generator().manual_seed(cfg.seed)]
         self._step: Callable[[Tensor, Tensor, Tensor], tuple[Tensor, Tensor, Tensor]] = self._weighted_update
         if cfg.compile:
             self._step = compile_solver(self._weighted_update)
@@ -177,13 +177,24 @@ class MPPI:
         return cls(env.unwrapped.task, config)
 
     # --- Agent protocol -----------------------------------------------------
-    def reset(self, seed: int | None = None) -> None:
-        """Forget the warm start and counters; reseed the noise generator if ``seed`` is given.
+    def reset(self, seed: int | Sequence[int] | None = None) -> None:
+        """Forget the warm start and counters; reseed the noise if a seed is given.
 
-        With ``seed=None`` the generator continues its stream.
+        One ``int`` reseeds the single generator every batch draws from. A sequence
+        of seeds gives problem ``b`` of the next batches its own generator seeded
+        with ``seed[b]``, so that a problem's noise (and so its result) does not
+        depend on the batch it is planned in (``evaluate_batched`` passes the
+        episode seeds); problem ``b`` then draws exactly what a single problem
+        reset with ``seed[b]`` draws. With ``seed=None`` the generators continue
+        their streams.
         """
-        if seed is not None:
-            self._generator.manual_seed(seed)
+        if isinstance(seed, int):
+            self._generators = [self._generators[0].manual_seed(seed)]
+        elif seed is not None:
+            seeds = list(seed)
+            if not seeds:
+                raise ValueError("reset(seed=...) needs at least one seed")
+            self._generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
         self._V = None
         self._last_x = None
         self.stats = MPPIStats()
@@ -218,10 +229,24 @@ class MPPI:
         return torch.minimum(torch.maximum(V[:, 0, :], self._low), self._high)
 
     def sample_noise(self, batch: int) -> Tensor:
-        """Perturbations ``(batch, K, H, nu)`` from the agent's generator (sample 0 zero if ``include_nominal``)."""
+        """Perturbations ``(batch, K, H, nu)`` (sample 0 zero if ``include_nominal``).
+
+        Drawn from the per-problem generators of :meth:`reset` when there is one per
+        problem, else from the single generator.
+
+        Raises:
+            ValueError: the last reset gave per-problem seeds for another batch size.
+        """
         cfg = self.config
-        shape = (batch, cfg.samples, cfg.horizon, self.task.nu)
-        noise = torch.randn(shape, generator=self._generator, dtype=cfg.dtype) * self._sigma
+        shape = (cfg.samples, cfg.horizon, self.task.nu)
+        gens = self._generators
+        if len(gens) == 1:
+            noise = torch.randn((batch, *shape), generator=gens[0], dtype=cfg.dtype)
+        elif len(gens) == batch:
+            noise = torch.stack([torch.randn(shape, generator=g, dtype=cfg.dtype) for g in gens])
+        else:
+            raise ValueError(f"reset gave {len(gens)} per-problem seeds, but the batch has {batch} problems")
+        noise = noise * self._sigma
         if cfg.include_nominal:
             noise[:, 0] = 0.0
         return noise

@@ -33,6 +33,7 @@ from typing import Any, TypeVar, cast
 import torch
 from torch import Tensor
 
+from safe_nav_envs.profiles import TaskProfile, profile_for
 from safe_nav_envs.tasks.base import TaskModel
 
 __all__ = [
@@ -50,41 +51,25 @@ __all__ = [
 
 _F = TypeVar("_F", bound=Callable[..., Any])
 
+#: ``(lambda, delta)`` of a task without a profile: the :class:`TaskProfile` defaults.
+_UNREGISTERED_PENALTY = (TaskProfile.penalty_weight, TaskProfile.penalty_margin)
+
 #: Compiled variants allowed per code object while a planner compiles (dynamo's default: 8).
 _RECOMPILE_LIMIT = 1024
 
-#: Default ``(lambda, delta)`` per task class name; see :func:`default_penalty`.
-_DEFAULT_PENALTY: dict[str, tuple[float, float]] = {
-    "UnicycleTask": (10.0, 0.02),
-    "QuadrotorRoomTask": (5.0, 0.1),
-}
-
-
 def default_penalty(task: TaskModel) -> tuple[float, float]:
-    """The tuned default ``(lambda, delta)`` of the soft safety penalty for ``task``.
+    """The default ``(lambda, delta)`` of the soft safety penalty for ``task``.
 
-    Chosen by sweeps of GMPC in closed loop, unfiltered, for the lowest mean cost
-    over safe episodes:
-
-    - Unicycle ``(10, 0.02)``, 100 episodes from the evaluation loop's starts
-      ``episode_seed(0, i)`` (``safe-nav sweep --param penalty_weight``):
-      ``lambda`` 1 -> 1 % safe (cost 0.921), 2 -> 64 % (0.940), 5 -> 97 % (0.924),
-      10 -> 100 % (0.916), 20 -> 100 % (0.924); ``(10, 0.05)`` -> 100 % (0.927).
-      A weaker penalty crashes on the hard starts; a stronger one only adds cost.
-    - Quadrotor ``(5, 0.1)``, first 100 starts ``reset(seed=i)`` of a wider,
-      earlier start distribution, ``lambda in {2, 5, 10, 20}`` x ``delta in {0.05,
-      0.1, 0.2}``: 87-94 % safe whatever the penalty (the failures are spin-ups the
-      local solver does not escape, not a too-weak penalty); cost 0.33, flat
-      across the sweep within noise.
-
-    These are the planners' own defaults, tuned without a filter. Under the CBF
-    filter a weaker penalty can be cheaper (the filter corrects the few steps that
-    need it): the comparison's unicycle GMPC-CBF uses ``lambda = 0.5``
-    (:data:`agents.harness.comparison.TUNED` documents that sweep).
-
-    Unknown tasks get ``(1.0, 0.1)``.
+    Read from the task's profile (``TaskProfile.penalty_weight`` and
+    ``penalty_margin``, tuned per task: DECISIONS.md#penalty-defaults); an
+    unregistered task gets the profile defaults ``(1.0, 0.1)``. These are the
+    planners' own defaults, tuned without a filter; a comparison method may
+    override them per task (``TaskProfile.method_overrides``).
     """
-    return _DEFAULT_PENALTY.get(type(task).__name__, (1.0, 0.1))
+    profile = profile_for(task)
+    if profile is None:
+        return _UNREGISTERED_PENALTY
+    return profile.penalty_weight, profile.penalty_margin
 
 
 @dataclass(frozen=True)

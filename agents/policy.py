@@ -50,6 +50,7 @@ __all__ = [
     "load_policy",
     "load_policy_file",
     "load_run",
+    "observation_shaping",
 ]
 
 GoalGetter = Callable[[], Sequence[float] | np.ndarray]
@@ -122,13 +123,11 @@ class PolicySpec:
     def for_env(cls, env: Any, shaping: ObservationShaping | None = None, action_normalized: bool = True) -> PolicySpec:
         """The spec of a policy trained with ``scripts/train_rl.py`` on ``env`` (any SafeNav env, wrapped or not).
 
-        ``shaping`` defaults to the training script's: the task's angle indices, position
-        ``(0, 1)`` and the body-frame goal in the frame of the first angle.
+        ``shaping`` defaults to the training script's, :func:`observation_shaping`.
         """
         task = env.unwrapped.task
         if shaping is None:
-            angles = tuple(task.angle_indices)
-            shaping = ObservationShaping(angles, (0, 1), body_frame_angle=angles[0] if angles else None)
+            shaping = observation_shaping(task)
         space = env.unwrapped.action_space
         return cls(
             action_low=tuple(np.asarray(space.low, dtype=np.float64).tolist()),
@@ -138,6 +137,16 @@ class PolicySpec:
             goal=tuple(task.goal.tolist()),
             action_dtype=str(space.dtype),
         )
+
+
+def observation_shaping(task: Any) -> ObservationShaping:
+    """The shaping ``scripts/train_rl.py`` trains with on a task model: angles as cos/sin, goal - position.
+
+    The goal-relative position (the task's ``position_indices``) is also given in the
+    frame of the task's first angle (the car's heading; the quadrotor's thrust direction).
+    """
+    angles = tuple(task.angle_indices)
+    return ObservationShaping(angles, tuple(task.position_indices), body_frame_angle=angles[0] if angles else None)
 
 
 def _env_goal_getter(env: Any) -> GoalGetter:

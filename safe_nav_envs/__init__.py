@@ -1,33 +1,56 @@
 """Safe-navigation tasks as Gymnasium environments on one differentiable task model.
 
-Importing this package registers ``SafeNav/Unicycle-v0`` and
-``SafeNav/QuadrotorRoom-v0``; ``gym.make("safe_nav_envs:SafeNav/Unicycle-v0")``
-imports it on demand.
+Importing this package registers every shipped task with its profile
+(:func:`profiles` lists them); ``gym.make("safe_nav_envs:SafeNav/Unicycle-v0")``
+imports it on demand. Each task's profile sits here, next to its registration:
+a new task is its task module, its env module and one :func:`register_task` call.
 """
 
-from gymnasium.envs.registration import register, registry
-
 from safe_nav_envs.envs import QuadrotorRoomEnv, SafeNavEnv, UnicycleEnv
+from safe_nav_envs.profiles import TaskProfile, get_profile, profile_for, profiles, register_task
 from safe_nav_envs.tasks import QuadrotorRoomTask, TaskModel, UnicycleTask
 
 __all__ = [
-    "ENV_IDS",
     "QuadrotorRoomEnv",
     "QuadrotorRoomTask",
     "SafeNavEnv",
     "TaskModel",
+    "TaskProfile",
     "UnicycleEnv",
     "UnicycleTask",
+    "get_profile",
+    "profile_for",
+    "profiles",
+    "register_task",
 ]
 
-#: Every registered environment id with its episode length in steps.
-ENV_IDS: dict[str, int] = {"SafeNav/Unicycle-v0": 40, "SafeNav/QuadrotorRoom-v0": 60}
-
-_ENTRY_POINTS = {
-    "SafeNav/Unicycle-v0": "safe_nav_envs.envs.unicycle:UnicycleEnv",
-    "SafeNav/QuadrotorRoom-v0": "safe_nav_envs.envs.quadrotor:QuadrotorRoomEnv",
-}
-
-for _env_id, _steps in ENV_IDS.items():
-    if _env_id not in registry:
-        register(id=_env_id, entry_point=_ENTRY_POINTS[_env_id], max_episode_steps=_steps)
+register_task(
+    TaskProfile(
+        id="SafeNav/Unicycle-v0",
+        short="unicycle",
+        entry_point="safe_nav_envs.envs.unicycle:UnicycleEnv",
+        task_class=UnicycleTask,
+        max_episode_steps=40,
+        goal_radius=0.1,
+        # DECISIONS.md#penalty-defaults
+        penalty_weight=10.0,
+        penalty_margin=0.02,
+        # DECISIONS.md#gmpc-cbf-unicycle-penalty: under the filter a weak penalty is cheaper.
+        method_overrides={"GMPC-CBF": {"penalty_weight": 0.5}},
+        title="unicycle",
+    )
+)
+register_task(
+    TaskProfile(
+        id="SafeNav/QuadrotorRoom-v0",
+        short="quadrotor",
+        entry_point="safe_nav_envs.envs.quadrotor:QuadrotorRoomEnv",
+        task_class=QuadrotorRoomTask,
+        max_episode_steps=60,
+        goal_radius=0.1,
+        # DECISIONS.md#penalty-defaults
+        penalty_weight=5.0,
+        penalty_margin=0.1,
+        title="quadrotor",
+    )
+)

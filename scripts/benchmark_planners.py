@@ -1,6 +1,6 @@
 """Per-step solve time of GMPC and MPPI against the paper-style baseline, and batched throughput.
 
-Per task (unicycle, quadrotor), in one run:
+Per registered task, in one run:
 
 - GMPC as configured (batched L-BFGS, warm start, ``torch.compile`` unless
   ``--no-compile``): median / p95 wall time of ``act`` per control step over
@@ -10,8 +10,11 @@ Per task (unicycle, quadrotor), in one run:
   tolerances), cold start every step, 20 iterations; and the speed-up ratio of
   the medians;
 - MPPI with 1024 samples (compiled like GMPC, and eager);
-- batched throughput: 100 unicycle episodes planned as one batch (GMPC and
-  MPPI), wall time of the whole closed loop.
+- batched throughput: 100 episodes of the first task planned as one batch (GMPC
+  and MPPI) through the episode core's batched loop, wall time of the whole closed loop.
+
+Every loop is the episode core's (:mod:`agents.harness.episodes`): the same
+starts (``episode_seed(0, i)``) and costs as ``safe-nav compare``.
 
 The first solve of each compiled shape pays the compile; it is reported
 separately and excluded from the per-step statistics.
@@ -31,6 +34,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -38,11 +42,11 @@ import torch
 
 import safe_nav_envs
 from agents.gmpc import GMPC, GMPCConfig
+from agents.harness.episodes import evaluate, evaluate_batched
+from agents.harness.records import episode_seed
 from agents.mppi import MPPI, MPPIConfig
 
 __all__ = ["BASELINE", "StepTiming", "batched_episodes", "main", "time_agent"]
-
-TASKS = {"unicycle": "SafeNav/Unicycle-v0", "quadrotor": "SafeNav/QuadrotorRoom-v0"}
 
 #: The paper-style baseline: eager torch.optim.LBFGS, cold start, 20 iterations.
 BASELINE = GMPCConfig(
@@ -69,61 +73,76 @@ class StepTiming:
     first_ms: float
 
 
-def time_agent(env_id: str, make_agent: Callable[[gym.Env], GMPC | MPPI], episodes: int, max_steps: int) -> StepTiming:
-    """Time ``agent.act`` in closed loop on ``episodes`` starts (``env.reset(seed=i)``).
+class _CountingPlanner:
+    """Passes ``act`` through and keeps each call's ``stats.last_evaluations`` (the stats reset every episode)."""
+
+    def __init__(self, planner: GMPC | MPPI) -> None:
+        self.planner = planner
+        self.config = planner.config
+        self.evaluations: list[int] = []
+
+    def reset(self, seed: int | None = None) -> None:
+        self.planner.reset(seed)
+
+    def act(self, obs: np.ndarray, info: dict[str, Any] | None = None) -> np.ndarray:
+        action = self.planner.act(obs, info)
+        self.evaluations.append(self.planner.stats.last_evaluations)
+        return action
+
+
+def _make_env(env_id: str, max_steps: int | None) -> gym.Env:
+    return gym.make(env_id) if max_steps is None else gym.make(env_id, max_episode_steps=max_steps)
+
+
+def time_agent(
+    env_id: str, make_agent: Callable[[gym.Env], GMPC | MPPI], episodes: int, max_steps: int | None = None
+) -> StepTiming:
+    """Time ``agent.act`` in closed loop over the episode core's first ``episodes`` episodes (seed 0).
 
     The very first call (compile, caches) is reported as ``first_ms`` and not
-    counted in the statistics.
+    counted in the statistics. ``max_steps`` shortens the episodes (smoke runs).
     """
-    env = gym.make(env_id)
-    agent = make_agent(env)
-    times: list[float] = []
-    evals: list[int] = []
-    first_ms = float("nan")
-    for ep in range(episodes):
-        obs, info = env.reset(seed=ep)
-        agent.reset(ep)
-        for _ in range(max_steps):
-            t0 = time.perf_counter()
-            action = agent.act(obs, info)
-            dt = time.perf_counter() - t0
-            if np.isnan(first_ms):
-                first_ms = dt * 1e3
-            else:
-                times.append(dt)
-                evals.append(agent.stats.last_evaluations)
-            obs, _, terminated, truncated, info = env.step(action)
-            if terminated or truncated:
-                break
+    env = _make_env(env_id, max_steps)
+    agent = _CountingPlanner(make_agent(env))
+    records = evaluate(agent, env, episodes, seed=0).records
     env.close()
-    arr = np.asarray(times) * 1e3
-    return StepTiming(float(np.median(arr)), float(np.percentile(arr, 95)), float(np.mean(evals)), len(times), first_ms)
+    times = [t for r in records for t in r.agent_times]
+    arr = np.asarray(times[1:]) * 1e3
+    evals = agent.evaluations[1:]
+    return StepTiming(
+        float(np.median(arr)), float(np.percentile(arr, 95)), float(np.mean(evals)), arr.size, times[0] * 1e3
+    )
 
 
 def batched_episodes(
     env_id: str, planner: GMPC | MPPI, n: int, max_steps: int | None = None
 ) -> tuple[float, float, float]:
-    """Run ``n`` episodes of ``env_id`` as one batch with ``planner.plan``.
+    """Run ``n`` episodes of ``env_id`` as one batch through the episode core's batched loop.
 
-    The starts are the env's (``env.reset(seed=i)``); the batch is stepped with
-    the env's own model (``task.step`` then ``task.wrap_angles``) for the env's
-    episode length (or ``max_steps``). Returns ``(wall seconds, safety rate, mean cost)`` where the
-    cost is ``sum r dt`` up to the first collision.
+    Returns ``(wall seconds, safety rate, mean cost over all episodes)``; the env
+    runs unsafe episodes to the end (``terminate_on_collision=False``).
     """
-    env = gym.make(env_id)
-    x = torch.as_tensor(np.stack([env.reset(seed=i)[1]["state"] for i in range(n)]))
-    task = env.unwrapped.task  # type: ignore[attr-defined]
-    alive = torch.ones(n, dtype=torch.bool)
-    cost = torch.zeros(n, dtype=torch.float64)
+
+    def make_env() -> gym.Env:
+        return gym.make(
+            env_id, terminate_on_collision=False, **({} if max_steps is None else {"max_episode_steps": max_steps})
+        )
+
     t0 = time.perf_counter()
-    for _ in range(min(safe_nav_envs.ENV_IDS[env_id], max_steps or 10**9)):
-        u = planner.plan(x)
-        cost += torch.where(alive, task.running_cost(x, u) * task.dt, 0.0)
-        x = task.wrap_angles(task.step(x, u))
-        alive &= task.safety(x) > 0
+    result = evaluate_batched(planner, make_env, n, seed=0, batch_size=n)
     wall = time.perf_counter() - t0
+    s = result.summary
+    return wall, s.safety_rate / 100.0, s.cost_all
+
+
+def _warm_up(env_id: str, planner: GMPC | MPPI, n: int) -> float:
+    """Wall time of a first batched solve at the batch size of :func:`batched_episodes` (compiles it)."""
+    env = gym.make(env_id)
+    x = torch.as_tensor(np.stack([env.reset(seed=episode_seed(0, i))[1]["state"] for i in range(n)]))
     env.close()
-    return wall, float(alive.double().mean()), float(cost.mean())
+    t0 = time.perf_counter()
+    planner.plan(x)
+    return time.perf_counter() - t0
 
 
 def _row(name: str, t: StepTiming) -> str:
@@ -145,12 +164,13 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     )
     parser.add_argument("--episodes", type=int, default=None, help="timed episodes per planner and task")
     parser.add_argument("--batch", type=int, default=None, help="episodes in the batched throughput run (default 100)")
-    parser.add_argument("--tasks", nargs="+", choices=sorted(TASKS), default=sorted(TASKS, reverse=True))
+    shorts = [p.short for p in safe_nav_envs.profiles()]
+    parser.add_argument("--tasks", nargs="+", choices=shorts, default=shorts, help="short task names (default: all)")
     parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
     args = parser.parse_args(argv)
     compile_ = (not args.quick) if args.compile is None else args.compile
     episodes = args.episodes or (1 if args.quick else 5)
-    steps = 4 if args.quick else 10_000
+    steps = 4 if args.quick else None
     baseline_steps = 2 if args.quick else 20
     batch = args.batch or (4 if args.quick else 100)
     batch_steps = 5 if args.quick else None
@@ -162,7 +182,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     print(f"torch {torch.__version__}, {threads} threads, GMPC compile={compile_}, MPPI K={mppi_cfg.samples}")
     results: dict[str, object] = {"compile": compile_, "quick": args.quick}
     for name in args.tasks:
-        env_id = TASKS[name]
+        env_id = safe_nav_envs.get_profile(name).id
         print(f"{name} ({env_id})")
         g = time_agent(env_id, lambda e: GMPC.from_env(e, gmpc_cfg), episodes, steps)
         print(_row("GMPC", g))
@@ -184,22 +204,15 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
             task_results["mppi_eager"] = asdict(me)
         results[name] = task_results
 
-    env_id = TASKS["unicycle"]
-    env = gym.make(env_id)
-    gmpc = GMPC.from_env(env, gmpc_cfg)
-    t0 = time.perf_counter()
-    gmpc.plan(torch.as_tensor(np.stack([env.reset(seed=i)[1]["state"] for i in range(batch)])))
-    warmup = time.perf_counter() - t0
-    gmpc.reset()
+    env_id = safe_nav_envs.get_profile(args.tasks[0]).id
+    gmpc = GMPC.from_env(gym.make(env_id), gmpc_cfg)
+    warmup = _warm_up(env_id, gmpc, batch)
     wall, safe, cost = batched_episodes(env_id, gmpc, batch, batch_steps)
     what = f"{batch} episodes" + (f", {batch_steps} steps only" if batch_steps else "")
-    print(f"batched unicycle, {what} (first batched GMPC solve incl. compile: {warmup:.1f} s, not counted)")
+    print(f"batched {args.tasks[0]}, {what} (first batched GMPC solve incl. compile: {warmup:.1f} s, not counted)")
     print(f"  GMPC  {wall:6.2f} s  ({batch / wall:6.1f} episodes/s)  safe {safe:.0%}  cost {cost:.3f}")
-    mppi = MPPI.from_env(env, mppi_cfg)
-    t0 = time.perf_counter()
-    mppi.plan(torch.as_tensor(np.stack([env.reset(seed=i)[1]["state"] for i in range(batch)])))
-    mwarmup = time.perf_counter() - t0
-    mppi.reset(0)
+    mppi = MPPI.from_env(gym.make(env_id), mppi_cfg)
+    mwarmup = _warm_up(env_id, mppi, batch)
     mwall, msafe, mcost = batched_episodes(env_id, mppi, batch, batch_steps)
     print(f"  MPPI  {mwall:6.2f} s  ({batch / mwall:6.1f} episodes/s)  safe {msafe:.0%}  cost {mcost:.3f}")
     results["batched"] = {

@@ -1,4 +1,4 @@
-"""Roll out random actions in both SafeNav envs and save a rendered frame of each.
+"""Roll out random actions in every registered SafeNav env and save a rendered frame of each.
 
 Usage: ``python scripts/demo.py [--out DIR] [--seed S]``.
 """
@@ -20,18 +20,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0, help="episode seed")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    for env_id in safe_nav_envs.ENV_IDS:
-        env = gym.make(env_id, render_mode="rgb_array")
+    for profile in safe_nav_envs.profiles():
+        env = gym.make(profile.id, render_mode="rgb_array")
         env.reset(seed=args.seed)
         env.action_space.seed(args.seed)
         steps, terminated, truncated, info = 0, False, False, {}
         while not (terminated or truncated):
             _, _, terminated, truncated, info = env.step(env.action_space.sample())
             steps += 1
-        path = args.out / (env_id.split("/")[1].lower() + ".png")
+        path = args.out / f"{profile.short}.png"
         imsave(path, env.render())
         outcome = "collided" if terminated else "survived"
-        print(f"{env_id}: {outcome} after {steps} steps, margin {info['safety_margin']:.3f}, saved {path}")
+        print(f"{profile.id}: {outcome} after {steps} steps, margin {info['safety_margin']:.3f}, saved {path}")
         env.close()
 
 

@@ -4,21 +4,21 @@
 Usage::
 
     python scripts/ship_policy.py RUN_DIR [RUN_DIR ...] [--dest agents/policies] [--episodes 100] [--final]
+    python scripts/ship_policy.py --rescore [--dest agents/policies] [--episodes 100]
 
 For each ``scripts/train_rl.py`` run directory this loads the policy of its best
-periodic evaluation (``best_policy.pt``; ``--final`` for the last one, ``policy.pt``) through
-:func:`agents.load_run` (the same adapter users get from
-:func:`agents.load_policy`), runs ``--episodes`` episodes from
-``env.reset(seed=i)``, ``i = 0 .. episodes - 1``, on the default env (which
-terminates on collision, as in training), once without and once with the CBF
-filter at deployment, then copies the policy to ``DEST/<task>_<algo>[_cbf].pt``
-and writes its entry into ``DEST/manifest.json`` (replacing an older entry for
-the same algorithm, task and shielding).
+periodic evaluation (``best_policy.pt``; ``--final`` for the last one, ``policy.pt``),
+evaluates it once without and once with the CBF filter at deployment, copies it to
+``DEST/<task>_<algo>[_cbf].pt`` and writes its entry into ``DEST/manifest.json``
+(replacing an older entry for the same algorithm, task and shielding).
+``--rescore`` re-evaluates every policy already in the manifest (the files are
+not touched) and rewrites only the entries' ``evaluation``.
 
-Metrics per episode (those of ``agents.harness.episodes``): cumulative cost
-``sum_k r(x_k) dt`` (the evaluation score, lower is better), the env return,
-safe (no visited state with ``l(x) <= 0``), goal reached (distance to the goal
-``<= --goal-threshold`` at some step, default 0.1 m).
+The evaluation is the comparison's: the episode core
+(:func:`agents.harness.episodes.evaluate`) on the env of ``safe-nav compare``
+(``terminate_on_collision=False``), the same starts (``episode_seed(seed, i)``),
+the env's own cost and the task profile's goal radius, so the manifest's scores
+are the table's SAC / SAC-CBF / ... rows.
 """
 
 from __future__ import annotations
@@ -35,93 +35,48 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 import torch
 
-import safe_nav_envs  # noqa: F401 - registers the envs
+import safe_nav_envs
 from agents.base import Agent
+from agents.harness.episodes import evaluate
 from agents.policy import MANIFEST, PolicySpec, load_policy_file
 
-__all__ = ["evaluate_agent", "main", "ship"]
+__all__ = ["evaluate_agent", "main", "rescore", "ship"]
 
 _MAX_BYTES = 2_000_000
 
 
-def _episode(agent: Agent, env: gym.Env[Any, Any], seed: int, goal_threshold: float) -> dict[str, Any]:
-    task = env.unwrapped.task  # type: ignore[attr-defined]
-    obs, info = env.reset(seed=seed)
-    agent.reset(seed=seed)
-    margins = [float(info["safety_margin"])]
-    reached = float(info["distance_to_goal"]) <= goal_threshold
-    cost = ret = 0.0
-    interventions = steps = 0
-    done = False
-    while not done:
-        state = info["state"]
-        action = agent.act(obs, info)
-        obs, reward, terminated, truncated, info = env.step(action)
-        cost += float(task.running_cost(torch.as_tensor(state), torch.as_tensor(np.asarray(action, float)))) * task.dt
-        ret += float(reward)
-        interventions += bool(info.get("cbf_active", False))
-        margins.append(float(info["safety_margin"]))
-        reached = reached or float(info["distance_to_goal"]) <= goal_threshold
-        steps += 1
-        done = terminated or truncated
-    return {
-        "cost": cost,
-        "return": ret,
-        "safe": min(margins) > 0.0,
-        "goal": reached,
-        "length": steps,
-        "interventions": interventions,
-    }
-
-
-def evaluate_agent(
-    agent: Agent, env: gym.Env[Any, Any], episodes: int = 100, goal_threshold: float = 0.1
-) -> dict[str, Any]:
-    """Run ``episodes`` episodes from ``reset(seed=i)`` and aggregate.
-
-    Returns:
-        ``episodes``, ``cost_mean`` (all episodes), ``cost_safe_mean`` (safe ones), ``return_mean``,
-        ``goal_rate`` and ``safety_rate`` in %, ``filter_interventions`` (total), ``wall_time_s``.
-    """
+def evaluate_agent(agent: Agent, env: gym.Env[Any, Any], episodes: int = 100, seed: int = 0) -> dict[str, Any]:
+    """The episode core's summary of ``episodes`` episodes of run seed ``seed``, rounded for the manifest."""
     t0 = time.perf_counter()
-    rows = [_episode(agent, env, i, goal_threshold) for i in range(episodes)]
-    safe_costs = [r["cost"] for r in rows if r["safe"]]
-    return {
-        "episodes": episodes,
-        "seeds": f"reset(seed=i), i = 0..{episodes - 1}",
-        "cost_mean": round(float(np.mean([r["cost"] for r in rows])), 4),
-        "cost_safe_mean": round(float(np.mean(safe_costs)), 4) if safe_costs else None,
-        "return_mean": round(float(np.mean([r["return"] for r in rows])), 4),
-        "goal_rate": round(100.0 * float(np.mean([r["goal"] for r in rows])), 1),
-        "safety_rate": round(100.0 * float(np.mean([r["safe"] for r in rows])), 1),
-        "filter_interventions": int(sum(r["interventions"] for r in rows)),
-        "wall_time_s": round(time.perf_counter() - t0, 2),
-    }
+    summary = evaluate(agent, env, episodes, seed).summary
+    wall = time.perf_counter() - t0
+    fields = ("safety_rate", "goal_rate", "cost_safe", "cost_all", "interventions", "infeasible")
+    out: dict[str, Any] = {"episodes": episodes, "seed": seed}
+    for name in fields:
+        value = getattr(summary, name)
+        out[name] = round(value, 4) if isinstance(value, float) else value
+    out["wall_time_s"] = round(wall, 2)
+    return out
 
 
-def _cbf_env(env_id: str) -> gym.Env[Any, Any] | None:
-    try:
-        from wrappers import CBFSafetyFilter  # type: ignore[attr-defined]
-    except ImportError:
-        return None
-    return CBFSafetyFilter(gym.make(env_id))  # type: ignore[no-any-return]
+def _evaluation(policy: Path, algo: str, spec: PolicySpec, env_id: str, episodes: int) -> dict[str, Any]:
+    """Scores without and with the filter at deployment, on the comparison's env."""
+    from wrappers import CBFSafetyFilter
+
+    profile = safe_nav_envs.get_profile(env_id)
+    result: dict[str, Any] = {"goal_radius": profile.goal_radius, "terminate_on_collision": False}
+    for key, filtered in (("unfiltered", False), ("filtered", True)):
+        env: gym.Env[Any, Any] = gym.make(env_id, terminate_on_collision=False)
+        if filtered:
+            env = CBFSafetyFilter(env)
+        result[key] = evaluate_agent(load_policy_file(policy, algo, spec, env=env), env, episodes)
+        env.close()
+    return result
 
 
-def _load(run_dir: Path, policy: Path, env: gym.Env[Any, Any]) -> Agent:
-    config = json.loads((run_dir / "config.json").read_text())
-    return load_policy_file(policy, config["algo"], PolicySpec.from_dict(config["transform"]), env=env)
-
-
-def _short(env_id: str) -> str:
-    return env_id.split("/")[-1].split("-")[0].lower()
-
-
-def ship(
-    run_dir: Path, dest: Path, episodes: int, goal_threshold: float, command: str, final: bool = False
-) -> dict[str, Any]:
+def ship(run_dir: Path, dest: Path, episodes: int, command: str, final: bool = False) -> dict[str, Any]:
     """Evaluate one run, copy its policy into ``dest`` and return its manifest entry."""
     config = json.loads((run_dir / "config.json").read_text())
     result = json.loads((run_dir / "result.json").read_text())
@@ -138,17 +93,10 @@ def ship(
     if size >= _MAX_BYTES:
         raise ValueError(f"{policy} is {size} bytes, over the {_MAX_BYTES} byte limit for shipped policies")
 
-    evaluation: dict[str, Any] = {"goal_threshold_m": goal_threshold, "terminate_on_collision": True}
-    plain = gym.make(env_id)
-    evaluation["unfiltered"] = evaluate_agent(_load(run_dir, policy, plain), plain, episodes, goal_threshold)
-    filtered = _cbf_env(env_id)
-    if filtered is not None:
-        agent = _load(run_dir, policy, filtered)
-        evaluation["cbf_filtered"] = evaluate_agent(agent, filtered, episodes, goal_threshold)
-    else:
-        evaluation["cbf_filtered"] = None  # wrappers.CBFSafetyFilter not importable when this ran
+    spec = PolicySpec.from_dict(config["transform"])
+    evaluation = _evaluation(policy, algo, spec, env_id, episodes)
 
-    name = f"{_short(env_id)}_{algo}{'_cbf' if cbf else ''}.pt"
+    name = f"{safe_nav_envs.get_profile(env_id).short}_{algo}{'_cbf' if cbf else ''}.pt"
     dest.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(policy, dest / name)
     train_cmd = config["command"]
@@ -174,44 +122,66 @@ def ship(
     }
 
 
+def _key(entry: dict[str, Any]) -> tuple[str, str, bool]:
+    return (entry["algo"], entry["env_id"], bool(entry["cbf_trained"]))
+
+
 def _update_manifest(dest: Path, entries: list[dict[str, Any]]) -> None:
+    """Write ``entries`` into ``DEST/manifest.json``, replacing entries of the same policy (atomic write)."""
     path = dest / MANIFEST
     manifest: dict[str, Any] = {"format": 1, "policies": []}
     if path.exists():
         manifest = json.loads(path.read_text())
-    def key(e: dict[str, Any]) -> tuple[str, str, bool]:
-        return (e["algo"], e["env_id"], bool(e["cbf_trained"]))
-
-    new_keys = {key(n) for n in entries}
-    keep = [e for e in manifest["policies"] if key(e) not in new_keys]
-    policies = sorted([*keep, *entries], key=key)
+    new_keys = {_key(n) for n in entries}
+    keep = [e for e in manifest["policies"] if _key(e) not in new_keys]
     manifest = {
         "format": 1,
         "note": (
             "Policy files are pickles (SB3 BasePolicy.save): load only files you trust. "
-            "Scores: cost = sum_k ||p_k - goal|| dt (lower is better), rates in %."
+            "Scores (the episode core's, as in safe-nav compare): cost = sum_k r(x_k) dt over safe "
+            "episodes (cost_safe) and all (cost_all), lower is better; rates in %."
         ),
-        "policies": policies,
+        "policies": sorted([*keep, *entries], key=_key),
     }
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(manifest, indent=2) + "\n")
     tmp.replace(path)
 
 
+def rescore(dest: Path, episodes: int) -> list[dict[str, Any]]:
+    """Re-evaluate every policy of ``DEST/manifest.json`` and rewrite its ``evaluation`` (files untouched)."""
+    path = dest / MANIFEST
+    entries = json.loads(path.read_text())["policies"]
+    command = shlex.join(["python", "scripts/ship_policy.py", "--rescore", "--episodes", str(episodes)])
+    for entry in entries:
+        spec = PolicySpec.from_dict(entry["transform"])
+        entry["evaluation"] = _evaluation(dest / entry["file"], entry["algo"], spec, entry["env_id"], episodes)
+        # Keep the training and shipping commands; the third says how these scores were made.
+        entry["reproduce"] = [*entry["reproduce"][:2], command]
+        print(json.dumps({"file": entry["file"], "evaluation": entry["evaluation"]}, indent=2))
+    _update_manifest(dest, entries)
+    return entries
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
     parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
-    parser.add_argument("runs", nargs="+", type=Path, help="train_rl.py run directories")
+    parser.add_argument("runs", nargs="*", type=Path, help="train_rl.py run directories")
     parser.add_argument("--dest", type=Path, default=Path(__file__).resolve().parents[1] / "agents" / "policies")
     parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--goal-threshold", type=float, default=0.1)
     parser.add_argument("--final", action="store_true", help="ship the final policy, not the best-evaluated one")
+    parser.add_argument("--rescore", action="store_true", help="re-evaluate the policies already in the manifest")
     args = parser.parse_args(argv)
+    if bool(args.runs) == args.rescore:
+        parser.error("give run directories or --rescore (not both)")
     torch.set_num_threads(1)
+    if args.rescore:
+        rescore(args.dest, args.episodes)
+        return 0
     entries = []
     for run in args.runs:
         command = shlex.join(["python", "scripts/ship_policy.py", str(run), *(["--final"] if args.final else [])])
-        entry = ship(run, args.dest, args.episodes, args.goal_threshold, command, final=args.final)
+        entry = ship(run, args.dest, args.episodes, command, final=args.final)
         keys = ("file", "timesteps", "selected", "train_wall_time_s", "evaluation")
         print(json.dumps({k: entry[k] for k in keys}, indent=2))
         entries.append(entry)

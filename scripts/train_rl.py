@@ -73,6 +73,7 @@ import numpy as np
 import torch
 
 import safe_nav_envs
+from agents.policy import observation_shaping as policy_shaping
 from wrappers.rl import EpisodeSuccess, GoalProgressReward, NormalizeAction, ObservationShaping, ShapedObservation
 
 __all__ = ["ALGOS", "DEFAULT_HPARAMS", "TrainConfig", "main", "make_env", "parse_args", "train"]
@@ -173,8 +174,7 @@ class TrainConfig:
     command: str = ""
 
     def __post_init__(self) -> None:
-        if self.env_id not in safe_nav_envs.ENV_IDS:
-            raise ValueError(f"unknown env {self.env_id!r}; choose from {sorted(safe_nav_envs.ENV_IDS)}")
+        safe_nav_envs.get_profile(self.env_id)  # raises ValueError naming the registered tasks
         if self.algo not in ALGOS:
             raise ValueError(f"unknown algo {self.algo!r}; choose from {ALGOS}")
         for name in ("timesteps", "eval_freq", "n_eval_episodes", "checkpoint_freq", "threads"):
@@ -205,12 +205,8 @@ def _cbf_filter_class() -> type[gym.Wrapper[Any, Any, Any, Any]]:
     return CBFSafetyFilter  # type: ignore[no-any-return]
 
 def observation_shaping(env: gym.Env[Any, Any]) -> ObservationShaping:
-    """The shaping for a SafeNav env: the task's angles as cos/sin, goal - position, and that in the heading frame.
-
-    The heading is the task's first angle (the car's heading; the quadrotor's thrust direction).
-    """
-    angles = tuple(env.unwrapped.task.angle_indices)  # type: ignore[attr-defined]
-    return ObservationShaping(angles, (0, 1), body_frame_angle=angles[0] if angles else None)
+    """The shaping for a SafeNav env: :func:`agents.policy.observation_shaping` of its task model."""
+    return policy_shaping(env.unwrapped.task)  # type: ignore[attr-defined]
 
 def make_env(
     env_id: str,
@@ -593,7 +589,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bool]:
     parser = argparse.ArgumentParser(
         description=(__doc__ or "").split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--env", required=True, choices=sorted(safe_nav_envs.ENV_IDS), help="registered env id")
+    tasks = [p.id for p in safe_nav_envs.profiles()]
+    parser.add_argument("--env", required=True, choices=tasks, help="registered env id")
     parser.add_argument("--algo", required=True, choices=ALGOS)
     parser.add_argument("--timesteps", type=int, required=True, help="total environment steps")
     parser.add_argument("--seed", type=int, default=0)
@@ -619,7 +616,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bool]:
     if not isinstance(hparams, dict):
         parser.error("--hparams must be a JSON object")
     argv_list = list(sys.argv[1:] if argv is None else argv)
-    default_out = os.path.join("runs", "rl", f"{_short(args.env)}_{args.algo}{'_cbf' if args.cbf else ''}_s{args.seed}")
+    short = safe_nav_envs.get_profile(args.env).short
+    default_out = os.path.join("runs", "rl", f"{short}_{args.algo}{'_cbf' if args.cbf else ''}_s{args.seed}")
     out = args.out or default_out
     cfg = TrainConfig(
         env_id=args.env,
@@ -641,8 +639,6 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bool]:
     )
     return cfg, bool(args.resume)
 
-def _short(env_id: str) -> str:
-    return env_id.split("/")[-1].split("-")[0].lower()
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code."""

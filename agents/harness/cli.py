@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
-import inspect
+import dataclasses
 import json
 import math
 import sys
@@ -26,7 +26,6 @@ from typing import Any
 
 from agents.harness.comparison import (
     DEFAULT_METHODS,
-    TASKS,
     Method,
     build,
     method_names,
@@ -36,15 +35,9 @@ from agents.harness.comparison import (
     table_markdown,
     write_csv,
 )
-from agents.harness.episodes import (
-    EpisodeRecord,
-    RecordsMismatchError,
-    Summary,
-    evaluate,
-    load_records,
-    run_episode,
-    summarize,
-)
+from agents.harness.episodes import Summary, evaluate, run_episode, summarize
+from agents.harness.records import EpisodeRecord, RecordsMismatchError, load_records
+from safe_nav_envs import TaskProfile, get_profile, profiles
 
 __all__ = ["main"]
 
@@ -71,13 +64,11 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _env_id(text: str) -> str:
-    if text in TASKS:
-        return text
-    short = {v: k for k, v in TASKS.items()}
-    if text.lower() in short:
-        return short[text.lower()]
-    raise argparse.ArgumentTypeError(f"unknown env {text!r}; known: {', '.join(TASKS)} (or {', '.join(short)})")
+def _task(text: str) -> TaskProfile:
+    try:
+        return get_profile(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _method(text: str) -> Method:
@@ -105,8 +96,8 @@ def _load_summaries(results: Path) -> dict[str, dict[str, Summary]]:
     """Summaries of every ``records/TASK/METHOD.jsonl`` below ``results``, in the default method order."""
     summaries: dict[str, dict[str, Summary]] = {}
     order = {parse_method(m).slug: i for i, m in enumerate(method_names())}
-    for env_id, short in TASKS.items():
-        folder = _records_dir(results) / short
+    for profile in profiles():
+        env_id, folder = profile.id, _records_dir(results) / profile.short
         if not folder.is_dir():
             continue
         found = {}
@@ -130,11 +121,10 @@ def _name_of(slug: str) -> str:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    methods = [parse_method(m) for m in DEFAULT_METHODS] if args.methods is None else args.methods
     episodes = _QUICK_EPISODES if args.quick else args.episodes
     compile_ = not (args.quick or args.eager)
     results = run_comparison(
-        args.envs, methods, episodes, args.seed, _records_dir(args.out), progress=_progress, compile=compile_
+        args.envs, args.methods, episodes, args.seed, _records_dir(args.out), progress=_progress, compile=compile_
     )
     summaries = {env_id: {name: r.summary for name, r in by_method.items()} for env_id, by_method in results.items()}
     table = table_markdown(summaries)
@@ -150,12 +140,12 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
-def _challenging_episode(results: Path, env_id: str) -> int:
+def _challenging_episode(results: Path, profile: TaskProfile) -> int:
     """A start where the filter matters: unfiltered GMPC unsafe (else any unfiltered method), GMPC-CBF safe.
 
     Falls back to episode 0 when no recorded start qualifies.
     """
-    folder = _records_dir(results) / TASKS[env_id]
+    folder = _records_dir(results) / profile.short
     filtered = load_records(folder / "gmpc-cbf.jsonl")
     unfiltered = [p for p in sorted(folder.glob("*.jsonl")) if not p.stem.endswith("cbf") and p.stem != "gmpc"]
     for path in [folder / "gmpc.jsonl", *unfiltered]:
@@ -181,21 +171,22 @@ def _cmd_figures(args: argparse.Namespace) -> int:
     methods = (
         [parse_method(m) for m in DEFAULT_METHODS[:4]] if args.quick else [parse_method(m) for m in DEFAULT_METHODS]
     )
-    for number, env_id in enumerate(TASKS, start=1):
+    for number, profile in enumerate(profiles(), start=1):
+        env_id = profile.id
         if env_id not in summaries:
             continue
-        episode = _challenging_episode(args.results, env_id)
+        episode = _challenging_episode(args.results, profile)
         records: dict[str, EpisodeRecord] = {}
         env = None
         for method in methods:
             if method.name not in summaries[env_id]:
                 continue
-            agent, env = build(method, env_id)
+            agent, env = build(method, profile)
             records[method.name] = run_episode(agent, env, episode, args.seed, record_trajectory=True)
         if env is None:
             continue
-        title = f"Fig. {number} analogue: {TASKS[env_id]}, episode {episode} (seed {args.seed})"
-        written += save(plot_trajectories(env, records, title), out / f"fig{number}_{TASKS[env_id]}_trajectories")
+        title = f"Fig. {number} analogue: {profile.title}, episode {episode} (seed {args.seed})"
+        written += save(plot_trajectories(env, records, title), out / f"fig{number}_{profile.short}_trajectories")
         env.close()
     written += save(plot_cost_vs_safety(summaries), out / "cost_vs_safety")
     written += save(plot_step_times(summaries), out / "time_per_step")
@@ -206,31 +197,27 @@ def _cmd_figures(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     name = args.agent + ("-shielded" if args.shielded else "") + ("-cbf" if args.cbf else "")
-    method = parse_method(name)
-    agent, env = build(method, args.env)
+    try:
+        method = parse_method(name)
+        agent, env = build(method, args.env)
+    except (KeyError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     episodes = _QUICK_EPISODES if args.quick else args.episodes
     result = evaluate(agent, env, episodes, args.seed, jsonl_path=args.out, progress=_progress(method.name))
-    print(json.dumps({"env": args.env, "method": method.name, **vars(result.summary)}, indent=2))
+    print(json.dumps({"env": args.env.id, "method": method.name, **vars(result.summary)}, indent=2))
     return 0
-
-
-def _split_param(env_id: str, param: str) -> str:
-    """``"env"`` if ``param`` is an argument of the env constructor, else ``"agent"``."""
-    import gymnasium as gym
-
-    import safe_nav_envs  # noqa: F401 - registers the ids
-
-    entry = gym.spec(env_id).entry_point
-    module, cls = str(entry).split(":")
-    env_cls = getattr(__import__(module, fromlist=[cls]), cls)
-    return "env" if param in inspect.signature(env_cls).parameters else "agent"
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from agents.harness.figures import save
 
     episodes = _QUICK_EPISODES if args.quick else args.episodes
-    where = _split_param(args.env, args.param)
+    # A field of the method's agent config is an agent setting; anything else goes to the env constructor.
+    probe, probe_env = build(args.method, args.env)
+    probe_env.close()
+    config = getattr(probe, "config", None)
+    where = "agent" if config is not None and args.param in {f.name for f in dataclasses.fields(config)} else "env"
     rows: list[dict[str, Any]] = []
     for value in args.values:
         kwargs = {args.param: value}
@@ -240,7 +227,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         except (TypeError, ValueError) as exc:
             print(f"error: {args.param}={value}: {exc}", file=sys.stderr)
             return 2
-        path = args.out / TASKS[args.env] / args.method.slug / f"{args.param}={value:g}.jsonl"
+        path = args.out / args.env.short / args.method.slug / f"{args.param}={value:g}.jsonl"
         label = f"{args.method.name} {args.param}={value:g}"
         s = evaluate(agent, env, episodes, args.seed, jsonl_path=path, progress=_progress(label)).summary
         rows.append({"param": args.param, "value": value, **vars(s), "step_time": step_time(s)})
@@ -249,7 +236,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             f"cost(safe) {s.cost_safe:.3f}, goal {s.goal_rate:.0f} %"
         )
         env.close()
-    folder = args.out / TASKS[args.env] / args.method.slug
+    folder = args.out / args.env.short / args.method.slug
     folder.mkdir(parents=True, exist_ok=True)
     csv_path = folder / f"sweep_{args.param}.csv"
     with csv_path.open("w", newline="") as fh:
@@ -271,7 +258,7 @@ def _sweep_figure(rows: Sequence[dict[str, Any]], args: argparse.Namespace) -> A
         ax.annotate(f"{r['value']:g}", (r["safety_rate"], r["cost_safe"]), textcoords="offset points", xytext=(4, 4))
     ax.set_xlabel("safety rate [%]")
     ax.set_ylabel("mean cost over safe episodes")
-    ax.set_title(f"{TASKS[args.env]} {args.method.name}: sweep over {args.param}")
+    ax.set_title(f"{args.env.title} {args.method.name}: sweep over {args.param}")
     ax.grid(alpha=0.3)
     return fig
 
@@ -284,8 +271,16 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=_positive_int, default=100, help="episodes per method and task (default 100)")
     p.add_argument("--seed", type=int, default=0, help="run seed; episode i starts from episode_seed(seed, i)")
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
-    p.add_argument("--methods", type=_method, nargs="+", default=None, help=f"default: {' '.join(DEFAULT_METHODS)}")
-    p.add_argument("--envs", type=_env_id, nargs="+", default=list(TASKS), help="default: both tasks")
+    p.add_argument(
+        "--methods",
+        type=_method,
+        nargs="+",
+        default=None,
+        help=f"default: {' '.join(DEFAULT_METHODS)} (the policies where one is shipped for the task)",
+    )
+    p.add_argument(
+        "--envs", type=_task, nargs="+", default=list(profiles()), help="task ids or short names (default: all)"
+    )
     p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per method, eager")
     p.add_argument(
         "--eager", action="store_true", help="no torch.compile of the planners (slower steps, no compile wait)"
@@ -301,8 +296,12 @@ def _parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_figures)
 
     p = sub.add_parser("evaluate", help="one method on one task")
-    p.add_argument("--env", type=_env_id, required=True, help="env id (or unicycle / quadrotor)")
-    p.add_argument("--agent", choices=["gmpc", "mppi", "sac", "ppo"], required=True)
+    p.add_argument("--env", type=_task, required=True, help="task id or short name")
+    p.add_argument(
+        "--agent",
+        required=True,
+        help="gmpc, mppi, sac, ppo or a nominal controller of the task (random, adversarial, ...)",
+    )
     p.add_argument("--cbf", action="store_true", help="filter the agent's actions with the CBF-QP")
     p.add_argument("--shielded", action="store_true", help="policies: the one trained with the filter in the loop")
     p.add_argument("--episodes", type=_positive_int, default=100)
@@ -312,7 +311,7 @@ def _parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("sweep", help="safety/cost trade-off over a filter or penalty parameter")
-    p.add_argument("--env", type=_env_id, required=True)
+    p.add_argument("--env", type=_task, required=True, help="task id or short name")
     p.add_argument("--method", type=_method, required=True, help="e.g. GMPC-CBF")
     p.add_argument(
         "--param", required=True, help="an env argument (barrier_alpha) or a planner config field (penalty_weight, ...)"

@@ -1,8 +1,11 @@
 """The paper's comparison: methods, their envs, one run per (task, method), Table I.
 
 A *method* is an agent plus whether the CBF filter sits between it and the
-env: the paper's four (GMPC, MPPI, MPPI-CBF, GMPC-CBF) and the shipped RL
-policies with and without the filter. Every method of a task is evaluated by
+env: the paper's four (GMPC, MPPI, MPPI-CBF, GMPC-CBF), the shipped RL
+policies with and without the filter, and the tasks' nominal stress-test
+controllers (``random``, ``adversarial``, ...). The tasks are the registered
+profiles (:func:`safe_nav_envs.profiles`); per-task settings of a method come
+from the profile's ``method_overrides``. Every method of a task is evaluated by
 :func:`agents.harness.episodes.evaluate` on the same episode starts, in an env made
 with ``terminate_on_collision=False`` so that unsafe episodes run to the end
 and their cost is comparable (the paper's Table I reads the cost of safe
@@ -23,22 +26,19 @@ import gymnasium as gym
 
 from agents.base import Agent
 from agents.harness.episodes import EvaluationResult, Summary, evaluate
+from safe_nav_envs import TaskModel, TaskProfile, get_profile, profiles
 
 __all__ = [
     "DEFAULT_METHODS",
-    "TASKS",
-    "TUNED",
     "Method",
     "build",
     "method_names",
+    "methods_for",
     "parse_method",
     "run_comparison",
     "table_markdown",
     "write_csv",
 ]
-
-#: The compared tasks with the short names used in tables and file names.
-TASKS: dict[str, str] = {"SafeNav/Unicycle-v0": "unicycle", "SafeNav/QuadrotorRoom-v0": "quadrotor"}
 
 
 @dataclass(frozen=True)
@@ -46,9 +46,10 @@ class Method:
     """One row of the comparison.
 
     Attributes:
-        name: Display name, e.g. ``"GMPC-CBF"`` or ``"SAC-CBF"``.
-        agent: ``"gmpc"``, ``"mppi"`` or a shipped policy's algorithm (``"sac"``, ``"ppo"``).
-        filtered: Whether the CBF filter corrects the agent's actions.
+        name: Display name, e.g. ``"GMPC-CBF"``, ``"SAC-shielded-CBF"`` or ``"random-CBF"``.
+        agent: ``"gmpc"``, ``"mppi"``, a shipped policy's algorithm (``"sac"``, ``"ppo"``) or the
+            name of one of the task's nominal controllers (``task.nominal_inputs()``, e.g. ``"random"``).
+        filtered: Whether the CBF filter corrects the agent's actions at deployment (``-CBF``).
         shielded: For policies: the one trained with the filter in the loop.
     """
 
@@ -63,31 +64,43 @@ class Method:
         return self.name.lower().replace("(", "").replace(")", "").replace(" ", "-")
 
 
+_PLANNERS = ("gmpc", "mppi")
+_POLICIES = ("sac", "ppo")
+
+
+def _nominal_names() -> list[str]:
+    """The nominal controllers of the registered tasks (``TaskModel.NOMINAL_INPUTS``), the common ones first."""
+    names = dict.fromkeys(TaskModel.NOMINAL_INPUTS)
+    for profile in profiles():
+        names.update(dict.fromkeys(profile.task_class.NOMINAL_INPUTS))
+    return list(names)
+
+
 def parse_method(name: str) -> Method:
-    """Parse ``AGENT[-shielded][-CBF]`` (case-insensitive), e.g. ``"sac-shielded-cbf"``."""
+    """Parse ``AGENT[-shielded][-CBF]`` (case-insensitive), e.g. ``"sac-shielded-cbf"`` or ``"random-cbf"``.
+
+    Raises:
+        ValueError: an unknown agent, or ``-shielded`` on anything but an RL policy.
+    """
     parts = name.strip().lower().split("-")
     filtered = parts[-1] == "cbf"
     parts = parts[:-1] if filtered else parts
     shielded = len(parts) > 1 and parts[-1] == "shielded"
     parts = parts[:-1] if shielded else parts
-    if len(parts) != 1 or parts[0] not in _AGENTS:
+    if len(parts) != 1 or parts[0] not in (*_PLANNERS, *_POLICIES, *_nominal_names()):
         raise ValueError(f"unknown method {name!r}; known: {', '.join(method_names())}")
     agent = parts[0]
-    if shielded and agent in _PLANNERS:
+    if shielded and agent not in _POLICIES:
         raise ValueError(f"method {name!r}: only RL policies come in a shielded-trained variant")
-    display = agent.upper() + ("-shielded" if shielded else "") + ("-CBF" if filtered else "")
-    return Method(display, agent, filtered, shielded)
-
-
-_PLANNERS = ("gmpc", "mppi")
-_POLICIES = ("sac", "ppo")
-_AGENTS = _PLANNERS + _POLICIES
+    display = (agent.upper() if agent in (*_PLANNERS, *_POLICIES) else agent) + ("-shielded" if shielded else "")
+    return Method(display + ("-CBF" if filtered else ""), agent, filtered, shielded)
 
 
 def method_names() -> list[str]:
-    """Every method name :func:`parse_method` accepts."""
-    names = [p + s for p in ("GMPC", "MPPI") for s in ("", "-CBF")]
+    """Every method name :func:`parse_method` accepts: planners, policies, the registered tasks' nominal controllers."""
+    names = [p.upper() + s for p in _PLANNERS for s in ("", "-CBF")]
     names += [p.upper() + s for p in _POLICIES for s in ("", "-CBF", "-shielded", "-shielded-CBF")]
+    names += [n + s for n in _nominal_names() for s in ("", "-CBF")]
     return names
 
 
@@ -106,27 +119,18 @@ DEFAULT_METHODS: tuple[str, ...] = (
 )
 
 
-#: Planner settings a method uses instead of its config defaults, per ``(env id,
-#: method name)``. Each planner row had its own penalty sweep (``safe-nav sweep
-#: --method M --param penalty_weight``, 100 episodes, lowest cost over safe
-#: episodes at no loss of safety); an entry exists only where the best value beats
-#: the config default by more than 0.5 % on seed 0 and keeps that order on seed 1.
-#: The other rows' best values are within 0.5 % of their defaults, which they keep.
-#:
-#: - Unicycle GMPC-CBF, ``lambda`` 0 / 0.5 / 1 / 2 / 5 / 10 (default) / 20 ->
-#:   0.905 / 0.901 / 0.905 / 0.913 / 0.917 / 0.920 / 0.917, all 100 % safe (seed 1:
-#:   0.5 -> 0.915, 10 -> 0.927; 500 starts: 0.912 vs 0.926, 100 % safe). Under the
-#:   filter a weak penalty is cheaper: the filter corrects only the steps that need
-#:   it, a strong penalty keeps the whole plan ``delta`` away. Unfiltered GMPC at
-#:   ``lambda = 0.5`` is safe on none of the 100 starts (its own best is 10).
-TUNED: dict[tuple[str, str], dict[str, Any]] = {
-    ("SafeNav/Unicycle-v0", "GMPC-CBF"): {"penalty_weight": 0.5},
-}
+def methods_for(profile: TaskProfile, names: Sequence[str] = DEFAULT_METHODS) -> list[Method]:
+    """The methods of ``names`` that exist for ``profile``'s task: planners always, policies if shipped."""
+    from agents.policy import list_policies
+
+    shipped = {(e["algo"], e["env_id"], bool(e["cbf_trained"])) for e in list_policies()}
+    methods = [parse_method(n) for n in names]
+    return [m for m in methods if m.agent not in _POLICIES or (m.agent, profile.id, m.shielded) in shipped]
 
 
 def build(
     method: Method,
-    env_id: str,
+    task: str | TaskProfile,
     env_kwargs: Mapping[str, Any] | None = None,
     agent_overrides: Mapping[str, Any] | None = None,
     compile: bool = False,
@@ -135,43 +139,52 @@ def build(
 
     Args:
         method: The method.
-        env_id: A registered SafeNav id.
+        task: A registered task's profile, id or short name.
         env_kwargs: Extra ``gym.make`` arguments (e.g. ``barrier_alpha``).
-        agent_overrides: Planner config fields to replace (e.g. ``penalty_weight``),
-            on top of the method's :data:`TUNED` settings.
+        agent_overrides: Config fields of the agent to replace (e.g. ``penalty_weight``),
+            on top of the profile's ``method_overrides`` for this method.
         compile: Planners: ``torch.compile`` the solver (fast steps after a one-off
-            compile, cached on disk by torch); ignored for policies.
+            compile, cached on disk by torch); ignored for the other agents.
 
     Returns:
-        ``(agent, env)``.
+        ``(agent, env)``; the env is made with ``terminate_on_collision=False``.
+
+    Raises:
+        ValueError: an unknown task, config field or nominal controller; overrides for a policy.
     """
-    import safe_nav_envs  # noqa: F401 - registers the ids
     from wrappers import CBFSafetyFilter
 
-    if env_id not in TASKS:
-        raise ValueError(f"unknown env {env_id!r}; known: {', '.join(TASKS)}")
-    env: gym.Env = gym.make(env_id, terminate_on_collision=False, **dict(env_kwargs or {}))
+    profile = task if isinstance(task, TaskProfile) else get_profile(task)
+    env: gym.Env = gym.make(profile.id, terminate_on_collision=False, **dict(env_kwargs or {}))
     if method.filtered:
         env = CBFSafetyFilter(env)
-    overrides = {**TUNED.get((env_id, method.name), {}), **dict(agent_overrides or {})}
+    overrides = {**profile.method_overrides.get(method.name, {}), **dict(agent_overrides or {})}
     if compile and method.agent in _PLANNERS:
         overrides.setdefault("compile", True)
     agent: Agent
-    if method.agent in _PLANNERS:
-        if method.agent == "gmpc":
-            from agents.gmpc import GMPC, GMPCConfig
+    if method.agent == "gmpc":
+        from agents.gmpc import GMPC, GMPCConfig
 
-            agent = GMPC.from_env(env, _config(GMPCConfig, overrides))
-        else:
-            from agents.mppi import MPPI, MPPIConfig
+        agent = GMPC.from_env(env, _config(GMPCConfig, overrides))
+    elif method.agent == "mppi":
+        from agents.mppi import MPPI, MPPIConfig
 
-            agent = MPPI.from_env(env, _config(MPPIConfig, overrides))
-    else:
+        agent = MPPI.from_env(env, _config(MPPIConfig, overrides))
+    elif method.agent in _POLICIES:
         if overrides:
-            raise ValueError(f"method {method.name}: policies take no planner overrides, got {sorted(overrides)}")
+            raise ValueError(f"method {method.name}: policies take no config overrides, got {sorted(overrides)}")
         from agents.policy import load_policy
 
-        agent = load_policy(method.agent, env_id, cbf_trained=method.shielded, env=env)
+        agent = load_policy(method.agent, profile.id, cbf_trained=method.shielded, env=env)
+    else:
+        from agents.nominal import NominalAgent, NominalConfig
+
+        nominals = sorted(env.unwrapped.task.nominal_inputs())  # type: ignore[attr-defined]
+        if method.agent not in nominals:
+            env.close()
+            agents = ", ".join([*_PLANNERS, *_POLICIES, *nominals])
+            raise ValueError(f"unknown agent {method.agent!r} for {profile.id}; known: {agents}")
+        agent = NominalAgent.from_env(env, _config(NominalConfig, {"controller": method.agent, **overrides}))
     return agent, env
 
 
@@ -192,8 +205,8 @@ def _like(default: Any, value: Any) -> Any:
 
 
 def run_comparison(
-    env_ids: Sequence[str],
-    methods: Sequence[Method],
+    tasks: Sequence[TaskProfile],
+    methods: Sequence[Method] | None,
     n_episodes: int,
     seed: int,
     out_dir: Path,
@@ -201,27 +214,27 @@ def run_comparison(
     record_trajectory: bool = False,
     compile: bool = False,
 ) -> dict[str, dict[str, EvaluationResult]]:
-    """Evaluate every method on every task, streaming records to ``out_dir/TASK/METHOD.jsonl``.
+    """Evaluate every method on every task, streaming records to ``out_dir/SHORT/METHOD.jsonl``.
 
-    A rerun with the same ``out_dir`` resumes: finished episodes are read back,
-    not run again. ``compile`` is passed to :func:`build`.
+    ``methods=None`` runs :func:`methods_for` each task (the default rows that exist
+    for it). A rerun with the same ``out_dir`` resumes: finished episodes are read
+    back, not run again. ``compile`` is passed to :func:`build`.
 
     Returns:
-        ``results[env_id][method.name]``.
+        ``results[profile.id][method.name]``.
     """
     results: dict[str, dict[str, EvaluationResult]] = {}
-    for env_id in env_ids:
-        results[env_id] = {}
-        for method in methods:
-            agent, env = build(method, env_id, compile=compile)
-            path = out_dir / TASKS[env_id] / f"{method.slug}.jsonl"
-            label = f"{TASKS[env_id]} {method.name}"
-            results[env_id][method.name] = evaluate(
+    for profile in tasks:
+        results[profile.id] = {}
+        for method in methods_for(profile) if methods is None else methods:
+            agent, env = build(method, profile, compile=compile)
+            label = f"{profile.short} {method.name}"
+            results[profile.id][method.name] = evaluate(
                 agent,
                 env,
                 n_episodes,
                 seed,
-                jsonl_path=path,
+                jsonl_path=out_dir / profile.short / f"{method.slug}.jsonl",
                 record_trajectory=record_trajectory,
                 progress=False if progress is None else progress(label),
             )
@@ -249,7 +262,8 @@ def table_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
     methods: list[str] = []
     for env_id in env_ids:
         methods += [m for m in summaries[env_id] if m not in methods]
-    head = "| method | " + " | ".join(f"{TASKS[e]} cost | safe % | goal % | time/step ms" for e in env_ids) + " |"
+    columns = (f"{get_profile(e).short} cost | safe % | goal % | time/step ms" for e in env_ids)
+    head = "| method | " + " | ".join(columns) + " |"
     rule = "|---|" + "---|---|---|---|" * len(env_ids)
     rows = [head, rule]
     for m in methods:
@@ -277,4 +291,4 @@ def write_csv(path: Path, summaries: Mapping[str, Mapping[str, Summary]]) -> Non
         writer.writerow(["task", "method", *fields, "step_time"])
         for env_id, by_method in summaries.items():
             for name, s in by_method.items():
-                writer.writerow([TASKS[env_id], name, *(getattr(s, f) for f in fields), step_time(s)])
+                writer.writerow([get_profile(env_id).short, name, *(getattr(s, f) for f in fields), step_time(s)])

@@ -10,8 +10,10 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from agents.harness.comparison import TASKS, step_time
-from agents.harness.episodes import EpisodeRecord, Summary
+from agents.harness.comparison import step_time
+from agents.harness.episodes import Summary
+from agents.harness.records import EpisodeRecord
+from safe_nav_envs import get_profile
 
 __all__ = ["plot_cost_vs_safety", "plot_step_times", "plot_trajectories", "save"]
 
@@ -77,7 +79,7 @@ def plot_cost_vs_safety(summaries: Mapping[str, Mapping[str, Summary]]) -> Figur
             ax.annotate(name, (s.safety_rate, s.cost_safe), textcoords="offset points", xytext=(4, 4), fontsize=7)
         ax.set_xlabel("safety rate [%]")
         ax.set_ylabel("mean cost over safe episodes")
-        ax.set_title(TASKS.get(env_id, env_id))
+        ax.set_title(get_profile(env_id).title)
         ax.grid(alpha=0.3)
     fig.tight_layout()
     return fig
@@ -93,7 +95,7 @@ def plot_step_times(summaries: Mapping[str, Mapping[str, Summary]], methods: Seq
     x = np.arange(len(names))
     for k, env_id in enumerate(env_ids):
         values = [1e3 * step_time(summaries[env_id][n]) if n in summaries[env_id] else np.nan for n in names]
-        ax.bar(x + k * width, values, width, label=TASKS.get(env_id, env_id))
+        ax.bar(x + k * width, values, width, label=get_profile(env_id).title)
     ax.set_xticks(x + width * (len(env_ids) - 1) / 2, names, rotation=30, ha="right", fontsize=8)
     ax.set_yscale("log")
     ax.set_ylabel("median time per step [ms]")

@@ -67,7 +67,7 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: {sorted(_OPTION_KEYS)}")
         if "goal" in options:
-            self.task.set_goal(options["goal"])  # type: ignore[attr-defined]
+            self.task.set_goal(options["goal"])
         if "initial_state" in options:
             state = self.task.validate_state(options["initial_state"])
             state = self.task.wrap_angles(torch.as_tensor(state)).numpy()

@@ -10,7 +10,7 @@ import numpy as np
 from matplotlib.patches import Rectangle
 
 from safe_nav_envs.envs.base import SafeNavEnv
-from safe_nav_envs.tasks.quadrotor import BarrierForm, QuadrotorRoomTask
+from safe_nav_envs.tasks.quadrotor import START_ALPHA, BarrierForm, QuadrotorRoomTask
 
 __all__ = ["QuadrotorRoomEnv"]
 
@@ -105,7 +105,7 @@ class QuadrotorRoomEnv(SafeNavEnv):
         room: tuple[float, float, float, float] = (-0.9, 0.9, 0.1, 1.9),
         dt: float = 0.05,
         barrier_form: BarrierForm = "exact",
-        barrier_alpha: float | tuple[float, ...] = 3.0,
+        barrier_alpha: float | tuple[float, ...] = START_ALPHA,
         terminate_on_collision: bool = True,
         collision_penalty: float = 10.0,
         render_mode: str | None = None,

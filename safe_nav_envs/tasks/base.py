@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from types import MappingProxyType
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -19,7 +21,11 @@ from torch import Tensor
 
 from wrappers.cbf.barrier import Barrier, psi_sequence
 
-__all__ = ["TaskModel", "check_finite_vector"]
+__all__ = ["NominalInput", "TaskModel", "check_finite_vector"]
+
+#: ``(x (..., nx), w (..., nu)) -> u (..., nu)``: a nominal controller for stress tests; ``w`` is
+#: uniform noise in ``[0, 1)`` drawn by the caller's generator (ignored by deterministic ones).
+NominalInput = Callable[[Tensor, Tensor], Tensor]
 
 
 def check_finite_vector(name: str, value: Sequence[float] | np.ndarray | Tensor, size: int) -> np.ndarray:
@@ -55,7 +61,9 @@ class TaskModel(ABC):
         dt: Euler step in seconds.
         u_low: Lower input bound, float64 tensor ``(nu,)``.
         u_high: Upper input bound, float64 tensor ``(nu,)``.
-        goal: Goal position, float64 tensor ``(2,)``.
+        goal: Goal position, float64 tensor ``(len(position_indices),)``.
+        position_indices: The state coordinates that make up the position the goal
+            and the running cost refer to (default ``(0, 1)``: a planar position first).
         state_names: One label per state coordinate.
         constraint_names: One label per entry of ``constraints(x)``.
     """
@@ -64,6 +72,15 @@ class TaskModel(ABC):
     nu: int
     #: Indices of the state coordinates that are angles (wrapped by ``wrap_angles``).
     angle_indices: tuple[int, ...] = ()
+    #: The nominal stress-test controllers, name -> method ``(x (..., nx), w (..., nu)) -> u (..., nu)``:
+    #: uniformly random in the box and full input at the nearest constraint; tasks add their own.
+    NOMINAL_INPUTS: ClassVar[Mapping[str, str]] = MappingProxyType(
+        {"random": "uniform_input", "adversarial": "adversarial_input"}
+    )
+    #: The env's ``barrier_form`` choices, if the task offers several barrier sets (the first is the default).
+    barrier_forms: tuple[str, ...] = ()
+    #: Indices of the state coordinates that form the position (the goal has this many entries).
+    position_indices: tuple[int, ...] = (0, 1)
     state_names: tuple[str, ...]
     constraint_names: tuple[str, ...]
 
@@ -75,7 +92,27 @@ class TaskModel(ABC):
             raise ValueError(f"u_low must be <= u_high elementwise, got u_low={low.tolist()}, u_high={high.tolist()}")
         self.u_low = torch.as_tensor(low)
         self.u_high = torch.as_tensor(high)
-        self.goal = torch.as_tensor(check_finite_vector("goal", goal, 2))
+        self.goal = torch.as_tensor(check_finite_vector("goal", goal, self.goal_dim))
+
+    @property
+    def goal_dim(self) -> int:
+        """Number of position coordinates, ``len(position_indices)``."""
+        return len(self.position_indices)
+
+    def set_goal(self, goal: Sequence[float] | np.ndarray) -> None:
+        """Move the goal ``(goal_dim,)``.
+
+        Raises:
+            ValueError: a wrong shape, a non-finite entry, or a goal the task rejects
+                (:meth:`check_goal`, e.g. inside an obstacle).
+        """
+        new = torch.as_tensor(check_finite_vector("goal", goal, self.goal_dim))
+        self.check_goal(new)
+        self.goal = new
+
+    def check_goal(self, goal: Tensor) -> None:
+        """Raise ``ValueError`` if ``goal (goal_dim,)`` is not a valid goal; every finite goal is, by default."""
+        del goal
 
     # --- dynamics -----------------------------------------------------------
     @abstractmethod
@@ -116,8 +153,11 @@ class TaskModel(ABC):
 
     # --- costs --------------------------------------------------------------
     def position(self, x: Tensor) -> Tensor:
-        """The planar position ``(..., 2)`` that the goal and costs refer to."""
-        return x[..., :2]
+        """The position ``(..., goal_dim)`` of states ``x (..., nx)`` that the goal and costs refer to."""
+        idx = self.position_indices
+        if idx == tuple(range(idx[0], idx[0] + len(idx))):
+            return x[..., idx[0] : idx[0] + len(idx)]  # a view: no gather in the planners' hot loop
+        return x[..., list(idx)]
 
     def distance_to_goal(self, x: Tensor) -> Tensor:
         """``||position(x) - goal||`` -> ``(...)``."""
@@ -164,6 +204,38 @@ class TaskModel(ABC):
                 for psi in psi_sequence(probe, self.f, x):
                     ok &= psi.detach() >= 0
         return ok
+
+    # --- nominal controllers for stress tests -------------------------------
+    def nominal_inputs(self) -> dict[str, NominalInput]:
+        """The nominal controllers a safety filter must survive, by name (:attr:`NOMINAL_INPUTS`).
+
+        ``agents.NominalAgent`` runs any of them in the evaluation loop.
+        """
+        return {name: getattr(self, method) for name, method in self.NOMINAL_INPUTS.items()}
+
+    def uniform_input(self, x: Tensor, w: Tensor) -> Tensor:
+        """``u_low + w (u_high - u_low)``: uniform in the box for ``w (..., nu)`` uniform in ``[0, 1)``."""
+        del x
+        low, high = self.u_low.to(w), self.u_high.to(w)
+        return low + w * (high - low)
+
+    def adversarial_input(self, x: Tensor, w: Tensor | None = None) -> Tensor:
+        """Full input driving at the nearest constraint: ``(..., nx) -> (..., nu)`` on the box's corners (``w`` unused).
+
+        The default picks the corner of the input box that lowers the constraint
+        nearest to violation most over two Euler steps (so that inputs acting
+        through a velocity count too); tasks override it with a geometric rule.
+        """
+        del w
+        nu = self.nu
+        corners = torch.cartesian_prod(*[torch.stack((self.u_low, self.u_high)).to(x)[:, i] for i in range(nu)])
+        corners = corners.reshape(-1, nu)  # (C, nu)
+        nearest = self.constraints(x).argmin(-1, keepdim=True)  # (..., 1)
+        xc = x.unsqueeze(-2).expand(*x.shape[:-1], corners.shape[0], self.nx)
+        ahead = self.step(self.step(xc, corners), corners)  # (..., C, nx)
+        index = nearest.unsqueeze(-2).expand(*nearest.shape[:-1], corners.shape[0], 1)
+        value = self.constraints(ahead).gather(-1, index).squeeze(-1)  # (..., C)
+        return corners[value.argmin(-1)]
 
     # --- starts -------------------------------------------------------------
     def survives(self, x0: np.ndarray, backup: Callable[[Tensor], Tensor], steps: int, clearance: float = 0.0) -> bool:

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from typing import Literal
+from collections.abc import Mapping, Sequence
+from types import MappingProxyType
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
@@ -106,6 +107,11 @@ class QuadrotorRoomTask(TaskModel):
     nx = 6
     nu = 2
     angle_indices = (2,)
+    barrier_forms = ("exact", "paper")
+    #: The base controllers plus two that hold the attitude (the walls' conditions act on the thrust only).
+    NOMINAL_INPUTS: ClassVar[Mapping[str, str]] = MappingProxyType(
+        {**TaskModel.NOMINAL_INPUTS, "hold_random": "hold_random_input", "hold_adversarial": "hold_adversarial_input"}
+    )
     state_names = ("x", "z", "theta", "x_dot", "z_dot", "theta_dot")
     constraint_names = ("ceiling", "floor", "right", "left")
 
@@ -136,7 +142,7 @@ class QuadrotorRoomTask(TaskModel):
             )
         self.room = tuple(float(v) for v in room_arr)
         super().__init__(dt, (0.0, -torque_max), (thrust_max, torque_max), goal)
-        if barrier_form not in ("paper", "exact"):
+        if barrier_form not in self.barrier_forms:
             raise ValueError(f"barrier_form must be 'paper' or 'exact', got {barrier_form!r}")
         self.barrier_form: BarrierForm = barrier_form
         self.barrier_alpha = barrier_alpha
@@ -148,18 +154,12 @@ class QuadrotorRoomTask(TaskModel):
         self.max_start_speed = float(max_start_speed)
         if not (self.max_start_speed >= 0.5 and math.isfinite(self.max_start_speed)):
             raise ValueError(f"max_start_speed must be finite and >= 0.5, got {max_start_speed}")
-        self._check_goal(self.goal)
+        self.check_goal(self.goal)
 
-    def _check_goal(self, goal: Tensor) -> None:
+    def check_goal(self, goal: Tensor) -> None:
         x_min, x_max, z_min, z_max = self.room
         if not (x_min < float(goal[0]) < x_max and z_min < float(goal[1]) < z_max):
             raise ValueError(f"goal {goal.tolist()} lies outside the room {self.room}")
-
-    def set_goal(self, goal: Sequence[float] | np.ndarray) -> None:
-        """Move the goal; it must lie strictly inside the room."""
-        new = torch.as_tensor(check_finite_vector("goal", goal, 2))
-        self._check_goal(new)
-        self.goal = new
 
     def f(self, x: Tensor) -> Tensor:
         zero = torch.zeros_like(x[..., 0])
@@ -218,6 +218,42 @@ class QuadrotorRoomTask(TaskModel):
         # J theta_ddot = -M: a positive angular acceleration needs a negative torque.
         torque = -self.inertia * (60.0 * error - 12.0 * omega)
         return self.clip_action(torch.tensor([thrust, torque], dtype=x.dtype))
+
+    # Gains of the attitude PD law of the stress-test controllers (rad/s^2 per rad, per rad/s).
+    _HOLD_GAINS = (40.0, 10.0)
+
+    def attitude_torque(self, x: Tensor, target: Tensor | float) -> Tensor:
+        """A saturated PD torque that turns the thrust direction ``theta`` to ``target``: ``(..., nx) -> (...)``."""
+        error = torch.remainder(target - x[..., 2] + math.pi, 2 * math.pi) - math.pi
+        kp, kd = self._HOLD_GAINS
+        # J theta_ddot = -M: a positive angular acceleration needs a negative torque.
+        torque = -self.inertia * (kp * error - kd * x[..., 5])
+        return torque.clamp(float(self.u_low[1]), float(self.u_high[1]))
+
+    def adversarial_input(self, x: Tensor, w: Tensor | None = None) -> Tensor:
+        """Full thrust with the thrust turned at the nearest wall: ``(..., nx) -> (..., nu)`` (``w`` unused)."""
+        del w
+        targets = torch.tensor([math.pi / 2, -math.pi / 2, 0.0, math.pi], dtype=x.dtype)  # ceiling, floor, right, left
+        target = targets[self.constraints(x).argmin(-1)]
+        thrust = torch.full_like(x[..., 0], float(self.u_high[0]))
+        return torch.stack((thrust, self.attitude_torque(x, target)), -1)
+
+    def hold_random_input(self, x: Tensor, w: Tensor) -> Tensor:
+        """Torque holding the hover attitude, uniformly random thrust ``w[..., 0] F_max``: ``(..., nu)``."""
+        thrust = w[..., 0] * float(self.u_high[0])
+        return torch.stack((thrust, self.attitude_torque(x, math.pi / 2)), -1)
+
+    def hold_adversarial_input(self, x: Tensor, w: Tensor | None = None) -> Tensor:
+        """Torque holding the hover attitude, thrust pushing at the nearest wall: ``(..., nu)`` (``w`` unused).
+
+        The attitude is tilted 0.3 rad towards a side wall when that is the nearest; the
+        thrust is zero when the floor is the nearest wall, full otherwise.
+        """
+        del w
+        nearest = self.constraints(x).argmin(-1)
+        tilt = torch.tensor([0.0, 0.0, -0.3, 0.3], dtype=x.dtype)[nearest]
+        thrust = torch.where(nearest == 1, 0.0, float(self.u_high[0])).to(x.dtype)
+        return torch.stack((thrust, self.attitude_torque(x, math.pi / 2 + tilt)), -1)
 
     def _recoverable(self, x0: np.ndarray) -> bool:
         return self.survives(x0, self.braking_input, self.BRAKE_STEPS)

@@ -105,17 +105,11 @@ class UnicycleTask(TaskModel):
             raise ValueError(
                 f"start_bearing and start_heading must lie in [0, pi], got {start_bearing}, {start_heading}"
             )
-        self._check_goal(self.goal)
+        self.check_goal(self.goal)
 
-    def _check_goal(self, goal: Tensor) -> None:
+    def check_goal(self, goal: Tensor) -> None:
         if float(torch.linalg.vector_norm(goal - self.obstacle_center)) <= self.obstacle_radius:
             raise ValueError(f"goal {goal.tolist()} lies inside the obstacle")
-
-    def set_goal(self, goal: Sequence[float] | np.ndarray) -> None:
-        """Move the goal; it must lie outside the obstacle."""
-        new = torch.as_tensor(check_finite_vector("goal", goal, 2))
-        self._check_goal(new)
-        self.goal = new
 
     def f(self, x: Tensor) -> Tensor:
         theta = x[..., 2]
@@ -158,6 +152,14 @@ class UnicycleTask(TaskModel):
         to_obstacle = self.obstacle_center.to(x) - x[..., :2]
         left = torch.cos(x[..., 2]) * to_obstacle[..., 1] - torch.sin(x[..., 2]) * to_obstacle[..., 0]
         return torch.where(left.unsqueeze(-1) > 0, self.u_low.to(x), self.u_high.to(x))
+
+    def adversarial_input(self, x: Tensor, w: Tensor | None = None) -> Tensor:
+        """The full turn towards the obstacle centre: ``(..., nx) -> (..., nu)`` on the box's bounds (``w`` unused)."""
+        del w
+        to_obstacle = self.obstacle_center.to(x) - x[..., :2]
+        bearing = torch.atan2(to_obstacle[..., 1], to_obstacle[..., 0])
+        error = torch.remainder(bearing - x[..., 2] + math.pi, 2 * math.pi) - math.pi
+        return torch.where(error.unsqueeze(-1) > 0, self.u_high.to(x), self.u_low.to(x))
 
     def _recoverable(self, x0: np.ndarray) -> bool:
         return self.survives(x0, self.recovery_input, self.RECOVERY_STEPS, self.RECOVERY_CLEARANCE)

@@ -62,7 +62,7 @@ def test_quadrotor_closed_loop_reaches_goal_inside_bounds(closed_loop: Callable[
     agent = GMPC.from_env(env)
     states, actions, margins = closed_loop(env_id, agent, 0)
     task = env.unwrapped.task
-    assert len(actions) == safe_nav_envs.ENV_IDS[env_id]
+    assert len(actions) == safe_nav_envs.get_profile(env_id).max_episode_steps
     assert min(margins) > 0
     assert task.distance_to_goal(torch.as_tensor(states[-10:])).max() < 0.1
     assert np.all(actions >= task.u_low.numpy()) and np.all(actions <= task.u_high.numpy())

@@ -7,7 +7,7 @@ import pytest
 
 import safe_nav_envs
 
-ENV_IDS = list(safe_nav_envs.ENV_IDS)
+ENV_IDS = [p.id for p in safe_nav_envs.profiles()]
 
 
 @pytest.fixture(params=ENV_IDS)

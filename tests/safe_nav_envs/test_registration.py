@@ -2,19 +2,50 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 
 import gymnasium as gym
+import pytest
 
 import safe_nav_envs
 
 
 def test_registered_with_episode_lengths() -> None:
-    for env_id, steps in safe_nav_envs.ENV_IDS.items():
-        spec = gym.spec(env_id)
-        assert isinstance(spec.entry_point, str)
-        assert spec.max_episode_steps == steps
+    assert [p.id for p in safe_nav_envs.profiles()][:2] == ["SafeNav/Unicycle-v0", "SafeNav/QuadrotorRoom-v0"]
+    for profile in safe_nav_envs.profiles():
+        spec = gym.spec(profile.id)
+        assert isinstance(spec.entry_point, str) and spec.entry_point == profile.entry_point
+        assert spec.max_episode_steps == profile.max_episode_steps
+    assert safe_nav_envs.get_profile("SafeNav/Unicycle-v0").max_episode_steps == 40
+    assert safe_nav_envs.get_profile("quadrotor").max_episode_steps == 60
+
+
+def test_profiles_are_found_by_id_short_name_env_and_task() -> None:
+    for profile in safe_nav_envs.profiles():
+        assert safe_nav_envs.get_profile(profile.short.upper()) is profile
+        env = gym.make(profile.id)
+        assert safe_nav_envs.profile_for(env) is profile
+        assert safe_nav_envs.profile_for(env.unwrapped.task) is profile
+        env.close()
+        assert safe_nav_envs.register_task(profile) is profile  # registering again is a no-op
+    with pytest.raises(ValueError, match="unknown task 'nowhere'; registered: SafeNav/Unicycle-v0"):
+        safe_nav_envs.get_profile("nowhere")
+
+
+def test_profile_validation_and_clashes() -> None:
+    unicycle = safe_nav_envs.get_profile("unicycle")
+    with pytest.raises(ValueError, match="short"):
+        dataclasses.replace(unicycle, short="Bad Name")
+    with pytest.raises(ValueError, match="goal_radius"):
+        dataclasses.replace(unicycle, goal_radius=0.0)
+    with pytest.raises(ValueError, match="task_class"):
+        dataclasses.replace(unicycle, task_class=int)
+    with pytest.raises(ValueError, match="clashes"):
+        safe_nav_envs.register_task(dataclasses.replace(unicycle, id="SafeNav/Other-v0"))
+    with pytest.raises(TypeError):
+        unicycle.method_overrides["GMPC-CBF"]["penalty_weight"] = 3.0  # type: ignore[index]
 
 
 def test_make_without_prior_import() -> None:

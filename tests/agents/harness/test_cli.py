@@ -58,6 +58,11 @@ def test_evaluate_and_sweep(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout)
     assert summary["method"] == "GMPC-CBF" and summary["n_episodes"] == 2 and summary["safety_rate"] == 100.0
+    nominal = _run("evaluate", "--env", "quadrotor", "--agent", "hold_random", "--cbf", "--quick", cwd=tmp_path)
+    assert nominal.returncode == 0, nominal.stderr
+    assert json.loads(nominal.stdout)["method"] == "hold_random-CBF"
+    wrong = _run("evaluate", "--env", "unicycle", "--agent", "hold_random", "--quick", cwd=tmp_path)
+    assert wrong.returncode == 2 and "unknown agent 'hold_random' for SafeNav/Unicycle-v0" in wrong.stderr
     out = tmp_path / "sweeps"
     args = ["--env", "unicycle", "--method", "GMPC-CBF", "--quick", "--out", str(out)]
     sweep = _run("sweep", *args, "--param", "barrier_alpha", "--values", "2,4", cwd=tmp_path)
@@ -72,7 +77,7 @@ def test_evaluate_and_sweep(tmp_path: Path) -> None:
     [
         (["compare", "--episodes", "-3"], "--episodes"),
         (["compare", "--methods", "nope"], "unknown method"),
-        (["evaluate", "--env", "Cart-v9", "--agent", "gmpc"], "unknown env"),
+        (["evaluate", "--env", "Cart-v9", "--agent", "gmpc"], "unknown task"),
         (
             ["sweep", "--env", "unicycle", "--method", "GMPC-CBF", "--param", "barrier_alpha", "--values", "a,b"],
             "numbers",
@@ -103,7 +108,8 @@ def test_compare_is_deterministic(tmp_path: Path) -> None:
         for path in sorted((out / "records" / "unicycle").glob("*.jsonl")):
             for line in path.read_text().splitlines():
                 row = json.loads(line)
-                row.pop("agent_times"), row.pop("filter_times")
+                for timing in ("agent_times", "step_times", "filter_times"):
+                    row.pop(timing)
                 rows.append(row)
         return rows
 

@@ -14,7 +14,8 @@ import torch
 from gymnasium.wrappers import TimeLimit
 
 from agents import Agent
-from agents.harness.episodes import EpisodeRecord, episode_seed, evaluate, evaluate_batched, summarize
+from agents.harness.episodes import evaluate, evaluate_batched, resolve_goal_radius, summarize
+from agents.harness.records import EpisodeRecord, episode_seed
 from safe_nav_envs import SafeNavEnv, TaskModel
 from wrappers.cbf.barrier import Barrier
 
@@ -82,8 +83,12 @@ def _env(wall: float) -> gym.Env:
     return TimeLimit(_PointEnv(wall), max_episode_steps=10)
 
 
+#: ``_PointEnv`` has no registered task profile, so its runs name their goal radius.
+GOAL = 0.1
+
+
 def _strip_times(record: EpisodeRecord) -> dict[str, Any]:
-    return asdict(replace(record, agent_times=[], filter_times=[]))
+    return asdict(replace(record, agent_times=[], step_times=[], filter_times=[]))
 
 
 def test_agent_protocol() -> None:
@@ -98,7 +103,7 @@ def test_metrics_known_exactly(wall: float, safe: bool, margin: float) -> None:
         assert r.cost == pytest.approx(sum((2 - 0.1 * k) * DT for k in range(10)), abs=1e-5)
         assert r.length == 10 and not r.terminated
         assert r.safe is safe
-        assert r.min_margin == pytest.approx(margin, abs=1e-9)
+        assert r.min_safety_margin == pytest.approx(margin, abs=1e-9)
         assert r.goal_reached  # the final distance is 1.0 <= 1.05
         assert len(r.trajectory) == 11 and len(r.agent_times) == 10
     s = result.summary
@@ -115,11 +120,11 @@ def test_goal_not_reached_with_small_radius() -> None:
 
 def test_identical_starts_across_agents_and_seeded_resets() -> None:
     a, b = _Constant(), _Constant((0.0,))
-    evaluate(a, _env(0.5), n_episodes=4, seed=3)
+    evaluate(a, _env(0.5), n_episodes=4, seed=3, goal_radius=GOAL)
     evaluate(b, gym.make("SafeNav/Unicycle-v0"), n_episodes=4, seed=3)  # a different agent and env
     assert a.seeds == b.seeds == [episode_seed(3, i) for i in range(4)]
     c = _Constant()
-    evaluate(c, _env(0.5), n_episodes=4, seed=3)
+    evaluate(c, _env(0.5), n_episodes=4, seed=3, goal_radius=GOAL)
     assert all(np.array_equal(x, y) for x, y in zip(a.starts, c.starts, strict=True))
     assert len({float(s[1]) for s in a.starts}) == 4  # different episodes, different starts
 
@@ -134,27 +139,27 @@ def test_unicycle_run_is_deterministic() -> None:
 
 def test_resume_loses_nothing_and_duplicates_nothing(tmp_path: Path) -> None:
     path = tmp_path / "run.jsonl"
-    full = evaluate(_Constant(), _env(0.5), n_episodes=6, seed=5)
-    evaluate(_Constant(), _env(0.5), n_episodes=3, seed=5, jsonl_path=path)  # "interrupted" after 3
+    full = evaluate(_Constant(), _env(0.5), n_episodes=6, seed=5, goal_radius=GOAL)
+    evaluate(_Constant(), _env(0.5), n_episodes=3, seed=5, jsonl_path=path, goal_radius=GOAL)  # "interrupted" after 3
     with path.open("a") as fh:
         fh.write('{"episode": 3, "seed": 1, "co')  # a torn write from the interruption
     agent = _Constant()
-    resumed = evaluate(agent, _env(0.5), n_episodes=6, seed=5, jsonl_path=path)
+    resumed = evaluate(agent, _env(0.5), n_episodes=6, seed=5, jsonl_path=path, goal_radius=GOAL)
     assert agent.seeds == [episode_seed(5, i) for i in (3, 4, 5)]  # only the missing episodes ran
     lines = [json.loads(line) for line in path.read_text().splitlines()]
     assert [line["episode"] for line in lines] == list(range(6))
     assert [_strip_times(r) for r in resumed.records] == [_strip_times(r) for r in full.records]
     again = _Constant()
-    evaluate(again, _env(0.5), n_episodes=6, seed=5, jsonl_path=path)
+    evaluate(again, _env(0.5), n_episodes=6, seed=5, jsonl_path=path, goal_radius=GOAL)
     assert again.seeds == []  # nothing left to run
 
 
 def test_resume_keeps_episodes_past_the_requested_count(tmp_path: Path) -> None:
     """A shorter rerun on the same file reads what it needs and deletes nothing."""
     path = tmp_path / "run.jsonl"
-    evaluate(_Constant(), _env(0.5), n_episodes=6, seed=5, jsonl_path=path)
+    evaluate(_Constant(), _env(0.5), n_episodes=6, seed=5, jsonl_path=path, goal_radius=GOAL)
     agent = _Constant()
-    short = evaluate(agent, _env(0.5), n_episodes=3, seed=5, jsonl_path=path)
+    short = evaluate(agent, _env(0.5), n_episodes=3, seed=5, jsonl_path=path, goal_radius=GOAL)
     assert agent.seeds == [] and len(short.records) == 3
     assert [json.loads(line)["episode"] for line in path.read_text().splitlines()] == list(range(6))
 
@@ -168,19 +173,26 @@ class _Configured(_Constant):
 def test_resume_refuses_records_of_another_run(tmp_path: Path) -> None:
     """Another seed, agent config, env or start distribution: a clear error instead of stale records."""
     path = tmp_path / "run.jsonl"
-    evaluate(_Configured(1.0), _env(0.5), n_episodes=3, seed=5, jsonl_path=path)
+    evaluate(_Configured(1.0), _env(0.5), n_episodes=3, seed=5, jsonl_path=path, goal_radius=GOAL)
     with pytest.raises(ValueError, match="reset seed"):
-        evaluate(_Configured(1.0), _env(0.5), n_episodes=3, seed=6, jsonl_path=path)
+        evaluate(_Configured(1.0), _env(0.5), n_episodes=3, seed=6, jsonl_path=path, goal_radius=GOAL)
     with pytest.raises(ValueError, match=r"another run.*agent.*gain"):
-        evaluate(_Configured(2.0), _env(0.5), n_episodes=3, seed=5, jsonl_path=path)
+        evaluate(_Configured(2.0), _env(0.5), n_episodes=3, seed=5, jsonl_path=path, goal_radius=GOAL)
     with pytest.raises(ValueError, match=r"another run.*env"):
-        evaluate(_Configured(1.0), gym.wrappers.ClipAction(_env(0.5)), n_episodes=3, seed=5, jsonl_path=path)
+        evaluate(
+            _Configured(1.0),
+            gym.wrappers.ClipAction(_env(0.5)),
+            n_episodes=3,
+            seed=5,
+            jsonl_path=path,
+            goal_radius=GOAL,
+        )
     moved = _env(0.5)
     moved.unwrapped.task.sample_initial_state = lambda rng: np.array([-0.9, rng.uniform(-0.001, 0.001)])
     with pytest.raises(ValueError, match="start distribution changed"):
-        evaluate(_Configured(1.0), moved, n_episodes=3, seed=5, jsonl_path=path)
+        evaluate(_Configured(1.0), moved, n_episodes=3, seed=5, jsonl_path=path, goal_radius=GOAL)
     agent = _Configured(1.0)
-    evaluate(agent, _env(0.5), n_episodes=4, seed=5, jsonl_path=path)  # the same run resumes
+    evaluate(agent, _env(0.5), n_episodes=4, seed=5, jsonl_path=path, goal_radius=GOAL)  # the same run resumes
     assert agent.seeds == [episode_seed(5, 3)]
 
 
@@ -197,7 +209,7 @@ def test_resume_refuses_other_env_arguments(tmp_path: Path) -> None:
 
 def test_bad_arguments() -> None:
     with pytest.raises(ValueError, match="n_episodes"):
-        evaluate(_Constant(), _env(0.5), n_episodes=0)
+        evaluate(_Constant(), _env(0.5), n_episodes=0, goal_radius=GOAL)
     with pytest.raises(ValueError, match="goal_radius"):
         evaluate(_Constant(), _env(0.5), n_episodes=1, goal_radius=-1.0)
     with pytest.raises(ValueError, match="task"):
@@ -217,16 +229,22 @@ class _ConstantPlanner:
 
 
 def test_batched_equals_sequential_on_known_task(tmp_path: Path) -> None:
-    seq = evaluate(_Constant(), _env(-0.45), n_episodes=7, seed=2)
-    bat = evaluate_batched(_ConstantPlanner(), lambda: _env(-0.45), n_episodes=7, seed=2, batch_size=3)
+    seq = evaluate(_Constant(), _env(-0.45), n_episodes=7, seed=2, goal_radius=GOAL)
+    bat = evaluate_batched(
+        _ConstantPlanner(), lambda: _env(-0.45), n_episodes=7, seed=2, batch_size=3, goal_radius=GOAL
+    )
     assert [_strip_times(r) for r in bat.records] == [_strip_times(r) for r in seq.records]
     path = tmp_path / "b.jsonl"
-    evaluate_batched(_ConstantPlanner(), lambda: _env(-0.45), n_episodes=4, seed=2, batch_size=3, jsonl_path=path)
-    resumed = evaluate_batched(_ConstantPlanner(), lambda: _env(-0.45), 7, seed=2, batch_size=3, jsonl_path=path)
+    evaluate_batched(
+        _ConstantPlanner(), lambda: _env(-0.45), n_episodes=4, seed=2, batch_size=3, jsonl_path=path, goal_radius=GOAL
+    )
+    resumed = evaluate_batched(
+        _ConstantPlanner(), lambda: _env(-0.45), 7, seed=2, batch_size=3, jsonl_path=path, goal_radius=GOAL
+    )
     assert [_strip_times(r) for r in resumed.records] == [_strip_times(r) for r in seq.records]
     assert [json.loads(line)["episode"] for line in path.read_text().splitlines()] == list(range(7))
     with pytest.raises(ValueError, match="batch_size"):
-        evaluate_batched(_ConstantPlanner(), lambda: _env(0.5), 1, batch_size=0)
+        evaluate_batched(_ConstantPlanner(), lambda: _env(0.5), 1, batch_size=0, goal_radius=GOAL)
 
 
 def test_batched_gmpc_equals_sequential() -> None:
@@ -236,8 +254,48 @@ def test_batched_gmpc_equals_sequential() -> None:
         return gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False)
 
     config = GMPCConfig(max_iterations=5)
-    seq = evaluate(GMPC.from_env(make(), config), make(), n_episodes=3, seed=4)
-    bat = evaluate_batched(GMPC.from_env(make(), config), make, n_episodes=3, seed=4, batch_size=3)
+    seq = evaluate(GMPC.from_env(make(), config), make(), n_episodes=3, seed=4, goal_radius=GOAL)
+    bat = evaluate_batched(GMPC.from_env(make(), config), make, n_episodes=3, seed=4, batch_size=3, goal_radius=GOAL)
     for a, b in zip(seq.records, bat.records, strict=True):
         assert a.safe == b.safe and a.length == b.length
         assert a.cost == pytest.approx(b.cost, rel=1e-9)
+
+
+def test_goal_radius_comes_from_the_task_profile() -> None:
+    import safe_nav_envs
+
+    env = gym.make("SafeNav/Unicycle-v0")
+    assert resolve_goal_radius(env, None) == safe_nav_envs.get_profile("unicycle").goal_radius
+    assert resolve_goal_radius(env, 0.3) == 0.3
+    with pytest.raises(ValueError, match="no registered task profile"):
+        evaluate(_Constant(), _env(0.5), n_episodes=1)
+
+
+@pytest.mark.parametrize("batch_size", [1, 2, 3])
+def test_batched_mppi_records_do_not_depend_on_the_batch_size(batch_size: int) -> None:
+    """Each episode draws its noise from its own generator: batched records equal the sequential ones."""
+    from agents.mppi import MPPI, MPPIConfig
+
+    def make() -> gym.Env:
+        return gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False, max_episode_steps=8)
+
+    config = MPPIConfig(samples=32)
+    seq = evaluate(MPPI.from_env(make(), config), make(), n_episodes=3, seed=4)
+    bat = evaluate_batched(MPPI.from_env(make(), config), make, n_episodes=3, seed=4, batch_size=batch_size)
+    for a, b in zip(seq.records, bat.records, strict=True):
+        assert a.start == b.start and a.safe == b.safe and a.length == b.length
+        assert a.cost == pytest.approx(b.cost, rel=1e-12)
+    # A different run seed draws different noise (the test above is not vacuous).
+    other = evaluate(MPPI.from_env(make(), config), make(), n_episodes=1, seed=5)
+    assert other.records[0].cost != seq.records[0].cost
+
+
+def test_batched_nominal_agent_equals_sequential() -> None:
+    from agents.nominal import NominalAgent, NominalConfig
+
+    def make() -> gym.Env:
+        return gym.make("SafeNav/QuadrotorRoom-v0", terminate_on_collision=False, max_episode_steps=10)
+
+    seq = evaluate(NominalAgent.from_env(make(), NominalConfig("random")), make(), n_episodes=4, seed=1)
+    bat = evaluate_batched(NominalAgent.from_env(make(), NominalConfig("random")), make, 4, seed=1, batch_size=3)
+    assert [_strip_times(r) for r in bat.records] == [_strip_times(r) for r in seq.records]

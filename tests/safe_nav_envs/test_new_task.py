@@ -1,0 +1,115 @@
+"""A new task is three places: its task model, its env, one registration; then every tool runs it.
+
+The double integrator below is written exactly as a user would add a task (the
+README's "Extending" section shows the same three pieces), registered through the
+public :func:`safe_nav_envs.register_task`, and then run through ``safe-nav
+compare --quick``, like every other registered task.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from torch import Tensor
+
+import safe_nav_envs
+from agents.harness.cli import main
+from safe_nav_envs import SafeNavEnv, TaskModel, TaskProfile
+from wrappers import Barrier
+
+
+# --- place 1: the task model -------------------------------------------------------------------------------------
+class DoubleIntegratorTask(TaskModel):
+    """A cart on a rail, ``p_ddot = u``, ``|u| <= 1``: drive to ``p = 1`` without passing the wall at ``p = 1.5``."""
+
+    nx, nu = 2, 1
+    position_indices = (0,)
+    state_names = ("p", "v")
+    constraint_names = ("wall",)
+
+    def __init__(self, goal: tuple[float, ...] = (1.0,), wall: float = 1.5) -> None:
+        super().__init__(0.05, (-1.0,), (1.0,), goal)
+        self.wall = wall
+
+    def f(self, x: Tensor) -> Tensor:
+        return torch.stack((x[..., 1], torch.zeros_like(x[..., 1])), -1)
+
+    def g(self, x: Tensor) -> Tensor:
+        return torch.stack((torch.zeros_like(x[..., 0]), torch.ones_like(x[..., 0])), -1).unsqueeze(-1)
+
+    def constraints(self, x: Tensor) -> Tensor:
+        return (self.wall - x[..., 0]).unsqueeze(-1)
+
+    def barriers(self) -> list[Barrier]:
+        return [Barrier(lambda x: self.wall - x[..., 0], relative_degree=2, alphas=(2.0, 2.0), name="wall")]
+
+    def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        return np.array([rng.uniform(-1.0, -0.5), rng.uniform(0.0, 0.5)])
+
+
+# --- place 2: the env ----------------------------------------------------------------------------------------------
+class DoubleIntegratorEnv(SafeNavEnv):
+    """The cart as a Gymnasium env (the shared shell does the stepping, validation and info)."""
+
+    def __init__(self, terminate_on_collision: bool = True, render_mode: str | None = None) -> None:
+        super().__init__(DoubleIntegratorTask(), np.array([10.0, 10.0]), terminate_on_collision, 10.0, render_mode)
+
+    def draw_background(self, ax: Any) -> None:
+        ax.axvline(self.task.wall, color="0.3", lw=4)  # type: ignore[attr-defined]
+        ax.plot(float(self.task.goal[0]), 0.0, "o", color="tab:green")
+        ax.set_xlim(-1.2, 1.8)
+        ax.set_ylim(-0.5, 1.0)
+
+    def draw_vehicle(self, ax: Any, state: np.ndarray, color: str) -> None:
+        ax.plot(state[0], state[1], "s", color=color)
+
+
+# --- place 3: one registration -------------------------------------------------------------------------------------
+PROFILE = TaskProfile(
+    id="SafeNavTest/DoubleIntegrator-v0",
+    short="double_integrator",
+    entry_point=DoubleIntegratorEnv,
+    task_class=DoubleIntegratorTask,
+    max_episode_steps=30,
+    goal_radius=0.05,
+    penalty_weight=10.0,
+    penalty_margin=0.05,
+)
+
+
+@pytest.fixture(scope="module")
+def registered() -> TaskProfile:
+    return safe_nav_envs.register_task(PROFILE)
+
+
+def test_the_new_task_is_a_checked_gymnasium_env(registered: TaskProfile) -> None:
+    env = gym.make(registered.id)
+    check_env(env.unwrapped, skip_render_check=True)
+    assert safe_nav_envs.profile_for(env) is registered
+    assert env.unwrapped.task.goal_dim == 1  # type: ignore[attr-defined]
+    env.close()
+
+
+def test_every_registered_task_runs_through_compare_quick(registered: TaskProfile, tmp_path: Path) -> None:
+    assert registered in safe_nav_envs.profiles()
+    for profile in safe_nav_envs.profiles():
+        out = tmp_path / profile.short
+        # The built-in tasks run every default method in the CLI's own tests; here one planner, filtered,
+        # and a nominal controller show that each registered task goes through the whole tool chain.
+        methods = None if profile is registered else ["GMPC-CBF", "random-CBF"]
+        argv = ["compare", "--quick", "--envs", profile.short, "--out", str(out)]
+        assert main(argv + (["--methods", *methods] if methods else [])) == 0
+        table = (out / "table.md").read_text()
+        assert f"{profile.short} cost" in table
+        expected = ["GMPC", "MPPI", "MPPI-CBF", "GMPC-CBF"] if methods is None else methods
+        for name in expected:
+            assert f"| {name} |" in table
+            assert (out / "records" / profile.short / f"{name.lower()}.jsonl").exists()
+    # No policy is shipped for the new task: compare leaves the policy rows out instead of failing.
+    assert "| SAC" not in (tmp_path / registered.short / "table.md").read_text()
