@@ -16,8 +16,10 @@ def test_registered_with_episode_lengths() -> None:
     assert [p.id for p in safe_nav_envs.profiles()][:2] == ["SafeNav/Unicycle-v0", "SafeNav/QuadrotorRoom-v0"]
     for profile in safe_nav_envs.profiles():
         spec = gym.spec(profile.id)
-        assert isinstance(spec.entry_point, str) and spec.entry_point == profile.entry_point
+        assert spec.entry_point == profile.entry_point
         assert spec.max_episode_steps == profile.max_episode_steps
+    shipped = [safe_nav_envs.get_profile(i) for i in ("SafeNav/Unicycle-v0", "SafeNav/QuadrotorRoom-v0")]
+    assert all(isinstance(p.entry_point, str) for p in shipped)  # string entry points: lazy env imports
     assert safe_nav_envs.get_profile("SafeNav/Unicycle-v0").max_episode_steps == 40
     assert safe_nav_envs.get_profile("quadrotor").max_episode_steps == 60
 

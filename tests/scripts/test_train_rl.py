@@ -160,7 +160,13 @@ def test_ship_policy_writes_a_manifest_that_load_policy_reads(tmp_path: Path) ->
     assert entry["file"] == "unicycle_sac.pt" and entry["timesteps"] == 200
     assert entry["evaluation"]["unfiltered"]["episodes"] == 3
     assert entry["selected"]["which"] == "best periodic evaluation"
-    assert entry["evaluation"]["cbf_filtered"]["safety_rate"] == 100.0
+    assert entry["evaluation"]["filtered"]["safety_rate"] == 100.0
+    # The scores are the episode core's, on the comparison's env (episode_seed starts, the env's own cost).
+    assert entry["evaluation"]["terminate_on_collision"] is False
+    assert ship_policy.main(["--rescore", "--dest", str(dest), "--episodes", "2"]) == 0
+    (rescored,) = json.loads((dest / "manifest.json").read_text())["policies"]
+    assert rescored["evaluation"]["unfiltered"]["episodes"] == 2 and rescored["sha256"] == entry["sha256"]
+    assert rescored["reproduce"][-1].endswith("--rescore --episodes 2")
     agent = load_policy("sac", "SafeNav/Unicycle-v0", directory=dest)
     obs, _ = gym.make("SafeNav/Unicycle-v0").reset(seed=0)
     assert np.all(np.abs(agent.act(obs)) <= 4.0)
