@@ -58,7 +58,7 @@ class QuadrotorRoomEnv(SafeNavEnv):
     ``psi_1 = b_dot + alpha b >= 0``) are redrawn, and so are draws from which a
     simple braking controller (``task.braking_input``) hits a wall within 2 s:
     the barrier safe set alone admits starts no controller can save under the
-    input bounds. ``reset(options=...)``
+    input bounds (DECISIONS.md#quadrotor-start-distribution). ``reset(options=...)``
     accepts ``initial_state`` and ``goal`` (validated).
 
     ## Episode End
@@ -86,12 +86,11 @@ class QuadrotorRoomEnv(SafeNavEnv):
     (relative degree 2 in ``F``; ``barrier_form="exact"``, the default) or the
     paper's eq. 10 (relative degree 3, thrust held constant;
     ``barrier_form="paper"``), see :class:`~safe_nav_envs.tasks.QuadrotorRoomTask`.
-    The default is the measured safer one: with the CBF filter
-    (``wrappers.CBFSafetyFilter``), 200 episodes, attitude-holding torque and
-    random / wall-seeking thrust, 16.0 / 11.5 % safe with ``"exact"`` against
-    15.5 / 1.5 % with ``"paper"`` (0.0 / 3.5 % against 0.0 / 0.5 % for uniformly
-    random / wall-seeking actions). Neither guarantees safety here: both act on
-    the thrust only (details and numbers in the task model's docstring).
+    The default ``"exact"`` is the safer of the two under the CBF filter
+    (``wrappers.CBFSafetyFilter``) when the nominal input pushes at a wall, and
+    about as safe otherwise (DECISIONS.md#quadrotor-barrier-form). Neither
+    guarantees safety here: both act on the thrust only (see the task model's
+    docstring).
     """
 
     def __init__(

@@ -53,9 +53,10 @@ class UnicycleEnv(SafeNavEnv):
     ``psi_1 >= 0`` for the default gains ``alpha = (8, 8)``), so the filter's
     condition holds at every start, or if the full turn away from the obstacle
     (``task.recovery_input``) comes within 2 cm of it in 40 steps, so that every
-    start can be saved. Many starts need a hard turn at once: a planner that
-    hesitates hits the obstacle. ``reset(options={"initial_state": ..., "goal": ...})``
-    overrides the start and the goal (validated; unknown keys raise ``ValueError``).
+    start can be saved (DECISIONS.md#unicycle-start-distribution). Many starts
+    need a hard turn at once: a planner that hesitates hits the obstacle.
+    ``reset(options={"initial_state": ..., "goal": ...})`` overrides the start
+    and the goal (validated; unknown keys raise ``ValueError``).
 
     ## Episode End
     Terminated when the car enters the obstacle (``l(x) <= 0``) if

@@ -41,37 +41,24 @@ class QuadrotorRoomTask(TaskModel):
 
     - ``"paper"``: eq. 10, relative degree 3 with the thrust held constant over
       the derivatives (``F_dot = 0``), all gains ``alpha``; the condition is
-      affine in ``F`` and free of ``M``. (The printed eq. 10 has two sign slips,
-      see design.md; the autograd construction has neither.)
+      affine in ``F`` and free of ``M``. The printed eq. 10 has two sign slips
+      (the ceiling row's ``3 alpha (g - F sin(theta))`` term is printed with a
+      minus, and the left-wall row has a sign slip too); the autograd
+      construction has neither, and the tests check it against the corrected
+      closed form.
     - ``"exact"`` (default): the exact HOCBF of relative degree 2 in ``F``; it
       loses authority when ``cos`` (side walls) or ``sin`` (floor, ceiling) of
       ``theta`` vanishes.
 
-    Why ``"exact"`` is the default (measured with ``scripts/benchmark_filter.py``,
-    joint CBF-QP, ``alpha = 3``, 200 episodes of 60 steps from this start
-    distribution, seed 0; safe % paper / exact, unfiltered in brackets):
-
-    - uniformly random ``(F, M)``: 0.0 / 0.0 (0.0);
-    - adversarial, full thrust with the thrust turned at the nearest wall:
-      0.5 / 3.5 (0.0);
-    - torque holding the hover attitude, random thrust: 15.5 / 16.0 (3.5);
-    - torque holding the hover attitude (tilted 0.3 rad at a near side wall),
-      thrust pushing at the nearest wall: 1.5 / 11.5 (0.0);
-    - the QP is infeasible on 48-70 % / 35-49 % of the filtered steps, and the
-      exact conditions are cheaper (0.04 vs 0.10 ms per filter call).
-
-    The paper's sequential mode gives the same picture (15.5 / 15.5 and
-    1.5 / 12.5 for the two attitude-hold policies). Neither form is safe on its
-    own: both conditions act on ``F`` only, so they cannot undo a torque that
-    tips the vehicle, nor stop a horizontal drift at the hover attitude, where
-    ``cos(theta) = 0`` (nearly all remaining failures with the attitude-hold
-    policies are side-wall hits). Retuning ``alpha`` (2 or 5) did not change this
-    materially. Adding, for each wall, a barrier of relative degree 4 in ``M``
-    (``wrappers.Barrier(wall, 4, 3.0, frozen_input=True)``, linearised at the
-    nominal input) to the exact ones, same runs: 90.0 % (random), 38.5 %
-    (adversarial), 89.0 % and 46.0 % (attitude hold) safe, infeasible on 5-28 %
-    of the steps (``torque_aware_walls`` in the benchmark script). The paper's
-    MPC nominal, which plans the attitude, is what its 100 % relies on.
+    ``"exact"`` is the default because, under the filter, it is much safer than
+    ``"paper"`` when the nominal input pushes at a wall, about as safe (within a
+    few episodes in 200) otherwise, infeasible on fewer steps and cheaper per
+    call (DECISIONS.md#quadrotor-barrier-form). Neither form is safe on its own: both
+    conditions act on ``F`` only, so they cannot undo a torque that tips the
+    vehicle, nor stop a horizontal drift at the hover attitude, where
+    ``cos(theta) = 0``. Barriers of relative degree 4 in ``M`` per wall fix most
+    of that but are not shipped (DECISIONS.md#quadrotor-torque-aware-walls). The
+    paper's MPC nominal, which plans the attitude, is what its 100 % relies on.
 
     Initial states (``sample_initial_state``): position uniform in the room
     shrunk by ``start_margin``, ``theta = pi/2 + U(-0.3, 0.3)``, a velocity of
@@ -81,10 +68,10 @@ class QuadrotorRoomTask(TaskModel):
     ``START_ALPHA`` are redrawn (independent of ``barrier_alpha``, so that a
     sweep over the gains keeps the starts), and so are draws from which the
     braking controller :meth:`braking_input` hits a wall within
-    ``BRAKE_STEPS`` steps. The HOCBF safe set alone admits starts that no
-    controller can save under the input bounds (measured: 5 of 100 starts were
-    lost by every planner and policy, filtered or not); with the braking test
-    every start is recoverable, so a failure is the controller's, not the start's.
+    ``BRAKE_STEPS`` steps: the HOCBF safe set alone admits starts that no
+    controller can save under the input bounds, and with the braking test
+    every start is recoverable, so a failure is the controller's, not the
+    start's (DECISIONS.md#quadrotor-start-distribution).
 
     Args:
         goal: Goal position ``(2,)``; must lie strictly inside the room. The

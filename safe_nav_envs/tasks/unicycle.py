@@ -15,6 +15,8 @@ from wrappers.cbf.barrier import Barrier
 __all__ = ["START_ALPHA", "UnicycleTask"]
 
 #: Default class-K gains of the obstacle barrier; the start distribution is cut to their safe set.
+#: ``(8, 8)`` rather than ``(4, 4)`` so that the starts include hard, close approaches
+#: (DECISIONS.md#unicycle-start-distribution).
 START_ALPHA: tuple[float, float] = (8.0, 8.0)
 
 
@@ -42,16 +44,11 @@ class UnicycleTask(TaskModel):
     (the test does not use ``barrier_alpha``, so that a sweep over the gains
     keeps the starts), or if the full turn away from the obstacle
     (:meth:`recovery_input`) comes within ``RECOVERY_CLEARANCE`` of it within
-    ``RECOVERY_STEPS`` steps. Why both: with gains ``(4, 4)`` the safe set
-    starts head-on approaches at 0.57 m from the centre, where any planner
-    turns away in time (measured: GMPC and MPPI 100 % safe unfiltered); the
-    gains ``(8, 8)`` admit 0.36 m, closer than the 0.37 m a full turn needs
-    head-on, so their safe set holds starts nobody can save (measured: 7 of 100
-    lost by both filtered planners). The turn-away test removes them; its
-    clearance guards against the filter turning later than a full turn under the
-    input bound (filtered random and adversarial nominal actions lost: clearance
-    0 -> 1 of 300 each, 0.01 m -> 0 of 900, 0.02 m -> 0 of 1,500, and 0 of 500
-    GMPC-CBF and MPPI-CBF episodes).
+    ``RECOVERY_STEPS`` steps. Why both: the safe set of the default gains reaches
+    closer to the obstacle than a full turn can save (head-on), so the barrier
+    test alone admits starts nobody can save; the turn-away test removes them,
+    and its clearance covers a filter that turns later than the full turn
+    (gains, distances and loss counts: DECISIONS.md#unicycle-start-distribution).
 
     Args:
         goal: Goal position ``(2,)``; must lie outside the obstacle.
@@ -143,7 +140,8 @@ class UnicycleTask(TaskModel):
 
     #: Steps of the full turn away from the obstacle that a start must survive.
     RECOVERY_STEPS = 40
-    #: Clearance in m that the full turn away must keep from the obstacle.
+    #: Clearance in m that the full turn away must keep from the obstacle (default 0.02: the
+    #: smallest tried at which no filtered episode was lost, DECISIONS.md#unicycle-start-distribution).
     RECOVERY_CLEARANCE = 0.02
 
     def recovery_input(self, x: Tensor) -> Tensor:
