@@ -62,10 +62,9 @@ class GMPCConfig:
         tol_grad: A problem is converged when its gradient max norm (w.r.t.
             the tanh variables) is at most this.
         tol_change: ... or when one iteration changes its cost by at most
-            ``tol_change * (1 + |cost|)``. The speed/quality knob; measured on
-            the unicycle (100 starts, mean closed-loop cost; warm-started
-            evaluations per step, mean): 1e-4 -> 1.098, 3.9; 1e-5 -> 1.091, 4.7;
-            1e-6 -> 1.080, 7.7; a cold 40-iteration solve -> 1.081.
+            ``tol_change * (1 + |cost|)``. The speed/quality knob: smaller
+            values cost more evaluations per step for a lower closed-loop cost.
+            Default 1e-5, the middle of a sweep (DECISIONS.md#gmpc-tol-change).
         line_search_steps: Trial step sizes along the L-BFGS direction, all
             evaluated in one batched call ("batched" optimiser only).
         armijo_c1: Sufficient-decrease constant of the line search.
@@ -74,29 +73,29 @@ class GMPCConfig:
         warm_start_clamp: Bound on ``|Z|`` of the shifted warm start (and of a
             given initial plan), so that a saturated input (``tanh`` near +-1)
             keeps a usable gradient (``1 - tanh(1.5)^2 = 0.18``). The fallback
-            plan is the unclamped shift. Measured on the quadrotor (100 starts):
-            clamp 3.0 -> 87 % safe, cost 0.327; 2.0 -> 91 %, 0.329; 1.5 -> 94 %,
-            0.333; 1.0 -> 96 %, 0.346 (a plan stuck at a saturated torque spins
-            the vehicle up; a lower clamp frees it but costs bang-bang optimality).
+            plan is the unclamped shift. A plan stuck at a saturated torque spins
+            the quadrotor up; a lower clamp frees it but costs bang-bang
+            optimality. Default 1.5 (chosen by a sweep,
+            DECISIONS.md#gmpc-warm-start-clamp).
         reparam: Box reparametrisation, ``"tanh"`` (``U = mid + half tanh(Z)``)
             or ``"sin"`` (``U = mid + half sin(Z)``, no saturation plateau;
-            measured no better: quadrotor 92 % safe, cost 0.330).
+            no better in closed loop, DECISIONS.md#gmpc-reparam). Default ``"tanh"``.
         optimizer: ``"batched"`` (:mod:`agents.lbfgs`) or ``"torch"``
             (``torch.optim.LBFGS``, strong Wolfe, one problem at a time).
         compile: Compile the L-BFGS iterations with ``torch.compile`` ("batched"
-            only). The first solve per batch size pays the compile (about a
-            minute cold on 2 cores, a few seconds from inductor's on-disk
-            cache); afterwards an iteration is ~20x cheaper than eager.
+            only). The first solve per batch size pays the compile (minutes
+            cold, seconds from inductor's on-disk cache); afterwards a step is
+            much cheaper than eager (DECISIONS.md#planner-compile-time). Default
+            ``False``, so that tests and one-off runs do not wait for a compile.
         unroll: Iterations per compiled call (compiled path only); finished
             problems stay frozen, so this changes the result of neither path
             (the budget is rounded up to a multiple of ``unroll`` in both).
-            Measured on the unicycle (2 loaded cores): 1 -> 1.35 ms per step,
-            2 -> 2.2 ms, 3 -> 5.0 ms; the larger graphs compile and run slower.
+            Default 1: larger graphs compile and run slower
+            (DECISIONS.md#gmpc-unroll).
         num_threads: Intra-op threads while solving (set and restored around
-            each solve); ``None`` leaves torch's setting. The tensors are tiny,
-            so threads only add synchronisation, and on a shared machine they
-            contend (measured on 2 cores: eager solves ~2x slower with 2 threads,
-            one compiled iteration 4.1 ms instead of 0.16 ms).
+            each solve); ``None`` leaves torch's setting. Default 1: the tensors
+            are tiny, so more threads only add synchronisation, and on a shared
+            machine they contend (DECISIONS.md#planner-threads).
         dtype: Floating dtype of the optimisation.
     """
 

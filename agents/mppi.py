@@ -49,27 +49,18 @@ class MPPIConfig:
         horizon: Planning horizon ``H`` in steps (the paper: 20).
         samples: Number of sampled plans ``K`` per problem and iteration.
         temperature: The MPPI temperature: lower trusts the best samples more.
+            Default 0.03 (chosen by a sweep with ``noise_scale``,
+            DECISIONS.md#mppi-tuning).
         noise_scale: Standard deviation of the perturbation of each input as a
-            fraction of its half range ``(u_high - u_low) / 2``.
-
-    Tuning (closed loop, K = 1024, the default penalty; 100 episodes from the
-    evaluation loop's starts ``episode_seed(0, i)``; mean cost over safe
-    episodes and safety rate). Unicycle, temperature x noise:
-    0.01 x (0.25, 0.5, 1.0) -> 0.923 (91 %), 0.905 (95 %), 0.900 (98 %);
-    0.03 x ... -> 0.935 (91 %), 0.909 (95 %), 0.904 (98 %);
-    0.1 x ... -> 0.975 (82 %), 0.937 (92 %), 0.920 (97 %). Quadrotor: 0.03 x 0.5
-    -> 0.375 (100 %), 0.03 x 1.0 -> 0.375 (100 %), 0.01 x 1.0 -> 0.385 (100 %);
-    an earlier sweep on a wider start set found noise 0.25 clearly worse there
-    (0.517 vs 0.394 at temperature 0.1). Defaults: temperature 0.03, noise 1.0,
-    within 0.005 of the best on the unicycle and the best on the quadrotor.
+            fraction of its half range ``(u_high - u_low) / 2``. Default 1.0
+            (same sweep, DECISIONS.md#mppi-tuning).
         noise_sigma: Explicit per-input standard deviations ``(nu,)``; overrides
             ``noise_scale`` when given.
         control_cost: Add the information-theoretic control-cost term
             ``temperature * sum_t v_t' Sigma^-1 e_t`` to each sample's cost. Off by
             default: the SafeNav costs have no input term, and this one acts as
             an input penalty that changes the objective away from the one GMPC
-            minimises (measured on the unicycle at temperature 0.1 with an
-            earlier penalty: 22/50 safe with it, 49/50 without).
+            minimises, and it made MPPI less safe (DECISIONS.md#mppi-control-cost).
         include_nominal: Make sample 0 the unperturbed nominal plan, so the
             update can keep it when no perturbation is better.
         iterations: MPPI updates per control step (the standard is 1).
@@ -80,6 +71,7 @@ class MPPIConfig:
             (the noise is drawn eagerly from the generator, so seeding is
             unchanged). The first update per batch size pays the compile.
         num_threads: Intra-op threads while planning (set and restored); ``None`` leaves torch's.
+            Default 1, as for GMPC (DECISIONS.md#planner-threads).
         dtype: Floating dtype of the rollouts.
     """
 

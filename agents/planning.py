@@ -170,17 +170,15 @@ def compile_solver(fn: _F) -> _F:
     The compiled graph of one GMPC iteration is a single fused CPU kernel plus
     about 200 small buffer allocations, so it is bound by the wrapper code that
     allocates them, not by arithmetic. Inductor's ``cpp_wrapper`` does that in
-    C++ instead of Python: measured on the unicycle (one core, 8 line-search
-    trials) 188 -> 113 us per value-and-gradient call, GMPC 1.70 -> 1.26 ms and
-    MPPI 1.21 -> 1.15 ms per control step, for 7 s more compile from a cold cache.
+    C++ instead of Python, which makes both planners' steps cheaper for a few
+    seconds more compile from a cold cache (DECISIONS.md#compile-cpp-wrapper).
 
     Every planner instance (and batch size) is one more compiled variant of the
-    same code object, and dynamo refuses a ninth (``recompile_limit``, a hard
-    error with ``fullgraph=True``; measured: the fifth compiled GMPC in one
-    process, each holds two compiled functions): a sweep builds more than that.
-    So the calls that compile (the first one per set of input shapes) run with
-    the limit raised to :data:`_RECOMPILE_LIMIT`; the others go straight to the
-    compiled code (the patch costs ~25 us per call).
+    same code object, and dynamo refuses more than its ``recompile_limit`` (8 by default; a
+    hard error with ``fullgraph=True``): a sweep builds more than that. So the
+    calls that compile (the first one per set of input shapes) run with the
+    limit raised to :data:`_RECOMPILE_LIMIT`; the others go straight to the
+    compiled code (DECISIONS.md#compile-recompile-limit).
     """
     compiled = torch.compile(fn, dynamic=False, fullgraph=True, options={"cpp_wrapper": True})
     seen: set[tuple[tuple[int, ...], ...]] = set()

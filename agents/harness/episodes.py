@@ -1,4 +1,4 @@
-"""The one evaluation loop for every agent and every env (design.md section 5).
+"""The one evaluation loop for every agent and every env.
 
 Per episode it measures, on the environment's own clock: the cumulative cost
 ``sum_k r(x_k, u_k) dt + phi(x_K)`` (the env's ``info["step_cost"]`` plus the task model's ``phi``), whether
