@@ -18,8 +18,11 @@ Usage::
     python scripts/benchmark_filter.py                 # ~1 min on 2 cores
     python scripts/benchmark_filter.py --episodes 1000 # bigger safety run
 
-Targets (design.md section 6): <= 0.3 ms per call for the unicycle, <= 0.5 ms
-for the quadrotor with four walls. Timings use one torch thread.
+The project's per-call targets: <= 0.3 ms for the unicycle, <= 0.5 ms for the
+quadrotor with four walls. Timings use one torch thread and depend on the
+machine's load. The numbers of the latest run
+are in ``results/DECISIONS.md`` (``filter-timing``, ``quadrotor-barrier-form``,
+``quadrotor-torque-aware-walls``, ``unicycle-filter-safety``).
 """
 
 from __future__ import annotations

@@ -27,8 +27,9 @@ the angle indices and the goal getter.
 
 Why not ``gymnasium.wrappers.RescaleAction``: it inverts ``y = a x + b`` as
 ``(y - b) / a`` in the box's dtype, which does not land exactly on the bounds
-for general boxes (measured: about 60 % of random float32 boxes miss ``high``
-or ``low`` by one ulp). It happens to be exact for the two SafeNav boxes, but
+for general boxes (many random float32 boxes miss ``high`` or ``low`` by one
+ulp, DECISIONS.md#normalize-action-exact). It happens to be exact for the two
+SafeNav boxes, but
 "``+1`` is the upper bound" should not depend on the numbers, so
 :func:`denormalize_action` uses the interpolation ``(1 - t) low + t high``,
 which is exact at ``t = 0`` and ``t = 1`` in IEEE arithmetic.

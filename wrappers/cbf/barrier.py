@@ -1,7 +1,8 @@
 """Barrier functions and the higher-order CBF construction.
 
 A barrier ``h(x) >= 0`` of relative degree ``rho`` on ``x_dot = f(x) + g(x) u``
-is turned into one affine input condition (design.md section 4)::
+is turned into one affine input condition (the higher-order CBF of Xiao and
+Belta, with extended class-K functions ``kappa_i``)::
 
     psi_0 = h
     psi_i = d/dt psi_{i-1} + kappa_i(psi_{i-1})              (1 <= i < rho)

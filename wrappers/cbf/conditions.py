@@ -6,6 +6,9 @@ straight-line Python (:mod:`wrappers.cbf.codegen`), validated against the eager
 path at probe states when it is built. If the functions cannot be traced
 (data-dependent Python control flow, an unsupported operator) or the check
 fails, it falls back to eager torch with a warning and says so in ``backend``.
+The compiled path exists because eager autograd of the construction costs
+more per call than the whole filter's per-call budget; the compiled code is
+two to three orders of magnitude cheaper (DECISIONS.md#barrier-conditions-speed).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The CBF-QP safety filter (stage 2 of the paper, design.md section 4).
+"""The CBF-QP safety filter (stage 2 of the paper).
 
 For a control-affine system ``x_dot = f(x) + g(x) u``, barriers ``h_i`` with
 their relative degrees and an input box, :class:`SafetyFilter` returns::
@@ -23,7 +23,7 @@ Solver path, cheapest first (each returns the exact QP solution):
    slack_penalty ||s||^2`` s.t. ``a + b u + s >= margin``, ``s >= 0`` and the box
    gives the least-violating input. With ``s`` eliminated it is a piecewise
    quadratic in ``u`` alone, solved exactly by a projected Newton method (OSQP
-   needs thousands of iterations on it, see :class:`BoxQP`). It is flagged
+   needs thousands of iterations on it, DECISIONS.md#least-violation-solver). It is flagged
    ``infeasible`` and its violation reported; nothing raises and the output is
    always finite and inside the box.
 
@@ -40,9 +40,11 @@ Modes:
   the applied input, so *safety-prioritised* means the most urgent (nearest)
   boundary must come last. The default ``sequential_order="nearest_last"``
   therefore solves the QPs from the farthest barrier (largest ``h``) to the
-  nearest (smallest ``h``); ``"nearest_first"`` is the other reading (design.md
-  section 3 paraphrases it that way). Proximity is the barrier value ``h(x)``
-  (for the room walls: the distance to the wall).
+  nearest (smallest ``h``); ``"nearest_first"`` is the other reading (the
+  nearest boundary's QP solved first, as "solved sequentially according to
+  proximity" also reads). Proximity is the barrier value ``h(x)`` (for the room
+  walls: the distance to the wall). On the quadrotor the two orders gave about
+  the same safety rates (DECISIONS.md#quadrotor-barrier-form).
 
 ``frozen_input`` barriers (the paper's eq. 10) are linearised in ``u`` at the
 nominal input, once per call and in both modes; this is exact when their
@@ -91,8 +93,9 @@ class SafetyFilterConfig:
             is solved only when the hard QP is infeasible; ``s_i`` is the violation
             of condition ``i`` in its own units (rows are not normalised, so a
             condition the input can hardly move does not dominate). Larger values
-            approach the pure least-violating input; ``1e3`` and ``1e6`` gave the
-            same quadrotor safety rates.
+            approach the pure least-violating input. Default ``1e3``; the
+            quadrotor's safety rates did not depend on it
+            (DECISIONS.md#filter-slack-penalty).
         closed_form: Use the exact closed-form solutions where they apply (one
             condition with a scalar input, or a halfspace projection that stays in
             the box). ``False`` sends every active case to OSQP (for testing).

@@ -31,10 +31,9 @@ class BoxQP:
         min_u  1/2 (u - r)^T W (u - r) + rho/2 sum_i max(0, c_i - b_i u)^2   s.t. the box
 
     (the slack QP with ``s_i = max(0, c_i - b_i u)`` eliminated) is solved by
-    :func:`least_violation`, an exact projected Newton method. OSQP was measured
-    on it first: on closed-loop quadrotor states it needed a median of 1,500 ADMM
-    iterations and hit 4,000 on a fifth of the solves (3-8 ms each); the Newton
-    method needs a handful of steps (tens of microseconds).
+    :func:`least_violation`, an exact projected Newton method that needs a
+    handful of steps; OSQP needs thousands of ADMM iterations on this problem
+    (DECISIONS.md#least-violation-solver).
     """
 
     def __init__(self, k: int, w: np.ndarray, lo: np.ndarray, hi: np.ndarray, cfg: SafetyFilterConfig) -> None:

@@ -57,7 +57,7 @@ def test_unicycle_condition_closed_form() -> None:
 
 
 def _eq10(x: torch.Tensor, F: torch.Tensor, a: float, g: float = 9.81) -> torch.Tensor:
-    """design.md's corrected eq. 10 (m = 1), one column per wall (ceiling, floor, right, left)."""
+    """The paper's eq. 10, its two sign slips corrected (m = 1); one column per wall (ceiling, floor, right, left)."""
     px, pz, t, vx, vz, w = x.unbind(-1)
     c, s = torch.cos(t), torch.sin(t)
     return torch.stack(
