@@ -64,7 +64,7 @@ class GMPCConfig:
         tol_change: ... or when one iteration changes its cost by at most
             ``tol_change * (1 + |cost|)``. The speed/quality knob: smaller
             values cost more evaluations per step for a lower closed-loop cost.
-            Default 1e-5, the middle of a sweep (DECISIONS.md#gmpc-tol-change).
+            Default 1e-5, the compromise of a sweep (DECISIONS.md#gmpc-tol-change).
         line_search_steps: Trial step sizes along the L-BFGS direction, all
             evaluated in one batched call ("batched" optimiser only).
         armijo_c1: Sufficient-decrease constant of the line search.

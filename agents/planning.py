@@ -174,11 +174,11 @@ def compile_solver(fn: _F) -> _F:
     seconds more compile from a cold cache (DECISIONS.md#compile-cpp-wrapper).
 
     Every planner instance (and batch size) is one more compiled variant of the
-    same code object, and dynamo refuses more than its ``recompile_limit`` (8 by default; a
-    hard error with ``fullgraph=True``): a sweep builds more than that. So the
-    calls that compile (the first one per set of input shapes) run with the
-    limit raised to :data:`_RECOMPILE_LIMIT`; the others go straight to the
-    compiled code (DECISIONS.md#compile-recompile-limit).
+    same code object, and dynamo refuses more than its ``recompile_limit`` (8 by
+    default; a hard error with ``fullgraph=True``): a sweep builds more than
+    that. So the calls that compile (the first one per set of input shapes) run
+    with the limit raised to :data:`_RECOMPILE_LIMIT`; the others go straight to
+    the compiled code (DECISIONS.md#compile-recompile-limit).
     """
     compiled = torch.compile(fn, dynamic=False, fullgraph=True, options={"cpp_wrapper": True})
     seen: set[tuple[tuple[int, ...], ...]] = set()

@@ -20,9 +20,9 @@ Usage::
 
 The project's per-call targets: <= 0.3 ms for the unicycle, <= 0.5 ms for the
 quadrotor with four walls. Timings use one torch thread and depend on the
-machine's load. The numbers of the latest run
-are in ``results/DECISIONS.md`` (``filter-timing``, ``quadrotor-barrier-form``,
-``quadrotor-torque-aware-walls``, ``unicycle-filter-safety``).
+machine's load. The numbers of the latest run are in ``results/DECISIONS.md``
+(``filter-timing``, ``quadrotor-barrier-form``, ``quadrotor-torque-aware-walls``,
+``unicycle-filter-safety``).
 """
 
 from __future__ import annotations

@@ -23,9 +23,9 @@ Solver path, cheapest first (each returns the exact QP solution):
    slack_penalty ||s||^2`` s.t. ``a + b u + s >= margin``, ``s >= 0`` and the box
    gives the least-violating input. With ``s`` eliminated it is a piecewise
    quadratic in ``u`` alone, solved exactly by a projected Newton method (OSQP
-   needs thousands of iterations on it, DECISIONS.md#least-violation-solver). It is flagged
-   ``infeasible`` and its violation reported; nothing raises and the output is
-   always finite and inside the box.
+   needs thousands of iterations on it, DECISIONS.md#least-violation-solver). It
+   is flagged ``infeasible`` and its violation reported; nothing raises and the
+   output is always finite and inside the box.
 
 Modes:
 
