@@ -197,8 +197,8 @@ def _cmd_figures(args: argparse.Namespace) -> int:
         title = f"Fig. {number} analogue: {TASKS[env_id]}, episode {episode} (seed {args.seed})"
         written += save(plot_trajectories(env, records, title), out / f"fig{number}_{TASKS[env_id]}_trajectories")
         env.close()
-    written += save(plot_cost_vs_safety(summaries), out / "cost_vs_safety")
-    written += save(plot_step_times(summaries), out / "time_per_step")
+    written += save(plot_cost_vs_safety(summaries, titles=TASKS), out / "cost_vs_safety")
+    written += save(plot_step_times(summaries, titles=TASKS), out / "time_per_step")
     for path in written:
         print(f"wrote {path}")
     return 0

@@ -1,21 +1,125 @@
-"""Figures 1-2 analogues and the cost/safety and timing plots, with matplotlib (Agg)."""
+"""Figures 1-2 analogues and the cost/safety and timing plots, with matplotlib (Agg).
+
+Every figure draws a method in the same way, through :func:`method_style`:
+
+- one hue family per agent: GMPC blues, MPPI orange/red, SAC purples/magentas,
+  PPO teals/browns (green is left to the goal marker the envs draw);
+- within a family the CBF filter darkens the shade and a shielded-trained
+  policy shifts the hue (SAC -> magenta, PPO -> brown), so the ten default
+  methods get ten clearly distinct colours;
+- unfiltered methods are drawn dashed, filtered ones solid (trajectories);
+- one marker shape per agent (cost vs safety), so methods sitting on the same
+  point stay distinguishable.
+
+The style depends only on the method's name, never on its position in a run,
+so a method looks the same in every figure and every run. Task titles come
+from the caller (a mapping env id -> title), never from this module.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import math
+import zlib
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
+from matplotlib.ticker import MaxNLocator
+from matplotlib.transforms import offset_copy
 
-from agents.harness.comparison import TASKS, step_time
+from agents.harness.comparison import method_names, parse_method, step_time
 from agents.harness.episodes import EpisodeRecord, Summary
 
-__all__ = ["plot_cost_vs_safety", "plot_step_times", "plot_trajectories", "save"]
+__all__ = [
+    "PANEL_TITLES",
+    "MethodStyle",
+    "method_color",
+    "method_panel",
+    "method_style",
+    "plot_cost_vs_safety",
+    "plot_step_times",
+    "plot_trajectories",
+    "save",
+]
 
-_COLORS = tuple(f"C{i}" for i in range(10))  # matplotlib's ten distinct default colours
+
+@dataclass(frozen=True)
+class MethodStyle:
+    """How a method is drawn in every figure.
+
+    Attributes:
+        color: A hex colour ``"#rrggbb"``.
+        marker: A matplotlib marker (one shape per agent).
+        linestyle: ``"--"`` unfiltered, ``"-"`` filtered, ``":"`` unknown methods.
+    """
+
+    color: str
+    marker: str
+    linestyle: Literal["-", "--", ":"]
+
+
+# (agent, filtered, shielded) -> colour. Shades from ColorBrewer's sequential
+# maps, picked for contrast on white and against each other (see module docstring).
+_COLORS: dict[tuple[str, bool, bool], str] = {
+    ("gmpc", False, False): "#6baed6",
+    ("gmpc", True, False): "#08519c",
+    ("mppi", False, False): "#fd8d3c",
+    ("mppi", True, False): "#cb181d",
+    ("sac", False, False): "#c08bd6",
+    ("sac", True, False): "#54278f",
+    ("sac", False, True): "#f768a1",
+    ("sac", True, True): "#ae017e",
+    ("ppo", False, False): "#66c2a4",
+    ("ppo", True, False): "#01665e",
+    ("ppo", False, True): "#dfc27d",
+    ("ppo", True, True): "#8c510a",
+}
+_MARKERS: dict[str, str] = {"gmpc": "o", "mppi": "s", "sac": "^", "ppo": "D"}
+_PLANNERS = frozenset({"gmpc", "mppi"})
+
+#: Panel key -> panel title of the trajectory figures, in panel order.
+PANEL_TITLES: dict[str, str] = {"planners": "planners", "policies": "RL policies", "other": "other methods"}
+
+
+def method_style(name: str) -> MethodStyle:
+    """The style of method ``name`` (case-insensitive, as :func:`parse_method` reads it).
+
+    A name :func:`parse_method` does not know gets a grey chosen by a checksum
+    of the name (deterministic across runs, unlike ``hash``), marker ``"X"``
+    and a dotted line, so it never borrows a known method's look.
+    """
+    try:
+        method = parse_method(name)
+    except ValueError:
+        method = None
+    key = (method.agent, method.filtered, method.shielded) if method is not None else None
+    if method is None or key not in _COLORS:
+        level = 0.25 + 0.4 * (zlib.crc32(name.encode()) % 1000) / 1000
+        grey = "#" + f"{round(255 * level):02x}" * 3
+        return MethodStyle(grey, "X", ":")
+    return MethodStyle(_COLORS[key], _MARKERS.get(method.agent, "o"), "-" if method.filtered else "--")
+
+
+def method_color(name: str) -> str:
+    """The colour of method ``name`` in every figure (see :func:`method_style`)."""
+    return method_style(name).color
+
+
+def method_panel(name: str) -> str:
+    """The trajectory panel of method ``name``: ``"planners"``, ``"policies"`` or ``"other"``."""
+    try:
+        agent = parse_method(name).agent
+    except ValueError:
+        return "other"
+    return "planners" if agent in _PLANNERS else "policies"
 
 
 def save(fig: Figure, stem: Path) -> list[Path]:
@@ -28,35 +132,133 @@ def save(fig: Figure, stem: Path) -> list[Path]:
     return paths
 
 
+def _agent(name: str) -> str:
+    try:
+        return parse_method(name).agent
+    except ValueError:
+        return "?"
+
+
+def _canonical(names: Iterable[str]) -> list[str]:
+    """``names`` without repeats in :func:`method_names` order (an agent's variants together), unknown names last."""
+    order = {n.lower(): i for i, n in enumerate(method_names())}
+    return sorted(dict.fromkeys(names), key=lambda n: order.get(n.lower(), len(order)))
+
+
+def _method_legend(
+    target: Axes | Figure, names: Iterable[str], labels: Mapping[str, str], line: bool, **kw: Any
+) -> None:
+    """A legend of ``names`` with one column per agent, drawn as lines (``line``) or markers.
+
+    Matplotlib fills legend columns top to bottom, so the entries are laid out
+    column-major and short columns are padded with invisible entries.
+    """
+    columns: dict[str, list[str]] = {}
+    for name in _canonical(names):
+        columns.setdefault(_agent(name), []).append(name)
+    rows = max(len(c) for c in columns.values())
+    handles: list[Line2D] = []
+    texts: list[str] = []
+    for column in columns.values():
+        for i in range(rows):
+            if i >= len(column):
+                handles.append(Line2D([], [], linestyle="none"))
+                texts.append("")
+                continue
+            style = method_style(column[i])
+            if line:
+                handles.append(Line2D([], [], color=style.color, linestyle=style.linestyle, lw=1.8))
+            else:
+                handles.append(Line2D([], [], color=style.color, marker=style.marker, linestyle="none", markersize=8))
+            texts.append(labels.get(column[i], column[i]))
+    target.legend(handles, texts, ncol=len(columns), fontsize=8, frameon=False, **kw)
+
+
+def _grouped(records: Mapping[str, EpisodeRecord]) -> dict[str, dict[str, EpisodeRecord]]:
+    """``records`` split by :func:`method_panel`, panels in :data:`PANEL_TITLES` order."""
+    groups: dict[str, dict[str, EpisodeRecord]] = {key: {} for key in PANEL_TITLES}
+    for name, record in records.items():
+        groups[method_panel(name)][name] = record
+    return {key: group for key, group in groups.items() if group}
+
+
 def plot_trajectories(env: gym.Env, records: Mapping[str, EpisodeRecord], title: str) -> Figure:
-    """Every method's trajectory from one common start over the env's scene (failure set shaded).
+    """Every method's trajectory from one common start over the env's scene.
+
+    Planners and RL policies go to separate panels (side by side, the same scene
+    drawn in each; one panel when only one kind is given). Each panel marks the
+    start, the vehicle at the last state and, for unsafe episodes, the first
+    state in the failure set with a cross in the method's colour; its method
+    legend (one column per agent) sits below the axes, the scene's markers in
+    one legend at the bottom of the figure.
 
     Args:
         env: The (unwrapped or wrapped) SafeNav env whose scene is drawn.
-        records: Method name -> an episode record with its ``trajectory``.
+        records: Method name -> an episode record with its ``trajectory``, all
+            from the same start.
         title: Figure title.
+
+    Raises:
+        ValueError: If ``records`` is empty or a record has no trajectory.
     """
-    base = env.unwrapped
-    fig = Figure(figsize=(8.5, 5.5))
-    ax = fig.add_subplot(1, 1, 1)
-    base.draw_background(ax)  # type: ignore[attr-defined]
-    for i, (name, record) in enumerate(records.items()):
+    if not records:
+        raise ValueError("plot_trajectories needs at least one record")
+    for name, record in records.items():
         if record.trajectory is None:
             raise ValueError(f"record of {name} has no trajectory; evaluate with record_trajectory=True")
-        traj = np.asarray(record.trajectory)
-        color = _COLORS[i % len(_COLORS)]
-        label = f"{name} (cost {record.cost:.2f}, {'safe' if record.safe else 'UNSAFE'})"
-        ax.plot(traj[:, 0], traj[:, 1], "-", color=color, lw=1.8, label=label, zorder=3)
-        base.draw_vehicle(ax, traj[-1], color)  # type: ignore[attr-defined]
-        if not record.safe:
-            margins = _first_violation(base, traj)
-            if margins is not None:
-                ax.plot(*traj[margins, :2], "x", color=color, markersize=10, mew=2, zorder=5)
-    start = np.asarray(next(iter(records.values())).trajectory)[0]
-    ax.plot(start[0], start[1], "s", color="black", markersize=6, label="start", zorder=5)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, framealpha=0.9)
-    ax.set_title(title, fontsize=10)
+    groups = _grouped(records)
+    fig = Figure(figsize=(0.4 + 4.6 * len(groups), 6.0), layout="constrained")
+    any_unsafe = False
+    for k, (key, group) in enumerate(groups.items()):
+        ax = fig.add_subplot(1, len(groups), k + 1)
+        any_unsafe |= _draw_panel(ax, env.unwrapped, group)
+        ax.set_title(PANEL_TITLES[key], fontsize=10)
+    # The scene's markers are the same in every panel: one legend for all of them.
+    scene = [
+        (Line2D([], [], marker="s", color="black", linestyle="none", markersize=6), "start"),
+        (Line2D([], [], marker="o", color="tab:green", linestyle="none", markersize=7), "goal"),
+    ]
+    if any_unsafe:
+        scene.append(
+            (Line2D([], [], marker="x", color="black", linestyle="none", markersize=8, mew=2), "first unsafe state")
+        )
+    fig.legend(
+        [h for h, _ in scene],
+        [t for _, t in scene],
+        loc="outside lower center",
+        ncol=len(scene),
+        fontsize=8,
+        frameon=False,
+    )
+    fig.suptitle(title, fontsize=11)
     return fig
+
+
+def _draw_panel(ax: Axes, base: gym.Env, records: Mapping[str, EpisodeRecord]) -> bool:
+    """Draw the scene and ``records`` on ``ax``; True if a first unsafe state was marked."""
+    base.draw_background(ax)  # type: ignore[attr-defined]
+    marked = False
+    labels = {}
+    for name, record in records.items():
+        traj = np.asarray(record.trajectory)
+        style = method_style(name)
+        ax.plot(traj[:, 0], traj[:, 1], linestyle=style.linestyle, color=style.color, lw=1.8, label=name, zorder=3)
+        base.draw_vehicle(ax, traj[-1], style.color)  # type: ignore[attr-defined]
+        labels[name] = f"{name} ({record.cost:.2f}, {'safe' if record.safe else 'UNSAFE'})"
+        if not record.safe:
+            first = _first_violation(base, traj)
+            if first is not None:
+                marked = True
+                ax.plot(*traj[first, :2], "x", color=style.color, markersize=10, mew=2.5, zorder=5)
+    start = np.asarray(next(iter(records.values())).trajectory)[0]
+    ax.plot(start[0], start[1], "s", color="black", markersize=6, zorder=5)
+    ax.xaxis.set_major_locator(MaxNLocator(5))  # the envs' default ticks crowd a narrow panel
+    ax.yaxis.set_major_locator(MaxNLocator(5))
+    _method_legend(
+        ax, records, labels, line=True, loc="upper center", bbox_to_anchor=(0.5, -0.1),
+        title="method (cost, outcome)", title_fontsize=8,
+    )  # fmt: skip
+    return marked
 
 
 def _first_violation(base: gym.Env, traj: np.ndarray) -> int | None:
@@ -67,37 +269,138 @@ def _first_violation(base: gym.Env, traj: np.ndarray) -> int | None:
     return int(bad[0]) if bad.size else None
 
 
-def plot_cost_vs_safety(summaries: Mapping[str, Mapping[str, Summary]]) -> Figure:
-    """Mean cost over safe episodes against the safety rate, one panel per task."""
-    fig = Figure(figsize=(5.0 * len(summaries), 4.0))
+def _spread(points: Sequence[tuple[float, float]], reach: float, step: float) -> list[float]:
+    """Sideways display offsets (in points) that keep markers of nearby points from covering each other.
+
+    Points are in axes fractions; two points closer than ``reach`` in both
+    coordinates belong to one cluster (transitively). A cluster of ``n`` points
+    gets offsets ``step * (i - (n - 1) / 2)`` in the given order, centred on the
+    true position; lone points get 0.
+    """
+    parent = list(range(len(points)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for i, (xi, yi) in enumerate(points):
+        for j in range(i):
+            xj, yj = points[j]
+            if abs(xi - xj) < reach and abs(yi - yj) < reach:
+                parent[root(i)] = root(j)
+    clusters: dict[int, list[int]] = {}
+    for i in range(len(points)):
+        clusters.setdefault(root(i), []).append(i)
+    offsets = [0.0] * len(points)
+    for members in clusters.values():
+        for rank, i in enumerate(members):
+            offsets[i] = step * (rank - (len(members) - 1) / 2)
+    return offsets
+
+
+def _limits(values: Sequence[float], pad: float, floor: float) -> tuple[float, float]:
+    lo, hi = min(values), max(values)
+    span = max(hi - lo, floor)
+    return lo - pad * span, hi + pad * span
+
+
+def plot_cost_vs_safety(
+    summaries: Mapping[str, Mapping[str, Summary]], titles: Mapping[str, str] | None = None
+) -> Figure:
+    """Mean cost over safe episodes against the safety rate, one panel per task.
+
+    Methods are told apart by :func:`method_style` colour and marker, named in
+    one legend below the panels (one column per agent) instead of annotations.
+    Markers that would cover each other (several methods often sit at 100 %
+    and a similar cost) are drawn side by side, centred on their common value;
+    the figure says so. A method with no safe episode has no point (its cost
+    is undefined) and says so in the legend.
+
+    Args:
+        summaries: Env id -> method name -> summary.
+        titles: Env id -> panel title; the env id where missing.
+    """
+    titles = titles or {}
+    fig = Figure(figsize=(0.4 + 4.4 * len(summaries), 4.8), layout="constrained")
+    no_safe: set[str] = set()
     for k, (env_id, by_method) in enumerate(summaries.items()):
         ax = fig.add_subplot(1, len(summaries), k + 1)
-        for i, (name, s) in enumerate(by_method.items()):
-            ax.scatter(s.safety_rate, s.cost_safe, color=_COLORS[i % len(_COLORS)], s=40, zorder=3)
-            ax.annotate(name, (s.safety_rate, s.cost_safe), textcoords="offset points", xytext=(4, 4), fontsize=7)
+        names = [n for n in _canonical(by_method) if not math.isnan(by_method[n].cost_safe)]
+        no_safe |= set(by_method) - set(names)
+        if names:
+            rates = [by_method[n].safety_rate for n in names]
+            costs = [by_method[n].cost_safe for n in names]
+            x0, x1 = _limits(rates, 0.12, 1.0)
+            y0, y1 = _limits(costs, 0.1, 0.05)
+            ax.set_xlim(x0, x1)  # the pad leaves room for markers spread sideways at 100 %
+            ax.set_ylim(y0, y1)
+            frac = [((r - x0) / (x1 - x0), (c - y0) / (y1 - y0)) for r, c in zip(rates, costs, strict=True)]
+            # A marker (s=70) is about 9 pt wide, 3-4 % of a panel: closer points would overlap.
+            for name, r, c, dx in zip(names, rates, costs, _spread(frac, 0.04, 10.0), strict=True):
+                style = method_style(name)
+                # White edges keep markers that still touch apart.
+                ax.scatter(
+                    r, c, color=style.color, marker=style.marker, s=70, edgecolors="white", linewidths=0.8,
+                    zorder=3, label=name, transform=offset_copy(ax.transData, fig=fig, x=dx, units="points"),
+                )  # fmt: skip
+        ax.xaxis.set_major_locator(MaxNLocator(6, steps=[1, 2, 2.5, 5, 10]))
+        # No tick past 100 %: the pad is room for markers, not a reachable rate.
+        ax.set_xticks([t for t in ax.get_xticks() if ax.get_xlim()[0] <= t <= 100.0])
         ax.set_xlabel("safety rate [%]")
         ax.set_ylabel("mean cost over safe episodes")
-        ax.set_title(TASKS.get(env_id, env_id))
+        ax.set_title(titles.get(env_id, env_id))
         ax.grid(alpha=0.3)
-    fig.tight_layout()
+    names = _canonical(m for by_method in summaries.values() for m in by_method)
+    labels = {n: n + " (no safe episode)" for n in no_safe}
+    _method_legend(
+        fig, names, labels, line=False, loc="outside lower center",
+        title="markers that would overlap are drawn side by side around their value", title_fontsize=7,
+    )  # fmt: skip
     return fig
 
 
-def plot_step_times(summaries: Mapping[str, Mapping[str, Summary]], methods: Sequence[str] | None = None) -> Figure:
-    """Median computation time per step (agent + filter) per method, both tasks, log scale."""
+_HATCHES = ("", "///", "...", "xxx")
+
+
+def plot_step_times(
+    summaries: Mapping[str, Mapping[str, Summary]],
+    methods: Sequence[str] | None = None,
+    titles: Mapping[str, str] | None = None,
+) -> Figure:
+    """Median computation time per step (agent + filter) per method and task, log scale.
+
+    One bar per (method, task), the tasks side by side per method: every bar
+    has the method's :func:`method_color`; the first task's bars are filled,
+    each further task's hatched in that colour (a legend tells tasks apart).
+
+    Args:
+        summaries: Env id -> method name -> summary.
+        methods: Methods in x order; default: every method of any task in
+            first-seen order.
+        titles: Env id -> legend label; the env id where missing.
+    """
+    titles = titles or {}
     env_ids = list(summaries)
     names = list(methods) if methods is not None else list(dict.fromkeys(m for e in env_ids for m in summaries[e]))
-    fig = Figure(figsize=(max(6.0, 0.8 * len(names)), 4.0))
+    fig = Figure(figsize=(max(6.0, 0.75 * len(names)), 4.2), layout="constrained")
     ax = fig.add_subplot(1, 1, 1)
     width = 0.8 / max(1, len(env_ids))
     x = np.arange(len(names))
+    colors = [method_color(n) for n in names]
+    task_handles = []
     for k, env_id in enumerate(env_ids):
         values = [1e3 * step_time(summaries[env_id][n]) if n in summaries[env_id] else np.nan for n in names]
-        ax.bar(x + k * width, values, width, label=TASKS.get(env_id, env_id))
+        hatch = _HATCHES[k % len(_HATCHES)]
+        if hatch:
+            ax.bar(x + k * width, values, width, facecolor="white", edgecolor=colors, hatch=hatch, linewidth=1.2)
+        else:
+            ax.bar(x + k * width, values, width, color=colors)
+        face = "white" if hatch else "0.45"
+        task_handles.append(Patch(facecolor=face, edgecolor="0.45", hatch=hatch, label=titles.get(env_id, env_id)))
     ax.set_xticks(x + width * (len(env_ids) - 1) / 2, names, rotation=30, ha="right", fontsize=8)
     ax.set_yscale("log")
     ax.set_ylabel("median time per step [ms]")
-    ax.legend()
+    ax.legend(handles=task_handles, fontsize=8)
     ax.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
     return fig
