@@ -188,8 +188,9 @@ def _cmd_figures(args: argparse.Namespace) -> int:
         title = f"Fig. {number} analogue: {profile.title}, episode {episode} (seed {args.seed})"
         written += save(plot_trajectories(env, records, title), out / f"fig{number}_{profile.short}_trajectories")
         env.close()
-    written += save(plot_cost_vs_safety(summaries), out / "cost_vs_safety")
-    written += save(plot_step_times(summaries), out / "time_per_step")
+    titles = {p.id: p.title for p in profiles()}
+    written += save(plot_cost_vs_safety(summaries, titles=titles), out / "cost_vs_safety")
+    written += save(plot_step_times(summaries, titles=titles), out / "time_per_step")
     for path in written:
         print(f"wrote {path}")
     return 0
