@@ -4,7 +4,7 @@ For a control-affine system ``x_dot = f(x) + g(x) u``, barriers ``h_i`` with
 their relative degrees and an input box, :class:`SafetyFilter` returns::
 
     u* = argmin_u  (u - u_nom)^T W (u - u_nom)
-         s.t.      a_i(x) + b_i(x) . u >= margin     for every barrier i
+         s.t.      a_i(x) + b_i(x) . u >= qp_margin  for every barrier i
                    u_low <= u <= u_high
 
 where ``a_i + b_i . u >= 0`` is the higher-order CBF condition of barrier ``i``
@@ -20,7 +20,7 @@ Solver path, cheapest first (each returns the exact QP solution):
 3. otherwise OSQP, set up once per filter and updated and warm-started per call;
 4. if that QP is infeasible (the box leaves no input that satisfies every
    condition), the penalised-slack problem ``min (u - u_nom)^T W (u - u_nom) +
-   slack_penalty ||s||^2`` s.t. ``a + b u + s >= margin``, ``s >= 0`` and the box
+   slack_penalty ||s||^2`` s.t. ``a + b u + s >= qp_margin``, ``s >= 0`` and the box
    gives the least-violating input. With ``s`` eliminated it is a piecewise
    quadratic in ``u`` alone, solved exactly by a projected Newton method (OSQP
    needs thousands of iterations on it, see :class:`BoxQP`). It is flagged
@@ -84,9 +84,10 @@ class SafetyFilterConfig:
             one positive entry per input; ``None`` is the identity (the paper's
             ``||u - u_nom||^2``). Use it to make inputs of different units
             (thrust in N, torque in N m) comparably expensive to change.
-        margin: Tightening ``a + b u >= margin`` of every condition (units of the
-            condition). ``0`` is the paper's condition; a small positive margin
-            absorbs the Euler discretisation of a discrete-time plant.
+        qp_margin: Tightening ``a + b u >= qp_margin`` of every condition (units
+            of the condition; not ``l(x)``'s ``safety_margin`` nor the planners'
+            ``penalty_margin``). ``0`` is the paper's condition; a small positive
+            value absorbs the Euler discretisation of a discrete-time plant.
         slack_penalty: Weight ``rho`` of ``rho ||s||^2`` in the slack problem that
             is solved only when the hard QP is infeasible; ``s_i`` is the violation
             of condition ``i`` in its own units (rows are not normalised, so a
@@ -104,7 +105,7 @@ class SafetyFilterConfig:
             ADMM itself stops at ``eps_abs``/``eps_rel``).
         active_tol: The filter reports an intervention when the output differs
             from the box-clipped nominal input by more than this (inf-norm).
-        infeasible_tol: A condition counts as violated when ``a + b u - margin``
+        infeasible_tol: A condition counts as violated when ``a + b u - qp_margin``
             is below ``-infeasible_tol * (1 + |a|)``.
         backend: How the barrier conditions are evaluated: ``"auto"`` /
             ``"compiled"`` (generated straight-line code, falls back to torch if it
@@ -121,7 +122,7 @@ class SafetyFilterConfig:
     mode: Mode = "joint"
     sequential_order: SequentialOrder = "nearest_last"
     weights: tuple[float, ...] | None = None
-    margin: float = 0.0
+    qp_margin: float = 0.0
     slack_penalty: float = 1e3
     closed_form: bool = True
     eps_abs: float = 1e-6
@@ -148,8 +149,8 @@ class SafetyFilterConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v!r}")
-        if not (math.isfinite(self.margin) and self.margin >= 0):
-            raise ValueError(f"margin must be finite and >= 0, got {self.margin!r}")
+        if not (math.isfinite(self.qp_margin) and self.qp_margin >= 0):
+            raise ValueError(f"qp_margin must be finite and >= 0, got {self.qp_margin!r}")
         if not (math.isfinite(self.active_tol) and self.active_tol >= 0):
             raise ValueError(f"active_tol must be finite and >= 0, got {self.active_tol!r}")
         if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
@@ -170,7 +171,7 @@ class FilterResult:
         infeasible: No input in the box satisfies the barrier conditions (in
             ``sequential`` mode: of some stage); ``filtered`` is then the
             least-violating input.
-        slack: The largest violation ``max_i max(0, margin - a_i - b_i u)`` of the
+        slack: The largest violation ``max_i max(0, qp_margin - a_i - b_i u)`` of the
             applied input over all conditions (0 when every condition holds).
         status: ``"inactive"`` (the clipped nominal input is safe),
             ``"closed_form"``, ``"solved"`` (OSQP), ``"slack"`` (infeasible,
@@ -181,7 +182,7 @@ class FilterResult:
             joins the stages' statuses with ``"+"``.
         solve_time: Wall time of the whole call in seconds (conditions and QP).
         barrier_values: ``h_i(x)`` of every barrier ``(m,)``.
-        condition_values: ``a_i + b_i u - margin`` at the applied input ``(m,)``.
+        condition_values: ``a_i + b_i u - qp_margin`` at the applied input ``(m,)``.
     """
 
     nominal: np.ndarray
@@ -347,7 +348,7 @@ class SafetyFilter:
         start: float,
     ) -> FilterResult:
         cond = (
-            a + b @ u - self.config.margin
+            a + b @ u - self.config.qp_margin
             if np.all(np.isfinite(a)) and np.all(np.isfinite(b))
             else np.full(self.m, np.nan)
         )
@@ -383,13 +384,13 @@ class SafetyFilter:
         return u, "+".join(statuses), infeasible
 
     def _violated(self, a: np.ndarray, b: np.ndarray, u: np.ndarray) -> bool:
-        return bool(np.any(a + b @ u - self.config.margin < -self.config.infeasible_tol * (1.0 + np.abs(a))))
+        return bool(np.any(a + b @ u - self.config.qp_margin < -self.config.infeasible_tol * (1.0 + np.abs(a))))
 
     def _solve(self, a: np.ndarray, b: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, str, bool]:
         """One QP with the rows ``a (k,)``, ``b (k, nu)`` and reference ``ref (nu,)``."""
         cfg, lo, hi = self.config, self.u_low, self.u_high
         u0 = np.clip(ref, lo, hi)
-        c = cfg.margin - a  # rows read b u >= c
+        c = cfg.qp_margin - a  # rows read b u >= c
         if np.all(b @ u0 >= c):
             return u0, "inactive", False
         if cfg.closed_form and a.shape[0] == 1:

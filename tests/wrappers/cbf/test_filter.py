@@ -55,6 +55,16 @@ def test_qp_equals_analytic_projection_single_constraint() -> None:
             assert r_cf.status == "closed_form" and r_qp.status == "solved"
 
 
+def test_qp_margin_tightens_every_condition_by_its_value() -> None:
+    """``qp_margin = 0.3`` on ``h = 1 - x_1``, ``x = 0``: the condition ``1 - u_1 >= 0.3`` gives ``u_1 = 0.7``."""
+    barrier = _halfspace(np.array([1.0, 0.0]), 1.0)
+    flt = SafetyFilter(_f2, _g2, [barrier], [-5, -5], [5, 5], SafetyFilterConfig(qp_margin=0.3), state_dim=2)
+    u, res = flt.filter(np.zeros(2), np.array([2.0, 0.5]))
+    np.testing.assert_allclose(u, [0.7, 0.5], atol=1e-12)
+    np.testing.assert_allclose(res.condition_values, [0.0], atol=1e-12)  # a + b u - qp_margin
+    assert res.active and not res.infeasible and res.slack == 0.0
+
+
 @pytest.mark.parametrize("task_name", ["unicycle", "quad_paper", "quad_exact"])
 @pytest.mark.parametrize("mode", ["joint", "sequential"])
 def test_filtered_input_satisfies_conditions_and_box(task_name: str, mode: str) -> None:
@@ -208,7 +218,7 @@ def test_bad_inputs_raise_value_error() -> None:
         {"weights": (0.0,)},
         {"slack_penalty": -1.0},
         {"max_iter": 0},
-        {"margin": -1.0},
+        {"qp_margin": -1.0},
         {"sequential_order": "random"},
         {"backend": "jax"},
     ):
