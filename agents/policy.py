@@ -292,6 +292,15 @@ def _policies_dir(directory: str | Path | None) -> Path:
     return Path(str(resources.files("agents") / "policies"))
 
 
+def _is_shielded(entry: dict[str, Any]) -> bool:
+    """Whether a manifest entry is the shielded-trained policy.
+
+    Format-2 manifests store ``"shielded"``; format 1 (before the rename) stored the same
+    flag as ``"cbf_trained"``, which is still read so older policy directories keep loading.
+    """
+    return bool(entry["shielded"] if "shielded" in entry else entry["cbf_trained"])
+
+
 def list_policies(directory: str | Path | None = None) -> list[dict[str, Any]]:
     """The manifest entries of the shipped policies (or of ``directory``'s manifest)."""
     path = _policies_dir(directory) / MANIFEST
@@ -303,7 +312,7 @@ def list_policies(directory: str | Path | None = None) -> list[dict[str, Any]]:
 def load_policy(
     algo: str,
     env_id: str,
-    cbf_trained: bool = False,
+    shielded: bool = False,
     *,
     env: Any | None = None,
     deterministic: bool = True,
@@ -317,7 +326,9 @@ def load_policy(
     Args:
         algo: ``"sac"`` or ``"ppo"`` (see :func:`list_policies` for what is shipped).
         env_id: ``"SafeNav/Unicycle-v0"`` or ``"SafeNav/QuadrotorRoom-v0"``.
-        cbf_trained: The policy trained with the CBF filter in the loop (shielded training).
+        shielded: The policy trained with the CBF filter in the loop (``scripts/train_rl.py
+            --shielded``), not the plain one. Whether the filter acts at deployment is
+            the caller's choice (wrap ``env`` in ``wrappers.CBFSafetyFilter``).
         env: Optional env to act in (raw or CBF-wrapped): the goal is then read live from
             its task, so ``reset(options={"goal": ...})`` is followed; otherwise the
             training goal is used.
@@ -333,10 +344,10 @@ def load_policy(
     root = _policies_dir(directory)
     entries = list_policies(root)
     for entry in entries:
-        if entry["algo"] == algo and entry["env_id"] == env_id and bool(entry["cbf_trained"]) == bool(cbf_trained):
+        if entry["algo"] == algo and entry["env_id"] == env_id and _is_shielded(entry) == bool(shielded):
             if env is not None and getattr(env.unwrapped.spec, "id", env_id) != env_id:
                 raise ValueError(f"policy is for {env_id}, env is {env.unwrapped.spec.id}")
             spec = PolicySpec.from_dict(entry["transform"])
             return load_policy_file(root / entry["file"], algo, spec, env=env, deterministic=deterministic)
-    have = [(e["algo"], e["env_id"], e["cbf_trained"]) for e in entries]
-    raise KeyError(f"no shipped policy ({algo!r}, {env_id!r}, cbf_trained={cbf_trained}); available: {have}")
+    have = [(e["algo"], e["env_id"], _is_shielded(e)) for e in entries]
+    raise KeyError(f"no shipped policy ({algo!r}, {env_id!r}, shielded={shielded}); available: {have}")

@@ -11,7 +11,7 @@ periodic evaluation (``best_policy.pt``; ``--final`` for the last one, ``policy.
 :func:`agents.load_policy`), runs ``--episodes`` episodes from
 ``env.reset(seed=i)``, ``i = 0 .. episodes - 1``, on the default env (which
 terminates on collision, as in training), once without and once with the CBF
-filter at deployment, then copies the policy to ``DEST/<task>_<algo>[_cbf].pt``
+filter at deployment, then copies the policy to ``DEST/<task>_<algo>[_shielded].pt``
 and writes its entry into ``DEST/manifest.json`` (replacing an older entry for
 the same algorithm, task and shielding).
 
@@ -125,7 +125,9 @@ def ship(
     """Evaluate one run, copy its policy into ``dest`` and return its manifest entry."""
     config = json.loads((run_dir / "config.json").read_text())
     result = json.loads((run_dir / "result.json").read_text())
-    env_id, algo, cbf = config["env_id"], config["algo"], bool(config["cbf"])
+    env_id, algo = config["env_id"], config["algo"]
+    # A run written before the rename stored shielded training as "cbf".
+    shielded = bool(config["shielded"] if "shielded" in config else config["cbf"])
     best = run_dir / "best_policy.pt"
     if not final and best.exists():
         policy = best
@@ -148,7 +150,7 @@ def ship(
     else:
         evaluation["cbf_filtered"] = None  # wrappers.CBFSafetyFilter not importable when this ran
 
-    name = f"{_short(env_id)}_{algo}{'_cbf' if cbf else ''}.pt"
+    name = f"{_short(env_id)}_{algo}{'_shielded' if shielded else ''}.pt"
     dest.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(policy, dest / name)
     train_cmd = config["command"]
@@ -156,7 +158,7 @@ def ship(
         "file": name,
         "algo": algo,
         "env_id": env_id,
-        "cbf_trained": cbf,
+        "shielded": shielded,
         "trained_action": config.get("trained_action"),
         "timesteps": int(result["num_timesteps"]),
         "selected": selected,
@@ -176,17 +178,18 @@ def ship(
 
 def _update_manifest(dest: Path, entries: list[dict[str, Any]]) -> None:
     path = dest / MANIFEST
-    manifest: dict[str, Any] = {"format": 1, "policies": []}
+    manifest: dict[str, Any] = {"format": 2, "policies": []}
     if path.exists():
         manifest = json.loads(path.read_text())
     def key(e: dict[str, Any]) -> tuple[str, str, bool]:
-        return (e["algo"], e["env_id"], bool(e["cbf_trained"]))
+        # Entries of a format-1 manifest (before the rename) carry the flag as "cbf_trained".
+        return (e["algo"], e["env_id"], bool(e["shielded"] if "shielded" in e else e["cbf_trained"]))
 
     new_keys = {key(n) for n in entries}
     keep = [e for e in manifest["policies"] if key(e) not in new_keys]
     policies = sorted([*keep, *entries], key=key)
     manifest = {
-        "format": 1,
+        "format": 2,
         "note": (
             "Policy files are pickles (SB3 BasePolicy.save): load only files you trust. "
             "Scores: cost = sum_k ||p_k - goal|| dt (lower is better), rates in %."

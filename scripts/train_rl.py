@@ -1,15 +1,15 @@
 #!/usr/bin/env python
-"""Train an SB3 policy (SAC, PPO or TD3) on a SafeNav env, optionally with the CBF filter in the loop.
+"""Train an SB3 policy (SAC, PPO or TD3) on a SafeNav env, optionally shielded (the CBF filter in the loop).
 
 Usage::
 
-    python scripts/train_rl.py --env SafeNav/Unicycle-v0 --algo sac --timesteps 40000 --seed 0 [--cbf]
+    python scripts/train_rl.py --env SafeNav/Unicycle-v0 --algo sac --timesteps 40000 --seed 0 [--shielded]
         [--out DIR] [--resume] [--hparams '{"gamma": 0.98}'] [--eval-freq N] [--checkpoint-freq N]
 
 The env stack, innermost first (the same at training, evaluation and deployment)::
 
     gym.make(env_id)          raw state obs, physical actions, TimeLimit
-    CBFSafetyFilter           only with --cbf: filters the physical action with the CBF-QP
+    CBFSafetyFilter           only with --shielded: filters the physical action with the CBF-QP
     EpisodeSuccess            info["is_success"] = came within --goal-threshold of the goal
     NormalizeAction           the agent acts in [-1, 1]^nu
     ShapedObservation         angles -> cos/sin, goal - position appended, in the world and
@@ -19,7 +19,7 @@ The env stack, innermost first (the same at training, evaluation and deployment)
                               W (d - d') of the goal distance (see _SHAPING_GAMMA), and with
                               --goal-bonus B > 0 a one-off B on entering the goal region
 
-**Which action the agent is trained on with --cbf**: the *nominal* one, the
+**Which action the agent is trained on with --shielded**: the *nominal* one, the
 action the policy chose. SB3 stores the action it sampled in its rollout or
 replay buffer, and this script leaves it so: the filter is part of the
 environment from the agent's point of view (a state-dependent projection of its
@@ -140,7 +140,8 @@ class TrainConfig:
         algo: ``"sac"``, ``"ppo"`` or ``"td3"``.
         timesteps: Total environment steps (over all parallel envs).
         seed: Seed of the model, the training envs (``seed + i``) and the eval env (``seed + 10_000``).
-        cbf: Train with the CBF safety filter in the loop.
+        shielded: Train with the CBF safety filter in the loop (shielded training; the policy
+            ships as ``*_shielded.pt``). Filtering at deployment is a separate choice.
         out: Output directory.
         hparams: Algorithm hyperparameters (defaults from :data:`DEFAULT_HPARAMS`, overridden by ``--hparams``).
         eval_freq: Evaluate every this many timesteps.
@@ -159,7 +160,7 @@ class TrainConfig:
     algo: str
     timesteps: int
     seed: int
-    cbf: bool = False
+    shielded: bool = False
     out: str = ""
     hparams: dict[str, Any] = field(default_factory=dict)
     eval_freq: int = 5_000
@@ -201,7 +202,7 @@ def _cbf_filter_class() -> type[gym.Wrapper[Any, Any, Any, Any]]:
     try:
         from wrappers import CBFSafetyFilter  # type: ignore[attr-defined]
     except ImportError as err:  # the filter is developed separately; fail with a clear message
-        raise RuntimeError("--cbf needs wrappers.CBFSafetyFilter, which is not importable yet") from err
+        raise RuntimeError("--shielded needs wrappers.CBFSafetyFilter, which is not importable yet") from err
     return CBFSafetyFilter  # type: ignore[no-any-return]
 
 def observation_shaping(env: gym.Env[Any, Any]) -> ObservationShaping:
@@ -214,7 +215,7 @@ def observation_shaping(env: gym.Env[Any, Any]) -> ObservationShaping:
 
 def make_env(
     env_id: str,
-    cbf: bool = False,
+    shielded: bool = False,
     goal_threshold: float = 0.1,
     monitor_file: str | None = None,
     progress_weight: float = 0.0,
@@ -226,7 +227,7 @@ def make_env(
 
     Args:
         env_id: Registered SafeNav env id.
-        cbf: Insert the CBF safety filter right after the raw env (it works in physical units).
+        shielded: Insert the CBF safety filter right after the raw env (it works in physical units).
         goal_threshold: Distance for ``info["is_success"]``, m.
         monitor_file: Path prefix for an SB3 ``Monitor`` log; ``None`` for no file. An existing
             file is appended to (so a resumed run keeps its history).
@@ -242,7 +243,7 @@ def make_env(
     from stable_baselines3.common.monitor import Monitor
 
     env: gym.Env[Any, Any] = gym.make(env_id, **env_kwargs)
-    if cbf:
+    if shielded:
         env = _cbf_filter_class()(env)
     task = env.unwrapped.task  # type: ignore[attr-defined]
     shaping = observation_shaping(env)
@@ -262,7 +263,7 @@ def _vec_env(cfg: TrainConfig, seed: int, monitor_prefix: str | None, n_envs: in
         path = None if monitor_prefix is None else f"{monitor_prefix}_{i}"
         weight = cfg.progress_weight if training else 0.0
         bonus = cfg.goal_bonus if training else 0.0
-        return lambda: make_env(cfg.env_id, cfg.cbf, cfg.goal_threshold, path, weight, _SHAPING_GAMMA, bonus)
+        return lambda: make_env(cfg.env_id, cfg.shielded, cfg.goal_threshold, path, weight, _SHAPING_GAMMA, bonus)
 
     venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     venv.seed(seed)
@@ -480,7 +481,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
 
     Raises:
         FileExistsError: If ``cfg.out`` already holds a run and ``resume`` is False.
-        ValueError: If resuming a run whose env, algo, seed or cbf setting differ.
+        ValueError: If resuming a run whose env, algo, seed, shielding, hparams or reward shaping differ.
     """
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
@@ -491,7 +492,9 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     if resume and config_path.exists():
         old = json.loads(config_path.read_text())
         old["hparams"] = old.get("hparams_overrides", {})  # compare what the user set, not the merged defaults
-        for key in ("env_id", "algo", "seed", "cbf", "hparams", "progress_weight", "goal_bonus"):
+        if "shielded" not in old and "cbf" in old:
+            old["shielded"] = old["cbf"]  # a run written before the rename stored the flag as "cbf"
+        for key in ("env_id", "algo", "seed", "shielded", "hparams", "progress_weight", "goal_bonus"):
             if old.get(key) != getattr(cfg, key):
                 raise ValueError(f"cannot resume: {key} was {old.get(key)!r}, now {getattr(cfg, key)!r}")
     out.mkdir(parents=True, exist_ok=True)
@@ -499,10 +502,10 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     config = {
         **asdict(cfg),
         "hparams": {**DEFAULT_HPARAMS[cfg.algo], **cfg.hparams},
-        "trained_action": "nominal" if cfg.cbf else "executed",
+        "trained_action": "nominal" if cfg.shielded else "executed",
         "env_stack": [
             "gym.make",
-            *(["CBFSafetyFilter"] if cfg.cbf else []),
+            *(["CBFSafetyFilter"] if cfg.shielded else []),
             "EpisodeSuccess",
             "NormalizeAction",
             "ShapedObservation",
@@ -597,8 +600,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bool]:
     parser.add_argument("--algo", required=True, choices=ALGOS)
     parser.add_argument("--timesteps", type=int, required=True, help="total environment steps")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--cbf", action="store_true", help="train with the CBF safety filter in the loop")
-    parser.add_argument("--out", default=None, help="output dir (default runs/rl/<env>_<algo>[_cbf]_s<seed>)")
+    parser.add_argument("--shielded", action="store_true", help="train with the CBF safety filter in the loop")
+    parser.add_argument("--out", default=None, help="output dir (default runs/rl/<env>_<algo>[_shielded]_s<seed>)")
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     parser.add_argument("--hparams", default="{}", help="JSON dict overriding the algorithm defaults")
     parser.add_argument("--eval-freq", type=int, default=5_000, help="evaluate every N timesteps")
@@ -619,14 +622,15 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bool]:
     if not isinstance(hparams, dict):
         parser.error("--hparams must be a JSON object")
     argv_list = list(sys.argv[1:] if argv is None else argv)
-    default_out = os.path.join("runs", "rl", f"{_short(args.env)}_{args.algo}{'_cbf' if args.cbf else ''}_s{args.seed}")
+    suffix = "_shielded" if args.shielded else ""
+    default_out = os.path.join("runs", "rl", f"{_short(args.env)}_{args.algo}{suffix}_s{args.seed}")
     out = args.out or default_out
     cfg = TrainConfig(
         env_id=args.env,
         algo=args.algo,
         timesteps=args.timesteps,
         seed=args.seed,
-        cbf=args.cbf,
+        shielded=args.shielded,
         out=out,
         hparams=hparams,
         eval_freq=args.eval_freq,

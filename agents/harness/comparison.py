@@ -171,7 +171,7 @@ def build(
             raise ValueError(f"method {method.name}: policies take no planner overrides, got {sorted(overrides)}")
         from agents.policy import load_policy
 
-        agent = load_policy(method.agent, env_id, cbf_trained=method.shielded, env=env)
+        agent = load_policy(method.agent, env_id, shielded=method.shielded, env=env)
     return agent, env
 
 

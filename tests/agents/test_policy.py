@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 from typing import Any
 
@@ -171,7 +172,7 @@ def test_spec_round_trips_through_the_run_dict() -> None:
 
 # --- shipped policies ----------------------------------------------------------------
 def test_the_manifest_ships_sac_and_ppo_on_both_tasks_with_and_without_shielding() -> None:
-    assert {(e["algo"], e["env_id"], e["cbf_trained"]) for e in SHIPPED} == EXPECTED
+    assert {(e["algo"], e["env_id"], e["shielded"]) for e in SHIPPED} == EXPECTED
     for entry in SHIPPED:
         for key in ("timesteps", "seed", "train_wall_time_s", "evaluation", "reproduce", "file", "sha256"):
             assert key in entry, (entry["file"], key)
@@ -189,10 +190,10 @@ def test_shipped_policy_file_is_small_and_intact(entry: dict[str, Any]) -> None:
 @pytest.mark.parametrize("entry", SHIPPED, ids=[e["file"] for e in SHIPPED])
 def test_shipped_policy_loads_acts_in_the_box_and_is_deterministic(entry: dict[str, Any]) -> None:
     env = gym.make(entry["env_id"])
-    agent = load_policy(entry["algo"], entry["env_id"], cbf_trained=entry["cbf_trained"], env=env)
+    agent = load_policy(entry["algo"], entry["env_id"], shielded=entry["shielded"], env=env)
     assert isinstance(agent, Agent)
     first = _run_episode(agent, env, seed=11)
-    again = load_policy(entry["algo"], entry["env_id"], cbf_trained=entry["cbf_trained"])  # no env: training goal
+    again = load_policy(entry["algo"], entry["env_id"], shielded=entry["shielded"])  # no env: training goal
     second = _run_episode(again, env, seed=11)
     np.testing.assert_array_equal(np.array(first), np.array(second))
 
@@ -207,3 +208,21 @@ def test_load_policy_from_another_directory(tmp_path: Path) -> None:
     (tmp_path / MANIFEST).write_text('{"format": 1, "policies": []}')
     with pytest.raises(KeyError):
         load_policy("sac", "SafeNav/Unicycle-v0", directory=tmp_path)
+
+
+def test_shipped_file_names_say_shielded_exactly_for_the_shielded_policies() -> None:
+    for entry in SHIPPED:
+        assert entry["file"].endswith("_shielded.pt") == entry["shielded"], entry["file"]
+        assert ("--shielded" in entry["reproduce"][0]) == entry["shielded"], entry["reproduce"]
+
+
+def test_a_format_1_manifest_with_cbf_trained_still_loads(tmp_path: Path) -> None:
+    """Policy directories written before the rename store the flag as ``cbf_trained``."""
+    (entry,) = [e for e in SHIPPED if e["algo"] == "sac" and e["env_id"] == ENV_IDS[0] and e["shielded"]]
+    old = {k: v for k, v in entry.items() if k != "shielded"} | {"cbf_trained": True, "file": "old.pt"}
+    (tmp_path / "old.pt").write_bytes((_policies_dir(None) / entry["file"]).read_bytes())
+    (tmp_path / MANIFEST).write_text(json.dumps({"format": 1, "policies": [old]}))
+    agent = load_policy("sac", ENV_IDS[0], shielded=True, directory=tmp_path)
+    assert isinstance(agent, PolicyAgent)
+    with pytest.raises(KeyError, match="shielded=False"):
+        load_policy("sac", ENV_IDS[0], shielded=False, directory=tmp_path)

@@ -51,7 +51,7 @@ def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
 
     config = json.loads((out / "config.json").read_text())
-    assert config["seed"] == 3 and config["algo"] == "sac" and config["cbf"] is False
+    assert config["seed"] == 3 and config["algo"] == "sac" and config["shielded"] is False
     assert config["command"].startswith("python scripts/train_rl.py --env SafeNav/Unicycle-v0")
     assert config["hparams"]["batch_size"] == 32
     for name in ("model.zip", "policy.pt", "best_policy.pt", "best.json", "result.json", "evaluations.npz"):
@@ -91,7 +91,7 @@ def test_ppo_shielded_run_on_the_quadrotor(tmp_path: Path) -> None:
     out = tmp_path / "ppo"
     hp = json.dumps({"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 1})
     done = _run(
-        "--env", "SafeNav/QuadrotorRoom-v0", "--algo", "ppo", "--timesteps", "256", "--seed", "0", "--cbf",
+        "--env", "SafeNav/QuadrotorRoom-v0", "--algo", "ppo", "--timesteps", "256", "--seed", "0", "--shielded",
         "--out", str(out), "--eval-freq", "128", "--eval-episodes", "1", "--checkpoint-freq", "128",
         "--progress-weight", "2", "--no-progress", "--hparams", hp,
     )  # fmt: skip
