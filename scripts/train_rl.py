@@ -66,18 +66,20 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import gymnasium as gym
 import numpy as np
 import torch
 
 import safe_nav_envs
+from agents.harness.config_cli import add_config_arguments, config_from_args
 from wrappers.rl import EpisodeSuccess, GoalProgressReward, NormalizeAction, ObservationShaping, ShapedObservation
 
 __all__ = ["ALGOS", "DEFAULT_HPARAMS", "TrainConfig", "main", "make_env", "parse_args", "train"]
 
-ALGOS = ("sac", "ppo", "td3")
+Algo = Literal["sac", "ppo", "td3"]
+ALGOS: tuple[str, ...] = get_args(Algo)
 
 #: Per-algorithm defaults, tuned (in a few minutes of CPU) for the 40-60 step SafeNav episodes.
 #: ``net_arch`` is kept small so that the shipped ``policy.pt`` stays far below 2 MB.
@@ -157,9 +159,9 @@ class TrainConfig:
     """
 
     env_id: str
-    algo: str
+    algo: Algo
     timesteps: int
-    seed: int
+    seed: int = 0
     shielded: bool = False
     out: str = ""
     hparams: dict[str, Any] = field(default_factory=dict)
@@ -592,27 +594,29 @@ def _versions() -> dict[str, str]:
 
 # --- command line ----------------------------------------------------------------
 def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bool]:
-    """Parse the command line into a :class:`TrainConfig` and the resume flag."""
+    """Parse the command line into a :class:`TrainConfig` and the resume flag.
+
+    The options of :class:`TrainConfig`'s fields, their defaults and help come from the
+    dataclass itself (:func:`agents.harness.config_cli.add_config_arguments`); ``--out``
+    (whose default depends on other options), ``--hparams`` (JSON), ``--no-progress`` and
+    ``--resume`` are plain options.
+
+    Raises:
+        SystemExit: Status 2 on a bad argument, naming it (argparse's convention).
+    """
     parser = argparse.ArgumentParser(
         description=(__doc__ or "").split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--env", required=True, choices=sorted(safe_nav_envs.ENV_IDS), help="registered env id")
-    parser.add_argument("--algo", required=True, choices=ALGOS)
-    parser.add_argument("--timesteps", type=int, required=True, help="total environment steps")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--shielded", action="store_true", help="train with the CBF safety filter in the loop")
+    add_config_arguments(
+        parser,
+        TrainConfig,
+        exclude=("out", "hparams", "progress_bar", "command"),
+        flags={"env_id": ("--env", "--env-id"), "n_eval_episodes": ("--eval-episodes", "--n-eval-episodes")},
+        choices={"env_id": sorted(safe_nav_envs.ENV_IDS)},
+    )
     parser.add_argument("--out", default=None, help="output dir (default runs/rl/<env>_<algo>[_shielded]_s<seed>)")
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     parser.add_argument("--hparams", default="{}", help="JSON dict overriding the algorithm defaults")
-    parser.add_argument("--eval-freq", type=int, default=5_000, help="evaluate every N timesteps")
-    parser.add_argument("--eval-episodes", type=int, default=20, help="episodes per periodic evaluation")
-    parser.add_argument("--checkpoint-freq", type=int, default=10_000, help="checkpoint every N timesteps")
-    parser.add_argument("--goal-threshold", type=float, default=0.1, help="goal reached within this distance, m")
-    parser.add_argument(
-        "--progress-weight", type=float, default=0.0, help="potential-based goal-progress shaping weight (training)"
-    )
-    parser.add_argument("--goal-bonus", type=float, default=0.0, help="one-off training reward on reaching the goal")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1: shared machines)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     args = parser.parse_args(argv)
     try:
@@ -623,23 +627,13 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bool]:
         parser.error("--hparams must be a JSON object")
     argv_list = list(sys.argv[1:] if argv is None else argv)
     suffix = "_shielded" if args.shielded else ""
-    default_out = os.path.join("runs", "rl", f"{_short(args.env)}_{args.algo}{suffix}_s{args.seed}")
-    out = args.out or default_out
-    cfg = TrainConfig(
-        env_id=args.env,
-        algo=args.algo,
-        timesteps=args.timesteps,
-        seed=args.seed,
-        shielded=args.shielded,
-        out=out,
+    default_out = os.path.join("runs", "rl", f"{_short(args.env_id)}_{args.algo}{suffix}_s{args.seed}")
+    cfg = config_from_args(
+        TrainConfig,
+        args,
+        parser=parser,
+        out=args.out or default_out,
         hparams=hparams,
-        eval_freq=args.eval_freq,
-        n_eval_episodes=args.eval_episodes,
-        checkpoint_freq=args.checkpoint_freq,
-        goal_threshold=args.goal_threshold,
-        progress_weight=args.progress_weight,
-        goal_bonus=args.goal_bonus,
-        threads=args.threads,
         progress_bar=not args.no_progress,
         command=shlex.join(["python", "scripts/train_rl.py", *argv_list]),
     )

@@ -164,3 +164,21 @@ def test_ship_policy_writes_a_manifest_that_load_policy_reads(tmp_path: Path) ->
     agent = load_policy("sac", "SafeNav/Unicycle-v0", directory=dest)
     obs, _ = gym.make("SafeNav/Unicycle-v0").reset(seed=0)
     assert np.all(np.abs(agent.act(obs)) <= 4.0)
+
+
+def test_the_cli_takes_its_defaults_from_train_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import dataclasses
+
+    train_rl = _module("train_rl_defaults", SCRIPT)
+    base = ["--env", "SafeNav/Unicycle-v0", "--algo", "ppo", "--timesteps", "10"]
+    cfg, resume = train_rl.parse_args(base)
+    defaults = train_rl.TrainConfig("SafeNav/Unicycle-v0", "ppo", 10)
+    for f in dataclasses.fields(defaults):
+        if f.name not in ("out", "command"):
+            assert getattr(cfg, f.name) == getattr(defaults, f.name), f.name
+    assert not resume and cfg.out == str(Path("runs", "rl", "unicycle_ppo_s0"))
+    shielded, _ = train_rl.parse_args([*base, "--shielded"])
+    assert shielded.shielded and shielded.out == str(Path("runs", "rl", "unicycle_ppo_shielded_s0"))
+    with pytest.raises(SystemExit):  # the old flag is gone: --cbf means deployment filtering elsewhere
+        train_rl.parse_args([*base, "--cbf"])
+    assert "unrecognized arguments: --cbf" in capsys.readouterr().err
