@@ -77,10 +77,9 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
             state = self.task.wrap_angles(torch.as_tensor(self.task.sample_initial_state(self.np_random))).numpy()
         self._state = state
         self._trajectory = [state.copy()]
-        margin = self._margin(state)
         if self.render_mode == "human":
             self.render()
-        return self._obs(), self._info(margin, clipped=False)
+        return self._obs(), self._info(self._safety_margin(state), clipped=False)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         u = self._check_action(action)
@@ -92,12 +91,11 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         cost = float(self.task.running_cost(x, ut)) * self.task.dt
         self._state = self.task.wrap_angles(self.task.step(x, ut)).numpy()
         self._trajectory.append(self._state.copy())
-        margin = self._margin(self._state)
-        collided = margin <= 0.0
+        info = self._info(self._safety_margin(self._state), clipped)
+        collided = info["unsafe"]
         reward = -cost - (self.collision_penalty if collided else 0.0)
         terminated = collided and self.terminate_on_collision
         out_of_bounds = not self.observation_space.contains(self._obs())
-        info = self._info(margin, clipped)
         info["out_of_bounds"] = out_of_bounds
         info["step_cost"] = cost
         if self.render_mode == "human":
@@ -130,18 +128,23 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(f"action must be finite, got {u.tolist()}")
         return u
 
-    def _margin(self, state: np.ndarray) -> float:
+    def _safety_margin(self, state: np.ndarray) -> float:
+        """``l(x)`` of ``state``: > 0 safe, <= 0 in the failure set."""
         return float(self.task.safety(torch.as_tensor(state)))
 
     def _obs(self) -> np.ndarray:
         return self._state.astype(np.float32)
 
-    def _info(self, margin: float, clipped: bool) -> dict[str, Any]:
+    def _info(self, safety_margin: float, clipped: bool) -> dict[str, Any]:
+        """The keys every reset and step returns (the env docstrings' Info section)."""
         x = torch.as_tensor(self._state)
+        unsafe = safety_margin <= 0.0
         return {
             "state": self._state.copy(),
-            "cost": 1.0 if margin <= 0.0 else 0.0,
-            "safety_margin": margin,
+            "unsafe": unsafe,
+            # The same indicator as a float: safety-gymnasium's convention, which CMDP/Lagrangian code reads.
+            "cost": 1.0 if unsafe else 0.0,
+            "safety_margin": safety_margin,
             "distance_to_goal": float(self.task.distance_to_goal(x)),
             "action_clipped": clipped,
         }

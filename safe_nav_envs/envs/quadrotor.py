@@ -76,7 +76,9 @@ class QuadrotorRoomEnv(SafeNavEnv):
     degenerate room or non-positive physical parameters raise ``ValueError``.
 
     ## Info keys
-    As for ``SafeNav/Unicycle-v0``: ``state``, ``cost``, ``safety_margin``,
+    As for ``SafeNav/Unicycle-v0``: ``state``, ``unsafe`` (bool, ``l(x) <= 0``),
+    ``cost`` (``unsafe`` as 1.0/0.0, safety-gymnasium's convention),
+    ``safety_margin`` (``l(x)``: the smallest wall distance, m),
     ``distance_to_goal``, ``action_clipped`` and, every step, ``out_of_bounds`` and
     ``step_cost`` (``r(x_k, u_k) dt`` of the applied input).
 

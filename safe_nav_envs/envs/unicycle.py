@@ -72,9 +72,10 @@ class UnicycleEnv(SafeNavEnv):
     inside the obstacle) raise ``ValueError``.
 
     ## Info keys
-    At reset and every step: ``state`` (float64 copy of the state), ``cost``
-    (1.0 inside the failure set, else 0.0, the safety-gymnasium convention),
-    ``safety_margin`` (``l(x)``), ``distance_to_goal``, ``action_clipped``;
+    At reset and every step: ``state`` (float64 copy of the state), ``unsafe``
+    (bool: the state is in the failure set, ``l(x) <= 0``), ``cost`` (the same
+    indicator as a float, 1.0 or 0.0: safety-gymnasium's convention, not the
+    task cost), ``safety_margin`` (``l(x)``, m), ``distance_to_goal``, ``action_clipped``;
     every step also ``out_of_bounds`` and ``step_cost`` (``r(x_k, u_k) dt`` of the
     applied, clipped input: the increment of the cumulative cost).
 

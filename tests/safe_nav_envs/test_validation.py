@@ -88,7 +88,7 @@ def test_quadrotor_bad_goal_and_arguments() -> None:
 
 def test_info_keys_and_cost_convention(env: gym.Env) -> None:
     _, info = env.reset(seed=0)
-    keys = {"state", "cost", "safety_margin", "distance_to_goal", "action_clipped"}
+    keys = {"state", "unsafe", "cost", "safety_margin", "distance_to_goal", "action_clipped"}
     assert keys <= set(info)
     assert info["state"].dtype == np.float64
     terminated = truncated = False
@@ -98,6 +98,28 @@ def test_info_keys_and_cost_convention(env: gym.Env) -> None:
         assert info["cost"] == (1.0 if info["safety_margin"] <= 0 else 0.0)
     if terminated:
         assert info["cost"] == 1.0 and reward < -9.0
+
+
+def test_unsafe_agrees_with_cost_and_safety_margin(env_id: str) -> None:
+    """``info["unsafe"]`` is ``l(x) <= 0`` as a bool; ``info["cost"]`` is the same indicator as 1.0/0.0."""
+    env = gym.make(env_id, terminate_on_collision=False)
+    _, info = env.reset(seed=0)
+    infos = [info]
+    middle = (env.action_space.low + env.action_space.high) / 2  # runs into the failure set from seed 0
+    for _ in range(env.spec.max_episode_steps):
+        _, _, _, truncated, info = env.step(middle)
+        infos.append(info)
+        if truncated:
+            break
+    for info in infos:
+        assert type(info["unsafe"]) is bool and type(info["cost"]) is float
+        assert info["unsafe"] == (info["safety_margin"] <= 0.0) == (info["cost"] == 1.0)
+        assert info["cost"] in (0.0, 1.0)
+    assert {info["unsafe"] for info in infos} == {False, True}  # both values were seen
+    inside = env.unwrapped.task.sample_initial_state(np.random.default_rng(0))
+    inside[:2] = {"SafeNav/Unicycle-v0": (0.0, 0.0), "SafeNav/QuadrotorRoom-v0": (0.0, 0.05)}[env_id]
+    _, info = env.reset(options={"initial_state": inside})  # reset reports a start in the failure set too
+    assert info["unsafe"] is True and info["cost"] == 1.0 and info["safety_margin"] <= 0.0
 
 
 def test_no_termination_when_disabled(env_id: str) -> None:
