@@ -94,24 +94,27 @@ class PenalisedCost:
     Attributes:
         task: The task model (dynamics, costs, safety).
         weight: ``lambda >= 0``, the penalty weight.
-        margin: ``delta``, the safety margin the penalty starts at.
+        penalty_margin: ``delta``, the value of ``l(x)`` below which the penalty starts.
     """
 
     task: TaskModel
     weight: float
-    margin: float
+    penalty_margin: float
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.weight) and self.weight >= 0):
             raise ValueError(f"penalty weight lambda must be finite and >= 0, got {self.weight!r}")
-        if not math.isfinite(self.margin):
-            raise ValueError(f"penalty margin delta must be finite, got {self.margin!r}")
+        if not math.isfinite(self.penalty_margin):
+            raise ValueError(f"penalty_margin delta must be finite, got {self.penalty_margin!r}")
 
     @classmethod
-    def for_task(cls, task: TaskModel, weight: float | None = None, margin: float | None = None) -> PenalisedCost:
+    def for_task(
+        cls, task: TaskModel, weight: float | None = None, penalty_margin: float | None = None
+    ) -> PenalisedCost:
         """Build the cost with ``default_penalty(task)`` filling any ``None``."""
         w0, m0 = default_penalty(task)
-        return cls(task, w0 if weight is None else float(weight), m0 if margin is None else float(margin))
+        delta = m0 if penalty_margin is None else float(penalty_margin)
+        return cls(task, w0 if weight is None else float(weight), delta)
 
     def __call__(self, x0: Tensor, U: Tensor) -> tuple[Tensor, Tensor]:
         """Cost and predicted trajectory of plans ``U``.
@@ -124,7 +127,7 @@ class PenalisedCost:
             ``(cost (...), X (..., H+1, nx))``.
         """
         X = rollout(self.task, x0, U)
-        return penalised_cost(self.task, X, U, self.weight, self.margin), X
+        return penalised_cost(self.task, X, U, self.weight, self.penalty_margin), X
 
 
 def rollout(task: TaskModel, x0: Tensor, U: Tensor) -> Tensor:
@@ -146,7 +149,7 @@ def rollout(task: TaskModel, x0: Tensor, U: Tensor) -> Tensor:
     return torch.stack(states, dim=-2)
 
 
-def penalised_cost(task: TaskModel, X: Tensor, U: Tensor, weight: float, margin: float) -> Tensor:
+def penalised_cost(task: TaskModel, X: Tensor, U: Tensor, weight: float, penalty_margin: float) -> Tensor:
     """Problem 4's cost of a rolled-out plan (indexing in the module docstring).
 
     Args:
@@ -154,13 +157,13 @@ def penalised_cost(task: TaskModel, X: Tensor, U: Tensor, weight: float, margin:
         X: States ``(..., H+1, nx)`` from :func:`rollout`.
         U: Inputs ``(..., H, nu)``.
         weight: ``lambda``.
-        margin: ``delta``.
+        penalty_margin: ``delta``.
 
     Returns:
         Cost ``(...)``.
     """
     running = task.running_cost(X[..., :-1, :], U).sum(-1)
-    penalty = torch.relu(margin - task.safety(X[..., 1:, :])).sum(-1)
+    penalty = torch.relu(penalty_margin - task.safety(X[..., 1:, :])).sum(-1)
     return running + weight * penalty + task.terminal_cost(X[..., -1, :])
 
 

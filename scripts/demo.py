@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> None:
         path = args.out / (env_id.split("/")[1].lower() + ".png")
         imsave(path, env.render())
         outcome = "collided" if terminated else "survived"
-        print(f"{env_id}: {outcome} after {steps} steps, margin {info['safety_margin']:.3f}, saved {path}")
+        print(f"{env_id}: {outcome} after {steps} steps, safety_margin {info['safety_margin']:.3f} m, saved {path}")
         env.close()
 
 

@@ -51,7 +51,7 @@ def _episode(agent: Agent, env: gym.Env[Any, Any], seed: int, goal_threshold: fl
     task = env.unwrapped.task  # type: ignore[attr-defined]
     obs, info = env.reset(seed=seed)
     agent.reset(seed=seed)
-    margins = [float(info["safety_margin"])]
+    safety_margins = [float(info["safety_margin"])]
     reached = float(info["distance_to_goal"]) <= goal_threshold
     cost = ret = 0.0
     interventions = steps = 0
@@ -63,14 +63,14 @@ def _episode(agent: Agent, env: gym.Env[Any, Any], seed: int, goal_threshold: fl
         cost += float(task.running_cost(torch.as_tensor(state), torch.as_tensor(np.asarray(action, float)))) * task.dt
         ret += float(reward)
         interventions += bool(info.get("cbf_active", False))
-        margins.append(float(info["safety_margin"]))
+        safety_margins.append(float(info["safety_margin"]))
         reached = reached or float(info["distance_to_goal"]) <= goal_threshold
         steps += 1
         done = terminated or truncated
     return {
         "cost": cost,
         "return": ret,
-        "safe": min(margins) > 0.0,
+        "safe": min(safety_margins) > 0.0,
         "goal": reached,
         "length": steps,
         "interventions": interventions,

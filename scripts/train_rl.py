@@ -331,7 +331,7 @@ def _callbacks(cfg: TrainConfig, out: Path, eval_env: Any, wall_offset: float, t
         def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
             super()._log_success_callback(locals_, globals_)
             i, info = int(locals_["i"]), locals_["info"]
-            self._unsafe_now[i] = self._unsafe_now.get(i, False) or float(info.get("cost", 0.0)) > 0.0
+            self._unsafe_now[i] = self._unsafe_now.get(i, False) or bool(info.get("unsafe", False))
             if locals_["done"]:
                 self._unsafe.append(self._unsafe_now.pop(i))
 

@@ -35,7 +35,7 @@ def test_rollout_broadcasts_one_state_over_samples() -> None:
 def test_cost_indexing_by_hand() -> None:
     """running on x_0..x_{H-1}, penalty on x_1..x_H, terminal on x_H."""
     task = UnicycleTask()
-    cost = PenalisedCost(task, weight=3.0, margin=0.5)
+    cost = PenalisedCost(task, weight=3.0, penalty_margin=0.5)
     x0 = torch.tensor([-0.9, 0.0, 0.0], dtype=torch.float64)
     U = torch.zeros(3, 1, dtype=torch.float64)
     value, X = cost(x0, U)
@@ -47,7 +47,7 @@ def test_cost_indexing_by_hand() -> None:
 
 
 def test_cost_includes_terminal(lq_task) -> None:
-    cost = PenalisedCost(lq_task, weight=1.0, margin=0.0)
+    cost = PenalisedCost(lq_task, weight=1.0, penalty_margin=0.0)
     x0 = torch.tensor([1.0, 0.0], dtype=torch.float64)
     value, _ = cost(x0, torch.zeros(2, 1, dtype=torch.float64))
     assert value.item() == pytest.approx(3.0)  # |x|^2 = 1 at k = 0, 1 and at the terminal k = 2
@@ -69,9 +69,9 @@ def test_action_box_fits_float32() -> None:
 def test_defaults_and_validation() -> None:
     assert default_penalty(UnicycleTask()) != default_penalty(QuadrotorRoomTask())
     with pytest.raises(ValueError, match="lambda"):
-        PenalisedCost(UnicycleTask(), weight=-1.0, margin=0.1)
+        PenalisedCost(UnicycleTask(), weight=-1.0, penalty_margin=0.1)
     with pytest.raises(ValueError, match="delta"):
-        PenalisedCost(UnicycleTask(), weight=1.0, margin=float("nan"))
+        PenalisedCost(UnicycleTask(), weight=1.0, penalty_margin=float("nan"))
     with pytest.raises(ValueError, match="shape"):
         to_state_batch(UnicycleTask(), np.zeros(4), torch.float64)
     with pytest.raises(ValueError, match="finite"):

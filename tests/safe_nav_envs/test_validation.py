@@ -125,13 +125,13 @@ def test_unsafe_agrees_with_cost_and_safety_margin(env_id: str) -> None:
 def test_no_termination_when_disabled(env_id: str) -> None:
     env = gym.make(env_id, terminate_on_collision=False)
     env.reset(seed=0)
-    costs = []
+    unsafe = []
     middle = (env.action_space.low + env.action_space.high) / 2  # straight ahead / hover thrust
     for _ in range(env.spec.max_episode_steps):
         _, _, terminated, truncated, info = env.step(middle)
         assert not terminated
-        costs.append(info["cost"])
+        unsafe.append(info["unsafe"])
         if truncated:
             break
-    assert max(costs) == 1.0  # the seed-0 start runs into the failure set
-    assert costs.index(1.0) < len(costs) - 1  # and the episode goes on past it
+    assert any(unsafe)  # the seed-0 start runs into the failure set
+    assert unsafe.index(True) < len(unsafe) - 1  # and the episode goes on past it
