@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> None:
         path = args.out / f"{profile.short}.png"
         imsave(path, env.render())
         outcome = "collided" if terminated else "survived"
-        print(f"{profile.id}: {outcome} after {steps} steps, margin {info['safety_margin']:.3f}, saved {path}")
+        print(f"{profile.id}: {outcome} after {steps} steps, safety_margin {info['safety_margin']:.3f} m, saved {path}")
         env.close()
 
 

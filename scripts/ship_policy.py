@@ -9,7 +9,7 @@ Usage::
 For each ``scripts/train_rl.py`` run directory this loads the policy of its best
 periodic evaluation (``best_policy.pt``; ``--final`` for the last one, ``policy.pt``),
 evaluates it once without and once with the CBF filter at deployment, copies it to
-``DEST/<task>_<algo>[_cbf].pt`` and writes its entry into ``DEST/manifest.json``
+``DEST/<task>_<algo>[_shielded].pt`` and writes its entry into ``DEST/manifest.json``
 (replacing an older entry for the same algorithm, task and shielding).
 ``--rescore`` re-evaluates every policy already in the manifest (the files are
 not touched) and rewrites only the entries' ``evaluation``.
@@ -40,7 +40,7 @@ import torch
 import safe_nav_envs
 from agents.base import Agent
 from agents.harness.episodes import evaluate
-from agents.policy import MANIFEST, PolicySpec, load_policy_file
+from agents.policy import MANIFEST, PolicySpec, is_shielded, load_policy_file
 
 __all__ = ["evaluate_agent", "main", "rescore", "ship"]
 
@@ -80,7 +80,9 @@ def ship(run_dir: Path, dest: Path, episodes: int, command: str, final: bool = F
     """Evaluate one run, copy its policy into ``dest`` and return its manifest entry."""
     config = json.loads((run_dir / "config.json").read_text())
     result = json.loads((run_dir / "result.json").read_text())
-    env_id, algo, cbf = config["env_id"], config["algo"], bool(config["cbf"])
+    env_id, algo = config["env_id"], config["algo"]
+    # A run written before the rename stored shielded training as "cbf".
+    shielded = bool(config["shielded"] if "shielded" in config else config["cbf"])
     best = run_dir / "best_policy.pt"
     if not final and best.exists():
         policy = best
@@ -96,7 +98,7 @@ def ship(run_dir: Path, dest: Path, episodes: int, command: str, final: bool = F
     spec = PolicySpec.from_dict(config["transform"])
     evaluation = _evaluation(policy, algo, spec, env_id, episodes)
 
-    name = f"{safe_nav_envs.get_profile(env_id).short}_{algo}{'_cbf' if cbf else ''}.pt"
+    name = f"{safe_nav_envs.get_profile(env_id).short}_{algo}{'_shielded' if shielded else ''}.pt"
     dest.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(policy, dest / name)
     train_cmd = config["command"]
@@ -104,7 +106,7 @@ def ship(run_dir: Path, dest: Path, episodes: int, command: str, final: bool = F
         "file": name,
         "algo": algo,
         "env_id": env_id,
-        "cbf_trained": cbf,
+        "shielded": shielded,
         "trained_action": config.get("trained_action"),
         "timesteps": int(result["num_timesteps"]),
         "selected": selected,
@@ -123,19 +125,19 @@ def ship(run_dir: Path, dest: Path, episodes: int, command: str, final: bool = F
 
 
 def _key(entry: dict[str, Any]) -> tuple[str, str, bool]:
-    return (entry["algo"], entry["env_id"], bool(entry["cbf_trained"]))
+    return (entry["algo"], entry["env_id"], is_shielded(entry))
 
 
 def _update_manifest(dest: Path, entries: list[dict[str, Any]]) -> None:
     """Write ``entries`` into ``DEST/manifest.json``, replacing entries of the same policy (atomic write)."""
     path = dest / MANIFEST
-    manifest: dict[str, Any] = {"format": 1, "policies": []}
+    manifest: dict[str, Any] = {"format": 2, "policies": []}
     if path.exists():
         manifest = json.loads(path.read_text())
     new_keys = {_key(n) for n in entries}
     keep = [e for e in manifest["policies"] if _key(e) not in new_keys]
     manifest = {
-        "format": 1,
+        "format": 2,
         "note": (
             "Policy files are pickles (SB3 BasePolicy.save): load only files you trust. "
             "Scores (the episode core's, as in safe-nav compare): cost = sum_k r(x_k) dt over safe "

@@ -1,15 +1,15 @@
 #!/usr/bin/env python
-"""Train an SB3 policy (SAC, PPO or TD3) on a SafeNav env, optionally with the CBF filter in the loop.
+"""Train an SB3 policy (SAC, PPO or TD3) on a SafeNav env, optionally shielded (the CBF filter in the loop).
 
 Usage::
 
-    python scripts/train_rl.py --env SafeNav/Unicycle-v0 --algo sac --timesteps 40000 --seed 0 [--cbf]
+    python scripts/train_rl.py --env SafeNav/Unicycle-v0 --algo sac --timesteps 40000 --seed 0 [--shielded]
         [--out DIR] [--resume] [--hparams '{"gamma": 0.98}'] [--eval-freq N] [--checkpoint-freq N]
 
 The env stack, innermost first (the same at training, evaluation and deployment)::
 
     gym.make(env_id)          raw state obs, physical actions, TimeLimit
-    CBFSafetyFilter           only with --cbf: filters the physical action with the CBF-QP
+    CBFSafetyFilter           only with --shielded: filters the physical action with the CBF-QP
     EpisodeSuccess            info["is_success"] = came within --goal-threshold of the goal
     NormalizeAction           the agent acts in [-1, 1]^nu
     ShapedObservation         angles -> cos/sin, goal - position appended, in the world and
@@ -19,7 +19,7 @@ The env stack, innermost first (the same at training, evaluation and deployment)
                               W (d - d') of the goal distance (see _SHAPING_GAMMA), and with
                               --goal-bonus B > 0 a one-off B on entering the goal region
 
-**Which action the agent is trained on with --cbf**: the *nominal* one, the
+**Which action the agent is trained on with --shielded**: the *nominal* one, the
 action the policy chose. SB3 stores the action it sampled in its rollout or
 replay buffer, and this script leaves it so: the filter is part of the
 environment from the agent's point of view (a state-dependent projection of its
@@ -66,19 +66,21 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import gymnasium as gym
 import numpy as np
 import torch
 
 import safe_nav_envs
+from agents.harness.config_cli import add_config_arguments, config_from_args
 from agents.policy import observation_shaping as policy_shaping
 from wrappers.rl import EpisodeSuccess, GoalProgressReward, NormalizeAction, ObservationShaping, ShapedObservation
 
 __all__ = ["ALGOS", "DEFAULT_HPARAMS", "TrainConfig", "main", "make_env", "parse_args", "train"]
 
-ALGOS = ("sac", "ppo", "td3")
+Algo = Literal["sac", "ppo", "td3"]
+ALGOS: tuple[str, ...] = get_args(Algo)
 
 #: Per-algorithm defaults, tuned (in a few minutes of CPU) for the 40-60 step SafeNav episodes.
 #: ``net_arch`` is kept small so that the shipped ``policy.pt`` stays far below 2 MB.
@@ -141,7 +143,8 @@ class TrainConfig:
         algo: ``"sac"``, ``"ppo"`` or ``"td3"``.
         timesteps: Total environment steps (over all parallel envs).
         seed: Seed of the model, the training envs (``seed + i``) and the eval env (``seed + 10_000``).
-        cbf: Train with the CBF safety filter in the loop.
+        shielded: Train with the CBF safety filter in the loop (shielded training; the policy
+            ships as ``*_shielded.pt``). Filtering at deployment is a separate choice.
         out: Output directory.
         hparams: Algorithm hyperparameters (defaults from :data:`DEFAULT_HPARAMS`, overridden by ``--hparams``).
         eval_freq: Evaluate every this many timesteps.
@@ -157,10 +160,10 @@ class TrainConfig:
     """
 
     env_id: str
-    algo: str
+    algo: Algo
     timesteps: int
-    seed: int
-    cbf: bool = False
+    seed: int = 0
+    shielded: bool = False
     out: str = ""
     hparams: dict[str, Any] = field(default_factory=dict)
     eval_freq: int = 5_000
@@ -201,7 +204,7 @@ def _cbf_filter_class() -> type[gym.Wrapper[Any, Any, Any, Any]]:
     try:
         from wrappers import CBFSafetyFilter  # type: ignore[attr-defined]
     except ImportError as err:  # the filter is developed separately; fail with a clear message
-        raise RuntimeError("--cbf needs wrappers.CBFSafetyFilter, which is not importable yet") from err
+        raise RuntimeError("--shielded needs wrappers.CBFSafetyFilter, which is not importable yet") from err
     return CBFSafetyFilter  # type: ignore[no-any-return]
 
 def observation_shaping(env: gym.Env[Any, Any]) -> ObservationShaping:
@@ -210,7 +213,7 @@ def observation_shaping(env: gym.Env[Any, Any]) -> ObservationShaping:
 
 def make_env(
     env_id: str,
-    cbf: bool = False,
+    shielded: bool = False,
     goal_threshold: float = 0.1,
     monitor_file: str | None = None,
     progress_weight: float = 0.0,
@@ -222,7 +225,7 @@ def make_env(
 
     Args:
         env_id: Registered SafeNav env id.
-        cbf: Insert the CBF safety filter right after the raw env (it works in physical units).
+        shielded: Insert the CBF safety filter right after the raw env (it works in physical units).
         goal_threshold: Distance for ``info["is_success"]``, m.
         monitor_file: Path prefix for an SB3 ``Monitor`` log; ``None`` for no file. An existing
             file is appended to (so a resumed run keeps its history).
@@ -238,7 +241,7 @@ def make_env(
     from stable_baselines3.common.monitor import Monitor
 
     env: gym.Env[Any, Any] = gym.make(env_id, **env_kwargs)
-    if cbf:
+    if shielded:
         env = _cbf_filter_class()(env)
     task = env.unwrapped.task  # type: ignore[attr-defined]
     shaping = observation_shaping(env)
@@ -258,7 +261,7 @@ def _vec_env(cfg: TrainConfig, seed: int, monitor_prefix: str | None, n_envs: in
         path = None if monitor_prefix is None else f"{monitor_prefix}_{i}"
         weight = cfg.progress_weight if training else 0.0
         bonus = cfg.goal_bonus if training else 0.0
-        return lambda: make_env(cfg.env_id, cfg.cbf, cfg.goal_threshold, path, weight, _SHAPING_GAMMA, bonus)
+        return lambda: make_env(cfg.env_id, cfg.shielded, cfg.goal_threshold, path, weight, _SHAPING_GAMMA, bonus)
 
     venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     venv.seed(seed)
@@ -324,7 +327,7 @@ def _callbacks(cfg: TrainConfig, out: Path, eval_env: Any, wall_offset: float, t
         def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
             super()._log_success_callback(locals_, globals_)
             i, info = int(locals_["i"]), locals_["info"]
-            self._unsafe_now[i] = self._unsafe_now.get(i, False) or float(info.get("cost", 0.0)) > 0.0
+            self._unsafe_now[i] = self._unsafe_now.get(i, False) or bool(info.get("unsafe", False))
             if locals_["done"]:
                 self._unsafe.append(self._unsafe_now.pop(i))
 
@@ -476,7 +479,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
 
     Raises:
         FileExistsError: If ``cfg.out`` already holds a run and ``resume`` is False.
-        ValueError: If resuming a run whose env, algo, seed or cbf setting differ.
+        ValueError: If resuming a run whose env, algo, seed, shielding, hparams or reward shaping differ.
     """
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
@@ -487,7 +490,9 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     if resume and config_path.exists():
         old = json.loads(config_path.read_text())
         old["hparams"] = old.get("hparams_overrides", {})  # compare what the user set, not the merged defaults
-        for key in ("env_id", "algo", "seed", "cbf", "hparams", "progress_weight", "goal_bonus"):
+        if "shielded" not in old and "cbf" in old:
+            old["shielded"] = old["cbf"]  # a run written before the rename stored the flag as "cbf"
+        for key in ("env_id", "algo", "seed", "shielded", "hparams", "progress_weight", "goal_bonus"):
             if old.get(key) != getattr(cfg, key):
                 raise ValueError(f"cannot resume: {key} was {old.get(key)!r}, now {getattr(cfg, key)!r}")
     out.mkdir(parents=True, exist_ok=True)
@@ -495,10 +500,10 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     config = {
         **asdict(cfg),
         "hparams": {**DEFAULT_HPARAMS[cfg.algo], **cfg.hparams},
-        "trained_action": "nominal" if cfg.cbf else "executed",
+        "trained_action": "nominal" if cfg.shielded else "executed",
         "env_stack": [
             "gym.make",
-            *(["CBFSafetyFilter"] if cfg.cbf else []),
+            *(["CBFSafetyFilter"] if cfg.shielded else []),
             "EpisodeSuccess",
             "NormalizeAction",
             "ShapedObservation",
@@ -585,28 +590,29 @@ def _versions() -> dict[str, str]:
 
 # --- command line ----------------------------------------------------------------
 def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bool]:
-    """Parse the command line into a :class:`TrainConfig` and the resume flag."""
+    """Parse the command line into a :class:`TrainConfig` and the resume flag.
+
+    The options of :class:`TrainConfig`'s fields, their defaults and help come from the
+    dataclass itself (:func:`agents.harness.config_cli.add_config_arguments`); ``--out``
+    (whose default depends on other options), ``--hparams`` (JSON), ``--no-progress`` and
+    ``--resume`` are plain options.
+
+    Raises:
+        SystemExit: Status 2 on a bad argument, naming it (argparse's convention).
+    """
     parser = argparse.ArgumentParser(
         description=(__doc__ or "").split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    tasks = [p.id for p in safe_nav_envs.profiles()]
-    parser.add_argument("--env", required=True, choices=tasks, help="registered env id")
-    parser.add_argument("--algo", required=True, choices=ALGOS)
-    parser.add_argument("--timesteps", type=int, required=True, help="total environment steps")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--cbf", action="store_true", help="train with the CBF safety filter in the loop")
-    parser.add_argument("--out", default=None, help="output dir (default runs/rl/<env>_<algo>[_cbf]_s<seed>)")
+    add_config_arguments(
+        parser,
+        TrainConfig,
+        exclude=("out", "hparams", "progress_bar", "command"),
+        flags={"env_id": ("--env", "--env-id"), "n_eval_episodes": ("--eval-episodes", "--n-eval-episodes")},
+        choices={"env_id": [p.id for p in safe_nav_envs.profiles()]},
+    )
+    parser.add_argument("--out", default=None, help="output dir (default runs/rl/<env>_<algo>[_shielded]_s<seed>)")
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     parser.add_argument("--hparams", default="{}", help="JSON dict overriding the algorithm defaults")
-    parser.add_argument("--eval-freq", type=int, default=5_000, help="evaluate every N timesteps")
-    parser.add_argument("--eval-episodes", type=int, default=20, help="episodes per periodic evaluation")
-    parser.add_argument("--checkpoint-freq", type=int, default=10_000, help="checkpoint every N timesteps")
-    parser.add_argument("--goal-threshold", type=float, default=0.1, help="goal reached within this distance, m")
-    parser.add_argument(
-        "--progress-weight", type=float, default=0.0, help="potential-based goal-progress shaping weight (training)"
-    )
-    parser.add_argument("--goal-bonus", type=float, default=0.0, help="one-off training reward on reaching the goal")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1: shared machines)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     args = parser.parse_args(argv)
     try:
@@ -616,24 +622,15 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bool]:
     if not isinstance(hparams, dict):
         parser.error("--hparams must be a JSON object")
     argv_list = list(sys.argv[1:] if argv is None else argv)
-    short = safe_nav_envs.get_profile(args.env).short
-    default_out = os.path.join("runs", "rl", f"{short}_{args.algo}{'_cbf' if args.cbf else ''}_s{args.seed}")
-    out = args.out or default_out
-    cfg = TrainConfig(
-        env_id=args.env,
-        algo=args.algo,
-        timesteps=args.timesteps,
-        seed=args.seed,
-        cbf=args.cbf,
-        out=out,
+    suffix = "_shielded" if args.shielded else ""
+    short = safe_nav_envs.get_profile(args.env_id).short
+    default_out = os.path.join("runs", "rl", f"{short}_{args.algo}{suffix}_s{args.seed}")
+    cfg = config_from_args(
+        TrainConfig,
+        args,
+        parser=parser,
+        out=args.out or default_out,
         hparams=hparams,
-        eval_freq=args.eval_freq,
-        n_eval_episodes=args.eval_episodes,
-        checkpoint_freq=args.checkpoint_freq,
-        goal_threshold=args.goal_threshold,
-        progress_weight=args.progress_weight,
-        goal_bonus=args.goal_bonus,
-        threads=args.threads,
         progress_bar=not args.no_progress,
         command=shlex.join(["python", "scripts/train_rl.py", *argv_list]),
     )

@@ -121,9 +121,9 @@ DEFAULT_METHODS: tuple[str, ...] = (
 
 def methods_for(profile: TaskProfile, names: Sequence[str] = DEFAULT_METHODS) -> list[Method]:
     """The methods of ``names`` that exist for ``profile``'s task: planners always, policies if shipped."""
-    from agents.policy import list_policies
+    from agents.policy import is_shielded, list_policies
 
-    shipped = {(e["algo"], e["env_id"], bool(e["cbf_trained"])) for e in list_policies()}
+    shipped = {(e["algo"], e["env_id"], is_shielded(e)) for e in list_policies()}
     methods = [parse_method(n) for n in names]
     return [m for m in methods if m.agent not in _POLICIES or (m.agent, profile.id, m.shielded) in shipped]
 
@@ -175,7 +175,7 @@ def build(
             raise ValueError(f"method {method.name}: policies take no config overrides, got {sorted(overrides)}")
         from agents.policy import load_policy
 
-        agent = load_policy(method.agent, profile.id, cbf_trained=method.shielded, env=env)
+        agent = load_policy(method.agent, profile.id, shielded=method.shielded, env=env)
     else:
         from agents.nominal import NominalAgent, NominalConfig
 

@@ -51,7 +51,7 @@ def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
 
     config = json.loads((out / "config.json").read_text())
-    assert config["seed"] == 3 and config["algo"] == "sac" and config["cbf"] is False
+    assert config["seed"] == 3 and config["algo"] == "sac" and config["shielded"] is False
     assert config["command"].startswith("python scripts/train_rl.py --env SafeNav/Unicycle-v0")
     assert config["hparams"]["batch_size"] == 32
     for name in ("model.zip", "policy.pt", "best_policy.pt", "best.json", "result.json", "evaluations.npz"):
@@ -91,7 +91,7 @@ def test_ppo_shielded_run_on_the_quadrotor(tmp_path: Path) -> None:
     out = tmp_path / "ppo"
     hp = json.dumps({"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 1})
     done = _run(
-        "--env", "SafeNav/QuadrotorRoom-v0", "--algo", "ppo", "--timesteps", "256", "--seed", "0", "--cbf",
+        "--env", "SafeNav/QuadrotorRoom-v0", "--algo", "ppo", "--timesteps", "256", "--seed", "0", "--shielded",
         "--out", str(out), "--eval-freq", "128", "--eval-episodes", "1", "--checkpoint-freq", "128",
         "--progress-weight", "2", "--no-progress", "--hparams", hp,
     )  # fmt: skip
@@ -170,3 +170,21 @@ def test_ship_policy_writes_a_manifest_that_load_policy_reads(tmp_path: Path) ->
     agent = load_policy("sac", "SafeNav/Unicycle-v0", directory=dest)
     obs, _ = gym.make("SafeNav/Unicycle-v0").reset(seed=0)
     assert np.all(np.abs(agent.act(obs)) <= 4.0)
+
+
+def test_the_cli_takes_its_defaults_from_train_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import dataclasses
+
+    train_rl = _module("train_rl_defaults", SCRIPT)
+    base = ["--env", "SafeNav/Unicycle-v0", "--algo", "ppo", "--timesteps", "10"]
+    cfg, resume = train_rl.parse_args(base)
+    defaults = train_rl.TrainConfig("SafeNav/Unicycle-v0", "ppo", 10)
+    for f in dataclasses.fields(defaults):
+        if f.name not in ("out", "command"):
+            assert getattr(cfg, f.name) == getattr(defaults, f.name), f.name
+    assert not resume and cfg.out == str(Path("runs", "rl", "unicycle_ppo_s0"))
+    shielded, _ = train_rl.parse_args([*base, "--shielded"])
+    assert shielded.shielded and shielded.out == str(Path("runs", "rl", "unicycle_ppo_shielded_s0"))
+    with pytest.raises(SystemExit):  # the old flag is gone: --cbf means deployment filtering elsewhere
+        train_rl.parse_args([*base, "--cbf"])
+    assert "unrecognized arguments: --cbf" in capsys.readouterr().err
