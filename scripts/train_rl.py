@@ -10,7 +10,7 @@ The env stack, innermost first (the same at training, evaluation and deployment)
 
     gym.make(env_id)          raw state obs, physical actions, TimeLimit
     CBFSafetyFilter           only with --shielded: filters the physical action with the CBF-QP
-    EpisodeSuccess            info["is_success"] = came within --goal-threshold of the goal
+    EpisodeSuccess            info["is_success"] = came within --goal-radius of the goal
     NormalizeAction           the agent acts in [-1, 1]^nu
     ShapedObservation         angles -> cos/sin, goal - position appended, in the world and
                               in the heading frame
@@ -150,10 +150,11 @@ class TrainConfig:
         eval_freq: Evaluate every this many timesteps.
         n_eval_episodes: Episodes per periodic evaluation.
         checkpoint_freq: Checkpoint every this many timesteps.
-        goal_threshold: Goal reached when the distance to the goal is ``<=`` this at some step, m.
+        goal_radius: Goal reached when the distance to the goal is ``<=`` this at some step, m
+            (``none``: the task profile's ``goal_radius``, as in every evaluation).
         progress_weight: Weight of the progress shaping on the training envs (0 = the env's own
             reward). Evaluation always uses the env's own reward.
-        goal_bonus: One-off training reward for entering the goal region (``goal_threshold``).
+        goal_bonus: One-off training reward for entering the goal region (``goal_radius``).
         threads: Torch intra-op threads.
         progress_bar: Show SB3's progress bar.
         command: The exact command line that started the run.
@@ -169,7 +170,7 @@ class TrainConfig:
     eval_freq: int = 5_000
     n_eval_episodes: int = 20
     checkpoint_freq: int = 10_000
-    goal_threshold: float = 0.1
+    goal_radius: float | None = None
     progress_weight: float = 0.0
     goal_bonus: float = 0.0
     threads: int = 1
@@ -187,8 +188,8 @@ class TrainConfig:
             raise ValueError(f"progress_weight must be >= 0, got {self.progress_weight!r}")
         if not self.goal_bonus >= 0:
             raise ValueError(f"goal_bonus must be >= 0, got {self.goal_bonus!r}")
-        if not self.goal_threshold > 0:
-            raise ValueError(f"goal_threshold must be > 0, got {self.goal_threshold!r}")
+        if self.goal_radius is not None and not self.goal_radius > 0:
+            raise ValueError(f"goal_radius must be > 0, got {self.goal_radius!r}")
         unknown = set(self.hparams) - set(DEFAULT_HPARAMS[self.algo])
         if unknown:
             known = sorted(DEFAULT_HPARAMS[self.algo])
@@ -214,7 +215,7 @@ def observation_shaping(env: gym.Env[Any, Any]) -> ObservationShaping:
 def make_env(
     env_id: str,
     shielded: bool = False,
-    goal_threshold: float = 0.1,
+    goal_radius: float | None = None,
     monitor_file: str | None = None,
     progress_weight: float = 0.0,
     gamma: float = 0.99,
@@ -226,13 +227,13 @@ def make_env(
     Args:
         env_id: Registered SafeNav env id.
         shielded: Insert the CBF safety filter right after the raw env (it works in physical units).
-        goal_threshold: Distance for ``info["is_success"]``, m.
+        goal_radius: Distance for ``info["is_success"]``, m; ``None``: the task profile's.
         monitor_file: Path prefix for an SB3 ``Monitor`` log; ``None`` for no file. An existing
             file is appended to (so a resumed run keeps its history).
         progress_weight: Add :class:`~wrappers.rl.GoalProgressReward` with this weight (0: none),
             outside the Monitor so the monitor logs the env's own returns.
         gamma: The discount of the shaping term.
-        goal_bonus: One-off reward on entering the ``goal_threshold`` region (with the shaping wrapper).
+        goal_bonus: One-off reward on entering the ``goal_radius`` region (with the shaping wrapper).
         **env_kwargs: Passed to ``gym.make``.
 
     Returns:
@@ -245,13 +246,15 @@ def make_env(
         env = _cbf_filter_class()(env)
     task = env.unwrapped.task  # type: ignore[attr-defined]
     shaping = observation_shaping(env)
-    env = EpisodeSuccess(env, goal_threshold, key="distance_to_goal")
+    if goal_radius is None:
+        goal_radius = safe_nav_envs.get_profile(env_id).goal_radius
+    env = EpisodeSuccess(env, goal_radius, key="distance_to_goal")
     env = NormalizeAction(env)
     env = ShapedObservation(env, shaping, goal_fn=lambda: task.goal.numpy())
     append = monitor_file is not None and os.path.exists(monitor_file + ".monitor.csv")
     env = Monitor(env, monitor_file, info_keywords=("is_success",), override_existing=not append)
     if progress_weight > 0 or goal_bonus > 0:
-        env = GoalProgressReward(env, progress_weight, gamma, bonus=goal_bonus, threshold=goal_threshold)
+        env = GoalProgressReward(env, progress_weight, gamma, bonus=goal_bonus, threshold=goal_radius)
     return env
 
 def _vec_env(cfg: TrainConfig, seed: int, monitor_prefix: str | None, n_envs: int, training: bool) -> Any:
@@ -261,7 +264,7 @@ def _vec_env(cfg: TrainConfig, seed: int, monitor_prefix: str | None, n_envs: in
         path = None if monitor_prefix is None else f"{monitor_prefix}_{i}"
         weight = cfg.progress_weight if training else 0.0
         bonus = cfg.goal_bonus if training else 0.0
-        return lambda: make_env(cfg.env_id, cfg.shielded, cfg.goal_threshold, path, weight, _SHAPING_GAMMA, bonus)
+        return lambda: make_env(cfg.env_id, cfg.shielded, cfg.goal_radius, path, weight, _SHAPING_GAMMA, bonus)
 
     venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     venv.seed(seed)

@@ -236,124 +236,78 @@ def test_bad_inputs_raise_value_error() -> None:
 
 
 # --- forward invariance ---------------------------------------------------------------------------------------------
-def _toward_obstacle(task: UnicycleTask, x: np.ndarray) -> np.ndarray:
-    c = task.obstacle_center.numpy()
-    err = np.remainder(np.arctan2(c[1] - x[:, 1], c[0] - x[:, 0]) - x[:, 2] + np.pi, 2 * np.pi) - np.pi
-    return np.where(err > 0, task.u_high.numpy()[0], task.u_low.numpy()[0])[:, None]
-
-
-def _unicycle_rollouts(n: int, policy: str, seed: int, mode: str = "joint") -> tuple[int, int, int]:
-    """Batched filtered rollouts (dynamics batched through the task model); returns (unsafe, infeasible, calls)."""
-    task = UnicycleTask()
+# The nominal actions are the task models' own stress-test controllers (``task.nominal_inputs()``), the same
+# ones ``agents.NominalAgent`` and the filter benchmark run; the dynamics are batched through the task model.
+def _rollouts(
+    task: UnicycleTask | QuadrotorRoomTask,
+    n: int,
+    controller: str | None,
+    seed: int,
+    steps: int,
+    config: SafetyFilterConfig | None = None,
+    filtered: bool = True,
+) -> tuple[np.ndarray, int, int]:
+    """Filtered (or not) rollouts from the start distribution; returns (unsafe per episode, infeasible, calls)."""
     flt = SafetyFilter(
-        task.f,
-        task.g,
-        task.barriers(),
-        task.u_low.numpy(),
-        task.u_high.numpy(),
-        SafetyFilterConfig(mode=mode),
-        state_dim=3,
+        task.f, task.g, task.barriers(), task.u_low.numpy(), task.u_high.numpy(), config, state_dim=task.nx
     )
+    nominal = task.nominal_inputs()[controller or "random"]
     rng = np.random.default_rng(seed)
     x = np.stack([task.sample_initial_state(rng) for _ in range(n)])
     assert bool(task.in_barrier_safe_set(torch.as_tensor(x)).all())
     unsafe = np.zeros(n, dtype=bool)
     infeasible = calls = 0
-    for _ in range(40):  # the env's episode length
-        u_nom = rng.uniform(-4, 4, (n, 1)) if policy == "random" else _toward_obstacle(task, x)
-        u = np.empty_like(u_nom)
-        for i in range(n):
-            u[i], res = flt.filter(x[i], u_nom[i])
-            infeasible += res.infeasible
-            calls += 1
+    low, high = task.u_low.numpy(), task.u_high.numpy()
+    for _ in range(steps):
+        u_nom = nominal(torch.as_tensor(x), torch.as_tensor(rng.random((n, task.nu)))).numpy()
+        u = np.clip(u_nom, low, high)
+        if filtered:
+            for i in range(n):
+                u[i], res = flt.filter(x[i], u_nom[i])
+                assert np.all(np.isfinite(u[i])) and np.all(u[i] >= low) and np.all(u[i] <= high)
+                infeasible += res.infeasible
+                calls += 1
         x = task.wrap_angles(task.step(torch.as_tensor(x), torch.as_tensor(u))).numpy()
         unsafe |= (task.safety(torch.as_tensor(x)) <= 0).numpy()
-    return int(unsafe.sum()), infeasible, calls
+    return unsafe, infeasible, calls
 
 
 @pytest.mark.parametrize("policy", ["random", "adversarial"])
 def test_forward_invariance(policy: str) -> None:
-    """1,000 unicycle episodes (40 steps each) from the start distribution never enter the obstacle.
-
-    The quadrotor's rate with the same kind of nominal actions (default barriers) is
-    reported beside it; it carries no guarantee (see ``test_quadrotor_safety_rate_is_reported``).
-    """
-    unsafe, infeasible, calls = _unicycle_rollouts(1000, policy, seed=10)
-    quad = _quad_rate(QuadrotorRoomTask(), policy, episodes=30, seed=13)
-    print(
-        f"unicycle {policy}: unsafe {unsafe}/1000, infeasible steps {infeasible}/{calls}; "
-        f"quadrotor ({policy}, default barriers): {quad:.1f} % of 30 episodes safe"
-    )
-    assert unsafe == 0
-    assert 0.0 <= quad <= 100.0
+    """1,000 unicycle episodes (40 steps each) from the start distribution never enter the obstacle."""
+    unsafe, infeasible, calls = _rollouts(UnicycleTask(), 1000, policy, seed=10, steps=40)
+    print(f"unicycle {policy}: unsafe {int(unsafe.sum())}/1000, infeasible steps {infeasible}/{calls}")
+    assert int(unsafe.sum()) == 0
 
 
 def test_unfiltered_adversarial_unicycle_is_unsafe() -> None:
     """The invariance test can fail: the same adversarial actions without the filter hit the obstacle."""
-    task = UnicycleTask()
-    rng = np.random.default_rng(10)
-    x = np.stack([task.sample_initial_state(rng) for _ in range(200)])
-    hit = np.zeros(200, dtype=bool)
-    for _ in range(40):
-        x = task.wrap_angles(task.step(torch.as_tensor(x), torch.as_tensor(_toward_obstacle(task, x)))).numpy()
-        hit |= (task.safety(torch.as_tensor(x)) <= 0).numpy()
-    assert hit.mean() > 0.9
+    unsafe, _, _ = _rollouts(UnicycleTask(), 200, "adversarial", seed=10, steps=40, filtered=False)
+    assert unsafe.mean() > 0.9
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("policy", ["random", "adversarial"])
 @pytest.mark.parametrize("mode", ["joint", "sequential"])
 def test_unicycle_forward_invariance_large(policy: str, mode: str) -> None:
-    unsafe, _, _ = _unicycle_rollouts(5000, policy, seed=11, mode=mode)
-    assert unsafe == 0
+    unsafe, _, _ = _rollouts(UnicycleTask(), 5000, policy, seed=11, steps=40, config=SafetyFilterConfig(mode=mode))
+    assert int(unsafe.sum()) == 0
 
 
-def _quad_policy(task: QuadrotorRoomTask, x: np.ndarray, rng: np.random.Generator, kind: str) -> np.ndarray:
-    """``random``/``adversarial``: uniform in the box / full thrust turned at the nearest wall.
-
-    ``hold+random``/``hold+adversarial``: a torque holding the hover attitude (the walls'
-    conditions cannot steer the torque) with random or wall-seeking thrust.
+def test_quadrotor_filter_helps_but_guarantees_nothing() -> None:
+    """The walls' conditions act on the thrust only (paper and exact forms): with an attitude-holding torque
+    the filter saves episodes the unfiltered nominal loses, the exact form more of the wall-pushing ones than
+    the paper's (the reason it is the default, DECISIONS.md#quadrotor-barrier-form), and neither is safe for
+    every nominal action (the known limitation the backup-set filter addresses).
     """
-    walls = task.constraints(torch.as_tensor(x)).numpy()
-    nearest = int(np.argmin(walls))
-    lo, hi = task.u_low.tolist(), task.u_high.tolist()
-    if kind == "random":
-        return rng.uniform(lo, hi)
-    if kind == "adversarial":
-        target, thrust = (math.pi / 2, -math.pi / 2, 0.0, math.pi)[nearest], hi[0]
-    elif kind == "hold+random":
-        target, thrust = math.pi / 2, rng.uniform(0, hi[0])
-    else:
-        target = math.pi / 2 + {2: -0.3, 3: 0.3}.get(nearest, 0.0)
-        thrust = 0.0 if nearest == 1 else hi[0]
-    err = math.remainder(target - x[2], 2 * math.pi)
-    torque = min(max(-task.inertia * (40.0 * err - 10.0 * x[5]), lo[1]), hi[1])
-    return np.array([thrust, torque])
-
-
-def _quad_rate(task: QuadrotorRoomTask, kind: str, episodes: int, seed: int) -> float:
-    """Filtered quadrotor episodes (60 steps) with nominal actions of ``kind``; % that stay safe."""
-    flt = SafetyFilter(task.f, task.g, task.barriers(), task.u_low.numpy(), task.u_high.numpy(), state_dim=6)
-    rng = np.random.default_rng(seed)
-    safe = 0
-    for _ in range(episodes):
-        x = task.sample_initial_state(rng)
-        ok = True
-        for _ in range(60):
-            u, _ = flt.filter(x, _quad_policy(task, x, rng, kind))
-            assert np.all(np.isfinite(u)) and np.all(u >= task.u_low.numpy()) and np.all(u <= task.u_high.numpy())
-            x = task.wrap_angles(task.step(torch.as_tensor(x), torch.as_tensor(u))).numpy()
-            if float(task.safety(torch.as_tensor(x))) <= 0:
-                ok = False
-                break
-        safe += ok
-    return 100.0 * safe / episodes
-
-
-@pytest.mark.parametrize("form", ["paper", "exact"])
-def test_quadrotor_safety_rate_is_reported(form: str) -> None:
-    """The quadrotor rate with attitude-holding torques (no guarantee: the walls' conditions act on F only)."""
-    task = QuadrotorRoomTask(barrier_form=form)
-    rates = {kind: _quad_rate(task, kind, episodes=30, seed=12) for kind in ("hold+random", "hold+adversarial")}
-    print(f"quadrotor ({form}) filtered safety rate over 30 episodes: {rates}")
-    assert all(0.0 <= r <= 100.0 for r in rates.values())
+    rates = {}
+    for form in ("paper", "exact"):
+        task = QuadrotorRoomTask(barrier_form=form)
+        for controller in ("hold_random", "hold_adversarial"):
+            unsafe, _, _ = _rollouts(task, 40, controller, seed=12, steps=60)
+            rates[form, controller] = 100.0 * (1.0 - unsafe.mean())
+    plain, _, _ = _rollouts(QuadrotorRoomTask(), 40, "hold_random", seed=12, steps=60, filtered=False)
+    print(f"quadrotor filtered safe % over 40 episodes: {rates}; unfiltered hold_random {100 * (1 - plain.mean())}")
+    assert rates["exact", "hold_random"] > 100.0 * (1.0 - plain.mean())
+    assert rates["exact", "hold_adversarial"] > rates["paper", "hold_adversarial"]
+    assert max(rates.values()) < 100.0
