@@ -1,0 +1,448 @@
+"""Benchmark ways to evaluate the CBF conditions ``(h, a, b)`` at one state per call.
+
+The control-loop path: a numpy state and reference input in, numpy ``h (m,)``,
+``a (m,)``, ``b (m, nu)`` out, as :class:`wrappers.BarrierConditions.__call__`
+does. Candidates, measured in the same run on the same states:
+
+- ``codegen``: the hand-written compiler (``BarrierConditions(backend="compiled")``);
+- ``torch``: eager autograd (``backend="torch"``), the baseline;
+- ``compile``: ``torch.compile`` of the eager autograd conditions;
+- ``func`` / ``func+compile``: the Lie derivatives with ``torch.func.jvp`` and
+  ``torch.func.grad``, eager and under ``torch.compile``;
+- ``sympy-math`` / ``sympy-numpy``: the conditions derived symbolically by
+  SymPy (``diff``), then ``lambdify(..., cse=True)`` with the ``math`` or the
+  ``numpy`` module;
+- ``casadi``: the same derivation on a CasADi ``SX`` graph, a ``casadi.Function``
+  called per state.
+
+SymPy and CasADi need ``f``, ``g`` and ``h`` as their own expressions. Their
+front end is the forward functions alone (no autograd) compiled by
+:func:`wrappers.cbf.codegen.compile_scalar_function` and its generated source
+re-run on the library's symbols: the barrier API takes torch functions, so any
+symbolic back end needs some torch-to-symbols translator; the derivatives, the
+common-subexpression elimination and the code are the library's own.
+
+Every candidate is checked against eager autograd (``affine_conditions``) at
+every benchmark state, to ``1e-8 * (1 + |ref|)``, before it is timed; one that
+disagrees or fails to build is reported, not timed. Build time is the wall time
+from nothing to the first correct result (construction plus first call, which
+is where ``torch.compile`` compiles). Timings use one torch thread.
+
+Usage::
+
+    python scripts/benchmark_conditions.py                       # every case and candidate, a few minutes
+    python scripts/benchmark_conditions.py --quick               # smoke test, a few seconds
+    python scripts/benchmark_conditions.py --candidates codegen,sympy-math,casadi --states 500
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # for benchmark_filter, a sibling script
+
+from benchmark_filter import torque_aware_walls
+from wrappers.cbf.codegen import compile_scalar_function
+
+from safe_nav_envs.tasks import QuadrotorRoomTask, UnicycleTask
+from wrappers import Barrier, BarrierConditions, affine_conditions
+
+#: ``(x (nx,), u (nu,)) -> (h (m,), a (m,), b (m, nu))``, numpy in and out.
+Evaluator = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+CANDIDATES = ("codegen", "torch", "compile", "func", "func+compile", "sympy-math", "sympy-numpy", "casadi")
+#: The candidates whose build is a torch.compile (tens of seconds each): left out of --quick.
+SLOW_BUILD = ("compile", "func+compile")
+
+
+@dataclass(frozen=True)
+class Case:
+    """One system and barrier set."""
+
+    name: str
+    task: Any
+    barriers: list[Barrier]
+
+
+def cases(quick: bool) -> list[Case]:
+    """The four SafeNav condition sets, lightest first (``--quick``: the first two)."""
+    uni = UnicycleTask()
+    exact = QuadrotorRoomTask(barrier_form="exact")
+    paper = QuadrotorRoomTask(barrier_form="paper")
+    out = [
+        Case("unicycle", uni, uni.barriers()),
+        Case("quadrotor exact", exact, exact.barriers()),
+        Case("quadrotor paper", paper, paper.barriers()),
+        Case("quadrotor exact + torque walls", exact, torque_aware_walls(exact)),
+    ]
+    return out[:2] if quick else out
+
+
+# --- torch candidates ------------------------------------------------------------------------------------------------
+
+
+def _numpy_wrap(fn: Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]) -> Evaluator:
+    def run(x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        h, a, b = fn(torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(u, dtype=torch.float64))
+        return h.numpy(), a.numpy(), b.numpy()
+
+    return run
+
+
+def build_codegen(case: Case) -> Evaluator:
+    t = case.task
+    bc = BarrierConditions(case.barriers, t.f, t.g, t.nx, t.nu, backend="compiled")
+    if bc.backend != "compiled":
+        raise RuntimeError(f"fell back to torch: {bc.fallback_reason}")
+    return bc
+
+
+def build_torch(case: Case) -> Evaluator:
+    t = case.task
+    return BarrierConditions(case.barriers, t.f, t.g, t.nx, t.nu, backend="torch")
+
+
+def build_compile(case: Case) -> Evaluator:
+    t = case.task
+
+    def conditions(x: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        return affine_conditions(case.barriers, t.f, t.g, x, u)
+
+    return _numpy_wrap(torch.compile(conditions, dynamic=False))
+
+
+def _kappa(barrier: Barrier, order: int) -> Callable[[Tensor], Tensor]:
+    return lambda psi: barrier.kappa(order, psi)
+
+
+def _func_conditions(case: Case) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]:
+    """The HOCBF conditions of one state with ``torch.func``: nested ``jvp`` along ``xdot``, ``grad`` at the end."""
+    f, g = case.task.f, case.task.g
+    Psi = Callable[[Tensor, Tensor], Tensor]
+
+    def lie_plus_kappa(psi: Psi, kappa: Callable[[Tensor], Tensor], frozen: bool) -> Psi:
+        def nxt(x: Tensor, u: Tensor) -> Tensor:
+            xdot = f(x) + g(x) @ u if frozen else f(x)
+            val, deriv = torch.func.jvp(lambda y: psi(y, u), (x,), (xdot,))
+            return deriv + kappa(val)
+
+        return nxt
+
+    def one(barrier: Barrier) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]:
+        psi: Psi = lambda x, u: barrier.h(x)  # noqa: E731
+        for i in range(1, barrier.relative_degree):
+            psi = lie_plus_kappa(psi, _kappa(barrier, i), barrier.frozen_input)
+        k_last = _kappa(barrier, barrier.relative_degree)
+        if barrier.frozen_input:
+            last = lie_plus_kappa(psi, k_last, True)
+
+            def frozen(x: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+                b, val = torch.func.grad_and_value(last, argnums=1)(x, u)
+                return barrier.h(x), val - b @ u, b
+
+            return frozen
+        psi_last = psi
+
+        def free(x: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+            grad, val = torch.func.grad_and_value(psi_last)(x, u)
+            return barrier.h(x), grad @ f(x) + k_last(val), grad @ g(x)
+
+        return free
+
+    parts = [one(b) for b in case.barriers]
+
+    def conditions(x: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        hs, as_, bs = zip(*(p(x, u) for p in parts), strict=True)
+        return torch.stack(hs), torch.stack(as_), torch.stack(bs)
+
+    return conditions
+
+
+def build_func(case: Case) -> Evaluator:
+    return _numpy_wrap(_func_conditions(case))
+
+
+def build_func_compile(case: Case) -> Evaluator:
+    return _numpy_wrap(torch.compile(_func_conditions(case), dynamic=False))
+
+
+# --- symbolic candidates -----------------------------------------------------------------------------------------
+
+
+def _forward_source(fn: Callable[..., Tensor], shapes: Sequence[tuple[int, ...]]) -> tuple[str, tuple[int, ...]]:
+    """Straight-line source of a forward torch function (no autograd) and its output shape."""
+    compiled = compile_scalar_function(fn, [torch.zeros(s, dtype=torch.float64) for s in shapes])
+    return compiled.source, compiled.out_shapes[0]
+
+
+def _run_source(source: str, namespace: dict[str, Any], *args: list[Any]) -> list[Any]:
+    ns = dict(namespace)
+    exec(compile(source, "<forward>", "exec"), ns)
+    return list(ns["_compiled"](*args))
+
+
+def _symbolic_conditions(case: Case, lib: dict[str, Any], xs: list[Any], us: list[Any], diff: Callable) -> list[Any]:
+    """``h``, ``a``, flattened ``b`` as the library's expressions, with the library's differentiation ``diff``."""
+    t = case.task
+    nx, nu = t.nx, t.nu
+    f_src, _ = _forward_source(t.f, [(nx,)])
+    g_src, _ = _forward_source(t.g, [(nx,)])
+    F = _run_source(f_src, lib, xs)
+    G = _run_source(g_src, lib, xs)  # row-major (nx, nu)
+    col = [[G[i * nu + k] for i in range(nx)] for k in range(nu)]
+
+    def kappa(barrier: Barrier, order: int) -> Callable[[Any], Any]:
+        a = barrier.alphas[order - 1]  # type: ignore[index]
+        if not callable(a):
+            return lambda psi: a * psi
+        src, _ = _forward_source(a, [()])
+        return lambda psi: _run_source(src, lib, [psi])[0]
+
+    def lie(psi: Any, field: list[Any]) -> Any:
+        return sum((diff(psi, xs[j]) * field[j] for j in range(nx)), 0)
+
+    hs, as_, bs = [], [], []
+    for barrier in case.barriers:
+        h_src, _ = _forward_source(barrier.h, [(nx,)])
+        h = _run_source(h_src, lib, xs)[0]
+        xdot = [F[j] + sum((col[k][j] * us[k] for k in range(nu)), 0) for j in range(nx)] if barrier.frozen_input else F
+        psi = h
+        for i in range(1, barrier.relative_degree):
+            psi = lie(psi, xdot) + kappa(barrier, i)(psi)
+        k_last = kappa(barrier, barrier.relative_degree)
+        if barrier.frozen_input:
+            last = lie(psi, xdot) + k_last(psi)
+            b = [diff(last, us[k]) for k in range(nu)]
+            a = last - sum((b[k] * us[k] for k in range(nu)), 0)
+        else:
+            a = lie(psi, F) + k_last(psi)
+            b = [lie(psi, col[k]) for k in range(nu)]
+        hs.append(h)
+        as_.append(a)
+        bs.extend(b)
+    return hs + as_ + bs
+
+
+def _split(case: Case, flat: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    out = np.asarray(flat, dtype=np.float64).ravel()
+    # The finiteness test a production back end needs for its eager fallback, as BarrierConditions has.
+    if not np.isfinite(out).all():
+        raise FloatingPointError("non-finite conditions")
+    m = len(case.barriers)
+    return out[:m], out[m : 2 * m], out[2 * m :].reshape(m, case.task.nu)
+
+
+def _sympy_namespace() -> dict[str, Any]:
+    import sympy as sp
+
+    def where(*_: Any) -> Any:
+        raise NotImplementedError("branches")
+
+    return {
+        "_cos": sp.cos,
+        "_sin": sp.sin,
+        "_tan": sp.tan,
+        "_tanh": sp.tanh,
+        "_atan": sp.atan,
+        "_exp": sp.exp,
+        "_log": sp.log,
+        "_sqrt": sp.sqrt,
+        "_rsqrt": lambda a: 1 / sp.sqrt(a),
+        "_sign": sp.sign,
+        "_sigmoid": lambda a: 1 / (1 + sp.exp(-a)),
+        "_div": lambda a, b: a / b,
+        "_pow": lambda a, b: a**b,
+        "_atan2": sp.atan2,
+        "_max": sp.Max,
+        "_min": sp.Min,
+        "_inf": sp.oo,
+        "_nan": sp.nan,
+        "_where": where,
+    }
+
+
+def _build_sympy(case: Case, module: str) -> Evaluator:
+    import sympy as sp
+
+    t = case.task
+    xs = list(sp.symbols(f"x0:{t.nx}", real=True))
+    us = list(sp.symbols(f"u0:{t.nu}", real=True))
+    exprs = _symbolic_conditions(case, _sympy_namespace(), xs, us, sp.diff)
+    fn = sp.lambdify((xs, us), exprs, modules=module, cse=True)
+
+    def run(x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return _split(case, fn(x.tolist(), u.tolist()))
+
+    return run
+
+
+def build_sympy_math(case: Case) -> Evaluator:
+    return _build_sympy(case, "math")
+
+
+def build_sympy_numpy(case: Case) -> Evaluator:
+    return _build_sympy(case, "numpy")
+
+
+def build_casadi(case: Case) -> Evaluator:
+    import casadi as ca
+
+    t = case.task
+    x = ca.SX.sym("x", t.nx)
+    u = ca.SX.sym("u", t.nu)
+    xs = [x[i] for i in range(t.nx)]
+    us = [u[i] for i in range(t.nu)]
+    lib = {
+        "_cos": ca.cos,
+        "_sin": ca.sin,
+        "_tan": ca.tan,
+        "_tanh": ca.tanh,
+        "_atan": ca.atan,
+        "_exp": ca.exp,
+        "_log": ca.log,
+        "_sqrt": ca.sqrt,
+        "_rsqrt": lambda a: 1 / ca.sqrt(a),
+        "_sign": ca.sign,
+        "_sigmoid": lambda a: 1 / (1 + ca.exp(-a)),
+        "_div": lambda a, b: a / b,
+        "_pow": lambda a, b: a**b,
+        "_atan2": ca.atan2,
+        "_max": ca.fmax,
+        "_min": ca.fmin,
+        "_inf": math.inf,
+        "_nan": math.nan,
+    }
+    exprs = _symbolic_conditions(case, lib, xs, us, lambda e, s: ca.jacobian(e, s))
+    fn = ca.Function("conditions", [x, u], [ca.vertcat(*exprs)])
+
+    def run(xv: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return _split(case, fn(xv, uv).full())
+
+    return run
+
+
+BUILDERS: dict[str, Callable[[Case], Evaluator]] = {
+    "codegen": build_codegen,
+    "torch": build_torch,
+    "compile": build_compile,
+    "func": build_func,
+    "func+compile": build_func_compile,
+    "sympy-math": build_sympy_math,
+    "sympy-numpy": build_sympy_numpy,
+    "casadi": build_casadi,
+}
+
+
+# --- measurement -------------------------------------------------------------------------------------------------
+
+
+def _agrees(got: Sequence[np.ndarray], ref: Sequence[np.ndarray], i: int) -> bool:
+    for g, r in zip(got, ref, strict=True):
+        r_i = r[i]
+        if np.shape(g) != r_i.shape or np.any(np.abs(np.asarray(g) - r_i) > 1e-8 * (1.0 + np.abs(r_i))):
+            return False
+    return True
+
+
+def measure(
+    case: Case, name: str, xs: np.ndarray, us: np.ndarray, ref: list[np.ndarray], repeats: int, budget_s: float
+) -> dict:
+    """Build, check at every state, then time one call per state, ``repeats`` passes or fewer after ``budget_s``."""
+    t0 = time.perf_counter()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fn = BUILDERS[name](case)
+            fn(xs[0], us[0])
+    except Exception as exc:  # any failure is a result to report, not a crash of the benchmark
+        return {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"[:120]}
+    build_s = time.perf_counter() - t0
+    for i in range(len(xs)):
+        if not _agrees(fn(xs[i], us[i]), ref, i):
+            return {"error": f"disagrees with autograd at state {i}", "build_s": build_s}
+    samples = []
+    clock = time.perf_counter
+    t_end = clock() + budget_s
+    for rep in range(repeats):
+        if rep and clock() > t_end:
+            break  # the slow candidates (eager autograd): one full pass is enough to rank them
+        for i in range(len(xs)):
+            x, u = xs[i], us[i]
+            start = clock()
+            fn(x, u)
+            samples.append(clock() - start)
+    us_per_call = np.asarray(samples) * 1e6
+    return {
+        "median_us": float(np.median(us_per_call)),
+        "p95_us": float(np.percentile(us_per_call, 95)),
+        "build_s": build_s,
+        "calls": len(samples),
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="two cases, few states, no torch.compile: a smoke test")
+    parser.add_argument("--states", type=int, default=300, help="random start states per case")
+    parser.add_argument("--repeats", type=int, default=5, help="timed passes over the states")
+    parser.add_argument(
+        "--candidates", default=",".join(CANDIDATES), help="comma-separated subset of " + ",".join(CANDIDATES)
+    )
+    parser.add_argument("--budget", type=float, default=3.0, help="seconds after which a candidate stops repeating")
+    parser.add_argument("--json", type=Path, help="also write the results here")
+    args = parser.parse_args(argv)
+    names = [n for n in args.candidates.split(",") if n]
+    unknown = sorted(set(names) - set(CANDIDATES))
+    if unknown:
+        parser.error(f"unknown candidates {unknown}")
+    n_states, repeats = (args.states, args.repeats) if not args.quick else (20, 2)
+    if args.quick:
+        names = [n for n in names if n not in SLOW_BUILD]
+    torch.set_num_threads(1)
+
+    results: dict[str, dict[str, dict]] = {}
+    for case in cases(args.quick):
+        rng = np.random.default_rng(1)
+        t = case.task
+        xs = np.stack([t.sample_initial_state(rng) for _ in range(n_states)])
+        us = rng.uniform(t.u_low.numpy(), t.u_high.numpy(), (n_states, t.nu))
+        ref = [r.numpy() for r in affine_conditions(case.barriers, t.f, t.g, torch.as_tensor(xs), torch.as_tensor(us))]
+        results[case.name] = {}
+        for name in names:
+            res = measure(case, name, xs, us, ref, repeats, args.budget)
+            results[case.name][name] = res
+            print(f"  {case.name:32s} {name:13s} {_row(res)} {res.get('error', '')}", file=sys.stderr, flush=True)
+
+    print(f"\nCBF conditions, one state per call ({n_states} states x {repeats} repeats, 1 torch thread)\n")
+    print("| case | candidate | median us | p95 us | build s | vs codegen |\n|---|---|---:|---:|---:|---:|")
+    for case_name, rows in results.items():
+        base = rows.get("codegen", {}).get("median_us")
+        for name, res in rows.items():
+            ratio = res.get("error") or (f"{res['median_us'] / base:.2f}x" if base else "-")
+            print(f"| {case_name} | {name} | {_row(res, ' | ')} | {ratio} |")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+def _row(res: dict, sep: str = "  ") -> str:
+    if "error" in res:
+        return sep.join(["-", "-", f"{res['build_s']:.3f}" if "build_s" in res else "-"])
+    return sep.join([f"{res['median_us']:.1f}", f"{res['p95_us']:.1f}", f"{res['build_s']:.3f}"])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
