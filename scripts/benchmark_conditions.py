@@ -4,23 +4,17 @@ The control-loop path: a numpy state and reference input in, numpy ``h (m,)``,
 ``a (m,)``, ``b (m, nu)`` out, as :class:`wrappers.BarrierConditions.__call__`
 does. Candidates, measured in the same run on the same states:
 
-- ``codegen``: the hand-written compiler (``BarrierConditions(backend="compiled")``);
+- ``compiled``: :class:`wrappers.BarrierConditions` as shipped (``backend="compiled"``:
+  SymPy ``diff`` + ``cse`` + ``lambdify`` to ``math`` code, which replaced a
+  hand-written torch-to-Python compiler, DECISIONS.md#codegen-judged);
 - ``torch``: eager autograd (``backend="torch"``), the baseline;
 - ``compile``: ``torch.compile`` of the eager autograd conditions;
 - ``func`` / ``func+compile``: the Lie derivatives with ``torch.func.jvp`` and
   ``torch.func.grad``, eager and under ``torch.compile``;
-- ``sympy-math`` / ``sympy-numpy``: the conditions derived symbolically by
-  SymPy (``diff``), then ``lambdify(..., cse=True)`` with the ``math`` or the
-  ``numpy`` module;
-- ``casadi``: the same derivation on a CasADi ``SX`` graph, a ``casadi.Function``
-  called per state.
-
-SymPy and CasADi need ``f``, ``g`` and ``h`` as their own expressions. Their
-front end is the forward functions alone (no autograd) compiled by
-:func:`wrappers.cbf.codegen.compile_scalar_function` and its generated source
-re-run on the library's symbols: the barrier API takes torch functions, so any
-symbolic back end needs some torch-to-symbols translator; the derivatives, the
-common-subexpression elimination and the code are the library's own.
+- ``sympy-numpy``: the same SymPy conditions, ``lambdify`` with the ``numpy``
+  module (what ``BarrierConditions.batch`` uses);
+- ``casadi``: the SymPy conditions rebuilt on a CasADi ``SX`` graph, a
+  ``casadi.Function`` called per state.
 
 Every candidate is checked against eager autograd (``affine_conditions``) at
 every benchmark state, to ``1e-8 * (1 + |ref|)``, before it is timed; one that
@@ -32,14 +26,13 @@ Usage::
 
     python scripts/benchmark_conditions.py                       # every case and candidate, a few minutes
     python scripts/benchmark_conditions.py --quick               # smoke test, a few seconds
-    python scripts/benchmark_conditions.py --candidates codegen,sympy-math,casadi --states 500
+    python scripts/benchmark_conditions.py --candidates compiled,sympy-numpy,casadi --states 500
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 import warnings
@@ -55,15 +48,15 @@ from torch import Tensor
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # for benchmark_filter, a sibling script
 
 from benchmark_filter import torque_aware_walls
-from wrappers.cbf.codegen import compile_scalar_function
 
 from safe_nav_envs.tasks import QuadrotorRoomTask, UnicycleTask
 from wrappers import Barrier, BarrierConditions, affine_conditions
+from wrappers.cbf.conditions import _derive  # the shipped SymPy derivation, for the other SymPy back ends
 
 #: ``(x (nx,), u (nu,)) -> (h (m,), a (m,), b (m, nu))``, numpy in and out.
 Evaluator = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
-CANDIDATES = ("codegen", "torch", "compile", "func", "func+compile", "sympy-math", "sympy-numpy", "casadi")
+CANDIDATES = ("compiled", "torch", "compile", "func", "func+compile", "sympy-numpy", "casadi")
 #: The candidates whose build is a torch.compile (tens of seconds each): left out of --quick.
 SLOW_BUILD = ("compile", "func+compile")
 
@@ -102,7 +95,7 @@ def _numpy_wrap(fn: Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]) -
     return run
 
 
-def build_codegen(case: Case) -> Evaluator:
+def build_compiled(case: Case) -> Evaluator:
     t = case.task
     bc = BarrierConditions(case.barriers, t.f, t.g, t.nx, t.nu, backend="compiled")
     if bc.backend != "compiled":
@@ -182,58 +175,13 @@ def build_func_compile(case: Case) -> Evaluator:
 # --- symbolic candidates -----------------------------------------------------------------------------------------
 
 
-def _forward_source(fn: Callable[..., Tensor], shapes: Sequence[tuple[int, ...]]) -> tuple[str, tuple[int, ...]]:
-    """Straight-line source of a forward torch function (no autograd) and its output shape."""
-    compiled = compile_scalar_function(fn, [torch.zeros(s, dtype=torch.float64) for s in shapes])
-    return compiled.source, compiled.out_shapes[0]
+def _sympy_conditions(case: Case) -> tuple[list[Any], list[Any], list[Any]]:
+    import sympy as sp
 
-
-def _run_source(source: str, namespace: dict[str, Any], *args: list[Any]) -> list[Any]:
-    ns = dict(namespace)
-    exec(compile(source, "<forward>", "exec"), ns)
-    return list(ns["_compiled"](*args))
-
-
-def _symbolic_conditions(case: Case, lib: dict[str, Any], xs: list[Any], us: list[Any], diff: Callable) -> list[Any]:
-    """``h``, ``a``, flattened ``b`` as the library's expressions, with the library's differentiation ``diff``."""
     t = case.task
-    nx, nu = t.nx, t.nu
-    f_src, _ = _forward_source(t.f, [(nx,)])
-    g_src, _ = _forward_source(t.g, [(nx,)])
-    F = _run_source(f_src, lib, xs)
-    G = _run_source(g_src, lib, xs)  # row-major (nx, nu)
-    col = [[G[i * nu + k] for i in range(nx)] for k in range(nu)]
-
-    def kappa(barrier: Barrier, order: int) -> Callable[[Any], Any]:
-        a = barrier.alphas[order - 1]  # type: ignore[index]
-        if not callable(a):
-            return lambda psi: a * psi
-        src, _ = _forward_source(a, [()])
-        return lambda psi: _run_source(src, lib, [psi])[0]
-
-    def lie(psi: Any, field: list[Any]) -> Any:
-        return sum((diff(psi, xs[j]) * field[j] for j in range(nx)), 0)
-
-    hs, as_, bs = [], [], []
-    for barrier in case.barriers:
-        h_src, _ = _forward_source(barrier.h, [(nx,)])
-        h = _run_source(h_src, lib, xs)[0]
-        xdot = [F[j] + sum((col[k][j] * us[k] for k in range(nu)), 0) for j in range(nx)] if barrier.frozen_input else F
-        psi = h
-        for i in range(1, barrier.relative_degree):
-            psi = lie(psi, xdot) + kappa(barrier, i)(psi)
-        k_last = kappa(barrier, barrier.relative_degree)
-        if barrier.frozen_input:
-            last = lie(psi, xdot) + k_last(psi)
-            b = [diff(last, us[k]) for k in range(nu)]
-            a = last - sum((b[k] * us[k] for k in range(nu)), 0)
-        else:
-            a = lie(psi, F) + k_last(psi)
-            b = [lie(psi, col[k]) for k in range(nu)]
-        hs.append(h)
-        as_.append(a)
-        bs.extend(b)
-    return hs + as_ + bs
+    xs = list(sp.symbols(f"x0:{t.nx}", real=True))
+    us = list(sp.symbols(f"u0:{t.nu}", real=True))
+    return xs, us, _derive(case.barriers, t.f, t.g, xs, us)
 
 
 def _split(case: Case, flat: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -245,43 +193,11 @@ def _split(case: Case, flat: Sequence[float]) -> tuple[np.ndarray, np.ndarray, n
     return out[:m], out[m : 2 * m], out[2 * m :].reshape(m, case.task.nu)
 
 
-def _sympy_namespace() -> dict[str, Any]:
+def build_sympy_numpy(case: Case) -> Evaluator:
     import sympy as sp
 
-    def where(*_: Any) -> Any:
-        raise NotImplementedError("branches")
-
-    return {
-        "_cos": sp.cos,
-        "_sin": sp.sin,
-        "_tan": sp.tan,
-        "_tanh": sp.tanh,
-        "_atan": sp.atan,
-        "_exp": sp.exp,
-        "_log": sp.log,
-        "_sqrt": sp.sqrt,
-        "_rsqrt": lambda a: 1 / sp.sqrt(a),
-        "_sign": sp.sign,
-        "_sigmoid": lambda a: 1 / (1 + sp.exp(-a)),
-        "_div": lambda a, b: a / b,
-        "_pow": lambda a, b: a**b,
-        "_atan2": sp.atan2,
-        "_max": sp.Max,
-        "_min": sp.Min,
-        "_inf": sp.oo,
-        "_nan": sp.nan,
-        "_where": where,
-    }
-
-
-def _build_sympy(case: Case, module: str) -> Evaluator:
-    import sympy as sp
-
-    t = case.task
-    xs = list(sp.symbols(f"x0:{t.nx}", real=True))
-    us = list(sp.symbols(f"u0:{t.nu}", real=True))
-    exprs = _symbolic_conditions(case, _sympy_namespace(), xs, us, sp.diff)
-    fn = sp.lambdify((xs, us), exprs, modules=module, cse=True)
+    xs, us, exprs = _sympy_conditions(case)
+    fn = sp.lambdify((xs, us), exprs, modules="numpy", cse=True)
 
     def run(x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return _split(case, fn(x.tolist(), u.tolist()))
@@ -289,44 +205,46 @@ def _build_sympy(case: Case, module: str) -> Evaluator:
     return run
 
 
-def build_sympy_math(case: Case) -> Evaluator:
-    return _build_sympy(case, "math")
+def _to_casadi(expr: Any, leaves: dict[Any, Any], memo: dict[Any, Any]) -> Any:
+    """A SymPy expression (of the operators the conditions use) as a CasADi ``SX``."""
+    import casadi as ca
+    import sympy as sp
 
-
-def build_sympy_numpy(case: Case) -> Evaluator:
-    return _build_sympy(case, "numpy")
+    if expr in memo:
+        return memo[expr]
+    if expr in leaves:
+        return leaves[expr]
+    if expr.is_Number:
+        return float(expr)
+    args = [_to_casadi(a, leaves, memo) for a in expr.args]
+    funcs = {sp.sin: ca.sin, sp.cos: ca.cos, sp.tan: ca.tan, sp.tanh: ca.tanh, sp.atan: ca.atan, sp.exp: ca.exp}
+    funcs.update({sp.log: ca.log, sp.Abs: ca.fabs, sp.sign: ca.sign, sp.atan2: ca.atan2})
+    if expr.is_Add:
+        out = sum(args[1:], args[0])
+    elif expr.is_Mul:
+        out = args[0]
+        for a in args[1:]:
+            out = out * a
+    elif expr.is_Pow:
+        out = args[0] ** args[1]
+    elif expr.func in funcs:
+        out = funcs[expr.func](*args)
+    else:
+        raise NotImplementedError(f"no CasADi form of {expr.func}")
+    memo[expr] = out
+    return out
 
 
 def build_casadi(case: Case) -> Evaluator:
     import casadi as ca
 
     t = case.task
+    xs, us, exprs = _sympy_conditions(case)
     x = ca.SX.sym("x", t.nx)
     u = ca.SX.sym("u", t.nu)
-    xs = [x[i] for i in range(t.nx)]
-    us = [u[i] for i in range(t.nu)]
-    lib = {
-        "_cos": ca.cos,
-        "_sin": ca.sin,
-        "_tan": ca.tan,
-        "_tanh": ca.tanh,
-        "_atan": ca.atan,
-        "_exp": ca.exp,
-        "_log": ca.log,
-        "_sqrt": ca.sqrt,
-        "_rsqrt": lambda a: 1 / ca.sqrt(a),
-        "_sign": ca.sign,
-        "_sigmoid": lambda a: 1 / (1 + ca.exp(-a)),
-        "_div": lambda a, b: a / b,
-        "_pow": lambda a, b: a**b,
-        "_atan2": ca.atan2,
-        "_max": ca.fmax,
-        "_min": ca.fmin,
-        "_inf": math.inf,
-        "_nan": math.nan,
-    }
-    exprs = _symbolic_conditions(case, lib, xs, us, lambda e, s: ca.jacobian(e, s))
-    fn = ca.Function("conditions", [x, u], [ca.vertcat(*exprs)])
+    leaves = {s: x[i] for i, s in enumerate(xs)} | {s: u[i] for i, s in enumerate(us)}
+    memo: dict[Any, Any] = {}
+    fn = ca.Function("conditions", [x, u], [ca.vertcat(*(_to_casadi(e, leaves, memo) for e in exprs))])
 
     def run(xv: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return _split(case, fn(xv, uv).full())
@@ -335,12 +253,11 @@ def build_casadi(case: Case) -> Evaluator:
 
 
 BUILDERS: dict[str, Callable[[Case], Evaluator]] = {
-    "codegen": build_codegen,
+    "compiled": build_compiled,
     "torch": build_torch,
     "compile": build_compile,
     "func": build_func,
     "func+compile": build_func_compile,
-    "sympy-math": build_sympy_math,
     "sympy-numpy": build_sympy_numpy,
     "casadi": build_casadi,
 }
@@ -427,9 +344,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"  {case.name:32s} {name:13s} {_row(res)} {res.get('error', '')}", file=sys.stderr, flush=True)
 
     print(f"\nCBF conditions, one state per call ({n_states} states x {repeats} repeats, 1 torch thread)\n")
-    print("| case | candidate | median us | p95 us | build s | vs codegen |\n|---|---|---:|---:|---:|---:|")
+    print("| case | candidate | median us | p95 us | build s | vs compiled |\n|---|---|---:|---:|---:|---:|")
     for case_name, rows in results.items():
-        base = rows.get("codegen", {}).get("median_us")
+        base = rows.get("compiled", {}).get("median_us")
         for name, res in rows.items():
             ratio = res.get("error") or (f"{res['median_us'] / base:.2f}x" if base else "-")
             print(f"| {case_name} | {name} | {_row(res, ' | ')} | {ratio} |")

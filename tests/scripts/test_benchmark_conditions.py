@@ -15,7 +15,7 @@ SCRIPT = ROOT / "scripts" / "benchmark_conditions.py"
 def test_quick_benchmark_runs(tmp_path: Path) -> None:
     out = tmp_path / "bench.json"
     proc = subprocess.run(
-        [sys.executable, str(SCRIPT), "--quick", "--candidates", "codegen,torch", "--json", str(out)],
+        [sys.executable, str(SCRIPT), "--quick", "--candidates", "compiled,torch", "--json", str(out)],
         capture_output=True,
         text=True,
         timeout=120,
@@ -23,10 +23,10 @@ def test_quick_benchmark_runs(tmp_path: Path) -> None:
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
     assert proc.returncode == 0, proc.stderr
-    assert "| unicycle | codegen |" in proc.stdout
+    assert "| unicycle | compiled |" in proc.stdout
     data = json.loads(out.read_text())
     for case in ("unicycle", "quadrotor exact"):
-        for name in ("codegen", "torch"):
+        for name in ("compiled", "torch"):
             row = data[case][name]
             assert "error" not in row, row
             assert row["median_us"] > 0 and row["build_s"] >= 0

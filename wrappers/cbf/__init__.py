@@ -4,8 +4,9 @@ Nothing here imports Gymnasium, ``safe_nav_envs`` or ``agents``: any
 differentiable control-affine system given as torch functions ``f``, ``g`` works.
 
 - :mod:`wrappers.cbf.barrier`: :class:`Barrier` and the HOCBF construction by autograd;
-- :mod:`wrappers.cbf.conditions`: :class:`BarrierConditions`, the same conditions traced once
-  into straight-line code (:mod:`wrappers.cbf.codegen`);
+- :mod:`wrappers.cbf.conditions`: :class:`BarrierConditions`, the same conditions derived once
+  with SymPy and compiled to straight-line code (the torch functions translated by
+  :mod:`wrappers.cbf.symbolic`);
 - :mod:`wrappers.cbf.qp`: the small box QP and its least-violation fallback;
 - :mod:`wrappers.cbf.filter`: :class:`SafetyFilter`, the CBF-QP.
 """

@@ -1,32 +1,112 @@
 """Fast evaluation of the barrier conditions ``(h, a, b)`` for a fixed set of barriers on one system.
 
-:class:`BarrierConditions` traces the eager autograd construction of
-:mod:`wrappers.cbf.barrier` once with ``make_fx`` and compiles it to
-straight-line Python (:mod:`wrappers.cbf.codegen`), validated against the eager
-path at probe states when it is built. If the functions cannot be traced
-(data-dependent Python control flow, an unsupported operator) or the check
-fails, it falls back to eager torch with a warning and says so in ``backend``.
+:class:`BarrierConditions` translates ``f``, ``g``, each barrier's ``h`` and
+class-K callables into SymPy once (:func:`wrappers.cbf.symbolic.trace_sympy`),
+builds the higher-order CBF conditions of :mod:`wrappers.cbf.barrier` with
+SymPy's differentiation, and compiles them with ``cse`` + ``lambdify`` to
+straight-line Python (``math``) for single states and ``numpy`` for batches:
+as fast as a hand-written torch-to-Python compiler this package used to carry,
+and far less code (DECISIONS.md#codegen-judged). The result is validated
+against eager autograd at probe states when it is built. If the functions
+cannot be translated (data-dependent Python control flow, an unsupported
+operator, autograd inside them) or the check fails, it falls back to eager
+torch with a warning and says so in ``backend``.
 """
 
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
-from typing import Literal
+from collections.abc import Callable, Sequence
+from typing import Any, Literal
 
 import numpy as np
+import sympy as sp
 import torch
 from torch import Tensor
 
-from wrappers.cbf.barrier import Barrier, Dynamics, affine_condition, affine_conditions
-from wrappers.cbf.codegen import CompiledScalarFunction, UnsupportedGraphError, compile_scalar_function
+from wrappers.cbf.barrier import Barrier, Dynamics, affine_conditions
+from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
 
 __all__ = ["Backend", "BarrierConditions"]
 
-#: What Python float arithmetic in the compiled code raises where torch returns inf or NaN.
-_FLOAT_ERRORS = (ArithmeticError, ValueError)
+#: What Python float arithmetic in the compiled code raises where torch returns inf or NaN
+#: (a negative base to a fractional power gives a complex number, which numpy refuses with TypeError).
+_FLOAT_ERRORS = (ArithmeticError, ValueError, TypeError)
 
 Backend = Literal["auto", "compiled", "torch"]
+
+_Expr = Any  # a SymPy expression or a Python number
+
+
+def _trace_one(fn: Callable[[Tensor], Tensor], shape: tuple[int, ...], symbols: Any) -> np.ndarray:
+    (out,) = trace_sympy(fn, [torch.zeros(shape, dtype=torch.float64)], [symbols])
+    return out
+
+
+def _kappa(barrier: Barrier, order: int) -> Callable[[_Expr], _Expr]:
+    """The class-K function of ``order`` (1-based) on a SymPy expression."""
+    gain = barrier.alphas[order - 1]  # type: ignore[index]
+    if not callable(gain):
+        return lambda psi: float(gain) * psi
+    # A callable runs on the expression itself: its trace is the composition.
+    return lambda psi: _trace_one(gain, (), psi).reshape(()).item()
+
+
+def _lie(psi: _Expr, xs: Sequence[sp.Symbol], field: Sequence[_Expr]) -> _Expr:
+    """``d psi / dx . field``."""
+    return sp.Add(*(sp.diff(psi, x) * v for x, v in zip(xs, field, strict=True)))
+
+
+def _derive(
+    barriers: Sequence[Barrier], f: Dynamics, g: Dynamics, xs: Sequence[sp.Symbol], us: Sequence[sp.Symbol]
+) -> list[_Expr]:
+    """``h``, ``a`` and row-major ``b`` of every barrier: the construction of :mod:`wrappers.cbf.barrier` in SymPy."""
+    nx, nu = len(xs), len(us)
+    x_arr = np.array(xs, dtype=object)
+    F = _trace_one(f, (nx,), x_arr).reshape(nx).tolist()
+    G = _trace_one(g, (nx,), x_arr).reshape(nx, nu)
+    cols = [G[:, k].tolist() for k in range(nu)]
+    hs, as_, bs = [], [], []
+    for barrier in barriers:
+        h = _trace_one(barrier.h, (nx,), x_arr).reshape(()).item()
+        frozen = barrier.frozen_input
+        # Frozen input: derivatives along f + g u with u a constant symbol (the paper's F_dot = 0).
+        xdot = [F[j] + sp.Add(*(cols[k][j] * us[k] for k in range(nu))) for j in range(nx)] if frozen else F
+        psi = h
+        for i in range(1, barrier.relative_degree):
+            psi = _lie(psi, xs, xdot) + _kappa(barrier, i)(psi)
+        kappa = _kappa(barrier, barrier.relative_degree)
+        if frozen:
+            last = _lie(psi, xs, xdot) + kappa(psi)
+            b = [sp.diff(last, u) for u in us]
+            a = last - sp.Add(*(bk * u for bk, u in zip(b, us, strict=True)))  # exact where last is affine in u
+        else:
+            a = _lie(psi, xs, F) + kappa(psi)
+            b = [_lie(psi, xs, col) for col in cols]
+        hs.append(h)
+        as_.append(a)
+        bs.extend(b)
+    return hs + as_ + bs
+
+
+class _Compiled:
+    """The SymPy conditions compiled twice: ``math`` for one state, ``numpy`` for batches."""
+
+    def __init__(self, exprs: list[_Expr], xs: Sequence[sp.Symbol], us: Sequence[sp.Symbol]) -> None:
+        replacements, reduced = sp.cse([sp.sympify(e) for e in exprs])
+        self.num_ops = int(sum(sp.count_ops(e) for _, e in replacements) + sum(sp.count_ops(e) for e in reduced))
+        args = (list(xs), list(us))
+        # The one CSE above serves both: lambdify takes a callable for its cse argument.
+        self.flat = sp.lambdify(args, exprs, modules="math", cse=lambda _: (replacements, reduced))
+        self._vec = sp.lambdify(args, exprs, modules="numpy", cse=lambda _: (replacements, reduced))
+
+    def batch(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """All outputs ``(B, len(exprs))`` at a batch ``x (B, nx)``, ``u (B, nu)``."""
+        n = x.shape[0]
+        with np.errstate(all="ignore"):
+            cols = self._vec(list(x.T), list(u.T))
+        # A constant output comes back as one number: broadcast it over the batch.
+        return np.stack([np.broadcast_to(np.asarray(c, dtype=np.float64), (n,)) for c in cols], axis=-1)
 
 
 class BarrierConditions:
@@ -41,7 +121,7 @@ class BarrierConditions:
         g: Input matrix ``(..., nx) -> (..., nx, nu)``.
         nx: State dimension.
         nu: Input dimension.
-        backend: ``"compiled"`` (straight-line code, falls back to torch with a
+        backend: ``"compiled"`` (SymPy-generated straight-line code, falls back to torch with a
             warning if it cannot be built or validated), ``"torch"`` (eager
             autograd every call) or ``"auto"`` (= ``"compiled"``).
         probe_states: States ``(P, nx)`` at which the compiled code is checked
@@ -52,7 +132,8 @@ class BarrierConditions:
     Attributes:
         backend: The path in use, ``"compiled"`` or ``"torch"``.
         fallback_reason: Why the compiled path is not in use (``None`` if it is).
-        num_ops: Scalar operations of the compiled code (``None`` for torch).
+        num_ops: Operations of the compiled code after CSE, as ``sympy.count_ops`` counts
+            them (``None`` for torch).
     """
 
     def __init__(
@@ -76,7 +157,7 @@ class BarrierConditions:
         self.f, self.g = f, g
         self.nx, self.nu, self.m = int(nx), int(nu), len(barriers)
         self.fallback_reason: str | None = None
-        self._compiled: CompiledScalarFunction | None = None
+        self._compiled: _Compiled | None = None
         self.num_ops: int | None = None
         if backend != "torch":
             try:
@@ -96,28 +177,16 @@ class BarrierConditions:
     def _torch_fn(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         return affine_conditions(self.barriers, self.f, self.g, x, u)
 
-    def _build(self) -> CompiledScalarFunction:
-        x = torch.zeros(self.nx, dtype=torch.float64)
-        u = torch.zeros(self.nu, dtype=torch.float64)
-
-        # A plain function: make_fx counts a bound method's ``self`` as an argument.
-        def target(x: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-            return self._compile_target(x, u)
-
-        compiled = compile_scalar_function(target, (x, u))
-        if compiled.out_shapes != [(self.m,), (self.m,), (self.m, self.nu)]:
-            raise UnsupportedGraphError(f"unexpected output shapes {compiled.out_shapes}")
-        return compiled
-
-    def _compile_target(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        # Traced once: the same autograd code as the eager path, so the two cannot drift apart.
-        hs, as_, bs = [], [], []
-        for barrier in self.barriers:
-            hs.append(barrier.h(x).reshape(()))
-            a, b = affine_condition(barrier, self.f, self.g, x, u)
-            as_.append(a.reshape(()))
-            bs.append(b.reshape(self.nu))
-        return torch.stack(hs), torch.stack(as_), torch.stack(bs)
+    def _build(self) -> _Compiled:
+        xs = list(sp.symbols(f"x0:{self.nx}", real=True))
+        us = list(sp.symbols(f"u0:{self.nu}", real=True))
+        try:
+            exprs = _derive(self.barriers, self.f, self.g, xs, us)
+            return _Compiled(exprs, xs, us)
+        except UnsupportedGraphError:
+            raise
+        except Exception as exc:  # SymPy fails in many ways on odd expressions; each means "use eager torch"
+            raise UnsupportedGraphError(f"symbolic compilation failed: {type(exc).__name__}: {exc}") from exc
 
     def _validate(self, probe_states: np.ndarray | None) -> None:
         assert self._compiled is not None
@@ -129,11 +198,13 @@ class BarrierConditions:
         ref = [t.numpy() for t in self._torch_fn(torch.as_tensor(xs), torch.as_tensor(us))]
         for i in range(xs.shape[0]):
             try:
-                got = self._compiled(xs[i], us[i])
+                got = self._split(np.asarray(self._compiled.flat(xs[i].tolist(), us[i].tolist()), np.float64))
             except _FLOAT_ERRORS as exc:
+                if not all(np.isfinite(r[i]).all() for r in ref):
+                    continue  # torch is not finite here either; at run time such a state goes to torch
                 where = f"probe state {xs[i].tolist()}"
                 raise UnsupportedGraphError(f"compiled conditions raise at {where}: {exc}") from exc
-            for r, c in zip(ref, got, strict=True):
+            for r, c in zip(ref, got, strict=True):  # h, a, b
                 r_i = r[i]
                 fin = np.isfinite(r_i)
                 scale = 1.0 + np.abs(r_i[fin])
@@ -162,8 +233,7 @@ class BarrierConditions:
             except _FLOAT_ERRORS:
                 out = None
             if out is not None and np.isfinite(out).all():
-                m = self.m
-                return out[:m], out[m : 2 * m], out[2 * m :].reshape(m, self.nu)
+                return self._split(out)
         ht, at, bt = self._torch_fn(
             torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(u_ref, dtype=torch.float64)
         )
@@ -172,10 +242,16 @@ class BarrierConditions:
     def batch(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Evaluate at a batch: ``x (B, nx)``, ``u_ref (B, nu)`` -> ``h (B, m)``, ``a (B, m)``, ``b (B, m, nu)``."""
         if self._compiled is not None:
-            h, a, b = self._compiled.batch(x, u_ref)
-            if np.isfinite(a).all() and np.isfinite(b).all() and np.isfinite(h).all():
-                return h, a, b
+            out = self._compiled.batch(np.asarray(x, np.float64), np.asarray(u_ref, np.float64))
+            if np.isfinite(out).all():
+                return self._split(out)
         ht, at, bt = self._torch_fn(
             torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(u_ref, dtype=torch.float64)
         )
         return ht.numpy(), at.numpy(), bt.numpy()
+
+    def _split(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(..., 2m + m nu)`` -> ``h (..., m)``, ``a (..., m)``, ``b (..., m, nu)``."""
+        m = self.m
+        lead = flat.shape[:-1]
+        return flat[..., :m], flat[..., m : 2 * m], flat[..., 2 * m :].reshape(*lead, m, self.nu)

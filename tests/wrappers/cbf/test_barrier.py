@@ -185,20 +185,8 @@ def test_barrier_rejects_bad_arguments() -> None:
         BarrierConditions([], lambda x: x, lambda x: x.unsqueeze(-1), 1, 1)
 
 
-def test_both_tracers_agree_and_constants_may_be_read() -> None:
-    """The dispatch-mode tracer and the make_fx tracer compile the same function to the same numbers."""
-    from wrappers.cbf.codegen import compile_scalar_function
-
-    task = QuadrotorRoomTask(barrier_form="paper")
-    bc = BarrierConditions(task.barriers(), task.f, task.g, 6, 2)
-    x0, u0 = torch.zeros(6, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)
-    fast = compile_scalar_function(lambda x, u: bc._compile_target(x, u), (x0, u0), tracer="dispatch")
-    slow = compile_scalar_function(lambda x, u: bc._compile_target(x, u), (x0, u0), tracer="make_fx")
-    rng = np.random.default_rng(7)
-    for _ in range(10):
-        x, u = rng.standard_normal(6), rng.standard_normal(2)
-        for a, b in zip(fast(x, u), slow(x, u), strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)
+def test_captured_constants_may_be_read() -> None:
+    """A captured constant read as a Python float is baked in; the conditions still compile."""
     scale = torch.tensor(2.0, dtype=torch.float64)  # a captured constant read as a Python float: allowed
 
     def h(x: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,86 @@
+"""The torch-to-SymPy translation behind the compiled CBF conditions (``wrappers.cbf.symbolic``)."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+import sympy as sp
+import torch
+
+from wrappers import Barrier, SafetyFilter
+from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
+
+
+def test_concurrent_traces_do_not_mix() -> None:
+    """Threads tracing at once each get their own function's expressions."""
+    x0, x1 = sp.symbols("x0 x1", real=True)
+
+    def make(k: int):
+        def fn(x: torch.Tensor) -> torch.Tensor:
+            y = torch.sin(x[0]) * (k + 1)
+            time.sleep(0.02)  # let the other threads run mid-trace
+            return y + torch.cos(x[1]) * k
+
+        return fn
+
+    results: dict[int, object] = {}
+
+    def run(k: int) -> None:
+        try:
+            results[k] = trace_sympy(make(k), [torch.zeros(2, dtype=torch.float64)], [[x0, x1]])[0].item()
+        except Exception as exc:  # the test reports whatever went wrong
+            results[k] = exc
+
+    threads = [threading.Thread(target=run, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for k in range(4):
+        expr = results[k]
+        assert not isinstance(expr, Exception), expr
+        got = float(expr.subs({x0: 0.7, x1: -0.3}))  # type: ignore[attr-defined]
+        assert math.isclose(got, math.sin(0.7) * (k + 1) + math.cos(-0.3) * k, rel_tol=1e-12)
+
+
+def test_shape_operators_and_constants() -> None:
+    """Views, in-place copies, matmul and captured tensors resolve to the right elements."""
+    xs = sp.symbols("x0:3", real=True)
+    centre = torch.tensor([1.0, 2.0], dtype=torch.float64)
+
+    def fn(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = torch.zeros(3, dtype=x.dtype)
+        out[1:] = x[:2] - centre
+        m = torch.stack((x, 2 * x), -1)  # (3, 2)
+        return out, m.T @ x
+
+    out, mv = trace_sympy(fn, [torch.zeros(3, dtype=torch.float64)], [list(xs)])
+    assert out.tolist() == [0.0, xs[0] - 1.0, xs[1] - 2.0]
+    sq = xs[0] ** 2 + xs[1] ** 2 + xs[2] ** 2
+    assert sp.simplify(mv[0] - sq) == 0 and sp.simplify(mv[1] - 2 * sq) == 0
+
+
+def test_data_dependent_branch_is_refused() -> None:
+    def fn(x: torch.Tensor) -> torch.Tensor:
+        return x * 2 if bool(x.sum() > 0) else x
+
+    with pytest.raises(UnsupportedGraphError, match="data-dependent"):
+        trace_sympy(fn, [torch.zeros(1, dtype=torch.float64)], [[sp.Symbol("x")]])
+
+
+def test_infinite_intermediate_falls_back_instead_of_raising() -> None:
+    """``cos(exp(800))``: Python's math raises on inf where torch gives NaN; the filter must not raise."""
+    f = lambda x: torch.zeros_like(x)  # noqa: E731
+    g = lambda x: torch.ones_like(x).unsqueeze(-1)  # noqa: E731
+    barrier = Barrier(lambda x: 2.0 + torch.cos(torch.exp(x[..., 0])), 1)
+    flt = SafetyFilter(f, g, [barrier], [-1.0], [1.0], state_dim=1)
+    assert flt.backend == "compiled"
+    u, result = flt.filter(np.array([800.0]), np.array([0.5]))
+    assert np.all(np.isfinite(u)) and -1.0 <= float(u[0]) <= 1.0
+    assert result.status == "nonfinite_condition"
+    u, result = flt.filter(np.array([0.1]), np.array([0.5]))
+    assert result.status != "nonfinite_condition" and float(u[0]) == 0.5
