@@ -27,6 +27,7 @@ Usage::
     python scripts/benchmark_conditions.py                       # every case and candidate, a few minutes
     python scripts/benchmark_conditions.py --quick               # smoke test, a few seconds
     python scripts/benchmark_conditions.py --candidates compiled,sympy-numpy,casadi --states 500
+    python scripts/benchmark_conditions.py --cases "quadrotor paper" --candidates compiled,func+compile
 """
 
 from __future__ import annotations
@@ -319,6 +320,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--candidates", default=",".join(CANDIDATES), help="comma-separated subset of " + ",".join(CANDIDATES)
     )
     parser.add_argument("--budget", type=float, default=3.0, help="seconds after which a candidate stops repeating")
+    parser.add_argument("--cases", help="comma-separated case names (default: all, or the first two with --quick)")
     parser.add_argument("--json", type=Path, help="also write the results here")
     args = parser.parse_args(argv)
     names = [n for n in args.candidates.split(",") if n]
@@ -331,7 +333,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(1)
 
     results: dict[str, dict[str, dict]] = {}
-    for case in cases(args.quick):
+    selected = cases(args.quick and not args.cases)
+    if args.cases:
+        wanted = args.cases.split(",")
+        missing = sorted(set(wanted) - {c.name for c in selected})
+        if missing:
+            parser.error(f"unknown cases {missing}; known: {[c.name for c in selected]}")
+        selected = [c for c in selected if c.name in wanted]
+    for case in selected:
         rng = np.random.default_rng(1)
         t = case.task
         xs = np.stack([t.sample_initial_state(rng) for _ in range(n_states)])
