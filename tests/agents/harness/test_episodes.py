@@ -91,8 +91,34 @@ def _strip_times(record: EpisodeRecord) -> dict[str, Any]:
     return asdict(replace(record, agent_times=[], step_times=[], filter_times=[]))
 
 
-def test_agent_protocol() -> None:
-    assert isinstance(_Constant(), Agent)
+@pytest.mark.parametrize("name", ["GMPC-CBF", "MPPI", "SAC-CBF", "random-CBF", "adversarial"])
+def test_every_agent_kind_keeps_the_protocol_contract(name: str) -> None:
+    """Not just the method names (``isinstance`` of a runtime-checkable Protocol checks only those): every kind
+    of agent returns float ``(nu,)`` actions inside the env's box, and a reset with the same seed repeats the
+    episode exactly."""
+    from agents.harness.comparison import build, parse_method
+
+    agent, env = build(parse_method(name), "unicycle", agent_overrides=_SMALL.get(name.split("-")[0]))
+    assert isinstance(agent, Agent)
+    space = env.action_space
+    runs = []
+    for _ in range(2):
+        obs, info = env.reset(seed=3)
+        agent.reset(seed=3)
+        actions = []
+        for _ in range(5):
+            u = np.asarray(agent.act(obs, info))
+            assert u.shape == space.shape and np.issubdtype(u.dtype, np.floating)
+            assert space.contains(u.astype(space.dtype))
+            actions.append(u)
+            obs, _, _, _, info = env.step(u)
+        runs.append(np.stack(actions))
+    assert np.array_equal(runs[0], runs[1])
+    env.close()
+
+
+#: Small budgets for the eager planners in the protocol test.
+_SMALL: dict[str, dict[str, Any]] = {"GMPC": {"max_iterations": 3}, "MPPI": {"samples": 16}}
 
 
 @pytest.mark.parametrize(("wall", "safe", "margin"), [(0.5, True, 0.5), (-0.45, False, -0.45)])
