@@ -75,6 +75,7 @@ import torch
 import safe_nav_envs
 from agents.harness.config_cli import add_config_arguments, config_from_args
 from agents.policy import observation_shaping as policy_shaping
+from wrappers import CBFSafetyFilter
 from wrappers.rl import EpisodeSuccess, GoalProgressReward, NormalizeAction, ObservationShaping, ShapedObservation
 
 __all__ = ["ALGOS", "DEFAULT_HPARAMS", "TrainConfig", "main", "make_env", "parse_args", "train"]
@@ -201,13 +202,6 @@ class TrainConfig:
         return int(self.hparams.get("n_envs", 1))
 
 # --- environment -----------------------------------------------------------------
-def _cbf_filter_class() -> type[gym.Wrapper[Any, Any, Any, Any]]:
-    try:
-        from wrappers import CBFSafetyFilter  # type: ignore[attr-defined]
-    except ImportError as err:  # the filter is developed separately; fail with a clear message
-        raise RuntimeError("--shielded needs wrappers.CBFSafetyFilter, which is not importable yet") from err
-    return CBFSafetyFilter  # type: ignore[no-any-return]
-
 def observation_shaping(env: gym.Env[Any, Any]) -> ObservationShaping:
     """The shaping for a SafeNav env: :func:`agents.policy.observation_shaping` of its task model."""
     return policy_shaping(env.unwrapped.task)  # type: ignore[attr-defined]
@@ -243,7 +237,7 @@ def make_env(
 
     env: gym.Env[Any, Any] = gym.make(env_id, **env_kwargs)
     if shielded:
-        env = _cbf_filter_class()(env)
+        env = CBFSafetyFilter(env)
     task = env.unwrapped.task  # type: ignore[attr-defined]
     shaping = observation_shaping(env)
     if goal_radius is None:
