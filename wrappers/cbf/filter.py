@@ -57,7 +57,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 
@@ -65,10 +65,28 @@ from wrappers.cbf.barrier import Barrier, Dynamics
 from wrappers.cbf.conditions import Backend, BarrierConditions
 from wrappers.cbf.qp import BoxQP
 
-__all__ = ["FilterResult", "SafetyFilter", "SafetyFilterConfig"]
+__all__ = ["ConditionEvaluator", "FilterResult", "SafetyFilter", "SafetyFilterConfig"]
 
 Mode = Literal["joint", "sequential"]
 SequentialOrder = Literal["nearest_last", "nearest_first"]
+InfeasibleFallback = Literal["least_violation", "backup"]
+
+
+class ConditionEvaluator(Protocol):
+    """What :class:`SafetyFilter` needs of its conditions (:class:`BarrierConditions` and
+    :class:`~wrappers.cbf.backup.BackupConditions` both have it).
+
+    Attributes:
+        m: Number of conditions.
+        backend: How they are evaluated (reported by :attr:`SafetyFilter.backend`).
+    """
+
+    m: int
+    backend: str
+
+    def __call__(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``x (nx,)``, ``u_ref (nu,)`` -> ``h (m,)``, ``a (m,)``, ``b (m, nu)``: the conditions ``a + b u >= 0``."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -120,6 +138,10 @@ class SafetyFilterConfig:
             inside ``h``, ``f`` or ``g`` (``.item()`` on data, ``.numpy()``) are
             frozen too; the probe-state check against autograd catches most
             such cases, not all.
+        infeasible_fallback: What an infeasible state gets: ``"least_violation"`` (default,
+            the penalised-slack input) or ``"backup"``: the conditions object's
+            ``backup_action(x)`` (e.g. :class:`~wrappers.cbf.backup.BackupConditions`), reported
+            as status ``"backup"``; needs conditions with a ``backup_action`` method.
     """
 
     mode: Mode = "joint"
@@ -135,6 +157,7 @@ class SafetyFilterConfig:
     active_tol: float = 1e-7
     infeasible_tol: float = 1e-6
     backend: Backend = "auto"
+    infeasible_fallback: InfeasibleFallback = "least_violation"
 
     def __post_init__(self) -> None:
         if self.mode not in ("joint", "sequential"):
@@ -160,6 +183,10 @@ class SafetyFilterConfig:
             raise ValueError(f"max_iter must be an int >= 1, got {self.max_iter!r}")
         if self.backend not in ("auto", "compiled", "torch"):
             raise ValueError(f"backend must be 'auto', 'compiled' or 'torch', got {self.backend!r}")
+        if self.infeasible_fallback not in ("least_violation", "backup"):
+            raise ValueError(
+                f"infeasible_fallback must be 'least_violation' or 'backup', got {self.infeasible_fallback!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -178,7 +205,8 @@ class FilterResult:
             applied input over all conditions (0 when every condition holds).
         status: ``"inactive"`` (the clipped nominal input is safe),
             ``"closed_form"``, ``"solved"`` (OSQP), ``"slack"`` (infeasible,
-            least-violating input of the penalised-slack problem), ``"fallback"`` (every solver
+            least-violating input of the penalised-slack problem), ``"backup"`` (infeasible, and
+            ``infeasible_fallback="backup"`` applied the backup action), ``"fallback"`` (every solver
             failed: the clipped nominal input is returned) or
             ``"nonfinite_condition"`` (a barrier condition evaluated to inf/NaN at
             this state; the clipped nominal input is returned). Sequential mode
@@ -220,7 +248,8 @@ class SafetyFilter:
     Args:
         f: Drift ``(..., nx) -> (..., nx)``, torch, differentiable.
         g: Input matrix ``(..., nx) -> (..., nx, nu)``, torch, differentiable.
-        barriers: ``m >= 1`` :class:`~wrappers.cbf.barrier.Barrier` objects.
+        barriers: ``m >= 1`` :class:`~wrappers.cbf.barrier.Barrier` objects (may be empty when
+            ``conditions`` is given; ignored then).
         u_low: Lower input bounds ``(nu,)``.
         u_high: Upper input bounds ``(nu,)``, ``>= u_low``.
         config: Solver settings; default :class:`SafetyFilterConfig()`.
@@ -228,6 +257,9 @@ class SafetyFilter:
             otherwise on the first :meth:`filter` call.
         probe_states: States ``(P, nx)`` at which the compiled conditions are
             checked against autograd (see :class:`~wrappers.cbf.barrier.BarrierConditions`).
+        conditions: Use these conditions instead of building :class:`BarrierConditions`
+            from ``barriers`` (any :class:`ConditionEvaluator`, e.g.
+            :class:`~wrappers.cbf.backup.BackupConditions`); ``state_dim`` defaults to its ``nx``.
 
     Raises:
         ValueError: empty barrier list, a non-``Barrier`` entry, bounds of the
@@ -245,12 +277,20 @@ class SafetyFilter:
         config: SafetyFilterConfig | None = None,
         state_dim: int | None = None,
         probe_states: np.ndarray | None = None,
+        conditions: ConditionEvaluator | None = None,
     ) -> None:
         self.config = SafetyFilterConfig() if config is None else config
         if not isinstance(self.config, SafetyFilterConfig):
             raise ValueError(f"config must be a SafetyFilterConfig, got {type(self.config).__name__}")
-        barriers = list(barriers)
-        if not barriers:
+        barriers = [] if conditions is not None else list(barriers)
+        if conditions is not None:
+            if not callable(conditions) or not isinstance(getattr(conditions, "m", None), int) or conditions.m < 1:
+                raise ValueError("conditions must be callable (x, u_ref) -> (h, a, b) with an int attribute m >= 1")
+            if self.config.infeasible_fallback == "backup" and not callable(getattr(conditions, "backup_action", None)):
+                raise ValueError("infeasible_fallback='backup' needs conditions with a backup_action(x) method")
+        elif self.config.infeasible_fallback == "backup":
+            raise ValueError("infeasible_fallback='backup' needs conditions with a backup_action(x) method")
+        elif not barriers:
             raise ValueError("SafetyFilter needs at least one barrier")
         for b in barriers:
             if not isinstance(b, Barrier):
@@ -272,13 +312,16 @@ class SafetyFilter:
         self._w = np.ones(self.nu) if w is None else np.asarray(w, dtype=np.float64)
         self.f, self.g = f, g
         self.barriers = tuple(barriers)
-        self.m = len(barriers)
+        self.m = len(barriers) if conditions is None else int(conditions.m)
         self._probe_states = probe_states
-        self._conditions: BarrierConditions | None = None
+        self._conditions: ConditionEvaluator | None = conditions
         self.nx: int | None = None
         k = self.m if self.config.mode == "joint" else 1
         self._qp = BoxQP(k, self._w, self.u_low, self.u_high, self.config)
-        if state_dim is not None:
+        if conditions is not None:
+            nx = getattr(conditions, "nx", state_dim)
+            self.nx = None if nx is None else int(nx)
+        elif state_dim is not None:
             self._compile(int(state_dim))
 
     # --- set-up ---------------------------------------------------------------------------------------------------
@@ -337,6 +380,11 @@ class SafetyFilter:
         assert self._conditions is not None
         h, a, b = self._conditions(x, u_nom)
         u, status, infeasible = self._solve_all(h, a, b, u_nom)
+        if infeasible and self.config.infeasible_fallback == "backup":
+            # The backup controller keeps the state safe from where the implicit barriers were built.
+            backup = self._conditions.backup_action(x)  # type: ignore[attr-defined]
+            u = np.clip(np.asarray(backup, dtype=np.float64), self.u_low, self.u_high)
+            status = "backup"
         return u, self._result(u_nom, u, h, a, b, status, infeasible, start)
 
     def _result(
