@@ -5,6 +5,8 @@ The gym-free CBF math lives in :mod:`wrappers.cbf`; the Gymnasium wrappers besid
 """
 
 from wrappers.cbf import (
+    BackupConditions,
+    BackupSet,
     Barrier,
     BarrierConditions,
     ClassK,
@@ -28,6 +30,8 @@ from wrappers.rl import (
 from wrappers.safety_filter import CBFSafetyFilter, StateFn
 
 __all__ = [
+    "BackupConditions",
+    "BackupSet",
     "Barrier",
     "BarrierConditions",
     "CBFSafetyFilter",

@@ -8,18 +8,25 @@ differentiable control-affine system given as torch functions ``f``, ``g`` works
   with SymPy and compiled to straight-line code (the torch functions translated by
   :mod:`wrappers.cbf.symbolic`);
 - :mod:`wrappers.cbf.qp`: the small box QP and its least-violation fallback;
-- :mod:`wrappers.cbf.filter`: :class:`SafetyFilter`, the CBF-QP.
+- :mod:`wrappers.cbf.filter`: :class:`SafetyFilter`, the CBF-QP;
+- :mod:`wrappers.cbf.backup`: :class:`BackupSet` and :class:`BackupConditions`, the backup-set
+  (implicit) CBF conditions from a rollout of a backup controller, usable as
+  ``SafetyFilter(..., conditions=BackupConditions(...))``.
 """
 
+from wrappers.cbf.backup import BackupConditions, BackupSet
 from wrappers.cbf.barrier import Barrier, ClassK, Dynamics, affine_condition, affine_conditions, psi_sequence
 from wrappers.cbf.conditions import Backend, BarrierConditions
-from wrappers.cbf.filter import FilterResult, SafetyFilter, SafetyFilterConfig
+from wrappers.cbf.filter import ConditionEvaluator, FilterResult, SafetyFilter, SafetyFilterConfig
 
 __all__ = [
     "Backend",
+    "BackupConditions",
+    "BackupSet",
     "Barrier",
     "BarrierConditions",
     "ClassK",
+    "ConditionEvaluator",
     "Dynamics",
     "FilterResult",
     "SafetyFilter",
