@@ -35,6 +35,10 @@ What holds and what weakens it:
   where the backup trajectory approaches a constraint fast relative to its
   distance, so ``alpha`` must not be too small. The QP is therefore feasible
   near the boundary of ``C_I`` for a well-chosen ``alpha``, not unconditionally.
+  Measured on the unicycle (constant full turn, 16 steps, 3 head-on and 40 task
+  starts, 32 of them in ``C_I``, 60 steps of a straight nominal): ``alpha = 5``
+  left 3 episodes with an infeasible step (none collided), ``alpha = 10`` and
+  ``20`` none; the minimum clearance was 0.037-0.055 m in every setting.
 - ``l`` is enforced only at the sampled steps: between them the trajectory may
   dip below zero by up to ``O(|x_dot| dt sample_every)``; ``margin`` absorbs it.
 - The Euler rollout is not the continuous flow and the plant is stepped with a
