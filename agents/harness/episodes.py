@@ -31,6 +31,7 @@ import torch
 
 from agents.base import Agent
 from agents.harness.records import EpisodeRecord, append_record, describe, episode_seed, open_records
+from agents.planning import check_count
 from safe_nav_envs import profile_for
 
 __all__ = [
@@ -227,17 +228,11 @@ def run_episode(
     return rec.record()
 
 
-def _check_count(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-    return value
-
-
 def _open(
     env: gym.Env, agent: object, n_episodes: int, seed: int, goal_radius: float, jsonl_path: str | Path | None
 ) -> tuple[Path | None, dict[int, EpisodeRecord]]:
     """Validate a run and read back the episodes a previous run of it already finished."""
-    _check_count("n_episodes", n_episodes)
+    check_count("n_episodes", n_episodes, 1)
     if not hasattr(env.unwrapped, "task"):
         raise ValueError("evaluate needs an env whose unwrapped env exposes its task model as .task")
     if jsonl_path is None:
@@ -351,7 +346,7 @@ def evaluate_batched(
         jsonl_path: JSON Lines file, as in :func:`evaluate` (resumable).
         progress: True for a tqdm bar over batches, or a callable wrapping the batch start indices.
     """
-    _check_count("batch_size", batch_size)
+    check_count("batch_size", batch_size, 1)
     first = make_env()
     radius = resolve_goal_radius(first, goal_radius)
     path, done = _open(first, planner, n_episodes, seed, radius, jsonl_path)

@@ -15,7 +15,15 @@ differentiable control-affine system given as torch functions ``f``, ``g`` works
 """
 
 from wrappers.cbf.backup import BackupConditions, BackupSet
-from wrappers.cbf.barrier import Barrier, ClassK, Dynamics, affine_condition, affine_conditions, psi_sequence
+from wrappers.cbf.barrier import (
+    Barrier,
+    ClassK,
+    Dynamics,
+    affine_condition,
+    affine_conditions,
+    control_affine_rate,
+    psi_sequence,
+)
 from wrappers.cbf.conditions import Backend, BarrierConditions
 from wrappers.cbf.filter import ConditionEvaluator, FilterResult, SafetyFilter, SafetyFilterConfig
 
@@ -33,5 +41,6 @@ __all__ = [
     "SafetyFilterConfig",
     "affine_condition",
     "affine_conditions",
+    "control_affine_rate",
     "psi_sequence",
 ]

@@ -57,7 +57,7 @@ and ~6.5 ms with ``"jacrev"``.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -65,7 +65,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from wrappers.cbf.barrier import Dynamics
+from wrappers.cbf.barrier import Dynamics, control_affine_rate
 
 __all__ = ["BackupConditions", "BackupSet", "Gradient"]
 
@@ -234,17 +234,19 @@ class BackupConditions:
         raise ValueError(f"safety must map (1, {self.nx}) to (1,) or (1, nc), got {shape}")
 
     # --- the implicit barriers ---------------------------------------------------------------------------------------
-    def _closed_loop(self, x: Tensor) -> Tensor:
-        u = self.backup_set.controller(x)
-        return self.f(x) + (self.g(x) @ u.unsqueeze(-1)).squeeze(-1)
+    def _euler(self, x: Tensor) -> Iterator[Tensor]:
+        """The backup trajectory's states ``x_1 .. x_steps`` (each ``(..., nx)``) from ``x (..., nx)``."""
+        for _ in range(self.backup_set.steps):
+            x = x + control_affine_rate(self.f(x), self.g(x), self.backup_set.controller(x)) * self.backup_set.dt
+            yield x
 
-    def _barriers(self, x: Tensor) -> Tensor:
+    def _barriers(self, x0: Tensor) -> Tensor:
         """All implicit barriers ``(..., m)`` (tightened) of states ``(..., nx)``: one Euler rollout."""
         bs = self.backup_set
         samples = set(bs.sample_steps)
         out: list[Tensor] = []
-        for k in range(1, bs.steps + 1):
-            x = x + self._closed_loop(x) * bs.dt
+        x = x0
+        for k, x in enumerate(self._euler(x0), start=1):
             if k in samples:
                 lk = bs.safety(x)
                 out.append(lk.unsqueeze(-1) if self.nc == 1 and lk.dim() == x.dim() - 1 else lk)
@@ -254,11 +256,8 @@ class BackupConditions:
     def rollout(self, x: np.ndarray | Tensor) -> np.ndarray:
         """The backup trajectory ``(steps + 1, nx)`` from one state ``(nx,)`` (the Euler rollout, for inspection)."""
         xt = torch.as_tensor(np.asarray(x, dtype=np.float64)).reshape(self.nx)
-        traj = [xt]
         with torch.no_grad():
-            for _ in range(self.backup_set.steps):
-                traj.append(traj[-1] + self._closed_loop(traj[-1]) * self.backup_set.dt)
-        return torch.stack(traj).numpy()
+            return torch.stack([xt, *self._euler(xt)]).numpy()
 
     def gradients(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The implicit barriers ``h (m,)`` and their gradients ``dh/dx (m, nx)`` (the sensitivity) at ``x (nx,)``.

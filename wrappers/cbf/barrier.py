@@ -32,6 +32,7 @@ __all__ = [
     "Dynamics",
     "affine_condition",
     "affine_conditions",
+    "control_affine_rate",
     "psi_sequence",
 ]
 
@@ -88,6 +89,11 @@ class Barrier:
         return a(psi) if callable(a) else a * psi
 
 
+def control_affine_rate(fx: Tensor, gx: Tensor, u: Tensor) -> Tensor:
+    """``x_dot = f(x) + g(x) u`` from evaluated ``fx (..., nx)``, ``gx (..., nx, nu)`` and ``u (..., nu)``."""
+    return fx + (gx @ u.unsqueeze(-1)).squeeze(-1)
+
+
 def _lie(psi: Tensor, x: Tensor, direction: Tensor) -> Tensor:
     """``d psi / dx . direction`` for batch-first ``psi (...)``, ``x, direction (..., nx)``."""
     (grad,) = torch.autograd.grad(psi.sum(), x, create_graph=True)
@@ -117,7 +123,7 @@ def psi_sequence(
         x = x.detach().requires_grad_(True)
     if barrier.frozen_input:
         assert g is not None and u is not None
-        xdot = f(x) + (g(x) @ u.unsqueeze(-1)).squeeze(-1)
+        xdot = control_affine_rate(f(x), g(x), u)
     else:
         xdot = f(x)
     psis = [barrier.h(x)]
@@ -149,7 +155,7 @@ def affine_condition(
             u = torch.zeros(gx.shape[:-2] + gx.shape[-1:], dtype=x.dtype) if u_ref is None else u_ref
             u = u.detach().to(x.dtype).requires_grad_(True)
             psis = psi_sequence(barrier, f, x, g, u)
-            xdot = f(x) + (gx @ u.unsqueeze(-1)).squeeze(-1)
+            xdot = control_affine_rate(f(x), gx, u)
             last = _lie(psis[-1], x, xdot) + barrier.kappa(barrier.relative_degree, psis[-1])
             (b,) = torch.autograd.grad(last.sum(), u)
             a = last - (b * u).sum(-1)
