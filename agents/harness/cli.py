@@ -28,6 +28,7 @@ from agents.harness.comparison import (
     DEFAULT_METHODS,
     Method,
     build,
+    config_class,
     method_names,
     parse_method,
     run_comparison,
@@ -215,9 +216,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
     episodes = _QUICK_EPISODES if args.quick else args.episodes
     # A field of the method's agent config is an agent setting; anything else goes to the env constructor.
-    probe, probe_env = build(args.method, args.env)
-    probe_env.close()
-    config = getattr(probe, "config", None)
+    config = config_class(args.method)
     where = "agent" if config is not None and args.param in {f.name for f in dataclasses.fields(config)} else "env"
     rows: list[dict[str, Any]] = []
     for value in args.values:

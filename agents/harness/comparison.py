@@ -32,6 +32,7 @@ __all__ = [
     "DEFAULT_METHODS",
     "Method",
     "build",
+    "config_class",
     "method_names",
     "methods_for",
     "parse_method",
@@ -162,33 +163,52 @@ def build(
     if compile and method.agent in _PLANNERS:
         overrides.setdefault("compile", True)
     agent: Agent
+    config_cls = config_class(method)
     if method.agent == "gmpc":
-        from agents.gmpc import GMPC, GMPCConfig
+        from agents.gmpc import GMPC
 
-        agent = GMPC.from_env(env, _config(GMPCConfig, overrides))
+        agent = GMPC.from_env(env, _config(config_cls, overrides))
     elif method.agent == "mppi":
-        from agents.mppi import MPPI, MPPIConfig
+        from agents.mppi import MPPI
 
-        agent = MPPI.from_env(env, _config(MPPIConfig, overrides))
-    elif method.agent in _POLICIES:
+        agent = MPPI.from_env(env, _config(config_cls, overrides))
+    elif config_cls is None:
         if overrides:
             raise ValueError(f"method {method.name}: policies take no config overrides, got {sorted(overrides)}")
         from agents.policy import load_policy
 
         agent = load_policy(method.agent, profile.id, shielded=method.shielded, env=env)
     else:
-        from agents.nominal import NominalAgent, NominalConfig
+        from agents.nominal import NominalAgent
 
         nominals = sorted(env.unwrapped.task.nominal_inputs())  # type: ignore[attr-defined]
         if method.agent not in nominals:
             env.close()
             agents = ", ".join([*_PLANNERS, *_POLICIES, *nominals])
             raise ValueError(f"unknown agent {method.agent!r} for {profile.id}; known: {agents}")
-        agent = NominalAgent.from_env(env, _config(NominalConfig, {"controller": method.agent, **overrides}))
+        agent = NominalAgent.from_env(env, _config(config_cls, {"controller": method.agent, **overrides}))
     return agent, env
 
 
-def _config(cls: Callable[..., Any], overrides: dict[str, Any]) -> Any:
+def config_class(method: Method) -> type | None:
+    """The frozen config dataclass of ``method``'s agent (``None`` for a policy, which takes no config)."""
+    if method.agent == "gmpc":
+        from agents.gmpc import GMPCConfig
+
+        return GMPCConfig
+    if method.agent == "mppi":
+        from agents.mppi import MPPIConfig
+
+        return MPPIConfig
+    if method.agent in _POLICIES:
+        return None
+    from agents.nominal import NominalConfig
+
+    return NominalConfig
+
+
+def _config(cls: type | None, overrides: dict[str, Any]) -> Any:
+    assert cls is not None, "only agents with a config class get one"
     base = cls()
     unknown = set(overrides) - {f.name for f in dataclasses.fields(base)}
     if unknown:
