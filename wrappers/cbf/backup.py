@@ -49,14 +49,32 @@ What holds and what weakens it:
   only; a sampled-data margin (``qp_margin`` of the filter, or ``margin`` here)
   covers the drift during one step.
 
-Cost: eager torch, no compiled path. One ``__call__`` on the unicycle (16 steps,
-5 barriers, one torch thread) takes a median ~3 ms with ``gradient="replicate"``
-and ~6.5 ms with ``"jacrev"``.
+Verification (the discrete-time guarantee). The filter does not rely on the
+sampled conditions alone: :meth:`BackupConditions.accepts` rolls the backup out
+from the state the candidate input leads to (one Euler step of the model) and
+checks every step ``k = 0 .. steps`` (not only the sampled ones) and the backup
+set; a filter with ``infeasible_fallback="backup"`` applies ``pi_b(x)`` instead of
+an input that fails it. By induction, on a plant that *is* the Euler model: if
+the backup trajectory from ``x_t`` is safe and ends in ``S`` (``x_t`` is
+*certified*), then either the applied input leads to a certified ``x_{t+1}``, or
+``pi_b`` is applied and ``x_{t+1}`` continues that safe backup trajectory; and
+from a point of a backup trajectory the same holds again. So every state of the
+closed loop is safe for every nominal input, as long as ``S`` is invariant under
+the Euler closed loop and inside the safe set (the tasks check theirs,
+DECISIONS.md#backup-cbf-defaults). The guarantee is the model's: a plant that
+differs from it (disturbances, another integrator) needs margins.
+
+Cost: the rollout and its sensitivity run as generated, compiled C
+(:mod:`wrappers.cbf.native`; ``backend="auto"``): ~20 us per call for the
+quadrotor's 40 steps. ``backend="torch"`` (or no C compiler) is eager
+autograd, ~3 ms for 16 unicycle steps (``gradient="replicate"``) and ~6.5 ms
+with ``"jacrev"`` (DECISIONS.md#backup-cbf-speed).
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -66,6 +84,8 @@ import torch
 from torch import Tensor
 
 from wrappers.cbf.barrier import Dynamics, control_affine_rate
+from wrappers.cbf.conditions import Backend
+from wrappers.cbf.native import NativeUnavailable, RolloutKernel, build_kernel
 
 __all__ = ["BackupConditions", "BackupSet", "Gradient"]
 
@@ -100,8 +120,9 @@ class BackupSet:
             (it is not clipped in the rollout: a clip would make the gradient vanish).
         safety: Safety constraints ``l``, ``(..., nx) -> (..., nc)`` or ``(...)`` (one
             constraint); ``l(x) >= 0`` is safe, in the constraints' own units (m for a distance).
-        terminal: Backup set ``h_S``, ``(..., nx) -> (...)``; ``h_S(x) >= 0`` must be forward
-            invariant under ``pi_b`` and inside ``{l >= 0}``.
+        terminal: Backup set ``h_S``, ``(..., nx) -> (...)`` or ``(..., nt)`` (several
+            conditions, all ``>= 0`` in ``S``); ``S`` must be forward invariant under ``pi_b``
+            and inside ``{l >= 0}``.
         dt: Euler step of the rollout in s, ``> 0`` (use the plant's step).
         steps: Rollout length; the horizon is ``T = steps * dt`` s. ``>= 1``.
         sample_every: Every ``sample_every``-th rollout step ``k`` (``k = sample_every,
@@ -165,22 +186,26 @@ class BackupConditions:
         nu: Input dimension, ``>= 1``.
         u_low: Lower input bounds ``(nu,)`` that :meth:`backup_action` clips to (optional).
         u_high: Upper input bounds ``(nu,)`` (optional; both or neither).
-        gradient: ``"replicate"`` (default, faster per single state) or ``"jacrev"``.
+        gradient: Eager path only: ``"replicate"`` (default, faster per single state) or ``"jacrev"``.
+        backend: ``"auto"`` / ``"compiled"`` (generated C, :mod:`wrappers.cbf.native`; falls back to
+            eager torch with a warning if it cannot be built or disagrees with autograd at
+            ``probe_states``) or ``"torch"`` (eager autograd every call).
+        probe_states: States ``(P, nx)`` at which the compiled code is checked against eager
+            autograd; default 16 standard-normal states (seed 0).
 
     Attributes:
-        m: Number of conditions: ``len(sample_steps) * nc + 1`` (the terminal one last).
-        names: One label per condition (``"l{c}@k{k}"`` and ``"terminal@k{steps}"``).
-        backend: Always ``"torch"`` (eager autograd; there is no compiled path).
-        fallback_reason: Why the last call returned a marked-infeasible answer instead of
-            the conditions (a non-finite state, rollout or gradient), else ``None``.
+        m: Number of conditions: ``len(sample_steps) * nc + nt`` (the terminal ones last).
+        names: One label per condition (``"l{c}@k{k}"`` and ``"terminal@k{steps}"``, numbered when ``nt > 1``).
+        backend: ``"compiled"`` or ``"torch"``, the path in use.
+        fallback_reason: Why the last call returned a marked-infeasible answer (a non-finite
+            state, rollout or gradient), or, before any call, why the compiled path is not in
+            use; else ``None``.
 
     Raises:
         ValueError: a non-:class:`BackupSet`, bad dimensions or bounds, an unknown
-            ``gradient``, or ``f``, ``g``, ``controller``, ``safety`` or ``terminal``
-            returning the wrong shape at the zero state (the message names which).
+            ``gradient`` or ``backend``, or ``f``, ``g``, ``controller``, ``safety`` or
+            ``terminal`` returning the wrong shape at the zero state (the message names which).
     """
-
-    backend = "torch"
 
     def __init__(
         self,
@@ -192,6 +217,8 @@ class BackupConditions:
         u_low: Sequence[float] | np.ndarray | None = None,
         u_high: Sequence[float] | np.ndarray | None = None,
         gradient: Gradient = "replicate",
+        backend: Backend = "auto",
+        probe_states: np.ndarray | None = None,
     ) -> None:
         if not isinstance(backup_set, BackupSet):
             raise ValueError(f"backup_set must be a BackupSet, got {type(backup_set).__name__}")
@@ -200,45 +227,80 @@ class BackupConditions:
         self.nx, self.nu = _positive_int("nx", nx), _positive_int("nu", nu)
         if gradient not in ("replicate", "jacrev"):
             raise ValueError(f"gradient must be 'replicate' or 'jacrev', got {gradient!r}")
+        if backend not in ("auto", "compiled", "torch"):
+            raise ValueError(f"backend must be 'auto', 'compiled' or 'torch', got {backend!r}")
         if (u_low is None) != (u_high is None):
             raise ValueError("u_low and u_high must be given together")
         self.u_low, self.u_high = _bounds("u_low", u_low, self.nu), _bounds("u_high", u_high, self.nu)
         if self.u_low is not None and self.u_high is not None and np.any(self.u_low > self.u_high):
             raise ValueError(f"u_low must be <= u_high, got {self.u_low.tolist()}, {self.u_high.tolist()}")
         self.f, self.g, self.backup_set, self.gradient = f, g, backup_set, gradient
-        self.nc = self._check_shapes()
+        self.nc = _rows("safety", self._shape_check(), self.nx)
+        self.nt = _rows("terminal", self._terminal_shape, self.nx)
         ks = backup_set.sample_steps
-        self.m = len(ks) * self.nc + 1
-        self.names = (*(f"l{c}@k{k}" for k in ks for c in range(self.nc)), f"terminal@k{backup_set.steps}")
+        self.m = len(ks) * self.nc + self.nt
+        self.names = (
+            *(f"l{c}@k{k}" for k in ks for c in range(self.nc)),
+            *(f"terminal{'' if self.nt == 1 else c}@k{backup_set.steps}" for c in range(self.nt)),
+        )
         self.fallback_reason: str | None = None
+        self._kernel: RolloutKernel | None = None
+        if backend == "torch":
+            self.fallback_reason = "backend='torch' requested"
+        else:
+            try:
+                bs = backup_set
+                self._kernel = build_kernel(
+                    f, g, bs.controller, bs.safety, bs.terminal, self.nx, self.nu, self.nc, self.nt, bs.dt
+                )
+                self._validate(probe_states)
+            except NativeUnavailable as exc:
+                self._kernel = None
+                self.fallback_reason = str(exc)
+                warnings.warn(
+                    f"BackupConditions: using eager torch autograd (slow) because {exc}", RuntimeWarning, stacklevel=2
+                )
+        self.backend = "compiled" if self._kernel is not None else "torch"
 
     # --- set-up ------------------------------------------------------------------------------------------------------
-    def _check_shapes(self) -> int:
-        """Evaluate every function once at the zero state; return ``nc``."""
+    def _shape_check(self) -> tuple[int, ...]:
+        """Evaluate every function once at the zero state; return the shape of ``safety``'s output."""
         x = torch.zeros(1, self.nx, dtype=torch.float64)
-        want = {"f": (1, self.nx), "g": (1, self.nx, self.nu), "controller": (1, self.nu), "terminal": (1,)}
-        fns = {"f": self.f, "g": self.g, "controller": self.backup_set.controller, "terminal": self.backup_set.terminal}
+        want = {"f": (1, self.nx), "g": (1, self.nx, self.nu), "controller": (1, self.nu)}
+        fns = {"f": self.f, "g": self.g, "controller": self.backup_set.controller}
         with torch.no_grad():
             for name, fn in fns.items():
-                try:
-                    shape = tuple(fn(x).shape)
-                except Exception as exc:  # any failure on a well-formed state means a bad function
-                    raise ValueError(f"{name} failed on a state batch of shape (1, {self.nx}): {exc}") from exc
+                shape = _shape_of(name, fn, x, self.nx)
                 if shape != want[name]:
                     raise ValueError(f"{name} must map (1, {self.nx}) to {want[name]}, got {shape}")
-            shape = tuple(self.backup_set.safety(x).shape)
-        if shape == (1,):
-            return 1
-        if len(shape) == 2 and shape[0] == 1 and shape[1] >= 1:
-            return shape[1]
-        raise ValueError(f"safety must map (1, {self.nx}) to (1,) or (1, nc), got {shape}")
+            self._terminal_shape = _shape_of("terminal", self.backup_set.terminal, x, self.nx)
+            return _shape_of("safety", self.backup_set.safety, x, self.nx)
 
-    # --- the implicit barriers ---------------------------------------------------------------------------------------
+    def _validate(self, probe_states: np.ndarray | None) -> None:
+        """The compiled barriers and gradients against eager autograd at the probe states."""
+        assert self._kernel is not None
+        xs = np.random.default_rng(0).standard_normal((16, self.nx)) if probe_states is None else probe_states
+        xs = np.asarray(xs, dtype=np.float64)
+        if xs.ndim != 2 or xs.shape[1] != self.nx:
+            raise ValueError(f"probe_states must have shape (P, {self.nx}), got {xs.shape}")
+        bs = self.backup_set
+        h, dh = self._kernel.gradients(xs, bs.steps, bs.sample_every, bs.margin, self.m)
+        h_ref, dh_ref = (t.numpy() for t in self._values_and_gradients(torch.as_tensor(xs)))
+        for got, ref in ((h, h_ref), (dh, dh_ref)):
+            fin = np.isfinite(ref)
+            if not np.allclose(got[fin], ref[fin], rtol=1e-8, atol=1e-8) or not np.isfinite(got[fin]).all():
+                raise NativeUnavailable("the compiled rollout disagrees with autograd at a probe state")
+
+    # --- the implicit barriers (eager torch: the reference and the fallback) -----------------------------------------
     def _euler(self, x: Tensor) -> Iterator[Tensor]:
         """The backup trajectory's states ``x_1 .. x_steps`` (each ``(..., nx)``) from ``x (..., nx)``."""
         for _ in range(self.backup_set.steps):
             x = x + control_affine_rate(self.f(x), self.g(x), self.backup_set.controller(x)) * self.backup_set.dt
             yield x
+
+    def _rows(self, fn: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
+        out = fn(x)
+        return out.unsqueeze(-1) if out.dim() == x.dim() - 1 else out
 
     def _barriers(self, x0: Tensor) -> Tensor:
         """All implicit barriers ``(..., m)`` (tightened) of states ``(..., nx)``: one Euler rollout."""
@@ -248,9 +310,8 @@ class BackupConditions:
         x = x0
         for k, x in enumerate(self._euler(x0), start=1):
             if k in samples:
-                lk = bs.safety(x)
-                out.append(lk.unsqueeze(-1) if self.nc == 1 and lk.dim() == x.dim() - 1 else lk)
-        out.append(bs.terminal(x).unsqueeze(-1))
+                out.append(self._rows(bs.safety, x))
+        out.append(self._rows(bs.terminal, x))
         return torch.cat(out, dim=-1) - bs.margin
 
     def rollout(self, x: np.ndarray | Tensor) -> np.ndarray:
@@ -265,12 +326,16 @@ class BackupConditions:
         Raises:
             ValueError: ``x`` of the wrong shape.
         """
-        xt = torch.as_tensor(self._check("x", x, self.nx))[None]
-        h, dh = self._values_and_gradients(xt)
-        return h[0].numpy(), dh[0].numpy()
+        xv = self._check("x", x, self.nx)[None]
+        if self._kernel is not None:
+            bs = self.backup_set
+            h, dh = self._kernel.gradients(xv, bs.steps, bs.sample_every, bs.margin, self.m)
+            return h[0], dh[0]
+        ht, dht = self._values_and_gradients(torch.as_tensor(xv))
+        return ht[0].numpy(), dht[0].numpy()
 
     def _values_and_gradients(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """``h (B, m)`` and ``dh/dx (B, m, nx)`` at states ``(B, nx)``."""
+        """``h (B, m)`` and ``dh/dx (B, m, nx)`` at states ``(B, nx)`` by eager autograd."""
         if self.gradient == "jacrev":
 
             def one(xi: Tensor) -> tuple[Tensor, Tensor]:
@@ -287,6 +352,18 @@ class BackupConditions:
             (grad,) = torch.autograd.grad(diag.sum(), xr)
         return diag.detach(), grad
 
+    def _conditions(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Raw ``(h, a, b)`` of finite states ``(B, nx)`` (compiled, else eager)."""
+        bs = self.backup_set
+        if self._kernel is not None:
+            return self._kernel.conditions(x, bs.steps, bs.sample_every, bs.margin, bs.alpha, self.m)
+        xt = torch.as_tensor(x)
+        h, dh = self._values_and_gradients(xt)
+        with torch.no_grad():
+            a = (dh @ self.f(xt).unsqueeze(-1)).squeeze(-1) + bs.alpha * h
+            b = dh @ self.g(xt)
+        return h.numpy(), a.numpy(), b.numpy()
+
     def _evaluate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(h, a, b)`` for a batch ``(B, nx)``; rows that are not finite are marked infeasible."""
         n = x.shape[0]
@@ -298,12 +375,8 @@ class BackupConditions:
         if not ok.all():
             self.fallback_reason = "non-finite state"
         if ok.any():
-            xt = torch.as_tensor(x[ok])
-            h, dh = self._values_and_gradients(xt)
-            with torch.no_grad():
-                a = (dh @ self.f(xt).unsqueeze(-1)).squeeze(-1) + self.backup_set.alpha * h
-                b = dh @ self.g(xt)
-            h_np, a_np, b_np = h.numpy(), a.numpy(), b.numpy()
+            with np.errstate(all="ignore"):
+                h_np, a_np, b_np = self._conditions(np.ascontiguousarray(x[ok]))
             # A non-finite rollout or gradient would reach the QP as NaN: mark the state infeasible instead.
             fin = np.isfinite(h_np).all(1) & np.isfinite(a_np).all(1) & np.isfinite(b_np).all((1, 2))
             if not fin.all():
@@ -335,13 +408,55 @@ class BackupConditions:
 
     def batch(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Evaluate at ``x (B, nx)`` (``u_ref (B, nu)`` ignored) -> ``h (B, m)``, ``a (B, m)``, ``b (B, m, nu)``."""
-        x = np.asarray(x, dtype=np.float64)
-        if x.ndim != 2 or x.shape[1] != self.nx:
-            raise ValueError(f"x must have shape (B, {self.nx}), got {x.shape}")
+        x = self._check_batch(x)
         u = np.asarray(u_ref, dtype=np.float64)
         if u.shape != (x.shape[0], self.nu):
             raise ValueError(f"u_ref must have shape ({x.shape[0]}, {self.nu}), got {u.shape}")
         return self._evaluate(x)
+
+    # --- certification and the backup action ---------------------------------------------------------------------------
+    def lowest(self, x: np.ndarray) -> np.ndarray:
+        """The lowest tightened value on the backup trajectory of each state ``x (B, nx)`` -> ``(B,)``.
+
+        The minimum over every ``l(x_k) - margin`` for ``k = 0 .. steps`` (every step, not
+        only the sampled ones) and ``h_S(x_steps) - margin``; ``-inf`` where not finite.
+        ``x`` is *certified* where it is ``>= 0``.
+        """
+        x = self._check_batch(x)
+        bs = self.backup_set
+        if self._kernel is not None:
+            with np.errstate(all="ignore"):
+                low = self._kernel.lowest(x, bs.steps, bs.margin)
+        else:
+            xt = torch.as_tensor(x)
+            with torch.no_grad():
+                traj = [xt, *self._euler(xt)]
+                rows = [self._rows(bs.safety, xk) for xk in traj] + [self._rows(bs.terminal, traj[-1])]
+                low = (torch.cat(rows, dim=-1).min(-1).values - bs.margin).numpy()
+        return np.where(np.isfinite(low), low, -math.inf)
+
+    def certified(self, x: np.ndarray) -> np.ndarray:
+        """Whether the backup trajectory of each state ``x (B, nx)`` is safe and ends in the backup set: ``(B,)`` bool."""
+        return self.lowest(x) >= 0.0
+
+    def next_state(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One Euler step of the model, ``x + dt (f(x) + g(x) u)``, of ``x (B, nx)`` under ``u (B, nu)``."""
+        x = self._check_batch(x)
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != (x.shape[0], self.nu):
+            raise ValueError(f"u must have shape ({x.shape[0]}, {self.nu}), got {u.shape}")
+        if self._kernel is not None:
+            with np.errstate(all="ignore"):
+                return self._kernel.euler(x, u, self.backup_set.dt)
+        xt, ut = torch.as_tensor(x), torch.as_tensor(u)
+        with torch.no_grad():
+            return (xt + control_affine_rate(self.f(xt), self.g(xt), ut) * self.backup_set.dt).numpy()
+
+    def accepts(self, x: np.ndarray, u: np.ndarray) -> bool:
+        """Whether the input ``u (nu,)`` at ``x (nx,)`` leads to a certified state (the filter's verification)."""
+        x = self._check("x", x, self.nx)
+        u = self._check("u", u, self.nu)
+        return bool(self.certified(self.next_state(x[None], u[None]))[0])
 
     def backup_action(self, x: np.ndarray) -> np.ndarray:
         """The backup controller's input ``(nu,)`` at state ``(nx,)``, clipped to the box if bounds were given.
@@ -349,8 +464,12 @@ class BackupConditions:
         Never NaN: non-finite entries become 0 (then clipped), so a filter can always apply it.
         """
         x = self._check("x", x, self.nx)
-        with torch.no_grad():
-            u = self.backup_set.controller(torch.as_tensor(x)[None])[0].numpy().astype(np.float64)
+        if self._kernel is not None:
+            with np.errstate(all="ignore"):
+                u = self._kernel.backup(x[None])[0]
+        else:
+            with torch.no_grad():
+                u = self.backup_set.controller(torch.as_tensor(x)[None])[0].numpy().astype(np.float64)
         u = np.where(np.isfinite(u), u, 0.0)
         if self.u_low is not None and self.u_high is not None:
             u = np.clip(u, self.u_low, self.u_high)
@@ -362,3 +481,25 @@ class BackupConditions:
         if arr.shape != (size,):
             raise ValueError(f"{name} must have shape ({size},), got {arr.shape}")
         return arr
+
+    def _check_batch(self, x: object) -> np.ndarray:
+        arr = np.ascontiguousarray(x, dtype=np.float64)
+        if arr.ndim != 2 or arr.shape[1] != self.nx:
+            raise ValueError(f"x must have shape (B, {self.nx}), got {arr.shape}")
+        return arr
+
+
+def _shape_of(name: str, fn: Callable[[Tensor], Tensor], x: Tensor, nx: int) -> tuple[int, ...]:
+    try:
+        return tuple(fn(x).shape)
+    except Exception as exc:  # any failure on a well-formed state means a bad function
+        raise ValueError(f"{name} failed on a state batch of shape (1, {nx}): {exc}") from exc
+
+
+def _rows(name: str, shape: tuple[int, ...], nx: int) -> int:
+    """Rows of a constraint function from its output shape at ``(1, nx)``: ``(1,)`` or ``(1, n)``."""
+    if shape == (1,):
+        return 1
+    if len(shape) == 2 and shape[0] == 1 and shape[1] >= 1:
+        return shape[1]
+    raise ValueError(f"{name} must map (1, {nx}) to (1,) or (1, n), got {shape}")

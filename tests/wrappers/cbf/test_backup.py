@@ -202,7 +202,7 @@ def _closed_loop_min_clearance(flt: SafetyFilter, x0: np.ndarray, steps: int = 6
 def test_unicycle_head_on_straight_nominal_never_enters_the_obstacle(fallback: str) -> None:
     cfg = SafetyFilterConfig(infeasible_fallback=fallback)  # type: ignore[arg-type]
     flt = SafetyFilter(TASK.f, TASK.g, [], [-U_MAX], [U_MAX], cfg, conditions=_unicycle_conditions())
-    assert flt.backend == "torch" and flt.nx == 3 and flt.m == 5
+    assert flt.backend == "compiled" and flt.nx == 3 and flt.m == 5
     for x0 in HEAD_ON:
         lowest, _ = _closed_loop_min_clearance(flt, np.array(x0))
         assert lowest > 0.0, (x0, lowest)

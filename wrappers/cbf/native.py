@@ -1,0 +1,337 @@
+"""The backup rollout and its sensitivity as generated C, compiled once and called through ``ctypes``.
+
+:class:`~wrappers.cbf.backup.BackupConditions` needs, per filter call, an Euler
+rollout of the closed loop ``x_{k+1} = x_k + dt (f + g pi_b)(x_k)`` over tens
+of steps together with its sensitivity ``S_k = d x_k / d x_0``. Eager torch
+autograd costs ~3 ms for the unicycle, ``torch.compile`` (inductor, C++
+wrapper) 0.2 ms for the unicycle and 0.7 ms for the quadrotor after a 1-4 min
+compile, and a Python loop over SymPy-generated per-step code is bound by the
+interpreter at ~10 us per quadrotor step (DECISIONS.md#backup-cbf-speed). Here
+the per-step maps are traced once into SymPy (:func:`wrappers.cbf.symbolic.trace_sympy`,
+the translation the barrier conditions use), differentiated there
+(``F(x)`` and its Jacobian ``DF(x)``, ``l`` and ``dl/dx``, ``h_S`` and ``dh_S/dx``,
+``f`` and ``g``), printed as C with common subexpressions eliminated, and
+compiled with the system C compiler (``$CC``, else ``cc``; the one
+``torch.compile`` uses) into a shared library cached by the hash of its source.
+The rollout loop itself, ``S_{k+1} = DF(x_k) S_k``, is a fixed C loop.
+
+:func:`build_kernel` raises :class:`NativeUnavailable` when there is no
+compiler or the functions cannot be traced; the caller falls back to eager
+torch. Nothing here imports Gymnasium, ``safe_nav_envs`` or ``agents``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import sympy as sp
+import torch
+from torch import Tensor
+
+from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
+
+__all__ = ["NativeUnavailable", "RolloutKernel", "build_kernel"]
+
+
+class NativeUnavailable(Exception):
+    """The C kernel cannot be built here (no compiler, a function that cannot be traced, a failed compile)."""
+
+
+_C_TEMPLATE = r"""
+#include <math.h>
+#define NX {nx}
+#define NU {nu}
+#define NC {nc}
+#define NT {nt}
+
+static void step_map(const double* x, double* y, double* D) {{
+{step}
+}}
+static void safety(const double* x, double* l, double* dl) {{
+{safety}
+}}
+static void terminal(const double* x, double* t, double* dt) {{
+{terminal}
+}}
+static void drift_input(const double* x, double* f, double* g) {{
+{fg}
+}}
+static void controller(const double* x, double* u) {{
+{controller}
+}}
+
+/* Barriers h (m,) and gradients dh (m, NX) of one state; m = (steps / every) * NC + NT. */
+static void barriers(const double* x0, int steps, int every, double margin, double* h, double* dh) {{
+    double x[NX], y[NX], D[NX * NX], S[NX * NX], T[NX * NX], l[NC], dl[NC * NX], t[NT], dtm[NT * NX];
+    int i, j, r, c, k, row = 0;
+    for (i = 0; i < NX; i++) {{ x[i] = x0[i]; for (j = 0; j < NX; j++) S[i * NX + j] = (i == j); }}
+    for (k = 1; k <= steps; k++) {{
+        step_map(x, y, D);
+        for (i = 0; i < NX; i++) for (j = 0; j < NX; j++) {{
+            double s = 0.0;
+            for (r = 0; r < NX; r++) s += D[i * NX + r] * S[r * NX + j];
+            T[i * NX + j] = s;
+        }}
+        for (i = 0; i < NX * NX; i++) S[i] = T[i];
+        for (i = 0; i < NX; i++) x[i] = y[i];
+        if (k % every == 0) {{
+            safety(x, l, dl);
+            for (c = 0; c < NC; c++, row++) {{
+                h[row] = l[c] - margin;
+                for (j = 0; j < NX; j++) {{
+                    double s = 0.0;
+                    for (r = 0; r < NX; r++) s += dl[c * NX + r] * S[r * NX + j];
+                    dh[row * NX + j] = s;
+                }}
+            }}
+        }}
+    }}
+    terminal(x, t, dtm);
+    for (c = 0; c < NT; c++, row++) {{
+        h[row] = t[c] - margin;
+        for (j = 0; j < NX; j++) {{
+            double s = 0.0;
+            for (r = 0; r < NX; r++) s += dtm[c * NX + r] * S[r * NX + j];
+            dh[row * NX + j] = s;
+        }}
+    }}
+}}
+
+/* The conditions a + b u >= 0 of B states: h (B, m), a (B, m), b (B, m, NU); dh: work space (m, NX). */
+void conditions(int B, const double* X, int steps, int every, double margin, double alpha, int m,
+                double* H, double* A, double* Bm, double* dh) {{
+    double f[NX], g[NX * NU];
+    int n, i, j, q;
+    for (n = 0; n < B; n++) {{
+        const double* x0 = X + n * NX;
+        double* h = H + n * m;
+        barriers(x0, steps, every, margin, h, dh);
+        drift_input(x0, f, g);
+        for (i = 0; i < m; i++) {{
+            double s = 0.0;
+            for (j = 0; j < NX; j++) s += dh[i * NX + j] * f[j];
+            A[n * m + i] = s + alpha * h[i];
+            for (q = 0; q < NU; q++) {{
+                double sb = 0.0;
+                for (j = 0; j < NX; j++) sb += dh[i * NX + j] * g[j * NU + q];
+                Bm[(n * m + i) * NU + q] = sb;
+            }}
+        }}
+    }}
+}}
+
+/* Barrier values and gradients of B states (for inspection and tests): H (B, m), DH (B, m, NX). */
+void gradients(int B, const double* X, int steps, int every, double margin, int m, double* H, double* DH) {{
+    int n;
+    for (n = 0; n < B; n++) barriers(X + n * NX, steps, every, margin, H + n * m, DH + n * m * NX);
+}}
+
+/* Lowest of every l(x_k) - margin, k = 0..steps, and of h_S(x_steps) - margin, for B states: out (B,). */
+void lowest(int B, const double* X, int steps, double margin, double* out) {{
+    double x[NX], y[NX], D[NX * NX], l[NC], dl[NC * NX], t[NT], dtm[NT * NX];
+    int n, i, k;
+    for (n = 0; n < B; n++) {{
+        double low = INFINITY;
+        for (i = 0; i < NX; i++) x[i] = X[n * NX + i];
+        for (k = 0; k <= steps; k++) {{
+            if (k > 0) {{ step_map(x, y, D); for (i = 0; i < NX; i++) x[i] = y[i]; }}
+            safety(x, l, dl);
+            for (i = 0; i < NC; i++) low = (l[i] - margin < low || isnan(l[i])) ? l[i] - margin : low;
+        }}
+        terminal(x, t, dtm);
+        for (i = 0; i < NT; i++) low = (t[i] - margin < low || isnan(t[i])) ? t[i] - margin : low;
+        out[n] = low;
+    }}
+}}
+
+/* One Euler step x + dt (f(x) + g(x) u) of B states under inputs U (B, NU): Y (B, NX). */
+void euler(int B, const double* X, const double* U, double dt, double* Y) {{
+    double f[NX], g[NX * NU];
+    int n, i, q;
+    for (n = 0; n < B; n++) {{
+        drift_input(X + n * NX, f, g);
+        for (i = 0; i < NX; i++) {{
+            double s = f[i];
+            for (q = 0; q < NU; q++) s += g[i * NU + q] * U[n * NU + q];
+            Y[n * NX + i] = X[n * NX + i] + dt * s;
+        }}
+    }}
+}}
+
+/* The backup controller pi_b of B states: U (B, NU). */
+void backup(int B, const double* X, double* U) {{
+    int n;
+    for (n = 0; n < B; n++) controller(X + n * NX, U + n * NU);
+}}
+"""
+
+
+def _trace(fn: Callable[[Tensor], Tensor], xs: Sequence[sp.Symbol], size: int) -> list[sp.Expr]:
+    """``fn`` on one symbolic state as a flat list of ``size`` SymPy expressions."""
+    nx = len(xs)
+    (out,) = trace_sympy(fn, [torch.zeros(nx, dtype=torch.float64)], [np.array(xs, dtype=object)])
+    flat = [sp.sympify(v) for v in np.asarray(out, dtype=object).reshape(-1).tolist()]
+    if len(flat) != size:
+        raise NativeUnavailable(f"a traced function gave {len(flat)} values, expected {size}")
+    return flat
+
+
+def _body(outputs: Sequence[tuple[str, Sequence[sp.Expr]]], xs: Sequence[sp.Symbol]) -> str:
+    """C statements assigning every ``name[i] = expr_i`` (common subexpressions shared)."""
+    flat = [e for _, exprs in outputs for e in exprs]
+    replacements, reduced = sp.cse(flat, symbols=sp.numbered_symbols("t_"))
+    subs = {x: sp.Symbol(f"x[{i}]") for i, x in enumerate(xs)}
+    lines = [f"    const double {sym} = {sp.ccode(expr.xreplace(subs))};" for sym, expr in replacements]
+    it = iter(reduced)
+    for name, exprs in outputs:
+        for i in range(len(exprs)):
+            lines.append(f"    {name}[{i}] = {sp.ccode(sp.sympify(next(it)).xreplace(subs))};")
+    return "\n".join(lines) if lines else "    (void)x;"
+
+
+def _jacobian(exprs: Sequence[sp.Expr], xs: Sequence[sp.Symbol]) -> list[sp.Expr]:
+    return [sp.diff(e, x) for e in exprs for x in xs]
+
+
+def _compiler() -> str:
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise NativeUnavailable("no C compiler found (set $CC, or install cc/gcc)")
+    return cc
+
+
+def _compile(source: str) -> ctypes.CDLL:
+    """Compile ``source`` into a shared library, cached by its hash; load it."""
+    digest = hashlib.sha256(source.encode()).hexdigest()[:20]
+    root = Path(os.environ.get("SAFE_NAV_CACHE", Path(tempfile.gettempdir()) / "safe_nav_kernels"))
+    root.mkdir(parents=True, exist_ok=True)
+    lib = root / f"backup_{digest}.so"
+    if not lib.exists():
+        src = root / f"backup_{digest}.c"
+        src.write_text(source)
+        tmp = root / f"backup_{digest}.{os.getpid()}.so"  # compile aside, then rename: safe under parallel builds
+        cmd = [_compiler(), "-O2", "-shared", "-fPIC", "-o", str(tmp), str(src), "-lm"]
+        try:
+            subprocess.run(cmd, check=True, capture_output=True, timeout=120)
+        except (OSError, subprocess.SubprocessError) as exc:
+            detail = getattr(exc, "stderr", b"") or b""
+            raise NativeUnavailable(f"C compile failed: {exc} {detail.decode(errors='replace')[:500]}") from exc
+        os.replace(tmp, lib)
+    return ctypes.CDLL(str(lib))
+
+
+_I, _D, _P = ctypes.c_int, ctypes.c_double, ctypes.c_void_p
+
+
+class RolloutKernel:
+    """The compiled backup rollout of one system and backup set (see the module docstring).
+
+    All methods take and return float64 C-contiguous numpy arrays over a batch ``B``.
+    """
+
+    def __init__(self, lib: ctypes.CDLL, nx: int, nu: int, nc: int, nt: int) -> None:
+        self.nx, self.nu, self.nc, self.nt = nx, nu, nc, nt
+        self._cond, self._grad, self._low = lib.conditions, lib.gradients, lib.lowest
+        self._euler, self._backup = lib.euler, lib.backup
+        self._cond.argtypes = [_I, _P, _I, _I, _D, _D, _I, _P, _P, _P, _P]
+        self._grad.argtypes = [_I, _P, _I, _I, _D, _I, _P, _P]
+        self._low.argtypes = [_I, _P, _I, _D, _P]
+        self._euler.argtypes = [_I, _P, _P, _D, _P]
+        self._backup.argtypes = [_I, _P, _P]
+        for fn in (self._cond, self._grad, self._low, self._euler, self._backup):
+            fn.restype = None
+
+    def conditions(
+        self, x: np.ndarray, steps: int, every: int, margin: float, alpha: float, m: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``x (B, nx)`` -> ``h (B, m)``, ``a (B, m)``, ``b (B, m, nu)``."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        n = x.shape[0]
+        h, a, b, work = np.empty((n, m)), np.empty((n, m)), np.empty((n, m, self.nu)), np.empty((m, self.nx))
+        self._cond(n, x.ctypes.data, steps, every, margin, alpha, m, h.ctypes.data, a.ctypes.data, b.ctypes.data,
+                   work.ctypes.data)
+        return h, a, b
+
+    def gradients(self, x: np.ndarray, steps: int, every: int, margin: float, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """``x (B, nx)`` -> ``h (B, m)``, ``dh/dx (B, m, nx)``."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        n = x.shape[0]
+        h, dh = np.empty((n, m)), np.empty((n, m, self.nx))
+        self._grad(n, x.ctypes.data, steps, every, margin, m, h.ctypes.data, dh.ctypes.data)
+        return h, dh
+
+    def lowest(self, x: np.ndarray, steps: int, margin: float) -> np.ndarray:
+        """``x (B, nx)`` -> the lowest ``l(x_k) - margin`` (k = 0..steps) and ``h_S(x_steps) - margin``, ``(B,)``."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        out = np.empty(x.shape[0])
+        self._low(x.shape[0], x.ctypes.data, steps, margin, out.ctypes.data)
+        return out
+
+    def euler(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """``x (B, nx)``, ``u (B, nu)`` -> ``x + dt (f(x) + g(x) u)`` ``(B, nx)``."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        y = np.empty_like(x)
+        self._euler(x.shape[0], x.ctypes.data, u.ctypes.data, dt, y.ctypes.data)
+        return y
+
+    def backup(self, x: np.ndarray) -> np.ndarray:
+        """``x (B, nx)`` -> ``pi_b(x) (B, nu)``."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u = np.empty((x.shape[0], self.nu))
+        self._backup(x.shape[0], x.ctypes.data, u.ctypes.data)
+        return u
+
+
+def build_kernel(
+    f: Callable[[Tensor], Tensor],
+    g: Callable[[Tensor], Tensor],
+    controller: Callable[[Tensor], Tensor],
+    safety: Callable[[Tensor], Tensor],
+    terminal: Callable[[Tensor], Tensor],
+    nx: int,
+    nu: int,
+    nc: int,
+    nt: int,
+    dt: float,
+) -> RolloutKernel:
+    """Trace, differentiate, print and compile the rollout of ``controller`` on ``x_dot = f + g u``.
+
+    Raises:
+        NativeUnavailable: no compiler, a function SymPy cannot take, or a failed compile.
+    """
+    xs = list(sp.symbols(f"x0:{nx}", real=True))
+    try:
+        fx = _trace(f, xs, nx)
+        gx = _trace(g, xs, nx * nu)
+        ux = _trace(controller, xs, nu)
+        lx = _trace(safety, xs, nc)
+        tx = _trace(terminal, xs, nt)
+    except UnsupportedGraphError as exc:
+        raise NativeUnavailable(str(exc)) from exc
+    step = [
+        xs[i] + dt * (fx[i] + sp.Add(*(gx[i * nu + q] * ux[q] for q in range(nu)))) for i in range(nx)
+    ]
+    try:
+        source = _C_TEMPLATE.format(
+            nx=nx,
+            nu=nu,
+            nc=nc,
+            nt=nt,
+            step=_body([("y", step), ("D", _jacobian(step, xs))], xs),
+            safety=_body([("l", lx), ("dl", _jacobian(lx, xs))], xs),
+            terminal=_body([("t", tx), ("dt", _jacobian(tx, xs))], xs),
+            fg=_body([("f", fx), ("g", gx)], xs),
+            controller=_body([("u", ux)], xs),
+        )
+    except Exception as exc:  # SymPy's printers and differentiation fail in many ways on odd expressions
+        raise NativeUnavailable(f"C generation failed: {type(exc).__name__}: {exc}") from exc
+    return RolloutKernel(_compile(source), nx, nu, nc, nt)
