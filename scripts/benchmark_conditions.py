@@ -46,10 +46,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # for benchmark_filter, a sibling script
-
-from benchmark_filter import torque_aware_walls
-
 from safe_nav_envs.tasks import QuadrotorRoomTask, UnicycleTask
 from wrappers import Barrier, BarrierConditions, affine_conditions
 from wrappers.cbf.conditions import _derive  # the shipped SymPy derivation, for the other SymPy back ends
@@ -76,11 +72,12 @@ def cases(quick: bool) -> list[Case]:
     uni = UnicycleTask()
     exact = QuadrotorRoomTask(barrier_form="exact")
     paper = QuadrotorRoomTask(barrier_form="paper")
+    torque = QuadrotorRoomTask(barrier_form="torque_aware")
     out = [
         Case("unicycle", uni, uni.barriers()),
         Case("quadrotor exact", exact, exact.barriers()),
         Case("quadrotor paper", paper, paper.barriers()),
-        Case("quadrotor exact + torque walls", exact, torque_aware_walls(exact)),
+        Case("quadrotor torque_aware", torque, torque.barriers()),
     ]
     return out[:2] if quick else out
 
@@ -130,7 +127,8 @@ def _func_conditions(case: Case) -> Callable[[Tensor, Tensor], tuple[Tensor, Ten
     def lie_plus_kappa(psi: Psi, kappa: Callable[[Tensor], Tensor], frozen: bool) -> Psi:
         def nxt(x: Tensor, u: Tensor) -> Tensor:
             xdot = f(x) + g(x) @ u if frozen else f(x)
-            val, deriv = torch.func.jvp(lambda y: psi(y, u), (x,), (xdot,))
+            primal_tangent = torch.func.jvp(lambda y: psi(y, u), (x,), (xdot,))  # (value, derivative)
+            val, deriv = primal_tangent[0], primal_tangent[1]
             return deriv + kappa(val)
 
         return nxt

@@ -1,6 +1,8 @@
 """Benchmark the CBF-QP safety filter on both SafeNav tasks.
 
-Prints, per task (and quadrotor barrier form / filter mode):
+Prints, per task (and, for a task with several, per ``barrier_form`` in
+``task_class.barrier_forms``, the quadrotor's ``exact``, ``paper`` and
+``torque_aware``) and filter mode:
 
 - the filter's time per call (median and p95 over many random states from the
   task's start distribution and along closed-loop rollouts, several repeats),
@@ -9,14 +11,19 @@ Prints, per task (and quadrotor barrier form / filter mode):
 - closed-loop safety rate, intervention rate and infeasibility rate with random
   and adversarial nominal actions from the env's start distribution (and the
   unfiltered safety rate for reference). For the quadrotor also with a torque
-  that holds the hover attitude and random or wall-seeking thrust: the walls'
-  conditions act on the thrust only, so no filter of this kind can undo a
-  nominal torque that tips the vehicle over.
+  that holds the hover attitude and random or wall-seeking thrust: the
+  ``exact`` and ``paper`` walls' conditions act on the thrust only, so they
+  cannot undo a nominal torque that tips the vehicle over; the
+  ``torque_aware`` form adds conditions on the torque.
+
+Every filter is the env's own (``CBFSafetyFilter(env)``: the task's barriers
+and input box), as in the comparison.
 
 Usage::
 
     python scripts/benchmark_filter.py                 # ~1 min on 2 cores
     python scripts/benchmark_filter.py --episodes 1000 # bigger safety run
+    python scripts/benchmark_filter.py --episodes 2 --states 5 --repeats 1   # smoke run
 
 The project's per-call targets: <= 0.3 ms for the unicycle, <= 0.5 ms for the
 quadrotor with four walls. Timings use one torch thread and depend on the
@@ -30,7 +37,6 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -41,46 +47,13 @@ import safe_nav_envs
 from agents.harness.episodes import evaluate
 from agents.harness.records import episode_seed
 from agents.nominal import NominalAgent, NominalConfig
-from wrappers import Barrier, CBFSafetyFilter, SafetyFilter, SafetyFilterConfig
-
-#: ``task -> barriers``: which barriers to filter with (default: the task's own).
-BarrierSet = Callable[[Any], list[Barrier]]
+from wrappers import CBFSafetyFilter, SafetyFilter, SafetyFilterConfig
 
 
-def task_barriers(task: Any) -> list[Barrier]:
-    """The task model's own barriers (its ``barrier_form``)."""
-    return task.barriers()
-
-
-def torque_aware_walls(task: Any) -> list[Barrier]:
-    """Quadrotor: the task's barriers plus, per wall, one of relative degree 4 in the torque ``M``.
-
-    Built from the public task model only (``task.constraints``), with the input
-    held constant over the derivatives and the condition linearised at the
-    nominal input (``frozen_input=True``): an example of the generic machinery on
-    barriers the task does not ship.
-    """
-
-    def wall(i: int) -> Callable[[torch.Tensor], torch.Tensor]:
-        return lambda x: task.constraints(x)[..., i]
-
-    extra = [
-        Barrier(wall(i), 4, 3.0, name=f"{name}_torque", frozen_input=True)
-        for i, name in enumerate(task.constraint_names)
-    ]
-    return task.barriers() + extra
-
-
-def _env(
-    env_id: str, env_kwargs: dict[str, Any], config: SafetyFilterConfig | None, barrier_set: BarrierSet
-) -> gym.Env:
-    """The comparison's env (unsafe episodes run to the end), filtered with ``barrier_set`` unless ``config`` is None.
-    """
+def _env(env_id: str, env_kwargs: dict[str, Any], config: SafetyFilterConfig | None) -> gym.Env:
+    """The comparison's env (unsafe episodes run to the end), filtered by its own task unless ``config`` is None."""
     env = gym.make(env_id, terminate_on_collision=False, **env_kwargs)
-    if config is None:
-        return env
-    task = env.unwrapped.task  # type: ignore[attr-defined]
-    return CBFSafetyFilter(env, f=task.f, g=task.g, barriers=barrier_set(task), config=config, state_dim=task.nx)
+    return env if config is None else CBFSafetyFilter(env, config=config)
 
 
 def rollouts(
@@ -90,7 +63,6 @@ def rollouts(
     config: SafetyFilterConfig | None,
     env_kwargs: dict[str, Any],
     seed: int = 0,
-    barrier_set: BarrierSet = task_barriers,
 ) -> dict[str, float]:
     """Closed-loop episodes of one nominal controller through the episode core.
 
@@ -98,7 +70,7 @@ def rollouts(
         safety rate %, intervention and infeasibility rates % of steps, filter
         time per call (median, p95) in ms.
     """
-    env = _env(env_id, env_kwargs, config, barrier_set)
+    env = _env(env_id, env_kwargs, config)
     agent = NominalAgent.from_env(env, NominalConfig(controller))
     records = evaluate(agent, env, episodes, seed).records
     env.close()
@@ -120,13 +92,12 @@ def time_calls(
     config: SafetyFilterConfig,
     n: int,
     repeats: int,
-    barrier_set: BarrierSet = task_barriers,
 ) -> None:
     """Filter time per call at ``n`` start states (``episode_seed(1, i)``) with random inputs, beside env.step."""
     env = gym.make(env_id, **env_kwargs)
     task = env.unwrapped.task  # type: ignore[attr-defined]
     flt = SafetyFilter(
-        task.f, task.g, barrier_set(task), task.u_low.numpy(), task.u_high.numpy(), config, state_dim=task.nx
+        task.f, task.g, task.barriers(), task.u_low.numpy(), task.u_high.numpy(), config, state_dim=task.nx
     )
     xs = [env.reset(seed=episode_seed(1, i))[1]["state"] for i in range(n)]
     env.close()
@@ -149,7 +120,7 @@ def time_calls(
     # The same random controller through the plain and the filtered env (the episode core times env.step).
     episodes = max(1, n // 40)
     for name, cfg in (("env.step (nominal only)", None), ("CBFSafetyFilter env.step", config)):
-        e = _env(env_id, env_kwargs, cfg, barrier_set)
+        e = _env(env_id, env_kwargs, cfg)
         records = evaluate(NominalAgent.from_env(e, NominalConfig("random", seed=1)), e, episodes, seed=1).records
         e.close()
         t = np.asarray([s for r in records for s in r.step_times]) * 1e3
@@ -163,29 +134,25 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timing repeats")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    cases: list[tuple[str, dict[str, Any], SafetyFilterConfig, BarrierSet]] = []
+    cases: list[tuple[str, dict[str, Any], SafetyFilterConfig]] = []
     for profile in safe_nav_envs.profiles():
         forms: tuple[str | None, ...] = profile.task_class.barrier_forms or (None,)
         for form in forms:
             kwargs = {} if form is None else {"barrier_form": form}
-            cases.append((profile.id, kwargs, SafetyFilterConfig(), task_barriers))
+            cases.append((profile.id, kwargs, SafetyFilterConfig()))
             if form is not None:
-                cases.append((profile.id, kwargs, SafetyFilterConfig(mode="sequential"), task_barriers))
+                cases.append((profile.id, kwargs, SafetyFilterConfig(mode="sequential")))
             if form == "paper":
                 order = SafetyFilterConfig(mode="sequential", sequential_order="nearest_first")
-                cases.append((profile.id, kwargs, order, task_barriers))
-            if form == "exact":
-                cases.append((profile.id, kwargs, SafetyFilterConfig(), torque_aware_walls))
-    for env_id, kwargs, cfg, barrier_set in cases:
+                cases.append((profile.id, kwargs, order))
+    for env_id, kwargs, cfg in cases:
         label = f"{env_id} {kwargs or ''} mode={cfg.mode}" + (
             f" order={cfg.sequential_order}" if cfg.mode == "sequential" else ""
         )
-        if barrier_set is torque_aware_walls:
-            label += " + torque-aware walls (relative degree 4 in M, user-built)"
         print(label)
-        time_calls(env_id, kwargs, cfg, args.states, args.repeats, barrier_set)
+        time_calls(env_id, kwargs, cfg, args.states, args.repeats)
         for controller in _controllers(env_id):
-            r = rollouts(env_id, controller, args.episodes, cfg, kwargs, barrier_set=barrier_set)
+            r = rollouts(env_id, controller, args.episodes, cfg, kwargs)
             print(
                 f"  {controller:16s} filtered: safe {r['safe_pct']:6.2f} %  active {r['active_pct']:5.1f} % of steps  "
                 f"infeasible {r['infeasible_pct']:5.2f} % of steps  time/call median {r['median_ms']:.3f} ms "

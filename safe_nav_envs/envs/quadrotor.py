@@ -71,9 +71,15 @@ class QuadrotorRoomEnv(SafeNavEnv):
     gravity=9.81, thrust_max=None (= 2 m g), torque_max=1.0,
     room=(-0.9, 0.9, 0.1, 1.9), dt=0.05, barrier_form="exact", barrier_alpha=3.0,
     terminate_on_collision=True, collision_penalty=10.0, render_mode=None)``.
-    The paper's goal ``(0, 0)`` lies inside its own floor (``z > 0.1``); the
-    default goal is the room centre ``(0, 1)``. A goal outside the room, a
-    degenerate room or non-positive physical parameters raise ``ValueError``.
+    ``barrier_form`` is one of ``QuadrotorRoomTask.barrier_forms``: ``"exact"``
+    (default), ``"paper"`` or ``"torque_aware"`` (see Constraints);
+    ``barrier_alpha`` is one class-K gain for every order or one per order
+    (``"torque_aware"``: four, the torque rows' orders, of which the walls use
+    the first two). The paper's goal ``(0, 0)`` lies inside its own floor
+    (``z > 0.1``); the default goal is the room centre ``(0, 1)``. A goal
+    outside the room, a degenerate room, non-positive physical parameters, an
+    unknown ``barrier_form`` (the message lists the valid ones) or gains of the
+    wrong number or sign raise ``ValueError``.
 
     ## Info keys
     As for ``SafeNav/Unicycle-v0``: ``state``, ``unsafe`` (bool, ``l(x) <= 0``),
@@ -87,12 +93,17 @@ class QuadrotorRoomEnv(SafeNavEnv):
     ``l(x)`` is their minimum. Barriers: one per wall, either the exact HOCBF
     (relative degree 2 in ``F``; ``barrier_form="exact"``, the default) or the
     paper's eq. 10 (relative degree 3, thrust held constant;
-    ``barrier_form="paper"``), see :class:`~safe_nav_envs.tasks.QuadrotorRoomTask`.
-    The default ``"exact"`` is the safer of the two under the CBF filter
+    ``barrier_form="paper"``), or the exact ones plus one per wall of relative
+    degree 4 in the torque ``M`` (input held constant, linearised at the
+    nominal input; ``barrier_form="torque_aware"``, eight barriers), see
+    :class:`~safe_nav_envs.tasks.QuadrotorRoomTask`. The default ``"exact"`` is
+    the safer of the first two under the CBF filter
     (``wrappers.CBFSafetyFilter``) when the nominal input pushes at a wall, and
     about as safe otherwise (DECISIONS.md#quadrotor-barrier-form). Neither
     guarantees safety here: both act on the thrust only (see the task model's
-    docstring).
+    docstring). ``"torque_aware"`` can also correct a tilt: under the filter it
+    keeps most random-action episodes safe, but not every wall-seeking one
+    (DECISIONS.md#quadrotor-torque-aware-walls).
     """
 
     def __init__(

@@ -19,7 +19,7 @@ __all__ = ["START_ALPHA", "BarrierForm", "QuadrotorRoomTask"]
 #: Default class-K gain of the wall barriers; the start distribution is cut to their safe set.
 START_ALPHA: float = 3.0
 
-BarrierForm = Literal["paper", "exact"]
+BarrierForm = Literal["paper", "torque_aware", "exact"]
 
 
 class QuadrotorRoomTask(TaskModel):
@@ -38,7 +38,7 @@ class QuadrotorRoomTask(TaskModel):
     ``l(x) = min(z_max - pz, pz - z_min, x_max - px, px - x_min)`` with the
     paper's room ``z in [0.1, 1.9]``, ``x in [-0.9, 0.9]``.
 
-    Barriers, one per wall ``b_w`` (the wall distance), selected by ``barrier_form``:
+    Barriers on each wall distance ``b_w``, selected by ``barrier_form``:
 
     - ``"paper"``: eq. 10, relative degree 3 with the thrust held constant over
       the derivatives (``F_dot = 0``), all gains ``alpha``; the condition is
@@ -50,16 +50,30 @@ class QuadrotorRoomTask(TaskModel):
     - ``"exact"`` (default): the exact HOCBF of relative degree 2 in ``F``; it
       loses authority when ``cos`` (side walls) or ``sin`` (floor, ceiling) of
       ``theta`` vanishes.
+    - ``"torque_aware"``: eight barriers, the four of ``"exact"`` (named after
+      the walls) and, per wall, one of relative degree 4 in ``M``
+      (``"<wall>_torque"``) with the input held constant over the derivatives
+      (``F_dot = M_dot = 0``); its condition is bilinear in ``F M`` and is
+      linearised at the nominal input (``frozen_input``). Gains: one
+      ``barrier_alpha`` serves every order of every barrier (the default 3.0
+      gives the set the filter benchmark built by hand before this form
+      shipped, so its numbers reproduce); a 4-tuple ``(a1, a2, a3, a4)``
+      gives the torque rows' four orders and the walls the first two, so a
+      torque row's ``psi_2`` is its wall's ``"exact"`` condition at the held
+      input; other lengths are refused.
 
     ``"exact"`` is the default because, under the filter, it is much safer than
     ``"paper"`` when the nominal input pushes at a wall, about as safe (within a
     few episodes in 200) otherwise, infeasible on fewer steps and cheaper per
-    call (DECISIONS.md#quadrotor-barrier-form). Neither form is safe on its own: both
-    conditions act on ``F`` only, so they cannot undo a torque that tips the
-    vehicle, nor stop a horizontal drift at the hover attitude, where
-    ``cos(theta) = 0``. Barriers of relative degree 4 in ``M`` per wall fix most
-    of that but are not shipped (DECISIONS.md#quadrotor-torque-aware-walls). The
-    paper's MPC nominal, which plans the attitude, is what its 100 % relies on.
+    call (DECISIONS.md#quadrotor-barrier-form). Neither ``"paper"`` nor
+    ``"exact"`` is safe on its own: both conditions act on ``F`` only, so they
+    cannot undo a torque that tips the vehicle, nor stop a horizontal drift at
+    the hover attitude, where ``cos(theta) = 0``. ``"torque_aware"`` fixes
+    most of that (random nominal actions: about 99 % of episodes safe instead
+    of 0.5-22 %; wall-seeking ones: 42-58 %), with eight conditions per QP
+    instead of four and still without a guarantee
+    (DECISIONS.md#quadrotor-torque-aware-walls). The paper's MPC nominal,
+    which plans the attitude, is what its 100 % relies on.
 
     Initial states (``sample_initial_state``): position uniform in the room
     shrunk by ``start_margin``, ``theta = pi/2 + U(-0.3, 0.3)``, a velocity of
@@ -85,8 +99,10 @@ class QuadrotorRoomTask(TaskModel):
         torque_max: Torque bound, ``|M| <= torque_max`` in N m.
         room: ``(x_min, x_max, z_min, z_max)``.
         dt: Euler step in s.
-        barrier_form: ``"exact"`` (default) or ``"paper"``, see above.
-        barrier_alpha: Class-K gain(s): one gain for every order, or one per order.
+        barrier_form: One of :attr:`barrier_forms`: ``"exact"`` (default),
+            ``"paper"`` or ``"torque_aware"``, see above.
+        barrier_alpha: Class-K gain(s): one gain for every order, or one per
+            order (``"torque_aware"``: four, see above).
         start_margin: Distance from the walls within which no start is drawn.
         max_start_speed: Largest initial speed in m/s.
     """
@@ -94,7 +110,7 @@ class QuadrotorRoomTask(TaskModel):
     nx = 6
     nu = 2
     angle_indices = (2,)
-    barrier_forms = ("exact", "paper")
+    barrier_forms = ("exact", "paper", "torque_aware")
     #: The base controllers plus two that hold the attitude (the walls' conditions act on the thrust only).
     NOMINAL_INPUTS: ClassVar[Mapping[str, str]] = MappingProxyType(
         {**TaskModel.NOMINAL_INPUTS, "hold_random": "hold_random_input", "hold_adversarial": "hold_adversarial_input"}
@@ -130,7 +146,8 @@ class QuadrotorRoomTask(TaskModel):
         self.room = tuple(float(v) for v in room_arr)
         super().__init__(dt, (0.0, -torque_max), (thrust_max, torque_max), goal)
         if barrier_form not in self.barrier_forms:
-            raise ValueError(f"barrier_form must be 'paper' or 'exact', got {barrier_form!r}")
+            forms = ", ".join(map(repr, self.barrier_forms))
+            raise ValueError(f"barrier_form must be one of {forms}, got {barrier_form!r}")
         self.barrier_form: BarrierForm = barrier_form
         self.barrier_alpha = barrier_alpha
         self.barriers()  # validates the gains
@@ -175,6 +192,20 @@ class QuadrotorRoomTask(TaskModel):
         return self._barriers(self.barrier_alpha)
 
     def _barriers(self, alphas: float | tuple[float, ...]) -> list[Barrier]:
+        if self.barrier_form == "torque_aware":
+            # The exact walls, then one row of relative degree 4 in M per wall; a 4-tuple of gains serves the
+            # torque rows and its first two the walls, so that a torque row's psi_2 is its wall's condition.
+            if isinstance(alphas, tuple) and len(alphas) != 4:
+                raise ValueError(
+                    "barrier_form='torque_aware' takes one class-K gain or four (one per order of the torque rows, "
+                    f"the walls use the first two), got {len(alphas)}"
+                )
+            wall_alphas = alphas[:2] if isinstance(alphas, tuple) else alphas
+            walls = [Barrier(self._wall(i), 2, wall_alphas, name=name) for i, name in enumerate(self.constraint_names)]
+            return walls + [
+                Barrier(self._wall(i), 4, alphas, name=f"{name}_torque", frozen_input=True)
+                for i, name in enumerate(self.constraint_names)
+            ]
         rho = 3 if self.barrier_form == "paper" else 2
         frozen = self.barrier_form == "paper"
         return [

@@ -40,6 +40,16 @@ def test_starts_do_not_depend_on_filter_gains(env_id: str) -> None:
     np.testing.assert_array_equal(default, other)
 
 
+def test_quadrotor_starts_do_not_depend_on_barrier_form() -> None:
+    """Every ``barrier_form`` (the torque rows' ``psi_0, psi_1`` are the walls') is compared on the same starts."""
+    forms = gym.make("SafeNav/QuadrotorRoom-v0").unwrapped.task.barrier_forms
+    for seed in range(5):
+        default = gym.make("SafeNav/QuadrotorRoom-v0").reset(seed=seed)[1]["state"]
+        for form in forms:
+            other = gym.make("SafeNav/QuadrotorRoom-v0", barrier_form=form).reset(seed=seed)[1]["state"]
+            np.testing.assert_array_equal(default, other)
+
+
 def test_quadrotor_starts_are_recoverable() -> None:
     """The braking controller that the start distribution is cut with keeps every start out of the walls."""
     env = gym.make("SafeNav/QuadrotorRoom-v0", terminate_on_collision=False)

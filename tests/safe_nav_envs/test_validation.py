@@ -86,6 +86,16 @@ def test_quadrotor_bad_goal_and_arguments() -> None:
             gym.make("SafeNav/QuadrotorRoom-v0", **kwargs)
 
 
+def test_quadrotor_bad_barrier_form_lists_the_forms() -> None:
+    """The message names every valid form, from ``barrier_forms`` (so a new form needs no second edit)."""
+    forms = gym.make("SafeNav/QuadrotorRoom-v0").unwrapped.task.barrier_forms
+    assert {"exact", "paper", "torque_aware"} <= set(forms)
+    with pytest.raises(ValueError, match="barrier_form must be one of") as err:
+        gym.make("SafeNav/QuadrotorRoom-v0", barrier_form="torque")
+    assert all(repr(form) in str(err.value) for form in forms)
+    assert "'torque'" in str(err.value)
+
+
 def test_info_keys_and_cost_convention(env: gym.Env) -> None:
     _, info = env.reset(seed=0)
     keys = {"state", "unsafe", "cost", "safety_margin", "distance_to_goal", "action_clipped"}

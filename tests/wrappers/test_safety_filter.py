@@ -11,6 +11,7 @@ import torch
 from gymnasium import spaces
 
 import safe_nav_envs  # noqa: F401 - registers the env ids
+from safe_nav_envs.tasks import QuadrotorRoomTask
 from wrappers import Barrier, CBFSafetyFilter, SafetyFilterConfig
 
 torch.set_num_threads(1)
@@ -51,8 +52,8 @@ def test_read_only_and_scalar_actions_are_accepted() -> None:
         env.step(np.zeros(2))
 
 
-def test_quadrotor_wrapper_runs_both_forms() -> None:
-    for form in ("paper", "exact"):
+def test_quadrotor_wrapper_runs_every_form() -> None:
+    for form in QuadrotorRoomTask.barrier_forms:
         env = CBFSafetyFilter(
             gym.make("SafeNav/QuadrotorRoom-v0", barrier_form=form), config=SafetyFilterConfig(mode="sequential")
         )

@@ -120,7 +120,79 @@ def test_quadrotor_exact_conditions_closed_form() -> None:
     torch.testing.assert_close(b[..., 0], want_b, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("form", ["paper", "exact"])
+def _elementary_symmetric(alphas: tuple[float, ...]) -> list[float]:
+    """``e_0 .. e_n`` of the gains: ``prod_i (D + a_i) = sum_j e_{n-j} D^j``."""
+    e = [1.0]
+    for a in alphas:
+        e = [1.0] + [e[k] + a * e[k - 1] for k in range(1, len(e))] + [a * e[-1]]
+    return e
+
+
+def test_quadrotor_torque_aware_form_is_the_exact_walls_plus_degree_4_torque_rows() -> None:
+    task = QuadrotorRoomTask(barrier_form="torque_aware")
+    barriers = task.barriers()
+    walls = ("ceiling", "floor", "right", "left")
+    assert [b.name for b in barriers] == [*walls, *(f"{w}_torque" for w in walls)]
+    assert [b.relative_degree for b in barriers] == [2] * 4 + [4] * 4
+    assert [b.frozen_input for b in barriers] == [False] * 4 + [True] * 4
+    assert all(b.alphas == (3.0,) * b.relative_degree for b in barriers)  # the default: 3.0 at every order
+    # A 4-tuple: the torque rows take all four, the walls the first two; other lengths are refused.
+    gains = (1.5, 2.0, 4.0, 6.0)
+    mixed = QuadrotorRoomTask(barrier_form="torque_aware", barrier_alpha=gains).barriers()
+    assert [b.alphas for b in mixed] == [gains[:2]] * 4 + [gains] * 4
+    for bad in ((3.0, 3.0), (1.0, 2.0, 3.0)):
+        with pytest.raises(ValueError, match=r"torque_aware.*one class-K gain or four"):
+            QuadrotorRoomTask(barrier_form="torque_aware", barrier_alpha=bad)
+    # Its walls are exactly the "exact" form's, with the same gains.
+    exact = QuadrotorRoomTask(barrier_form="exact", barrier_alpha=gains[:2])
+    x = _quad_states(np.random.default_rng(7), 50)
+    got = affine_conditions(mixed[:4], task.f, task.g, x)
+    want = affine_conditions(exact.barriers(), task.f, task.g, x)
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("gains", [(3.0, 3.0, 3.0, 3.0), (1.5, 2.0, 4.0, 6.0)])
+def test_quadrotor_torque_rows_closed_form(gains: tuple[float, float, float, float]) -> None:
+    """psi_4 = (D + a4)(D + a3)(D + a2)(D + a1) b with the input held, linearised in (F, M) at the nominal.
+
+    With ``u = (F, M)`` held, the wall distance's derivatives are (floor, ``b = z - 0.1``):
+    ``vz``, ``F s - g``, ``F c w``, ``-F s w^2 - F c M / J``; (left, ``b = x + 0.9``): ``vx``, ``F c``,
+    ``-F s w``, ``-F c w^2 + F s M / J``; ceiling and right are their negatives. So
+    ``psi_4 = alpha + beta F + gamma F M`` and the linearised condition at ``(F0, M0)`` is
+    ``a = alpha - gamma F0 M0``, ``b = (beta + gamma M0, gamma F0)``. Also: a torque row's ``psi_1`` and
+    ``psi_2`` (at the held input) are its wall's ``"exact"`` ``psi_1`` and condition, by the shared first gains.
+    """
+    task = QuadrotorRoomTask(barrier_form="torque_aware", barrier_alpha=gains)
+    rng = np.random.default_rng(8)
+    x = _quad_states(rng, N_STATES)
+    u = torch.as_tensor(np.c_[rng.uniform(0, 19.62, N_STATES), rng.uniform(-1, 1, N_STATES)])
+    barriers = task.barriers()
+    h, a, b = affine_conditions(barriers[4:], task.f, task.g, x, u)
+    px, pz, t, vx, vz, w = x.unbind(-1)
+    s, c, J, grav = torch.sin(t), torch.cos(t), 0.1, 9.81
+    _, e1, e2, e3, e4 = _elementary_symmetric(gains)
+    rows = []
+    for sign, dist in ((-1.0, 1.9 - pz), (1.0, pz - 0.1)):  # ceiling, floor
+        rows.append((e4 * dist + sign * (e3 * vz - e2 * grav), sign * (e2 * s + e1 * c * w - s * w**2), -sign * c / J))
+    for sign, dist in ((-1.0, 0.9 - px), (1.0, px + 0.9)):  # right, left
+        rows.append((e4 * dist + sign * e3 * vx, sign * (e2 * c - e1 * s * w - c * w**2), sign * s / J))
+    F0, M0 = u[:, 0], u[:, 1]
+    want_a = torch.stack([al - ga * F0 * M0 for al, _, ga in rows], -1)
+    want_b = torch.stack([torch.stack((be + ga * M0, ga * F0), -1) for _, be, ga in rows], -2)
+    torch.testing.assert_close(h, task.constraints(x))
+    torch.testing.assert_close(a, want_a, rtol=1e-10, atol=1e-8)
+    torch.testing.assert_close(b, want_b, rtol=1e-10, atol=1e-8)
+    # psi_1, psi_2 of a torque row = the exact wall's psi_1 and its condition a + b u at the held input.
+    _, a_wall, b_wall = affine_conditions(barriers[:4], task.f, task.g, x)
+    for i in range(4):
+        psis = psi_sequence(barriers[4 + i], task.f, x, task.g, u)
+        (wall_psi1,) = psi_sequence(barriers[i], task.f, x)[1:]
+        torch.testing.assert_close(psis[1].detach(), wall_psi1.detach(), rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(psis[2].detach(), a_wall[:, i] + (b_wall[:, i] * u).sum(-1), rtol=1e-12, atol=1e-10)
+
+
+@pytest.mark.parametrize("form", ["paper", "exact", "torque_aware"])  # the forms built of HOCBF Barriers
 def test_compiled_conditions_match_autograd(form: str) -> None:
     task = QuadrotorRoomTask(barrier_form=form)
     bc = BarrierConditions(task.barriers(), task.f, task.g, task.nx, task.nu)

@@ -65,14 +65,10 @@ def test_qp_margin_tightens_every_condition_by_its_value() -> None:
     assert res.active and not res.infeasible and res.slack == 0.0
 
 
-@pytest.mark.parametrize("task_name", ["unicycle", "quad_paper", "quad_exact"])
+@pytest.mark.parametrize("task_name", ["unicycle", "quad_paper", "quad_exact", "quad_torque_aware"])
 @pytest.mark.parametrize("mode", ["joint", "sequential"])
 def test_filtered_input_satisfies_conditions_and_box(task_name: str, mode: str) -> None:
-    task = {
-        "unicycle": UnicycleTask(),
-        "quad_paper": QuadrotorRoomTask(barrier_form="paper"),
-        "quad_exact": QuadrotorRoomTask(barrier_form="exact"),
-    }[task_name]
+    task = UnicycleTask() if task_name == "unicycle" else QuadrotorRoomTask(barrier_form=task_name[len("quad_") :])
     lo, hi = task.u_low.numpy(), task.u_high.numpy()
     flt = SafetyFilter(task.f, task.g, task.barriers(), lo, hi, SafetyFilterConfig(mode=mode), state_dim=task.nx)
     rng = np.random.default_rng(1)
@@ -311,3 +307,19 @@ def test_quadrotor_filter_helps_but_guarantees_nothing() -> None:
     assert rates["exact", "hold_random"] > 100.0 * (1.0 - plain.mean())
     assert rates["exact", "hold_adversarial"] > rates["paper", "hold_adversarial"]
     assert max(rates.values()) < 100.0
+
+
+@pytest.mark.parametrize("controller", ["random", "hold_random"])
+def test_quadrotor_torque_aware_walls_save_random_torques(controller: str) -> None:
+    """What ``barrier_form="torque_aware"`` is for: with random nominal torques (uniform ``(F, M)``, or the
+    attitude hold with random thrust) the thrust-only ``"exact"`` walls lose most episodes, the torque rows keep
+    nearly all of them safe (DECISIONS.md#quadrotor-torque-aware-walls). Same starts and nominal draws for both.
+    """
+    n = 16
+    safe = {}
+    for form in ("exact", "torque_aware"):
+        unsafe, infeasible, calls = _rollouts(QuadrotorRoomTask(barrier_form=form), n, controller, seed=13, steps=60)
+        safe[form] = int(n - unsafe.sum())
+        print(f"{form} {controller}: safe {safe[form]}/{n}, infeasible steps {infeasible}/{calls}")
+    assert safe["torque_aware"] >= n - 2
+    assert safe["torque_aware"] - safe["exact"] >= n // 2
