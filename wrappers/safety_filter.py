@@ -3,8 +3,10 @@
 It works on any env with a ``Box`` action space whose dynamics are
 control-affine and known as torch functions: by default it takes them from a
 public task model at ``env.unwrapped.task`` (duck-typed: ``f``, ``g``,
-``barriers()``, ``u_low``, ``u_high``, ``nx``; the SafeNav envs provide one),
-otherwise from the explicit ``f``, ``g``, ``barriers`` and ``state_fn``
+``u_low``, ``u_high``, ``nx`` and either ``backup_set()`` returning a
+:class:`~wrappers.cbf.backup.BackupSet` (the backup-set CBF, used when it is
+not ``None``) or ``barriers()``; the SafeNav envs provide one), otherwise from
+the explicit ``f``, ``g``, ``barriers`` or ``backup_set``, and ``state_fn``
 arguments. It imports neither ``safe_nav_envs`` nor ``agents``.
 """
 
@@ -17,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from wrappers.cbf.backup import BackupConditions, BackupSet
 from wrappers.cbf.barrier import Barrier, Dynamics
 from wrappers.cbf.filter import FilterResult, SafetyFilter, SafetyFilterConfig
 
@@ -57,7 +60,11 @@ class CBFSafetyFilter(gym.ActionWrapper):
     - ``action_filtered`` ``(nu,)``: the action actually sent to the env;
     - ``cbf_active`` (bool): the filter changed the (box-clipped) action;
     - ``cbf_infeasible`` (bool): no action in the box satisfies every barrier
-      condition; the least-violating one was sent;
+      condition; the fallback's action was sent;
+    - ``cbf_fallback`` (str): where the sent action came from if not from the QP:
+      ``"backup"`` (the backup controller: infeasible, or the QP's action failed the
+      backup verification), ``"least_violation"``, ``"clipped_nominal"``; else ``"none"``;
+    - ``cbf_status`` (str): the solver path (:attr:`~wrappers.cbf.filter.FilterResult.status`);
     - ``cbf_slack`` (float): the largest barrier-condition violation of the
       sent action (0 if none);
     - ``cbf_solve_time`` (float): the filter's wall time in seconds.
@@ -66,10 +73,13 @@ class CBFSafetyFilter(gym.ActionWrapper):
 
     Args:
         env: The env to protect; its action space must be a 1-D ``Box``.
-        f: Drift ``(..., nx) -> (..., nx)`` (torch). With ``g`` and ``barriers``,
-            replaces the task model of ``env.unwrapped.task``.
+        f: Drift ``(..., nx) -> (..., nx)`` (torch). With ``g`` and ``barriers`` or
+            ``backup_set``, replaces the task model of ``env.unwrapped.task``.
         g: Input matrix ``(..., nx) -> (..., nx, nu)`` (torch).
-        barriers: The barriers to enforce.
+        barriers: The (higher-order) barriers to enforce.
+        backup_set: A backup-set CBF to enforce instead of ``barriers``
+            (:class:`~wrappers.cbf.backup.BackupConditions`; the backup action is the
+            fallback, see ``SafetyFilterConfig.infeasible_fallback``).
         u_low: Input lower bound ``(nu,)``; default the task model's, else the
             action space's.
         u_high: Input upper bound ``(nu,)``; default as ``u_low``.
@@ -80,8 +90,8 @@ class CBFSafetyFilter(gym.ActionWrapper):
 
     Raises:
         ValueError: a non-``Box`` or non-1-D action space; some but not all of
-            ``f``, ``g``, ``barriers``; no system given and no task model found;
-            bounds that do not match the action space.
+            ``f``, ``g`` and one of ``barriers``, ``backup_set``; both of those; no system
+            given and no task model found; bounds that do not match the action space.
     """
 
     def __init__(
@@ -95,6 +105,7 @@ class CBFSafetyFilter(gym.ActionWrapper):
         state_fn: StateFn | None = None,
         config: SafetyFilterConfig | None = None,
         state_dim: int | None = None,
+        backup_set: BackupSet | None = None,
     ) -> None:
         super().__init__(env)
         space = env.action_space
@@ -102,10 +113,14 @@ class CBFSafetyFilter(gym.ActionWrapper):
             raise ValueError(f"CBFSafetyFilter needs a Box action space, got {type(space).__name__}")
         if len(space.shape) != 1:
             raise ValueError(f"CBFSafetyFilter needs a 1-D Box action space, got shape {space.shape}")
-        given = [v is not None for v in (f, g, barriers)]
+        if barriers is not None and backup_set is not None:
+            raise ValueError("pass barriers or backup_set, not both")
+        spec = barriers if backup_set is None else backup_set
+        given = [v is not None for v in (f, g, spec)]
         if any(given) and not all(given):
             raise ValueError(
-                "pass all of f, g and barriers to filter an explicit system, or none to use env.unwrapped.task"
+                "pass all of f, g and barriers (or backup_set) to filter an explicit system, "
+                "or none to use env.unwrapped.task"
             )
         task = None
         if not any(given):
@@ -113,9 +128,11 @@ class CBFSafetyFilter(gym.ActionWrapper):
             if task is None or not all(hasattr(task, a) for a in ("f", "g", "barriers")):
                 raise ValueError(
                     "env.unwrapped has no task model (an object with f, g, barriers()); "
-                    "pass f, g, barriers (and state_fn) explicitly"
+                    "pass f, g, barriers or backup_set (and state_fn) explicitly"
                 )
-            f, g, barriers = task.f, task.g, task.barriers()
+            f, g = task.f, task.g
+            backup_set = task.backup_set() if callable(getattr(task, "backup_set", None)) else None
+            barriers = task.barriers() if backup_set is None else None
             if state_dim is None and hasattr(task, "nx"):
                 state_dim = int(task.nx)
         if u_low is None:
@@ -128,8 +145,16 @@ class CBFSafetyFilter(gym.ActionWrapper):
             raise ValueError(
                 f"u_low/u_high must match the action space shape {space.shape}, got {u_low.shape} and {u_high.shape}"
             )
-        assert f is not None and g is not None and barriers is not None
-        self.filter = SafetyFilter(f, g, barriers, u_low, u_high, config, state_dim=state_dim)
+        assert f is not None and g is not None
+        conditions = None
+        if backup_set is not None:
+            if state_dim is None:
+                raise ValueError("a backup_set needs state_dim (the state dimension nx)")
+            nu = int(space.shape[0])
+            conditions = BackupConditions(f, g, backup_set, state_dim, nu, u_low, u_high)
+        self.filter = SafetyFilter(
+            f, g, barriers or [], u_low, u_high, config, state_dim=state_dim, conditions=conditions
+        )
         self._shape: tuple[int, ...] = tuple(space.shape)
         self._state_fn: StateFn = _info_state if state_fn is None else state_fn
         self._state: np.ndarray | None = None
@@ -169,6 +194,8 @@ class CBFSafetyFilter(gym.ActionWrapper):
         info["action_filtered"] = filtered.copy()
         info["cbf_active"] = result.active
         info["cbf_infeasible"] = result.infeasible
+        info["cbf_fallback"] = result.fallback
+        info["cbf_status"] = result.status
         info["cbf_slack"] = result.slack
         info["cbf_solve_time"] = result.solve_time
         self._state = self._read_state(obs, info)

@@ -55,10 +55,12 @@ class QuadrotorRoomEnv(SafeNavEnv):
     a velocity of speed ``U(0.5, 2.0)`` m/s in a uniformly random direction (so
     many starts are carried at a wall), ``theta_dot ~ U(-1, 1)``; draws outside
     the barrier safe set (every wall distance ``b > 0`` and
-    ``psi_1 = b_dot + alpha b >= 0``) are redrawn, and so are draws from which a
-    simple braking controller (``task.braking_input``) hits a wall within 2 s:
-    the barrier safe set alone admits starts no controller can save under the
-    input bounds (DECISIONS.md#quadrotor-start-distribution). ``reset(options=...)``
+    ``psi_1 = b_dot + alpha b >= 0``) are redrawn, and so are draws the backup-set
+    filter does not certify (``task.certified``: the brake-and-hover backup hits
+    a wall within 2 s or does not come to rest clear of them): the barrier safe
+    set alone admits starts no controller can save under the input bounds, and
+    the default filter holds from certified states
+    (DECISIONS.md#quadrotor-start-distribution). ``reset(options=...)``
     accepts ``initial_state`` and ``goal`` (validated).
 
     ## Episode End
@@ -69,10 +71,11 @@ class QuadrotorRoomEnv(SafeNavEnv):
     ## Arguments
     ``gym.make("SafeNav/QuadrotorRoom-v0", goal=(0.0, 1.0), mass=1.0, inertia=0.1,
     gravity=9.81, thrust_max=None (= 2 m g), torque_max=1.0,
-    room=(-0.9, 0.9, 0.1, 1.9), dt=0.05, barrier_form="exact", barrier_alpha=3.0,
+    room=(-0.9, 0.9, 0.1, 1.9), dt=0.05, barrier_form="backup", barrier_alpha=3.0,
     terminate_on_collision=True, collision_penalty=10.0, render_mode=None)``.
-    ``barrier_form`` is one of ``QuadrotorRoomTask.barrier_forms``: ``"exact"``
-    (default), ``"paper"`` or ``"torque_aware"`` (see Constraints);
+    ``barrier_form`` (the filter ``CBFSafetyFilter(env)`` builds) is one of
+    ``QuadrotorRoomTask.barrier_forms``: ``"backup"`` (default), ``"exact"``,
+    ``"paper"`` or ``"torque_aware"`` (see Constraints);
     ``barrier_alpha`` is one class-K gain for every order or one per order
     (``"torque_aware"``: four, the torque rows' orders, of which the walls use
     the first two). The paper's goal ``(0, 0)`` lies inside its own floor
@@ -90,13 +93,16 @@ class QuadrotorRoomEnv(SafeNavEnv):
 
     ## Constraints
     Four, ``(ceiling, floor, right, left) = (1.9 - z, z - 0.1, 0.9 - x, 0.9 + x)``;
-    ``l(x)`` is their minimum. Barriers: one per wall, either the exact HOCBF
-    (relative degree 2 in ``F``; ``barrier_form="exact"``, the default) or the
+    ``l(x)`` is their minimum. The default filter is the backup-set CBF of the
+    brake-and-hover controller ``task.backup_input`` (``barrier_form="backup"``:
+    acts on thrust and torque, safe for every nominal action from every start).
+    The explicit barriers: one per wall, either the exact HOCBF
+    (relative degree 2 in ``F``; ``barrier_form="exact"``) or the
     paper's eq. 10 (relative degree 3, thrust held constant;
     ``barrier_form="paper"``), or the exact ones plus one per wall of relative
     degree 4 in the torque ``M`` (input held constant, linearised at the
     nominal input; ``barrier_form="torque_aware"``, eight barriers), see
-    :class:`~safe_nav_envs.tasks.QuadrotorRoomTask`. The default ``"exact"`` is
+    :class:`~safe_nav_envs.tasks.QuadrotorRoomTask`. ``"exact"`` is
     the safer of the first two under the CBF filter
     (``wrappers.CBFSafetyFilter``) when the nominal input pushes at a wall, and
     about as safe otherwise (DECISIONS.md#quadrotor-barrier-form). Neither
@@ -116,7 +122,7 @@ class QuadrotorRoomEnv(SafeNavEnv):
         torque_max: float = 1.0,
         room: tuple[float, float, float, float] = (-0.9, 0.9, 0.1, 1.9),
         dt: float = 0.05,
-        barrier_form: BarrierForm = "exact",
+        barrier_form: BarrierForm = "backup",
         barrier_alpha: float | tuple[float, ...] = START_ALPHA,
         terminate_on_collision: bool = True,
         collision_penalty: float = 10.0,

@@ -9,7 +9,7 @@ import numpy as np
 from matplotlib.patches import Circle
 
 from safe_nav_envs.envs.base import SafeNavEnv
-from safe_nav_envs.tasks.unicycle import START_ALPHA, UnicycleTask
+from safe_nav_envs.tasks.unicycle import START_ALPHA, UnicycleBarrierForm, UnicycleTask
 
 __all__ = ["UnicycleEnv"]
 
@@ -49,11 +49,12 @@ class UnicycleEnv(SafeNavEnv):
     ## Starting State
     Centre distance ``d ~ U(0.35, 0.8)`` m, bearing ``pi + U(-0.35, 0.35)`` rad
     from the obstacle centre, heading at the centre plus ``U(-0.25, 0.25)`` rad.
-    A draw is redrawn if it lies outside the CBF safe set (``b > 0`` and
-    ``psi_1 >= 0`` for the default gains ``alpha = (8, 8)``), so the filter's
-    condition holds at every start, or if the full turn away from the obstacle
-    (``task.recovery_input``) comes within 2 cm of it in 40 steps, so that every
-    start can be saved (DECISIONS.md#unicycle-start-distribution). Many starts
+    A draw is redrawn if it lies outside the eq. 9 barrier's safe set (``b > 0``
+    and ``psi_1 >= 0`` for the default gains ``alpha = (8, 8)``), so that filter's
+    condition holds at every start, or if the backup-set filter does not certify
+    it (``task.certified``: the full left turn's circle would come within 1 cm of
+    the obstacle), so that the default filter holds from every start
+    (DECISIONS.md#unicycle-start-distribution). Many starts
     need a hard turn at once: a planner that hesitates hits the obstacle.
     ``reset(options={"initial_state": ..., "goal": ...})`` overrides the start
     and the goal (validated; unknown keys raise ``ValueError``).
@@ -67,10 +68,14 @@ class UnicycleEnv(SafeNavEnv):
 
     ## Arguments
     ``gym.make("SafeNav/Unicycle-v0", goal=(0.5, 0.0), obstacle_center=(0.0, 0.0),
-    obstacle_radius=0.2, speed=1.0, u_max=4.0, dt=0.05, barrier_alpha=(8.0, 8.0),
-    terminate_on_collision=True, collision_penalty=10.0, render_mode=None)``.
-    Impossible values (non-positive radius, speed, ``u_max`` or ``dt``, a goal
-    inside the obstacle) raise ``ValueError``.
+    obstacle_radius=0.2, speed=1.0, u_max=4.0, dt=0.05, barrier_form="backup",
+    barrier_alpha=(8.0, 8.0), terminate_on_collision=True, collision_penalty=10.0,
+    render_mode=None)``. ``barrier_form`` picks the filter ``CBFSafetyFilter(env)``
+    builds: ``"backup"`` (default; the backup-set CBF of the full left turn) or
+    ``"paper"`` (eq. 9 with the gains ``barrier_alpha``), see
+    :class:`~safe_nav_envs.tasks.UnicycleTask`. Impossible values (non-positive
+    radius, speed, ``u_max`` or ``dt``, a goal inside the obstacle, an unknown
+    ``barrier_form``) raise ``ValueError``.
 
     ## Info keys
     At reset and every step: ``state`` (float64 copy of the state), ``unsafe``
@@ -81,10 +86,12 @@ class UnicycleEnv(SafeNavEnv):
     applied, clipped input: the increment of the cumulative cost).
 
     ## Constraints
-    One: ``l(x) = ||(x, y) - c|| - r_obs > 0``. Barrier for the CBF filter
-    (paper eq. 9): ``b = ||(x, y) - c||^2 - r_obs^2`` with relative degree 2,
-    i.e. ``psi_1 = 2 (x - cx) v cos(theta) + 2 (y - cy) v sin(theta) + alpha_1 b``
-    of relative degree 1 in ``u``.
+    One: ``l(x) = ||(x, y) - c|| - r_obs > 0``. The default filter is the backup-set
+    CBF of the constant full left turn (``barrier_form="backup"``: safe for every
+    nominal action from every start, head-on included); the paper's barrier
+    (eq. 9, ``barrier_form="paper"``): ``b = ||(x, y) - c||^2 - r_obs^2`` with
+    relative degree 2, i.e. ``psi_1 = 2 (x - cx) v cos(theta) + 2 (y - cy) v sin(theta)
+    + alpha_1 b`` of relative degree 1 in ``u``; its ``L_g`` vanishes head-on.
     """
 
     def __init__(
@@ -95,6 +102,7 @@ class UnicycleEnv(SafeNavEnv):
         speed: float = 1.0,
         u_max: float = 4.0,
         dt: float = 0.05,
+        barrier_form: UnicycleBarrierForm = "backup",
         barrier_alpha: float | tuple[float, float] = START_ALPHA,
         terminate_on_collision: bool = True,
         collision_penalty: float = 10.0,
@@ -107,6 +115,7 @@ class UnicycleEnv(SafeNavEnv):
             speed=speed,
             u_max=u_max,
             dt=dt,
+            barrier_form=barrier_form,
             barrier_alpha=barrier_alpha,
         )
         super().__init__(task, np.array([10.0, 10.0, np.pi]), terminate_on_collision, collision_penalty, render_mode)

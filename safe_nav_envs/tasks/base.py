@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from wrappers.cbf.backup import BackupSet, trajectory_lowest
 from wrappers.cbf.barrier import Barrier, psi_sequence
 
 __all__ = ["NominalInput", "TaskModel", "check_finite_vector"]
@@ -78,7 +79,10 @@ class TaskModel(ABC):
         {"random": "uniform_input", "adversarial": "adversarial_input"}
     )
     #: The env's ``barrier_form`` choices, if the task offers several barrier sets (the first is the default).
+    #: ``"backup"`` is the backup-set CBF of :meth:`make_backup_set`; the others are explicit barriers.
     barrier_forms: tuple[str, ...] = ()
+    #: The selected form (one of ``barrier_forms``); ``None`` for a task with one barrier set.
+    barrier_form: str | None = None
     #: Indices of the state coordinates that form the position (the goal has this many entries).
     position_indices: tuple[int, ...] = (0, 1)
     state_names: tuple[str, ...]
@@ -183,7 +187,35 @@ class TaskModel(ABC):
 
     @abstractmethod
     def barriers(self) -> list[Barrier]:
-        """The barrier functions the CBF filter enforces, with their relative degrees."""
+        """The explicit barrier functions of the CBF filter, with their relative degrees.
+
+        With ``barrier_form == "backup"`` the filter enforces :meth:`backup_set` instead;
+        tasks then return the barriers of their first explicit form.
+        """
+
+    # --- the backup-set CBF ---------------------------------------------------
+    def make_backup_set(self) -> BackupSet:
+        """This task's backup controller, backup set and rollout settings (whatever ``barrier_form`` is).
+
+        Raises:
+            NotImplementedError: the task has no backup controller.
+        """
+        raise NotImplementedError(f"{type(self).__name__} has no backup controller")
+
+    def backup_set(self) -> BackupSet | None:
+        """The backup-set CBF the filter enforces: :meth:`make_backup_set` if the form is ``"backup"``, else ``None``.
+
+        ``wrappers.CBFSafetyFilter`` reads it (and :meth:`barriers` when it is ``None``).
+        """
+        return self.make_backup_set() if self.barrier_form == "backup" else None
+
+    def certified(self, x: Tensor) -> Tensor:
+        """Whether the backup trajectory from ``x (..., nx)`` is safe and ends in the backup set: bool ``(...)``.
+
+        The set the backup-set filter keeps invariant; the start distributions are cut to it.
+        """
+        x = torch.as_tensor(x, dtype=torch.float64)
+        return trajectory_lowest(self.f, self.g, self.make_backup_set(), x) >= 0.0
 
     def in_barrier_safe_set(self, x: Tensor, barriers: Sequence[Barrier] | None = None) -> Tensor:
         """Whether every input-free ``psi_i`` of every barrier is ``>= 0`` -> bool ``(...)``.
@@ -238,18 +270,6 @@ class TaskModel(ABC):
         return corners[value.argmin(-1)]
 
     # --- starts -------------------------------------------------------------
-    def survives(self, x0: np.ndarray, backup: Callable[[Tensor], Tensor], steps: int, clearance: float = 0.0) -> bool:
-        """Whether the controller ``backup`` keeps ``l(x) > clearance`` for ``steps`` steps from ``x0 (nx,)``.
-
-        The tasks cut their start distributions with it, so that every start can be saved.
-        """
-        x = torch.as_tensor(x0, dtype=torch.float64)
-        for _ in range(steps):
-            x = self.step(x, backup(x))
-            if float(self.safety(x)) <= clearance:
-                return False
-        return True
-
     @abstractmethod
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
         """Draw one start ``(nx,)`` float64 from the task's documented distribution."""

@@ -8,10 +8,12 @@ from types import MappingProxyType
 from typing import ClassVar, Literal
 
 import numpy as np
+import scipy.linalg
 import torch
 from torch import Tensor
 
 from safe_nav_envs.tasks.base import TaskModel, _positive, check_finite_vector
+from wrappers.cbf.backup import BackupSet
 from wrappers.cbf.barrier import Barrier
 
 __all__ = ["START_ALPHA", "BarrierForm", "QuadrotorRoomTask"]
@@ -19,7 +21,7 @@ __all__ = ["START_ALPHA", "BarrierForm", "QuadrotorRoomTask"]
 #: Default class-K gain of the wall barriers; the start distribution is cut to their safe set.
 START_ALPHA: float = 3.0
 
-BarrierForm = Literal["paper", "torque_aware", "exact"]
+BarrierForm = Literal["backup", "exact", "paper", "torque_aware"]
 
 
 class QuadrotorRoomTask(TaskModel):
@@ -38,7 +40,22 @@ class QuadrotorRoomTask(TaskModel):
     ``l(x) = min(z_max - pz, pz - z_min, x_max - px, px - x_min)`` with the
     paper's room ``z in [0.1, 1.9]``, ``x in [-0.9, 0.9]``.
 
-    Barriers on each wall distance ``b_w``, selected by ``barrier_form``:
+    Filters, selected by ``barrier_form``:
+
+    - ``"backup"`` (default): the backup-set CBF (:mod:`wrappers.cbf.backup`) of
+      the brake-and-hover controller :meth:`backup_input` over
+      :attr:`BACKUP_STEPS` steps (2 s), the walls sampled every
+      :attr:`BACKUP_SAMPLE_EVERY` steps, and the backup set "nearly at rest at
+      the hover attitude, clear of the walls" of :meth:`backup_terminal`: a
+      sublevel set ``V(z) <= eps`` of a quadratic Lyapunov function of the
+      closed loop's Euler linearisation at hover (``z = (vx, vz, theta - pi/2,
+      omega)``), inside which the vehicle drifts less than
+      :attr:`BACKUP_DRIFT` m, plus every wall distance ``>= BACKUP_DRIFT``
+      (DECISIONS.md#backup-cbf-defaults). Unlike the barriers below it acts on
+      both inputs, holds for every nominal input from a certified state, and
+      :meth:`barriers` returns the ``"exact"`` walls for it.
+
+    The explicit barriers, on each wall distance ``b_w``:
 
     - ``"paper"``: eq. 10, relative degree 3 with the thrust held constant over
       the derivatives (``F_dot = 0``), all gains ``alpha``; the condition is
@@ -99,8 +116,8 @@ class QuadrotorRoomTask(TaskModel):
         torque_max: Torque bound, ``|M| <= torque_max`` in N m.
         room: ``(x_min, x_max, z_min, z_max)``.
         dt: Euler step in s.
-        barrier_form: One of :attr:`barrier_forms`: ``"exact"`` (default),
-            ``"paper"`` or ``"torque_aware"``, see above.
+        barrier_form: One of :attr:`barrier_forms`: ``"backup"`` (default),
+            ``"exact"``, ``"paper"`` or ``"torque_aware"``, see above.
         barrier_alpha: Class-K gain(s): one gain for every order, or one per
             order (``"torque_aware"``: four, see above).
         start_margin: Distance from the walls within which no start is drawn.
@@ -110,7 +127,7 @@ class QuadrotorRoomTask(TaskModel):
     nx = 6
     nu = 2
     angle_indices = (2,)
-    barrier_forms = ("exact", "paper", "torque_aware")
+    barrier_forms = ("backup", "exact", "paper", "torque_aware")
     #: The base controllers plus two that hold the attitude (the walls' conditions act on the thrust only).
     NOMINAL_INPUTS: ClassVar[Mapping[str, str]] = MappingProxyType(
         {**TaskModel.NOMINAL_INPUTS, "hold_random": "hold_random_input", "hold_adversarial": "hold_adversarial_input"}
@@ -128,7 +145,7 @@ class QuadrotorRoomTask(TaskModel):
         torque_max: float = 1.0,
         room: tuple[float, float, float, float] = (-0.9, 0.9, 0.1, 1.9),
         dt: float = 0.05,
-        barrier_form: BarrierForm = "exact",
+        barrier_form: BarrierForm = "backup",
         barrier_alpha: float | tuple[float, ...] = START_ALPHA,
         start_margin: float = 0.25,
         max_start_speed: float = 2.0,
@@ -159,6 +176,7 @@ class QuadrotorRoomTask(TaskModel):
         if not (self.max_start_speed >= 0.5 and math.isfinite(self.max_start_speed)):
             raise ValueError(f"max_start_speed must be finite and >= 0.5, got {max_start_speed}")
         self.check_goal(self.goal)
+        self._lyapunov = self._hover_lyapunov()
 
     def check_goal(self, goal: Tensor) -> None:
         x_min, x_max, z_min, z_max = self.room
@@ -213,29 +231,85 @@ class QuadrotorRoomTask(TaskModel):
             for i, name in enumerate(self.constraint_names)
         ]
 
-    #: Horizon of the recoverability test of the start distribution, in steps (2 s).
-    BRAKE_STEPS = 40
+    # --- the backup-set CBF: brake and hover -------------------------------------------------------------------------
+    #: Backup rollout length (2 s), sampling of the walls, the conditions' gain in 1/s, the
+    #: tightening in m, the backup set's level ``eps`` and drift bound in m (DECISIONS.md#backup-cbf-defaults).
+    BACKUP_STEPS = 40
+    BACKUP_SAMPLE_EVERY = 5
+    BACKUP_ALPHA = 10.0
+    BACKUP_MARGIN = 0.01
+    BACKUP_LEVEL = 0.2
+    BACKUP_DRIFT = 0.08
+    #: Gains of the backup: velocity (1/s), attitude (rad/s^2 per rad, per rad/s); smoothing of the thrust clip (N).
+    _BACKUP_GAINS = (4.0, 150.0, 30.0)
+    _THRUST_SMOOTHING = 0.5
 
-    def braking_input(self, x: Tensor) -> Tensor:
-        """A simple stabilising controller: decelerate to rest, attitude by PD.
+    def backup_input(self, x: Tensor) -> Tensor:
+        """Brake to rest and hover: a smooth controller inside the input box, ``(..., nx) -> (..., nu)``.
 
-        It asks for the acceleration ``-4 v`` (plus gravity compensation), points
-        the thrust along it with a saturated PD torque and clips to the input
-        box. Used only to keep unrecoverable states out of the start distribution.
-
-        Args:
-            x: One state ``(nx,)``.
-
-        Returns:
-            The input ``(nu,)`` inside the box.
+        It wants the acceleration ``a = -k_v v + (0, g)``; the thrust is the wanted force's
+        component along the body axis, ``m a . (cos theta, sin theta)``, through a smooth clip
+        into ``[0, F_max]`` (no thrust while the body points away from ``a``), and the torque
+        turns the body axis to ``a`` by a PD law on the angle between them, through
+        ``M_max tanh(. / M_max)``. Smooth everywhere except where ``a`` points exactly opposite
+        the body axis (the angle's branch cut), so the rollout's sensitivity exists.
         """
-        theta, vx, vz, omega = (float(v) for v in x[2:6])
-        ax, az = -4.0 * vx, -4.0 * vz + self.gravity
-        thrust = self.mass * math.hypot(ax, az)
-        error = math.remainder(math.atan2(az, ax) - theta, 2 * math.pi)
+        kv, kp, kd = self._BACKUP_GAINS
+        theta, vx, vz, omega = x[..., 2], x[..., 3], x[..., 4], x[..., 5]
+        ax, az = -kv * vx, self.gravity - kv * vz
+        c, s = torch.cos(theta), torch.sin(theta)
+        w = self._THRUST_SMOOTHING
+        # Smooth max / min, (a + b +- sqrt((a - b)^2 + w^2)) / 2, kept w / 2 inside the box so they stay in it.
+        wanted = self.mass * (ax * c + az * s)
+        low = (wanted + w / 2 + torch.sqrt((wanted - w / 2) ** 2 + w * w)) / 2
+        top = float(self.u_high[0]) - w / 2
+        thrust = (low + top - torch.sqrt((low - top) ** 2 + w * w)) / 2
+        error = torch.atan2(c * az - s * ax, c * ax + s * az)
+        m_max = float(self.u_high[1])
         # J theta_ddot = -M: a positive angular acceleration needs a negative torque.
-        torque = -self.inertia * (60.0 * error - 12.0 * omega)
-        return self.clip_action(torch.tensor([thrust, torque], dtype=x.dtype))
+        torque = m_max * torch.tanh(-self.inertia * (kp * error - kd * omega) / m_max)
+        return torch.stack((thrust, torque), -1)
+
+    def _hover_error(self, x: Tensor) -> Tensor:
+        """``z = (vx, vz, theta - pi/2 wrapped, omega) -> (..., 4)``: the deviation from hover at rest."""
+        tilt = torch.atan2(-torch.cos(x[..., 2]), torch.sin(x[..., 2]))
+        return torch.stack((x[..., 3], x[..., 4], tilt, x[..., 5]), -1)
+
+    def _hover_lyapunov(self) -> Tensor:
+        """``P (4, 4)``, ``A^T P A - P = -I`` for ``A = dz_{k+1} / dz_k`` of the backup's Euler loop at hover."""
+        hover = torch.tensor([0.0, 1.0, math.pi / 2, 0.0, 0.0, 0.0], dtype=torch.float64)
+
+        def z_map(z: Tensor) -> Tensor:
+            x = hover + torch.stack((z[0] * 0, z[0] * 0, z[2], z[0], z[1], z[3]))
+            return self._hover_error(self.step(x, self.backup_input(x)))
+
+        a = torch.autograd.functional.jacobian(z_map, torch.zeros(4, dtype=torch.float64)).numpy()
+        if np.max(np.abs(np.linalg.eigvals(a))) >= 1.0:
+            raise ValueError("the backup controller does not stabilise hover for these parameters (mass, dt, ...)")
+        return torch.as_tensor(scipy.linalg.solve_discrete_lyapunov(a.T, np.eye(4)))
+
+    def backup_terminal(self, x: Tensor) -> Tensor:
+        """The backup set's conditions ``(..., 5)``: ``eps - V(z)`` and every wall distance minus the drift bound.
+
+        ``V(z) = z^T P z`` (:meth:`_hover_lyapunov`) decreases along the linearised Euler closed
+        loop; inside ``V <= eps`` the measured drift to rest stays below :attr:`BACKUP_DRIFT`.
+        """
+        z = self._hover_error(x)
+        v = (z.unsqueeze(-1) * z.unsqueeze(-2) * self._lyapunov.to(z)).sum((-2, -1))  # no matmul: SymPy traces it
+        walls = self.constraints(x) - self.BACKUP_DRIFT
+        return torch.cat(((self.BACKUP_LEVEL - v).unsqueeze(-1), walls), dim=-1)
+
+    def make_backup_set(self) -> BackupSet:
+        return BackupSet(
+            self.backup_input,
+            self.constraints,
+            self.backup_terminal,
+            dt=self.dt,
+            steps=self.BACKUP_STEPS,
+            sample_every=self.BACKUP_SAMPLE_EVERY,
+            alpha=self.BACKUP_ALPHA,
+            margin=self.BACKUP_MARGIN,
+        )
 
     # Gains of the attitude PD law of the stress-test controllers (rad/s^2 per rad, per rad/s).
     _HOLD_GAINS = (40.0, 10.0)
@@ -273,9 +347,6 @@ class QuadrotorRoomTask(TaskModel):
         thrust = torch.where(nearest == 1, 0.0, float(self.u_high[0])).to(x.dtype)
         return torch.stack((thrust, self.attitude_torque(x, math.pi / 2 + tilt)), -1)
 
-    def _recoverable(self, x0: np.ndarray) -> bool:
-        return self.survives(x0, self.braking_input, self.BRAKE_STEPS)
-
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
         x_min, x_max, z_min, z_max = self.room
         m = self.start_margin
@@ -287,5 +358,6 @@ class QuadrotorRoomTask(TaskModel):
             direction = rng.uniform(-math.pi, math.pi)
             omega = rng.uniform(-1.0, 1.0)
             x = np.array([px, pz, theta, speed * math.cos(direction), speed * math.sin(direction), omega])
-            if bool(self.in_barrier_safe_set(torch.as_tensor(x), self._barriers(START_ALPHA))) and self._recoverable(x):
+            xt = torch.as_tensor(x)
+            if bool(self.in_barrier_safe_set(xt, self._barriers(START_ALPHA))) and bool(self.certified(xt)):
                 return x

@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from safe_nav_envs.tasks.base import TaskModel, _positive, check_finite_vector
+from wrappers.cbf.backup import BackupSet
 from wrappers.cbf.barrier import Barrier
 
-__all__ = ["START_ALPHA", "UnicycleTask"]
+__all__ = ["START_ALPHA", "UnicycleBarrierForm", "UnicycleTask"]
+
+UnicycleBarrierForm = Literal["backup", "paper"]
 
 #: Default class-K gains of the obstacle barrier; the start distribution is cut to their safe set.
 #: ``(8, 8)`` rather than ``(4, 4)`` so that the starts include hard, close approaches
@@ -30,10 +34,24 @@ class UnicycleTask(TaskModel):
     Costs: ``r(x, u) = ||(px, py) - goal||``, ``phi = 0``. Safety:
     ``l(x) = ||(px, py) - c|| - r_obs`` (one constraint).
 
-    Barrier (paper eq. 9): ``b = ||p - c||^2 - r_obs^2`` of relative degree 2,
-    so ``psi_1 = b_dot + alpha_1 b = 2 (px - cx) v cos(theta) + 2 (py - cy) v sin(theta)
-    + alpha_1 b``, which has relative degree 1 in ``u``; the filter enforces
-    ``psi_1_dot + alpha_2 psi_1 >= 0``.
+    Filters, selected by ``barrier_form``:
+
+    - ``"backup"`` (default): the backup-set CBF (:mod:`wrappers.cbf.backup`) of
+      the constant full **left** turn ``u = +u_max`` (counter-clockwise; the fixed
+      direction is what breaks the head-on symmetry, where the eq. 9 barrier's
+      ``L_g`` vanishes). Under the Euler model that turn drives a regular polygon
+      whose vertices lie on a circle of radius ``rho = v dt / (2 sin(u_max dt / 2))``
+      about ``c(x) = p + rho (-sin(theta - u_max dt / 2), cos(theta - u_max dt / 2))``,
+      a point the turn leaves *exactly* fixed. The backup set is
+      ``h_S(x) = ||c(x) - c_obs|| - rho - r_obs >= 0``: the circle clears the
+      obstacle, so it is invariant under the backup and every vertex on it is safe
+      (:meth:`backup_terminal`). Rollout :attr:`BACKUP_STEPS`, sampled every
+      :attr:`BACKUP_SAMPLE_EVERY`, gain :attr:`BACKUP_ALPHA`, tightening
+      :attr:`BACKUP_MARGIN` m (DECISIONS.md#backup-cbf-defaults).
+    - ``"paper"``: eq. 9, ``b = ||p - c||^2 - r_obs^2`` of relative degree 2, so
+      ``psi_1 = b_dot + alpha_1 b = 2 (px - cx) v cos(theta) + 2 (py - cy) v sin(theta)
+      + alpha_1 b``, which has relative degree 1 in ``u``; the filter enforces
+      ``psi_1_dot + alpha_2 psi_1 >= 0``. :meth:`barriers` returns it whatever the form.
 
     Initial states (``sample_initial_state``): the car starts left of the
     obstacle at centre distance ``d ~ U(d_min, d_max)`` and bearing
@@ -42,13 +60,12 @@ class UnicycleTask(TaskModel):
     most starts. A draw is rejected and redrawn if it lies outside the barrier
     safe set (``b > 0`` and ``psi_1 >= 0``) of the default gains ``START_ALPHA``
     (the test does not use ``barrier_alpha``, so that a sweep over the gains
-    keeps the starts), or if the full turn away from the obstacle
-    (:meth:`recovery_input`) comes within ``RECOVERY_CLEARANCE`` of it within
-    ``RECOVERY_STEPS`` steps. Why both: the safe set of the default gains reaches
-    closer to the obstacle than a full turn can save (head-on), so the barrier
-    test alone admits starts nobody can save; the turn-away test removes them,
-    and its clearance covers a filter that turns later than the full turn
-    (gains, distances and loss counts: DECISIONS.md#unicycle-start-distribution).
+    keeps the starts), or if it is not :meth:`~safe_nav_envs.tasks.base.TaskModel.certified`
+    by the backup (its turning circle would touch the obstacle). Why both: the
+    eq. 9 safe set reaches closer to the obstacle than any turn can save (head-on),
+    and the backup-set filter holds from certified states only; with both
+    tests, both filters start inside their own safe sets
+    (DECISIONS.md#unicycle-start-distribution).
 
     Args:
         goal: Goal position ``(2,)``; must lie outside the obstacle.
@@ -57,6 +74,7 @@ class UnicycleTask(TaskModel):
         speed: Constant forward speed ``v > 0`` in m/s.
         u_max: Turn-rate bound in rad/s, ``> 0``.
         dt: Euler step in s.
+        barrier_form: ``"backup"`` (default) or ``"paper"``, see above.
         barrier_alpha: The class-K gains ``(alpha_1, alpha_2)`` of the eq. 9 barrier
             (one number sets both).
         start_distance: ``(d_min, d_max)`` of the start's centre distance.
@@ -67,6 +85,7 @@ class UnicycleTask(TaskModel):
     nx = 3
     nu = 1
     angle_indices = (2,)
+    barrier_forms = ("backup", "paper")
     state_names = ("x", "y", "theta")
     constraint_names = ("obstacle",)
 
@@ -78,6 +97,7 @@ class UnicycleTask(TaskModel):
         speed: float = 1.0,
         u_max: float = 4.0,
         dt: float = 0.05,
+        barrier_form: UnicycleBarrierForm = "backup",
         barrier_alpha: float | tuple[float, float] = START_ALPHA,
         start_distance: tuple[float, float] = (0.35, 0.8),
         start_bearing: float = 0.35,
@@ -88,6 +108,11 @@ class UnicycleTask(TaskModel):
         self.speed = _positive("speed", speed)
         self.obstacle_radius = _positive("obstacle_radius", obstacle_radius)
         self.obstacle_center = torch.as_tensor(check_finite_vector("obstacle_center", obstacle_center, 2))
+        if barrier_form not in self.barrier_forms:
+            raise ValueError(
+                f"barrier_form must be one of {', '.join(map(repr, self.barrier_forms))}, got {barrier_form!r}"
+            )
+        self.barrier_form: UnicycleBarrierForm = barrier_form
         alphas = (barrier_alpha, barrier_alpha) if isinstance(barrier_alpha, int | float) else tuple(barrier_alpha)
         self.barrier_alpha = tuple(_positive(f"barrier_alpha[{i}]", a) for i, a in enumerate(alphas))
         if len(self.barrier_alpha) != 2:
@@ -132,24 +157,43 @@ class UnicycleTask(TaskModel):
     def _barriers(self, alpha: tuple[float, ...]) -> list[Barrier]:
         return [Barrier(self.barrier_h, 2, alpha, name="obstacle")]
 
-    #: Steps of the full turn away from the obstacle that a start must survive.
-    RECOVERY_STEPS = 40
-    #: Clearance in m that the full turn away must keep from the obstacle (default 0.02: the
-    #: smallest tried at which no filtered episode was lost, DECISIONS.md#unicycle-start-distribution).
-    RECOVERY_CLEARANCE = 0.02
+    #: Backup rollout length in steps, every how many steps it is sampled, the conditions'
+    #: gain in 1/s and the tightening in m (DECISIONS.md#backup-cbf-defaults).
+    BACKUP_STEPS = 8
+    BACKUP_SAMPLE_EVERY = 4
+    BACKUP_ALPHA = 10.0
+    BACKUP_MARGIN = 0.01
 
-    def recovery_input(self, x: Tensor) -> Tensor:
-        """The full turn away from the obstacle: ``-u_max`` if it lies to the car's left, else ``+u_max``.
+    def backup_input(self, x: Tensor) -> Tensor:
+        """The backup controller, the constant full left turn ``+u_max``: ``(..., nx) -> (..., nu)``."""
+        return self.u_high.to(x).expand(*x.shape[:-1], self.nu)
 
-        Args:
-            x: States ``(..., nx)``.
+    def turning_radius(self) -> float:
+        """``rho = v dt / (2 sin(u_max dt / 2))`` in m: the circle of the Euler polygon the backup drives."""
+        half = float(self.u_high[0]) * self.dt / 2
+        return self.speed * self.dt / (2 * math.sin(half))
 
-        Returns:
-            Inputs ``(..., nu)`` on the box's bounds.
+    def backup_terminal(self, x: Tensor) -> Tensor:
+        """``h_S(x) = ||c(x) - c_obs|| - rho - r_obs -> (...)`` in m (see the class docstring).
+
+        ``c(x)`` is exactly invariant under one Euler step of the backup, so ``h_S`` is too.
         """
-        to_obstacle = self.obstacle_center.to(x) - x[..., :2]
-        left = torch.cos(x[..., 2]) * to_obstacle[..., 1] - torch.sin(x[..., 2]) * to_obstacle[..., 0]
-        return torch.where(left.unsqueeze(-1) > 0, self.u_low.to(x), self.u_high.to(x))
+        rho = self.turning_radius()
+        heading = x[..., 2] - float(self.u_high[0]) * self.dt / 2
+        centre = x[..., :2] + rho * torch.stack((-torch.sin(heading), torch.cos(heading)), dim=-1)
+        return torch.linalg.vector_norm(centre - self.obstacle_center.to(x), dim=-1) - (rho + self.obstacle_radius)
+
+    def make_backup_set(self) -> BackupSet:
+        return BackupSet(
+            self.backup_input,
+            self.constraints,
+            self.backup_terminal,
+            dt=self.dt,
+            steps=self.BACKUP_STEPS,
+            sample_every=self.BACKUP_SAMPLE_EVERY,
+            alpha=self.BACKUP_ALPHA,
+            margin=self.BACKUP_MARGIN,
+        )
 
     def adversarial_input(self, x: Tensor, w: Tensor | None = None) -> Tensor:
         """The full turn towards the obstacle centre: ``(..., nx) -> (..., nu)`` on the box's bounds (``w`` unused)."""
@@ -159,9 +203,6 @@ class UnicycleTask(TaskModel):
         error = torch.remainder(bearing - x[..., 2] + math.pi, 2 * math.pi) - math.pi
         return torch.where(error.unsqueeze(-1) > 0, self.u_high.to(x), self.u_low.to(x))
 
-    def _recoverable(self, x0: np.ndarray) -> bool:
-        return self.survives(x0, self.recovery_input, self.RECOVERY_STEPS, self.RECOVERY_CLEARANCE)
-
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
         c = self.obstacle_center.numpy()
         while True:
@@ -170,5 +211,6 @@ class UnicycleTask(TaskModel):
             pos = c + d * np.array([math.cos(bearing), math.sin(bearing)])
             heading = bearing - math.pi + rng.uniform(-self.start_heading, self.start_heading)
             x = np.array([pos[0], pos[1], heading])
-            if bool(self.in_barrier_safe_set(torch.as_tensor(x), self._barriers(START_ALPHA))) and self._recoverable(x):
+            xt = torch.as_tensor(x)
+            if bool(self.in_barrier_safe_set(xt, self._barriers(START_ALPHA))) and bool(self.certified(xt)):
                 return x

@@ -50,35 +50,28 @@ def test_quadrotor_starts_do_not_depend_on_barrier_form() -> None:
             np.testing.assert_array_equal(default, other)
 
 
-def test_quadrotor_starts_are_recoverable() -> None:
-    """The braking controller that the start distribution is cut with keeps every start out of the walls."""
-    env = gym.make("SafeNav/QuadrotorRoom-v0", terminate_on_collision=False)
+def test_starts_are_certified_and_the_backup_keeps_them_safe(env_id: str) -> None:
+    """Every start is certified, and the backup controller run through the env's own steps never fails.
+
+    Twice the backup horizon: past it the backup must stay in its backup set (invariance).
+    """
+    env = gym.make(env_id, terminate_on_collision=False)
     task = env.unwrapped.task
-    for seed in range(30):
+    steps = 2 * task.make_backup_set().steps
+    for seed in range(20):
         _, info = env.reset(seed=seed)
-        for _ in range(task.BRAKE_STEPS):
-            action = task.braking_input(torch.as_tensor(info["state"])).numpy().astype(np.float32)
-            _, _, _, _, info = env.step(action)
+        assert bool(task.certified(torch.as_tensor(info["state"])))
+        for _ in range(steps):
+            action = task.backup_input(torch.as_tensor(info["state"])).numpy()
+            _, _, _, _, info = env.step(np.clip(action, env.action_space.low, env.action_space.high))
             assert info["safety_margin"] > 0
 
 
-def test_unicycle_starts_are_recoverable() -> None:
-    """The full turn away from the obstacle clears it from every start, through the env's own steps."""
-    env = gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False)
-    task = env.unwrapped.task
-    for seed in range(50):
-        _, info = env.reset(seed=seed)
-        for _ in range(task.RECOVERY_STEPS):
-            action = task.recovery_input(torch.as_tensor(info["state"])).numpy().astype(np.float32)
-            _, _, _, _, info = env.step(action)
-            assert info["safety_margin"] > task.RECOVERY_CLEARANCE
-
-
-def test_unicycle_recovery_turns_away_from_the_obstacle() -> None:
-    """Obstacle on the car's left -> full right turn (negative rate), and vice versa; batched."""
+def test_unicycle_backup_is_the_fixed_left_turn() -> None:
+    """Obstacle on either side: the backup turns left (+u_max) regardless; batched."""
     task = gym.make("SafeNav/Unicycle-v0").unwrapped.task
     x = torch.tensor([[-0.5, -0.1, 0.0], [-0.5, 0.1, 0.0]], dtype=torch.float64)
-    np.testing.assert_array_equal(task.recovery_input(x).numpy(), [[-4.0], [4.0]])
+    np.testing.assert_array_equal(task.backup_input(x).numpy(), [[4.0], [4.0]])
 
 
 def test_unicycle_starts_reach_the_edge_of_recoverability() -> None:
@@ -87,7 +80,7 @@ def test_unicycle_starts_reach_the_edge_of_recoverability() -> None:
     Head-on at distance ``d``, a full turn clears the 0.2 m obstacle only if
     ``sqrt(d^2 + R^2) - R > 0.2`` with turning radius ``R = 0.25``, i.e. ``d > 0.37``;
     starts near that edge leave no time to hesitate. The (8, 8) safe set admits
-    0.37 m head-on, which the turn-away test (2 cm clearance) must reject.
+    0.37 m head-on, which the backup certification must reject.
     """
     env = gym.make("SafeNav/Unicycle-v0")
     task = env.unwrapped.task
@@ -97,4 +90,4 @@ def test_unicycle_starts_reach_the_edge_of_recoverability() -> None:
     assert (distance < 0.5).mean() > 0.1
     head_on = np.array([-0.37, 0.0, 0.0])
     assert bool(task.in_barrier_safe_set(torch.as_tensor(head_on)))
-    assert not task._recoverable(head_on)
+    assert not bool(task.certified(torch.as_tensor(head_on)))

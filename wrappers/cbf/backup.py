@@ -85,9 +85,9 @@ from torch import Tensor
 
 from wrappers.cbf.barrier import Dynamics, control_affine_rate
 from wrappers.cbf.conditions import Backend
-from wrappers.cbf.native import NativeUnavailable, RolloutKernel, build_kernel
+from wrappers.cbf.native import NativeUnavailableError, RolloutKernel, build_kernel
 
-__all__ = ["BackupConditions", "BackupSet", "Gradient"]
+__all__ = ["BackupConditions", "BackupSet", "Gradient", "trajectory_lowest"]
 
 #: How the implicit barriers' gradients are computed: ``"replicate"`` (one backward over
 #: ``m`` copies of the state, summed diagonal) or ``"jacrev"`` (``torch.func.jacrev`` + ``vmap``).
@@ -254,7 +254,7 @@ class BackupConditions:
                     f, g, bs.controller, bs.safety, bs.terminal, self.nx, self.nu, self.nc, self.nt, bs.dt
                 )
                 self._validate(probe_states)
-            except NativeUnavailable as exc:
+            except NativeUnavailableError as exc:
                 self._kernel = None
                 self.fallback_reason = str(exc)
                 warnings.warn(
@@ -289,7 +289,7 @@ class BackupConditions:
         for got, ref in ((h, h_ref), (dh, dh_ref)):
             fin = np.isfinite(ref)
             if not np.allclose(got[fin], ref[fin], rtol=1e-8, atol=1e-8) or not np.isfinite(got[fin]).all():
-                raise NativeUnavailable("the compiled rollout disagrees with autograd at a probe state")
+                raise NativeUnavailableError("the compiled rollout disagrees with autograd at a probe state")
 
     # --- the implicit barriers (eager torch: the reference and the fallback) -----------------------------------------
     def _euler(self, x: Tensor) -> Iterator[Tensor]:
@@ -297,10 +297,6 @@ class BackupConditions:
         for _ in range(self.backup_set.steps):
             x = x + control_affine_rate(self.f(x), self.g(x), self.backup_set.controller(x)) * self.backup_set.dt
             yield x
-
-    def _rows(self, fn: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
-        out = fn(x)
-        return out.unsqueeze(-1) if out.dim() == x.dim() - 1 else out
 
     def _barriers(self, x0: Tensor) -> Tensor:
         """All implicit barriers ``(..., m)`` (tightened) of states ``(..., nx)``: one Euler rollout."""
@@ -310,8 +306,8 @@ class BackupConditions:
         x = x0
         for k, x in enumerate(self._euler(x0), start=1):
             if k in samples:
-                out.append(self._rows(bs.safety, x))
-        out.append(self._rows(bs.terminal, x))
+                out.append(_as_rows(bs.safety, x))
+        out.append(_as_rows(bs.terminal, x))
         return torch.cat(out, dim=-1) - bs.margin
 
     def rollout(self, x: np.ndarray | Tensor) -> np.ndarray:
@@ -403,6 +399,12 @@ class BackupConditions:
         """
         x = self._check("x", x, self.nx)
         self._check("u_ref", u_ref, self.nu)
+        if self._kernel is not None:  # the control loop's path: one C call, one finiteness check
+            bs = self.backup_set
+            h, a, b = self._kernel.conditions(x[None], bs.steps, bs.sample_every, bs.margin, bs.alpha, self.m)
+            if np.isfinite(a).all() and np.isfinite(b).all() and np.isfinite(h).all():
+                self.fallback_reason = None
+                return h[0], a[0], b[0]
         h, a, b = self._evaluate(x[None])
         return h[0], a[0], b[0]
 
@@ -414,7 +416,7 @@ class BackupConditions:
             raise ValueError(f"u_ref must have shape ({x.shape[0]}, {self.nu}), got {u.shape}")
         return self._evaluate(x)
 
-    # --- certification and the backup action ---------------------------------------------------------------------------
+    # --- certification and the backup action -------------------------------------------------------------------------
     def lowest(self, x: np.ndarray) -> np.ndarray:
         """The lowest tightened value on the backup trajectory of each state ``x (B, nx)`` -> ``(B,)``.
 
@@ -428,15 +430,11 @@ class BackupConditions:
             with np.errstate(all="ignore"):
                 low = self._kernel.lowest(x, bs.steps, bs.margin)
         else:
-            xt = torch.as_tensor(x)
-            with torch.no_grad():
-                traj = [xt, *self._euler(xt)]
-                rows = [self._rows(bs.safety, xk) for xk in traj] + [self._rows(bs.terminal, traj[-1])]
-                low = (torch.cat(rows, dim=-1).min(-1).values - bs.margin).numpy()
+            low = trajectory_lowest(self.f, self.g, bs, torch.as_tensor(x)).numpy()
         return np.where(np.isfinite(low), low, -math.inf)
 
     def certified(self, x: np.ndarray) -> np.ndarray:
-        """Whether the backup trajectory of each state ``x (B, nx)`` is safe and ends in the backup set: ``(B,)`` bool."""
+        """Whether the backup trajectory of each ``x (B, nx)`` is safe and ends in the backup set: ``(B,)`` bool."""
         return self.lowest(x) >= 0.0
 
     def next_state(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -456,6 +454,10 @@ class BackupConditions:
         """Whether the input ``u (nu,)`` at ``x (nx,)`` leads to a certified state (the filter's verification)."""
         x = self._check("x", x, self.nx)
         u = self._check("u", u, self.nu)
+        if self._kernel is not None:  # C never warns, and NaN compares False: no errstate, no isfinite
+            bs = self.backup_set
+            low = self._kernel.lowest(self._kernel.euler(x[None], u[None], bs.dt), bs.steps, bs.margin)
+            return bool(low[0] >= 0.0)
         return bool(self.certified(self.next_state(x[None], u[None]))[0])
 
     def backup_action(self, x: np.ndarray) -> np.ndarray:
@@ -465,8 +467,7 @@ class BackupConditions:
         """
         x = self._check("x", x, self.nx)
         if self._kernel is not None:
-            with np.errstate(all="ignore"):
-                u = self._kernel.backup(x[None])[0]
+            u = self._kernel.backup(x[None])[0]
         else:
             with torch.no_grad():
                 u = self.backup_set.controller(torch.as_tensor(x)[None])[0].numpy().astype(np.float64)
@@ -487,6 +488,30 @@ class BackupConditions:
         if arr.ndim != 2 or arr.shape[1] != self.nx:
             raise ValueError(f"x must have shape (B, {self.nx}), got {arr.shape}")
         return arr
+
+
+def trajectory_lowest(f: Dynamics, g: Dynamics, backup_set: BackupSet, x: Tensor) -> Tensor:
+    """Eager torch: the lowest tightened value on the backup trajectory of states ``x (..., nx)`` -> ``(...)``.
+
+    The minimum of every ``l(x_k) - margin`` (``k = 0 .. steps``) and of ``h_S(x_steps) - margin``
+    (every row of both): ``>= 0`` where ``x`` is certified. Used where no compiled kernel is
+    wanted (a task's start distribution); :meth:`BackupConditions.lowest` is the same, compiled.
+    """
+    bs = backup_set
+
+    with torch.no_grad():
+        low = _as_rows(bs.safety, x).min(-1).values
+        for _ in range(bs.steps):
+            x = x + control_affine_rate(f(x), g(x), bs.controller(x)) * bs.dt
+            low = torch.minimum(low, _as_rows(bs.safety, x).min(-1).values)
+        low = torch.minimum(low, _as_rows(bs.terminal, x).min(-1).values)
+    return low - bs.margin
+
+
+def _as_rows(fn: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
+    """``fn(x)`` as rows ``(..., n)`` (a one-constraint ``(...)`` output gets a trailing axis)."""
+    out = fn(x)
+    return out.unsqueeze(-1) if out.dim() == x.dim() - 1 else out
 
 
 def _shape_of(name: str, fn: Callable[[Tensor], Tensor], x: Tensor, nx: int) -> tuple[int, ...]:

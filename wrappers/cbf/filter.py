@@ -69,7 +69,10 @@ __all__ = ["ConditionEvaluator", "FilterResult", "SafetyFilter", "SafetyFilterCo
 
 Mode = Literal["joint", "sequential"]
 SequentialOrder = Literal["nearest_last", "nearest_first"]
-InfeasibleFallback = Literal["least_violation", "backup"]
+InfeasibleFallback = Literal["auto", "least_violation", "backup"]
+#: What :attr:`FilterResult.fallback` reports: the QP's own input (``"none"``), the penalised-slack
+#: input, the backup controller's input, or the box-clipped nominal input (no conditions to use).
+Fallback = Literal["none", "least_violation", "backup", "clipped_nominal"]
 
 
 class ConditionEvaluator(Protocol):
@@ -138,10 +141,17 @@ class SafetyFilterConfig:
             inside ``h``, ``f`` or ``g`` (``.item()`` on data, ``.numpy()``) are
             frozen too; the probe-state check against autograd catches most
             such cases, not all.
-        infeasible_fallback: What an infeasible state gets: ``"least_violation"`` (default,
-            the penalised-slack input) or ``"backup"``: the conditions object's
-            ``backup_action(x)`` (e.g. :class:`~wrappers.cbf.backup.BackupConditions`), reported
-            as status ``"backup"``; needs conditions with a ``backup_action`` method.
+        infeasible_fallback: What an infeasible state gets: ``"least_violation"`` (the
+            penalised-slack input), ``"backup"``: the conditions object's ``backup_action(x)``
+            (e.g. :class:`~wrappers.cbf.backup.BackupConditions`), reported as status
+            ``"backup"``; needs conditions with a ``backup_action`` method; or ``"auto"``
+            (default): ``"backup"`` when the conditions have a ``backup_action``, else
+            ``"least_violation"``.
+        verify: With the backup fallback and conditions that can check an input
+            (``accepts(x, u)``, as :class:`~wrappers.cbf.backup.BackupConditions`): apply the QP's
+            input only if it leads to a state whose backup trajectory is safe, else the backup
+            action (status ``"uncertified"``). This is what makes the backup-set filter safe
+            in discrete time (the module docstring of :mod:`wrappers.cbf.backup`).
     """
 
     mode: Mode = "joint"
@@ -157,7 +167,8 @@ class SafetyFilterConfig:
     active_tol: float = 1e-7
     infeasible_tol: float = 1e-6
     backend: Backend = "auto"
-    infeasible_fallback: InfeasibleFallback = "least_violation"
+    infeasible_fallback: InfeasibleFallback = "auto"
+    verify: bool = True
 
     def __post_init__(self) -> None:
         if self.mode not in ("joint", "sequential"):
@@ -183,10 +194,12 @@ class SafetyFilterConfig:
             raise ValueError(f"max_iter must be an int >= 1, got {self.max_iter!r}")
         if self.backend not in ("auto", "compiled", "torch"):
             raise ValueError(f"backend must be 'auto', 'compiled' or 'torch', got {self.backend!r}")
-        if self.infeasible_fallback not in ("least_violation", "backup"):
+        if self.infeasible_fallback not in ("auto", "least_violation", "backup"):
             raise ValueError(
-                f"infeasible_fallback must be 'least_violation' or 'backup', got {self.infeasible_fallback!r}"
+                f"infeasible_fallback must be 'auto', 'least_violation' or 'backup', got {self.infeasible_fallback!r}"
             )
+        if not isinstance(self.verify, bool):
+            raise ValueError(f"verify must be a bool, got {self.verify!r}")
 
 
 @dataclass(frozen=True)
@@ -206,11 +219,14 @@ class FilterResult:
         status: ``"inactive"`` (the clipped nominal input is safe),
             ``"closed_form"``, ``"solved"`` (OSQP), ``"slack"`` (infeasible,
             least-violating input of the penalised-slack problem), ``"backup"`` (infeasible, and
-            ``infeasible_fallback="backup"`` applied the backup action), ``"fallback"`` (every solver
-            failed: the clipped nominal input is returned) or
-            ``"nonfinite_condition"`` (a barrier condition evaluated to inf/NaN at
-            this state; the clipped nominal input is returned). Sequential mode
-            joins the stages' statuses with ``"+"``.
+            the backup fallback applied the backup action), ``"uncertified"`` (the QP's input
+            failed the backup verification: the backup action was applied), ``"fallback"``
+            (every solver failed: the clipped nominal input, or the backup action if there is
+            one) or ``"nonfinite_condition"`` (a barrier condition evaluated to inf/NaN at
+            this state; the clipped nominal input, or the backup action if there is one).
+            Sequential mode joins the stages' statuses with ``"+"``.
+        fallback: Where the applied input came from when it is not the QP's:
+            ``"least_violation"``, ``"backup"``, ``"clipped_nominal"``; ``"none"`` otherwise.
         solve_time: Wall time of the whole call in seconds (conditions and QP).
         barrier_values: ``h_i(x)`` of every barrier ``(m,)``.
         condition_values: ``a_i + b_i u - qp_margin`` at the applied input ``(m,)``.
@@ -225,6 +241,7 @@ class FilterResult:
     solve_time: float
     barrier_values: np.ndarray = field(repr=False)
     condition_values: np.ndarray = field(repr=False)
+    fallback: Fallback = "none"
 
     @property
     def intervened(self) -> bool:
@@ -283,10 +300,11 @@ class SafetyFilter:
         if not isinstance(self.config, SafetyFilterConfig):
             raise ValueError(f"config must be a SafetyFilterConfig, got {type(self.config).__name__}")
         barriers = [] if conditions is not None else list(barriers)
+        has_backup = callable(getattr(conditions, "backup_action", None))
         if conditions is not None:
             if not callable(conditions) or not isinstance(getattr(conditions, "m", None), int) or conditions.m < 1:
                 raise ValueError("conditions must be callable (x, u_ref) -> (h, a, b) with an int attribute m >= 1")
-            if self.config.infeasible_fallback == "backup" and not callable(getattr(conditions, "backup_action", None)):
+            if self.config.infeasible_fallback == "backup" and not has_backup:
                 raise ValueError("infeasible_fallback='backup' needs conditions with a backup_action(x) method")
         elif self.config.infeasible_fallback == "backup":
             raise ValueError("infeasible_fallback='backup' needs conditions with a backup_action(x) method")
@@ -315,6 +333,9 @@ class SafetyFilter:
         self.m = len(barriers) if conditions is None else int(conditions.m)
         self._probe_states = probe_states
         self._conditions: ConditionEvaluator | None = conditions
+        #: The backup fallback is on (``infeasible_fallback`` "backup", or "auto" with a backup action).
+        self.uses_backup = has_backup and self.config.infeasible_fallback in ("auto", "backup")
+        self._verify = self.uses_backup and self.config.verify and callable(getattr(conditions, "accepts", None))
         self.nx: int | None = None
         k = self.m if self.config.mode == "joint" else 1
         self._qp = BoxQP(k, self._w, self.u_low, self.u_high, self.config)
@@ -380,12 +401,18 @@ class SafetyFilter:
         assert self._conditions is not None
         h, a, b = self._conditions(x, u_nom)
         u, status, infeasible = self._solve_all(h, a, b, u_nom)
-        if infeasible and self.config.infeasible_fallback == "backup":
-            # The backup controller keeps the state safe from where the implicit barriers were built.
+        fallback: Fallback = "none"
+        if infeasible:
+            stages = set(status.split("+"))
+            fallback = (
+                "clipped_nominal" if stages & {"fallback", "nonfinite_condition", "infeasible"} else "least_violation"
+            )
+        if self.uses_backup and (infeasible or (self._verify and not self._conditions.accepts(x, u))):  # type: ignore[attr-defined]
+            # From a certified state the backup keeps the state on a safe trajectory (wrappers.cbf.backup).
             backup = self._conditions.backup_action(x)  # type: ignore[attr-defined]
             u = np.clip(np.asarray(backup, dtype=np.float64), self.u_low, self.u_high)
-            status = "backup"
-        return u, self._result(u_nom, u, h, a, b, status, infeasible, start)
+            status, fallback = ("backup" if infeasible else "uncertified"), "backup"
+        return u, self._result(u_nom, u, h, a, b, status, infeasible, start, fallback)
 
     def _result(
         self,
@@ -397,14 +424,13 @@ class SafetyFilter:
         status: str,
         infeasible: bool,
         start: float,
+        fallback: Fallback = "none",
     ) -> FilterResult:
-        cond = (
-            a + b @ u - self.config.qp_margin
-            if np.all(np.isfinite(a)) and np.all(np.isfinite(b))
-            else np.full(self.m, np.nan)
-        )
-        with np.errstate(invalid="ignore"):
-            slack = float(np.max(np.maximum(-cond, 0.0))) if np.all(np.isfinite(cond)) else math.inf
+        if np.isfinite(a).all() and np.isfinite(b).all():
+            cond = a + b @ u - self.config.qp_margin
+            slack = max(0.0, -float(cond.min()))
+        else:
+            cond, slack = np.full(self.m, np.nan), math.inf
         active = bool(np.max(np.abs(u - np.clip(u_nom, self.u_low, self.u_high))) > self.config.active_tol)
         return FilterResult(
             nominal=u_nom.copy(),
@@ -416,6 +442,7 @@ class SafetyFilter:
             solve_time=time.perf_counter() - start,
             barrier_values=h,
             condition_values=cond,
+            fallback=fallback,
         )
 
     def _solve_all(
@@ -448,7 +475,10 @@ class SafetyFilter:
             out = self._closed_form(b[0], float(c[0]), ref)
             if out is not None:
                 return out
-        u, status = self._qp.solve(b, c, ref)
+        # With the backup fallback an infeasible QP gets the backup action: no least-violation solve.
+        u, status = self._qp.solve(b, c, ref, slack=not self.uses_backup)
+        if status == "infeasible":
+            return u0, "infeasible", True
         if u is None or not np.all(np.isfinite(u)):
             return u0, "fallback", True
         u = np.clip(u, lo, hi)  # OSQP honours the box only to its tolerance

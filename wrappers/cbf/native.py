@@ -15,7 +15,7 @@ compiled with the system C compiler (``$CC``, else ``cc``; the one
 ``torch.compile`` uses) into a shared library cached by the hash of its source.
 The rollout loop itself, ``S_{k+1} = DF(x_k) S_k``, is a fixed C loop.
 
-:func:`build_kernel` raises :class:`NativeUnavailable` when there is no
+:func:`build_kernel` raises :class:`NativeUnavailableError` when there is no
 compiler or the functions cannot be traced; the caller falls back to eager
 torch. Nothing here imports Gymnasium, ``safe_nav_envs`` or ``agents``.
 """
@@ -38,10 +38,10 @@ from torch import Tensor
 
 from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
 
-__all__ = ["NativeUnavailable", "RolloutKernel", "build_kernel"]
+__all__ = ["NativeUnavailableError", "RolloutKernel", "build_kernel"]
 
 
-class NativeUnavailable(Exception):
+class NativeUnavailableError(Exception):
     """The C kernel cannot be built here (no compiler, a function that cannot be traced, a failed compile)."""
 
 
@@ -180,7 +180,7 @@ def _trace(fn: Callable[[Tensor], Tensor], xs: Sequence[sp.Symbol], size: int) -
     (out,) = trace_sympy(fn, [torch.zeros(nx, dtype=torch.float64)], [np.array(xs, dtype=object)])
     flat = [sp.sympify(v) for v in np.asarray(out, dtype=object).reshape(-1).tolist()]
     if len(flat) != size:
-        raise NativeUnavailable(f"a traced function gave {len(flat)} values, expected {size}")
+        raise NativeUnavailableError(f"a traced function gave {len(flat)} values, expected {size}")
     return flat
 
 
@@ -204,7 +204,7 @@ def _jacobian(exprs: Sequence[sp.Expr], xs: Sequence[sp.Symbol]) -> list[sp.Expr
 def _compiler() -> str:
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not cc:
-        raise NativeUnavailable("no C compiler found (set $CC, or install cc/gcc)")
+        raise NativeUnavailableError("no C compiler found (set $CC, or install cc/gcc)")
     return cc
 
 
@@ -223,7 +223,7 @@ def _compile(source: str) -> ctypes.CDLL:
             subprocess.run(cmd, check=True, capture_output=True, timeout=120)
         except (OSError, subprocess.SubprocessError) as exc:
             detail = getattr(exc, "stderr", b"") or b""
-            raise NativeUnavailable(f"C compile failed: {exc} {detail.decode(errors='replace')[:500]}") from exc
+            raise NativeUnavailableError(f"C compile failed: {exc} {detail.decode(errors='replace')[:500]}") from exc
         os.replace(tmp, lib)
     return ctypes.CDLL(str(lib))
 
@@ -256,8 +256,19 @@ class RolloutKernel:
         x = np.ascontiguousarray(x, dtype=np.float64)
         n = x.shape[0]
         h, a, b, work = np.empty((n, m)), np.empty((n, m)), np.empty((n, m, self.nu)), np.empty((m, self.nx))
-        self._cond(n, x.ctypes.data, steps, every, margin, alpha, m, h.ctypes.data, a.ctypes.data, b.ctypes.data,
-                   work.ctypes.data)
+        self._cond(
+            n,
+            x.ctypes.data,
+            steps,
+            every,
+            margin,
+            alpha,
+            m,
+            h.ctypes.data,
+            a.ctypes.data,
+            b.ctypes.data,
+            work.ctypes.data,
+        )
         return h, a, b
 
     def gradients(self, x: np.ndarray, steps: int, every: int, margin: float, m: int) -> tuple[np.ndarray, np.ndarray]:
@@ -306,7 +317,7 @@ def build_kernel(
     """Trace, differentiate, print and compile the rollout of ``controller`` on ``x_dot = f + g u``.
 
     Raises:
-        NativeUnavailable: no compiler, a function SymPy cannot take, or a failed compile.
+        NativeUnavailableError: no compiler, a function SymPy cannot take, or a failed compile.
     """
     xs = list(sp.symbols(f"x0:{nx}", real=True))
     try:
@@ -316,10 +327,8 @@ def build_kernel(
         lx = _trace(safety, xs, nc)
         tx = _trace(terminal, xs, nt)
     except UnsupportedGraphError as exc:
-        raise NativeUnavailable(str(exc)) from exc
-    step = [
-        xs[i] + dt * (fx[i] + sp.Add(*(gx[i * nu + q] * ux[q] for q in range(nu)))) for i in range(nx)
-    ]
+        raise NativeUnavailableError(str(exc)) from exc
+    step = [xs[i] + dt * (fx[i] + sp.Add(*(gx[i * nu + q] * ux[q] for q in range(nu)))) for i in range(nx)]
     try:
         source = _C_TEMPLATE.format(
             nx=nx,
@@ -333,5 +342,5 @@ def build_kernel(
             controller=_body([("u", ux)], xs),
         )
     except Exception as exc:  # SymPy's printers and differentiation fail in many ways on odd expressions
-        raise NativeUnavailable(f"C generation failed: {type(exc).__name__}: {exc}") from exc
+        raise NativeUnavailableError(f"C generation failed: {type(exc).__name__}: {exc}") from exc
     return RolloutKernel(_compile(source), nx, nu, nc, nt)

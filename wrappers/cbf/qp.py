@@ -1,9 +1,11 @@
 """The small box-constrained QP behind the safety filter, with its least-violation fallback.
 
 ``min (u - r)^T W (u - r)`` subject to a few affine rows ``B u >= c`` and the
-input box: OSQP set up once with a fixed sparsity pattern and warm-started per
-call; when that QP is infeasible, the penalised-slack problem is solved exactly
-by a projected Newton method (:func:`least_violation`).
+input box: for one or two inputs exactly, by enumerating the candidate active
+sets (:func:`project_2d`), otherwise by OSQP set up once with a fixed sparsity
+pattern and warm-started per call; when that QP is infeasible, the
+penalised-slack problem is solved exactly by a projected Newton method
+(:func:`least_violation`).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import scipy.sparse as sp
 if TYPE_CHECKING:
     from wrappers.cbf.filter import SafetyFilterConfig
 
-__all__ = ["BoxQP", "least_violation"]
+__all__ = ["BoxQP", "least_violation", "project_2d"]
 
 
 class BoxQP:
@@ -39,6 +41,9 @@ class BoxQP:
     def __init__(self, k: int, w: np.ndarray, lo: np.ndarray, hi: np.ndarray, cfg: SafetyFilterConfig) -> None:
         nu = w.shape[0]
         self.k, self.nu, self.w, self.lo, self.hi = k, nu, w, lo, hi
+        # Enumeration is exact and, with the rows the box satisfies dropped, cheaper than
+        # OSQP's setup-free update + solve + polish (~250 us with 37 rows, DECISIONS.md#backup-cbf-speed).
+        self.exact = nu <= 2 and cfg.closed_form
         self.rho = cfg.slack_penalty
         settings = {
             "verbose": False,
@@ -62,25 +67,103 @@ class BoxQP:
         self._hard_ax = np.ones((nu, k + 1))
         self._lo_hard = np.r_[np.zeros(k), lo]
 
-    def solve(self, b: np.ndarray, c: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray | None, str]:
+    def solve(self, b: np.ndarray, c: np.ndarray, ref: np.ndarray, slack: bool = True) -> tuple[np.ndarray | None, str]:
         """Solve for rows ``b (k, nu)``, bounds ``c (k,)`` and reference ``ref (nu,)``.
 
+        With ``slack=False`` an infeasible QP returns ``(None, "infeasible")`` without the
+        least-violation solve (for a caller that applies its own fallback).
+
         Returns:
-            The input and ``"solved"`` (OSQP's ``solved`` status; the caller checks the
-            residuals) or ``"slack"`` (the least-violating input), or ``(None,
-            "fallback")`` if even that failed.
+            The input and ``"solved"`` (OSQP's ``solved`` status, or the exact enumeration for
+            ``nu <= 2``; the caller checks the residuals) or ``"slack"`` (the least-violating
+            input), or ``(None, "fallback")`` if even that failed.
         """
+        if self.exact:
+            u_exact = project_2d(self.w, ref, b, c, self.lo, self.hi)
+            if u_exact is not None:
+                return u_exact, "solved"
+            if not slack:
+                return None, "infeasible"
+            u = least_violation(self.w, ref, b, c, self.rho, self.lo, self.hi)
+            return (u, "slack") if u is not None else (None, "fallback")
         self._hard_ax[:, : self.k] = b.T
         self._lo_hard[: self.k] = c
         self._hard.update(q=-self.w * ref, l=self._lo_hard, Ax=self._hard_ax.ravel())
         res = self._hard.solve(raise_error=False)
         if res.info.status_val == osqp.SolverStatus.OSQP_SOLVED and res.x is not None and np.all(np.isfinite(res.x)):
             return np.asarray(res.x, dtype=np.float64), "solved"
+        if not slack:
+            return None, "infeasible"
         # The rows are deliberately *not* normalised: a condition the input can barely move
         # (tiny ||b_i||, e.g. a side wall when the thrust is vertical) would then dominate the
         # slack objective and drag the input to a bound, crashing into the floor instead.
         u = least_violation(self.w, ref, b, c, self.rho, self.lo, self.hi)
         return (u, "slack") if u is not None else (None, "fallback")
+
+
+def project_2d(
+    w: np.ndarray, ref: np.ndarray, b: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray | None:
+    """Exactly ``argmin (u - ref)^T diag(w) (u - ref)`` s.t. ``b u >= c`` and the box, for ``nu <= 2``.
+
+    In the scaled coordinates ``v = sqrt(w) u`` this is the Euclidean projection of a point onto
+    a convex polygon, which is the point itself, its projection onto one edge's line, or a
+    vertex (two rows active): every candidate is built (rows that hold on the whole box
+    are dropped first: they are never active) and the nearest feasible one returned.
+
+    Args:
+        w: Diagonal weights ``(nu,)``, positive.
+        ref: Reference ``(nu,)``.
+        b: Rows ``(k, nu)``.
+        c: Right-hand sides ``(k,)``.
+        lo: Lower bounds ``(nu,)``.
+        hi: Upper bounds ``(nu,)``.
+
+    Returns:
+        The minimiser ``(nu,)``, or ``None`` if no input satisfies every row within
+        ``1e-9 (1 + |c|)`` (infeasible) or the numbers are not finite.
+
+    Raises:
+        ValueError: ``nu > 2``.
+    """
+    nu = w.shape[0]
+    if nu > 2:
+        raise ValueError(f"project_2d handles at most 2 inputs, got {nu}")
+    # Rows that hold for every input in the box can never be active.
+    keep = np.minimum(b * lo, b * hi).sum(-1) < c
+    eye = np.eye(nu)
+    scale = 1.0 / np.sqrt(w)
+    g = np.concatenate((b[keep], eye, -eye)) * scale  # rows g v >= e in v = sqrt(w) u: the kept ones, the box
+    rhs = np.concatenate((c[keep], lo, -hi))
+    r = ref / scale
+    tol = 1e-9 * (1.0 + np.abs(rhs))
+    norm2 = np.einsum("ij,ij->i", g, g)
+    ok = norm2 > 1e-24
+    # A feasible projection onto one row's halfplane is optimal: that halfplane contains the polygon.
+    proj = r + ((rhs[ok] - g[ok] @ r) / norm2[ok])[:, None] * g[ok]
+    best = _nearest_feasible(proj, g, rhs, tol, r)
+    if best is None and nu == 2:
+        i, j = np.triu_indices(g.shape[0], 1)
+        det = g[i, 0] * g[j, 1] - g[i, 1] * g[j, 0]
+        nz = np.abs(det) > 1e-14 * np.sqrt(norm2[i] * norm2[j])
+        i, j, det = i[nz], j[nz], det[nz]
+        vertices = np.stack(
+            ((rhs[i] * g[j, 1] - rhs[j] * g[i, 1]) / det, (g[i, 0] * rhs[j] - g[j, 0] * rhs[i]) / det), -1
+        )
+        best = _nearest_feasible(vertices, g, rhs, tol, r)
+    return None if best is None else np.clip(best * scale, lo, hi)
+
+
+def _nearest_feasible(
+    v: np.ndarray, g: np.ndarray, rhs: np.ndarray, tol: np.ndarray, r: np.ndarray
+) -> np.ndarray | None:
+    """The candidate of ``v (n, nu)`` nearest ``r`` that satisfies ``g v >= rhs - tol``, or ``None``."""
+    feasible = (v @ g.T >= rhs - tol).all(1)  # NaN compares False: never feasible
+    if not feasible.any():
+        return None
+    v = v[feasible]
+    d = v - r
+    return v[np.argmin(np.einsum("ij,ij->i", d, d))]
 
 
 def least_violation(
