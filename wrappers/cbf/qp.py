@@ -138,9 +138,11 @@ def project_2d(
     r = ref / scale
     tol = 1e-9 * (1.0 + np.abs(rhs))
     norm2 = np.einsum("ij,ij->i", g, g)
-    ok = norm2 > 1e-24
-    # A feasible projection onto one row's halfplane is optimal: that halfplane contains the polygon.
-    proj = r + ((rhs[ok] - g[ok] @ r) / norm2[ok])[:, None] * g[ok]
+    gap = rhs - g @ r
+    ok = (norm2 > 1e-24) & (gap > 0)
+    # The reference itself, or a feasible projection onto the halfplane of a row it violates, is
+    # optimal (that halfplane contains the polygon); only if there is none is the optimum a vertex.
+    proj = np.concatenate((r[None], r + (gap[ok] / norm2[ok])[:, None] * g[ok]))
     best = _nearest_feasible(proj, g, rhs, tol, r)
     if best is None and nu == 2:
         i, j = np.triu_indices(g.shape[0], 1)
