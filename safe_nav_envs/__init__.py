@@ -36,7 +36,10 @@ register_task(
         penalty_weight=10.0,
         penalty_margin=0.02,
         # DECISIONS.md#gmpc-cbf-unicycle-penalty: under the filter a weak penalty is cheaper.
+        # GMPC-HOCBF takes this entry too (a -HOCBF row uses its -CBF twin's overrides).
         method_overrides={"GMPC-CBF": {"penalty_weight": 0.5}},
+        # The -HOCBF rows: eq. 9.
+        hocbf_form="paper",
         title="unicycle",
     )
 )
@@ -51,6 +54,9 @@ register_task(
         # DECISIONS.md#penalty-defaults
         penalty_weight=5.0,
         penalty_margin=0.1,
+        # The -HOCBF rows: the exact wall HOCBFs, not eq. 10: what the committed Table I ran and
+        # DECISIONS.md#quadrotor-barrier-form chose (safer than eq. 10 under the filter).
+        hocbf_form="exact",
         title="quadrotor",
     )
 )

@@ -46,7 +46,20 @@ class TaskProfile:
             units of the safety function.
         method_overrides: Planner config fields a comparison method (by its display
             name, e.g. ``"GMPC-CBF"``) uses on this task instead of the config
-            defaults; explicit overrides of a run still win.
+            defaults; explicit overrides of a run still win. A ``-HOCBF`` method
+            (the paper's barriers) uses its ``-CBF`` twin's entry, then its own on
+            top (:func:`agents.harness.comparison.build`).
+        hocbf_form: The env's ``barrier_form`` (one of ``task_class.barrier_forms``)
+            whose filter enforces the paper's explicit higher-order barriers: the
+            comparison's ``-HOCBF`` rows make the env with it (``-CBF`` rows with the
+            env's default filter). ``None``: the task has no paper barriers apart from
+            its default, and the comparison no ``-HOCBF`` rows. The unicycle's is
+            ``"paper"`` (eq. 9). The quadrotor's is ``"exact"``, the exact HOCBF of
+            each wall, not eq. 10 (``"paper"``): it is the form the committed Table I
+            ran its ``-CBF`` rows with and the one DECISIONS.md#quadrotor-barrier-form
+            chose, safer than eq. 10 under the filter when the nominal input pushes
+            at a wall, so the paper-barrier rows are the strongest explicit filter,
+            not a straw man.
         title: Human-readable name for figure titles.
     """
 
@@ -59,6 +72,7 @@ class TaskProfile:
     penalty_weight: float = 1.0
     penalty_margin: float = 0.1
     method_overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    hocbf_form: str | None = None
     title: str = ""
 
     def __post_init__(self) -> None:
@@ -77,6 +91,12 @@ class TaskProfile:
             raise ValueError(f"TaskProfile.penalty_weight must be finite and >= 0, got {self.penalty_weight!r}")
         if not math.isfinite(self.penalty_margin):
             raise ValueError(f"TaskProfile.penalty_margin must be finite, got {self.penalty_margin!r}")
+        forms = self.task_class.barrier_forms
+        if self.hocbf_form is not None and self.hocbf_form not in forms:
+            raise ValueError(
+                f"TaskProfile.hocbf_form must be None or one of {self.task_class.__name__}.barrier_forms "
+                f"{forms!r}, got {self.hocbf_form!r}"
+            )
         frozen = {str(k): MappingProxyType(dict(v)) for k, v in self.method_overrides.items()}
         object.__setattr__(self, "method_overrides", MappingProxyType(frozen))
         if not self.title:

@@ -4,12 +4,20 @@ Sub-commands::
 
     safe-nav compare  [--episodes 100] [--seed 0] [--out results] [--methods ...] [--envs ...] [--quick]
     safe-nav figures  [--results results] [--quick]
-    safe-nav evaluate --env ID --agent NAME [--cbf] [--shielded] [--episodes N] [--seed S] [--out FILE]
+    safe-nav evaluate --env ID --agent NAME [--cbf | --hocbf] [--shielded] [--episodes N] [--seed S] [--out FILE]
     safe-nav sweep    --env ID --method NAME --param P --values V1,V2,... [--episodes N] [--seed S] [--out DIR]
 
 Every long run shows a progress bar and streams per-episode records to JSON
 Lines as episodes finish, so an interrupted run resumes where it stopped when
 started again with the same output folder.
+
+``safe-nav compare`` writes, under ``--out``: ``table.md`` (Table I's layout,
+then the default filter against the paper's barriers, :func:`filter_change_markdown`,
+when both ``-CBF`` and ``-HOCBF`` rows ran; the same text it prints),
+``table.csv`` (every :class:`Summary` field per task and method),
+``filter_change.csv`` (the second table's numbers unrounded, one row per task and
+``-CBF``/``-HOCBF`` pair; a header only if there is none) and
+``records/TASK/METHOD.jsonl`` (+ ``.meta.json``) per method.
 """
 
 from __future__ import annotations
@@ -29,12 +37,14 @@ from agents.harness.comparison import (
     Method,
     build,
     config_class,
+    filter_change_markdown,
     method_names,
     parse_method,
     run_comparison,
     step_time,
     table_markdown,
     write_csv,
+    write_filter_change_csv,
 )
 from agents.harness.episodes import Summary, evaluate, run_episode, summarize
 from agents.harness.records import EpisodeRecord, RecordsMismatchError, load_records
@@ -129,15 +139,24 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     )
     summaries = {env_id: {name: r.summary for name, r in by_method.items()} for env_id, by_method in results.items()}
     table = table_markdown(summaries)
+    change = filter_change_markdown(summaries)
+    if change:
+        table += (
+            "\nDefault filter (-CBF) against the paper's barriers (-HOCBF): cost change in % of the "
+            "-HOCBF cost (mean over safe episodes; negative: the default filter is cheaper), safety rates.\n\n" + change
+        )
     args.out.mkdir(parents=True, exist_ok=True)
     header = (
         f"Episodes per method: {episodes}, seed {args.seed}. Cost: mean over safe episodes of "
-        "sum r dt + phi; time: median agent + filter wall time per step.\n\n"
+        "sum r dt + phi; time: median agent + filter wall time per step; -CBF: the env's default "
+        "filter, -HOCBF: the task's paper barriers.\n\n"
     )
     (args.out / "table.md").write_text(header + table)
     write_csv(args.out / "table.csv", summaries)
+    write_filter_change_csv(args.out / "filter_change.csv", summaries)
     print(table)
-    print(f"wrote {args.out / 'table.md'}, {args.out / 'table.csv'} and records in {_records_dir(args.out)}")
+    written = ", ".join(str(args.out / f) for f in ("table.md", "table.csv", "filter_change.csv"))
+    print(f"wrote {written} and records in {_records_dir(args.out)}")
     return 0
 
 
@@ -169,9 +188,9 @@ def _cmd_figures(args: argparse.Namespace) -> int:
         return 2
     out = args.results / "figures"
     written: list[Path] = []
-    methods = (
-        [parse_method(m) for m in DEFAULT_METHODS[:4]] if args.quick else [parse_method(m) for m in DEFAULT_METHODS]
-    )
+    methods = [parse_method(m) for m in DEFAULT_METHODS]
+    if args.quick:
+        methods = [m for m in methods if m.agent in ("gmpc", "mppi")]
     for number, profile in enumerate(profiles(), start=1):
         env_id = profile.id
         if env_id not in summaries:
@@ -198,7 +217,8 @@ def _cmd_figures(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    name = args.agent + ("-shielded" if args.shielded else "") + ("-cbf" if args.cbf else "")
+    suffix = "-hocbf" if args.hocbf else "-cbf" if args.cbf else ""
+    name = args.agent + ("-shielded" if args.shielded else "") + suffix
     try:
         method = parse_method(name)
         agent, env = build(method, args.env)
@@ -292,7 +312,7 @@ def _parser() -> argparse.ArgumentParser:
         "--results", type=Path, default=Path("results"), help="folder of `safe-nav compare` (default results/)"
     )
     p.add_argument("--seed", type=int, default=0, help="run seed of the comparison (default 0)")
-    p.add_argument("--quick", action="store_true", help="trajectories of the paper's four methods only")
+    p.add_argument("--quick", action="store_true", help="trajectories of the planner rows only (no policies)")
     p.set_defaults(func=_cmd_figures)
 
     p = sub.add_parser("evaluate", help="one method on one task")
@@ -302,7 +322,11 @@ def _parser() -> argparse.ArgumentParser:
         required=True,
         help="gmpc, mppi, sac, ppo or a nominal controller of the task (random, adversarial, ...)",
     )
-    p.add_argument("--cbf", action="store_true", help="filter the agent's actions with the CBF-QP")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--cbf", action="store_true", help="filter the actions with the env's default CBF filter")
+    which.add_argument(
+        "--hocbf", action="store_true", help="filter with the task's paper barriers instead (TaskProfile.hocbf_form)"
+    )
     p.add_argument("--shielded", action="store_true", help="policies: the one trained with the filter in the loop")
     p.add_argument("--episodes", type=_positive_int, default=100)
     p.add_argument("--seed", type=int, default=0)

@@ -1,11 +1,16 @@
 """The paper's comparison: methods, their envs, one run per (task, method), Table I.
 
-A *method* is an agent plus whether the CBF filter sits between it and the
-env: the paper's four (GMPC, MPPI, MPPI-CBF, GMPC-CBF), the shipped RL
-policies with and without the filter, and the tasks' nominal stress-test
-controllers (``random``, ``adversarial``, ...). The tasks are the registered
-profiles (:func:`safe_nav_envs.profiles`); per-task settings of a method come
-from the profile's ``method_overrides``. Every method of a task is evaluated by
+A *method* is an agent plus which CBF filter, if any, sits between it and the
+env: none, the env's default filter (``-CBF``: the backup-set CBF of the
+shipped tasks) or the task's explicit paper barriers (``-HOCBF``: the env made
+with ``barrier_form=profile.hocbf_form``). The rows are the paper's four with
+either filter (GMPC, MPPI, MPPI-HOCBF, GMPC-HOCBF, MPPI-CBF, GMPC-CBF), the
+shipped RL policies with and without each filter, and the tasks' nominal
+stress-test controllers (``random``, ``adversarial``, ...). The tasks are the
+registered profiles (:func:`safe_nav_envs.profiles`); per-task settings of a
+method come from the profile's ``method_overrides`` (a ``-HOCBF`` method takes
+its ``-CBF`` twin's). :func:`filter_change_markdown` sets each ``-CBF`` row
+against its ``-HOCBF`` twin. Every method of a task is evaluated by
 :func:`agents.harness.episodes.evaluate` on the same episode starts, in an env made
 with ``terminate_on_collision=False`` so that unsafe episodes run to the end
 and their cost is comparable (the paper's Table I reads the cost of safe
@@ -33,12 +38,15 @@ __all__ = [
     "Method",
     "build",
     "config_class",
+    "filter_change_markdown",
+    "filter_pairs",
     "method_names",
     "methods_for",
     "parse_method",
     "run_comparison",
     "table_markdown",
     "write_csv",
+    "write_filter_change_csv",
 ]
 
 
@@ -47,26 +55,48 @@ class Method:
     """One row of the comparison.
 
     Attributes:
-        name: Display name, e.g. ``"GMPC-CBF"``, ``"SAC-shielded-CBF"`` or ``"random-CBF"``.
+        name: Display name, e.g. ``"GMPC-CBF"``, ``"SAC-shielded-HOCBF"`` or ``"random-CBF"``.
         agent: ``"gmpc"``, ``"mppi"``, a shipped policy's algorithm (``"sac"``, ``"ppo"``) or the
             name of one of the task's nominal controllers (``task.nominal_inputs()``, e.g. ``"random"``).
-        filtered: Whether the CBF filter corrects the agent's actions at deployment (``-CBF``).
+        filtered: Whether a CBF filter corrects the agent's actions at deployment (``-CBF`` or ``-HOCBF``).
         shielded: For policies: the one trained with the filter in the loop.
+        paper_barriers: Which filter, when ``filtered``: ``False`` the env's default one
+            (``-CBF``, the backup-set CBF of the shipped tasks), ``True`` the task's
+            explicit paper barriers (``-HOCBF``: the env made with
+            ``barrier_form=TaskProfile.hocbf_form``). Always ``False`` unfiltered.
     """
 
     name: str
     agent: str
     filtered: bool
     shielded: bool = False
+    paper_barriers: bool = False
+
+    def __post_init__(self) -> None:
+        if self.paper_barriers and not self.filtered:
+            raise ValueError(f"method {self.name!r}: paper_barriers needs filtered=True")
 
     @property
     def slug(self) -> str:
-        """A file-name-safe version of ``name``."""
+        """A file-name-safe version of ``name`` (lower case: ``"gmpc-hocbf"``)."""
         return self.name.lower().replace("(", "").replace(")", "").replace(" ", "-")
+
+    @property
+    def overrides_name(self) -> str:
+        """The first ``method_overrides`` key of this method: a ``-HOCBF`` method's ``-CBF`` twin, else ``name``.
+
+        Both are the same tuned agent under another filter (the unicycle's
+        ``"GMPC-CBF"`` penalty applies to ``GMPC-HOCBF`` too); an entry under the
+        ``-HOCBF`` name itself goes on top (:func:`build`).
+        """
+        return self.name[: -len(_HOCBF)] + _CBF if self.paper_barriers else self.name
 
 
 _PLANNERS = ("gmpc", "mppi")
 _POLICIES = ("sac", "ppo")
+_CBF, _HOCBF = "-CBF", "-HOCBF"
+#: The filter suffixes of a name, in :func:`method_names` order: none, the paper's barriers, the default filter.
+_FILTERS = ("", _HOCBF, _CBF)
 
 
 def _nominal_names() -> list[str]:
@@ -78,13 +108,17 @@ def _nominal_names() -> list[str]:
 
 
 def parse_method(name: str) -> Method:
-    """Parse ``AGENT[-shielded][-CBF]`` (case-insensitive), e.g. ``"sac-shielded-cbf"`` or ``"random-cbf"``.
+    """Parse ``AGENT[-shielded][-CBF|-HOCBF]`` (case-insensitive), e.g. ``"sac-shielded-hocbf"`` or ``"random-cbf"``.
+
+    ``-CBF``: the env's default filter; ``-HOCBF``: the task's paper barriers
+    (:attr:`Method.paper_barriers`).
 
     Raises:
         ValueError: an unknown agent, or ``-shielded`` on anything but an RL policy.
     """
     parts = name.strip().lower().split("-")
-    filtered = parts[-1] == "cbf"
+    paper = parts[-1] == "hocbf"
+    filtered = paper or parts[-1] == "cbf"
     parts = parts[:-1] if filtered else parts
     shielded = len(parts) > 1 and parts[-1] == "shielded"
     parts = parts[:-1] if shielded else parts
@@ -94,39 +128,64 @@ def parse_method(name: str) -> Method:
     if shielded and agent not in _POLICIES:
         raise ValueError(f"method {name!r}: only RL policies come in a shielded-trained variant")
     display = (agent.upper() if agent in (*_PLANNERS, *_POLICIES) else agent) + ("-shielded" if shielded else "")
-    return Method(display + ("-CBF" if filtered else ""), agent, filtered, shielded)
+    suffix = (_HOCBF if paper else _CBF) if filtered else ""
+    return Method(display + suffix, agent, filtered, shielded, paper_barriers=paper)
 
 
 def method_names() -> list[str]:
-    """Every method name :func:`parse_method` accepts: planners, policies, the registered tasks' nominal controllers."""
-    names = [p.upper() + s for p in _PLANNERS for s in ("", "-CBF")]
-    names += [p.upper() + s for p in _POLICIES for s in ("", "-CBF", "-shielded", "-shielded-CBF")]
-    names += [n + s for n in _nominal_names() for s in ("", "-CBF")]
+    """Every method name :func:`parse_method` accepts: planners, policies, the registered tasks' nominal controllers.
+
+    Each agent's variants are together, a ``-HOCBF`` name just before its ``-CBF`` twin.
+    """
+    names = [p.upper() + s for p in _PLANNERS for s in _FILTERS]
+    names += [p.upper() + v + s for p in _POLICIES for v in ("", "-shielded") for s in _FILTERS]
+    names += [n + s for n in _nominal_names() for s in _FILTERS]
     return names
 
 
-#: The default ``safe-nav compare`` rows: the paper's four, then the RL policies.
+#: The default ``safe-nav compare`` rows: the paper's four with its barriers (as Table I), the
+#: planners with the default filter, then the RL policies, each ``-HOCBF`` row beside its ``-CBF`` twin.
+#: The ``-HOCBF`` rows exist on the tasks whose profile has a ``hocbf_form``.
 DEFAULT_METHODS: tuple[str, ...] = (
     "GMPC",
     "MPPI",
+    "MPPI-HOCBF",
+    "GMPC-HOCBF",
     "MPPI-CBF",
     "GMPC-CBF",
     "SAC",
+    "SAC-HOCBF",
     "SAC-CBF",
+    "SAC-shielded-HOCBF",
     "SAC-shielded-CBF",
     "PPO",
+    "PPO-HOCBF",
     "PPO-CBF",
+    "PPO-shielded-HOCBF",
     "PPO-shielded-CBF",
 )
 
 
 def methods_for(profile: TaskProfile, names: Sequence[str] = DEFAULT_METHODS) -> list[Method]:
-    """The methods of ``names`` that exist for ``profile``'s task: planners always, policies if shipped."""
+    """The methods of ``names`` that exist for ``profile``'s task.
+
+    Planners and nominal controllers always, policies if one is shipped for the
+    task, ``-HOCBF`` methods if the profile has a ``hocbf_form``.
+    """
     from agents.policy import is_shielded, list_policies
 
     shipped = {(e["algo"], e["env_id"], is_shielded(e)) for e in list_policies()}
     methods = [parse_method(n) for n in names]
-    return [m for m in methods if m.agent not in _POLICIES or (m.agent, profile.id, m.shielded) in shipped]
+    return [
+        m
+        for m in methods
+        if _has_filter(m, profile) and (m.agent not in _POLICIES or (m.agent, profile.id, m.shielded) in shipped)
+    ]
+
+
+def _has_filter(method: Method, profile: TaskProfile) -> bool:
+    """Whether ``profile``'s task has ``method``'s filter (a ``-HOCBF`` method needs a ``hocbf_form``)."""
+    return not method.paper_barriers or profile.hocbf_form is not None
 
 
 def build(
@@ -138,10 +197,19 @@ def build(
 ) -> tuple[Agent, gym.Env]:
     """Make the env (filtered if the method says so) and the agent for ``method``.
 
+    A ``-CBF`` method gets ``CBFSafetyFilter`` of the env's default
+    ``barrier_form``; a ``-HOCBF`` method (:attr:`Method.paper_barriers`) the
+    env made with ``barrier_form=profile.hocbf_form``, so the same wrapper
+    enforces the task's explicit paper barriers. The agent's config takes the
+    profile's ``method_overrides`` under :attr:`Method.overrides_name` (a
+    ``-HOCBF`` method's ``-CBF`` twin), then those under its own name, then
+    ``agent_overrides``.
+
     Args:
         method: The method.
         task: A registered task's profile, id or short name.
-        env_kwargs: Extra ``gym.make`` arguments (e.g. ``barrier_alpha``).
+        env_kwargs: Extra ``gym.make`` arguments (e.g. ``barrier_alpha``); a
+            ``barrier_form`` here wins over the one a ``-HOCBF`` method sets.
         agent_overrides: Config fields of the agent to replace (e.g. ``penalty_weight``),
             on top of the profile's ``method_overrides`` for this method.
         compile: Planners: ``torch.compile`` the solver (fast steps after a one-off
@@ -151,15 +219,26 @@ def build(
         ``(agent, env)``; the env is made with ``terminate_on_collision=False``.
 
     Raises:
-        ValueError: an unknown task, config field or nominal controller; overrides for a policy.
+        ValueError: an unknown task, config field or nominal controller; overrides for a policy;
+            a ``-HOCBF`` method on a task whose profile has no ``hocbf_form``.
     """
     from wrappers import CBFSafetyFilter
 
     profile = task if isinstance(task, TaskProfile) else get_profile(task)
-    env: gym.Env = gym.make(profile.id, terminate_on_collision=False, **dict(env_kwargs or {}))
+    kwargs: dict[str, Any] = {"terminate_on_collision": False}
+    if method.paper_barriers:
+        if profile.hocbf_form is None:
+            raise ValueError(f"method {method.name}: task {profile.id} has no paper barriers (TaskProfile.hocbf_form)")
+        kwargs["barrier_form"] = profile.hocbf_form
+    env: gym.Env = gym.make(profile.id, **{**kwargs, **dict(env_kwargs or {})})
     if method.filtered:
         env = CBFSafetyFilter(env)
-    overrides = {**profile.method_overrides.get(method.name, {}), **dict(agent_overrides or {})}
+    tuned = profile.method_overrides
+    overrides = {
+        **tuned.get(method.overrides_name, {}),
+        **tuned.get(method.name, {}),
+        **dict(agent_overrides or {}),
+    }
     if compile and method.agent in _PLANNERS:
         overrides.setdefault("compile", True)
     agent: Agent
@@ -237,8 +316,10 @@ def run_comparison(
     """Evaluate every method on every task, streaming records to ``out_dir/SHORT/METHOD.jsonl``.
 
     ``methods=None`` runs :func:`methods_for` each task (the default rows that exist
-    for it). A rerun with the same ``out_dir`` resumes: finished episodes are read
-    back, not run again. ``compile`` is passed to :func:`build`.
+    for it); of explicit ``methods``, a ``-HOCBF`` one is left out on a task without
+    paper barriers (``TaskProfile.hocbf_form``), as the default rows are. A rerun
+    with the same ``out_dir`` resumes: finished episodes are read back, not run
+    again. ``compile`` is passed to :func:`build`.
 
     Returns:
         ``results[profile.id][method.name]``.
@@ -246,7 +327,8 @@ def run_comparison(
     results: dict[str, dict[str, EvaluationResult]] = {}
     for profile in tasks:
         results[profile.id] = {}
-        for method in methods_for(profile) if methods is None else methods:
+        rows = methods_for(profile) if methods is None else [m for m in methods if _has_filter(m, profile)]
+        for method in rows:
             agent, env = build(method, profile, compile=compile)
             label = f"{profile.short} {method.name}"
             results[profile.id][method.name] = evaluate(
@@ -301,6 +383,99 @@ def table_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
                 ]
         rows.append(f"| {m} | " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
+
+
+def filter_pairs(summaries: Mapping[str, Mapping[str, Summary]]) -> list[tuple[str, str]]:
+    """The ``(-HOCBF name, -CBF name)`` twins of which some task in ``summaries`` has both, in first-seen order.
+
+    Names :func:`parse_method` does not read are skipped.
+    """
+    pairs: dict[tuple[str, str], None] = {}
+    for by_method in summaries.values():
+        for name in by_method:
+            try:
+                method = parse_method(name)
+            except ValueError:
+                continue
+            if method.paper_barriers and method.overrides_name in by_method:
+                pairs[(method.name, method.overrides_name)] = None
+    return list(pairs)
+
+
+def _cost_change(cbf: Summary, hocbf: Summary) -> float:
+    """The ``-CBF`` cost over safe episodes against its ``-HOCBF`` twin's, in % of the latter (NaN if undefined)."""
+    if math.isnan(cbf.cost_safe) or math.isnan(hocbf.cost_safe) or hocbf.cost_safe == 0:
+        return math.nan
+    return 100.0 * (cbf.cost_safe - hocbf.cost_safe) / hocbf.cost_safe
+
+
+def filter_change_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
+    """The default filter against the paper's barriers: one row per filtered method, each task side by side.
+
+    Per task: the cost change of the ``-CBF`` row against its ``-HOCBF`` twin, in %
+    of the ``-HOCBF`` cost (both the mean over safe episodes; negative: the default
+    filter is cheaper), and both safety rates. Rows (:func:`filter_pairs`) are
+    named by the method without its filter suffix; cells of a task lacking
+    either twin are empty. An empty string if no task has a twin pair.
+    """
+    pairs = filter_pairs(summaries)
+    if not pairs:
+        return ""
+    env_ids = list(summaries)
+    columns = (f"{get_profile(e).short} cost change % | HOCBF safe % | CBF safe %" for e in env_ids)
+    rows = ["| filtered method | " + " | ".join(columns) + " |", "|---|" + "---|---|---|" * len(env_ids)]
+    for hocbf_name, cbf_name in pairs:
+        cells = []
+        for e in env_ids:
+            hocbf, cbf = summaries[e].get(hocbf_name), summaries[e].get(cbf_name)
+            if hocbf is None or cbf is None:
+                cells += ["", "", ""]
+            else:
+                change = _cost_change(cbf, hocbf)
+                cells += [
+                    "n/a" if math.isnan(change) else f"{change:+.1f}",
+                    _fmt(hocbf.safety_rate, 0),
+                    _fmt(cbf.safety_rate, 0),
+                ]
+        rows.append(f"| {cbf_name[: -len(_CBF)]} | " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def write_filter_change_csv(path: Path, summaries: Mapping[str, Mapping[str, Summary]]) -> None:
+    """One row per (task, twin pair) of :func:`filter_change_markdown`, unrounded (a header only if none)."""
+    with path.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(
+            [
+                "task",
+                "method",
+                "hocbf_method",
+                "cbf_method",
+                "cost_safe_hocbf",
+                "cost_safe_cbf",
+                "cost_change_pct",
+                "safety_rate_hocbf",
+                "safety_rate_cbf",
+            ]
+        )
+        for env_id, by_method in summaries.items():
+            for hocbf_name, cbf_name in filter_pairs(summaries):
+                hocbf, cbf = by_method.get(hocbf_name), by_method.get(cbf_name)
+                if hocbf is None or cbf is None:
+                    continue
+                writer.writerow(
+                    [
+                        get_profile(env_id).short,
+                        cbf_name[: -len(_CBF)],
+                        hocbf_name,
+                        cbf_name,
+                        hocbf.cost_safe,
+                        cbf.cost_safe,
+                        _cost_change(cbf, hocbf),
+                        hocbf.safety_rate,
+                        cbf.safety_rate,
+                    ]
+                )
 
 
 def write_csv(path: Path, summaries: Mapping[str, Mapping[str, Summary]]) -> None:

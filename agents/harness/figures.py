@@ -5,9 +5,14 @@ Every figure draws a method in the same way, through :func:`method_style`:
 - one hue family per agent: GMPC blues, MPPI orange/red, SAC purples/magentas,
   PPO teals/browns (green is left to the goal marker the envs draw);
 - within a family the CBF filter darkens the shade and a shielded-trained
-  policy shifts the hue (SAC -> magenta, PPO -> brown), so the ten default
-  methods get ten clearly distinct colours;
+  policy shifts the hue (SAC -> magenta, PPO -> brown), so the default
+  methods without ``-HOCBF`` get ten clearly distinct colours;
 - unfiltered methods are drawn dashed, filtered ones solid (trajectories);
+- a ``-HOCBF`` method (the task's paper barriers) has its ``-CBF`` twin's
+  colour and marker shape, but a hollow marker and the one line style its
+  agent's other variants do not use (dash-dot; dashed for the nominal
+  controllers, whose unfiltered line is dash-dot), so the two filters of one
+  agent read as a pair and stay apart;
 - one marker shape per agent (cost vs safety), so methods sitting on the same
   point stay distinguishable.
 
@@ -59,13 +64,17 @@ class MethodStyle:
     Attributes:
         color: A hex colour ``"#rrggbb"``.
         marker: A matplotlib marker (one shape per agent).
-        linestyle: ``"--"`` unfiltered, ``"-"`` filtered, ``"-."`` unfiltered nominal
-            controllers, ``":"`` unknown methods.
+        linestyle: ``"--"`` unfiltered, ``"-"`` filtered (default filter), ``"-."``
+            paper barriers (``-HOCBF``) and unfiltered nominal controllers (``"--"``
+            for their ``-HOCBF``), ``":"`` unknown methods.
+        filled: Whether the marker is filled; hollow (white face, edge in ``color``)
+            for ``-HOCBF`` methods.
     """
 
     color: str
     marker: str
     linestyle: Literal["-", "--", ":", "-."]
+    filled: bool = True
 
 
 # (agent, filtered, shielded) -> colour. Shades from ColorBrewer's sequential
@@ -103,22 +112,30 @@ def method_style(name: str) -> MethodStyle:
 
     A name :func:`parse_method` does not know gets a grey chosen by a checksum
     of the name (deterministic across runs, unlike ``hash``), marker ``"X"``
-    and a dotted line, so it never borrows a known method's look.
+    and a dotted line, so it never borrows a known method's look. A ``-HOCBF``
+    name looks like its ``-CBF`` twin with a hollow marker and another line
+    style (see the module docstring).
     """
     try:
         method = parse_method(name)
     except ValueError:
         method = None
     key = (method.agent, method.filtered, method.shielded) if method is not None else None
+    paper = method is not None and method.paper_barriers
     if method is not None and method.agent in _NOMINAL_COLORS:
         # The stress-test controllers: their own dark/light pair, a plus marker, dash-dot unfiltered.
         light, dark = _NOMINAL_COLORS[method.agent]
+        if paper:
+            return MethodStyle(dark, "P", "--", filled=False)
         return MethodStyle(dark if method.filtered else light, "P", "-" if method.filtered else "-.")
     if method is None or key not in _COLORS:
         level = 0.25 + 0.4 * (zlib.crc32(name.encode()) % 1000) / 1000
         grey = "#" + f"{round(255 * level):02x}" * 3
         return MethodStyle(grey, "X", ":")
-    return MethodStyle(_COLORS[key], _MARKERS.get(method.agent, "o"), "-" if method.filtered else "--")
+    marker = _MARKERS.get(method.agent, "o")
+    if paper:
+        return MethodStyle(_COLORS[key], marker, "-.", filled=False)
+    return MethodStyle(_COLORS[key], marker, "-" if method.filtered else "--")
 
 
 def method_color(name: str) -> str:
@@ -184,7 +201,13 @@ def _method_legend(
             if line:
                 handles.append(Line2D([], [], color=style.color, linestyle=style.linestyle, lw=1.8))
             else:
-                handles.append(Line2D([], [], color=style.color, marker=style.marker, linestyle="none", markersize=8))
+                face = style.color if style.filled else "white"
+                handles.append(
+                    Line2D(
+                        [], [], color=style.color, marker=style.marker, markerfacecolor=face, linestyle="none",
+                        markersize=8,
+                    )
+                )  # fmt: skip
             texts.append(labels.get(column[i], column[i]))
     target.legend(handles, texts, ncol=len(columns), fontsize=8, frameon=False, **kw)
 
@@ -354,10 +377,12 @@ def plot_cost_vs_safety(
             # A marker (s=70) is about 9 pt wide, 3-4 % of a panel: closer points would overlap.
             for name, r, c, dx in zip(names, rates, costs, _spread(frac, 0.04, 10.0), strict=True):
                 style = method_style(name)
-                # White edges keep markers that still touch apart.
+                # White edges keep filled markers that still touch apart; hollow ones are edge only.
+                face, edge = (style.color, "white") if style.filled else ("white", style.color)
                 ax.scatter(
-                    r, c, color=style.color, marker=style.marker, s=70, edgecolors="white", linewidths=0.8,
-                    zorder=3, label=name, transform=offset_copy(ax.transData, fig=fig, x=dx, units="points"),
+                    r, c, facecolors=face, marker=style.marker, s=70, edgecolors=edge,
+                    linewidths=0.8 if style.filled else 1.6, zorder=3, label=name,
+                    transform=offset_copy(ax.transData, fig=fig, x=dx, units="points"),
                 )  # fmt: skip
         ax.xaxis.set_major_locator(MaxNLocator(6, steps=[1, 2, 2.5, 5, 10]))
         # No tick past 100 %: the pad is room for markers, not a reachable rate.

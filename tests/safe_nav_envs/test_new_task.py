@@ -111,5 +111,8 @@ def test_every_registered_task_runs_through_compare_quick(registered: TaskProfil
         for name in expected:
             assert f"| {name} |" in table
             assert (out / "records" / profile.short / f"{name.lower()}.jsonl").exists()
-    # No policy is shipped for the new task: compare leaves the policy rows out instead of failing.
-    assert "| SAC" not in (tmp_path / registered.short / "table.md").read_text()
+    # No policy is shipped for the new task: compare leaves the policy rows out instead of failing; its profile
+    # has no paper barriers (hocbf_form None), so no -HOCBF rows either, and no filter-change table.
+    assert registered.hocbf_form is None
+    table = (tmp_path / registered.short / "table.md").read_text()
+    assert "| SAC" not in table and "HOCBF |" not in table and "cost change" not in table

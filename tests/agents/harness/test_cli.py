@@ -23,14 +23,15 @@ def test_parse_method() -> None:
     m = parse_method("sac-shielded-cbf")
     assert (m.name, m.agent, m.filtered, m.shielded) == ("SAC-shielded-CBF", "sac", True, True)
     assert parse_method("GMPC-CBF").filtered and not parse_method("MPPI").filtered
-    for bad in ("gmpc-shielded", "foo", "cbf", "gmpc-cbf-cbf"):
+    assert parse_method("gmpc-hocbf").paper_barriers and not parse_method("GMPC-CBF").paper_barriers
+    for bad in ("gmpc-shielded", "foo", "cbf", "gmpc-cbf-cbf", "hocbf", "gmpc-hocbf-cbf"):
         with pytest.raises(ValueError, match="method"):
             parse_method(bad)
 
 
 def test_compare_figures_and_resume(tmp_path: Path) -> None:
     out = tmp_path / "results"
-    methods = ["GMPC", "GMPC-CBF", "MPPI-CBF", "SAC-CBF"]
+    methods = ["GMPC", "GMPC-HOCBF", "GMPC-CBF", "MPPI-CBF", "SAC-HOCBF", "SAC-CBF"]
     done = _run("compare", "--quick", "--out", str(out), "--methods", *methods, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     table = (out / "table.md").read_text()
@@ -38,10 +39,20 @@ def test_compare_figures_and_resume(tmp_path: Path) -> None:
         assert f"| {m} |" in table
     rows = list(csv.DictReader((out / "table.csv").open()))
     assert {(r["task"], r["method"]) for r in rows} == {(t, m) for t in ("unicycle", "quadrotor") for m in methods}
-    records = out / "records" / "unicycle" / "gmpc-cbf.jsonl"
-    lines = records.read_text().splitlines()
-    assert [json.loads(line)["episode"] for line in lines] == [0, 1]
-    assert all(json.loads(line)["safe"] for line in lines)
+    # The second table: the default filter against the paper's barriers, per filtered method with both rows.
+    main_table, change = table.split("Default filter (-CBF) against the paper's barriers (-HOCBF)")
+    assert "| filtered method | unicycle cost change % |" in change and "| SAC |" in change
+    assert "| GMPC |" in change and "| MPPI |" not in change  # MPPI-CBF ran without its -HOCBF twin
+    assert "| GMPC-HOCBF |" in main_table and change.strip() in done.stdout
+    pairs = list(csv.DictReader((out / "filter_change.csv").open()))
+    assert {(r["task"], r["method"]) for r in pairs} == {
+        (t, m) for t in ("unicycle", "quadrotor") for m in ("GMPC", "SAC")
+    }
+    for name in ("gmpc-cbf", "gmpc-hocbf"):
+        records = out / "records" / "unicycle" / f"{name}.jsonl"
+        lines = records.read_text().splitlines()
+        assert [json.loads(line)["episode"] for line in lines] == [0, 1]
+        assert all(json.loads(line)["safe"] for line in lines)
     # A second run finds every episode done and rewrites the same table.
     again = _run("compare", "--quick", "--out", str(out), "--methods", *methods, cwd=tmp_path)
     assert again.returncode == 0, again.stderr
@@ -61,6 +72,9 @@ def test_evaluate_and_sweep(tmp_path: Path) -> None:
     nominal = _run("evaluate", "--env", "quadrotor", "--agent", "hold_random", "--cbf", "--quick", cwd=tmp_path)
     assert nominal.returncode == 0, nominal.stderr
     assert json.loads(nominal.stdout)["method"] == "hold_random-CBF"
+    paper = _run("evaluate", "--env", "quadrotor", "--agent", "random", "--hocbf", "--quick", cwd=tmp_path)
+    assert paper.returncode == 0, paper.stderr
+    assert json.loads(paper.stdout)["method"] == "random-HOCBF"
     wrong = _run("evaluate", "--env", "unicycle", "--agent", "hold_random", "--quick", cwd=tmp_path)
     assert wrong.returncode == 2 and "unknown agent 'hold_random' for SafeNav/Unicycle-v0" in wrong.stderr
     out = tmp_path / "sweeps"
@@ -78,6 +92,7 @@ def test_evaluate_and_sweep(tmp_path: Path) -> None:
         (["compare", "--episodes", "-3"], "--episodes"),
         (["compare", "--methods", "nope"], "unknown method"),
         (["evaluate", "--env", "Cart-v9", "--agent", "gmpc"], "unknown task"),
+        (["evaluate", "--env", "unicycle", "--agent", "gmpc", "--cbf", "--hocbf"], "not allowed with"),
         (
             ["sweep", "--env", "unicycle", "--method", "GMPC-CBF", "--param", "barrier_alpha", "--values", "a,b"],
             "numbers",

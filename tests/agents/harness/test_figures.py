@@ -28,7 +28,7 @@ from agents.harness.records import EpisodeRecord
 
 UNICYCLE, QUAD = "SafeNav/Unicycle-v0", "SafeNav/QuadrotorRoom-v0"
 PAPER = list(DEFAULT_METHODS[:4])
-PLANNERS = {"GMPC", "MPPI", "MPPI-CBF", "GMPC-CBF"}
+PLANNERS = {"GMPC", "MPPI", "MPPI-HOCBF", "GMPC-HOCBF", "MPPI-CBF", "GMPC-CBF"}
 
 
 def _lab(color: str) -> np.ndarray:
@@ -79,17 +79,33 @@ def _lines_by_label(fig: Figure) -> dict[str, tuple[int, str]]:
 
 
 def test_every_known_method_gets_its_own_clearly_distinct_colour() -> None:
-    names = [n for n in method_names() if n.split("-")[0] in ("GMPC", "MPPI", "SAC", "PPO")]
+    # The -HOCBF rows share their -CBF twin's colour (next test); every other method has its own.
+    names = [n for n in method_names() if n.split("-")[0] in ("GMPC", "MPPI", "SAC", "PPO") and "HOCBF" not in n]
     labs = {n: _lab(method_color(n)) for n in names}
     closest = min(float(np.linalg.norm(labs[a] - labs[b])) for a, b in itertools.combinations(names, 2))
     assert closest >= 30.0  # delta E 30: different at a glance, not just side by side
-    assert set(DEFAULT_METHODS) <= set(names)
+    assert {n for n in DEFAULT_METHODS if "HOCBF" not in n} <= set(names)
     # Case-insensitive, like parse_method; planners/policies split; filtered solid, unfiltered dashed.
     assert method_color("gmpc-cbf") == method_color("GMPC-CBF")
     assert method_style("SAC").linestyle == "--" and method_style("SAC-shielded-CBF").linestyle == "-"
     assert method_style("GMPC").marker == method_style("GMPC-CBF").marker != method_style("MPPI").marker
     assert {method_panel(n) for n in PLANNERS} == {"planners"}
-    assert {method_panel(n) for n in DEFAULT_METHODS[4:]} == {"policies"}
+    assert {method_panel(n) for n in DEFAULT_METHODS if n not in PLANNERS} == {"policies"}
+
+
+def test_hocbf_rows_look_like_their_cbf_twin_with_a_hollow_marker_and_their_own_line() -> None:
+    for name in method_names():
+        if not name.endswith("-HOCBF"):
+            continue
+        twin = name[: -len("-HOCBF")] + "-CBF"
+        unfiltered = name[: -len("-HOCBF")]
+        style, cbf, plain = method_style(name), method_style(twin), method_style(unfiltered)
+        assert (style.color, style.marker) == (cbf.color, cbf.marker), name
+        assert not style.filled and cbf.filled and plain.filled, name
+        # Three variants of one agent, three line styles.
+        assert len({style.linestyle, cbf.linestyle, plain.linestyle}) == 3, name
+        assert method_panel(name) == method_panel(twin)
+    assert method_style("GMPC-HOCBF").linestyle == "-." and method_style("random-HOCBF").linestyle == "--"
 
 
 def test_unknown_methods_get_a_deterministic_grey_no_known_method_uses() -> None:
@@ -99,11 +115,13 @@ def test_unknown_methods_get_a_deterministic_grey_no_known_method_uses() -> None
     assert style.color not in {method_color(n) for n in method_names()}
     nominal = method_style("random-CBF")
     assert nominal.marker == "P" and method_panel("random-CBF") == "other"
-    assert len({method_color(n) for n in method_names()}) == len(method_names())
+    plain = [n for n in method_names() if not n.endswith("-HOCBF")]
+    assert len({method_color(n) for n in plain}) == len(plain)
+    assert len(set(map(method_style, method_names()))) == len(method_names())
     assert method_panel("LQR-CBF") == "other"
 
 
-def test_ten_methods_split_into_planner_and_policy_panels(env: gym.Env) -> None:
+def test_the_default_methods_split_into_planner_and_policy_panels(env: gym.Env) -> None:
     records = {name: _record(0.05 * i, safe=name != "PPO") for i, name in enumerate(DEFAULT_METHODS)}
     fig = plot_trajectories(env, records, "Fig. 1 analogue")
     assert [ax.get_title() for ax in fig.axes] == ["planners", "RL policies"]
@@ -124,7 +142,7 @@ def test_ten_methods_split_into_planner_and_policy_panels(env: gym.Env) -> None:
     assert not [ln for ln in fig.axes[0].get_lines() if ln.get_marker() == "x"]
     # Per-panel legends list only that panel's methods, with cost and outcome.
     texts = [t.get_text() for t in fig.axes[1].get_legend().get_texts() if t.get_text()]
-    assert len(texts) == 6 and "PPO (1.35, UNSAFE)" in texts
+    assert len(texts) == 10 and f"PPO ({1.0 + 0.05 * DEFAULT_METHODS.index('PPO'):.2f}, UNSAFE)" in texts
     assert fig.get_suptitle() == "Fig. 1 analogue"
 
 
@@ -162,8 +180,12 @@ def test_cost_vs_safety_colours_match_the_trajectories_whatever_the_order(env: g
     for panel in _scatters(fig):
         assert set(panel) == set(names)
         for name, coll in panel.items():
-            assert same_color(coll.get_facecolor()[0], method_color(name)), name
-            assert same_color(coll.get_facecolor()[0], trajectory_colours[name]), name
+            # Filled markers carry the colour in the face, hollow ones (-HOCBF) in the edge.
+            drawn = coll.get_facecolor()[0] if method_style(name).filled else coll.get_edgecolor()[0]
+            assert same_color(drawn, method_color(name)), name
+            assert same_color(drawn, trajectory_colours[name]), name
+            if not method_style(name).filled:
+                assert same_color(coll.get_facecolor()[0], "white"), name
     # One legend for the figure, no annotations.
     assert not [t for ax in fig.axes for t in ax.texts]
     (legend,) = fig.legends
@@ -171,6 +193,8 @@ def test_cost_vs_safety_colours_match_the_trajectories_whatever_the_order(env: g
     assert set(shown) == set(names)
     for name, handle in shown.items():
         assert same_color(handle.get_color(), method_color(name)) and handle.get_marker() == method_style(name).marker
+        face = method_color(name) if method_style(name).filled else "white"
+        assert same_color(handle.get_markerfacecolor(), face), name
 
 
 def test_coincident_points_are_drawn_side_by_side_around_their_value() -> None:
