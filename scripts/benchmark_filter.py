@@ -47,7 +47,7 @@ import safe_nav_envs
 from agents.harness.episodes import evaluate
 from agents.harness.records import episode_seed
 from agents.nominal import NominalAgent, NominalConfig
-from wrappers import CBFSafetyFilter, SafetyFilter, SafetyFilterConfig
+from wrappers import CBFSafetyFilter, SafetyFilterConfig
 
 
 def _env(env_id: str, env_kwargs: dict[str, Any], config: SafetyFilterConfig | None) -> gym.Env:
@@ -94,11 +94,9 @@ def time_calls(
     repeats: int,
 ) -> None:
     """Filter time per call at ``n`` start states (``episode_seed(1, i)``) with random inputs, beside env.step."""
-    env = gym.make(env_id, **env_kwargs)
+    wrapped = CBFSafetyFilter(gym.make(env_id, **env_kwargs), config=config)  # the env's own filter (its barrier_form)
+    env, flt = wrapped.env, wrapped.filter
     task = env.unwrapped.task  # type: ignore[attr-defined]
-    flt = SafetyFilter(
-        task.f, task.g, task.barriers(), task.u_low.numpy(), task.u_high.numpy(), config, state_dim=task.nx
-    )
     xs = [env.reset(seed=episode_seed(1, i))[1]["state"] for i in range(n)]
     env.close()
     random = NominalAgent(task, NominalConfig("random", seed=1))

@@ -15,9 +15,10 @@ Solver path, cheapest first (each returns the exact QP solution):
 
 1. the clipped nominal input already satisfies every condition: returned as is;
 2. one condition (``joint`` with one barrier, or one stage of ``sequential``)
-   and a scalar input, or one condition whose halfspace projection stays in the
-   box: closed form;
-3. otherwise OSQP, set up once per filter and updated and warm-started per call;
+   and a scalar input, several conditions and a scalar input (an interval), or
+   one condition whose halfspace projection stays in the box: closed form;
+3. otherwise, for two inputs, the exact enumeration of :func:`wrappers.cbf.qp.project_2d`,
+   else OSQP, set up once per filter and updated and warm-started per call;
 4. if that QP is infeasible (the box leaves no input that satisfies every
    condition), the penalised-slack problem ``min (u - u_nom)^T W (u - u_nom) +
    slack_penalty ||s||^2`` s.t. ``a + b u + s >= qp_margin``, ``s >= 0`` and the box
@@ -475,6 +476,10 @@ class SafetyFilter:
             out = self._closed_form(b[0], float(c[0]), ref)
             if out is not None:
                 return out
+        elif cfg.closed_form and self.nu == 1:
+            u_int = self._interval(b[:, 0], c, ref)
+            if u_int is not None:
+                return u_int, "closed_form", False
         # With the backup fallback an infeasible QP gets the backup action: no least-violation solve.
         u, status = self._qp.solve(b, c, ref, slack=not self.uses_backup)
         if status == "infeasible":
@@ -484,6 +489,23 @@ class SafetyFilter:
         u = np.clip(u, lo, hi)  # OSQP honours the box only to its tolerance
         infeasible = status == "slack" or self._violated(a, b, u)
         return u, ("slack" if infeasible else status), infeasible
+
+    def _interval(self, b: np.ndarray, c: np.ndarray, ref: np.ndarray) -> np.ndarray | None:
+        """A scalar input under several rows ``b u >= c``: ``ref`` clipped into their interval and the box.
+
+        Returns ``None`` if the interval is empty (the QP path then reports it infeasible).
+        """
+        lo, hi = float(self.u_low[0]), float(self.u_high[0])
+        pos, neg = b > 1e-12, b < -1e-12
+        if np.any(c[~(pos | neg)] > 0):  # a row the input cannot move is violated
+            return None
+        if pos.any():
+            lo = max(lo, float(np.max(c[pos] / b[pos])))
+        if neg.any():
+            hi = min(hi, float(np.min(c[neg] / b[neg])))
+        if lo > hi:
+            return None
+        return np.array([min(max(float(ref[0]), lo), hi)])
 
     def _closed_form(self, b: np.ndarray, c: float, ref: np.ndarray) -> tuple[np.ndarray, str, bool] | None:
         """Exact solutions of ``min ||u - ref||_W^2`` s.t. ``b u >= c`` and the box, where one is cheap.

@@ -176,3 +176,21 @@ def test_wrapper_argument_errors() -> None:
         BackupConditions(task.f, task.g, task.make_backup_set(), 3, 1, backend="cuda")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="verify"):
         SafetyFilterConfig(verify=1)  # type: ignore[arg-type]
+
+
+def test_scalar_input_interval_equals_osqp() -> None:
+    """Several conditions on the unicycle's one input: the interval closed form equals OSQP's solution."""
+    task = UnicycleTask()
+    fast = _filter(task, verify=False)
+    slow = _filter(task, verify=False, closed_form=False)
+    rng = np.random.default_rng(5)
+    solved = 0
+    for x in _states(task, 300, rng):
+        u_nom = rng.uniform(-4, 4, 1)
+        u1, r1 = fast.filter(x, u_nom)
+        u2, r2 = slow.filter(x, u_nom)
+        assert r1.infeasible == r2.infeasible
+        if not r1.infeasible:
+            np.testing.assert_allclose(u1, u2, atol=1e-5)
+            solved += r1.status == "closed_form"
+    assert solved > 5
