@@ -40,8 +40,9 @@ def test_head_on_starts_stay_out_of_the_obstacle(method: str) -> None:
 
 def test_straight_nominal_is_turned_away_head_on() -> None:
     """The nominal that drives straight (zero turn rate), through the wrapper."""
-    from wrappers import CBFSafetyFilter
     import gymnasium as gym
+
+    from wrappers import CBFSafetyFilter
 
     env = CBFSafetyFilter(gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False))
     paper = CBFSafetyFilter(gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False, barrier_form="paper"))

@@ -1,4 +1,4 @@
-"""The tasks' backup controllers and backup sets: inside the box, invariant, safe (the filter's guarantee rests on it)."""
+"""The tasks' backup controllers and backup sets: inside the box, invariant, safe (the filter's guarantee)."""
 
 from __future__ import annotations
 

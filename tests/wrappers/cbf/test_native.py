@@ -60,9 +60,9 @@ def test_lowest_is_the_minimum_over_the_whole_rollout() -> None:
     compiled, eager = _pair(task)
     x = np.array([0.3, 0.6, 1.4, 1.2, -0.8, 0.5])
     traj = torch.as_tensor(eager.rollout(x))
-    expected = min(
-        float(task.constraints(traj).min()), float(task.backup_terminal(traj[-1]).min())
-    ) - task.BACKUP_MARGIN
+    expected = (
+        min(float(task.constraints(traj).min()), float(task.backup_terminal(traj[-1]).min())) - task.BACKUP_MARGIN
+    )
     assert compiled.lowest(x[None])[0] == pytest.approx(expected, abs=1e-12)
     assert bool(compiled.certified(x[None])[0]) == (expected >= 0)
 
@@ -86,20 +86,21 @@ def test_project_2d_equals_osqp_on_random_qps() -> None:
         feasible += 1
         assert status == "solved"
         assert np.all(b @ got >= c - 1e-7 * (1 + np.abs(c))) and np.all(got >= lo) and np.all(got <= hi)
-        cost = lambda u: float((u - ref) @ (w * (u - ref)))  # noqa: E731
-        assert cost(got) <= cost(ref_u) + 1e-6 * (1 + cost(ref_u))
+        c_got, c_osqp = (float((u - ref) @ (w * (u - ref))) for u in (got, ref_u))
+        assert c_got <= c_osqp + 1e-6 * (1 + c_osqp)
     assert feasible > 30 and infeasible > 30
 
 
 def test_project_2d_one_input_and_errors() -> None:
-    u = project_2d(np.ones(1), np.array([0.0]), np.array([[2.0]]), np.array([1.0]), np.array([-1.0]), np.array([1.0]))
+    lo, hi = np.array([-1.0]), np.array([1.0])
+    u = project_2d(np.ones(1), np.array([0.0]), np.array([[2.0]]), np.array([1.0]), lo, hi)
     np.testing.assert_allclose(u, [0.5])
     assert project_2d(np.ones(1), np.zeros(1), np.array([[1.0]]), np.array([2.0]), -np.ones(1), np.ones(1)) is None
     with pytest.raises(ValueError, match="at most 2 inputs"):
         project_2d(np.ones(3), np.zeros(3), np.ones((1, 3)), np.zeros(1), -np.ones(3), np.ones(3))
 
 
-# --- the filter: verification, fallbacks, info -------------------------------------------------------------------------
+# --- the filter: verification, fallbacks, info ------------------------------------------------------------------------
 def _filter(task: UnicycleTask | QuadrotorRoomTask, **cfg: object) -> SafetyFilter:
     cond, _ = _pair(task)
     lo, hi = task.u_low.numpy(), task.u_high.numpy()
