@@ -194,13 +194,47 @@ class TaskModel(ABC):
         """
 
     # --- the backup-set CBF ---------------------------------------------------
+    #: The backup rollout's steps, sampling, conditions' gain (1/s) and tightening (units of ``l``):
+    #: a task with a backup controller sets them (DECISIONS.md#backup-cbf-defaults).
+    BACKUP_STEPS: int
+    BACKUP_SAMPLE_EVERY: int
+    BACKUP_ALPHA: float
+    BACKUP_MARGIN: float
+
+    def backup_input(self, x: Tensor) -> Tensor:
+        """The backup controller ``pi_b``: smooth, inside the box, ``(..., nx) -> (..., nu)``.
+
+        Raises:
+            NotImplementedError: the task has no backup controller.
+        """
+        raise NotImplementedError(f"{type(self).__name__} has no backup controller")
+
+    def backup_terminal(self, x: Tensor) -> Tensor:
+        """The backup set ``h_S(x) >= 0`` (invariant under ``pi_b``, inside the safe set): ``(...)`` or ``(..., nt)``.
+
+        Raises:
+            NotImplementedError: the task has no backup set.
+        """
+        raise NotImplementedError(f"{type(self).__name__} has no backup set")
+
     def make_backup_set(self) -> BackupSet:
         """This task's backup controller, backup set and rollout settings (whatever ``barrier_form`` is).
 
         Raises:
             NotImplementedError: the task has no backup controller.
         """
-        raise NotImplementedError(f"{type(self).__name__} has no backup controller")
+        if not hasattr(self, "BACKUP_STEPS"):
+            raise NotImplementedError(f"{type(self).__name__} has no backup controller")
+        return BackupSet(
+            self.backup_input,
+            self.constraints,
+            self.backup_terminal,
+            dt=self.dt,
+            steps=self.BACKUP_STEPS,
+            sample_every=self.BACKUP_SAMPLE_EVERY,
+            alpha=self.BACKUP_ALPHA,
+            margin=self.BACKUP_MARGIN,
+        )
 
     def backup_set(self) -> BackupSet | None:
         """The backup-set CBF the filter enforces: :meth:`make_backup_set` if the form is ``"backup"``, else ``None``.

@@ -13,7 +13,6 @@ import torch
 from torch import Tensor
 
 from safe_nav_envs.tasks.base import TaskModel, _positive, check_finite_vector
-from wrappers.cbf.backup import BackupSet
 from wrappers.cbf.barrier import Barrier
 
 __all__ = ["START_ALPHA", "BarrierForm", "QuadrotorRoomTask"]
@@ -298,18 +297,6 @@ class QuadrotorRoomTask(TaskModel):
         v = (z.unsqueeze(-1) * z.unsqueeze(-2) * self._lyapunov.to(z)).sum((-2, -1))  # no matmul: SymPy traces it
         walls = self.constraints(x) - self.BACKUP_DRIFT
         return torch.cat(((self.BACKUP_LEVEL - v).unsqueeze(-1), walls), dim=-1)
-
-    def make_backup_set(self) -> BackupSet:
-        return BackupSet(
-            self.backup_input,
-            self.constraints,
-            self.backup_terminal,
-            dt=self.dt,
-            steps=self.BACKUP_STEPS,
-            sample_every=self.BACKUP_SAMPLE_EVERY,
-            alpha=self.BACKUP_ALPHA,
-            margin=self.BACKUP_MARGIN,
-        )
 
     # Gains of the attitude PD law of the stress-test controllers (rad/s^2 per rad, per rad/s).
     _HOLD_GAINS = (40.0, 10.0)

@@ -11,7 +11,6 @@ import torch
 from torch import Tensor
 
 from safe_nav_envs.tasks.base import TaskModel, _positive, check_finite_vector
-from wrappers.cbf.backup import BackupSet
 from wrappers.cbf.barrier import Barrier
 
 __all__ = ["START_ALPHA", "UnicycleBarrierForm", "UnicycleTask"]
@@ -182,18 +181,6 @@ class UnicycleTask(TaskModel):
         heading = x[..., 2] - float(self.u_high[0]) * self.dt / 2
         centre = x[..., :2] + rho * torch.stack((-torch.sin(heading), torch.cos(heading)), dim=-1)
         return torch.linalg.vector_norm(centre - self.obstacle_center.to(x), dim=-1) - (rho + self.obstacle_radius)
-
-    def make_backup_set(self) -> BackupSet:
-        return BackupSet(
-            self.backup_input,
-            self.constraints,
-            self.backup_terminal,
-            dt=self.dt,
-            steps=self.BACKUP_STEPS,
-            sample_every=self.BACKUP_SAMPLE_EVERY,
-            alpha=self.BACKUP_ALPHA,
-            margin=self.BACKUP_MARGIN,
-        )
 
     def adversarial_input(self, x: Tensor, w: Tensor | None = None) -> Tensor:
         """The full turn towards the obstacle centre: ``(..., nx) -> (..., nu)`` on the box's bounds (``w`` unused)."""
