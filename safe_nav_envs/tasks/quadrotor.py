@@ -97,12 +97,13 @@ class QuadrotorRoomTask(TaskModel):
     ``omega ~ U(-1, 1)``; draws outside the barrier safe set (``b_w > 0`` and
     ``psi_1 = b_w_dot + alpha_1 b_w >= 0`` for every wall) of the default gain
     ``START_ALPHA`` are redrawn (independent of ``barrier_alpha``, so that a
-    sweep over the gains keeps the starts), and so are draws from which the
-    braking controller :meth:`braking_input` hits a wall within
-    ``BRAKE_STEPS`` steps: the HOCBF safe set alone admits starts that no
-    controller can save under the input bounds, and with the braking test
-    every start is recoverable, so a failure is the controller's, not the
-    start's (DECISIONS.md#quadrotor-start-distribution).
+    sweep over the gains keeps the starts), and so are draws that are not
+    :meth:`~safe_nav_envs.tasks.base.TaskModel.certified` (the brake-and-hover
+    backup hits a wall within ``BACKUP_STEPS`` or does not end in its backup
+    set): the HOCBF safe set alone admits starts that no controller can save
+    under the input bounds, and every certified start is saved by the default
+    filter, so a failure is the controller's, not the start's
+    (DECISIONS.md#quadrotor-start-distribution).
 
     Args:
         goal: Goal position ``(2,)``; must lie strictly inside the room. The
