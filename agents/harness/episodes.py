@@ -5,12 +5,14 @@ Per episode it measures, on the environment's own clock: the cumulative cost
 terminal cost), whether the trajectory stayed safe, whether it reached the
 goal, the minimum safety margin, the length, the agent's wall time per
 ``act``, the wall time per ``env.step`` and, when the env is wrapped in the
-CBF filter, the filter's solve time, interventions and QP infeasibilities
-(read from ``info``).
+CBF filter, the filter's solve time, interventions, QP infeasibilities,
+fallbacks by kind and the change it made to the nominal action (read from
+``info``).
 
 Episode ``i`` of a run with seed ``s`` resets the env and the agent with
 :func:`~agents.harness.records.episode_seed` ``(s, i)``, so every method sees
-the same starts; :func:`evaluate` steps one episode at a time,
+the same starts (or, with ``initial_states``, from the states it gives, after
+the same seeded reset); :func:`evaluate` steps one episode at a time,
 :func:`evaluate_batched` many in lockstep with one batched ``plan`` call,
 seeding the planner per episode so that its records do not depend on the batch
 size. Records stream to a JSON Lines file (:mod:`agents.harness.records`).
@@ -37,6 +39,7 @@ from safe_nav_envs import profile_for
 __all__ = [
     "BatchPlanner",
     "EvaluationResult",
+    "InitialStates",
     "Summary",
     "evaluate",
     "evaluate_batched",
@@ -46,6 +49,9 @@ __all__ = [
 ]
 
 Progress = bool | Callable[[Iterable[int]], Iterable[int]]
+#: ``episode index -> start state (nx,)``: per-episode starts, each given to the env as
+#: ``reset(seed=episode_seed(seed, i), options={"initial_state": ...})`` (the seeded reset is kept).
+InitialStates = Callable[[int], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -139,6 +145,8 @@ class _Recorder:
         self.step_times: list[float] = []
         self.filter_times: list[float] = []
         self.interventions = self.infeasible = 0
+        self.fallbacks: dict[str, int] = {}
+        self.action_change = 0.0
         self.terminated = self.done = False
 
     def step(
@@ -152,6 +160,12 @@ class _Recorder:
             self.filter_times.append(float(info["cbf_solve_time"]))
             self.interventions += bool(info["cbf_active"])
             self.infeasible += bool(info["cbf_infeasible"])
+            fallback = str(info.get("cbf_fallback", "none"))
+            if fallback != "none":
+                self.fallbacks[fallback] = self.fallbacks.get(fallback, 0) + 1
+            if "action_nominal" in info and "action_filtered" in info:
+                applied, nominal = (np.asarray(info[k], np.float64) for k in ("action_filtered", "action_nominal"))
+                self.action_change += float(np.linalg.norm(applied - nominal))
         self.states.append(info["state"])
         self.margins.append(float(info["safety_margin"]))
         self.reached = self.reached or float(info["distance_to_goal"]) <= self.goal_radius
@@ -173,9 +187,19 @@ class _Recorder:
             filter_times=self.filter_times,
             interventions=self.interventions,
             infeasible=self.infeasible,
+            fallbacks=dict(sorted(self.fallbacks.items())),
+            action_change=self.action_change,
             trajectory=[list(map(float, s)) for s in self.states] if self.keep else None,
             start=[float(v) for v in self.states[0]],
         )
+
+
+def _reset(env: gym.Env, reset_seed: int, episode: int, initial_states: InitialStates | None) -> tuple[Any, dict]:
+    """``env.reset(seed=reset_seed)``, from ``initial_states(episode)`` if given."""
+    if initial_states is None:
+        return env.reset(seed=reset_seed)
+    start = np.asarray(initial_states(episode), dtype=np.float64)
+    return env.reset(seed=reset_seed, options={"initial_state": start})
 
 
 def _timed_step(env: gym.Env, action: Any) -> tuple[float, dict[str, Any], bool, bool, Any]:
@@ -207,16 +231,18 @@ def run_episode(
     seed: int,
     goal_radius: float | None = None,
     record_trajectory: bool = False,
+    initial_states: InitialStates | None = None,
 ) -> EpisodeRecord:
     """Run one episode from :func:`episode_seed` ``(seed, episode)`` and measure it.
 
     The env must expose its task model as ``env.unwrapped.task`` (for the terminal
     cost) and put ``state``, ``safety_margin``, ``distance_to_goal`` and
-    ``step_cost`` in ``info``. ``goal_radius`` defaults to the env's task profile's.
+    ``step_cost`` in ``info``. ``goal_radius`` defaults to the env's task profile's;
+    ``initial_states`` as in :func:`evaluate`.
     """
     goal_radius = resolve_goal_radius(env, goal_radius)
     reset_seed = episode_seed(seed, episode)
-    obs, info = env.reset(seed=reset_seed)
+    obs, info = _reset(env, reset_seed, episode, initial_states)
     agent.reset(seed=reset_seed)
     rec = _Recorder(env.unwrapped.task, episode, reset_seed, info, goal_radius, record_trajectory)  # type: ignore[attr-defined]
     while not rec.done:
@@ -229,7 +255,13 @@ def run_episode(
 
 
 def _open(
-    env: gym.Env, agent: object, n_episodes: int, seed: int, goal_radius: float, jsonl_path: str | Path | None
+    env: gym.Env,
+    agent: object,
+    n_episodes: int,
+    seed: int,
+    goal_radius: float,
+    jsonl_path: str | Path | None,
+    initial_states: InitialStates | None,
 ) -> tuple[Path | None, dict[int, EpisodeRecord]]:
     """Validate a run and read back the episodes a previous run of it already finished."""
     check_count("n_episodes", n_episodes, 1)
@@ -240,7 +272,7 @@ def _open(
     meta = {"agent": describe(agent), "env": describe(env), "goal_radius": repr(goal_radius)}
 
     def start_of(i: int) -> np.ndarray:
-        return np.asarray(env.reset(seed=episode_seed(seed, i))[1]["state"], dtype=np.float64)
+        return np.asarray(_reset(env, episode_seed(seed, i), i, initial_states)[1]["state"], dtype=np.float64)
 
     return open_records(jsonl_path, meta, n_episodes, lambda i: episode_seed(seed, i), start_of)
 
@@ -263,6 +295,7 @@ def evaluate(
     record_trajectory: bool = False,
     jsonl_path: str | Path | None = None,
     progress: Progress = False,
+    initial_states: InitialStates | None = None,
 ) -> EvaluationResult:
     """Evaluate ``agent`` on ``env`` for ``n_episodes`` episodes, one after the other.
 
@@ -280,6 +313,11 @@ def evaluate(
             Lines file at once; episodes already in it are not run again.
         progress: True for a tqdm progress bar, or a callable wrapping the
             iterable of episode indices.
+        initial_states: ``episode index -> start state (nx,)``; episode ``i`` then
+            starts from ``reset(seed=episode_seed(seed, i), options={"initial_state":
+            initial_states(i)})`` (the env validates it), everything else as without it
+            (the same agent seed; the record's ``start`` is that state). ``None``: the
+            env's own start distribution.
 
     Returns:
         The records of episodes ``0 .. n_episodes - 1`` in order.
@@ -289,9 +327,9 @@ def evaluate(
         RecordsMismatchError: ``jsonl_path`` holds episodes of another run.
     """
     radius = resolve_goal_radius(env, goal_radius)
-    path, done = _open(env, agent, n_episodes, seed, radius, jsonl_path)
+    path, done = _open(env, agent, n_episodes, seed, radius, jsonl_path, initial_states)
     for i in _progress([i for i in range(n_episodes) if i not in done], progress):
-        done[i] = run_episode(agent, env, i, seed, radius, record_trajectory)
+        done[i] = run_episode(agent, env, i, seed, radius, record_trajectory, initial_states)
         if path is not None:
             append_record(path, done[i])
     return EvaluationResult([done[i] for i in range(n_episodes)])
@@ -321,6 +359,7 @@ def evaluate_batched(
     record_trajectory: bool = False,
     jsonl_path: str | Path | None = None,
     progress: Progress = False,
+    initial_states: InitialStates | None = None,
 ) -> EvaluationResult:
     """:func:`evaluate` with up to ``batch_size`` episodes stepped in lockstep and planned in one call.
 
@@ -345,11 +384,12 @@ def evaluate_batched(
         record_trajectory: Keep every episode's visited states.
         jsonl_path: JSON Lines file, as in :func:`evaluate` (resumable).
         progress: True for a tqdm bar over batches, or a callable wrapping the batch start indices.
+        initial_states: Per-episode starts, as in :func:`evaluate`.
     """
     check_count("batch_size", batch_size, 1)
     first = make_env()
     radius = resolve_goal_radius(first, goal_radius)
-    path, done = _open(first, planner, n_episodes, seed, radius, jsonl_path)
+    path, done = _open(first, planner, n_episodes, seed, radius, jsonl_path, initial_states)
     todo = [i for i in range(n_episodes) if i not in done]
     envs = [first] + [make_env() for _ in range(min(batch_size, len(todo)) - 1)]
     chunks = [todo[k : k + batch_size] for k in range(0, len(todo), batch_size)]
@@ -359,7 +399,7 @@ def evaluate_batched(
         planner.reset(seed=seeds)
         recorders, infos = [], []
         for env, i, reset_seed in zip(envs, chunk, seeds, strict=False):
-            _, info = env.reset(seed=reset_seed)
+            _, info = _reset(env, reset_seed, i, initial_states)
             infos.append(info)
             task = env.unwrapped.task  # type: ignore[attr-defined]
             recorders.append(_Recorder(task, i, reset_seed, info, radius, record_trajectory))

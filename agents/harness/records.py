@@ -61,6 +61,11 @@ class EpisodeRecord:
         filter_times: The CBF filter's solve time per step in s (empty without a filter).
         interventions: Steps on which the filter changed the action.
         infeasible: Steps on which the filter's QP was infeasible (slack used).
+        fallbacks: Steps on which the applied input came from a fallback, by kind
+            (``info["cbf_fallback"]``: ``"backup"``, ``"least_violation"``, ``"clipped_nominal"``;
+            kinds that never occurred are absent).
+        action_change: Sum over the filtered steps of ``||action_filtered - action_nominal||``
+            (Euclidean, in the input's units); divided by ``len(filter_times)`` it is the mean per step.
         trajectory: The visited states ``(length + 1, nx)`` as lists, if recorded.
         start: The start state ``(nx,)``; a resumed run checks that the env still
             starts the episode there.
@@ -79,6 +84,8 @@ class EpisodeRecord:
     filter_times: list[float] = field(default_factory=list)
     interventions: int = 0
     infeasible: int = 0
+    fallbacks: dict[str, int] = field(default_factory=dict)
+    action_change: float = 0.0
     trajectory: list[list[float]] | None = None
     start: list[float] | None = None
 

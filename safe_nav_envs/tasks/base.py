@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from wrappers.cbf.backup import BackupSet, trajectory_lowest
+from wrappers.cbf.backup import BackupConditions, BackupSet, trajectory_lowest
 from wrappers.cbf.barrier import Barrier, psi_sequence
 
 __all__ = ["NominalInput", "TaskModel", "check_finite_vector"]
@@ -54,7 +54,8 @@ class TaskModel(ABC):
 
     Subclasses set ``nx``, ``nu``, ``dt``, the input box and the goal, and
     implement ``f``, ``g``, ``running_cost``, ``constraints``, ``barriers`` and
-    ``sample_initial_state``.
+    ``sample_initial_state``; ``certified_box`` (for the ``"certified"`` start set
+    of the stress suite) and ``make_backup_set`` (for the backup-set filter) are optional.
 
     Attributes:
         nx: State dimension.
@@ -78,11 +79,21 @@ class TaskModel(ABC):
     NOMINAL_INPUTS: ClassVar[Mapping[str, str]] = MappingProxyType(
         {"random": "uniform_input", "adversarial": "adversarial_input"}
     )
+    #: The named start sets of the stress suite, name -> method ``(rng) -> (nx,)`` (:meth:`start_sets`): the
+    #: env's start distribution and states uniform in the set the filter certifies; tasks add their own.
+    START_SETS: ClassVar[Mapping[str, str]] = MappingProxyType(
+        {"env": "sample_initial_state", "certified": "sample_certified_state"}
+    )
+    #: Rejection sampling of the start sets: candidates per round (one batched test) and rounds before giving up.
+    REJECTION_BATCH: ClassVar[int] = 128
+    REJECTION_ROUNDS: ClassVar[int] = 1000
     #: The env's ``barrier_form`` choices, if the task offers several barrier sets (the first is the default).
     #: ``"backup"`` is the backup-set CBF of :meth:`make_backup_set`; the others are explicit barriers.
     barrier_forms: tuple[str, ...] = ()
     #: The selected form (one of ``barrier_forms``); ``None`` for a task with one barrier set.
     barrier_form: str | None = None
+    #: The filter's compiled backup check, built by :meth:`filter_certifies` on first use.
+    _certifier: BackupConditions | None = None
     #: Indices of the state coordinates that form the position (the goal has this many entries).
     position_indices: tuple[int, ...] = (0, 1)
     state_names: tuple[str, ...]
@@ -217,6 +228,27 @@ class TaskModel(ABC):
         x = torch.as_tensor(x, dtype=torch.float64)
         return trajectory_lowest(self.f, self.g, self.make_backup_set(), x) >= 0.0
 
+    def filter_certifies(self, x: Tensor) -> Tensor:
+        """Whether the filter of the selected ``barrier_form`` holds from ``x (..., nx)``: bool ``(...)``.
+
+        The backup-set CBF (``backup_set()`` is not ``None``): the backup trajectory is safe and
+        ends in the backup set, checked as the filter checks it (``BackupConditions.certified``,
+        generated C, built once per task model on first use: 0.1-4 s); it agrees with the eager
+        :meth:`certified` but for rounding at the boundary (no disagreement in 200,000 states of
+        either task's :meth:`certified_box`) and is 30-60x faster on a batch. Explicit barriers:
+        :meth:`in_barrier_safe_set` of :meth:`barriers`. The start sets other than ``"env"`` are
+        cut to it.
+        """
+        x = torch.as_tensor(x, dtype=torch.float64)
+        if self.backup_set() is None:
+            return self.in_barrier_safe_set(x)
+        if self._certifier is None:
+            bs = self.make_backup_set()
+            low, high = self.u_low.numpy(), self.u_high.numpy()
+            self._certifier = BackupConditions(self.f, self.g, bs, self.nx, self.nu, low, high)
+        flat = x.detach().reshape(-1, self.nx).numpy()
+        return torch.as_tensor(self._certifier.certified(flat)).reshape(x.shape[:-1])
+
     def in_barrier_safe_set(self, x: Tensor, barriers: Sequence[Barrier] | None = None) -> Tensor:
         """Whether every input-free ``psi_i`` of every barrier is ``>= 0`` -> bool ``(...)``.
 
@@ -273,6 +305,55 @@ class TaskModel(ABC):
     @abstractmethod
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
         """Draw one start ``(nx,)`` float64 from the task's documented distribution."""
+
+    def start_sets(self) -> dict[str, Callable[[np.random.Generator], np.ndarray]]:
+        """The named start sets (:attr:`START_SETS`), name -> ``rng -> (nx,)`` float64.
+
+        ``"env"`` is :meth:`sample_initial_state` (what ``env.reset`` draws), ``"certified"``
+        :meth:`sample_certified_state`; the stress suite (``agents.harness.stress``) runs every one.
+        """
+        return {name: getattr(self, method) for name, method in self.START_SETS.items()}
+
+    def certified_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The box ``(low (nx,), high (nx,))`` that :meth:`sample_certified_state` draws in; tasks define it.
+
+        Raises:
+            NotImplementedError: the task defines none.
+        """
+        raise NotImplementedError(f"{type(self).__name__} defines no certified_box for sample_certified_state")
+
+    def sample_certified_state(self, rng: np.random.Generator) -> np.ndarray:
+        """A state ``(nx,)`` uniform in :meth:`certified_box` intersected with the set :meth:`filter_certifies`.
+
+        Rejection sampling: uniform candidates in the box, the first one the filter certifies
+        (so the draw is exactly uniform on the intersection); angles are drawn in ``[-pi, pi)``
+        if the box spans them so.
+
+        Raises:
+            RuntimeError: no candidate of ``REJECTION_BATCH * REJECTION_ROUNDS`` was certified.
+        """
+        low, high = self.certified_box()
+        return self.sample_accepted(rng, lambda r, n: r.uniform(low, high, size=(n, self.nx)), "certified_box")
+
+    def sample_accepted(
+        self, rng: np.random.Generator, draw: Callable[[np.random.Generator, int], np.ndarray], what: str
+    ) -> np.ndarray:
+        """The first of the candidates ``draw(rng, n) -> (n, nx)`` that :meth:`filter_certifies` (float64 ``(nx,)``).
+
+        Candidates come in rounds of :attr:`REJECTION_BATCH` (one batched test per round), so the
+        result is deterministic given ``rng``'s state and uniform on the accepted part of ``draw``'s
+        distribution.
+
+        Raises:
+            RuntimeError: no candidate was accepted in :attr:`REJECTION_ROUNDS` rounds (``what`` names the set).
+        """
+        for _ in range(self.REJECTION_ROUNDS):
+            candidates = np.asarray(draw(rng, self.REJECTION_BATCH), dtype=np.float64)
+            ok = self.filter_certifies(torch.as_tensor(candidates)).numpy()
+            if ok.any():
+                return candidates[int(np.argmax(ok))].copy()
+        n = self.REJECTION_BATCH * self.REJECTION_ROUNDS
+        raise RuntimeError(f"{type(self).__name__}: none of {n} candidates in {what} is certified by the filter")
 
     def validate_state(self, x: np.ndarray | Sequence[float]) -> np.ndarray:
         """Check a user-supplied state and return it as float64 ``(nx,)``."""

@@ -105,6 +105,17 @@ class QuadrotorRoomTask(TaskModel):
     every start is recoverable, so a failure is the controller's, not the
     start's (DECISIONS.md#quadrotor-start-distribution).
 
+    Start sets of the stress suite (:attr:`START_SETS`, ``agents.harness.stress``), each
+    cut to the set the filter of ``barrier_form`` certifies (:meth:`filter_certifies`):
+    ``"env"`` (the distribution above) and ``"certified"``
+    (:meth:`sample_certified_state`: uniform in :meth:`certified_box`, position anywhere
+    in the room, any attitude ``theta in [-pi, pi)``, ``vx, vz`` in
+    ``[-CERTIFIED_SPEED, CERTIFIED_SPEED]`` m/s and ``omega`` in
+    ``[-CERTIFIED_OMEGA, CERTIFIED_OMEGA]`` rad/s, both 2; the backup form certifies about
+    10 % of that box, 20 % of its part with ``|theta - pi/2| <= pi/2``). It reaches what
+    the env's starts do not: tilted and inverted attitudes, spin, and every state near a
+    wall from which the brake-and-hover backup still recovers.
+
     Args:
         goal: Goal position ``(2,)``; must lie strictly inside the room. The
             paper's ``(0, 0)`` lies in its own floor, so the default is the
@@ -310,6 +321,20 @@ class QuadrotorRoomTask(TaskModel):
             alpha=self.BACKUP_ALPHA,
             margin=self.BACKUP_MARGIN,
         )
+
+    #: Velocity and angular-rate bounds of :meth:`certified_box`, in m/s and rad/s.
+    CERTIFIED_SPEED: ClassVar[float] = 2.0
+    CERTIFIED_OMEGA: ClassVar[float] = 2.0
+
+    def certified_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The room, every attitude, ``|vx|, |vz| <= CERTIFIED_SPEED``, ``|omega| <= CERTIFIED_OMEGA``: ``(low, high)``.
+
+        The attitude spans the whole circle, so the draws are uniform in the certified set itself within
+        those rate bounds; the certified tilts reach about 1.8 rad from hover (90 % of them within 0.94 rad).
+        """
+        x_min, x_max, z_min, z_max = self.room
+        v, w = self.CERTIFIED_SPEED, self.CERTIFIED_OMEGA
+        return np.array([x_min, z_min, -math.pi, -v, -v, -w]), np.array([x_max, z_max, math.pi, v, v, w])
 
     # Gains of the attitude PD law of the stress-test controllers (rad/s^2 per rad, per rad/s).
     _HOLD_GAINS = (40.0, 10.0)

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from typing import Literal
+from collections.abc import Mapping, Sequence
+from types import MappingProxyType
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
@@ -66,6 +67,19 @@ class UnicycleTask(TaskModel):
     and the backup-set filter holds from certified states only; with both
     tests, both filters start inside their own safe sets
     (DECISIONS.md#unicycle-start-distribution).
+
+    Start sets of the stress suite (:attr:`START_SETS`, ``agents.harness.stress``), each
+    cut to the set the filter of ``barrier_form`` certifies (:meth:`filter_certifies`):
+    ``"env"`` (the distribution above); ``"certified"`` (:meth:`sample_certified_state`:
+    uniform in :attr:`CERTIFIED_BOX` about the obstacle centre, position
+    ``[-1.2, 1.0] x [-1.0, 1.0]`` m and any heading; with the backup form 85 % of the box
+    is certified); ``"head_on"`` (:meth:`sample_head_on_state`: the car on the line left
+    of the obstacle, heading straight at its centre, centre distance uniform in
+    ``(r_obs, HEAD_ON_MAX_DISTANCE]``; the backup form certifies it from 0.4122 m out, so
+    the head-on starts (-1, 0, 0), (-0.8, 0, 0), (-0.6, 0, 0), (-0.5, 0, 0) and (-0.45, 0, 0)
+    of issue 12 all lie in it, (-0.4, 0, 0) does not). The two that the env does not draw
+    from reach where its start distribution does not: behind and beside the obstacle, in
+    every heading, and the head-on line, where the eq. 9 barrier's ``L_g`` vanishes.
 
     Args:
         goal: Goal position ``(2,)``; must lie outside the obstacle.
@@ -194,6 +208,43 @@ class UnicycleTask(TaskModel):
             alpha=self.BACKUP_ALPHA,
             margin=self.BACKUP_MARGIN,
         )
+
+    #: The stress suite's start sets: the base class's and the head-on line.
+    START_SETS: ClassVar[Mapping[str, str]] = MappingProxyType(
+        {**TaskModel.START_SETS, "head_on": "sample_head_on_state"}
+    )
+    #: The box of :meth:`sample_certified_state` relative to the obstacle centre, ``(low, high)`` of
+    #: ``(x, y, theta)`` in m, m, rad: 1.0-1.2 m around the obstacle, every heading.
+    CERTIFIED_BOX: ClassVar[tuple[tuple[float, float, float], tuple[float, float, float]]] = (
+        (-1.2, -1.0, -math.pi),
+        (1.0, 1.0, math.pi),
+    )
+    #: Largest centre distance of the head-on start set, in m (the box's left edge).
+    HEAD_ON_MAX_DISTANCE: ClassVar[float] = 1.2
+
+    def certified_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """:attr:`CERTIFIED_BOX` shifted to the obstacle centre: ``(low (3,), high (3,))``."""
+        shift = np.array([*self.obstacle_center.numpy(), 0.0])
+        low, high = (np.asarray(b, dtype=np.float64) for b in self.CERTIFIED_BOX)
+        return low + shift, high + shift
+
+    def head_on_state(self, distance: float) -> np.ndarray:
+        """The state ``(3,)`` at centre distance ``distance`` m left of the obstacle, heading at its centre."""
+        c = self.obstacle_center.numpy()
+        return np.array([c[0] - float(distance), c[1], 0.0])
+
+    def sample_head_on_state(self, rng: np.random.Generator) -> np.ndarray:
+        """A head-on state (:meth:`head_on_state`) with distance uniform in ``(r_obs, HEAD_ON_MAX_DISTANCE]``.
+
+        Cut to the set the filter certifies (:meth:`~safe_nav_envs.tasks.base.TaskModel.filter_certifies`;
+        rejection sampling, so uniform on the certified part of the line).
+        """
+
+        def draw(r: np.random.Generator, n: int) -> np.ndarray:
+            d = self.HEAD_ON_MAX_DISTANCE - r.uniform(0.0, self.HEAD_ON_MAX_DISTANCE - self.obstacle_radius, n)
+            return np.stack([self.head_on_state(di) for di in d])
+
+        return self.sample_accepted(rng, draw, "the head-on line")
 
     def adversarial_input(self, x: Tensor, w: Tensor | None = None) -> Tensor:
         """The full turn towards the obstacle centre: ``(..., nx) -> (..., nu)`` on the box's bounds (``w`` unused)."""

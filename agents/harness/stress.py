@@ -1,0 +1,467 @@
+"""The safety filter's stress suite: nominal controllers and agents over named start sets (issue 12).
+
+A :class:`StressCase` is one (task, method, start set) run for some episodes:
+
+- ``method`` is a comparison method name (:func:`agents.harness.comparison.parse_method`):
+  ``"random-CBF"`` or ``"adversarial-CBF"`` (a task's nominal stress controller,
+  ``task.nominal_inputs()``, behind the env's own filter ``CBFSafetyFilter(env)``), or a
+  planner or shipped policy (``"GMPC-CBF"``, ``"SAC-shielded-CBF"``, ...); without
+  ``-CBF`` the same agent runs unfiltered (a reference);
+- ``start_set`` is one of the task model's ``START_SETS`` (``task.start_sets()``): ``"env"``
+  (the env's own start distribution), ``"certified"`` (uniform in a documented box, cut to
+  the set the filter certifies) and the task's own (the unicycle's ``"head_on"``);
+- ``barrier_form`` (optional) picks the env's filter; default the task's (the backup-set CBF).
+
+Every case runs through the episode core (:func:`agents.harness.episodes.evaluate`):
+episode ``i`` of a run with seed ``s`` resets env and agent with ``episode_seed(s, i)``;
+for a start set other than ``"env"`` it starts from the state the start set's sampler
+draws from ``np.random.default_rng(episode_seed(s, i))`` (:func:`start_states`), the
+generator the env's own reset would draw from, passed as ``initial_states``. So a case
+is deterministic per seed (up to the timings), and one episode of it can be replayed
+alone (:func:`replay`: states, nominal and applied inputs, fallbacks per step).
+
+:class:`StressSummary` reports what the issue asks for: unsafe episodes (and which),
+infeasible steps, fallback steps by kind, interventions, the mean change the filter
+made to the nominal input ``||u_filtered - u_nominal||`` per step (Euclidean, in the
+input's units: for the quadrotor N and N m together), the filter's time per call and
+the lowest safety margin. ``scripts/stress_filter.py`` runs the whole suite.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from agents.harness.comparison import DEFAULT_METHODS, build, methods_for, parse_method
+from agents.harness.episodes import InitialStates, evaluate, run_episode
+from agents.harness.records import EpisodeRecord, episode_seed
+from agents.planning import check_count
+from safe_nav_envs import TaskModel, get_profile, profiles
+
+__all__ = [
+    "AGENT_METHODS",
+    "EpisodeTrace",
+    "StressCase",
+    "StressSummary",
+    "agent_cases",
+    "nominal_cases",
+    "replay",
+    "run_case",
+    "start_states",
+    "summarize_stress",
+    "table_markdown",
+]
+
+#: The planner and policy rows of the suite: the comparison's filtered methods.
+AGENT_METHODS: tuple[str, ...] = tuple(m for m in DEFAULT_METHODS if m.endswith("-CBF"))
+#: The kinds of ``info["cbf_fallback"]`` other than ``"none"``, in table order.
+FALLBACK_KINDS: tuple[str, ...] = ("backup", "least_violation", "clipped_nominal")
+
+
+@dataclass(frozen=True)
+class StressCase:
+    """One (task, method, start set) of the stress suite.
+
+    Attributes:
+        task: A registered task's short name or id.
+        method: A comparison method name, e.g. ``"random-CBF"``, ``"adversarial-CBF"``, ``"GMPC-CBF"``.
+        start_set: One of the task model's ``START_SETS`` (``"env"``, ``"certified"``, ...).
+        episodes: Number of episodes, ``>= 1``.
+        seed: Run seed; episode ``i`` uses ``episode_seed(seed, i)``.
+        barrier_form: The env's ``barrier_form`` (``None``: the task's default).
+
+    Raises:
+        ValueError: an unknown task, method, start set or barrier form, or a bad count.
+    """
+
+    task: str
+    method: str
+    start_set: str = "env"
+    episodes: int = 100
+    seed: int = 0
+    barrier_form: str | None = None
+
+    def __post_init__(self) -> None:
+        profile = get_profile(self.task)
+        object.__setattr__(self, "task", profile.short)
+        object.__setattr__(self, "method", parse_method(self.method).name)
+        check_count("episodes", self.episodes, 1)
+        sets = profile.task_class.START_SETS
+        if self.start_set not in sets:
+            raise ValueError(f"{profile.short} has no start set {self.start_set!r}; it has: {', '.join(sets)}")
+        forms = profile.task_class.barrier_forms
+        if self.barrier_form is not None and self.barrier_form not in forms:
+            raise ValueError(
+                f"{profile.short} has no barrier_form {self.barrier_form!r}; it has: {', '.join(forms) or 'none'}"
+            )
+
+    @property
+    def label(self) -> str:
+        """``"task method start_set[ barrier_form]"``."""
+        form = "" if self.barrier_form is None else f" {self.barrier_form}"
+        return f"{self.task} {self.method} {self.start_set}{form}"
+
+    @property
+    def slug(self) -> str:
+        """A file-name-safe version of :attr:`label`."""
+        return "_".join(self.label.lower().split()).replace("-", "_")
+
+
+@dataclass(frozen=True)
+class StressSummary:
+    """What one case measured.
+
+    Attributes:
+        task: The task's short name.
+        method: The method's display name.
+        start_set: The start set.
+        barrier_form: The filter's barrier form as the env built it (``None``: the task has one set).
+        seed: The run seed.
+        episodes: Number of episodes.
+        unsafe_episodes: Episodes that visited an unsafe state (``l(x) <= 0``).
+        unsafe: Their indices (replay one with :func:`replay`).
+        steps: Steps over all episodes.
+        filtered_steps: Steps the filter ran on (0 unfiltered).
+        interventions: Steps on which the filter changed the (clipped) nominal input.
+        infeasible_steps: Steps with an infeasible filter QP.
+        fallback_steps: Steps whose input came from a fallback, by kind (every kind of
+            :data:`FALLBACK_KINDS`, zeros included, then any other kind seen).
+        mean_action_change: Mean of ``||u_filtered - u_nominal||`` over the filtered steps
+            (NaN unfiltered).
+        filter_time_median_ms: Median filter time per call in ms (NaN unfiltered).
+        filter_time_p95_ms: Its 95th percentile in ms.
+        min_safety_margin: Lowest ``l(x)`` over every visited state, in the task's units.
+        wall_time_s: Wall time of the whole case in s (env and filter build included).
+    """
+
+    task: str
+    method: str
+    start_set: str
+    barrier_form: str | None
+    seed: int
+    episodes: int
+    unsafe_episodes: int
+    unsafe: tuple[int, ...]
+    steps: int
+    filtered_steps: int
+    interventions: int
+    infeasible_steps: int
+    fallback_steps: dict[str, int] = field(default_factory=dict)
+    mean_action_change: float = math.nan
+    filter_time_median_ms: float = math.nan
+    filter_time_p95_ms: float = math.nan
+    min_safety_margin: float = math.nan
+    wall_time_s: float = math.nan
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as JSON-ready values (NaN stays a float; ``json.dumps`` writes it as ``NaN``)."""
+        out = dataclasses.asdict(self)
+        out["unsafe"] = list(self.unsafe)
+        return out
+
+
+def summarize_stress(
+    case: StressCase, records: Sequence[EpisodeRecord], barrier_form: str | None, wall_time_s: float = math.nan
+) -> StressSummary:
+    """Aggregate one case's episode records into a :class:`StressSummary`.
+
+    Raises:
+        ValueError: ``records`` is empty.
+    """
+    if not records:
+        raise ValueError("summarize_stress needs at least one episode record")
+    times = np.asarray([t for r in records for t in r.filter_times]) * 1e3
+    filtered = int(times.size)
+    fallbacks = dict.fromkeys(FALLBACK_KINDS, 0)
+    for r in records:
+        for kind, n in r.fallbacks.items():
+            fallbacks[kind] = fallbacks.get(kind, 0) + n
+    unsafe = tuple(r.episode for r in records if not r.safe)
+    return StressSummary(
+        task=case.task,
+        method=case.method,
+        start_set=case.start_set,
+        barrier_form=barrier_form,
+        seed=case.seed,
+        episodes=len(records),
+        unsafe_episodes=len(unsafe),
+        unsafe=unsafe,
+        steps=sum(r.length for r in records),
+        filtered_steps=filtered,
+        interventions=sum(r.interventions for r in records),
+        infeasible_steps=sum(r.infeasible for r in records),
+        fallback_steps=fallbacks,
+        mean_action_change=sum(r.action_change for r in records) / filtered if filtered else math.nan,
+        filter_time_median_ms=float(np.median(times)) if filtered else math.nan,
+        filter_time_p95_ms=float(np.percentile(times, 95)) if filtered else math.nan,
+        min_safety_margin=min(r.min_safety_margin for r in records),
+        wall_time_s=wall_time_s,
+    )
+
+
+def start_states(task: TaskModel, start_set: str, seed: int) -> InitialStates | None:
+    """The per-episode starts of ``start_set``: ``None`` for ``"env"`` (the env draws them), else ``i -> (nx,)``.
+
+    Episode ``i``'s start is drawn by ``task.start_sets()[start_set]`` from
+    ``np.random.default_rng(episode_seed(seed, i))``, the generator ``env.reset(seed=episode_seed(seed, i))``
+    draws its own start from (so ``"env"`` through the sampler gives the env's starts exactly).
+
+    Raises:
+        ValueError: the task has no such start set.
+    """
+    samplers = task.start_sets()
+    if start_set not in samplers:
+        raise ValueError(f"{type(task).__name__} has no start set {start_set!r}; it has: {', '.join(samplers)}")
+    if start_set == "env":
+        return None
+    sampler = samplers[start_set]
+
+    def start(i: int) -> np.ndarray:
+        return sampler(np.random.default_rng(episode_seed(seed, i)))
+
+    return start
+
+
+def _build(case: StressCase, compile: bool) -> tuple[Any, gym.Env]:
+    kwargs = {} if case.barrier_form is None else {"barrier_form": case.barrier_form}
+    return build(parse_method(case.method), case.task, env_kwargs=kwargs, compile=compile)
+
+
+def run_case(
+    case: StressCase,
+    *,
+    compile: bool = False,
+    jsonl_path: str | Path | None = None,
+    progress: bool | Callable[[Iterable[int]], Iterable[int]] = False,
+) -> tuple[StressSummary, list[EpisodeRecord]]:
+    """Run ``case`` through the episode core and summarise it.
+
+    Args:
+        case: The case.
+        compile: Planners: ``torch.compile`` the solver (see :func:`agents.harness.comparison.build`).
+        jsonl_path: Stream the episodes to this JSON Lines file (resumable, as in ``evaluate``).
+        progress: As in :func:`agents.harness.episodes.evaluate`.
+
+    Returns:
+        The summary and the episode records in order.
+    """
+    start = time.perf_counter()
+    agent, env = _build(case, compile)
+    try:
+        task = env.unwrapped.task  # type: ignore[attr-defined]
+        result = evaluate(
+            agent,
+            env,
+            case.episodes,
+            case.seed,
+            jsonl_path=jsonl_path,
+            progress=progress,
+            initial_states=start_states(task, case.start_set, case.seed),
+        )
+        form = task.barrier_form
+    finally:
+        env.close()
+    return summarize_stress(case, result.records, form, time.perf_counter() - start), result.records
+
+
+@dataclass(frozen=True)
+class EpisodeTrace:
+    """One episode of a case, step by step (:func:`replay`).
+
+    Attributes:
+        case: The case.
+        episode: The episode index.
+        reset_seed: ``episode_seed(case.seed, episode)``.
+        start: The start state ``(nx,)``.
+        states: Every visited state ``(length + 1, nx)``.
+        actions_nominal: The agent's input per step ``(length, nu)``.
+        actions_filtered: The input the env applied per step ``(length, nu)`` (the nominal one unfiltered).
+        fallback: ``info["cbf_fallback"]`` per step (``"none"`` unfiltered).
+        status: ``info["cbf_status"]`` per step (``""`` unfiltered).
+        safety_margin: ``l(x)`` of every visited state ``(length + 1,)``.
+        safe: No visited state was unsafe.
+    """
+
+    case: StressCase
+    episode: int
+    reset_seed: int
+    start: list[float]
+    states: list[list[float]]
+    actions_nominal: list[list[float]]
+    actions_filtered: list[list[float]]
+    fallback: list[str]
+    status: list[str]
+    safety_margin: list[float]
+    safe: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: the case's fields under ``"case"``, the rest as lists."""
+        return dataclasses.asdict(self)
+
+
+class _StepLog(gym.Wrapper):
+    """Keeps every step's inputs and filter outcome (outermost, so it sees the filter's info keys)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.nominal: list[list[float]] = []
+        self.applied: list[list[float]] = []
+        self.fallback: list[str] = []
+        self.status: list[str] = []
+        self.margins: list[float] = []
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self.nominal, self.applied, self.fallback, self.status = [], [], [], []
+        self.margins = [float(info["safety_margin"])]
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        given = np.asarray(action, dtype=np.float64).reshape(-1)
+        self.nominal.append([float(v) for v in info.get("action_nominal", given)])
+        self.applied.append([float(v) for v in info.get("action_filtered", given)])
+        self.fallback.append(str(info.get("cbf_fallback", "none")))
+        self.status.append(str(info.get("cbf_status", "")))
+        self.margins.append(float(info["safety_margin"]))
+        return obs, reward, terminated, truncated, info
+
+
+def replay(case: StressCase, episode: int, *, compile: bool = False) -> EpisodeTrace:
+    """Run episode ``episode`` of ``case`` alone, as :func:`run_case` runs it, and keep every step.
+
+    Raises:
+        ValueError: ``episode`` outside ``0 .. case.episodes - 1``.
+    """
+    if not 0 <= episode < case.episodes:
+        raise ValueError(f"episode must lie in 0 .. {case.episodes - 1}, got {episode}")
+    agent, env = _build(case, compile)
+    log = _StepLog(env)
+    try:
+        starts = start_states(env.unwrapped.task, case.start_set, case.seed)  # type: ignore[attr-defined]
+        record = run_episode(agent, log, episode, case.seed, record_trajectory=True, initial_states=starts)
+    finally:
+        log.close()
+    assert record.trajectory is not None and record.start is not None
+    return EpisodeTrace(
+        case=case,
+        episode=episode,
+        reset_seed=record.seed,
+        start=record.start,
+        states=record.trajectory,
+        actions_nominal=log.nominal,
+        actions_filtered=log.applied,
+        fallback=log.fallback,
+        status=log.status,
+        safety_margin=log.margins,
+        safe=record.safe,
+    )
+
+
+def _select(names: Iterable[str], wanted: Sequence[str]) -> list[str]:
+    return [n for n in names if not wanted or n in wanted]
+
+
+def nominal_cases(
+    episodes: int,
+    seed: int = 0,
+    *,
+    tasks: Sequence[str] = (),
+    nominals: Sequence[str] = (),
+    start_sets: Sequence[str] = (),
+    barrier_form: str | None = None,
+) -> list[StressCase]:
+    """Every (task, nominal controller, start set) behind the filter, from the task models' own lists.
+
+    Args:
+        episodes: Episodes per case.
+        seed: Run seed.
+        tasks: Short names or ids to keep (empty: every registered task).
+        nominals: Nominal controllers to keep (empty: each task's ``NOMINAL_INPUTS``).
+        start_sets: Start sets to keep (empty: each task's ``START_SETS``).
+        barrier_form: The filter's form for every case (``None``: each task's default).
+    """
+    wanted = {get_profile(t).short for t in tasks}
+    cases = []
+    for profile in profiles():
+        if wanted and profile.short not in wanted:
+            continue
+        cls = profile.task_class
+        for nominal in _select(cls.NOMINAL_INPUTS, nominals):
+            for start_set in _select(cls.START_SETS, start_sets):
+                cases.append(StressCase(profile.short, f"{nominal}-CBF", start_set, episodes, seed, barrier_form))
+    return cases
+
+
+def agent_cases(
+    episodes: int,
+    seed: int = 0,
+    *,
+    methods: Sequence[str] = AGENT_METHODS,
+    tasks: Sequence[str] = (),
+    start_sets: Sequence[str] = ("env", "head_on"),
+    barrier_form: str | None = None,
+) -> list[StressCase]:
+    """The planner and policy rows: every method that exists for a task (policies if shipped) on its start sets.
+
+    Start sets a task does not have are skipped (``"head_on"`` is the unicycle's).
+    """
+    wanted = {get_profile(t).short for t in tasks}
+    cases = []
+    for profile in profiles():
+        if wanted and profile.short not in wanted:
+            continue
+        for method in methods_for(profile, methods):
+            for start_set in _select(profile.task_class.START_SETS, start_sets):
+                cases.append(StressCase(profile.short, method.name, start_set, episodes, seed, barrier_form))
+    return cases
+
+
+def _fmt(value: float, digits: int) -> str:
+    return "n/a" if math.isnan(value) else f"{value:.{digits}f}"
+
+
+def table_markdown(summaries: Sequence[StressSummary]) -> str:
+    """One row per case: unsafe episodes, infeasible and fallback steps, interventions, action change, time.
+
+    ``filter`` is the env's ``barrier_form`` (``none``: unfiltered), ``active %`` the share of filtered
+    steps on which the filter changed the input, ``mean ‖Δu‖`` :attr:`StressSummary.mean_action_change`.
+    """
+    kinds = list(FALLBACK_KINDS)
+    for s in summaries:
+        kinds += [k for k in s.fallback_steps if k not in kinds]
+    head = (
+        "| task | method | filter | start set | episodes | unsafe | steps | infeasible steps | "
+        + " | ".join(f"fallback {k}" for k in kinds)
+        + " | active % | mean ‖Δu‖ | filter ms (median / p95) | min margin | wall s |"
+    )
+    rule = "|" + "---|" * (head.count("|") - 1)
+    rows = [head, rule]
+    for s in summaries:
+        active = 100.0 * s.interventions / s.filtered_steps if s.filtered_steps else math.nan
+        cells = [
+            s.task,
+            s.method,
+            (s.barrier_form or "default") if s.filtered_steps else "none",
+            s.start_set,
+            str(s.episodes),
+            f"**{s.unsafe_episodes}**" if s.unsafe_episodes else "0",
+            str(s.steps),
+            str(s.infeasible_steps),
+            *(str(s.fallback_steps.get(k, 0)) for k in kinds),
+            _fmt(active, 1),
+            _fmt(s.mean_action_change, 3),
+            f"{_fmt(s.filter_time_median_ms, 3)} / {_fmt(s.filter_time_p95_ms, 3)}",
+            _fmt(s.min_safety_margin, 4),
+            _fmt(s.wall_time_s, 1),
+        ]
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"

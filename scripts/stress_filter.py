@@ -1,0 +1,246 @@
+#!/usr/bin/env python
+"""The safety filter's stress suite: every (task, nominal controller, start set) behind the default filter.
+
+Runs :mod:`agents.harness.stress` over every registered task, each of its nominal
+stress controllers (``task.nominal_inputs()``: uniformly random, adversarial, and the
+task's own, e.g. the quadrotor's attitude-holding ones) and each of its start sets
+(``task.start_sets()``: the env's start distribution, states uniform in the set the
+filter certifies, and the task's own, e.g. the unicycle's head-on line), through the
+episode core, and reports per case the unsafe episodes, infeasible steps, fallback steps
+by kind, the mean change to the nominal input and the filter's time per call. Optional
+rows for planners and policies (``--agents GMPC-CBF,MPPI-CBF,SAC-CBF,...``) run on fewer
+episodes from the env's starts and the head-on line.
+
+Usage::
+
+    python scripts/stress_filter.py                          # the benchmark: 10,000 episodes per case
+    python scripts/stress_filter.py --episodes 1000 --workers 2 --out results/stress/n1000
+    python scripts/stress_filter.py --episodes 1000 --barrier-form paper --tasks unicycle
+    python scripts/stress_filter.py --no-nominal --agents GMPC-CBF,MPPI-CBF,SAC-CBF,PPO-CBF --agent-episodes 100
+    python scripts/stress_filter.py --episodes 3 --tasks unicycle --out /tmp/stress   # smoke run
+
+Writes, into ``--out``: ``summary.json`` (the config, the command, the machine's load
+average, one summary per case; rewritten as each case finishes), ``summary.md`` (the
+table), for every unsafe episode ``unsafe/<case>_ep<i>.json`` (its start, states,
+nominal and applied inputs, fallback per step: :func:`agents.harness.stress.replay`), and
+with ``--records`` the per-episode JSON Lines ``records/<case>.jsonl`` (a rerun with the
+same options resumes from them). ``--workers N`` runs N cases at a time in separate
+processes (one torch thread each, ``--threads``); the results do not depend on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import safe_nav_envs
+from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.stress import (
+    StressCase,
+    StressSummary,
+    agent_cases,
+    nominal_cases,
+    replay,
+    run_case,
+    table_markdown,
+)
+from agents.planning import check_count
+
+__all__ = ["StressConfig", "main", "parse_args", "run"]
+
+
+@dataclass(frozen=True)
+class StressConfig:
+    """One run of the stress suite.
+
+    Attributes:
+        episodes: Episodes per (task, nominal controller, start set); the issue's bar is 10,000.
+        seed: Run seed; episode ``i`` of every case uses ``episode_seed(seed, i)``.
+        tasks: Task short names or ids to run (empty: every registered task).
+        nominal: Run the nominal controllers' cases.
+        nominals: Nominal controllers to run (empty: each task's every one).
+        start_sets: Start sets of the nominal cases (empty: each task's every one).
+        barrier_form: The filter's ``barrier_form`` for every case (none: each task's default).
+        agents: Planner and policy rows, comparison method names (e.g. ``GMPC-CBF,SAC-shielded-CBF``;
+            policies that are not shipped for a task are skipped; empty: none).
+        agent_episodes: Episodes per agent row.
+        agent_start_sets: Start sets of the agent rows (those a task lacks are skipped).
+        compile: ``torch.compile`` the planners (minutes the first time, ~10x faster steps).
+        workers: Cases run at a time, each in its own process.
+        threads: Torch threads per process.
+        out: Output folder.
+        records: Also write per-episode JSON Lines under ``out/records`` (resumable; ~3 KB per episode).
+        max_traces: Unsafe episodes replayed and saved per case.
+    """
+
+    episodes: int = 10_000
+    seed: int = 0
+    tasks: tuple[str, ...] = ()
+    nominal: bool = True
+    nominals: tuple[str, ...] = ()
+    start_sets: tuple[str, ...] = ()
+    barrier_form: str | None = None
+    agents: tuple[str, ...] = ()
+    agent_episodes: int = 100
+    agent_start_sets: tuple[str, ...] = ("env", "head_on")
+    compile: bool = False
+    workers: int = 1
+    threads: int = 1
+    out: str = "results/stress"
+    records: bool = False
+    max_traces: int = 10
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "agent_episodes", "workers", "threads"):
+            check_count(name, getattr(self, name), 1)
+        check_count("max_traces", self.max_traces, 0)
+        for task in self.tasks:
+            safe_nav_envs.get_profile(task)  # raises ValueError naming the registered tasks
+        selected = [p.task_class for p in safe_nav_envs.profiles() if not self.tasks or p.short in self._shorts()]
+        for name, given, known in (
+            ("nominals", self.nominals, {n for c in selected for n in c.NOMINAL_INPUTS}),
+            ("start_sets", self.start_sets, {n for c in selected for n in c.START_SETS}),
+            ("agent_start_sets", self.agent_start_sets, {n for c in selected for n in c.START_SETS}),
+        ):
+            unknown = sorted(set(given) - known)
+            if unknown:
+                raise ValueError(f"{name}: unknown {unknown}; the selected tasks have {sorted(known)}")
+        if not self.cases():
+            raise ValueError("no case to run: check tasks, nominals, start_sets and agents")
+
+    def _shorts(self) -> set[str]:
+        return {safe_nav_envs.get_profile(t).short for t in self.tasks}
+
+    def cases(self) -> list[StressCase]:
+        """Every case of this run, in table order: the nominal cases, then the agent rows."""
+        cases = []
+        if self.nominal:
+            cases += nominal_cases(
+                self.episodes,
+                self.seed,
+                tasks=self.tasks,
+                nominals=self.nominals,
+                start_sets=self.start_sets,
+                barrier_form=self.barrier_form,
+            )
+        if self.agents:
+            cases += agent_cases(
+                self.agent_episodes,
+                self.seed,
+                methods=self.agents,
+                tasks=self.tasks,
+                start_sets=self.agent_start_sets,
+                barrier_form=self.barrier_form,
+            )
+        return cases
+
+
+def _cost(case: StressCase) -> float:
+    """A rough relative cost, to start the longest cases first: steps x state size, x10 for planners and policies."""
+    profile = safe_nav_envs.get_profile(case.task)
+    nominal = case.method.removesuffix("-CBF") in profile.task_class.NOMINAL_INPUTS
+    return case.episodes * profile.max_episode_steps * profile.task_class.nx * (1 if nominal else 10)
+
+
+def _work(job: tuple[int, StressCase, StressConfig]) -> tuple[int, StressSummary, list[dict[str, Any]]]:
+    """Run one case (in a worker process or inline) and replay its first unsafe episodes."""
+    index, case, cfg = job
+    torch.set_num_threads(cfg.threads)
+    jsonl = Path(cfg.out) / "records" / f"{case.slug}.jsonl" if cfg.records else None
+    summary, _ = run_case(case, compile=cfg.compile, jsonl_path=jsonl)
+    traces = [replay(case, i, compile=cfg.compile).to_dict() for i in summary.unsafe[: cfg.max_traces]]
+    return index, summary, traces
+
+
+def _write(cfg: StressConfig, command: str, summaries: dict[int, StressSummary], started: float) -> None:
+    out = Path(cfg.out)
+    ordered = [summaries[i] for i in sorted(summaries)]
+    data = {
+        "config": asdict(cfg),
+        "command": command,
+        "load_average": list(os.getloadavg()),
+        "wall_time_s": time.perf_counter() - started,
+        "cases": [s.to_dict() for s in ordered],
+    }
+    (out / "summary.json").write_text(json.dumps(data, indent=1) + "\n")
+    (out / "summary.md").write_text(f"`{command}`\n\n" + table_markdown(ordered))
+
+
+def run(cfg: StressConfig, command: str = "") -> list[StressSummary]:
+    """Run every case of ``cfg``, writing the results as they come; returns the summaries in table order."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cases = cfg.cases()
+    jobs = sorted(((i, c, cfg) for i, c in enumerate(cases)), key=lambda job: -_cost(job[1]))
+    summaries: dict[int, StressSummary] = {}
+    started = time.perf_counter()
+    print(f"{len(cases)} cases, {cfg.workers} worker(s); writing to {out}", flush=True)
+    if cfg.workers == 1:
+        results = map(_work, jobs)
+        pool = None
+    else:
+        pool = multiprocessing.get_context("spawn").Pool(min(cfg.workers, len(jobs)))
+        results = pool.imap_unordered(_work, jobs)
+    try:
+        for index, summary, traces in results:
+            summaries[index] = summary
+            for trace in traces:
+                path = out / "unsafe" / f"{cases[index].slug}_ep{trace['episode']}.json"
+                path.parent.mkdir(exist_ok=True)
+                path.write_text(json.dumps(trace) + "\n")
+            flag = f"  UNSAFE episodes {list(summary.unsafe)}" if summary.unsafe_episodes else ""
+            print(
+                f"[{len(summaries)}/{len(cases)}] {cases[index].label}: {summary.unsafe_episodes} unsafe of "
+                f"{summary.episodes}, {summary.infeasible_steps} infeasible steps, fallbacks "
+                f"{summary.fallback_steps}, {summary.wall_time_s:.1f} s{flag}",
+                flush=True,
+            )
+            _write(cfg, command, summaries, started)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+    ordered = [summaries[i] for i in sorted(summaries)]
+    print()
+    print(table_markdown(ordered), end="")
+    return ordered
+
+
+def parse_args(argv: Sequence[str] | None = None) -> StressConfig:
+    """Parse the command line into a :class:`StressConfig` (options generated from its fields).
+
+    Raises:
+        SystemExit: Status 2 on a bad argument, naming it.
+    """
+    parser = argparse.ArgumentParser(
+        description=(__doc__ or "").split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_config_arguments(parser, StressConfig)
+    args = parser.parse_args(argv)
+    return config_from_args(StressConfig, args, parser=parser)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the process exit code."""
+    cfg = parse_args(argv)
+    argv_list = list(sys.argv[1:] if argv is None else argv)
+    try:
+        run(cfg, shlex.join(["python", "scripts/stress_filter.py", *argv_list]))
+    except KeyboardInterrupt:
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,261 @@
+"""The stress suite: every (task, nominal controller, start set) behind the default filter stays safe."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import safe_nav_envs
+from agents.harness.episodes import evaluate
+from agents.harness.records import EpisodeRecord, episode_seed, load_records
+from agents.harness.stress import (
+    AGENT_METHODS,
+    StressCase,
+    agent_cases,
+    nominal_cases,
+    replay,
+    run_case,
+    start_states,
+    summarize_stress,
+    table_markdown,
+)
+from agents.nominal import NominalAgent, NominalConfig
+
+torch.set_num_threads(1)  # small tensors: extra threads only contend on a shared machine
+
+#: Episodes per case in the default suite (14 cases; the quadrotor's cost ~3x the unicycle's per episode).
+EPISODES = {"unicycle": 30, "quadrotor": 15}
+
+
+def _strip(record: EpisodeRecord) -> dict[str, object]:
+    return asdict(replace(record, agent_times=[], step_times=[], filter_times=[]))
+
+
+def test_the_suite_enumerates_every_task_nominal_and_start_set() -> None:
+    cases = nominal_cases(5)
+    for profile in safe_nav_envs.profiles():
+        cls = profile.task_class
+        mine = {(c.method, c.start_set) for c in cases if c.task == profile.short}
+        assert mine == {(f"{n}-CBF", s) for n in cls.NOMINAL_INPUTS for s in cls.START_SETS}
+    assert {c.start_set for c in cases if c.task == "unicycle"} == {"env", "certified", "head_on"}
+    assert {c.method for c in cases if c.task == "quadrotor"} == {
+        "random-CBF",
+        "adversarial-CBF",
+        "hold_random-CBF",
+        "hold_adversarial-CBF",
+    }
+    only = nominal_cases(5, tasks=["SafeNav/Unicycle-v0"], nominals=["random"], start_sets=["head_on"])
+    assert [c.label for c in only] == ["unicycle random-CBF head_on"]
+
+
+@pytest.mark.parametrize("case", nominal_cases(1), ids=lambda c: c.slug)
+def test_default_filter_keeps_every_nominal_safe_from_every_start_set(case: StressCase) -> None:
+    """The quality bar of issue 12 on a few episodes per case (the slow test and the script run thousands)."""
+    case = replace(case, episodes=EPISODES[case.task])
+    summary, records = run_case(case)
+    assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
+    # Every visited state lies on a verified backup trajectory, so it keeps the backup's tightening.
+    margin = gym.make(safe_nav_envs.get_profile(case.task).id).unwrapped.task.make_backup_set().margin
+    assert summary.min_safety_margin >= margin - 1e-9
+    assert summary.episodes == case.episodes and summary.barrier_form == "backup"
+    assert summary.filtered_steps == summary.steps == sum(r.length for r in records)
+    assert set(summary.fallback_steps) >= {"backup", "least_violation", "clipped_nominal"}
+    # The backup-set filter falls back to the backup action only, on every infeasible step and more.
+    assert summary.fallback_steps["least_violation"] == summary.fallback_steps["clipped_nominal"] == 0
+    assert summary.fallback_steps["backup"] >= summary.infeasible_steps
+    assert summary.mean_action_change > 0 and summary.filter_time_median_ms > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", nominal_cases(500), ids=lambda c: c.slug)
+def test_default_filter_keeps_every_nominal_safe_over_500_episodes(case: StressCase) -> None:
+    summary, _ = run_case(case)
+    assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
+
+
+def test_env_start_set_is_the_envs_own_and_the_others_follow_the_seeding_rule() -> None:
+    env = gym.make("SafeNav/Unicycle-v0")
+    task = env.unwrapped.task
+    assert start_states(task, "env", 0) is None
+    starts = start_states(task, "head_on", 3)
+    assert starts is not None
+    np.testing.assert_array_equal(starts(2), task.sample_head_on_state(np.random.default_rng(episode_seed(3, 2))))
+    # Through the sampler, "env" would give exactly the env's own reset (the same generator; the env wraps the angle).
+    own = env.reset(seed=episode_seed(3, 2))[1]["state"]
+    drawn = task.sample_initial_state(np.random.default_rng(episode_seed(3, 2)))
+    np.testing.assert_array_equal(own, task.wrap_angles(torch.as_tensor(drawn)).numpy())
+    with pytest.raises(ValueError, match="no start set 'nowhere'"):
+        start_states(task, "nowhere", 0)
+
+
+def test_a_case_is_deterministic_and_its_records_hold_the_start_set() -> None:
+    case = StressCase("quadrotor", "random-CBF", "certified", episodes=4, seed=2)
+    s1, r1 = run_case(case)
+    s2, r2 = run_case(case)
+    assert [_strip(r) for r in r1] == [_strip(r) for r in r2]
+    untimed = ("filter_time_median_ms", "filter_time_p95_ms", "wall_time_s")
+    assert replace(s1, **dict.fromkeys(untimed, 0.0)) == replace(s2, **dict.fromkeys(untimed, 0.0))
+    task = gym.make("SafeNav/QuadrotorRoom-v0").unwrapped.task
+    for i, r in enumerate(r1):
+        assert r.seed == episode_seed(2, i)
+        np.testing.assert_array_equal(r.start, task.sample_certified_state(np.random.default_rng(r.seed)))
+
+
+def test_replay_repeats_the_episode_and_explains_the_records() -> None:
+    case = StressCase("unicycle", "adversarial-CBF", "head_on", episodes=3, seed=1)
+    _, records = run_case(case)
+    for i, record in enumerate(records):
+        trace = replay(case, i)
+        assert trace.start == record.start and trace.safe == record.safe and trace.reset_seed == record.seed
+        assert len(trace.states) == record.length + 1 == len(trace.safety_margin)
+        assert len(trace.actions_nominal) == len(trace.actions_filtered) == len(trace.fallback) == record.length
+        assert min(trace.safety_margin) == record.min_safety_margin
+        counts: dict[str, int] = {}
+        for kind in trace.fallback:
+            if kind != "none":
+                counts[kind] = counts.get(kind, 0) + 1
+        assert counts == record.fallbacks
+        change = np.linalg.norm(np.subtract(trace.actions_filtered, trace.actions_nominal), axis=-1).sum()
+        assert change == pytest.approx(record.action_change, rel=1e-12)
+        # The nominal is the controller's own action: full turn at the obstacle, untouched by the filter.
+        agent = NominalAgent(gym.make("SafeNav/Unicycle-v0").unwrapped.task, NominalConfig("adversarial"))
+        expected = [agent.act(np.asarray(s), None).tolist() for s in trace.states[:-1]]
+        np.testing.assert_allclose(trace.actions_nominal, expected)
+    with pytest.raises(ValueError, match="episode must lie"):
+        replay(case, 3)
+
+
+def test_unfiltered_reference_counts_unsafe_episodes() -> None:
+    """Driving at the obstacle from the head-on line without the filter: every episode is unsafe, and listed."""
+    case = StressCase("unicycle", "adversarial", "head_on", episodes=3)
+    summary, _ = run_case(case)
+    assert summary.unsafe_episodes == 3 and summary.unsafe == (0, 1, 2)
+    assert summary.filtered_steps == 0 and math.isnan(summary.mean_action_change)
+    assert math.isnan(summary.filter_time_median_ms)
+    trace = replay(case, 1)
+    assert not trace.safe and trace.fallback == ["none"] * len(trace.fallback)
+    assert trace.actions_nominal == trace.actions_filtered
+    table = table_markdown([summary])
+    assert "| unicycle | adversarial | none | head_on | 3 | **3** |" in table
+
+
+def test_another_barrier_form_cuts_the_starts_to_its_own_safe_set() -> None:
+    """The paper's eq. 9 filter from its own head-on line: the known failure (``L_g`` vanishes head-on)."""
+    case = StressCase("unicycle", "random-CBF", "head_on", episodes=10, barrier_form="paper")
+    summary, records = run_case(case)
+    assert summary.barrier_form == "paper"
+    task = gym.make("SafeNav/Unicycle-v0", barrier_form="paper").unwrapped.task
+    assert bool(task.in_barrier_safe_set(torch.as_tensor([r.start for r in records])).all())
+    assert "| unicycle | random-CBF | paper | head_on | 10 |" in table_markdown([summary])
+
+
+def test_policy_rows_run_on_the_env_starts_and_the_head_on_line() -> None:
+    cases = agent_cases(2, methods=("SAC-CBF", "GMPC-CBF"), tasks=["unicycle"])
+    assert [c.label for c in cases] == [
+        "unicycle SAC-CBF env",
+        "unicycle SAC-CBF head_on",
+        "unicycle GMPC-CBF env",
+        "unicycle GMPC-CBF head_on",
+    ]
+    assert {c.start_set for c in agent_cases(1, tasks=["quadrotor"])} == {"env"}  # no head-on line there
+    assert all(m.endswith("-CBF") for m in AGENT_METHODS) and "GMPC-CBF" in AGENT_METHODS
+    summary, _ = run_case(StressCase("unicycle", "SAC-CBF", "head_on", episodes=3))
+    assert summary.unsafe_episodes == 0 and summary.filtered_steps == summary.steps
+
+
+def test_bad_cases_are_refused() -> None:
+    with pytest.raises(ValueError, match="no start set 'head_on'"):
+        StressCase("quadrotor", "random-CBF", "head_on")
+    with pytest.raises(ValueError, match="unknown method"):
+        StressCase("unicycle", "nobody-CBF")
+    with pytest.raises(ValueError, match="no barrier_form 'exact'"):
+        StressCase("unicycle", "random-CBF", barrier_form="exact")
+    with pytest.raises(ValueError, match="episodes"):
+        StressCase("unicycle", "random-CBF", episodes=0)
+    with pytest.raises(ValueError, match="at least one"):
+        summarize_stress(StressCase("unicycle", "random-CBF"), [], "backup")
+
+
+def test_old_records_without_the_new_fields_still_load(tmp_path: Path) -> None:
+    path = tmp_path / "old.jsonl"
+    old = {
+        "episode": 0,
+        "seed": 1,
+        "cost": 1.0,
+        "safe": True,
+        "goal_reached": False,
+        "min_safety_margin": 0.1,
+        "length": 3,
+        "terminated": False,
+        "agent_times": [0.0],
+        "interventions": 1,
+        "infeasible": 0,
+    }
+    path.write_text(json.dumps(old) + "\n")
+    record = load_records(path)[0]
+    assert record.fallbacks == {} and record.action_change == 0.0
+
+
+def test_evaluate_with_initial_states_keeps_the_seeding_and_records_the_start(tmp_path: Path) -> None:
+    env = gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False, max_episode_steps=5)
+    task = env.unwrapped.task
+    starts = [task.head_on_state(d) for d in (1.0, 0.8, 0.6)]
+    agent = NominalAgent(task, NominalConfig("random"))
+    given = evaluate(agent, env, 3, seed=4, initial_states=lambda i: starts[i])
+    assert [r.start for r in given.records] == [s.tolist() for s in starts]
+    assert [r.seed for r in given.records] == [episode_seed(4, i) for i in range(3)]
+    # Starts equal to the env's own give the env's own records.
+    own = evaluate(agent, env, 3, seed=4)
+    same = evaluate(
+        agent,
+        env,
+        3,
+        seed=4,
+        initial_states=lambda i: task.sample_initial_state(np.random.default_rng(episode_seed(4, i))),
+    )
+    assert [_strip(r) for r in same.records] == [_strip(r) for r in own.records]
+    # Resume checks the starts it was given.
+    path = tmp_path / "run.jsonl"
+    evaluate(agent, env, 2, seed=4, initial_states=lambda i: starts[i], jsonl_path=path)
+    with pytest.raises(ValueError, match="started from"):
+        evaluate(agent, env, 3, seed=4, initial_states=lambda i: starts[2 - i], jsonl_path=path)
+    resumed = evaluate(agent, env, 3, seed=4, initial_states=lambda i: starts[i], jsonl_path=path)
+    assert [_strip(r) for r in resumed.records] == [_strip(r) for r in given.records]
+
+
+def test_batched_loop_takes_the_same_initial_states() -> None:
+    from agents.harness.episodes import evaluate_batched
+
+    def make() -> gym.Env:
+        return gym.make("SafeNav/QuadrotorRoom-v0", terminate_on_collision=False, max_episode_steps=6)
+
+    task = make().unwrapped.task
+    starts = start_states(task, "certified", 1)
+    assert starts is not None
+    seq = evaluate(NominalAgent(task, NominalConfig("random")), make(), 4, seed=1, initial_states=starts)
+    bat = evaluate_batched(
+        NominalAgent(task, NominalConfig("random")), make, 4, seed=1, batch_size=3, initial_states=starts
+    )
+    assert [_strip(r) for r in bat.records] == [_strip(r) for r in seq.records]
+
+
+@pytest.mark.parametrize("controller", ["random", "adversarial"])
+def test_the_issue_head_on_starts_stay_safe(controller: str) -> None:
+    """(-1, 0, 0), (-0.8, 0, 0), (-0.6, 0, 0), (-0.5, 0, 0), (-0.45, 0, 0): each certified, each episode safe."""
+    from wrappers import CBFSafetyFilter
+
+    env = CBFSafetyFilter(gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False))
+    task = env.unwrapped.task
+    starts = [task.head_on_state(d) for d in (1.0, 0.8, 0.6, 0.5, 0.45)]
+    assert bool(task.filter_certifies(torch.as_tensor(np.stack(starts))).all())
+    agent = NominalAgent(task, NominalConfig(controller))
+    records = evaluate(agent, env, len(starts), seed=0, initial_states=lambda i: starts[i]).records
+    assert all(r.safe for r in records), [r.min_safety_margin for r in records]
+    assert min(r.min_safety_margin for r in records) >= task.BACKUP_MARGIN - 1e-9

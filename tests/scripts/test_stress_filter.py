@@ -1,0 +1,76 @@
+"""Smoke tests of scripts/stress_filter.py (tiny budgets, run as a subprocess)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = ROOT / "scripts" / "stress_filter.py"
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), *args], cwd=ROOT, capture_output=True, text=True, timeout=300, check=False
+    )
+
+
+def test_two_workers_run_the_unicycle_cases_and_write_the_table(tmp_path: Path) -> None:
+    proc = _run(
+        "--episodes", "2", "--tasks", "unicycle", "--nominals", "random", "--workers", "2", "--out", str(tmp_path)
+    )
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads((tmp_path / "summary.json").read_text())
+    assert data["config"]["episodes"] == 2 and "--workers 2" in data["command"]
+    cases = data["cases"]
+    assert [(c["method"], c["start_set"]) for c in cases] == [
+        ("random-CBF", "env"),
+        ("random-CBF", "certified"),
+        ("random-CBF", "head_on"),
+    ]
+    assert all(c["episodes"] == 2 and c["unsafe_episodes"] == 0 for c in cases)
+    assert set(cases[0]["fallback_steps"]) == {"backup", "least_violation", "clipped_nominal"}
+    table = (tmp_path / "summary.md").read_text()
+    assert "| unicycle | random-CBF | backup | head_on | 2 | 0 |" in table
+    assert "| unicycle | random-CBF | backup | head_on | 2 | 0 |" in proc.stdout
+    assert not (tmp_path / "unsafe").exists()
+
+
+def test_unsafe_episodes_are_replayed_and_saved(tmp_path: Path) -> None:
+    """An unfiltered agent row (the adversarial controller from the head-on line) fails; its episodes are kept."""
+    proc = _run(
+        "--no-nominal",
+        "--agents",
+        "adversarial",
+        "--agent-episodes",
+        "2",
+        "--agent-start-sets",
+        "head_on",
+        "--tasks",
+        "unicycle",
+        "--records",
+        "--out",
+        str(tmp_path),
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "UNSAFE episodes [0, 1]" in proc.stdout
+    traces = sorted((tmp_path / "unsafe").glob("*.json"))
+    assert [p.name for p in traces] == [
+        "unicycle_adversarial_head_on_ep0.json",
+        "unicycle_adversarial_head_on_ep1.json",
+    ]
+    trace = json.loads(traces[1].read_text())
+    assert trace["episode"] == 1 and not trace["safe"] and min(trace["safety_margin"]) <= 0
+    assert trace["start"][1:] == [0.0, 0.0] and len(trace["actions_nominal"]) == len(trace["states"]) - 1
+    assert len((tmp_path / "records" / "unicycle_adversarial_head_on.jsonl").read_text().splitlines()) == 2
+
+
+def test_bad_options_exit_2_naming_them(tmp_path: Path) -> None:
+    proc = _run("--episodes", "0", "--out", str(tmp_path))
+    assert proc.returncode == 2 and "--episodes" in proc.stderr
+    proc = _run("--nominals", "randon", "--out", str(tmp_path))
+    assert proc.returncode == 2 and "randon" in proc.stderr
+    proc = _run("--tasks", "boat", "--out", str(tmp_path))
+    assert proc.returncode == 2 and "boat" in proc.stderr
