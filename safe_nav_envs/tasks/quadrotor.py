@@ -63,7 +63,8 @@ class QuadrotorRoomTask(TaskModel):
       minus, and the left-wall row has a sign slip too); the autograd
       construction has neither, and the tests check it against the corrected
       closed form.
-    - ``"exact"`` (default): the exact HOCBF of relative degree 2 in ``F``; it
+    - ``"exact"``: the exact HOCBF of relative degree 2 in ``F`` (the profile's
+      ``hocbf_form``, the comparison's ``-HOCBF`` rows); it
       loses authority when ``cos`` (side walls) or ``sin`` (floor, ceiling) of
       ``theta`` vanishes.
     - ``"torque_aware"``: eight barriers, the four of ``"exact"`` (named after
@@ -78,8 +79,8 @@ class QuadrotorRoomTask(TaskModel):
       torque row's ``psi_2`` is its wall's ``"exact"`` condition at the held
       input; other lengths are refused.
 
-    ``"exact"`` is the default because, under the filter, it is much safer than
-    ``"paper"`` when the nominal input pushes at a wall, about as safe (within a
+    Of the explicit forms, ``"exact"`` is the paper-barrier choice because, under
+    the filter, it is much safer than ``"paper"`` when the nominal input pushes at a wall, about as safe (within a
     few episodes in 200) otherwise, infeasible on fewer steps and cheaper per
     call (DECISIONS.md#quadrotor-barrier-form). Neither ``"paper"`` nor
     ``"exact"`` is safe on its own: both conditions act on ``F`` only, so they
@@ -89,7 +90,8 @@ class QuadrotorRoomTask(TaskModel):
     of 0.5-22 %; wall-seeking ones: 42-58 %), with eight conditions per QP
     instead of four and still without a guarantee
     (DECISIONS.md#quadrotor-torque-aware-walls). The paper's MPC nominal,
-    which plans the attitude, is what its 100 % relies on.
+    which plans the attitude, is what its 100 % relies on; the default
+    ``"backup"`` holds for every nominal input (DECISIONS.md#backup-cbf-defaults).
 
     Initial states (``sample_initial_state``): position uniform in the room
     shrunk by ``start_margin``, ``theta = pi/2 + U(-0.3, 0.3)``, a velocity of
