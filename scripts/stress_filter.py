@@ -111,7 +111,12 @@ class StressConfig:
         for name, given, known in (
             ("nominals", self.nominals, {n for c in selected for n in c.NOMINAL_INPUTS}),
             ("start_sets", self.start_sets, {n for c in selected for n in c.START_SETS}),
-            ("agent_start_sets", self.agent_start_sets, {n for c in selected for n in c.START_SETS}),
+            # Agent rows skip the start sets a task lacks: only a name no registered task has is an error.
+            (
+                "agent_start_sets",
+                self.agent_start_sets,
+                {n for p in safe_nav_envs.profiles() for n in p.task_class.START_SETS},
+            ),
         ):
             unknown = sorted(set(given) - known)
             if unknown:
