@@ -126,8 +126,8 @@ def describe(obj: object) -> str:
         # The filter a default argument picks (barrier_form) and its settings: a new default is another run.
         form = getattr(getattr(obj.unwrapped, "task", None), "barrier_form", None)
         text += f" barrier_form={form}" if form is not None else ""
-        flt = getattr(obj, "filter", None)
-        text += f" filter_config={flt.config!r}" if getattr(flt, "config", None) is not None else ""
+        flt_config = getattr(getattr(obj, "filter", None), "config", None)
+        text += f" filter_config={flt_config!r}" if flt_config is not None else ""
     else:
         text = type(obj).__qualname__
         spec = getattr(obj, "spec", None)
