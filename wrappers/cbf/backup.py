@@ -294,9 +294,7 @@ class BackupConditions:
     # --- the implicit barriers (eager torch: the reference and the fallback) -----------------------------------------
     def _euler(self, x: Tensor) -> Iterator[Tensor]:
         """The backup trajectory's states ``x_1 .. x_steps`` (each ``(..., nx)``) from ``x (..., nx)``."""
-        for _ in range(self.backup_set.steps):
-            x = x + control_affine_rate(self.f(x), self.g(x), self.backup_set.controller(x)) * self.backup_set.dt
-            yield x
+        return _euler(self.f, self.g, self.backup_set, x)
 
     def _barriers(self, x0: Tensor) -> Tensor:
         """All implicit barriers ``(..., m)`` (tightened) of states ``(..., nx)``: one Euler rollout."""
@@ -498,14 +496,20 @@ def trajectory_lowest(f: Dynamics, g: Dynamics, backup_set: BackupSet, x: Tensor
     wanted (a task's start distribution); :meth:`BackupConditions.lowest` is the same, compiled.
     """
     bs = backup_set
-
     with torch.no_grad():
         low = _as_rows(bs.safety, x).min(-1).values
-        for _ in range(bs.steps):
-            x = x + control_affine_rate(f(x), g(x), bs.controller(x)) * bs.dt
-            low = torch.minimum(low, _as_rows(bs.safety, x).min(-1).values)
-        low = torch.minimum(low, _as_rows(bs.terminal, x).min(-1).values)
+        last = x
+        for last in _euler(f, g, bs, x):
+            low = torch.minimum(low, _as_rows(bs.safety, last).min(-1).values)
+        low = torch.minimum(low, _as_rows(bs.terminal, last).min(-1).values)
     return low - bs.margin
+
+
+def _euler(f: Dynamics, g: Dynamics, bs: BackupSet, x: Tensor) -> Iterator[Tensor]:
+    """The Euler backup trajectory ``x_1 .. x_steps`` (each ``(..., nx)``) from ``x (..., nx)`` (eager)."""
+    for _ in range(bs.steps):
+        x = x + control_affine_rate(f(x), g(x), bs.controller(x)) * bs.dt
+        yield x
 
 
 def _as_rows(fn: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
