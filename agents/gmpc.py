@@ -35,8 +35,10 @@ from torch import Tensor
 from agents.lbfgs import LBFGSState, lbfgs_init, lbfgs_iteration
 from agents.planning import (
     PenalisedCost,
+    PenaltyOn,
     action_box,
     check_count,
+    check_penalty_on,
     compile_solver,
     num_threads,
     shift_plan,
@@ -57,6 +59,13 @@ class GMPCConfig:
             task default of :func:`agents.planning.default_penalty`.
         penalty_margin: ``delta`` of the soft safety penalty; ``None`` takes the
             task default.
+        penalty_on: What the soft penalty is on: ``"safety"``, ``l(x)`` as in Problem 4
+            (default), or ``"backup"``, the task's backup certificate
+            ``TaskModel.backup_margin`` (the filter-aware penalty: plans stay where the
+            default backup-set filter certifies the state, so the filter rarely bends them;
+            the unicycle's GMPC-CBF uses it, DECISIONS.md#filter-aware-penalty). ``"backup"``
+            needs a task with a backup controller and costs a backup rollout per
+            predicted state.
         max_iterations: L-BFGS iteration budget per control step.
         history: L-BFGS memory (number of curvature pairs).
         tol_grad: A problem is converged when its gradient max norm (w.r.t.
@@ -102,6 +111,7 @@ class GMPCConfig:
     horizon: int = 20
     penalty_weight: float | None = None
     penalty_margin: float | None = None
+    penalty_on: PenaltyOn = "safety"
     max_iterations: int = 20
     history: int = 8
     tol_grad: float = 1e-4
@@ -118,6 +128,7 @@ class GMPCConfig:
     dtype: torch.dtype = torch.float64
 
     def __post_init__(self) -> None:
+        check_penalty_on(None, self.penalty_on)
         check_count("horizon", self.horizon, 1)
         check_count("max_iterations", self.max_iterations, 0)
         check_count("history", self.history, 1)
@@ -176,7 +187,7 @@ class GMPC:
         self.task = task
         self.config = GMPCConfig() if config is None else config
         cfg = self.config
-        self.cost = PenalisedCost.for_task(task, cfg.penalty_weight, cfg.penalty_margin)
+        self.cost = PenalisedCost.for_task(task, cfg.penalty_weight, cfg.penalty_margin, cfg.penalty_on)
         low, high = action_box(task, cfg.dtype)
         self._low, self._high = low, high
         self._mid = (high + low) / 2

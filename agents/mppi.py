@@ -29,8 +29,10 @@ from torch import Tensor
 
 from agents.planning import (
     PenalisedCost,
+    PenaltyOn,
     action_box,
     check_count,
+    check_penalty_on,
     compile_solver,
     num_threads,
     shift_plan,
@@ -66,6 +68,13 @@ class MPPIConfig:
         iterations: MPPI updates per control step (the standard is 1).
         penalty_weight: ``lambda`` of the soft safety penalty (``None``: task default).
         penalty_margin: ``delta`` of the soft safety penalty (``None``: task default).
+        penalty_on: What the soft penalty is on: ``"safety"``, ``l(x)`` as in Problem 4
+            (default), or ``"backup"``, the task's backup certificate
+            ``TaskModel.backup_margin`` (the filter-aware penalty: plans stay where the
+            default backup-set filter certifies the state, so the filter rarely bends them;
+            the unicycle's GMPC-CBF uses it, DECISIONS.md#filter-aware-penalty). ``"backup"``
+            needs a task with a backup controller and costs a backup rollout per
+            predicted state.
         seed: Seed of the noise generator until ``reset`` is given one.
         compile: Compile the rollout, scoring and averaging with ``torch.compile``
             (the noise is drawn eagerly from the generator, so seeding is
@@ -85,12 +94,14 @@ class MPPIConfig:
     iterations: int = 1
     penalty_weight: float | None = None
     penalty_margin: float | None = None
+    penalty_on: PenaltyOn = "safety"
     seed: int = 0
     compile: bool = False
     num_threads: int | None = 1
     dtype: torch.dtype = torch.float64
 
     def __post_init__(self) -> None:
+        check_penalty_on(None, self.penalty_on)
         check_count("horizon", self.horizon, 1)
         check_count("samples", self.samples, 1)
         check_count("iterations", self.iterations, 1)
@@ -144,7 +155,7 @@ class MPPI:
         self.task = task
         self.config = MPPIConfig() if config is None else config
         cfg = self.config
-        self.cost = PenalisedCost.for_task(task, cfg.penalty_weight, cfg.penalty_margin)
+        self.cost = PenalisedCost.for_task(task, cfg.penalty_weight, cfg.penalty_margin, cfg.penalty_on)
         low, high = action_box(task, cfg.dtype)
         self._low, self._high = low, high
         self._mid = (high + low) / 2

@@ -13,6 +13,13 @@ open; this is the choice made here)::
               + lambda * sum_{k=1}^{H} max(0, delta - l(x_k))
               + phi(x_H)
 
+With ``penalty_on="backup"`` (the filter-aware penalty) ``l`` is replaced by the
+task's backup certificate ``TaskModel.backup_margin`` (the lowest tightened
+safety value along the backup trajectory from ``x_k``, >= 0 exactly where the
+default backup-set filter certifies ``x_k``): the planner then keeps its plan
+where the filter will let it go, instead of planning a path the filter bends
+away (DECISIONS.md#filter-aware-penalty).
+
 The running cost is charged on the states the inputs act from (``x_0`` is
 fixed, so ``r(x_0, u_0)`` only matters if ``r`` depends on ``u``), the safety
 penalty on every *predicted* state including the last one (the penalty of the
@@ -28,7 +35,7 @@ import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, TypeVar, cast
+from typing import Any, Literal, TypeVar, cast
 
 import torch
 from torch import Tensor
@@ -38,8 +45,10 @@ from safe_nav_envs.tasks.base import TaskModel
 
 __all__ = [
     "PenalisedCost",
+    "PenaltyOn",
     "action_box",
     "check_count",
+    "check_penalty_on",
     "compile_solver",
     "default_penalty",
     "num_threads",
@@ -53,6 +62,10 @@ _F = TypeVar("_F", bound=Callable[..., Any])
 
 #: ``(lambda, delta)`` of a task without a profile: the :class:`TaskProfile` defaults.
 _UNREGISTERED_PENALTY = (TaskProfile.penalty_weight, TaskProfile.penalty_margin)
+
+#: What the soft penalty of Problem 4 is on: ``l(x)`` (the paper) or the backup certificate.
+PenaltyOn = Literal["safety", "backup"]
+_PENALTY_ON = ("safety", "backup")
 
 #: Compiled variants allowed per code object while a planner compiles (dynamo's default: 8).
 _RECOMPILE_LIMIT = 1024
@@ -79,27 +92,39 @@ class PenalisedCost:
     Attributes:
         task: The task model (dynamics, costs, safety).
         weight: ``lambda >= 0``, the penalty weight.
-        penalty_margin: ``delta``, the value of ``l(x)`` below which the penalty starts.
+        penalty_margin: ``delta``, the value of the penalised function below which the penalty starts.
+        penalty_on: The penalised function: ``"safety"``, ``l(x)`` (Problem 4), or ``"backup"``,
+            the task's backup certificate ``backup_margin(x)`` (the filter-aware penalty).
+
+    Raises:
+        ValueError: a negative or non-finite ``weight``, a non-finite ``penalty_margin``, an
+            unknown ``penalty_on``, or ``"backup"`` for a task without a backup controller.
     """
 
     task: TaskModel
     weight: float
     penalty_margin: float
+    penalty_on: PenaltyOn = "safety"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.weight) and self.weight >= 0):
             raise ValueError(f"penalty weight lambda must be finite and >= 0, got {self.weight!r}")
         if not math.isfinite(self.penalty_margin):
             raise ValueError(f"penalty_margin delta must be finite, got {self.penalty_margin!r}")
+        check_penalty_on(self.task, self.penalty_on)
 
     @classmethod
     def for_task(
-        cls, task: TaskModel, weight: float | None = None, penalty_margin: float | None = None
+        cls,
+        task: TaskModel,
+        weight: float | None = None,
+        penalty_margin: float | None = None,
+        penalty_on: PenaltyOn = "safety",
     ) -> PenalisedCost:
         """Build the cost with ``default_penalty(task)`` filling any ``None``."""
         w0, m0 = default_penalty(task)
         delta = m0 if penalty_margin is None else float(penalty_margin)
-        return cls(task, w0 if weight is None else float(weight), delta)
+        return cls(task, w0 if weight is None else float(weight), delta, penalty_on)
 
     def __call__(self, x0: Tensor, U: Tensor) -> tuple[Tensor, Tensor]:
         """Cost and predicted trajectory of plans ``U``.
@@ -112,7 +137,15 @@ class PenalisedCost:
             ``(cost (...), X (..., H+1, nx))``.
         """
         X = rollout(self.task, x0, U)
-        return penalised_cost(self.task, X, U, self.weight, self.penalty_margin), X
+        return penalised_cost(self.task, X, U, self.weight, self.penalty_margin, self.penalty_on), X
+
+
+def check_penalty_on(task: TaskModel | None, penalty_on: object) -> None:
+    """Raise ``ValueError`` unless ``penalty_on`` is a known choice that ``task`` (if given) supports."""
+    if penalty_on not in _PENALTY_ON:
+        raise ValueError(f"penalty_on must be one of {_PENALTY_ON}, got {penalty_on!r}")
+    if penalty_on == "backup" and task is not None and not hasattr(task, "BACKUP_STEPS"):
+        raise ValueError(f"penalty_on='backup' needs a task with a backup controller; {type(task).__name__} has none")
 
 
 def rollout(task: TaskModel, x0: Tensor, U: Tensor) -> Tensor:
@@ -134,7 +167,9 @@ def rollout(task: TaskModel, x0: Tensor, U: Tensor) -> Tensor:
     return torch.stack(states, dim=-2)
 
 
-def penalised_cost(task: TaskModel, X: Tensor, U: Tensor, weight: float, penalty_margin: float) -> Tensor:
+def penalised_cost(
+    task: TaskModel, X: Tensor, U: Tensor, weight: float, penalty_margin: float, penalty_on: PenaltyOn = "safety"
+) -> Tensor:
     """Problem 4's cost of a rolled-out plan (indexing in the module docstring).
 
     Args:
@@ -143,12 +178,15 @@ def penalised_cost(task: TaskModel, X: Tensor, U: Tensor, weight: float, penalty
         U: Inputs ``(..., H, nu)``.
         weight: ``lambda``.
         penalty_margin: ``delta``.
+        penalty_on: ``"safety"`` (``l``) or ``"backup"`` (``task.backup_margin``).
 
     Returns:
         Cost ``(...)``.
     """
     running = task.running_cost(X[..., :-1, :], U).sum(-1)
-    penalty = torch.relu(penalty_margin - task.safety(X[..., 1:, :])).sum(-1)
+    predicted = X[..., 1:, :]
+    value = task.backup_margin(predicted) if penalty_on == "backup" else task.safety(predicted)
+    penalty = torch.relu(penalty_margin - value).sum(-1)
     return running + weight * penalty + task.terminal_cost(X[..., -1, :])
 
 

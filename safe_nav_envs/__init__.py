@@ -35,9 +35,14 @@ register_task(
         # DECISIONS.md#penalty-defaults
         penalty_weight=10.0,
         penalty_margin=0.02,
-        # DECISIONS.md#gmpc-cbf-unicycle-penalty: under the filter a weak penalty is cheaper.
-        # GMPC-HOCBF takes this entry too (a -HOCBF row uses its -CBF twin's overrides).
-        method_overrides={"GMPC-CBF": {"penalty_weight": 0.5}},
+        # DECISIONS.md#filter-aware-penalty: under the backup-set filter GMPC penalises the filter's
+        # own certificate (it then reaches the goal from exact head-on starts). GMPC-HOCBF keeps the
+        # paper's penalty on l(x), weak under the filter (DECISIONS.md#gmpc-cbf-unicycle-penalty); its
+        # own entry goes on top of the GMPC-CBF one (a -HOCBF row starts from its -CBF twin's).
+        method_overrides={
+            "GMPC-CBF": {"penalty_on": "backup"},
+            "GMPC-HOCBF": {"penalty_on": "safety", "penalty_weight": 0.5},
+        },
         # The -HOCBF rows: eq. 9.
         hocbf_form="paper",
         title="unicycle",

@@ -85,9 +85,10 @@ class Method:
     def overrides_name(self) -> str:
         """The first ``method_overrides`` key of this method: a ``-HOCBF`` method's ``-CBF`` twin, else ``name``.
 
-        Both are the same tuned agent under another filter (the unicycle's
-        ``"GMPC-CBF"`` penalty applies to ``GMPC-HOCBF`` too); an entry under the
-        ``-HOCBF`` name itself goes on top (:func:`build`).
+        Both are the same tuned agent under another filter; an entry under the
+        ``-HOCBF`` name itself goes on top (:func:`build`; the unicycle's
+        ``GMPC-HOCBF`` has one: the paper's penalty on ``l(x)``, not GMPC-CBF's
+        filter-aware one).
         """
         return self.name[: -len(_HOCBF)] + _CBF if self.paper_barriers else self.name
 

@@ -9,6 +9,7 @@ distribution. Everything is batch first (states ``(..., nx)``, inputs
 
 from __future__ import annotations
 
+import functools
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
@@ -254,13 +255,32 @@ class TaskModel(ABC):
         """
         return self.make_backup_set() if self.barrier_form == "backup" else None
 
+    def backup_margin(self, x: Tensor) -> Tensor:
+        """The backup certificate of states ``x (..., nx)``: ``(...)``, ``>= 0`` where :meth:`certified`.
+
+        The lowest tightened value (``l - BACKUP_MARGIN`` at every step of the Euler backup
+        trajectory, ``h_S - BACKUP_MARGIN`` at its end; :func:`wrappers.cbf.backup.trajectory_lowest`),
+        differentiable by autograd: the planners' filter-aware penalty
+        (``penalty_on="backup"``) is a soft penalty on it. Whatever ``barrier_form`` is.
+
+        Raises:
+            NotImplementedError: the task has no backup controller.
+        """
+        return trajectory_lowest(self.f, self.g, self._backup, x)
+
+    @functools.cached_property
+    def _backup(self) -> BackupSet:
+        # Built once: the planners call backup_margin inside every cost evaluation (and compiled graphs).
+        return self.make_backup_set()
+
     def certified(self, x: Tensor) -> Tensor:
         """Whether the backup trajectory from ``x (..., nx)`` is safe and ends in the backup set: bool ``(...)``.
 
         The set the backup-set filter keeps invariant; the start distributions are cut to it.
         """
         x = torch.as_tensor(x, dtype=torch.float64)
-        return trajectory_lowest(self.f, self.g, self.make_backup_set(), x) >= 0.0
+        with torch.no_grad():
+            return self.backup_margin(x) >= 0.0
 
     def filter_certifies(self, x: Tensor) -> Tensor:
         """Whether the filter of the selected ``barrier_form`` holds from ``x (..., nx)``: bool ``(...)``.

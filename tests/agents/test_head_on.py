@@ -38,6 +38,18 @@ def test_head_on_starts_stay_out_of_the_obstacle(method: str) -> None:
         assert low > 0.0, (method, x0, low)
 
 
+def test_gmpc_cbf_reaches_the_goal_from_exactly_head_on() -> None:
+    """Issue 12's bar: from (-0.8, 0, 0) GMPC-CBF (the comparison's settings) still reaches the goal region.
+
+    Its filter-aware penalty (``penalty_on="backup"``) plans the pass the backup's left turn
+    allows; with the paper's penalty on ``l`` the filter bends the plan and the closest approach
+    was 0.11-0.13 m (DECISIONS.md#filter-aware-penalty).
+    """
+    low, near = _closest_approach("GMPC-CBF", (-0.8, 0.0, 0.0))
+    assert low > 0.0
+    assert near < get_profile("unicycle").goal_radius, near
+
+
 def test_straight_nominal_is_turned_away_head_on() -> None:
     """The nominal that drives straight (zero turn rate), through the wrapper."""
     import gymnasium as gym

@@ -96,3 +96,50 @@ def test_many_compiled_planners_in_one_process(lq_task, monkeypatch: pytest.Monk
         mppi.reset(seed=0)
         assert bool(torch.isfinite(gmpc.plan(x)).all())
         assert bool(torch.isfinite(mppi.plan(x)).all())
+
+
+def _backup_margin_by_hand(x: np.ndarray) -> float:
+    """The unicycle's backup certificate of one state, written out: Euler left turn, 8 steps."""
+    v, dt, w, r, tight = 1.0, 0.05, 4.0, 0.2, 0.01
+    px, py, th = x
+    low = np.hypot(px, py) - r
+    for _ in range(8):
+        px, py, th = px + dt * v * np.cos(th), py + dt * v * np.sin(th), th + dt * w
+        low = min(low, np.hypot(px, py) - r)
+    rho = v * dt / (2 * np.sin(w * dt / 2))
+    centre = (px - rho * np.sin(th - w * dt / 2), py + rho * np.cos(th - w * dt / 2))
+    return min(low, np.hypot(*centre) - rho - r) - tight
+
+
+def test_backup_penalty_by_hand() -> None:
+    """penalty_on="backup": the penalty is on the backup certificate of every predicted state."""
+    task = UnicycleTask()
+    cost = PenalisedCost(task, weight=3.0, penalty_margin=0.02, penalty_on="backup")
+    x0 = torch.tensor([-0.6, 0.0, 0.0], dtype=torch.float64)
+    U = torch.zeros(4, 1, dtype=torch.float64)
+    value, X = cost(x0, U)
+    running = sum(abs(-0.6 + 0.05 * k - 0.5) for k in range(4))
+    margins = [_backup_margin_by_hand(X[k].numpy()) for k in range(1, 5)]
+    assert min(margins) < 0.02 < max(margins)  # the penalty is active on part of the plan
+    penalty = sum(max(0.0, 0.02 - m) for m in margins)
+    assert value.item() == pytest.approx(running + 3.0 * penalty, rel=1e-10)
+    # The same certificate decides certification; it is differentiable.
+    xs = torch.tensor([[-0.6, 0.0, 0.0], [-0.3, 0.3, 0.5], [-0.45, 0.0, 0.0]], dtype=torch.float64, requires_grad=True)
+    margin = task.backup_margin(xs)
+    assert margin.detach().numpy() == pytest.approx([_backup_margin_by_hand(x) for x in xs.detach().numpy()], abs=1e-12)
+    assert torch.equal(task.certified(xs.detach()), margin.detach() >= 0)
+    (grad,) = torch.autograd.grad(margin.sum(), xs)
+    assert torch.isfinite(grad).all() and grad.abs().sum() > 0
+
+
+def test_penalty_on_validation(lq_task) -> None:
+    with pytest.raises(ValueError, match="penalty_on must be one of"):
+        PenalisedCost(UnicycleTask(), weight=1.0, penalty_margin=0.1, penalty_on="obstacle")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="backup controller"):
+        PenalisedCost(lq_task, weight=1.0, penalty_margin=0.1, penalty_on="backup")
+    from agents.gmpc import GMPCConfig
+    from agents.mppi import MPPIConfig
+
+    for cls in (GMPCConfig, MPPIConfig):
+        with pytest.raises(ValueError, match="penalty_on"):
+            cls(penalty_on="l")  # type: ignore[arg-type]

@@ -428,7 +428,8 @@ class BackupConditions:
             with np.errstate(all="ignore"):
                 low = self._kernel.lowest(x, bs.steps, bs.margin)
         else:
-            low = trajectory_lowest(self.f, self.g, bs, torch.as_tensor(x)).numpy()
+            with torch.no_grad():
+                low = trajectory_lowest(self.f, self.g, bs, torch.as_tensor(x)).numpy()
         return np.where(np.isfinite(low), low, -math.inf)
 
     def certified(self, x: np.ndarray) -> np.ndarray:
@@ -492,16 +493,17 @@ def trajectory_lowest(f: Dynamics, g: Dynamics, backup_set: BackupSet, x: Tensor
     """Eager torch: the lowest tightened value on the backup trajectory of states ``x (..., nx)`` -> ``(...)``.
 
     The minimum of every ``l(x_k) - margin`` (``k = 0 .. steps``) and of ``h_S(x_steps) - margin``
-    (every row of both): ``>= 0`` where ``x`` is certified. Used where no compiled kernel is
-    wanted (a task's start distribution); :meth:`BackupConditions.lowest` is the same, compiled.
+    (every row of both): ``>= 0`` where ``x`` is certified. Differentiable by torch autograd
+    (a planner's filter-aware penalty, ``PenalisedCost(penalty_on="backup")``, descends it); call
+    it under ``torch.no_grad()`` where no gradient is wanted. Used where no compiled kernel is
+    wanted; :meth:`BackupConditions.lowest` is the same, compiled.
     """
     bs = backup_set
-    with torch.no_grad():
-        low = _as_rows(bs.safety, x).min(-1).values
-        last = x
-        for last in _euler(f, g, bs, x):
-            low = torch.minimum(low, _as_rows(bs.safety, last).min(-1).values)
-        low = torch.minimum(low, _as_rows(bs.terminal, last).min(-1).values)
+    low = _as_rows(bs.safety, x).min(-1).values
+    last = x
+    for last in _euler(f, g, bs, x):
+        low = torch.minimum(low, _as_rows(bs.safety, last).min(-1).values)
+    low = torch.minimum(low, _as_rows(bs.terminal, last).min(-1).values)
     return low - bs.margin
 
 

@@ -38,12 +38,19 @@ def _penalty(method: str, env_id: str, **overrides: float) -> tuple[float | None
 OVERRIDES = [(p.id, name) for p in safe_nav_envs.profiles() for name in p.method_overrides]
 
 
+def _penalty_on(method: str, env_id: str) -> tuple[str, str]:
+    agent, env = build(parse_method(method), env_id)
+    env.close()
+    return agent.config.penalty_on, agent.cost.penalty_on  # type: ignore[attr-defined]
+
+
 def test_tuned_settings_reach_their_method_only() -> None:
-    tuned = safe_nav_envs.get_profile(UNICYCLE).method_overrides["GMPC-CBF"]["penalty_weight"]
-    assert _penalty("GMPC-CBF", UNICYCLE) == (tuned, tuned)
-    # The same planner unfiltered, and the other task, keep the task default.
-    weight, used = _penalty("GMPC", UNICYCLE)
-    assert weight is None and used != tuned
+    tuned = safe_nav_envs.get_profile(UNICYCLE).method_overrides["GMPC-CBF"]["penalty_on"]
+    assert tuned == "backup"
+    assert _penalty_on("GMPC-CBF", UNICYCLE) == (tuned, tuned)
+    # The same planner unfiltered, and the other task, keep the default penalty on l(x).
+    assert _penalty_on("GMPC", UNICYCLE) == ("safety", "safety")
+    assert _penalty_on("GMPC-CBF", QUADROTOR) == ("safety", "safety")
     assert _penalty("GMPC-CBF", QUADROTOR)[0] is None
 
 
@@ -176,12 +183,17 @@ def test_run_comparison_leaves_explicit_hocbf_rows_out_where_the_task_has_none(t
 
 def test_hocbf_rows_take_their_cbf_twins_overrides_then_their_own() -> None:
     unicycle = safe_nav_envs.get_profile(UNICYCLE)
-    tuned = unicycle.method_overrides["GMPC-CBF"]["penalty_weight"]
-    assert "GMPC-HOCBF" not in unicycle.method_overrides
-    assert _penalty("GMPC-HOCBF", UNICYCLE) == (tuned, tuned)
+    # The shipped unicycle GMPC-HOCBF keeps the paper's penalty on l(x), with its own weight.
+    assert _penalty_on("GMPC-HOCBF", UNICYCLE) == ("safety", "safety")
+    assert _penalty("GMPC-HOCBF", UNICYCLE) == (0.5, 0.5)
     assert _penalty("GMPC-HOCBF", QUADROTOR)[0] is None
     assert _penalty("GMPC-HOCBF", UNICYCLE, penalty_weight=3.0) == (3.0, 3.0)
-    # An entry under the -HOCBF name goes on top of the twin's.
+    # Without an entry of its own a -HOCBF row runs its twin's; an entry under its name goes on top.
+    twin = {"GMPC-CBF": {"penalty_weight": 0.5, "penalty_margin": 0.05}}
+    twin_only = dataclasses.replace(unicycle, method_overrides=twin)
+    agent, env = build(parse_method("GMPC-HOCBF"), twin_only)
+    env.close()
+    assert (agent.config.penalty_weight, agent.config.penalty_margin) == (0.5, 0.05)  # type: ignore[attr-defined]
     own = dataclasses.replace(
         unicycle,
         method_overrides={
