@@ -18,6 +18,11 @@ __all__ = ["SafeNavEnv"]
 _OPTION_KEYS = frozenset({"initial_state", "goal"})
 
 
+def _scalars(info: dict[str, np.ndarray]) -> dict[str, Any]:
+    """An unbatched :meth:`SafeNavEnv._batch_info` as the single env returns it: Python scalars, a state copy."""
+    return {k: v.copy() if k == "state" else v.item() for k, v in info.items()}
+
+
 class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
     """One task model stepped one state at a time, numpy at the boundary.
 
@@ -49,7 +54,7 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         self.collision_penalty = float(collision_penalty)
         self.render_mode = render_mode
         obs_high = obs_high.astype(np.float32)
-        self.observation_space = spaces.Box(-obs_high, obs_high, dtype=np.float32)
+        self.observation_space: spaces.Box = spaces.Box(-obs_high, obs_high, dtype=np.float32)
         self.action_space: spaces.Box = spaces.Box(
             task.u_low.numpy().astype(np.float32), task.u_high.numpy().astype(np.float32), dtype=np.float32
         )
@@ -69,38 +74,23 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         if "goal" in options:
             self.task.set_goal(options["goal"])
         if "initial_state" in options:
-            state = self.task.validate_state(options["initial_state"])
-            state = self.task.wrap_angles(torch.as_tensor(state)).numpy()
-            if not self.observation_space.contains(state.astype(np.float32)):
-                raise ValueError(f"initial_state {state.tolist()} lies outside the observation space")
+            state = self._checked_start(options["initial_state"])
         else:
-            state = self.task.wrap_angles(torch.as_tensor(self.task.sample_initial_state(self.np_random))).numpy()
+            state = self._draw_start(self.np_random)
         self._state = state
         self._trajectory = [state.copy()]
         if self.render_mode == "human":
             self.render()
-        return self._obs(), self._info(self._safety_margin(state), clipped=False)
+        return self._obs(), _scalars(self._batch_info(state, np.zeros((), dtype=bool)))
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         u = self._check_action(action)
-        clipped_u = np.clip(u, self.task.u_low.numpy(), self.task.u_high.numpy())
-        # Flag against the float32 box the agent sees, whose ends may lie a rounding error outside the model's.
-        clipped = bool(np.any(u < self.action_space.low) or np.any(u > self.action_space.high))
-        x = torch.as_tensor(self._state)
-        ut = torch.as_tensor(clipped_u)
-        cost = float(self.task.running_cost(x, ut)) * self.task.dt
-        self._state = self.task.wrap_angles(self.task.step(x, ut)).numpy()
-        self._trajectory.append(self._state.copy())
-        info = self._info(self._safety_margin(self._state), clipped)
-        collided = info["unsafe"]
-        reward = -cost - (self.collision_penalty if collided else 0.0)
-        terminated = collided and self.terminate_on_collision
-        out_of_bounds = not self.observation_space.contains(self._obs())
-        info["out_of_bounds"] = out_of_bounds
-        info["step_cost"] = cost
+        state, reward, terminated, out_of_bounds, info = self._batch_step(self._state, u)
+        self._state = state
+        self._trajectory.append(state.copy())
         if self.render_mode == "human":
             self.render()
-        return self._obs(), reward, terminated, out_of_bounds and not terminated, info
+        return self._obs(), float(reward), bool(terminated), bool(out_of_bounds and not terminated), _scalars(info)
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
@@ -117,37 +107,95 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
             self._renderer.close()
             self._renderer = None
 
-    # --- helpers ------------------------------------------------------------
-    def _check_action(self, action: Any) -> np.ndarray:
+    # --- the batch-first core, shared with SafeNavVectorEnv -------------------
+    # Every function below takes states (..., nx) and actions (..., nu) for any batch shape:
+    # the single env calls them with batch shape (), the vector env with (N,), so both step,
+    # reward, flag and start exactly alike (no second copy of the logic).
+    def _check_action(self, action: Any, batch: tuple[int, ...] = ()) -> np.ndarray:
+        """``action`` as float64 ``(*batch, nu)``; ``ValueError`` naming a wrong shape (or, unbatched, a NaN/inf).
+
+        A task with one input also accepts shape ``batch`` (a scalar for the single env).
+        The vector env checks finiteness itself, on the envs it steps.
+        """
         u = np.asarray(action, dtype=np.float64)
-        if u.shape == () and self.task.nu == 1:
-            u = u.reshape(1)
-        if u.shape != (self.task.nu,):
-            raise ValueError(f"action must have shape ({self.task.nu},), got {u.shape}")
-        if not np.all(np.isfinite(u)):
+        want = (*batch, self.task.nu)
+        if u.shape == batch and self.task.nu == 1:
+            u = u.reshape(want)
+        if u.shape != want:
+            raise ValueError(f"action must have shape {want}, got {u.shape}")
+        if not batch and not np.all(np.isfinite(u)):
             raise ValueError(f"action must be finite, got {u.tolist()}")
         return u
 
-    def _safety_margin(self, state: np.ndarray) -> float:
-        """``l(x)`` of ``state``: > 0 safe, <= 0 in the failure set."""
-        return float(self.task.safety(torch.as_tensor(state)))
+    def _batch_step(
+        self, states: np.ndarray, u: np.ndarray, goal_task: TaskModel | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """One Euler step of ``states (..., nx)`` under checked, finite ``u (..., nu)``.
+
+        Args:
+            states: The states before the step, float64.
+            u: The actions, clipped here into the input box (and flagged).
+            goal_task: The task whose ``running_cost`` and ``distance_to_goal`` to use
+                (default ``self.task``; the vector env passes a view with per-env goals).
+
+        Returns:
+            ``(next_states, reward, collided_and_terminating, out_of_bounds, info)``, each
+            with the batch shape; ``info`` holds the keys of the Info section, as arrays.
+        """
+        task = self.task
+        clipped_u = np.clip(u, task.u_low.numpy(), task.u_high.numpy())
+        # Flag against the float32 box the agent sees, whose ends may lie a rounding error outside the model's.
+        clipped = np.any((u < self.action_space.low) | (u > self.action_space.high), axis=-1)
+        x = torch.as_tensor(states)
+        ut = torch.as_tensor(clipped_u)
+        cost = (task if goal_task is None else goal_task).running_cost(x, ut).numpy() * task.dt
+        next_states = task.wrap_angles(task.step(x, ut)).numpy()
+        info = self._batch_info(next_states, clipped, goal_task)
+        unsafe = info["unsafe"]
+        reward = -cost - np.where(unsafe, self.collision_penalty, 0.0)
+        terminated = unsafe & self.terminate_on_collision
+        obs = next_states.astype(np.float32)
+        # observation_space.contains, row by row.
+        space = self.observation_space
+        out_of_bounds = ~np.all((obs >= space.low) & (obs <= space.high), axis=-1)
+        info["out_of_bounds"] = out_of_bounds
+        info["step_cost"] = cost
+        return next_states, reward, terminated, out_of_bounds, info
+
+    def _batch_info(
+        self, states: np.ndarray, clipped: np.ndarray, goal_task: TaskModel | None = None
+    ) -> dict[str, np.ndarray]:
+        """The keys every reset and step returns (the env docstrings' Info section), as arrays of the batch shape."""
+        x = torch.as_tensor(states)
+        safety_margin = self.task.safety(x).numpy()
+        unsafe = safety_margin <= 0.0
+        return {
+            "state": states.copy(),
+            "unsafe": unsafe,
+            # The same indicator as a float: safety-gymnasium's convention, which CMDP/Lagrangian code reads.
+            "cost": np.where(unsafe, 1.0, 0.0),
+            "safety_margin": safety_margin,
+            "distance_to_goal": (self.task if goal_task is None else goal_task).distance_to_goal(x).numpy(),
+            "action_clipped": clipped,
+        }
+
+    def _as_start(self, state: np.ndarray) -> np.ndarray:
+        """A start ``(nx,)`` as the env holds it: angles wrapped."""
+        return self.task.wrap_angles(torch.as_tensor(state)).numpy()
+
+    def _draw_start(self, rng: np.random.Generator) -> np.ndarray:
+        """One start ``(nx,)`` of the task's start distribution, drawn from ``rng``."""
+        return self._as_start(self.task.sample_initial_state(rng))
+
+    def _checked_start(self, value: Any) -> np.ndarray:
+        """A user's ``initial_state`` ``(nx,)``, validated, angles wrapped; ``ValueError`` if outside the box."""
+        state = self._as_start(self.task.validate_state(value))
+        if not self.observation_space.contains(state.astype(np.float32)):
+            raise ValueError(f"initial_state {state.tolist()} lies outside the observation space")
+        return state
 
     def _obs(self) -> np.ndarray:
         return self._state.astype(np.float32)
-
-    def _info(self, safety_margin: float, clipped: bool) -> dict[str, Any]:
-        """The keys every reset and step returns (the env docstrings' Info section)."""
-        x = torch.as_tensor(self._state)
-        unsafe = safety_margin <= 0.0
-        return {
-            "state": self._state.copy(),
-            "unsafe": unsafe,
-            # The same indicator as a float: safety-gymnasium's convention, which CMDP/Lagrangian code reads.
-            "cost": 1.0 if unsafe else 0.0,
-            "safety_margin": safety_margin,
-            "distance_to_goal": float(self.task.distance_to_goal(x)),
-            "action_clipped": clipped,
-        }
 
     def draw_scene(self, ax: Any, trajectory: np.ndarray) -> None:
         """Draw the scene, the trajectory ``(T, nx)`` and the vehicle at its end on a matplotlib ``ax``."""

@@ -54,7 +54,9 @@ class TaskModel(ABC):
 
     Subclasses set ``nx``, ``nu``, ``dt``, the input box and the goal, and
     implement ``f``, ``g``, ``running_cost``, ``constraints``, ``barriers`` and
-    ``sample_initial_state``; ``certified_box`` (for the ``"certified"`` start set
+    ``sample_initial_state`` (or, for a rejection sampler, the pair ``initial_candidate``
+    and ``initial_accepted``, which lets the vector env test many envs' candidates in one
+    call); ``certified_box`` (for the ``"certified"`` start set
     of the stress suite) and ``make_backup_set`` (for the backup-set filter) are optional.
 
     Attributes:
@@ -121,9 +123,17 @@ class TaskModel(ABC):
             ValueError: a wrong shape, a non-finite entry, or a goal the task rejects
                 (:meth:`check_goal`, e.g. inside an obstacle).
         """
+        self.goal = self.validate_goal(goal)
+
+    def validate_goal(self, goal: Sequence[float] | np.ndarray | Tensor) -> Tensor:
+        """``goal (goal_dim,)`` checked as :meth:`set_goal` checks it, as a float64 tensor, without moving the goal.
+
+        Raises:
+            ValueError: as :meth:`set_goal`.
+        """
         new = torch.as_tensor(check_finite_vector("goal", goal, self.goal_dim))
         self.check_goal(new)
-        self.goal = new
+        return new
 
     def check_goal(self, goal: Tensor) -> None:
         """Raise ``ValueError`` if ``goal (goal_dim,)`` is not a valid goal; every finite goal is, by default."""
@@ -336,9 +346,76 @@ class TaskModel(ABC):
         return corners[value.argmin(-1)]
 
     # --- starts -------------------------------------------------------------
-    @abstractmethod
     def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
-        """Draw one start ``(nx,)`` float64 from the task's documented distribution."""
+        """Draw one start ``(nx,)`` float64 from the task's documented distribution.
+
+        A task overrides either this method or the pair :meth:`initial_candidate` and
+        :meth:`initial_accepted`; the default is rejection sampling with the pair: candidates
+        from ``rng`` one at a time until one is accepted. The pair lets the vector env
+        (``safe_nav_envs.envs.vector``) test the candidates of many envs in one batched call
+        while drawing exactly the same starts from each env's generator.
+
+        Raises:
+            NotImplementedError: the task defines neither.
+        """
+        while True:
+            x = self.initial_candidate(rng)
+            if bool(self.initial_accepted(torch.as_tensor(x))):
+                return x
+
+    def initial_candidate(self, rng: np.random.Generator) -> np.ndarray:
+        """One candidate start ``(nx,)`` float64 of the rejection sampler :meth:`sample_initial_state`.
+
+        Raises:
+            NotImplementedError: the task overrides :meth:`sample_initial_state` instead.
+        """
+        del rng
+        raise NotImplementedError(
+            f"{type(self).__name__} must define sample_initial_state, or initial_candidate and initial_accepted"
+        )
+
+    def initial_accepted(self, x: Tensor) -> Tensor:
+        """Whether candidate starts ``x (..., nx)`` are accepted: bool ``(...)``; every candidate by default.
+
+        Must not depend on the batch: a candidate's verdict is the same alone and in a batch.
+        """
+        return torch.ones(x.shape[:-1], dtype=torch.bool)
+
+    @property
+    def batched_starts(self) -> bool:
+        """Whether :meth:`sample_initial_state` is the default rejection loop over :meth:`initial_candidate`.
+
+        Only then can many generators' candidates be tested at once (the vector env's batched
+        resets); a task (or instance) with its own sampler is drawn from one start at a time.
+        """
+        own = "sample_initial_state" in vars(self) or type(self).sample_initial_state is not (
+            TaskModel.sample_initial_state
+        )
+        return not own and type(self).initial_candidate is not TaskModel.initial_candidate
+
+    @staticmethod
+    def accepted_by_all(x: Tensor, tests: Sequence[Callable[[Tensor], Tensor]]) -> Tensor:
+        """``tests[0](x) & tests[1](x) & ...`` -> bool ``(...)``, each test run only where the earlier ones hold.
+
+        One state ``(nx,)`` is tested as ``bool(t0(x)) and bool(t1(x))`` would; a batch
+        ``(..., nx)`` runs each later test once, on the rows still accepted (so an expensive
+        test runs only where a cheap one passed, as in a single rejection draw).
+        """
+        if x.dim() == 1:
+            ok = torch.ones((), dtype=torch.bool)
+            for test in tests:
+                ok = torch.as_tensor(test(x)).to(torch.bool)
+                if not bool(ok):
+                    return ok
+            return ok
+        flat = x.reshape(-1, x.shape[-1])
+        ok = torch.ones(flat.shape[0], dtype=torch.bool)
+        for test in tests:
+            rows = ok.nonzero().squeeze(-1)
+            if rows.numel() == 0:
+                break
+            ok[rows] = torch.as_tensor(test(flat[rows])).to(torch.bool)
+        return ok.reshape(x.shape[:-1])
 
     def start_sets(self) -> dict[str, Callable[[np.random.Generator], np.ndarray]]:
         """The named start sets (:attr:`START_SETS`), name -> ``rng -> (nx,)`` float64.

@@ -362,17 +362,19 @@ class QuadrotorRoomTask(TaskModel):
         thrust = torch.where(nearest == 1, 0.0, float(self.u_high[0])).to(x.dtype)
         return torch.stack((thrust, self.attitude_torque(x, math.pi / 2 + tilt)), -1)
 
-    def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
+    def initial_candidate(self, rng: np.random.Generator) -> np.ndarray:
+        """One draw of the start distribution before its cut (class docstring): ``(6,)``."""
         x_min, x_max, z_min, z_max = self.room
         m = self.start_margin
-        while True:
-            px = rng.uniform(x_min + m, x_max - m)
-            pz = rng.uniform(z_min + m, z_max - m)
-            theta = math.pi / 2 + rng.uniform(-0.3, 0.3)
-            speed = rng.uniform(0.5, self.max_start_speed)
-            direction = rng.uniform(-math.pi, math.pi)
-            omega = rng.uniform(-1.0, 1.0)
-            x = np.array([px, pz, theta, speed * math.cos(direction), speed * math.sin(direction), omega])
-            xt = torch.as_tensor(x)
-            if bool(self.in_barrier_safe_set(xt, self._barriers(START_ALPHA))) and bool(self.certified(xt)):
-                return x
+        px = rng.uniform(x_min + m, x_max - m)
+        pz = rng.uniform(z_min + m, z_max - m)
+        theta = math.pi / 2 + rng.uniform(-0.3, 0.3)
+        speed = rng.uniform(0.5, self.max_start_speed)
+        direction = rng.uniform(-math.pi, math.pi)
+        omega = rng.uniform(-1.0, 1.0)
+        return np.array([px, pz, theta, speed * math.cos(direction), speed * math.sin(direction), omega])
+
+    def initial_accepted(self, x: Tensor) -> Tensor:
+        """The cut of the start distribution: in the barrier safe set of ``START_ALPHA``, and :meth:`certified`."""
+        barriers = self._barriers(START_ALPHA)
+        return self.accepted_by_all(x, (lambda s: self.in_barrier_safe_set(s, barriers), self.certified))

@@ -241,14 +241,16 @@ class UnicycleTask(TaskModel):
         error = torch.remainder(bearing - x[..., 2] + math.pi, 2 * math.pi) - math.pi
         return torch.where(error.unsqueeze(-1) > 0, self.u_high.to(x), self.u_low.to(x))
 
-    def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
+    def initial_candidate(self, rng: np.random.Generator) -> np.ndarray:
+        """One draw of the start distribution before its cut (class docstring): ``(3,)``."""
         c = self.obstacle_center.numpy()
-        while True:
-            d = rng.uniform(*self.start_distance)
-            bearing = math.pi + rng.uniform(-self.start_bearing, self.start_bearing)
-            pos = c + d * np.array([math.cos(bearing), math.sin(bearing)])
-            heading = bearing - math.pi + rng.uniform(-self.start_heading, self.start_heading)
-            x = np.array([pos[0], pos[1], heading])
-            xt = torch.as_tensor(x)
-            if bool(self.in_barrier_safe_set(xt, self._barriers(START_ALPHA))) and bool(self.certified(xt)):
-                return x
+        d = rng.uniform(*self.start_distance)
+        bearing = math.pi + rng.uniform(-self.start_bearing, self.start_bearing)
+        pos = c + d * np.array([math.cos(bearing), math.sin(bearing)])
+        heading = bearing - math.pi + rng.uniform(-self.start_heading, self.start_heading)
+        return np.array([pos[0], pos[1], heading])
+
+    def initial_accepted(self, x: Tensor) -> Tensor:
+        """The cut of the start distribution: in the eq. 9 safe set of ``START_ALPHA``, and :meth:`certified`."""
+        barriers = self._barriers(START_ALPHA)
+        return self.accepted_by_all(x, (lambda s: self.in_barrier_safe_set(s, barriers), self.certified))
