@@ -1,12 +1,14 @@
 """Safe-navigation tasks as Gymnasium environments on one differentiable task model.
 
 Importing this package registers every shipped task with its profile
-(:func:`profiles` lists them); ``gym.make("safe_nav_envs:SafeNav/Unicycle-v0")``
-imports it on demand. Each task's profile sits here, next to its registration:
-a new task is its task module, its env module and one :func:`register_task` call.
+(:func:`profiles` lists them): its single env (``gym.make(id)``) and its vector env
+(``gym.make_vec(id, num_envs=N)``, :class:`SafeNavVectorEnv`, for every task alike);
+``gym.make("safe_nav_envs:SafeNav/Unicycle-v0")`` imports it on demand. Each task's
+profile sits here, next to its registration: a new task is its task module, its env
+module and one :func:`register_task` call.
 """
 
-from safe_nav_envs.envs import QuadrotorRoomEnv, SafeNavEnv, UnicycleEnv
+from safe_nav_envs.envs import QuadrotorRoomEnv, SafeNavEnv, SafeNavVectorEnv, UnicycleEnv
 from safe_nav_envs.profiles import TaskProfile, get_profile, profile_for, profiles, register_task
 from safe_nav_envs.tasks import QuadrotorRoomTask, TaskModel, UnicycleTask
 
@@ -14,6 +16,7 @@ __all__ = [
     "QuadrotorRoomEnv",
     "QuadrotorRoomTask",
     "SafeNavEnv",
+    "SafeNavVectorEnv",
     "TaskModel",
     "TaskProfile",
     "UnicycleEnv",

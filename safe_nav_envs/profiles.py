@@ -13,6 +13,7 @@ subclass), its env (a :class:`~safe_nav_envs.envs.SafeNavEnv` subclass) and one
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -22,6 +23,7 @@ from typing import Any
 import gymnasium as gym
 from gymnasium.envs.registration import register, registry
 
+from safe_nav_envs.envs.vector import SafeNavVectorEnv
 from safe_nav_envs.tasks.base import TaskModel
 
 __all__ = ["TaskProfile", "get_profile", "profile_for", "profiles", "register_task"]
@@ -107,7 +109,10 @@ _PROFILES: dict[str, TaskProfile] = {}
 
 
 def register_task(profile: TaskProfile) -> TaskProfile:
-    """Register ``profile`` and its env with Gymnasium (``gym.make(profile.id)``).
+    """Register ``profile`` and its env with Gymnasium (``gym.make(profile.id)``, ``gym.make_vec(profile.id, N)``).
+
+    The vector form is :class:`~safe_nav_envs.envs.vector.SafeNavVectorEnv` of the same
+    entry point, for every task: nothing to write per task.
 
     Registering the same profile again is a no-op (a module imported twice).
 
@@ -120,7 +125,13 @@ def register_task(profile: TaskProfile) -> TaskProfile:
         if profile.id == other.id or profile.short == other.short:
             raise ValueError(f"task {profile.id!r} ({profile.short!r}) clashes with registered {other.id!r}")
     if profile.id not in registry:
-        register(id=profile.id, entry_point=profile.entry_point, max_episode_steps=profile.max_episode_steps)
+        register(
+            id=profile.id,
+            entry_point=profile.entry_point,
+            max_episode_steps=profile.max_episode_steps,
+            # gym.make_vec(id, num_envs=N): every task's vector form, built from the same env class.
+            vector_entry_point=functools.partial(SafeNavVectorEnv, profile.entry_point),
+        )
     _PROFILES[profile.id] = profile
     return profile
 

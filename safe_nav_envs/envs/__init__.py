@@ -3,5 +3,6 @@
 from safe_nav_envs.envs.base import SafeNavEnv
 from safe_nav_envs.envs.quadrotor import QuadrotorRoomEnv
 from safe_nav_envs.envs.unicycle import UnicycleEnv
+from safe_nav_envs.envs.vector import SafeNavVectorEnv
 
-__all__ = ["QuadrotorRoomEnv", "SafeNavEnv", "UnicycleEnv"]
+__all__ = ["QuadrotorRoomEnv", "SafeNavEnv", "SafeNavVectorEnv", "UnicycleEnv"]

@@ -96,6 +96,18 @@ def test_the_new_task_is_a_checked_gymnasium_env(registered: TaskProfile) -> Non
     env.close()
 
 
+def test_the_new_task_has_a_vector_env_too(registered: TaskProfile) -> None:
+    """The registration alone gives gym.make_vec: the generic vector env, equal to SyncVectorEnv of single envs."""
+    vec = gym.make_vec(registered.id, num_envs=3)
+    sync = gym.make_vec(registered.id, num_envs=3, vectorization_mode="sync")
+    assert isinstance(vec, safe_nav_envs.SafeNavVectorEnv) and vec.max_episode_steps == registered.max_episode_steps
+    np.testing.assert_array_equal(vec.reset(seed=0)[0], sync.reset(seed=0)[0])
+    for k in range(2 * registered.max_episode_steps):  # through a time-limit autoreset (the task's own sampler)
+        actions = np.full((3, 1), np.sin(k), dtype=np.float32)
+        for a, b in zip(vec.step(actions)[:4], sync.step(actions)[:4], strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_every_registered_task_runs_through_compare_quick(registered: TaskProfile, tmp_path: Path) -> None:
     assert registered in safe_nav_envs.profiles()
     for profile in safe_nav_envs.profiles():
