@@ -87,8 +87,12 @@ class StartStreams:
     def seed(self, i: int, seed: int | None) -> None:
         """Seed env ``i``'s generator as ``Env.reset(seed=seed)`` does (``None``: keep it)."""
         if seed is not None:
-            self.rngs[i], self.seeds[i] = seeding.np_random(seed)
-            self.discard(i)
+            self.use(i, *seeding.np_random(seed))
+
+    def use(self, i: int, rng: np.random.Generator, seed: int | None) -> None:
+        """Give env ``i`` the generator ``rng`` made from ``seed`` (what was drawn ahead for it is dropped)."""
+        self.rngs[i], self.seeds[i] = rng, seed
+        self.discard(i)
 
     def generator(self, i: int) -> np.random.Generator:
         """Env ``i``'s generator; created from fresh entropy on first use, as ``Env.np_random`` is."""

@@ -236,8 +236,7 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         goals = self._goal_option(options["goal"], envs) if "goal" in options else None
         initial = self._initial_option(options["initial_state"], envs) if "initial_state" in options else None
         for i, (rng, s) in generators.items():
-            self._starts.rngs[i], self._starts.seeds[i] = rng, s
-            self._starts.discard(i)
+            self._starts.use(i, rng, s)
         if goals is not None:
             self._set_goals(goals, envs)
         if initial is None:
