@@ -15,7 +15,9 @@ the same starts (or, with ``initial_states``, from the states it gives, after
 the same seeded reset); :func:`evaluate` steps one episode at a time,
 :func:`evaluate_batched` many in lockstep with one batched ``plan`` call,
 seeding the planner per episode so that its records do not depend on the batch
-size. Records stream to a JSON Lines file (:mod:`agents.harness.records`).
+size, and :func:`evaluate_vector` the same on a ``gymnasium.vector.VectorEnv``
+(``gym.make_vec``), one vector step per control step for the whole batch.
+Records stream to a JSON Lines file (:mod:`agents.harness.records`).
 """
 
 from __future__ import annotations
@@ -30,9 +32,17 @@ from typing import Any, Protocol, runtime_checkable
 import gymnasium as gym
 import numpy as np
 import torch
+from gymnasium.vector import AutoresetMode, VectorEnv
 
 from agents.base import Agent
-from agents.harness.records import EpisodeRecord, append_record, describe, episode_seed, open_records
+from agents.harness.records import (
+    EpisodeRecord,
+    append_record,
+    describe,
+    episode_seed,
+    load_records,
+    open_records,
+)
 from agents.planning import check_count
 from safe_nav_envs import profile_for
 
@@ -43,6 +53,7 @@ __all__ = [
     "Summary",
     "evaluate",
     "evaluate_batched",
+    "evaluate_vector",
     "resolve_goal_radius",
     "run_episode",
     "summarize",
@@ -418,3 +429,142 @@ def evaluate_batched(
             if path is not None:
                 append_record(path, done[rec.episode])
     return EvaluationResult([done[i] for i in range(n_episodes)])
+
+
+def evaluate_vector(
+    planner: BatchPlanner,
+    env: VectorEnv,
+    n_episodes: int,
+    seed: int = 0,
+    *,
+    goal_radius: float | None = None,
+    record_trajectory: bool = False,
+    jsonl_path: str | Path | None = None,
+    progress: Progress = False,
+    initial_states: InitialStates | None = None,
+) -> EvaluationResult:
+    """:func:`evaluate_batched` on a vector env: ``env.num_envs`` episodes per chunk, one ``env.step`` each step.
+
+    Chunk ``c`` resets the vector env with one seed per env, ``episode_seed(seed, i)`` of
+    its episodes ``i`` (a SafeNav vector env seeded so starts env ``j`` exactly where a
+    single env seeded alike starts), with ``options={"initial_state": (N, nx)}`` when
+    ``initial_states`` is given, resets the planner with the same seeds and plans all
+    ``N`` states in one call; the last chunk is padded with copies of its last episode,
+    whose rows are stepped but not recorded. An episode that ends before the others is
+    no longer recorded (its env autoresets; its later rows are ignored), so each record
+    is that of :func:`evaluate` (to the batched filter's rounding), whatever ``num_envs``.
+    ``agent_times`` and ``step_times`` hold the batched call's wall time divided by the
+    chunk's episodes (amortised per episode step); ``filter_times`` the filter's
+    ``info["cbf_solve_time"]``.
+
+    Args:
+        planner: A :class:`BatchPlanner` (GMPC, MPPI, a nominal controller).
+        env: A vector env whose unwrapped env exposes ``.task`` and puts SafeNav's info
+            keys (``state``, ``safety_margin``, ``distance_to_goal``, ``step_cost``) in its
+            info arrays, filtered or not (``wrappers.VectorCBFSafetyFilter``), in the
+            ``NEXT_STEP`` or ``SAME_STEP`` autoreset mode. Make it with
+            ``terminate_on_collision=False`` for the paper's metrics.
+        n_episodes: Number of episodes, ``>= 1``.
+        seed: Run seed, as in :func:`evaluate`.
+        goal_radius: As in :func:`evaluate`; default the task profile's.
+        record_trajectory: Keep every episode's visited states.
+        jsonl_path: JSON Lines file, as in :func:`evaluate` (resumable; a file written by
+            the single-env loops is another run: its ``env`` description differs).
+        progress: True for a tqdm bar over chunks, or a callable wrapping the chunk indices.
+        initial_states: Per-episode starts, as in :func:`evaluate`.
+
+    Raises:
+        ValueError: a bad count or goal radius, an env without a task model, the
+            ``DISABLED`` autoreset mode.
+        RecordsMismatchError: ``jsonl_path`` holds episodes of another run.
+    """
+    check_count("n_episodes", n_episodes, 1)
+    task = getattr(env.unwrapped, "task", None)
+    if task is None:
+        raise ValueError("evaluate_vector needs a vector env whose unwrapped env exposes its task model as .task")
+    mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
+    if mode == AutoresetMode.DISABLED:
+        raise ValueError(
+            "evaluate_vector steps ended envs on to the chunk's end, which autoreset_mode DISABLED refuses: "
+            "make the env with autoreset_mode NEXT_STEP or SAME_STEP"
+        )
+    radius = resolve_goal_radius(env, goal_radius)  # type: ignore[arg-type]
+    n = env.num_envs
+    path: Path | None = None
+    done: dict[int, EpisodeRecord] = {}
+    if jsonl_path is not None:
+        meta = {"agent": describe(planner), "env": describe(env), "goal_radius": repr(radius)}
+        finished = [i for i in load_records(Path(jsonl_path)) if i < n_episodes]
+        starts = _vector_starts(env, sorted(finished), seed, initial_states)
+        path, done = open_records(jsonl_path, meta, n_episodes, lambda i: episode_seed(seed, i), starts.__getitem__)
+    todo = [i for i in range(n_episodes) if i not in done]
+    chunks = [todo[k : k + n] for k in range(0, len(todo), n)]
+    for k in _progress(list(range(len(chunks))), progress):
+        chunk = chunks[k]
+        rows = chunk + [chunk[-1]] * (n - len(chunk))
+        seeds = [episode_seed(seed, i) for i in rows]
+        _, infos = _vector_reset(env, rows, seeds, initial_states)
+        planner.reset(seed=seeds)
+        recorders = [
+            _Recorder(task, i, s, _row(infos, j), radius, record_trajectory)
+            for j, (i, s) in enumerate(zip(chunk, seeds, strict=False))
+        ]
+        while not all(r.done for r in recorders):
+            x = torch.as_tensor(np.asarray(infos["state"], dtype=np.float64))
+            start = time.perf_counter()
+            actions = planner.plan(x).numpy()
+            elapsed = (time.perf_counter() - start) / len(chunk)
+            start = time.perf_counter()
+            _, _, terminated, truncated, infos = env.step(actions)
+            step_time = (time.perf_counter() - start) / len(chunk)
+            final = infos.get("final_info")
+            for j, rec in enumerate(recorders):
+                if rec.done:
+                    continue
+                ended = final is not None and bool(infos["_final_info"][j])
+                info = _row(final if ended and final is not None else infos, j)
+                rec.step(elapsed, step_time, info, bool(terminated[j]), bool(truncated[j]))
+        for rec in recorders:
+            done[rec.episode] = rec.record()
+            if path is not None:
+                append_record(path, done[rec.episode])
+    return EvaluationResult([done[i] for i in range(n_episodes)])
+
+
+def _row(infos: dict[str, Any], j: int) -> dict[str, Any]:
+    """Env ``j``'s entries of a vector env's info arrays (the keys its ``_key`` mask sets)."""
+    out = {}
+    for key, value in infos.items():
+        if key.startswith("_") or key in ("final_obs", "final_info"):
+            continue
+        mask = infos.get("_" + key)
+        if mask is None or bool(mask[j]):
+            out[key] = value[j]
+    return out
+
+
+def _vector_reset(
+    env: VectorEnv, episodes: list[int], seeds: list[int], initial_states: InitialStates | None
+) -> tuple[Any, dict[str, Any]]:
+    """Reset every env of ``env``, env ``j`` with ``seeds[j]`` (and ``initial_states(episodes[j])``)."""
+    # Gymnasium's stub says int, but vector envs take one seed per env (SyncVectorEnv and SafeNav's).
+    per_env: Any = seeds
+    if initial_states is None:
+        return env.reset(seed=per_env)
+    starts = np.stack([np.asarray(initial_states(i), dtype=np.float64) for i in episodes])
+    return env.reset(seed=per_env, options={"initial_state": starts})
+
+
+def _vector_starts(
+    env: VectorEnv, episodes: list[int], seed: int, initial_states: InitialStates | None
+) -> dict[int, np.ndarray]:
+    """The start state of each of ``episodes`` on ``env``, ``num_envs`` resets at a time (the resume check)."""
+    out: dict[int, np.ndarray] = {}
+    n = env.num_envs
+    for k in range(0, len(episodes), n):
+        chunk = episodes[k : k + n]
+        rows = chunk + [chunk[-1]] * (n - len(chunk))
+        _, infos = _vector_reset(env, rows, [episode_seed(seed, i) for i in rows], initial_states)
+        for j, i in enumerate(chunk):
+            out[i] = np.asarray(infos["state"][j], dtype=np.float64)
+    return out

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.vector import VectorEnv
 
 __all__ = [
     "EpisodeRecord",
@@ -116,13 +117,32 @@ def append_record(path: Path, record: EpisodeRecord) -> None:
         os.fsync(fh.fileno())
 
 
+#: ``gym.make_vec`` arguments that change how many episodes run at once, not what any one does.
+_VECTOR_KWARGS = frozenset({"num_envs", "vectorization_mode", "vector_kwargs"})
+
+
+def _vector_chain(env: VectorEnv) -> str:
+    """A vector env's wrapper chain by class, outermost first (its ``str`` would name ``num_envs``)."""
+    names = [type(env).__name__]
+    while hasattr(env, "env") and env is not env.unwrapped:
+        env = env.env
+        names.append(type(env).__name__)
+    return "vector " + "<".join(names)
+
+
 def describe(obj: object) -> str:
-    """What identifies an agent or env for resuming: its type (wrapper chain), arguments and config."""
-    if isinstance(obj, gym.Env):
-        text = str(obj)
-        spec = obj.spec
+    """What identifies an agent or env for resuming: its type (wrapper chain), arguments and config.
+
+    A vector env is described without its ``num_envs``: its episodes do not depend on it.
+    """
+    if isinstance(obj, (gym.Env, VectorEnv)):
+        vector = isinstance(obj, VectorEnv)
+        text = _vector_chain(obj) if isinstance(obj, VectorEnv) else str(obj)
+        spec = obj.spec if not vector else obj.unwrapped.spec
         if spec is not None:
-            text += f" max_episode_steps={spec.max_episode_steps} kwargs={sorted(spec.kwargs.items())!r}"
+            kwargs = sorted((k, v) for k, v in spec.kwargs.items() if not (vector and k in _VECTOR_KWARGS))
+            text += f" id={spec.id}" if vector else ""
+            text += f" max_episode_steps={spec.max_episode_steps} kwargs={kwargs!r}"
         # The filter a default argument picks (barrier_form) and its settings: a new default is another run.
         form = getattr(getattr(obj.unwrapped, "task", None), "barrier_form", None)
         text += f" barrier_form={form}" if form is not None else ""
