@@ -64,7 +64,7 @@ import numpy as np
 
 from wrappers.cbf.barrier import Barrier, Dynamics
 from wrappers.cbf.conditions import Backend, BarrierConditions
-from wrappers.cbf.qp import BoxQP
+from wrappers.cbf.qp import PATHS, BoxQP, rowsum
 
 __all__ = ["ConditionEvaluator", "FilterResult", "SafetyFilter", "SafetyFilterConfig"]
 
@@ -74,6 +74,9 @@ InfeasibleFallback = Literal["auto", "least_violation", "backup"]
 #: What :attr:`FilterResult.fallback` reports: the QP's own input (``"none"``), the penalised-slack
 #: input, the backup controller's input, or the box-clipped nominal input (no conditions to use).
 Fallback = Literal["none", "least_violation", "backup", "clipped_nominal"]
+_PATH_NAMES = np.array(PATHS, dtype=object)
+#: Path codes from here on mean that no solver had an answer (the clipped reference was returned).
+_CLIPPED = PATHS.index("infeasible")
 
 
 class ConditionEvaluator(Protocol):
@@ -360,6 +363,27 @@ class SafetyFilter:
         """How the conditions are evaluated (``"compiled"`` or ``"torch"``); ``None`` before the first call."""
         return None if self._conditions is None else self._conditions.backend
 
+    @property
+    def verifies(self) -> bool:
+        """The backup verification is on (``verify`` with the backup fallback and conditions that have ``accepts``)."""
+        return self._verify
+
+    def evaluator(self, state_dim: int | None = None) -> ConditionEvaluator:
+        """The condition evaluator, compiled now for ``state_dim`` if it is not yet.
+
+        Raises:
+            ValueError: the conditions are not compiled yet and ``state_dim`` is not given, or it
+                differs from the filter's ``nx``.
+        """
+        if self._conditions is None:
+            if state_dim is None:
+                raise ValueError("the conditions are not built yet: pass state_dim (the state dimension nx)")
+            self._compile(int(state_dim))
+        if state_dim is not None and self.nx is not None and int(state_dim) != self.nx:
+            raise ValueError(f"state_dim {state_dim} differs from the filter's nx = {self.nx}")
+        assert self._conditions is not None
+        return self._conditions
+
     def conditions(self, x: np.ndarray, u_ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The barrier values and conditions at one state.
 
@@ -401,134 +425,113 @@ class SafetyFilter:
         u_nom = _as_vector("u_nom", u_nom, self.nu)
         assert self._conditions is not None
         h, a, b = self._conditions(x, u_nom)
-        u, status, infeasible = self._solve_all(h, a, b, u_nom)
-        fallback: Fallback = "none"
-        if infeasible:
-            stages = set(status.split("+"))
-            fallback = (
-                "clipped_nominal" if stages & {"fallback", "nonfinite_condition", "infeasible"} else "least_violation"
-            )
+        us, statuses, infeasibles, fallbacks = self.solve_batch(h[None], a[None], b[None], u_nom[None])
+        u, status, infeasible = us[0], str(statuses[0]), bool(infeasibles[0])
+        fallback: Fallback = fallbacks[0]
         if self.uses_backup and (infeasible or (self._verify and not self._conditions.accepts(x, u))):  # type: ignore[attr-defined]
             # From a certified state the backup keeps the state on a safe trajectory (wrappers.cbf.backup).
             backup = self._conditions.backup_action(x)  # type: ignore[attr-defined]
             u = np.clip(np.asarray(backup, dtype=np.float64), self.u_low, self.u_high)
             status, fallback = ("backup" if infeasible else "uncertified"), "backup"
-        return u, self._result(u_nom, u, h, a, b, status, infeasible, start, fallback)
-
-    def _result(
-        self,
-        u_nom: np.ndarray,
-        u: np.ndarray,
-        h: np.ndarray,
-        a: np.ndarray,
-        b: np.ndarray,
-        status: str,
-        infeasible: bool,
-        start: float,
-        fallback: Fallback = "none",
-    ) -> FilterResult:
-        if np.isfinite(a).all() and np.isfinite(b).all():
-            cond = a + b @ u - self.config.qp_margin
-            slack = max(0.0, -float(cond.min()))
-        else:
-            cond, slack = np.full(self.m, np.nan), math.inf
-        active = bool(np.max(np.abs(u - np.clip(u_nom, self.u_low, self.u_high))) > self.config.active_tol)
-        return FilterResult(
+        cond, slack, active = self.summarise(a[None], b[None], u[None], u_nom[None])
+        return u, FilterResult(
             nominal=u_nom.copy(),
             filtered=u.copy(),
-            active=active,
+            active=bool(active[0]),
             infeasible=infeasible,
-            slack=slack,
+            slack=float(slack[0]),
             status=status,
             solve_time=time.perf_counter() - start,
             barrier_values=h,
-            condition_values=cond,
+            condition_values=cond[0],
             fallback=fallback,
         )
 
-    def _solve_all(
+    def summarise(
+        self, a: np.ndarray, b: np.ndarray, u: np.ndarray, u_nom: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the applied inputs do to the conditions of ``N`` states (the report of :meth:`filter`).
+
+        Args:
+            a: ``(N, m)``.
+            b: ``(N, m, nu)``.
+            u: Applied inputs ``(N, nu)``.
+            u_nom: Nominal inputs ``(N, nu)``.
+
+        Returns:
+            ``a + b u - qp_margin`` ``(N, m)`` (NaN rows where a condition is not finite), the
+            largest violation ``(N,)`` (``inf`` there) and whether the input differs from the
+            clipped nominal by more than ``active_tol`` ``(N,)``.
+        """
+        finite = np.isfinite(a).all(1) & np.isfinite(b).all((1, 2))
+        if finite.all():
+            cond = a + rowsum(b * u[:, None, :]) - self.config.qp_margin
+            slack = np.maximum(0.0, -cond.min(1))
+        else:
+            with np.errstate(all="ignore"):
+                cond = np.where(finite[:, None], a + rowsum(b * u[:, None, :]) - self.config.qp_margin, np.nan)
+            slack = np.where(finite, np.maximum(0.0, -np.where(finite[:, None], cond, 0.0).min(1)), np.inf)
+        clipped = np.minimum(np.maximum(u_nom, self.u_low), self.u_high)
+        active = np.abs(u - clipped).max(1) > self.config.active_tol
+        return cond, slack, active
+
+    def solve_batch(
         self, h: np.ndarray, a: np.ndarray, b: np.ndarray, u_nom: np.ndarray
-    ) -> tuple[np.ndarray, str, bool]:
-        """Dispatch on the mode; returns ``(u, status, infeasible)``."""
-        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
-            return np.clip(u_nom, self.u_low, self.u_high), "nonfinite_condition", True
-        if self.config.mode == "joint":
-            return self._solve(a, b, u_nom)
-        order = np.argsort(-h if self.config.sequential_order == "nearest_last" else h, kind="stable")
-        u, statuses, infeasible = u_nom, [], False
-        for i in order:
-            u, status, inf_i = self._solve(a[i : i + 1], b[i : i + 1], u)
-            statuses.append(status)
-            infeasible |= inf_i
-        return u, "+".join(statuses), infeasible
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The QPs of :meth:`filter` at ``N`` states at once, before the backup fallback and its verification.
 
-    def _violated(self, a: np.ndarray, b: np.ndarray, u: np.ndarray) -> bool:
-        return bool(np.any(a + b @ u - self.config.qp_margin < -self.config.infeasible_tol * (1.0 + np.abs(a))))
+        :meth:`filter` calls it with ``N = 1`` and :class:`~wrappers.cbf.batch.BatchSafetyFilter` with one
+        state per env, so both take the same decisions: a state whose conditions are not finite
+        gets the clipped nominal input (``"nonfinite_condition"``, infeasible); ``"joint"`` mode
+        solves one QP per state (:meth:`~wrappers.cbf.qp.BoxQP.solve_rows`), ``"sequential"`` one
+        per barrier in the order of ``sequential_order``, each output the next one's reference.
 
-    def _solve(self, a: np.ndarray, b: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, str, bool]:
-        """One QP with the rows ``a (k,)``, ``b (k, nu)`` and reference ``ref (nu,)``."""
-        cfg, lo, hi = self.config, self.u_low, self.u_high
-        u0 = np.clip(ref, lo, hi)
-        c = cfg.qp_margin - a  # rows read b u >= c
-        if np.all(b @ u0 >= c):
-            return u0, "inactive", False
-        if cfg.closed_form and a.shape[0] == 1:
-            out = self._closed_form(b[0], float(c[0]), ref)
-            if out is not None:
-                return out
-        elif cfg.closed_form and self.nu == 1:
-            u_int = self._interval(b[:, 0], c, ref)
-            if u_int is not None:
-                return u_int, "closed_form", False
-        # With the backup fallback an infeasible QP gets the backup action: no least-violation solve.
-        u, status = self._qp.solve(b, c, ref, slack=not self.uses_backup)
-        if status == "infeasible":
-            return u0, "infeasible", True
-        if u is None or not np.all(np.isfinite(u)):
-            return u0, "fallback", True
-        u = np.clip(u, lo, hi)  # OSQP honours the box only to its tolerance
-        infeasible = status == "slack" or self._violated(a, b, u)
-        return u, ("slack" if infeasible else status), infeasible
+        Args:
+            h: Barrier values ``(N, m)`` (the sequential order).
+            a: ``(N, m)``.
+            b: ``(N, m, nu)``.
+            u_nom: Finite nominal inputs ``(N, nu)``.
 
-    def _interval(self, b: np.ndarray, c: np.ndarray, ref: np.ndarray) -> np.ndarray | None:
-        """A scalar input under several rows ``b u >= c``: ``ref`` clipped into their interval and the box.
-
-        Returns ``None`` if the interval is empty (the QP path then reports it infeasible).
+        Returns:
+            ``u (N, nu)`` in the box, ``status (N,)`` (object array of :attr:`FilterResult.status`
+            strings), ``infeasible (N,)`` bool and ``fallback (N,)`` (object array: ``"none"``,
+            ``"least_violation"`` or ``"clipped_nominal"``).
         """
-        lo, hi = float(self.u_low[0]), float(self.u_high[0])
-        pos, neg = b > 1e-12, b < -1e-12
-        if np.any(c[~(pos | neg)] > 0):  # a row the input cannot move is violated
-            return None
-        if pos.any():
-            lo = max(lo, float(np.max(c[pos] / b[pos])))
-        if neg.any():
-            hi = min(hi, float(np.min(c[neg] / b[neg])))
-        if lo > hi:
-            return None
-        return np.array([min(max(float(ref[0]), lo), hi)])
+        n = a.shape[0]
+        finite = np.isfinite(a).all(1) & np.isfinite(b).all((1, 2))
+        slack = not self.uses_backup  # with the backup fallback an infeasible QP gets the backup action
+        if finite.all() and self.config.mode == "joint":  # the control loop's case: no gathers, no copies
+            u, code, infeasible = self._qp.solve_rows(a, b, u_nom, slack)
+            status, clipped = _PATH_NAMES[code], code >= _CLIPPED
+        else:
+            u = np.minimum(np.maximum(u_nom, self.u_low), self.u_high)
+            status = np.full(n, "nonfinite_condition", dtype=object)
+            infeasible, clipped = ~finite, ~finite  # clipped: no solver had an answer (the clipped reference)
+            idx = np.flatnonzero(finite)
+            if idx.size and self.config.mode == "joint":
+                u[idx], code, infeasible[idx] = self._qp.solve_rows(a[idx], b[idx], u_nom[idx], slack)
+                status[idx], clipped[idx] = _PATH_NAMES[code], code >= _CLIPPED
+            elif idx.size:
+                seq = self._sequential(h[idx], a[idx], b[idx], u_nom[idx])
+                u[idx], status[idx], infeasible[idx], clipped[idx] = seq
+        fallback = np.full(n, "none", dtype=object)
+        if infeasible.any():
+            fallback[infeasible & clipped] = "clipped_nominal"
+            fallback[infeasible & ~clipped] = "least_violation"
+        return u, status, infeasible, fallback
 
-    def _closed_form(self, b: np.ndarray, c: float, ref: np.ndarray) -> tuple[np.ndarray, str, bool] | None:
-        """Exact solutions of ``min ||u - ref||_W^2`` s.t. ``b u >= c`` and the box, where one is cheap.
-
-        Returns ``None`` when the QP solver is needed.
-        """
-        lo, hi = self.u_low, self.u_high
-        if self.nu == 1:
-            # A scalar input: the feasible set is an interval, and the weight does not matter.
-            bb = float(b[0])
-            if abs(bb) <= 1e-12:
-                return np.clip(ref, lo, hi), "closed_form", True  # no authority: nothing helps
-            bound = c / bb
-            new_lo, new_hi = (max(lo[0], bound), hi[0]) if bb > 0 else (lo[0], min(hi[0], bound))
-            if new_lo > new_hi:  # infeasible: the end of the box that violates least
-                return np.array([hi[0] if bb > 0 else lo[0]]), "closed_form", True
-            return np.array([min(max(float(ref[0]), new_lo), new_hi)]), "closed_form", False
-        wb = b / self._w
-        denom = float(b @ wb)
-        if denom <= 1e-12:
-            return None
-        lam = (c - float(b @ ref)) / denom
-        u = ref + max(lam, 0.0) * wb
-        if np.all(u >= lo) and np.all(u <= hi):
-            return u, "closed_form", False
-        return None
+    def _sequential(
+        self, h: np.ndarray, a: np.ndarray, b: np.ndarray, u_nom: np.ndarray
+    ) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
+        """``"sequential"`` mode at ``n`` states: ``u``, the joined statuses, infeasible, clipped (any stage)."""
+        n = a.shape[0]
+        rows = np.arange(n)
+        order = np.argsort(-h if self.config.sequential_order == "nearest_last" else h, axis=1, kind="stable")
+        ref, codes = u_nom, []
+        infeasible, clipped = np.zeros(n, bool), np.zeros(n, bool)
+        for stage in range(self.m):
+            i = order[:, stage]
+            ref, code, inf = self._qp.solve_rows(a[rows, i][:, None], b[rows, i][:, None], ref, not self.uses_backup)
+            codes.append(code)
+            infeasible, clipped = infeasible | inf, clipped | (code >= _CLIPPED)
+        return ref, ["+".join(PATHS[c] for c in row) for row in zip(*codes, strict=True)], infeasible, clipped

@@ -2,14 +2,21 @@
 
 ``min (u - r)^T W (u - r)`` subject to a few affine rows ``B u >= c`` and the
 input box: for one or two inputs exactly, by enumerating the candidate active
-sets (:func:`project_2d`), otherwise by OSQP set up once with a fixed sparsity
+sets (:func:`project_2d_batch`), otherwise by OSQP set up once with a fixed sparsity
 pattern and warm-started per call; when that QP is infeasible, the
 penalised-slack problem is solved exactly by a projected Newton method
 (:func:`least_violation`).
+
+:meth:`BoxQP.solve_rows` is the filter's whole solver path for ``N`` problems at once
+(the clipped reference if it is feasible, the closed forms, then the QP): the single
+filter calls it with ``N = 1``, the batched filter (:mod:`wrappers.cbf.batch`) with one
+problem per env, so both take the same decisions. Everything but OSQP and the
+least-violation fallback is vectorised over ``N`` in numpy.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -19,7 +26,15 @@ import scipy.sparse as sp
 if TYPE_CHECKING:
     from wrappers.cbf.filter import SafetyFilterConfig
 
-__all__ = ["BoxQP", "least_violation", "project_2d"]
+__all__ = ["PATHS", "BoxQP", "least_violation", "project_2d", "project_2d_batch", "rowsum"]
+
+#: The solver paths :meth:`BoxQP.solve_rows` reports, by code (index): the clipped reference was
+#: feasible, a closed form, the QP (enumeration or OSQP), the least-violating input, an infeasible
+#: QP left to the caller's fallback (the clipped reference), every solver failed (the clipped reference).
+PATHS = ("inactive", "closed_form", "solved", "slack", "infeasible", "fallback")
+_INACTIVE, _CLOSED_FORM, _SOLVED, _SLACK, _INFEASIBLE, _FALLBACK = range(len(PATHS))
+#: Candidates x rows per chunk of the vertex enumeration: bounds its temporary arrays (~16 MB).
+_CHUNK = 1 << 20
 
 
 class BoxQP:
@@ -41,6 +56,7 @@ class BoxQP:
     def __init__(self, k: int, w: np.ndarray, lo: np.ndarray, hi: np.ndarray, cfg: SafetyFilterConfig) -> None:
         nu = w.shape[0]
         self.k, self.nu, self.w, self.lo, self.hi = k, nu, w, lo, hi
+        self.margin, self.infeasible_tol, self.closed_form = cfg.qp_margin, cfg.infeasible_tol, cfg.closed_form
         # Enumeration is exact and, with the rows the box satisfies dropped, cheaper than
         # OSQP's setup-free update + solve + polish (~250 us with 37 rows, DECISIONS.md#backup-cbf-speed).
         self.exact = nu <= 2 and cfg.closed_form
@@ -100,24 +116,153 @@ class BoxQP:
         u = least_violation(self.w, ref, b, c, self.rho, self.lo, self.hi)
         return (u, "slack") if u is not None else (None, "fallback")
 
+    def solve_rows(
+        self, a: np.ndarray, b: np.ndarray, ref: np.ndarray, slack: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The filter's QP of ``N`` problems: rows ``a_i + b_i u >= qp_margin``, the box, reference ``ref``.
+
+        Per problem, cheapest exact path first: the clipped reference if it satisfies every
+        row (``"inactive"``); one row: the closed form (a scalar input's interval end, or the
+        halfspace projection if it stays in the box); a scalar input with several rows: the
+        interval; otherwise the QP (exact enumeration for ``nu <= 2``, else OSQP per problem),
+        and if that is infeasible, the least-violating input (``slack=True``) or the clipped
+        reference flagged ``"infeasible"`` for the caller's fallback (``slack=False``).
+
+        Args:
+            a: ``(N, k)`` finite.
+            b: ``(N, k, nu)`` finite.
+            ref: ``(N, nu)`` finite.
+            slack: Solve the least-violation problem when the QP is infeasible.
+
+        Returns:
+            ``u (N, nu)`` inside the box and finite, the path codes ``(N,)`` (indices into
+            :data:`PATHS`) and ``infeasible (N,)`` bool (some row violated beyond
+            ``infeasible_tol`` by ``u``, or no input satisfies every row).
+        """
+        n, k, nu = b.shape
+        lo, hi = self.lo, self.hi
+        u0 = np.minimum(np.maximum(ref, lo), hi)  # np.clip costs more on these small arrays
+        c = self.margin - a  # rows read b u >= c
+        code, infeasible = np.zeros(n, np.int8), np.zeros(n, bool)
+        todo = np.any(_times(b, u0) < c, axis=1)
+        if not todo.any():  # the common case: every clipped reference is feasible
+            return u0, code, infeasible
+        u = u0.copy()
+        if self.closed_form and k == 1:
+            idx = np.flatnonzero(todo)
+            u_cf, done, inf_cf = _one_row(self.w, b[idx, 0], c[idx, 0], ref[idx], lo, hi)
+            sel = idx[done]
+            u[sel], code[sel], infeasible[sel], todo[sel] = u_cf[done], _CLOSED_FORM, inf_cf[done], False
+        elif self.closed_form and nu == 1:
+            idx = np.flatnonzero(todo)
+            u_int, ok = _interval(b[idx, :, 0], c[idx], ref[idx, 0], float(lo[0]), float(hi[0]))
+            sel = idx[ok]
+            u[sel, 0], code[sel], todo[sel] = u_int[ok], _CLOSED_FORM, False
+        idx = np.flatnonzero(todo)
+        if idx.size:
+            got, path = self._qp_stage(b[idx], c[idx], ref[idx], slack)
+            failed = (path >= _INFEASIBLE) | ~np.isfinite(got).all(1)
+            path[failed & (path < _INFEASIBLE)] = _FALLBACK  # a non-finite "solution"
+            got = np.where(failed[:, None], u0[idx], np.clip(got, lo, hi))  # OSQP honours the box only to its tol
+            violated = _violated(a[idx], b[idx], got, self.margin, self.infeasible_tol)
+            inf = failed | (path == _SLACK) | violated
+            path[~failed & inf] = _SLACK
+            u[idx], code[idx], infeasible[idx] = got, path, inf
+        return u, code, infeasible
+
+    def _qp_stage(self, b: np.ndarray, c: np.ndarray, ref: np.ndarray, slack: bool) -> tuple[np.ndarray, np.ndarray]:
+        """The QP of ``b (n, k, nu)``, ``c (n, k)``, ``ref (n, nu)``: ``u (n, nu)`` (NaN where none) and path codes."""
+        n = b.shape[0]
+        got, path = np.full((n, self.nu), np.nan), np.full(n, _SOLVED, np.int8)
+        if self.exact:
+            u_ex, ok = project_2d_batch(self.w, ref, b, c, self.lo, self.hi)
+            got[ok] = u_ex[ok]
+            for j in np.flatnonzero(~ok):  # infeasible QPs: rare, and the fallback is per problem
+                if not slack:
+                    path[j] = _INFEASIBLE
+                    continue
+                u_lv = least_violation(self.w, ref[j], b[j], c[j], self.rho, self.lo, self.hi)
+                path[j] = _FALLBACK if u_lv is None else _SLACK
+                if u_lv is not None:
+                    got[j] = u_lv
+            return got, path
+        for q in range(n):  # any number of inputs: OSQP, one problem at a time
+            u_q, status = self.solve(b[q], c[q], ref[q], slack=slack)
+            path[q] = PATHS.index(status)
+            if u_q is not None:
+                got[q] = u_q
+        return got, path
+
+
+def rowsum(x: np.ndarray) -> np.ndarray:
+    """The sum over the last axis, left to right: the same numbers whatever the leading shape (no BLAS, no FMA)."""
+    out = x[..., 0]
+    for j in range(1, x.shape[-1]):
+        out = out + x[..., j]
+    return out
+
+
+def _times(b: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``b (N, k, nu)`` times ``u (N, nu)`` -> ``(N, k)``."""
+    return rowsum(b * u[:, None, :])
+
+
+def _violated(a: np.ndarray, b: np.ndarray, u: np.ndarray, margin: float, tol: float) -> np.ndarray:
+    """Whether some row ``a + b u >= margin`` is violated beyond ``tol (1 + |a|)``: ``(N,)`` bool."""
+    return np.any(a + _times(b, u) - margin < -tol * (1.0 + np.abs(a)), axis=1)
+
+
+def _one_row(
+    w: np.ndarray, b: np.ndarray, c: np.ndarray, ref: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closed forms of ``min ||u - ref||_W^2`` s.t. one row ``b u >= c`` and the box, for ``n`` problems.
+
+    ``b (n, nu)``, ``c (n,)``, ``ref (n, nu)`` -> ``u (n, nu)``, ``done (n,)`` (the closed form
+    applies; else the QP is needed), ``infeasible (n,)``.
+    """
+    n, nu = b.shape
+    with np.errstate(all="ignore"):
+        if nu == 1:
+            # A scalar input: the feasible set is an interval, and the weight does not matter.
+            bb, r, lo0, hi0 = b[:, 0], ref[:, 0], lo[0], hi[0]
+            no_authority = np.abs(bb) <= 1e-12  # nothing helps: the clipped reference
+            bound, pos = c / bb, bb > 0
+            new_lo = np.where(pos, np.maximum(lo0, bound), lo0)
+            new_hi = np.where(pos, hi0, np.minimum(hi0, bound))
+            empty = new_lo > new_hi  # infeasible: the end of the box that violates least
+            u = np.where(empty, np.where(pos, hi0, lo0), np.minimum(np.maximum(r, new_lo), new_hi))
+            u = np.where(no_authority, np.clip(r, lo0, hi0), u)
+            return u[:, None], np.ones(n, bool), no_authority | empty
+        wb = b / w
+        denom = rowsum(b * wb)
+        lam = (c - rowsum(b * ref)) / denom
+        u = ref + np.maximum(lam, 0.0)[:, None] * wb
+        done = (denom > 1e-12) & np.all(u >= lo, axis=1) & np.all(u <= hi, axis=1)
+    return u, done, np.zeros(n, bool)
+
+
+def _interval(
+    b: np.ndarray, c: np.ndarray, ref: np.ndarray, lo: float, hi: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """A scalar input under rows ``b (n, k) u >= c (n, k)``: ``ref (n,)`` clipped into their interval and the box.
+
+    Returns ``u (n,)`` and ``ok (n,)``: ``False`` where the interval is empty (the QP path then reports it).
+    """
+    pos, neg = b > 1e-12, b < -1e-12
+    stuck = np.any((c > 0) & ~(pos | neg), axis=1)  # a row the input cannot move is violated
+    with np.errstate(all="ignore"):
+        q = c / b
+    low = np.maximum(lo, np.where(pos, q, -np.inf).max(axis=1))
+    high = np.minimum(hi, np.where(neg, q, np.inf).min(axis=1))
+    return np.minimum(np.maximum(ref, low), high), ~stuck & (low <= high)
+
 
 def project_2d(
     w: np.ndarray, ref: np.ndarray, b: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray
 ) -> np.ndarray | None:
     """Exactly ``argmin (u - ref)^T diag(w) (u - ref)`` s.t. ``b u >= c`` and the box, for ``nu <= 2``.
 
-    In the scaled coordinates ``v = sqrt(w) u`` this is the Euclidean projection of a point onto
-    a convex polygon, which is the point itself, its projection onto one edge's line, or a
-    vertex (two rows active): every candidate is built (rows that hold on the whole box
-    are dropped first: they are never active) and the nearest feasible one returned.
-
-    Args:
-        w: Diagonal weights ``(nu,)``, positive.
-        ref: Reference ``(nu,)``.
-        b: Rows ``(k, nu)``.
-        c: Right-hand sides ``(k,)``.
-        lo: Lower bounds ``(nu,)``.
-        hi: Upper bounds ``(nu,)``.
+    One problem of :func:`project_2d_batch`: ``ref (nu,)``, ``b (k, nu)``, ``c (k,)``.
 
     Returns:
         The minimiser ``(nu,)``, or ``None`` if no input satisfies every row within
@@ -126,46 +271,123 @@ def project_2d(
     Raises:
         ValueError: ``nu > 2``.
     """
-    nu = w.shape[0]
+    u, ok = project_2d_batch(w, ref[None], b[None], c[None], lo, hi)
+    return u[0] if ok[0] else None
+
+
+def project_2d_batch(
+    w: np.ndarray, ref: np.ndarray, b: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exactly ``argmin (u - ref)^T diag(w) (u - ref)`` s.t. ``b u >= c`` and the box, for ``N`` problems, ``nu <= 2``.
+
+    In the scaled coordinates ``v = sqrt(w) u`` each is the Euclidean projection of the point
+    ``r = sqrt(w) ref`` onto a convex polygon, which is ``r`` itself, its projection onto the line
+    of a row that ``r`` violates, or a vertex (two rows active): the candidates are built and the
+    nearest feasible one returned. Three exact shortcuts keep it cheap: rows that hold on the
+    whole box are dropped (never active); a row that no input in the box satisfies (with the
+    tolerance) makes the problem infeasible at once; and only vertices with at least one row
+    that ``r`` violates are built (at an optimal vertex with both multipliers positive,
+    ``v* = r + l_i g_i + l_j g_j`` with ``g_i r >= e_i`` and ``g_j r >= e_j`` would need
+    ``|g_i . g_j| >= |g_i| |g_j|``: parallel rows, which have no vertex; with a multiplier zero
+    the optimum is a projection candidate). The rows of all problems are packed (violated
+    first) to the largest counts, padded with rows that always hold.
+
+    Args:
+        w: Diagonal weights ``(nu,)``, positive.
+        ref: References ``(N, nu)``.
+        b: Rows ``(N, k, nu)``.
+        c: Right-hand sides ``(N, k)``.
+        lo: Lower bounds ``(nu,)``.
+        hi: Upper bounds ``(nu,)``.
+
+    Returns:
+        The minimisers ``(N, nu)`` and ``ok (N,)``: ``False`` where no input satisfies every row
+        within ``1e-9 (1 + |c|)`` (infeasible) or the numbers are not finite (the row of the
+        minimisers is then the clipped reference).
+
+    Raises:
+        ValueError: ``nu > 2``.
+    """
+    n, _, nu = b.shape
     if nu > 2:
         raise ValueError(f"project_2d handles at most 2 inputs, got {nu}")
-    # Rows that hold for every input in the box can never be active.
-    keep = np.minimum(b * lo, b * hi).sum(-1) < c
-    eye = np.eye(nu)
     scale = 1.0 / np.sqrt(w)
-    g = np.concatenate((b[keep], eye, -eye)) * scale  # rows g v >= e in v = sqrt(w) u: the kept ones, the box
-    rhs = np.concatenate((c[keep], lo, -hi))
+    eye = np.broadcast_to(np.eye(nu) * scale, (n, nu, nu))
+    g_all = np.concatenate((b * scale, eye, -eye), 1)  # rows g v >= e in v = sqrt(w) u: b's rows, then the box
+    rhs_all = np.concatenate((c, np.broadcast_to(lo, (n, nu)), np.broadcast_to(-hi, (n, nu))), 1)
     r = ref / scale
-    tol = 1e-9 * (1.0 + np.abs(rhs))
-    norm2 = np.einsum("ij,ij->i", g, g)
-    gap = rhs - g @ r
-    ok = (norm2 > 1e-24) & (gap > 0)
+    # Rows that hold for every input in the box can never be active; one that holds for none,
+    # not even within the feasibility tolerance of the rows and of the box, leaves nothing.
+    low_end, high_end = np.minimum(b * lo, b * hi), np.maximum(b * lo, b * hi)
+    box_tol = 1e-9 * np.abs(b) * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
+    dead = np.any(rowsum(high_end + box_tol) < c - 1e-9 * (1.0 + np.abs(c)), axis=1)
+    keep_all = np.concatenate((rowsum(low_end) < c, np.ones((n, 2 * nu), bool)), 1)
+    gap_all = rhs_all - _times(g_all, r)
+    norm2_all = rowsum(g_all * g_all)
+    viol_all = keep_all & (norm2_all > 1e-24) & (gap_all > 0)
+    # Pack: the violated rows first, then the other kept ones, then the dropped ones (cut or padded).
+    rank = np.where(viol_all, 0, np.where(keep_all, 1, 2))
+    n_rows, n_viol = int(keep_all.sum(1).max(initial=0)), int(viol_all.sum(1).max(initial=0))
+    if n == 1:  # the single filter's case: plain indexing, nothing padded
+        order = np.argsort(rank[0], kind="stable")[:n_rows]
+        g, rhs, norm2, gap = g_all[:, order], rhs_all[:, order], norm2_all[:, order], gap_all[:, order]
+        viol = viol_all[:, order[:n_viol]]
+    else:
+        order = np.argsort(rank, axis=1, kind="stable")[:, :n_rows]
+        valid = np.take_along_axis(keep_all, order, 1)
+        g = np.where(valid[..., None], np.take_along_axis(g_all, order[..., None], 1), 0.0)
+        rhs = np.where(valid, np.take_along_axis(rhs_all, order, 1), -np.inf)  # a padded row: 0 v >= -inf
+        norm2, gap = np.take_along_axis(norm2_all, order, 1), np.take_along_axis(gap_all, order, 1)
+        viol = np.take_along_axis(viol_all, order[:, :n_viol], 1)
+    lim = rhs - 1e-9 * (1.0 + np.abs(rhs))
     # The reference itself, or a feasible projection onto the halfplane of a row it violates, is
     # optimal (that halfplane contains the polygon); only if there is none is the optimum a vertex.
-    proj = np.concatenate((r[None], r + (gap[ok] / norm2[ok])[:, None] * g[ok]))
-    best = _nearest_feasible(proj, g, rhs, tol, r)
-    if best is None and nu == 2:
-        i, j = np.triu_indices(g.shape[0], 1)
-        det = g[i, 0] * g[j, 1] - g[i, 1] * g[j, 0]
-        nz = np.abs(det) > 1e-14 * np.sqrt(norm2[i] * norm2[j])
-        i, j, det = i[nz], j[nz], det[nz]
-        vertices = np.stack(
-            ((rhs[i] * g[j, 1] - rhs[j] * g[i, 1]) / det, (g[i, 0] * rhs[j] - g[j, 0] * rhs[i]) / det), -1
-        )
-        best = _nearest_feasible(vertices, g, rhs, tol, r)
-    return None if best is None else np.clip(best * scale, lo, hi)
+    with np.errstate(all="ignore"):
+        step = np.where(viol, gap[:, :n_viol] / norm2[:, :n_viol], np.nan)  # NaN: not a candidate
+    proj = np.concatenate((r[:, None], r[:, None] + step[..., None] * g[:, :n_viol]), 1)
+    best, found = _nearest_feasible(proj, g, lim, r)
+    found &= ~dead
+    todo = np.flatnonzero(~(found | dead))
+    if nu == 2 and todo.size and n_viol and n_rows > 1:
+        i, j = _pairs(n_viol, n_rows)
+        per = max(1, _CHUNK // (i.size * n_rows))
+        for start in range(0, todo.size, per):
+            sel = todo[start : start + per]
+            gs, rs, ns = g[sel], rhs[sel], norm2[sel]
+            gi0, gi1, gj0, gj1, ri, rj = gs[:, i, 0], gs[:, i, 1], gs[:, j, 0], gs[:, j, 1], rs[:, i], rs[:, j]
+            with np.errstate(all="ignore"):
+                det = gi0 * gj1 - gi1 * gj0
+                nz = np.abs(det) > 1e-14 * np.sqrt(ns[:, i] * ns[:, j])
+                vertices = np.stack(((ri * gj1 - rj * gi1) / det, (gi0 * rj - gj0 * ri) / det), -1)
+            vertices[~nz] = np.nan
+            best[sel], found[sel] = _nearest_feasible(vertices, gs, lim[sel], r[sel])
+    u = np.minimum(np.maximum(np.where(found[:, None], best * scale, ref), lo), hi)
+    return u, found
+
+
+@functools.lru_cache(maxsize=256)
+def _pairs(first: int, rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """The row pairs ``(i, j)``, ``i < first``, ``i < j < rows`` (cached: the counts repeat from call to call)."""
+    i, j = np.triu_indices(rows, 1)
+    keep = i < first
+    i, j = i[keep], j[keep]
+    i.setflags(write=False)
+    j.setflags(write=False)
+    return i, j
 
 
 def _nearest_feasible(
-    v: np.ndarray, g: np.ndarray, rhs: np.ndarray, tol: np.ndarray, r: np.ndarray
-) -> np.ndarray | None:
-    """The candidate of ``v (n, nu)`` nearest ``r`` that satisfies ``g v >= rhs - tol``, or ``None``."""
-    feasible = (v @ g.T >= rhs - tol).all(1)  # NaN compares False: never feasible
-    if not feasible.any():
-        return None
-    v = v[feasible]
-    d = v - r
-    return v[np.argmin(np.einsum("ij,ij->i", d, d))]
+    v: np.ndarray, g: np.ndarray, lim: np.ndarray, r: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per problem, the candidate of ``v (n, C, nu)`` nearest ``r (n, nu)`` with ``g v >= lim`` (``g (n, R, nu)``).
+
+    Returns the candidates ``(n, nu)`` and ``found (n,)``; ties go to the first candidate.
+    """
+    feasible = np.all(v @ g.transpose(0, 2, 1) >= lim[:, None, :], axis=2)  # NaN compares False: never feasible
+    d = v - r[:, None]
+    dist = np.where(feasible, rowsum(d * d), np.inf)
+    pick = np.argmin(dist, axis=1)
+    return v[np.arange(v.shape[0]), pick], feasible.any(axis=1)
 
 
 def least_violation(
