@@ -454,21 +454,43 @@ class BackupConditions:
         u = self._check("u", u, self.nu)
         if self._kernel is not None:  # C never warns, and NaN compares False: no errstate, no isfinite
             bs = self.backup_set
-            low = self._kernel.lowest(self._kernel.euler(x[None], u[None], bs.dt), bs.steps, bs.margin)
-            return bool(low[0] >= 0.0)
+            return bool(self._kernel.verify(x[None], u[None], bs.dt, bs.steps, bs.margin)[0] >= 0.0)
         return bool(self.certified(self.next_state(x[None], u[None]))[0])
+
+    def batch_accepts(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:meth:`accepts` of ``B`` states and inputs: ``x (B, nx)``, ``u (B, nu)`` -> ``(B,)`` bool, one C call.
+
+        Raises:
+            ValueError: ``x`` or ``u`` of the wrong shape.
+        """
+        x = self._check_batch(x)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        if u.shape != (x.shape[0], self.nu):
+            raise ValueError(f"u must have shape ({x.shape[0]}, {self.nu}), got {u.shape}")
+        if self._kernel is not None:
+            bs = self.backup_set
+            return self._kernel.verify(x, u, bs.dt, bs.steps, bs.margin) >= 0.0
+        return self.certified(self.next_state(x, u))
 
     def backup_action(self, x: np.ndarray) -> np.ndarray:
         """The backup controller's input ``(nu,)`` at state ``(nx,)``, clipped to the box if bounds were given.
 
         Never NaN: non-finite entries become 0 (then clipped), so a filter can always apply it.
         """
-        x = self._check("x", x, self.nx)
+        return self.batch_backup_action(self._check("x", x, self.nx)[None])[0]
+
+    def batch_backup_action(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`backup_action` of ``B`` states: ``x (B, nx)`` -> ``(B, nu)``, never NaN, one C call.
+
+        Raises:
+            ValueError: ``x`` of the wrong shape.
+        """
+        x = self._check_batch(x)
         if self._kernel is not None:
-            u = self._kernel.backup(x[None])[0]
+            u = self._kernel.backup(x)
         else:
             with torch.no_grad():
-                u = self.backup_set.controller(torch.as_tensor(x)[None])[0].numpy().astype(np.float64)
+                u = self.backup_set.controller(torch.as_tensor(x)).numpy().astype(np.float64)
         u = np.where(np.isfinite(u), u, 0.0)
         if self.u_low is not None and self.u_high is not None:
             u = np.clip(u, self.u_low, self.u_high)

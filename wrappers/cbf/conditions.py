@@ -243,14 +243,24 @@ class BarrierConditions:
         return ht.numpy(), at.numpy(), bt.numpy()
 
     def batch(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Evaluate at a batch: ``x (B, nx)``, ``u_ref (B, nu)`` -> ``h (B, m)``, ``a (B, m)``, ``b (B, m, nu)``."""
-        if self._compiled is not None:
-            out = self._compiled.batch(np.asarray(x, np.float64), np.asarray(u_ref, np.float64))
-            if np.isfinite(out).all():
-                return self._split(out)
-        ht, at, bt = self._torch_fn(
-            torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(u_ref, dtype=torch.float64)
-        )
+        """Evaluate at a batch: ``x (B, nx)``, ``u_ref (B, nu)`` -> ``h (B, m)``, ``a (B, m)``, ``b (B, m, nu)``.
+
+        As :meth:`__call__` per state: the states where the compiled code yields a non-finite
+        number are evaluated again by eager torch (only those, in one batched call).
+        """
+        x, u_ref = np.asarray(x, np.float64), np.asarray(u_ref, np.float64)
+        if self._compiled is None:
+            return self._torch_batch(x, u_ref)
+        out = self._compiled.batch(x, u_ref)
+        bad = ~np.isfinite(out).all(1)
+        h, a, b = self._split(out)
+        if bad.any():
+            h, a, b = h.copy(), a.copy(), b.copy()
+            h[bad], a[bad], b[bad] = self._torch_batch(x[bad], u_ref[bad])
+        return h, a, b
+
+    def _torch_batch(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ht, at, bt = self._torch_fn(torch.as_tensor(x), torch.as_tensor(u_ref))
         return ht.numpy(), at.numpy(), bt.numpy()
 
     def _split(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

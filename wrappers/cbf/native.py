@@ -134,35 +134,53 @@ void gradients(int B, const double* X, int steps, int every, double margin, int 
     for (n = 0; n < B; n++) barriers(X + n * NX, steps, every, margin, H + n * m, DH + n * m * NX);
 }}
 
-/* Lowest of every l(x_k) - margin, k = 0..steps, and of h_S(x_steps) - margin, for B states: out (B,). */
-void lowest(int B, const double* X, int steps, double margin, double* out) {{
+/* Lowest of every l(x_k) - margin, k = 0..steps, and of h_S(x_steps) - margin, on the rollout from x0. */
+static double lowest_one(const double* x0, int steps, double margin) {{
     double x[NX], y[NX], D[NX * NX], l[NC], dl[NC * NX], t[NT], dtm[NT * NX];
-    int n, i, k;
-    for (n = 0; n < B; n++) {{
-        double low = INFINITY;
-        for (i = 0; i < NX; i++) x[i] = X[n * NX + i];
-        for (k = 0; k <= steps; k++) {{
-            if (k > 0) {{ step_map(x, y, D); for (i = 0; i < NX; i++) x[i] = y[i]; }}
-            safety(x, l, dl);
-            for (i = 0; i < NC; i++) low = (l[i] - margin < low || isnan(l[i])) ? l[i] - margin : low;
-        }}
-        terminal(x, t, dtm);
-        for (i = 0; i < NT; i++) low = (t[i] - margin < low || isnan(t[i])) ? t[i] - margin : low;
-        out[n] = low;
+    double low = INFINITY;
+    int i, k;
+    for (i = 0; i < NX; i++) x[i] = x0[i];
+    for (k = 0; k <= steps; k++) {{
+        if (k > 0) {{ step_map(x, y, D); for (i = 0; i < NX; i++) x[i] = y[i]; }}
+        safety(x, l, dl);
+        for (i = 0; i < NC; i++) low = (l[i] - margin < low || isnan(l[i])) ? l[i] - margin : low;
+    }}
+    terminal(x, t, dtm);
+    for (i = 0; i < NT; i++) low = (t[i] - margin < low || isnan(t[i])) ? t[i] - margin : low;
+    return low;
+}}
+
+/* One Euler step y = x + dt (f(x) + g(x) u). */
+static void euler_one(const double* x, const double* u, double dt, double* y) {{
+    double f[NX], g[NX * NU];
+    int i, q;
+    drift_input(x, f, g);
+    for (i = 0; i < NX; i++) {{
+        double s = f[i];
+        for (q = 0; q < NU; q++) s += g[i * NU + q] * u[q];
+        y[i] = x[i] + dt * s;
     }}
 }}
 
-/* One Euler step x + dt (f(x) + g(x) u) of B states under inputs U (B, NU): Y (B, NX). */
+/* lowest_one of B states: out (B,). */
+void lowest(int B, const double* X, int steps, double margin, double* out) {{
+    int n;
+    for (n = 0; n < B; n++) out[n] = lowest_one(X + n * NX, steps, margin);
+}}
+
+/* One Euler step of B states under inputs U (B, NU): Y (B, NX). */
 void euler(int B, const double* X, const double* U, double dt, double* Y) {{
-    double f[NX], g[NX * NU];
-    int n, i, q;
+    int n;
+    for (n = 0; n < B; n++) euler_one(X + n * NX, U + n * NU, dt, Y + n * NX);
+}}
+
+/* The verification of B inputs: lowest_one of the state each input U (B, NU) leads to, out (B,). */
+void verify(int B, const double* X, const double* U, double dt, int steps, double margin, double* out) {{
+    double y[NX];
+    int n;
     for (n = 0; n < B; n++) {{
-        drift_input(X + n * NX, f, g);
-        for (i = 0; i < NX; i++) {{
-            double s = f[i];
-            for (q = 0; q < NU; q++) s += g[i * NU + q] * U[n * NU + q];
-            Y[n * NX + i] = X[n * NX + i] + dt * s;
-        }}
+        euler_one(X + n * NX, U + n * NU, dt, y);
+        out[n] = lowest_one(y, steps, margin);
     }}
 }}
 
@@ -240,13 +258,14 @@ class RolloutKernel:
     def __init__(self, lib: ctypes.CDLL, nx: int, nu: int, nc: int, nt: int) -> None:
         self.nx, self.nu, self.nc, self.nt = nx, nu, nc, nt
         self._cond, self._grad, self._low = lib.conditions, lib.gradients, lib.lowest
-        self._euler, self._backup = lib.euler, lib.backup
+        self._euler, self._backup, self._verify = lib.euler, lib.backup, lib.verify
         self._cond.argtypes = [_I, _P, _I, _I, _D, _D, _I, _P, _P, _P, _P]
         self._grad.argtypes = [_I, _P, _I, _I, _D, _I, _P, _P]
         self._low.argtypes = [_I, _P, _I, _D, _P]
         self._euler.argtypes = [_I, _P, _P, _D, _P]
         self._backup.argtypes = [_I, _P, _P]
-        for fn in (self._cond, self._grad, self._low, self._euler, self._backup):
+        self._verify.argtypes = [_I, _P, _P, _D, _I, _D, _P]
+        for fn in (self._cond, self._grad, self._low, self._euler, self._backup, self._verify):
             fn.restype = None
 
     def conditions(
@@ -293,6 +312,14 @@ class RolloutKernel:
         y = np.empty_like(x)
         self._euler(x.shape[0], x.ctypes.data, u.ctypes.data, dt, y.ctypes.data)
         return y
+
+    def verify(self, x: np.ndarray, u: np.ndarray, dt: float, steps: int, margin: float) -> np.ndarray:
+        """``x (B, nx)``, ``u (B, nu)`` -> :meth:`lowest` of :meth:`euler`'s states ``(B,)``, in one call."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        out = np.empty(x.shape[0])
+        self._verify(x.shape[0], x.ctypes.data, u.ctypes.data, dt, steps, margin, out.ctypes.data)
+        return out
 
     def backup(self, x: np.ndarray) -> np.ndarray:
         """``x (B, nx)`` -> ``pi_b(x) (B, nu)``."""
