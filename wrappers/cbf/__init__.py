@@ -9,6 +9,8 @@ differentiable control-affine system given as torch functions ``f``, ``g`` works
   :mod:`wrappers.cbf.symbolic`);
 - :mod:`wrappers.cbf.qp`: the small box QP and its least-violation fallback;
 - :mod:`wrappers.cbf.filter`: :class:`SafetyFilter`, the CBF-QP;
+- :mod:`wrappers.cbf.batch`: :class:`BatchSafetyFilter`, the same filter for ``N`` states per call
+  (vector envs);
 - :mod:`wrappers.cbf.backup`: :class:`BackupSet` and :class:`BackupConditions`, the backup-set
   (implicit) CBF conditions from a rollout of a backup controller, usable as
   ``SafetyFilter(..., conditions=BackupConditions(...))``.
@@ -24,6 +26,7 @@ from wrappers.cbf.barrier import (
     control_affine_rate,
     psi_sequence,
 )
+from wrappers.cbf.batch import BatchFilterResult, BatchSafetyFilter
 from wrappers.cbf.conditions import Backend, BarrierConditions
 from wrappers.cbf.filter import ConditionEvaluator, FilterResult, SafetyFilter, SafetyFilterConfig
 
@@ -33,6 +36,8 @@ __all__ = [
     "BackupSet",
     "Barrier",
     "BarrierConditions",
+    "BatchFilterResult",
+    "BatchSafetyFilter",
     "ClassK",
     "ConditionEvaluator",
     "Dynamics",

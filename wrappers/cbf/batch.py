@@ -1,0 +1,238 @@
+"""The CBF-QP safety filter for ``N`` states at once: one batched evaluation of the conditions, one batched solve.
+
+:class:`BatchSafetyFilter` is the batched form of one :class:`~wrappers.cbf.filter.SafetyFilter`
+(same system, conditions, input box and :class:`~wrappers.cbf.filter.SafetyFilterConfig`), for
+vector envs: ``filter(x (N, nx), u_nom (N, nu))`` gives every state the input the single filter
+gives it, with the same status, fallback and report, within rounding. It needs no Gymnasium.
+
+One call is three batched passes, each over all ``N`` states:
+
+1. the conditions ``(h, a, b)``: the backup-set CBF's generated C loops over the states in one
+   ``ctypes`` call (:meth:`~wrappers.cbf.backup.BackupConditions.batch`), the HOCBF conditions run
+   their SymPy-generated numpy code on the whole batch
+   (:meth:`~wrappers.cbf.conditions.BarrierConditions.batch`);
+2. the QPs: :meth:`~wrappers.cbf.filter.SafetyFilter.solve_batch`, the single filter's own solver
+   path vectorised in numpy (inactive check, the scalar input's closed forms, the exact
+   enumeration of :func:`~wrappers.cbf.qp.project_2d_batch` for two inputs), OSQP per state only
+   for three or more inputs, the least-violation fallback per infeasible state;
+3. with the backup fallback: the verification of every QP input (one C call:
+   :meth:`~wrappers.cbf.backup.BackupConditions.batch_accepts`) and the backup action of every
+   state that needs it (:meth:`~wrappers.cbf.backup.BackupConditions.batch_backup_action`).
+
+Conditions objects without the batched methods (a user's own
+:class:`~wrappers.cbf.filter.ConditionEvaluator`) are evaluated state by state, with the same
+results. Measurements: ``results/DECISIONS.md#batch-filter``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from wrappers.cbf.filter import FilterResult, SafetyFilter, SafetyFilterConfig
+
+__all__ = ["BatchFilterResult", "BatchSafetyFilter"]
+
+
+@dataclass(frozen=True)
+class BatchFilterResult:
+    """What one :meth:`BatchSafetyFilter.filter` call did, per state: :class:`FilterResult`'s fields as arrays.
+
+    Attributes:
+        nominal: The nominal inputs ``(N, nu)`` as given (a copy).
+        filtered: The applied inputs ``(N, nu)``, finite and inside the box.
+        active: ``(N,)`` bool: the filter changed the box-clipped nominal input.
+        infeasible: ``(N,)`` bool: no input in the box satisfies the conditions.
+        slack: ``(N,)``: the largest condition violation of the applied input (0 if none; ``inf``
+            where a condition is not finite).
+        status: ``(N,)`` object array of :attr:`FilterResult.status` strings.
+        fallback: ``(N,)`` object array of :attr:`FilterResult.fallback` strings.
+        solve_time: Wall time in seconds of the whole batched call (all ``N`` states: conditions,
+            QPs, verification), not of one state.
+        barrier_values: ``h_i(x)`` ``(N, m)``.
+        condition_values: ``a_i + b_i u - qp_margin`` at the applied inputs ``(N, m)``.
+    """
+
+    nominal: np.ndarray
+    filtered: np.ndarray
+    active: np.ndarray
+    infeasible: np.ndarray
+    slack: np.ndarray
+    status: np.ndarray
+    fallback: np.ndarray
+    solve_time: float
+    barrier_values: np.ndarray = field(repr=False)
+    condition_values: np.ndarray = field(repr=False)
+
+    def __len__(self) -> int:
+        return int(self.filtered.shape[0])
+
+    def item(self, i: int) -> FilterResult:
+        """State ``i``'s result as a :class:`FilterResult` (its ``solve_time`` is the batch call's)."""
+        return FilterResult(
+            nominal=self.nominal[i].copy(),
+            filtered=self.filtered[i].copy(),
+            active=bool(self.active[i]),
+            infeasible=bool(self.infeasible[i]),
+            slack=float(self.slack[i]),
+            status=str(self.status[i]),
+            solve_time=self.solve_time,
+            barrier_values=self.barrier_values[i].copy(),
+            condition_values=self.condition_values[i].copy(),
+            fallback=self.fallback[i],
+        )
+
+
+class BatchSafetyFilter:
+    """The batched form of a :class:`SafetyFilter`: ``N`` states per call, the same answers.
+
+    Args:
+        single: The filter to batch (its conditions, box, weights, config and OSQP problem are
+            shared, not copied).
+        state_dim: ``nx``, if ``single`` has not compiled its conditions yet.
+
+    Attributes:
+        single: The wrapped :class:`SafetyFilter`.
+        nu: Input dimension.
+        u_low: Lower input bounds ``(nu,)``.
+        u_high: Upper input bounds ``(nu,)``.
+
+    Raises:
+        ValueError: ``single`` is not a :class:`SafetyFilter`, or its conditions are not built
+            and ``state_dim`` is not given (or disagrees with them).
+    """
+
+    def __init__(self, single: SafetyFilter, state_dim: int | None = None) -> None:
+        if not isinstance(single, SafetyFilter):
+            raise ValueError(f"BatchSafetyFilter needs a SafetyFilter, got {type(single).__name__}")
+        self.single = single
+        self._cond = single.evaluator(state_dim)
+        self.nu = single.nu
+        self.u_low, self.u_high = single.u_low, single.u_high
+        nx = single.nx if single.nx is not None else getattr(self._cond, "nx", state_dim)
+        if nx is None:
+            raise ValueError("BatchSafetyFilter needs the state dimension: pass state_dim")
+        self.nx = int(nx)
+
+    @property
+    def config(self) -> SafetyFilterConfig:
+        """The single filter's settings."""
+        return self.single.config
+
+    @property
+    def m(self) -> int:
+        """Number of conditions per state."""
+        return self.single.m
+
+    @property
+    def uses_backup(self) -> bool:
+        """The backup fallback is on (:attr:`SafetyFilter.uses_backup`)."""
+        return self.single.uses_backup
+
+    @property
+    def backend(self) -> str | None:
+        """How the conditions are evaluated (``"compiled"`` or ``"torch"``)."""
+        return self.single.backend
+
+    # --- evaluation --------------------------------------------------------------------------------------------------
+    def conditions(
+        self, x: np.ndarray, u_ref: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The barrier values and conditions at ``N`` states in one batched evaluation.
+
+        Args:
+            x: States ``(N, nx)``.
+            u_ref: Linearisation points ``(N, nu)`` of ``frozen_input`` barriers (default zeros).
+
+        Returns:
+            ``h (N, m)``, ``a (N, m)``, ``b (N, m, nu)``: the conditions read ``a + b u >= 0``.
+
+        Raises:
+            ValueError: wrong shapes or non-finite entries.
+        """
+        x = self._check("x (the states)", x, self.nx)
+        u = np.zeros((x.shape[0], self.nu)) if u_ref is None else self._check("u_ref", u_ref, self.nu, x.shape[0])
+        return self._conditions(x, u)
+
+    def _conditions(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        batch = getattr(self._cond, "batch", None)
+        if callable(batch):
+            h, a, b = batch(x, u)
+            return np.asarray(h, np.float64), np.asarray(a, np.float64), np.asarray(b, np.float64)
+        rows = [self._cond(x[i], u[i]) for i in range(x.shape[0])]  # a user's evaluator without a batch method
+        h, a, b = (np.stack([np.asarray(r[j], np.float64) for r in rows]) for j in range(3))
+        return h, a, b.reshape(x.shape[0], self.m, self.nu)
+
+    def _accepts(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        batch = getattr(self._cond, "batch_accepts", None)
+        if callable(batch):
+            return np.asarray(batch(x, u), dtype=bool)
+        return np.array([bool(self._cond.accepts(x[i], u[i])) for i in range(x.shape[0])], dtype=bool)  # type: ignore[attr-defined]
+
+    def _backup(self, x: np.ndarray) -> np.ndarray:
+        batch = getattr(self._cond, "batch_backup_action", None)
+        if callable(batch):
+            u = np.asarray(batch(x), dtype=np.float64)
+        else:
+            u = np.stack([np.asarray(self._cond.backup_action(xi), np.float64) for xi in x])  # type: ignore[attr-defined]
+        return np.clip(u.reshape(x.shape[0], self.nu), self.u_low, self.u_high)
+
+    # --- filtering ---------------------------------------------------------------------------------------------------
+    def filter(self, x: np.ndarray, u_nom: np.ndarray) -> tuple[np.ndarray, BatchFilterResult]:
+        """Minimally correct every ``u_nom[i]`` at state ``x[i]``, as :meth:`SafetyFilter.filter` does each.
+
+        Args:
+            x: States ``(N, nx)``, finite.
+            u_nom: Nominal inputs ``(N, nu)`` (any finite values; the outputs are in the box).
+
+        Returns:
+            The filtered inputs ``(N, nu)`` float64 (a new array) and the :class:`BatchFilterResult`.
+
+        Raises:
+            ValueError: ``x`` or ``u_nom`` of the wrong shape or not finite. Solver trouble never
+                raises (see ``BatchFilterResult.status``).
+        """
+        start = time.perf_counter()
+        x = self._check("x (the states)", x, self.nx)
+        u_nom = self._check("u_nom", u_nom, self.nu, x.shape[0])
+        h, a, b = self._conditions(x, u_nom)
+        u, status, infeasible, fallback = self.single.solve_batch(h, a, b, u_nom)
+        if self.uses_backup:
+            # As the single filter: an infeasible state, or a QP input that fails the verification,
+            # gets the backup action (from a certified state it keeps a safe trajectory).
+            backup = infeasible.copy()
+            check = np.flatnonzero(~infeasible) if self.single.verifies else np.zeros(0, int)
+            if check.size:
+                backup[check] = ~self._accepts(x[check], u[check])
+            rows = np.flatnonzero(backup)
+            if rows.size:
+                u[rows] = self._backup(x[rows])
+                status[rows] = np.where(infeasible[rows], "backup", "uncertified")
+                fallback[rows] = "backup"
+        cond, slack, active = self.single.summarise(a, b, u, u_nom)
+        result = BatchFilterResult(
+            nominal=u_nom.copy(),
+            filtered=u.copy(),
+            active=active,
+            infeasible=infeasible,
+            slack=slack,
+            status=status,
+            fallback=fallback,
+            solve_time=time.perf_counter() - start,
+            barrier_values=h,
+            condition_values=cond,
+        )
+        return u, result
+
+    @staticmethod
+    def _check(name: str, value: object, cols: int, rows: int | None = None) -> np.ndarray:
+        arr = np.array(value, dtype=np.float64)  # a copy: the caller's array is never touched
+        want = f"({'N' if rows is None else rows}, {cols})"
+        if arr.ndim != 2 or arr.shape[1] != cols or (rows is not None and arr.shape[0] != rows):
+            raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            bad = np.flatnonzero(~np.isfinite(arr).all(1))
+            raise ValueError(f"{name} must be finite; rows {bad[:10].tolist()} are not")
+        return arr
