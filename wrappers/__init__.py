@@ -1,7 +1,9 @@
 """Gymnasium wrappers and the CBF safety filter; independent of ``safe_nav_envs`` and ``agents``.
 
 The gym-free CBF math lives in :mod:`wrappers.cbf`; the Gymnasium wrappers beside it are
-:class:`CBFSafetyFilter` (:mod:`wrappers.safety_filter`) and the RL shaping of :mod:`wrappers.rl`.
+:class:`CBFSafetyFilter` (:mod:`wrappers.safety_filter`), its batched twin for vector envs
+:class:`VectorCBFSafetyFilter` (:mod:`wrappers.vector_safety_filter`) and the RL shaping of
+:mod:`wrappers.rl`.
 """
 
 from wrappers.cbf import (
@@ -9,6 +11,8 @@ from wrappers.cbf import (
     BackupSet,
     Barrier,
     BarrierConditions,
+    BatchFilterResult,
+    BatchSafetyFilter,
     ClassK,
     Dynamics,
     FilterResult,
@@ -28,12 +32,15 @@ from wrappers.rl import (
     normalize_action,
 )
 from wrappers.safety_filter import CBFSafetyFilter, StateFn
+from wrappers.vector_safety_filter import VectorCBFSafetyFilter, VectorStateFn
 
 __all__ = [
     "BackupConditions",
     "BackupSet",
     "Barrier",
     "BarrierConditions",
+    "BatchFilterResult",
+    "BatchSafetyFilter",
     "CBFSafetyFilter",
     "ClassK",
     "Dynamics",
@@ -46,6 +53,8 @@ __all__ = [
     "SafetyFilterConfig",
     "ShapedObservation",
     "StateFn",
+    "VectorCBFSafetyFilter",
+    "VectorStateFn",
     "affine_condition",
     "affine_conditions",
     "denormalize_action",

@@ -23,7 +23,7 @@ from wrappers.cbf.backup import BackupConditions, BackupSet
 from wrappers.cbf.barrier import Barrier, Dynamics
 from wrappers.cbf.filter import FilterResult, SafetyFilter, SafetyFilterConfig
 
-__all__ = ["CBFSafetyFilter", "StateFn"]
+__all__ = ["CBFSafetyFilter", "StateFn", "build_filter"]
 
 #: ``(observation, info) -> state (nx,)``: how the wrapper reads the current state.
 StateFn = Callable[[Any, dict[str, Any]], np.ndarray]
@@ -44,6 +44,92 @@ def _to_numpy(v: Any) -> np.ndarray:
     if detach is not None:  # a torch tensor, duck-typed
         v = detach().cpu().numpy()
     return np.asarray(v, dtype=np.float64)
+
+
+def build_filter(
+    space: gym.Space[Any],
+    find_task: Callable[[], Any],
+    who: str,
+    where: str,
+    *,
+    f: Dynamics | None,
+    g: Dynamics | None,
+    barriers: Sequence[Barrier] | None,
+    backup_set: BackupSet | None,
+    u_low: Sequence[float] | np.ndarray | None,
+    u_high: Sequence[float] | np.ndarray | None,
+    config: SafetyFilterConfig | None,
+    state_dim: int | None,
+) -> SafetyFilter:
+    """The :class:`SafetyFilter` of a filter wrapper, from its arguments or its env's task model.
+
+    The one place the wrappers (:class:`CBFSafetyFilter`, and
+    :class:`~wrappers.vector_safety_filter.VectorCBFSafetyFilter` with its single action space)
+    resolve the system: explicit ``f``, ``g`` and ``barriers`` or ``backup_set``, else the task
+    model ``find_task()`` returns (duck-typed: ``f``, ``g``, ``barriers()``, optionally
+    ``backup_set()``, ``u_low``, ``u_high``, ``nx``); bounds default to the task model's, else
+    the action space's.
+
+    Args:
+        space: The (single env's) action space: a 1-D ``Box``.
+        find_task: Returns the task model or ``None``; called only when no system is given.
+        who: The wrapper's name, for the error messages.
+        where: Where the task model is looked for, for the error messages.
+        f: See :class:`CBFSafetyFilter`.
+        g: See :class:`CBFSafetyFilter`.
+        barriers: See :class:`CBFSafetyFilter`.
+        backup_set: See :class:`CBFSafetyFilter`.
+        u_low: See :class:`CBFSafetyFilter`.
+        u_high: See :class:`CBFSafetyFilter`.
+        config: See :class:`CBFSafetyFilter`.
+        state_dim: See :class:`CBFSafetyFilter`.
+
+    Raises:
+        ValueError: as :class:`CBFSafetyFilter`.
+    """
+    if not isinstance(space, spaces.Box):
+        raise ValueError(f"{who} needs a Box action space, got {type(space).__name__}")
+    if len(space.shape) != 1:
+        raise ValueError(f"{who} needs a 1-D Box action space, got shape {space.shape}")
+    if barriers is not None and backup_set is not None:
+        raise ValueError("pass barriers or backup_set, not both")
+    spec = barriers if backup_set is None else backup_set
+    given = [v is not None for v in (f, g, spec)]
+    if any(given) and not all(given):
+        raise ValueError(
+            "pass all of f, g and barriers (or backup_set) to filter an explicit system, "
+            f"or none to use {where}.task"
+        )
+    task = None
+    if not any(given):
+        task = find_task()
+        if task is None or not all(hasattr(task, a) for a in ("f", "g", "barriers")):
+            raise ValueError(
+                f"{where} has no task model (an object with f, g, barriers()); "
+                "pass f, g, barriers or backup_set (and state_fn) explicitly"
+            )
+        f, g = task.f, task.g
+        backup_set = task.backup_set() if callable(getattr(task, "backup_set", None)) else None
+        barriers = task.barriers() if backup_set is None else None
+        if state_dim is None and hasattr(task, "nx"):
+            state_dim = int(task.nx)
+    if u_low is None:
+        u_low = _to_numpy(task.u_low) if task is not None and hasattr(task, "u_low") else space.low
+    if u_high is None:
+        u_high = _to_numpy(task.u_high) if task is not None and hasattr(task, "u_high") else space.high
+    u_low = np.asarray(u_low, dtype=np.float64)
+    u_high = np.asarray(u_high, dtype=np.float64)
+    if u_low.shape != space.shape or u_high.shape != space.shape:
+        raise ValueError(
+            f"u_low/u_high must match the action space shape {space.shape}, got {u_low.shape} and {u_high.shape}"
+        )
+    assert f is not None and g is not None
+    conditions = None
+    if backup_set is not None:
+        if state_dim is None:
+            raise ValueError("a backup_set needs state_dim (the state dimension nx)")
+        conditions = BackupConditions(f, g, backup_set, state_dim, int(space.shape[0]), u_low, u_high)
+    return SafetyFilter(f, g, barriers or [], u_low, u_high, config, state_dim=state_dim, conditions=conditions)
 
 
 class CBFSafetyFilter(gym.ActionWrapper):
@@ -109,52 +195,21 @@ class CBFSafetyFilter(gym.ActionWrapper):
     ) -> None:
         super().__init__(env)
         space = env.action_space
-        if not isinstance(space, spaces.Box):
-            raise ValueError(f"CBFSafetyFilter needs a Box action space, got {type(space).__name__}")
-        if len(space.shape) != 1:
-            raise ValueError(f"CBFSafetyFilter needs a 1-D Box action space, got shape {space.shape}")
-        if barriers is not None and backup_set is not None:
-            raise ValueError("pass barriers or backup_set, not both")
-        spec = barriers if backup_set is None else backup_set
-        given = [v is not None for v in (f, g, spec)]
-        if any(given) and not all(given):
-            raise ValueError(
-                "pass all of f, g and barriers (or backup_set) to filter an explicit system, "
-                "or none to use env.unwrapped.task"
-            )
-        task = None
-        if not any(given):
-            task = getattr(env.unwrapped, "task", None)
-            if task is None or not all(hasattr(task, a) for a in ("f", "g", "barriers")):
-                raise ValueError(
-                    "env.unwrapped has no task model (an object with f, g, barriers()); "
-                    "pass f, g, barriers or backup_set (and state_fn) explicitly"
-                )
-            f, g = task.f, task.g
-            backup_set = task.backup_set() if callable(getattr(task, "backup_set", None)) else None
-            barriers = task.barriers() if backup_set is None else None
-            if state_dim is None and hasattr(task, "nx"):
-                state_dim = int(task.nx)
-        if u_low is None:
-            u_low = _to_numpy(task.u_low) if task is not None and hasattr(task, "u_low") else space.low
-        if u_high is None:
-            u_high = _to_numpy(task.u_high) if task is not None and hasattr(task, "u_high") else space.high
-        u_low = np.asarray(u_low, dtype=np.float64)
-        u_high = np.asarray(u_high, dtype=np.float64)
-        if u_low.shape != space.shape or u_high.shape != space.shape:
-            raise ValueError(
-                f"u_low/u_high must match the action space shape {space.shape}, got {u_low.shape} and {u_high.shape}"
-            )
-        assert f is not None and g is not None
-        conditions = None
-        if backup_set is not None:
-            if state_dim is None:
-                raise ValueError("a backup_set needs state_dim (the state dimension nx)")
-            nu = int(space.shape[0])
-            conditions = BackupConditions(f, g, backup_set, state_dim, nu, u_low, u_high)
-        self.filter = SafetyFilter(
-            f, g, barriers or [], u_low, u_high, config, state_dim=state_dim, conditions=conditions
+        self.filter = build_filter(
+            space,
+            lambda: getattr(env.unwrapped, "task", None),
+            "CBFSafetyFilter",
+            "env.unwrapped",
+            f=f,
+            g=g,
+            barriers=barriers,
+            backup_set=backup_set,
+            u_low=u_low,
+            u_high=u_high,
+            config=config,
+            state_dim=state_dim,
         )
+        assert isinstance(space, spaces.Box)
         self._shape: tuple[int, ...] = tuple(space.shape)
         self._state_fn: StateFn = _info_state if state_fn is None else state_fn
         self._state: np.ndarray | None = None
