@@ -22,7 +22,9 @@ missing, as Gymnasium's own vector wrappers assume):
   reports that step (no filter info). The mask is tracked as ``SyncVectorEnv`` does
   (``terminations | truncations``, cleared by ``reset``, per env by ``reset_mask``).
 - ``SAME_STEP``: the info state after a terminating step is already the new start: every env
-  is filtered at every step.
+  is filtered at every step. An env that finished this step has this step's filter info in
+  ``infos["final_info"]`` (with the rest of that step's info, as a ``SyncVectorEnv`` of
+  :class:`CBFSafetyFilter` envs puts it); its top level is the new episode's reset info.
 - ``DISABLED``: every env is filtered; the caller resets finished envs with
   ``reset(options={"reset_mask": ...})``, whose new states are read from the masked rows.
 
@@ -97,9 +99,11 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
     - ``action_nominal`` ``(N, nu)`` float64: the actions as given;
     - ``action_filtered`` ``(N, nu)`` (the action space's dtype): the actions sent to the env;
     - ``cbf_active``, ``cbf_infeasible`` ``(N,)`` bool; ``cbf_fallback``, ``cbf_status`` ``(N,)``
-      object arrays of str (``cbf_status`` is set for every env: ``"autoreset"`` where the env is
-      reset this step and its action ignored, see the module docstring); ``cbf_slack`` ``(N,)``
-      float64: as :class:`~wrappers.safety_filter.CBFSafetyFilter`;
+      object arrays of str (``None`` where masked off); ``cbf_slack`` ``(N,)`` float64: as
+      :class:`~wrappers.safety_filter.CBFSafetyFilter`. ``cbf_status`` is also set for an env that
+      is reset this step under NEXT_STEP (``"autoreset"``: its action is ignored, not filtered);
+      under SAME_STEP an env that finished this step has all of them in ``final_info`` (module
+      docstring);
     - ``cbf_solve_time`` ``(N,)`` float64: the wall time of this step's one batched filter call
       (all filtered envs together, the same value in every filtered entry), not a per-env time.
 
@@ -275,14 +279,19 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
         filtered = self.actions(actions)
         obs, rewards, terminations, truncations, infos = self.env.step(filtered)
         infos = dict(infos)
-        self._add_filter_info(infos, filtered)
+        self._add_filter_info(infos, filtered, np.logical_or(terminations, truncations))
         self._update_states(obs, infos, np.ones(self._n, dtype=bool))  # a stale state would be filtered wrongly
         if self._mode == AutoresetMode.NEXT_STEP:  # as SyncVectorEnv: these envs reset at the next step
             self._autoreset = np.logical_or(terminations, truncations)
         return obs, rewards, terminations, truncations, infos
 
-    def _add_filter_info(self, infos: dict[str, Any], filtered: np.ndarray) -> None:
-        """The single wrapper's fields as arrays, ``_key`` masks: the filtered envs (``cbf_status``: every env)."""
+    def _add_filter_info(self, infos: dict[str, Any], filtered: np.ndarray, done: np.ndarray) -> None:
+        """The single wrapper's fields as arrays with ``_key`` masks, where a ``SyncVectorEnv`` of singles has them.
+
+        Filtered envs get them at the top level; under NEXT_STEP an env being reset gets only
+        ``cbf_status = "autoreset"``; under SAME_STEP an env that finished this step gets them in
+        ``final_info`` (with that step's other info: its top level is the new episode's reset info).
+        """
         n, run, res = self._n, self.last_filtered, self.last_result
         values: dict[str, np.ndarray] = {
             "action_nominal": np.zeros((n, self._nu)),
@@ -303,6 +312,22 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
             values["cbf_status"][run] = res.status
             values["cbf_slack"][run] = res.slack
             values["cbf_solve_time"][run] = res.solve_time
+        top, status_top = run.copy(), np.ones(n, dtype=bool)
+        if self._mode == AutoresetMode.SAME_STEP and done.any():
+            final = dict(infos.get("final_info", {}))
+            for key in _KEYS:
+                final[key], final[f"_{key}"] = _masked(values[key], done & run), done & run
+            infos["final_info"] = final
+            top, status_top = top & ~done, ~done
         for key in _KEYS:
-            infos[key] = values[key]
-            infos[f"_{key}"] = np.ones(n, dtype=bool) if key == "cbf_status" else run.copy()
+            mask = status_top if key == "cbf_status" else top
+            infos[key], infos[f"_{key}"] = _masked(values[key], mask), mask
+
+
+def _masked(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``values`` where ``mask``, else what a ``SyncVectorEnv`` fills a missing entry with (0, False, None)."""
+    if mask.all():
+        return values
+    out = np.full_like(values, None) if values.dtype == object else np.zeros_like(values)
+    out[mask] = values[mask]
+    return out

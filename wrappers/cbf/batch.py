@@ -137,9 +137,7 @@ class BatchSafetyFilter:
         return self.single.backend
 
     # --- evaluation --------------------------------------------------------------------------------------------------
-    def conditions(
-        self, x: np.ndarray, u_ref: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def conditions(self, x: np.ndarray, u_ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The barrier values and conditions at ``N`` states in one batched evaluation.
 
         Args:
