@@ -53,6 +53,9 @@ class BatchFilterResult:
             QPs, verification), not of one state.
         barrier_values: ``h_i(x)`` ``(N, m)``.
         condition_values: ``a_i + b_i u - qp_margin`` at the applied inputs ``(N, m)``.
+        timings: Where ``solve_time`` went, in seconds: ``"conditions"`` (the batched evaluation),
+            ``"solve"`` (the QPs), ``"verify"`` (verification and backup actions; 0 without the
+            backup fallback) and ``"report"`` (checks, slack and the rest).
     """
 
     nominal: np.ndarray
@@ -65,6 +68,7 @@ class BatchFilterResult:
     solve_time: float
     barrier_values: np.ndarray = field(repr=False)
     condition_values: np.ndarray = field(repr=False)
+    timings: dict[str, float] = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
         return int(self.filtered.shape[0])
@@ -195,8 +199,11 @@ class BatchSafetyFilter:
         start = time.perf_counter()
         x = self._check("x (the states)", x, self.nx)
         u_nom = self._check("u_nom", u_nom, self.nu, x.shape[0])
+        t_cond = time.perf_counter()
         h, a, b = self._conditions(x, u_nom)
+        t_solve = time.perf_counter()
         u, status, infeasible, fallback = self.single.solve_batch(h, a, b, u_nom)
+        t_verify = time.perf_counter()
         if self.uses_backup:
             # As the single filter: an infeasible state, or a QP input that fails the verification,
             # gets the backup action (from a certified state it keeps a safe trajectory).
@@ -209,7 +216,9 @@ class BatchSafetyFilter:
                 u[rows] = self._backup(x[rows])
                 status[rows] = np.where(infeasible[rows], "backup", "uncertified")
                 fallback[rows] = "backup"
+        t_report = time.perf_counter()
         cond, slack, active = self.single.summarise(a, b, u, u_nom)
+        end = time.perf_counter()
         result = BatchFilterResult(
             nominal=u_nom.copy(),
             filtered=u.copy(),
@@ -218,9 +227,15 @@ class BatchSafetyFilter:
             slack=slack,
             status=status,
             fallback=fallback,
-            solve_time=time.perf_counter() - start,
+            solve_time=end - start,
             barrier_values=h,
             condition_values=cond,
+            timings={
+                "conditions": t_solve - t_cond,
+                "solve": t_verify - t_solve,
+                "verify": t_report - t_verify,
+                "report": (t_cond - start) + (end - t_report),
+            },
         )
         return u, result
 
