@@ -13,7 +13,12 @@ the translation the barrier conditions use), differentiated there
 ``f`` and ``g``), printed as C with common subexpressions eliminated, and
 compiled with the system C compiler (``$CC``, else ``cc``; the one
 ``torch.compile`` uses) into a shared library cached by the hash of its source.
-The rollout loop itself, ``S_{k+1} = DF(x_k) S_k``, is a fixed C loop.
+The rollout loop itself is a fixed C loop: the conditions propagate only the directional
+sensitivities ``V_{k+1} = DF(x_k) V_k``, ``V_0 = [f(x_0) g(x_0)]`` (``a`` and ``b`` are ``dh/dx_0``
+applied to ``f`` and ``g``; ``nx (1 + nu)`` numbers instead of the ``nx^2`` of the full
+sensitivity, which :meth:`RolloutKernel.gradients` still propagates), and the certification
+rollout (:meth:`RolloutKernel.lowest`, :meth:`RolloutKernel.verify`) evaluates values only. Every
+entry loops over a batch of states inside C: one ``ctypes`` call per batch.
 
 :func:`build_kernel` raises :class:`NativeUnavailableError` when there is no
 compiler or the functions cannot be traced; the caller falls back to eager
@@ -55,11 +60,21 @@ _C_TEMPLATE = r"""
 static void step_map(const double* x, double* y, double* D) {{
 {step}
 }}
+static void step_value(const double* x, double* y) {{
+{step_value}
+}}
 static void safety(const double* x, double* l, double* dl) {{
 {safety}
 }}
 static void terminal(const double* x, double* t, double* dt) {{
 {terminal}
+}}
+/* Values only (no derivatives): the certification rollout of lowest() and verify(). */
+static void safety_value(const double* x, double* l) {{
+{safety_value}
+}}
+static void terminal_value(const double* x, double* t) {{
+{terminal_value}
 }}
 static void drift_input(const double* x, double* f, double* g) {{
 {fg}
@@ -105,27 +120,64 @@ static void barriers(const double* x0, int steps, int every, double margin, doub
     }}
 }}
 
-/* The conditions a + b u >= 0 of B states: h (B, m), a (B, m), b (B, m, NU); dh: work space (m, NX). */
-void conditions(int B, const double* X, int steps, int every, double margin, double alpha, int m,
-                double* H, double* A, double* Bm, double* dh) {{
-    double f[NX], g[NX * NU];
-    int n, i, j, q;
-    for (n = 0; n < B; n++) {{
-        const double* x0 = X + n * NX;
-        double* h = H + n * m;
-        barriers(x0, steps, every, margin, h, dh);
-        drift_input(x0, f, g);
-        for (i = 0; i < m; i++) {{
-            double s = 0.0;
-            for (j = 0; j < NX; j++) s += dh[i * NX + j] * f[j];
-            A[n * m + i] = s + alpha * h[i];
-            for (q = 0; q < NU; q++) {{
-                double sb = 0.0;
-                for (j = 0; j < NX; j++) sb += dh[i * NX + j] * g[j * NU + q];
-                Bm[(n * m + i) * NU + q] = sb;
+/* The conditions a + b u >= 0 of one state, h (m,), a (m,), b (m, NU), by forward directional
+   sensitivities: only V_k = (d x_k / d x_0) [f(x_0) g(x_0)] (NX x (1 + NU)) is propagated, not the
+   whole NX x NX sensitivity, since a = dh . f(x_0) + alpha h and b = dh . g(x_0). */
+#define ND (1 + NU)
+/* Row c of the gradient rows G (., NX) applied to the directions V (NX, ND): out (ND,). */
+static void apply_row(const double* G, int c, const double* V, double* out) {{
+    int j, r;
+    for (j = 0; j < ND; j++) {{
+        out[j] = 0.0;
+        for (r = 0; r < NX; r++) out[j] += G[c * NX + r] * V[r * ND + j];
+    }}
+}}
+static void conditions_one(const double* x0, int steps, int every, double margin, double alpha,
+                           double* h, double* a, double* b) {{
+    double x[NX], y[NX], D[NX * NX], V[NX * ND], W[NX * ND], l[NC], dl[NC * NX], t[NT], dtm[NT * NX];
+    double f[NX], g[NX * NU], s[ND];
+    int i, j, r, c, k, q, row = 0;
+    drift_input(x0, f, g);
+    for (i = 0; i < NX; i++) {{
+        x[i] = x0[i];
+        V[i * ND] = f[i];
+        for (q = 0; q < NU; q++) V[i * ND + 1 + q] = g[i * NU + q];
+    }}
+    for (k = 1; k <= steps; k++) {{
+        step_map(x, y, D);
+        for (i = 0; i < NX; i++) for (j = 0; j < ND; j++) {{
+            double acc = 0.0;
+            for (r = 0; r < NX; r++) acc += D[i * NX + r] * V[r * ND + j];
+            W[i * ND + j] = acc;
+        }}
+        for (i = 0; i < NX * ND; i++) V[i] = W[i];
+        for (i = 0; i < NX; i++) x[i] = y[i];
+        if (k % every == 0) {{
+            safety(x, l, dl);
+            for (c = 0; c < NC; c++, row++) {{
+                apply_row(dl, c, V, s);
+                h[row] = l[c] - margin;
+                a[row] = s[0] + alpha * h[row];
+                for (q = 0; q < NU; q++) b[row * NU + q] = s[1 + q];
             }}
         }}
     }}
+    terminal(x, t, dtm);
+    for (c = 0; c < NT; c++, row++) {{
+        apply_row(dtm, c, V, s);
+        h[row] = t[c] - margin;
+        a[row] = s[0] + alpha * h[row];
+        for (q = 0; q < NU; q++) b[row * NU + q] = s[1 + q];
+    }}
+}}
+
+/* The conditions a + b u >= 0 of B states: h (B, m), a (B, m), b (B, m, NU); dh: unused (kept for the ABI). */
+void conditions(int B, const double* X, int steps, int every, double margin, double alpha, int m,
+                double* H, double* A, double* Bm, double* dh) {{
+    int n;
+    (void)dh;
+    for (n = 0; n < B; n++)
+        conditions_one(X + n * NX, steps, every, margin, alpha, H + n * m, A + n * m, Bm + n * m * NU);
 }}
 
 /* Barrier values and gradients of B states (for inspection and tests): H (B, m), DH (B, m, NX). */
@@ -136,16 +188,16 @@ void gradients(int B, const double* X, int steps, int every, double margin, int 
 
 /* Lowest of every l(x_k) - margin, k = 0..steps, and of h_S(x_steps) - margin, on the rollout from x0. */
 static double lowest_one(const double* x0, int steps, double margin) {{
-    double x[NX], y[NX], D[NX * NX], l[NC], dl[NC * NX], t[NT], dtm[NT * NX];
+    double x[NX], y[NX], l[NC], t[NT];
     double low = INFINITY;
     int i, k;
     for (i = 0; i < NX; i++) x[i] = x0[i];
     for (k = 0; k <= steps; k++) {{
-        if (k > 0) {{ step_map(x, y, D); for (i = 0; i < NX; i++) x[i] = y[i]; }}
-        safety(x, l, dl);
+        if (k > 0) {{ step_value(x, y); for (i = 0; i < NX; i++) x[i] = y[i]; }}
+        safety_value(x, l);
         for (i = 0; i < NC; i++) low = (l[i] - margin < low || isnan(l[i])) ? l[i] - margin : low;
     }}
-    terminal(x, t, dtm);
+    terminal_value(x, t);
     for (i = 0; i < NT; i++) low = (t[i] - margin < low || isnan(t[i])) ? t[i] - margin : low;
     return low;
 }}
@@ -363,6 +415,9 @@ def build_kernel(
             nc=nc,
             nt=nt,
             step=_body([("y", step), ("D", _jacobian(step, xs))], xs),
+            step_value=_body([("y", step)], xs),
+            safety_value=_body([("l", lx)], xs),
+            terminal_value=_body([("t", tx)], xs),
             safety=_body([("l", lx), ("dl", _jacobian(lx, xs))], xs),
             terminal=_body([("t", tx), ("dt", _jacobian(tx, xs))], xs),
             fg=_body([("f", fx), ("g", gx)], xs),
