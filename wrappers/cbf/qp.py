@@ -16,7 +16,6 @@ least-violation fallback is vectorised over ``N`` in numpy.
 
 from __future__ import annotations
 
-import functools
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -33,8 +32,9 @@ __all__ = ["PATHS", "BoxQP", "least_violation", "project_2d", "project_2d_batch"
 #: QP left to the caller's fallback (the clipped reference), every solver failed (the clipped reference).
 PATHS = ("inactive", "closed_form", "solved", "slack", "infeasible", "fallback")
 _INACTIVE, _CLOSED_FORM, _SOLVED, _SLACK, _INFEASIBLE, _FALLBACK = range(len(PATHS))
-#: Candidates x rows per chunk of the vertex enumeration: bounds its temporary arrays (~16 MB).
-_CHUNK = 1 << 20
+#: Problems per group of the vertex enumeration (sorted by row count): bounds its temporary arrays
+#: (at most 64 x 37 x 41 rows x candidates) and how much a group pays for its largest problem.
+_GROUP = 64
 
 
 class BoxQP:
@@ -349,31 +349,27 @@ def project_2d_batch(
     found &= ~dead
     todo = np.flatnonzero(~(found | dead))
     if nu == 2 and todo.size and n_viol and n_rows > 1:
-        i, j = _pairs(n_viol, n_rows)
-        per = max(1, _CHUNK // (i.size * n_rows))
-        for start in range(0, todo.size, per):
-            sel = todo[start : start + per]
-            gs, rs, ns = g[sel], rhs[sel], norm2[sel]
-            gi0, gi1, gj0, gj1, ri, rj = gs[:, i, 0], gs[:, i, 1], gs[:, j, 0], gs[:, j, 1], rs[:, i], rs[:, j]
+        # Problems sorted by their row counts and taken in small groups, each cut to its own counts
+        # (the packed order puts every problem's rows first), so that few pay for the largest.
+        rows_of, viol_of = keep_all.sum(1)[todo], viol_all.sum(1)[todo]
+        todo = todo[np.lexsort((rows_of, viol_of))]
+        rows_of, viol_of = keep_all.sum(1)[todo], viol_all.sum(1)[todo]
+        for start in range(0, todo.size, _GROUP):
+            sel, cut = todo[start : start + _GROUP], int(rows_of[start : start + _GROUP].max())
+            first = int(viol_of[start : start + _GROUP].max())
+            gs, rs, ns = g[sel, :cut], rhs[sel, :cut], norm2[sel, :cut]
+            # Every (violated row i, row j) pair by broadcasting: (n, first, cut); i == j and parallel
+            # pairs have no vertex, pairs counted twice are harmless.
+            gi0, gi1, ri = gs[:, :first, None, 0], gs[:, :first, None, 1], rs[:, :first, None]
+            gj0, gj1, rj = gs[:, None, :, 0], gs[:, None, :, 1], rs[:, None, :]
             with np.errstate(all="ignore"):
                 det = gi0 * gj1 - gi1 * gj0
-                nz = np.abs(det) > 1e-14 * np.sqrt(ns[:, i] * ns[:, j])
+                nz = np.abs(det) > 1e-14 * np.sqrt(ns[:, :first, None] * ns[:, None, :])
                 vertices = np.stack(((ri * gj1 - rj * gi1) / det, (gi0 * rj - gj0 * ri) / det), -1)
             vertices[~nz] = np.nan
-            best[sel], found[sel] = _nearest_feasible(vertices, gs, lim[sel], r[sel])
+            best[sel], found[sel] = _nearest_feasible(vertices.reshape(len(sel), -1, 2), gs, lim[sel, :cut], r[sel])
     u = np.minimum(np.maximum(np.where(found[:, None], best * scale, ref), lo), hi)
     return u, found
-
-
-@functools.lru_cache(maxsize=256)
-def _pairs(first: int, rows: int) -> tuple[np.ndarray, np.ndarray]:
-    """The row pairs ``(i, j)``, ``i < first``, ``i < j < rows`` (cached: the counts repeat from call to call)."""
-    i, j = np.triu_indices(rows, 1)
-    keep = i < first
-    i, j = i[keep], j[keep]
-    i.setflags(write=False)
-    j.setflags(write=False)
-    return i, j
 
 
 def _nearest_feasible(
