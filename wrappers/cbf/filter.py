@@ -17,7 +17,7 @@ Solver path, cheapest first (each returns the exact QP solution):
 2. one condition (``joint`` with one barrier, or one stage of ``sequential``)
    and a scalar input, several conditions and a scalar input (an interval), or
    one condition whose halfspace projection stays in the box: closed form;
-3. otherwise, for two inputs, the exact enumeration of :func:`wrappers.cbf.qp.project_2d`,
+3. otherwise, for two inputs, the exact enumeration of :func:`wrappers.cbf.qp.project_2d_batch`,
    else OSQP, set up once per filter and updated and warm-started per call;
 4. if that QP is infeasible (the box leaves no input that satisfies every
    condition), the penalised-slack problem ``min (u - u_nom)^T W (u - u_nom) +
@@ -27,6 +27,11 @@ Solver path, cheapest first (each returns the exact QP solution):
    needs thousands of iterations on it, DECISIONS.md#least-violation-solver). It
    is flagged ``infeasible`` and its violation reported; nothing raises and the
    output is always finite and inside the box.
+
+The path is written once, for ``N`` states (:meth:`SafetyFilter.solve_batch`, over
+:meth:`wrappers.cbf.qp.BoxQP.solve_rows`): :meth:`SafetyFilter.filter` runs it with ``N = 1``,
+:class:`wrappers.cbf.batch.BatchSafetyFilter` with one state per env of a vector env, so both
+take the same decisions (DECISIONS.md#batch-filter).
 
 Modes:
 
