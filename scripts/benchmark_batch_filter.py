@@ -11,7 +11,9 @@ env's default filter (the backup-set CBF) and, for part 1, also the task's HOCBF
    loop's).
 2. **A vector-env step**: a ``SyncVectorEnv`` of ``--sync-envs`` single ``CBFSafetyFilter`` envs
    (per env-step, which is linear in the number of envs) against one step of ``--num-envs``
-   envs of the batched loop below (per env-step), and their ratio.
+   envs of the batched loop below, and against ``VectorCBFSafetyFilter`` around a minimal
+   batched vector env on the task model (:class:`ModelVectorEnv`: the wrapper's own cost
+   included), per env-step, and their ratios.
 3. **Episodes**: ``--episodes`` filtered random-action episodes (40 unicycle / 60 quadrotor
    steps), ``--num-envs`` at a time, stepping the task model's batched Euler ``step`` on
    ``(N, nx)`` tensors (no Gymnasium: the SafeNav vector env is built elsewhere) with the batched
@@ -45,7 +47,7 @@ import numpy as np
 import torch
 
 import safe_nav_envs  # noqa: F401 - registers the env ids
-from wrappers import BatchSafetyFilter, CBFSafetyFilter
+from wrappers import BatchSafetyFilter, CBFSafetyFilter, VectorCBFSafetyFilter
 
 TASKS = {"unicycle": ("SafeNav/Unicycle-v0", 40, "paper"), "quadrotor": ("SafeNav/QuadrotorRoom-v0", 60, "exact")}
 
@@ -70,6 +72,52 @@ def _step(task: Any, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarr
     task.running_cost(xt, ut)  # the reward the env computes (discarded here)
     nxt = task.wrap_angles(task.step(xt, ut))
     return nxt.numpy(), task.safety(nxt).numpy()
+
+
+class ModelVectorEnv(gym.vector.VectorEnv):
+    """A minimal batched vector env on the task model (a stand-in for the SafeNav vector env, for timing only).
+
+    ``N`` states stepped by the model's batched Euler step; ``infos["state"]`` ``(N, nx)`` with its
+    ``_state`` mask; episodes truncated after ``length`` steps and reset (``NEXT_STEP``: at the next
+    step, the action ignored) to ``"certified"`` starts drawn in batches.
+    """
+
+    def __init__(self, env_id: str, num_envs: int, length: int) -> None:
+        single = gym.make(env_id)
+        self.task = single.unwrapped.task  # type: ignore[attr-defined]
+        self.num_envs, self.length = num_envs, length
+        self.single_action_space = single.action_space
+        self.action_space = gym.vector.utils.batch_space(single.action_space, num_envs)
+        self.single_observation_space = single.observation_space
+        self.observation_space = gym.vector.utils.batch_space(single.observation_space, num_envs)
+        self.metadata = {"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
+        self._rng = np.random.default_rng(0)
+        self._x = np.zeros((num_envs, self.task.nx))
+        self._t = np.zeros(num_envs, dtype=int)
+        self._done = np.zeros(num_envs, dtype=bool)
+
+    def _infos(self, margin: np.ndarray) -> dict[str, Any]:
+        ones = np.ones(self.num_envs, dtype=bool)
+        return {"state": self._x.copy(), "_state": ones, "safety_margin": margin, "_safety_margin": ones}
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._x = certified_starts(self.task, self._rng, self.num_envs)
+        self._t[:], self._done[:] = 0, False
+        return self._x.astype(np.float32), self._infos(self.task.safety(torch.as_tensor(self._x)).numpy())
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        nxt, margin = _step(self.task, self._x, np.asarray(actions, dtype=np.float64))
+        reset = self._done
+        if reset.any():
+            nxt[reset] = certified_starts(self.task, self._rng, int(reset.sum()))
+        self._x = nxt
+        self._t = np.where(reset, 0, self._t + 1)
+        truncated = self._t >= self.length
+        self._done = truncated
+        rewards = np.zeros(self.num_envs)
+        return self._x.astype(np.float32), rewards, np.zeros(self.num_envs, dtype=bool), truncated, self._infos(margin)
 
 
 def episodes(task: Any, batch: BatchSafetyFilter, n_episodes: int, n_envs: int, steps: int, seed: int) -> dict:
@@ -188,7 +236,24 @@ def vector_step(env_id: str, sync_envs: int, n_envs: int, repeats: int, steps: i
         x, _ = _step(task, x, u)
         times.append(time.perf_counter() - t)
     batch_us = float(np.median(times)) / n_envs * 1e6
-    return {"sync_us_per_env_step": sync_us, "batched_us_per_env_step": batch_us, "ratio": sync_us / batch_us}
+    # The same through the wrapper on a minimal batched vector env: the wrapper's own cost included.
+    length = next(v[1] for v in TASKS.values() if v[0] == env_id)
+    venv = VectorCBFSafetyFilter(ModelVectorEnv(env_id, n_envs, length))
+    venv.reset(seed=0)
+    times = []
+    for _ in range(max(repeats, steps)):
+        a = rng.uniform(lo, hi, (n_envs, lo.shape[0])).astype(np.float32)
+        t = time.perf_counter()
+        venv.step(a)
+        times.append(time.perf_counter() - t)
+    wrapped_us = float(np.median(times)) / n_envs * 1e6
+    return {
+        "sync_us_per_env_step": sync_us,
+        "batched_us_per_env_step": batch_us,
+        "ratio": sync_us / batch_us,
+        "wrapper_us_per_env_step": wrapped_us,
+        "wrapper_ratio": sync_us / wrapped_us,
+    }
 
 
 def proxsuite_compare(env_id: str, n: int, repeats: int, steps: int) -> dict | None:
@@ -287,7 +352,8 @@ def main(argv: list[str] | None = None) -> dict:
         print(
             f"  vector-env step per env-step: SyncVectorEnv of {args.sync_envs} filtered envs "
             f"{vec['sync_us_per_env_step']:.0f} us, batched loop at N={args.num_envs} "
-            f"{vec['batched_us_per_env_step']:.1f} us: x{vec['ratio']:.1f}"
+            f"{vec['batched_us_per_env_step']:.1f} us: x{vec['ratio']:.1f}; VectorCBFSafetyFilter on a minimal "
+            f"batched vector env {vec['wrapper_us_per_env_step']:.1f} us: x{vec['wrapper_ratio']:.1f}"
         )
         env = gym.make(env_id)
         task = env.unwrapped.task  # type: ignore[attr-defined]
