@@ -13,7 +13,12 @@ the translation the barrier conditions use), differentiated there
 ``f`` and ``g``), printed as C with common subexpressions eliminated, and
 compiled with the system C compiler (``$CC``, else ``cc``; the one
 ``torch.compile`` uses) into a shared library cached by the hash of its source.
-The rollout loop itself, ``S_{k+1} = DF(x_k) S_k``, is a fixed C loop.
+The rollout loop itself is a fixed C loop: the conditions propagate only the directional
+sensitivities ``V_{k+1} = DF(x_k) V_k``, ``V_0 = [f(x_0) g(x_0)]`` (``a`` and ``b`` are ``dh/dx_0``
+applied to ``f`` and ``g``; ``nx (1 + nu)`` numbers instead of the ``nx^2`` of the full
+sensitivity, which :meth:`RolloutKernel.gradients` still propagates), and the certification
+rollout (:meth:`RolloutKernel.lowest`, :meth:`RolloutKernel.verify`) evaluates values only. Every
+entry loops over a batch of states inside C: one ``ctypes`` call per batch.
 
 :func:`build_kernel` raises :class:`NativeUnavailableError` when there is no
 compiler or the functions cannot be traced; the caller falls back to eager
@@ -55,11 +60,21 @@ _C_TEMPLATE = r"""
 static void step_map(const double* x, double* y, double* D) {{
 {step}
 }}
+static void step_value(const double* x, double* y) {{
+{step_value}
+}}
 static void safety(const double* x, double* l, double* dl) {{
 {safety}
 }}
 static void terminal(const double* x, double* t, double* dt) {{
 {terminal}
+}}
+/* Values only (no derivatives): the certification rollout of lowest() and verify(). */
+static void safety_value(const double* x, double* l) {{
+{safety_value}
+}}
+static void terminal_value(const double* x, double* t) {{
+{terminal_value}
 }}
 static void drift_input(const double* x, double* f, double* g) {{
 {fg}
@@ -105,27 +120,64 @@ static void barriers(const double* x0, int steps, int every, double margin, doub
     }}
 }}
 
-/* The conditions a + b u >= 0 of B states: h (B, m), a (B, m), b (B, m, NU); dh: work space (m, NX). */
-void conditions(int B, const double* X, int steps, int every, double margin, double alpha, int m,
-                double* H, double* A, double* Bm, double* dh) {{
-    double f[NX], g[NX * NU];
-    int n, i, j, q;
-    for (n = 0; n < B; n++) {{
-        const double* x0 = X + n * NX;
-        double* h = H + n * m;
-        barriers(x0, steps, every, margin, h, dh);
-        drift_input(x0, f, g);
-        for (i = 0; i < m; i++) {{
-            double s = 0.0;
-            for (j = 0; j < NX; j++) s += dh[i * NX + j] * f[j];
-            A[n * m + i] = s + alpha * h[i];
-            for (q = 0; q < NU; q++) {{
-                double sb = 0.0;
-                for (j = 0; j < NX; j++) sb += dh[i * NX + j] * g[j * NU + q];
-                Bm[(n * m + i) * NU + q] = sb;
+/* The conditions a + b u >= 0 of one state, h (m,), a (m,), b (m, NU), by forward directional
+   sensitivities: only V_k = (d x_k / d x_0) [f(x_0) g(x_0)] (NX x (1 + NU)) is propagated, not the
+   whole NX x NX sensitivity, since a = dh . f(x_0) + alpha h and b = dh . g(x_0). */
+#define ND (1 + NU)
+/* Row c of the gradient rows G (., NX) applied to the directions V (NX, ND): out (ND,). */
+static void apply_row(const double* G, int c, const double* V, double* out) {{
+    int j, r;
+    for (j = 0; j < ND; j++) {{
+        out[j] = 0.0;
+        for (r = 0; r < NX; r++) out[j] += G[c * NX + r] * V[r * ND + j];
+    }}
+}}
+static void conditions_one(const double* x0, int steps, int every, double margin, double alpha,
+                           double* h, double* a, double* b) {{
+    double x[NX], y[NX], D[NX * NX], V[NX * ND], W[NX * ND], l[NC], dl[NC * NX], t[NT], dtm[NT * NX];
+    double f[NX], g[NX * NU], s[ND];
+    int i, j, r, c, k, q, row = 0;
+    drift_input(x0, f, g);
+    for (i = 0; i < NX; i++) {{
+        x[i] = x0[i];
+        V[i * ND] = f[i];
+        for (q = 0; q < NU; q++) V[i * ND + 1 + q] = g[i * NU + q];
+    }}
+    for (k = 1; k <= steps; k++) {{
+        step_map(x, y, D);
+        for (i = 0; i < NX; i++) for (j = 0; j < ND; j++) {{
+            double acc = 0.0;
+            for (r = 0; r < NX; r++) acc += D[i * NX + r] * V[r * ND + j];
+            W[i * ND + j] = acc;
+        }}
+        for (i = 0; i < NX * ND; i++) V[i] = W[i];
+        for (i = 0; i < NX; i++) x[i] = y[i];
+        if (k % every == 0) {{
+            safety(x, l, dl);
+            for (c = 0; c < NC; c++, row++) {{
+                apply_row(dl, c, V, s);
+                h[row] = l[c] - margin;
+                a[row] = s[0] + alpha * h[row];
+                for (q = 0; q < NU; q++) b[row * NU + q] = s[1 + q];
             }}
         }}
     }}
+    terminal(x, t, dtm);
+    for (c = 0; c < NT; c++, row++) {{
+        apply_row(dtm, c, V, s);
+        h[row] = t[c] - margin;
+        a[row] = s[0] + alpha * h[row];
+        for (q = 0; q < NU; q++) b[row * NU + q] = s[1 + q];
+    }}
+}}
+
+/* The conditions a + b u >= 0 of B states: h (B, m), a (B, m), b (B, m, NU); dh: unused (kept for the ABI). */
+void conditions(int B, const double* X, int steps, int every, double margin, double alpha, int m,
+                double* H, double* A, double* Bm, double* dh) {{
+    int n;
+    (void)dh;
+    for (n = 0; n < B; n++)
+        conditions_one(X + n * NX, steps, every, margin, alpha, H + n * m, A + n * m, Bm + n * m * NU);
 }}
 
 /* Barrier values and gradients of B states (for inspection and tests): H (B, m), DH (B, m, NX). */
@@ -134,35 +186,53 @@ void gradients(int B, const double* X, int steps, int every, double margin, int 
     for (n = 0; n < B; n++) barriers(X + n * NX, steps, every, margin, H + n * m, DH + n * m * NX);
 }}
 
-/* Lowest of every l(x_k) - margin, k = 0..steps, and of h_S(x_steps) - margin, for B states: out (B,). */
-void lowest(int B, const double* X, int steps, double margin, double* out) {{
-    double x[NX], y[NX], D[NX * NX], l[NC], dl[NC * NX], t[NT], dtm[NT * NX];
-    int n, i, k;
-    for (n = 0; n < B; n++) {{
-        double low = INFINITY;
-        for (i = 0; i < NX; i++) x[i] = X[n * NX + i];
-        for (k = 0; k <= steps; k++) {{
-            if (k > 0) {{ step_map(x, y, D); for (i = 0; i < NX; i++) x[i] = y[i]; }}
-            safety(x, l, dl);
-            for (i = 0; i < NC; i++) low = (l[i] - margin < low || isnan(l[i])) ? l[i] - margin : low;
-        }}
-        terminal(x, t, dtm);
-        for (i = 0; i < NT; i++) low = (t[i] - margin < low || isnan(t[i])) ? t[i] - margin : low;
-        out[n] = low;
+/* Lowest of every l(x_k) - margin, k = 0..steps, and of h_S(x_steps) - margin, on the rollout from x0. */
+static double lowest_one(const double* x0, int steps, double margin) {{
+    double x[NX], y[NX], l[NC], t[NT];
+    double low = INFINITY;
+    int i, k;
+    for (i = 0; i < NX; i++) x[i] = x0[i];
+    for (k = 0; k <= steps; k++) {{
+        if (k > 0) {{ step_value(x, y); for (i = 0; i < NX; i++) x[i] = y[i]; }}
+        safety_value(x, l);
+        for (i = 0; i < NC; i++) low = (l[i] - margin < low || isnan(l[i])) ? l[i] - margin : low;
+    }}
+    terminal_value(x, t);
+    for (i = 0; i < NT; i++) low = (t[i] - margin < low || isnan(t[i])) ? t[i] - margin : low;
+    return low;
+}}
+
+/* One Euler step y = x + dt (f(x) + g(x) u). */
+static void euler_one(const double* x, const double* u, double dt, double* y) {{
+    double f[NX], g[NX * NU];
+    int i, q;
+    drift_input(x, f, g);
+    for (i = 0; i < NX; i++) {{
+        double s = f[i];
+        for (q = 0; q < NU; q++) s += g[i * NU + q] * u[q];
+        y[i] = x[i] + dt * s;
     }}
 }}
 
-/* One Euler step x + dt (f(x) + g(x) u) of B states under inputs U (B, NU): Y (B, NX). */
+/* lowest_one of B states: out (B,). */
+void lowest(int B, const double* X, int steps, double margin, double* out) {{
+    int n;
+    for (n = 0; n < B; n++) out[n] = lowest_one(X + n * NX, steps, margin);
+}}
+
+/* One Euler step of B states under inputs U (B, NU): Y (B, NX). */
 void euler(int B, const double* X, const double* U, double dt, double* Y) {{
-    double f[NX], g[NX * NU];
-    int n, i, q;
+    int n;
+    for (n = 0; n < B; n++) euler_one(X + n * NX, U + n * NU, dt, Y + n * NX);
+}}
+
+/* The verification of B inputs: lowest_one of the state each input U (B, NU) leads to, out (B,). */
+void verify(int B, const double* X, const double* U, double dt, int steps, double margin, double* out) {{
+    double y[NX];
+    int n;
     for (n = 0; n < B; n++) {{
-        drift_input(X + n * NX, f, g);
-        for (i = 0; i < NX; i++) {{
-            double s = f[i];
-            for (q = 0; q < NU; q++) s += g[i * NU + q] * U[n * NU + q];
-            Y[n * NX + i] = X[n * NX + i] + dt * s;
-        }}
+        euler_one(X + n * NX, U + n * NU, dt, y);
+        out[n] = lowest_one(y, steps, margin);
     }}
 }}
 
@@ -240,13 +310,14 @@ class RolloutKernel:
     def __init__(self, lib: ctypes.CDLL, nx: int, nu: int, nc: int, nt: int) -> None:
         self.nx, self.nu, self.nc, self.nt = nx, nu, nc, nt
         self._cond, self._grad, self._low = lib.conditions, lib.gradients, lib.lowest
-        self._euler, self._backup = lib.euler, lib.backup
+        self._euler, self._backup, self._verify = lib.euler, lib.backup, lib.verify
         self._cond.argtypes = [_I, _P, _I, _I, _D, _D, _I, _P, _P, _P, _P]
         self._grad.argtypes = [_I, _P, _I, _I, _D, _I, _P, _P]
         self._low.argtypes = [_I, _P, _I, _D, _P]
         self._euler.argtypes = [_I, _P, _P, _D, _P]
         self._backup.argtypes = [_I, _P, _P]
-        for fn in (self._cond, self._grad, self._low, self._euler, self._backup):
+        self._verify.argtypes = [_I, _P, _P, _D, _I, _D, _P]
+        for fn in (self._cond, self._grad, self._low, self._euler, self._backup, self._verify):
             fn.restype = None
 
     def conditions(
@@ -294,6 +365,14 @@ class RolloutKernel:
         self._euler(x.shape[0], x.ctypes.data, u.ctypes.data, dt, y.ctypes.data)
         return y
 
+    def verify(self, x: np.ndarray, u: np.ndarray, dt: float, steps: int, margin: float) -> np.ndarray:
+        """``x (B, nx)``, ``u (B, nu)`` -> :meth:`lowest` of :meth:`euler`'s states ``(B,)``, in one call."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        out = np.empty(x.shape[0])
+        self._verify(x.shape[0], x.ctypes.data, u.ctypes.data, dt, steps, margin, out.ctypes.data)
+        return out
+
     def backup(self, x: np.ndarray) -> np.ndarray:
         """``x (B, nx)`` -> ``pi_b(x) (B, nu)``."""
         x = np.ascontiguousarray(x, dtype=np.float64)
@@ -336,6 +415,9 @@ def build_kernel(
             nc=nc,
             nt=nt,
             step=_body([("y", step), ("D", _jacobian(step, xs))], xs),
+            step_value=_body([("y", step)], xs),
+            safety_value=_body([("l", lx)], xs),
+            terminal_value=_body([("t", tx)], xs),
             safety=_body([("l", lx), ("dl", _jacobian(lx, xs))], xs),
             terminal=_body([("t", tx), ("dt", _jacobian(tx, xs))], xs),
             fg=_body([("f", fx), ("g", gx)], xs),
