@@ -77,6 +77,11 @@ class StressConfig:
         agent_episodes: Episodes per agent row.
         agent_start_sets: Start sets of the agent rows (those a task lacks are skipped).
         compile: ``torch.compile`` the planners (minutes the first time, ~10x faster steps).
+        num_envs: Envs stepped together in the nominal controllers' and planners' cases
+            (``gym.make_vec`` behind ``wrappers.VectorCBFSafetyFilter``, run by
+            ``agents.harness.episodes.evaluate_vector``: the records of the one-env loop, 10-50x
+            faster); 0: one env after the other (policies always are). Records written one
+            way do not resume the other (another env description).
         workers: Cases run at a time, each in its own process.
         threads: Torch threads per process.
         out: Output folder.
@@ -95,6 +100,7 @@ class StressConfig:
     agent_episodes: int = 100
     agent_start_sets: tuple[str, ...] = ("env", "head_on")
     compile: bool = False
+    num_envs: int = 1000
     workers: int = 1
     threads: int = 1
     out: str = "results/stress"
@@ -105,6 +111,7 @@ class StressConfig:
         for name in ("episodes", "agent_episodes", "workers", "threads"):
             check_count(name, getattr(self, name), 1)
         check_count("max_traces", self.max_traces, 0)
+        check_count("num_envs", self.num_envs, 0)
         for task in self.tasks:
             safe_nav_envs.get_profile(task)  # raises ValueError naming the registered tasks
         selected = [p.task_class for p in safe_nav_envs.profiles() if not self.tasks or p.short in self._shorts()]
@@ -163,7 +170,7 @@ def _work(job: tuple[int, StressCase, StressConfig]) -> tuple[int, StressSummary
     index, case, cfg = job
     torch.set_num_threads(cfg.threads)
     jsonl = Path(cfg.out) / "records" / f"{case.slug}.jsonl" if cfg.records else None
-    summary, _ = run_case(case, compile=cfg.compile, jsonl_path=jsonl)
+    summary, _ = run_case(case, compile=cfg.compile, jsonl_path=jsonl, num_envs=cfg.num_envs or None)
     traces = [replay(case, i, compile=cfg.compile).to_dict() for i in summary.unsafe[: cfg.max_traces]]
     return index, summary, traces
 

@@ -28,15 +28,18 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+from gymnasium.vector import VectorEnv
 
 from agents.base import Agent
-from agents.harness.episodes import EvaluationResult, Summary, evaluate
+from agents.harness.episodes import BatchPlanner, EvaluationResult, Summary, evaluate
 from safe_nav_envs import TaskModel, TaskProfile, get_profile, profiles
 
 __all__ = [
     "DEFAULT_METHODS",
+    "POLICY_AGENTS",
     "Method",
     "build",
+    "build_vector",
     "config_class",
     "filter_change_markdown",
     "filter_pairs",
@@ -95,6 +98,8 @@ class Method:
 
 _PLANNERS = ("gmpc", "mppi")
 _POLICIES = ("sac", "ppo")
+#: The agents that are shipped policies (act per env; no batched path).
+POLICY_AGENTS = _POLICIES
 _CBF, _HOCBF = "-CBF", "-HOCBF"
 #: The filter suffixes of a name, in :func:`method_names` order: none, the paper's barriers, the default filter.
 _FILTERS = ("", _HOCBF, _CBF)
@@ -226,14 +231,68 @@ def build(
     from wrappers import CBFSafetyFilter
 
     profile = task if isinstance(task, TaskProfile) else get_profile(task)
+    env: gym.Env = gym.make(profile.id, **_env_kwargs(method, profile, env_kwargs))
+    if method.filtered:
+        env = CBFSafetyFilter(env)
+    try:
+        return _agent(method, profile, env, agent_overrides, compile), env
+    except ValueError:
+        env.close()
+        raise
+
+
+def build_vector(
+    method: Method,
+    task: str | TaskProfile,
+    num_envs: int,
+    env_kwargs: Mapping[str, Any] | None = None,
+    agent_overrides: Mapping[str, Any] | None = None,
+    compile: bool = False,
+) -> tuple[BatchPlanner, VectorEnv]:
+    """:func:`build` on ``gym.make_vec(profile.id, num_envs)``: a batch planner and the vector env.
+
+    The filter is ``wrappers.VectorCBFSafetyFilter`` (the single filter's decisions, one batched
+    call per step); the agent is built as by :func:`build` and must plan batches (GMPC, MPPI, a
+    nominal controller), for :func:`agents.harness.episodes.evaluate_vector`.
+
+    Raises:
+        ValueError: as :func:`build`; a policy method (policies act per env).
+    """
+    from wrappers import VectorCBFSafetyFilter
+
+    if method.agent in _POLICIES:
+        raise ValueError(f"method {method.name}: policies act per env; run them with build() and evaluate()")
+    profile = task if isinstance(task, TaskProfile) else get_profile(task)
+    env: VectorEnv = gym.make_vec(profile.id, num_envs=num_envs, **_env_kwargs(method, profile, env_kwargs))
+    if method.filtered:
+        env = VectorCBFSafetyFilter(env)
+    try:
+        agent = _agent(method, profile, env, agent_overrides, compile)
+    except ValueError:
+        env.close()
+        raise
+    assert isinstance(agent, BatchPlanner)
+    return agent, env
+
+
+def _env_kwargs(method: Method, profile: TaskProfile, env_kwargs: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``gym.make`` arguments of ``method`` on ``profile``'s task (see :func:`build`)."""
     kwargs: dict[str, Any] = {"terminate_on_collision": False}
     if method.paper_barriers:
         if profile.hocbf_form is None:
             raise ValueError(f"method {method.name}: task {profile.id} has no paper barriers (TaskProfile.hocbf_form)")
         kwargs["barrier_form"] = profile.hocbf_form
-    env: gym.Env = gym.make(profile.id, **{**kwargs, **dict(env_kwargs or {})})
-    if method.filtered:
-        env = CBFSafetyFilter(env)
+    return {**kwargs, **dict(env_kwargs or {})}
+
+
+def _agent(
+    method: Method,
+    profile: TaskProfile,
+    env: gym.Env | VectorEnv,
+    agent_overrides: Mapping[str, Any] | None,
+    compile: bool,
+) -> Agent:
+    """The agent of ``method`` for ``env`` (its task model at ``env.unwrapped.task``; see :func:`build`)."""
     tuned = profile.method_overrides
     overrides = {
         **tuned.get(method.overrides_name, {}),
@@ -242,32 +301,28 @@ def build(
     }
     if compile and method.agent in _PLANNERS:
         overrides.setdefault("compile", True)
-    agent: Agent
     config_cls = config_class(method)
     if method.agent == "gmpc":
         from agents.gmpc import GMPC
 
-        agent = GMPC.from_env(env, _config(config_cls, overrides))
-    elif method.agent == "mppi":
+        return GMPC.from_env(env, _config(config_cls, overrides))
+    if method.agent == "mppi":
         from agents.mppi import MPPI
 
-        agent = MPPI.from_env(env, _config(config_cls, overrides))
-    elif config_cls is None:
+        return MPPI.from_env(env, _config(config_cls, overrides))
+    if config_cls is None:
         if overrides:
             raise ValueError(f"method {method.name}: policies take no config overrides, got {sorted(overrides)}")
         from agents.policy import load_policy
 
-        agent = load_policy(method.agent, profile.id, shielded=method.shielded, env=env)
-    else:
-        from agents.nominal import NominalAgent
+        return load_policy(method.agent, profile.id, shielded=method.shielded, env=env)
+    from agents.nominal import NominalAgent
 
-        nominals = sorted(env.unwrapped.task.nominal_inputs())  # type: ignore[attr-defined]
-        if method.agent not in nominals:
-            env.close()
-            agents = ", ".join([*_PLANNERS, *_POLICIES, *nominals])
-            raise ValueError(f"unknown agent {method.agent!r} for {profile.id}; known: {agents}")
-        agent = NominalAgent.from_env(env, _config(config_cls, {"controller": method.agent, **overrides}))
-    return agent, env
+    nominals = sorted(env.unwrapped.task.nominal_inputs())  # type: ignore[union-attr]
+    if method.agent not in nominals:
+        agents = ", ".join([*_PLANNERS, *_POLICIES, *nominals])
+        raise ValueError(f"unknown agent {method.agent!r} for {profile.id}; known: {agents}")
+    return NominalAgent.from_env(env, _config(config_cls, {"controller": method.agent, **overrides}))
 
 
 def config_class(method: Method) -> type | None:

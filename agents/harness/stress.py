@@ -40,8 +40,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents.harness.comparison import DEFAULT_METHODS, build, methods_for, parse_method
-from agents.harness.episodes import InitialStates, evaluate, run_episode
+from agents.harness.comparison import DEFAULT_METHODS, POLICY_AGENTS, build, build_vector, methods_for, parse_method
+from agents.harness.episodes import InitialStates, evaluate, evaluate_vector, run_episode
 from agents.harness.records import EpisodeRecord, episode_seed
 from agents.planning import check_count
 from safe_nav_envs import TaskModel, get_profile, profiles
@@ -241,6 +241,7 @@ def run_case(
     compile: bool = False,
     jsonl_path: str | Path | None = None,
     progress: bool | Callable[[Iterable[int]], Iterable[int]] = False,
+    num_envs: int | None = None,
 ) -> tuple[StressSummary, list[EpisodeRecord]]:
     """Run ``case`` through the episode core and summarise it.
 
@@ -249,27 +250,41 @@ def run_case(
         compile: Planners: ``torch.compile`` the solver (see :func:`agents.harness.comparison.build`).
         jsonl_path: Stream the episodes to this JSON Lines file (resumable, as in ``evaluate``).
         progress: As in :func:`agents.harness.episodes.evaluate`.
+        num_envs: Run a nominal controller's or planner's case on ``gym.make_vec`` with this
+            many envs behind ``wrappers.VectorCBFSafetyFilter``
+            (:func:`agents.harness.episodes.evaluate_vector`: the same records to the batched
+            filter's rounding, many times faster); ``None``, or a policy's case: one env
+            after the other (:func:`~agents.harness.episodes.evaluate`).
 
     Returns:
         The summary and the episode records in order.
     """
     start = time.perf_counter()
-    agent, env = _build(case, compile)
-    try:
-        task = env.unwrapped.task  # type: ignore[attr-defined]
-        result = evaluate(
-            agent,
-            env,
-            case.episodes,
-            case.seed,
-            jsonl_path=jsonl_path,
-            progress=progress,
-            initial_states=start_states(task, case.start_set, case.seed),
-        )
-        form = task.barrier_form
-    finally:
-        env.close()
-    return summarize_stress(case, result.records, form, time.perf_counter() - start), result.records
+    kwargs = {} if case.barrier_form is None else {"barrier_form": case.barrier_form}
+    method = parse_method(case.method)
+    if num_envs is not None and method.agent not in POLICY_AGENTS:
+        check_count("num_envs", num_envs, 1)
+        planner, venv = build_vector(method, case.task, min(num_envs, case.episodes), kwargs, compile=compile)
+        try:
+            task = venv.unwrapped.task  # type: ignore[attr-defined]
+            initial = start_states(task, case.start_set, case.seed)
+            result = evaluate_vector(
+                planner, venv, case.episodes, case.seed, jsonl_path=jsonl_path, progress=progress,
+                initial_states=initial,
+            )
+        finally:
+            venv.close()
+    else:
+        agent, env = build(method, case.task, env_kwargs=kwargs, compile=compile)
+        try:
+            task = env.unwrapped.task  # type: ignore[attr-defined]
+            initial = start_states(task, case.start_set, case.seed)
+            result = evaluate(
+                agent, env, case.episodes, case.seed, jsonl_path=jsonl_path, progress=progress, initial_states=initial
+            )
+        finally:
+            env.close()
+    return summarize_stress(case, result.records, task.barrier_form, time.perf_counter() - start), result.records
 
 
 @dataclass(frozen=True)

@@ -74,9 +74,10 @@ def test_default_filter_keeps_every_nominal_safe_from_every_start_set(case: Stre
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("case", nominal_cases(500), ids=lambda c: c.slug)
-def test_default_filter_keeps_every_nominal_safe_over_500_episodes(case: StressCase) -> None:
-    summary, _ = run_case(case)
+@pytest.mark.parametrize("case", nominal_cases(10_000), ids=lambda c: c.slug)
+def test_default_filter_keeps_every_nominal_safe_over_10000_episodes(case: StressCase) -> None:
+    """The issue's bar, through the vector path (about 1-2 min per quadrotor case on 2 cores)."""
+    summary, _ = run_case(case, num_envs=1000)
     assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
 
 
@@ -259,3 +260,28 @@ def test_the_issue_head_on_starts_stay_safe(controller: str) -> None:
     records = evaluate(agent, env, len(starts), seed=0, initial_states=lambda i: starts[i]).records
     assert all(r.safe for r in records), [r.min_safety_margin for r in records]
     assert min(r.min_safety_margin for r in records) >= task.BACKUP_MARGIN - 1e-9
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        StressCase("quadrotor", "adversarial-CBF", "certified", episodes=5, seed=2),
+        StressCase("unicycle", "random-CBF", "head_on", episodes=5, seed=1),
+    ],
+    ids=lambda c: c.slug,
+)
+def test_the_vector_path_gives_the_one_env_records(case: StressCase) -> None:
+    """``num_envs``: gym.make_vec + VectorCBFSafetyFilter + evaluate_vector, the same episodes (3 envs, padded)."""
+    _, one = run_case(case)
+    _, vec = run_case(case, num_envs=3)
+    assert [_strip(r) for r in vec] == [_strip(r) for r in one]
+
+
+@pytest.mark.parametrize("case", nominal_cases(1000), ids=lambda c: c.slug)
+def test_default_filter_keeps_every_nominal_safe_on_the_vector_path(case: StressCase) -> None:
+    """Forward invariance on 1,000 episodes per case (300 for the quadrotor), every nominal and start set, batched."""
+    if case.task == "quadrotor":
+        case = replace(case, episodes=300)
+    summary, _ = run_case(case, num_envs=case.episodes)
+    assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
+    assert summary.fallback_steps["least_violation"] == summary.fallback_steps["clipped_nominal"] == 0
