@@ -453,9 +453,9 @@ def evaluate_vector(
     whose rows are stepped but not recorded. An episode that ends before the others is
     no longer recorded (its env autoresets; its later rows are ignored), so each record
     is that of :func:`evaluate` (to the batched filter's rounding), whatever ``num_envs``.
-    ``agent_times`` and ``step_times`` hold the batched call's wall time divided by the
-    chunk's episodes (amortised per episode step); ``filter_times`` the filter's
-    ``info["cbf_solve_time"]``.
+    ``agent_times``, ``step_times`` and ``filter_times`` hold the batched calls' wall
+    times (the plan, the vector step, the filter's ``info["cbf_solve_time"]``) divided by
+    the chunk's episodes: the amortised cost per episode step.
 
     Args:
         planner: A :class:`BatchPlanner` (GMPC, MPPI, a nominal controller).
@@ -523,6 +523,8 @@ def evaluate_vector(
                     continue
                 ended = final is not None and bool(infos["_final_info"][j])
                 info = _row(final if ended and final is not None else infos, j)
+                if "cbf_solve_time" in info:  # the step's one batched call, amortised like the times above
+                    info["cbf_solve_time"] = float(info["cbf_solve_time"]) / len(chunk)
                 rec.step(elapsed, step_time, info, bool(terminated[j]), bool(truncated[j]))
         for rec in recorders:
             done[rec.episode] = rec.record()
