@@ -10,14 +10,19 @@ steps per second (``N`` x steps / wall time): the median over ``repeats`` consec
 windows of ``steps`` steps, after ``warmup`` untimed steps so that episodes end and restart
 in the timed windows as they do in a long run (both envs follow the same trajectories, so
 the windows hold the same work). ``all windows`` is the rate over every timed step together,
-which counts the vector env's occasional batched start draws evenly. No safety filter.
+which counts the vector env's occasional batched start draws evenly. With ``--filter`` both
+run behind the default CBF filter: the vector env in ``wrappers.VectorCBFSafetyFilter`` (one
+batched call per step), each of ``SyncVectorEnv``'s envs in ``wrappers.CBFSafetyFilter``.
 ``SyncVectorEnv`` is timed up to ``sync_max_envs`` envs only (at ``N = 8192`` one of its
-steps takes seconds, a reset minutes).
+steps takes seconds, a reset minutes). ``--episodes 10000`` also times that many filtered
+random-action episodes per task through the episode core on the vector env
+(``agents.harness.episodes.evaluate_vector``, ``episode_envs`` at a time).
 
 Usage::
 
     python scripts/benchmark_vector_env.py                                # N = 1, 64, 1024, 8192; ~10 min
     python scripts/benchmark_vector_env.py --num-envs 1,64,1024           # the issue's comparison
+    python scripts/benchmark_vector_env.py --num-envs 1,64,1024 --filter --episodes 10000
     python scripts/benchmark_vector_env.py --tasks unicycle --num-envs 1,4 --warmup 2 --steps 3 --repeats 2
 
 One torch thread (``--threads``); the numbers depend on the machine's load, printed with them.
@@ -43,9 +48,12 @@ import torch
 
 import safe_nav_envs
 from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.episodes import evaluate_vector
+from agents.nominal import NominalAgent, NominalConfig
 from agents.planning import check_count
+from wrappers import CBFSafetyFilter, VectorCBFSafetyFilter
 
-__all__ = ["VectorBenchConfig", "main", "measure", "parse_args", "run"]
+__all__ = ["VectorBenchConfig", "main", "measure", "parse_args", "run", "time_episodes"]
 
 MODES = ("vector_entry_point", "sync")
 
@@ -62,6 +70,10 @@ class VectorBenchConfig:
         repeats: Timed windows; the table reports their median rate.
         sync_max_envs: Largest ``N`` at which ``SyncVectorEnv`` is timed too.
         seed: Reset seed (env ``i`` gets ``seed + i``) and seed of the random actions.
+        filter: Run both behind the default CBF filter (see the module docstring).
+        episodes: Also time this many filtered random-action episodes per task on the vector
+            env through ``evaluate_vector`` (0: do not).
+        episode_envs: ``num_envs`` of that run.
         threads: Torch threads.
         json: Also write the results to this file (empty: do not).
     """
@@ -73,13 +85,16 @@ class VectorBenchConfig:
     repeats: int = 5
     sync_max_envs: int = 1024
     seed: int = 0
+    filter: bool = False
+    episodes: int = 0
+    episode_envs: int = 1000
     threads: int = 1
     json: str = ""
 
     def __post_init__(self) -> None:
-        for name in ("warmup", "seed"):
+        for name in ("warmup", "seed", "episodes"):
             check_count(name, getattr(self, name), 0)
-        for name in ("steps", "repeats", "threads"):
+        for name in ("steps", "repeats", "threads", "episode_envs"):
             check_count(name, getattr(self, name), 1)
         check_count("sync_max_envs", self.sync_max_envs, 0)
         if not self.num_envs:
@@ -100,7 +115,12 @@ def measure(env_id: str, num_envs: int, mode: str, cfg: VectorBenchConfig) -> di
     with warnings.catch_warnings():
         # SyncVectorEnv's sub-envs come with the passive env checker, which warns about the physical action box.
         warnings.simplefilter("ignore")
-        env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode)
+        if not cfg.filter:
+            env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode)
+        elif mode == "sync":
+            env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode, wrappers=[CBFSafetyFilter])
+        else:
+            env = VectorCBFSafetyFilter(gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode))
         space = env.single_action_space
         rng = np.random.default_rng(cfg.seed)
         total = cfg.warmup + cfg.steps * cfg.repeats
@@ -130,6 +150,19 @@ def measure(env_id: str, num_envs: int, mode: str, cfg: VectorBenchConfig) -> di
     }
 
 
+def time_episodes(env_id: str, cfg: VectorBenchConfig) -> dict[str, Any]:
+    """Wall time of ``cfg.episodes`` filtered random-action episodes on the vector env, and their unsafe count."""
+    env = VectorCBFSafetyFilter(
+        gym.make_vec(env_id, num_envs=min(cfg.episode_envs, cfg.episodes), terminate_on_collision=False)
+    )
+    agent = NominalAgent.from_env(env, NominalConfig("random"))
+    t0 = time.perf_counter()
+    records = evaluate_vector(agent, env, cfg.episodes, seed=cfg.seed).records
+    wall = time.perf_counter() - t0
+    env.close()
+    return {"episodes": cfg.episodes, "wall_s": wall, "unsafe": sum(not r.safe for r in records)}
+
+
 def _fmt(rate: float | None) -> str:
     return "—" if rate is None else f"{rate:,.0f}"
 
@@ -142,7 +175,8 @@ def table(results: list[dict[str, Any]], cfg: VectorBenchConfig) -> str:
     """The markdown table of ``results`` (one row per task and ``N``)."""
     lines = [
         f"Env steps per second, median of {cfg.repeats} windows of {cfg.steps} steps after {cfg.warmup} "
-        f"(all windows in brackets); random actions, next-step autoresets, no filter, {cfg.threads} torch "
+        f"(all windows in brackets); random actions, next-step autoresets, "
+        f"{'the default CBF filter' if cfg.filter else 'no filter'}, {cfg.threads} torch "
         f"thread(s), load average {', '.join(f'{v:.2f}' for v in os.getloadavg())}.",
         "",
         "| task | N | vector env | SyncVectorEnv | speed-up |",
@@ -180,11 +214,23 @@ def run(cfg: VectorBenchConfig, command: str = "") -> list[dict[str, Any]]:
                     flush=True,
                 )
             results.append(row)
+    episodes = {}
+    if cfg.episodes:
+        for profile in cfg.profiles():
+            done = episodes[profile.short] = time_episodes(profile.id, cfg)
+            wall, unsafe = done["wall_s"], done["unsafe"]
+            print(f"{profile.short}: {cfg.episodes} filtered random episodes in {wall:.1f} s, {unsafe} unsafe")
     text = table(results, cfg)
     print()
     print(text, end="")
     if cfg.json:
-        data = {"config": asdict(cfg), "command": command, "load_average": list(os.getloadavg()), "results": results}
+        data = {
+            "config": asdict(cfg),
+            "command": command,
+            "load_average": list(os.getloadavg()),
+            "results": results,
+            "episodes": episodes,
+        }
         Path(cfg.json).write_text(json.dumps(data, indent=1) + "\n")
     return results
 

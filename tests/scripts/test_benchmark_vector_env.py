@@ -46,3 +46,21 @@ def test_bad_option_is_an_argparse_error() -> None:
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
     assert proc.returncode == 2 and "--repeats" in proc.stderr
+
+
+def test_tiny_filtered_benchmark_times_episodes(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    argv = ["--tasks", "unicycle", "--num-envs", "1,4", "--warmup", "2", "--steps", "2", "--repeats", "2"]
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), *argv, "--filter", "--episodes", "6", "--episode-envs", "4", "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "the default CBF filter" in proc.stdout
+    data = json.loads(out.read_text())
+    assert data["episodes"]["unicycle"]["episodes"] == 6 and data["episodes"]["unicycle"]["unsafe"] == 0
+    assert all(row["sync"]["steps_per_s"] > 0 for row in data["results"])
