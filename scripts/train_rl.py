@@ -5,6 +5,7 @@ Usage::
 
     python scripts/train_rl.py --env SafeNav/Unicycle-v0 --algo sac --timesteps 40000 --seed 0 [--shielded]
         [--out DIR] [--resume] [--hparams '{"gamma": 0.98}'] [--eval-freq N] [--checkpoint-freq N]
+        [--num-envs N]
 
 The env stack, innermost first (the same at training, evaluation and deployment)::
 
@@ -43,6 +44,16 @@ policy of the best periodic evaluation (highest safety rate + goal rate, then
 return) is kept as ``best_policy.pt`` with ``best.json``: RL curves on these
 short tasks oscillate, and ``scripts/ship_policy.py`` ships the best one.
 
+**Training envs.** By default a ``DummyVecEnv`` of ``n_envs`` single envs (``n_envs`` from
+``--hparams``, else 1; see :attr:`TrainConfig.n_envs`), each the stack above
+(:func:`agents.harness.rl_envs.make_env`, one ``train_<i>.monitor.csv`` each). With
+``--num-envs N`` the training envs are the batched vector env ``gym.make_vec(env_id, N)``
+with the same stack in vector form (:func:`agents.harness.rl_envs.make_vector_env`, one
+``train.monitor.csv``), adapted to SB3 by :class:`wrappers.sb3.SB3VecEnv`: the same MDP,
+observations, rewards and seeds, so ``--num-envs N`` and ``--hparams '{"n_envs": N}'`` train
+the same PPO policy bit for bit, only faster (``results/DECISIONS.md#sb3-vector-env``).
+Evaluation is always a single-env ``DummyVecEnv`` of the stack above.
+
 ``--resume`` continues from the newest checkpoint in ``--out`` (with the replay
 buffer for SAC/TD3) until ``--timesteps`` in total. Same seed, same run, bit
 for bit on the CPU when not resumed; a resumed run continues the model, buffer
@@ -63,6 +74,7 @@ import re
 import shlex
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -74,11 +86,9 @@ import torch
 
 import safe_nav_envs
 from agents.harness.config_cli import add_config_arguments, config_from_args
-from agents.policy import observation_shaping as policy_shaping
-from wrappers import CBFSafetyFilter
-from wrappers.rl import EpisodeSuccess, GoalProgressReward, NormalizeAction, ObservationShaping, ShapedObservation
+from agents.harness.rl_envs import NO_VECTOR_FILTER, make_env, make_vector_env, observation_shaping, vector_filter
 
-__all__ = ["ALGOS", "DEFAULT_HPARAMS", "TrainConfig", "main", "make_env", "parse_args", "train"]
+__all__ = ["ALGOS", "DEFAULT_HPARAMS", "TrainConfig", "main", "make_env", "make_vector_env", "parse_args", "train"]
 
 Algo = Literal["sac", "ppo", "td3"]
 ALGOS: tuple[str, ...] = get_args(Algo)
@@ -157,6 +167,11 @@ class TrainConfig:
             reward). Evaluation always uses the env's own reward.
         goal_bonus: One-off training reward for entering the goal region (``goal_radius``).
         threads: Torch intra-op threads.
+        num_envs: Train on the batched vector env (``gym.make_vec``, :func:`make_vector_env`) with
+            this many envs (``none``: a ``DummyVecEnv`` of single envs, the path of every shipped
+            policy). PPO then collects from these envs (``n_envs`` becomes this number); SAC and
+            TD3 take any number, but with ``N > 1`` each of their steps adds ``N`` transitions
+            per gradient step (``train_freq`` counts vector steps): another algorithm than ``N = 1``.
         progress_bar: Show SB3's progress bar.
         command: The exact command line that started the run.
     """
@@ -175,6 +190,7 @@ class TrainConfig:
     progress_weight: float = 0.0
     goal_bonus: float = 0.0
     threads: int = 1
+    num_envs: int | None = None
     progress_bar: bool = True
     command: str = ""
 
@@ -195,62 +211,28 @@ class TrainConfig:
         if unknown:
             known = sorted(DEFAULT_HPARAMS[self.algo])
             raise ValueError(f"unknown {self.algo} hparams {sorted(unknown)}; known: {known}")
+        if self.num_envs is not None:
+            if self.num_envs < 1:
+                raise ValueError(f"num_envs must be >= 1 or none, got {self.num_envs!r}")
+            if "n_envs" in self.hparams and int(self.hparams["n_envs"]) != self.num_envs:
+                raise ValueError(f"hparams n_envs={self.hparams['n_envs']} contradicts num_envs={self.num_envs}")
+            if self.shielded and vector_filter() is None:
+                raise ValueError(NO_VECTOR_FILTER)
 
     @property
     def n_envs(self) -> int:
-        """Parallel training envs (PPO collects from several; SAC/TD3 from one)."""
+        """Parallel training envs: ``num_envs``, else the ``n_envs`` of ``--hparams``, else 1.
+
+        Not :data:`DEFAULT_HPARAMS`' PPO ``n_envs = 8``: this property never read the defaults,
+        so every PPO run without ``n_envs`` in ``--hparams`` (all shipped PPO policies) trained
+        on one env; kept so that their reproduce commands give the same runs, and
+        ``config.json`` records the number used as ``train_envs``.
+        """
+        if self.num_envs is not None:
+            return self.num_envs
         return int(self.hparams.get("n_envs", 1))
 
 # --- environment -----------------------------------------------------------------
-def observation_shaping(env: gym.Env[Any, Any]) -> ObservationShaping:
-    """The shaping for a SafeNav env: :func:`agents.policy.observation_shaping` of its task model."""
-    return policy_shaping(env.unwrapped.task)  # type: ignore[attr-defined]
-
-def make_env(
-    env_id: str,
-    shielded: bool = False,
-    goal_radius: float | None = None,
-    monitor_file: str | None = None,
-    progress_weight: float = 0.0,
-    gamma: float = 0.99,
-    goal_bonus: float = 0.0,
-    **env_kwargs: Any,
-) -> gym.Env[np.ndarray, np.ndarray]:
-    """Build the training/evaluation env stack described in the module docstring.
-
-    Args:
-        env_id: Registered SafeNav env id.
-        shielded: Insert the CBF safety filter right after the raw env (it works in physical units).
-        goal_radius: Distance for ``info["is_success"]``, m; ``None``: the task profile's.
-        monitor_file: Path prefix for an SB3 ``Monitor`` log; ``None`` for no file. An existing
-            file is appended to (so a resumed run keeps its history).
-        progress_weight: Add :class:`~wrappers.rl.GoalProgressReward` with this weight (0: none),
-            outside the Monitor so the monitor logs the env's own returns.
-        gamma: The discount of the shaping term.
-        goal_bonus: One-off reward on entering the ``goal_radius`` region (with the shaping wrapper).
-        **env_kwargs: Passed to ``gym.make``.
-
-    Returns:
-        The wrapped env: shaped float32 observations, actions in ``[-1, 1]``.
-    """
-    from stable_baselines3.common.monitor import Monitor
-
-    env: gym.Env[Any, Any] = gym.make(env_id, **env_kwargs)
-    if shielded:
-        env = CBFSafetyFilter(env)
-    task = env.unwrapped.task  # type: ignore[attr-defined]
-    shaping = observation_shaping(env)
-    if goal_radius is None:
-        goal_radius = safe_nav_envs.get_profile(env_id).goal_radius
-    env = EpisodeSuccess(env, goal_radius, key="distance_to_goal")
-    env = NormalizeAction(env)
-    env = ShapedObservation(env, shaping, goal_fn=lambda: task.goal.numpy())
-    append = monitor_file is not None and os.path.exists(monitor_file + ".monitor.csv")
-    env = Monitor(env, monitor_file, info_keywords=("is_success",), override_existing=not append)
-    if progress_weight > 0 or goal_bonus > 0:
-        env = GoalProgressReward(env, progress_weight, gamma, bonus=goal_bonus, threshold=goal_radius)
-    return env
-
 def _vec_env(cfg: TrainConfig, seed: int, monitor_prefix: str | None, n_envs: int, training: bool) -> Any:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -260,7 +242,12 @@ def _vec_env(cfg: TrainConfig, seed: int, monitor_prefix: str | None, n_envs: in
         bonus = cfg.goal_bonus if training else 0.0
         return lambda: make_env(cfg.env_id, cfg.shielded, cfg.goal_radius, path, weight, _SHAPING_GAMMA, bonus)
 
-    venv = DummyVecEnv([factory(i) for i in range(n_envs)])
+    if training and cfg.num_envs is not None:
+        weight, bonus = cfg.progress_weight, cfg.goal_bonus
+        path = None if monitor_prefix is None else monitor_prefix
+        venv = make_vector_env(cfg.env_id, n_envs, cfg.shielded, cfg.goal_radius, path, weight, _SHAPING_GAMMA, bonus)
+    else:
+        venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     venv.seed(seed)
     return venv
 
@@ -464,6 +451,22 @@ def _transform_spec(env_id: str) -> dict[str, Any]:
     finally:
         env.close()
 
+def _vector_hparams(cfg: TrainConfig) -> dict[str, Any]:
+    """PPO's ``n_envs`` is ``num_envs`` on the vector path."""
+    return {"n_envs": cfg.num_envs} if cfg.num_envs is not None and "n_envs" in DEFAULT_HPARAMS[cfg.algo] else {}
+
+
+def _env_stack(cfg: TrainConfig, vector: bool) -> list[str]:
+    """The wrappers of :func:`make_env` (``vector``: of :func:`make_vector_env`), innermost first."""
+    names = ["CBFSafetyFilter", "EpisodeSuccess", "NormalizeAction", "ShapedObservation", "Monitor"]
+    prefix = "Vector" if vector else ""
+    stack = ["gym.make_vec (SafeNavVectorEnv, SAME_STEP)" if vector else "gym.make"]
+    stack += [prefix + name for name in names if cfg.shielded or name != "CBFSafetyFilter"]
+    if cfg.progress_weight > 0 or cfg.goal_bonus > 0:
+        stack.append(f"{prefix}GoalProgressReward (training envs only)")
+    return [*stack, "SB3VecEnv"] if vector else stack
+
+
 def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     """Run (or resume) one training run and write its artefacts to ``cfg.out``.
 
@@ -476,7 +479,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
 
     Raises:
         FileExistsError: If ``cfg.out`` already holds a run and ``resume`` is False.
-        ValueError: If resuming a run whose env, algo, seed, shielding, hparams or reward shaping differ.
+        ValueError: If resuming a run whose env, algo, seed, shielding, hparams, reward shaping or num_envs differ.
     """
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
@@ -489,24 +492,18 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         old["hparams"] = old.get("hparams_overrides", {})  # compare what the user set, not the merged defaults
         if "shielded" not in old and "cbf" in old:
             old["shielded"] = old["cbf"]  # a run written before the rename stored the flag as "cbf"
-        for key in ("env_id", "algo", "seed", "shielded", "hparams", "progress_weight", "goal_bonus"):
+        for key in ("env_id", "algo", "seed", "shielded", "hparams", "progress_weight", "goal_bonus", "num_envs"):
             if old.get(key) != getattr(cfg, key):
                 raise ValueError(f"cannot resume: {key} was {old.get(key)!r}, now {getattr(cfg, key)!r}")
     out.mkdir(parents=True, exist_ok=True)
 
     config = {
         **asdict(cfg),
-        "hparams": {**DEFAULT_HPARAMS[cfg.algo], **cfg.hparams},
+        "hparams": {**DEFAULT_HPARAMS[cfg.algo], **cfg.hparams, **_vector_hparams(cfg)},
         "trained_action": "nominal" if cfg.shielded else "executed",
-        "env_stack": [
-            "gym.make",
-            *(["CBFSafetyFilter"] if cfg.shielded else []),
-            "EpisodeSuccess",
-            "NormalizeAction",
-            "ShapedObservation",
-            "Monitor",
-            *(["GoalProgressReward (training envs only)"] if cfg.progress_weight > 0 or cfg.goal_bonus > 0 else []),
-        ],
+        "train_envs": cfg.n_envs,
+        "env_stack": _env_stack(cfg, vector=False),
+        **({"train_env_stack": _env_stack(cfg, vector=True)} if cfg.num_envs is not None else {}),
         "transform": _transform_spec(cfg.env_id),
         "versions": _versions(),
     }
@@ -540,12 +537,15 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     if remaining > 0:
         callbacks = _callbacks(cfg, out, eval_env, wall_offset, t_start)
         try:
-            model.learn(
-                total_timesteps=remaining,
-                callback=callbacks,
-                reset_num_timesteps=ckpt is None,
-                progress_bar=cfg.progress_bar,
-            )
+            with warnings.catch_warnings():
+                # The vector training env and the single-env evaluation differ in type on purpose (one stack).
+                warnings.filterwarnings("ignore", message="Training and eval env are not of the same type")
+                model.learn(
+                    total_timesteps=remaining,
+                    callback=callbacks,
+                    reset_num_timesteps=ckpt is None,
+                    progress_bar=cfg.progress_bar,
+                )
         except KeyboardInterrupt:
             interrupted = True  # keep what was learned: checkpoint it, then report
     wall_time = wall_offset + time.perf_counter() - t_start

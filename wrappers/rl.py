@@ -20,10 +20,12 @@ outside the envs, so the planners keep the raw interface:
 
 The same transforms are available as plain functions
 (:meth:`ObservationShaping.transform`, :func:`normalize_action`,
-:func:`denormalize_action`) so an agent can apply them to raw observations
-without a wrapped env. This module depends on gymnasium and numpy only: it
-never imports ``safe_nav_envs`` or ``agents``; task knowledge comes in through
-the angle indices and the goal getter.
+:func:`denormalize_action`, :func:`goal_progress`, :func:`running_success`) so an
+agent can apply them to raw observations without a wrapped env, and so the vector
+versions of these wrappers (:mod:`wrappers.rl_vector`) compute with the same code.
+This module depends on gymnasium and numpy only: it never imports
+``safe_nav_envs`` or ``agents``; task knowledge comes in through the angle indices
+and the goal getter.
 
 Why not ``gymnasium.wrappers.RescaleAction``: it inverts ``y = a x + b`` as
 ``(y - b) / a`` in the box's dtype, which does not land exactly on the bounds
@@ -52,7 +54,9 @@ __all__ = [
     "ObservationShaping",
     "ShapedObservation",
     "denormalize_action",
+    "goal_progress",
     "normalize_action",
+    "running_success",
 ]
 
 GoalGetter = Callable[[], Sequence[float] | np.ndarray]
@@ -107,6 +111,95 @@ def normalize_action(action: np.ndarray | Sequence[float], low: np.ndarray, high
     high = np.asarray(high, dtype=np.float64)
     u = np.asarray(action, dtype=np.float64)
     return np.clip(2.0 * (u - low) / (high - low) - 1.0, -1.0, 1.0)
+
+
+def _box_action(action: np.ndarray, low: np.ndarray, high: np.ndarray, dtype: Any) -> np.ndarray:
+    """:func:`denormalize_action` in ``dtype``, each action row ``(..., nu)`` with a non-finite entry passed as is.
+
+    A NaN or inf must reach the env unclipped so that the env rejects it with its own error.
+    """
+    a = np.asarray(action, dtype=np.float64)
+    out = denormalize_action(a, low, high)
+    bad = ~np.all(np.isfinite(a), axis=-1)
+    if np.any(bad):
+        out[bad] = a[bad]
+    return out.astype(dtype)
+
+
+def _clipped_flag(action: np.ndarray) -> np.ndarray:
+    """``info["normalized_action_clipped"]``: any entry of an action row ``(..., nu)`` outside ``[-1, 1]``."""
+    return np.any(np.abs(np.asarray(action, dtype=np.float64)) > 1.0, axis=-1)
+
+
+def goal_progress(
+    reward: Any,
+    distance: Any,
+    next_distance: Any,
+    reached: Any,
+    weight: float,
+    gamma: float,
+    bonus: float = 0.0,
+    threshold: float = float("inf"),
+) -> tuple[np.ndarray, np.ndarray]:
+    """The reward of :class:`GoalProgressReward` for one step, elementwise over any batch shape.
+
+    ``reward + weight * (distance - gamma * next_distance)``, plus ``bonus`` where the goal
+    region (``next_distance <= threshold``) is entered for the first time in the episode.
+
+    Args:
+        reward: The env's reward ``(...)``.
+        distance: Distance to the goal before the step ``(...)``.
+        next_distance: Distance after the step ``(...)``.
+        reached: Whether the region was reached earlier in the episode ``(...)``, bool.
+        weight: Scale of the potential.
+        gamma: Discount of the shaping term.
+        bonus: One-off reward on entering the region (0: none).
+        threshold: Radius of the goal region.
+
+    Returns:
+        ``(shaped reward float64 (...), reached after the step bool (...))``.
+    """
+    d_next = np.asarray(next_distance, dtype=np.float64)
+    shaped = np.asarray(reward, dtype=np.float64) + weight * (np.asarray(distance, dtype=np.float64) - gamma * d_next)
+    hit = np.logical_and(bonus > 0, np.logical_and(~np.asarray(reached, dtype=bool), d_next <= threshold))
+    # Adding 0.0 where there is no bonus leaves every reward bit for bit as it was.
+    return shaped + np.where(hit, bonus, 0.0), np.logical_or(reached, hit)
+
+
+def _progress_settings(
+    weight: float, gamma: float, bonus: float, threshold: float | None
+) -> tuple[float, float, float, float]:
+    """:class:`GoalProgressReward`'s checked ``(weight, gamma, bonus, threshold)`` (``None`` threshold: ``inf``)."""
+    if not (np.isfinite(weight) and weight >= 0):
+        raise ValueError(f"weight must be finite and >= 0, got {weight!r}")
+    if not 0 < gamma <= 1:
+        raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}")
+    if not (np.isfinite(bonus) and bonus >= 0):
+        raise ValueError(f"bonus must be finite and >= 0, got {bonus!r}")
+    if bonus > 0 and (threshold is None or not threshold > 0):
+        raise ValueError(f"a goal bonus needs a threshold > 0, got {threshold!r}")
+    return float(weight), float(gamma), float(bonus), float("inf") if threshold is None else float(threshold)
+
+
+def _success_threshold(threshold: float) -> float:
+    if not np.isfinite(threshold):
+        raise ValueError(f"threshold must be finite, got {threshold!r}")
+    return float(threshold)
+
+
+def running_success(running_min: Any, value: Any, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """:class:`EpisodeSuccess`'s update, elementwise: the running minimum of ``value``, and is it ``<= threshold``?
+
+    Args:
+        running_min: The minimum so far ``(...)`` (``inf`` at the start of an episode).
+        value: The new value ``(...)``.
+        threshold: Success threshold.
+
+    Returns:
+        ``(new minimum float64 (...), success bool (...))``.
+    """
+    low = np.minimum(np.asarray(running_min, dtype=np.float64), np.asarray(value, dtype=np.float64))
+    return low, low <= threshold
 
 
 @dataclass(frozen=True)
@@ -166,8 +259,8 @@ class ObservationShaping:
 
         Args:
             obs: Raw observation(s).
-            goal: Goal position, one entry per position index; required when
-                ``position_indices`` is non-empty.
+            goal: Goal position, one entry per position index ``(k,)``, or one goal per
+                observation of a batch ``(..., k)``; required when ``position_indices`` is non-empty.
 
         Returns:
             The shaped features, float32 ``(..., shaped_size(n))``.
@@ -192,8 +285,11 @@ class ObservationShaping:
             if goal is None:
                 raise ValueError("a goal is required: position_indices is non-empty")
             g = np.asarray(goal, dtype=np.float64)
-            if g.shape != (len(self.position_indices),) or not np.all(np.isfinite(g)):
-                raise ValueError(f"goal must be finite with shape ({len(self.position_indices)},), got {g.tolist()}")
+            k = len(self.position_indices)
+            if g.shape not in ((k,), (*x.shape[:-1], k)) or not np.all(np.isfinite(g)):
+                raise ValueError(
+                    f"goal must be finite with shape ({k},) or (batch..., {k}) = {(*x.shape[:-1], k)}, got {g.tolist()}"
+                )
             rel = g - x[..., list(self.position_indices)]
             parts.append(rel)
             if self.body_frame_angle is not None:
@@ -280,19 +376,15 @@ class NormalizeAction(gym.ActionWrapper[Any, np.ndarray, np.ndarray]):
 
     def action(self, action: np.ndarray) -> np.ndarray:
         """Map a normalised action to the env's box, in the env's dtype."""
-        a = np.asarray(action, dtype=np.float64)
-        if not np.all(np.isfinite(a)):
-            return a.astype(self._dtype)
-        return denormalize_action(a, self._low, self._high).astype(self._dtype)
+        return _box_action(action, self._low, self._high, self._dtype)
 
     def reverse_action(self, action: np.ndarray) -> np.ndarray:
         """Map an env action back to ``[-1, 1]``."""
         return normalize_action(action, self._low, self._high).astype(self._dtype)
 
     def step(self, action: np.ndarray) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        a = np.asarray(action, dtype=np.float64)
         obs, reward, terminated, truncated, info = self.env.step(self.action(action))
-        info["normalized_action_clipped"] = bool(np.any(np.abs(a) > 1.0))
+        info["normalized_action_clipped"] = bool(_clipped_flag(action))
         return obs, reward, terminated, truncated, info
 
 
@@ -312,9 +404,7 @@ class EpisodeSuccess(gym.Wrapper[Any, Any, Any, Any]):
 
     def __init__(self, env: gym.Env[Any, Any], threshold: float, key: str = "distance_to_goal"):
         super().__init__(env)
-        if not np.isfinite(threshold):
-            raise ValueError(f"threshold must be finite, got {threshold!r}")
-        self.threshold = float(threshold)
+        self.threshold = _success_threshold(threshold)
         self.key = key
         self._min = np.inf
 
@@ -326,10 +416,11 @@ class EpisodeSuccess(gym.Wrapper[Any, Any, Any, Any]):
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
-        self._min = min(self._min, self._value(info))
+        low, success = running_success(self._min, self._value(info), self.threshold)
+        self._min = float(low)
         info[f"min_{self.key}"] = self._min
         if terminated or truncated:
-            info["is_success"] = bool(self._min <= self.threshold)
+            info["is_success"] = bool(success)
         return obs, reward, terminated, truncated, info
 
     def _value(self, info: dict[str, Any]) -> float:
@@ -376,19 +467,8 @@ class GoalProgressReward(gym.Wrapper[Any, Any, Any, Any]):
         threshold: float | None = None,
     ):
         super().__init__(env)
-        if not (np.isfinite(weight) and weight >= 0):
-            raise ValueError(f"weight must be finite and >= 0, got {weight!r}")
-        if not 0 < gamma <= 1:
-            raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}")
-        if not (np.isfinite(bonus) and bonus >= 0):
-            raise ValueError(f"bonus must be finite and >= 0, got {bonus!r}")
-        if bonus > 0 and (threshold is None or not threshold > 0):
-            raise ValueError(f"a goal bonus needs a threshold > 0, got {threshold!r}")
-        self.weight = float(weight)
-        self.gamma = float(gamma)
+        self.weight, self.gamma, self.bonus, self.threshold = _progress_settings(weight, gamma, bonus, threshold)
         self.key = key
-        self.bonus = float(bonus)
-        self.threshold = float("inf") if threshold is None else float(threshold)
         self._d = 0.0
         self._reached = False
 
@@ -402,12 +482,11 @@ class GoalProgressReward(gym.Wrapper[Any, Any, Any, Any]):
         obs, reward, terminated, truncated, info = self.env.step(action)
         d_next = self._distance(info)
         info["reward_unshaped"] = float(reward)
-        shaped = float(reward) + self.weight * (self._d - self.gamma * d_next)
-        if self.bonus > 0 and not self._reached and d_next <= self.threshold:
-            self._reached = True
-            shaped += self.bonus
-        self._d = d_next
-        return obs, shaped, terminated, truncated, info
+        shaped, reached = goal_progress(
+            float(reward), self._d, d_next, self._reached, self.weight, self.gamma, self.bonus, self.threshold
+        )
+        self._d, self._reached = d_next, bool(reached)
+        return obs, float(shaped), terminated, truncated, info
 
     def _distance(self, info: dict[str, Any]) -> float:
         if self.key not in info:
