@@ -2,8 +2,10 @@
 
 The gym-free CBF math lives in :mod:`wrappers.cbf`; the Gymnasium wrappers beside it are
 :class:`CBFSafetyFilter` (:mod:`wrappers.safety_filter`), its batched twin for vector envs
-:class:`VectorCBFSafetyFilter` (:mod:`wrappers.vector_safety_filter`) and the RL shaping of
-:mod:`wrappers.rl`.
+:class:`VectorCBFSafetyFilter` (:mod:`wrappers.vector_safety_filter`), the RL shaping of
+:mod:`wrappers.rl` and its vector-env forms (:mod:`wrappers.rl_vector`). :mod:`wrappers.sb3`
+(SB3 on a Gymnasium vector env: ``SB3VecEnv``, ``VectorMonitor``) imports Stable-Baselines3, so
+it is not imported here.
 """
 
 from wrappers.cbf import (
@@ -29,7 +31,15 @@ from wrappers.rl import (
     ObservationShaping,
     ShapedObservation,
     denormalize_action,
+    goal_progress,
     normalize_action,
+    running_success,
+)
+from wrappers.rl_vector import (
+    VectorEpisodeSuccess,
+    VectorGoalProgressReward,
+    VectorNormalizeAction,
+    VectorShapedObservation,
 )
 from wrappers.safety_filter import CBFSafetyFilter, StateFn
 from wrappers.vector_safety_filter import VectorCBFSafetyFilter, VectorStateFn
@@ -54,10 +64,16 @@ __all__ = [
     "ShapedObservation",
     "StateFn",
     "VectorCBFSafetyFilter",
+    "VectorEpisodeSuccess",
+    "VectorGoalProgressReward",
+    "VectorNormalizeAction",
+    "VectorShapedObservation",
     "VectorStateFn",
     "affine_condition",
     "affine_conditions",
     "denormalize_action",
+    "goal_progress",
     "normalize_action",
     "psi_sequence",
+    "running_success",
 ]
