@@ -86,7 +86,7 @@ import torch
 
 import safe_nav_envs
 from agents.harness.config_cli import add_config_arguments, config_from_args
-from agents.harness.rl_envs import NO_VECTOR_FILTER, make_env, make_vector_env, observation_shaping, vector_filter
+from agents.harness.rl_envs import make_env, make_vector_env, observation_shaping
 
 __all__ = ["ALGOS", "DEFAULT_HPARAMS", "TrainConfig", "main", "make_env", "make_vector_env", "parse_args", "train"]
 
@@ -216,8 +216,6 @@ class TrainConfig:
                 raise ValueError(f"num_envs must be >= 1 or none, got {self.num_envs!r}")
             if "n_envs" in self.hparams and int(self.hparams["n_envs"]) != self.num_envs:
                 raise ValueError(f"hparams n_envs={self.hparams['n_envs']} contradicts num_envs={self.num_envs}")
-            if self.shielded and vector_filter() is None:
-                raise ValueError(NO_VECTOR_FILTER)
 
     @property
     def n_envs(self) -> int:

@@ -11,15 +11,14 @@ The stack, innermost first (the same at training, evaluation and deployment)::
     Monitor                   training episode log (*.monitor.csv), true env returns
     GoalProgressReward        training only, with progress_weight > 0 or goal_bonus > 0
 
-:func:`make_vector_env` builds the same stack of vector wrappers (:mod:`wrappers.rl_vector`,
-:class:`wrappers.sb3.VectorMonitor`) on ``gym.make_vec`` and adapts it to SB3
+:func:`make_vector_env` builds the same stack of vector wrappers (``VectorCBFSafetyFilter``,
+:mod:`wrappers.rl_vector`, :class:`wrappers.sb3.VectorMonitor`) on ``gym.make_vec`` and adapts it to SB3
 (:class:`wrappers.sb3.SB3VecEnv`); with the same seeds it gives what a ``DummyVecEnv`` of
 :func:`make_env` gives, observation for observation and reward for reward.
 """
 
 from __future__ import annotations
 
-import importlib
 import os
 from typing import Any
 
@@ -28,7 +27,7 @@ import numpy as np
 
 import safe_nav_envs
 from agents.policy import observation_shaping as policy_shaping
-from wrappers import CBFSafetyFilter
+from wrappers import CBFSafetyFilter, VectorCBFSafetyFilter
 from wrappers.rl import EpisodeSuccess, GoalProgressReward, NormalizeAction, ObservationShaping, ShapedObservation
 from wrappers.rl_vector import (
     VectorEpisodeSuccess,
@@ -37,20 +36,7 @@ from wrappers.rl_vector import (
     VectorShapedObservation,
 )
 
-__all__ = ["NO_VECTOR_FILTER", "make_env", "make_vector_env", "observation_shaping", "vector_filter"]
-
-#: The error for a shielded vector stack before the batched filter exists.
-NO_VECTOR_FILTER = (
-    "--shielded with --num-envs needs the batched filter wrappers.VectorCBFSafetyFilter, which this checkout "
-    "does not have yet; drop --num-envs to train shielded on DummyVecEnv"
-)
-
-
-def vector_filter() -> Any:
-    """The batched CBF filter class ``wrappers.VectorCBFSafetyFilter`` (same arguments as
-    ``CBFSafetyFilter``), or ``None`` while it has not landed."""
-    return getattr(importlib.import_module("wrappers"), "VectorCBFSafetyFilter", None)
-
+__all__ = ["make_env", "make_vector_env", "observation_shaping"]
 
 def observation_shaping(env: gym.Env[Any, Any]) -> ObservationShaping:
     """The shaping for a SafeNav env: :func:`agents.policy.observation_shaping` of its task model."""
@@ -129,19 +115,14 @@ def make_vector_env(
     Returns:
         The ``SB3VecEnv``: shaped float32 observations ``(N, m)``, actions in ``[-1, 1]``.
 
-    Raises:
-        ValueError: ``shielded`` before ``wrappers.VectorCBFSafetyFilter`` exists.
     """
     from gymnasium.vector import AutoresetMode
 
     from wrappers.sb3 import SB3VecEnv, VectorMonitor
 
-    vector_filter_cls = vector_filter()
-    if shielded and vector_filter_cls is None:
-        raise ValueError(NO_VECTOR_FILTER)
     venv: Any = gym.make_vec(env_id, num_envs=num_envs, autoreset_mode=AutoresetMode.SAME_STEP, **env_kwargs)
     if shielded:
-        venv = vector_filter_cls(venv)
+        venv = VectorCBFSafetyFilter(venv)  # the batched CBFSafetyFilter, same defaults
     base = venv.unwrapped
     if goal_radius is None:
         goal_radius = safe_nav_envs.get_profile(env_id).goal_radius

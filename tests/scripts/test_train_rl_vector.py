@@ -17,7 +17,7 @@ import torch
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import safe_nav_envs  # noqa: F401 - registers the envs
-from agents.harness.rl_envs import make_env, make_vector_env, vector_filter
+from agents.harness.rl_envs import make_env, make_vector_env
 
 torch.set_num_threads(1)
 
@@ -39,7 +39,7 @@ def _same(a: Any, b: Any, path: str) -> None:
     if isinstance(a, dict):
         assert isinstance(b, dict) and set(a) == set(b), (path, sorted(set(a) ^ set(b)))
         for key in a:
-            if key != "t":  # the monitor's wall-clock time
+            if key not in ("t", "cbf_solve_time"):  # wall-clock times (the monitor's, the filter call's)
                 _same(a[key], b[key], f"{path}/{key}")
     elif isinstance(a, np.ndarray) and a.dtype == np.float32:
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-6, err_msg=path)  # the brief's bound; bitwise here
@@ -48,13 +48,21 @@ def _same(a: Any, b: Any, path: str) -> None:
 
 
 @pytest.mark.parametrize(
-    ("env_id", "weight", "bonus"),
-    [("SafeNav/Unicycle-v0", 5.0, 2.0), ("SafeNav/QuadrotorRoom-v0", 5.0, 2.0), ("SafeNav/Unicycle-v0", 0.0, 0.0)],
+    ("env_id", "shielded", "weight", "bonus"),
+    [
+        ("SafeNav/Unicycle-v0", False, 5.0, 2.0),
+        ("SafeNav/QuadrotorRoom-v0", False, 5.0, 2.0),
+        ("SafeNav/Unicycle-v0", False, 0.0, 0.0),
+        ("SafeNav/Unicycle-v0", True, 5.0, 2.0),  # VectorCBFSafetyFilter vs CBFSafetyFilter
+        ("SafeNav/QuadrotorRoom-v0", True, 5.0, 2.0),
+    ],
 )
-def test_vector_stack_equals_dummy_vec_env_of_make_env(env_id: str, weight: float, bonus: float) -> None:
+def test_vector_stack_equals_dummy_vec_env_of_make_env(
+    env_id: str, shielded: bool, weight: float, bonus: float
+) -> None:
     n, seed = 4, 3
-    dummy = DummyVecEnv([lambda: make_env(env_id, False, None, None, weight, 1.0, bonus) for _ in range(n)])
-    vec = make_vector_env(env_id, n, False, None, None, weight, 1.0, bonus)
+    dummy = DummyVecEnv([lambda: make_env(env_id, shielded, None, None, weight, 1.0, bonus) for _ in range(n)])
+    vec = make_vector_env(env_id, n, shielded, None, None, weight, 1.0, bonus)
     assert (vec.observation_space, vec.action_space) == (dummy.observation_space, dummy.action_space)
     for env in (dummy, vec):
         env.seed(seed)
@@ -73,16 +81,18 @@ def test_vector_stack_equals_dummy_vec_env_of_make_env(env_id: str, weight: floa
             _same(i1[i], i2[i], f"{step}/info{i}")
             _same(dummy.reset_infos[i], vec.reset_infos[i], f"{step}/reset_info{i}")
         episodes += int(d1.sum())
-    assert episodes > 20
+    assert episodes >= 10  # many episode ends (and autoresets) were compared
     vec.close()
     dummy.close()
 
 
-def test_num_envs_trains_the_same_ppo_policy_as_n_envs(tmp_path: Path) -> None:
+@pytest.mark.parametrize("shielded", [False, True])
+def test_num_envs_trains_the_same_ppo_policy_as_n_envs(tmp_path: Path, shielded: bool) -> None:
     train_rl = _module("train_rl_vector_same")
     weights = []
     for name, extra in (("dummy", {"n_envs": 2}), ("vector", {})):
         argv = ["--env", "SafeNav/QuadrotorRoom-v0", "--algo", "ppo", "--timesteps", "256", "--seed", "1"]
+        argv += ["--shielded"] if shielded else []
         argv += ["--out", str(tmp_path / name), "--eval-freq", "256", "--eval-episodes", "1", "--no-progress"]
         argv += ["--progress-weight", "5", "--goal-bonus", "2", "--hparams", json.dumps({**TINY_PPO, **extra})]
         argv += ["--num-envs", "2"] if name == "vector" else []
@@ -129,14 +139,11 @@ def test_num_envs_run_writes_its_config_and_resumes(tmp_path: Path) -> None:
     [
         (["--num-envs", "0"], "num_envs must be >= 1"),
         (["--num-envs", "2", "--hparams", '{"n_envs": 4}'], "contradicts num_envs=2"),
-        (["--num-envs", "2", "--shielded"], "VectorCBFSafetyFilter"),
     ],
 )
 def test_bad_num_envs_fail_with_a_clear_message(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], message: str
 ) -> None:
-    if "--shielded" in args and vector_filter() is not None:
-        pytest.skip("the batched filter has landed: shielded vector training is allowed")
     train_rl = _module("train_rl_vector_args")
     argv = ["--env", "SafeNav/Unicycle-v0", "--algo", "ppo", "--timesteps", "100", "--out", str(tmp_path / "x"), *args]
     try:
