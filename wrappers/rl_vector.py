@@ -54,6 +54,7 @@ __all__ = [
     "VectorNormalizeAction",
     "VectorShapedObservation",
     "autoreset_mode",
+    "put_info",
 ]
 
 #: A goal getter for a vector env: ``(goal_dim,)`` shared by every env, or ``(N, goal_dim)``.
@@ -122,15 +123,15 @@ class StepRows:
         want = self.stepped if rows is None else rows & self.stepped
         parts = [(self.infos, want & ~self._final), (self.infos.get("final_info", {}), want & self._final)]
         out: np.ndarray | None = None
-        for infos, rows in parts:
-            if not np.any(rows):
+        for infos, part in parts:
+            if not np.any(part):
                 continue
-            if key not in infos or not np.all(infos[f"_{key}"][rows]):
-                raise KeyError(f"the step info has no {key!r} for envs {np.flatnonzero(rows).tolist()}")
+            if key not in infos or not np.all(infos[f"_{key}"][part]):
+                raise KeyError(f"the step info has no {key!r} for envs {np.flatnonzero(part).tolist()}")
             if out is None:
                 out = np.array(infos[key])
             else:
-                out[rows] = infos[key][rows]
+                out[part] = infos[key][part]
         if out is None:
             raise KeyError(f"no env stepped, so there is no step value of {key!r}")
         return out
@@ -158,9 +159,9 @@ class EpisodeVectorWrapper(VectorWrapper[Any, Any, Any, Any, Any]):
         self._ended = np.zeros(self.num_envs, dtype=bool)
 
     def reset(self, *, seed: Any = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        mask = (options or {}).get("reset_mask")  # read first: SyncVectorEnv pops it from the caller's dict
+        rows = np.ones(self.num_envs, dtype=bool) if mask is None else np.array(mask, dtype=bool)
         obs, infos = self.env.reset(seed=seed, options=options)
-        mask = (options or {}).get("reset_mask")
-        rows = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         self._ended &= ~rows
         self.start(rows, infos)
         return obs, infos

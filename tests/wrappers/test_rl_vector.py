@@ -107,3 +107,35 @@ def test_missing_info_keys_and_bad_settings_raise_like_the_single_wrappers() -> 
         VectorShapedObservation(env, observation_shaping(env.unwrapped.task))
     with pytest.raises(KeyError, match="no 'nope'"):
         VectorEpisodeSuccess(env, 0.1, key="nope").reset(seed=0)
+
+
+def test_the_wrappers_work_on_a_sync_vector_env_too() -> None:
+    # SyncVectorEnv pops "reset_mask" from the options it is given: the wrappers must read it first.
+    n = 3
+
+    def wrap(env: gym.vector.VectorEnv) -> gym.vector.VectorEnv:
+        return VectorGoalProgressReward(VectorEpisodeSuccess(env, RADIUS), WEIGHT, 1.0, bonus=BONUS, threshold=RADIUS)
+
+    mode = AutoresetMode.DISABLED
+    sync = wrap(SyncVectorEnv([lambda: gym.make(ENV_ID, max_episode_steps=12) for _ in range(n)], autoreset_mode=mode))
+    vec = wrap(gym.make_vec(ENV_ID, num_envs=n, autoreset_mode=mode, max_episode_steps=12))
+    for a, b in zip(sync.reset(seed=2), vec.reset(seed=2), strict=True):
+        _same(a, b)
+    rng = np.random.default_rng(3)
+    resets = 0
+    for _ in range(40):
+        actions = rng.uniform(-1.0, 1.0, (n, *sync.single_action_space.shape)).astype(np.float32)
+        s, v = sync.step(actions), vec.step(actions)
+        for a, b in zip(s, v, strict=True):
+            _same(a, b)
+        ended = s[2] | s[3]
+        if ended.any() and not ended.all():
+            resets += 1
+            reset = sync.reset(options={"reset_mask": ended}), vec.reset(options={"reset_mask": ended.copy()})
+        elif ended.all():
+            reset = sync.reset(), vec.reset()
+        else:
+            continue
+        for a, b in zip(*reset, strict=True):
+            _same(a, b)
+    assert resets > 0
