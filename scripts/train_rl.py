@@ -240,10 +240,9 @@ def _vec_env(cfg: TrainConfig, seed: int, monitor_prefix: str | None, n_envs: in
         bonus = cfg.goal_bonus if training else 0.0
         return lambda: make_env(cfg.env_id, cfg.shielded, cfg.goal_radius, path, weight, _SHAPING_GAMMA, bonus)
 
-    if training and cfg.num_envs is not None:
-        weight, bonus = cfg.progress_weight, cfg.goal_bonus
-        path = None if monitor_prefix is None else monitor_prefix
-        venv = make_vector_env(cfg.env_id, n_envs, cfg.shielded, cfg.goal_radius, path, weight, _SHAPING_GAMMA, bonus)
+    if training and cfg.num_envs is not None:  # the batched vector env; evaluation stays on single envs
+        shaping = (cfg.progress_weight, _SHAPING_GAMMA, cfg.goal_bonus)
+        venv = make_vector_env(cfg.env_id, n_envs, cfg.shielded, cfg.goal_radius, monitor_prefix, *shaping)
     else:
         venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     venv.seed(seed)
