@@ -176,10 +176,8 @@ class BatchSafetyFilter:
     def _backup(self, x: np.ndarray) -> np.ndarray:
         batch = getattr(self._cond, "batch_backup_action", None)
         if callable(batch):
-            u = np.asarray(batch(x), dtype=np.float64)
-        else:
-            u = np.stack([np.asarray(self._cond.backup_action(xi), np.float64) for xi in x])  # type: ignore[attr-defined]
-        return np.clip(u.reshape(x.shape[0], self.nu), self.u_low, self.u_high)
+            return np.asarray(batch(x), dtype=np.float64)
+        return np.stack([np.asarray(self._cond.backup_action(xi), np.float64) for xi in x])  # type: ignore[attr-defined]
 
     # --- filtering ---------------------------------------------------------------------------------------------------
     def filter(self, x: np.ndarray, u_nom: np.ndarray) -> tuple[np.ndarray, BatchFilterResult]:
@@ -205,17 +203,7 @@ class BatchSafetyFilter:
         u, status, infeasible, fallback = self.single.solve_batch(h, a, b, u_nom)
         t_verify = time.perf_counter()
         if self.uses_backup:
-            # As the single filter: an infeasible state, or a QP input that fails the verification,
-            # gets the backup action (from a certified state it keeps a safe trajectory).
-            backup = infeasible.copy()
-            check = np.flatnonzero(~infeasible) if self.single.verifies else np.zeros(0, int)
-            if check.size:
-                backup[check] = ~self._accepts(x[check], u[check])
-            rows = np.flatnonzero(backup)
-            if rows.size:
-                u[rows] = self._backup(x[rows])
-                status[rows] = np.where(infeasible[rows], "backup", "uncertified")
-                fallback[rows] = "backup"
+            self.single.apply_backup(x, u, status, infeasible, fallback, self._accepts, self._backup)
         t_report = time.perf_counter()
         cond, slack, active = self.single.summarise(a, b, u, u_nom)
         end = time.perf_counter()

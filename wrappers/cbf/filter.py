@@ -61,7 +61,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -431,13 +431,19 @@ class SafetyFilter:
         assert self._conditions is not None
         h, a, b = self._conditions(x, u_nom)
         us, statuses, infeasibles, fallbacks = self.solve_batch(h[None], a[None], b[None], u_nom[None])
+        if self.uses_backup:
+            cond_ = self._conditions
+            self.apply_backup(
+                x[None],
+                us,
+                statuses,
+                infeasibles,
+                fallbacks,
+                lambda xs, u_: np.array([bool(cond_.accepts(xs[0], u_[0]))]),  # type: ignore[attr-defined]
+                lambda xs: np.asarray(cond_.backup_action(xs[0]), dtype=np.float64)[None],  # type: ignore[attr-defined]
+            )
         u, status, infeasible = us[0], str(statuses[0]), bool(infeasibles[0])
         fallback: Fallback = fallbacks[0]
-        if self.uses_backup and (infeasible or (self._verify and not self._conditions.accepts(x, u))):  # type: ignore[attr-defined]
-            # From a certified state the backup keeps the state on a safe trajectory (wrappers.cbf.backup).
-            backup = self._conditions.backup_action(x)  # type: ignore[attr-defined]
-            u = np.clip(np.asarray(backup, dtype=np.float64), self.u_low, self.u_high)
-            status, fallback = ("backup" if infeasible else "uncertified"), "backup"
         cond, slack, active = self.summarise(a[None], b[None], u[None], u_nom[None])
         return u, FilterResult(
             nominal=u_nom.copy(),
@@ -451,6 +457,44 @@ class SafetyFilter:
             condition_values=cond[0],
             fallback=fallback,
         )
+
+    def apply_backup(
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        status: np.ndarray,
+        infeasible: np.ndarray,
+        fallback: np.ndarray,
+        accepts: Callable[[np.ndarray, np.ndarray], np.ndarray],
+        backup_action: Callable[[np.ndarray], np.ndarray],
+    ) -> None:
+        """The backup fallback of ``N`` solved states, in place (the one home of the decision).
+
+        An infeasible state, or (with ``verify``) a QP input whose next state is not certified,
+        gets the backup action, clipped to the box: from a certified state the backup keeps the
+        state on a safe trajectory (:mod:`wrappers.cbf.backup`). :meth:`filter` calls it with one
+        state, :class:`~wrappers.cbf.batch.BatchSafetyFilter` with its batched evaluations.
+
+        Args:
+            x: States ``(N, nx)``.
+            u: The QP inputs ``(N, nu)``; rows are replaced.
+            status: ``(N,)`` str, set to ``"backup"`` (infeasible) or ``"uncertified"`` there.
+            infeasible: ``(N,)`` bool, from :meth:`solve_batch`.
+            fallback: ``(N,)``, set to ``"backup"`` there.
+            accepts: ``(x (K, nx), u (K, nu)) -> (K,)`` bool: the next state is certified.
+            backup_action: ``x (K, nx) -> (K, nu)``: the backup controller's inputs.
+        """
+        backup = infeasible.copy()
+        check = np.flatnonzero(~infeasible) if self._verify else np.zeros(0, dtype=int)
+        if check.size:
+            backup[check] = ~np.asarray(accepts(x[check], u[check]), dtype=bool)
+        rows = np.flatnonzero(backup)
+        if rows.size:
+            u[rows] = np.clip(
+                np.asarray(backup_action(x[rows]), np.float64).reshape(rows.size, self.nu), self.u_low, self.u_high
+            )
+            status[rows] = np.where(infeasible[rows], "backup", "uncertified")
+            fallback[rows] = "backup"
 
     def summarise(
         self, a: np.ndarray, b: np.ndarray, u: np.ndarray, u_nom: np.ndarray
