@@ -266,7 +266,7 @@ def run_episode(
 
 
 def _open(
-    env: gym.Env,
+    env: gym.Env | VectorEnv,
     agent: object,
     n_episodes: int,
     seed: int,
@@ -274,16 +274,24 @@ def _open(
     jsonl_path: str | Path | None,
     initial_states: InitialStates | None,
 ) -> tuple[Path | None, dict[int, EpisodeRecord]]:
-    """Validate a run and read back the episodes a previous run of it already finished."""
+    """Validate a run and read back the episodes a previous run of it already finished.
+
+    The resume check compares each finished episode's start with the env's: a single env is
+    reset once per episode, a vector env ``num_envs`` episodes at a time (:func:`_vector_starts`).
+    """
     check_count("n_episodes", n_episodes, 1)
     if not hasattr(env.unwrapped, "task"):
         raise ValueError("evaluate needs an env whose unwrapped env exposes its task model as .task")
     if jsonl_path is None:
         return None, {}
     meta = {"agent": describe(agent), "env": describe(env), "goal_radius": repr(goal_radius)}
+    if isinstance(env, VectorEnv):
+        finished = sorted(i for i in load_records(Path(jsonl_path)) if i < n_episodes)
+        start_of: Callable[[int], np.ndarray] = _vector_starts(env, finished, seed, initial_states).__getitem__
+    else:
 
-    def start_of(i: int) -> np.ndarray:
-        return np.asarray(_reset(env, episode_seed(seed, i), i, initial_states)[1]["state"], dtype=np.float64)
+        def start_of(i: int) -> np.ndarray:
+            return np.asarray(_reset(env, episode_seed(seed, i), i, initial_states)[1]["state"], dtype=np.float64)
 
     return open_records(jsonl_path, meta, n_episodes, lambda i: episode_seed(seed, i), start_of)
 
@@ -490,13 +498,7 @@ def evaluate_vector(
         )
     radius = resolve_goal_radius(env, goal_radius)  # type: ignore[arg-type]
     n = env.num_envs
-    path: Path | None = None
-    done: dict[int, EpisodeRecord] = {}
-    if jsonl_path is not None:
-        meta = {"agent": describe(planner), "env": describe(env), "goal_radius": repr(radius)}
-        finished = [i for i in load_records(Path(jsonl_path)) if i < n_episodes]
-        starts = _vector_starts(env, sorted(finished), seed, initial_states)
-        path, done = open_records(jsonl_path, meta, n_episodes, lambda i: episode_seed(seed, i), starts.__getitem__)
+    path, done = _open(env, planner, n_episodes, seed, radius, jsonl_path, initial_states)
     todo = [i for i in range(n_episodes) if i not in done]
     chunks = [todo[k : k + n] for k in range(0, len(todo), n)]
     for k in _progress(list(range(len(chunks))), progress):
