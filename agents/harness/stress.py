@@ -230,9 +230,12 @@ def start_states(task: TaskModel, start_set: str, seed: int) -> InitialStates | 
     return start
 
 
+def _env_kwargs(case: StressCase) -> dict[str, Any]:
+    return {} if case.barrier_form is None else {"barrier_form": case.barrier_form}
+
+
 def _build(case: StressCase, compile: bool) -> tuple[Any, gym.Env]:
-    kwargs = {} if case.barrier_form is None else {"barrier_form": case.barrier_form}
-    return build(parse_method(case.method), case.task, env_kwargs=kwargs, compile=compile)
+    return build(parse_method(case.method), case.task, env_kwargs=_env_kwargs(case), compile=compile)
 
 
 def run_case(
@@ -260,11 +263,11 @@ def run_case(
         The summary and the episode records in order.
     """
     start = time.perf_counter()
-    kwargs = {} if case.barrier_form is None else {"barrier_form": case.barrier_form}
     method = parse_method(case.method)
     if num_envs is not None and method.agent not in POLICY_AGENTS:
         check_count("num_envs", num_envs, 1)
-        planner, venv = build_vector(method, case.task, min(num_envs, case.episodes), kwargs, compile=compile)
+        n = min(num_envs, case.episodes)
+        planner, venv = build_vector(method, case.task, n, _env_kwargs(case), compile=compile)
         try:
             task = venv.unwrapped.task  # type: ignore[attr-defined]
             initial = start_states(task, case.start_set, case.seed)
@@ -275,7 +278,7 @@ def run_case(
         finally:
             venv.close()
     else:
-        agent, env = build(method, case.task, env_kwargs=kwargs, compile=compile)
+        agent, env = _build(case, compile)
         try:
             task = env.unwrapped.task  # type: ignore[attr-defined]
             initial = start_states(task, case.start_set, case.seed)
