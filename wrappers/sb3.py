@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -39,38 +39,10 @@ from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from wrappers.rl_vector import EpisodeVectorWrapper, StepRows, autoreset_mode
+from wrappers.vector_info import FINAL_KEYS as _FINAL_KEYS
+from wrappers.vector_info import info_rows
 
 __all__ = ["SB3VecEnv", "VectorMonitor", "info_rows"]
-
-#: Keys of a same-step vector info that are not per-env step info.
-_FINAL_KEYS = frozenset({"final_obs", "final_info"})
-
-
-def info_rows(infos: dict[str, Any], num_envs: int, skip: Iterable[str] = ()) -> list[dict[str, Any]]:
-    """A Gymnasium vector info dict as one dict per env (what ``DictInfoToList`` makes).
-
-    Entry ``k`` goes to env ``i``'s dict if its mask ``_k`` is set for ``i`` (or there is no
-    mask); nested dicts (``final_info``) are split the same way.
-
-    Args:
-        infos: The vector info dict.
-        num_envs: ``N``.
-        skip: Top-level keys to leave out.
-
-    Returns:
-        ``N`` dicts; array rows are views of the vector info's arrays.
-    """
-    out: list[dict[str, Any]] = [{} for _ in range(num_envs)]
-    skipped = set(skip)
-    for key, value in infos.items():
-        if key.startswith("_") or key in skipped:
-            continue
-        mask = infos.get(f"_{key}")
-        envs = range(num_envs) if mask is None else np.flatnonzero(mask)
-        rows = info_rows(value, num_envs) if isinstance(value, dict) else value
-        for i in envs:
-            out[i][key] = rows[i]
-    return out
 
 
 def _chain(env: VectorEnv[Any, Any, Any]) -> list[VectorEnv[Any, Any, Any]]:

@@ -45,6 +45,7 @@ from agents.harness.records import (
 )
 from agents.planning import check_count
 from safe_nav_envs import profile_for
+from wrappers.vector_info import FINAL_KEYS, info_rows
 
 __all__ = [
     "BatchPlanner",
@@ -508,8 +509,8 @@ def evaluate_vector(
         _, infos = _vector_reset(env, rows, seeds, initial_states)
         planner.reset(seed=seeds)
         recorders = [
-            _Recorder(task, i, s, _row(infos, j), radius, record_trajectory)
-            for j, (i, s) in enumerate(zip(chunk, seeds, strict=False))
+            _Recorder(task, i, s, row, radius, record_trajectory)
+            for i, s, row in zip(chunk, seeds, info_rows(infos, n, skip=FINAL_KEYS), strict=False)
         ]
         while not all(r.done for r in recorders):
             x = torch.as_tensor(np.asarray(infos["state"], dtype=np.float64))
@@ -519,12 +520,14 @@ def evaluate_vector(
             start = time.perf_counter()
             _, _, terminated, truncated, infos = env.step(actions)
             step_time = (time.perf_counter() - start) / len(chunk)
-            final = infos.get("final_info")
+            step_infos = info_rows(infos, n, skip=FINAL_KEYS)
+            # SAME_STEP: an env that ended this step reports its last step in final_info.
+            finals = info_rows(infos["final_info"], n) if "final_info" in infos else None
             for j, rec in enumerate(recorders):
                 if rec.done:
                     continue
-                ended = final is not None and bool(infos["_final_info"][j])
-                info = _row(final if ended and final is not None else infos, j)
+                ended = finals is not None and bool(infos["_final_info"][j])
+                info = finals[j] if ended and finals is not None else step_infos[j]
                 if "cbf_solve_time" in info:  # the step's one batched call, amortised like the times above
                     info["cbf_solve_time"] = float(info["cbf_solve_time"]) / len(chunk)
                 rec.step(elapsed, step_time, info, bool(terminated[j]), bool(truncated[j]))
@@ -533,18 +536,6 @@ def evaluate_vector(
             if path is not None:
                 append_record(path, done[rec.episode])
     return EvaluationResult([done[i] for i in range(n_episodes)])
-
-
-def _row(infos: dict[str, Any], j: int) -> dict[str, Any]:
-    """Env ``j``'s entries of a vector env's info arrays (the keys its ``_key`` mask sets)."""
-    out = {}
-    for key, value in infos.items():
-        if key.startswith("_") or key in ("final_obs", "final_info"):
-            continue
-        mask = infos.get("_" + key)
-        if mask is None or bool(mask[j]):
-            out[key] = value[j]
-    return out
 
 
 def _vector_reset(
