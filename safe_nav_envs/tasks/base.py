@@ -99,6 +99,10 @@ class TaskModel(ABC):
     _certifier: BackupConditions | None = None
     #: Indices of the state coordinates that form the position (the goal has this many entries).
     position_indices: tuple[int, ...] = (0, 1)
+    #: The state coordinates whose rates an additive disturbance ``d`` acts on (where a force enters):
+    #: ``x_dot = f(x) + g(x) u + D d`` with ``D = disturbance_matrix()``, ``(nx, len(disturbance_dims))``.
+    #: Shared by the env's disturbance option and the robust filter, so both mean the same ``d``.
+    disturbance_dims: tuple[int, ...] = ()
     state_names: tuple[str, ...]
     constraint_names: tuple[str, ...]
 
@@ -159,6 +163,10 @@ class TaskModel(ABC):
         ``u`` is used as given (no clipping): callers keep it inside the box.
         """
         return x + self.xdot(x, u) * self.dt
+
+    def disturbance_matrix(self) -> Tensor:
+        """``D (nx, nd)``, float64: column ``k`` is the unit vector of state coordinate ``disturbance_dims[k]``."""
+        return torch.eye(self.nx, dtype=torch.float64)[:, list(self.disturbance_dims)]
 
     def wrap_angles(self, x: Tensor) -> Tensor:
         """Wrap the angle coordinates of ``x (..., nx)`` into ``[-pi, pi)``.

@@ -140,6 +140,8 @@ class QuadrotorRoomTask(TaskModel):
     nx = 6
     nu = 2
     angle_indices = (2,)
+    #: A disturbance force (wind) acts on the translational accelerations ``(vx_dot, vz_dot)``, in m/s^2.
+    disturbance_dims = (3, 4)
     barrier_forms = ("backup", "exact", "paper", "torque_aware")
     #: The base controllers plus two that hold the attitude (the walls' conditions act on the thrust only).
     NOMINAL_INPUTS: ClassVar[Mapping[str, str]] = MappingProxyType(

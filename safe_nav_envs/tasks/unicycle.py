@@ -98,6 +98,8 @@ class UnicycleTask(TaskModel):
     nx = 3
     nu = 1
     angle_indices = (2,)
+    #: A disturbance (drift, e.g. a current) acts on the position rates ``(px_dot, py_dot)``, in m/s.
+    disturbance_dims = (0, 1)
     barrier_forms = ("backup", "paper")
     state_names = ("x", "y", "theta")
     constraint_names = ("obstacle",)
