@@ -43,7 +43,7 @@ from torch import Tensor
 
 from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
 
-__all__ = ["NativeUnavailableError", "RolloutKernel", "build_kernel"]
+__all__ = ["NativeUnavailableError", "RolloutKernel", "build_kernel", "compile_source"]
 
 
 class NativeUnavailableError(Exception):
@@ -278,16 +278,22 @@ def _compiler() -> str:
     return cc
 
 
-def _compile(source: str) -> ctypes.CDLL:
-    """Compile ``source`` into a shared library, cached by its hash; load it."""
+def compile_source(source: str, prefix: str = "backup") -> ctypes.CDLL:
+    """Compile C ``source`` into a shared library ``<prefix>_<hash>.so``, cached by its hash; load it.
+
+    The cache is ``$SAFE_NAV_CACHE`` (default ``<tmp>/safe_nav_kernels``).
+
+    Raises:
+        NativeUnavailableError: no compiler, or the compile failed.
+    """
     digest = hashlib.sha256(source.encode()).hexdigest()[:20]
     root = Path(os.environ.get("SAFE_NAV_CACHE", Path(tempfile.gettempdir()) / "safe_nav_kernels"))
     root.mkdir(parents=True, exist_ok=True)
-    lib = root / f"backup_{digest}.so"
+    lib = root / f"{prefix}_{digest}.so"
     if not lib.exists():
-        src = root / f"backup_{digest}.c"
+        src = root / f"{prefix}_{digest}.c"
         src.write_text(source)
-        tmp = root / f"backup_{digest}.{os.getpid()}.so"  # compile aside, then rename: safe under parallel builds
+        tmp = root / f"{prefix}_{digest}.{os.getpid()}.so"  # compile aside, then rename: safe under parallel builds
         cmd = [_compiler(), "-O2", "-shared", "-fPIC", "-o", str(tmp), str(src), "-lm"]
         try:
             subprocess.run(cmd, check=True, capture_output=True, timeout=120)
@@ -425,4 +431,4 @@ def build_kernel(
         )
     except Exception as exc:  # SymPy's printers and differentiation fail in many ways on odd expressions
         raise NativeUnavailableError(f"C generation failed: {type(exc).__name__}: {exc}") from exc
-    return RolloutKernel(_compile(source), nx, nu, nc, nt)
+    return RolloutKernel(compile_source(source), nx, nu, nc, nt)

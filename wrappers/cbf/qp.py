@@ -11,7 +11,9 @@ penalised-slack problem is solved exactly by a projected Newton method
 (the clipped reference if it is feasible, the closed forms, then the QP): the single
 filter calls it with ``N = 1``, the batched filter (:mod:`wrappers.cbf.batch`) with one
 problem per env, so both take the same decisions. Everything but OSQP and the
-least-violation fallback is vectorised over ``N`` in numpy.
+least-violation fallback is vectorised over ``N`` in numpy; the exact enumeration runs as
+compiled C where a compiler is available (:mod:`wrappers.cbf.qp_native`: numpy's per-call
+overhead made it most of the single filter's time).
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import osqp
 import scipy.sparse as sp
+
+from wrappers.cbf.qp_native import native_project_2d
 
 if TYPE_CHECKING:
     from wrappers.cbf.filter import SafetyFilterConfig
@@ -266,7 +270,7 @@ def project_2d(
 
     Returns:
         The minimiser ``(nu,)``, or ``None`` if no input satisfies every row within
-        ``1e-9 (1 + |c|)`` (infeasible) or the numbers are not finite.
+        ``1e-9 (1 + |c|)`` (infeasible).
 
     Raises:
         ValueError: ``nu > 2``.
@@ -302,15 +306,28 @@ def project_2d_batch(
 
     Returns:
         The minimisers ``(N, nu)`` and ``ok (N,)``: ``False`` where no input satisfies every row
-        within ``1e-9 (1 + |c|)`` (infeasible) or the numbers are not finite (the row of the
-        minimisers is then the clipped reference).
+        within ``1e-9 (1 + |c|)`` (infeasible; the row of the minimisers is then the clipped
+        reference). Rows must be finite (a row with a NaN is never active; the filter sends
+        finite rows only).
+
+    The same algorithm runs as compiled C where a C compiler is available
+    (:mod:`wrappers.cbf.qp_native`, some thirty times faster for one problem), else in numpy
+    (:func:`_project_2d_numpy`); both give the same numbers (the test compares them).
 
     Raises:
         ValueError: ``nu > 2``.
     """
+    if b.shape[2] > 2:
+        raise ValueError(f"project_2d handles at most 2 inputs, got {b.shape[2]}")
+    native = native_project_2d(w, ref, b, c, lo, hi)
+    return _project_2d_numpy(w, ref, b, c, lo, hi) if native is None else native
+
+
+def _project_2d_numpy(
+    w: np.ndarray, ref: np.ndarray, b: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`project_2d_batch` in numpy (no compiler; the C code's test oracle), ``nu <= 2``."""
     n, _, nu = b.shape
-    if nu > 2:
-        raise ValueError(f"project_2d handles at most 2 inputs, got {nu}")
     scale = 1.0 / np.sqrt(w)
     eye = np.broadcast_to(np.eye(nu) * scale, (n, nu, nu))
     g_all = np.concatenate((b * scale, eye, -eye), 1)  # rows g v >= e in v = sqrt(w) u: b's rows, then the box
