@@ -9,6 +9,7 @@ distribution. Everything is batch first (states ``(..., nx)``, inputs
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 from abc import ABC, abstractmethod
@@ -103,6 +104,9 @@ class TaskModel(ABC):
     #: ``x_dot = f(x) + g(x) u + D d`` with ``D = disturbance_matrix()``, ``(nx, len(disturbance_dims))``.
     #: Shared by the env's disturbance option and the robust filter, so both mean the same ``d``.
     disturbance_dims: tuple[int, ...] = ()
+    #: The physical parameters (attribute names, as the constructor names them) that the env's
+    #: ``model_mismatch`` option may scale (:meth:`mismatched`); none by default.
+    MISMATCH_PARAMETERS: ClassVar[tuple[str, ...]] = ()
     state_names: tuple[str, ...]
     constraint_names: tuple[str, ...]
 
@@ -167,6 +171,49 @@ class TaskModel(ABC):
     def disturbance_matrix(self) -> Tensor:
         """``D (nx, nd)``, float64: column ``k`` is the unit vector of state coordinate ``disturbance_dims[k]``."""
         return torch.eye(self.nx, dtype=torch.float64)[:, list(self.disturbance_dims)]
+
+    def validate_mismatch(self, factors: Mapping[str, float]) -> dict[str, float]:
+        """``factors`` (parameter name -> relative factor) checked: names in :attr:`MISMATCH_PARAMETERS`, finite > 0.
+
+        Raises:
+            ValueError: not a mapping, an unknown name (the message lists the allowed ones), or a
+                factor that is not a finite number > 0.
+        """
+        if not isinstance(factors, Mapping):
+            raise ValueError(f"model_mismatch must be a mapping parameter -> factor or None, got {factors!r}")
+        allowed = self.MISMATCH_PARAMETERS
+        unknown = sorted(str(k) for k in factors if k not in allowed)
+        if unknown:
+            raise ValueError(
+                f"model_mismatch: unknown parameters {unknown} for {type(self).__name__}; "
+                f"allowed: {list(allowed) if allowed else 'none'}"
+            )
+        out: dict[str, float] = {}
+        for name, factor in factors.items():
+            if isinstance(factor, bool) or not isinstance(factor, int | float | np.integer | np.floating):
+                raise ValueError(f"model_mismatch[{name!r}] must be a finite number > 0, got {factor!r}")
+            out[name] = _positive(f"model_mismatch[{name!r}]", float(factor))
+        return out
+
+    def mismatched(self, factors: Mapping[str, float]) -> TaskModel:
+        """A copy of this model with each parameter of ``factors`` multiplied by its factor: the true plant.
+
+        Only its dynamics (``f``, ``g``, ``step``) are meant to be used: the env steps it while
+        planners and the filter keep this, the nominal model. Everything else is this model's
+        (shared): the input box (the actuators' limits are known, the vehicle is not), the goal,
+        costs and constraints, none of which depends on the scalable parameters; cached filter
+        structures are not copied.
+
+        Raises:
+            ValueError: as :meth:`validate_mismatch`.
+        """
+        checked = self.validate_mismatch(factors)
+        plant = copy.copy(self)
+        for name in ("_backup", "_certifier"):
+            plant.__dict__.pop(name, None)
+        for name, factor in checked.items():
+            setattr(plant, name, getattr(self, name) * factor)
+        return plant
 
     def wrap_angles(self, x: Tensor) -> Tensor:
         """Wrap the angle coordinates of ``x (..., nx)`` into ``[-pi, pi)``.

@@ -142,6 +142,8 @@ class QuadrotorRoomTask(TaskModel):
     angle_indices = (2,)
     #: A disturbance force (wind) acts on the translational accelerations ``(vx_dot, vz_dot)``, in m/s^2.
     disturbance_dims = (3, 4)
+    #: The env's ``model_mismatch`` may scale ``m`` and ``J`` (``g`` reads them; the input box stays nominal).
+    MISMATCH_PARAMETERS: ClassVar[tuple[str, ...]] = ("mass", "inertia")
     barrier_forms = ("backup", "exact", "paper", "torque_aware")
     #: The base controllers plus two that hold the attitude (the walls' conditions act on the thrust only).
     NOMINAL_INPUTS: ClassVar[Mapping[str, str]] = MappingProxyType(

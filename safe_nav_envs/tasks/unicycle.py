@@ -100,6 +100,8 @@ class UnicycleTask(TaskModel):
     angle_indices = (2,)
     #: A disturbance (drift, e.g. a current) acts on the position rates ``(px_dot, py_dot)``, in m/s.
     disturbance_dims = (0, 1)
+    #: The env's ``model_mismatch`` may scale the speed ``v`` (``f`` reads ``self.speed``).
+    MISMATCH_PARAMETERS: ClassVar[tuple[str, ...]] = ("speed",)
     barrier_forms = ("backup", "paper")
     state_names = ("x", "y", "theta")
     constraint_names = ("obstacle",)
