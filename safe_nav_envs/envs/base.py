@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import abstractmethod
+from collections.abc import Mapping, Sequence
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -10,6 +11,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from safe_nav_envs.envs.perturbations import NoiseStream, Perturbations, StepDraws
 from safe_nav_envs.rendering import Renderer
 from safe_nav_envs.tasks.base import TaskModel
 
@@ -19,20 +21,23 @@ _OPTION_KEYS = frozenset({"initial_state", "goal"})
 
 
 def _scalars(info: dict[str, np.ndarray]) -> dict[str, Any]:
-    """An unbatched :meth:`SafeNavEnv._batch_info` as the single env returns it: Python scalars, a state copy."""
-    return {k: v.copy() if k == "state" else v.item() for k, v in info.items()}
+    """An unbatched :meth:`SafeNavEnv._batch_info` as the single env returns it: Python scalars, vectors copied."""
+    return {k: v.copy() if v.ndim else v.item() for k, v in info.items()}
 
 
 class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
     """One task model stepped one state at a time, numpy at the boundary.
 
     Subclasses build ``self.task`` and the observation bounds and draw the
-    scene; everything else (validation, Euler step, reward, info, rendering
-    loop) lives here so both envs behave the same.
+    scene, and forward the perturbation options; everything else (validation,
+    Euler step, perturbations, reward, info, rendering loop) lives here so both
+    envs behave the same.
 
     Attributes:
         task: The public task model (``env.unwrapped.task``) shared with
-            planners and the CBF filter.
+            planners and the CBF filter: the nominal model, also under ``model_mismatch``.
+        perturbations: The validated perturbation options
+            (:class:`~safe_nav_envs.envs.perturbations.Perturbations`; all off by default).
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array", "human"], "render_fps": 20}  # noqa: RUF012
@@ -44,12 +49,25 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         terminate_on_collision: bool,
         collision_penalty: float,
         render_mode: str | None,
+        *,
+        disturbance: str = "none",
+        disturbance_bound: float = 0.0,
+        gust_steps: int = 10,
+        model_mismatch: Mapping[str, float] | None = None,
+        action_noise: float = 0.0,
+        observation_noise: float | Sequence[float] = 0.0,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         if not np.isfinite(collision_penalty) or collision_penalty < 0:
             raise ValueError(f"collision_penalty must be finite and >= 0, got {collision_penalty!r}")
         self.task = task
+        self.perturbations = Perturbations.validated(
+            task, disturbance, disturbance_bound, gust_steps, model_mismatch, action_noise, observation_noise
+        )
+        self._plant = self.perturbations.plant(task)  # the true model; task itself without a mismatch
+        self._disturbance_matrix = task.disturbance_matrix().numpy()
+        self._noise = NoiseStream(self.perturbations, task) if self.perturbations.random else None
         self.terminate_on_collision = bool(terminate_on_collision)
         self.collision_penalty = float(collision_penalty)
         self.render_mode = render_mode
@@ -59,6 +77,7 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
             task.u_low.numpy().astype(np.float32), task.u_high.numpy().astype(np.float32), dtype=np.float32
         )
         self._state = np.zeros(task.nx)
+        self._observed = self._state  # the observation's state: noisy under observation_noise
         self._trajectory: list[np.ndarray] = []
         self._renderer: Renderer | None = None
 
@@ -79,14 +98,23 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
             state = self._draw_start(self.np_random)
         self._state = state
         self._trajectory = [state.copy()]
+        noise = None if self._noise is None else self._noise.restart(self.np_random)
+        info = self._batch_info(state, np.zeros((), dtype=bool), None, noise)
+        self._observed = info["state"]
         if self.render_mode == "human":
             self.render()
-        return self._obs(), _scalars(self._batch_info(state, np.zeros((), dtype=bool)))
+        return self._obs(), _scalars(info)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         u = self._check_action(action)
-        state, reward, terminated, out_of_bounds, info = self._batch_step(self._state, u)
+        draws = None
+        if self._noise is not None:
+            if not self._noise.started:  # stepped before any reset
+                self._noise.restart(self.np_random)
+            draws = self._noise.draw()
+        state, reward, terminated, out_of_bounds, info = self._batch_step(self._state, u, None, draws)
         self._state = state
+        self._observed = info["state"]
         self._trajectory.append(state.copy())
         if self.render_mode == "human":
             self.render()
@@ -128,49 +156,75 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         return u
 
     def _batch_step(
-        self, states: np.ndarray, u: np.ndarray, goal_task: TaskModel | None = None
+        self,
+        states: np.ndarray,
+        u: np.ndarray,
+        goal_task: TaskModel | None = None,
+        draws: StepDraws | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """One Euler step of ``states (..., nx)`` under checked, finite ``u (..., nu)``.
 
         Args:
-            states: The states before the step, float64.
+            states: The (true) states before the step, float64.
             u: The actions, clipped here into the input box (and flagged).
             goal_task: The task whose ``running_cost`` and ``distance_to_goal`` to use
                 (default ``self.task``; the vector env passes a view with per-env goals).
+            draws: The perturbation draws of this step, of the batch shape
+                (:class:`~safe_nav_envs.envs.perturbations.NoiseStream`); ``None`` when none is drawn.
 
         Returns:
             ``(next_states, reward, collided_and_terminating, out_of_bounds, info)``, each
-            with the batch shape; ``info`` holds the keys of the Info section, as arrays.
+            with the batch shape; ``next_states`` are the true states, ``info`` holds the keys
+            of the Info section, as arrays.
         """
         task = self.task
-        clipped_u = np.clip(u, task.u_low.numpy(), task.u_high.numpy())
+        low, high = task.u_low.numpy(), task.u_high.numpy()
+        clipped_u = np.clip(u, low, high)
         # Flag against the float32 box the agent sees, whose ends may lie a rounding error outside the model's.
         clipped = np.any((u < self.action_space.low) | (u > self.action_space.high), axis=-1)
+        if draws is not None and draws.action is not None:
+            clipped_u = np.clip(clipped_u + draws.action, low, high)  # actuator noise on the input it was given
         x = torch.as_tensor(states)
         ut = torch.as_tensor(clipped_u)
         cost = (task if goal_task is None else goal_task).running_cost(x, ut).numpy() * task.dt
-        next_states = task.wrap_angles(task.step(x, ut)).numpy()
-        info = self._batch_info(next_states, clipped, goal_task)
+        stepped = self._plant.step(x, ut)
+        if draws is not None and draws.disturbance is not None:
+            stepped = stepped + torch.as_tensor(draws.disturbance @ self._disturbance_matrix.T) * task.dt
+        next_states = task.wrap_angles(stepped).numpy()
+        info = self._batch_info(next_states, clipped, goal_task, None if draws is None else draws.observation)
         unsafe = info["unsafe"]
         reward = -cost - np.where(unsafe, self.collision_penalty, 0.0)
         terminated = unsafe & self.terminate_on_collision
+        # observation_space.contains of the true state, row by row.
         obs = next_states.astype(np.float32)
-        # observation_space.contains, row by row.
         space = self.observation_space
         out_of_bounds = ~np.all((obs >= space.low) & (obs <= space.high), axis=-1)
         info["out_of_bounds"] = out_of_bounds
         info["step_cost"] = cost
+        if self.perturbations.active:
+            info["applied_action"] = clipped_u.copy()
+            nd = len(task.disturbance_dims)
+            none = np.zeros((*states.shape[:-1], nd))
+            info["disturbance"] = none if draws is None or draws.disturbance is None else draws.disturbance.copy()
         return next_states, reward, terminated, out_of_bounds, info
 
     def _batch_info(
-        self, states: np.ndarray, clipped: np.ndarray, goal_task: TaskModel | None = None
+        self,
+        states: np.ndarray,
+        clipped: np.ndarray,
+        goal_task: TaskModel | None = None,
+        observation_noise: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
-        """The keys every reset and step returns (the env docstrings' Info section), as arrays of the batch shape."""
+        """The keys every reset and step returns (the env docstrings' Info section), as arrays of the batch shape.
+
+        Everything is computed on the true ``states``; ``state`` is the observed state (with
+        ``observation_noise`` added, angles wrapped, clipped into the observation box).
+        """
         x = torch.as_tensor(states)
         safety_margin = self.task.safety(x).numpy()
         unsafe = safety_margin <= 0.0
-        return {
-            "state": states.copy(),
+        info = {
+            "state": states.copy() if observation_noise is None else self._noisy(states, observation_noise),
             "unsafe": unsafe,
             # The same indicator as a float: safety-gymnasium's convention, which CMDP/Lagrangian code reads.
             "cost": np.where(unsafe, 1.0, 0.0),
@@ -178,6 +232,15 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
             "distance_to_goal": (self.task if goal_task is None else goal_task).distance_to_goal(x).numpy(),
             "action_clipped": clipped,
         }
+        if self.perturbations.active:
+            info["true_state"] = states.copy()  # for evaluation only: no controller sees it
+        return info
+
+    def _noisy(self, states: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """``states + noise``, angles wrapped, clipped into the observation box (a sensor saturates)."""
+        noisy = self.task.wrap_angles(torch.as_tensor(states + noise)).numpy()
+        space = self.observation_space
+        return np.clip(noisy, space.low.astype(np.float64), space.high.astype(np.float64))
 
     def _as_start(self, state: np.ndarray) -> np.ndarray:
         """A start ``(nx,)`` as the env holds it: angles wrapped."""
@@ -195,7 +258,7 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         return state
 
     def _obs(self) -> np.ndarray:
-        return self._state.astype(np.float32)
+        return self._observed.astype(np.float32)
 
     def draw_scene(self, ax: Any, trajectory: np.ndarray) -> None:
         """Draw the scene, the trajectory ``(T, nx)`` and the vehicle at its end on a matplotlib ``ax``."""

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from matplotlib.patches import Rectangle
 
 from safe_nav_envs.envs.base import SafeNavEnv
+from safe_nav_envs.envs.perturbations import DisturbanceKind
 from safe_nav_envs.tasks.quadrotor import START_ALPHA, BarrierForm, QuadrotorRoomTask
 
 __all__ = ["QuadrotorRoomEnv"]
@@ -127,6 +128,12 @@ class QuadrotorRoomEnv(SafeNavEnv):
         terminate_on_collision: bool = True,
         collision_penalty: float = 10.0,
         render_mode: str | None = None,
+        disturbance: DisturbanceKind = "none",
+        disturbance_bound: float = 0.0,
+        gust_steps: int = 10,
+        model_mismatch: Mapping[str, float] | None = None,
+        action_noise: float = 0.0,
+        observation_noise: float | Sequence[float] = 0.0,
     ) -> None:
         task = QuadrotorRoomTask(
             goal=goal,
@@ -141,7 +148,19 @@ class QuadrotorRoomEnv(SafeNavEnv):
             barrier_alpha=barrier_alpha,
         )
         high = np.array([10.0, 10.0, np.pi, 50.0, 50.0, 200.0])
-        super().__init__(task, high, terminate_on_collision, collision_penalty, render_mode)
+        super().__init__(
+            task,
+            high,
+            terminate_on_collision,
+            collision_penalty,
+            render_mode,
+            disturbance=disturbance,
+            disturbance_bound=disturbance_bound,
+            gust_steps=gust_steps,
+            model_mismatch=model_mismatch,
+            action_noise=action_noise,
+            observation_noise=observation_noise,
+        )
         self.task: QuadrotorRoomTask = task
 
     def draw_background(self, ax: Any) -> None:

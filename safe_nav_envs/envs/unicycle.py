@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from matplotlib.patches import Circle
 
 from safe_nav_envs.envs.base import SafeNavEnv
+from safe_nav_envs.envs.perturbations import DisturbanceKind
 from safe_nav_envs.tasks.unicycle import START_ALPHA, UnicycleBarrierForm, UnicycleTask
 
 __all__ = ["UnicycleEnv"]
@@ -107,6 +108,12 @@ class UnicycleEnv(SafeNavEnv):
         terminate_on_collision: bool = True,
         collision_penalty: float = 10.0,
         render_mode: str | None = None,
+        disturbance: DisturbanceKind = "none",
+        disturbance_bound: float = 0.0,
+        gust_steps: int = 10,
+        model_mismatch: Mapping[str, float] | None = None,
+        action_noise: float = 0.0,
+        observation_noise: float | Sequence[float] = 0.0,
     ) -> None:
         task = UnicycleTask(
             goal=goal,
@@ -118,7 +125,19 @@ class UnicycleEnv(SafeNavEnv):
             barrier_form=barrier_form,
             barrier_alpha=barrier_alpha,
         )
-        super().__init__(task, np.array([10.0, 10.0, np.pi]), terminate_on_collision, collision_penalty, render_mode)
+        super().__init__(
+            task,
+            np.array([10.0, 10.0, np.pi]),
+            terminate_on_collision,
+            collision_penalty,
+            render_mode,
+            disturbance=disturbance,
+            disturbance_bound=disturbance_bound,
+            gust_steps=gust_steps,
+            model_mismatch=model_mismatch,
+            action_noise=action_noise,
+            observation_noise=observation_noise,
+        )
         self.task: UnicycleTask = task
 
     def draw_background(self, ax: Any) -> None:

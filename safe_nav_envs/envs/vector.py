@@ -17,6 +17,7 @@ from gymnasium.vector.utils import batch_space
 from torch import Tensor
 
 from safe_nav_envs.envs.base import _OPTION_KEYS, SafeNavEnv
+from safe_nav_envs.envs.perturbations import NoiseStream, StepDraws, stack_draws
 from safe_nav_envs.envs.starts import StartStreams
 from safe_nav_envs.rendering import Renderer
 from safe_nav_envs.tasks.base import TaskModel
@@ -179,6 +180,10 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         n, nx = self.num_envs, self.task.nx
         self._starts = StartStreams(single, n, self.START_DEPTH)
         self._states = np.zeros((n, nx))
+        # The single env's perturbation draws, one stream per env (None: the options draw nothing);
+        # the observed states are the true ones (the same array) unless observation_noise is on.
+        self._noise = [NoiseStream(single.perturbations, self.task) for _ in range(n)] if single._noise else None
+        self._observed = np.zeros((n, nx)) if single.perturbations.observation_noise else self._states
         self._elapsed = np.zeros(n, dtype=np.int64)
         self._ended = np.zeros(n, dtype=bool)  # SyncVectorEnv's _autoreset_envs
         self._reset_once = False
@@ -244,13 +249,14 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         self._ended[envs] = False
         self._reset_rows(envs, initial)
         self._reset_once = True
-        info = self._env._batch_info(initial, np.zeros(envs.size, dtype=bool), self._goal_task(envs))
+        info = self._env._batch_info(
+            initial, np.zeros(envs.size, dtype=bool), self._goal_task(envs), self._restart_noise(envs)
+        )
+        self._observe(envs, info)
         infos = _merge({}, n, envs, info)
-        return self._states.astype(np.float32), infos
+        return self._observed.astype(np.float32), infos
 
-    def step(
-        self, actions: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Step every env (next-step mode: reset those that ended at the previous step instead).
 
         Returns:
@@ -282,9 +288,10 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         if rows.size:
             sub = slice(None) if rows.size == n else rows  # a view, not a gather, when every env steps
             states, reward, term, out_of_bounds, info = self._env._batch_step(
-                self._states[sub], u[sub], self._goal_task(sub)
+                self._states[sub], u[sub], self._goal_task(sub), self._draw_noise(rows)
             )
             self._states[sub] = states
+            self._observe(sub, info)
             self._elapsed[sub] += 1
             trunc = out_of_bounds & ~term
             if self.max_episode_steps is not None:
@@ -297,7 +304,7 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
             if self.autoreset_mode == AutoresetMode.SAME_STEP and ended.any():
                 done = rows[ended]
                 final_obs = np.full(n, None, dtype=object)
-                for i, obs in zip(done, states[ended].astype(np.float32), strict=True):
+                for i, obs in zip(done, info["state"][ended].astype(np.float32), strict=True):
                     final_obs[i] = obs  # one array per env, as SyncVectorEnv keeps them
                 infos = _merge(infos, n, rows[~ended], {k: v[~ended] for k, v in info.items()})
                 infos["final_obs"], infos["_final_obs"] = final_obs, _mask(n, done)
@@ -310,10 +317,13 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         if restarted.size:
             starts = self._starts.draw(restarted.tolist(), ahead=True)
             self._reset_rows(restarted, starts)
-            reset_info = self._env._batch_info(starts, np.zeros(restarted.size, dtype=bool), self._goal_task(restarted))
+            reset_info = self._env._batch_info(
+                starts, np.zeros(restarted.size, dtype=bool), self._goal_task(restarted), self._restart_noise(restarted)
+            )
+            self._observe(restarted, reset_info)
             infos = _merge(infos, n, restarted, reset_info)
         self._ended = terminated | truncated
-        return self._states.astype(np.float32), rewards, terminated, truncated, infos
+        return self._observed.astype(np.float32), rewards, terminated, truncated, infos
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         """One RGB frame per env (``None``, with a warning, without a render mode)."""
@@ -344,6 +354,27 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         self._env.close()
 
     # --- helpers --------------------------------------------------------------
+    def _restart_noise(self, envs: np.ndarray) -> np.ndarray | None:
+        """Start the perturbation draws of reset envs from their generators; their reset observation noise."""
+        if self._noise is None:
+            return None
+        noise = [self._noise[i].restart(self._starts.generator(i)) for i in envs]
+        return None if noise[0] is None else np.stack(noise)  # type: ignore[arg-type]
+
+    def _draw_noise(self, rows: np.ndarray) -> StepDraws | None:
+        """This step's perturbation draws of the stepping envs ``rows``, each from its own stream."""
+        if self._noise is None:
+            return None
+        for i in rows:
+            if not self._noise[i].started:  # stepped before it was ever reset, as a single env may be
+                self._noise[i].restart(self._starts.generator(i))
+        return stack_draws([self._noise[i].draw() for i in rows])
+
+    def _observe(self, rows: np.ndarray | slice, info: dict[str, np.ndarray]) -> None:
+        """Keep the observed states of ``rows`` (``info["state"]``) when they differ from the true ones."""
+        if self._observed is not self._states:
+            self._observed[rows] = info["state"]
+
     def _reset_rows(self, envs: np.ndarray, states: np.ndarray) -> None:
         self._states[envs] = states
         self._elapsed[envs] = 0

@@ -158,9 +158,16 @@ def test_env_i_seeded_s_plus_i_is_the_single_env_seeded_s_plus_i(env_id: str) ->
 
 @pytest.mark.parametrize("mode", list(AutoresetMode), ids=lambda m: m.value)
 def test_autoreset_modes_equal_sync_vector_env(env_id: str, mode: AutoresetMode) -> None:
+    _assert_equals_sync_vector_env(env_id, mode)
+
+
+def _assert_equals_sync_vector_env(env_id: str, mode: AutoresetMode, **kwargs: Any) -> None:
+    """The vector env steps as ``SyncVectorEnv`` of ``gym.make(env_id, **kwargs)``, env ``i`` seeded ``3 + i``."""
     n, limit = 3, 15
-    vec = _vec(env_id, n, autoreset_mode=mode, max_episode_steps=limit)
-    sync = SyncVectorEnv([lambda: gym.make(env_id, max_episode_steps=limit) for _ in range(n)], autoreset_mode=mode)
+    vec = _vec(env_id, n, autoreset_mode=mode, max_episode_steps=limit, **kwargs)
+    sync = SyncVectorEnv(
+        [lambda: gym.make(env_id, max_episode_steps=limit, **kwargs) for _ in range(n)], autoreset_mode=mode
+    )
     assert vec.metadata["autoreset_mode"] is sync.metadata["autoreset_mode"] is mode
     assert_same(vec.reset(seed=3), sync.reset(seed=3))
     rng = np.random.default_rng(5)
@@ -179,6 +186,37 @@ def test_autoreset_modes_equal_sync_vector_env(env_id: str, mode: AutoresetMode)
         if mode is AutoresetMode.SAME_STEP and ended.any():
             assert result[4]["_final_obs"].tolist() == ended.tolist()
     assert episodes >= n
+    for v, s in zip(vec.np_random, sync.np_random, strict=True):
+        assert v.bit_generator.state == s.bit_generator.state
+
+
+@pytest.mark.parametrize("name", ["uniform", "gust", "mismatch", "action_noise", "observation_noise"])
+def test_each_perturbation_env_i_is_the_single_env_seeded_s_plus_i(env_id: str, perturbations: dict, name: str) -> None:
+    """The same disturbance and noise sequences per env, across autoresets (next-step mode)."""
+    _assert_equals_sync_vector_env(env_id, AutoresetMode.NEXT_STEP, **perturbations[name])
+
+
+@pytest.mark.parametrize("mode", list(AutoresetMode), ids=lambda m: m.value)
+def test_every_perturbation_at_once_in_every_autoreset_mode(
+    env_id: str, perturbations: dict, mode: AutoresetMode
+) -> None:
+    _assert_equals_sync_vector_env(env_id, mode, **perturbations["all"])
+
+
+def test_perturbed_info_keys_and_noisy_observations(env_id: str, perturbations: dict) -> None:
+    n = 2
+    env = _vec(env_id, n, **perturbations["all"])
+    obs, infos = env.reset(seed=0)
+    assert list(infos) == [k for key in [*RESET_KEYS, "true_state"] for k in (key, f"_{key}")]
+    np.testing.assert_array_equal(infos["state"].astype(np.float32), obs)
+    assert not np.allclose(infos["state"], infos["true_state"], atol=1e-6)
+    obs, _, _, _, infos = env.step(_actions(env, np.random.default_rng(0)))
+    keys = [*STEP_KEYS[:6], "true_state", *STEP_KEYS[6:], "applied_action", "disturbance"]
+    assert set(infos) == {k for key in keys for k in (key, f"_{key}")}
+    nu, nd = env.task.nu, len(env.task.disturbance_dims)
+    assert infos["applied_action"].shape == (n, nu) and infos["disturbance"].shape == (n, nd)
+    np.testing.assert_array_equal(infos["state"].astype(np.float32), obs)
+    np.testing.assert_array_equal(env._states, infos["true_state"])
 
 
 def test_a_task_with_its_own_sampler_is_drawn_one_start_at_a_time() -> None:
@@ -384,4 +422,3 @@ def test_rgb_array_frames_one_per_env(env_id: str) -> None:
     quiet.reset(seed=0)
     with pytest.warns(UserWarning, match="render_mode"):
         assert quiet.render() is None
-
