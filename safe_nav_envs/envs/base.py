@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from safe_nav_envs.envs.perturbations import NoiseStream, Perturbations, StepDraws
+from safe_nav_envs.envs.perturbations import NoiseStreams, Perturbations, StepDraws, first_row
 from safe_nav_envs.rendering import Renderer
 from safe_nav_envs.tasks.base import TaskModel
 
@@ -67,7 +67,7 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         )
         self._plant = self.perturbations.plant(task)  # the true model; task itself without a mismatch
         self._disturbance_matrix = task.disturbance_matrix().numpy()
-        self._noise = NoiseStream(self.perturbations, task) if self.perturbations.random else None
+        self._noise = NoiseStreams(self.perturbations, task, 1) if self.perturbations.random else None
         self.terminate_on_collision = bool(terminate_on_collision)
         self.collision_penalty = float(collision_penalty)
         self.render_mode = render_mode
@@ -98,8 +98,8 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
             state = self._draw_start(self.np_random)
         self._state = state
         self._trajectory = [state.copy()]
-        noise = None if self._noise is None else self._noise.restart(self.np_random)
-        info = self._batch_info(state, np.zeros((), dtype=bool), None, noise)
+        noise = None if self._noise is None else self._noise.restart([0], [self.np_random])
+        info = self._batch_info(state, np.zeros((), dtype=bool), None, None if noise is None else noise[0])
         self._observed = info["state"]
         if self.render_mode == "human":
             self.render()
@@ -109,9 +109,10 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         u = self._check_action(action)
         draws = None
         if self._noise is not None:
-            if not self._noise.started:  # stepped before any reset
-                self._noise.restart(self.np_random)
-            draws = self._noise.draw()
+            row = np.zeros(1, dtype=np.int64)
+            if self._noise.unstarted(row).size:  # stepped before any reset
+                self._noise.restart([0], [self.np_random])
+            draws = first_row(self._noise.draw(row))
         state, reward, terminated, out_of_bounds, info = self._batch_step(self._state, u, None, draws)
         self._state = state
         self._observed = info["state"]
@@ -170,7 +171,7 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
             goal_task: The task whose ``running_cost`` and ``distance_to_goal`` to use
                 (default ``self.task``; the vector env passes a view with per-env goals).
             draws: The perturbation draws of this step, of the batch shape
-                (:class:`~safe_nav_envs.envs.perturbations.NoiseStream`); ``None`` when none is drawn.
+                (:class:`~safe_nav_envs.envs.perturbations.NoiseStreams`); ``None`` when none is drawn.
 
         Returns:
             ``(next_states, reward, collided_and_terminating, out_of_bounds, info)``, each

@@ -29,11 +29,11 @@ constructor options, all off by default:
 
 Randomness: the draws never come from the env's ``np_random``, so the starts are those of
 the unperturbed env (paired comparisons across scenarios see the same starts). At every
-reset, :meth:`NoiseStream.restart` spawns three child generators of ``np_random``
-(``Generator.spawn``: from its seed sequence, without advancing its stream), one each for
-the disturbance, the action noise and the observation noise, so the sequence of one does
-not depend on whether the others are on. The same seed gives the same sequences; each
-later reset without a seed spawns the next children.
+reset, :meth:`NoiseStreams.restart` spawns a child generator of ``np_random``
+(``Generator.spawn``: from its seed sequence, without advancing its stream) and draws the
+episode's noise from it in blocks that always hold every source, so the sequence of one
+source does not depend on whether the others are on. The same seed gives the same
+sequences; each later reset without a seed spawns the next child.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ import numpy as np
 
 from safe_nav_envs.tasks.base import TaskModel
 
-__all__ = ["DisturbanceKind", "NoiseStream", "Perturbations", "StepDraws", "stack_draws"]
+__all__ = ["DisturbanceKind", "NoiseStreams", "Perturbations", "StepDraws", "first_row"]
 
 DisturbanceKind = Literal["none", "uniform", "gust"]
 _KINDS: tuple[str, ...] = get_args(DisturbanceKind)
@@ -68,14 +68,9 @@ class StepDraws(NamedTuple):
     observation: np.ndarray | None
 
 
-def stack_draws(draws: Sequence[StepDraws]) -> StepDraws:
-    """Per-env draws stacked into one batch ``(len(draws), dim)`` per field."""
-
-    def stacked(index: int) -> np.ndarray | None:
-        rows = [d[index] for d in draws]
-        return None if rows[0] is None else np.stack(rows)  # type: ignore[arg-type]  # all None or none
-
-    return StepDraws(stacked(0), stacked(1), stacked(2))
+def first_row(draws: StepDraws) -> StepDraws:
+    """The draws of a batch of one env, unbatched (``(dim,)``), as the single env uses them."""
+    return StepDraws(*(None if v is None else v[0] for v in draws))
 
 
 def _nonnegative(name: str, value: Any) -> float:
@@ -180,72 +175,99 @@ class Perturbations:
         return task.mismatched(self.model_mismatch) if self.model_mismatch else task
 
 
-class NoiseStream:
-    """One env's perturbation draws: three generators spawned at every reset, and the gust in force.
+class NoiseStreams:
+    """The perturbation draws of ``n`` envs, each from its own generator, spawned at each of its resets.
+
+    At a reset of env ``i``, :meth:`restart` spawns one child of the env's ``np_random``
+    (``Generator.spawn``: from its seed sequence, without advancing its stream, so the starts
+    do not move) and draws from it, in this order: the reset observation's noise ``(nx,)``,
+    then blocks of :attr:`BLOCK` steps, each ``(directions (BLOCK, nd), radii (BLOCK,),
+    input noise (BLOCK, nu), observation noise (BLOCK, nx))``, standard normal but the radii
+    (uniform in ``[0, 1)``); the next block when the episode's steps reach it. Every block
+    holds every source whether it is on or not, so one source's sequence does not depend on
+    which others are on (the uniform and the gust disturbance share the directions). Step
+    ``k`` of an episode uses row ``k`` of the blocks: the uniform disturbance is
+    ``direction_k * bound * radius_k^(1/nd)``, a gust starting at step ``k`` is
+    ``direction_k * bound``. The values depend on the env's generator and the step alone, so
+    the vector env (``n = N``, one batched gather per step) and the single env (``n = 1``)
+    draw exactly alike.
 
     Args:
-        perturbations: The env's options (``perturbations.random``; else nothing is drawn).
+        perturbations: The envs' options (``perturbations.random``: else nothing needs drawing).
         task: The nominal task (input box, ``nx``, ``disturbance_dims``).
+        n: Number of envs.
     """
 
-    def __init__(self, perturbations: Perturbations, task: TaskModel) -> None:
-        self.perturbations = perturbations
-        self._action_std = perturbations.action_noise * (task.u_high.numpy() - task.u_low.numpy()) / 2
-        self._observation_std = np.asarray(perturbations.observation_noise, dtype=np.float64)
-        self._nd = len(task.disturbance_dims)
-        self._rngs: list[np.random.Generator] | None = None
-        self._gust = np.zeros(self._nd)
-        self._gust_left = 0
+    #: Steps per block of draws: one generator call per source and env every ``BLOCK`` steps.
+    BLOCK: int = 64
 
-    @property
-    def started(self) -> bool:
-        """Whether :meth:`restart` has been called."""
-        return self._rngs is not None
+    def __init__(self, perturbations: Perturbations, task: TaskModel, n: int) -> None:
+        p = self.perturbations = perturbations
+        self._action_std = p.action_noise * (task.u_high.numpy() - task.u_low.numpy()) / 2
+        self._observation_std = np.asarray(p.observation_noise, dtype=np.float64)
+        nx, nu, nd, b = task.nx, task.nu, len(task.disturbance_dims), self.BLOCK
+        self._rngs: list[np.random.Generator | None] = [None] * n
+        self._started = np.zeros(n, dtype=bool)
+        self._steps = np.zeros(n, dtype=np.int64)  # steps drawn in each env's episode
+        self._directions = np.zeros((n, b, nd))
+        self._radii = np.zeros((n, b))
+        self._actions = np.zeros((n, b, nu))
+        self._observations = np.zeros((n, b, nx))
+        self._gust = np.zeros((n, nd))
+        self._shapes = ((b, nd), (b, nu), (b, nx))
+        self._nx, self._nd = nx, nd
 
-    def restart(self, rng: np.random.Generator) -> np.ndarray | None:
-        """Start an episode's draws from ``rng`` (the env's ``np_random``, whose stream is not advanced).
+    def unstarted(self, rows: np.ndarray) -> np.ndarray:
+        """The envs of ``rows`` never restarted (stepped before any reset), as an int array."""
+        return rows[~self._started[rows]]
+
+    def restart(self, envs: Sequence[int], rngs: Sequence[np.random.Generator]) -> np.ndarray | None:
+        """Start a new episode's draws for each env of ``envs`` from its ``np_random`` in ``rngs``.
 
         Returns:
-            The observation noise of the reset observation ``(nx,)``, or ``None`` when off.
+            The reset observations' noise ``(len(envs), nx)``, or ``None`` when off.
         """
-        self._rngs = rng.spawn(3)
-        self._gust_left = 0
-        return self._observation()
+        first = np.zeros((len(envs), self._nx))
+        for row, (i, rng) in enumerate(zip(envs, rngs, strict=True)):
+            child = rng.spawn(1)[0]
+            self._rngs[i] = child
+            first[row] = child.standard_normal(self._nx)
+            self._fill(i)
+        self._steps[list(envs)] = 0
+        self._started[list(envs)] = True
+        return first * self._observation_std if self._observation_std.size else None
 
-    def draw(self) -> StepDraws:
-        """One step's draws, in a fixed order per generator."""
-        if self._rngs is None:
-            raise RuntimeError("NoiseStream.draw before restart")
+    def draw(self, rows: np.ndarray) -> StepDraws:
+        """This step's draws of the envs ``rows`` (distinct, started), ``(len(rows), dim)`` each."""
         p = self.perturbations
-        action = self._rngs[1].standard_normal(self._action_std.size) * self._action_std if p.action_noise else None
-        return StepDraws(action, self._disturbance(), self._observation())
-
-    def _disturbance(self) -> np.ndarray | None:
-        p = self.perturbations
-        if p.disturbance == "none":
-            return None
-        assert self._rngs is not None
-        rng = self._rngs[0]
+        steps = self._steps[rows]
+        at = steps % self.BLOCK
+        for i in rows[(at == 0) & (steps > 0)]:
+            self._fill(int(i))
+        self._steps[rows] += 1
+        action = self._actions[rows, at] * self._action_std if p.action_noise else None
+        observation = self._observations[rows, at] * self._observation_std if self._observation_std.size else None
+        disturbance = None
         if p.disturbance == "uniform":
-            # Uniform in the ball: a uniform direction, radius bound * U^(1/nd).
-            return _unit(rng, self._nd) * (p.disturbance_bound * rng.random() ** (1.0 / self._nd))
-        if self._gust_left == 0:
-            self._gust = _unit(rng, self._nd) * p.disturbance_bound
-            self._gust_left = p.gust_steps
-        self._gust_left -= 1
-        return self._gust.copy()
+            scale = p.disturbance_bound * self._radii[rows, at] ** (1.0 / self._nd)
+            disturbance = _unit(self._directions[rows, at]) * scale[:, None]
+        elif p.disturbance == "gust":
+            starts = steps % p.gust_steps == 0
+            self._gust[rows[starts]] = _unit(self._directions[rows[starts], at[starts]]) * p.disturbance_bound
+            disturbance = self._gust[rows].copy()
+        return StepDraws(action, disturbance, observation)
 
-    def _observation(self) -> np.ndarray | None:
-        if not self._observation_std.size:
-            return None
-        assert self._rngs is not None
-        return self._rngs[2].standard_normal(self._observation_std.size) * self._observation_std
+    def _fill(self, i: int) -> None:
+        """Env ``i``'s next block of draws, from its episode's generator, in the documented order."""
+        rng = self._rngs[i]
+        assert rng is not None
+        self._directions[i] = rng.standard_normal(self._shapes[0])  # normalised where used
+        self._radii[i] = rng.random(self.BLOCK)
+        self._actions[i] = rng.standard_normal(self._shapes[1])
+        self._observations[i] = rng.standard_normal(self._shapes[2])
 
 
-def _unit(rng: np.random.Generator, n: int) -> np.ndarray:
-    """A direction uniform on the unit sphere of ``R^n`` (a normalised Gaussian; redrawn at ~0)."""
-    while True:
-        v = rng.standard_normal(n)
-        norm = float(np.linalg.norm(v))
-        if norm > 1e-12:
-            return v / norm
+def _unit(normals: np.ndarray) -> np.ndarray:
+    """Standard normal rows ``(m, nd)`` scaled to unit length: directions uniform on the sphere."""
+    norms = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
+    return normals / np.maximum(norms, 1e-300)

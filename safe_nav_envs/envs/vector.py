@@ -17,7 +17,7 @@ from gymnasium.vector.utils import batch_space
 from torch import Tensor
 
 from safe_nav_envs.envs.base import _OPTION_KEYS, SafeNavEnv
-from safe_nav_envs.envs.perturbations import NoiseStream, StepDraws, stack_draws
+from safe_nav_envs.envs.perturbations import NoiseStreams, StepDraws
 from safe_nav_envs.envs.starts import StartStreams
 from safe_nav_envs.rendering import Renderer
 from safe_nav_envs.tasks.base import TaskModel
@@ -182,7 +182,7 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         self._states = np.zeros((n, nx))
         # The single env's perturbation draws, one stream per env (None: the options draw nothing);
         # the observed states are the true ones (the same array) unless observation_noise is on.
-        self._noise = [NoiseStream(single.perturbations, self.task) for _ in range(n)] if single._noise else None
+        self._noise = NoiseStreams(single.perturbations, self.task, n) if single._noise else None
         self._observed = np.zeros((n, nx)) if single.perturbations.observation_noise else self._states
         self._elapsed = np.zeros(n, dtype=np.int64)
         self._ended = np.zeros(n, dtype=bool)  # SyncVectorEnv's _autoreset_envs
@@ -358,17 +358,16 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         """Start the perturbation draws of reset envs from their generators; their reset observation noise."""
         if self._noise is None:
             return None
-        noise = [self._noise[i].restart(self._starts.generator(i)) for i in envs]
-        return None if noise[0] is None else np.stack(noise)  # type: ignore[arg-type]
+        return self._noise.restart(envs.tolist(), [self._starts.generator(i) for i in envs])
 
     def _draw_noise(self, rows: np.ndarray) -> StepDraws | None:
         """This step's perturbation draws of the stepping envs ``rows``, each from its own stream."""
         if self._noise is None:
             return None
-        for i in rows:
-            if not self._noise[i].started:  # stepped before it was ever reset, as a single env may be
-                self._noise[i].restart(self._starts.generator(i))
-        return stack_draws([self._noise[i].draw() for i in rows])
+        fresh = self._noise.unstarted(rows).tolist()
+        if fresh:  # stepped before it was ever reset, as a single env may be
+            self._noise.restart(fresh, [self._starts.generator(i) for i in fresh])
+        return self._noise.draw(rows)
 
     def _observe(self, rows: np.ndarray | slice, info: dict[str, np.ndarray]) -> None:
         """Keep the observed states of ``rows`` (``info["state"]``) when they differ from the true ones."""

@@ -142,10 +142,12 @@ def test_uniform_disturbance_within_the_bound(env_id: str) -> None:
     # Uniform in the disc: P(||d|| <= bound / 2) = 1/4; and not the same direction every time.
     assert 0.1 < np.mean(norms <= bound / 2) < 0.4
     assert np.std(d[:, 0]) > bound / 4
+    assert not np.allclose(d[64:100], d[:36])  # a new block of draws after NoiseStreams.BLOCK steps
 
 
-def test_gust_at_the_bound_held_for_gust_steps(env_id: str) -> None:
-    bound, hold, steps = 0.3, 4, 22
+@pytest.mark.parametrize(("hold", "steps"), [(4, 22), (7, 140)])  # the second across blocks of draws
+def test_gust_at_the_bound_held_for_gust_steps(env_id: str, hold: int, steps: int) -> None:
+    bound = 0.3
     env = _make(env_id, disturbance="gust", disturbance_bound=bound, gust_steps=hold)
     out = _rollout(env, 1, steps=steps, episodes=2)
     d = _measured_disturbance(env, out)

@@ -161,9 +161,11 @@ def test_autoreset_modes_equal_sync_vector_env(env_id: str, mode: AutoresetMode)
     _assert_equals_sync_vector_env(env_id, mode)
 
 
-def _assert_equals_sync_vector_env(env_id: str, mode: AutoresetMode, **kwargs: Any) -> None:
+def _assert_equals_sync_vector_env(
+    env_id: str, mode: AutoresetMode, limit: int = 15, steps: int = 45, **kwargs: Any
+) -> None:
     """The vector env steps as ``SyncVectorEnv`` of ``gym.make(env_id, **kwargs)``, env ``i`` seeded ``3 + i``."""
-    n, limit = 3, 15
+    n = 3
     vec = _vec(env_id, n, autoreset_mode=mode, max_episode_steps=limit, **kwargs)
     sync = SyncVectorEnv(
         [lambda: gym.make(env_id, max_episode_steps=limit, **kwargs) for _ in range(n)], autoreset_mode=mode
@@ -172,7 +174,7 @@ def _assert_equals_sync_vector_env(env_id: str, mode: AutoresetMode, **kwargs: A
     assert_same(vec.reset(seed=3), sync.reset(seed=3))
     rng = np.random.default_rng(5)
     episodes = 0
-    for _ in range(45):
+    for _ in range(steps):
         actions = _actions(vec, rng)
         result = vec.step(actions)
         assert_same(result, sync.step(actions))
@@ -201,6 +203,13 @@ def test_every_perturbation_at_once_in_every_autoreset_mode(
     env_id: str, perturbations: dict, mode: AutoresetMode
 ) -> None:
     _assert_equals_sync_vector_env(env_id, mode, **perturbations["all"])
+
+
+def test_perturbations_across_blocks_of_draws(env_id: str, perturbations: dict) -> None:
+    """Episodes longer than a block of draws (NoiseStreams.BLOCK steps), uniform and gust."""
+    for name in ("uniform", "all"):
+        kwargs = {**perturbations[name], "terminate_on_collision": False}
+        _assert_equals_sync_vector_env(env_id, AutoresetMode.NEXT_STEP, limit=70, steps=150, **kwargs)
 
 
 def test_perturbed_info_keys_and_noisy_observations(env_id: str, perturbations: dict) -> None:
