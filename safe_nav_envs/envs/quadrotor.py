@@ -45,7 +45,8 @@ class QuadrotorRoomEnv(SafeNavEnv):
     ## Observation Space
     ``Box`` of the full state in float32 with bounds ``|x|, |z| <= 10`` m,
     ``|x_dot|, |z_dot| <= 50`` m/s, ``|theta_dot| <= 200`` rad/s and
-    ``theta`` wrapped into ``[-pi, pi)`` after every step.
+    ``theta`` wrapped into ``[-pi, pi)`` after every step. Under ``observation_noise``
+    the observation is the noisy state (see Arguments).
 
     ## Rewards
     ``-||(x, z) - goal|| * dt`` of the state before the step, minus
@@ -85,12 +86,45 @@ class QuadrotorRoomEnv(SafeNavEnv):
     unknown ``barrier_form`` (the message lists the valid ones) or gains of the
     wrong number or sign raise ``ValueError``.
 
+    Perturbations, all off by default (off, the env is bitwise the unperturbed one;
+    :mod:`safe_nav_envs.envs.perturbations`, DECISIONS.md#env-perturbations):
+    ``disturbance="none"`` (``"uniform"`` | ``"gust"``), ``disturbance_bound=0.0``,
+    ``gust_steps=10``, ``model_mismatch=None``, ``action_noise=0.0``,
+    ``observation_noise=0.0``.
+
+    - ``disturbance``: a wind ``d`` on the translational accelerations
+      ``(x_ddot, z_ddot)`` (``task.disturbance_dims``), in m/s^2 (a force per unit mass),
+      ``||d||_2 <= disturbance_bound``; the step adds ``dt d`` to ``(x_dot, z_dot)``.
+      ``"uniform"``: drawn uniformly in the disc at every step. ``"gust"``: at the bound,
+      in a direction uniform on the circle, held for ``gust_steps`` steps, then redrawn (a
+      persistent push at the bound: what a robust filter's guarantee must cover, and what
+      zero-mean per-step draws average out).
+    - ``model_mismatch``: relative factors on ``QuadrotorRoomTask.MISMATCH_PARAMETERS``
+      (``{"mass": 1.2, "inertia": 0.8}``; finite, ``> 0``). The env steps the true model
+      while ``env.unwrapped.task``, which planners and the filter get, stays the nominal
+      one; the input box stays the nominal one (``thrust_max`` of the nominal mass: the
+      actuators are known, the vehicle is not). Fixed for the env's lifetime.
+    - ``action_noise``: the applied input is ``clip(clip(u) + n)`` in the box, ``n``
+      Gaussian per input with std ``action_noise`` times that input's half-range
+      (``thrust_max / 2``, ``torque_max``), drawn per step.
+    - ``observation_noise``: one std for every coordinate or six (state units): Gaussian
+      noise on the observation and ``info["state"]`` (what a filter reading
+      ``info["state"]`` sees), theta wrapped, clipped into the observation box.
+
+    The draws come from a generator spawned from ``np_random`` at every reset, never from
+    ``np_random`` itself: the starts are the unperturbed env's, and the same seed gives
+    the same noise. Bad values raise ``ValueError`` as for ``SafeNav/Unicycle-v0``.
+
     ## Info keys
     As for ``SafeNav/Unicycle-v0``: ``state``, ``unsafe`` (bool, ``l(x) <= 0``),
     ``cost`` (``unsafe`` as 1.0/0.0, safety-gymnasium's convention),
     ``safety_margin`` (``l(x)``: the smallest wall distance, m),
     ``distance_to_goal``, ``action_clipped`` and, every step, ``out_of_bounds`` and
-    ``step_cost`` (``r(x_k, u_k) dt`` of the applied input).
+    ``step_cost`` (``r(x_k, u_k) dt`` of the applied input). With any perturbation on,
+    also ``true_state`` (the true state, for evaluation only; ``state`` is then what the
+    sensors read), and every step ``applied_action`` (``(2,)``, the input applied with its
+    noise, clipped) and ``disturbance`` (``(2,)``, the step's ``d`` in m/s^2, zeros without
+    one); the flags, margins, costs and reward belong to the true state, as there.
 
     ## Constraints
     Four, ``(ceiling, floor, right, left) = (1.9 - z, z - 0.1, 0.9 - x, 0.9 + x)``;

@@ -41,6 +41,7 @@ class UnicycleEnv(SafeNavEnv):
     ``Box((-10, -10, -pi), (10, 10, pi), (3,), float32)``: the full state
     ``(x, y, theta)`` in m, m, rad. ``theta`` is wrapped into ``[-pi, pi)``
     after every step (the model uses it only through its cosine and sine).
+    Under ``observation_noise`` the observation is the noisy state (see Arguments).
 
     ## Rewards
     ``-||(x, y) - goal|| * dt`` of the state before the step (the integrand of
@@ -78,13 +79,50 @@ class UnicycleEnv(SafeNavEnv):
     radius, speed, ``u_max`` or ``dt``, a goal inside the obstacle, an unknown
     ``barrier_form``) raise ``ValueError``.
 
+    Perturbations, all off by default (off, the env is bitwise the unperturbed one;
+    :mod:`safe_nav_envs.envs.perturbations`, DECISIONS.md#env-perturbations):
+    ``disturbance="none"`` (``"uniform"`` | ``"gust"``), ``disturbance_bound=0.0``,
+    ``gust_steps=10``, ``model_mismatch=None``, ``action_noise=0.0``,
+    ``observation_noise=0.0``.
+
+    - ``disturbance``: a drift ``d`` on the position rates ``(x_dot, y_dot)``
+      (``task.disturbance_dims``), in m/s, ``||d||_2 <= disturbance_bound``; the step
+      adds ``dt d`` to ``(x, y)``. ``"uniform"``: drawn uniformly in the disc at every
+      step. ``"gust"``: at the bound, in a direction uniform on the circle, held for
+      ``gust_steps`` steps, then redrawn (a persistent push at the bound: what a robust
+      filter's guarantee must cover, and what zero-mean per-step draws average out).
+    - ``model_mismatch``: relative factors on ``UnicycleTask.MISMATCH_PARAMETERS``
+      (``{"speed": 1.1}``: the car drives 10 % faster than the model says; finite,
+      ``> 0``). The env steps the true model while ``env.unwrapped.task``, which planners
+      and the filter get, stays the nominal one. Fixed for the env's lifetime.
+    - ``action_noise``: the applied turn rate is ``clip(clip(u) + n)`` in the box,
+      ``n ~ N(0, (action_noise u_max)^2)`` (the std is a fraction of the input's
+      half-range), drawn per step.
+    - ``observation_noise``: one std for every coordinate or three (m, m, rad): Gaussian
+      noise on the observation and ``info["state"]`` (what a filter reading
+      ``info["state"]`` sees), theta wrapped, clipped into the observation box.
+
+    The draws come from a generator spawned from ``np_random`` at every reset, never from
+    ``np_random`` itself: the starts are the unperturbed env's, and the same seed gives
+    the same noise. An unknown ``disturbance`` or mismatch parameter (the message lists
+    the allowed ones), a negative or non-finite bound, noise or factor, a bound without a
+    disturbance, ``gust_steps`` not an int ``>= 1`` or three-entry noise of another
+    length raise ``ValueError``.
+
     ## Info keys
     At reset and every step: ``state`` (float64 copy of the state), ``unsafe``
     (bool: the state is in the failure set, ``l(x) <= 0``), ``cost`` (the same
     indicator as a float, 1.0 or 0.0: safety-gymnasium's convention, not the
     task cost), ``safety_margin`` (``l(x)``, m), ``distance_to_goal``, ``action_clipped``;
     every step also ``out_of_bounds`` and ``step_cost`` (``r(x_k, u_k) dt`` of the
-    applied, clipped input: the increment of the cumulative cost).
+    applied, clipped input: the increment of the cumulative cost). With any
+    perturbation on, also ``true_state`` (float64, at reset and every step: the true
+    state, for evaluation only; ``state`` is then what the sensor reads) and, every
+    step, ``applied_action`` (float64 ``(1,)``: the input applied, clipped, with its
+    noise) and ``disturbance`` (float64 ``(2,)``: the step's ``d`` in m/s, zeros without
+    one). ``unsafe``, ``cost``, ``safety_margin``, ``distance_to_goal``, ``step_cost``,
+    ``out_of_bounds`` and the reward always belong to the true state and the applied
+    input; ``action_clipped`` flags the commanded action.
 
     ## Constraints
     One: ``l(x) = ||(x, y) - c|| - r_obs > 0``. The default filter is the backup-set

@@ -103,7 +103,11 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
     ``gym.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point",
     autoreset_mode=AutoresetMode.NEXT_STEP, max_episode_steps=None, **kwargs)``: every
     keyword argument of the single env (see its Arguments; validated by it, with its
-    errors), plus ``num_envs``, ``autoreset_mode`` and ``max_episode_steps``. A
+    errors), plus ``num_envs``, ``autoreset_mode`` and ``max_episode_steps``. The
+    perturbation options (``disturbance``, ``model_mismatch``, ``action_noise``,
+    ``observation_noise``, ...) are the single env's, its batch-first core applies them;
+    env ``i`` draws from its own generator exactly the disturbance and noise of a single
+    env seeded alike, across autoresets (:class:`~safe_nav_envs.envs.perturbations.NoiseStreams`). A
     ``vector_entry_point`` is registered for every task, so ``gym.make_vec(id, N)``
     (``vectorization_mode=None``) makes this env too; ``"sync"`` still makes
     ``SyncVectorEnv`` of single envs. Built directly:
@@ -119,10 +123,12 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
     ## Info
     A dict of arrays, each key ``k`` with its boolean mask ``_k`` (``True`` for the envs
     that report it), as ``SyncVectorEnv`` builds it from single envs: the single env's
-    keys (``state`` float64 ``(N, nx)``, the true states; ``unsafe``, ``cost``,
-    ``safety_margin``, ``distance_to_goal``, ``action_clipped``; on a step
-    ``out_of_bounds`` and ``step_cost``, masked out for envs that reset at this step),
-    plus ``final_obs`` and ``final_info`` in same-step mode.
+    keys (``state`` float64 ``(N, nx)``, the states the envs observe: the true ones unless
+    ``observation_noise`` is on; ``unsafe``, ``cost``, ``safety_margin``,
+    ``distance_to_goal``, ``action_clipped``; on a step ``out_of_bounds`` and
+    ``step_cost``, masked out for envs that reset at this step; with a perturbation on,
+    ``true_state`` and, on a step, ``applied_action`` and ``disturbance``), plus
+    ``final_obs`` and ``final_info`` in same-step mode.
 
     Attributes:
         task: The task model shared by every env (``env.unwrapped.task``): the single

@@ -129,3 +129,29 @@ def test_safety_is_min_of_constraints() -> None:
     torch.testing.assert_close(task.safety(x), torch.tensor(0.05, dtype=x.dtype))
     uni = UnicycleTask()
     torch.testing.assert_close(uni.safety(torch.tensor([0.0, 0.5, 0.0])), torch.tensor(0.3))
+
+
+@pytest.mark.parametrize(
+    ("task", "factors", "reference"),
+    [
+        (UnicycleTask(), {"speed": 1.1}, lambda x, u: _unicycle_xdot(x, u, v=1.1)),
+        (QuadrotorRoomTask(), {"mass": 1.2, "inertia": 0.8}, lambda x, u: _quadrotor_xdot(x, u, m=1.2, J=0.08)),
+    ],
+    ids=["unicycle", "quadrotor"],
+)
+def test_mismatched_copy_scales_the_dynamics_only(task: TaskModel, factors: dict, reference) -> None:
+    task.backup_margin(torch.zeros(task.nx, dtype=torch.float64))  # builds the cached backup set
+    plant = task.mismatched(factors)
+    assert "_backup" not in vars(plant) and "_backup" in vars(task)
+    for name, factor in factors.items():
+        assert getattr(plant, name) == pytest.approx(getattr(type(task)(), name) * factor)
+        assert getattr(task, name) == getattr(type(task)(), name)  # the nominal model is untouched
+    assert torch.equal(plant.u_high, task.u_high) and torch.equal(plant.goal, task.goal)
+    rng = np.random.default_rng(0)
+    x, u = _random_states(task, rng, 5)
+    for xi, ui in zip(x, u, strict=True):
+        xdot = plant.xdot(torch.as_tensor(xi), torch.as_tensor(ui)).numpy()
+        np.testing.assert_allclose(xdot, reference(xi, ui), rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(plant.constraints(torch.as_tensor(xi)), task.constraints(torch.as_tensor(xi)))
+    with pytest.raises(ValueError, match=r"allowed: \["):
+        task.mismatched({"dt": 2.0})
