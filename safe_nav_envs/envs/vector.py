@@ -17,6 +17,7 @@ from gymnasium.vector.utils import batch_space
 from torch import Tensor
 
 from safe_nav_envs.envs.base import _OPTION_KEYS, SafeNavEnv
+from safe_nav_envs.envs.perturbations import NoiseStreams, StepDraws
 from safe_nav_envs.envs.starts import StartStreams
 from safe_nav_envs.rendering import Renderer
 from safe_nav_envs.tasks.base import TaskModel
@@ -102,7 +103,11 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
     ``gym.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point",
     autoreset_mode=AutoresetMode.NEXT_STEP, max_episode_steps=None, **kwargs)``: every
     keyword argument of the single env (see its Arguments; validated by it, with its
-    errors), plus ``num_envs``, ``autoreset_mode`` and ``max_episode_steps``. A
+    errors), plus ``num_envs``, ``autoreset_mode`` and ``max_episode_steps``. The
+    perturbation options (``disturbance``, ``model_mismatch``, ``action_noise``,
+    ``observation_noise``, ...) are the single env's, its batch-first core applies them;
+    env ``i`` draws from its own generator exactly the disturbance and noise of a single
+    env seeded alike, across autoresets (:class:`~safe_nav_envs.envs.perturbations.NoiseStreams`). A
     ``vector_entry_point`` is registered for every task, so ``gym.make_vec(id, N)``
     (``vectorization_mode=None``) makes this env too; ``"sync"`` still makes
     ``SyncVectorEnv`` of single envs. Built directly:
@@ -118,10 +123,12 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
     ## Info
     A dict of arrays, each key ``k`` with its boolean mask ``_k`` (``True`` for the envs
     that report it), as ``SyncVectorEnv`` builds it from single envs: the single env's
-    keys (``state`` float64 ``(N, nx)``, the true states; ``unsafe``, ``cost``,
-    ``safety_margin``, ``distance_to_goal``, ``action_clipped``; on a step
-    ``out_of_bounds`` and ``step_cost``, masked out for envs that reset at this step),
-    plus ``final_obs`` and ``final_info`` in same-step mode.
+    keys (``state`` float64 ``(N, nx)``, the states the envs observe: the true ones unless
+    ``observation_noise`` is on; ``unsafe``, ``cost``, ``safety_margin``,
+    ``distance_to_goal``, ``action_clipped``; on a step ``out_of_bounds`` and
+    ``step_cost``, masked out for envs that reset at this step; with a perturbation on,
+    ``true_state`` and, on a step, ``applied_action`` and ``disturbance``), plus
+    ``final_obs`` and ``final_info`` in same-step mode.
 
     Attributes:
         task: The task model shared by every env (``env.unwrapped.task``): the single
@@ -179,6 +186,10 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         n, nx = self.num_envs, self.task.nx
         self._starts = StartStreams(single, n, self.START_DEPTH)
         self._states = np.zeros((n, nx))
+        # The single env's perturbation draws, one stream per env (None: the options draw nothing);
+        # the observed states are the true ones (the same array) unless observation_noise is on.
+        self._noise = NoiseStreams(single.perturbations, self.task, n) if single._noise else None
+        self._observed = np.zeros((n, nx)) if single.perturbations.observation_noise else self._states
         self._elapsed = np.zeros(n, dtype=np.int64)
         self._ended = np.zeros(n, dtype=bool)  # SyncVectorEnv's _autoreset_envs
         self._reset_once = False
@@ -244,13 +255,14 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         self._ended[envs] = False
         self._reset_rows(envs, initial)
         self._reset_once = True
-        info = self._env._batch_info(initial, np.zeros(envs.size, dtype=bool), self._goal_task(envs))
+        info = self._env._batch_info(
+            initial, np.zeros(envs.size, dtype=bool), self._goal_task(envs), self._restart_noise(envs)
+        )
+        self._observe(envs, info)
         infos = _merge({}, n, envs, info)
-        return self._states.astype(np.float32), infos
+        return self._observed.astype(np.float32), infos
 
-    def step(
-        self, actions: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Step every env (next-step mode: reset those that ended at the previous step instead).
 
         Returns:
@@ -282,9 +294,10 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         if rows.size:
             sub = slice(None) if rows.size == n else rows  # a view, not a gather, when every env steps
             states, reward, term, out_of_bounds, info = self._env._batch_step(
-                self._states[sub], u[sub], self._goal_task(sub)
+                self._states[sub], u[sub], self._goal_task(sub), self._draw_noise(rows)
             )
             self._states[sub] = states
+            self._observe(sub, info)
             self._elapsed[sub] += 1
             trunc = out_of_bounds & ~term
             if self.max_episode_steps is not None:
@@ -297,7 +310,7 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
             if self.autoreset_mode == AutoresetMode.SAME_STEP and ended.any():
                 done = rows[ended]
                 final_obs = np.full(n, None, dtype=object)
-                for i, obs in zip(done, states[ended].astype(np.float32), strict=True):
+                for i, obs in zip(done, info["state"][ended].astype(np.float32), strict=True):
                     final_obs[i] = obs  # one array per env, as SyncVectorEnv keeps them
                 infos = _merge(infos, n, rows[~ended], {k: v[~ended] for k, v in info.items()})
                 infos["final_obs"], infos["_final_obs"] = final_obs, _mask(n, done)
@@ -310,10 +323,13 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         if restarted.size:
             starts = self._starts.draw(restarted.tolist(), ahead=True)
             self._reset_rows(restarted, starts)
-            reset_info = self._env._batch_info(starts, np.zeros(restarted.size, dtype=bool), self._goal_task(restarted))
+            reset_info = self._env._batch_info(
+                starts, np.zeros(restarted.size, dtype=bool), self._goal_task(restarted), self._restart_noise(restarted)
+            )
+            self._observe(restarted, reset_info)
             infos = _merge(infos, n, restarted, reset_info)
         self._ended = terminated | truncated
-        return self._states.astype(np.float32), rewards, terminated, truncated, infos
+        return self._observed.astype(np.float32), rewards, terminated, truncated, infos
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         """One RGB frame per env (``None``, with a warning, without a render mode)."""
@@ -344,6 +360,26 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         self._env.close()
 
     # --- helpers --------------------------------------------------------------
+    def _restart_noise(self, envs: np.ndarray) -> np.ndarray | None:
+        """Start the perturbation draws of reset envs from their generators; their reset observation noise."""
+        if self._noise is None:
+            return None
+        return self._noise.restart(envs.tolist(), [self._starts.generator(i) for i in envs])
+
+    def _draw_noise(self, rows: np.ndarray) -> StepDraws | None:
+        """This step's perturbation draws of the stepping envs ``rows``, each from its own stream."""
+        if self._noise is None:
+            return None
+        fresh = self._noise.unstarted(rows).tolist()
+        if fresh:  # stepped before it was ever reset, as a single env may be
+            self._noise.restart(fresh, [self._starts.generator(i) for i in fresh])
+        return self._noise.draw(rows)
+
+    def _observe(self, rows: np.ndarray | slice, info: dict[str, np.ndarray]) -> None:
+        """Keep the observed states of ``rows`` (``info["state"]``) when they differ from the true ones."""
+        if self._observed is not self._states:
+            self._observed[rows] = info["state"]
+
     def _reset_rows(self, envs: np.ndarray, states: np.ndarray) -> None:
         self._states[envs] = states
         self._elapsed[envs] = 0
