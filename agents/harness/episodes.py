@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -141,6 +141,16 @@ class EvaluationResult:
         return summarize(self.records)
 
 
+def _true_state(info: Mapping[str, Any], row: int | None = None) -> np.ndarray:
+    """The true state of an info dict (``true_state`` where the env perturbs what it reports, else ``state``).
+
+    With observation noise ``info["state"]`` is what the agent and the filter see; records,
+    costs and the resume check use the state the vehicle is in. ``row``: of a vector env's info arrays.
+    """
+    value = info["true_state"] if "true_state" in info else info["state"]
+    return np.asarray(value if row is None else value[row], dtype=np.float64)
+
+
 class _Recorder:
     """Accumulates one episode's measurements; shared by the sequential and batched loops."""
 
@@ -149,7 +159,7 @@ class _Recorder:
     ) -> None:
         self.task, self.episode, self.seed = task, episode, seed
         self.goal_radius, self.keep = goal_radius, keep
-        self.states = [info["state"]]
+        self.states = [_true_state(info)]
         self.margins = [float(info["safety_margin"])]
         self.reached = float(info["distance_to_goal"]) <= goal_radius
         self.cost = 0.0
@@ -178,7 +188,7 @@ class _Recorder:
             if "action_nominal" in info and "action_filtered" in info:
                 applied, nominal = (np.asarray(info[k], np.float64) for k in ("action_filtered", "action_nominal"))
                 self.action_change += float(np.linalg.norm(applied - nominal))
-        self.states.append(info["state"])
+        self.states.append(_true_state(info))
         self.margins.append(float(info["safety_margin"]))
         self.reached = self.reached or float(info["distance_to_goal"]) <= self.goal_radius
         self.terminated = bool(terminated)
@@ -292,7 +302,7 @@ def _open(
     else:
 
         def start_of(i: int) -> np.ndarray:
-            return np.asarray(_reset(env, episode_seed(seed, i), i, initial_states)[1]["state"], dtype=np.float64)
+            return _true_state(_reset(env, episode_seed(seed, i), i, initial_states)[1])
 
     return open_records(jsonl_path, meta, n_episodes, lambda i: episode_seed(seed, i), start_of)
 
@@ -561,5 +571,5 @@ def _vector_starts(
         rows = chunk + [chunk[-1]] * (n - len(chunk))
         _, infos = _vector_reset(env, rows, [episode_seed(seed, i) for i in rows], initial_states)
         for j, i in enumerate(chunk):
-            out[i] = np.asarray(infos["state"][j], dtype=np.float64)
+            out[i] = _true_state(infos, j)
     return out

@@ -325,3 +325,21 @@ def test_batched_nominal_agent_equals_sequential() -> None:
     seq = evaluate(NominalAgent.from_env(make(), NominalConfig("random")), make(), n_episodes=4, seed=1)
     bat = evaluate_batched(NominalAgent.from_env(make(), NominalConfig("random")), make, 4, seed=1, batch_size=3)
     assert [_strip_times(r) for r in bat.records] == [_strip_times(r) for r in seq.records]
+
+
+def test_records_keep_the_true_state_when_the_env_reports_a_noisy_one(tmp_path: Path) -> None:
+    from agents.nominal import NominalAgent, NominalConfig
+
+    env = gym.make("SafeNav/Unicycle-v0", observation_noise=0.05, terminate_on_collision=False)
+    agent = NominalAgent.from_env(env, NominalConfig("random"))
+    path = tmp_path / "noisy.jsonl"
+    record = evaluate(agent, env, 1, 0, record_trajectory=True, jsonl_path=path).records[0]
+    _, info = env.reset(seed=episode_seed(0, 0))
+    assert record.start == list(info["true_state"]) and not np.allclose(info["state"], info["true_state"])
+    traj = np.asarray(record.trajectory)
+    margins = env.unwrapped.task.safety(torch.as_tensor(traj)).numpy()  # type: ignore[attr-defined]
+    assert record.min_safety_margin == pytest.approx(float(margins.min()))  # the true states' margins
+    # A resume checks the true start too: the finished episode is read back, not rerun.
+    again = evaluate(agent, env, 1, 0, record_trajectory=True, jsonl_path=path).records[0]
+    assert again == record
+    env.close()
