@@ -60,6 +60,7 @@ def build_filter(
     u_high: Sequence[float] | np.ndarray | None,
     config: SafetyFilterConfig | None,
     state_dim: int | None,
+    disturbance_matrix: np.ndarray | None = None,
 ) -> SafetyFilter:
     """The :class:`SafetyFilter` of a filter wrapper, from its arguments or its env's task model.
 
@@ -67,8 +68,11 @@ def build_filter(
     :class:`~wrappers.vector_safety_filter.VectorCBFSafetyFilter` with its single action space)
     resolve the system: explicit ``f``, ``g`` and ``barriers`` or ``backup_set``, else the task
     model ``find_task()`` returns (duck-typed: ``f``, ``g``, ``barriers()``, optionally
-    ``backup_set()``, ``u_low``, ``u_high``, ``nx``); bounds default to the task model's, else
-    the action space's.
+    ``backup_set()``, ``u_low``, ``u_high``, ``nx``, ``disturbance_matrix()``); bounds default to
+    the task model's, else the action space's. The disturbance matrix of a robust config
+    (``config.disturbance_bound``, ``iss_epsilon``) is ``disturbance_matrix`` if given, else the
+    task model's ``disturbance_matrix()`` when it has one with at least one column, else the
+    identity (:class:`~wrappers.cbf.filter.SafetyFilter`).
 
     Args:
         space: The (single env's) action space: a 1-D ``Box``.
@@ -83,6 +87,7 @@ def build_filter(
         u_high: See :class:`CBFSafetyFilter`.
         config: See :class:`CBFSafetyFilter`.
         state_dim: See :class:`CBFSafetyFilter`.
+        disturbance_matrix: See :class:`CBFSafetyFilter`.
 
     Raises:
         ValueError: as :class:`CBFSafetyFilter`.
@@ -124,12 +129,26 @@ def build_filter(
             f"u_low/u_high must match the action space shape {space.shape}, got {u_low.shape} and {u_high.shape}"
         )
     assert f is not None and g is not None
+    # The task's disturbance channel (TaskModel.disturbance_matrix), when it has one: the robust config's D.
+    matrix = _task_disturbance(task) if disturbance_matrix is None else disturbance_matrix
     conditions = None
     if backup_set is not None:
         if state_dim is None:
             raise ValueError("a backup_set needs state_dim (the state dimension nx)")
         conditions = BackupConditions(f, g, backup_set, state_dim, int(space.shape[0]), u_low, u_high)
-    return SafetyFilter(f, g, barriers or [], u_low, u_high, config, state_dim=state_dim, conditions=conditions)
+    return SafetyFilter(
+        f, g, barriers or [], u_low, u_high, config, state_dim=state_dim, conditions=conditions,
+        disturbance_matrix=matrix,
+    )  # fmt: skip
+
+
+def _task_disturbance(task: Any) -> np.ndarray | None:
+    """``task.disturbance_matrix()`` ``(nx, nd)`` if the task model has one with ``nd >= 1``, else ``None``."""
+    fn = getattr(task, "disturbance_matrix", None) if task is not None else None
+    if not callable(fn):
+        return None
+    matrix = _to_numpy(fn())
+    return matrix if matrix.ndim == 2 and matrix.shape[1] >= 1 else None
 
 
 class CBFSafetyFilter(gym.ActionWrapper):
@@ -173,6 +192,9 @@ class CBFSafetyFilter(gym.ActionWrapper):
         config: Filter settings (mode, weights, tolerances).
         state_dim: ``nx`` if known (compiles the conditions now rather than at
             the first step); default the task model's ``nx``.
+        disturbance_matrix: ``D (nx, nd)`` of the disturbance ``config.disturbance_bound`` bounds;
+            default the task model's ``disturbance_matrix()`` (the SafeNav tasks: the unicycle's
+            position rates, the quadrotor's translational accelerations), else the identity.
 
     Raises:
         ValueError: a non-``Box`` or non-1-D action space; some but not all of
@@ -192,6 +214,7 @@ class CBFSafetyFilter(gym.ActionWrapper):
         config: SafetyFilterConfig | None = None,
         state_dim: int | None = None,
         backup_set: BackupSet | None = None,
+        disturbance_matrix: np.ndarray | None = None,
     ) -> None:
         super().__init__(env)
         space = env.action_space
@@ -208,6 +231,7 @@ class CBFSafetyFilter(gym.ActionWrapper):
             u_high=u_high,
             config=config,
             state_dim=state_dim,
+            disturbance_matrix=disturbance_matrix,
         )
         assert isinstance(space, spaces.Box)
         self._shape: tuple[int, ...] = tuple(space.shape)

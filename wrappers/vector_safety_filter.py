@@ -124,6 +124,8 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
             ``infos["state"]`` (the rows its ``_state`` mask marks).
         config: Filter settings (:class:`SafetyFilterConfig`).
         state_dim: ``nx``; default the task model's.
+        disturbance_matrix: ``D (nx, nd)`` of a robust config's disturbance; default the task
+            model's ``disturbance_matrix()``, else the identity (as :class:`CBFSafetyFilter`).
 
     Raises:
         ValueError: ``env`` is not a ``VectorEnv``; its action spaces are not a 1-D single ``Box``
@@ -143,6 +145,7 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
         config: SafetyFilterConfig | None = None,
         state_dim: int | None = None,
         backup_set: BackupSet | None = None,
+        disturbance_matrix: np.ndarray | None = None,
     ) -> None:
         if not isinstance(env, VectorEnv):
             raise ValueError(
@@ -170,6 +173,7 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
             u_high=u_high,
             config=config,
             state_dim=state_dim,
+            disturbance_matrix=disturbance_matrix,
         )
         if flt.nx is None:
             raise ValueError("VectorCBFSafetyFilter needs the state dimension: pass state_dim")

@@ -64,6 +64,21 @@ the Euler closed loop and inside the safe set (the tasks check theirs,
 DECISIONS.md#backup-cbf-defaults). The guarantee is the model's: a plant that
 differs from it (disturbances, another integrator) needs margins.
 
+Robustness (``disturbance``: an additive ``D d``, ``||d|| <= d_max``; :mod:`wrappers.cbf.robust`,
+:mod:`wrappers.cbf.backup_drift`). Three tightenings, all in this class so that every filter path
+and both backends get them: (1) every sampled value and the backup set's value are lowered by
+``d_max`` times their first-order *drift*, the worst case over the disturbed backup trajectory
+(Gurriet et al. 2020; Chen et al. 2021; exact for the unicycle, a first-order heuristic for the
+quadrotor, :mod:`wrappers.cbf.backup_drift`), so ``h_j <- h_j - d_max drift_j`` and with it
+``a_j <- a_j - alpha d_max drift_j``; (2) each condition's instantaneous term, ``a_j <- a_j -
+d_max ||grad h_j^T D||`` (and the input-to-state-safe ``||grad h_j^T D||^2 / epsilon``), the
+gradient's projections propagated as ``nd`` extra forward directions beside ``[f g]``; (3) the
+verification and the certificate (:meth:`BackupConditions.accepts`, :meth:`~BackupConditions.lowest`)
+use the drifted values, the verification with the next state itself off by up to ``dt d_max``
+along ``D``. With tightening the backup input no longer satisfies the conditions by construction:
+an infeasible QP or an uncertified input gets the backup action (flagged, never NaN), as
+without. ``disturbance=None`` runs the nominal code, untouched.
+
 Cost: the rollout and its sensitivity run as generated, compiled C
 (:mod:`wrappers.cbf.native`; ``backend="auto"``): ~20 us per call for the
 quadrotor's 40 steps. ``backend="torch"`` (or no C compiler) is eager
@@ -73,6 +88,7 @@ with ``"jacrev"`` (DECISIONS.md#backup-cbf-speed).
 
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -83,9 +99,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from wrappers.cbf.backup_drift import drift_rows
 from wrappers.cbf.barrier import Dynamics, control_affine_rate
 from wrappers.cbf.conditions import Backend
 from wrappers.cbf.native import NativeUnavailableError, RolloutKernel, build_kernel
+from wrappers.cbf.robust import Disturbance
 
 __all__ = ["BackupConditions", "BackupSet", "Gradient", "trajectory_lowest"]
 
@@ -192,6 +210,9 @@ class BackupConditions:
             ``probe_states``) or ``"torch"`` (eager autograd every call).
         probe_states: States ``(P, nx)`` at which the compiled code is checked against eager
             autograd; default 16 standard-normal states (seed 0).
+        disturbance: Tighten against this additive disturbance (module docstring, "Robustness");
+            ``None`` (default): the nominal conditions. :meth:`with_disturbance` makes a tightened
+            copy that shares the compiled kernel.
 
     Attributes:
         m: Number of conditions: ``len(sample_steps) * nc + nt`` (the terminal ones last).
@@ -219,6 +240,7 @@ class BackupConditions:
         gradient: Gradient = "replicate",
         backend: Backend = "auto",
         probe_states: np.ndarray | None = None,
+        disturbance: Disturbance | None = None,
     ) -> None:
         if not isinstance(backup_set, BackupSet):
             raise ValueError(f"backup_set must be a BackupSet, got {type(backup_set).__name__}")
@@ -261,6 +283,40 @@ class BackupConditions:
                     f"BackupConditions: using eager torch autograd (slow) because {exc}", RuntimeWarning, stacklevel=2
                 )
         self.backend = "compiled" if self._kernel is not None else "torch"
+        self._probe_states = probe_states
+        self.disturbance: Disturbance | None = None
+        if disturbance is not None:
+            self._set_disturbance(disturbance)
+
+    def with_disturbance(self, disturbance: Disturbance | None) -> BackupConditions:
+        """A copy tightened against ``disturbance`` (``None``: nominal), sharing the compiled kernel.
+
+        Raises:
+            ValueError: ``disturbance`` is not a :class:`~wrappers.cbf.robust.Disturbance` with ``nx`` rows.
+        """
+        out = copy.copy(self)
+        out.disturbance = None
+        if disturbance is not None:
+            out._set_disturbance(disturbance)
+        return out
+
+    def _set_disturbance(self, disturbance: Disturbance) -> None:
+        if not isinstance(disturbance, Disturbance) or disturbance.nx != self.nx:
+            raise ValueError(f"disturbance must be a Disturbance with a ({self.nx}, nd) matrix, got {disturbance!r}")
+        self.disturbance = disturbance
+        if self._kernel is not None:
+            self._validate_robust(self._probe_states)
+
+    def _validate_robust(self, probe_states: np.ndarray | None) -> None:
+        """The compiled disturbed rollout against eager autograd at the probe states (raises if it disagrees)."""
+        xs = np.random.default_rng(0).standard_normal((16, self.nx)) if probe_states is None else probe_states
+        xs = np.asarray(xs, dtype=np.float64)
+        got = (*self._robust_raw(xs, compiled=True), self._robust_lowest(xs, compiled=True))
+        ref = (*self._robust_raw(xs, compiled=False), self._robust_lowest(xs, compiled=False))
+        for g_, r_ in zip(got, ref, strict=True):
+            fin = np.isfinite(r_)
+            if not np.allclose(g_[fin], r_[fin], rtol=1e-8, atol=1e-8):
+                raise ValueError("the compiled disturbed rollout disagrees with eager autograd at a probe state")
 
     # --- set-up ------------------------------------------------------------------------------------------------------
     def _shape_check(self) -> tuple[int, ...]:
@@ -346,15 +402,46 @@ class BackupConditions:
             (grad,) = torch.autograd.grad(diag.sum(), xr)
         return diag.detach(), grad
 
+    def _robust_raw(
+        self, x: np.ndarray, compiled: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Nominal ``h, a, b`` of states ``(B, nx)`` with the projections ``(B, m, nd)`` and drifts ``(B, m)``."""
+        bs, dist = self.backup_set, self.disturbance
+        assert dist is not None
+        if compiled and self._kernel is not None:
+            return self._kernel.robust_conditions(
+                x, bs.steps, bs.sample_every, bs.margin, bs.alpha, self.m, dist.matrix, bs.dt
+            )
+        xt = torch.as_tensor(x)
+        mat = torch.tensor(dist.matrix)
+        _, proj, drift = drift_rows(self.f, self.g, bs, xt, mat, every_step=False, init=False)
+        return (*self._eager_conditions(xt), proj.numpy(), drift.numpy())
+
+    def _robust_lowest(self, x: np.ndarray, compiled: bool, init: bool = False) -> np.ndarray:
+        """The drifted certificate of states ``(B, nx)``: lowest value less ``d_max`` drift (``init``: verification)."""
+        bs, dist = self.backup_set, self.disturbance
+        assert dist is not None
+        if compiled and self._kernel is not None and not init:
+            return self._kernel.robust_lowest(x, bs.steps, bs.margin, dist.matrix, bs.dt, dist.bound)
+        values, _, drift = drift_rows(self.f, self.g, bs, torch.as_tensor(x), torch.tensor(dist.matrix), True, init)
+        return (values - bs.margin - dist.bound * drift).min(-1).values.numpy()
+
     def _conditions(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Raw ``(h, a, b)`` of finite states ``(B, nx)`` (compiled, else eager)."""
+        """Raw ``(h, a, b)`` of finite states ``(B, nx)`` (compiled, else eager), tightened with a disturbance."""
         bs = self.backup_set
+        if self.disturbance is not None:
+            hr, ar, br, proj, drift = self._robust_raw(x, compiled=True)
+            lowered = self.disturbance.bound * drift  # the drifted values (module docstring, "Robustness")
+            return hr - lowered, self.disturbance.tighten(ar - bs.alpha * lowered, proj), br
         if self._kernel is not None:
             return self._kernel.conditions(x, bs.steps, bs.sample_every, bs.margin, bs.alpha, self.m)
-        xt = torch.as_tensor(x)
+        return self._eager_conditions(torch.as_tensor(x))
+
+    def _eager_conditions(self, xt: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Nominal ``(h, a, b)`` of states ``(B, nx)`` by eager autograd."""
         h, dh = self._values_and_gradients(xt)
         with torch.no_grad():
-            a = (dh @ self.f(xt).unsqueeze(-1)).squeeze(-1) + bs.alpha * h
+            a = (dh @ self.f(xt).unsqueeze(-1)).squeeze(-1) + self.backup_set.alpha * h
             b = dh @ self.g(xt)
         return h.numpy(), a.numpy(), b.numpy()
 
@@ -397,7 +484,7 @@ class BackupConditions:
         """
         x = self._check("x", x, self.nx)
         self._check("u_ref", u_ref, self.nu)
-        if self._kernel is not None:  # the control loop's path: one C call, one finiteness check
+        if self._kernel is not None and self.disturbance is None:  # the control loop's path: one C call, one check
             bs = self.backup_set
             h, a, b = self._kernel.conditions(x[None], bs.steps, bs.sample_every, bs.margin, bs.alpha, self.m)
             if np.isfinite(a).all() and np.isfinite(b).all() and np.isfinite(h).all():
@@ -420,11 +507,15 @@ class BackupConditions:
 
         The minimum over every ``l(x_k) - margin`` for ``k = 0 .. steps`` (every step, not
         only the sampled ones) and ``h_S(x_steps) - margin``; ``-inf`` where not finite.
-        ``x`` is *certified* where it is ``>= 0``.
+        ``x`` is *certified* where it is ``>= 0``. With a disturbance every value is lowered by
+        ``d_max`` times its drift (the disturbed trajectory's worst case, module docstring).
         """
         x = self._check_batch(x)
         bs = self.backup_set
-        if self._kernel is not None:
+        if self.disturbance is not None:
+            with np.errstate(all="ignore"):
+                low = self._robust_lowest(x, compiled=True)
+        elif self._kernel is not None:
             with np.errstate(all="ignore"):
                 low = self._kernel.lowest(x, bs.steps, bs.margin)
         else:
@@ -450,13 +541,30 @@ class BackupConditions:
             return (xt + control_affine_rate(self.f(xt), self.g(xt), ut) * self.backup_set.dt).numpy()
 
     def accepts(self, x: np.ndarray, u: np.ndarray) -> bool:
-        """Whether the input ``u (nu,)`` at ``x (nx,)`` leads to a certified state (the filter's verification)."""
+        """Whether the input ``u (nu,)`` at ``x (nx,)`` leads to a certified state (the filter's verification).
+
+        With a disturbance: whether the drifted certificate of the next state holds with that state
+        itself off by up to ``dt d_max`` along ``D`` (module docstring, "Robustness").
+        """
         x = self._check("x", x, self.nx)
         u = self._check("u", u, self.nu)
-        if self._kernel is not None:  # C never warns, and NaN compares False: no errstate, no isfinite
+        if self._kernel is not None and self.disturbance is None:  # C never warns, NaN compares False: no isfinite
             bs = self.backup_set
             return bool(self._kernel.verify(x[None], u[None], bs.dt, bs.steps, bs.margin)[0] >= 0.0)
-        return bool(self.certified(self.next_state(x[None], u[None]))[0])
+        return bool(self._accepts(x[None], u[None])[0])
+
+    def _accepts(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:meth:`batch_accepts` off the nominal compiled path: eager, or with a disturbance."""
+        dist = self.disturbance
+        if dist is None:
+            return self.certified(self.next_state(x, u))
+        bs = self.backup_set
+        with np.errstate(all="ignore"):
+            if self._kernel is not None:
+                low = self._kernel.robust_verify(x, u, bs.dt, bs.steps, bs.margin, dist.matrix, dist.bound)
+            else:
+                low = self._robust_lowest(self.next_state(x, u), compiled=False, init=True)
+        return np.asarray(low >= 0.0)
 
     def batch_accepts(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """:meth:`accepts` of ``B`` states and inputs: ``x (B, nx)``, ``u (B, nu)`` -> ``(B,)`` bool, one C call.
@@ -468,10 +576,10 @@ class BackupConditions:
         u = np.ascontiguousarray(u, dtype=np.float64)
         if u.shape != (x.shape[0], self.nu):
             raise ValueError(f"u must have shape ({x.shape[0]}, {self.nu}), got {u.shape}")
-        if self._kernel is not None:
+        if self._kernel is not None and self.disturbance is None:
             bs = self.backup_set
             return self._kernel.verify(x, u, bs.dt, bs.steps, bs.margin) >= 0.0
-        return self.certified(self.next_state(x, u))
+        return self._accepts(x, u)
 
     def backup_action(self, x: np.ndarray) -> np.ndarray:
         """The backup controller's input ``(nu,)`` at state ``(nx,)``, clipped to the box if bounds were given.

@@ -33,6 +33,7 @@ __all__ = [
     "affine_condition",
     "affine_conditions",
     "control_affine_rate",
+    "disturbance_projections",
     "psi_sequence",
 ]
 
@@ -195,3 +196,38 @@ def affine_conditions(
     return torch.stack(hs, -1), torch.stack(as_, -1), torch.stack(bs, -2)
 
 
+
+
+def disturbance_projections(
+    barriers: Sequence[Barrier], f: Dynamics, g: Dynamics, x: Tensor, matrix: Tensor, u_ref: Tensor | None = None
+) -> Tensor:
+    """Eager torch: ``grad psi_{rho-1}(x)^T D`` of every barrier: what a disturbance ``D d`` adds to its condition.
+
+    The highest order ``psi_{rho-1}`` (for ``frozen_input`` barriers: along ``f + g u_ref``) is the
+    function whose rate the condition bounds; :mod:`wrappers.cbf.robust` turns the projections into
+    the tightening (the reference of the compiled :class:`~wrappers.cbf.conditions.BarrierConditions`).
+
+    Args:
+        barriers: ``m >= 1`` barriers.
+        f: Drift ``(..., nx) -> (..., nx)``.
+        g: Input matrix ``(..., nx) -> (..., nx, nu)``.
+        x: States ``(..., nx)``.
+        matrix: ``D (nx, nd)``.
+        u_ref: Inputs ``(..., nu)`` held constant by ``frozen_input`` barriers (default zero).
+
+    Returns:
+        ``(..., m, nd)``, detached.
+    """
+    x = x.detach().requires_grad_(True)
+    out = []
+    with torch.enable_grad():
+        for barrier in barriers:
+            if barrier.frozen_input:
+                gx = g(x)
+                u = torch.zeros(gx.shape[:-2] + gx.shape[-1:], dtype=x.dtype) if u_ref is None else u_ref
+                psis = psi_sequence(barrier, f, x, g, u.detach().to(x.dtype))
+            else:
+                psis = psi_sequence(barrier, f, x)
+            (grad,) = torch.autograd.grad(psis[-1].sum(), x)
+            out.append(grad @ matrix.to(x.dtype))
+    return torch.stack(out, -2).detach()

@@ -27,7 +27,8 @@ import sympy as sp
 import torch
 from torch import Tensor
 
-from wrappers.cbf.barrier import Barrier, Dynamics, affine_conditions
+from wrappers.cbf.barrier import Barrier, Dynamics, affine_conditions, disturbance_projections
+from wrappers.cbf.robust import Disturbance
 from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
 
 __all__ = ["Backend", "BarrierConditions"]
@@ -61,15 +62,24 @@ def _lie(psi: _Expr, xs: Sequence[sp.Symbol], field: Sequence[_Expr]) -> _Expr:
 
 
 def _derive(
-    barriers: Sequence[Barrier], f: Dynamics, g: Dynamics, xs: Sequence[sp.Symbol], us: Sequence[sp.Symbol]
+    barriers: Sequence[Barrier],
+    f: Dynamics,
+    g: Dynamics,
+    xs: Sequence[sp.Symbol],
+    us: Sequence[sp.Symbol],
+    matrix: np.ndarray | None = None,
 ) -> list[_Expr]:
-    """``h``, ``a`` and row-major ``b`` of every barrier: the construction of :mod:`wrappers.cbf.barrier` in SymPy."""
+    """``h``, ``a`` and row-major ``b`` of every barrier: the construction of :mod:`wrappers.cbf.barrier` in SymPy.
+
+    With a disturbance matrix ``D (nx, nd)``, row-major ``grad psi_{rho-1}^T D (m, nd)`` follows
+    (:func:`wrappers.cbf.barrier.disturbance_projections`, symbolically).
+    """
     nx, nu = len(xs), len(us)
     x_arr = np.array(xs, dtype=object)
     F = _trace_one(f, (nx,), x_arr).reshape(nx).tolist()
     G = _trace_one(g, (nx,), x_arr).reshape(nx, nu)
     cols = [G[:, k].tolist() for k in range(nu)]
-    hs, as_, bs = [], [], []
+    hs, as_, bs, ps = [], [], [], []  # type: list[_Expr], list[_Expr], list[_Expr], list[_Expr]
     for barrier in barriers:
         h = _trace_one(barrier.h, (nx,), x_arr).reshape(()).item()
         frozen = barrier.frozen_input
@@ -89,7 +99,9 @@ def _derive(
         hs.append(h)
         as_.append(a)
         bs.extend(b)
-    return hs + as_ + bs
+        if matrix is not None:
+            ps.extend(_lie(psi, xs, [float(v) for v in matrix[:, k]]) for k in range(matrix.shape[1]))
+    return hs + as_ + bs + ps
 
 
 class _Compiled:
@@ -131,6 +143,10 @@ class BarrierConditions:
             against eager torch; default 16 standard-normal states (seed 0).
             Pass states from your domain if ``f``, ``g`` or ``h`` is only valid
             there.
+        disturbance: Tighten every condition against this additive disturbance
+            (:mod:`wrappers.cbf.robust`: ``a - d_max ||grad psi_{rho-1}^T D|| - ||.||^2 / epsilon``, the
+            projections derived with the conditions, symbolically or by autograd); ``None``
+            (default) is the nominal conditions, the very same code as without the argument.
 
     Attributes:
         backend: The path in use, ``"compiled"`` or ``"torch"``.
@@ -148,6 +164,7 @@ class BarrierConditions:
         nu: int,
         backend: Backend = "auto",
         probe_states: np.ndarray | None = None,
+        disturbance: Disturbance | None = None,
     ) -> None:
         if not barriers:
             raise ValueError("at least one barrier is required")
@@ -159,6 +176,10 @@ class BarrierConditions:
         self.barriers = tuple(barriers)
         self.f, self.g = f, g
         self.nx, self.nu, self.m = int(nx), int(nu), len(barriers)
+        if disturbance is not None and (not isinstance(disturbance, Disturbance) or disturbance.nx != self.nx):
+            raise ValueError(f"disturbance must be a Disturbance with a ({self.nx}, nd) matrix, got {disturbance!r}")
+        self.disturbance = disturbance
+        self._backend_arg, self._probe_arg = backend, probe_states
         self.fallback_reason: str | None = None
         self._compiled: _Compiled | None = None
         self.num_ops: int | None = None
@@ -177,14 +198,32 @@ class BarrierConditions:
             self.fallback_reason = "backend='torch' requested"
         self.backend = "compiled" if self._compiled is not None else "torch"
 
-    def _torch_fn(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        return affine_conditions(self.barriers, self.f, self.g, x, u)
+    def with_disturbance(self, disturbance: Disturbance | None) -> BarrierConditions:
+        """The same conditions tightened against ``disturbance`` (``None``: nominal); rebuilt (new expressions)."""
+        return BarrierConditions(
+            self.barriers,
+            self.f,
+            self.g,
+            self.nx,
+            self.nu,
+            backend=self._backend_arg,
+            probe_states=self._probe_arg,
+            disturbance=disturbance,
+        )
+
+    def _torch_fn(self, x: Tensor, u: Tensor) -> tuple[Tensor, ...]:
+        out = affine_conditions(self.barriers, self.f, self.g, x, u)
+        if self.disturbance is None:
+            return out
+        mat = torch.tensor(self.disturbance.matrix)  # a copy: the matrix is read-only
+        return (*out, disturbance_projections(self.barriers, self.f, self.g, x, mat, u))
 
     def _build(self) -> _Compiled:
         xs = list(sp.symbols(f"x0:{self.nx}", real=True))
         us = list(sp.symbols(f"u0:{self.nu}", real=True))
         try:
-            exprs = _derive(self.barriers, self.f, self.g, xs, us)
+            mat = None if self.disturbance is None else self.disturbance.matrix
+            exprs = _derive(self.barriers, self.f, self.g, xs, us, mat)
             return _Compiled(exprs, xs, us)
         except UnsupportedGraphError:
             raise
@@ -207,7 +246,7 @@ class BarrierConditions:
                     continue  # torch is not finite here either; at run time such a state goes to torch
                 where = f"probe state {xs[i].tolist()}"
                 raise UnsupportedGraphError(f"compiled conditions raise at {where}: {exc}") from exc
-            for r, c in zip(ref, got, strict=True):  # h, a, b
+            for r, c in zip(ref, got, strict=True):  # h, a, b (and the disturbance projections)
                 r_i = r[i]
                 fin = np.isfinite(r_i)
                 scale = 1.0 + np.abs(r_i[fin])
@@ -236,11 +275,9 @@ class BarrierConditions:
             except _FLOAT_ERRORS:
                 out = None
             if out is not None and np.isfinite(out).all():
-                return self._split(out)
-        ht, at, bt = self._torch_fn(
-            torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(u_ref, dtype=torch.float64)
-        )
-        return ht.numpy(), at.numpy(), bt.numpy()
+                return self._tightened(self._split(out))
+        parts = self._torch_fn(torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(u_ref, dtype=torch.float64))
+        return self._tightened(tuple(t.numpy() for t in parts))
 
     def batch(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Evaluate at a batch: ``x (B, nx)``, ``u_ref (B, nu)`` -> ``h (B, m)``, ``a (B, m)``, ``b (B, m, nu)``.
@@ -250,21 +287,47 @@ class BarrierConditions:
         """
         x, u_ref = np.asarray(x, np.float64), np.asarray(u_ref, np.float64)
         if self._compiled is None:
-            return self._torch_batch(x, u_ref)
+            return self._tightened(self._torch_batch(x, u_ref))
         out = self._compiled.batch(x, u_ref)
         bad = ~np.isfinite(out).all(1)
-        h, a, b = self._split(out)
+        parts = self._split(out)
         if bad.any():
-            h, a, b = h.copy(), a.copy(), b.copy()
-            h[bad], a[bad], b[bad] = self._torch_batch(x[bad], u_ref[bad])
-        return h, a, b
+            parts = tuple(p.copy() for p in parts)
+            for p, r in zip(parts, self._torch_batch(x[bad], u_ref[bad]), strict=True):
+                p[bad] = r
+        return self._tightened(parts)
 
-    def _torch_batch(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        ht, at, bt = self._torch_fn(torch.as_tensor(x), torch.as_tensor(u_ref))
-        return ht.numpy(), at.numpy(), bt.numpy()
+    def _torch_batch(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, ...]:
+        return tuple(t.numpy() for t in self._torch_fn(torch.as_tensor(x), torch.as_tensor(u_ref)))
 
-    def _split(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(..., 2m + m nu)`` -> ``h (..., m)``, ``a (..., m)``, ``b (..., m, nu)``."""
-        m = self.m
+    def _tightened(self, parts: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(h, a, b)``, ``a`` tightened by the disturbance projections when there is a disturbance."""
+        if self.disturbance is None:
+            h, a, b = parts
+            return h, a, b
+        h, a, b, proj = parts
+        return h, self.disturbance.tighten(a, proj), b
+
+    def projections(self, x: np.ndarray, u_ref: np.ndarray) -> np.ndarray:
+        """``grad psi_{rho-1}^T D`` ``(m, nd)`` at one state (for inspection and tests; needs a disturbance).
+
+        Raises:
+            ValueError: the conditions have no disturbance.
+        """
+        if self.disturbance is None:
+            raise ValueError("these conditions have no disturbance: build them with disturbance=...")
+        if self._compiled is not None:
+            out = np.asarray(self._compiled.flat(list(map(float, x)), list(map(float, u_ref))), np.float64)
+            return self._split(out)[3]
+        return self._torch_fn(
+            torch.as_tensor(np.asarray(x, np.float64)), torch.as_tensor(np.asarray(u_ref, np.float64))
+        )[3].numpy()
+
+    def _split(self, flat: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``(..., 2m + m nu [+ m nd])`` -> ``h``, ``a (..., m)``, ``b (..., m, nu)`` [, ``p (..., m, nd)``]."""
+        m, nb = self.m, 2 * self.m + self.m * self.nu
         lead = flat.shape[:-1]
-        return flat[..., :m], flat[..., m : 2 * m], flat[..., 2 * m :].reshape(*lead, m, self.nu)
+        h, a, b = flat[..., :m], flat[..., m : 2 * m], flat[..., 2 * m : nb].reshape(*lead, m, self.nu)
+        if self.disturbance is None:
+            return h, a, b
+        return h, a, b, flat[..., nb:].reshape(*lead, m, self.disturbance.nd)

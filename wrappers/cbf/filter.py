@@ -67,6 +67,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
+from wrappers.cbf import robust
 from wrappers.cbf.barrier import Barrier, Dynamics
 from wrappers.cbf.conditions import Backend, BarrierConditions
 from wrappers.cbf.qp import PATHS, BoxQP, rowsum
@@ -161,6 +162,19 @@ class SafetyFilterConfig:
             input only if it leads to a state whose backup trajectory is safe, else the backup
             action (status ``"uncertified"``). This is what makes the backup-set filter safe
             in discrete time (the module docstring of :mod:`wrappers.cbf.backup`).
+        disturbance_bound: ``d_max >= 0``, the bound ``||d||_2 <= d_max`` of an additive disturbance
+            ``x_dot = f + g u + D d`` (``D``: the filter's ``disturbance_matrix``; units of ``d``,
+            e.g. m/s for the unicycle's position rates, m/s^2 for the quadrotor's accelerations).
+            ``0`` (default) is the nominal filter, bitwise unchanged. ``> 0`` tightens every
+            condition by ``d_max ||grad psi^T D||`` (Jankovic 2018; :mod:`wrappers.cbf.robust` says
+            when that is sound), and the backup-set CBF also by the drift of its disturbed backup
+            trajectory, in its conditions and its verification (:mod:`wrappers.cbf.backup`). The
+            QP may then be infeasible where the nominal one is not: the fallback stays the backup
+            action (or the least-violating input), flagged, never NaN. DECISIONS.md#robust-filter.
+        iss_epsilon: ``epsilon > 0`` of the input-to-state-safe tightening ``||grad psi^T D||^2 /
+            epsilon`` (Kolathaya & Ames 2019: safety of a set inflated by ``epsilon ||d||^2 / 4``
+            through ``alpha^{-1}``, for any bounded ``d``); ``None`` (default) for none. Smaller is
+            more conservative. Combines with ``disturbance_bound``.
     """
 
     mode: Mode = "joint"
@@ -178,6 +192,8 @@ class SafetyFilterConfig:
     backend: Backend = "auto"
     infeasible_fallback: InfeasibleFallback = "auto"
     verify: bool = True
+    disturbance_bound: float = 0.0
+    iss_epsilon: float | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("joint", "sequential"):
@@ -209,6 +225,14 @@ class SafetyFilterConfig:
             )
         if not isinstance(self.verify, bool):
             raise ValueError(f"verify must be a bool, got {self.verify!r}")
+        d = self.disturbance_bound
+        if isinstance(d, bool) or not isinstance(d, int | float) or not (math.isfinite(d) and d >= 0):
+            raise ValueError(f"disturbance_bound must be a finite number >= 0, got {d!r}")
+        e = self.iss_epsilon
+        if e is not None and (
+            isinstance(e, bool) or not isinstance(e, int | float) or not (math.isfinite(e) and e > 0)
+        ):
+            raise ValueError(f"iss_epsilon must be None or a finite number > 0, got {e!r}")
 
 
 @dataclass(frozen=True)
@@ -286,11 +310,22 @@ class SafetyFilter:
         conditions: Use these conditions instead of building :class:`BarrierConditions`
             from ``barriers`` (any :class:`ConditionEvaluator`, e.g.
             :class:`~wrappers.cbf.backup.BackupConditions`); ``state_dim`` defaults to its ``nx``.
+            With a robust config (``disturbance_bound > 0`` or ``iss_epsilon``) they must have a
+            ``with_disturbance(Disturbance | None)`` method (both shipped evaluators do): the
+            filter uses the copy it returns (:meth:`evaluator`), so the config decides.
+        disturbance_matrix: ``D (nx, nd)`` of the disturbance ``x_dot = f + g u + D d`` that
+            ``config.disturbance_bound`` bounds; ``None`` (default) is the identity (every state
+            rate disturbed). Validated even for the nominal config.
+
+    Attributes:
+        disturbance: The :class:`~wrappers.cbf.robust.Disturbance` the conditions are tightened
+            against, ``None`` for the nominal filter (or before the state dimension is known).
 
     Raises:
         ValueError: empty barrier list, a non-``Barrier`` entry, bounds of the
             wrong shape, non-finite or ``u_low > u_high``, weights of the wrong
-            length.
+            length, a ``disturbance_matrix`` that is not finite ``(nx, nd)``, or a robust config
+            with conditions that cannot be tightened.
     """
 
     def __init__(
@@ -304,6 +339,7 @@ class SafetyFilter:
         state_dim: int | None = None,
         probe_states: np.ndarray | None = None,
         conditions: ConditionEvaluator | None = None,
+        disturbance_matrix: np.ndarray | Sequence[Sequence[float]] | None = None,
     ) -> None:
         self.config = SafetyFilterConfig() if config is None else config
         if not isinstance(self.config, SafetyFilterConfig):
@@ -348,19 +384,49 @@ class SafetyFilter:
         self.nx: int | None = None
         k = self.m if self.config.mode == "joint" else 1
         self._qp = BoxQP(k, self._w, self.u_low, self.u_high, self.config)
+        self._disturbance_matrix = robust.disturbance_matrix(disturbance_matrix, None)
+        self.disturbance: robust.Disturbance | None = None
         if conditions is not None:
             nx = getattr(conditions, "nx", state_dim)
             self.nx = None if nx is None else int(nx)
+            self._conditions = self._robust_conditions(conditions)
         elif state_dim is not None:
             self._compile(int(state_dim))
+
+    def _make_disturbance(self, nx: int | None) -> robust.Disturbance | None:
+        """The disturbance model of the config and ``disturbance_matrix`` for ``nx`` states (``None``: nominal)."""
+        cfg = self.config
+        return robust.make_disturbance(cfg.disturbance_bound, cfg.iss_epsilon, self._disturbance_matrix, nx)
+
+    def _robust_conditions(self, conditions: ConditionEvaluator) -> ConditionEvaluator:
+        """``conditions`` tightened as the config says: a copy by their ``with_disturbance`` where it differs."""
+        self.disturbance = self._make_disturbance(self.nx)
+        rebind = getattr(conditions, "with_disturbance", None)
+        current = getattr(conditions, "disturbance", None)
+        if self.disturbance is None:
+            return conditions.with_disturbance(None) if current is not None and callable(rebind) else conditions  # type: ignore[attr-defined]
+        if not callable(rebind):
+            raise ValueError(
+                "disturbance_bound > 0 or iss_epsilon needs conditions with a with_disturbance(...) method "
+                f"(BarrierConditions, BackupConditions); {type(conditions).__name__} has none"
+            )
+        return conditions if self.disturbance.same_as(current) else rebind(self.disturbance)
 
     # --- set-up ---------------------------------------------------------------------------------------------------
     def _compile(self, nx: int) -> None:
         if nx < 1:
             raise ValueError(f"state_dim must be >= 1, got {nx}")
         self.nx = nx
+        self.disturbance = self._make_disturbance(nx)
         self._conditions = BarrierConditions(
-            self.barriers, self.f, self.g, nx, self.nu, backend=self.config.backend, probe_states=self._probe_states
+            self.barriers,
+            self.f,
+            self.g,
+            nx,
+            self.nu,
+            backend=self.config.backend,
+            probe_states=self._probe_states,
+            disturbance=self.disturbance,
         )
 
     @property

@@ -52,6 +52,7 @@ class NativeUnavailableError(Exception):
 
 _C_TEMPLATE = r"""
 #include <math.h>
+#include <stdlib.h>
 #define NX {nx}
 #define NU {nu}
 #define NC {nc}
@@ -236,6 +237,152 @@ void verify(int B, const double* X, const double* U, double dt, int steps, doubl
     }}
 }}
 
+/* --- The disturbed rollout (wrappers.cbf.backup, robust): called only with a disturbance, so the nominal
+   entries above stay as they are. D (NX, nd) row-major is a run-time argument. --------------------------------- */
+
+/* First-order worst-case drift of G . x_k per unit of d: dt * sum_i ||G Phi(k, i) D||_2, Phi(k, i) = DF(x_(k-1))
+   ... DF(x_i) (Phi(k, k) = I). The disturbance of rollout step i-1 -> i enters x_i (i = 1..k); with init, one
+   more enters x_0 itself (the plant step before the rollout: the verification's next state). DFs: DF(x_0) ...
+   DF(x_(k-1)), NX x NX each. */
+static double drift(const double* G, int k, const double* DFs, const double* Dm, int nd, double dt, int init) {{
+    double w[NX], t[NX], s = 0.0;
+    int i, j, r, q, last = init ? 0 : 1;
+    for (j = 0; j < NX; j++) w[j] = G[j];
+    for (i = k; i >= last; i--) {{
+        double sq = 0.0;
+        for (q = 0; q < nd; q++) {{
+            double acc = 0.0;
+            for (r = 0; r < NX; r++) acc += w[r] * Dm[r * nd + q];
+            sq += acc * acc;
+        }}
+        s += sqrt(sq);
+        if (i > last) {{
+            const double* M = DFs + (i - 1) * NX * NX;
+            for (j = 0; j < NX; j++) {{
+                double acc = 0.0;
+                for (r = 0; r < NX; r++) acc += w[r] * M[r * NX + j];
+                t[j] = acc;
+            }}
+            for (j = 0; j < NX; j++) w[j] = t[j];
+        }}
+    }}
+    return dt * s;
+}}
+
+/* conditions_one plus, per row, the projections P (m, nd) of dh/dx_0 on D (forward directions: V_0 = [f g D])
+   and the drift W (m,) of the row's value per unit d (drift(), init = 0). h, a and b are the nominal ones. */
+static void robust_conditions_one(const double* x0, int steps, int every, double margin, double alpha, int nd,
+                                  const double* Dm, double dt, double* DFs, double* V, double* Wk,
+                                  double* h, double* a, double* b, double* P, double* W) {{
+    double x[NX], y[NX], l[NC], dl[NC * NX], t[NT], dtm[NT * NX], f[NX], g[NX * NU];
+    int i, j, r, c, k, q, row = 0, nv = 1 + NU + nd;
+    drift_input(x0, f, g);
+    for (i = 0; i < NX; i++) {{
+        x[i] = x0[i];
+        V[i * nv] = f[i];
+        for (q = 0; q < NU; q++) V[i * nv + 1 + q] = g[i * NU + q];
+        for (q = 0; q < nd; q++) V[i * nv + 1 + NU + q] = Dm[i * nd + q];
+    }}
+    for (k = 1; k <= steps; k++) {{
+        double* D = DFs + (k - 1) * NX * NX;
+        step_map(x, y, D);
+        for (i = 0; i < NX; i++) for (j = 0; j < nv; j++) {{
+            double acc = 0.0;
+            for (r = 0; r < NX; r++) acc += D[i * NX + r] * V[r * nv + j];
+            Wk[i * nv + j] = acc;
+        }}
+        for (i = 0; i < NX * nv; i++) V[i] = Wk[i];
+        for (i = 0; i < NX; i++) x[i] = y[i];
+        if (k % every == 0) {{
+            safety(x, l, dl);
+            for (c = 0; c < NC; c++, row++) {{
+                h[row] = l[c] - margin;
+                for (j = 0; j < nv; j++) {{
+                    double acc = 0.0;
+                    for (r = 0; r < NX; r++) acc += dl[c * NX + r] * V[r * nv + j];
+                    if (j == 0) a[row] = acc + alpha * h[row];
+                    else if (j <= NU) b[row * NU + j - 1] = acc;
+                    else P[row * nd + j - 1 - NU] = acc;
+                }}
+                W[row] = drift(dl + c * NX, k, DFs, Dm, nd, dt, 0);
+            }}
+        }}
+    }}
+    terminal(x, t, dtm);
+    for (c = 0; c < NT; c++, row++) {{
+        h[row] = t[c] - margin;
+        for (j = 0; j < nv; j++) {{
+            double acc = 0.0;
+            for (r = 0; r < NX; r++) acc += dtm[c * NX + r] * V[r * nv + j];
+            if (j == 0) a[row] = acc + alpha * h[row];
+            else if (j <= NU) b[row * NU + j - 1] = acc;
+            else P[row * nd + j - 1 - NU] = acc;
+        }}
+        W[row] = drift(dtm + c * NX, steps, DFs, Dm, nd, dt, 0);
+    }}
+}}
+
+/* robust_conditions_one of B states: H, A (B, m), Bm (B, m, NU), P (B, m, nd), W (B, m). */
+void robust_conditions(int B, const double* X, int steps, int every, double margin, double alpha, int m, int nd,
+                       const double* Dm, double dt, double* H, double* A, double* Bm, double* P, double* W) {{
+    int n, nv = 1 + NU + nd;
+    double* DFs = (double*)malloc(sizeof(double) * (size_t)(steps > 0 ? steps : 1) * NX * NX);
+    double* V = (double*)malloc(sizeof(double) * NX * nv * 2);
+    if (!DFs || !V) {{ free(DFs); free(V); for (n = 0; n < B * m; n++) H[n] = A[n] = NAN; return; }}
+    for (n = 0; n < B; n++)
+        robust_conditions_one(X + n * NX, steps, every, margin, alpha, nd, Dm, dt, DFs, V, V + NX * nv,
+                              H + n * m, A + n * m, Bm + n * m * NU, P + n * m * nd, W + n * m);
+    free(DFs);
+    free(V);
+}}
+
+/* lowest_one with every value lowered by dmax times its drift (init: the start itself is off, see drift()). */
+static double robust_lowest_one(const double* x0, int steps, double margin, int nd, const double* Dm, double dt,
+                                double dmax, int init, double* DFs) {{
+    double x[NX], y[NX], l[NC], dl[NC * NX], t[NT], dtm[NT * NX], v;
+    double low = INFINITY;
+    int i, k;
+    for (i = 0; i < NX; i++) x[i] = x0[i];
+    for (k = 0; k <= steps; k++) {{
+        if (k > 0) {{ step_map(x, y, DFs + (k - 1) * NX * NX); for (i = 0; i < NX; i++) x[i] = y[i]; }}
+        safety(x, l, dl);
+        for (i = 0; i < NC; i++) {{
+            v = l[i] - margin - dmax * drift(dl + i * NX, k, DFs, Dm, nd, dt, init);
+            low = (v < low || isnan(v)) ? v : low;
+        }}
+    }}
+    terminal(x, t, dtm);
+    for (i = 0; i < NT; i++) {{
+        v = t[i] - margin - dmax * drift(dtm + i * NX, steps, DFs, Dm, nd, dt, init);
+        low = (v < low || isnan(v)) ? v : low;
+    }}
+    return low;
+}}
+
+/* robust_lowest_one of B states (init = 0): out (B,). */
+void robust_lowest(int B, const double* X, int steps, double margin, int nd, const double* Dm, double dt, double dmax,
+                   double* out) {{
+    int n;
+    double* DFs = (double*)malloc(sizeof(double) * (size_t)(steps > 0 ? steps : 1) * NX * NX);
+    if (!DFs) {{ for (n = 0; n < B; n++) out[n] = NAN; return; }}
+    for (n = 0; n < B; n++) out[n] = robust_lowest_one(X + n * NX, steps, margin, nd, Dm, dt, dmax, 0, DFs);
+    free(DFs);
+}}
+
+/* The robust verification: robust_lowest_one (init = 1) of the nominal next state of each input: out (B,). */
+void robust_verify(int B, const double* X, const double* U, double dt, int steps, double margin, int nd,
+                   const double* Dm, double dmax, double* out) {{
+    double y[NX];
+    int n;
+    double* DFs = (double*)malloc(sizeof(double) * (size_t)(steps > 0 ? steps : 1) * NX * NX);
+    if (!DFs) {{ for (n = 0; n < B; n++) out[n] = NAN; return; }}
+    for (n = 0; n < B; n++) {{
+        euler_one(X + n * NX, U + n * NU, dt, y);
+        out[n] = robust_lowest_one(y, steps, margin, nd, Dm, dt, dmax, 1, DFs);
+    }}
+    free(DFs);
+}}
+
 /* The backup controller pi_b of B states: U (B, NU). */
 void backup(int B, const double* X, double* U) {{
     int n;
@@ -317,7 +464,12 @@ class RolloutKernel:
         self._euler.argtypes = [_I, _P, _P, _D, _P]
         self._backup.argtypes = [_I, _P, _P]
         self._verify.argtypes = [_I, _P, _P, _D, _I, _D, _P]
-        for fn in (self._cond, self._grad, self._low, self._euler, self._backup, self._verify):
+        self._rcond, self._rlow, self._rverify = lib.robust_conditions, lib.robust_lowest, lib.robust_verify
+        self._rcond.argtypes = [_I, _P, _I, _I, _D, _D, _I, _I, _P, _D, _P, _P, _P, _P, _P]
+        self._rlow.argtypes = [_I, _P, _I, _D, _I, _P, _D, _D, _P]
+        self._rverify.argtypes = [_I, _P, _P, _D, _I, _D, _I, _P, _D, _P]
+        fns = (self._cond, self._grad, self._low, self._euler, self._backup, self._verify)
+        for fn in (*fns, self._rcond, self._rlow, self._rverify):
             fn.restype = None
 
     def conditions(
@@ -371,6 +523,59 @@ class RolloutKernel:
         u = np.ascontiguousarray(u, dtype=np.float64)
         out = np.empty(x.shape[0])
         self._verify(x.shape[0], x.ctypes.data, u.ctypes.data, dt, steps, margin, out.ctypes.data)
+        return out
+
+    # --- the disturbed rollout (only with a disturbance; D (nx, nd) is passed per call) ------------------------
+    def robust_conditions(
+        self,
+        x: np.ndarray,
+        steps: int,
+        every: int,
+        margin: float,
+        alpha: float,
+        m: int,
+        matrix: np.ndarray,
+        dt: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``x (B, nx)`` -> :meth:`conditions`' ``h, a, b``, per row ``grad h^T D (B, m, nd)`` and the drift ``(B, m)``.
+
+        The drift is the first-order worst-case change of the row's value per unit of ``||d||``
+        along the disturbed backup rollout, ``dt sum_i ||grad l(x_k)^T Phi(k, i) D||``
+        (:mod:`wrappers.cbf.backup`).
+        """
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        mat = np.ascontiguousarray(matrix, dtype=np.float64)
+        n, nd = x.shape[0], mat.shape[1]
+        h, a, b = np.empty((n, m)), np.empty((n, m)), np.empty((n, m, self.nu))
+        p, w = np.empty((n, m, nd)), np.empty((n, m))
+        self._rcond(
+            n, x.ctypes.data, steps, every, margin, alpha, m, nd, mat.ctypes.data, dt,
+            h.ctypes.data, a.ctypes.data, b.ctypes.data, p.ctypes.data, w.ctypes.data,
+        )  # fmt: skip
+        return h, a, b, p, w
+
+    def robust_lowest(
+        self, x: np.ndarray, steps: int, margin: float, matrix: np.ndarray, dt: float, bound: float
+    ) -> np.ndarray:
+        """:meth:`lowest` with every value lowered by ``bound`` times its first-order drift ``(B,)``."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        mat = np.ascontiguousarray(matrix, dtype=np.float64)
+        out = np.empty(x.shape[0])
+        self._rlow(x.shape[0], x.ctypes.data, steps, margin, mat.shape[1], mat.ctypes.data, dt, bound, out.ctypes.data)
+        return out
+
+    def robust_verify(
+        self, x: np.ndarray, u: np.ndarray, dt: float, steps: int, margin: float, matrix: np.ndarray, bound: float
+    ) -> np.ndarray:
+        """:meth:`verify` with the next state off by up to ``dt bound`` along ``D`` (drift from ``x_0`` on) ``(B,)``."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        mat = np.ascontiguousarray(matrix, dtype=np.float64)
+        out = np.empty(x.shape[0])
+        self._rverify(
+            x.shape[0], x.ctypes.data, u.ctypes.data, dt, steps, margin, mat.shape[1], mat.ctypes.data, bound,
+            out.ctypes.data,
+        )  # fmt: skip
         return out
 
     def backup(self, x: np.ndarray) -> np.ndarray:
