@@ -8,12 +8,18 @@ differentiable control-affine system given as torch functions ``f``, ``g`` works
   with SymPy and compiled to straight-line code (the torch functions translated by
   :mod:`wrappers.cbf.symbolic`);
 - :mod:`wrappers.cbf.qp`: the small box QP and its least-violation fallback;
+- :mod:`wrappers.cbf.config`: :class:`SafetyFilterConfig`, the filter's settings;
 - :mod:`wrappers.cbf.filter`: :class:`SafetyFilter`, the CBF-QP;
+- :mod:`wrappers.cbf.robust`: :class:`Disturbance`, the additive disturbance ``D d`` and the robust /
+  input-to-state-safe tightening of every condition (``SafetyFilterConfig.disturbance_bound``,
+  ``iss_epsilon``);
 - :mod:`wrappers.cbf.batch`: :class:`BatchSafetyFilter`, the same filter for ``N`` states per call
   (vector envs);
 - :mod:`wrappers.cbf.backup`: :class:`BackupSet` and :class:`BackupConditions`, the backup-set
   (implicit) CBF conditions from a rollout of a backup controller, usable as
-  ``SafetyFilter(..., conditions=BackupConditions(...))``.
+  ``SafetyFilter(..., conditions=BackupConditions(...))``; :class:`BackupSet` lives in
+  :mod:`wrappers.cbf.backup_set`, the C source in :mod:`wrappers.cbf.native_source`, the drift of the
+  disturbed backup trajectory in :mod:`wrappers.cbf.backup_drift`.
 """
 
 from wrappers.cbf.backup import BackupConditions, BackupSet
@@ -29,6 +35,7 @@ from wrappers.cbf.barrier import (
 from wrappers.cbf.batch import BatchFilterResult, BatchSafetyFilter
 from wrappers.cbf.conditions import Backend, BarrierConditions
 from wrappers.cbf.filter import ConditionEvaluator, FilterResult, SafetyFilter, SafetyFilterConfig
+from wrappers.cbf.robust import Disturbance
 
 __all__ = [
     "Backend",
@@ -40,6 +47,7 @@ __all__ = [
     "BatchSafetyFilter",
     "ClassK",
     "ConditionEvaluator",
+    "Disturbance",
     "Dynamics",
     "FilterResult",
     "SafetyFilter",

@@ -1,0 +1,148 @@
+"""The settings of the CBF-QP safety filter: :class:`SafetyFilterConfig` (used by :mod:`wrappers.cbf.filter`)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from wrappers.cbf.conditions import Backend
+
+__all__ = ["InfeasibleFallback", "Mode", "SafetyFilterConfig", "SequentialOrder"]
+
+Mode = Literal["joint", "sequential"]
+SequentialOrder = Literal["nearest_last", "nearest_first"]
+InfeasibleFallback = Literal["auto", "least_violation", "backup"]
+
+
+@dataclass(frozen=True)
+class SafetyFilterConfig:
+    """Settings of one :class:`SafetyFilter`.
+
+    Attributes:
+        mode: ``"joint"``: one QP with every barrier condition. ``"sequential"``:
+            the paper's prioritised QPs, one per barrier, each output the next
+            one's reference (see the module docstring).
+        sequential_order: Order of the sequential QPs by proximity ``h(x)``:
+            ``"nearest_last"`` (default; the nearest barrier's condition is the
+            one guaranteed for the applied input) or ``"nearest_first"``.
+        weights: Diagonal ``W`` of the weighted norm ``(u - u_nom)^T W (u - u_nom)``,
+            one positive entry per input; ``None`` is the identity (the paper's
+            ``||u - u_nom||^2``). Use it to make inputs of different units
+            (thrust in N, torque in N m) comparably expensive to change.
+        qp_margin: Tightening ``a + b u >= qp_margin`` of every condition (units
+            of the condition; not ``l(x)``'s ``safety_margin`` nor the planners'
+            ``penalty_margin``). ``0`` is the paper's condition; a small positive
+            value absorbs the Euler discretisation of a discrete-time plant.
+        slack_penalty: Weight ``rho`` of ``rho ||s||^2`` in the slack problem that
+            is solved only when the hard QP is infeasible; ``s_i`` is the violation
+            of condition ``i`` in its own units (rows are not normalised, so a
+            condition the input can hardly move does not dominate). Larger values
+            approach the pure least-violating input. Default ``1e3``; the
+            quadrotor's safety rates did not depend on it
+            (DECISIONS.md#filter-slack-penalty).
+        closed_form: Use the exact closed-form solutions where they apply (one
+            condition with a scalar input, or a halfspace projection that stays in
+            the box). ``False`` sends every active case to OSQP (for testing).
+        eps_abs: OSQP absolute tolerance.
+        eps_rel: OSQP relative tolerance.
+        max_iter: OSQP iteration limit per solve.
+        polish: OSQP solution polishing (an exact active-set refinement; cheap at
+            this size, it makes the QP match the closed forms to ~1e-10 although
+            ADMM itself stops at ``eps_abs``/``eps_rel``).
+        active_tol: The filter reports an intervention when the output differs
+            from the box-clipped nominal input by more than this (inf-norm).
+        infeasible_tol: A condition counts as violated when ``a + b u - qp_margin``
+            is below ``-infeasible_tol * (1 + |a|)``.
+        backend: How the barrier conditions are evaluated: ``"auto"`` /
+            ``"compiled"`` (generated straight-line code, falls back to torch if it
+            cannot be built) or ``"torch"`` (eager autograd every call, slow).
+            The compiled code captures every number the barriers and dynamics
+            read besides the state, such as an obstacle centre or a mass, by
+            value when the filter is built: after changing such a parameter,
+            build a new filter (or use ``"torch"``). Values taken out of torch
+            inside ``h``, ``f`` or ``g`` (``.item()`` on data, ``.numpy()``) are
+            frozen too; the probe-state check against autograd catches most
+            such cases, not all.
+        infeasible_fallback: What an infeasible state gets: ``"least_violation"`` (the
+            penalised-slack input), ``"backup"``: the conditions object's ``backup_action(x)``
+            (e.g. :class:`~wrappers.cbf.backup.BackupConditions`), reported as status
+            ``"backup"``; needs conditions with a ``backup_action`` method; or ``"auto"``
+            (default): ``"backup"`` when the conditions have a ``backup_action``, else
+            ``"least_violation"``.
+        verify: With the backup fallback and conditions that can check an input
+            (``accepts(x, u)``, as :class:`~wrappers.cbf.backup.BackupConditions`): apply the QP's
+            input only if it leads to a state whose backup trajectory is safe, else the backup
+            action (status ``"uncertified"``). This is what makes the backup-set filter safe
+            in discrete time (the module docstring of :mod:`wrappers.cbf.backup`).
+        disturbance_bound: ``d_max >= 0``, the bound ``||d||_2 <= d_max`` of an additive disturbance
+            ``x_dot = f + g u + D d`` (``D``: the filter's ``disturbance_matrix``; units of ``d``,
+            e.g. m/s for the unicycle's position rates, m/s^2 for the quadrotor's accelerations).
+            ``0`` (default) is the nominal filter, bitwise unchanged. ``> 0`` tightens every
+            condition by ``d_max ||grad psi^T D||`` (Jankovic 2018; :mod:`wrappers.cbf.robust` says
+            when that is sound), and the backup-set CBF also by the drift of its disturbed backup
+            trajectory, in its conditions and its verification (:mod:`wrappers.cbf.backup`). The
+            QP may then be infeasible where the nominal one is not: the fallback stays the backup
+            action (or the least-violating input), flagged, never NaN. DECISIONS.md#robust-filter.
+        iss_epsilon: ``epsilon > 0`` of the input-to-state-safe tightening ``||grad psi^T D||^2 /
+            epsilon`` (Kolathaya & Ames 2019: safety of a set inflated by ``epsilon ||d||^2 / 4``
+            through ``alpha^{-1}``, for any bounded ``d``); ``None`` (default) for none. Smaller is
+            more conservative. Combines with ``disturbance_bound``.
+    """
+
+    mode: Mode = "joint"
+    sequential_order: SequentialOrder = "nearest_last"
+    weights: tuple[float, ...] | None = None
+    qp_margin: float = 0.0
+    slack_penalty: float = 1e3
+    closed_form: bool = True
+    eps_abs: float = 1e-6
+    eps_rel: float = 1e-6
+    max_iter: int = 4000
+    polish: bool = True
+    active_tol: float = 1e-7
+    infeasible_tol: float = 1e-6
+    backend: Backend = "auto"
+    infeasible_fallback: InfeasibleFallback = "auto"
+    verify: bool = True
+    disturbance_bound: float = 0.0
+    iss_epsilon: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("joint", "sequential"):
+            raise ValueError(f"mode must be 'joint' or 'sequential', got {self.mode!r}")
+        if self.sequential_order not in ("nearest_last", "nearest_first"):
+            raise ValueError(
+                f"sequential_order must be 'nearest_last' or 'nearest_first', got {self.sequential_order!r}"
+            )
+        if self.weights is not None:
+            w = tuple(float(v) for v in self.weights)
+            if not w or not all(math.isfinite(v) and v > 0 for v in w):
+                raise ValueError(f"weights must be finite and > 0, got {self.weights!r}")
+            object.__setattr__(self, "weights", w)
+        for name in ("slack_penalty", "eps_abs", "eps_rel", "infeasible_tol"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        if not (math.isfinite(self.qp_margin) and self.qp_margin >= 0):
+            raise ValueError(f"qp_margin must be finite and >= 0, got {self.qp_margin!r}")
+        if not (math.isfinite(self.active_tol) and self.active_tol >= 0):
+            raise ValueError(f"active_tol must be finite and >= 0, got {self.active_tol!r}")
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ValueError(f"max_iter must be an int >= 1, got {self.max_iter!r}")
+        if self.backend not in ("auto", "compiled", "torch"):
+            raise ValueError(f"backend must be 'auto', 'compiled' or 'torch', got {self.backend!r}")
+        if self.infeasible_fallback not in ("auto", "least_violation", "backup"):
+            raise ValueError(
+                f"infeasible_fallback must be 'auto', 'least_violation' or 'backup', got {self.infeasible_fallback!r}"
+            )
+        if not isinstance(self.verify, bool):
+            raise ValueError(f"verify must be a bool, got {self.verify!r}")
+        d = self.disturbance_bound
+        if isinstance(d, bool) or not isinstance(d, int | float) or not (math.isfinite(d) and d >= 0):
+            raise ValueError(f"disturbance_bound must be a finite number >= 0, got {d!r}")
+        e = self.iss_epsilon
+        if e is not None and (
+            isinstance(e, bool) or not isinstance(e, int | float) or not (math.isfinite(e) and e > 0)
+        ):
+            raise ValueError(f"iss_epsilon must be None or a finite number > 0, got {e!r}")
