@@ -49,6 +49,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from wrappers.cbf.backup_set import BackupSet
 from wrappers.cbf.barrier import Dynamics, control_affine_rate
 
 __all__ = ["drift_rows", "lipschitz_drift"]
@@ -62,7 +63,7 @@ def _as_rows(fn: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
 def drift_rows(
     f: Dynamics,
     g: Dynamics,
-    backup_set: object,
+    backup_set: BackupSet,
     x: Tensor,
     matrix: Tensor,
     every_step: bool,
@@ -86,10 +87,10 @@ def drift_rows(
         :mod:`wrappers.cbf.backup_drift`), detached.
     """
     bs = backup_set
-    steps, dt = int(bs.steps), float(bs.dt)  # type: ignore[attr-defined]
-    nc = _as_rows(bs.safety, x[:1]).shape[-1]  # type: ignore[attr-defined]
-    ks = list(range(steps + 1)) if every_step else list(bs.sample_steps)  # type: ignore[attr-defined]
-    nt = _as_rows(bs.terminal, x[:1]).shape[-1]  # type: ignore[attr-defined]
+    steps, dt = int(bs.steps), float(bs.dt)
+    nc = _as_rows(bs.safety, x[:1]).shape[-1]
+    ks = list(range(steps + 1)) if every_step else list(bs.sample_steps)
+    nt = _as_rows(bs.terminal, x[:1]).shape[-1]
     r = len(ks) * nc + nt
     b = x.shape[0]
     # One backward for every row: copy j of the state feeds only row j through the diagonal.
@@ -98,16 +99,16 @@ def drift_rows(
         states = [xr]
         y = xr
         for _ in range(steps):
-            y = y + control_affine_rate(f(y), g(y), bs.controller(y)) * dt  # type: ignore[attr-defined]
+            y = y + control_affine_rate(f(y), g(y), bs.controller(y)) * dt
             states.append(y)
         cols: list[Tensor] = []
         j = 0
         for k in ks:
-            rows = _as_rows(bs.safety, states[k])  # type: ignore[attr-defined]
+            rows = _as_rows(bs.safety, states[k])
             for c in range(nc):
                 cols.append(rows[:, j, c])
                 j += 1
-        term = _as_rows(bs.terminal, states[steps])  # type: ignore[attr-defined]
+        term = _as_rows(bs.terminal, states[steps])
         for c in range(nt):
             cols.append(term[:, j, c])
             j += 1
