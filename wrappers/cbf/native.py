@@ -41,6 +41,7 @@ import sympy as sp
 import torch
 from torch import Tensor
 
+from wrappers.cbf.native_source import C_TEMPLATE
 from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
 
 __all__ = ["NativeUnavailableError", "RolloutKernel", "build_kernel", "compile_source"]
@@ -50,198 +51,6 @@ class NativeUnavailableError(Exception):
     """The C kernel cannot be built here (no compiler, a function that cannot be traced, a failed compile)."""
 
 
-_C_TEMPLATE = r"""
-#include <math.h>
-#define NX {nx}
-#define NU {nu}
-#define NC {nc}
-#define NT {nt}
-
-static void step_map(const double* x, double* y, double* D) {{
-{step}
-}}
-static void step_value(const double* x, double* y) {{
-{step_value}
-}}
-static void safety(const double* x, double* l, double* dl) {{
-{safety}
-}}
-static void terminal(const double* x, double* t, double* dt) {{
-{terminal}
-}}
-/* Values only (no derivatives): the certification rollout of lowest() and verify(). */
-static void safety_value(const double* x, double* l) {{
-{safety_value}
-}}
-static void terminal_value(const double* x, double* t) {{
-{terminal_value}
-}}
-static void drift_input(const double* x, double* f, double* g) {{
-{fg}
-}}
-static void controller(const double* x, double* u) {{
-{controller}
-}}
-
-/* Barriers h (m,) and gradients dh (m, NX) of one state; m = (steps / every) * NC + NT. */
-static void barriers(const double* x0, int steps, int every, double margin, double* h, double* dh) {{
-    double x[NX], y[NX], D[NX * NX], S[NX * NX], T[NX * NX], l[NC], dl[NC * NX], t[NT], dtm[NT * NX];
-    int i, j, r, c, k, row = 0;
-    for (i = 0; i < NX; i++) {{ x[i] = x0[i]; for (j = 0; j < NX; j++) S[i * NX + j] = (i == j); }}
-    for (k = 1; k <= steps; k++) {{
-        step_map(x, y, D);
-        for (i = 0; i < NX; i++) for (j = 0; j < NX; j++) {{
-            double s = 0.0;
-            for (r = 0; r < NX; r++) s += D[i * NX + r] * S[r * NX + j];
-            T[i * NX + j] = s;
-        }}
-        for (i = 0; i < NX * NX; i++) S[i] = T[i];
-        for (i = 0; i < NX; i++) x[i] = y[i];
-        if (k % every == 0) {{
-            safety(x, l, dl);
-            for (c = 0; c < NC; c++, row++) {{
-                h[row] = l[c] - margin;
-                for (j = 0; j < NX; j++) {{
-                    double s = 0.0;
-                    for (r = 0; r < NX; r++) s += dl[c * NX + r] * S[r * NX + j];
-                    dh[row * NX + j] = s;
-                }}
-            }}
-        }}
-    }}
-    terminal(x, t, dtm);
-    for (c = 0; c < NT; c++, row++) {{
-        h[row] = t[c] - margin;
-        for (j = 0; j < NX; j++) {{
-            double s = 0.0;
-            for (r = 0; r < NX; r++) s += dtm[c * NX + r] * S[r * NX + j];
-            dh[row * NX + j] = s;
-        }}
-    }}
-}}
-
-/* The conditions a + b u >= 0 of one state, h (m,), a (m,), b (m, NU), by forward directional
-   sensitivities: only V_k = (d x_k / d x_0) [f(x_0) g(x_0)] (NX x (1 + NU)) is propagated, not the
-   whole NX x NX sensitivity, since a = dh . f(x_0) + alpha h and b = dh . g(x_0). */
-#define ND (1 + NU)
-/* Row c of the gradient rows G (., NX) applied to the directions V (NX, ND): out (ND,). */
-static void apply_row(const double* G, int c, const double* V, double* out) {{
-    int j, r;
-    for (j = 0; j < ND; j++) {{
-        out[j] = 0.0;
-        for (r = 0; r < NX; r++) out[j] += G[c * NX + r] * V[r * ND + j];
-    }}
-}}
-static void conditions_one(const double* x0, int steps, int every, double margin, double alpha,
-                           double* h, double* a, double* b) {{
-    double x[NX], y[NX], D[NX * NX], V[NX * ND], W[NX * ND], l[NC], dl[NC * NX], t[NT], dtm[NT * NX];
-    double f[NX], g[NX * NU], s[ND];
-    int i, j, r, c, k, q, row = 0;
-    drift_input(x0, f, g);
-    for (i = 0; i < NX; i++) {{
-        x[i] = x0[i];
-        V[i * ND] = f[i];
-        for (q = 0; q < NU; q++) V[i * ND + 1 + q] = g[i * NU + q];
-    }}
-    for (k = 1; k <= steps; k++) {{
-        step_map(x, y, D);
-        for (i = 0; i < NX; i++) for (j = 0; j < ND; j++) {{
-            double acc = 0.0;
-            for (r = 0; r < NX; r++) acc += D[i * NX + r] * V[r * ND + j];
-            W[i * ND + j] = acc;
-        }}
-        for (i = 0; i < NX * ND; i++) V[i] = W[i];
-        for (i = 0; i < NX; i++) x[i] = y[i];
-        if (k % every == 0) {{
-            safety(x, l, dl);
-            for (c = 0; c < NC; c++, row++) {{
-                apply_row(dl, c, V, s);
-                h[row] = l[c] - margin;
-                a[row] = s[0] + alpha * h[row];
-                for (q = 0; q < NU; q++) b[row * NU + q] = s[1 + q];
-            }}
-        }}
-    }}
-    terminal(x, t, dtm);
-    for (c = 0; c < NT; c++, row++) {{
-        apply_row(dtm, c, V, s);
-        h[row] = t[c] - margin;
-        a[row] = s[0] + alpha * h[row];
-        for (q = 0; q < NU; q++) b[row * NU + q] = s[1 + q];
-    }}
-}}
-
-/* The conditions a + b u >= 0 of B states: h (B, m), a (B, m), b (B, m, NU); dh: unused (kept for the ABI). */
-void conditions(int B, const double* X, int steps, int every, double margin, double alpha, int m,
-                double* H, double* A, double* Bm, double* dh) {{
-    int n;
-    (void)dh;
-    for (n = 0; n < B; n++)
-        conditions_one(X + n * NX, steps, every, margin, alpha, H + n * m, A + n * m, Bm + n * m * NU);
-}}
-
-/* Barrier values and gradients of B states (for inspection and tests): H (B, m), DH (B, m, NX). */
-void gradients(int B, const double* X, int steps, int every, double margin, int m, double* H, double* DH) {{
-    int n;
-    for (n = 0; n < B; n++) barriers(X + n * NX, steps, every, margin, H + n * m, DH + n * m * NX);
-}}
-
-/* Lowest of every l(x_k) - margin, k = 0..steps, and of h_S(x_steps) - margin, on the rollout from x0. */
-static double lowest_one(const double* x0, int steps, double margin) {{
-    double x[NX], y[NX], l[NC], t[NT];
-    double low = INFINITY;
-    int i, k;
-    for (i = 0; i < NX; i++) x[i] = x0[i];
-    for (k = 0; k <= steps; k++) {{
-        if (k > 0) {{ step_value(x, y); for (i = 0; i < NX; i++) x[i] = y[i]; }}
-        safety_value(x, l);
-        for (i = 0; i < NC; i++) low = (l[i] - margin < low || isnan(l[i])) ? l[i] - margin : low;
-    }}
-    terminal_value(x, t);
-    for (i = 0; i < NT; i++) low = (t[i] - margin < low || isnan(t[i])) ? t[i] - margin : low;
-    return low;
-}}
-
-/* One Euler step y = x + dt (f(x) + g(x) u). */
-static void euler_one(const double* x, const double* u, double dt, double* y) {{
-    double f[NX], g[NX * NU];
-    int i, q;
-    drift_input(x, f, g);
-    for (i = 0; i < NX; i++) {{
-        double s = f[i];
-        for (q = 0; q < NU; q++) s += g[i * NU + q] * u[q];
-        y[i] = x[i] + dt * s;
-    }}
-}}
-
-/* lowest_one of B states: out (B,). */
-void lowest(int B, const double* X, int steps, double margin, double* out) {{
-    int n;
-    for (n = 0; n < B; n++) out[n] = lowest_one(X + n * NX, steps, margin);
-}}
-
-/* One Euler step of B states under inputs U (B, NU): Y (B, NX). */
-void euler(int B, const double* X, const double* U, double dt, double* Y) {{
-    int n;
-    for (n = 0; n < B; n++) euler_one(X + n * NX, U + n * NU, dt, Y + n * NX);
-}}
-
-/* The verification of B inputs: lowest_one of the state each input U (B, NU) leads to, out (B,). */
-void verify(int B, const double* X, const double* U, double dt, int steps, double margin, double* out) {{
-    double y[NX];
-    int n;
-    for (n = 0; n < B; n++) {{
-        euler_one(X + n * NX, U + n * NU, dt, y);
-        out[n] = lowest_one(y, steps, margin);
-    }}
-}}
-
-/* The backup controller pi_b of B states: U (B, NU). */
-void backup(int B, const double* X, double* U) {{
-    int n;
-    for (n = 0; n < B; n++) controller(X + n * NX, U + n * NU);
-}}
-"""
 
 
 def _trace(fn: Callable[[Tensor], Tensor], xs: Sequence[sp.Symbol], size: int) -> list[sp.Expr]:
@@ -323,7 +132,12 @@ class RolloutKernel:
         self._euler.argtypes = [_I, _P, _P, _D, _P]
         self._backup.argtypes = [_I, _P, _P]
         self._verify.argtypes = [_I, _P, _P, _D, _I, _D, _P]
-        for fn in (self._cond, self._grad, self._low, self._euler, self._backup, self._verify):
+        self._rcond, self._rlow, self._rverify = lib.robust_conditions, lib.robust_lowest, lib.robust_verify
+        self._rcond.argtypes = [_I, _P, _I, _I, _D, _D, _I, _I, _P, _D, _P, _P, _P, _P, _P]
+        self._rlow.argtypes = [_I, _P, _I, _D, _I, _P, _D, _D, _P]
+        self._rverify.argtypes = [_I, _P, _P, _D, _I, _D, _I, _P, _D, _P]
+        fns = (self._cond, self._grad, self._low, self._euler, self._backup, self._verify)
+        for fn in (*fns, self._rcond, self._rlow, self._rverify):
             fn.restype = None
 
     def conditions(
@@ -379,6 +193,59 @@ class RolloutKernel:
         self._verify(x.shape[0], x.ctypes.data, u.ctypes.data, dt, steps, margin, out.ctypes.data)
         return out
 
+    # --- the disturbed rollout (only with a disturbance; D (nx, nd) is passed per call) ------------------------
+    def robust_conditions(
+        self,
+        x: np.ndarray,
+        steps: int,
+        every: int,
+        margin: float,
+        alpha: float,
+        m: int,
+        matrix: np.ndarray,
+        dt: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``x (B, nx)`` -> :meth:`conditions`' ``h, a, b``, per row ``grad h^T D (B, m, nd)`` and the drift ``(B, m)``.
+
+        The drift is the first-order worst-case change of the row's value per unit of ``||d||``
+        along the disturbed backup rollout, ``dt sum_i ||grad l(x_k)^T Phi(k, i) D||``
+        (:mod:`wrappers.cbf.backup`).
+        """
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        mat = np.ascontiguousarray(matrix, dtype=np.float64)
+        n, nd = x.shape[0], mat.shape[1]
+        h, a, b = np.empty((n, m)), np.empty((n, m)), np.empty((n, m, self.nu))
+        p, w = np.empty((n, m, nd)), np.empty((n, m))
+        self._rcond(
+            n, x.ctypes.data, steps, every, margin, alpha, m, nd, mat.ctypes.data, dt,
+            h.ctypes.data, a.ctypes.data, b.ctypes.data, p.ctypes.data, w.ctypes.data,
+        )  # fmt: skip
+        return h, a, b, p, w
+
+    def robust_lowest(
+        self, x: np.ndarray, steps: int, margin: float, matrix: np.ndarray, dt: float, bound: float
+    ) -> np.ndarray:
+        """:meth:`lowest` with every value lowered by ``bound`` times its first-order drift ``(B,)``."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        mat = np.ascontiguousarray(matrix, dtype=np.float64)
+        out = np.empty(x.shape[0])
+        self._rlow(x.shape[0], x.ctypes.data, steps, margin, mat.shape[1], mat.ctypes.data, dt, bound, out.ctypes.data)
+        return out
+
+    def robust_verify(
+        self, x: np.ndarray, u: np.ndarray, dt: float, steps: int, margin: float, matrix: np.ndarray, bound: float
+    ) -> np.ndarray:
+        """:meth:`verify` with the next state off by up to ``dt bound`` along ``D`` (drift from ``x_0`` on) ``(B,)``."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        mat = np.ascontiguousarray(matrix, dtype=np.float64)
+        out = np.empty(x.shape[0])
+        self._rverify(
+            x.shape[0], x.ctypes.data, u.ctypes.data, dt, steps, margin, mat.shape[1], mat.ctypes.data, bound,
+            out.ctypes.data,
+        )  # fmt: skip
+        return out
+
     def backup(self, x: np.ndarray) -> np.ndarray:
         """``x (B, nx)`` -> ``pi_b(x) (B, nu)``."""
         x = np.ascontiguousarray(x, dtype=np.float64)
@@ -415,7 +282,7 @@ def build_kernel(
         raise NativeUnavailableError(str(exc)) from exc
     step = [xs[i] + dt * (fx[i] + sp.Add(*(gx[i * nu + q] * ux[q] for q in range(nu)))) for i in range(nx)]
     try:
-        source = _C_TEMPLATE.format(
+        source = C_TEMPLATE.format(
             nx=nx,
             nu=nu,
             nc=nc,
