@@ -9,14 +9,24 @@ module and one :func:`register_task` call.
 """
 
 from safe_nav_envs.envs import QuadrotorRoomEnv, SafeNavEnv, SafeNavVectorEnv, UnicycleEnv
-from safe_nav_envs.profiles import TaskProfile, get_profile, profile_for, profiles, register_task
+from safe_nav_envs.profiles import (
+    NOMINAL_SCENARIO,
+    Scenario,
+    TaskProfile,
+    get_profile,
+    profile_for,
+    profiles,
+    register_task,
+)
 from safe_nav_envs.tasks import QuadrotorRoomTask, TaskModel, UnicycleTask
 
 __all__ = [
+    "NOMINAL_SCENARIO",
     "QuadrotorRoomEnv",
     "QuadrotorRoomTask",
     "SafeNavEnv",
     "SafeNavVectorEnv",
+    "Scenario",
     "TaskModel",
     "TaskProfile",
     "UnicycleEnv",

@@ -26,7 +26,28 @@ from gymnasium.envs.registration import register, registry
 from safe_nav_envs.envs.vector import SafeNavVectorEnv
 from safe_nav_envs.tasks.base import TaskModel
 
-__all__ = ["TaskProfile", "get_profile", "profile_for", "profiles", "register_task"]
+__all__ = ["NOMINAL_SCENARIO", "Scenario", "TaskProfile", "get_profile", "profile_for", "profiles", "register_task"]
+
+#: The scenario every task has: the env as registered, no perturbation (the paper's setting).
+NOMINAL_SCENARIO = "nominal"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A documented set of env options under which ``safe-nav compare --scenario NAME`` runs.
+
+    Attributes:
+        env_kwargs: ``gym.make`` arguments of the scenario: the env's perturbation options
+            (``disturbance``, ``disturbance_bound``, ``model_mismatch``, ``action_noise``,
+            ``observation_noise``; the env docstrings' Arguments section).
+        description: One line for the scenario's table header and the README.
+    """
+
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "env_kwargs", MappingProxyType(dict(self.env_kwargs)))
 
 
 @dataclass(frozen=True)
@@ -63,6 +84,14 @@ class TaskProfile:
             at a wall, so the paper-barrier rows are the strongest explicit filter,
             not a straw man.
         title: Human-readable name for figure titles.
+        scenarios: The comparison's scenarios, name -> :class:`Scenario` (``[a-z0-9_]+``);
+            :data:`NOMINAL_SCENARIO` (no env options) is always there, added if missing.
+            The shipped tasks have ``disturbed``, ``mismatch`` and ``noisy`` as well
+            (DECISIONS.md#scenarios).
+        robust_bound: The disturbance bound ``d_max`` (``SafetyFilterConfig.disturbance_bound``,
+            in the units of the disturbed state rates, ``TaskModel.disturbance_dims``) of the
+            comparison's robust filter (the ``-RCBF`` rows): the ``disturbed`` scenario's
+            documented bound (DECISIONS.md#robust-filter).
     """
 
     id: str
@@ -76,6 +105,8 @@ class TaskProfile:
     method_overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     hocbf_form: str | None = None
     title: str = ""
+    scenarios: Mapping[str, Scenario] = field(default_factory=dict)
+    robust_bound: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.short or not all(c.islower() or c.isdigit() or c == "_" for c in self.short):
@@ -99,6 +130,17 @@ class TaskProfile:
                 f"TaskProfile.hocbf_form must be None or one of {self.task_class.__name__}.barrier_forms "
                 f"{forms!r}, got {self.hocbf_form!r}"
             )
+        if not (math.isfinite(self.robust_bound) and self.robust_bound >= 0):
+            raise ValueError(f"TaskProfile.robust_bound must be finite and >= 0, got {self.robust_bound!r}")
+        scenarios = {NOMINAL_SCENARIO: Scenario(description="the env as registered"), **self.scenarios}
+        for name, scenario in scenarios.items():
+            if not name or not all(c.islower() or c.isdigit() or c == "_" for c in name):
+                raise ValueError(f"TaskProfile.scenarios: a name must match [a-z0-9_]+, got {name!r}")
+            if not isinstance(scenario, Scenario):
+                raise ValueError(f"TaskProfile.scenarios[{name!r}] must be a Scenario, got {type(scenario).__name__}")
+        if scenarios[NOMINAL_SCENARIO].env_kwargs:
+            raise ValueError(f"TaskProfile.scenarios[{NOMINAL_SCENARIO!r}] takes no env options")
+        object.__setattr__(self, "scenarios", MappingProxyType(scenarios))
         frozen = {str(k): MappingProxyType(dict(v)) for k, v in self.method_overrides.items()}
         object.__setattr__(self, "method_overrides", MappingProxyType(frozen))
         if not self.title:

@@ -3,6 +3,7 @@
 Sub-commands::
 
     safe-nav compare  [--episodes 100] [--seed 0] [--out results] [--methods ...] [--envs ...] [--quick]
+                      [--scenario nominal|disturbed|mismatch|noisy|all ...]
     safe-nav figures  [--results results] [--quick]
     safe-nav evaluate --env ID --agent NAME [--cbf | --hocbf] [--shielded] [--episodes N] [--seed S] [--out FILE]
     safe-nav sweep    --env ID --method NAME --param P --values V1,V2,... [--episodes N] [--seed S] [--out DIR]
@@ -17,7 +18,10 @@ when both ``-CBF`` and ``-HOCBF`` rows ran; the same text it prints),
 ``table.csv`` (every :class:`Summary` field per task and method),
 ``filter_change.csv`` (the second table's numbers unrounded, one row per task and
 ``-CBF``/``-HOCBF`` pair; a header only if there is none) and
-``records/TASK/METHOD.jsonl`` (+ ``.meta.json``) per method.
+``records/TASK/METHOD.jsonl`` (+ ``.meta.json``) per method. With ``--scenario NAME``
+the same files go to ``OUT/scenarios/NAME/`` (plus ``robust_change.csv``: the robust
+filter ``-RCBF`` against ``-CBF``), every env made with the scenario's env options
+(``TaskProfile.scenarios``) and the default rows ``SCENARIO_METHODS``.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from typing import Any
 
 from agents.harness.comparison import (
     DEFAULT_METHODS,
+    SCENARIO_METHODS,
     Method,
     build,
     config_class,
@@ -48,7 +53,7 @@ from agents.harness.comparison import (
 )
 from agents.harness.episodes import Summary, evaluate, run_episode, summarize
 from agents.harness.records import EpisodeRecord, RecordsMismatchError, load_records
-from safe_nav_envs import TaskProfile, get_profile, profiles
+from safe_nav_envs import NOMINAL_SCENARIO, TaskProfile, get_profile, profiles
 
 __all__ = ["main"]
 
@@ -132,10 +137,40 @@ def _name_of(slug: str) -> str:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
+    if not args.scenario:
+        return _compare(args, args.out, None, DEFAULT_METHODS)
+    names = _scenario_names(args.envs) if "all" in args.scenario else list(dict.fromkeys(args.scenario))
+    for name in names:
+        missing = [p.id for p in args.envs if name not in p.scenarios]
+        if missing:
+            known = ", ".join(_scenario_names(args.envs))
+            print(f"error: scenario {name!r} is not defined for {', '.join(missing)}; known: {known}", file=sys.stderr)
+            return 2
+    for name in names:
+        print(f"== scenario {name}")
+        _compare(args, args.out / "scenarios" / name, name, SCENARIO_METHODS)
+    return 0
+
+
+def _scenario_names(tasks: Sequence[TaskProfile]) -> list[str]:
+    """The scenarios every task of ``tasks`` has, in the first task's order."""
+    return [n for n in tasks[0].scenarios if all(n in p.scenarios for p in tasks)] if tasks else []
+
+
+def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_methods: Sequence[str]) -> int:
+    """One comparison run into ``out``: Table I's run (``scenario=None``) or one scenario's."""
     episodes = _QUICK_EPISODES if args.quick else args.episodes
     compile_ = not (args.quick or args.eager)
     results = run_comparison(
-        args.envs, args.methods, episodes, args.seed, _records_dir(args.out), progress=_progress, compile=compile_
+        args.envs,
+        args.methods,
+        episodes,
+        args.seed,
+        _records_dir(out),
+        progress=_progress,
+        compile=compile_,
+        scenario=scenario or NOMINAL_SCENARIO,
+        default_methods=default_methods,
     )
     summaries = {env_id: {name: r.summary for name, r in by_method.items()} for env_id, by_method in results.items()}
     table = table_markdown(summaries)
@@ -145,19 +180,39 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             "\nDefault filter (-CBF) against the paper's barriers (-HOCBF): cost change in % of the "
             "-HOCBF cost (mean over safe episodes; negative: the default filter is cheaper), safety rates.\n\n" + change
         )
-    args.out.mkdir(parents=True, exist_ok=True)
+    robust = filter_change_markdown(summaries, twin="RCBF")
+    if robust:
+        table += (
+            "\nRobust filter (-RCBF) against the default filter (-CBF): cost change in % of the "
+            "-CBF cost (mean over safe episodes; positive: the price of robustness), safety rates.\n\n" + robust
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    where = ""
+    if scenario is not None:
+        lines = [f"{get_profile(e).short}: {_scenario_line(get_profile(e), scenario)}" for e in summaries]
+        where = f"Scenario {scenario!r}: " + "; ".join(lines) + ". "
     header = (
-        f"Episodes per method: {episodes}, seed {args.seed}. Cost: mean over safe episodes of "
+        f"{where}Episodes per method: {episodes}, seed {args.seed}. Cost: mean over safe episodes of "
         "sum r dt + phi; time: median agent + filter wall time per step; -CBF: the env's default "
-        "filter, -HOCBF: the task's paper barriers.\n\n"
+        "filter, -RCBF: the default filter made robust (TaskProfile.robust_bound), -HOCBF: the "
+        "task's paper barriers.\n\n"
     )
-    (args.out / "table.md").write_text(header + table)
-    write_csv(args.out / "table.csv", summaries)
-    write_filter_change_csv(args.out / "filter_change.csv", summaries)
-    print(table)
-    written = ", ".join(str(args.out / f) for f in ("table.md", "table.csv", "filter_change.csv"))
-    print(f"wrote {written} and records in {_records_dir(args.out)}")
+    (out / "table.md").write_text(header + table)
+    write_csv(out / "table.csv", summaries)
+    write_filter_change_csv(out / "filter_change.csv", summaries)
+    if robust:
+        write_filter_change_csv(out / "robust_change.csv", summaries, twin="RCBF")
+    print(header + table)
+    written = ", ".join(str(out / f) for f in ("table.md", "table.csv", "filter_change.csv"))
+    print(f"wrote {written} and records in {_records_dir(out)}")
     return 0
+
+
+def _scenario_line(profile: TaskProfile, scenario: str) -> str:
+    """The scenario's description and env options on ``profile``'s task, with the robust filter's bound."""
+    s = profile.scenarios[scenario]
+    options = ", ".join(f"{k}={v!r}" for k, v in s.env_kwargs.items()) or "no env options"
+    return f"{s.description} ({options}; -RCBF d_max = {profile.robust_bound:g})"
 
 
 def _challenging_episode(results: Path, profile: TaskProfile) -> int:
@@ -304,6 +359,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per method, eager")
     p.add_argument(
         "--eager", action="store_true", help="no torch.compile of the planners (slower steps, no compile wait)"
+    )
+    p.add_argument(
+        "--scenario",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="run under these scenarios (TaskProfile.scenarios: nominal, disturbed, mismatch, noisy; or all) "
+        f"into OUT/scenarios/NAME/, default rows {' '.join(SCENARIO_METHODS)}; without it: Table I's run",
     )
     p.set_defaults(func=_cmd_compare)
 

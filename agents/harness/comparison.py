@@ -2,8 +2,12 @@
 
 A *method* is an agent plus which CBF filter, if any, sits between it and the
 env: none, the env's default filter (``-CBF``: the backup-set CBF of the
-shipped tasks) or the task's explicit paper barriers (``-HOCBF``: the env made
-with ``barrier_form=profile.hocbf_form``). The rows are the paper's four with
+shipped tasks), the same filter made robust to a disturbance bound (``-RCBF``:
+``SafetyFilterConfig(disturbance_bound=profile.robust_bound)``) or the task's
+explicit paper barriers (``-HOCBF``: the env made with
+``barrier_form=profile.hocbf_form``). A *scenario* (``TaskProfile.scenarios``:
+``nominal``, and for the shipped tasks ``disturbed``, ``mismatch``, ``noisy``) is
+the set of env options every method of a run is evaluated under. The rows are the paper's four with
 either filter (GMPC, MPPI, MPPI-HOCBF, GMPC-HOCBF, MPPI-CBF, GMPC-CBF), the
 shipped RL policies with and without each filter, and the tasks' nominal
 stress-test controllers (``random``, ``adversarial``, ...). The tasks are the
@@ -32,11 +36,13 @@ from gymnasium.vector import VectorEnv
 
 from agents.base import Agent
 from agents.harness.episodes import BatchPlanner, EvaluationResult, Summary, evaluate
-from safe_nav_envs import TaskModel, TaskProfile, get_profile, profiles
+from safe_nav_envs import NOMINAL_SCENARIO, TaskModel, TaskProfile, get_profile, profiles
 
 __all__ = [
     "DEFAULT_METHODS",
     "POLICY_AGENTS",
+    "SCENARIO_METHODS",
+    "TWINS",
     "Method",
     "build",
     "build_vector",
@@ -67,6 +73,9 @@ class Method:
             (``-CBF``, the backup-set CBF of the shipped tasks), ``True`` the task's
             explicit paper barriers (``-HOCBF``: the env made with
             ``barrier_form=TaskProfile.hocbf_form``). Always ``False`` unfiltered.
+        robust: The default filter made robust (``-RCBF``): its conditions tightened for
+            the disturbance bound ``TaskProfile.robust_bound``. Needs ``filtered``, not
+            ``paper_barriers``.
     """
 
     name: str
@@ -74,10 +83,13 @@ class Method:
     filtered: bool
     shielded: bool = False
     paper_barriers: bool = False
+    robust: bool = False
 
     def __post_init__(self) -> None:
         if self.paper_barriers and not self.filtered:
             raise ValueError(f"method {self.name!r}: paper_barriers needs filtered=True")
+        if self.robust and (not self.filtered or self.paper_barriers):
+            raise ValueError(f"method {self.name!r}: robust needs filtered=True and paper_barriers=False")
 
     @property
     def slug(self) -> str:
@@ -93,16 +105,19 @@ class Method:
         ``GMPC-HOCBF`` has one: the paper's penalty on ``l(x)``, not GMPC-CBF's
         filter-aware one).
         """
-        return self.name[: -len(_HOCBF)] + _CBF if self.paper_barriers else self.name
+        if self.paper_barriers:
+            return self.name[: -len(_HOCBF)] + _CBF
+        return self.name[: -len(_RCBF)] + _CBF if self.robust else self.name
 
 
 _PLANNERS = ("gmpc", "mppi")
 _POLICIES = ("sac", "ppo")
 #: The agents that are shipped policies (act per env; no batched path).
 POLICY_AGENTS = _POLICIES
-_CBF, _HOCBF = "-CBF", "-HOCBF"
-#: The filter suffixes of a name, in :func:`method_names` order: none, the paper's barriers, the default filter.
-_FILTERS = ("", _HOCBF, _CBF)
+_CBF, _HOCBF, _RCBF = "-CBF", "-HOCBF", "-RCBF"
+#: The filter suffixes of a name, in :func:`method_names` order: none, the paper's barriers, the default
+#: filter, the default filter made robust.
+_FILTERS = ("", _HOCBF, _CBF, _RCBF)
 
 
 def _nominal_names() -> list[str]:
@@ -114,17 +129,18 @@ def _nominal_names() -> list[str]:
 
 
 def parse_method(name: str) -> Method:
-    """Parse ``AGENT[-shielded][-CBF|-HOCBF]`` (case-insensitive), e.g. ``"sac-shielded-hocbf"`` or ``"random-cbf"``.
+    """Parse ``AGENT[-shielded][-CBF|-HOCBF|-RCBF]`` (case-insensitive), e.g. ``"sac-shielded-hocbf"``.
 
     ``-CBF``: the env's default filter; ``-HOCBF``: the task's paper barriers
-    (:attr:`Method.paper_barriers`).
+    (:attr:`Method.paper_barriers`); ``-RCBF``: the default filter made robust
+    (:attr:`Method.robust`).
 
     Raises:
         ValueError: an unknown agent, or ``-shielded`` on anything but an RL policy.
     """
     parts = name.strip().lower().split("-")
-    paper = parts[-1] == "hocbf"
-    filtered = paper or parts[-1] == "cbf"
+    paper, robust = parts[-1] == "hocbf", parts[-1] == "rcbf"
+    filtered = paper or robust or parts[-1] == "cbf"
     parts = parts[:-1] if filtered else parts
     shielded = len(parts) > 1 and parts[-1] == "shielded"
     parts = parts[:-1] if shielded else parts
@@ -134,14 +150,14 @@ def parse_method(name: str) -> Method:
     if shielded and agent not in _POLICIES:
         raise ValueError(f"method {name!r}: only RL policies come in a shielded-trained variant")
     display = (agent.upper() if agent in (*_PLANNERS, *_POLICIES) else agent) + ("-shielded" if shielded else "")
-    suffix = (_HOCBF if paper else _CBF) if filtered else ""
-    return Method(display + suffix, agent, filtered, shielded, paper_barriers=paper)
+    suffix = (_HOCBF if paper else _RCBF if robust else _CBF) if filtered else ""
+    return Method(display + suffix, agent, filtered, shielded, paper_barriers=paper, robust=robust)
 
 
 def method_names() -> list[str]:
     """Every method name :func:`parse_method` accepts: planners, policies, the registered tasks' nominal controllers.
 
-    Each agent's variants are together, a ``-HOCBF`` name just before its ``-CBF`` twin.
+    Each agent's variants are together, a ``-HOCBF`` name just before its ``-CBF`` twin, ``-RCBF`` after it.
     """
     names = [p.upper() + s for p in _PLANNERS for s in _FILTERS]
     names += [p.upper() + v + s for p in _POLICIES for v in ("", "-shielded") for s in _FILTERS]
@@ -172,6 +188,26 @@ DEFAULT_METHODS: tuple[str, ...] = (
 )
 
 
+#: The default rows of ``safe-nav compare --scenario NAME``: the unfiltered planners, then every
+#: filtered method with the default filter (``-CBF``) and the robust one (``-RCBF``) side by side.
+SCENARIO_METHODS: tuple[str, ...] = (
+    "GMPC",
+    "MPPI",
+    "MPPI-CBF",
+    "MPPI-RCBF",
+    "GMPC-CBF",
+    "GMPC-RCBF",
+    "SAC-CBF",
+    "SAC-RCBF",
+    "SAC-shielded-CBF",
+    "SAC-shielded-RCBF",
+    "PPO-CBF",
+    "PPO-RCBF",
+    "PPO-shielded-CBF",
+    "PPO-shielded-RCBF",
+)
+
+
 def methods_for(profile: TaskProfile, names: Sequence[str] = DEFAULT_METHODS) -> list[Method]:
     """The methods of ``names`` that exist for ``profile``'s task.
 
@@ -190,8 +226,13 @@ def methods_for(profile: TaskProfile, names: Sequence[str] = DEFAULT_METHODS) ->
 
 
 def _has_filter(method: Method, profile: TaskProfile) -> bool:
-    """Whether ``profile``'s task has ``method``'s filter (a ``-HOCBF`` method needs a ``hocbf_form``)."""
-    return not method.paper_barriers or profile.hocbf_form is not None
+    """Whether ``profile``'s task has ``method``'s filter.
+
+    A ``-HOCBF`` method needs a ``hocbf_form``, a ``-RCBF`` one a ``robust_bound > 0``.
+    """
+    if method.paper_barriers:
+        return profile.hocbf_form is not None
+    return not method.robust or profile.robust_bound > 0
 
 
 def build(
@@ -233,7 +274,7 @@ def build(
     profile = task if isinstance(task, TaskProfile) else get_profile(task)
     env: gym.Env = gym.make(profile.id, **_env_kwargs(method, profile, env_kwargs))
     if method.filtered:
-        env = CBFSafetyFilter(env)
+        env = CBFSafetyFilter(env, config=_filter_config(method, profile))
     try:
         return _agent(method, profile, env, agent_overrides, compile), env
     except ValueError:
@@ -265,7 +306,7 @@ def build_vector(
     profile = task if isinstance(task, TaskProfile) else get_profile(task)
     env: VectorEnv = gym.make_vec(profile.id, num_envs=num_envs, **_env_kwargs(method, profile, env_kwargs))
     if method.filtered:
-        env = VectorCBFSafetyFilter(env)
+        env = VectorCBFSafetyFilter(env, config=_filter_config(method, profile))
     try:
         agent = _agent(method, profile, env, agent_overrides, compile)
     except ValueError:
@@ -282,7 +323,18 @@ def _env_kwargs(method: Method, profile: TaskProfile, env_kwargs: Mapping[str, A
         if profile.hocbf_form is None:
             raise ValueError(f"method {method.name}: task {profile.id} has no paper barriers (TaskProfile.hocbf_form)")
         kwargs["barrier_form"] = profile.hocbf_form
+    if method.robust and profile.robust_bound <= 0:
+        raise ValueError(f"method {method.name}: task {profile.id} has no robust filter (TaskProfile.robust_bound)")
     return {**kwargs, **dict(env_kwargs or {})}
+
+
+def _filter_config(method: Method, profile: TaskProfile) -> Any:
+    """The filter config of a filtered ``method``: ``None`` (the wrapper's default) or the robust one."""
+    if not method.robust:
+        return None
+    from wrappers import SafetyFilterConfig
+
+    return SafetyFilterConfig(disturbance_bound=profile.robust_bound)
 
 
 def _agent(
@@ -368,24 +420,38 @@ def run_comparison(
     progress: Callable[[str], Callable[[Iterable[int]], Iterable[int]]] | None = None,
     record_trajectory: bool = False,
     compile: bool = False,
+    scenario: str = NOMINAL_SCENARIO,
+    default_methods: Sequence[str] = DEFAULT_METHODS,
 ) -> dict[str, dict[str, EvaluationResult]]:
     """Evaluate every method on every task, streaming records to ``out_dir/SHORT/METHOD.jsonl``.
 
-    ``methods=None`` runs :func:`methods_for` each task (the default rows that exist
-    for it); of explicit ``methods``, a ``-HOCBF`` one is left out on a task without
-    paper barriers (``TaskProfile.hocbf_form``), as the default rows are. A rerun
-    with the same ``out_dir`` resumes: finished episodes are read back, not run
-    again. ``compile`` is passed to :func:`build`.
+    ``methods=None`` runs :func:`methods_for` each task with ``default_methods`` (the
+    rows of it that exist for the task); of explicit ``methods``, a ``-HOCBF`` one is
+    left out on a task without paper barriers (``TaskProfile.hocbf_form``) and a
+    ``-RCBF`` one on a task without a robust filter (``TaskProfile.robust_bound``), as
+    the default rows are. Every env is made with the env options of ``scenario``
+    (``TaskProfile.scenarios``). A rerun with the same ``out_dir`` resumes: finished
+    episodes are read back, not run again. ``compile`` is passed to :func:`build`.
 
     Returns:
         ``results[profile.id][method.name]``.
+
+    Raises:
+        ValueError: a task has no scenario ``scenario`` (the message lists its scenarios).
     """
+    for profile in tasks:
+        if scenario not in profile.scenarios:
+            raise ValueError(f"task {profile.id} has no scenario {scenario!r}; it has {', '.join(profile.scenarios)}")
     results: dict[str, dict[str, EvaluationResult]] = {}
     for profile in tasks:
         results[profile.id] = {}
-        rows = methods_for(profile) if methods is None else [m for m in methods if _has_filter(m, profile)]
+        env_kwargs = profile.scenarios[scenario].env_kwargs
+        if methods is None:
+            rows = methods_for(profile, default_methods)
+        else:
+            rows = [m for m in methods if _has_filter(m, profile)]
         for method in rows:
-            agent, env = build(method, profile, compile=compile)
+            agent, env = build(method, profile, env_kwargs=env_kwargs, compile=compile)
             label = f"{profile.short} {method.name}"
             results[profile.id][method.name] = evaluate(
                 agent,
@@ -441,11 +507,23 @@ def table_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
     return "\n".join(rows) + "\n"
 
 
-def filter_pairs(summaries: Mapping[str, Mapping[str, Summary]]) -> list[tuple[str, str]]:
-    """The ``(-HOCBF name, -CBF name)`` twins of which some task in ``summaries`` has both, in first-seen order.
+#: The filter comparisons of :func:`filter_change_markdown`, by the twin suffix: ``"HOCBF"`` sets the
+#: default filter (``-CBF``) against the paper's barriers (``-HOCBF``), ``"RCBF"`` the robust filter
+#: (``-RCBF``) against the default one (``-CBF``: the price of robustness).
+TWINS = ("HOCBF", "RCBF")
 
+
+def filter_pairs(summaries: Mapping[str, Mapping[str, Summary]], twin: str = "HOCBF") -> list[tuple[str, str]]:
+    """The ``(base name, variant name)`` twins of which some task in ``summaries`` has both, in first-seen order.
+
+    ``twin="HOCBF"``: ``(X-HOCBF, X-CBF)``; ``twin="RCBF"``: ``(X-CBF, X-RCBF)`` (:data:`TWINS`).
     Names :func:`parse_method` does not read are skipped.
+
+    Raises:
+        ValueError: ``twin`` not in :data:`TWINS`.
     """
+    if twin not in TWINS:
+        raise ValueError(f"twin must be one of {TWINS}, got {twin!r}")
     pairs: dict[tuple[str, str], None] = {}
     for by_method in summaries.values():
         for name in by_method:
@@ -453,83 +531,96 @@ def filter_pairs(summaries: Mapping[str, Mapping[str, Summary]]) -> list[tuple[s
                 method = parse_method(name)
             except ValueError:
                 continue
-            if method.paper_barriers and method.overrides_name in by_method:
+            if not (method.overrides_name in by_method and method.name != method.overrides_name):
+                continue
+            if twin == "HOCBF" and method.paper_barriers:
                 pairs[(method.name, method.overrides_name)] = None
+            elif twin == "RCBF" and method.robust:
+                pairs[(method.overrides_name, method.name)] = None
     return list(pairs)
 
 
-def _cost_change(cbf: Summary, hocbf: Summary) -> float:
-    """The ``-CBF`` cost over safe episodes against its ``-HOCBF`` twin's, in % of the latter (NaN if undefined)."""
-    if math.isnan(cbf.cost_safe) or math.isnan(hocbf.cost_safe) or hocbf.cost_safe == 0:
+def _cost_change(variant: Summary, base: Summary) -> float:
+    """The variant's cost over safe episodes against its base twin's, in % of the latter (NaN if undefined)."""
+    if math.isnan(variant.cost_safe) or math.isnan(base.cost_safe) or base.cost_safe == 0:
         return math.nan
-    return 100.0 * (cbf.cost_safe - hocbf.cost_safe) / hocbf.cost_safe
+    return 100.0 * (variant.cost_safe - base.cost_safe) / base.cost_safe
 
 
-def filter_change_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
-    """The default filter against the paper's barriers: one row per filtered method, each task side by side.
+def _suffix(name: str) -> str:
+    """The filter suffix of a method name without its dash (``"CBF"``, ``"HOCBF"``, ``"RCBF"``)."""
+    return name.rsplit("-", 1)[-1]
 
-    Per task: the cost change of the ``-CBF`` row against its ``-HOCBF`` twin, in %
-    of the ``-HOCBF`` cost (both the mean over safe episodes; negative: the default
-    filter is cheaper), and both safety rates. Rows (:func:`filter_pairs`) are
-    named by the method without its filter suffix; cells of a task lacking
-    either twin are empty. An empty string if no task has a twin pair.
+
+def filter_change_markdown(summaries: Mapping[str, Mapping[str, Summary]], twin: str = "HOCBF") -> str:
+    """One filter against another: one row per filtered method, each task side by side.
+
+    ``twin="HOCBF"``: the default filter against the paper's barriers; ``twin="RCBF"``: the
+    robust filter against the default one. Per task: the cost change of the variant (``-CBF``,
+    resp. ``-RCBF``) against its base twin (``-HOCBF``, resp. ``-CBF``), in % of the base cost
+    (both the mean over safe episodes; negative: the variant is cheaper), and both safety
+    rates. Rows (:func:`filter_pairs`) are named by the method without its filter suffix;
+    cells of a task lacking either twin are empty. An empty string if no task has a pair.
     """
-    pairs = filter_pairs(summaries)
+    pairs = filter_pairs(summaries, twin)
     if not pairs:
         return ""
     env_ids = list(summaries)
-    columns = (f"{get_profile(e).short} cost change % | HOCBF safe % | CBF safe %" for e in env_ids)
+    base_s, variant_s = _suffix(pairs[0][0]), _suffix(pairs[0][1])
+    columns = (f"{get_profile(e).short} cost change % | {base_s} safe % | {variant_s} safe %" for e in env_ids)
     rows = ["| filtered method | " + " | ".join(columns) + " |", "|---|" + "---|---|---|" * len(env_ids)]
-    for hocbf_name, cbf_name in pairs:
+    for base_name, variant_name in pairs:
         cells = []
         for e in env_ids:
-            hocbf, cbf = summaries[e].get(hocbf_name), summaries[e].get(cbf_name)
-            if hocbf is None or cbf is None:
+            base, variant = summaries[e].get(base_name), summaries[e].get(variant_name)
+            if base is None or variant is None:
                 cells += ["", "", ""]
             else:
-                change = _cost_change(cbf, hocbf)
+                change = _cost_change(variant, base)
                 cells += [
                     "n/a" if math.isnan(change) else f"{change:+.1f}",
-                    _fmt(hocbf.safety_rate, 0),
-                    _fmt(cbf.safety_rate, 0),
+                    _fmt(base.safety_rate, 0),
+                    _fmt(variant.safety_rate, 0),
                 ]
-        rows.append(f"| {cbf_name[: -len(_CBF)]} | " + " | ".join(cells) + " |")
+        rows.append(f"| {variant_name[: -len(variant_s) - 1]} | " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
 
 
-def write_filter_change_csv(path: Path, summaries: Mapping[str, Mapping[str, Summary]]) -> None:
+def write_filter_change_csv(path: Path, summaries: Mapping[str, Mapping[str, Summary]], twin: str = "HOCBF") -> None:
     """One row per (task, twin pair) of :func:`filter_change_markdown`, unrounded (a header only if none)."""
+    pairs = filter_pairs(summaries, twin)
+    base_s, variant_s = ("hocbf", "cbf") if twin == "HOCBF" else ("cbf", "rcbf")
     with path.open("w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(
             [
                 "task",
                 "method",
-                "hocbf_method",
-                "cbf_method",
-                "cost_safe_hocbf",
-                "cost_safe_cbf",
+                f"{base_s}_method",
+                f"{variant_s}_method",
+                f"cost_safe_{base_s}",
+                f"cost_safe_{variant_s}",
                 "cost_change_pct",
-                "safety_rate_hocbf",
-                "safety_rate_cbf",
+                f"safety_rate_{base_s}",
+                f"safety_rate_{variant_s}",
             ]
         )
         for env_id, by_method in summaries.items():
-            for hocbf_name, cbf_name in filter_pairs(summaries):
-                hocbf, cbf = by_method.get(hocbf_name), by_method.get(cbf_name)
-                if hocbf is None or cbf is None:
+            for base_name, variant_name in pairs:
+                base, variant = by_method.get(base_name), by_method.get(variant_name)
+                if base is None or variant is None:
                     continue
                 writer.writerow(
                     [
                         get_profile(env_id).short,
-                        cbf_name[: -len(_CBF)],
-                        hocbf_name,
-                        cbf_name,
-                        hocbf.cost_safe,
-                        cbf.cost_safe,
-                        _cost_change(cbf, hocbf),
-                        hocbf.safety_rate,
-                        cbf.safety_rate,
+                        variant_name[: -len(variant_s) - 1],
+                        base_name,
+                        variant_name,
+                        base.cost_safe,
+                        variant.cost_safe,
+                        _cost_change(variant, base),
+                        base.safety_rate,
+                        variant.safety_rate,
                     ]
                 )
 

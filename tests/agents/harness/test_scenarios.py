@@ -1,0 +1,124 @@
+"""Scenarios and the robust filter's rows in the comparison: parsing, profiles, build, the robust table."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+
+import safe_nav_envs
+from agents.harness.comparison import (
+    SCENARIO_METHODS,
+    build,
+    filter_change_markdown,
+    filter_pairs,
+    method_names,
+    methods_for,
+    parse_method,
+    run_comparison,
+    write_filter_change_csv,
+)
+from agents.harness.episodes import Summary
+from safe_nav_envs import NOMINAL_SCENARIO, Scenario, TaskProfile
+from wrappers import CBFSafetyFilter
+
+UNICYCLE = "SafeNav/Unicycle-v0"
+
+
+def test_rcbf_names_parse_round_trip_and_take_their_cbf_twins_settings() -> None:
+    m = parse_method("gmpc-rcbf")
+    assert (m.name, m.agent, m.filtered, m.robust, m.paper_barriers) == ("GMPC-RCBF", "gmpc", True, True, False)
+    assert m.overrides_name == "GMPC-CBF" and m.slug == "gmpc-rcbf"
+    assert parse_method("SAC-shielded-RCBF").shielded
+    names = method_names()
+    assert names.index("GMPC-CBF") + 1 == names.index("GMPC-RCBF")
+    for name in SCENARIO_METHODS:
+        assert parse_method(name).name == name
+    with pytest.raises(ValueError, match="robust needs filtered=True"):
+        dataclasses.replace(m, filtered=False, paper_barriers=False)
+
+
+def test_every_shipped_task_has_the_four_scenarios_and_a_robust_bound() -> None:
+    for profile in safe_nav_envs.profiles():
+        assert list(profile.scenarios)[:1] == [NOMINAL_SCENARIO]
+        assert {"nominal", "disturbed", "mismatch", "noisy"} <= set(profile.scenarios)
+        assert not profile.scenarios[NOMINAL_SCENARIO].env_kwargs
+        assert profile.robust_bound > 0
+        for scenario in profile.scenarios.values():
+            assert scenario.description
+            env = gym.make(profile.id, **scenario.env_kwargs)  # every scenario's options are real env arguments
+            env.close()
+
+
+def test_profile_scenarios_are_validated() -> None:
+    base = safe_nav_envs.get_profile(UNICYCLE)
+    with pytest.raises(ValueError, match="robust_bound must be finite and >= 0"):
+        dataclasses.replace(base, robust_bound=-1.0)
+    with pytest.raises(ValueError, match=r"a name must match \[a-z0-9_\]\+"):
+        dataclasses.replace(base, scenarios={"Windy": Scenario({}, "x")})
+    with pytest.raises(ValueError, match="must be a Scenario"):
+        dataclasses.replace(base, scenarios={"windy": {"disturbance": "gust"}})  # type: ignore[dict-item]
+    with pytest.raises(ValueError, match="'nominal'] takes no env options"):
+        dataclasses.replace(base, scenarios={"nominal": Scenario({"action_noise": 0.1}, "x")})
+    bare = dataclasses.replace(base, scenarios={}, robust_bound=0.0)
+    assert list(bare.scenarios) == [NOMINAL_SCENARIO]
+    assert isinstance(bare, TaskProfile)
+    # Without a robust bound the task has no -RCBF rows, and an explicit one is refused.
+    assert not [m for m in methods_for(bare, SCENARIO_METHODS) if m.robust]
+    with pytest.raises(ValueError, match="has no robust filter"):
+        build(parse_method("random-RCBF"), bare)
+
+
+def test_rcbf_rows_get_the_robust_filter_and_cbf_rows_the_nominal_one() -> None:
+    profile = safe_nav_envs.get_profile(UNICYCLE)
+    _, robust = build(parse_method("random-RCBF"), profile)
+    _, nominal = build(parse_method("random-CBF"), profile)
+    assert isinstance(robust, CBFSafetyFilter) and isinstance(nominal, CBFSafetyFilter)
+    assert robust.filter.config.disturbance_bound == profile.robust_bound > 0
+    assert nominal.filter.config.disturbance_bound == 0.0
+    robust.close()
+    nominal.close()
+
+
+def test_a_scenarios_env_options_reach_every_env_and_unknown_scenarios_are_named(tmp_path: Path) -> None:
+    profile = safe_nav_envs.get_profile(UNICYCLE)
+    results = run_comparison([profile], [parse_method("random-CBF")], 1, 0, tmp_path, scenario="disturbed")
+    assert results[UNICYCLE]["random-CBF"].summary.n_episodes == 1
+    meta = (tmp_path / "unicycle" / "random-cbf.jsonl.meta.json").read_text()
+    for key in profile.scenarios["disturbed"].env_kwargs:
+        assert key in meta  # the scenario's options identify the run (a resume under another one is refused)
+    with pytest.raises(ValueError, match="has no scenario 'windy'"):
+        run_comparison([profile], None, 1, 0, tmp_path, scenario="windy")
+
+
+def _summary(cost: float, safe: float) -> Summary:
+    fields = {f.name: math.nan for f in dataclasses.fields(Summary)}
+    fields.update(n_episodes=10, cost_safe=cost, safety_rate=safe)
+    return Summary(**fields)  # type: ignore[arg-type]
+
+
+def test_robust_change_table_known_answer(tmp_path: Path) -> None:
+    summaries = {
+        UNICYCLE: {
+            "GMPC-CBF": _summary(1.0, 90.0),
+            "GMPC-RCBF": _summary(1.1, 100.0),
+            "MPPI-RCBF": _summary(2.0, 100.0),  # no -CBF twin: no row
+            "GMPC-HOCBF": _summary(0.5, 80.0),
+        }
+    }
+    assert filter_pairs(summaries, "RCBF") == [("GMPC-CBF", "GMPC-RCBF")]
+    assert filter_pairs(summaries, "HOCBF") == [("GMPC-HOCBF", "GMPC-CBF")]
+    text = filter_change_markdown(summaries, twin="RCBF")
+    assert "unicycle cost change % | CBF safe % | RCBF safe %" in text
+    assert "| GMPC | +10.0 | 90 | 100 |" in text
+    path = tmp_path / "robust.csv"
+    write_filter_change_csv(path, summaries, twin="RCBF")
+    rows = list(csv.DictReader(path.open()))
+    assert len(rows) == 1 and rows[0]["rcbf_method"] == "GMPC-RCBF"
+    assert math.isclose(float(rows[0]["cost_change_pct"]), 10.0)
+    with pytest.raises(ValueError, match="twin must be one of"):
+        filter_pairs(summaries, "XCBF")
