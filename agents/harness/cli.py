@@ -7,6 +7,7 @@ Sub-commands::
     safe-nav figures  [--results results] [--quick]
     safe-nav evaluate --env ID --agent NAME [--cbf | --hocbf] [--shielded] [--episodes N] [--seed S] [--out FILE]
     safe-nav sweep    --env ID --method NAME --param P --values V1,V2,... [--episodes N] [--seed S] [--out DIR]
+                      [--scenario NAME]
 
 Every long run shows a progress bar and streams per-episode records to JSON
 Lines as episodes finish, so an interrupted run resumes where it stopped when
@@ -288,21 +289,37 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from agents.harness.figures import save
+    from wrappers import SafetyFilterConfig
 
     episodes = _QUICK_EPISODES if args.quick else args.episodes
-    # A field of the method's agent config is an agent setting; anything else goes to the env constructor.
+    # A field of the method's agent config is an agent setting, of the filter config (a filtered
+    # method) a filter setting; anything else goes to the env constructor.
     config = config_class(args.method)
     where = "agent" if config is not None and args.param in {f.name for f in dataclasses.fields(config)} else "env"
+    filter_fields = {f.name for f in dataclasses.fields(SafetyFilterConfig)}
+    if where == "env" and args.method.filtered and args.param in filter_fields:
+        where = "filter"
+    if args.scenario not in args.env.scenarios:
+        known = ", ".join(args.env.scenarios)
+        print(f"error: {args.env.id} has no scenario {args.scenario!r}; known: {known}", file=sys.stderr)
+        return 2
+    scenario = args.env.scenarios[args.scenario].env_kwargs
+    base = args.out if args.scenario == NOMINAL_SCENARIO else args.out / "scenarios" / args.scenario
     rows: list[dict[str, Any]] = []
     for value in args.values:
         kwargs = {args.param: value}
         try:
-            env_kwargs, overrides = (kwargs, None) if where == "env" else (None, kwargs)
-            agent, env = build(args.method, args.env, env_kwargs=env_kwargs, agent_overrides=overrides)
+            agent, env = build(
+                args.method,
+                args.env,
+                env_kwargs={**scenario, **kwargs} if where == "env" else scenario,
+                agent_overrides=kwargs if where == "agent" else None,
+                filter_overrides=kwargs if where == "filter" else None,
+            )
         except (TypeError, ValueError) as exc:
             print(f"error: {args.param}={value}: {exc}", file=sys.stderr)
             return 2
-        path = args.out / args.env.short / args.method.slug / f"{args.param}={value:g}.jsonl"
+        path = base / args.env.short / args.method.slug / f"{args.param}={value:g}.jsonl"
         label = f"{args.method.name} {args.param}={value:g}"
         s = evaluate(agent, env, episodes, args.seed, jsonl_path=path, progress=_progress(label)).summary
         rows.append({"param": args.param, "value": value, **vars(s), "step_time": step_time(s)})
@@ -311,7 +328,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             f"cost(safe) {s.cost_safe:.3f}, goal {s.goal_rate:.0f} %"
         )
         env.close()
-    folder = args.out / args.env.short / args.method.slug
+    folder = base / args.env.short / args.method.slug
     folder.mkdir(parents=True, exist_ok=True)
     csv_path = folder / f"sweep_{args.param}.csv"
     with csv_path.open("w", newline="") as fh:
@@ -401,7 +418,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--env", type=_task, required=True, help="task id or short name")
     p.add_argument("--method", type=_method, required=True, help="e.g. GMPC-CBF")
     p.add_argument(
-        "--param", required=True, help="an env argument (barrier_alpha) or a planner config field (penalty_weight, ...)"
+        "--param",
+        required=True,
+        help="an env argument (barrier_alpha), a planner config field (penalty_weight, ...) or, for a filtered "
+        "method, a SafetyFilterConfig field (disturbance_bound)",
+    )
+    p.add_argument(
+        "--scenario",
+        default=NOMINAL_SCENARIO,
+        help="the env options of this scenario (TaskProfile.scenarios); records go to OUT/scenarios/NAME/",
     )
     p.add_argument("--values", type=_float_list, required=True, help="comma-separated values")
     p.add_argument("--episodes", type=_positive_int, default=50)

@@ -241,6 +241,7 @@ def build(
     env_kwargs: Mapping[str, Any] | None = None,
     agent_overrides: Mapping[str, Any] | None = None,
     compile: bool = False,
+    filter_overrides: Mapping[str, Any] | None = None,
 ) -> tuple[Agent, gym.Env]:
     """Make the env (filtered if the method says so) and the agent for ``method``.
 
@@ -261,20 +262,23 @@ def build(
             on top of the profile's ``method_overrides`` for this method.
         compile: Planners: ``torch.compile`` the solver (fast steps after a one-off
             compile, cached on disk by torch); ignored for the other agents.
+        filter_overrides: ``SafetyFilterConfig`` fields of a filtered method's filter to
+            replace (e.g. ``disturbance_bound`` of a ``-RCBF`` row, for a sweep).
 
     Returns:
         ``(agent, env)``; the env is made with ``terminate_on_collision=False``.
 
     Raises:
         ValueError: an unknown task, config field or nominal controller; overrides for a policy;
-            a ``-HOCBF`` method on a task whose profile has no ``hocbf_form``.
+            a ``-HOCBF`` method on a task whose profile has no ``hocbf_form``; filter overrides
+            for an unfiltered method or an unknown filter field.
     """
     from wrappers import CBFSafetyFilter
 
     profile = task if isinstance(task, TaskProfile) else get_profile(task)
     env: gym.Env = gym.make(profile.id, **_env_kwargs(method, profile, env_kwargs))
     if method.filtered:
-        env = CBFSafetyFilter(env, config=_filter_config(method, profile))
+        env = CBFSafetyFilter(env, config=_filter_config(method, profile, filter_overrides))
     try:
         return _agent(method, profile, env, agent_overrides, compile), env
     except ValueError:
@@ -289,6 +293,7 @@ def build_vector(
     env_kwargs: Mapping[str, Any] | None = None,
     agent_overrides: Mapping[str, Any] | None = None,
     compile: bool = False,
+    filter_overrides: Mapping[str, Any] | None = None,
 ) -> tuple[BatchPlanner, VectorEnv]:
     """:func:`build` on ``gym.make_vec(profile.id, num_envs)``: a batch planner and the vector env.
 
@@ -306,7 +311,7 @@ def build_vector(
     profile = task if isinstance(task, TaskProfile) else get_profile(task)
     env: VectorEnv = gym.make_vec(profile.id, num_envs=num_envs, **_env_kwargs(method, profile, env_kwargs))
     if method.filtered:
-        env = VectorCBFSafetyFilter(env, config=_filter_config(method, profile))
+        env = VectorCBFSafetyFilter(env, config=_filter_config(method, profile, filter_overrides))
     try:
         agent = _agent(method, profile, env, agent_overrides, compile)
     except ValueError:
@@ -328,13 +333,22 @@ def _env_kwargs(method: Method, profile: TaskProfile, env_kwargs: Mapping[str, A
     return {**kwargs, **dict(env_kwargs or {})}
 
 
-def _filter_config(method: Method, profile: TaskProfile) -> Any:
-    """The filter config of a filtered ``method``: ``None`` (the wrapper's default) or the robust one."""
-    if not method.robust:
-        return None
+def _filter_config(method: Method, profile: TaskProfile, overrides: Mapping[str, Any] | None = None) -> Any:
+    """The filter config of ``method``: the default one, the robust one (``-RCBF``), then ``overrides``.
+
+    Raises:
+        ValueError: overrides for an unfiltered method, or a field ``SafetyFilterConfig`` lacks.
+    """
     from wrappers import SafetyFilterConfig
 
-    return SafetyFilterConfig(disturbance_bound=profile.robust_bound)
+    if overrides and not method.filtered:
+        raise ValueError(f"method {method.name} has no filter to take {sorted(overrides)}")
+    fields = {"disturbance_bound": profile.robust_bound} if method.robust else {}
+    fields.update(overrides or {})
+    unknown = set(fields) - {f.name for f in dataclasses.fields(SafetyFilterConfig)}
+    if unknown:
+        raise ValueError(f"SafetyFilterConfig has no field(s) {sorted(unknown)}")
+    return SafetyFilterConfig(**fields)
 
 
 def _agent(
