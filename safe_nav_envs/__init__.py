@@ -59,6 +59,20 @@ register_task(
         # The -HOCBF rows: eq. 9.
         hocbf_form="paper",
         title="unicycle",
+        # DECISIONS.md#scenarios: gusts of 0.1 m/s (the nominal filter fails on 15 % of random-input
+        # episodes, the robust one on none), the speed 10 % faster than modelled, sensor and actuator noise.
+        scenarios={
+            "disturbed": Scenario(
+                {"disturbance": "gust", "disturbance_bound": 0.1},
+                "gusts of 0.1 m/s on the position rates, a random direction held 10 steps",
+            ),
+            "mismatch": Scenario({"model_mismatch": {"speed": 1.1}}, "the true speed 10 % above the model's"),
+            "noisy": Scenario(
+                {"observation_noise": (0.01, 0.01, 0.02), "action_noise": 0.05},
+                "state noise 1 cm / 0.02 rad, input noise 5 % of the half-range (std)",
+            ),
+        },
+        robust_bound=0.1,
     )
 )
 register_task(
@@ -76,5 +90,22 @@ register_task(
         # DECISIONS.md#quadrotor-barrier-form chose (safer than eq. 10 under the filter).
         hocbf_form="exact",
         title="quadrotor",
+        # DECISIONS.md#scenarios: wind gusts of 0.25 m/s^2, a heavier vehicle with less inertia than
+        # modelled (+-20 %), sensor and actuator noise.
+        scenarios={
+            "disturbed": Scenario(
+                {"disturbance": "gust", "disturbance_bound": 0.25},
+                "wind gusts of 0.25 m/s^2 on the translational accelerations, a random direction held 10 steps",
+            ),
+            "mismatch": Scenario(
+                {"model_mismatch": {"mass": 1.2, "inertia": 0.8}},
+                "the true mass 20 % above, the inertia 20 % below the model's",
+            ),
+            "noisy": Scenario(
+                {"observation_noise": (0.01, 0.01, 0.02, 0.05, 0.05, 0.1), "action_noise": 0.05},
+                "state noise 1 cm / 0.02 rad / 5 cm/s / 0.1 rad/s, input noise 5 % of the half-range (std)",
+            ),
+        },
+        robust_bound=0.25,
     )
 )

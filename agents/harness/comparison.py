@@ -189,10 +189,15 @@ DEFAULT_METHODS: tuple[str, ...] = (
 
 
 #: The default rows of ``safe-nav compare --scenario NAME``: the unfiltered planners, then every
-#: filtered method with the default filter (``-CBF``) and the robust one (``-RCBF``) side by side.
+#: filtered method with the default filter (``-CBF``) and the robust one (``-RCBF``) side by side,
+#: the uniformly random and adversarial nominal controllers first (the filter's stress tests).
 SCENARIO_METHODS: tuple[str, ...] = (
     "GMPC",
     "MPPI",
+    "random-CBF",
+    "random-RCBF",
+    "adversarial-CBF",
+    "adversarial-RCBF",
     "MPPI-CBF",
     "MPPI-RCBF",
     "GMPC-CBF",
@@ -343,7 +348,7 @@ def _filter_config(method: Method, profile: TaskProfile, overrides: Mapping[str,
 
     if overrides and not method.filtered:
         raise ValueError(f"method {method.name} has no filter to take {sorted(overrides)}")
-    fields = {"disturbance_bound": profile.robust_bound} if method.robust else {}
+    fields: dict[str, Any] = {"disturbance_bound": profile.robust_bound} if method.robust else {}
     fields.update(overrides or {})
     unknown = set(fields) - {f.name for f in dataclasses.fields(SafetyFilterConfig)}
     if unknown:

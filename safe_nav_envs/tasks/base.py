@@ -23,6 +23,7 @@ from torch import Tensor
 
 from wrappers.cbf.backup import BackupConditions, BackupSet, trajectory_lowest
 from wrappers.cbf.barrier import Barrier, psi_sequence
+from wrappers.cbf.robust import Disturbance
 
 __all__ = ["NominalInput", "TaskModel", "check_finite_vector"]
 
@@ -98,6 +99,11 @@ class TaskModel(ABC):
     barrier_form: str | None = None
     #: The filter's compiled backup check, built by :meth:`filter_certifies` on first use.
     _certifier: BackupConditions | None = None
+    #: The disturbance bound the start distribution is certified against (:meth:`start_certified`);
+    #: ``0``: the nominal certificate. An env with a ``disturbance`` sets it to its ``disturbance_bound``.
+    start_disturbance_bound: float = 0.0
+    #: ``(bound, robust check)`` of :meth:`start_certified`, built on first use per bound.
+    _robust_certifier: tuple[float, BackupConditions] | None = None
     #: Indices of the state coordinates that form the position (the goal has this many entries).
     position_indices: tuple[int, ...] = (0, 1)
     #: The state coordinates whose rates an additive disturbance ``d`` acts on (where a force enters):
@@ -346,6 +352,32 @@ class TaskModel(ABC):
         x = torch.as_tensor(x, dtype=torch.float64)
         with torch.no_grad():
             return self.backup_margin(x) >= 0.0
+
+    def start_certified(self, x: Tensor) -> Tensor:
+        """The certificate the start distribution is cut to, for ``x (..., nx)``: bool ``(...)``.
+
+        :meth:`certified`, and, when :attr:`start_disturbance_bound` is positive (an env with a
+        disturbance sets it to its ``disturbance_bound``), also certified *robustly* at that
+        bound: the backup trajectory stays safe and ends in the backup set with every value
+        lowered by its worst-case drift under ``||d|| <= bound`` along :meth:`disturbance_matrix`
+        (the robust filter's own certificate, ``BackupConditions.with_disturbance(...).certified``,
+        generated C, built once per bound). From a state certified only nominally, no filter can
+        be sure to stay safe under such a disturbance, as no filter can from an uncertified
+        state without one (DECISIONS.md#robust-starts).
+        """
+        ok = self.certified(x)
+        bound = self.start_disturbance_bound
+        if bound <= 0 or not self.disturbance_dims:
+            return ok
+        if self._robust_certifier is None or self._robust_certifier[0] != bound:
+            low, high = self.u_low.numpy(), self.u_high.numpy()
+            nominal = BackupConditions(self.f, self.g, self.make_backup_set(), self.nx, self.nu, low, high)
+            disturbance = Disturbance(bound, self.disturbance_matrix().numpy())
+            self._robust_certifier = (bound, nominal.with_disturbance(disturbance))
+        x = torch.as_tensor(x, dtype=torch.float64)
+        flat = x.detach().reshape(-1, self.nx).numpy()
+        robust = torch.as_tensor(self._robust_certifier[1].certified(flat)).reshape(x.shape[:-1])
+        return ok & robust
 
     def filter_certifies(self, x: Tensor) -> Tensor:
         """Whether the filter of the selected ``barrier_form`` holds from ``x (..., nx)``: bool ``(...)``.

@@ -379,6 +379,6 @@ class QuadrotorRoomTask(TaskModel):
         return np.array([px, pz, theta, speed * math.cos(direction), speed * math.sin(direction), omega])
 
     def initial_accepted(self, x: Tensor) -> Tensor:
-        """The cut of the start distribution: in the barrier safe set of ``START_ALPHA``, and :meth:`certified`."""
+        """The cut of the start distribution: the barrier safe set of ``START_ALPHA``, and :meth:`start_certified`."""
         barriers = self._barriers(START_ALPHA)
-        return self.accepted_by_all(x, (lambda s: self.in_barrier_safe_set(s, barriers), self.certified))
+        return self.accepted_by_all(x, (lambda s: self.in_barrier_safe_set(s, barriers), self.start_certified))

@@ -255,6 +255,6 @@ class UnicycleTask(TaskModel):
         return np.array([pos[0], pos[1], heading])
 
     def initial_accepted(self, x: Tensor) -> Tensor:
-        """The cut of the start distribution: in the eq. 9 safe set of ``START_ALPHA``, and :meth:`certified`."""
+        """The cut of the start distribution: in the eq. 9 safe set of ``START_ALPHA``, and :meth:`start_certified`."""
         barriers = self._barriers(START_ALPHA)
-        return self.accepted_by_all(x, (lambda s: self.in_barrier_safe_set(s, barriers), self.certified))
+        return self.accepted_by_all(x, (lambda s: self.in_barrier_safe_set(s, barriers), self.start_certified))
