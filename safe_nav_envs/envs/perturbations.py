@@ -28,7 +28,9 @@ constructor options, all off by default:
   ``info["true_state"]``.
 
 Randomness: the draws never come from the env's ``np_random``, so the starts are those of
-the unperturbed env (paired comparisons across scenarios see the same starts). At every
+the unperturbed env (paired comparisons across scenarios see the same starts), except that
+with a disturbance the start distribution keeps only the starts certified robustly at its
+bound (``TaskModel.start_certified``; a start both keep is the same start). At every
 reset, :meth:`NoiseStreams.restart` spawns a child generator of ``np_random``
 (``Generator.spawn``: from its seed sequence, without advancing its stream) and draws the
 episode's noise from it in blocks that always hold every source, so the sequence of one

@@ -62,8 +62,12 @@ class QuadrotorRoomEnv(SafeNavEnv):
     a wall within 2 s or does not come to rest clear of them): the barrier safe
     set alone admits starts no controller can save under the input bounds, and
     the default filter holds from certified states
-    (DECISIONS.md#quadrotor-start-distribution). ``reset(options=...)``
-    accepts ``initial_state`` and ``goal`` (validated).
+    (DECISIONS.md#quadrotor-start-distribution). With a ``disturbance``, draws
+    not certified robustly at ``disturbance_bound`` (``task.start_certified``: the
+    brake-and-hover stays clear of the walls under the worst disturbance, to first
+    order) are redrawn too, so that safety is possible from every start
+    (DECISIONS.md#robust-starts); the other options leave the starts alone.
+    ``reset(options=...)`` accepts ``initial_state`` and ``goal`` (validated).
 
     ## Episode End
     Terminated on touching a wall, the floor or the ceiling (``l(x) <= 0``) if

@@ -57,7 +57,11 @@ class UnicycleEnv(SafeNavEnv):
     it (``task.certified``: the full left turn's circle would come within 1 cm of
     the obstacle), so that the default filter holds from every start
     (DECISIONS.md#unicycle-start-distribution). Many starts
-    need a hard turn at once: a planner that hesitates hits the obstacle.
+    need a hard turn at once: a planner that hesitates hits the obstacle. With a
+    ``disturbance``, a draw is also redrawn unless it is certified robustly at
+    ``disturbance_bound`` (``task.start_certified``: the turn's circle clears the
+    obstacle even drifted by the worst disturbance), so that safety is possible from
+    every start (DECISIONS.md#robust-starts); the other options leave the starts alone.
     ``reset(options={"initial_state": ..., "goal": ...})`` overrides the start
     and the goal (validated; unknown keys raise ``ValueError``).
 

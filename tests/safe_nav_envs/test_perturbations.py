@@ -77,7 +77,7 @@ def test_off_is_bitwise_unchanged(env_id: str) -> None:
     np.testing.assert_array_equal(x_next, expected.numpy())
 
 
-@pytest.mark.parametrize("name", ["uniform", "gust", "mismatch", "action_noise", "observation_noise", "all"])
+@pytest.mark.parametrize("name", ["mismatch", "action_noise", "observation_noise"])
 def test_starts_and_np_random_unchanged_with_options_on(env_id: str, perturbations: dict, name: str) -> None:
     off, on = _make(env_id), _make(env_id, **perturbations[name])
     assert on.perturbations.active
@@ -89,6 +89,24 @@ def test_starts_and_np_random_unchanged_with_options_on(env_id: str, perturbatio
         for _ in range(3):  # steps draw nothing from np_random
             on.step(on.action_space.sample())
         assert on.np_random.bit_generator.state == off.np_random.bit_generator.state
+
+
+@pytest.mark.parametrize("name", ["uniform", "gust", "all"])
+def test_a_disturbance_cuts_the_starts_to_its_robust_certificate(env_id: str, perturbations: dict, name: str) -> None:
+    """With a disturbance the starts are those the robust filter certifies at the env's bound (and only those)."""
+    off, on = _make(env_id), _make(env_id, **perturbations[name])
+    bound = on.perturbations.disturbance_bound
+    assert on.task.start_disturbance_bound == bound > 0 and off.task.start_disturbance_bound == 0.0
+    starts_on = np.stack([on.reset(seed=s)[1]["true_state"] for s in range(12)])
+    starts_off = np.stack([off.reset(seed=s)[1]["state"] for s in range(12)])
+    x_on, x_off = torch.as_tensor(starts_on), torch.as_tensor(starts_off)
+    assert bool(on.task.start_certified(x_on).all()) and bool(on.task.certified(x_on).all())
+    # Nominally certified starts the disturbance could push out of safety are redrawn; the rest are kept.
+    robust_off = on.task.start_certified(x_off).numpy()
+    assert not robust_off.all()
+    np.testing.assert_array_equal(starts_on[robust_off], starts_off[robust_off])
+    again = np.stack([_make(env_id, **perturbations[name]).reset(seed=s)[1]["true_state"] for s in range(12)])
+    np.testing.assert_array_equal(again, starts_on)  # same seed, same start
 
 
 # --- randomness -----------------------------------------------------------------------------------------------

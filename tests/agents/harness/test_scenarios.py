@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -122,3 +124,32 @@ def test_robust_change_table_known_answer(tmp_path: Path) -> None:
     assert math.isclose(float(rows[0]["cost_change_pct"]), 10.0)
     with pytest.raises(ValueError, match="twin must be one of"):
         filter_pairs(summaries, "XCBF")
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "agents", *args], cwd=cwd, capture_output=True, text=True, timeout=600, check=False
+    )
+
+
+def test_compare_and_sweep_under_scenarios_from_the_command_line(tmp_path: Path) -> None:
+    methods = ("--methods", "random-CBF", "random-RCBF", "--envs", "unicycle")
+    done = _cli("compare", "--scenario", "disturbed", "noisy", "--quick", "--out", "out", *methods, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    for name in ("disturbed", "noisy"):
+        table = (tmp_path / "out" / "scenarios" / name / "table.md").read_text()
+        assert f"Scenario {name!r}" in table and "| random-RCBF |" in table
+        assert (tmp_path / "out" / "scenarios" / name / "robust_change.csv").exists()
+    assert not (tmp_path / "out" / "table.md").exists()  # Table I's run is not touched
+    bad = _cli("compare", "--scenario", "windy", "--quick", "--out", "out", *methods, cwd=tmp_path)
+    assert bad.returncode == 2 and "scenario 'windy' is not defined" in bad.stderr and "disturbed" in bad.stderr
+    sweep = _cli(
+        "sweep", "--env", "unicycle", "--method", "random-RCBF", "--param", "disturbance_bound",
+        "--values", "0,0.1", "--scenario", "mismatch", "--quick", "--out", "sw", cwd=tmp_path,
+    )  # fmt: skip
+    assert sweep.returncode == 0, sweep.stderr
+    folder = tmp_path / "sw/scenarios/mismatch/unicycle/random-rcbf"
+    rows = list(csv.DictReader((folder / "sweep_disturbance_bound.csv").open()))
+    assert [float(r["value"]) for r in rows] == [0.0, 0.1]
+    meta = (folder / "disturbance_bound=0.1.jsonl.meta.json").read_text()
+    assert "disturbance_bound=0.1" in meta and "model_mismatch" in meta  # the filter's bound and the scenario
