@@ -43,17 +43,13 @@ from agents.harness.comparison import (
     Method,
     build,
     config_class,
-    filter_change_markdown,
     method_names,
     parse_method,
     run_comparison,
-    step_time,
-    table_markdown,
-    write_csv,
-    write_filter_change_csv,
 )
 from agents.harness.episodes import Summary, evaluate, run_episode, summarize
 from agents.harness.records import EpisodeRecord, RecordsMismatchError, load_records
+from agents.harness.tables import filter_change_markdown, step_time, table_markdown, write_csv, write_filter_change_csv
 from safe_nav_envs import NOMINAL_SCENARIO, TaskProfile, get_profile, profiles
 
 __all__ = ["main"]

@@ -13,7 +13,7 @@ shipped RL policies with and without each filter, and the tasks' nominal
 stress-test controllers (``random``, ``adversarial``, ...). The tasks are the
 registered profiles (:func:`safe_nav_envs.profiles`); per-task settings of a
 method come from the profile's ``method_overrides`` (a ``-HOCBF`` method takes
-its ``-CBF`` twin's). :func:`filter_change_markdown` sets each ``-CBF`` row
+its ``-CBF`` twin's). :func:`agents.harness.tables.filter_change_markdown` sets each ``-CBF`` row
 against its ``-HOCBF`` twin. Every method of a task is evaluated by
 :func:`agents.harness.episodes.evaluate` on the same episode starts, in an env made
 with ``terminate_on_collision=False`` so that unsafe episodes run to the end
@@ -23,9 +23,7 @@ episodes).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,27 +33,21 @@ import gymnasium as gym
 from gymnasium.vector import VectorEnv
 
 from agents.base import Agent
-from agents.harness.episodes import BatchPlanner, EvaluationResult, Summary, evaluate
+from agents.harness.episodes import BatchPlanner, EvaluationResult, evaluate
 from safe_nav_envs import NOMINAL_SCENARIO, TaskModel, TaskProfile, get_profile, profiles
 
 __all__ = [
     "DEFAULT_METHODS",
     "POLICY_AGENTS",
     "SCENARIO_METHODS",
-    "TWINS",
     "Method",
     "build",
     "build_vector",
     "config_class",
-    "filter_change_markdown",
-    "filter_pairs",
     "method_names",
     "methods_for",
     "parse_method",
     "run_comparison",
-    "table_markdown",
-    "write_csv",
-    "write_filter_change_csv",
 ]
 
 
@@ -483,173 +475,3 @@ def run_comparison(
             )
             env.close()
     return results
-
-
-def _fmt(value: float, digits: int) -> str:
-    return "n/a" if math.isnan(value) else f"{value:.{digits}f}"
-
-
-def step_time(summary: Summary) -> float:
-    """Median agent time plus median filter time per step, in s (the table's time column)."""
-    filt = 0.0 if math.isnan(summary.filter_time_median) else summary.filter_time_median
-    return summary.step_time_median + filt
-
-
-def table_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
-    """Table I's layout: one row per method, cost / safety % / time per step for each task side by side.
-
-    ``cost`` is the mean over safe episodes (the paper's reading), ``time`` the
-    median agent plus filter time per step.
-    """
-    env_ids = list(summaries)
-    methods: list[str] = []
-    for env_id in env_ids:
-        methods += [m for m in summaries[env_id] if m not in methods]
-    columns = (f"{get_profile(e).short} cost | safe % | goal % | time/step ms" for e in env_ids)
-    head = "| method | " + " | ".join(columns) + " |"
-    rule = "|---|" + "---|---|---|---|" * len(env_ids)
-    rows = [head, rule]
-    for m in methods:
-        cells = []
-        for e in env_ids:
-            s = summaries[e].get(m)
-            if s is None:
-                cells += ["", "", "", ""]
-            else:
-                cells += [
-                    _fmt(s.cost_safe, 3),
-                    _fmt(s.safety_rate, 0),
-                    _fmt(s.goal_rate, 0),
-                    _fmt(1e3 * step_time(s), 2),
-                ]
-        rows.append(f"| {m} | " + " | ".join(cells) + " |")
-    return "\n".join(rows) + "\n"
-
-
-#: The filter comparisons of :func:`filter_change_markdown`, by the twin suffix: ``"HOCBF"`` sets the
-#: default filter (``-CBF``) against the paper's barriers (``-HOCBF``), ``"RCBF"`` the robust filter
-#: (``-RCBF``) against the default one (``-CBF``: the price of robustness).
-TWINS = ("HOCBF", "RCBF")
-
-
-def filter_pairs(summaries: Mapping[str, Mapping[str, Summary]], twin: str = "HOCBF") -> list[tuple[str, str]]:
-    """The ``(base name, variant name)`` twins of which some task in ``summaries`` has both, in first-seen order.
-
-    ``twin="HOCBF"``: ``(X-HOCBF, X-CBF)``; ``twin="RCBF"``: ``(X-CBF, X-RCBF)`` (:data:`TWINS`).
-    Names :func:`parse_method` does not read are skipped.
-
-    Raises:
-        ValueError: ``twin`` not in :data:`TWINS`.
-    """
-    if twin not in TWINS:
-        raise ValueError(f"twin must be one of {TWINS}, got {twin!r}")
-    pairs: dict[tuple[str, str], None] = {}
-    for by_method in summaries.values():
-        for name in by_method:
-            try:
-                method = parse_method(name)
-            except ValueError:
-                continue
-            if not (method.overrides_name in by_method and method.name != method.overrides_name):
-                continue
-            if twin == "HOCBF" and method.paper_barriers:
-                pairs[(method.name, method.overrides_name)] = None
-            elif twin == "RCBF" and method.robust:
-                pairs[(method.overrides_name, method.name)] = None
-    return list(pairs)
-
-
-def _cost_change(variant: Summary, base: Summary) -> float:
-    """The variant's cost over safe episodes against its base twin's, in % of the latter (NaN if undefined)."""
-    if math.isnan(variant.cost_safe) or math.isnan(base.cost_safe) or base.cost_safe == 0:
-        return math.nan
-    return 100.0 * (variant.cost_safe - base.cost_safe) / base.cost_safe
-
-
-def _suffix(name: str) -> str:
-    """The filter suffix of a method name without its dash (``"CBF"``, ``"HOCBF"``, ``"RCBF"``)."""
-    return name.rsplit("-", 1)[-1]
-
-
-def filter_change_markdown(summaries: Mapping[str, Mapping[str, Summary]], twin: str = "HOCBF") -> str:
-    """One filter against another: one row per filtered method, each task side by side.
-
-    ``twin="HOCBF"``: the default filter against the paper's barriers; ``twin="RCBF"``: the
-    robust filter against the default one. Per task: the cost change of the variant (``-CBF``,
-    resp. ``-RCBF``) against its base twin (``-HOCBF``, resp. ``-CBF``), in % of the base cost
-    (both the mean over safe episodes; negative: the variant is cheaper), and both safety
-    rates. Rows (:func:`filter_pairs`) are named by the method without its filter suffix;
-    cells of a task lacking either twin are empty. An empty string if no task has a pair.
-    """
-    pairs = filter_pairs(summaries, twin)
-    if not pairs:
-        return ""
-    env_ids = list(summaries)
-    base_s, variant_s = _suffix(pairs[0][0]), _suffix(pairs[0][1])
-    columns = (f"{get_profile(e).short} cost change % | {base_s} safe % | {variant_s} safe %" for e in env_ids)
-    rows = ["| filtered method | " + " | ".join(columns) + " |", "|---|" + "---|---|---|" * len(env_ids)]
-    for base_name, variant_name in pairs:
-        cells = []
-        for e in env_ids:
-            base, variant = summaries[e].get(base_name), summaries[e].get(variant_name)
-            if base is None or variant is None:
-                cells += ["", "", ""]
-            else:
-                change = _cost_change(variant, base)
-                cells += [
-                    "n/a" if math.isnan(change) else f"{change:+.1f}",
-                    _fmt(base.safety_rate, 0),
-                    _fmt(variant.safety_rate, 0),
-                ]
-        rows.append(f"| {variant_name[: -len(variant_s) - 1]} | " + " | ".join(cells) + " |")
-    return "\n".join(rows) + "\n"
-
-
-def write_filter_change_csv(path: Path, summaries: Mapping[str, Mapping[str, Summary]], twin: str = "HOCBF") -> None:
-    """One row per (task, twin pair) of :func:`filter_change_markdown`, unrounded (a header only if none)."""
-    pairs = filter_pairs(summaries, twin)
-    base_s, variant_s = ("hocbf", "cbf") if twin == "HOCBF" else ("cbf", "rcbf")
-    with path.open("w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(
-            [
-                "task",
-                "method",
-                f"{base_s}_method",
-                f"{variant_s}_method",
-                f"cost_safe_{base_s}",
-                f"cost_safe_{variant_s}",
-                "cost_change_pct",
-                f"safety_rate_{base_s}",
-                f"safety_rate_{variant_s}",
-            ]
-        )
-        for env_id, by_method in summaries.items():
-            for base_name, variant_name in pairs:
-                base, variant = by_method.get(base_name), by_method.get(variant_name)
-                if base is None or variant is None:
-                    continue
-                writer.writerow(
-                    [
-                        get_profile(env_id).short,
-                        variant_name[: -len(variant_s) - 1],
-                        base_name,
-                        variant_name,
-                        base.cost_safe,
-                        variant.cost_safe,
-                        _cost_change(variant, base),
-                        base.safety_rate,
-                        variant.safety_rate,
-                    ]
-                )
-
-
-def write_csv(path: Path, summaries: Mapping[str, Mapping[str, Summary]]) -> None:
-    """One row per (task, method) with every :class:`Summary` field."""
-    fields = [f.name for f in dataclasses.fields(Summary)]
-    with path.open("w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["task", "method", *fields, "step_time"])
-        for env_id, by_method in summaries.items():
-            for name, s in by_method.items():
-                writer.writerow([get_profile(env_id).short, name, *(getattr(s, f) for f in fields), step_time(s)])

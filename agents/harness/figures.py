@@ -40,9 +40,10 @@ from matplotlib.patches import Patch
 from matplotlib.ticker import MaxNLocator
 from matplotlib.transforms import offset_copy
 
-from agents.harness.comparison import method_names, parse_method, step_time
+from agents.harness.comparison import method_names, parse_method
 from agents.harness.episodes import Summary
 from agents.harness.records import EpisodeRecord
+from agents.harness.tables import step_time
 
 __all__ = [
     "PANEL_TITLES",
@@ -114,7 +115,7 @@ def method_style(name: str) -> MethodStyle:
     of the name (deterministic across runs, unlike ``hash``), marker ``"X"``
     and a dotted line, so it never borrows a known method's look. A ``-HOCBF``
     name looks like its ``-CBF`` twin with a hollow marker and another line
-    style (see the module docstring).
+    style (see the module docstring); a ``-RCBF`` name too, dotted.
     """
     try:
         method = parse_method(name)
@@ -122,19 +123,20 @@ def method_style(name: str) -> MethodStyle:
         method = None
     key = (method.agent, method.filtered, method.shielded) if method is not None else None
     paper = method is not None and method.paper_barriers
+    robust = method is not None and method.robust
     if method is not None and method.agent in _NOMINAL_COLORS:
         # The stress-test controllers: their own dark/light pair, a plus marker, dash-dot unfiltered.
         light, dark = _NOMINAL_COLORS[method.agent]
-        if paper:
-            return MethodStyle(dark, "P", "--", filled=False)
+        if paper or robust:
+            return MethodStyle(dark, "P", "--" if paper else ":", filled=False)
         return MethodStyle(dark if method.filtered else light, "P", "-" if method.filtered else "-.")
     if method is None or key not in _COLORS:
         level = 0.25 + 0.4 * (zlib.crc32(name.encode()) % 1000) / 1000
         grey = "#" + f"{round(255 * level):02x}" * 3
         return MethodStyle(grey, "X", ":")
     marker = _MARKERS.get(method.agent, "o")
-    if paper:
-        return MethodStyle(_COLORS[key], marker, "-.", filled=False)
+    if paper or robust:
+        return MethodStyle(_COLORS[key], marker, "-." if paper else ":", filled=False)
     return MethodStyle(_COLORS[key], marker, "-" if method.filtered else "--")
 
 

@@ -14,15 +14,13 @@ from agents.harness.comparison import (
     DEFAULT_METHODS,
     Method,
     build,
-    filter_change_markdown,
-    filter_pairs,
     method_names,
     methods_for,
     parse_method,
     run_comparison,
-    write_filter_change_csv,
 )
 from agents.harness.episodes import Summary
+from agents.harness.tables import filter_change_markdown, filter_pairs, write_filter_change_csv
 from wrappers import CBFSafetyFilter
 
 UNICYCLE = "SafeNav/Unicycle-v0"

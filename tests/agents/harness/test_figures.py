@@ -79,14 +79,20 @@ def _lines_by_label(fig: Figure) -> dict[str, tuple[int, str]]:
 
 
 def test_every_known_method_gets_its_own_clearly_distinct_colour() -> None:
-    # The -HOCBF rows share their -CBF twin's colour (next test); every other method has its own.
-    names = [n for n in method_names() if n.split("-")[0] in ("GMPC", "MPPI", "SAC", "PPO") and "HOCBF" not in n]
+    # The -HOCBF and -RCBF rows share their -CBF twin's colour (next test); every other method has its own.
+    names = [
+        n
+        for n in method_names()
+        if n.split("-")[0] in ("GMPC", "MPPI", "SAC", "PPO") and not n.endswith(("-HOCBF", "-RCBF"))
+    ]
     labs = {n: _lab(method_color(n)) for n in names}
     closest = min(float(np.linalg.norm(labs[a] - labs[b])) for a, b in itertools.combinations(names, 2))
     assert closest >= 30.0  # delta E 30: different at a glance, not just side by side
     assert {n for n in DEFAULT_METHODS if "HOCBF" not in n} <= set(names)
     # Case-insensitive, like parse_method; planners/policies split; filtered solid, unfiltered dashed.
     assert method_color("gmpc-cbf") == method_color("GMPC-CBF")
+    robust, nominal = method_style("GMPC-RCBF"), method_style("GMPC-CBF")
+    assert robust.color == nominal.color and robust.linestyle != nominal.linestyle and not robust.filled
     assert method_style("SAC").linestyle == "--" and method_style("SAC-shielded-CBF").linestyle == "-"
     assert method_style("GMPC").marker == method_style("GMPC-CBF").marker != method_style("MPPI").marker
     assert {method_panel(n) for n in PLANNERS} == {"planners"}
@@ -115,7 +121,7 @@ def test_unknown_methods_get_a_deterministic_grey_no_known_method_uses() -> None
     assert style.color not in {method_color(n) for n in method_names()}
     nominal = method_style("random-CBF")
     assert nominal.marker == "P" and method_panel("random-CBF") == "other"
-    plain = [n for n in method_names() if not n.endswith("-HOCBF")]
+    plain = [n for n in method_names() if not n.endswith(("-HOCBF", "-RCBF"))]
     assert len({method_color(n) for n in plain}) == len(plain)
     assert len(set(map(method_style, method_names()))) == len(method_names())
     assert method_panel("LQR-CBF") == "other"

@@ -13,18 +13,9 @@ import gymnasium as gym
 import pytest
 
 import safe_nav_envs
-from agents.harness.comparison import (
-    SCENARIO_METHODS,
-    build,
-    filter_change_markdown,
-    filter_pairs,
-    method_names,
-    methods_for,
-    parse_method,
-    run_comparison,
-    write_filter_change_csv,
-)
+from agents.harness.comparison import SCENARIO_METHODS, build, method_names, methods_for, parse_method, run_comparison
 from agents.harness.episodes import Summary
+from agents.harness.tables import filter_change_markdown, filter_pairs, write_filter_change_csv
 from safe_nav_envs import NOMINAL_SCENARIO, Scenario, TaskProfile
 from wrappers import CBFSafetyFilter
 
