@@ -8,20 +8,23 @@ profile sits here, next to its registration: a new task is its task module, its 
 module and one :func:`register_task` call.
 """
 
-from safe_nav_envs.envs import QuadrotorRoomEnv, SafeNavEnv, SafeNavVectorEnv, UnicycleEnv
+from safe_nav_envs.envs import MultiRobotEnv, QuadrotorRoomEnv, SafeNavEnv, SafeNavVectorEnv, UnicycleEnv
 from safe_nav_envs.profiles import (
     NOMINAL_SCENARIO,
     Scenario,
     TaskProfile,
+    comparison_profiles,
     get_profile,
     profile_for,
     profiles,
     register_task,
 )
-from safe_nav_envs.tasks import QuadrotorRoomTask, TaskModel, UnicycleTask
+from safe_nav_envs.tasks import MultiRobotTask, QuadrotorRoomTask, TaskModel, UnicycleTask
 
 __all__ = [
     "NOMINAL_SCENARIO",
+    "MultiRobotEnv",
+    "MultiRobotTask",
     "QuadrotorRoomEnv",
     "QuadrotorRoomTask",
     "SafeNavEnv",
@@ -31,6 +34,7 @@ __all__ = [
     "TaskProfile",
     "UnicycleEnv",
     "UnicycleTask",
+    "comparison_profiles",
     "get_profile",
     "profile_for",
     "profiles",
@@ -107,5 +111,30 @@ register_task(
             ),
         },
         robust_bound=0.25,
+    )
+)
+register_task(
+    TaskProfile(
+        id="SafeNav/MultiRobot-v0",
+        short="multirobot",
+        entry_point="safe_nav_envs.envs.multirobot:MultiRobotEnv",
+        task_class=MultiRobotTask,
+        max_episode_steps=100,
+        goal_radius=0.1,
+        penalty_weight=10.0,
+        penalty_margin=0.05,
+        # The -HOCBF rows: one relative-degree-2 barrier per pair and per wall.
+        hocbf_form="pairwise",
+        title="multi-robot swap",
+        # Gusts on every robot's acceleration (DECISIONS.md#scenarios).
+        scenarios={
+            "disturbed": Scenario(
+                {"disturbance": "gust", "disturbance_bound": 0.1},
+                "gusts of 0.1 m/s^2 on every robot's acceleration, a random direction held 10 steps",
+            ),
+        },
+        robust_bound=0.1,
+        # Not a Table I task: its experiment is the scaling study over n_robots.
+        comparison=False,
     )
 )

@@ -26,7 +26,16 @@ from gymnasium.envs.registration import register, registry
 from safe_nav_envs.envs.vector import SafeNavVectorEnv
 from safe_nav_envs.tasks.base import TaskModel
 
-__all__ = ["NOMINAL_SCENARIO", "Scenario", "TaskProfile", "get_profile", "profile_for", "profiles", "register_task"]
+__all__ = [
+    "NOMINAL_SCENARIO",
+    "Scenario",
+    "TaskProfile",
+    "comparison_profiles",
+    "get_profile",
+    "profile_for",
+    "profiles",
+    "register_task",
+]
 
 #: The scenario every task has: the env as registered, no perturbation (the paper's setting).
 NOMINAL_SCENARIO = "nominal"
@@ -92,6 +101,10 @@ class TaskProfile:
             in the units of the disturbed state rates, ``TaskModel.disturbance_dims``) of the
             comparison's robust filter (the ``-RCBF`` rows): the ``disturbed`` scenario's
             documented bound (DECISIONS.md#robust-filter).
+        comparison: Whether the comparison runs the task by default (:func:`comparison_profiles`:
+            ``safe-nav compare`` and ``figures`` without ``--envs``, Table I): the paper's two
+            tasks. The multi-robot task (``False``) has its own study, the scaling study;
+            ``--envs`` still runs it anywhere.
     """
 
     id: str
@@ -107,6 +120,7 @@ class TaskProfile:
     title: str = ""
     scenarios: Mapping[str, Scenario] = field(default_factory=dict)
     robust_bound: float = 0.0
+    comparison: bool = True
 
     def __post_init__(self) -> None:
         if not self.short or not all(c.islower() or c.isdigit() or c == "_" for c in self.short):
@@ -181,6 +195,11 @@ def register_task(profile: TaskProfile) -> TaskProfile:
 def profiles() -> tuple[TaskProfile, ...]:
     """Every registered profile, in registration order."""
     return tuple(_PROFILES.values())
+
+
+def comparison_profiles() -> tuple[TaskProfile, ...]:
+    """The profiles the comparison runs by default (``TaskProfile.comparison``), in registration order."""
+    return tuple(p for p in _PROFILES.values() if p.comparison)
 
 
 def get_profile(name: str) -> TaskProfile:

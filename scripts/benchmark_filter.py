@@ -133,7 +133,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     cases: list[tuple[str, dict[str, Any], SafetyFilterConfig]] = []
-    for profile in safe_nav_envs.profiles():
+    for profile in safe_nav_envs.comparison_profiles():
         forms: tuple[str | None, ...] = profile.task_class.barrier_forms or (None,)
         for form in forms:
             kwargs = {} if form is None else {"barrier_form": form}
@@ -157,7 +157,7 @@ def main() -> None:
                 f"p95 {r['p95_ms']:.3f} ms  ({args.episodes} episodes)"
             )
     print("Unfiltered reference (same starts and controllers):")
-    for profile in safe_nav_envs.profiles():
+    for profile in safe_nav_envs.comparison_profiles():
         for controller in _controllers(profile.id):
             r = rollouts(profile.id, controller, args.episodes, None, {})
             print(f"  {profile.id} {controller:16s}: safe {r['safe_pct']:6.2f} %")

@@ -165,7 +165,10 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     parser.add_argument("--episodes", type=int, default=None, help="timed episodes per planner and task")
     parser.add_argument("--batch", type=int, default=None, help="episodes in the batched throughput run (default 100)")
     shorts = [p.short for p in safe_nav_envs.profiles()]
-    parser.add_argument("--tasks", nargs="+", choices=shorts, default=shorts, help="short task names (default: all)")
+    default = [p.short for p in safe_nav_envs.comparison_profiles()]
+    parser.add_argument(
+        "--tasks", nargs="+", choices=shorts, default=default, help="short task names (default: the comparison's)"
+    )
     parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
     args = parser.parse_args(argv)
     compile_ = (not args.quick) if args.compile is None else args.compile

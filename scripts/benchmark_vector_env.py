@@ -107,7 +107,9 @@ class VectorBenchConfig:
     def profiles(self) -> list[safe_nav_envs.TaskProfile]:
         """The selected tasks' profiles, in registration order."""
         chosen = {safe_nav_envs.get_profile(t).id for t in self.tasks}
-        return [p for p in safe_nav_envs.profiles() if not self.tasks or p.id in chosen]
+        if not self.tasks:
+            return list(safe_nav_envs.comparison_profiles())
+        return [p for p in safe_nav_envs.profiles() if p.id in chosen]
 
 
 def measure(env_id: str, num_envs: int, mode: str, cfg: VectorBenchConfig) -> dict[str, Any]:

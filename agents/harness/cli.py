@@ -50,7 +50,7 @@ from agents.harness.comparison import (
 from agents.harness.episodes import Summary, evaluate, run_episode, summarize
 from agents.harness.records import EpisodeRecord, RecordsMismatchError, load_records
 from agents.harness.tables import filter_change_markdown, step_time, table_markdown, write_csv, write_filter_change_csv
-from safe_nav_envs import NOMINAL_SCENARIO, TaskProfile, get_profile, profiles
+from safe_nav_envs import NOMINAL_SCENARIO, TaskProfile, comparison_profiles, get_profile, profiles
 
 __all__ = ["main"]
 
@@ -243,7 +243,7 @@ def _cmd_figures(args: argparse.Namespace) -> int:
     methods = [parse_method(m) for m in DEFAULT_METHODS]
     if args.quick:
         methods = [m for m in methods if m.agent in ("gmpc", "mppi")]
-    for number, profile in enumerate(profiles(), start=1):
+    for number, profile in enumerate(comparison_profiles(), start=1):
         env_id = profile.id
         if env_id not in summaries:
             continue
@@ -367,7 +367,11 @@ def _parser() -> argparse.ArgumentParser:
         help=f"default: {' '.join(DEFAULT_METHODS)} (the policies where one is shipped for the task)",
     )
     p.add_argument(
-        "--envs", type=_task, nargs="+", default=list(profiles()), help="task ids or short names (default: all)"
+        "--envs",
+        type=_task,
+        nargs="+",
+        default=list(comparison_profiles()),
+        help="task ids or short names (default: the comparison's tasks, TaskProfile.comparison)",
     )
     p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per method, eager")
     p.add_argument(

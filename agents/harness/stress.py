@@ -44,7 +44,7 @@ from agents.harness.comparison import DEFAULT_METHODS, POLICY_AGENTS, build, bui
 from agents.harness.episodes import InitialStates, evaluate, evaluate_vector, run_episode
 from agents.harness.records import EpisodeRecord, episode_seed
 from agents.planning import check_count
-from safe_nav_envs import TaskModel, get_profile, profiles
+from safe_nav_envs import TaskModel, comparison_profiles, get_profile, profiles
 
 __all__ = [
     "AGENT_METHODS",
@@ -272,7 +272,12 @@ def run_case(
             task = venv.unwrapped.task  # type: ignore[attr-defined]
             initial = start_states(task, case.start_set, case.seed)
             result = evaluate_vector(
-                planner, venv, case.episodes, case.seed, jsonl_path=jsonl_path, progress=progress,
+                planner,
+                venv,
+                case.episodes,
+                case.seed,
+                jsonl_path=jsonl_path,
+                progress=progress,
                 initial_states=initial,
             )
         finally:
@@ -409,7 +414,7 @@ def nominal_cases(
     """
     wanted = {get_profile(t).short for t in tasks}
     cases = []
-    for profile in profiles():
+    for profile in profiles() if wanted else comparison_profiles():
         if wanted and profile.short not in wanted:
             continue
         cls = profile.task_class
@@ -434,7 +439,7 @@ def agent_cases(
     """
     wanted = {get_profile(t).short for t in tasks}
     cases = []
-    for profile in profiles():
+    for profile in profiles() if wanted else comparison_profiles():
         if wanted and profile.short not in wanted:
             continue
         for method in methods_for(profile, methods):

@@ -146,6 +146,20 @@ def _slice_of(start: int | None, end: int | None, step: int | None) -> slice:
     return slice(start, end, 1 if step is None else step)
 
 
+def _constant_index(i: Any) -> Any:
+    """An index tensor of ``aten.index`` (a constant: integer or boolean) as a numpy index."""
+    if i is None:
+        return slice(None)
+    arr = np.asarray(i)
+    if any(_is_symbolic(e) for e in arr.ravel()):
+        raise UnsupportedGraphError("indexing with a tensor that depends on the inputs")
+    return (
+        arr.astype(bool)
+        if arr.dtype == bool or all(isinstance(e, bool | np.bool_) for e in arr.ravel())
+        else (arr.astype(np.float64).astype(np.int64))
+    )
+
+
 def _sum(t: Any, dims: Sequence[int] | int | None = None, keepdim: bool = False, **kwargs: Any) -> np.ndarray:
     del kwargs
     t = _obj(t)
@@ -262,6 +276,8 @@ _HANDLERS: dict[str, Callable[..., Any]] = {
     "zero_": lambda t: _copy_into(t, 0.0),
     # shapes and views (numpy views, so later in-place copies reach the base, as in torch)
     "select": lambda t, dim, idx: t[_index(t.ndim, dim, idx)],
+    # advanced indexing by constant index tensors (numpy's rules are torch's)
+    "index": lambda t, indices: _obj(t)[tuple(_constant_index(i) for i in indices)],
     "slice": lambda t, dim=0, start=None, end=None, step=1: t[_index(t.ndim, dim, _slice_of(start, end, step))],
     "unsqueeze": lambda t, dim: np.expand_dims(t, _dim(dim, t.ndim + 1)),
     "squeeze": _squeeze,
