@@ -70,7 +70,6 @@ _PENALTY_ON = ("safety", "backup")
 #: Compiled variants allowed per code object while a planner compiles (dynamo's default: 8).
 _RECOMPILE_LIMIT = 1024
 
-
 def default_penalty(task: TaskModel) -> tuple[float, float]:
     """The default ``(lambda, delta)`` of the soft safety penalty for ``task``.
 

@@ -145,7 +145,6 @@ _SHAPING_GAMMA = 1.0
 _CURVE_FIELDS = ("timesteps", "wall_time_s", "mean_return", "std_return", "mean_length", "goal_rate", "safety_rate")
 _CKPT_PREFIX = "rl_model"
 
-
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything that defines one training run (written to ``config.json``).
@@ -231,7 +230,6 @@ class TrainConfig:
             return self.num_envs
         return int(self.hparams.get("n_envs", 1))
 
-
 # --- environment -----------------------------------------------------------------
 def _vec_env(cfg: TrainConfig, seed: int, monitor_prefix: str | None, n_envs: int, training: bool) -> Any:
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -249,7 +247,6 @@ def _vec_env(cfg: TrainConfig, seed: int, monitor_prefix: str | None, n_envs: in
         venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     venv.seed(seed)
     return venv
-
 
 # --- model -----------------------------------------------------------------------
 def _build_model(cfg: TrainConfig, venv: Any) -> Any:
@@ -277,12 +274,10 @@ def _build_model(cfg: TrainConfig, venv: Any) -> Any:
     policy_kwargs = {"net_arch": {"pi": net_arch, "vf": net_arch}}
     return PPO("MlpPolicy", venv, policy_kwargs=policy_kwargs, **hp, **common)
 
-
 def _algo_class(algo: str) -> Any:
     from stable_baselines3 import PPO, SAC, TD3
 
     return {"sac": SAC, "ppo": PPO, "td3": TD3}[algo]
-
 
 # --- callbacks -------------------------------------------------------------------
 def _callbacks(cfg: TrainConfig, out: Path, eval_env: Any, wall_offset: float, t_start: float) -> list[Any]:
@@ -389,10 +384,8 @@ def _callbacks(cfg: TrainConfig, out: Path, eval_env: Any, wall_offset: float, t
     )
     return [evaluator, checkpoint, LogWall()]
 
-
 def _ckpt_state(num_timesteps: int, wall_time_s: float) -> dict[str, Any]:
     return {"num_timesteps": int(num_timesteps), "wall_time_s": round(float(wall_time_s), 3)}
-
 
 def _append_curve(path: Path, row: dict[str, Any]) -> None:
     new = not path.exists()
@@ -401,7 +394,6 @@ def _append_curve(path: Path, row: dict[str, Any]) -> None:
         if new:
             writer.writeheader()
         writer.writerow(row)
-
 
 def _truncate_curve(path: Path, max_timesteps: int) -> None:
     """Drop learning-curve rows past the checkpoint a resumed run restarts from (no duplicates)."""
@@ -414,12 +406,10 @@ def _truncate_curve(path: Path, max_timesteps: int) -> None:
         writer.writeheader()
         writer.writerows(rows)
 
-
 def _write_json(path: str | Path, data: dict[str, Any]) -> None:
     tmp = Path(str(path) + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
     tmp.replace(path)  # atomic: an interrupted write never leaves half a file
-
 
 def latest_checkpoint(out: Path) -> tuple[int, Path] | None:
     """The newest ``checkpoints/rl_model_<steps>_steps.zip`` in ``out`` as ``(steps, path)``, or None."""
@@ -430,7 +420,6 @@ def latest_checkpoint(out: Path) -> tuple[int, Path] | None:
             best = (int(m.group(1)), p)
     return best
 
-
 def _save_checkpoint(model: Any, out: Path, wall_time_s: float) -> None:
     ckpt = out / "checkpoints"
     ckpt.mkdir(parents=True, exist_ok=True)
@@ -439,7 +428,6 @@ def _save_checkpoint(model: Any, out: Path, wall_time_s: float) -> None:
     if hasattr(model, "replay_buffer") and model.replay_buffer is not None:
         model.save_replay_buffer(ckpt / f"{_CKPT_PREFIX}_replay_buffer_{n}_steps.pkl")
     _write_json(ckpt / f"{_CKPT_PREFIX}_state_{n}_steps.json", _ckpt_state(n, wall_time_s))
-
 
 # --- training --------------------------------------------------------------------
 def _transform_spec(env_id: str) -> dict[str, Any]:
@@ -459,7 +447,6 @@ def _transform_spec(env_id: str) -> dict[str, Any]:
         }
     finally:
         env.close()
-
 
 def _vector_hparams(cfg: TrainConfig) -> dict[str, Any]:
     """PPO's ``n_envs`` is ``num_envs`` on the vector path."""
@@ -577,14 +564,12 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     eval_env.close()
     return result
 
-
 def _last_curve_row(path: Path) -> dict[str, float] | None:
     if not path.exists():
         return None
     with path.open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     return {k: float(v) for k, v in rows[-1].items()} if rows else None
-
 
 def _versions() -> dict[str, str]:
     import stable_baselines3
@@ -596,7 +581,6 @@ def _versions() -> dict[str, str]:
         "stable_baselines3": stable_baselines3.__version__,
         "numpy": np.__version__,
     }
-
 
 # --- command line ----------------------------------------------------------------
 def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bool]:
@@ -664,6 +648,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(json.dumps(result, indent=2))
     return 0
 
-
 if __name__ == "__main__":
     sys.exit(main())
+

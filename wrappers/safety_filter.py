@@ -102,7 +102,8 @@ def build_filter(
     given = [v is not None for v in (f, g, spec)]
     if any(given) and not all(given):
         raise ValueError(
-            f"pass all of f, g and barriers (or backup_set) to filter an explicit system, or none to use {where}.task"
+            "pass all of f, g and barriers (or backup_set) to filter an explicit system, "
+            f"or none to use {where}.task"
         )
     task = None
     if not any(given):

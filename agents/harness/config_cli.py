@@ -149,7 +149,9 @@ def _converter(name: str, hint: Any) -> tuple[Callable[[str], Any] | None, list[
         base = _tuple_parser(items[0], None if variadic else len(items))
         metavar = f"{items[0].__name__.upper()},..." if variadic else ",".join([items[0].__name__.upper()] * len(items))
     else:
-        raise TypeError(f"field {name!r}: cannot make an option for {hint!r}; exclude it and add a plain argument")
+        raise TypeError(
+            f"field {name!r}: cannot make an option for {hint!r}; exclude it and add a plain argument"
+        )
     if not optional:
         return base, choices, metavar
 

@@ -38,11 +38,9 @@ from wrappers.rl_vector import (
 
 __all__ = ["make_env", "make_vector_env", "observation_shaping"]
 
-
 def observation_shaping(env: gym.Env[Any, Any]) -> ObservationShaping:
     """The shaping for a SafeNav env: :func:`agents.policy.observation_shaping` of its task model."""
     return policy_shaping(env.unwrapped.task)  # type: ignore[attr-defined]
-
 
 def make_env(
     env_id: str,
@@ -88,7 +86,6 @@ def make_env(
     if progress_weight > 0 or goal_bonus > 0:
         env = GoalProgressReward(env, progress_weight, gamma, bonus=goal_bonus, threshold=goal_radius)
     return env
-
 
 def make_vector_env(
     env_id: str,

@@ -196,6 +196,8 @@ def affine_conditions(
     return torch.stack(hs, -1), torch.stack(as_, -1), torch.stack(bs, -2)
 
 
+
+
 def disturbance_projections(
     barriers: Sequence[Barrier], f: Dynamics, g: Dynamics, x: Tensor, matrix: Tensor, u_ref: Tensor | None = None
 ) -> Tensor:

@@ -51,6 +51,8 @@ class NativeUnavailableError(Exception):
     """The C kernel cannot be built here (no compiler, a function that cannot be traced, a failed compile)."""
 
 
+
+
 def _trace(fn: Callable[[Tensor], Tensor], xs: Sequence[sp.Symbol], size: int) -> list[sp.Expr]:
     """``fn`` on one symbolic state as a flat list of ``size`` SymPy expressions."""
     nx = len(xs)

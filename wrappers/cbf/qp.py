@@ -245,7 +245,9 @@ def _one_row(
     return u, done, np.zeros(n, bool)
 
 
-def _interval(b: np.ndarray, c: np.ndarray, ref: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
+def _interval(
+    b: np.ndarray, c: np.ndarray, ref: np.ndarray, lo: float, hi: float
+) -> tuple[np.ndarray, np.ndarray]:
     """A scalar input under rows ``b (n, k) u >= c (n, k)``: ``ref (n,)`` clipped into their interval and the box.
 
     Returns ``u (n,)`` and ``ok (n,)``: ``False`` where the interval is empty (the QP path then reports it).
@@ -387,7 +389,9 @@ def _project_2d_numpy(
     return u, found
 
 
-def _nearest_feasible(v: np.ndarray, g: np.ndarray, lim: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _nearest_feasible(
+    v: np.ndarray, g: np.ndarray, lim: np.ndarray, r: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Per problem, the candidate of ``v (n, C, nu)`` nearest ``r (n, nu)`` with ``g v >= lim`` (``g (n, R, nu)``).
 
     Returns the candidates ``(n, nu)`` and ``found (n,)``; ties go to the first candidate.
