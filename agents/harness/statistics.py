@@ -1,0 +1,144 @@
+"""Confidence intervals for the tables: rates (Wilson), means (bootstrap) and paired differences.
+
+Everything here is ``scipy.stats`` (``binomtest(...).proportion_ci(method="wilson")`` and
+``bootstrap``) behind three functions with fixed, documented conventions, so that every
+table cell and every claim states its uncertainty the same way:
+
+- a *rate* (safety rate, goal rate) of ``k`` successes in ``n`` episodes gets the Wilson score
+  interval, which stays inside ``[0, 1]`` and is not degenerate at ``k = 0`` or ``k = n``
+  (100 of 100 safe episodes is ``[96.3, 100] %``, not ``[100, 100]``);
+- a *mean* (the cost over safe episodes) gets the bias-corrected and accelerated (BCa)
+  bootstrap interval of the mean, seeded, so the same records give the same interval;
+- a *paired difference* (two methods on the same starts, e.g. GMPC-CBF against MPPI-CBF)
+  is the mean of the per-episode differences ``a_i - b_i`` with the same bootstrap
+  interval: pairing removes the between-start variance, which dominates here (every
+  method finds some starts hard).
+
+A sample whose values are all equal has the degenerate interval ``[c, c]`` (the bootstrap
+distribution is a point); fewer than two values give ``[nan, nan]`` (no interval is possible).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.stats
+
+__all__ = ["Interval", "mean_interval", "paired_difference", "rate_interval"]
+
+#: Bootstrap resamples: at 10,000 the BCa end points move by < 1 % of the interval's width between seeds.
+N_RESAMPLES = 10_000
+
+
+@dataclass(frozen=True)
+class Interval:
+    """An estimate with its confidence interval.
+
+    Attributes:
+        estimate: The point estimate (a rate in ``[0, 1]``, a mean, a mean difference).
+        low: Lower end of the interval (``nan`` if none can be given).
+        high: Upper end.
+        n: Number of observations it rests on.
+        confidence: The interval's confidence level, e.g. ``0.95``.
+    """
+
+    estimate: float
+    low: float
+    high: float
+    n: int
+    confidence: float
+
+    def format(self, digits: int = 2, scale: float = 1.0) -> str:
+        """``"3.28 [3.21, 3.35]"``: the estimate and interval times ``scale`` (100 for a rate in %)."""
+        if math.isnan(self.estimate):
+            return "n/a"
+        est = f"{self.estimate * scale:.{digits}f}"
+        if math.isnan(self.low):
+            return est
+        return f"{est} [{self.low * scale:.{digits}f}, {self.high * scale:.{digits}f}]"
+
+
+def _check_confidence(confidence: float) -> float:
+    if not (0.0 < confidence < 1.0):
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+    return float(confidence)
+
+
+def rate_interval(successes: int, n: int, confidence: float = 0.95) -> Interval:
+    """The Wilson score interval of ``successes`` in ``n`` trials.
+
+    Raises:
+        ValueError: ``n < 1``, ``successes`` outside ``[0, n]``, or ``confidence`` outside ``(0, 1)``.
+    """
+    confidence = _check_confidence(confidence)
+    if n < 1 or not 0 <= successes <= n:
+        raise ValueError(f"need 0 <= successes <= n and n >= 1, got successes={successes}, n={n}")
+    ci = scipy.stats.binomtest(int(successes), int(n)).proportion_ci(confidence_level=confidence, method="wilson")
+    return Interval(successes / n, float(ci.low), float(ci.high), int(n), confidence)
+
+
+def mean_interval(values: Sequence[float] | np.ndarray, confidence: float = 0.95, seed: int = 0) -> Interval:
+    """The mean of ``values (n,)`` with its BCa bootstrap interval (``N_RESAMPLES`` resamples, seeded).
+
+    Raises:
+        ValueError: a non-finite value, or ``confidence`` outside ``(0, 1)``.
+    """
+    confidence = _check_confidence(confidence)
+    x = np.asarray(values, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(x)):
+        raise ValueError("values must be finite")
+    n = int(x.size)
+    if n == 0:
+        return Interval(math.nan, math.nan, math.nan, 0, confidence)
+    mean = float(x.mean())
+    if n < 2:
+        return Interval(mean, math.nan, math.nan, n, confidence)
+    if np.all(x == x[0]):
+        return Interval(mean, mean, mean, n, confidence)
+    with warnings.catch_warnings():
+        # BCa on a sample with very few distinct values can warn; the percentile fallback below covers it.
+        warnings.simplefilter("ignore")
+        res = scipy.stats.bootstrap(
+            (x,),
+            np.mean,
+            confidence_level=confidence,
+            n_resamples=N_RESAMPLES,
+            method="BCa",
+            random_state=np.random.default_rng(seed),
+        )
+        low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
+        if not (math.isfinite(low) and math.isfinite(high)):
+            res = scipy.stats.bootstrap(
+                (x,),
+                np.mean,
+                confidence_level=confidence,
+                n_resamples=N_RESAMPLES,
+                method="percentile",
+                random_state=np.random.default_rng(seed),
+            )
+            low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    return Interval(mean, low, high, n, confidence)
+
+
+def paired_difference(
+    a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray, confidence: float = 0.95, seed: int = 0
+) -> Interval:
+    """The mean paired difference ``mean(a_i - b_i)`` over the same episodes, with its bootstrap interval.
+
+    Args:
+        a: One value per episode ``(n,)`` (e.g. GMPC-CBF's cost), finite.
+        b: The other method's values on the same episodes ``(n,)``.
+        confidence: Confidence level.
+        seed: The bootstrap's seed.
+
+    Raises:
+        ValueError: ``a`` and ``b`` of different lengths, or as :func:`mean_interval`.
+    """
+    x, y = (np.asarray(v, dtype=np.float64).reshape(-1) for v in (a, b))
+    if x.shape != y.shape:
+        raise ValueError(f"paired samples must have the same length, got {x.size} and {y.size}")
+    return mean_interval(x - y, confidence, seed)
