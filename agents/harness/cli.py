@@ -47,9 +47,16 @@ from agents.harness.comparison import (
     parse_method,
     run_comparison,
 )
-from agents.harness.episodes import Summary, evaluate, run_episode, summarize
+from agents.harness.episodes import EvaluationResult, Summary, evaluate, run_episode
 from agents.harness.records import EpisodeRecord, RecordsMismatchError, load_records
-from agents.harness.tables import filter_change_markdown, step_time, table_markdown, write_csv, write_filter_change_csv
+from agents.harness.tables import (
+    filter_change_markdown,
+    paired_markdown,
+    step_time,
+    table_markdown,
+    write_csv,
+    write_filter_change_csv,
+)
 from safe_nav_envs import NOMINAL_SCENARIO, TaskProfile, comparison_profiles, get_profile, profiles
 
 __all__ = ["main"]
@@ -105,12 +112,14 @@ def _records_dir(results: Path) -> Path:
     return results / "records"
 
 
-def _load_summaries(results: Path) -> dict[str, dict[str, Summary]]:
-    """Summaries of every ``records/TASK/METHOD.jsonl`` below ``results``, in the default method order."""
-    summaries: dict[str, dict[str, Summary]] = {}
-    order = {parse_method(m).slug: i for i, m in enumerate(method_names())}
-    for profile in profiles():
-        env_id, folder = profile.id, _records_dir(results) / profile.short
+def _load_results(results: Path, tasks: Sequence[TaskProfile] | None = None) -> dict[str, dict[str, EvaluationResult]]:
+    """Every ``records/TASK/METHOD.jsonl`` below ``results`` (of ``tasks``, default all), in the default order."""
+    out: dict[str, dict[str, EvaluationResult]] = {}
+    order: dict[str, int] = {}
+    for m in [*DEFAULT_METHODS, *SCENARIO_METHODS, *method_names()]:  # the run order, then every other name
+        order.setdefault(parse_method(m).slug, len(order))
+    for profile in profiles() if tasks is None else tasks:
+        folder = _records_dir(results) / profile.short
         if not folder.is_dir():
             continue
         found = {}
@@ -118,12 +127,16 @@ def _load_summaries(results: Path) -> dict[str, dict[str, Summary]]:
             records = load_records(path)
             if records:
                 found[path.stem] = [records[i] for i in sorted(records)]
-        by_method: dict[str, Summary] = {}
-        for slug in sorted(found, key=lambda s: order.get(s, len(order))):
-            by_method[_name_of(slug)] = summarize(found[slug])
+        slugs = sorted(found, key=lambda s: order.get(s, len(order)))
+        by_method = {_name_of(slug): EvaluationResult(found[slug]) for slug in slugs}
         if by_method:
-            summaries[env_id] = by_method
-    return summaries
+            out[profile.id] = by_method
+    return out
+
+
+def _load_summaries(results: Path) -> dict[str, dict[str, Summary]]:
+    """Summaries of every ``records/TASK/METHOD.jsonl`` below ``results``, in the default method order."""
+    return {e: {n: r.summary for n, r in by.items()} for e, by in _load_results(results).items()}
 
 
 def _name_of(slug: str) -> str:
@@ -156,19 +169,29 @@ def _scenario_names(tasks: Sequence[TaskProfile]) -> list[str]:
 
 def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_methods: Sequence[str]) -> int:
     """One comparison run into ``out``: Table I's run (``scenario=None``) or one scenario's."""
-    episodes = _QUICK_EPISODES if args.quick else args.episodes
-    compile_ = not (args.quick or args.eager)
-    results = run_comparison(
-        args.envs,
-        args.methods,
-        episodes,
-        args.seed,
-        _records_dir(out),
-        progress=_progress,
-        compile=compile_,
-        scenario=scenario or NOMINAL_SCENARIO,
-        default_methods=default_methods,
-    )
+    episodes: int | str = _QUICK_EPISODES if args.quick else args.episodes
+    if args.from_records:
+        results = _load_results(out, args.envs)
+        if args.methods:
+            wanted = {m.name for m in args.methods}
+            results = {e: {n: r for n, r in by.items() if n in wanted} for e, by in results.items()}
+        if not any(results.values()):
+            print(f"error: no records of these tasks and methods under {_records_dir(out)}", file=sys.stderr)
+            return 2
+        counts = sorted({len(r.records) for by in results.values() for r in by.values()})
+        episodes = str(counts[0]) if len(counts) == 1 else f"{counts[0]}-{counts[-1]} (as recorded)"
+    else:
+        results = run_comparison(
+            args.envs,
+            args.methods,
+            int(episodes),
+            args.seed,
+            _records_dir(out),
+            progress=_progress,
+            compile=not (args.quick or args.eager),
+            scenario=scenario or NOMINAL_SCENARIO,
+            default_methods=default_methods,
+        )
     summaries = {env_id: {name: r.summary for name, r in by_method.items()} for env_id, by_method in results.items()}
     table = table_markdown(summaries)
     change = filter_change_markdown(summaries)
@@ -183,6 +206,14 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
             "\nRobust filter (-RCBF) against the default filter (-CBF): cost change in % of the "
             "-CBF cost (mean over safe episodes; positive: the price of robustness), safety rates.\n\n" + robust
         )
+    paired = paired_markdown({e: {n: r.records for n, r in by.items()} for e, by in results.items()})
+    if paired:
+        table += (
+            "\nPaired on the same starts: a's cost change against b in % of b's (mean over the episodes "
+            "both kept safe; negative: a is cheaper) and the safety-rate difference a - b in percentage "
+            "points, each with its 95 % paired bootstrap interval ([0, 0]: no start on which one method "
+            "is safe and the other is not).\n\n" + paired
+        )
     out.mkdir(parents=True, exist_ok=True)
     where = ""
     if scenario is not None:
@@ -190,7 +221,8 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
         where = f"Scenario {scenario!r}: " + "; ".join(lines) + ". "
     header = (
         f"{where}Episodes per method: {episodes}, seed {args.seed}. Cost: mean over safe episodes of "
-        "sum r dt + phi; time: median agent + filter wall time per step; -CBF: the env's default "
+        "sum r dt + phi; [brackets]: 95 % intervals (cost: BCa bootstrap; safe and goal %: Wilson); "
+        "time: median agent + filter wall time per step; -CBF: the env's default "
         "filter, -RCBF: the default filter made robust (TaskProfile.robust_bound), -HOCBF: the "
         "task's paper barriers.\n\n"
     )
@@ -376,6 +408,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per method, eager")
     p.add_argument(
         "--eager", action="store_true", help="no torch.compile of the planners (slower steps, no compile wait)"
+    )
+    p.add_argument(
+        "--from-records",
+        action="store_true",
+        help="run nothing: write the tables again from the records already in OUT (every recorded method of "
+        "--envs, or of --methods), as they are (no resume check: records of an older version are read too)",
     )
     p.add_argument(
         "--scenario",

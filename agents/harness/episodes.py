@@ -43,6 +43,7 @@ from agents.harness.records import (
     load_records,
     open_records,
 )
+from agents.harness.statistics import mean_interval, rate_interval
 from agents.planning import check_count
 from safe_nav_envs import profile_for
 from wrappers.vector_info import FINAL_KEYS, info_rows
@@ -83,6 +84,14 @@ class Summary:
         interventions: Total filter interventions.
         infeasible: Total infeasible filter QPs.
         min_safety_margin: Smallest safety margin ``l(x)`` seen in any episode.
+        cost_safe_low: Lower end of the 95 % interval of ``cost_safe`` (BCa bootstrap of the mean over
+            the safe episodes, :func:`agents.harness.statistics.mean_interval`; NaN with fewer than two).
+        cost_safe_high: Its upper end.
+        safety_low: Lower end of the 95 % Wilson interval of ``safety_rate``, in %
+            (:func:`agents.harness.statistics.rate_interval`).
+        safety_high: Its upper end, in %.
+        goal_low: Lower end of the 95 % Wilson interval of ``goal_rate``, in %.
+        goal_high: Its upper end, in %.
     """
 
     n_episodes: int
@@ -97,6 +106,12 @@ class Summary:
     interventions: int
     infeasible: int
     min_safety_margin: float
+    cost_safe_low: float = math.nan
+    cost_safe_high: float = math.nan
+    safety_low: float = math.nan
+    safety_high: float = math.nan
+    goal_low: float = math.nan
+    goal_high: float = math.nan
 
 
 def _percentile(values: Sequence[float], q: float) -> float:
@@ -104,7 +119,7 @@ def _percentile(values: Sequence[float], q: float) -> float:
 
 
 def summarize(records: Sequence[EpisodeRecord]) -> Summary:
-    """Aggregate episode records into a :class:`Summary`.
+    """Aggregate episode records into a :class:`Summary`, with the 95 % intervals of its cost and rates.
 
     Raises:
         ValueError: ``records`` is empty.
@@ -114,9 +129,13 @@ def summarize(records: Sequence[EpisodeRecord]) -> Summary:
     safe_costs = [r.cost for r in records if r.safe]
     agent_times = [t for r in records for t in r.agent_times]
     filter_times = [t for r in records for t in r.filter_times]
+    n = len(records)
+    cost_ci = mean_interval(safe_costs)
+    safety_ci = rate_interval(sum(r.safe for r in records), n)
+    goal_ci = rate_interval(sum(r.goal_reached for r in records), n)
     return Summary(
-        n_episodes=len(records),
-        safety_rate=100.0 * sum(r.safe for r in records) / len(records),
+        n_episodes=n,
+        safety_rate=100.0 * sum(r.safe for r in records) / n,
         cost_safe=float(np.mean(safe_costs)) if safe_costs else math.nan,
         cost_all=float(np.mean([r.cost for r in records])),
         goal_rate=100.0 * sum(r.goal_reached for r in records) / len(records),
@@ -127,6 +146,12 @@ def summarize(records: Sequence[EpisodeRecord]) -> Summary:
         interventions=sum(r.interventions for r in records),
         infeasible=sum(r.infeasible for r in records),
         min_safety_margin=min(r.min_safety_margin for r in records),
+        cost_safe_low=cost_ci.low,
+        cost_safe_high=cost_ci.high,
+        safety_low=100.0 * safety_ci.low,
+        safety_high=100.0 * safety_ci.high,
+        goal_low=100.0 * goal_ci.low,
+        goal_high=100.0 * goal_ci.high,
     )
 
 

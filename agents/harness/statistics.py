@@ -11,8 +11,9 @@ table cell and every claim states its uncertainty the same way:
   bootstrap interval of the mean, seeded, so the same records give the same interval;
 - a *paired difference* (two methods on the same starts, e.g. GMPC-CBF against MPPI-CBF)
   is the mean of the per-episode differences ``a_i - b_i`` with the same bootstrap
-  interval: pairing removes the between-start variance, which dominates here (every
-  method finds some starts hard).
+  interval, and a *paired relative difference* ``100 (mean(a) / mean(b) - 1)`` % is
+  bootstrapped with the episodes resampled as pairs: pairing removes the between-start
+  variance, which dominates here (every method finds some starts hard).
 
 A sample whose values are all equal has the degenerate interval ``[c, c]`` (the bootstrap
 distribution is a point); fewer than two values give ``[nan, nan]`` (no interval is possible).
@@ -22,16 +23,18 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.stats
 
-__all__ = ["Interval", "mean_interval", "paired_difference", "rate_interval"]
+__all__ = ["Interval", "mean_interval", "paired_difference", "paired_relative_difference", "rate_interval"]
 
 #: Bootstrap resamples: at 10,000 the BCa end points move by < 1 % of the interval's width between seeds.
 N_RESAMPLES = 10_000
+#: Resamples per vectorised batch: bounds the bootstrap's memory (``_BATCH x n`` values) for long runs.
+_BATCH = 500
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,30 @@ class Interval:
         if math.isnan(self.low):
             return est
         return f"{est} [{self.low * scale:.{digits}f}, {self.high * scale:.{digits}f}]"
+
+
+def _bootstrap(
+    data: tuple[np.ndarray, ...], statistic: Callable[..., np.ndarray], confidence: float, seed: int
+) -> tuple[float, float]:
+    """The BCa interval of ``statistic`` over ``data`` (resampled as pairs if several), percentile if BCa fails."""
+    with warnings.catch_warnings():
+        # BCa on a sample with very few distinct values can warn and give NaN; the percentile method covers it.
+        warnings.simplefilter("ignore")
+        for method in ("BCa", "percentile"):
+            res = scipy.stats.bootstrap(
+                data,
+                statistic,
+                paired=len(data) > 1,
+                confidence_level=confidence,
+                n_resamples=N_RESAMPLES,
+                batch=_BATCH,
+                method=method,
+                random_state=np.random.default_rng(seed),
+            )
+            low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
+            if math.isfinite(low) and math.isfinite(high):
+                break
+    return low, high
 
 
 def _check_confidence(confidence: float) -> float:
@@ -99,28 +126,7 @@ def mean_interval(values: Sequence[float] | np.ndarray, confidence: float = 0.95
         return Interval(mean, math.nan, math.nan, n, confidence)
     if np.all(x == x[0]):
         return Interval(mean, mean, mean, n, confidence)
-    with warnings.catch_warnings():
-        # BCa on a sample with very few distinct values can warn; the percentile fallback below covers it.
-        warnings.simplefilter("ignore")
-        res = scipy.stats.bootstrap(
-            (x,),
-            np.mean,
-            confidence_level=confidence,
-            n_resamples=N_RESAMPLES,
-            method="BCa",
-            random_state=np.random.default_rng(seed),
-        )
-        low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
-        if not (math.isfinite(low) and math.isfinite(high)):
-            res = scipy.stats.bootstrap(
-                (x,),
-                np.mean,
-                confidence_level=confidence,
-                n_resamples=N_RESAMPLES,
-                method="percentile",
-                random_state=np.random.default_rng(seed),
-            )
-            low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    low, high = _bootstrap((x,), np.mean, confidence, seed)
     return Interval(mean, low, high, n, confidence)
 
 
@@ -142,3 +148,39 @@ def paired_difference(
     if x.shape != y.shape:
         raise ValueError(f"paired samples must have the same length, got {x.size} and {y.size}")
     return mean_interval(x - y, confidence, seed)
+
+
+def _relative(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
+    return 100.0 * (np.mean(a, axis=axis) / np.mean(b, axis=axis) - 1.0)
+
+
+def paired_relative_difference(
+    a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray, confidence: float = 0.95, seed: int = 0
+) -> Interval:
+    """``100 (mean(a) / mean(b) - 1)`` in % over the same episodes, with the paired BCa bootstrap interval.
+
+    The relative cost change of one method against another on the same starts (negative: ``a``
+    is cheaper). Pairs all of whose differences are equal have a point interval; fewer than two
+    pairs give ``[nan, nan]``.
+
+    Raises:
+        ValueError: different lengths, a non-finite value, ``mean(b) == 0``, or a bad ``confidence``.
+    """
+    confidence = _check_confidence(confidence)
+    x, y = (np.asarray(v, dtype=np.float64).reshape(-1) for v in (a, b))
+    if x.shape != y.shape:
+        raise ValueError(f"paired samples must have the same length, got {x.size} and {y.size}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError("values must be finite")
+    n = int(x.size)
+    if n == 0:
+        return Interval(math.nan, math.nan, math.nan, 0, confidence)
+    if float(np.mean(y)) == 0.0:
+        raise ValueError("the relative difference needs mean(b) != 0")
+    estimate = float(_relative(x, y))
+    if n < 2:
+        return Interval(estimate, math.nan, math.nan, n, confidence)
+    if np.all(x == x[0]) and np.all(y == y[0]):
+        return Interval(estimate, estimate, estimate, n, confidence)
+    low, high = _bootstrap((x, y), _relative, confidence, seed)
+    return Interval(estimate, low, high, n, confidence)

@@ -1,9 +1,12 @@
-"""The comparison's tables: Table I's layout, one filter against another, and their CSV files.
+"""The comparison's tables: Table I's layout, one filter against another, paired comparisons, their CSV files.
 
 :func:`table_markdown` lays out the summaries of :func:`agents.harness.comparison.run_comparison`
 as the paper's Table I (one row per method, the tasks side by side); :func:`filter_change_markdown`
 sets each filtered method's rows under two filters side by side: the default filter (``-CBF``)
-against the paper's barriers (``-HOCBF``), or the robust filter (``-RCBF``) against the default one.
+against the paper's barriers (``-HOCBF``), or the robust filter (``-RCBF``) against the default one;
+:func:`paired_markdown` sets methods against each other on the same starts (GMPC against MPPI under
+each filter, each filtered method against its unfiltered self), with the paired differences' 95 %
+intervals (:mod:`agents.harness.statistics`).
 """
 
 from __future__ import annotations
@@ -11,17 +14,21 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from agents.harness.comparison import parse_method
 from agents.harness.episodes import Summary
+from agents.harness.records import EpisodeRecord
+from agents.harness.statistics import paired_difference, paired_relative_difference
 from safe_nav_envs import get_profile
 
 __all__ = [
     "TWINS",
     "filter_change_markdown",
     "filter_pairs",
+    "paired_markdown",
+    "paired_pairs",
     "step_time",
     "table_markdown",
     "write_csv",
@@ -31,6 +38,13 @@ __all__ = [
 
 def _fmt(value: float, digits: int) -> str:
     return "n/a" if math.isnan(value) else f"{value:.{digits}f}"
+
+
+def _with_interval(value: float, low: float, high: float, digits: int) -> str:
+    """``"3.279 [3.201, 3.366]"``: a value and its 95 % interval (the value alone if there is none)."""
+    if math.isnan(value) or math.isnan(low) or math.isnan(high):
+        return _fmt(value, digits)
+    return f"{value:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
 def step_time(summary: Summary) -> float:
@@ -43,7 +57,8 @@ def table_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
     """Table I's layout: one row per method, cost / safety % / time per step for each task side by side.
 
     ``cost`` is the mean over safe episodes (the paper's reading), ``time`` the
-    median agent plus filter time per step.
+    median agent plus filter time per step; cost, safety and goal rates carry their 95 %
+    intervals in brackets (:class:`~agents.harness.episodes.Summary`: bootstrap, Wilson).
     """
     env_ids = list(summaries)
     methods: list[str] = []
@@ -61,9 +76,9 @@ def table_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
                 cells += ["", "", "", ""]
             else:
                 cells += [
-                    _fmt(s.cost_safe, 3),
-                    _fmt(s.safety_rate, 0),
-                    _fmt(s.goal_rate, 0),
+                    _with_interval(s.cost_safe, s.cost_safe_low, s.cost_safe_high, 3),
+                    _with_interval(s.safety_rate, s.safety_low, s.safety_high, 0),
+                    _with_interval(s.goal_rate, s.goal_low, s.goal_high, 0),
                     _fmt(1e3 * step_time(s), 2),
                 ]
         rows.append(f"| {m} | " + " | ".join(cells) + " |")
@@ -197,3 +212,72 @@ def write_csv(path: Path, summaries: Mapping[str, Mapping[str, Summary]]) -> Non
         for env_id, by_method in summaries.items():
             for name, s in by_method.items():
                 writer.writerow([get_profile(env_id).short, name, *(getattr(s, f) for f in fields), step_time(s)])
+
+
+def paired_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
+    """The ``(a, b)`` method pairs :func:`paired_markdown` compares, of those among ``names``, in a fixed order.
+
+    GMPC against MPPI with the same filter (``GMPC-CBF`` vs ``MPPI-CBF``, ``GMPC`` vs ``MPPI``,
+    ...: the paper's question), then every filtered method against its unfiltered self
+    (``X-CBF`` vs ``X``, ``X-HOCBF`` vs ``X``, ``X-RCBF`` vs ``X``: what the filter costs).
+    """
+    present = set(names)
+    pairs: list[tuple[str, str]] = []
+    for suffix in ("-CBF", "-HOCBF", "-RCBF", ""):
+        if f"GMPC{suffix}" in present and f"MPPI{suffix}" in present:
+            pairs.append((f"GMPC{suffix}", f"MPPI{suffix}"))
+    for name in names:
+        try:
+            method = parse_method(name)
+        except ValueError:
+            continue
+        base = name[: name.rindex("-")] if method.filtered else None
+        if base is not None and base in present:
+            pairs.append((name, base))
+    return pairs
+
+
+def _paired_cells(a: Sequence[EpisodeRecord], b: Sequence[EpisodeRecord]) -> list[str]:
+    """Cost change of ``a`` against ``b`` (episodes both kept safe), its n, and the safety difference."""
+    by_episode = {r.episode: r for r in b}
+    both = [(r, by_episode[r.episode]) for r in a if r.episode in by_episode]
+    safe = [(x.cost, y.cost) for x, y in both if x.safe and y.safe]
+    if len(safe) >= 1 and sum(y for _, y in safe) != 0:
+        change = paired_relative_difference([x for x, _ in safe], [y for _, y in safe])
+        cost = change.format(1) if not math.isnan(change.low) else f"{change.estimate:+.1f}"
+        cost = cost if cost.startswith("-") else "+" + cost
+    else:
+        cost = "n/a"
+    gap = paired_difference([float(x.safe) for x, _ in both], [float(y.safe) for _, y in both]) if both else None
+    safety = "n/a" if gap is None else gap.format(0, 100.0)
+    return [cost, str(len(safe)), safety]
+
+
+def paired_markdown(records: Mapping[str, Mapping[str, Sequence[EpisodeRecord]]]) -> str:
+    """Paired comparisons on the same starts, one row per pair of :func:`paired_pairs`, each task side by side.
+
+    Per task: the cost change of the first method against the second in % of the second's
+    cost (``100 (mean(a) / mean(b) - 1)`` over the episodes *both* kept safe, so the same
+    starts; negative: the first is cheaper) with its paired bootstrap 95 % interval, the
+    number of those episodes, and the difference of their safety rates in percentage points
+    (paired over every common episode) with its interval. An empty string if no pair exists.
+
+    Args:
+        records: ``env id -> method name -> that run's episode records``.
+    """
+    names: list[str] = []
+    for by_method in records.values():
+        names += [m for m in by_method if m not in names]
+    pairs = paired_pairs(names)
+    if not pairs:
+        return ""
+    env_ids = list(records)
+    columns = (f"{get_profile(e).short} cost change % | both safe | safe diff pp" for e in env_ids)
+    rows = ["| a vs b | " + " | ".join(columns) + " |", "|---|" + "---|---|---|" * len(env_ids)]
+    for a, b in pairs:
+        cells = []
+        for e in env_ids:
+            ra, rb = records[e].get(a), records[e].get(b)
+            cells += ["", "", ""] if ra is None or rb is None else _paired_cells(ra, rb)
+        rows.append(f"| {a} vs {b} | " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"

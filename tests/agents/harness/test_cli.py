@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from agents.harness.cli import main
 from agents.harness.comparison import parse_method
 
 
@@ -53,10 +54,17 @@ def test_compare_figures_and_resume(tmp_path: Path) -> None:
         lines = records.read_text().splitlines()
         assert [json.loads(line)["episode"] for line in lines] == [0, 1]
         assert all(json.loads(line)["safe"] for line in lines)
+    # Paired comparisons on the same starts, each with its interval.
+    paired = table.split("Paired on the same starts")[1]
+    assert "| GMPC-CBF vs MPPI-CBF |" in paired and "| GMPC-CBF vs GMPC |" in paired and "| SAC-CBF vs" not in paired
     # A second run finds every episode done and rewrites the same table.
     again = _run("compare", "--quick", "--out", str(out), "--methods", *methods, cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert records.read_text().splitlines() == lines
+    # --from-records runs nothing and writes the same rows again (in the default method order).
+    assert main(["compare", "--from-records", "--out", str(out)]) == 0
+    assert sorted((out / "table.md").read_text().splitlines()) == sorted(table.splitlines())
+    assert main(["compare", "--from-records", "--out", str(tmp_path / "empty")]) == 2
     figs = _run("figures", "--quick", "--results", str(out), cwd=tmp_path)
     assert figs.returncode == 0, figs.stderr
     for stem in ("fig1_unicycle_trajectories", "fig2_quadrotor_trajectories", "cost_vs_safety", "time_per_step"):

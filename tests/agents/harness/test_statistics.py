@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from agents.harness.statistics import mean_interval, paired_difference, rate_interval
+from agents.harness.statistics import mean_interval, paired_difference, paired_relative_difference, rate_interval
 
 
 def _wilson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -84,3 +84,28 @@ def test_bad_samples_raise() -> None:
         mean_interval([1.0, float("nan")])
     with pytest.raises(ValueError, match="confidence"):
         rate_interval(1, 2, confidence=1.5)
+
+
+def test_paired_relative_difference_known_ratio() -> None:
+    """a = 0.9 b on every episode: -10 % exactly, a point interval, whatever b's spread."""
+    b = np.random.default_rng(4).uniform(1.0, 5.0, size=40)
+    ci = paired_relative_difference(0.9 * b, b)
+    assert ci.estimate == pytest.approx(-10.0)
+    assert ci.low == pytest.approx(-10.0) and ci.high == pytest.approx(-10.0)
+
+
+def test_pairing_narrows_the_relative_interval() -> None:
+    """Shared start difficulty (the common term) cancels in the paired interval, not in separate means."""
+    rng = np.random.default_rng(5)
+    hard = rng.uniform(1.0, 5.0, size=100)
+    a, b = hard + rng.normal(0, 0.05, 100), 1.02 * hard + rng.normal(0, 0.05, 100)
+    ci = paired_relative_difference(a, b)
+    truth = 100 * (a.mean() / b.mean() - 1)
+    assert ci.low < truth < ci.high < 0.0  # the 2 % difference is detected
+    unpaired_width = 100 * (mean_interval(a).high - mean_interval(a).low) / b.mean()
+    assert ci.high - ci.low < 0.2 * unpaired_width
+
+
+def test_paired_relative_difference_rejects_a_zero_base() -> None:
+    with pytest.raises(ValueError, match="mean"):
+        paired_relative_difference([1.0, 2.0], [0.0, 0.0])

@@ -1,0 +1,68 @@
+"""The comparison's tables with their intervals: Table I's cells and the paired comparisons."""
+
+from __future__ import annotations
+
+import pytest
+
+from agents.harness.episodes import summarize
+from agents.harness.records import EpisodeRecord
+from agents.harness.statistics import rate_interval
+from agents.harness.tables import paired_markdown, paired_pairs, table_markdown
+
+UNICYCLE = "SafeNav/Unicycle-v0"
+
+
+def _records(costs: list[float], safe: list[bool] | None = None) -> list[EpisodeRecord]:
+    safe = [True] * len(costs) if safe is None else safe
+    return [
+        EpisodeRecord(episode=i, seed=i, cost=c, safe=s, goal_reached=True, min_safety_margin=0.1 if s else -0.1,
+                      length=10, terminated=False, agent_times=[1e-3] * 10)
+        for i, (c, s) in enumerate(zip(costs, safe, strict=True))
+    ]  # fmt: skip
+
+
+def test_summary_intervals_and_table_cells() -> None:
+    """Every cost, safety and goal cell carries its interval; 100 of 100 safe reads [96, 100] (Wilson)."""
+    s = summarize(_records([1.0 + 0.01 * (i % 7) for i in range(100)]))
+    assert s.safety_rate == 100.0 and s.safety_low == pytest.approx(100 * rate_interval(100, 100).low)
+    assert s.cost_safe_low < s.cost_safe < s.cost_safe_high
+    row = table_markdown({UNICYCLE: {"GMPC": s}}).splitlines()[2]
+    cost = f"{s.cost_safe:.3f} [{s.cost_safe_low:.3f}, {s.cost_safe_high:.3f}]"
+    assert row.startswith(f"| GMPC | {cost} | 100 [96, 100] |")
+
+
+def test_one_episode_has_no_interval_and_no_safe_episode_no_cost() -> None:
+    one = summarize(_records([2.0]))
+    assert "| 2.000 | 100 [21, 100] |" in table_markdown({UNICYCLE: {"GMPC": one}})
+    none_safe = summarize(_records([1.0, 2.0], [False, False]))
+    assert "| n/a | 0 [0, 66] |" in table_markdown({UNICYCLE: {"GMPC": none_safe}})
+
+
+def test_paired_pairs_order() -> None:
+    names = ["GMPC", "MPPI", "MPPI-CBF", "GMPC-CBF", "SAC", "SAC-CBF", "SAC-HOCBF", "random-CBF", "LQR-CBF"]
+    assert paired_pairs(names) == [
+        ("GMPC-CBF", "MPPI-CBF"),
+        ("GMPC", "MPPI"),
+        ("MPPI-CBF", "MPPI"),
+        ("GMPC-CBF", "GMPC"),
+        ("SAC-CBF", "SAC"),
+        ("SAC-HOCBF", "SAC"),
+    ]
+
+
+def test_paired_table_known_answer() -> None:
+    """GMPC-CBF costs 0.9 of MPPI-CBF's on every start: -10.0 %, a point interval, over the starts both kept safe."""
+    base = [1.0 + 0.1 * i for i in range(20)]
+    mppi_safe = [i != 3 for i in range(20)]
+    records = {
+        UNICYCLE: {
+            "GMPC-CBF": _records([0.9 * c for c in base]),
+            "MPPI-CBF": _records(base, mppi_safe),
+        }
+    }
+    lines = paired_markdown(records).splitlines()
+    assert lines[0] == "| a vs b | unicycle cost change % | both safe | safe diff pp |"
+    cost, n, safety = (c.strip() for c in lines[2].split("|")[2:5])
+    assert cost == "-10.0 [-10.0, -10.0]" and n == "19"
+    assert safety.startswith("5 [")  # one start more kept safe by GMPC-CBF: +5 percentage points
+    assert paired_markdown({UNICYCLE: {"GMPC-CBF": _records(base)}}) == ""
