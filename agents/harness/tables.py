@@ -47,6 +47,11 @@ def _with_interval(value: float, low: float, high: float, digits: int) -> str:
     return f"{value:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
+def _rate_digits(n_episodes: int) -> int:
+    """Decimals of a rate in %: none below 1,000 episodes, one from there (1,000 of 1,000 is [99.6, 100])."""
+    return 0 if n_episodes < 1000 else 1
+
+
 def step_time(summary: Summary) -> float:
     """Median agent time plus median filter time per step, in s (the table's time column)."""
     filt = 0.0 if math.isnan(summary.filter_time_median) else summary.filter_time_median
@@ -75,10 +80,11 @@ def table_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
             if s is None:
                 cells += ["", "", "", ""]
             else:
+                rate_digits = _rate_digits(s.n_episodes)
                 cells += [
                     _with_interval(s.cost_safe, s.cost_safe_low, s.cost_safe_high, 3),
-                    _with_interval(s.safety_rate, s.safety_low, s.safety_high, 0),
-                    _with_interval(s.goal_rate, s.goal_low, s.goal_high, 0),
+                    _with_interval(s.safety_rate, s.safety_low, s.safety_high, rate_digits),
+                    _with_interval(s.goal_rate, s.goal_low, s.goal_high, rate_digits),
                     _fmt(1e3 * step_time(s), 2),
                 ]
         rows.append(f"| {m} | " + " | ".join(cells) + " |")
@@ -219,7 +225,9 @@ def paired_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
 
     GMPC against MPPI with the same filter (``GMPC-CBF`` vs ``MPPI-CBF``, ``GMPC`` vs ``MPPI``,
     ...: the paper's question), then every filtered method against its unfiltered self
-    (``X-CBF`` vs ``X``, ``X-HOCBF`` vs ``X``, ``X-RCBF`` vs ``X``: what the filter costs).
+    (``X-CBF`` vs ``X``, ``X-HOCBF`` vs ``X``, ``X-RCBF`` vs ``X``: what the filter costs), then
+    the filter twins of :func:`filter_change_markdown` (``X-CBF`` vs ``X-HOCBF``, ``X-RCBF`` vs
+    ``X-CBF``: its cost changes, here with their intervals).
     """
     present = set(names)
     pairs: list[tuple[str, str]] = []
@@ -234,6 +242,14 @@ def paired_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
         base = name[: name.rindex("-")] if method.filtered else None
         if base is not None and base in present:
             pairs.append((name, base))
+    for name in names:  # the filter twins, as filter_change_markdown sets them: variant vs base
+        try:
+            method = parse_method(name)
+        except ValueError:
+            continue
+        twin = method.overrides_name
+        if twin != name and twin in present:
+            pairs.append((twin, name) if method.paper_barriers else (name, twin))
     return pairs
 
 

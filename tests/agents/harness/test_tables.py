@@ -47,7 +47,9 @@ def test_paired_pairs_order() -> None:
         ("GMPC-CBF", "GMPC"),
         ("SAC-CBF", "SAC"),
         ("SAC-HOCBF", "SAC"),
+        ("SAC-CBF", "SAC-HOCBF"),
     ]
+    assert paired_pairs(["PPO-CBF", "PPO-RCBF"]) == [("PPO-RCBF", "PPO-CBF")]
 
 
 def test_paired_table_known_answer() -> None:
@@ -66,3 +68,9 @@ def test_paired_table_known_answer() -> None:
     assert cost == "-10.0 [-10.0, -10.0]" and n == "19"
     assert safety.startswith("5 [")  # one start more kept safe by GMPC-CBF: +5 percentage points
     assert paired_markdown({UNICYCLE: {"GMPC-CBF": _records(base)}}) == ""
+
+
+def test_rates_of_a_thousand_episodes_get_a_decimal() -> None:
+    """1,000 of 1,000 safe is [99.6, 100.0], which whole percent would print as [100, 100]."""
+    s = summarize(_records([1.0 + 0.001 * (i % 13) for i in range(1000)]))
+    assert "| 100.0 [99.6, 100.0] |" in table_markdown({UNICYCLE: {"GMPC": s}})
