@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import json
 import math
 import sys
@@ -37,6 +38,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from agents.harness import distributed
 from agents.harness.comparison import (
     DEFAULT_METHODS,
     SCENARIO_METHODS,
@@ -47,7 +49,9 @@ from agents.harness.comparison import (
     parse_method,
     run_comparison,
 )
-from agents.harness.episodes import EvaluationResult, Summary, evaluate, run_episode
+from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.distributed import EpisodeFailedError, Execution, RayMissingError
+from agents.harness.episodes import EvaluationResult, Summary, run_episode
 from agents.harness.records import EpisodeRecord, RecordsMismatchError, load_records
 from agents.harness.tables import (
     filter_change_markdown,
@@ -191,6 +195,7 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
             compile=not (args.quick or args.eager),
             scenario=scenario or NOMINAL_SCENARIO,
             default_methods=default_methods,
+            execution=_execution(args),
         )
     summaries = {env_id: {name: r.summary for name, r in by_method.items()} for env_id, by_method in results.items()}
     table = table_markdown(summaries)
@@ -305,12 +310,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     name = args.agent + ("-shielded" if args.shielded else "") + suffix
     try:
         method = parse_method(name)
-        agent, env = build(method, args.env)
+        factory = functools.partial(build, method, args.env.id)
+        factory()[1].close()  # a bad agent name is an argument error, before any run starts
     except (KeyError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     episodes = _QUICK_EPISODES if args.quick else args.episodes
-    result = evaluate(agent, env, episodes, args.seed, jsonl_path=args.out, progress=_progress(method.name))
+    result = distributed.run(
+        factory, episodes, args.seed, execution=_execution(args), jsonl_path=args.out, progress=_progress(method.name)
+    )
     print(json.dumps({"env": args.env.id, "method": method.name, **vars(result.summary)}, indent=2))
     return 0
 
@@ -336,26 +344,30 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     rows: list[dict[str, Any]] = []
     for value in args.values:
         kwargs = {args.param: value}
+        factory = functools.partial(
+            build,
+            args.method,
+            args.env.id,
+            env_kwargs={**scenario, **kwargs} if where == "env" else dict(scenario),
+            agent_overrides=kwargs if where == "agent" else None,
+            filter_overrides=kwargs if where == "filter" else None,
+        )
         try:
-            agent, env = build(
-                args.method,
-                args.env,
-                env_kwargs={**scenario, **kwargs} if where == "env" else scenario,
-                agent_overrides=kwargs if where == "agent" else None,
-                filter_overrides=kwargs if where == "filter" else None,
-            )
+            factory()[1].close()  # a bad value is an argument error, before any run starts
         except (TypeError, ValueError) as exc:
             print(f"error: {args.param}={value}: {exc}", file=sys.stderr)
             return 2
         path = base / args.env.short / args.method.slug / f"{args.param}={value:g}.jsonl"
         label = f"{args.method.name} {args.param}={value:g}"
-        s = evaluate(agent, env, episodes, args.seed, jsonl_path=path, progress=_progress(label)).summary
+        run = distributed.run(
+            factory, episodes, args.seed, execution=_execution(args), jsonl_path=path, progress=_progress(label)
+        )
+        s = run.summary
         rows.append({"param": args.param, "value": value, **vars(s), "step_time": step_time(s)})
         print(
             f"{args.param}={value:g}: safe {s.safety_rate:.0f} %, "
             f"cost(safe) {s.cost_safe:.3f}, goal {s.goal_rate:.0f} %"
         )
-        env.close()
     folder = base / args.env.short / args.method.slug
     folder.mkdir(parents=True, exist_ok=True)
     csv_path = folder / f"sweep_{args.param}.csv"
@@ -381,6 +393,17 @@ def _sweep_figure(rows: Sequence[dict[str, Any]], args: argparse.Namespace) -> A
     ax.set_title(f"{args.env.title} {args.method.name}: sweep over {args.param}")
     ax.grid(alpha=0.3)
     return fig
+
+
+def _add_execution(parser: argparse.ArgumentParser) -> None:
+    """The :class:`~agents.harness.distributed.Execution` options (Ray scale-out) of an evaluating sub-command."""
+    group = parser.add_argument_group("execution (Ray; needs the optional extra: pip install -e \".[distributed]\")")
+    add_config_arguments(group, Execution)
+    parser.set_defaults(_parser=parser)
+
+
+def _execution(args: argparse.Namespace) -> Execution:
+    return config_from_args(Execution, args, parser=args._parser)  # type: ignore[no-any-return]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -423,6 +446,7 @@ def _parser() -> argparse.ArgumentParser:
         help="run under these scenarios (TaskProfile.scenarios: nominal, disturbed, mismatch, noisy; or all) "
         f"into OUT/scenarios/NAME/, default rows {' '.join(SCENARIO_METHODS)}; without it: Table I's run",
     )
+    _add_execution(p)
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("figures", help="Fig. 1-2 analogues, cost vs safety, time per step")
@@ -450,6 +474,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="JSON Lines file for per-episode records (resumable)")
     p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes")
+    _add_execution(p)
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("sweep", help="safety/cost trade-off over a filter or penalty parameter")
@@ -471,6 +496,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("results/sweeps"))
     p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per value")
+    _add_execution(p)
     p.set_defaults(func=_cmd_sweep)
     return parser
 
@@ -480,9 +506,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except RecordsMismatchError as exc:
+    except (RecordsMismatchError, RayMissingError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except EpisodeFailedError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("\ninterrupted: finished episodes are saved; run the same command again to resume", file=sys.stderr)
         return 130

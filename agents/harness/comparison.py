@@ -24,6 +24,7 @@ episodes).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +34,9 @@ import gymnasium as gym
 from gymnasium.vector import VectorEnv
 
 from agents.base import Agent
-from agents.harness.episodes import BatchPlanner, EvaluationResult, evaluate
+from agents.harness import distributed
+from agents.harness.distributed import Execution
+from agents.harness.episodes import BatchPlanner, EvaluationResult
 from safe_nav_envs import NOMINAL_SCENARIO, TaskModel, TaskProfile, get_profile, profiles
 
 __all__ = [
@@ -49,6 +52,10 @@ __all__ = [
     "parse_method",
     "run_comparison",
 ]
+
+
+#: The default execution: every episode in this process, one after the other.
+SERIAL = Execution()
 
 
 @dataclass(frozen=True)
@@ -433,6 +440,7 @@ def run_comparison(
     compile: bool = False,
     scenario: str = NOMINAL_SCENARIO,
     default_methods: Sequence[str] = DEFAULT_METHODS,
+    execution: Execution = SERIAL,
 ) -> dict[str, dict[str, EvaluationResult]]:
     """Evaluate every method on every task, streaming records to ``out_dir/SHORT/METHOD.jsonl``.
 
@@ -443,6 +451,8 @@ def run_comparison(
     the default rows are. Every env is made with the env options of ``scenario``
     (``TaskProfile.scenarios``). A rerun with the same ``out_dir`` resumes: finished
     episodes are read back, not run again. ``compile`` is passed to :func:`build`.
+    ``execution``: serial in this process (the default) or on Ray workers
+    (:mod:`agents.harness.distributed`; the same records but for their timing fields).
 
     Returns:
         ``results[profile.id][method.name]``.
@@ -462,16 +472,16 @@ def run_comparison(
         else:
             rows = [m for m in methods if _has_filter(m, profile)]
         for method in rows:
-            agent, env = build(method, profile, env_kwargs=env_kwargs, compile=compile)
+            # A picklable factory (the profile by id, plain dicts): a Ray worker builds the same agent and env.
+            factory = functools.partial(build, method, profile.id, env_kwargs=dict(env_kwargs), compile=compile)
             label = f"{profile.short} {method.name}"
-            results[profile.id][method.name] = evaluate(
-                agent,
-                env,
+            results[profile.id][method.name] = distributed.run(
+                factory,
                 n_episodes,
                 seed,
+                execution=execution,
                 jsonl_path=out_dir / profile.short / f"{method.slug}.jsonl",
                 record_trajectory=record_trajectory,
                 progress=False if progress is None else progress(label),
             )
-            env.close()
     return results

@@ -56,6 +56,7 @@ __all__ = [
     "evaluate",
     "evaluate_batched",
     "evaluate_vector",
+    "open_run",
     "resolve_goal_radius",
     "run_episode",
     "summarize",
@@ -301,7 +302,7 @@ def run_episode(
     return rec.record()
 
 
-def _open(
+def open_run(
     env: gym.Env | VectorEnv,
     agent: object,
     n_episodes: int,
@@ -382,7 +383,7 @@ def evaluate(
         RecordsMismatchError: ``jsonl_path`` holds episodes of another run.
     """
     radius = resolve_goal_radius(env, goal_radius)
-    path, done = _open(env, agent, n_episodes, seed, radius, jsonl_path, initial_states)
+    path, done = open_run(env, agent, n_episodes, seed, radius, jsonl_path, initial_states)
     for i in _progress([i for i in range(n_episodes) if i not in done], progress):
         done[i] = run_episode(agent, env, i, seed, radius, record_trajectory, initial_states)
         if path is not None:
@@ -444,7 +445,7 @@ def evaluate_batched(
     check_count("batch_size", batch_size, 1)
     first = make_env()
     radius = resolve_goal_radius(first, goal_radius)
-    path, done = _open(first, planner, n_episodes, seed, radius, jsonl_path, initial_states)
+    path, done = open_run(first, planner, n_episodes, seed, radius, jsonl_path, initial_states)
     todo = [i for i in range(n_episodes) if i not in done]
     envs = [first] + [make_env() for _ in range(min(batch_size, len(todo)) - 1)]
     chunks = [todo[k : k + batch_size] for k in range(0, len(todo), batch_size)]
@@ -534,7 +535,7 @@ def evaluate_vector(
         )
     radius = resolve_goal_radius(env, goal_radius)  # type: ignore[arg-type]
     n = env.num_envs
-    path, done = _open(env, planner, n_episodes, seed, radius, jsonl_path, initial_states)
+    path, done = open_run(env, planner, n_episodes, seed, radius, jsonl_path, initial_states)
     todo = [i for i in range(n_episodes) if i not in done]
     chunks = [todo[k : k + n] for k in range(0, len(todo), n)]
     for k in _progress(list(range(len(chunks))), progress):

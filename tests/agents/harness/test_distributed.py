@@ -1,0 +1,157 @@
+"""Ray scale-out against a real local Ray cluster with 2 workers: parallel equals serial, failures, resume."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from agents.base import Agent
+from agents.harness import distributed
+from agents.harness.cli import main
+from agents.harness.comparison import build, parse_method
+from agents.harness.distributed import EpisodeFailedError, Execution, run
+from agents.harness.records import EpisodeRecord, episode_seed, load_records
+
+ray = pytest.importorskip("ray")
+
+TIMING = {"agent_times", "step_times", "filter_times"}
+UNICYCLE = "SafeNav/Unicycle-v0"
+
+
+def _untimed(records: list[EpisodeRecord]) -> list[dict[str, Any]]:
+    return [{k: v for k, v in dataclasses.asdict(r).items() if k not in TIMING} for r in records]
+
+
+def _factory() -> Any:
+    return functools.partial(build, parse_method("random-CBF"), UNICYCLE)
+
+
+class _Failing:
+    """The random-CBF agent, but ``act`` fails on one episode: raises, or kills its process once (a dead worker)."""
+
+    def __init__(self, inner: Agent, bad_seed: int, how: str, marker: str | None) -> None:
+        self.inner, self.bad_seed, self.how, self.marker = inner, bad_seed, how, marker
+        self.seed: int | None = None
+
+    def reset(self, seed: int | None = None) -> None:
+        self.seed = seed
+        self.inner.reset(seed=seed)
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        if self.seed == self.bad_seed:
+            if self.how == "raise":
+                raise ValueError("the planner diverged")
+            if self.marker is not None and not os.path.exists(self.marker):
+                Path(self.marker).touch()
+                os._exit(1)  # the worker process dies mid-chunk, once
+        return self.inner.act(obs, info)
+
+
+def _failing_factory(bad_episode: int, how: str, marker: str | None = None) -> tuple[Any, Any]:
+    agent, env = build(parse_method("random-CBF"), UNICYCLE)
+    return _Failing(agent, episode_seed(0, bad_episode), how, marker), env
+
+
+def test_killing_the_driver_loses_nothing(tmp_path: Path) -> None:
+    """``safe-nav evaluate --workers 2`` killed mid-run (driver and its local cluster), then run again, completes.
+
+    First in the module: its subprocesses start their own local Ray instances before this process starts one.
+
+    The finished records survive, the rerun runs only the rest, and the records equal a serial run's.
+    """
+    path = tmp_path / "records.jsonl"
+    cmd = [sys.executable, "-m", "agents", "evaluate", "--env", "unicycle", "--agent", "random", "--cbf"]
+    cmd += ["--episodes", "16", "--workers", "2", "--chunk-size", "1", "--out", str(path)]
+    proc = subprocess.Popen(
+        cmd, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and proc.poll() is None:
+        if path.exists() and len(path.read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    kept = load_records(path)
+    assert 3 <= len(kept) < 16
+    again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    final = load_records(path)
+    assert sorted(final) == list(range(16))
+    assert all(dataclasses.asdict(final[i]) == dataclasses.asdict(kept[i]) for i in kept)  # not run again
+    serial = run(_factory(), 16, 0).records
+    assert _untimed([final[i] for i in range(16)]) == _untimed(serial)
+
+
+@pytest.fixture(scope="module")
+def cluster() -> Iterator[None]:
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    distributed._POOL = None
+    ray.shutdown()
+
+
+def test_parallel_records_equal_serial_whatever_the_chunks(cluster: None, tmp_path: Path) -> None:
+    serial = run(_factory(), 8, 0, jsonl_path=tmp_path / "serial.jsonl")
+    for chunk in (1, 3):
+        path = tmp_path / f"chunk{chunk}.jsonl"
+        parallel = run(_factory(), 8, 0, execution=Execution(workers=2, chunk_size=chunk), jsonl_path=path)
+        assert _untimed(parallel.records) == _untimed(serial.records)
+        assert sorted(load_records(path)) == list(range(8))
+        assert '"workers": 2' in (tmp_path / f"chunk{chunk}.jsonl.execution.json").read_text()
+
+
+def test_a_parallel_run_resumes_a_serial_one(cluster: None, tmp_path: Path) -> None:
+    path = tmp_path / "records.jsonl"
+    first = run(_factory(), 3, 0, jsonl_path=path)
+    more = run(_factory(), 6, 0, execution=Execution(workers=2), jsonl_path=path)
+    assert _untimed(more.records[:3]) == _untimed(first.records)
+    assert _untimed(more.records) == _untimed(run(_factory(), 6, 0).records)
+
+
+def test_an_exception_names_the_episode_and_keeps_the_others(cluster: None, tmp_path: Path) -> None:
+    path = tmp_path / "records.jsonl"
+    factory = functools.partial(_failing_factory, 3, "raise")
+    with pytest.raises(EpisodeFailedError, match=r"episode 3 raised in a Ray worker(.|\n)*the planner diverged"):
+        run(factory, 8, 0, execution=Execution(workers=2, chunk_size=2), jsonl_path=path)
+    assert sorted(load_records(path)) == [0, 1, 2, 4, 5, 6, 7]
+
+
+def test_a_killed_worker_is_restarted_and_its_chunk_run_again(cluster: None, tmp_path: Path) -> None:
+    marker = tmp_path / "killed-once"
+    factory = functools.partial(_failing_factory, 2, "exit", str(marker))
+    done = run(factory, 6, 0, execution=Execution(workers=2, chunk_size=2), jsonl_path=tmp_path / "r.jsonl")
+    assert marker.exists()  # the worker did die
+    assert _untimed(done.records) == _untimed(run(_factory(), 6, 0).records)
+
+
+def test_without_ray_workers_says_how_to_install(
+    cluster: None, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setattr(distributed, "_POOL", None)
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
+    args = ["evaluate", "--env", "unicycle", "--agent", "random", "--cbf", "--episodes", "1", "--workers", "2"]
+    assert main([*args, "--out", str(tmp_path / "r.jsonl")]) == 2
+
+
+def test_execution_rejects_bad_settings() -> None:
+    with pytest.raises(ValueError, match="workers"):
+        Execution(workers=-1)
+    with pytest.raises(ValueError, match="chunk_size"):
+        Execution(workers=2, chunk_size=0)
+    with pytest.raises(ValueError, match="address needs workers"):
+        Execution(address="auto")
+    assert Execution(workers=2).chunks(list(range(10))) == [[0, 1], [2, 3], [4, 5], [6, 7], [8, 9]]
