@@ -56,6 +56,7 @@ from agents.harness.records import EpisodeRecord, RecordsMismatchError, load_rec
 from agents.harness.tables import (
     filter_change_markdown,
     paired_markdown,
+    seeds_markdown,
     step_time,
     table_markdown,
     write_csv,
@@ -112,6 +113,16 @@ def _float_list(text: str) -> list[float]:
     return values
 
 
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values or len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"expected distinct comma-separated integers, got {text!r}")
+    return values
+
+
 def _records_dir(results: Path) -> Path:
     return results / "records"
 
@@ -151,6 +162,8 @@ def _name_of(slug: str) -> str:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
+    if args.seeds:
+        return _compare_seeds(args)
     if not args.scenario:
         return _compare(args, args.out, None, DEFAULT_METHODS)
     names = _scenario_names(args.envs) if "all" in args.scenario else list(dict.fromkeys(args.scenario))
@@ -163,6 +176,29 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     for name in names:
         print(f"== scenario {name}")
         _compare(args, args.out / "scenarios" / name, name, SCENARIO_METHODS)
+    return 0
+
+
+def _compare_seeds(args: argparse.Namespace) -> int:
+    """``--seeds a,b,c``: one comparison per seed into ``OUT/seeds/SEED/``, then their spread in ``OUT/seeds/``."""
+    if args.scenario:
+        print("error: --seeds runs Table I's comparison; run one --scenario per seed with --seed", file=sys.stderr)
+        return 2
+    per_seed: dict[int, dict[str, dict[str, Summary]]] = {}
+    for seed in args.seeds:
+        print(f"== seed {seed}")
+        out = args.out / "seeds" / str(seed)
+        code = _compare(argparse.Namespace(**{**vars(args), "seed": seed}), out, None, DEFAULT_METHODS)
+        if code:
+            return code
+        per_seed[seed] = {e: {n: r.summary for n, r in by.items()} for e, by in _load_results(out, args.envs).items()}
+    text = (
+        f"Across seeds {', '.join(map(str, args.seeds))} (each a whole comparison, OUT/seeds/SEED/table.md): "
+        "mean ± sample sd [min, max] over the seeds of each run's cost over safe episodes and safety rate.\n\n"
+        + seeds_markdown(per_seed)
+    )
+    (args.out / "seeds" / "table.md").write_text(text)
+    print(text)
     return 0
 
 
@@ -413,6 +449,12 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("compare", help="Table I: every method on both tasks, same starts")
     p.add_argument("--episodes", type=_positive_int, default=100, help="episodes per method and task (default 100)")
     p.add_argument("--seed", type=int, default=0, help="run seed; episode i starts from episode_seed(seed, i)")
+    p.add_argument(
+        "--seeds",
+        type=_int_list,
+        default=None,
+        help="several seeds, comma-separated: one comparison each into OUT/seeds/SEED/, their spread in OUT/seeds/",
+    )
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
     p.add_argument(
         "--methods",

@@ -29,6 +29,7 @@ __all__ = [
     "filter_pairs",
     "paired_markdown",
     "paired_pairs",
+    "seeds_markdown",
     "step_time",
     "table_markdown",
     "write_csv",
@@ -297,3 +298,42 @@ def paired_markdown(records: Mapping[str, Mapping[str, Sequence[EpisodeRecord]]]
             cells += ["", "", ""] if ra is None or rb is None else _paired_cells(ra, rb)
         rows.append(f"| {a} vs {b} | " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
+
+
+def seeds_markdown(per_seed: Mapping[int, Mapping[str, Mapping[str, Summary]]]) -> str:
+    """The spread across seeds: one row per method, per task its cost and safety rate over the seeds' runs.
+
+    Per cell ``mean ± sd [min, max]`` over the seeds of each run's cost over safe episodes
+    (seeds without a safe episode left out) and of its safety rate, in % (``sd``: the sample
+    standard deviation, ``ddof = 1``; one seed: the value alone).
+
+    Args:
+        per_seed: ``seed -> env id -> method name -> that run's summary``.
+    """
+    env_ids: list[str] = []
+    methods: list[str] = []
+    for by_env in per_seed.values():
+        env_ids += [e for e in by_env if e not in env_ids]
+        for by_method in by_env.values():
+            methods += [m for m in by_method if m not in methods]
+    columns = (f"{get_profile(e).short} cost | safe %" for e in env_ids)
+    rows = ["| method | " + " | ".join(columns) + " |", "|---|" + "---|---|" * len(env_ids)]
+    for m in methods:
+        cells = []
+        for e in env_ids:
+            runs = [by_env[e][m] for by_env in per_seed.values() if m in by_env.get(e, {})]
+            costs = [r.cost_safe for r in runs if not math.isnan(r.cost_safe)]
+            cells += [_spread(costs, 3), _spread([r.safety_rate for r in runs], 0)] if runs else ["", ""]
+        rows.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def _spread(values: Sequence[float], digits: int) -> str:
+    """``"0.927 ± 0.004 [0.921, 0.931]"`` over ``values`` (the value alone for one, ``n/a`` for none)."""
+    if not values:
+        return "n/a"
+    mean = sum(values) / len(values)
+    if len(values) == 1:
+        return f"{mean:.{digits}f}"
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+    return f"{mean:.{digits}f} ± {sd:.{digits}f} [{min(values):.{digits}f}, {max(values):.{digits}f}]"

@@ -149,3 +149,16 @@ def test_resume_into_records_of_another_method_fails_cleanly(tmp_path: Path) -> 
     assert done.returncode == 2
     assert "holds episodes of another run" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_compare_over_several_seeds(tmp_path: Path) -> None:
+    """--seeds: one comparison per seed, then the spread across them."""
+    args = ["compare", "--quick", "--seeds", "0,1", "--methods", "random-CBF", "--envs", "unicycle"]
+    assert main([*args, "--out", str(tmp_path)]) == 0
+    for seed in (0, 1):
+        assert "| random-CBF |" in (tmp_path / "seeds" / str(seed) / "table.md").read_text()
+    spread = (tmp_path / "seeds" / "table.md").read_text()
+    assert "Across seeds 0, 1" in spread and "| random-CBF | " in spread and " ± " in spread
+    with pytest.raises(SystemExit):
+        main(["compare", "--seeds", "1,1"])
+

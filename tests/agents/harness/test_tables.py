@@ -7,7 +7,7 @@ import pytest
 from agents.harness.episodes import summarize
 from agents.harness.records import EpisodeRecord
 from agents.harness.statistics import rate_interval
-from agents.harness.tables import paired_markdown, paired_pairs, table_markdown
+from agents.harness.tables import paired_markdown, paired_pairs, seeds_markdown, table_markdown
 
 UNICYCLE = "SafeNav/Unicycle-v0"
 
@@ -74,3 +74,12 @@ def test_rates_of_a_thousand_episodes_get_a_decimal() -> None:
     """1,000 of 1,000 safe is [99.6, 100.0], which whole percent would print as [100, 100]."""
     s = summarize(_records([1.0 + 0.001 * (i % 13) for i in range(1000)]))
     assert "| 100.0 [99.6, 100.0] |" in table_markdown({UNICYCLE: {"GMPC": s}})
+
+
+def test_seeds_table_known_answer() -> None:
+    """Costs 1.0 and 1.2 over two seeds: 1.100 ± 0.141 [1.000, 1.200]; safety 100 and 90: 95 ± 7 [90, 100]."""
+    one = summarize(_records([1.0] * 10))
+    other = summarize(_records([1.2] * 9 + [5.0], [True] * 9 + [False]))
+    text = seeds_markdown({0: {UNICYCLE: {"GMPC": one}}, 1: {UNICYCLE: {"GMPC": other}}})
+    assert text.splitlines()[2] == "| GMPC | 1.100 ± 0.141 [1.000, 1.200] | 95 ± 7 [90, 100] |"
+    assert seeds_markdown({0: {UNICYCLE: {"GMPC": one}}}).splitlines()[2] == "| GMPC | 1.000 | 100 |"
