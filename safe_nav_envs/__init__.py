@@ -11,6 +11,7 @@ module and one :func:`register_task` call.
 from safe_nav_envs.envs import MultiRobotEnv, QuadrotorRoomEnv, SafeNavEnv, SafeNavVectorEnv, UnicycleEnv
 from safe_nav_envs.profiles import (
     NOMINAL_SCENARIO,
+    ScalingStudy,
     Scenario,
     TaskProfile,
     comparison_profiles,
@@ -29,6 +30,7 @@ __all__ = [
     "QuadrotorRoomTask",
     "SafeNavEnv",
     "SafeNavVectorEnv",
+    "ScalingStudy",
     "Scenario",
     "TaskModel",
     "TaskProfile",
@@ -134,7 +136,18 @@ register_task(
             ),
         },
         robust_bound=0.1,
-        # Not a Table I task: its experiment is the scaling study over n_robots.
+        # Not a Table I task: its experiment is the scaling study over n_robots (safe-nav scaling,
+        # DECISIONS.md#scaling-tuning for the per-value planner settings and budgets).
         comparison=False,
+        scaling=ScalingStudy(
+            env_kwarg="n_robots",
+            values=(1, 2, 4, 8, 16),
+            episodes=(3, 3, 3, 2, 2),
+            samples=1024,
+            max_samples=(16384, 16384, 16384, 8192, 4096),
+            ladder_budget=240.0,
+            match_tolerance=0.01,
+            overrides={},
+        ),
     )
 )

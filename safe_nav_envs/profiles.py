@@ -14,6 +14,7 @@ subclass), its env (a :class:`~safe_nav_envs.envs.SafeNavEnv` subclass) and one
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -28,6 +29,7 @@ from safe_nav_envs.tasks.base import TaskModel
 
 __all__ = [
     "NOMINAL_SCENARIO",
+    "ScalingStudy",
     "Scenario",
     "TaskProfile",
     "comparison_profiles",
@@ -57,6 +59,102 @@ class Scenario:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "env_kwargs", MappingProxyType(dict(self.env_kwargs)))
+
+
+def _is_count(value: object, low: int) -> bool:
+    """Whether ``value`` is an ``int`` (not a ``bool``) ``>= low``."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+
+@dataclass(frozen=True)
+class ScalingStudy:
+    """How ``safe-nav scaling`` (:mod:`agents.harness.scaling`) runs a task: its dimension swept over values.
+
+    For each value of :attr:`env_kwarg` the study runs GMPC, MPPI with :attr:`samples`
+    samples and their ``-CBF`` twins on the same starts, then MPPI with ``samples *
+    ladder_factor^k`` samples (the *ladder*) until its mean cost over safe episodes
+    matches GMPC's (:attr:`match_tolerance`), the next ``K`` would exceed the value's
+    :attr:`max_samples`, or the value's :attr:`ladder_budget` runs out.
+
+    Attributes:
+        env_kwarg: The ``gym.make`` argument that sets the task's dimension (the
+            multi-robot task's ``"n_robots"``).
+        values: Its values, strictly increasing ints ``>= 1``.
+        episodes: Episodes per value, one entry per value, each ``>= 1`` (fewer at large
+            values, where an episode costs more).
+        samples: MPPI's sample count ``K`` of the base rows (``MPPI``, ``MPPI-CBF``) and the
+            ladder's first rung, ``>= 1``.
+        max_samples: The ladder's largest ``K`` per value, one entry per value, each
+            ``>= samples``: the study reports ``> K`` when MPPI has not matched GMPC by then.
+        ladder_factor: The ladder's step factor, an int ``>= 2``.
+        ladder_budget: Wall-clock seconds per value the ladder may spend (the recorded
+            agent and env time of its rungs' episodes, the base MPPI row included), ``> 0``:
+            the next rung is not started when the last one's time times ``ladder_factor``
+            would exceed what is left.
+        match_tolerance: MPPI *matches* GMPC when its mean cost over safe episodes is at
+            most ``(1 + match_tolerance)`` times GMPC's (``0.01``: within 1 %), ``>= 0``.
+        overrides: Planner config fields per value, then per method name (``{8: {"GMPC":
+            {"horizon": 40}}}``), on top of the profile's ``method_overrides`` (the tuning of
+            the study, DECISIONS.md#scaling-tuning). A ``-CBF`` method does not inherit its
+            unfiltered twin's entry; the ladder's rungs take ``"MPPI"``'s with ``samples``
+            replaced. Keys must be among :attr:`values`.
+
+    Raises:
+        ValueError: any of the above violated (the message names the field).
+    """
+
+    env_kwarg: str
+    values: tuple[int, ...]
+    episodes: tuple[int, ...]
+    samples: int = 1024
+    max_samples: tuple[int, ...] = ()
+    ladder_factor: int = 2
+    ladder_budget: float = 240.0
+    match_tolerance: float = 0.01
+    overrides: Mapping[int, Mapping[str, Mapping[str, Any]]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.env_kwarg or not self.env_kwarg.isidentifier():
+            raise ValueError(f"ScalingStudy.env_kwarg must be an argument name, got {self.env_kwarg!r}")
+        values = tuple(self.values)
+        if not values or not all(_is_count(v, 1) for v in values):
+            raise ValueError(f"ScalingStudy.values must be non-empty ints >= 1, got {self.values!r}")
+        if any(b <= a for a, b in itertools.pairwise(values)):
+            raise ValueError(f"ScalingStudy.values must be strictly increasing, got {values!r}")
+        episodes = tuple(self.episodes)
+        if len(episodes) != len(values) or not all(_is_count(e, 1) for e in episodes):
+            raise ValueError(
+                f"ScalingStudy.episodes must hold one int >= 1 per value ({len(values)}), got {self.episodes!r}"
+            )
+        if not _is_count(self.samples, 1):
+            raise ValueError(f"ScalingStudy.samples must be an int >= 1, got {self.samples!r}")
+        max_samples = tuple(self.max_samples) or (self.samples,) * len(values)
+        if len(max_samples) != len(values) or not all(_is_count(k, self.samples) for k in max_samples):
+            raise ValueError(
+                f"ScalingStudy.max_samples must hold one int >= samples ({self.samples}) per value "
+                f"({len(values)}), got {self.max_samples!r}"
+            )
+        if not _is_count(self.ladder_factor, 2):
+            raise ValueError(f"ScalingStudy.ladder_factor must be an int >= 2, got {self.ladder_factor!r}")
+        if not (math.isfinite(self.ladder_budget) and self.ladder_budget > 0):
+            raise ValueError(f"ScalingStudy.ladder_budget must be finite and > 0 (s), got {self.ladder_budget!r}")
+        if not (math.isfinite(self.match_tolerance) and self.match_tolerance >= 0):
+            raise ValueError(f"ScalingStudy.match_tolerance must be finite and >= 0, got {self.match_tolerance!r}")
+        unknown = sorted(set(self.overrides) - set(values))
+        if unknown:
+            raise ValueError(f"ScalingStudy.overrides has entries for values {unknown} not in values {values}")
+        frozen = {
+            int(v): MappingProxyType({str(m): MappingProxyType(dict(f)) for m, f in by_method.items()})
+            for v, by_method in self.overrides.items()
+        }
+        object.__setattr__(self, "values", values)
+        object.__setattr__(self, "episodes", episodes)
+        object.__setattr__(self, "max_samples", max_samples)
+        object.__setattr__(self, "overrides", MappingProxyType(frozen))
+
+    def overrides_for(self, value: int, method: str) -> dict[str, Any]:
+        """The planner config fields of ``method`` (a display name, e.g. ``"GMPC-CBF"``) at ``value``."""
+        return dict(self.overrides.get(value, {}).get(method, {}))
 
 
 @dataclass(frozen=True)
@@ -105,6 +203,8 @@ class TaskProfile:
             ``safe-nav compare`` and ``figures`` without ``--envs``, Table I): the paper's two
             tasks. The multi-robot task (``False``) has its own study, the scaling study;
             ``--envs`` still runs it anywhere.
+        scaling: The task's scaling study (``safe-nav scaling``), a :class:`ScalingStudy`, or
+            ``None``: the task has none.
     """
 
     id: str
@@ -121,6 +221,7 @@ class TaskProfile:
     scenarios: Mapping[str, Scenario] = field(default_factory=dict)
     robust_bound: float = 0.0
     comparison: bool = True
+    scaling: ScalingStudy | None = None
 
     def __post_init__(self) -> None:
         if not self.short or not all(c.islower() or c.isdigit() or c == "_" for c in self.short):
@@ -152,6 +253,8 @@ class TaskProfile:
                 raise ValueError(f"TaskProfile.scenarios: a name must match [a-z0-9_]+, got {name!r}")
             if not isinstance(scenario, Scenario):
                 raise ValueError(f"TaskProfile.scenarios[{name!r}] must be a Scenario, got {type(scenario).__name__}")
+        if self.scaling is not None and not isinstance(self.scaling, ScalingStudy):
+            raise ValueError(f"TaskProfile.scaling must be None or a ScalingStudy, got {type(self.scaling).__name__}")
         if scenarios[NOMINAL_SCENARIO].env_kwargs:
             raise ValueError(f"TaskProfile.scenarios[{NOMINAL_SCENARIO!r}] takes no env options")
         object.__setattr__(self, "scenarios", MappingProxyType(scenarios))

@@ -8,6 +8,8 @@ Sub-commands::
     safe-nav evaluate --env ID --agent NAME [--cbf | --hocbf] [--shielded] [--episodes N] [--seed S] [--out FILE]
     safe-nav sweep    --env ID --method NAME --param P --values V1,V2,... [--episodes N] [--seed S] [--out DIR]
                       [--scenario NAME]
+    safe-nav scaling  [--env ID] [--values 1,2,4] [--methods GMPC,MPPI,...] [--episodes N] [--no-ladder]
+                      [--overrides GMPC.horizon=40,...] [--out results/scaling] [--quick]
 
 Every long run shows a progress bar and streams per-episode records to JSON
 Lines as episodes finish, so an interrupted run resumes where it stopped when
@@ -30,6 +32,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import json
 import math
 import sys
@@ -434,6 +437,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("results/sweeps"))
     p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per value")
     p.set_defaults(func=_cmd_sweep)
+
+    from agents.harness import scaling
+
+    p = sub.add_parser("scaling", help="GMPC vs MPPI as the state dimension grows (TaskProfile.scaling)")
+    scaling.add_arguments(p)
+    p.set_defaults(func=functools.partial(scaling.main, parser=p))
     return parser
 
 

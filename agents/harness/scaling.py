@@ -1,0 +1,547 @@
+"""The scaling study (``safe-nav scaling``): does sampling-based MPC degrade with the state dimension?
+
+The paper claims that the cost of sampling-based MPC "scales superlinearly" with the
+state dimension, so that GMPC's advantage grows with it. The study measures that on
+every task whose profile has a :class:`~safe_nav_envs.ScalingStudy` (the multi-robot
+swap, ``n_robots = 1 .. 16``, ``nx = 4 N``): for each value of the study's env argument
+it runs GMPC, MPPI with ``K = ScalingStudy.samples`` and their ``-CBF`` twins on the same
+starts (:func:`agents.harness.episodes.evaluate`, episode ``i`` from ``episode_seed(seed,
+i)``), then the *ladder*: MPPI (unfiltered) with ``K * ladder_factor^k`` samples until its
+mean cost over safe episodes is within ``match_tolerance`` of GMPC's, the value's
+``max_samples`` is reached or its ``ladder_budget`` is spent.
+
+Contracts:
+
+- Every planner is built by :func:`agents.harness.comparison.build` with the profile's
+  ``method_overrides``, then the study's per-value ``overrides`` (its tuning,
+  DECISIONS.md#scaling-tuning), then :attr:`ScalingConfig.overrides`; eager (no
+  ``torch.compile``) unless :attr:`ScalingConfig.compile`, one intra-op thread each (the
+  planners' default), so both planners pay the same Python overhead.
+- Records stream to ``OUT/records/SHORT/ENV_KWARG=VALUE/METHOD.jsonl`` (MPPI rows
+  ``mppi-kK.jsonl``); a rerun resumes and adds nothing that is done. The ladder decides
+  from recorded numbers only (costs, and the recorded agent + env time of a rung), so a
+  resumed run takes the decisions the interrupted one took.
+- ``OUT/table.md`` (what is printed), ``OUT/table.csv`` (every row's summary) and
+  ``OUT/scaling.png|pdf`` (cost gap and time per step against the value, MPPI's required
+  samples) are rewritten from the rows of the run. ``--quick`` writes to ``OUT/quick/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import sys
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.harness.comparison import Method, build, parse_method
+from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.episodes import Summary, evaluate
+from safe_nav_envs import ScalingStudy, TaskProfile, get_profile, profiles
+
+__all__ = [
+    "DEFAULT_METHODS",
+    "ScalingConfig",
+    "ScalingRow",
+    "ScalingValue",
+    "add_arguments",
+    "loglog_slope",
+    "main",
+    "run_scaling",
+    "scaling_figure",
+    "scaling_markdown",
+    "write_scaling_csv",
+]
+
+#: The study's rows at every value, the ladder's reference first.
+DEFAULT_METHODS: tuple[str, ...] = ("GMPC", "MPPI", "GMPC-CBF", "MPPI-CBF")
+
+#: ``--quick``: the first two values, one episode of this many steps, MPPI with these samples and ladder top.
+_QUICK_STEPS, _QUICK_SAMPLES, _QUICK_MAX_SAMPLES = 10, 32, 64
+
+
+@dataclass(frozen=True)
+class ScalingConfig:
+    """Settings of ``safe-nav scaling`` (the study's values and budgets come from the task's profile).
+
+    Attributes:
+        env: The task (id or short name) whose ``TaskProfile.scaling`` runs; empty: every
+            registered task that has one.
+        values: Values of the study's env argument to run (e.g. ``1,2,4``); empty: the
+            profile's. A value outside the profile's needs ``episodes``.
+        methods: The rows at every value, planners only (``GMPC``, ``MPPI`` and their ``-CBF``
+            / ``-HOCBF`` / ``-RCBF`` twins); the ladder needs ``GMPC`` and ``MPPI`` among them.
+        episodes: Episodes per value; 0: the profile's per-value counts (``ScalingStudy.episodes``).
+            ``--episodes 100 --methods GMPC-CBF,MPPI-CBF --no-ladder`` is the filter's 100-episode bar.
+        ladder: Run MPPI's sample ladder after the rows (needs ``GMPC`` and ``MPPI`` in ``methods``).
+        max_samples: The ladder's largest ``K`` at every value; 0: the profile's per-value ``max_samples``.
+        overrides: Planner config fields on top of the profile's, at every value, each
+            ``METHOD.field=value`` (the value read as JSON, else as a string), e.g.
+            ``GMPC.horizon=40``: how the tuning sweeps run (DECISIONS.md#scaling-tuning).
+        seed: Run seed; episode ``i`` starts from ``episode_seed(seed, i)`` for every method.
+        compile: ``torch.compile`` the planners (one compile per value, planner and ``K``,
+            minutes each from a cold cache); default eager, the study's footing.
+        out: Output folder: records, ``table.md``, ``table.csv``, ``scaling.png|pdf``.
+        quick: Smoke run into ``OUT/quick/``: the first two values (or ``values``), one
+            episode of 10 steps, MPPI with 32 samples, a ladder up to 64.
+    """
+
+    env: str = ""
+    values: tuple[int, ...] = ()
+    methods: tuple[str, ...] = DEFAULT_METHODS
+    episodes: int = 0
+    ladder: bool = True
+    max_samples: int = 0
+    overrides: tuple[str, ...] = ()
+    seed: int = 0
+    compile: bool = False
+    out: str = "results/scaling"
+    quick: bool = False
+
+    def __post_init__(self) -> None:
+        if self.env:
+            get_profile(self.env)  # raises ValueError naming the registered tasks
+        if any(v < 1 for v in self.values):
+            raise ValueError(f"values must be >= 1, got {self.values}")
+        if not self.methods:
+            raise ValueError("methods must name at least one planner")
+        for name in self.methods:
+            if parse_method(name).agent not in ("gmpc", "mppi"):
+                raise ValueError(f"methods: {name!r} is not a planner (GMPC or MPPI, filtered or not)")
+        if self.episodes < 0 or self.max_samples < 0:
+            raise ValueError(f"episodes and max_samples must be >= 0, got {self.episodes}, {self.max_samples}")
+        for text in self.overrides:
+            _parse_override(text)
+
+    def override_map(self) -> dict[str, dict[str, Any]]:
+        """:attr:`overrides` as ``{method display name: {field: value}}``."""
+        out: dict[str, dict[str, Any]] = {}
+        for text in self.overrides:
+            method, name, value = _parse_override(text)
+            out.setdefault(method, {})[name] = value
+        return out
+
+
+def _parse_override(text: str) -> tuple[str, str, Any]:
+    """``"GMPC.horizon=40"`` -> ``("GMPC", "horizon", 40)``; ``ValueError`` naming ``overrides`` if malformed."""
+    head, sep, raw = text.partition("=")
+    method, dot, name = head.rpartition(".")
+    if not (sep and dot and method and name.isidentifier()):
+        raise ValueError(f"overrides: expected METHOD.field=value, got {text!r}")
+    try:
+        value: Any = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return parse_method(method).name, name, value
+
+
+@dataclass(frozen=True)
+class ScalingRow:
+    """One (value, method, samples) run of the study.
+
+    Attributes:
+        value: The env argument's value (e.g. ``n_robots``).
+        nx: The task's state dimension at that value.
+        method: The method's display name (``"MPPI"`` for every rung of the ladder).
+        samples: MPPI's ``K``; ``None`` for GMPC rows.
+        ladder: Whether the row is a ladder rung above the base ``K``.
+        summary: The run's :class:`~agents.harness.episodes.Summary`.
+        wall: Recorded agent + env time of all its episodes, in s (the ladder's budget reads it).
+    """
+
+    value: int
+    nx: int
+    method: str
+    samples: int | None
+    ladder: bool
+    summary: Summary
+    wall: float
+
+
+@dataclass(frozen=True)
+class ScalingValue:
+    """The ladder's outcome at one value.
+
+    Attributes:
+        value: The env argument's value.
+        required: The smallest ladder ``K`` whose MPPI matched GMPC, or ``None``.
+        reached: The largest ``K`` run.
+        reason: ``"matched"``, ``"max_samples"`` (the next ``K`` exceeds the value's top),
+            ``"budget"`` (the next rung would overrun ``ladder_budget``), ``"no reference"``
+            (GMPC had no safe episode) or ``"off"`` (no ladder ran).
+    """
+
+    value: int
+    required: int | None
+    reached: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What one run does at each value, resolved from the profile and the config."""
+
+    values: tuple[int, ...]
+    episodes: tuple[int, ...]
+    max_samples: tuple[int, ...]
+    samples: int
+    steps: int | None
+    out: Path
+
+
+def _plan(study: ScalingStudy, config: ScalingConfig) -> _Plan:
+    values = config.values or (study.values[:2] if config.quick else study.values)
+    per_value = dict(zip(study.values, study.episodes, strict=True))
+    tops = dict(zip(study.values, study.max_samples, strict=True))
+    missing = [v for v in values if v not in per_value and not (config.episodes or config.quick)]
+    if missing:
+        raise ValueError(f"values {missing} are not in the profile's {study.values}: pass episodes")
+    if config.quick:
+        return _Plan(
+            tuple(values),
+            (1,) * len(values),
+            (_QUICK_MAX_SAMPLES,) * len(values),
+            _QUICK_SAMPLES,
+            _QUICK_STEPS,
+            Path(config.out) / "quick",
+        )
+    episodes = tuple(config.episodes or per_value[v] for v in values)
+    top = tuple(config.max_samples or tops.get(v, study.samples) for v in values)
+    return _Plan(tuple(values), episodes, top, study.samples, None, Path(config.out))
+
+
+def _slug(method: Method, samples: int | None) -> str:
+    return method.slug if samples is None else f"{method.slug}-k{samples}"
+
+
+def _run_row(
+    profile: TaskProfile,
+    config: ScalingConfig,
+    plan: _Plan,
+    index: int,
+    method: Method,
+    samples: int | None,
+    ladder: bool,
+    progress: Callable[[str], Callable[[Iterable[int]], Iterable[int]]] | None,
+) -> ScalingRow:
+    """Evaluate one (value, method, samples) into its records file and summarise it."""
+    study = profile.scaling
+    assert study is not None
+    value = plan.values[index]
+    env_kwargs: dict[str, Any] = {study.env_kwarg: value}
+    if plan.steps is not None:
+        env_kwargs["max_episode_steps"] = plan.steps
+    overrides = {**study.overrides_for(value, method.name), **config.override_map().get(method.name, {})}
+    if samples is not None:
+        overrides["samples"] = samples
+    agent, env = build(method, profile, env_kwargs=env_kwargs, agent_overrides=overrides, compile=config.compile)
+    label = f"{study.env_kwarg}={value} {method.name}" + ("" if samples is None else f" K={samples}")
+    path = plan.out / "records" / profile.short / f"{study.env_kwarg}={value}" / f"{_slug(method, samples)}.jsonl"
+    try:
+        result = evaluate(
+            agent,
+            env,
+            plan.episodes[index],
+            config.seed,
+            jsonl_path=path,
+            progress=False if progress is None else progress(label),
+        )
+        nx = int(env.unwrapped.task.nx)  # type: ignore[attr-defined]
+    finally:
+        env.close()
+    wall = float(sum(sum(r.agent_times) + sum(r.step_times) for r in result.records))
+    return ScalingRow(value, nx, method.name, samples, ladder, result.summary, wall)
+
+
+def _matches(row: ScalingRow, reference: float, tolerance: float) -> bool:
+    cost = row.summary.cost_safe
+    return math.isfinite(cost) and cost <= (1.0 + tolerance) * reference
+
+
+def _ladder(
+    profile: TaskProfile,
+    config: ScalingConfig,
+    plan: _Plan,
+    index: int,
+    rows: Sequence[ScalingRow],
+    progress: Callable[[str], Callable[[Iterable[int]], Iterable[int]]] | None,
+) -> tuple[list[ScalingRow], ScalingValue]:
+    """MPPI with ``K * factor^k`` samples from the base row until it matches GMPC or a limit stops it."""
+    study = profile.scaling
+    assert study is not None
+    value = plan.values[index]
+    by_name = {r.method: r for r in rows}
+    base = by_name["MPPI"]
+    reference = by_name["GMPC"].summary.cost_safe
+    k = plan.samples
+    if not math.isfinite(reference):
+        return [], ScalingValue(value, None, k, "no reference")
+    rung, spent = base, base.wall
+    new: list[ScalingRow] = []
+    while not _matches(rung, reference, study.match_tolerance):
+        nxt = k * study.ladder_factor
+        if nxt > plan.max_samples[index]:
+            return new, ScalingValue(value, None, k, "max_samples")
+        if spent + rung.wall * study.ladder_factor > study.ladder_budget:
+            return new, ScalingValue(value, None, k, "budget")
+        rung = _run_row(profile, config, plan, index, parse_method("MPPI"), nxt, True, progress)
+        new.append(rung)
+        spent += rung.wall
+        k = nxt
+    return new, ScalingValue(value, k, k, "matched")
+
+
+def run_scaling(
+    profile: TaskProfile,
+    config: ScalingConfig,
+    progress: Callable[[str], Callable[[Iterable[int]], Iterable[int]]] | None = None,
+    log: Callable[[str], None] = print,
+) -> tuple[list[ScalingRow], list[ScalingValue]]:
+    """Run ``profile``'s scaling study as ``config`` says (see the module docstring for the contracts).
+
+    Returns:
+        ``(rows, ladders)``: every row in run order (per value: the methods, then the ladder's
+        rungs) and the ladder's outcome per value.
+
+    Raises:
+        ValueError: the profile has no scaling study, a value outside it without ``episodes``,
+            or an override the planner's config lacks.
+        RecordsMismatchError: a records file holds another run's episodes.
+    """
+    study = profile.scaling
+    if study is None:
+        raise ValueError(f"task {profile.id} has no scaling study (TaskProfile.scaling)")
+    plan = _plan(study, config)
+    methods = [parse_method(m) for m in config.methods]
+    names = {m.name for m in methods}
+    rows: list[ScalingRow] = []
+    ladders: list[ScalingValue] = []
+    for index, value in enumerate(plan.values):
+        here = []
+        for method in methods:
+            samples = plan.samples if method.agent == "mppi" else None
+            here.append(_run_row(profile, config, plan, index, method, samples, False, progress))
+            log(_row_line(here[-1]))
+        if config.ladder and {"GMPC", "MPPI"} <= names:
+            rungs, outcome = _ladder(profile, config, plan, index, here, progress)
+            for rung in rungs:
+                log(_row_line(rung))
+            here += rungs
+        else:
+            outcome = ScalingValue(value, None, plan.samples, "off")
+        rows += here
+        ladders.append(outcome)
+    return rows, ladders
+
+
+def _row_line(row: ScalingRow) -> str:
+    s = row.summary
+    k = "" if row.samples is None else f" K={row.samples}"
+    return (
+        f"{row.value:>3} {row.method}{k}: cost(safe) {s.cost_safe:.3f}, safe {s.safety_rate:.0f} %, "
+        f"agent {1e3 * s.step_time_median:.1f} ms/step ({s.n_episodes} episodes, {row.wall:.0f} s)"
+    )
+
+
+def loglog_slope(xs: Sequence[float], ys: Sequence[float]) -> float:
+    """The least-squares slope of ``log y`` against ``log x`` (NaN with fewer than two positive finite points)."""
+    pts = [(x, y) for x, y in zip(xs, ys, strict=True) if x > 0 and y > 0 and math.isfinite(x) and math.isfinite(y)]
+    if len(pts) < 2 or len({x for x, _ in pts}) < 2:
+        return math.nan
+    lx, ly = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
+    return float(np.polyfit(lx, ly, 1)[0])
+
+
+def _base(rows: Sequence[ScalingRow]) -> dict[int, dict[str, ScalingRow]]:
+    """The non-ladder rows by value, then method name."""
+    out: dict[int, dict[str, ScalingRow]] = {}
+    for r in rows:
+        if not r.ladder:
+            out.setdefault(r.value, {})[r.method] = r
+    return out
+
+
+def _gap(row: ScalingRow | None, ref: ScalingRow | None) -> float:
+    """``row``'s cost over safe episodes above ``ref``'s, in % of ``ref``'s (NaN if either is missing)."""
+    if row is None or ref is None:
+        return math.nan
+    return 100.0 * (row.summary.cost_safe - ref.summary.cost_safe) / ref.summary.cost_safe
+
+
+def _f(value: float, digits: int) -> str:
+    return "n/a" if not math.isfinite(value) else f"{value:.{digits}f}"
+
+
+def _pct(value: float) -> str:
+    return "n/a" if not math.isfinite(value) else f"{value:+.1f}"
+
+
+def _required(v: ScalingValue) -> str:
+    if v.required is not None:
+        return str(v.required)
+    return {"off": "-", "no reference": "n/a"}.get(v.reason, f"> {v.reached} ({v.reason})")
+
+
+def scaling_markdown(
+    rows: Sequence[ScalingRow], ladders: Sequence[ScalingValue], study: ScalingStudy, header: str = ""
+) -> str:
+    """The study's tables: cost and safety per value, agent time per step, the ladder; the log-log slopes."""
+    base = _base(rows)
+    names = list(dict.fromkeys(r.method for r in rows if not r.ladder))
+    key = study.env_kwarg
+    out = [header] if header else []
+    cells = " | ".join(f"{m} cost (safe %)" for m in names)
+    out += [f"| {key} | nx | episodes | {cells} | MPPI vs GMPC % | MPPI-CBF vs GMPC-CBF % |"]
+    out += ["|---|---|---|" + "---|" * len(names) + "---|---|"]
+    for value, by in base.items():
+        any_row = next(iter(by.values()))
+        c = " | ".join(
+            f"{_f(by[m].summary.cost_safe, 3)} ({by[m].summary.safety_rate:.0f})" if m in by else "-" for m in names
+        )
+        gaps = f"{_pct(_gap(by.get('MPPI'), by.get('GMPC')))} | {_pct(_gap(by.get('MPPI-CBF'), by.get('GMPC-CBF')))}"
+        out.append(f"| {value} | {any_row.nx} | {any_row.summary.n_episodes} | {c} | {gaps} |")
+    out += [
+        "",
+        f"| {key} | " + " | ".join(f"{m} ms/step" for m in names) + " | filter ms/step | MPPI K to match GMPC |",
+    ]
+    out += ["|---|" + "---|" * len(names) + "---|---|"]
+    outcome = {v.value: v for v in ladders}
+    for value, by in base.items():
+        t = " | ".join(f"{1e3 * by[m].summary.step_time_median:.1f}" if m in by else "-" for m in names)
+        filt = [1e3 * r.summary.filter_time_median for r in by.values() if math.isfinite(r.summary.filter_time_median)]
+        f = f"{np.median(filt):.1f}" if filt else "-"
+        k = _required(outcome[value]) if value in outcome else "-"
+        out.append(f"| {value} | {t} | {f} | {k} |")
+    rungs = [r for r in rows if r.method == "MPPI" and r.samples is not None]
+    if any(r.ladder for r in rungs):
+        out += ["", f"| {key} | MPPI K | cost (safe %) | ms/step | vs GMPC % |", "|---|---|---|---|---|"]
+        for r in rungs:
+            s = r.summary
+            gap = _pct(_gap(r, base[r.value].get("GMPC")))
+            out.append(
+                f"| {r.value} | {r.samples} | {_f(s.cost_safe, 3)} ({s.safety_rate:.0f}) | "
+                f"{1e3 * s.step_time_median:.1f} | {gap} |"
+            )
+    slopes = []
+    for m in names:
+        pts = [(v, by[m].summary.step_time_median) for v, by in base.items() if m in by]
+        slopes.append(f"{m} {_f(loglog_slope([p[0] for p in pts], [p[1] for p in pts]), 2)}")
+    out += ["", f"Log-log slope of the median agent time per step against {key}: " + ", ".join(slopes) + "."]
+    return "\n".join(out) + "\n"
+
+
+def write_scaling_csv(path: Path, rows: Sequence[ScalingRow], study: ScalingStudy) -> None:
+    """One line per row: value, nx, method, samples, ladder, wall, gap to its GMPC twin in %, every Summary field."""
+    base = _base(rows)
+    fields = [f.name for f in dataclasses.fields(Summary)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow([study.env_kwarg, "nx", "method", "samples", "ladder", "wall_s", "gap_pct", *fields])
+        for r in rows:
+            twin = base[r.value].get("GMPC-CBF" if r.method.endswith("-CBF") else "GMPC")
+            gap = _gap(r, twin) if r.method.startswith("MPPI") else math.nan
+            values = [getattr(r.summary, f) for f in fields]
+            writer.writerow([r.value, r.nx, r.method, r.samples or "", r.ladder, f"{r.wall:.3f}", gap, *values])
+
+
+def scaling_figure(rows: Sequence[ScalingRow], ladders: Sequence[ScalingValue], study: ScalingStudy) -> Any:
+    """Three panels against the value: MPPI's cost gap to GMPC (%), agent time per step (log-log), required K."""
+    from matplotlib.figure import Figure
+
+    base = _base(rows)
+    values = list(base)
+    fig = Figure(figsize=(13.0, 4.0))
+    ax_gap, ax_time, ax_k = (fig.add_subplot(1, 3, i) for i in (1, 2, 3))
+    for row, ref, style in (("MPPI", "GMPC", "o-"), ("MPPI-CBF", "GMPC-CBF", "s--")):
+        gaps = [_gap(base[v].get(row), base[v].get(ref)) for v in values]
+        ax_gap.plot(values, gaps, style, label=f"{row} vs {ref}")
+    ax_gap.axhline(0.0, color="k", lw=0.8)
+    ax_gap.set_ylabel("cost gap over safe episodes [%]")
+    ax_gap.set_title(f"MPPI (K = {study.samples}) against GMPC")
+    names = list(dict.fromkeys(r.method for r in rows if not r.ladder))
+    for m in names:
+        pts = [(v, 1e3 * base[v][m].summary.step_time_median) for v in values if m in base[v]]
+        ax_time.loglog([p[0] for p in pts], [p[1] for p in pts], "o-" if "CBF" not in m else "s--", label=m)
+    ax_time.set_ylabel("median agent time per step [ms]")
+    ax_time.set_title("time per step (eager, 1 thread)")
+    done = [v for v in ladders if v.required is not None]
+    open_ = [v for v in ladders if v.required is None and v.reason in ("max_samples", "budget")]
+    ax_k.semilogy([v.value for v in done], [v.required for v in done], "o", label="matched GMPC")
+    ax_k.semilogy([v.value for v in open_], [v.reached for v in open_], "^", mfc="none", label="> K (not matched)")
+    ax_k.set_ylabel("MPPI samples K to match GMPC")
+    ax_k.set_title(f"within {100 * study.match_tolerance:g} % of GMPC's cost")
+    for ax in (ax_gap, ax_time, ax_k):
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(values, [str(v) for v in values])
+        ax.set_xlabel(study.env_kwarg)
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    return fig
+
+
+def _progress(label: str) -> Callable[[Iterable[int]], Iterable[int]]:
+    from tqdm.auto import tqdm
+
+    def wrap(it: Iterable[int]) -> Iterable[int]:
+        items = list(it)
+        return tqdm(items, desc=label, total=len(items), leave=False, file=sys.stderr)
+
+    return wrap
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The sub-command's options, one per :class:`ScalingConfig` field."""
+    add_config_arguments(parser, ScalingConfig)
+
+
+def main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """Run the study of every task ``args`` selects; write and print its tables and figure. Returns the exit status."""
+    from agents.harness.figures import save
+
+    config: ScalingConfig = config_from_args(ScalingConfig, args, parser=parser)
+    tasks = [get_profile(config.env)] if config.env else [p for p in profiles() if p.scaling is not None]
+    if not tasks or any(p.scaling is None for p in tasks):
+        print(
+            f"error: no scaling study (TaskProfile.scaling) for {config.env or 'any registered task'}", file=sys.stderr
+        )
+        return 2
+    for profile in tasks:
+        study = profile.scaling
+        assert study is not None
+        try:
+            rows, ladders = run_scaling(profile, config, progress=_progress)
+        except ValueError as exc:
+            if type(exc) is not ValueError:
+                raise
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        plan = _plan(study, config)
+        folder = plan.out if len(tasks) == 1 else plan.out / profile.short
+        episodes = ", ".join(f"{v}: {e}" for v, e in zip(plan.values, plan.episodes, strict=True))
+        steps = f"{plan.steps} steps" if plan.steps else "full length"
+        header = (
+            f"{profile.title}: {study.env_kwarg} swept; episodes per value ({episodes}), {steps}, seed {config.seed}, "
+            f"the same starts for every method. Cost: mean over safe episodes (safe % in brackets); time: median "
+            f"agent time per step ({'compiled' if config.compile else 'eager'}, 1 thread), the filter's separately; "
+            f"MPPI K = {plan.samples}; ladder: K x{study.ladder_factor} until within "
+            f"{100 * study.match_tolerance:g} % of GMPC's cost, max K per value "
+            f"({', '.join(f'{v}: {k}' for v, k in zip(plan.values, plan.max_samples, strict=True))}), "
+            f"budget {study.ladder_budget:g} s per value.\n"
+        )
+        text = scaling_markdown(rows, ladders, study, header)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "table.md").write_text(text)
+        write_scaling_csv(folder / "table.csv", rows, study)
+        paths = save(scaling_figure(rows, ladders, study), folder / "scaling")
+        print(text)
+        print(f"wrote {folder / 'table.md'}, {folder / 'table.csv'}, {', '.join(map(str, paths))}")
+    return 0
