@@ -8,6 +8,8 @@ profile sits here, next to its registration: a new task is its task module, its 
 module and one :func:`register_task` call.
 """
 
+from typing import Any
+
 from safe_nav_envs.envs import MultiRobotEnv, QuadrotorRoomEnv, SafeNavEnv, SafeNavVectorEnv, UnicycleEnv
 from safe_nav_envs.profiles import (
     NOMINAL_SCENARIO,
@@ -42,6 +44,12 @@ __all__ = [
     "profiles",
     "register_task",
 ]
+
+
+def _tuned(gmpc: dict[str, Any], mppi: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """A scaling study's overrides at one value: each planner's settings, for its ``-CBF`` twin too."""
+    return {"GMPC": gmpc, "GMPC-CBF": gmpc, "MPPI": mppi, "MPPI-CBF": mppi}
+
 
 register_task(
     TaskProfile(
@@ -142,12 +150,22 @@ register_task(
         scaling=ScalingStudy(
             env_kwarg="n_robots",
             values=(1, 2, 4, 8, 16),
-            episodes=(3, 3, 3, 2, 2),
+            # Two episodes per value, one at 16 robots: the default study fits 20 min (DECISIONS.md#scaling-study).
+            episodes=(2, 2, 2, 2, 1),
             samples=1024,
-            max_samples=(16384, 16384, 16384, 8192, 4096),
-            ladder_budget=240.0,
+            max_samples=(16384,) * 5,
+            ladder_budget=150.0,
             match_tolerance=0.01,
-            overrides={},
+            # DECISIONS.md#scaling-tuning: per value the lowest cost over safe episodes of a small sweep
+            # (GMPC: horizon, penalty weight / margin, iterations; MPPI: temperature, noise, horizon);
+            # the -CBF rows take their planner's settings.
+            overrides={
+                1: _tuned({"horizon": 40}, {"horizon": 40, "noise_scale": 0.5}),
+                2: _tuned({"horizon": 40, "penalty_weight": 3.0}, {"temperature": 0.1}),
+                4: _tuned({"horizon": 40, "penalty_weight": 3.0}, {"temperature": 0.1}),
+                8: _tuned({"max_iterations": 50}, {"noise_scale": 0.5}),
+                16: _tuned({"penalty_weight": 5.0}, {"noise_scale": 0.5}),
+            },
         ),
     )
 )

@@ -452,8 +452,10 @@ def write_scaling_csv(path: Path, rows: Sequence[ScalingRow], study: ScalingStud
             writer.writerow([r.value, r.nx, r.method, r.samples or "", r.ladder, f"{r.wall:.3f}", gap, *values])
 
 
-def scaling_figure(rows: Sequence[ScalingRow], ladders: Sequence[ScalingValue], study: ScalingStudy) -> Any:
-    """Three panels against the value: MPPI's cost gap to GMPC (%), agent time per step (log-log), required K."""
+def scaling_figure(
+    rows: Sequence[ScalingRow], ladders: Sequence[ScalingValue], study: ScalingStudy, samples: int
+) -> Any:
+    """Three panels against the value: MPPI's cost gap to GMPC (%), time per step (log-log), required K."""
     from matplotlib.figure import Figure
 
     base = _base(rows)
@@ -465,7 +467,7 @@ def scaling_figure(rows: Sequence[ScalingRow], ladders: Sequence[ScalingValue], 
         ax_gap.plot(values, gaps, style, label=f"{row} vs {ref}")
     ax_gap.axhline(0.0, color="k", lw=0.8)
     ax_gap.set_ylabel("cost gap over safe episodes [%]")
-    ax_gap.set_title(f"MPPI (K = {study.samples}) against GMPC")
+    ax_gap.set_title(f"MPPI (K = {samples}) against GMPC")
     names = list(dict.fromkeys(r.method for r in rows if not r.ladder))
     for m in names:
         pts = [(v, 1e3 * base[v][m].summary.step_time_median) for v in values if m in base[v]]
@@ -541,7 +543,7 @@ def main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "table.md").write_text(text)
         write_scaling_csv(folder / "table.csv", rows, study)
-        paths = save(scaling_figure(rows, ladders, study), folder / "scaling")
+        paths = save(scaling_figure(rows, ladders, study, plan.samples), folder / "scaling")
         print(text)
         print(f"wrote {folder / 'table.md'}, {folder / 'table.csv'}, {', '.join(map(str, paths))}")
     return 0
