@@ -465,6 +465,11 @@ def scaling_figure(
     for row, ref, style in (("MPPI", "GMPC", "o-"), ("MPPI-CBF", "GMPC-CBF", "s--")):
         gaps = [_gap(base[v].get(row), base[v].get(ref)) for v in values]
         ax_gap.plot(values, gaps, style, label=f"{row} vs {ref}")
+    top = {v.value: v.reached for v in ladders if v.reached > samples}
+    rungs = {(r.value, r.samples): r for r in rows if r.method == "MPPI" and r.ladder}
+    if top:
+        gaps = [_gap(rungs[(v, k)], base[v].get("GMPC")) for v, k in top.items()]
+        ax_gap.plot(list(top), gaps, "^:", label="MPPI at the ladder's largest K vs GMPC")
     ax_gap.axhline(0.0, color="k", lw=0.8)
     ax_gap.set_ylabel("cost gap over safe episodes [%]")
     ax_gap.set_title(f"MPPI (K = {samples}) against GMPC")
