@@ -41,9 +41,9 @@ from typing import Any
 
 import numpy as np
 
-from agents.harness.comparison import Method, build, parse_method
+from agents.harness.comparison import Method, build, build_vector, parse_method
 from agents.harness.config_cli import add_config_arguments, config_from_args
-from agents.harness.episodes import Summary, evaluate
+from agents.harness.episodes import EvaluationResult, Summary, evaluate, evaluate_vector
 from safe_nav_envs import ScalingStudy, TaskProfile, get_profile, profiles
 
 __all__ = [
@@ -86,6 +86,10 @@ class ScalingConfig:
             ``METHOD.field=value`` (the value read as JSON, else as a string), e.g.
             ``GMPC.horizon=40``: how the tuning sweeps run (DECISIONS.md#scaling-tuning).
         seed: Run seed; episode ``i`` starts from ``episode_seed(seed, i)`` for every method.
+        num_envs: Episodes stepped at once through a vector env (``evaluate_vector``: one batched
+            plan and one batched filter call per step, records in ``METHOD-vector.jsonl``); 0: one
+            episode at a time (``evaluate``, the study's default). Its times are amortised over
+            the batch, not one problem's: for many episodes of cheap rows (the 100-episode bar).
         compile: ``torch.compile`` the planners (one compile per value, planner and ``K``,
             minutes each from a cold cache); default eager, the study's footing.
         out: Output folder: records, ``table.md``, ``table.csv``, ``scaling.png|pdf``.
@@ -101,6 +105,7 @@ class ScalingConfig:
     max_samples: int = 0
     overrides: tuple[str, ...] = ()
     seed: int = 0
+    num_envs: int = 0
     compile: bool = False
     out: str = "results/scaling"
     quick: bool = False
@@ -115,8 +120,11 @@ class ScalingConfig:
         for name in self.methods:
             if parse_method(name).agent not in ("gmpc", "mppi"):
                 raise ValueError(f"methods: {name!r} is not a planner (GMPC or MPPI, filtered or not)")
-        if self.episodes < 0 or self.max_samples < 0:
-            raise ValueError(f"episodes and max_samples must be >= 0, got {self.episodes}, {self.max_samples}")
+        if self.episodes < 0 or self.max_samples < 0 or self.num_envs < 0:
+            raise ValueError(
+                f"episodes, max_samples and num_envs must be >= 0, got {self.episodes}, {self.max_samples}, "
+                f"{self.num_envs}"
+            )
         for text in self.overrides:
             _parse_override(text)
 
@@ -241,19 +249,23 @@ def _run_row(
     overrides = {**study.overrides_for(value, method.name), **config.override_map().get(method.name, {})}
     if samples is not None:
         overrides["samples"] = samples
-    agent, env = build(method, profile, env_kwargs=env_kwargs, agent_overrides=overrides, compile=config.compile)
     label = f"{study.env_kwarg}={value} {method.name}" + ("" if samples is None else f" K={samples}")
-    path = plan.out / "records" / profile.short / f"{study.env_kwarg}={value}" / f"{_slug(method, samples)}.jsonl"
+    name = _slug(method, samples) + ("-vector" if config.num_envs else "")
+    path = plan.out / "records" / profile.short / f"{study.env_kwarg}={value}" / f"{name}.jsonl"
+    bar = False if progress is None else progress(label)
+    n = plan.episodes[index]
+    agent: Any
+    env: Any
+    run: Callable[..., EvaluationResult]
+    if config.num_envs:
+        agent, env = build_vector(method, profile, min(config.num_envs, n), env_kwargs, overrides, config.compile)
+        run = evaluate_vector
+    else:
+        agent, env = build(method, profile, env_kwargs=env_kwargs, agent_overrides=overrides, compile=config.compile)
+        run = evaluate
     try:
-        result = evaluate(
-            agent,
-            env,
-            plan.episodes[index],
-            config.seed,
-            jsonl_path=path,
-            progress=False if progress is None else progress(label),
-        )
-        nx = int(env.unwrapped.task.nx)  # type: ignore[attr-defined]
+        result = run(agent, env, n, config.seed, jsonl_path=path, progress=bar)
+        nx = int(env.unwrapped.task.nx)
     finally:
         env.close()
     wall = float(sum(sum(r.agent_times) + sum(r.step_times) for r in result.records))

@@ -52,6 +52,26 @@ def test_quick_study_writes_table_figure_and_resumes(tmp_path: Path) -> None:
     assert again.returncode == 0, again.stderr
     assert {p: p.read_text() for p in sorted((quick / "records").rglob("*.jsonl"))} == before
     assert (quick / "table.md").read_text().split("\n| ")[1] == table.split("\n| ")[1]  # same costs
+    # The filtered rows through a vector env (the 100-episode bar's path): the same episodes, the same costs.
+    vector = _run(
+        "scaling",
+        "--quick",
+        "--num-envs",
+        "2",
+        "--methods",
+        "GMPC-CBF,MPPI-CBF",
+        "--no-ladder",
+        "--out",
+        str(out),
+        cwd=tmp_path,
+    )
+    assert vector.returncode == 0, vector.stderr
+    assert sorted((quick / "records").rglob("*-vector.jsonl"))
+    batched = {
+        (r[study.env_kwarg], r["method"]): float(r["cost_all"]) for r in csv.DictReader((quick / "table.csv").open())
+    }
+    single = {(r[study.env_kwarg], r["method"]): float(r["cost_all"]) for r in rows if r["method"].endswith("-CBF")}
+    assert batched == pytest.approx(single, rel=1e-6)
 
 
 def test_ladder_stops_at_max_samples_or_budget(tmp_path: Path) -> None:
