@@ -2,8 +2,8 @@
 
 The paper claims that the cost of sampling-based MPC "scales superlinearly" with the
 state dimension, so that GMPC's advantage grows with it. The study measures that on
-every task whose profile has a :class:`~safe_nav_envs.ScalingStudy` (the multi-robot
-swap, ``n_robots = 1 .. 16``, ``nx = 4 N``): for each value of the study's env argument
+every task whose profile has a :class:`~safe_nav_envs.ScalingStudy` (the shipped one
+sweeps a robot count, so that ``nx`` grows linearly with the value): for each value of the study's env argument
 it runs GMPC, MPPI with ``K = ScalingStudy.samples`` and their ``-CBF`` twins on the same
 starts (:func:`agents.harness.episodes.evaluate`, episode ``i`` from ``episode_seed(seed,
 i)``), then the *ladder*: MPPI (unfiltered) with ``K * ladder_factor^k`` samples until its
@@ -18,12 +18,14 @@ Contracts:
   ``torch.compile``) unless :attr:`ScalingConfig.compile`, one intra-op thread each (the
   planners' default), so both planners pay the same Python overhead.
 - Records stream to ``OUT/records/SHORT/ENV_KWARG=VALUE/METHOD.jsonl`` (MPPI rows
-  ``mppi-kK.jsonl``); a rerun resumes and adds nothing that is done. The ladder decides
-  from recorded numbers only (costs, and the recorded agent + env time of a rung), so a
-  resumed run takes the decisions the interrupted one took.
+  ``mppi-kK.jsonl``, vector-env rows ``...-vector.jsonl``); a rerun resumes and adds
+  nothing that is done. The ladder decides from recorded numbers only (costs, and the
+  recorded agent + env time of a rung), so a resumed run takes the decisions the
+  interrupted one took.
 - ``OUT/table.md`` (what is printed), ``OUT/table.csv`` (every row's summary) and
   ``OUT/scaling.png|pdf`` (cost gap and time per step against the value, MPPI's required
-  samples) are rewritten from the rows of the run. ``--quick`` writes to ``OUT/quick/``.
+  samples) are rewritten from the rows of the run (a run of fewer values or methods
+  rewrites them with fewer rows: give it its own ``--out``). ``--quick`` writes to ``OUT/quick/``.
 """
 
 from __future__ import annotations
