@@ -469,43 +469,59 @@ def write_scaling_csv(path: Path, rows: Sequence[ScalingRow], study: ScalingStud
 def scaling_figure(
     rows: Sequence[ScalingRow], ladders: Sequence[ScalingValue], study: ScalingStudy, samples: int
 ) -> Any:
-    """Three panels against the value: MPPI's cost gap to GMPC (%), time per step (log-log), required K."""
+    """Three panels against the value: MPPI's cost gap to GMPC (%), time per step (log-log), required K.
+
+    A panel without data (e.g. the gap of a run without GMPC rows, ``K`` of a run without the
+    ladder) says so instead of plotting.
+    """
     from matplotlib.figure import Figure
 
     base = _base(rows)
     values = list(base)
+    xs = [float(v) for v in values]
     fig = Figure(figsize=(13.0, 4.0))
     ax_gap, ax_time, ax_k = (fig.add_subplot(1, 3, i) for i in (1, 2, 3))
+    series: dict[Any, list[tuple[list[float], list[float], str, str]]] = {ax_gap: [], ax_time: [], ax_k: []}
     for row, ref, style in (("MPPI", "GMPC", "o-"), ("MPPI-CBF", "GMPC-CBF", "s--")):
-        gaps = [_gap(base[v].get(row), base[v].get(ref)) for v in values]
-        ax_gap.plot(values, gaps, style, label=f"{row} vs {ref}")
+        series[ax_gap].append(
+            (xs, [_gap(base[v].get(row), base[v].get(ref)) for v in values], style, f"{row} vs {ref}")
+        )
     top = {v.value: v.reached for v in ladders if v.reached > samples}
     rungs = {(r.value, r.samples): r for r in rows if r.method == "MPPI" and r.ladder}
-    if top:
-        gaps = [_gap(rungs[(v, k)], base[v].get("GMPC")) for v, k in top.items()]
-        ax_gap.plot(list(top), gaps, "^:", label="MPPI at the ladder's largest K vs GMPC")
-    ax_gap.axhline(0.0, color="k", lw=0.8)
-    ax_gap.set_ylabel("cost gap over safe episodes [%]")
-    ax_gap.set_title(f"MPPI (K = {samples}) against GMPC")
-    names = list(dict.fromkeys(r.method for r in rows if not r.ladder))
-    for m in names:
+    gaps = [_gap(rungs[(v, k)], base[v].get("GMPC")) for v, k in top.items()]
+    series[ax_gap].append(([float(v) for v in top], gaps, "^:", "MPPI at the ladder's largest K vs GMPC"))
+    for m in dict.fromkeys(r.method for r in rows if not r.ladder):
         pts = [(v, 1e3 * base[v][m].summary.step_time_median) for v in values if m in base[v]]
-        ax_time.loglog([p[0] for p in pts], [p[1] for p in pts], "o-" if "CBF" not in m else "s--", label=m)
-    ax_time.set_ylabel("median agent time per step [ms]")
-    ax_time.set_title("time per step (eager, 1 thread)")
+        style = "o-" if "CBF" not in m else "s--"
+        series[ax_time].append(([float(p[0]) for p in pts], [p[1] for p in pts], style, m))
     done = [v for v in ladders if v.required is not None]
     open_ = [v for v in ladders if v.required is None and v.reason in ("max_samples", "budget")]
-    ax_k.semilogy([v.value for v in done], [v.required for v in done], "o", label="matched GMPC")
-    ax_k.semilogy([v.value for v in open_], [v.reached for v in open_], "^", mfc="none", label="> K (not matched)")
-    ax_k.set_ylabel("MPPI samples K to match GMPC")
-    ax_k.set_title(f"within {100 * study.match_tolerance:g} % of GMPC's cost")
-    for ax in (ax_gap, ax_time, ax_k):
+    series[ax_k].append(([float(v.value) for v in done], [float(v.required or 0) for v in done], "o", "matched GMPC"))
+    series[ax_k].append(([float(v.value) for v in open_], [float(v.reached) for v in open_], "^", "> K (not matched)"))
+    titles = {
+        ax_gap: ("cost gap over safe episodes [%]", f"MPPI (K = {samples}) against GMPC", False),
+        ax_time: ("median agent time per step [ms]", "time per step (eager, 1 thread)", True),
+        ax_k: ("MPPI samples K to match GMPC", f"within {100 * study.match_tolerance:g} % of GMPC's cost", True),
+    }
+    for ax, lines in series.items():
+        ylabel, title, log_y = titles[ax]
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
+        ax.set_xlabel(study.env_kwarg)
+        lines = [(x, y, st, lb) for x, y, st, lb in lines if any(math.isfinite(v) for v in y)]
+        if not lines:
+            ax.text(0.5, 0.5, "not run", transform=ax.transAxes, ha="center", va="center")
+            continue
+        for x, y, st, lb in lines:
+            ax.plot(x, y, st, label=lb, mfc="none" if st == "^" else None)
+        if ax is ax_gap:
+            ax.axhline(0.0, color="k", lw=0.8)
+        if log_y:
+            ax.set_yscale("log")
         ax.set_xscale("log", base=2)
         ax.set_xticks(values, [str(v) for v in values])
-        ax.set_xlabel(study.env_kwarg)
         ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8)
+        ax.legend(fontsize=8)
     return fig
 
 

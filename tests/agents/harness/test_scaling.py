@@ -72,6 +72,21 @@ def test_quick_study_writes_table_figure_and_resumes(tmp_path: Path) -> None:
     }
     single = {(r[study.env_kwarg], r["method"]): float(r["cost_all"]) for r in rows if r["method"].endswith("-CBF")}
     assert batched == pytest.approx(single, rel=1e-6)
+    # A run without GMPC rows and without the ladder still draws its figure (empty panels say so).
+    alone = _run(
+        "scaling",
+        "--quick",
+        "--values",
+        "1",
+        "--methods",
+        "MPPI",
+        "--no-ladder",
+        "--out",
+        str(tmp_path / "mppi"),
+        cwd=tmp_path,
+    )
+    assert alone.returncode == 0, alone.stderr
+    assert (tmp_path / "mppi" / "quick" / "scaling.png").stat().st_size > 0
 
 
 def test_ladder_stops_at_max_samples_or_budget(tmp_path: Path) -> None:
