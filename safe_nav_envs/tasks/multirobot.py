@@ -198,8 +198,11 @@ class MultiRobotTask(TaskModel):
 
     # --- costs --------------------------------------------------------------
     def robot_distances(self, x: Tensor) -> Tensor:
-        """Every robot's distance to its goal: ``(..., nx) -> (..., N)`` in m."""
-        goal = self.goal.to(x).reshape(self.n_robots, 2)
+        """Every robot's distance to its goal: ``(..., nx) -> (..., N)`` in m.
+
+        ``goal`` is ``(2 N,)`` or, for per-env goals of a vector env, ``(..., 2 N)`` broadcasting against ``x``.
+        """
+        goal = self.goal.to(x).reshape(*self.goal.shape[:-1], self.n_robots, 2)
         return torch.linalg.vector_norm(self.positions(x) - goal, dim=-1)
 
     def running_cost(self, x: Tensor, u: Tensor) -> Tensor:

@@ -6,6 +6,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from safe_nav_envs import MultiRobotTask
+
 
 def test_starts_are_safe_and_in_barrier_safe_set(env_id: str) -> None:
     env = gym.make(env_id)
@@ -19,10 +21,14 @@ def test_starts_are_safe_and_in_barrier_safe_set(env_id: str) -> None:
 
 
 def test_straight_runs_mostly_fail(env_id: str) -> None:
-    """Zero turn (unicycle) or hover thrust without torque (quadrotor) hits the failure set on most starts."""
+    """Zero turn (unicycle), hover thrust without torque (quadrotor) or every robot at full acceleration along
+    its straight line to its goal (multi-robot: they meet at the centre) hits the failure set on most starts."""
     env = gym.make(env_id)
     task = env.unwrapped.task
-    action = np.zeros(task.nu) if task.nu == 1 else np.array([task.mass * task.gravity, 0.0])
+    if isinstance(task, MultiRobotTask):
+        action = task.a_max * (task.goal.numpy() - task.start_positions.reshape(-1)) / (2 * task.start_radius)
+    else:
+        action = np.zeros(task.nu) if task.nu == 1 else np.array([task.mass * task.gravity, 0.0])
     hits = 0
     for seed in range(100):
         env.reset(seed=seed)

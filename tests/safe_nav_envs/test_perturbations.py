@@ -13,12 +13,16 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from safe_nav_envs import QuadrotorRoomEnv, QuadrotorRoomTask, SafeNavEnv, UnicycleEnv, UnicycleTask
+from safe_nav_envs import MultiRobotEnv, QuadrotorRoomEnv, QuadrotorRoomTask, SafeNavEnv, UnicycleEnv, UnicycleTask
 from safe_nav_envs.envs.perturbations import Perturbations
 
 torch.set_num_threads(1)
 
-ENVS = {"SafeNav/Unicycle-v0": UnicycleEnv, "SafeNav/QuadrotorRoom-v0": QuadrotorRoomEnv}
+ENVS = {
+    "SafeNav/Unicycle-v0": UnicycleEnv,
+    "SafeNav/QuadrotorRoom-v0": QuadrotorRoomEnv,
+    "SafeNav/MultiRobot-v0": MultiRobotEnv,
+}
 OFF = {
     "disturbance": "none",
     "disturbance_bound": 0.0,
@@ -28,11 +32,17 @@ OFF = {
     "observation_noise": 0.0,
 }
 NEW_KEYS = {"true_state", "applied_action", "disturbance"}
+#: Env kwargs that put some env starts near a hazard: the multi-robot task's registered starts rest far from
+#: every robot and wall, so a disturbance of the tested size leaves them all robustly certified.
+NEAR_HAZARD: dict[str, dict[str, Any]] = {"SafeNav/MultiRobot-v0": {"arena_half_width": 1.2}}
+#: Env kwargs of every env built here: the multi-robot task with two robots (the options are task-generic,
+#: and its robust start certificate costs seconds to build per env at the registered four).
+SMALL: dict[str, dict[str, Any]] = {"SafeNav/MultiRobot-v0": {"n_robots": 2}}
 
 
 def _make(env_id: str, **kwargs: Any) -> SafeNavEnv:
     """The raw env (no TimeLimit), never terminating, so that long rollouts see every step."""
-    return ENVS[env_id](terminate_on_collision=False, **kwargs)
+    return ENVS[env_id](terminate_on_collision=False, **{**SMALL.get(env_id, {}), **kwargs})
 
 
 def _rollout(env: SafeNavEnv, seed: int, steps: int = 20, episodes: int = 2) -> list[tuple[Any, ...]]:
@@ -53,7 +63,7 @@ def _flat(out: list[tuple[Any, ...]], key: str) -> np.ndarray:
 
 # --- off: nothing moves ---------------------------------------------------------------------------------------
 def test_off_is_bitwise_unchanged(env_id: str) -> None:
-    zeros = [0.0] * ENVS[env_id]().task.nx
+    zeros = [0.0] * _make(env_id).task.nx
     default, explicit = _make(env_id), _make(env_id, **{**OFF, "model_mismatch": {}, "observation_noise": zeros})
     assert not default.perturbations.active and not explicit.perturbations.active
     assert default._plant is default.task and default._noise is None
@@ -94,7 +104,8 @@ def test_starts_and_np_random_unchanged_with_options_on(env_id: str, perturbatio
 @pytest.mark.parametrize("name", ["gust"])  # the cut reads disturbance_bound only, whatever the model
 def test_a_disturbance_cuts_the_starts_to_its_robust_certificate(env_id: str, perturbations: dict, name: str) -> None:
     """With a disturbance the starts are those the robust filter certifies at the env's bound (and only those)."""
-    off, on = _make(env_id), _make(env_id, **perturbations[name])
+    near = NEAR_HAZARD.get(env_id, {})
+    off, on = _make(env_id, **near), _make(env_id, **near, **perturbations[name])
     bound = on.perturbations.disturbance_bound
     assert on.task.start_disturbance_bound == bound > 0 and off.task.start_disturbance_bound == 0.0
     starts_on = np.stack([on.reset(seed=s)[1]["true_state"] for s in range(12)])
@@ -105,7 +116,7 @@ def test_a_disturbance_cuts_the_starts_to_its_robust_certificate(env_id: str, pe
     robust_off = on.task.start_certified(x_off).numpy()
     assert not robust_off.all()
     np.testing.assert_array_equal(starts_on[robust_off], starts_off[robust_off])
-    again = np.stack([_make(env_id, **perturbations[name]).reset(seed=s)[1]["true_state"] for s in range(12)])
+    again = np.stack([_make(env_id, **near, **perturbations[name]).reset(seed=s)[1]["true_state"] for s in range(12)])
     np.testing.assert_array_equal(again, starts_on)  # same seed, same start
 
 
@@ -157,9 +168,11 @@ def test_uniform_disturbance_within_the_bound(env_id: str) -> None:
     np.testing.assert_allclose(d, _flat(out, "disturbance"), rtol=0, atol=1e-9)
     norms = np.linalg.norm(d, axis=1)
     assert np.all(norms <= bound + 1e-9)
-    # Uniform in the disc: P(||d|| <= bound / 2) = 1/4; and not the same direction every time.
-    assert 0.1 < np.mean(norms <= bound / 2) < 0.4
-    assert np.std(d[:, 0]) > bound / 4
+    # Uniform in the ball of dimension nd: P(||d|| <= bound 2^(-1/nd)) = 1/2 (the disc: 1/sqrt(2) of the bound),
+    # a coordinate's std bound / sqrt(nd + 2); and not the same direction every time.
+    nd = d.shape[1]
+    assert 0.35 < np.mean(norms <= bound * 0.5 ** (1 / nd)) < 0.65
+    assert np.std(d[:, 0]) > 0.5 * bound / math.sqrt(nd + 2)
     assert not np.allclose(d[64:100], d[:36])  # a new block of draws after NoiseStreams.BLOCK steps
 
 
@@ -189,7 +202,7 @@ def _true_model(env_id: str, factors: dict[str, float]) -> Any:
 def test_mismatch_steps_the_true_model_and_keeps_the_nominal_task(env_id: str, perturbations: dict) -> None:
     factors = perturbations["mismatch"]["model_mismatch"]
     env = _make(env_id, model_mismatch=factors)
-    nominal = ENVS[env_id]().task
+    nominal = _make(env_id).task
     for name in factors:
         assert getattr(env.unwrapped.task, name) == getattr(nominal, name)
         assert getattr(env._plant, name) == pytest.approx(getattr(nominal, name) * factors[name], rel=1e-15)
@@ -288,7 +301,7 @@ BAD = [
     ({"disturbance": "gust", "disturbance_bound": 0.1, "gust_steps": 0}, r"gust_steps must be an int >= 1, got 0"),
     ({"gust_steps": 2.5}, r"gust_steps must be an int >= 1, got 2.5"),
     ({"gust_steps": True}, r"gust_steps must be an int >= 1, got True"),
-    ({"model_mismatch": {"wingspan": 1.1}}, r"unknown parameters \['wingspan'\] for \w+Task; allowed: \["),
+    ({"model_mismatch": {"wingspan": 1.1}}, r"unknown parameters \['wingspan'\] for \w+Task; allowed: (\[|none)"),
     ({"model_mismatch": [1.1]}, r"model_mismatch must be a mapping parameter -> factor or None"),
     ({"action_noise": -1.0}, r"action_noise must be finite and >= 0, got -1.0"),
     ({"action_noise": math.inf}, r"action_noise must be finite and >= 0, got inf"),
@@ -332,7 +345,7 @@ def test_bad_observation_noise_entry_and_a_task_without_disturbance_dims() -> No
 
 # --- Gymnasium's checker ----------------------------------------------------------------------------------------
 def test_check_env_with_every_option_on(env_id: str, perturbations: dict) -> None:
-    env = gym.make(env_id, **perturbations["all"]).unwrapped
+    env = gym.make(env_id, **SMALL.get(env_id, {}), **perturbations["all"]).unwrapped
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         warnings.filterwarnings("ignore", message=".*symmetric and normalized.*")

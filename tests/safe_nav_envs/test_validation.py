@@ -6,6 +6,17 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from safe_nav_envs import MultiRobotTask
+
+
+def _into_failure(env: gym.Env) -> np.ndarray:
+    """A constant input that runs the seed-0 start into the failure set: the box's middle (straight ahead /
+    hover thrust), or every multi-robot robot at full acceleration towards the centre (they meet there)."""
+    task = env.unwrapped.task
+    if isinstance(task, MultiRobotTask):
+        return (-task.a_max * task.start_positions / task.start_radius).reshape(-1).astype(np.float32)
+    return (env.action_space.low + env.action_space.high) / 2
+
 
 def test_out_of_box_action_is_clipped_and_flagged(env: gym.Env) -> None:
     env.reset(seed=0)
@@ -46,7 +57,7 @@ def test_reset_options(env: gym.Env) -> None:
         env.reset(options={"initial_state": np.zeros(task.nx + 1)})
     with pytest.raises(ValueError, match="initial_state"):
         env.reset(options={"initial_state": np.full(task.nx, np.nan)})
-    goal = task.goal.numpy() + np.array([0.05, 0.05])
+    goal = task.goal.numpy() + 0.05  # every goal coordinate (each robot's, for the multi-robot task)
     env.reset(seed=0, options={"goal": goal})
     np.testing.assert_allclose(task.goal.numpy(), goal)
 
@@ -115,9 +126,9 @@ def test_unsafe_agrees_with_cost_and_safety_margin(env_id: str) -> None:
     env = gym.make(env_id, terminate_on_collision=False)
     _, info = env.reset(seed=0)
     infos = [info]
-    middle = (env.action_space.low + env.action_space.high) / 2  # runs into the failure set from seed 0
+    action = _into_failure(env)
     for _ in range(env.spec.max_episode_steps):
-        _, _, _, truncated, info = env.step(middle)
+        _, _, _, truncated, info = env.step(action)
         infos.append(info)
         if truncated:
             break
@@ -127,7 +138,8 @@ def test_unsafe_agrees_with_cost_and_safety_margin(env_id: str) -> None:
         assert info["cost"] in (0.0, 1.0)
     assert {info["unsafe"] for info in infos} == {False, True}  # both values were seen
     inside = env.unwrapped.task.sample_initial_state(np.random.default_rng(0))
-    inside[:2] = {"SafeNav/Unicycle-v0": (0.0, 0.0), "SafeNav/QuadrotorRoom-v0": (0.0, 0.05)}[env_id]
+    # In the obstacle, on the floor, or robot 0 on robot 1.
+    inside[:2] = {"SafeNav/Unicycle-v0": (0.0, 0.0), "SafeNav/QuadrotorRoom-v0": (0.0, 0.05)}.get(env_id, inside[4:6])
     _, info = env.reset(options={"initial_state": inside})  # reset reports a start in the failure set too
     assert info["unsafe"] is True and info["cost"] == 1.0 and info["safety_margin"] <= 0.0
 
@@ -136,9 +148,9 @@ def test_no_termination_when_disabled(env_id: str) -> None:
     env = gym.make(env_id, terminate_on_collision=False)
     env.reset(seed=0)
     unsafe = []
-    middle = (env.action_space.low + env.action_space.high) / 2  # straight ahead / hover thrust
+    action = _into_failure(env)
     for _ in range(env.spec.max_episode_steps):
-        _, _, terminated, truncated, info = env.step(middle)
+        _, _, terminated, truncated, info = env.step(action)
         assert not terminated
         unsafe.append(info["unsafe"])
         if truncated:

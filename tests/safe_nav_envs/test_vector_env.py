@@ -20,7 +20,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import safe_nav_envs
-from safe_nav_envs import SafeNavVectorEnv, UnicycleEnv
+from safe_nav_envs import MultiRobotTask, QuadrotorRoomTask, SafeNavVectorEnv, UnicycleEnv
 from safe_nav_envs.envs.starts import StartStreams
 
 torch.set_num_threads(1)  # small batches: extra threads only contend on a shared machine
@@ -30,6 +30,12 @@ STEP_KEYS = [
     *("out_of_bounds", "step_cost"),
 ]
 RESET_KEYS = STEP_KEYS[:6]
+#: Env kwargs under which random inputs hit the failure set within a short episode: from rest in the
+#: registered arena the multi-robot task's robots do not reach each other or a wall in 12 steps.
+CROWDED: dict[str, dict[str, Any]] = {"SafeNav/MultiRobot-v0": {"arena_half_width": 1.16}}
+#: Env kwargs of the perturbation tests: the multi-robot task with two robots (the options are task-generic,
+#: and its robust start certificate costs seconds to build per env at the registered four).
+SMALL: dict[str, dict[str, Any]] = {"SafeNav/MultiRobot-v0": {"n_robots": 2}}
 
 
 def _vec(env_id: str, n: int, **kwargs: Any) -> SafeNavVectorEnv:
@@ -123,8 +129,9 @@ def test_deterministic_under_a_seed_and_obs_in_space(env_id: str) -> None:
 def test_env_i_seeded_s_plus_i_is_the_single_env_seeded_s_plus_i(env_id: str) -> None:
     """Step for step across terminations, truncations (time limit shortened to see several) and autoresets."""
     n, seed, limit = 3, 7, 12
-    vec = _vec(env_id, n, max_episode_steps=limit, terminate_on_collision=True)
-    singles = [gym.make(env_id, max_episode_steps=limit, terminate_on_collision=True) for _ in range(n)]
+    kwargs = {"max_episode_steps": limit, "terminate_on_collision": True, **CROWDED.get(env_id, {})}
+    vec = _vec(env_id, n, **kwargs)
+    singles = [gym.make(env_id, **kwargs) for _ in range(n)]
     obs, infos = vec.reset(seed=seed)
     for i, single in enumerate(singles):
         o, info = single.reset(seed=seed + i)
@@ -195,26 +202,26 @@ def _assert_equals_sync_vector_env(
 @pytest.mark.parametrize("name", ["uniform", "gust", "mismatch", "action_noise", "observation_noise"])
 def test_each_perturbation_env_i_is_the_single_env_seeded_s_plus_i(env_id: str, perturbations: dict, name: str) -> None:
     """The same disturbance and noise sequences per env, across autoresets (next-step mode)."""
-    _assert_equals_sync_vector_env(env_id, AutoresetMode.NEXT_STEP, **perturbations[name])
+    _assert_equals_sync_vector_env(env_id, AutoresetMode.NEXT_STEP, **SMALL.get(env_id, {}), **perturbations[name])
 
 
 @pytest.mark.parametrize("mode", list(AutoresetMode), ids=lambda m: m.value)
 def test_every_perturbation_at_once_in_every_autoreset_mode(
     env_id: str, perturbations: dict, mode: AutoresetMode
 ) -> None:
-    _assert_equals_sync_vector_env(env_id, mode, **perturbations["all"])
+    _assert_equals_sync_vector_env(env_id, mode, **SMALL.get(env_id, {}), **perturbations["all"])
 
 
 def test_perturbations_across_blocks_of_draws(env_id: str, perturbations: dict) -> None:
     """Episodes longer than a block of draws (NoiseStreams.BLOCK steps), uniform and gust."""
     for name in ("uniform", "all"):
-        kwargs = {**perturbations[name], "terminate_on_collision": False}
+        kwargs = {**SMALL.get(env_id, {}), **perturbations[name], "terminate_on_collision": False}
         _assert_equals_sync_vector_env(env_id, AutoresetMode.NEXT_STEP, limit=70, steps=150, **kwargs)
 
 
 def test_perturbed_info_keys_and_noisy_observations(env_id: str, perturbations: dict) -> None:
     n = 2
-    env = _vec(env_id, n, **perturbations["all"])
+    env = _vec(env_id, n, **SMALL.get(env_id, {}), **perturbations["all"])
     obs, infos = env.reset(seed=0)
     assert list(infos) == [k for key in [*RESET_KEYS, "true_state"] for k in (key, f"_{key}")]
     np.testing.assert_array_equal(infos["state"].astype(np.float32), obs)
@@ -270,9 +277,14 @@ def test_time_limit_is_the_profiles(env_id: str) -> None:
     vec = _vec(env_id, 2)
     assert vec.max_episode_steps == profile.max_episode_steps
     task = vec.task
-    # A state that neither collides nor leaves the box for the whole episode: far from the obstacle, or hovering.
-    start = np.array([-5.0, 5.0, 0.0]) if task.nx == 3 else np.array([0.0, 1.0, np.pi / 2, 0.0, 0.0, 0.0])
-    hold = np.zeros(task.nu) if task.nx == 3 else np.array([task.mass * task.gravity, 0.0])  # type: ignore[attr-defined]
+    # A state that neither collides nor leaves the box for the whole episode: far from the obstacle, hovering,
+    # or every robot at rest at its start.
+    if isinstance(task, MultiRobotTask):
+        start, hold = task.initial_candidate(np.random.default_rng(0)), np.zeros(task.nu)
+    elif isinstance(task, QuadrotorRoomTask):
+        start, hold = np.array([0.0, 1.0, np.pi / 2, 0.0, 0.0, 0.0]), np.array([task.mass * task.gravity, 0.0])
+    else:
+        start, hold = np.array([-5.0, 5.0, 0.0]), np.zeros(task.nu)
     vec.reset(seed=0, options={"initial_state": start})
     single = gym.make(env_id)
     single.reset(seed=0, options={"initial_state": start})
@@ -308,10 +320,12 @@ def test_goal_options_shared_and_per_env(env_id: str) -> None:
     vec = _vec(env_id, n)
     task = vec.task
     base = task.goal.numpy().copy()
-    shared = base + np.array([0.05, 0.05])
+    shared = base + 0.05  # every goal coordinate moved (each robot's, for the multi-robot task)
     vec.reset(seed=0, options={"goal": shared})
     np.testing.assert_array_equal(task.goal.numpy(), shared)  # the single env's semantics: task.set_goal
-    goals = np.stack([base, base + np.array([0.05, 0.0]), base + np.array([0.0, 0.05])])
+    x_shift, y_shift = np.zeros_like(base), np.zeros_like(base)
+    x_shift[0::2], y_shift[1::2] = 0.05, 0.05
+    goals = np.stack([base, base + x_shift, base + y_shift])
     _, infos = vec.reset(seed=0, options={"goal": goals})
     np.testing.assert_array_equal(vec.goals, goals)
     np.testing.assert_array_equal(task.goal.numpy(), shared)  # per-env goals leave task.goal alone

@@ -36,9 +36,11 @@ def test_rcbf_names_parse_round_trip_and_take_their_cbf_twins_settings() -> None
 
 
 def test_every_shipped_task_has_the_four_scenarios_and_a_robust_bound() -> None:
+    """The comparison tasks have all four (the robustness tables); every registered task the nominal one first."""
     for profile in safe_nav_envs.profiles():
         assert list(profile.scenarios)[:1] == [NOMINAL_SCENARIO]
-        assert {"nominal", "disturbed", "mismatch", "noisy"} <= set(profile.scenarios)
+        if profile.comparison:
+            assert {"nominal", "disturbed", "mismatch", "noisy"} <= set(profile.scenarios)
         assert not profile.scenarios[NOMINAL_SCENARIO].env_kwargs
         assert profile.robust_bound > 0
         for scenario in profile.scenarios.values():
