@@ -18,6 +18,7 @@ Usage::
     python scripts/stress_filter.py --episodes 1000 --barrier-form paper --tasks unicycle
     python scripts/stress_filter.py --no-nominal --agents GMPC-CBF,MPPI-CBF,SAC-CBF,PPO-CBF --agent-episodes 100
     python scripts/stress_filter.py --episodes 3 --tasks unicycle --out /tmp/stress   # smoke run
+    python scripts/stress_filter.py --episodes 1000 --tasks multirobot --env-kwargs '{"n_robots": 8}'
 
 Writes, into ``--out``: ``summary.json`` (the config, the command, the machine's load
 average, one summary per case; rewritten as each case finishes), ``summary.md`` (the
@@ -72,6 +73,8 @@ class StressConfig:
         nominals: Nominal controllers to run (empty: each task's every one).
         start_sets: Start sets of the nominal cases (empty: each task's every one).
         barrier_form: The filter's ``barrier_form`` for every case (none: each task's default).
+        env_kwargs: Further ``gym.make`` arguments of every case's env, a JSON object (e.g.
+            ``{"n_robots": 8}``; empty: the registered envs).
         agents: Planner and policy rows, comparison method names (e.g. ``GMPC-CBF,SAC-shielded-CBF``;
             policies that are not shipped for a task are skipped; empty: none).
         agent_episodes: Episodes per agent row.
@@ -96,6 +99,7 @@ class StressConfig:
     nominals: tuple[str, ...] = ()
     start_sets: tuple[str, ...] = ()
     barrier_form: str | None = None
+    env_kwargs: str = ""
     agents: tuple[str, ...] = ()
     agent_episodes: int = 100
     agent_start_sets: tuple[str, ...] = ("env", "head_on")
@@ -112,6 +116,7 @@ class StressConfig:
             check_count(name, getattr(self, name), 1)
         check_count("max_traces", self.max_traces, 0)
         check_count("num_envs", self.num_envs, 0)
+        self.env_kwargs_dict()  # raises ValueError on a bad JSON object
         for task in self.tasks:
             safe_nav_envs.get_profile(task)  # raises ValueError naming the registered tasks
         selected = [p.task_class for p in safe_nav_envs.profiles() if not self.tasks or p.short in self._shorts()]
@@ -131,6 +136,18 @@ class StressConfig:
         if not self.cases():
             raise ValueError("no case to run: check tasks, nominals, start_sets and agents")
 
+    def env_kwargs_dict(self) -> dict[str, Any]:
+        """:attr:`env_kwargs` parsed; raises ``ValueError`` unless it is empty or a JSON object."""
+        if not self.env_kwargs.strip():
+            return {}
+        try:
+            value = json.loads(self.env_kwargs)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"env_kwargs must be a JSON object, got {self.env_kwargs!r}: {err}") from err
+        if not isinstance(value, dict):
+            raise ValueError(f"env_kwargs must be a JSON object, got {self.env_kwargs!r}")
+        return value
+
     def _shorts(self) -> set[str]:
         return {safe_nav_envs.get_profile(t).short for t in self.tasks}
 
@@ -145,6 +162,7 @@ class StressConfig:
                 nominals=self.nominals,
                 start_sets=self.start_sets,
                 barrier_form=self.barrier_form,
+                env_kwargs=self.env_kwargs_dict(),
             )
         if self.agents:
             cases += agent_cases(
@@ -154,6 +172,7 @@ class StressConfig:
                 tasks=self.tasks,
                 start_sets=self.agent_start_sets,
                 barrier_form=self.barrier_form,
+                env_kwargs=self.env_kwargs_dict(),
             )
         return cases
 
@@ -162,7 +181,8 @@ def _cost(case: StressCase) -> float:
     """A rough relative cost, to start the longest cases first: steps x state size, x10 for planners and policies."""
     profile = safe_nav_envs.get_profile(case.task)
     nominal = case.method.removesuffix("-CBF") in profile.task_class.NOMINAL_INPUTS
-    return case.episodes * profile.max_episode_steps * profile.task_class.nx * (1 if nominal else 10)
+    nx = getattr(profile.task_class, "nx", 1)  # a class attribute, except for tasks whose size is an argument
+    return case.episodes * profile.max_episode_steps * nx * (1 if nominal else 10)
 
 
 def _work(job: tuple[int, StressCase, StressConfig]) -> tuple[int, StressSummary, list[dict[str, Any]]]:

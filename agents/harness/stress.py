@@ -10,7 +10,8 @@ A :class:`StressCase` is one (task, method, start set) run for some episodes:
 - ``start_set`` is one of the task model's ``START_SETS`` (``task.start_sets()``): ``"env"``
   (the env's own start distribution), ``"certified"`` (uniform in a documented box, cut to
   the set the filter certifies) and the task's own (the unicycle's ``"head_on"``);
-- ``barrier_form`` (optional) picks the env's filter; default the task's (the backup-set CBF).
+- ``barrier_form`` (optional) picks the env's filter; default the task's (the backup-set CBF);
+- ``env_kwargs`` (optional) are further ``gym.make`` arguments of the env (e.g. a task's size).
 
 Every case runs through the episode core (:func:`agents.harness.episodes.evaluate`):
 episode ``i`` of a run with seed ``s`` resets env and agent with ``episode_seed(s, i)``;
@@ -31,8 +32,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -77,9 +79,12 @@ class StressCase:
         episodes: Number of episodes, ``>= 1``.
         seed: Run seed; episode ``i`` uses ``episode_seed(seed, i)``.
         barrier_form: The env's ``barrier_form`` (``None``: the task's default).
+        env_kwargs: Further ``gym.make`` arguments of the env (``{}``: the registered env); the
+            env checks them when a case is run.
 
     Raises:
-        ValueError: an unknown task, method, start set or barrier form, or a bad count.
+        ValueError: an unknown task, method, start set or barrier form, a bad count, or
+            ``env_kwargs`` not a mapping with string keys or holding ``barrier_form``.
     """
 
     task: str
@@ -88,9 +93,15 @@ class StressCase:
     episodes: int = 100
     seed: int = 0
     barrier_form: str | None = None
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
         profile = get_profile(self.task)
+        if not isinstance(self.env_kwargs, Mapping) or not all(isinstance(k, str) for k in self.env_kwargs):
+            raise ValueError(f"env_kwargs must be a mapping with str keys, got {self.env_kwargs!r}")
+        if "barrier_form" in self.env_kwargs:
+            raise ValueError("env_kwargs: give the filter's form as barrier_form, not in env_kwargs")
+        object.__setattr__(self, "env_kwargs", dict(self.env_kwargs))
         object.__setattr__(self, "task", profile.short)
         object.__setattr__(self, "method", parse_method(self.method).name)
         check_count("episodes", self.episodes, 1)
@@ -105,14 +116,15 @@ class StressCase:
 
     @property
     def label(self) -> str:
-        """``"task method start_set[ barrier_form]"``."""
+        """``"task method start_set[ barrier_form][ key=value ...]"`` (the env kwargs sorted by key)."""
         form = "" if self.barrier_form is None else f" {self.barrier_form}"
-        return f"{self.task} {self.method} {self.start_set}{form}"
+        extra = "".join(f" {k}={v}" for k, v in sorted(self.env_kwargs.items()))
+        return f"{self.task} {self.method} {self.start_set}{form}{extra}"
 
     @property
     def slug(self) -> str:
         """A file-name-safe version of :attr:`label`."""
-        return "_".join(self.label.lower().split()).replace("-", "_")
+        return re.sub(r"[^a-z0-9_.=]", "_", "_".join(self.label.lower().split()).replace("-", "_"))
 
 
 @dataclass(frozen=True)
@@ -140,6 +152,7 @@ class StressSummary:
         filter_time_p95_ms: Its 95th percentile in ms.
         min_safety_margin: Lowest ``l(x)`` over every visited state, in the task's units.
         wall_time_s: Wall time of the whole case in s (env and filter build included).
+        env_kwargs: The case's further ``gym.make`` arguments (:attr:`StressCase.env_kwargs`).
     """
 
     task: str
@@ -160,6 +173,7 @@ class StressSummary:
     filter_time_p95_ms: float = math.nan
     min_safety_margin: float = math.nan
     wall_time_s: float = math.nan
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """The fields as JSON-ready values (NaN stays a float; ``json.dumps`` writes it as ``NaN``)."""
@@ -204,6 +218,7 @@ def summarize_stress(
         filter_time_p95_ms=float(np.percentile(times, 95)) if filtered else math.nan,
         min_safety_margin=min(r.min_safety_margin for r in records),
         wall_time_s=wall_time_s,
+        env_kwargs=dict(case.env_kwargs),
     )
 
 
@@ -231,7 +246,8 @@ def start_states(task: TaskModel, start_set: str, seed: int) -> InitialStates | 
 
 
 def _env_kwargs(case: StressCase) -> dict[str, Any]:
-    return {} if case.barrier_form is None else {"barrier_form": case.barrier_form}
+    form = {} if case.barrier_form is None else {"barrier_form": case.barrier_form}
+    return {**case.env_kwargs, **form}
 
 
 def _build(case: StressCase, compile: bool) -> tuple[Any, gym.Env]:
@@ -401,6 +417,7 @@ def nominal_cases(
     nominals: Sequence[str] = (),
     start_sets: Sequence[str] = (),
     barrier_form: str | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
 ) -> list[StressCase]:
     """Every (task, nominal controller, start set) behind the filter, from the task models' own lists.
 
@@ -411,8 +428,10 @@ def nominal_cases(
         nominals: Nominal controllers to keep (empty: each task's ``NOMINAL_INPUTS``).
         start_sets: Start sets to keep (empty: each task's ``START_SETS``).
         barrier_form: The filter's form for every case (``None``: each task's default).
+        env_kwargs: Further ``gym.make`` arguments for every case (:attr:`StressCase.env_kwargs`).
     """
     wanted = {get_profile(t).short for t in tasks}
+    extra = dict(env_kwargs or {})
     cases = []
     for profile in profiles() if wanted else comparison_profiles():
         if wanted and profile.short not in wanted:
@@ -420,7 +439,9 @@ def nominal_cases(
         cls = profile.task_class
         for nominal in _select(cls.NOMINAL_INPUTS, nominals):
             for start_set in _select(cls.START_SETS, start_sets):
-                cases.append(StressCase(profile.short, f"{nominal}-CBF", start_set, episodes, seed, barrier_form))
+                cases.append(
+                    StressCase(profile.short, f"{nominal}-CBF", start_set, episodes, seed, barrier_form, extra)
+                )
     return cases
 
 
@@ -432,19 +453,22 @@ def agent_cases(
     tasks: Sequence[str] = (),
     start_sets: Sequence[str] = ("env", "head_on"),
     barrier_form: str | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
 ) -> list[StressCase]:
     """The planner and policy rows: every method that exists for a task (policies if shipped) on its start sets.
 
-    Start sets a task does not have are skipped (``"head_on"`` is the unicycle's).
+    Start sets a task does not have are skipped (``"head_on"`` is the unicycle's); ``env_kwargs``
+    as in :func:`nominal_cases`.
     """
     wanted = {get_profile(t).short for t in tasks}
+    extra = dict(env_kwargs or {})
     cases = []
     for profile in profiles() if wanted else comparison_profiles():
         if wanted and profile.short not in wanted:
             continue
         for method in methods_for(profile, methods):
             for start_set in _select(profile.task_class.START_SETS, start_sets):
-                cases.append(StressCase(profile.short, method.name, start_set, episodes, seed, barrier_form))
+                cases.append(StressCase(profile.short, method.name, start_set, episodes, seed, barrier_form, extra))
     return cases
 
 
@@ -471,7 +495,7 @@ def table_markdown(summaries: Sequence[StressSummary]) -> str:
     for s in summaries:
         active = 100.0 * s.interventions / s.filtered_steps if s.filtered_steps else math.nan
         cells = [
-            s.task,
+            s.task + "".join(f" {k}={v}" for k, v in sorted(s.env_kwargs.items())),
             s.method,
             (s.barrier_form or "default") if s.filtered_steps else "none",
             s.start_set,

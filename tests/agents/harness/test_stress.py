@@ -39,11 +39,15 @@ def _strip(record: EpisodeRecord) -> dict[str, object]:
 
 
 def test_the_suite_enumerates_every_task_nominal_and_start_set() -> None:
+    """Without ``tasks``, the comparison tasks (the suite's table); a task named, also one that is not one of them."""
     cases = nominal_cases(5)
     for profile in safe_nav_envs.profiles():
         cls = profile.task_class
         mine = {(c.method, c.start_set) for c in cases if c.task == profile.short}
-        assert mine == {(f"{n}-CBF", s) for n in cls.NOMINAL_INPUTS for s in cls.START_SETS}
+        expected = {(f"{n}-CBF", s) for n in cls.NOMINAL_INPUTS for s in cls.START_SETS}
+        assert mine == (expected if profile.comparison else set())
+        named = {(c.method, c.start_set) for c in nominal_cases(5, tasks=[profile.short])}
+        assert named == expected
     assert {c.start_set for c in cases if c.task == "unicycle"} == {"env", "certified", "head_on"}
     assert {c.method for c in cases if c.task == "quadrotor"} == {
         "random-CBF",
@@ -79,6 +83,48 @@ def test_default_filter_keeps_every_nominal_safe_over_10000_episodes(case: Stres
     """The issue's bar, through the vector path (about 1-2 min per quadrotor case on 2 cores)."""
     summary, _ = run_case(case, num_envs=1000)
     assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
+
+
+def test_env_kwargs_reach_the_env_and_name_the_case() -> None:
+    """A case's ``env_kwargs`` build its env (both paths), label it and reach its summary and table row."""
+    case = StressCase("multirobot", "random-CBF", "certified", episodes=2, env_kwargs={"n_robots": 2})
+    assert case.label == "multirobot random-CBF certified n_robots=2"
+    assert case.slug == "multirobot_random_cbf_certified_n_robots=2"
+    assert nominal_cases(
+        2, tasks=["multirobot"], nominals=["random"], start_sets=["certified"], env_kwargs={"n_robots": 2}
+    ) == [case]
+    for num_envs in (None, 2):
+        summary, records = run_case(case, num_envs=num_envs)
+        assert all(len(r.start) == 8 for r in records)  # two robots: nx = 8
+        assert summary.env_kwargs == {"n_robots": 2} and summary.unsafe_episodes == 0
+    assert "| multirobot n_robots=2 | random-CBF | backup | certified | 2 |" in table_markdown([summary])
+    assert len(replay(case, 1).states[0]) == 8
+    with pytest.raises(ValueError, match="barrier_form, not in env_kwargs"):
+        StressCase("multirobot", "random-CBF", env_kwargs={"barrier_form": "pairwise"})
+    with pytest.raises(ValueError, match="env_kwargs must be a mapping"):
+        StressCase("multirobot", "random-CBF", env_kwargs=[("n_robots", 2)])  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("start_set", ["env", "certified"])
+def test_default_filter_keeps_four_swapping_robots_safe(start_set: str) -> None:
+    """The multi-robot task (not in the comparison's cases): 100 episodes of random nominal inputs at N = 4."""
+    case = StressCase("multirobot", "random-CBF", start_set, episodes=100, env_kwargs={"n_robots": 4})
+    summary, _ = run_case(case, num_envs=100)
+    assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
+    assert summary.min_safety_margin >= gym.make("SafeNav/MultiRobot-v0").unwrapped.task.BACKUP_MARGIN - 1e-9
+    assert summary.fallback_steps["least_violation"] == summary.fallback_steps["clipped_nominal"] == 0
+    assert summary.interventions > 0  # the filter acted: the random inputs do run into hazards
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("nominal", ["random", "adversarial"])
+@pytest.mark.parametrize("start_set", ["env", "certified"])
+def test_default_filter_keeps_eight_swapping_robots_safe_over_1000_episodes(nominal: str, start_set: str) -> None:
+    """Issue 15's bar at N = 8 (results/stress/multirobot_n8/summary.md; minutes per case on 2 cores)."""
+    case = StressCase("multirobot", f"{nominal}-CBF", start_set, episodes=1000, env_kwargs={"n_robots": 8})
+    summary, _ = run_case(case, num_envs=1000)
+    assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
+    assert summary.fallback_steps["least_violation"] == summary.fallback_steps["clipped_nominal"] == 0
 
 
 def test_env_start_set_is_the_envs_own_and_the_others_follow_the_seeding_rule() -> None:
