@@ -7,7 +7,7 @@ import math
 import numpy as np
 import torch
 
-from safe_nav_envs.tasks import QuadrotorRoomTask, UnicycleTask
+from safe_nav_envs.tasks import MultiRobotTask, QuadrotorRoomTask, UnicycleTask
 
 
 def test_backup_inputs_stay_inside_the_box() -> None:
@@ -82,3 +82,73 @@ def test_quadrotor_certified_states_are_saved_by_the_backup_for_long() -> None:
     for _ in range(200):
         x = task.step(x, task.backup_input(x))
         assert bool((task.safety(x) > 0).all())
+
+
+def test_multirobot_brake_travels_less_than_rest_travel() -> None:
+    """The Euler brake from ``|v| <= v_T`` per axis: monotone, sign-keeping, and it moves less than the bound."""
+    task = MultiRobotTask(n_robots=1)
+    bound, v_t = task.rest_travel(), task.TERMINAL_SPEED
+    rng = np.random.default_rng(4)
+    v0 = np.r_[rng.uniform(-v_t, v_t, 2000), v_t, -v_t, 0.0]
+    x = torch.zeros(len(v0), 4, dtype=torch.float64)
+    x[:, 2] = torch.as_tensor(v0)
+    for _ in range(100):  # 5 s: |v| shrinks by the factor 1 - c = 0.62 per step at least, at rest to rounding
+        nxt = task.step(x, task.backup_input(x))
+        assert bool((nxt[:, 2].abs() <= x[:, 2].abs()).all() and (nxt[:, 2] * x[:, 2] >= 0).all())
+        x = nxt
+    travel = x[:, 0].abs().numpy()
+    assert float(x[:, 2].abs().max()) < 1e-12
+    assert np.all(travel <= bound)
+    # Not loose: from v_T it travels more than 3/4 of the bound.
+    assert travel[len(v0) - 3] > 0.75 * bound
+
+
+def _multirobot_edge_states(task: MultiRobotTask, pair_gap: float, rng: np.random.Generator) -> torch.Tensor:
+    """Three robots: 0 and 1 ``2 r + pair_gap`` (plus up to 5 mm) apart and closing at up to ``v_T`` each, head-on
+    (first half) or robot 0 into the top-right corner, ``rest_travel`` (plus up to 5 mm) from both walls, with robot 1
+    after it (second half); robot 2 anywhere, at up to ``v_T`` in any direction."""
+    d, v_t, r = task.rest_travel(), task.TERMINAL_SPEED, task.robot_radius
+    reach = task.arena_half_width - r
+    states = []
+    for k in range(1000):
+        speeds = v_t * np.sqrt(rng.uniform(0.8, 1.0, 3))
+        if k < 500:
+            p0, angle = rng.uniform(-0.8, 0.8, 2), rng.uniform(-math.pi, math.pi)
+            direction = np.array([math.cos(angle), math.sin(angle)])
+            v0 = speeds[0] * direction
+        else:
+            p0 = reach - d - rng.uniform(0, 0.005, 2)
+            direction = np.array([-1.0, -1.0]) / math.sqrt(2)
+            v0 = speeds[0] * -direction
+        p1 = p0 + direction * (2 * r + pair_gap + rng.uniform(0, 0.005))
+        v1 = -speeds[1] * direction
+        angle = rng.uniform(-math.pi, math.pi)
+        p2 = rng.uniform(-1.0, 0.0, 2)
+        v2 = speeds[2] * np.array([math.cos(angle), math.sin(angle)])
+        states.append(np.concatenate((p0, v0, p1, v1, p2, v2)))
+    return torch.as_tensor(np.stack(states))
+
+
+def _lowest_under_the_brake(task: MultiRobotTask, x: torch.Tensor) -> torch.Tensor:
+    lowest = task.constraints(x).amin(-1)
+    for _ in range(100):  # 5 s: at rest to rounding
+        x = task.step(x, task.backup_input(x))
+        lowest = torch.minimum(lowest, task.constraints(x).amin(-1))
+        assert bool((task.backup_terminal(x)[:, : task.n_robots] >= -1e-15).all())  # slower than v_T throughout
+    return lowest
+
+
+def test_multirobot_backup_set_is_safe_forever_under_the_brake() -> None:
+    """States of the backup set at its edge (pairs and walls just at their travel margins, closing at ``v_T``):
+    every constraint stays ``>= 0`` while every robot brakes to rest. Not so with the pair margin one ``d``."""
+    task = MultiRobotTask(n_robots=3)
+    d = task.rest_travel()
+    x = _multirobot_edge_states(task, 2 * math.sqrt(2) * d, np.random.default_rng(5))
+    inside = (task.backup_terminal(x) >= 0).all(-1)
+    assert float(inside.double().mean()) > 0.9  # the edge states are in the set
+    lowest = _lowest_under_the_brake(task, x[inside])
+    assert float(lowest.min()) >= 0.0
+    assert float(lowest.min()) < 0.01  # the margins are used: the set's edge was sampled
+    # The test can fail: head-on at a pair margin of d (not 2 sqrt(2) d) the braking robots touch.
+    closer = _multirobot_edge_states(task, d, np.random.default_rng(5))[:500]
+    assert float(_lowest_under_the_brake(task, closer).min()) < 0.0
