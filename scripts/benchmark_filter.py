@@ -24,6 +24,13 @@ Usage::
     python scripts/benchmark_filter.py                 # ~1 min on 2 cores
     python scripts/benchmark_filter.py --episodes 1000 # bigger safety run
     python scripts/benchmark_filter.py --episodes 2 --states 5 --repeats 1   # smoke run
+    python scripts/benchmark_filter.py --sweep "multirobot n_robots=1,2,4,8,16" --episodes 20   # per task size
+
+``--sweep "TASK ARG=V1,V2,..."`` times instead one task's default filter over the values of one env
+argument (random nominal actions from the env's starts, ``--episodes`` per value): the build time
+and the filter call's median and p95, a Markdown table. In code, the filter time of any env
+arguments is ``agents.harness.stress.run_case(StressCase(task, "random-CBF", env_kwargs=...))``'s
+``filter_time_median_ms`` (the one-env loop: per call).
 
 The project's per-call targets: <= 0.3 ms for the unicycle, <= 0.5 ms for the
 quadrotor with four walls. Timings use one torch thread and depend on the
@@ -35,6 +42,7 @@ machine's load. The numbers of the latest run are in ``results/DECISIONS.md``
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import time
 from typing import Any
@@ -63,14 +71,15 @@ def rollouts(
     config: SafetyFilterConfig | None,
     env_kwargs: dict[str, Any],
     seed: int = 0,
+    env: gym.Env | None = None,
 ) -> dict[str, float]:
-    """Closed-loop episodes of one nominal controller through the episode core.
+    """Closed-loop episodes of one nominal controller through the episode core (on ``env`` if given, closed after).
 
     Returns:
         safety rate %, intervention and infeasibility rates % of steps, filter
         time per call (median, p95) in ms.
     """
-    env = _env(env_id, env_kwargs, config)
+    env = _env(env_id, env_kwargs, config) if env is None else env
     agent = NominalAgent.from_env(env, NominalConfig(controller))
     records = evaluate(agent, env, episodes, seed).records
     env.close()
@@ -125,13 +134,55 @@ def time_calls(
         print(f"  {name}: median {np.median(t):.3f} ms, p95 {np.percentile(t, 95):.3f} ms")
 
 
+def parse_sweep(text: str) -> tuple[str, str, list[Any]]:
+    """``"TASK ARG=V1,V2,..."`` -> (env id, argument, JSON values); raises ``ValueError`` naming the format."""
+    try:
+        task, assignment = text.split()
+        arg, values = assignment.split("=", 1)
+        parsed = [json.loads(v) for v in values.split(",")]
+    except ValueError as err:  # json.JSONDecodeError is one
+        raise ValueError(f'--sweep must look like "multirobot n_robots=1,2,4", got {text!r}') from err
+    return safe_nav_envs.get_profile(task).id, arg, parsed
+
+
+def sweep(env_id: str, arg: str, values: list[Any], episodes: int) -> list[dict[str, Any]]:
+    """The default filter of ``env_id`` at ``arg=value`` for each value: build s, call median / p95 ms, rates %.
+
+    Random nominal actions from the env's starts, ``episodes`` per value (seeds ``episode_seed(0, i)``); printed as a
+    Markdown table row by row and returned.
+    """
+    print(f"| {arg} | build s | filter call median ms | p95 ms | safe % | active % | infeasible % | episodes |")
+    print("|---|---|---|---|---|---|---|---|")
+    rows = []
+    for value in values:
+        start = time.perf_counter()
+        env = _env(env_id, {arg: value}, SafetyFilterConfig())
+        build = time.perf_counter() - start
+        r = rollouts(env_id, "random", episodes, SafetyFilterConfig(), {arg: value}, env=env)
+        rows.append({"value": value, "build_s": build, **r})
+        print(
+            f"| {value} | {build:.1f} | {r['median_ms']:.3f} | {r['p95_ms']:.3f} | {r['safe_pct']:.1f} | "
+            f"{r['active_pct']:.1f} | {r['infeasible_pct']:.2f} | {episodes} |",
+            flush=True,
+        )
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=200, help="closed-loop episodes per configuration")
     parser.add_argument("--states", type=int, default=500, help="random states per timing repeat")
     parser.add_argument("--repeats", type=int, default=3, help="timing repeats")
+    parser.add_argument("--sweep", default="", help='only time one task over one env argument: "TASK ARG=V1,V2,..."')
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.sweep:
+        try:
+            env_id, arg, values = parse_sweep(args.sweep)
+        except ValueError as err:
+            parser.error(str(err))
+        sweep(env_id, arg, values, args.episodes)
+        return
     cases: list[tuple[str, dict[str, Any], SafetyFilterConfig]] = []
     for profile in safe_nav_envs.comparison_profiles():
         forms: tuple[str | None, ...] = profile.task_class.barrier_forms or (None,)
