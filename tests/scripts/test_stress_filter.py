@@ -74,3 +74,5 @@ def test_bad_options_exit_2_naming_them(tmp_path: Path) -> None:
     assert proc.returncode == 2 and "randon" in proc.stderr
     proc = _run("--tasks", "boat", "--out", str(tmp_path))
     assert proc.returncode == 2 and "boat" in proc.stderr
+    proc = _run("--tasks", "multirobot", "--env-kwargs", "n_robots=8", "--out", str(tmp_path))
+    assert proc.returncode == 2 and "env_kwargs must be a JSON object" in proc.stderr
