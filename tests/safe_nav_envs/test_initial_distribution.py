@@ -13,7 +13,10 @@ def test_starts_are_safe_and_in_barrier_safe_set(env_id: str) -> None:
     env = gym.make(env_id)
     task = env.unwrapped.task
     env.reset(seed=0)
-    states = np.stack([env.reset()[1]["state"] for _ in range(1000)])
+    # 1,000 starts; 200 for the multi-robot task, whose reset certifies each candidate by an eager 30-step
+    # rollout (~15 ms a start).
+    count = 200 if isinstance(task, MultiRobotTask) else 1000
+    states = np.stack([env.reset()[1]["state"] for _ in range(count)])
     x = torch.as_tensor(states)
     assert bool((task.safety(x) > 0).all())
     assert bool(task.in_barrier_safe_set(x).all())

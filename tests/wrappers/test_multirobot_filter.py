@@ -102,8 +102,9 @@ def test_many_robots_never_nan(n_robots: int) -> None:
             _check_action(task, env.step(nominal)[4])
 
 
-@pytest.mark.parametrize("n_robots", [4, 8])
-@pytest.mark.parametrize("nominal", ["random", "adversarial", "to_goal"])
+@pytest.mark.parametrize(
+    ("n_robots", "nominal"), [(4, "random"), (4, "adversarial"), (4, "to_goal"), (8, "to_goal")]
+)  # N = 8 the straight crossing only: seconds per episode
 def test_exact_symmetric_swap_stays_safe(n_robots: int, nominal: str) -> None:
     """``start_jitter = 0``: every straight path crosses the centre at the same time; the filter resolves it."""
     env = _filtered(n_robots=n_robots, start_jitter=0.0)
