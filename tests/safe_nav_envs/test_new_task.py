@@ -127,4 +127,4 @@ def test_every_registered_task_runs_through_compare_quick(registered: TaskProfil
     # has no paper barriers (hocbf_form None), so no -HOCBF rows either, and no filter-change table.
     assert registered.hocbf_form is None
     table = (tmp_path / registered.short / "table.md").read_text()
-    assert "| SAC" not in table and "HOCBF |" not in table and "cost change" not in table
+    assert "| SAC" not in table and "HOCBF |" not in table and "against the paper's barriers" not in table
