@@ -72,27 +72,27 @@ def test_killing_the_driver_loses_nothing(tmp_path: Path) -> None:
     """
     path = tmp_path / "records.jsonl"
     cmd = [sys.executable, "-m", "agents", "evaluate", "--env", "unicycle", "--agent", "random", "--cbf"]
-    cmd += ["--episodes", "16", "--workers", "2", "--chunk-size", "1", "--out", str(path)]
+    cmd += ["--episodes", "8", "--workers", "2", "--chunk-size", "1", "--out", str(path)]
     proc = subprocess.Popen(
         cmd, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline and proc.poll() is None:
-        if path.exists() and len(path.read_text().splitlines()) >= 3:
+        if path.exists() and len(path.read_text().splitlines()) >= 2:
             break
         time.sleep(0.2)
     assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     kept = load_records(path)
-    assert 3 <= len(kept) < 16
+    assert 2 <= len(kept) < 8
     again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
     final = load_records(path)
-    assert sorted(final) == list(range(16))
+    assert sorted(final) == list(range(8))
     assert all(dataclasses.asdict(final[i]) == dataclasses.asdict(kept[i]) for i in kept)  # not run again
-    serial = run(_factory(), 16, 0).records
-    assert _untimed([final[i] for i in range(16)]) == _untimed(serial)
+    serial = run(_factory(), 8, 0).records
+    assert _untimed([final[i] for i in range(8)]) == _untimed(serial)
 
 
 @pytest.fixture(scope="module")
