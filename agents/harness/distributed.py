@@ -51,7 +51,7 @@ from agents.base import Agent
 from agents.harness.episodes import EvaluationResult, Progress, evaluate, open_run, resolve_goal_radius, run_episode
 from agents.harness.records import EpisodeRecord, append_record
 
-__all__ = ["EpisodeFailedError", "Execution", "RayMissingError", "run"]
+__all__ = ["EpisodeFailedError", "Execution", "RayMissingError", "run", "shutdown"]
 
 #: ``() -> (agent, env)``: picklable (a module-level function or a ``functools.partial`` of one).
 Factory = Callable[[], tuple[Agent, gym.Env]]
@@ -110,13 +110,19 @@ def _ray() -> Any:
     return ray
 
 
+#: Whether this module started the process's Ray connection (so :func:`shutdown` ends it).
+_STARTED = False
+
+
 def _ensure_ray(execution: Execution) -> Any:
+    global _STARTED
     ray = _ray()
     if not ray.is_initialized():
         if execution.address is None:
             ray.init(num_cpus=execution.workers, include_dashboard=False, log_to_driver=False)
         else:
             ray.init(address=execution.address, log_to_driver=False)
+        _STARTED = True
     return ray
 
 
@@ -184,6 +190,24 @@ def _pool(execution: Execution) -> Any:
     actors = [remote.remote(execution.threads_per_worker) for _ in range(execution.workers)]
     _POOL = (key, ray.util.ActorPool(actors), actors)
     return _POOL[1]
+
+
+def shutdown() -> None:
+    """Stop this process's workers, and the Ray instance or connection :func:`run` started (if it did).
+
+    A no-op when no parallel run happened. The next parallel :func:`run` starts afresh.
+    """
+    global _POOL, _STARTED
+    if _POOL is None and not _STARTED:
+        return
+    ray = _ray()
+    if _POOL is not None:
+        for actor in _POOL[2]:
+            ray.kill(actor)
+        _POOL = None
+    if _STARTED and ray.is_initialized():
+        ray.shutdown()
+    _STARTED = False
 
 
 def run(

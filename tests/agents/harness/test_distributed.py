@@ -63,29 +63,68 @@ def _failing_factory(bad_episode: int, how: str, marker: str | None = None) -> t
     return _Failing(agent, episode_seed(0, bad_episode), how, marker), env
 
 
+_HELD_DRIVER = """
+import sys, time
+from pathlib import Path
+
+from agents.harness.comparison import build, parse_method
+from agents.harness.distributed import Execution, run
+from agents.harness.records import episode_seed
+
+HOLD = Path(sys.argv[2])
+HELD = {episode_seed(0, i) for i in range(4, 8)}
+
+
+class Held:
+    \"\"\"random-CBF, but episodes 4-7 wait while the HOLD file exists (the driver is killed meanwhile).\"\"\"
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def reset(self, seed=None):
+        while seed in HELD and HOLD.exists():
+            time.sleep(0.05)
+        self.inner.reset(seed=seed)
+
+    def act(self, obs, info):
+        return self.inner.act(obs, info)
+
+
+def factory():
+    agent, env = build(parse_method("random-CBF"), "SafeNav/Unicycle-v0")
+    return Held(agent), env
+
+
+run(factory, 8, 0, execution=Execution(workers=2, chunk_size=1), jsonl_path=sys.argv[1])
+"""
+
+
 def test_killing_the_driver_loses_nothing(tmp_path: Path) -> None:
-    """``safe-nav evaluate --workers 2`` killed mid-run (driver and its local cluster), then run again, completes.
+    """A parallel run's driver killed mid-run (with its local cluster), then run again, completes.
 
     First in the module: its subprocesses start their own local Ray instances before this process starts one.
-
-    The finished records survive, the rerun runs only the rest, and the records equal a serial run's.
+    Episodes 4-7 wait while a hold file exists, so the kill lands when exactly episodes 0-3 are
+    finished, whatever the machine's speed. The finished records survive, the rerun runs only the
+    rest, and the records equal a serial run's.
     """
-    path = tmp_path / "records.jsonl"
-    cmd = [sys.executable, "-m", "agents", "evaluate", "--env", "unicycle", "--agent", "random", "--cbf"]
-    cmd += ["--episodes", "8", "--workers", "2", "--chunk-size", "1", "--out", str(path)]
+    path, hold, script = tmp_path / "records.jsonl", tmp_path / "hold", tmp_path / "driver.py"
+    script.write_text(_HELD_DRIVER)
+    hold.touch()
+    cmd = [sys.executable, str(script), str(path), str(hold)]
     proc = subprocess.Popen(
         cmd, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline and proc.poll() is None:
-        if path.exists() and len(path.read_text().splitlines()) >= 2:
+        if path.exists() and len(path.read_text().splitlines()) >= 4:
             break
         time.sleep(0.2)
     assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     kept = load_records(path)
-    assert 2 <= len(kept) < 8
+    assert sorted(kept) == [0, 1, 2, 3]
+    hold.unlink()
     again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
     final = load_records(path)
