@@ -36,7 +36,7 @@ import functools
 import json
 import math
 import sys
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -51,10 +51,15 @@ from agents.harness.comparison import (
     parse_method,
     run_comparison,
 )
-from agents.harness.config_cli import add_config_arguments, config_from_args
-from agents.harness.distributed import EpisodeFailedError, Execution, RayMissingError
-from agents.harness.episodes import EvaluationResult, Summary, run_episode
+from agents.harness.distributed import (
+    EpisodeFailedError,
+    RayMissingError,
+    add_execution_arguments,
+    execution_from_args,
+)
+from agents.harness.episodes import run_episode
 from agents.harness.records import EpisodeRecord, RecordsMismatchError, load_records
+from agents.harness.summary import EvaluationResult, Summary
 from agents.harness.tables import (
     filter_change_markdown,
     paired_markdown,
@@ -233,7 +238,7 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
             compile=not (args.quick or args.eager),
             scenario=scenario or NOMINAL_SCENARIO,
             default_methods=default_methods,
-            execution=_execution(args),
+            execution=execution_from_args(args),
         )
     summaries = {env_id: {name: r.summary for name, r in by_method.items()} for env_id, by_method in results.items()}
     table = table_markdown(summaries)
@@ -265,7 +270,7 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
     header = (
         f"{where}Episodes per method: {episodes}, seed {args.seed}. Cost: mean over safe episodes of "
         "sum r dt + phi; [brackets]: 95 % intervals (cost: BCa bootstrap; safe and goal %: Wilson); "
-        "time: median agent + filter wall time per step; -CBF: the env's default "
+        f"time: median agent + filter wall time per step{_timing_note(out, summaries)}; -CBF: the env's default "
         "filter, -RCBF: the default filter made robust (TaskProfile.robust_bound), -HOCBF: the "
         "task's paper barriers.\n\n"
     )
@@ -278,6 +283,21 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
     written = ", ".join(str(out / f) for f in ("table.md", "table.csv", "filter_change.csv"))
     print(f"wrote {written} and records in {_records_dir(out)}")
     return 0
+
+
+def _timing_note(out: Path, summaries: Mapping[str, Mapping[str, Summary]]) -> str:
+    """Where the time column was measured, when any row ran on Ray workers (their records' sidecars say so)."""
+    sidecars = [
+        _records_dir(out) / get_profile(e).short / f"{parse_method(n).slug}.jsonl.execution.json"
+        for e, by in summaries.items()
+        for n in by
+    ]
+    found = [json.loads(f.read_text()) for f in sidecars if f.exists()]
+    if not found:
+        return " (serial runs)"
+    settings = sorted({(d["workers"], d["threads_per_worker"]) for d in found})
+    where = ", ".join(f"{w} workers x {t} thread(s)" for w, t in settings)
+    return f" (in Ray workers running side by side, {where}, for {len(found)} of {len(sidecars)} rows)"
 
 
 def _scenario_line(profile: TaskProfile, scenario: str) -> str:
@@ -354,8 +374,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     episodes = _QUICK_EPISODES if args.quick else args.episodes
+    execution = execution_from_args(args)
     result = distributed.run(
-        factory, episodes, args.seed, execution=_execution(args), jsonl_path=args.out, progress=_progress(method.name)
+        factory, episodes, args.seed, execution=execution, jsonl_path=args.out, progress=_progress(method.name)
     )
     print(json.dumps({"env": args.env.id, "method": method.name, **vars(result.summary)}, indent=2))
     return 0
@@ -379,6 +400,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         return 2
     scenario = args.env.scenarios[args.scenario].env_kwargs
     base = args.out if args.scenario == NOMINAL_SCENARIO else args.out / "scenarios" / args.scenario
+    execution = execution_from_args(args)
     rows: list[dict[str, Any]] = []
     for value in args.values:
         kwargs = {args.param: value}
@@ -398,7 +420,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         path = base / args.env.short / args.method.slug / f"{args.param}={value:g}.jsonl"
         label = f"{args.method.name} {args.param}={value:g}"
         run = distributed.run(
-            factory, episodes, args.seed, execution=_execution(args), jsonl_path=path, progress=_progress(label)
+            factory, episodes, args.seed, execution=execution, jsonl_path=path, progress=_progress(label)
         )
         s = run.summary
         rows.append({"param": args.param, "value": value, **vars(s), "step_time": step_time(s)})
@@ -431,17 +453,6 @@ def _sweep_figure(rows: Sequence[dict[str, Any]], args: argparse.Namespace) -> A
     ax.set_title(f"{args.env.title} {args.method.name}: sweep over {args.param}")
     ax.grid(alpha=0.3)
     return fig
-
-
-def _add_execution(parser: argparse.ArgumentParser) -> None:
-    """The :class:`~agents.harness.distributed.Execution` options (Ray scale-out) of an evaluating sub-command."""
-    group = parser.add_argument_group("execution (Ray; needs the optional extra: pip install -e \".[distributed]\")")
-    add_config_arguments(group, Execution)
-    parser.set_defaults(_parser=parser)
-
-
-def _execution(args: argparse.Namespace) -> Execution:
-    return config_from_args(Execution, args, parser=args._parser)  # type: ignore[no-any-return]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -490,7 +501,7 @@ def _parser() -> argparse.ArgumentParser:
         help="run under these scenarios (TaskProfile.scenarios: nominal, disturbed, mismatch, noisy; or all) "
         f"into OUT/scenarios/NAME/, default rows {' '.join(SCENARIO_METHODS)}; without it: Table I's run",
     )
-    _add_execution(p)
+    add_execution_arguments(p)
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("figures", help="Fig. 1-2 analogues, cost vs safety, time per step")
@@ -518,7 +529,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="JSON Lines file for per-episode records (resumable)")
     p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes")
-    _add_execution(p)
+    add_execution_arguments(p)
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("sweep", help="safety/cost trade-off over a filter or penalty parameter")
@@ -540,7 +551,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("results/sweeps"))
     p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per value")
-    _add_execution(p)
+    add_execution_arguments(p)
     p.set_defaults(func=_cmd_sweep)
 
     from agents.harness import scaling

@@ -36,7 +36,8 @@ from gymnasium.vector import VectorEnv
 from agents.base import Agent
 from agents.harness import distributed
 from agents.harness.distributed import Execution
-from agents.harness.episodes import BatchPlanner, EvaluationResult
+from agents.harness.episodes import BatchPlanner
+from agents.harness.summary import EvaluationResult
 from safe_nav_envs import NOMINAL_SCENARIO, TaskModel, TaskProfile, get_profile, profiles
 
 __all__ = [

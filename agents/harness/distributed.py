@@ -35,6 +35,7 @@ chunk size, Ray address), which the resume check does not compare.
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 import math
@@ -48,10 +49,20 @@ from typing import Any
 import gymnasium as gym
 
 from agents.base import Agent
-from agents.harness.episodes import EvaluationResult, Progress, evaluate, open_run, resolve_goal_radius, run_episode
+from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.episodes import Progress, evaluate, open_run, resolve_goal_radius, run_episode
 from agents.harness.records import EpisodeRecord, append_record
+from agents.harness.summary import EvaluationResult
 
-__all__ = ["EpisodeFailedError", "Execution", "RayMissingError", "run", "shutdown"]
+__all__ = [
+    "EpisodeFailedError",
+    "Execution",
+    "RayMissingError",
+    "add_execution_arguments",
+    "execution_from_args",
+    "run",
+    "shutdown",
+]
 
 #: ``() -> (agent, env)``: picklable (a module-level function or a ``functools.partial`` of one).
 Factory = Callable[[], tuple[Agent, gym.Env]]
@@ -100,6 +111,25 @@ class Execution:
         """``todo`` (episode indices) split into the chunks the workers receive, in order."""
         size = self.chunk_size or max(1, math.ceil(len(todo) / (4 * max(self.workers, 1))))
         return [todo[k : k + size] for k in range(0, len(todo), size)]
+
+
+def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the :class:`Execution` options (``--workers``, ``--address``, ...) to an evaluating sub-command.
+
+    :func:`execution_from_args` reads them back from the parsed namespace.
+    """
+    group = parser.add_argument_group(f"execution (Ray; needs the optional extra: {_INSTALL})")
+    add_config_arguments(group, Execution)
+    parser.set_defaults(_execution_parser=parser)
+
+
+def execution_from_args(args: argparse.Namespace) -> Execution:
+    """The :class:`Execution` of a namespace parsed with :func:`add_execution_arguments`' options.
+
+    Raises:
+        SystemExit: Status 2 naming the option, when the values are invalid (e.g. ``--address`` without workers).
+    """
+    return config_from_args(Execution, args, parser=args._execution_parser)  # type: ignore[no-any-return]
 
 
 def _ray() -> Any:
@@ -160,11 +190,18 @@ class _EpisodeWorker:
 
 
 def _factory_key(factory: Factory) -> str:
-    """Identifies a factory across pickling (its pickled bytes), so a worker rebuilds only for a new one."""
-    try:
-        return hashlib.sha256(pickle.dumps(factory)).hexdigest()
-    except Exception:  # cloudpickle (Ray) pickles more than pickle does: the id then
-        return f"id-{id(factory)}"
+    """Identifies a factory across pickling (its pickled bytes), so a worker rebuilds only for a new one.
+
+    ``pickle`` first (stable bytes for module-level functions and partials of them), then Ray's
+    cloudpickle (lambdas, classes of ``__main__``: pickled by value), then the object's ``id``
+    (a rebuild per run, never a wrong reuse).
+    """
+    for dumps in (pickle.dumps, _ray().cloudpickle.dumps):
+        try:
+            return hashlib.sha256(dumps(factory)).hexdigest()
+        except Exception:  # this pickler cannot: the next one
+            continue
+    return f"id-{id(factory)}"
 
 
 #: The process's actor pool: ``((workers, threads, address), pool, actors)``, kept between runs (a sweep's

@@ -41,8 +41,8 @@ from matplotlib.ticker import MaxNLocator
 from matplotlib.transforms import offset_copy
 
 from agents.harness.comparison import method_names, parse_method
-from agents.harness.episodes import Summary
 from agents.harness.records import EpisodeRecord
+from agents.harness.summary import Summary
 from agents.harness.tables import step_time
 
 __all__ = [

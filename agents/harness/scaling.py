@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import json
 import math
 import sys
@@ -41,11 +42,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
-from agents.harness.comparison import Method, build, build_vector, parse_method
+from agents.harness import distributed
+from agents.harness.comparison import SERIAL, Method, build, build_vector, parse_method
 from agents.harness.config_cli import add_config_arguments, config_from_args
-from agents.harness.episodes import EvaluationResult, Summary, evaluate, evaluate_vector
+from agents.harness.distributed import Execution, add_execution_arguments, execution_from_args
+from agents.harness.episodes import evaluate_vector
+from agents.harness.summary import Summary
 from safe_nav_envs import ScalingStudy, TaskProfile, get_profile, profiles
 
 __all__ = [
@@ -162,7 +167,7 @@ class ScalingRow:
         method: The method's display name (``"MPPI"`` for every rung of the ladder).
         samples: MPPI's ``K``; ``None`` for GMPC rows.
         ladder: Whether the row is a ladder rung above the base ``K``.
-        summary: The run's :class:`~agents.harness.episodes.Summary`.
+        summary: The run's :class:`~agents.harness.summary.Summary`.
         wall: Recorded agent + env time of all its episodes, in s (the ladder's budget reads it).
     """
 
@@ -240,6 +245,7 @@ def _run_row(
     samples: int | None,
     ladder: bool,
     progress: Callable[[str], Callable[[Iterable[int]], Iterable[int]]] | None,
+    execution: Execution,
 ) -> ScalingRow:
     """Evaluate one (value, method, samples) into its records file and summarise it."""
     study = profile.scaling
@@ -256,22 +262,32 @@ def _run_row(
     path = plan.out / "records" / profile.short / f"{study.env_kwarg}={value}" / f"{name}.jsonl"
     bar = False if progress is None else progress(label)
     n = plan.episodes[index]
-    agent: Any
-    env: Any
-    run: Callable[..., EvaluationResult]
     if config.num_envs:
         agent, env = build_vector(method, profile, min(config.num_envs, n), env_kwargs, overrides, config.compile)
-        run = evaluate_vector
+        try:
+            result = evaluate_vector(agent, env, n, config.seed, jsonl_path=path, progress=bar)
+        finally:
+            env.close()
     else:
-        agent, env = build(method, profile, env_kwargs=env_kwargs, agent_overrides=overrides, compile=config.compile)
-        run = evaluate
-    try:
-        result = run(agent, env, n, config.seed, jsonl_path=path, progress=bar)
-        nx = int(env.unwrapped.task.nx)
-    finally:
-        env.close()
+        # By id and plain dicts: a picklable factory, so Ray workers build the same planner and env.
+        factory = functools.partial(
+            build, method, profile.id, env_kwargs=env_kwargs, agent_overrides=overrides, compile=config.compile
+        )
+        result = distributed.run(factory, n, config.seed, execution=execution, jsonl_path=path, progress=bar)
+    nx = _state_dim(profile, env_kwargs, result.records[0].start)
     wall = float(sum(sum(r.agent_times) + sum(r.step_times) for r in result.records))
     return ScalingRow(value, nx, method.name, samples, ladder, result.summary, wall)
+
+
+def _state_dim(profile: TaskProfile, env_kwargs: dict[str, Any], start: list[float] | None) -> int:
+    """``nx`` at this value: the recorded start's length, else (records of an older version) the env's."""
+    if start is not None:
+        return len(start)
+    env = gym.make(profile.id, **env_kwargs)
+    try:
+        return int(env.unwrapped.task.nx)  # type: ignore[attr-defined]
+    finally:
+        env.close()
 
 
 def _matches(row: ScalingRow, reference: float, tolerance: float) -> bool:
@@ -286,6 +302,7 @@ def _ladder(
     index: int,
     rows: Sequence[ScalingRow],
     progress: Callable[[str], Callable[[Iterable[int]], Iterable[int]]] | None,
+    execution: Execution,
 ) -> tuple[list[ScalingRow], ScalingValue]:
     """MPPI with ``K * factor^k`` samples from the base row until it matches GMPC or a limit stops it."""
     study = profile.scaling
@@ -305,7 +322,7 @@ def _ladder(
             return new, ScalingValue(value, None, k, "max_samples")
         if spent + rung.wall * study.ladder_factor > study.ladder_budget:
             return new, ScalingValue(value, None, k, "budget")
-        rung = _run_row(profile, config, plan, index, parse_method("MPPI"), nxt, True, progress)
+        rung = _run_row(profile, config, plan, index, parse_method("MPPI"), nxt, True, progress, execution)
         new.append(rung)
         spent += rung.wall
         k = nxt
@@ -317,8 +334,13 @@ def run_scaling(
     config: ScalingConfig,
     progress: Callable[[str], Callable[[Iterable[int]], Iterable[int]]] | None = None,
     log: Callable[[str], None] = print,
+    execution: Execution = SERIAL,
 ) -> tuple[list[ScalingRow], list[ScalingValue]]:
     """Run ``profile``'s scaling study as ``config`` says (see the module docstring for the contracts).
+
+    ``execution``: the one-episode-at-a-time rows serially (the default) or on Ray workers
+    (:mod:`agents.harness.distributed`: the same records but for their timing fields, which
+    are then measured in workers running beside each other). Not with ``config.num_envs``.
 
     Returns:
         ``(rows, ladders)``: every row in run order (per value: the methods, then the ladder's
@@ -326,12 +348,14 @@ def run_scaling(
 
     Raises:
         ValueError: the profile has no scaling study, a value outside it without ``episodes``,
-            or an override the planner's config lacks.
+            an override the planner's config lacks, or ``num_envs`` with Ray workers.
         RecordsMismatchError: a records file holds another run's episodes.
     """
     study = profile.scaling
     if study is None:
         raise ValueError(f"task {profile.id} has no scaling study (TaskProfile.scaling)")
+    if config.num_envs and execution.workers:
+        raise ValueError("num_envs (the vector env) and Ray workers cannot be combined: choose one")
     plan = _plan(study, config)
     methods = [parse_method(m) for m in config.methods]
     names = {m.name for m in methods}
@@ -341,10 +365,10 @@ def run_scaling(
         here = []
         for method in methods:
             samples = plan.samples if method.agent == "mppi" else None
-            here.append(_run_row(profile, config, plan, index, method, samples, False, progress))
+            here.append(_run_row(profile, config, plan, index, method, samples, False, progress, execution))
             log(_row_line(here[-1]))
         if config.ladder and {"GMPC", "MPPI"} <= names:
-            rungs, outcome = _ladder(profile, config, plan, index, here, progress)
+            rungs, outcome = _ladder(profile, config, plan, index, here, progress, execution)
             for rung in rungs:
                 log(_row_line(rung))
             here += rungs
@@ -538,6 +562,7 @@ def _progress(label: str) -> Callable[[Iterable[int]], Iterable[int]]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The sub-command's options, one per :class:`ScalingConfig` field."""
     add_config_arguments(parser, ScalingConfig)
+    add_execution_arguments(parser)
 
 
 def main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -545,6 +570,7 @@ def main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from agents.harness.figures import save
 
     config: ScalingConfig = config_from_args(ScalingConfig, args, parser=parser)
+    execution = execution_from_args(args)
     tasks = [get_profile(config.env)] if config.env else [p for p in profiles() if p.scaling is not None]
     if not tasks or any(p.scaling is None for p in tasks):
         print(
@@ -555,7 +581,7 @@ def main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         study = profile.scaling
         assert study is not None
         try:
-            rows, ladders = run_scaling(profile, config, progress=_progress)
+            rows, ladders = run_scaling(profile, config, progress=_progress, execution=execution)
         except ValueError as exc:
             if type(exc) is not ValueError:
                 raise
@@ -565,10 +591,12 @@ def main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         folder = plan.out if len(tasks) == 1 else plan.out / profile.short
         episodes = ", ".join(f"{v}: {e}" for v, e in zip(plan.values, plan.episodes, strict=True))
         steps = f"{plan.steps} steps" if plan.steps else "full length"
+        where = f", on {execution.workers} Ray workers side by side" if execution.workers else ""
         header = (
             f"{profile.title}: {study.env_kwarg} swept; episodes per value ({episodes}), {steps}, seed {config.seed}, "
             f"the same starts for every method. Cost: mean over safe episodes (safe % in brackets); time: median "
-            f"agent time per step ({'compiled' if config.compile else 'eager'}, 1 thread), the filter's separately; "
+            f"agent time per step ({'compiled' if config.compile else 'eager'}, 1 thread{where}), the filter's "
+            "separately; "
             f"MPPI K = {plan.samples}; ladder: K x{study.ladder_factor} until within "
             f"{100 * study.match_tolerance:g} % of GMPC's cost, max K per value "
             f"({', '.join(f'{v}: {k}' for v, k in zip(plan.values, plan.max_samples, strict=True))}), "

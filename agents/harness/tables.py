@@ -18,9 +18,9 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from agents.harness.comparison import parse_method
-from agents.harness.episodes import Summary
 from agents.harness.records import EpisodeRecord
 from agents.harness.statistics import paired_difference, paired_relative_difference
+from agents.harness.summary import Summary
 from safe_nav_envs import get_profile
 
 __all__ = [
@@ -64,7 +64,7 @@ def table_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
 
     ``cost`` is the mean over safe episodes (the paper's reading), ``time`` the
     median agent plus filter time per step; cost, safety and goal rates carry their 95 %
-    intervals in brackets (:class:`~agents.harness.episodes.Summary`: bootstrap, Wilson).
+    intervals in brackets (:class:`~agents.harness.summary.Summary`: bootstrap, Wilson).
     """
     env_ids = list(summaries)
     methods: list[str] = []
@@ -235,6 +235,7 @@ def paired_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
     for suffix in ("-CBF", "-HOCBF", "-RCBF", ""):
         if f"GMPC{suffix}" in present and f"MPPI{suffix}" in present:
             pairs.append((f"GMPC{suffix}", f"MPPI{suffix}"))
+    twins: list[tuple[str, str]] = []
     for name in names:
         try:
             method = parse_method(name)
@@ -243,14 +244,10 @@ def paired_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
         base = name[: name.rindex("-")] if method.filtered else None
         if base is not None and base in present:
             pairs.append((name, base))
-    for name in names:  # the filter twins, as filter_change_markdown sets them: variant vs base
-        try:
-            method = parse_method(name)
-        except ValueError:
-            continue
-        twin = method.overrides_name
+        twin = method.overrides_name  # the filter twins, as filter_change_markdown sets them: variant vs base
         if twin != name and twin in present:
-            pairs.append((twin, name) if method.paper_barriers else (name, twin))
+            twins.append((twin, name) if method.paper_barriers else (name, twin))
+    pairs += twins
     return pairs
 
 

@@ -52,6 +52,19 @@ def _positive(name: str, value: float) -> float:
     return float(value)
 
 
+def _two_gains(barrier_alpha: float | Sequence[float]) -> tuple[float, float]:
+    """The class-K gains ``(alpha_1, alpha_2)`` of a relative-degree-2 barrier: one for both, or two.
+
+    Raises:
+        ValueError: a gain is not finite and > 0, or there are not two.
+    """
+    alphas = (barrier_alpha, barrier_alpha) if isinstance(barrier_alpha, int | float) else tuple(barrier_alpha)
+    gains = tuple(_positive(f"barrier_alpha[{i}]", a) for i, a in enumerate(alphas))
+    if len(gains) != 2:
+        raise ValueError(f"barrier_alpha must hold 2 gains (alpha_1, alpha_2), got {barrier_alpha}")
+    return gains[0], gains[1]
+
+
 class TaskModel(ABC):
     """A control-affine task ``x_dot = f(x) + g(x) u`` with costs and constraints.
 
@@ -115,6 +128,11 @@ class TaskModel(ABC):
     MISMATCH_PARAMETERS: ClassVar[tuple[str, ...]] = ()
     state_names: tuple[str, ...]
     constraint_names: tuple[str, ...]
+
+    def _check_barrier_form(self, form: str) -> None:
+        """Raise ``ValueError`` listing :attr:`barrier_forms` unless ``form`` is one of them."""
+        if form not in self.barrier_forms:
+            raise ValueError(f"barrier_form must be one of {', '.join(map(repr, self.barrier_forms))}, got {form!r}")
 
     def __init__(self, dt: float, u_low: Sequence[float], u_high: Sequence[float], goal: Sequence[float]) -> None:
         self.dt = _positive("dt", dt)

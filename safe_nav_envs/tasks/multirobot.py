@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from safe_nav_envs.tasks.base import TaskModel, _positive
+from safe_nav_envs.tasks.base import TaskModel, _positive, _two_gains
 from wrappers.cbf.barrier import Barrier
 
 __all__ = ["MultiRobotBarrierForm", "MultiRobotTask"]
@@ -140,15 +140,9 @@ class MultiRobotTask(TaskModel):
         super().__init__(
             dt, (-self.a_max,) * self.nu, (self.a_max,) * self.nu, tuple((-self.start_positions).reshape(-1))
         )
-        if barrier_form not in self.barrier_forms:
-            raise ValueError(
-                f"barrier_form must be one of {', '.join(map(repr, self.barrier_forms))}, got {barrier_form!r}"
-            )
+        self._check_barrier_form(barrier_form)
         self.barrier_form: MultiRobotBarrierForm = barrier_form
-        alphas = (barrier_alpha, barrier_alpha) if isinstance(barrier_alpha, int | float) else tuple(barrier_alpha)
-        self.barrier_alpha = tuple(_positive(f"barrier_alpha[{i}]", a) for i, a in enumerate(alphas))
-        if len(self.barrier_alpha) != 2:
-            raise ValueError(f"barrier_alpha must hold 2 gains (alpha_1, alpha_2), got {barrier_alpha}")
+        self.barrier_alpha = _two_gains(barrier_alpha)
         pairs = [(i, j) for i in range(self.n_robots) for j in range(i + 1, self.n_robots)]
         self._pair_i = torch.tensor([i for i, _ in pairs], dtype=torch.long)
         self._pair_j = torch.tensor([j for _, j in pairs], dtype=torch.long)

@@ -179,9 +179,7 @@ class QuadrotorRoomTask(TaskModel):
             )
         self.room = tuple(float(v) for v in room_arr)
         super().__init__(dt, (0.0, -torque_max), (thrust_max, torque_max), goal)
-        if barrier_form not in self.barrier_forms:
-            forms = ", ".join(map(repr, self.barrier_forms))
-            raise ValueError(f"barrier_form must be one of {forms}, got {barrier_form!r}")
+        self._check_barrier_form(barrier_form)
         self.barrier_form: BarrierForm = barrier_form
         self.barrier_alpha = barrier_alpha
         self.barriers()  # validates the gains

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from safe_nav_envs.tasks.base import TaskModel, _positive, check_finite_vector
+from safe_nav_envs.tasks.base import TaskModel, _positive, _two_gains, check_finite_vector
 from wrappers.cbf.barrier import Barrier
 
 __all__ = ["START_ALPHA", "UnicycleBarrierForm", "UnicycleTask"]
@@ -125,15 +125,9 @@ class UnicycleTask(TaskModel):
         self.speed = _positive("speed", speed)
         self.obstacle_radius = _positive("obstacle_radius", obstacle_radius)
         self.obstacle_center = torch.as_tensor(check_finite_vector("obstacle_center", obstacle_center, 2))
-        if barrier_form not in self.barrier_forms:
-            raise ValueError(
-                f"barrier_form must be one of {', '.join(map(repr, self.barrier_forms))}, got {barrier_form!r}"
-            )
+        self._check_barrier_form(barrier_form)
         self.barrier_form: UnicycleBarrierForm = barrier_form
-        alphas = (barrier_alpha, barrier_alpha) if isinstance(barrier_alpha, int | float) else tuple(barrier_alpha)
-        self.barrier_alpha = tuple(_positive(f"barrier_alpha[{i}]", a) for i, a in enumerate(alphas))
-        if len(self.barrier_alpha) != 2:
-            raise ValueError(f"barrier_alpha must hold 2 gains (alpha_1, alpha_2), got {barrier_alpha}")
+        self.barrier_alpha = _two_gains(barrier_alpha)
         d_min, d_max = (float(v) for v in start_distance)
         if not (self.obstacle_radius < d_min <= d_max and math.isfinite(d_max)):
             raise ValueError(f"start_distance must satisfy obstacle_radius < d_min <= d_max, got {start_distance}")

@@ -19,7 +19,7 @@ from agents.harness.comparison import (
     parse_method,
     run_comparison,
 )
-from agents.harness.episodes import Summary
+from agents.harness.summary import Summary
 from agents.harness.tables import filter_change_markdown, filter_pairs, write_filter_change_csv
 from wrappers import CBFSafetyFilter
 

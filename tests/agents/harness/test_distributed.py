@@ -22,6 +22,8 @@ from agents.harness.cli import main
 from agents.harness.comparison import build, parse_method
 from agents.harness.distributed import EpisodeFailedError, Execution, run
 from agents.harness.records import EpisodeRecord, episode_seed, load_records
+from agents.harness.scaling import ScalingConfig, run_scaling
+from safe_nav_envs import profiles
 
 ray = pytest.importorskip("ray")
 
@@ -194,3 +196,30 @@ def test_execution_rejects_bad_settings() -> None:
     with pytest.raises(ValueError, match="address needs workers"):
         Execution(address="auto")
     assert Execution(workers=2).chunks(list(range(10))) == [[0, 1], [2, 3], [4, 5], [6, 7], [8, 9]]
+
+
+def test_the_scaling_study_runs_on_workers(cluster: None, tmp_path: Path) -> None:
+    """``safe-nav scaling --workers``: the same rows (all but the timing) as the serial study."""
+    profile = next(p for p in profiles() if p.scaling is not None)
+    config = ScalingConfig(methods=("GMPC", "MPPI-CBF"), ladder=False, quick=True, out=str(tmp_path / "serial"))
+    serial, _ = run_scaling(profile, config, log=lambda _: None)
+    parallel_config = dataclasses.replace(config, out=str(tmp_path / "parallel"))
+    parallel, _ = run_scaling(profile, parallel_config, log=lambda _: None, execution=Execution(workers=2))
+    assert len(parallel) == len(serial) == 4  # 2 values x 2 methods
+    for a, b in zip(serial, parallel, strict=True):
+        assert (a.value, a.nx, a.method, a.samples) == (b.value, b.nx, b.method, b.samples)
+        assert (a.summary.cost_safe, a.summary.safety_rate) == (b.summary.cost_safe, b.summary.safety_rate)
+    with pytest.raises(ValueError, match="num_envs"):
+        run_scaling(profile, dataclasses.replace(config, num_envs=2), execution=Execution(workers=2))
+
+
+def test_the_table_says_where_its_times_were_measured(cluster: None, tmp_path: Path) -> None:
+    """``safe-nav compare --workers 2``: the time column is marked as measured in workers (the records' sidecars)."""
+    base = ["compare", "--envs", "unicycle", "--episodes", "2", "--eager", "--out", str(tmp_path)]
+    assert main([*base, "--methods", "random-CBF"]) == 0
+    assert "time: median agent + filter wall time per step (serial runs);" in (tmp_path / "table.md").read_text()
+    assert main([*base, "--methods", "random-CBF", "adversarial-CBF", "--workers", "2"]) == 0
+    note = "(in Ray workers running side by side, 2 workers x 1 thread(s), for 1 of 2 rows)"
+    assert note in (tmp_path / "table.md").read_text()  # random-CBF's two episodes were already serial
+    assert main([*base, "--methods", "random-CBF", "adversarial-CBF", "--from-records"]) == 0
+    assert note in (tmp_path / "table.md").read_text()

@@ -14,8 +14,9 @@ import torch
 from gymnasium.wrappers import TimeLimit
 
 from agents import Agent
-from agents.harness.episodes import evaluate, evaluate_batched, resolve_goal_radius, summarize
+from agents.harness.episodes import evaluate, evaluate_batched, resolve_goal_radius
 from agents.harness.records import EpisodeRecord, episode_seed
+from agents.harness.summary import summarize
 from safe_nav_envs import SafeNavEnv, TaskModel
 from wrappers.cbf.barrier import Barrier
 

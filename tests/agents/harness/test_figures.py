@@ -15,7 +15,6 @@ from matplotlib.figure import Figure
 
 import safe_nav_envs  # noqa: F401 - registers the ids
 from agents.harness.comparison import DEFAULT_METHODS, method_names
-from agents.harness.episodes import Summary
 from agents.harness.figures import (
     method_color,
     method_panel,
@@ -25,6 +24,7 @@ from agents.harness.figures import (
     plot_trajectories,
 )
 from agents.harness.records import EpisodeRecord
+from agents.harness.summary import Summary
 
 UNICYCLE, QUAD = "SafeNav/Unicycle-v0", "SafeNav/QuadrotorRoom-v0"
 PAPER = list(DEFAULT_METHODS[:4])

@@ -14,7 +14,7 @@ import pytest
 
 import safe_nav_envs
 from agents.harness.comparison import SCENARIO_METHODS, build, method_names, methods_for, parse_method, run_comparison
-from agents.harness.episodes import Summary
+from agents.harness.summary import Summary
 from agents.harness.tables import filter_change_markdown, filter_pairs, write_filter_change_csv
 from safe_nav_envs import NOMINAL_SCENARIO, Scenario, TaskProfile
 from wrappers import CBFSafetyFilter

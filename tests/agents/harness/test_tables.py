@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from agents.harness.episodes import summarize
 from agents.harness.records import EpisodeRecord
 from agents.harness.statistics import rate_interval
+from agents.harness.summary import summarize
 from agents.harness.tables import paired_markdown, paired_pairs, seeds_markdown, table_markdown
 
 UNICYCLE = "SafeNav/Unicycle-v0"
