@@ -6,6 +6,7 @@ goal rates Wilson intervals (:mod:`agents.harness.statistics`, ``results/DECISIO
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -108,10 +109,15 @@ def summarize(records: Sequence[EpisodeRecord]) -> Summary:
 
 @dataclass
 class EvaluationResult:
-    """Per-episode records of one run, in episode order, and their summary."""
+    """Per-episode records of one run, in episode order, and their summary.
+
+    ``summary`` is computed on first access and kept (its bootstrap takes ~10 ms per 100
+    episodes): the records are the run's, not to be changed afterwards.
+    """
 
     records: list[EpisodeRecord]
 
-    @property
+    @functools.cached_property
     def summary(self) -> Summary:
+        """:func:`summarize` of :attr:`records`."""
         return summarize(self.records)
