@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from agents.harness.scaling import ScalingConfig, loglog_slope, run_scaling
+from agents.harness.scaling import ScalingConfig, run_scaling
+from agents.harness.scaling_report import loglog_slope
 from safe_nav_envs import ScalingStudy, TaskProfile, profiles
 
 
