@@ -159,6 +159,7 @@ def run(cfg: DistributedBenchConfig, command: str = "") -> dict[str, Any]:
         "command": command,
         "cpus": os.cpu_count(),
         "load_average": list(os.getloadavg()),
+        "runs": [label for label, _ in work],
         "modes": modes,
     }
     print()
@@ -172,9 +173,8 @@ def table(result: dict[str, Any]) -> str:
     """The markdown table of ``result`` (one row per mode), speed-ups against the serial median."""
     cfg, modes = result["config"], result["modes"]
     serial = modes[0]["median_s"]
-    n_work = len(cfg["tasks"] or safe_nav_envs.comparison_profiles()) * len(cfg["methods"])
     lines = [
-        f"{n_work} (task, method) runs of {cfg['episodes']} episodes ({', '.join(cfg['methods'])}), "
+        f"{len(result['runs'])} (task, method) runs of {cfg['episodes']} episodes ({', '.join(cfg['methods'])}), "
         f"median wall time of {cfg['repeats']} runs, {cfg['threads']} torch thread(s) per process, "
         f"{result['cpus']} CPUs, load average after {', '.join(f'{v:.2f}' for v in result['load_average'])}; "
         "records of every parallel run equal the serial run's.",

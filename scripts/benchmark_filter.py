@@ -141,7 +141,7 @@ def parse_sweep(text: str) -> tuple[str, str, list[Any]]:
         arg, values = assignment.split("=", 1)
         parsed = [json.loads(v) for v in values.split(",")]
     except ValueError as err:  # json.JSONDecodeError is one
-        raise ValueError(f'--sweep must look like "multirobot n_robots=1,2,4", got {text!r}') from err
+        raise ValueError(f'--sweep must look like "TASK ARG=V1,V2,..." (values JSON), got {text!r}') from err
     return safe_nav_envs.get_profile(task).id, arg, parsed
 
 

@@ -369,14 +369,20 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     try:
         method = parse_method(name)
         factory = functools.partial(build, method, args.env.id)
-        factory()[1].close()  # a bad agent name is an argument error, before any run starts
+        built = factory()  # a bad agent name is an argument error, before any run starts
     except (KeyError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     episodes = _QUICK_EPISODES if args.quick else args.episodes
     execution = execution_from_args(args)
     result = distributed.run(
-        factory, episodes, args.seed, execution=execution, jsonl_path=args.out, progress=_progress(method.name)
+        factory,
+        episodes,
+        args.seed,
+        execution=execution,
+        jsonl_path=args.out,
+        progress=_progress(method.name),
+        built=built,
     )
     print(json.dumps({"env": args.env.id, "method": method.name, **vars(result.summary)}, indent=2))
     return 0
@@ -413,14 +419,14 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             filter_overrides=kwargs if where == "filter" else None,
         )
         try:
-            factory()[1].close()  # a bad value is an argument error, before any run starts
+            built = factory()  # a bad value is an argument error, before any run starts
         except (TypeError, ValueError) as exc:
             print(f"error: {args.param}={value}: {exc}", file=sys.stderr)
             return 2
         path = base / args.env.short / args.method.slug / f"{args.param}={value:g}.jsonl"
         label = f"{args.method.name} {args.param}={value:g}"
         run = distributed.run(
-            factory, episodes, args.seed, execution=execution, jsonl_path=path, progress=_progress(label)
+            factory, episodes, args.seed, execution=execution, jsonl_path=path, progress=_progress(label), built=built
         )
         s = run.summary
         rows.append({"param": args.param, "value": value, **vars(s), "step_time": step_time(s)})

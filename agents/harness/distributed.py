@@ -163,7 +163,7 @@ class _EpisodeWorker:
         import torch
 
         torch.set_num_threads(threads)
-        self._built: dict[str, tuple[Agent, gym.Env]] = {}
+        self._built: tuple[str, Agent, gym.Env] | None = None  # the last factory's key and build
 
     def run_chunk(
         self,
@@ -175,11 +175,11 @@ class _EpisodeWorker:
         record_trajectory: bool,
     ) -> tuple[list[EpisodeRecord], tuple[int, str] | None]:
         """The chunk's records, and ``(episode, traceback)`` of the first one that raised (the rest not run)."""
-        if key not in self._built:
-            for _, env in self._built.values():
-                env.close()
-            self._built = {key: factory()}
-        agent, env = self._built[key]
+        if self._built is None or self._built[0] != key:
+            if self._built is not None:
+                self._built[2].close()
+            self._built = (key, *factory())
+        _, agent, env = self._built
         done: list[EpisodeRecord] = []
         for i in episodes:
             try:
@@ -216,10 +216,7 @@ def _pool(execution: Execution) -> Any:
     if _POOL is not None and _POOL[0] == key:
         return _POOL[1]
     ray = _ray()
-    if _POOL is not None:
-        for actor in _POOL[2]:
-            ray.kill(actor)
-        _POOL = None
+    _stop_pool(ray)
     if ray.is_initialized() and execution.address is None and ray.cluster_resources().get("CPU", 0) < execution.workers:
         ray.shutdown()  # an embedded instance too small for this many workers: start a larger one
     ray = _ensure_ray(execution)
@@ -229,19 +226,25 @@ def _pool(execution: Execution) -> Any:
     return _POOL[1]
 
 
+def _stop_pool(ray: Any) -> None:
+    """Kill the process's actors, if any (their built planners go with them)."""
+    global _POOL
+    if _POOL is not None:
+        for actor in _POOL[2]:
+            ray.kill(actor)
+        _POOL = None
+
+
 def shutdown() -> None:
     """Stop this process's workers, and the Ray instance or connection :func:`run` started (if it did).
 
     A no-op when no parallel run happened. The next parallel :func:`run` starts afresh.
     """
-    global _POOL, _STARTED
+    global _STARTED
     if _POOL is None and not _STARTED:
         return
     ray = _ray()
-    if _POOL is not None:
-        for actor in _POOL[2]:
-            ray.kill(actor)
-        _POOL = None
+    _stop_pool(ray)
     if _STARTED and ray.is_initialized():
         ray.shutdown()
     _STARTED = False
@@ -257,6 +260,7 @@ def run(
     record_trajectory: bool = False,
     jsonl_path: str | Path | None = None,
     progress: Progress = False,
+    built: tuple[Agent, gym.Env] | None = None,
 ) -> EvaluationResult:
     """Evaluate ``factory()``'s agent on its env for ``n_episodes`` episodes, serially or on Ray workers.
 
@@ -270,6 +274,8 @@ def run(
         jsonl_path: Records file, resumable, the same for a serial and a parallel run.
         progress: True for a tqdm bar, or a callable wrapping the iterable of chunk
             indices (parallel) or episode indices (serial).
+        built: ``factory()``'s result if the caller already built it (e.g. to check the
+            arguments first): this process uses it instead of building again, and closes its env.
 
     Returns:
         The records of episodes ``0 .. n_episodes - 1`` in order.
@@ -280,7 +286,7 @@ def run(
             every other finished episode written to ``jsonl_path``).
         RecordsMismatchError: ``jsonl_path`` holds episodes of another run.
     """
-    agent, env = factory()
+    agent, env = factory() if built is None else built
     try:
         if execution.workers == 0:
             return evaluate(

@@ -29,7 +29,14 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.stats
 
-__all__ = ["Interval", "mean_interval", "paired_difference", "paired_relative_difference", "rate_interval"]
+__all__ = [
+    "Interval",
+    "format_interval",
+    "mean_interval",
+    "paired_difference",
+    "paired_relative_difference",
+    "rate_interval",
+]
 
 #: Bootstrap resamples: at 10,000 the BCa end points move by < 1 % of the interval's width between seeds.
 N_RESAMPLES = 10_000
@@ -57,12 +64,17 @@ class Interval:
 
     def format(self, digits: int = 2, scale: float = 1.0) -> str:
         """``"3.28 [3.21, 3.35]"``: the estimate and interval times ``scale`` (100 for a rate in %)."""
-        if math.isnan(self.estimate):
-            return "n/a"
-        est = f"{self.estimate * scale:.{digits}f}"
-        if math.isnan(self.low):
-            return est
-        return f"{est} [{self.low * scale:.{digits}f}, {self.high * scale:.{digits}f}]"
+        return format_interval(self.estimate, self.low, self.high, digits, scale)
+
+
+def format_interval(estimate: float, low: float, high: float, digits: int = 2, scale: float = 1.0) -> str:
+    """``"3.28 [3.21, 3.35]"`` (times ``scale``); the estimate alone without an interval, ``"n/a"`` without it."""
+    if math.isnan(estimate):
+        return "n/a"
+    est = f"{estimate * scale:.{digits}f}"
+    if math.isnan(low) or math.isnan(high):
+        return est
+    return f"{est} [{low * scale:.{digits}f}, {high * scale:.{digits}f}]"
 
 
 def _bootstrap(

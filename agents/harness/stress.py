@@ -68,6 +68,11 @@ AGENT_METHODS: tuple[str, ...] = tuple(m for m in DEFAULT_METHODS if m.endswith(
 FALLBACK_KINDS: tuple[str, ...] = ("backup", "least_violation", "clipped_nominal")
 
 
+def _kwargs_text(env_kwargs: Mapping[str, Any]) -> str:
+    """``" key=value ..."``, sorted by key: a case's env arguments in its label and table row."""
+    return "".join(f" {k}={v}" for k, v in sorted(env_kwargs.items()))
+
+
 @dataclass(frozen=True)
 class StressCase:
     """One (task, method, start set) of the stress suite.
@@ -118,8 +123,7 @@ class StressCase:
     def label(self) -> str:
         """``"task method start_set[ barrier_form][ key=value ...]"`` (the env kwargs sorted by key)."""
         form = "" if self.barrier_form is None else f" {self.barrier_form}"
-        extra = "".join(f" {k}={v}" for k, v in sorted(self.env_kwargs.items()))
-        return f"{self.task} {self.method} {self.start_set}{form}{extra}"
+        return f"{self.task} {self.method} {self.start_set}{form}{_kwargs_text(self.env_kwargs)}"
 
     @property
     def slug(self) -> str:
@@ -495,7 +499,7 @@ def table_markdown(summaries: Sequence[StressSummary]) -> str:
     for s in summaries:
         active = 100.0 * s.interventions / s.filtered_steps if s.filtered_steps else math.nan
         cells = [
-            s.task + "".join(f" {k}={v}" for k, v in sorted(s.env_kwargs.items())),
+            s.task + _kwargs_text(s.env_kwargs),
             s.method,
             (s.barrier_form or "default") if s.filtered_steps else "none",
             s.start_set,

@@ -14,12 +14,12 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 from agents.harness.comparison import parse_method
 from agents.harness.records import EpisodeRecord
-from agents.harness.statistics import paired_difference, paired_relative_difference
+from agents.harness.statistics import format_interval, paired_difference, paired_relative_difference
 from agents.harness.summary import Summary
 from safe_nav_envs import get_profile
 
@@ -41,11 +41,9 @@ def _fmt(value: float, digits: int) -> str:
     return "n/a" if math.isnan(value) else f"{value:.{digits}f}"
 
 
-def _with_interval(value: float, low: float, high: float, digits: int) -> str:
-    """``"3.279 [3.201, 3.366]"``: a value and its 95 % interval (the value alone if there is none)."""
-    if math.isnan(value) or math.isnan(low) or math.isnan(high):
-        return _fmt(value, digits)
-    return f"{value:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+def _names(mappings: Iterable[Mapping[str, object]]) -> list[str]:
+    """The keys of ``mappings`` in first-seen order (methods across tasks, tasks across seeds)."""
+    return list(dict.fromkeys(k for m in mappings for k in m))
 
 
 def _rate_digits(n_episodes: int) -> int:
@@ -67,9 +65,7 @@ def table_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
     intervals in brackets (:class:`~agents.harness.summary.Summary`: bootstrap, Wilson).
     """
     env_ids = list(summaries)
-    methods: list[str] = []
-    for env_id in env_ids:
-        methods += [m for m in summaries[env_id] if m not in methods]
+    methods = _names(summaries.values())
     columns = (f"{get_profile(e).short} cost | safe % | goal % | time/step ms" for e in env_ids)
     head = "| method | " + " | ".join(columns) + " |"
     rule = "|---|" + "---|---|---|---|" * len(env_ids)
@@ -83,9 +79,9 @@ def table_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
             else:
                 rate_digits = _rate_digits(s.n_episodes)
                 cells += [
-                    _with_interval(s.cost_safe, s.cost_safe_low, s.cost_safe_high, 3),
-                    _with_interval(s.safety_rate, s.safety_low, s.safety_high, rate_digits),
-                    _with_interval(s.goal_rate, s.goal_low, s.goal_high, rate_digits),
+                    format_interval(s.cost_safe, s.cost_safe_low, s.cost_safe_high, 3),
+                    format_interval(s.safety_rate, s.safety_low, s.safety_high, rate_digits),
+                    format_interval(s.goal_rate, s.goal_low, s.goal_high, rate_digits),
                     _fmt(1e3 * step_time(s), 2),
                 ]
         rows.append(f"| {m} | " + " | ".join(cells) + " |")
@@ -258,7 +254,7 @@ def _paired_cells(a: Sequence[EpisodeRecord], b: Sequence[EpisodeRecord]) -> lis
     safe = [(x.cost, y.cost) for x, y in both if x.safe and y.safe]
     if len(safe) >= 1 and sum(y for _, y in safe) != 0:
         change = paired_relative_difference([x for x, _ in safe], [y for _, y in safe])
-        cost = change.format(1) if not math.isnan(change.low) else f"{change.estimate:+.1f}"
+        cost = change.format(1)
         cost = cost if cost.startswith("-") else "+" + cost
     else:
         cost = "n/a"
@@ -279,10 +275,7 @@ def paired_markdown(records: Mapping[str, Mapping[str, Sequence[EpisodeRecord]]]
     Args:
         records: ``env id -> method name -> that run's episode records``.
     """
-    names: list[str] = []
-    for by_method in records.values():
-        names += [m for m in by_method if m not in names]
-    pairs = paired_pairs(names)
+    pairs = paired_pairs(_names(records.values()))
     if not pairs:
         return ""
     env_ids = list(records)
@@ -307,12 +300,8 @@ def seeds_markdown(per_seed: Mapping[int, Mapping[str, Mapping[str, Summary]]]) 
     Args:
         per_seed: ``seed -> env id -> method name -> that run's summary``.
     """
-    env_ids: list[str] = []
-    methods: list[str] = []
-    for by_env in per_seed.values():
-        env_ids += [e for e in by_env if e not in env_ids]
-        for by_method in by_env.values():
-            methods += [m for m in by_method if m not in methods]
+    env_ids = _names(per_seed.values())
+    methods = _names(by_method for by_env in per_seed.values() for by_method in by_env.values())
     columns = (f"{get_profile(e).short} cost | safe %" for e in env_ids)
     rows = ["| method | " + " | ".join(columns) + " |", "|---|" + "---|---|" * len(env_ids)]
     for m in methods:
