@@ -8,9 +8,11 @@ The gym-free CBF math lives in :mod:`wrappers.cbf`; the Gymnasium wrappers besid
 it is not imported here.
 """
 
+from typing import Any
+
 from wrappers.cbf import (
     BackupConditions,
-    BackupSet,
+    BackupSpec,
     Barrier,
     BarrierConditions,
     BatchFilterResult,
@@ -19,12 +21,17 @@ from wrappers.cbf import (
     Disturbance,
     Dynamics,
     FilterResult,
+    ParameterBox,
+    ParameterCase,
     SafetyFilter,
     SafetyFilterConfig,
+    StepModel,
     affine_condition,
     affine_conditions,
+    one_step_error,
     psi_sequence,
 )
+from wrappers.cbf.backup import deprecated_alias
 from wrappers.rl import (
     EpisodeSuccess,
     GoalProgressReward,
@@ -47,7 +54,7 @@ from wrappers.vector_safety_filter import VectorCBFSafetyFilter, VectorStateFn
 
 __all__ = [
     "BackupConditions",
-    "BackupSet",
+    "BackupSpec",
     "Barrier",
     "BarrierConditions",
     "BatchFilterResult",
@@ -61,10 +68,13 @@ __all__ = [
     "GoalProgressReward",
     "NormalizeAction",
     "ObservationShaping",
+    "ParameterBox",
+    "ParameterCase",
     "SafetyFilter",
     "SafetyFilterConfig",
     "ShapedObservation",
     "StateFn",
+    "StepModel",
     "VectorCBFSafetyFilter",
     "VectorEpisodeSuccess",
     "VectorGoalProgressReward",
@@ -76,6 +86,12 @@ __all__ = [
     "denormalize_action",
     "goal_progress",
     "normalize_action",
+    "one_step_error",
     "psi_sequence",
     "running_success",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    """Deprecated names (``BackupSpec``), with a ``DeprecationWarning``."""
+    return deprecated_alias(__name__, name)

@@ -1,13 +1,14 @@
 """A Gymnasium action wrapper that passes every action through a CBF-QP safety filter.
 
-It works on any env with a ``Box`` action space whose dynamics are
-control-affine and known as torch functions: by default it takes them from a
-public task model at ``env.unwrapped.task`` (duck-typed: ``f``, ``g``,
-``u_low``, ``u_high``, ``nx`` and either ``backup_set()`` returning a
-:class:`~wrappers.cbf.backup.BackupSet` (the backup-set CBF, used when it is
-not ``None``) or ``barriers()``; the SafeNav envs provide one), otherwise from
-the explicit ``f``, ``g``, ``barriers`` or ``backup_set``, and ``state_fn``
-arguments. It imports neither ``safe_nav_envs`` nor ``agents``.
+It works on any env with a ``Box`` action space whose model is known as torch functions: by
+default it takes it from a public task model at ``env.unwrapped.task`` (duck-typed: ``f``, ``g``,
+``u_low``, ``u_high``, ``nx`` and either ``backup_spec()`` returning a
+:class:`~wrappers.cbf.backup_spec.BackupSpec` (the backup-set CBF, used when it is not ``None``;
+``backup_spec(parameter_box=...)`` when the config asks for a parameter box) or ``barriers()``;
+the SafeNav envs provide one), otherwise from the explicit arguments: ``f``, ``g`` and
+``barriers`` (explicit barriers), or a ``backup_set`` spec, which carries its own model (the
+plant's one-step map, :class:`~wrappers.cbf.model.StepModel`) or takes the Euler step of the
+given ``f``, ``g``; and ``state_fn``. It imports neither ``safe_nav_envs`` nor ``agents``.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from wrappers.cbf.backup import BackupConditions, BackupSet
+from wrappers.cbf.backup import BackupConditions
+from wrappers.cbf.backup_spec import BackupSpec
 from wrappers.cbf.barrier import Barrier, Dynamics
 from wrappers.cbf.filter import FilterResult, SafetyFilter, SafetyFilterConfig
 
@@ -55,7 +57,7 @@ def build_filter(
     f: Dynamics | None,
     g: Dynamics | None,
     barriers: Sequence[Barrier] | None,
-    backup_set: BackupSet | None,
+    backup_set: BackupSpec | None,
     u_low: Sequence[float] | np.ndarray | None,
     u_high: Sequence[float] | np.ndarray | None,
     config: SafetyFilterConfig | None,
@@ -66,13 +68,15 @@ def build_filter(
 
     The one place the wrappers (:class:`CBFSafetyFilter`, and
     :class:`~wrappers.vector_safety_filter.VectorCBFSafetyFilter` with its single action space)
-    resolve the system: explicit ``f``, ``g`` and ``barriers`` or ``backup_set``, else the task
-    model ``find_task()`` returns (duck-typed: ``f``, ``g``, ``barriers()``, optionally
-    ``backup_set()``, ``u_low``, ``u_high``, ``nx``, ``disturbance_matrix()``); bounds default to
-    the task model's, else the action space's. The disturbance matrix of a robust config
-    (``config.disturbance_bound``, ``iss_epsilon``) is ``disturbance_matrix`` if given, else the
-    task model's ``disturbance_matrix()`` when it has one with at least one column, else the
-    identity (:class:`~wrappers.cbf.filter.SafetyFilter`).
+    resolve the system: an explicit ``backup_set`` spec (with its own model, or with ``f`` and
+    ``g``), or explicit ``f``, ``g`` and ``barriers``; else the task model ``find_task()`` returns
+    (duck-typed: ``f``, ``g``, ``barriers()``, optionally ``backup_spec()``, ``u_low``, ``u_high``,
+    ``nx``, ``disturbance_matrix()``); bounds default to the task model's, else the action space's.
+    A config's ``parameter_box`` is handed to the task model (``backup_spec(parameter_box=...)``);
+    an explicit spec carries its own :class:`~wrappers.cbf.backup_spec.ParameterBox`. The
+    disturbance matrix of a robust config (``config.disturbance_bound``, ``iss_epsilon``) is
+    ``disturbance_matrix`` if given, else the task model's ``disturbance_matrix()`` when it has one
+    with at least one column, else the identity (:class:`~wrappers.cbf.filter.SafetyFilter`).
 
     Args:
         space: The (single env's) action space: a 1-D ``Box``.
@@ -98,15 +102,27 @@ def build_filter(
         raise ValueError(f"{who} needs a 1-D Box action space, got shape {space.shape}")
     if barriers is not None and backup_set is not None:
         raise ValueError("pass barriers or backup_set, not both")
+    if backup_set is not None and not isinstance(backup_set, BackupSpec):
+        raise ValueError(f"backup_set must be a BackupSpec, got {type(backup_set).__name__}")
+    box = None if config is None else getattr(config, "parameter_box", None)
+    own_model = backup_set is not None and backup_set.model is not None
     spec = barriers if backup_set is None else backup_set
     given = [v is not None for v in (f, g, spec)]
-    if any(given) and not all(given):
+    if own_model:
+        if (f is None) != (g is None):
+            raise ValueError("pass both f and g or neither (a backup_set with a model carries its own)")
+    elif any(given) and not all(given):
         raise ValueError(
-            "pass all of f, g and barriers (or backup_set) to filter an explicit system, "
-            f"or none to use {where}.task"
+            "pass all of f, g and barriers (or backup_set, or a backup_set with its own model) to filter an "
+            f"explicit system, or none to use {where}.task"
+        )
+    if box is not None and spec is not None:
+        raise ValueError(
+            "config.parameter_box is for a task model's filter; an explicit backup_set carries its own "
+            "ParameterBox (BackupSpec(parameters=..., at_parameters=...))"
         )
     task = None
-    if not any(given):
+    if spec is None and f is None:
         task = find_task()
         if task is None or not all(hasattr(task, a) for a in ("f", "g", "barriers")):
             raise ValueError(
@@ -114,7 +130,7 @@ def build_filter(
                 "pass f, g, barriers or backup_set (and state_fn) explicitly"
             )
         f, g = task.f, task.g
-        backup_set = task.backup_set() if callable(getattr(task, "backup_set", None)) else None
+        backup_set = _task_backup(task, box, where)
         barriers = task.barriers() if backup_set is None else None
         if state_dim is None and hasattr(task, "nx"):
             state_dim = int(task.nx)
@@ -128,7 +144,6 @@ def build_filter(
         raise ValueError(
             f"u_low/u_high must match the action space shape {space.shape}, got {u_low.shape} and {u_high.shape}"
         )
-    assert f is not None and g is not None
     # The task's disturbance channel (TaskModel.disturbance_matrix), when it has one: the robust config's D.
     matrix = _task_disturbance(task) if disturbance_matrix is None else disturbance_matrix
     conditions = None
@@ -136,10 +151,26 @@ def build_filter(
         if state_dim is None:
             raise ValueError("a backup_set needs state_dim (the state dimension nx)")
         conditions = BackupConditions(f, g, backup_set, state_dim, int(space.shape[0]), u_low, u_high)
+        f, g = conditions.model.f, conditions.model.g
     return SafetyFilter(
         f, g, barriers or [], u_low, u_high, config, state_dim=state_dim, conditions=conditions,
         disturbance_matrix=matrix,
     )  # fmt: skip
+
+
+def _task_backup(task: Any, box: Any, where: str) -> BackupSpec | None:
+    """The task model's backup spec (``None``: its explicit barriers), for ``config.parameter_box`` if given."""
+    fn = getattr(task, "backup_spec", None)
+    if not callable(fn):
+        if box is not None:
+            raise ValueError(f"config.parameter_box needs {where}.task.backup_spec(parameter_box=...)")
+        return None
+    spec = fn() if box is None else fn(parameter_box=box)
+    if spec is not None and not isinstance(spec, BackupSpec):
+        raise ValueError(f"{where}.task.backup_spec() must return a BackupSpec or None, got {type(spec).__name__}")
+    if spec is None and box is not None:
+        raise ValueError(f"config.parameter_box needs a backup-set filter; {where}.task has explicit barriers")
+    return spec
 
 
 def _task_disturbance(task: Any) -> np.ndarray | None:
@@ -182,9 +213,12 @@ class CBFSafetyFilter(gym.ActionWrapper):
             ``backup_set``, replaces the task model of ``env.unwrapped.task``.
         g: Input matrix ``(..., nx) -> (..., nx, nu)`` (torch).
         barriers: The (higher-order) barriers to enforce.
-        backup_set: A backup-set CBF to enforce instead of ``barriers``
-            (:class:`~wrappers.cbf.backup.BackupConditions`; the backup action is the
-            fallback, see ``SafetyFilterConfig.infeasible_fallback``).
+        backup_set: A backup-set CBF to enforce instead of ``barriers``: a
+            :class:`~wrappers.cbf.backup_spec.BackupSpec` with its own ``model`` (the plant's
+            one-step map: the guarantee is then the plant's; ``f``, ``g`` not needed), or without
+            one, rolled out on the Euler step of ``f``, ``g``
+            (:class:`~wrappers.cbf.backup.BackupConditions`; the backup action is the fallback,
+            see ``SafetyFilterConfig.infeasible_fallback``).
         u_low: Input lower bound ``(nu,)``; default the task model's, else the
             action space's.
         u_high: Input upper bound ``(nu,)``; default as ``u_low``.
@@ -198,8 +232,10 @@ class CBFSafetyFilter(gym.ActionWrapper):
 
     Raises:
         ValueError: a non-``Box`` or non-1-D action space; some but not all of
-            ``f``, ``g`` and one of ``barriers``, ``backup_set``; both of those; no system
-            given and no task model found; bounds that do not match the action space.
+            ``f``, ``g`` and one of ``barriers``, ``backup_set`` (a ``backup_set`` with a model
+            needs neither); both of those; no system given and no task model found; bounds that
+            do not match the action space; a ``config.parameter_box`` with an explicit system or a
+            task model without ``backup_spec``.
     """
 
     def __init__(
@@ -213,7 +249,7 @@ class CBFSafetyFilter(gym.ActionWrapper):
         state_fn: StateFn | None = None,
         config: SafetyFilterConfig | None = None,
         state_dim: int | None = None,
-        backup_set: BackupSet | None = None,
+        backup_set: BackupSpec | None = None,
         disturbance_matrix: np.ndarray | None = None,
     ) -> None:
         super().__init__(env)

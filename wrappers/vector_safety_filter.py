@@ -42,7 +42,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorActionWrapper, VectorEnv
 
-from wrappers.cbf.backup import BackupSet
+from wrappers.cbf.backup_spec import BackupSpec
 from wrappers.cbf.barrier import Barrier, Dynamics
 from wrappers.cbf.batch import BatchFilterResult, BatchSafetyFilter
 from wrappers.cbf.filter import SafetyFilterConfig
@@ -144,7 +144,7 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
         state_fn: VectorStateFn | None = None,
         config: SafetyFilterConfig | None = None,
         state_dim: int | None = None,
-        backup_set: BackupSet | None = None,
+        backup_set: BackupSpec | None = None,
         disturbance_matrix: np.ndarray | None = None,
     ) -> None:
         if not isinstance(env, VectorEnv):

@@ -66,8 +66,9 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
             task, disturbance, disturbance_bound, gust_steps, model_mismatch, action_noise, observation_noise
         )
         self._plant = self.perturbations.plant(task)  # the true model; task itself without a mismatch
-        # Starts from which the disturbance can be survived (TaskModel.start_certified); 0 without one.
+        # Starts from which the perturbed plant can be saved (TaskModel.start_certified); none without perturbations.
         task.start_disturbance_bound = self.perturbations.disturbance_bound
+        task.start_mismatch = dict(self.perturbations.model_mismatch) or None
         self._disturbance_matrix = task.disturbance_matrix().numpy()
         self._noise = NoiseStreams(self.perturbations, task, 1) if self.perturbations.random else None
         self.terminate_on_collision = bool(terminate_on_collision)

@@ -10,19 +10,22 @@ distribution. Everything is batch first (states ``(..., nx)``, inputs
 from __future__ import annotations
 
 import copy
-import functools
 import math
+import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from types import MappingProxyType
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from wrappers.cbf.backup import BackupConditions, BackupSet, trajectory_lowest
+from wrappers.cbf.backup import BackupConditions
+from wrappers.cbf.backup_spec import BackupSpec, ParameterBox, ParameterCase
 from wrappers.cbf.barrier import Barrier, psi_sequence
+from wrappers.cbf.config import SafetyFilterConfig
+from wrappers.cbf.model import StepModel, euler_step
 from wrappers.cbf.robust import Disturbance
 
 __all__ = ["NominalInput", "TaskModel", "check_finite_vector"]
@@ -73,7 +76,8 @@ class TaskModel(ABC):
     ``sample_initial_state`` (or, for a rejection sampler, the pair ``initial_candidate``
     and ``initial_accepted``, which lets the vector env test many envs' candidates in one
     call); ``certified_box`` (for the ``"certified"`` start set
-    of the stress suite) and ``make_backup_set`` (for the backup-set filter) are optional.
+    of the stress suite) and the backup (:attr:`BACKUP_STEPS`, :meth:`backup_input`,
+    :meth:`backup_terminal`: the backup-set filter, :meth:`make_backup_spec`) are optional.
 
     Attributes:
         nx: State dimension.
@@ -106,17 +110,16 @@ class TaskModel(ABC):
     REJECTION_BATCH: ClassVar[int] = 128
     REJECTION_ROUNDS: ClassVar[int] = 1000
     #: The env's ``barrier_form`` choices, if the task offers several barrier sets (the first is the default).
-    #: ``"backup"`` is the backup-set CBF of :meth:`make_backup_set`; the others are explicit barriers.
+    #: ``"backup"`` is the backup-set CBF of :meth:`make_backup_spec`; the others are explicit barriers.
     barrier_forms: tuple[str, ...] = ()
     #: The selected form (one of ``barrier_forms``); ``None`` for a task with one barrier set.
     barrier_form: str | None = None
-    #: The filter's compiled backup check, built by :meth:`filter_certifies` on first use.
-    _certifier: BackupConditions | None = None
     #: The disturbance bound the start distribution is certified against (:meth:`start_certified`);
     #: ``0``: the nominal certificate. An env with a ``disturbance`` sets it to its ``disturbance_bound``.
     start_disturbance_bound: float = 0.0
-    #: ``(bound, robust check)`` of :meth:`start_certified`, built on first use per bound.
-    _robust_certifier: tuple[float, BackupConditions] | None = None
+    #: The true plant's ``model_mismatch`` factors the start distribution is certified for
+    #: (:meth:`start_certified`); ``None``: the model's. An env with a ``model_mismatch`` sets it.
+    start_mismatch: Mapping[str, float] | None = None
     #: Indices of the state coordinates that form the position (the goal has this many entries).
     position_indices: tuple[int, ...] = (0, 1)
     #: The state coordinates whose rates an additive disturbance ``d`` acts on (where a force enters):
@@ -186,11 +189,11 @@ class TaskModel(ABC):
         return self.f(x) + (self.g(x) @ u.unsqueeze(-1)).squeeze(-1)
 
     def step(self, x: Tensor, u: Tensor) -> Tensor:
-        """One explicit Euler step ``x + (f(x) + g(x) u) dt`` -> ``(..., nx)``.
+        """One explicit Euler step ``x + (f(x) + g(x) u) dt`` -> ``(..., nx)``: the plant (:meth:`step_model`).
 
         ``u`` is used as given (no clipping): callers keep it inside the box.
         """
-        return x + self.xdot(x, u) * self.dt
+        return euler_step(self.f, self.g, x, u, self.dt)
 
     def disturbance_matrix(self) -> Tensor:
         """``D (nx, nd)``, float64: column ``k`` is the unit vector of state coordinate ``disturbance_dims[k]``."""
@@ -233,8 +236,7 @@ class TaskModel(ABC):
         """
         checked = self.validate_mismatch(factors)
         plant = copy.copy(self)
-        for name in ("_backup", "_certifier"):
-            plant.__dict__.pop(name, None)
+        plant.__dict__.pop("_certifiers", None)
         for name, factor in checked.items():
             setattr(plant, name, getattr(self, name) * factor)
         return plant
@@ -295,12 +297,21 @@ class TaskModel(ABC):
         """
 
     # --- the backup-set CBF ---------------------------------------------------
-    #: The backup rollout's steps, sampling, conditions' gain (1/s) and tightening (units of ``l``):
-    #: a task with a backup controller sets them (DECISIONS.md#backup-cbf-defaults).
-    BACKUP_STEPS: int
-    BACKUP_SAMPLE_EVERY: int
-    BACKUP_ALPHA: float
-    BACKUP_MARGIN: float
+    #: The backup rollout's steps, sampling, conditions' gain (1/s) and tightening (units of ``l``): a task
+    #: with a backup controller sets them (DECISIONS.md#backup-cbf-defaults); ``None``: the task has none.
+    BACKUP_STEPS: ClassVar[int | None] = None
+    BACKUP_SAMPLE_EVERY: ClassVar[int] = 1
+    BACKUP_ALPHA: ClassVar[float] = 5.0
+    BACKUP_MARGIN: ClassVar[float] = 0.0
+
+    @property
+    def has_backup(self) -> bool:
+        """Whether the task has a backup controller and backup set (:attr:`BACKUP_STEPS` set)."""
+        return self.BACKUP_STEPS is not None
+
+    def step_model(self) -> StepModel:
+        """The plant's one-step map as the filter takes it: the explicit Euler step of ``f, g`` (:meth:`step`)."""
+        return StepModel.integrate(self.f, self.g, self.dt, "euler")
 
     def backup_input(self, x: Tensor) -> Tensor:
         """The backup controller ``pi_b``: smooth, inside the box, ``(..., nx) -> (..., nu)``.
@@ -318,105 +329,177 @@ class TaskModel(ABC):
         """
         raise NotImplementedError(f"{type(self).__name__} has no backup set")
 
-    def make_backup_set(self) -> BackupSet:
-        """This task's backup controller, backup set and rollout settings (whatever ``barrier_form`` is).
+    def robust_backup_input(self, x: Tensor) -> Tensor:
+        """The backup controller of a parameter box (:meth:`make_backup_spec`): safe for every parameter in it.
+
+        The default is :meth:`backup_input`; a task whose backup relies on a parameter (the
+        quadrotor's hover thrust on the mass) overrides it.
+        """
+        return self.backup_input(x)
+
+    def robust_backup_terminal(self, plant: TaskModel) -> Callable[[Tensor], Tensor]:
+        """The backup set of :meth:`robust_backup_input` on ``plant`` (this model at other parameters).
+
+        The default is ``plant``'s :meth:`backup_terminal` (a set that moves with the parameters, as
+        the unicycle's turning circle with its speed, moves with them there).
+        """
+        return plant.backup_terminal
+
+    def make_backup_spec(self, parameter_box: Sequence[tuple[str, float, float]] | None = None) -> BackupSpec:
+        """This task's backup-set CBF, whatever ``barrier_form`` is: controller, backup set, model, rollout settings.
+
+        Args:
+            parameter_box: ``((name, low, high), ...)`` factors on :attr:`MISMATCH_PARAMETERS` (as
+                ``SafetyFilterConfig.parameter_box``): the spec then certifies every parameter of the
+                box at once, with :meth:`robust_backup_input` and, per point, :meth:`mismatched`'s
+                model and :meth:`robust_backup_terminal`. ``None``: the nominal spec.
 
         Raises:
             NotImplementedError: the task has no backup controller.
+            ValueError: a box naming a parameter not in :attr:`MISMATCH_PARAMETERS`, or a bad factor.
         """
-        if not hasattr(self, "BACKUP_STEPS"):
+        steps = self.BACKUP_STEPS
+        if steps is None:
             raise NotImplementedError(f"{type(self).__name__} has no backup controller")
-        return BackupSet(
-            self.backup_input,
+        box = None if parameter_box is None else self._parameter_box(parameter_box)
+        return BackupSpec(
+            self.backup_input if box is None else self.robust_backup_input,
             self.constraints,
-            self.backup_terminal,
+            self.backup_terminal if box is None else self.robust_backup_terminal(self),
             dt=self.dt,
-            steps=self.BACKUP_STEPS,
+            steps=steps,
             sample_every=self.BACKUP_SAMPLE_EVERY,
             alpha=self.BACKUP_ALPHA,
             margin=self.BACKUP_MARGIN,
+            model=self.step_model(),
+            parameters=box,
+            at_parameters=None if box is None else self._at_parameters,
         )
 
-    def backup_set(self) -> BackupSet | None:
-        """The backup-set CBF the filter enforces: :meth:`make_backup_set` if the form is ``"backup"``, else ``None``.
+    def _parameter_box(self, rows: Sequence[tuple[str, float, float]]) -> ParameterBox:
+        """``((name, low, high), ...)`` factors as a :class:`~wrappers.cbf.backup_spec.ParameterBox`, names checked."""
+        checked = SafetyFilterConfig(parameter_box=tuple(rows)).parameter_box
+        assert checked is not None
+        self.validate_mismatch({name: low for name, low, _ in checked})
+        self.validate_mismatch({name: high for name, _, high in checked})
+        return ParameterBox({name: low for name, low, _ in checked}, {name: high for name, _, high in checked})
+
+    def _at_parameters(self, factors: Mapping[str, float]) -> ParameterCase:
+        """The model and backup set at a point of a parameter box (``factors`` on :attr:`MISMATCH_PARAMETERS`)."""
+        plant = self.mismatched(factors)
+        return ParameterCase(plant.step_model(), self.robust_backup_terminal(plant))
+
+    def backup_spec(self, parameter_box: Sequence[tuple[str, float, float]] | None = None) -> BackupSpec | None:
+        """The backup-set CBF the filter enforces: :meth:`make_backup_spec` if the form is ``"backup"``, else ``None``.
 
         ``wrappers.CBFSafetyFilter`` reads it (and :meth:`barriers` when it is ``None``).
         """
-        return self.make_backup_set() if self.barrier_form == "backup" else None
+        return self.make_backup_spec(parameter_box) if self.barrier_form == "backup" else None
+
+    def make_backup_set(self) -> BackupSpec:
+        """Deprecated name of :meth:`make_backup_spec` (one release)."""
+        warnings.warn("TaskModel.make_backup_set is deprecated: use make_backup_spec", DeprecationWarning, 2)
+        return self.make_backup_spec()
+
+    def backup_set(self) -> BackupSpec | None:
+        """Deprecated name of :meth:`backup_spec` (one release)."""
+        warnings.warn("TaskModel.backup_set is deprecated: use backup_spec", DeprecationWarning, 2)
+        return self.backup_spec()
+
+    def certifier(
+        self,
+        disturbance_bound: float = 0.0,
+        parameter_box: Sequence[tuple[str, float, float]] | None = None,
+        backend: Literal["auto", "torch"] = "auto",
+    ) -> BackupConditions:
+        """The one certifier of this task's backup (``wrappers.cbf.backup.BackupConditions``), built once per key.
+
+        Args:
+            disturbance_bound: ``d_max >= 0`` along :meth:`disturbance_matrix` the certificate is
+                robust to (the robust filter's, :mod:`wrappers.cbf.robust`); ``0``: none.
+            parameter_box: As :meth:`make_backup_spec`.
+            backend: ``"auto"`` (generated C) or ``"torch"`` (eager, differentiable: :meth:`backup_margin`).
+
+        Raises:
+            NotImplementedError: the task has no backup controller.
+            ValueError: a bad bound or box.
+        """
+        box = None if parameter_box is None else SafetyFilterConfig(parameter_box=tuple(parameter_box)).parameter_box
+        key = (float(disturbance_bound), box, backend)
+        cache = self.__dict__.setdefault("_certifiers", {})
+        if key not in cache:
+            if not (math.isfinite(key[0]) and key[0] >= 0):
+                raise ValueError(f"disturbance_bound must be finite and >= 0, got {disturbance_bound!r}")
+            low, high = self.u_low.numpy(), self.u_high.numpy()
+            spec = self.make_backup_spec(box)
+            cert = BackupConditions(None, None, spec, self.nx, self.nu, low, high, backend=backend)
+            if key[0] > 0 and self.disturbance_dims:
+                cert = cert.with_disturbance(Disturbance(key[0], self.disturbance_matrix().numpy()))
+            cache[key] = cert
+        return cache[key]
 
     def backup_margin(self, x: Tensor) -> Tensor:
         """The backup certificate of states ``x (..., nx)``: ``(...)``, ``>= 0`` where :meth:`certified`.
 
-        The lowest tightened value (``l - BACKUP_MARGIN`` at every step of the Euler backup
-        trajectory, ``h_S - BACKUP_MARGIN`` at its end; :func:`wrappers.cbf.backup.trajectory_lowest`),
-        differentiable by autograd: the planners' filter-aware penalty
-        (``penalty_on="backup"``) is a soft penalty on it. Whatever ``barrier_form`` is.
+        The lowest tightened value (``l - BACKUP_MARGIN`` at every step of the backup trajectory,
+        ``h_S - BACKUP_MARGIN`` at its end): the eager backend of :meth:`certifier`, differentiable by
+        autograd: the planners' filter-aware penalty (``penalty_on="backup"``) is a soft penalty on
+        it. Whatever ``barrier_form`` is.
 
         Raises:
             NotImplementedError: the task has no backup controller.
         """
-        return trajectory_lowest(self.f, self.g, self._backup, x)
+        return self.certifier(backend="torch").lowest_torch(x)
 
-    @functools.cached_property
-    def _backup(self) -> BackupSet:
-        # Built once: the planners call backup_margin inside every cost evaluation (and compiled graphs).
-        return self.make_backup_set()
-
-    def certified(self, x: Tensor) -> Tensor:
+    def certified(
+        self,
+        x: Tensor,
+        disturbance_bound: float = 0.0,
+        parameter_box: Sequence[tuple[str, float, float]] | None = None,
+        backend: Literal["auto", "torch"] = "auto",
+    ) -> Tensor:
         """Whether the backup trajectory from ``x (..., nx)`` is safe and ends in the backup set: bool ``(...)``.
 
-        The set the backup-set filter keeps invariant; the start distributions are cut to it.
+        Asked of :meth:`certifier` (``backend``: generated C, or eager torch, which needs no kernel
+        build and agrees but for rounding at the boundary), robustly to ``disturbance_bound`` and
+        for every parameter of ``parameter_box`` if given: the set the backup-set filter keeps invariant.
         """
         x = torch.as_tensor(x, dtype=torch.float64)
-        with torch.no_grad():
-            return self.backup_margin(x) >= 0.0
+        cert = self.certifier(disturbance_bound, parameter_box, backend)
+        if backend == "torch" and disturbance_bound == 0:
+            with torch.no_grad():
+                return cert.lowest_torch(x) >= 0.0
+        flat = x.detach().reshape(-1, self.nx).numpy()
+        return torch.as_tensor(cert.certified(flat)).reshape(x.shape[:-1])
 
     def start_certified(self, x: Tensor) -> Tensor:
         """The certificate the start distribution is cut to, for ``x (..., nx)``: bool ``(...)``.
 
-        :meth:`certified`, and, when :attr:`start_disturbance_bound` is positive (an env with a
-        disturbance sets it to its ``disturbance_bound``), also certified *robustly* at that
-        bound: the backup trajectory stays safe and ends in the backup set with every value
-        lowered by its worst-case drift under ``||d|| <= bound`` along :meth:`disturbance_matrix`
-        (the robust filter's own certificate, ``BackupConditions.with_disturbance(...).certified``,
-        generated C, built once per bound). From a state certified only nominally, no filter can
-        be sure to stay safe under such a disturbance, as no filter can from an uncertified
-        state without one (DECISIONS.md#robust-starts).
+        :meth:`certified` (eager: no kernel build for drawing starts); and, when the env perturbs the
+        plant, also certified for the plant it steps: robustly at :attr:`start_disturbance_bound`
+        (an env with a disturbance sets it to its ``disturbance_bound``: the robust filter's own
+        certificate) and, with :attr:`start_mismatch` (an env with a ``model_mismatch`` sets it), for
+        the true plant's parameters with :meth:`robust_backup_input` (a one-point parameter box).
+        From a start no backup can save on the plant the env steps, no filter can be sure to stay
+        safe, as none can from an uncertified state of an unperturbed plant (DECISIONS.md#robust-starts).
         """
-        ok = self.certified(x)
-        bound = self.start_disturbance_bound
-        if bound <= 0 or not self.disturbance_dims:
+        ok = self.certified(x, backend="torch")
+        bound, factors = self.start_disturbance_bound, self.start_mismatch
+        bound = bound if bound > 0 and self.disturbance_dims else 0.0
+        if bound == 0 and not factors:
             return ok
-        if self._robust_certifier is None or self._robust_certifier[0] != bound:
-            low, high = self.u_low.numpy(), self.u_high.numpy()
-            nominal = BackupConditions(self.f, self.g, self.make_backup_set(), self.nx, self.nu, low, high)
-            disturbance = Disturbance(bound, self.disturbance_matrix().numpy())
-            self._robust_certifier = (bound, nominal.with_disturbance(disturbance))
-        x = torch.as_tensor(x, dtype=torch.float64)
-        flat = x.detach().reshape(-1, self.nx).numpy()
-        robust = torch.as_tensor(self._robust_certifier[1].certified(flat)).reshape(x.shape[:-1])
-        return ok & robust
+        box = tuple((name, factors[name], factors[name]) for name in sorted(factors)) if factors else None
+        return ok & self.certified(x, bound, box)
 
     def filter_certifies(self, x: Tensor) -> Tensor:
         """Whether the filter of the selected ``barrier_form`` holds from ``x (..., nx)``: bool ``(...)``.
 
-        The backup-set CBF (``backup_set()`` is not ``None``): the backup trajectory is safe and
-        ends in the backup set, checked as the filter checks it (``BackupConditions.certified``,
-        generated C, built once per task model on first use: 0.1-4 s); it agrees with the eager
-        :meth:`certified` but for rounding at the boundary (no disagreement in 200,000 states of
-        either task's :meth:`certified_box`) and is 30-60x faster on a batch. Explicit barriers:
-        :meth:`in_barrier_safe_set` of :meth:`barriers`. The start sets other than ``"env"`` are
-        cut to it.
+        The backup-set CBF: :meth:`certified`. Explicit barriers: :meth:`in_barrier_safe_set` of
+        :meth:`barriers`. The start sets other than ``"env"`` are cut to it.
         """
-        x = torch.as_tensor(x, dtype=torch.float64)
-        if self.backup_set() is None:
-            return self.in_barrier_safe_set(x)
-        if self._certifier is None:
-            bs = self.make_backup_set()
-            low, high = self.u_low.numpy(), self.u_high.numpy()
-            self._certifier = BackupConditions(self.f, self.g, bs, self.nx, self.nu, low, high)
-        flat = x.detach().reshape(-1, self.nx).numpy()
-        return torch.as_tensor(self._certifier.certified(flat)).reshape(x.shape[:-1])
+        if self.backup_spec() is None:
+            return self.in_barrier_safe_set(torch.as_tensor(x, dtype=torch.float64))
+        return self.certified(x)
 
     def in_barrier_safe_set(self, x: Tensor, barriers: Sequence[Barrier] | None = None) -> Tensor:
         """Whether every input-free ``psi_i`` of every barrier is ``>= 0`` -> bool ``(...)``.

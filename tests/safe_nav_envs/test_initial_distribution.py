@@ -66,7 +66,7 @@ def test_starts_are_certified_and_the_backup_keeps_them_safe(env_id: str) -> Non
     """
     env = gym.make(env_id, terminate_on_collision=False)
     task = env.unwrapped.task
-    steps = 2 * task.make_backup_set().steps
+    steps = 2 * task.make_backup_spec().steps
     for seed in range(20):
         _, info = env.reset(seed=seed)
         assert bool(task.certified(torch.as_tensor(info["state"])))

@@ -54,9 +54,9 @@ def test_read_only_and_scalar_actions_are_accepted() -> None:
 
 def test_quadrotor_wrapper_runs_every_form() -> None:
     for form in QuadrotorRoomTask.barrier_forms:
-        env = CBFSafetyFilter(
-            gym.make("SafeNav/QuadrotorRoom-v0", barrier_form=form), config=SafetyFilterConfig(mode="sequential")
-        )
+        mode = "joint" if form == "backup" else "sequential"
+        config = SafetyFilterConfig(mode=mode)
+        env = CBFSafetyFilter(gym.make("SafeNav/QuadrotorRoom-v0", barrier_form=form), config=config)
         env.reset(seed=0)
         for _ in range(10):
             _, _, term, trunc, info = env.step(env.action_space.sample())
@@ -64,6 +64,11 @@ def test_quadrotor_wrapper_runs_every_form() -> None:
             if term or trunc:
                 break
         assert env.filter.backend == "compiled"
+
+
+def test_sequential_mode_with_backup_conditions_is_refused() -> None:
+    with pytest.raises(ValueError, match=r"sequential.*backup conditions"):
+        CBFSafetyFilter(gym.make("SafeNav/QuadrotorRoom-v0"), config=SafetyFilterConfig(mode="sequential"))
 
 
 def test_step_before_reset_raises() -> None:

@@ -143,7 +143,7 @@ def test_env_unwrapped_task_is_used() -> None:
     assert (
         wrapped.filter.uses_backup
         and wrapped.filter.nx == 6
-        and wrapped.filter.m == env.task.make_backup_set().steps // 5 * 4 + 5
+        and wrapped.filter.m == env.task.make_backup_spec().steps // 5 * 4 + 5
     )
     wrapped.reset(seed=0)
     _, _, _, _, info = wrapped.step(np.zeros((2, 2), dtype=np.float32))

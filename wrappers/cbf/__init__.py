@@ -15,14 +15,21 @@ differentiable control-affine system given as torch functions ``f``, ``g`` works
   ``iss_epsilon``);
 - :mod:`wrappers.cbf.batch`: :class:`BatchSafetyFilter`, the same filter for ``N`` states per call
   (vector envs);
-- :mod:`wrappers.cbf.backup`: :class:`BackupSet` and :class:`BackupConditions`, the backup-set
-  (implicit) CBF conditions from a rollout of a backup controller, usable as
-  ``SafetyFilter(..., conditions=BackupConditions(...))``; :class:`BackupSet` lives in
-  :mod:`wrappers.cbf.backup_set`, the C source in :mod:`wrappers.cbf.native_source`, the drift of the
-  disturbed backup trajectory in :mod:`wrappers.cbf.backup_drift`.
+- :mod:`wrappers.cbf.model`: :class:`StepModel`, the one-step map a backup filter rolls out and
+  verifies (the plant's own step, or an integrator of ``f, g``), and :func:`one_step_error`;
+- :mod:`wrappers.cbf.backup`: :class:`BackupConditions`, the one certifier of a backup-set
+  (implicit) CBF: conditions from a rollout of a backup controller, usable as
+  ``SafetyFilter(..., conditions=BackupConditions(...))``, the certificate and the verification;
+  its specification :class:`BackupSpec` (with :class:`ParameterBox`) lives in
+  :mod:`wrappers.cbf.backup_spec`, one model's rollout in :mod:`wrappers.cbf.rollout`, the C source
+  in :mod:`wrappers.cbf.native_source`, the drift of the disturbed backup trajectory in
+  :mod:`wrappers.cbf.backup_drift`.
 """
 
-from wrappers.cbf.backup import BackupConditions, BackupSet
+from typing import Any
+
+from wrappers.cbf.backup import BackupConditions, deprecated_alias
+from wrappers.cbf.backup_spec import BackupSpec, ParameterBox, ParameterCase
 from wrappers.cbf.barrier import (
     Barrier,
     ClassK,
@@ -35,12 +42,13 @@ from wrappers.cbf.barrier import (
 from wrappers.cbf.batch import BatchFilterResult, BatchSafetyFilter
 from wrappers.cbf.conditions import Backend, BarrierConditions
 from wrappers.cbf.filter import ConditionEvaluator, FilterResult, SafetyFilter, SafetyFilterConfig
+from wrappers.cbf.model import StepModel, one_step_error
 from wrappers.cbf.robust import Disturbance
 
 __all__ = [
     "Backend",
     "BackupConditions",
-    "BackupSet",
+    "BackupSpec",
     "Barrier",
     "BarrierConditions",
     "BatchFilterResult",
@@ -50,10 +58,19 @@ __all__ = [
     "Disturbance",
     "Dynamics",
     "FilterResult",
+    "ParameterBox",
+    "ParameterCase",
     "SafetyFilter",
     "SafetyFilterConfig",
+    "StepModel",
     "affine_condition",
     "affine_conditions",
     "control_affine_rate",
+    "one_step_error",
     "psi_sequence",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    """Deprecated names (``BackupSpec``), with a ``DeprecationWarning``."""
+    return deprecated_alias(__name__, name)

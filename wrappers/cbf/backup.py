@@ -1,89 +1,67 @@
-"""Backup-set control barrier functions: implicit barriers from a rollout of a backup controller.
+"""Backup-set control barrier functions: implicit barriers from a backup controller's rollout, certified on the plant.
 
-Construction (Gurriet et al., "Scalable safety-critical control of robotic
-systems", Proc. IEEE 2020; Chen, Jankovic, Santillo, Ames, "Backup control
-barrier functions: formulation and comparative study", CDC 2021). Given a
-control-affine system ``x_dot = f(x) + g(x) u``, a smooth backup controller
-``pi_b(x)`` inside the input box, a backup set ``S = {h_S(x) >= 0}`` that
-``pi_b`` keeps forward invariant and the safety constraints ``l(x) >= 0``, let
-``phi_b(tau, x)`` be the flow of the closed loop ``f + g pi_b``. The set::
+Construction (Gurriet et al., "Scalable safety-critical control of robotic systems", Proc. IEEE
+2020; Chen, Jankovic, Santillo, Ames, "Backup control barrier functions: formulation and
+comparative study", CDC 2021). Given a smooth backup controller ``pi_b(x)`` inside the input box,
+a backup set ``S = {h_S(x) >= 0}`` that ``pi_b`` keeps forward invariant and the safety
+constraints ``l(x) >= 0``, let ``x_k = phi_b(k, x)`` be the backup trajectory. The set::
 
-    C_I = {x : l(phi_b(tau, x)) >= 0 for tau in [0, T],  h_S(phi_b(T, x)) >= 0}
+    C_I = {x : l(phi_b(k, x)) >= 0 for k = 0 .. K,  h_S(phi_b(K, x)) >= 0}
 
-is controlled invariant: from any ``x`` in it, ``pi_b`` stays safe for ``T``
-and then stays in ``S``, which is safe. Each ``h_tau(x) = l(phi_b(tau, x))``
-and ``h_T(x) = h_S(phi_b(T, x))`` is an *implicit* barrier; its gradient is the
-sensitivity ``d phi_b / dx`` of the backup trajectory, and the filter imposes
-``dh/dx (f(x) + g(x) u) >= -alpha h`` for each, an affine condition ``a + b u >= 0``.
+is controlled invariant: from any ``x`` in it, ``pi_b`` stays safe for ``K`` steps and then stays
+in ``S``, which is safe. Each ``h_j(x) = l(phi_b(k_j, x))`` (sampled ``k_j``) and ``h_K(x) =
+h_S(phi_b(K, x))`` is an *implicit* barrier, whose gradient is the trajectory's sensitivity; the
+QP imposes one affine condition ``a + b u >= 0`` per barrier.
 
-Here the flow is the explicit Euler rollout ``x_{k+1} = x_k + (f(x_k) + g(x_k)
-pi_b(x_k)) dt`` (the plants of this package are Euler-discretised with the same
-step), the constraints are sampled at the rollout steps ``k = sample_every,
-2 sample_every, ... <= steps`` (every component of ``l`` separately), the
-terminal barrier is ``h_S(x_steps)``, every barrier is tightened by ``margin``
-(``h - margin``), and the gradients of all of them come from one reverse pass of
-torch autograd in float64 (the state replicated once per barrier and the
-diagonal summed, so one backward gives every row; faster than
-``torch.func.jacrev`` + ``vmap`` per single state on the tested cases).
+**The model is the plant's one-step map.** The trajectory is rolled out with the one-step map ``F``
+of the spec's :class:`~wrappers.cbf.model.StepModel`, ``x_{k+1} = F(x_k, pi_b(x_k))``: the plant's
+own step (semi-implicit Euler, RK4, sub-steps, clipping, not necessarily control-affine) or, for a
+spec without a model, the explicit Euler step of the ``f, g`` given beside it (the SafeNav tasks'
+plants). The conditions come in two forms (:data:`~wrappers.cbf.backup_spec.ConditionForm`):
 
-What holds and what weakens it:
+- *continuous* (needs ``f, g``): ``dh_j/dx (f(x) + g(x) u) >= -alpha h_j``, the sensitivity
+  propagated along ``[f g]``; under ``u = pi_b(x)`` it holds where the backup trajectory does not
+  approach a constraint fast relative to its distance, so ``alpha`` must not be too small;
+- *discrete* (Agrawal and Sreenath, "Discrete control barrier functions for safety-critical
+  control of discrete systems with application to bipedal robot navigation", RSS 2017):
+  ``h_j(F(x, u)) >= (1 - gamma) h_j(x)``, linearised in ``u`` at the nominal input (exact when
+  ``h_j o F`` is affine in ``u``); ``0 < gamma <= 1``.
 
-- The terminal condition holds under ``u = pi_b(x)`` whenever ``h_S`` is a CBF
-  of gain ``alpha`` for the closed loop (its time derivative along the backup
-  flow is that of ``h_S`` at ``phi_b(T, x)``). An intermediate condition holds
-  under ``pi_b`` where ``d/dtau l(phi_b(tau, x)) >= -alpha l``: it fails only
-  where the backup trajectory approaches a constraint fast relative to its
-  distance, so ``alpha`` must not be too small. The QP is therefore feasible
-  near the boundary of ``C_I`` for a well-chosen ``alpha``, not unconditionally.
-  Measured on the unicycle (constant full turn, 16 steps, 3 head-on and 40 task
-  starts, 32 of them in ``C_I``, 60 steps of a straight nominal): ``alpha = 5``
-  left 3 episodes with an infeasible step (none collided), ``alpha = 10`` and
-  ``20`` none; the minimum clearance was 0.037-0.055 m in every setting.
-- ``l`` is enforced only at the sampled steps: between them the trajectory may
-  dip below zero by up to ``O(|x_dot| dt sample_every)``; ``margin`` absorbs it.
-- The Euler rollout is not the continuous flow and the plant is stepped with a
-  held input: the sensitivity is exact for the Euler rollout, and the
-  continuous-time invariance argument holds only up to ``O(dt)``; ``margin``
-  absorbs that too (tighten, then measure).
-- Between two plant steps the conditions are imposed at the current state
-  only; a sampled-data margin (``qp_margin`` of the filter, or ``margin`` here)
-  covers the drift during one step.
+Either way the conditions only steer. **The verification is the guarantee**:
+:meth:`BackupConditions.accepts` rolls the backup out from the state the candidate input leads to,
+``F(x, u)`` (the same map), and checks every step ``k = 0 .. K`` (not only the sampled ones) and the
+backup set; a filter with ``infeasible_fallback="backup"`` applies ``pi_b(x)`` instead of an input
+that fails it. By induction, on any plant whose step *is* ``F``: if the backup trajectory from
+``x_t`` is safe and ends in ``S`` (``x_t`` is *certified*), then either the applied input leads to a
+certified ``x_{t+1}``, or ``pi_b`` is applied and ``x_{t+1}`` continues that safe trajectory (whose
+tail, one step longer, ends in ``S`` because ``S`` is invariant under ``F(., pi_b)``). So every state
+of the closed loop is safe for every nominal input, provided ``S`` is invariant under the model's
+closed loop and inside the safe set, and the plant steps with ``F``. ``margin`` absorbs rounding and
+what the user knows the model misses; it is not needed for the induction.
 
-Verification (the discrete-time guarantee). The filter does not rely on the
-sampled conditions alone: :meth:`BackupConditions.accepts` rolls the backup out
-from the state the candidate input leads to (one Euler step of the model) and
-checks every step ``k = 0 .. steps`` (not only the sampled ones) and the backup
-set; a filter with ``infeasible_fallback="backup"`` applies ``pi_b(x)`` instead of
-an input that fails it. By induction, on a plant that *is* the Euler model: if
-the backup trajectory from ``x_t`` is safe and ends in ``S`` (``x_t`` is
-*certified*), then either the applied input leads to a certified ``x_{t+1}``, or
-``pi_b`` is applied and ``x_{t+1}`` continues that safe backup trajectory; and
-from a point of a backup trajectory the same holds again. So every state of the
-closed loop is safe for every nominal input, as long as ``S`` is invariant under
-the Euler closed loop and inside the safe set (the tasks check theirs,
-DECISIONS.md#backup-cbf-defaults). The guarantee is the model's: a plant that
-differs from it (disturbances, another integrator) needs margins.
+**When the plant is not the model.** Three ways a plant may differ, each folded into the same
+tightening (:mod:`wrappers.cbf.robust`, :mod:`wrappers.cbf.backup_drift`):
 
-Robustness (``disturbance``: an additive ``D d``, ``||d|| <= d_max``; :mod:`wrappers.cbf.robust`,
-:mod:`wrappers.cbf.backup_drift`). Three tightenings, all in this class so that every filter path
-and both backends get them: (1) every sampled value and the backup set's value are lowered by
-``d_max`` times their first-order *drift*, the worst case over the disturbed backup trajectory
-(Gurriet et al. 2020; Chen et al. 2021; exact for the unicycle, a first-order heuristic for the
-quadrotor, :mod:`wrappers.cbf.backup_drift`), so ``h_j <- h_j - d_max drift_j`` and with it
-``a_j <- a_j - alpha d_max drift_j``; (2) each condition's instantaneous term, ``a_j <- a_j -
-d_max ||grad h_j^T D||`` (and the input-to-state-safe ``||grad h_j^T D||^2 / epsilon``), the
-gradient's projections propagated as ``nd`` extra forward directions beside ``[f g]``; (3) the
-verification and the certificate (:meth:`BackupConditions.accepts`, :meth:`~BackupConditions.lowest`)
-use the drifted values, the verification with the next state itself off by up to ``dt d_max``
-along ``D``. With tightening the backup input no longer satisfies the conditions by construction:
-an infeasible QP or an uncertified input gets the backup action (flagged, never NaN), as
-without. ``disturbance=None`` runs the nominal code, untouched.
+- an additive disturbance ``x_dot = f + g u + D d``, ``||d|| <= d_max`` (the filter's
+  ``disturbance_bound``): every value is lowered by ``d_max`` times its first-order *drift*, the
+  worst case over the disturbed trajectory (exact for the unicycle, a first-order heuristic for
+  the quadrotor), each continuous condition also by ``d_max ||grad h^T D||``, and the verification
+  uses the drifted values with the next state itself off by ``dt d_max`` along ``D``;
+- a plant step that integrates ``f, g`` otherwise than the model (``BackupSpec.step_error``, e.g.
+  from :func:`~wrappers.cbf.model.one_step_error`): a disturbance of every step, ``D = diag(e) /
+  dt``, combined with the above (:func:`~wrappers.cbf.robust.combine_disturbances`);
+- parameters known only to lie in a box (``BackupSpec.parameters``): one rollout per point of the
+  box's grid (its vertices by default), each with that point's model and backup set; a state is
+  certified when every rollout certifies it, the QP imposes every rollout's conditions and an input
+  is accepted when the next state of *every* point's model is certified by that point's rollout.
+  For the true parameter ``p*``, the induction above needs only ``C_I(p*)``: exact when ``p*`` is a
+  grid point, and between grid points sound where the certificate is monotone in each parameter
+  along the box's edges (the worst case is then a vertex, design.md 9), a heuristic otherwise,
+  checked against dense sampling of the box (DECISIONS.md#parameter-box). The backup controller is
+  the model's and is applied as is, so it must itself be safe for every parameter of the box.
 
-Cost: the rollout and its sensitivity run as generated, compiled C
-(:mod:`wrappers.cbf.native`; ``backend="auto"``): ~20 us per call for the
-quadrotor's 40 steps. ``backend="torch"`` (or no C compiler) is eager
-autograd, ~3 ms for 16 unicycle steps (``gradient="replicate"``) and ~6.5 ms
-with ``"jacrev"`` (DECISIONS.md#backup-cbf-speed).
+Cost: generated, compiled C (:mod:`wrappers.cbf.native`; ``backend="auto"``) with eager torch
+autograd as the fallback and the reference (:mod:`wrappers.cbf.rollout`), DECISIONS.md#backup-cbf-speed.
 """
 
 from __future__ import annotations
@@ -91,25 +69,38 @@ from __future__ import annotations
 import copy
 import math
 import warnings
-from collections.abc import Callable, Iterator, Sequence
-from typing import Literal
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from wrappers.cbf.backup_drift import drift_rows
-from wrappers.cbf.backup_set import BackupSet, _positive_int
-from wrappers.cbf.barrier import Dynamics, control_affine_rate
+from wrappers.cbf.backup_spec import BackupSpec, ParameterBox, ParameterCase
+from wrappers.cbf.barrier import Dynamics
 from wrappers.cbf.conditions import Backend
-from wrappers.cbf.native import NativeUnavailableError, RolloutKernel, build_kernel
-from wrappers.cbf.robust import Disturbance
+from wrappers.cbf.model import StepModel
+from wrappers.cbf.robust import Disturbance, combine_disturbances, step_error_disturbance
+from wrappers.cbf.rollout import BackupRollout, Gradient, as_rows
 
-__all__ = ["BackupConditions", "BackupSet", "Gradient", "trajectory_lowest"]
+__all__ = ["BackupConditions", "BackupSpec", "Gradient", "ParameterBox", "ParameterCase"]
 
-#: How the implicit barriers' gradients are computed: ``"replicate"`` (one backward over
-#: ``m`` copies of the state, summed diagonal) or ``"jacrev"`` (``torch.func.jacrev`` + ``vmap``).
-Gradient = Literal["replicate", "jacrev"]
+
+def __getattr__(name: str) -> Any:
+    """``BackupSet``: the name :class:`~wrappers.cbf.backup_spec.BackupSpec` had, deprecated (one release)."""
+    return deprecated_alias(__name__, name)
+
+
+def deprecated_alias(module: str, name: str) -> Any:
+    """The object an old public name of ``wrappers`` stands for, with a ``DeprecationWarning``.
+
+    Raises:
+        AttributeError: ``name`` is not a deprecated name (the module's own ``__getattr__`` contract).
+    """
+    if name == "BackupSet":
+        warnings.warn("BackupSet is deprecated: use BackupSpec (the same class)", DeprecationWarning, stacklevel=3)
+        return BackupSpec
+    raise AttributeError(f"module {module!r} has no attribute {name!r}")
 
 
 def _bounds(name: str, value: Sequence[float] | np.ndarray | None, nu: int) -> np.ndarray | None:
@@ -121,13 +112,22 @@ def _bounds(name: str, value: Sequence[float] | np.ndarray | None, nu: int) -> n
     return arr
 
 
+def _positive_int(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+    return int(value)
+
+
 class BackupConditions:
-    """The backup-set CBF conditions ``(h, a, b)``: the call contract of :class:`~wrappers.cbf.BarrierConditions`.
+    """The backup-set CBF: the conditions ``(h, a, b)`` (the call contract of
+    :class:`~wrappers.cbf.BarrierConditions`), the certificate and the verification: the one certifier.
 
     Args:
-        f: Drift ``(..., nx) -> (..., nx)``, torch, differentiable.
-        g: Input matrix ``(..., nx) -> (..., nx, nu)``, torch, differentiable.
-        backup_set: The :class:`BackupSet`.
+        f: Drift ``(..., nx) -> (..., nx)`` of the continuous-time system, or ``None``; the model's
+            step is its explicit Euler step when ``backup_set.model`` is ``None`` (then ``f`` and ``g``
+            are required), and ignored otherwise (the model carries its own ``f, g``).
+        g: Input matrix ``(..., nx) -> (..., nx, nu)``, with ``f``.
+        backup_set: The :class:`~wrappers.cbf.backup_spec.BackupSpec`.
         nx: State dimension, ``>= 1``.
         nu: Input dimension, ``>= 1``.
         u_low: Lower input bounds ``(nu,)`` that :meth:`backup_action` clips to (optional).
@@ -138,29 +138,37 @@ class BackupConditions:
             ``probe_states``) or ``"torch"`` (eager autograd every call).
         probe_states: States ``(P, nx)`` at which the compiled code is checked against eager
             autograd; default 16 standard-normal states (seed 0).
-        disturbance: Tighten against this additive disturbance (module docstring, "Robustness");
-            ``None`` (default): the nominal conditions. :meth:`with_disturbance` makes a tightened
-            copy that shares the compiled kernel.
+        disturbance: Tighten against this additive disturbance (module docstring); ``None``
+            (default): none beyond the spec's ``step_error``. :meth:`with_disturbance` makes a
+            tightened copy that shares the compiled kernels.
 
     Attributes:
-        m: Number of conditions: ``len(sample_steps) * nc + nt`` (the terminal ones last).
-        names: One label per condition (``"l{c}@k{k}"`` and ``"terminal@k{steps}"``, numbered when ``nt > 1``).
-        backend: ``"compiled"`` or ``"torch"``, the path in use.
+        m: Number of conditions: ``P * (len(sample_steps) * nc + nt)`` for ``P`` parameter points
+            (1 without a box); the terminal ones last within each point's block.
+        names: One label per condition (``"l{c}@k{k}"``, ``"terminal@k{steps}"``, numbered when
+            ``nt > 1``; ``"...@p{i}"`` per parameter point).
+        spec: The :class:`~wrappers.cbf.backup_spec.BackupSpec` (also ``backup_set``).
+        model: The :class:`~wrappers.cbf.model.StepModel` (the nominal one with a parameter box).
+        form: ``"continuous"`` or ``"discrete"``, the conditions in use.
+        points: The parameter points, one dict per rollout (``[{}]`` without a box).
+        backend: ``"compiled"`` or ``"torch"`` (``"torch"`` if any rollout is eager).
         fallback_reason: Why the last call returned a marked-infeasible answer (a non-finite
             state, rollout or gradient), or, before any call, why the compiled path is not in
             use; else ``None``.
+        disturbance: The configured disturbance (:meth:`with_disturbance`), ``None`` for none.
 
     Raises:
-        ValueError: a non-:class:`BackupSet`, bad dimensions or bounds, an unknown
-            ``gradient`` or ``backend``, or ``f``, ``g``, ``controller``, ``safety`` or
-            ``terminal`` returning the wrong shape at the zero state (the message names which).
+        ValueError: a non-:class:`BackupSpec`, bad dimensions or bounds, an unknown ``gradient`` or
+            ``backend``, no model and no ``f, g``, a ``step_error`` of the wrong length, or a model
+            step, ``f``, ``g``, ``controller``, ``safety`` or ``terminal`` that fails or returns
+            the wrong shape at the zero state (the message names which).
     """
 
     def __init__(
         self,
-        f: Dynamics,
-        g: Dynamics,
-        backup_set: BackupSet,
+        f: Dynamics | None,
+        g: Dynamics | None,
+        backup_set: BackupSpec,
         nx: int,
         nu: int,
         u_low: Sequence[float] | np.ndarray | None = None,
@@ -170,10 +178,8 @@ class BackupConditions:
         probe_states: np.ndarray | None = None,
         disturbance: Disturbance | None = None,
     ) -> None:
-        if not isinstance(backup_set, BackupSet):
-            raise ValueError(f"backup_set must be a BackupSet, got {type(backup_set).__name__}")
-        if not callable(f) or not callable(g):
-            raise ValueError("f and g must be callables (..., nx) -> (..., nx) and (..., nx) -> (..., nx, nu)")
+        if not isinstance(backup_set, BackupSpec):
+            raise ValueError(f"backup_set must be a BackupSpec, got {type(backup_set).__name__}")
         self.nx, self.nu = _positive_int("nx", nx), _positive_int("nu", nu)
         if gradient not in ("replicate", "jacrev"):
             raise ValueError(f"gradient must be 'replicate' or 'jacrev', got {gradient!r}")
@@ -184,46 +190,85 @@ class BackupConditions:
         self.u_low, self.u_high = _bounds("u_low", u_low, self.nu), _bounds("u_high", u_high, self.nu)
         if self.u_low is not None and self.u_high is not None and np.any(self.u_low > self.u_high):
             raise ValueError(f"u_low must be <= u_high, got {self.u_low.tolist()}, {self.u_high.tolist()}")
-        self.f, self.g, self.backup_set, self.gradient = f, g, backup_set, gradient
-        self.nc = _rows("safety", self._shape_check(), self.nx)
-        self.nt = _rows("terminal", self._terminal_shape, self.nx)
-        ks = backup_set.sample_steps
-        self.m = len(ks) * self.nc + self.nt
-        self.names = (
-            *(f"l{c}@k{k}" for k in ks for c in range(self.nc)),
-            *(f"terminal{'' if self.nt == 1 else c}@k{backup_set.steps}" for c in range(self.nt)),
-        )
-        self.fallback_reason: str | None = None
-        self._kernel: RolloutKernel | None = None
-        if backend == "torch":
-            self.fallback_reason = "backend='torch' requested"
+        spec = backup_set
+        if spec.model is not None:
+            model = spec.model
+        elif f is None or g is None:
+            raise ValueError("a BackupSpec without a model needs f and g (its model is their Euler step)")
+        elif not callable(f) or not callable(g):
+            raise ValueError("f and g must be callables (..., nx) -> (..., nx) and (..., nx) -> (..., nx, nu)")
         else:
-            try:
-                bs = backup_set
-                self._kernel = build_kernel(
-                    f, g, bs.controller, bs.safety, bs.terminal, self.nx, self.nu, self.nc, self.nt, bs.dt
-                )
-                self._validate(probe_states)
-            except NativeUnavailableError as exc:
-                self._kernel = None
-                self.fallback_reason = str(exc)
-                warnings.warn(
-                    f"BackupConditions: using eager torch autograd (slow) because {exc}", RuntimeWarning, stacklevel=2
-                )
-        self.backend = "compiled" if self._kernel is not None else "torch"
-        self._probe_states = probe_states
+            model = StepModel.integrate(f, g, spec.dt)
+        self.spec = self.backup_set = spec
+        self.model, self.gradient = model, gradient
+        self.f, self.g = model.f, model.g
+        self.form = spec.condition_form(model.continuous)
+        cases = spec.cases(model)
+        self.points = [point for point, _ in cases]
+        self.nc, self.nt = self._check_functions(cases)
+        self._rollouts = [self._rollout(case, backend, probe_states) for _, case in cases]
+        self._single = self._rollouts[0] if len(self._rollouts) == 1 else None
+        ks = spec.sample_steps
+        one = (
+            *(f"l{c}@k{k}" for k in ks for c in range(self.nc)),
+            *(f"terminal{'' if self.nt == 1 else c}@k{spec.steps}" for c in range(self.nt)),
+        )
+        self.m = len(one) * len(cases)
+        self.names = one if len(cases) == 1 else tuple(f"{n}@p{i}" for i in range(len(cases)) for n in one)
+        self._m1 = len(one)
+        if spec.step_error is not None and len(spec.step_error) != self.nx:
+            raise ValueError(f"step_error must have {self.nx} entries (one per state), got {len(spec.step_error)}")
+        self._step_error = None if spec.step_error is None else step_error_disturbance(spec.step_error, spec.dt)
+        eager = [r for r in self._rollouts if r.kernel is None]
+        self.backend = "torch" if eager else "compiled"
+        self.fallback_reason: str | None = eager[0].fallback_reason if eager else None
         self.disturbance: Disturbance | None = None
+        self._effective: Disturbance | None = self._step_error
         if disturbance is not None:
             self._set_disturbance(disturbance)
+        elif self._step_error is not None:
+            for r in self._rollouts:
+                r.validate_robust(self._step_error)
 
+    def _rollout(self, case: ParameterCase, backend: str, probe_states: np.ndarray | None) -> BackupRollout:
+        terminal = self.spec.terminal if case.terminal is None else case.terminal
+        return BackupRollout(
+            self.spec, case.model, terminal, self.nx, self.nu, self.nc, self.nt, self.form, backend, probe_states,
+            self.gradient,
+        )  # fmt: skip
+
+    def _check_functions(self, cases: list[tuple[dict[str, float], ParameterCase]]) -> tuple[int, int]:
+        """Every model, the controller, the constraints and the backup sets at the zero state: ``(nc, nt)``."""
+        x = torch.zeros(1, self.nx, dtype=torch.float64)
+        spec = self.spec
+        for point, case in cases:
+            try:
+                case.model.check(self.nx, self.nu)
+            except ValueError as exc:
+                raise ValueError(f"the model{f' at {point}' if point else ''}: {exc}") from exc
+        with torch.no_grad():
+            shape = _shape_of("controller", spec.controller, x, self.nx)
+            if shape != (1, self.nu):
+                raise ValueError(f"controller must map (1, {self.nx}) to (1, {self.nu}), got {shape}")
+            nc = _rows("safety", _shape_of("safety", spec.safety, x, self.nx), self.nx)
+            nts = {
+                _rows("terminal", _shape_of("terminal", t, x, self.nx), self.nx)
+                for t in [spec.terminal, *(c.terminal for _, c in cases if c.terminal is not None)]
+            }
+        if len(nts) != 1:
+            raise ValueError(f"every parameter point's terminal must have the spec's rows, got {sorted(nts)}")
+        return nc, nts.pop()
+
+    # --- disturbances ------------------------------------------------------------------------------------------------
     def with_disturbance(self, disturbance: Disturbance | None) -> BackupConditions:
-        """A copy tightened against ``disturbance`` (``None``: nominal), sharing the compiled kernel.
+        """A copy tightened against ``disturbance`` (``None``: none but the spec's ``step_error``), sharing the kernels.
 
         Raises:
-            ValueError: ``disturbance`` is not a :class:`~wrappers.cbf.robust.Disturbance` with ``nx`` rows.
+            ValueError: ``disturbance`` is not a :class:`~wrappers.cbf.robust.Disturbance` with ``nx`` rows,
+                or the compiled disturbed rollout disagrees with eager autograd.
         """
         out = copy.copy(self)
-        out.disturbance = None
+        out.disturbance, out._effective = None, self._step_error
         if disturbance is not None:
             out._set_disturbance(disturbance)
         return out
@@ -231,72 +276,31 @@ class BackupConditions:
     def _set_disturbance(self, disturbance: Disturbance) -> None:
         if not isinstance(disturbance, Disturbance) or disturbance.nx != self.nx:
             raise ValueError(f"disturbance must be a Disturbance with a ({self.nx}, nd) matrix, got {disturbance!r}")
+        if self.form == "discrete" and disturbance.iss_epsilon is not None:
+            raise ValueError("iss_epsilon needs the continuous conditions (BackupSpec conditions='continuous')")
         self.disturbance = disturbance
-        if self._kernel is not None:
-            self._validate_robust(self._probe_states)
+        effective = combine_disturbances(disturbance, self._step_error)
+        assert effective is not None
+        self._effective = effective
+        for r in self._rollouts:
+            r.validate_robust(effective)
 
-    def _validate_robust(self, probe_states: np.ndarray | None) -> None:
-        """The compiled disturbed rollout against eager autograd at the probe states (raises if it disagrees)."""
-        xs = np.random.default_rng(0).standard_normal((16, self.nx)) if probe_states is None else probe_states
-        xs = np.asarray(xs, dtype=np.float64)
-        got = (*self._robust_raw(xs, compiled=True), self._robust_lowest(xs, compiled=True))
-        ref = (*self._robust_raw(xs, compiled=False), self._robust_lowest(xs, compiled=False))
-        for g_, r_ in zip(got, ref, strict=True):
-            fin = np.isfinite(r_)
-            if not np.allclose(g_[fin], r_[fin], rtol=1e-8, atol=1e-8):
-                raise ValueError("the compiled disturbed rollout disagrees with eager autograd at a probe state")
+    @property
+    def rollouts(self) -> tuple[BackupRollout, ...]:
+        """One :class:`~wrappers.cbf.rollout.BackupRollout` per parameter point (its kernel, eager reference)."""
+        return tuple(self._rollouts)
 
-    # --- set-up ------------------------------------------------------------------------------------------------------
-    def _shape_check(self) -> tuple[int, ...]:
-        """Evaluate every function once at the zero state; return the shape of ``safety``'s output."""
-        x = torch.zeros(1, self.nx, dtype=torch.float64)
-        want = {"f": (1, self.nx), "g": (1, self.nx, self.nu), "controller": (1, self.nu)}
-        fns = {"f": self.f, "g": self.g, "controller": self.backup_set.controller}
-        with torch.no_grad():
-            for name, fn in fns.items():
-                shape = _shape_of(name, fn, x, self.nx)
-                if shape != want[name]:
-                    raise ValueError(f"{name} must map (1, {self.nx}) to {want[name]}, got {shape}")
-            self._terminal_shape = _shape_of("terminal", self.backup_set.terminal, x, self.nx)
-            return _shape_of("safety", self.backup_set.safety, x, self.nx)
+    @property
+    def tightening(self) -> Disturbance | None:
+        """The disturbance every value is tightened against: the configured one and the spec's ``step_error``."""
+        return self._effective
 
-    def _validate(self, probe_states: np.ndarray | None) -> None:
-        """The compiled barriers and gradients against eager autograd at the probe states."""
-        assert self._kernel is not None
-        xs = np.random.default_rng(0).standard_normal((16, self.nx)) if probe_states is None else probe_states
-        xs = np.asarray(xs, dtype=np.float64)
-        if xs.ndim != 2 or xs.shape[1] != self.nx:
-            raise ValueError(f"probe_states must have shape (P, {self.nx}), got {xs.shape}")
-        bs = self.backup_set
-        h, dh = self._kernel.gradients(xs, bs.steps, bs.sample_every, bs.margin, self.m)
-        h_ref, dh_ref = (t.numpy() for t in self._values_and_gradients(torch.as_tensor(xs)))
-        for got, ref in ((h, h_ref), (dh, dh_ref)):
-            fin = np.isfinite(ref)
-            if not np.allclose(got[fin], ref[fin], rtol=1e-8, atol=1e-8) or not np.isfinite(got[fin]).all():
-                raise NativeUnavailableError("the compiled rollout disagrees with autograd at a probe state")
-
-    # --- the implicit barriers (eager torch: the reference and the fallback) -----------------------------------------
-    def _euler(self, x: Tensor) -> Iterator[Tensor]:
-        """The backup trajectory's states ``x_1 .. x_steps`` (each ``(..., nx)``) from ``x (..., nx)``."""
-        return _euler(self.f, self.g, self.backup_set, x)
-
-    def _barriers(self, x0: Tensor) -> Tensor:
-        """All implicit barriers ``(..., m)`` (tightened) of states ``(..., nx)``: one Euler rollout."""
-        bs = self.backup_set
-        samples = set(bs.sample_steps)
-        out: list[Tensor] = []
-        x = x0
-        for k, x in enumerate(self._euler(x0), start=1):
-            if k in samples:
-                out.append(_as_rows(bs.safety, x))
-        out.append(_as_rows(bs.terminal, x))
-        return torch.cat(out, dim=-1) - bs.margin
-
+    # --- the implicit barriers ---------------------------------------------------------------------------------------
     def rollout(self, x: np.ndarray | Tensor) -> np.ndarray:
-        """The backup trajectory ``(steps + 1, nx)`` from one state ``(nx,)`` (the Euler rollout, for inspection)."""
+        """The backup trajectory ``(steps + 1, nx)`` from one state ``(nx,)`` on the (nominal) model, for inspection."""
         xt = torch.as_tensor(np.asarray(x, dtype=np.float64)).reshape(self.nx)
         with torch.no_grad():
-            return torch.stack([xt, *self._euler(xt)]).numpy()
+            return torch.stack([xt, *self._rollouts[0].states(xt)]).numpy()
 
     def gradients(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The implicit barriers ``h (m,)`` and their gradients ``dh/dx (m, nx)`` (the sensitivity) at ``x (nx,)``.
@@ -305,87 +309,29 @@ class BackupConditions:
             ValueError: ``x`` of the wrong shape.
         """
         xv = self._check("x", x, self.nx)[None]
-        if self._kernel is not None:
-            bs = self.backup_set
-            h, dh = self._kernel.gradients(xv, bs.steps, bs.sample_every, bs.margin, self.m)
-            return h[0], dh[0]
-        ht, dht = self._values_and_gradients(torch.as_tensor(xv))
-        return ht[0].numpy(), dht[0].numpy()
+        parts = [r.gradients(xv) for r in self._rollouts]
+        return np.concatenate([h[0] for h, _ in parts]), np.concatenate([dh[0] for _, dh in parts])
 
-    def _values_and_gradients(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """``h (B, m)`` and ``dh/dx (B, m, nx)`` at states ``(B, nx)`` by eager autograd."""
-        if self.gradient == "jacrev":
+    def _conditions(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Raw ``(h, a, b)`` of finite states ``(B, nx)``: every rollout's rows, tightened."""
+        parts = [r.conditions(x, u_ref, self._effective) for r in self._rollouts]
+        if len(parts) == 1:
+            return parts[0]
+        return tuple(np.concatenate(p, axis=1) for p in zip(*parts, strict=True))  # type: ignore[return-value]
 
-            def one(xi: Tensor) -> tuple[Tensor, Tensor]:
-                hi = self._barriers(xi)
-                return hi, hi
-
-            jac, h = torch.func.vmap(torch.func.jacrev(one, has_aux=True))(x)
-            return h.detach(), jac.detach()
-        # One backward for every row: copy j of the state feeds only barrier j through the diagonal.
-        xr = x.detach().unsqueeze(1).expand(-1, self.m, -1).clone().requires_grad_(True)
-        with torch.enable_grad():
-            hr = self._barriers(xr)  # (B, m copies, m)
-            diag = torch.diagonal(hr, dim1=1, dim2=2)  # (B, m)
-            (grad,) = torch.autograd.grad(diag.sum(), xr)
-        return diag.detach(), grad
-
-    def _robust_raw(
-        self, x: np.ndarray, compiled: bool
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Nominal ``h, a, b`` of states ``(B, nx)`` with the projections ``(B, m, nd)`` and drifts ``(B, m)``."""
-        bs, dist = self.backup_set, self.disturbance
-        assert dist is not None
-        if compiled and self._kernel is not None:
-            return self._kernel.robust_conditions(
-                x, bs.steps, bs.sample_every, bs.margin, bs.alpha, self.m, dist.matrix, bs.dt
-            )
-        xt = torch.as_tensor(x)
-        mat = torch.tensor(dist.matrix)
-        _, proj, drift = drift_rows(self.f, self.g, bs, xt, mat, every_step=False, init=False)
-        return (*self._eager_conditions(xt), proj.numpy(), drift.numpy())
-
-    def _robust_lowest(self, x: np.ndarray, compiled: bool, init: bool = False) -> np.ndarray:
-        """The drifted certificate of states ``(B, nx)``: lowest value less ``d_max`` drift (``init``: verification)."""
-        bs, dist = self.backup_set, self.disturbance
-        assert dist is not None
-        if compiled and self._kernel is not None and not init:
-            return self._kernel.robust_lowest(x, bs.steps, bs.margin, dist.matrix, bs.dt, dist.bound)
-        values, _, drift = drift_rows(self.f, self.g, bs, torch.as_tensor(x), torch.tensor(dist.matrix), True, init)
-        return (values - bs.margin - dist.bound * drift).min(-1).values.numpy()
-
-    def _conditions(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Raw ``(h, a, b)`` of finite states ``(B, nx)`` (compiled, else eager), tightened with a disturbance."""
-        bs = self.backup_set
-        if self.disturbance is not None:
-            hr, ar, br, proj, drift = self._robust_raw(x, compiled=True)
-            lowered = self.disturbance.bound * drift  # the drifted values (module docstring, "Robustness")
-            return hr - lowered, self.disturbance.tighten(ar - bs.alpha * lowered, proj), br
-        if self._kernel is not None:
-            return self._kernel.conditions(x, bs.steps, bs.sample_every, bs.margin, bs.alpha, self.m)
-        return self._eager_conditions(torch.as_tensor(x))
-
-    def _eager_conditions(self, xt: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Nominal ``(h, a, b)`` of states ``(B, nx)`` by eager autograd."""
-        h, dh = self._values_and_gradients(xt)
-        with torch.no_grad():
-            a = (dh @ self.f(xt).unsqueeze(-1)).squeeze(-1) + self.backup_set.alpha * h
-            b = dh @ self.g(xt)
-        return h.numpy(), a.numpy(), b.numpy()
-
-    def _evaluate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _evaluate(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(h, a, b)`` for a batch ``(B, nx)``; rows that are not finite are marked infeasible."""
         n = x.shape[0]
         h_out = np.full((n, self.m), -math.inf)
         a_out = np.full((n, self.m), -math.inf)
         b_out = np.zeros((n, self.m, self.nu))
         self.fallback_reason = None
-        ok = np.all(np.isfinite(x), axis=1)
+        ok = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(u_ref), axis=1)
         if not ok.all():
             self.fallback_reason = "non-finite state"
         if ok.any():
             with np.errstate(all="ignore"):
-                h_np, a_np, b_np = self._conditions(np.ascontiguousarray(x[ok]))
+                h_np, a_np, b_np = self._conditions(np.ascontiguousarray(x[ok]), np.ascontiguousarray(u_ref[ok]))
             # A non-finite rollout or gradient would reach the QP as NaN: mark the state infeasible instead.
             fin = np.isfinite(h_np).all(1) & np.isfinite(a_np).all(1) & np.isfinite(b_np).all((1, 2))
             if not fin.all():
@@ -400,7 +346,8 @@ class BackupConditions:
 
         Args:
             x: State ``(nx,)``.
-            u_ref: Ignored (the conditions are affine in ``u``); shape ``(nu,)``.
+            u_ref: The nominal input ``(nu,)``: the discrete conditions' linearisation point (the
+                continuous ones are affine in ``u`` and ignore it).
 
         Returns:
             ``h (m,)``, ``a (m,)``, ``b (m, nu)`` float64; never NaN. At a non-finite state,
@@ -411,103 +358,83 @@ class BackupConditions:
             ValueError: ``x`` or ``u_ref`` of the wrong shape.
         """
         x = self._check("x", x, self.nx)
-        self._check("u_ref", u_ref, self.nu)
-        if self._kernel is not None and self.disturbance is None:  # the control loop's path: one C call, one check
-            bs = self.backup_set
-            h, a, b = self._kernel.conditions(x[None], bs.steps, bs.sample_every, bs.margin, bs.alpha, self.m)
+        u = self._check("u_ref", u_ref, self.nu)
+        one = self._single
+        if one is not None and one.kernel is not None and self._effective is None and self.form == "continuous":
+            spec = self.spec  # the control loop's path: one C call, one check
+            h, a, b = one.kernel.conditions(x[None], spec.steps, spec.sample_every, spec.margin, spec.alpha, self.m)
             if np.isfinite(a).all() and np.isfinite(b).all() and np.isfinite(h).all():
                 self.fallback_reason = None
                 return h[0], a[0], b[0]
-        h, a, b = self._evaluate(x[None])
+        h, a, b = self._evaluate(x[None], u[None])
         return h[0], a[0], b[0]
 
     def batch(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Evaluate at ``x (B, nx)`` (``u_ref (B, nu)`` ignored) -> ``h (B, m)``, ``a (B, m)``, ``b (B, m, nu)``."""
+        """Evaluate at ``x (B, nx)`` with ``u_ref (B, nu)`` -> ``h (B, m)``, ``a (B, m)``, ``b (B, m, nu)``."""
         x = self._check_batch(x)
-        u = np.asarray(u_ref, dtype=np.float64)
+        u = np.ascontiguousarray(u_ref, dtype=np.float64)
         if u.shape != (x.shape[0], self.nu):
             raise ValueError(f"u_ref must have shape ({x.shape[0]}, {self.nu}), got {u.shape}")
-        return self._evaluate(x)
+        return self._evaluate(x, u)
 
-    # --- certification and the backup action -------------------------------------------------------------------------
+    # --- certification, verification and the backup action ---------------------------------------------------------
     def lowest(self, x: np.ndarray) -> np.ndarray:
-        """The lowest tightened value on the backup trajectory of each state ``x (B, nx)`` -> ``(B,)``.
+        """The certificate of each state ``x (B, nx)`` -> ``(B,)``: ``>= 0`` where certified, ``-inf`` where not finite.
 
-        The minimum over every ``l(x_k) - margin`` for ``k = 0 .. steps`` (every step, not
-        only the sampled ones) and ``h_S(x_steps) - margin``; ``-inf`` where not finite.
-        ``x`` is *certified* where it is ``>= 0``. With a disturbance every value is lowered by
-        ``d_max`` times its drift (the disturbed trajectory's worst case, module docstring).
+        The minimum over every ``l(x_k) - margin`` for ``k = 0 .. steps`` (every step, not only the
+        sampled ones) and ``h_S(x_steps) - margin``, over every parameter point's rollout; with a
+        tightening every value is lowered by ``d_max`` times its drift (module docstring).
         """
         x = self._check_batch(x)
-        bs = self.backup_set
-        if self.disturbance is not None:
-            with np.errstate(all="ignore"):
-                low = self._robust_lowest(x, compiled=True)
-        elif self._kernel is not None:
-            with np.errstate(all="ignore"):
-                low = self._kernel.lowest(x, bs.steps, bs.margin)
-        else:
-            with torch.no_grad():
-                low = trajectory_lowest(self.f, self.g, bs, torch.as_tensor(x)).numpy()
+        low = np.min([r.lowest(x, self._effective) for r in self._rollouts], axis=0)
         return np.where(np.isfinite(low), low, -math.inf)
 
     def certified(self, x: np.ndarray) -> np.ndarray:
-        """Whether the backup trajectory of each ``x (B, nx)`` is safe and ends in the backup set: ``(B,)`` bool."""
+        """Whether every backup trajectory of each ``x (B, nx)`` is safe and ends in its backup set: ``(B,)`` bool."""
         return self.lowest(x) >= 0.0
 
+    def lowest_torch(self, x: Tensor) -> Tensor:
+        """:meth:`lowest` without a tightening, in eager torch and differentiable: ``x (..., nx)`` -> ``(...)``.
+
+        The planners' filter-aware penalty descends it; call it under ``torch.no_grad()`` where no
+        gradient is wanted. Works in float32 and float64.
+        """
+        values = [r.lowest_torch(x) for r in self._rollouts]
+        return values[0] if len(values) == 1 else torch.stack(values, 0).min(0).values
+
     def next_state(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """One Euler step of the model, ``x + dt (f(x) + g(x) u)``, of ``x (B, nx)`` under ``u (B, nu)``."""
+        """The (nominal) model's step ``F(x, u)`` of ``x (B, nx)`` under ``u (B, nu)`` -> ``(B, nx)``."""
         x = self._check_batch(x)
-        u = np.asarray(u, dtype=np.float64)
-        if u.shape != (x.shape[0], self.nu):
-            raise ValueError(f"u must have shape ({x.shape[0]}, {self.nu}), got {u.shape}")
-        if self._kernel is not None:
-            with np.errstate(all="ignore"):
-                return self._kernel.euler(x, u, self.backup_set.dt)
-        xt, ut = torch.as_tensor(x), torch.as_tensor(u)
-        with torch.no_grad():
-            return (xt + control_affine_rate(self.f(xt), self.g(xt), ut) * self.backup_set.dt).numpy()
+        u = self._check_inputs(u, x.shape[0])
+        return self._rollouts[0].step(x, u)
 
     def accepts(self, x: np.ndarray, u: np.ndarray) -> bool:
         """Whether the input ``u (nu,)`` at ``x (nx,)`` leads to a certified state (the filter's verification).
 
-        With a disturbance: whether the drifted certificate of the next state holds with that state
-        itself off by up to ``dt d_max`` along ``D`` (module docstring, "Robustness").
+        With a parameter box: the next state of every point's model, certified by that point's
+        rollout. With a tightening: the drifted certificate of the next state, that state itself off
+        by up to ``dt d_max`` along ``D`` (module docstring).
         """
         x = self._check("x", x, self.nx)
         u = self._check("u", u, self.nu)
-        if self._kernel is not None and self.disturbance is None:  # C never warns, NaN compares False: no isfinite
-            bs = self.backup_set
-            return bool(self._kernel.verify(x[None], u[None], bs.dt, bs.steps, bs.margin)[0] >= 0.0)
+        one = self._single
+        if one is not None and one.kernel is not None and self._effective is None:
+            spec = self.spec  # C never warns, NaN compares False: no isfinite
+            return bool(one.kernel.verify(x[None], u[None], spec.dt, spec.steps, spec.margin)[0] >= 0.0)
         return bool(self._accepts(x[None], u[None])[0])
 
     def _accepts(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """:meth:`batch_accepts` off the nominal compiled path: eager, or with a disturbance."""
-        dist = self.disturbance
-        if dist is None:
-            return self.certified(self.next_state(x, u))
-        bs = self.backup_set
-        with np.errstate(all="ignore"):
-            if self._kernel is not None:
-                low = self._kernel.robust_verify(x, u, bs.dt, bs.steps, bs.margin, dist.matrix, dist.bound)
-            else:
-                low = self._robust_lowest(self.next_state(x, u), compiled=False, init=True)
+        low = np.min([r.verify(x, u, self._effective) for r in self._rollouts], axis=0)
         return np.asarray(low >= 0.0)
 
     def batch_accepts(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """:meth:`accepts` of ``B`` states and inputs: ``x (B, nx)``, ``u (B, nu)`` -> ``(B,)`` bool, one C call.
+        """:meth:`accepts` of ``B`` states and inputs: ``x (B, nx)``, ``u (B, nu)`` -> ``(B,)`` bool.
 
         Raises:
             ValueError: ``x`` or ``u`` of the wrong shape.
         """
         x = self._check_batch(x)
-        u = np.ascontiguousarray(u, dtype=np.float64)
-        if u.shape != (x.shape[0], self.nu):
-            raise ValueError(f"u must have shape ({x.shape[0]}, {self.nu}), got {u.shape}")
-        if self._kernel is not None and self.disturbance is None:
-            bs = self.backup_set
-            return self._kernel.verify(x, u, bs.dt, bs.steps, bs.margin) >= 0.0
-        return self._accepts(x, u)
+        return self._accepts(x, self._check_inputs(u, x.shape[0]))
 
     def backup_action(self, x: np.ndarray) -> np.ndarray:
         """The backup controller's input ``(nu,)`` at state ``(nx,)``, clipped to the box if bounds were given.
@@ -523,15 +450,21 @@ class BackupConditions:
             ValueError: ``x`` of the wrong shape.
         """
         x = self._check_batch(x)
-        if self._kernel is not None:
-            u = self._kernel.backup(x)
-        else:
-            with torch.no_grad():
-                u = self.backup_set.controller(torch.as_tensor(x)).numpy().astype(np.float64)
+        u = self._rollouts[0].backup_action(x)
         u = np.where(np.isfinite(u), u, 0.0)
         if self.u_low is not None and self.u_high is not None:
             u = np.clip(u, self.u_low, self.u_high)
         return u
+
+    def describe(self) -> dict[str, Any]:
+        """What this certifier checks: the form, the rollouts' points and backends, the tightening's size."""
+        tight = self._effective
+        return {
+            "form": self.form,
+            "points": self.points,
+            "backends": [("compiled" if r.kernel is not None else "torch") for r in self._rollouts],
+            "tightening": None if tight is None else {"bound": tight.bound, "nd": tight.nd},
+        }
 
     @staticmethod
     def _check(name: str, value: object, size: int) -> np.ndarray:
@@ -546,43 +479,38 @@ class BackupConditions:
             raise ValueError(f"x must have shape (B, {self.nx}), got {arr.shape}")
         return arr
 
+    def _check_inputs(self, u: object, n: int) -> np.ndarray:
+        arr = np.ascontiguousarray(u, dtype=np.float64)
+        if arr.shape != (n, self.nu):
+            raise ValueError(f"u must have shape ({n}, {self.nu}), got {arr.shape}")
+        return arr
 
-def trajectory_lowest(f: Dynamics, g: Dynamics, backup_set: BackupSet, x: Tensor) -> Tensor:
-    """Eager torch: the lowest tightened value on the backup trajectory of states ``x (..., nx)`` -> ``(...)``.
 
-    The minimum of every ``l(x_k) - margin`` (``k = 0 .. steps``) and of ``h_S(x_steps) - margin``
-    (every row of both): ``>= 0`` where ``x`` is certified. Differentiable by torch autograd
-    (a planner's filter-aware penalty, ``PenalisedCost(penalty_on="backup")``, descends it); call
-    it under ``torch.no_grad()`` where no gradient is wanted. Used where no compiled kernel is
-    wanted; :meth:`BackupConditions.lowest` is the same, compiled.
+def trajectory_lowest(f: Dynamics, g: Dynamics, backup_set: BackupSpec, x: Tensor) -> Tensor:
+    """Eager torch: the certificate of states ``x (..., nx)`` on the Euler model of ``f, g`` -> ``(...)``.
+
+    The minimum of every ``l(x_k) - margin`` (``k = 0 .. steps``) and of ``h_S(x_steps) - margin``,
+    differentiable by autograd: :meth:`BackupConditions.lowest_torch` of a spec without a model.
     """
-    bs = backup_set
-    low = _as_rows(bs.safety, x).min(-1).values
+    model = StepModel.integrate(f, g, backup_set.dt)
+    spec = backup_set
+    low = as_rows(spec.safety, x).min(-1).values
     last = x
-    for last in _euler(f, g, bs, x):
-        low = torch.minimum(low, _as_rows(bs.safety, last).min(-1).values)
-    low = torch.minimum(low, _as_rows(bs.terminal, last).min(-1).values)
-    return low - bs.margin
+    for _ in range(spec.steps):
+        last = model.step(last, spec.controller(last))
+        low = torch.minimum(low, as_rows(spec.safety, last).min(-1).values)
+    low = torch.minimum(low, as_rows(spec.terminal, last).min(-1).values)
+    return low - spec.margin
 
 
-def _euler(f: Dynamics, g: Dynamics, bs: BackupSet, x: Tensor) -> Iterator[Tensor]:
-    """The Euler backup trajectory ``x_1 .. x_steps`` (each ``(..., nx)``) from ``x (..., nx)`` (eager)."""
-    for _ in range(bs.steps):
-        x = x + control_affine_rate(f(x), g(x), bs.controller(x)) * bs.dt
-        yield x
-
-
-def _as_rows(fn: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
-    """``fn(x)`` as rows ``(..., n)`` (a one-constraint ``(...)`` output gets a trailing axis)."""
-    out = fn(x)
-    return out.unsqueeze(-1) if out.dim() == x.dim() - 1 else out
-
-
-def _shape_of(name: str, fn: Callable[[Tensor], Tensor], x: Tensor, nx: int) -> tuple[int, ...]:
+def _shape_of(name: str, fn: Any, x: Tensor, nx: int) -> tuple[int, ...]:
     try:
-        return tuple(fn(x).shape)
+        out = fn(x)
     except Exception as exc:  # any failure on a well-formed state means a bad function
         raise ValueError(f"{name} failed on a state batch of shape (1, {nx}): {exc}") from exc
+    if not isinstance(out, Tensor):
+        raise ValueError(f"{name} must return a torch tensor, got {type(out).__name__}")
+    return tuple(out.shape)
 
 
 def _rows(name: str, shape: tuple[int, ...], nx: int) -> int:

@@ -1,7 +1,8 @@
 """How far a disturbance moves the backup trajectory: the drift bound of the robust backup-set CBF (eager reference).
 
 With ``x_dot = f + g u + D d``, ``||d||_2 <= d_max``, the backup trajectory the plant actually
-follows is not the nominal Euler rollout ``x_{k+1} = F(x_k) = x_k + dt (f + g pi_b)(x_k)`` of
+follows is not the nominal rollout ``x_{k+1} = F(x_k)`` of the model's closed loop ``F(x) = F(x, pi_b(x))`` (the
+explicit Euler ``x_k + dt (f + g pi_b)(x_k)`` for the SafeNav tasks) of
 :mod:`wrappers.cbf.backup` but ``x'_{k+1} = F(x'_k) + dt D d_k``. The robust construction (Gurriet
 et al. 2020, "Scalable safety-critical control of robotic systems", Proc. IEEE 108(1), section on
 robustness; Chen, Jankovic, Santillo, Ames 2021, "Backup control barrier functions: formulation
@@ -49,21 +50,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from wrappers.cbf.backup_set import BackupSet
-from wrappers.cbf.barrier import Dynamics, control_affine_rate
+from wrappers.cbf.backup_spec import BackupSpec
 
 __all__ = ["drift_rows", "lipschitz_drift"]
 
 
-def _as_rows(fn: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
-    out = fn(x)
-    return out.unsqueeze(-1) if out.dim() == x.dim() - 1 else out
-
-
 def drift_rows(
-    f: Dynamics,
-    g: Dynamics,
-    backup_set: BackupSet,
+    closed_step: Callable[[Tensor], Tensor],
+    spec: BackupSpec,
+    terminal: Callable[[Tensor], Tensor],
     x: Tensor,
     matrix: Tensor,
     every_step: bool,
@@ -72,9 +67,9 @@ def drift_rows(
     """Eager autograd: the backup rows' values, their projections ``grad^T D`` and their drifts per unit ``d``.
 
     Args:
-        f: Drift ``(..., nx) -> (..., nx)``.
-        g: Input matrix ``(..., nx) -> (..., nx, nu)``.
-        backup_set: The :class:`~wrappers.cbf.backup.BackupSet`.
+        closed_step: The backup's closed loop ``x -> F(x, pi_b(x))`` of the model, ``(..., nx) -> (..., nx)``.
+        spec: The :class:`~wrappers.cbf.backup_spec.BackupSpec` (its safety, steps, sampling and ``dt``).
+        terminal: The backup set ``h_S`` of this model.
         x: States ``(B, nx)``.
         matrix: ``D (nx, nd)``.
         every_step: The rows of every rollout step ``k = 0 .. steps`` (the certification's) instead
@@ -86,11 +81,10 @@ def drift_rows(
         respect to ``x`` times ``D``) and ``drift (B, R)`` (``dt sum_i ||grad_{x_i} value^T D||``,
         :mod:`wrappers.cbf.backup_drift`), detached.
     """
-    bs = backup_set
-    steps, dt = int(bs.steps), float(bs.dt)
-    nc = _as_rows(bs.safety, x[:1]).shape[-1]
-    ks = list(range(steps + 1)) if every_step else list(bs.sample_steps)
-    nt = _as_rows(bs.terminal, x[:1]).shape[-1]
+    steps, dt = int(spec.steps), float(spec.dt)
+    nc = _as_rows(spec.safety, x[:1]).shape[-1]
+    ks = list(range(steps + 1)) if every_step else list(spec.sample_steps)
+    nt = _as_rows(terminal, x[:1]).shape[-1]
     r = len(ks) * nc + nt
     b = x.shape[0]
     # One backward for every row: copy j of the state feeds only row j through the diagonal.
@@ -99,16 +93,16 @@ def drift_rows(
         states = [xr]
         y = xr
         for _ in range(steps):
-            y = y + control_affine_rate(f(y), g(y), bs.controller(y)) * dt
+            y = closed_step(y)
             states.append(y)
         cols: list[Tensor] = []
         j = 0
         for k in ks:
-            rows = _as_rows(bs.safety, states[k])
+            rows = _as_rows(spec.safety, states[k])
             for c in range(nc):
                 cols.append(rows[:, j, c])
                 j += 1
-        term = _as_rows(bs.terminal, states[steps])
+        term = _as_rows(terminal, states[steps])
         for c in range(nt):
             cols.append(term[:, j, c])
             j += 1
@@ -120,6 +114,11 @@ def drift_rows(
     drift = torch.stack(per_step[0 if init else 1 :], 0).sum(0) * dt  # steps >= 1: never empty
     proj = (zero if grads[0] is None else grads[0]) @ mat
     return values.detach(), proj.detach(), drift.detach()
+
+
+def _as_rows(fn: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
+    out = fn(x)
+    return out.unsqueeze(-1) if out.dim() == x.dim() - 1 else out
 
 
 def lipschitz_drift(lipschitz: float, bound: float, dt: float, steps: int, matrix_norm: float = 1.0) -> np.ndarray:

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 from wrappers.cbf.conditions import Backend
 
@@ -84,6 +85,12 @@ class SafetyFilterConfig:
             trajectory, in its conditions and its verification (:mod:`wrappers.cbf.backup`). The
             QP may then be infeasible where the nominal one is not: the fallback stays the backup
             action (or the least-violating input), flagged, never NaN. DECISIONS.md#robust-filter.
+        parameter_box: Relative ranges ``((name, low, high), ...)`` of a task model's parameters that the
+            backup-set filter certifies for, every parameter of the box at once (a factor on the
+            model's value: ``(("mass", 0.8, 1.2),)`` is +-20 %); a mapping ``name -> (low, high)`` is
+            accepted and stored sorted. ``None`` (default): the model's parameters as they are. Read
+            by the wrappers, which ask the task model for ``backup_spec(parameter_box=...)``; an
+            explicit :class:`~wrappers.cbf.backup_spec.BackupSpec` carries its own box instead.
         iss_epsilon: ``epsilon > 0`` of the input-to-state-safe tightening ``||grad psi^T D||^2 /
             epsilon`` (Kolathaya & Ames 2019: safety of a set inflated by ``epsilon ||d||^2 / 4``
             through ``alpha^{-1}``, for any bounded ``d``); ``None`` (default) for none. Smaller is
@@ -107,6 +114,7 @@ class SafetyFilterConfig:
     verify: bool = True
     disturbance_bound: float = 0.0
     iss_epsilon: float | None = None
+    parameter_box: tuple[tuple[str, float, float], ...] | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("joint", "sequential"):
@@ -141,8 +149,42 @@ class SafetyFilterConfig:
         d = self.disturbance_bound
         if isinstance(d, bool) or not isinstance(d, int | float) or not (math.isfinite(d) and d >= 0):
             raise ValueError(f"disturbance_bound must be a finite number >= 0, got {d!r}")
+        object.__setattr__(self, "parameter_box", _parameter_box(self.parameter_box))
         e = self.iss_epsilon
         if e is not None and (
             isinstance(e, bool) or not isinstance(e, int | float) or not (math.isfinite(e) and e > 0)
         ):
             raise ValueError(f"iss_epsilon must be None or a finite number > 0, got {e!r}")
+
+
+def _parameter_box(value: object) -> tuple[tuple[str, float, float], ...] | None:
+    """``parameter_box`` as sorted ``(name, low, high)`` rows with finite ``0 < low <= high``; ``None`` stays.
+
+    Raises:
+        ValueError: not rows of ``(name, low, high)`` (or a mapping ``name -> (low, high)``), an empty
+            box, a repeated name, a factor that is not a finite number > 0, or ``low > high``.
+    """
+    if value is None:
+        return None
+    if isinstance(value, Mapping):
+        rows: list[Any] = [(k, *v) if isinstance(v, tuple | list) else (k, v) for k, v in value.items()]
+    elif isinstance(value, tuple | list):
+        rows = list(value)
+    else:
+        raise ValueError(f"parameter_box must be rows (name, low, high) or a mapping name -> (low, high): {value!r}")
+    out: dict[str, tuple[float, float]] = {}
+    for row in rows:
+        if not isinstance(row, tuple | list) or len(row) != 3 or not isinstance(row[0], str):
+            raise ValueError(f"parameter_box rows must be (name, low, high), got {row!r}")
+        name, lo, hi = row
+        for which, v in (("low", lo), ("high", hi)):
+            if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v > 0):
+                raise ValueError(f"parameter_box[{name!r}] {which} must be a finite factor > 0, got {v!r}")
+        if lo > hi:
+            raise ValueError(f"parameter_box[{name!r}] is inverted: low {lo} > high {hi}")
+        if name in out:
+            raise ValueError(f"parameter_box names {name!r} twice")
+        out[name] = (float(lo), float(hi))
+    if not out:
+        raise ValueError("parameter_box is empty; use None for no box")
+    return tuple((k, *out[k]) for k in sorted(out))

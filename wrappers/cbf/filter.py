@@ -160,8 +160,9 @@ class SafetyFilter:
     """A CBF-QP safety filter for ``x_dot = f(x) + g(x) u`` with an input box.
 
     Args:
-        f: Drift ``(..., nx) -> (..., nx)``, torch, differentiable.
-        g: Input matrix ``(..., nx) -> (..., nx, nu)``, torch, differentiable.
+        f: Drift ``(..., nx) -> (..., nx)``, torch, differentiable; may be ``None`` when ``conditions``
+            are given (they carry their own model).
+        g: Input matrix ``(..., nx) -> (..., nx, nu)``, torch, differentiable (``None`` as ``f``).
         barriers: ``m >= 1`` :class:`~wrappers.cbf.barrier.Barrier` objects (may be empty when
             ``conditions`` is given; ignored then).
         u_low: Lower input bounds ``(nu,)``.
@@ -188,14 +189,14 @@ class SafetyFilter:
     Raises:
         ValueError: empty barrier list, a non-``Barrier`` entry, bounds of the
             wrong shape, non-finite or ``u_low > u_high``, weights of the wrong
-            length, a ``disturbance_matrix`` that is not finite ``(nx, nd)``, or a robust config
-            with conditions that cannot be tightened.
+            length, a ``disturbance_matrix`` that is not finite ``(nx, nd)``, a robust config
+            with conditions that cannot be tightened, or ``mode="sequential"`` with backup conditions.
     """
 
     def __init__(
         self,
-        f: Dynamics,
-        g: Dynamics,
+        f: Dynamics | None,
+        g: Dynamics | None,
         barriers: Sequence[Barrier],
         u_low: Sequence[float] | np.ndarray,
         u_high: Sequence[float] | np.ndarray,
@@ -222,8 +223,14 @@ class SafetyFilter:
         for b in barriers:
             if not isinstance(b, Barrier):
                 raise ValueError(f"barriers must be wrappers.Barrier instances, got {type(b).__name__}")
-        if not callable(f) or not callable(g):
+        if conditions is None and (not callable(f) or not callable(g)):
             raise ValueError("f and g must be callables (..., nx) -> (..., nx) and (..., nx) -> (..., nx, nu)")
+        if has_backup and self.config.mode == "sequential":
+            raise ValueError(
+                "mode='sequential' cannot be used with backup conditions: the backup-set CBF's conditions certify "
+                "one backup trajectory together (and its verification applies the backup), so prioritising them "
+                "one by one has no meaning; use mode='joint'"
+            )
         self.u_low = _as_vector("u_low", u_low, None)
         self.u_high = _as_vector("u_high", u_high, self.u_low.shape[0])
         if np.any(self.u_low > self.u_high):
@@ -282,6 +289,7 @@ class SafetyFilter:
             raise ValueError(f"state_dim must be >= 1, got {nx}")
         self.nx = nx
         self.disturbance = self._make_disturbance(nx)
+        assert self.f is not None and self.g is not None  # checked in __init__ when no conditions are given
         self._conditions = BarrierConditions(
             self.barriers,
             self.f,

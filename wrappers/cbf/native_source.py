@@ -1,16 +1,32 @@
 """The C source of the compiled backup rollout (:mod:`wrappers.cbf.native` fills it in and compiles it).
 
 A ``str.format`` template: ``{nx}``, ``{nu}``, ``{nc}``, ``{nt}`` and the bodies of the per-step maps
-(``{step}``, ``{safety}``, ...) that :func:`wrappers.cbf.native.build_kernel` prints from SymPy; literal
-braces are doubled. The nominal entries (``conditions``, ``gradients``, ``lowest``, ``euler``,
-``verify``, ``backup``) and the disturbed ones (``robust_conditions``, ``robust_lowest``,
-``robust_verify``: :mod:`wrappers.cbf.backup_drift`) share the per-step maps but not their loops, so
-the nominal filter runs exactly the code it ran before the robust entries existed.
+that :func:`wrappers.cbf.native.build_kernel` prints from SymPy: the closed-loop backup step
+``F_b(x) = F(x, pi_b(x))`` with its Jacobian (``{step}``) and without (``{step_value}``), the model's
+step under a given input (``{plant}``) and with its input Jacobian (``{plant_input}``), the
+constraints, the backup set, ``f`` and ``g`` and the backup controller; literal braces are doubled.
+
+One core, :c:func:`rows_one`, rolls the backup out from a state and returns the sampled rows'
+values, their directional sensitivities along given columns (``V_{k+1} = DF(x_k) V_k``) and,
+when asked, their drift under a disturbance (:mod:`wrappers.cbf.backup_drift`). Every condition
+entry is that core with other start columns: the continuous conditions ``[f g]`` (``[f g D]``
+robust), the discrete ones ``dF/du`` at the state the reference input leads to, the gradients
+the identity.
 """
 
 from __future__ import annotations
 
-__all__ = ["C_TEMPLATE"]
+__all__ = ["C_TEMPLATE", "EULER_PLANT"]
+
+#: The ``{plant}`` body of an explicit Euler model of ``f, g``: ``y = x + dt (f(x) + g(x) u)``.
+EULER_PLANT = r"""    double f[NX], g[NX * NU];
+    int i, q;
+    drift_input(x, f, g);
+    for (i = 0; i < NX; i++) {
+        double s = f[i];
+        for (q = 0; q < NU; q++) s += g[i * NU + q] * u[q];
+        y[i] = x[i] + dt * s;
+    }"""
 
 C_TEMPLATE = r"""
 #include <math.h>
@@ -20,6 +36,7 @@ C_TEMPLATE = r"""
 #define NC {nc}
 #define NT {nt}
 
+/* The closed-loop backup step y = F(x, pi_b(x)) and its Jacobian D (NX, NX). */
 static void step_map(const double* x, double* y, double* D) {{
 {step}
 }}
@@ -39,168 +56,21 @@ static void safety_value(const double* x, double* l) {{
 static void terminal_value(const double* x, double* t) {{
 {terminal_value}
 }}
+/* The continuous-time f (NX) and g (NX, NU) of the model (zeros for a model given only as a step). */
 static void drift_input(const double* x, double* f, double* g) {{
 {fg}
+}}
+/* The model's step under an input: y = F(x, u). */
+static void plant_step(const double* x, const double* u, double dt, double* y) {{
+{plant}
+}}
+/* The model's step and its input Jacobian Bu (NX, NU) = dF/du (x, u). */
+static void plant_input(const double* x, const double* u, double* y, double* Bu) {{
+{plant_input}
 }}
 static void controller(const double* x, double* u) {{
 {controller}
 }}
-
-/* Barriers h (m,) and gradients dh (m, NX) of one state; m = (steps / every) * NC + NT. */
-static void barriers(const double* x0, int steps, int every, double margin, double* h, double* dh) {{
-    double x[NX], y[NX], D[NX * NX], S[NX * NX], T[NX * NX], l[NC], dl[NC * NX], t[NT], dtm[NT * NX];
-    int i, j, r, c, k, row = 0;
-    for (i = 0; i < NX; i++) {{ x[i] = x0[i]; for (j = 0; j < NX; j++) S[i * NX + j] = (i == j); }}
-    for (k = 1; k <= steps; k++) {{
-        step_map(x, y, D);
-        for (i = 0; i < NX; i++) for (j = 0; j < NX; j++) {{
-            double s = 0.0;
-            for (r = 0; r < NX; r++) s += D[i * NX + r] * S[r * NX + j];
-            T[i * NX + j] = s;
-        }}
-        for (i = 0; i < NX * NX; i++) S[i] = T[i];
-        for (i = 0; i < NX; i++) x[i] = y[i];
-        if (k % every == 0) {{
-            safety(x, l, dl);
-            for (c = 0; c < NC; c++, row++) {{
-                h[row] = l[c] - margin;
-                for (j = 0; j < NX; j++) {{
-                    double s = 0.0;
-                    for (r = 0; r < NX; r++) s += dl[c * NX + r] * S[r * NX + j];
-                    dh[row * NX + j] = s;
-                }}
-            }}
-        }}
-    }}
-    terminal(x, t, dtm);
-    for (c = 0; c < NT; c++, row++) {{
-        h[row] = t[c] - margin;
-        for (j = 0; j < NX; j++) {{
-            double s = 0.0;
-            for (r = 0; r < NX; r++) s += dtm[c * NX + r] * S[r * NX + j];
-            dh[row * NX + j] = s;
-        }}
-    }}
-}}
-
-/* The conditions a + b u >= 0 of one state, h (m,), a (m,), b (m, NU), by forward directional
-   sensitivities: only V_k = (d x_k / d x_0) [f(x_0) g(x_0)] (NX x (1 + NU)) is propagated, not the
-   whole NX x NX sensitivity, since a = dh . f(x_0) + alpha h and b = dh . g(x_0). */
-#define ND (1 + NU)
-/* Row c of the gradient rows G (., NX) applied to the directions V (NX, ND): out (ND,). */
-static void apply_row(const double* G, int c, const double* V, double* out) {{
-    int j, r;
-    for (j = 0; j < ND; j++) {{
-        out[j] = 0.0;
-        for (r = 0; r < NX; r++) out[j] += G[c * NX + r] * V[r * ND + j];
-    }}
-}}
-static void conditions_one(const double* x0, int steps, int every, double margin, double alpha,
-                           double* h, double* a, double* b) {{
-    double x[NX], y[NX], D[NX * NX], V[NX * ND], W[NX * ND], l[NC], dl[NC * NX], t[NT], dtm[NT * NX];
-    double f[NX], g[NX * NU], s[ND];
-    int i, j, r, c, k, q, row = 0;
-    drift_input(x0, f, g);
-    for (i = 0; i < NX; i++) {{
-        x[i] = x0[i];
-        V[i * ND] = f[i];
-        for (q = 0; q < NU; q++) V[i * ND + 1 + q] = g[i * NU + q];
-    }}
-    for (k = 1; k <= steps; k++) {{
-        step_map(x, y, D);
-        for (i = 0; i < NX; i++) for (j = 0; j < ND; j++) {{
-            double acc = 0.0;
-            for (r = 0; r < NX; r++) acc += D[i * NX + r] * V[r * ND + j];
-            W[i * ND + j] = acc;
-        }}
-        for (i = 0; i < NX * ND; i++) V[i] = W[i];
-        for (i = 0; i < NX; i++) x[i] = y[i];
-        if (k % every == 0) {{
-            safety(x, l, dl);
-            for (c = 0; c < NC; c++, row++) {{
-                apply_row(dl, c, V, s);
-                h[row] = l[c] - margin;
-                a[row] = s[0] + alpha * h[row];
-                for (q = 0; q < NU; q++) b[row * NU + q] = s[1 + q];
-            }}
-        }}
-    }}
-    terminal(x, t, dtm);
-    for (c = 0; c < NT; c++, row++) {{
-        apply_row(dtm, c, V, s);
-        h[row] = t[c] - margin;
-        a[row] = s[0] + alpha * h[row];
-        for (q = 0; q < NU; q++) b[row * NU + q] = s[1 + q];
-    }}
-}}
-
-/* The conditions a + b u >= 0 of B states: h (B, m), a (B, m), b (B, m, NU); dh: unused (kept for the ABI). */
-void conditions(int B, const double* X, int steps, int every, double margin, double alpha, int m,
-                double* H, double* A, double* Bm, double* dh) {{
-    int n;
-    (void)dh;
-    for (n = 0; n < B; n++)
-        conditions_one(X + n * NX, steps, every, margin, alpha, H + n * m, A + n * m, Bm + n * m * NU);
-}}
-
-/* Barrier values and gradients of B states (for inspection and tests): H (B, m), DH (B, m, NX). */
-void gradients(int B, const double* X, int steps, int every, double margin, int m, double* H, double* DH) {{
-    int n;
-    for (n = 0; n < B; n++) barriers(X + n * NX, steps, every, margin, H + n * m, DH + n * m * NX);
-}}
-
-/* Lowest of every l(x_k) - margin, k = 0..steps, and of h_S(x_steps) - margin, on the rollout from x0. */
-static double lowest_one(const double* x0, int steps, double margin) {{
-    double x[NX], y[NX], l[NC], t[NT];
-    double low = INFINITY;
-    int i, k;
-    for (i = 0; i < NX; i++) x[i] = x0[i];
-    for (k = 0; k <= steps; k++) {{
-        if (k > 0) {{ step_value(x, y); for (i = 0; i < NX; i++) x[i] = y[i]; }}
-        safety_value(x, l);
-        for (i = 0; i < NC; i++) low = (l[i] - margin < low || isnan(l[i])) ? l[i] - margin : low;
-    }}
-    terminal_value(x, t);
-    for (i = 0; i < NT; i++) low = (t[i] - margin < low || isnan(t[i])) ? t[i] - margin : low;
-    return low;
-}}
-
-/* One Euler step y = x + dt (f(x) + g(x) u). */
-static void euler_one(const double* x, const double* u, double dt, double* y) {{
-    double f[NX], g[NX * NU];
-    int i, q;
-    drift_input(x, f, g);
-    for (i = 0; i < NX; i++) {{
-        double s = f[i];
-        for (q = 0; q < NU; q++) s += g[i * NU + q] * u[q];
-        y[i] = x[i] + dt * s;
-    }}
-}}
-
-/* lowest_one of B states: out (B,). */
-void lowest(int B, const double* X, int steps, double margin, double* out) {{
-    int n;
-    for (n = 0; n < B; n++) out[n] = lowest_one(X + n * NX, steps, margin);
-}}
-
-/* One Euler step of B states under inputs U (B, NU): Y (B, NX). */
-void euler(int B, const double* X, const double* U, double dt, double* Y) {{
-    int n;
-    for (n = 0; n < B; n++) euler_one(X + n * NX, U + n * NU, dt, Y + n * NX);
-}}
-
-/* The verification of B inputs: lowest_one of the state each input U (B, NU) leads to, out (B,). */
-void verify(int B, const double* X, const double* U, double dt, int steps, double margin, double* out) {{
-    double y[NX];
-    int n;
-    for (n = 0; n < B; n++) {{
-        euler_one(X + n * NX, U + n * NU, dt, y);
-        out[n] = lowest_one(y, steps, margin);
-    }}
-}}
-
-/* --- The disturbed rollout (wrappers.cbf.backup, robust): called only with a disturbance, so the nominal
-   entries above stay as they are. D (NX, nd) row-major is a run-time argument. --------------------------------- */
 
 /* First-order worst-case drift of G . x_k per unit of d: dt * sum_i ||G Phi(k, i) D||_2, Phi(k, i) = DF(x_(k-1))
    ... DF(x_i) (Phi(k, k) = I). The disturbance of rollout step i-1 -> i enters x_i (i = 1..k); with init, one
@@ -231,29 +101,29 @@ static double drift(const double* G, int k, const double* DFs, const double* Dm,
     return dt * s;
 }}
 
-/* conditions_one plus, per row, the projections P (m, nd) of dh/dx_0 on D (forward directions: V_0 = [f g D])
-   and the drift W (m,) of the row's value per unit d (drift(), init = 0). h, a and b are the nominal ones. */
-static void robust_conditions_one(const double* x0, int steps, int every, double margin, double alpha, int nd,
-                                  const double* Dm, double dt, double* DFs, double* V, double* Wk,
-                                  double* h, double* a, double* b, double* P, double* W) {{
-    double x[NX], y[NX], l[NC], dl[NC * NX], t[NT], dtm[NT * NX], f[NX], g[NX * NU];
-    int i, j, r, c, k, q, row = 0, nv = 1 + NU + nd;
-    drift_input(x0, f, g);
+/* The core: the sampled rows of the backup rollout from x0 (k = every, 2 every, ... <= steps: every constraint;
+   then the backup set at k = steps), m of them. h (m): the values less margin; S (m, nv): dh/dx0 V0, the rows'
+   sensitivities along the nv columns of V0 (NX, nv), by forward propagation V_(k+1) = DF(x_k) V_k; W (m), when
+   not NULL: each row's drift per unit d (drift(), init as there), which keeps every DF in DFs (steps NX NX).
+   V, Vn: NX nv scratch each. */
+static void rows_one(const double* x0, const double* V0, int nv, int steps, int every, double margin,
+                     double* DFs, int nd, const double* Dm, double dt, int init,
+                     double* V, double* Vn, double* h, double* S, double* W) {{
+    double x[NX], y[NX], Dk[NX * NX], l[NC], dl[NC * NX], t[NT], dtm[NT * NX];
+    int i, j, r, c, k, row = 0;
     for (i = 0; i < NX; i++) {{
         x[i] = x0[i];
-        V[i * nv] = f[i];
-        for (q = 0; q < NU; q++) V[i * nv + 1 + q] = g[i * NU + q];
-        for (q = 0; q < nd; q++) V[i * nv + 1 + NU + q] = Dm[i * nd + q];
+        for (j = 0; j < nv; j++) V[i * nv + j] = V0[i * nv + j];
     }}
     for (k = 1; k <= steps; k++) {{
-        double* D = DFs + (k - 1) * NX * NX;
+        double* D = DFs ? DFs + (k - 1) * NX * NX : Dk;
         step_map(x, y, D);
         for (i = 0; i < NX; i++) for (j = 0; j < nv; j++) {{
             double acc = 0.0;
             for (r = 0; r < NX; r++) acc += D[i * NX + r] * V[r * nv + j];
-            Wk[i * nv + j] = acc;
+            Vn[i * nv + j] = acc;
         }}
-        for (i = 0; i < NX * nv; i++) V[i] = Wk[i];
+        for (i = 0; i < NX * nv; i++) V[i] = Vn[i];
         for (i = 0; i < NX; i++) x[i] = y[i];
         if (k % every == 0) {{
             safety(x, l, dl);
@@ -262,11 +132,9 @@ static void robust_conditions_one(const double* x0, int steps, int every, double
                 for (j = 0; j < nv; j++) {{
                     double acc = 0.0;
                     for (r = 0; r < NX; r++) acc += dl[c * NX + r] * V[r * nv + j];
-                    if (j == 0) a[row] = acc + alpha * h[row];
-                    else if (j <= NU) b[row * NU + j - 1] = acc;
-                    else P[row * nd + j - 1 - NU] = acc;
+                    S[row * nv + j] = acc;
                 }}
-                W[row] = drift(dl + c * NX, k, DFs, Dm, nd, dt, 0);
+                if (W) W[row] = drift(dl + c * NX, k, DFs, Dm, nd, dt, init);
             }}
         }}
     }}
@@ -276,26 +144,166 @@ static void robust_conditions_one(const double* x0, int steps, int every, double
         for (j = 0; j < nv; j++) {{
             double acc = 0.0;
             for (r = 0; r < NX; r++) acc += dtm[c * NX + r] * V[r * nv + j];
-            if (j == 0) a[row] = acc + alpha * h[row];
-            else if (j <= NU) b[row * NU + j - 1] = acc;
-            else P[row * nd + j - 1 - NU] = acc;
+            S[row * nv + j] = acc;
         }}
-        W[row] = drift(dtm + c * NX, steps, DFs, Dm, nd, dt, 0);
+        if (W) W[row] = drift(dtm + c * NX, steps, DFs, Dm, nd, dt, init);
     }}
 }}
 
-/* robust_conditions_one of B states: H, A (B, m), Bm (B, m, NU), P (B, m, nd), W (B, m). */
+/* Scratch of rows_one for nv columns and m rows: V, Vn (NX nv each), S (m nv), V0 (NX nv), DFs (steps NX NX). */
+typedef struct {{ double *V, *Vn, *S, *V0, *DFs; }} Scratch;
+static int scratch_new(Scratch* s, int nv, int m, int steps, int keep) {{
+    size_t n = (size_t)(nv > 0 ? nv : 1);
+    s->V = (double*)malloc(sizeof(double) * (3 * NX * n + (size_t)(m > 0 ? m : 1) * n));
+    s->DFs = keep ? (double*)malloc(sizeof(double) * (size_t)(steps > 0 ? steps : 1) * NX * NX) : NULL;
+    if (!s->V || (keep && !s->DFs)) {{ free(s->V); free(s->DFs); return 0; }}
+    s->Vn = s->V + NX * n;
+    s->V0 = s->Vn + NX * n;
+    s->S = s->V0 + NX * n;
+    return 1;
+}}
+static void scratch_free(Scratch* s) {{ free(s->V); free(s->DFs); }}
+
+#define ND (1 + NU)
+/* The continuous conditions a + b u >= 0 of B states (h_dot >= -alpha h along f + g u): h (B, m), a (B, m),
+   b (B, m, NU); a = dh/dx0 . f(x0) + alpha h, b = dh/dx0 . g(x0). work: unused (kept for the ABI). */
+void conditions(int B, const double* X, int steps, int every, double margin, double alpha, int m,
+                double* H, double* A, double* Bm, double* work) {{
+    double f[NX], g[NX * NU];
+    Scratch s;
+    int n, i, q, row;
+    (void)work;
+    if (!scratch_new(&s, ND, m, steps, 0)) {{ for (n = 0; n < B * m; n++) H[n] = A[n] = NAN; return; }}
+    for (n = 0; n < B; n++) {{
+        const double* x0 = X + n * NX;
+        double *h = H + n * m, *a = A + n * m, *b = Bm + n * m * NU;
+        drift_input(x0, f, g);
+        for (i = 0; i < NX; i++) {{
+            s.V0[i * ND] = f[i];
+            for (q = 0; q < NU; q++) s.V0[i * ND + 1 + q] = g[i * NU + q];
+        }}
+        rows_one(x0, s.V0, ND, steps, every, margin, NULL, 0, NULL, 0.0, 0, s.V, s.Vn, h, s.S, NULL);
+        for (row = 0; row < m; row++) {{
+            a[row] = s.S[row * ND] + alpha * h[row];
+            for (q = 0; q < NU; q++) b[row * NU + q] = s.S[row * ND + 1 + q];
+        }}
+    }}
+    scratch_free(&s);
+}}
+
+/* The continuous conditions' nominal h, a, b of B states plus, per row, the projections P (m, nd) of dh/dx0 on
+   D (extra start columns: V0 = [f g D]) and the drift W (m) of the row's value per unit d (init = 0). */
 void robust_conditions(int B, const double* X, int steps, int every, double margin, double alpha, int m, int nd,
                        const double* Dm, double dt, double* H, double* A, double* Bm, double* P, double* W) {{
-    int n, nv = 1 + NU + nd;
-    double* DFs = (double*)malloc(sizeof(double) * (size_t)(steps > 0 ? steps : 1) * NX * NX);
-    double* V = (double*)malloc(sizeof(double) * NX * nv * 2);
-    if (!DFs || !V) {{ free(DFs); free(V); for (n = 0; n < B * m; n++) H[n] = A[n] = NAN; return; }}
+    double f[NX], g[NX * NU];
+    Scratch s;
+    int n, i, q, row, nv = 1 + NU + nd;
+    if (!scratch_new(&s, nv, m, steps, 1)) {{ for (n = 0; n < B * m; n++) H[n] = A[n] = NAN; return; }}
+    for (n = 0; n < B; n++) {{
+        const double* x0 = X + n * NX;
+        double *h = H + n * m, *a = A + n * m, *b = Bm + n * m * NU, *p = P + n * m * nd;
+        drift_input(x0, f, g);
+        for (i = 0; i < NX; i++) {{
+            s.V0[i * nv] = f[i];
+            for (q = 0; q < NU; q++) s.V0[i * nv + 1 + q] = g[i * NU + q];
+            for (q = 0; q < nd; q++) s.V0[i * nv + 1 + NU + q] = Dm[i * nd + q];
+        }}
+        rows_one(x0, s.V0, nv, steps, every, margin, s.DFs, nd, Dm, dt, 0, s.V, s.Vn, h, s.S, W + n * m);
+        for (row = 0; row < m; row++) {{
+            a[row] = s.S[row * nv] + alpha * h[row];
+            for (q = 0; q < NU; q++) b[row * NU + q] = s.S[row * nv + 1 + q];
+            for (q = 0; q < nd; q++) p[row * nd + q] = s.S[row * nv + 1 + NU + q];
+        }}
+    }}
+    scratch_free(&s);
+}}
+
+/* The discrete conditions h(F(x0, u)) >= (1 - gamma) h(x0) of B states, linearised in u at the reference U (B, NU):
+   with x1 = F(x0, u_ref) and Bu = dF/du there, a = h(x1) - dh/dx1 Bu u_ref - (1 - gamma) h(x0), b = dh/dx1 Bu.
+   With dmax > 0 every value is lowered by dmax times its drift along D (Dm (NX, nd)): h(x0)'s from its own
+   rollout, h(x1)'s from the plant step x0 -> x1 on (init). H (B, m): h(x0) (lowered), A (B, m), Bm (B, m, NU). */
+void discrete_conditions(int B, const double* X, const double* U, int steps, int every, double margin,
+                         double gamma, int m, int nd, const double* Dm, double dt, double dmax,
+                         double* H, double* A, double* Bm) {{
+    double x1[NX], Bu[NX * NU];
+    Scratch s;
+    double* w0 = NULL;
+    int n, q, row, robust = dmax > 0.0 && nd > 0;
+    if (!scratch_new(&s, NU, 2 * m, steps, robust)) {{ for (n = 0; n < B * m; n++) H[n] = A[n] = NAN; return; }}
+    if (robust && !(w0 = (double*)malloc(sizeof(double) * 2 * (size_t)(m > 0 ? m : 1)))) {{
+        scratch_free(&s);
+        for (n = 0; n < B * m; n++) H[n] = A[n] = NAN;
+        return;
+    }}
+    for (n = 0; n < B; n++) {{
+        const double *x0 = X + n * NX, *u = U + n * NU;
+        double *h0 = H + n * m, *a = A + n * m, *b = Bm + n * m * NU, *h1 = s.S + m * NU;
+        double *W = robust ? w0 : NULL, *W1 = robust ? w0 + m : NULL;
+        rows_one(x0, s.V0, 0, steps, every, margin, s.DFs, nd, Dm, dt, 0, s.V, s.Vn, h0, s.S, W);
+        plant_input(x0, u, x1, Bu);
+        rows_one(x1, Bu, NU, steps, every, margin, s.DFs, nd, Dm, dt, 1, s.V, s.Vn, h1, s.S, W1);
+        for (row = 0; row < m; row++) {{
+            double lin = 0.0;
+            if (robust) {{ h0[row] -= dmax * W[row]; h1[row] -= dmax * W1[row]; }}
+            for (q = 0; q < NU; q++) {{
+                b[row * NU + q] = s.S[row * NU + q];
+                lin += s.S[row * NU + q] * u[q];
+            }}
+            a[row] = h1[row] - lin - (1.0 - gamma) * h0[row];
+        }}
+    }}
+    free(w0);
+    scratch_free(&s);
+}}
+
+/* Barrier values and gradients of B states (for inspection and tests): H (B, m), DH (B, m, NX). */
+void gradients(int B, const double* X, int steps, int every, double margin, int m, double* H, double* DH) {{
+    Scratch s;
+    int n, i, j;
+    if (!scratch_new(&s, NX, m, steps, 0)) {{ for (n = 0; n < B * m; n++) H[n] = NAN; return; }}
+    for (i = 0; i < NX; i++) for (j = 0; j < NX; j++) s.V0[i * NX + j] = (i == j);
     for (n = 0; n < B; n++)
-        robust_conditions_one(X + n * NX, steps, every, margin, alpha, nd, Dm, dt, DFs, V, V + NX * nv,
-                              H + n * m, A + n * m, Bm + n * m * NU, P + n * m * nd, W + n * m);
-    free(DFs);
-    free(V);
+        rows_one(X + n * NX, s.V0, NX, steps, every, margin, NULL, 0, NULL, 0.0, 0, s.V, s.Vn, H + n * m,
+                 DH + n * m * NX, NULL);
+    scratch_free(&s);
+}}
+
+/* Lowest of every l(x_k) - margin, k = 0..steps, and of h_S(x_steps) - margin, on the rollout from x0. */
+static double lowest_one(const double* x0, int steps, double margin) {{
+    double x[NX], y[NX], l[NC], t[NT];
+    double low = INFINITY;
+    int i, k;
+    for (i = 0; i < NX; i++) x[i] = x0[i];
+    for (k = 0; k <= steps; k++) {{
+        if (k > 0) {{ step_value(x, y); for (i = 0; i < NX; i++) x[i] = y[i]; }}
+        safety_value(x, l);
+        for (i = 0; i < NC; i++) low = (l[i] - margin < low || isnan(l[i])) ? l[i] - margin : low;
+    }}
+    terminal_value(x, t);
+    for (i = 0; i < NT; i++) low = (t[i] - margin < low || isnan(t[i])) ? t[i] - margin : low;
+    return low;
+}}
+
+/* lowest_one of B states: out (B,). */
+void lowest(int B, const double* X, int steps, double margin, double* out) {{
+    int n;
+    for (n = 0; n < B; n++) out[n] = lowest_one(X + n * NX, steps, margin);
+}}
+
+/* The model's step of B states under inputs U (B, NU): Y (B, NX). */
+void plant(int B, const double* X, const double* U, double dt, double* Y) {{
+    int n;
+    for (n = 0; n < B; n++) plant_step(X + n * NX, U + n * NU, dt, Y + n * NX);
+}}
+
+/* The verification of B inputs: lowest_one of the state each input U (B, NU) leads to, out (B,). */
+void verify(int B, const double* X, const double* U, double dt, int steps, double margin, double* out) {{
+    double y[NX];
+    int n;
+    for (n = 0; n < B; n++) {{
+        plant_step(X + n * NX, U + n * NU, dt, y);
+        out[n] = lowest_one(y, steps, margin);
+    }}
 }}
 
 /* lowest_one with every value lowered by dmax times its drift (init: the start itself is off, see drift()). */
@@ -331,7 +339,7 @@ void robust_lowest(int B, const double* X, int steps, double margin, int nd, con
     free(DFs);
 }}
 
-/* The robust verification: robust_lowest_one (init = 1) of the nominal next state of each input: out (B,). */
+/* The robust verification: robust_lowest_one (init = 1) of the model's next state under each input: out (B,). */
 void robust_verify(int B, const double* X, const double* U, double dt, int steps, double margin, int nd,
                    const double* Dm, double dmax, double* out) {{
     double y[NX];
@@ -339,7 +347,7 @@ void robust_verify(int B, const double* X, const double* U, double dt, int steps
     double* DFs = (double*)malloc(sizeof(double) * (size_t)(steps > 0 ? steps : 1) * NX * NX);
     if (!DFs) {{ for (n = 0; n < B; n++) out[n] = NAN; return; }}
     for (n = 0; n < B; n++) {{
-        euler_one(X + n * NX, U + n * NU, dt, y);
+        plant_step(X + n * NX, U + n * NU, dt, y);
         out[n] = robust_lowest_one(y, steps, margin, nd, Dm, dt, dmax, 1, DFs);
     }}
     free(DFs);

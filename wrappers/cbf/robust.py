@@ -37,11 +37,12 @@ nominal one) lives in :mod:`wrappers.cbf.backup`, on top of this.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Disturbance", "disturbance_matrix", "make_disturbance"]
+__all__ = ["Disturbance", "combine_disturbances", "disturbance_matrix", "make_disturbance", "step_error_disturbance"]
 
 
 def disturbance_matrix(value: object, nx: int | None) -> np.ndarray | None:
@@ -164,6 +165,47 @@ def make_disturbance(bound: float, iss_epsilon: float | None, matrix: object, nx
             raise ValueError("the identity disturbance matrix needs the state dimension (state_dim)")
         mat = np.eye(nx)
     return Disturbance(bound, mat, iss_epsilon)
+
+
+def step_error_disturbance(step_error: Sequence[float], dt: float) -> Disturbance | None:
+    """The disturbance of every step that a per-coordinate one-step error bound ``e (nx,)`` is (``None`` if all 0).
+
+    A plant whose step differs from the model's by ``|e_k| <= e`` per coordinate is the model with
+    the additive disturbance ``dt D d``, ``D = diag(e) / dt`` (the columns of ``e > 0``) and
+    ``||d||_2 <= sqrt(n)`` for ``n`` such columns: the ball covers the box ``|d_i| <= 1``.
+    """
+    err = np.asarray(step_error, dtype=np.float64).reshape(-1)
+    cols = np.flatnonzero(err > 0)
+    if cols.size == 0:
+        return None
+    matrix = np.zeros((err.size, cols.size))
+    matrix[cols, np.arange(cols.size)] = err[cols] / dt
+    return Disturbance(math.sqrt(cols.size), matrix)
+
+
+def combine_disturbances(*parts: Disturbance | None) -> Disturbance | None:
+    """One disturbance model covering independent parts ``D_i d_i``, ``||d_i|| <= b_i`` (``None`` entries skipped).
+
+    One part is returned as it is. Several: ``D = [b_1 D_1, ..., b_n D_n]`` with bound ``sqrt(n)``; the
+    worst case of ``p . sum_i D_i d_i`` is ``sum_i b_i ||p^T D_i|| <= sqrt(n) ||p^T D||`` (Cauchy-Schwarz),
+    so the tightening is sound and at most ``sqrt(n)`` times too large. The input-to-state-safe
+    term, at most one part's ``iss_epsilon``, then acts on the stacked channel.
+
+    Raises:
+        ValueError: parts of different state dimensions, or more than one with an ``iss_epsilon``.
+    """
+    given = [p for p in parts if p is not None]
+    if len(given) <= 1:
+        return given[0] if given else None
+    if len({p.nx for p in given}) != 1:
+        raise ValueError(f"disturbances of different state dimensions: {[p.nx for p in given]}")
+    eps = [p.iss_epsilon for p in given if p.iss_epsilon is not None]
+    if len(eps) > 1:
+        raise ValueError("at most one combined disturbance may carry an iss_epsilon")
+    scaled = [p.matrix * p.bound for p in given if p.bound > 0]
+    if not scaled:
+        return given[0]
+    return Disturbance(math.sqrt(len(scaled)), np.hstack(scaled), eps[0] if eps else None)
 
 
 def _number(name: str, value: object) -> float:

@@ -66,7 +66,7 @@ def test_default_filter_keeps_every_nominal_safe_from_every_start_set(case: Stre
     summary, records = run_case(case)
     assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
     # Every visited state lies on a verified backup trajectory, so it keeps the backup's tightening.
-    margin = gym.make(safe_nav_envs.get_profile(case.task).id).unwrapped.task.make_backup_set().margin
+    margin = gym.make(safe_nav_envs.get_profile(case.task).id).unwrapped.task.make_backup_spec().margin
     assert summary.min_safety_margin >= margin - 1e-9
     assert summary.episodes == case.episodes and summary.barrier_form == "backup"
     assert summary.filtered_steps == summary.steps == sum(r.length for r in records)

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from safe_nav_envs.tasks import UnicycleTask
-from wrappers import BackupConditions, BackupSet, SafetyFilter, SafetyFilterConfig
+from wrappers import BackupConditions, BackupSpec, SafetyFilter, SafetyFilterConfig
 
 torch.set_num_threads(1)
 
@@ -50,7 +50,7 @@ def _di_conditions(
     eps: float = DT, steps: int = 30, every: int = 1, alpha: float = 5.0, controller: Callable | None = None
 ) -> BackupConditions:
     pi_b = _brake(eps) if controller is None else controller
-    bs = BackupSet(pi_b, _wall, _at_rest, dt=DT, steps=steps, sample_every=every, alpha=alpha)
+    bs = BackupSpec(pi_b, _wall, _at_rest, dt=DT, steps=steps, sample_every=every, alpha=alpha)
     return BackupConditions(_di_f, _di_g, bs, 2, 1, [-1.0], [1.0])
 
 
@@ -138,7 +138,7 @@ def _smooth_turn(x: torch.Tensor) -> torch.Tensor:
 
 
 def _unicycle_conditions(controller: Callable[[torch.Tensor], torch.Tensor] = _turn, **kw: object) -> BackupConditions:
-    bs = BackupSet(controller, TASK.constraints, _circle, dt=DT, steps=16, sample_every=4, alpha=5.0)
+    bs = BackupSpec(controller, TASK.constraints, _circle, dt=DT, steps=16, sample_every=4, alpha=5.0)
     return BackupConditions(TASK.f, TASK.g, bs, 3, 1, [-U_MAX], [U_MAX], **kw)  # type: ignore[arg-type]
 
 
@@ -256,7 +256,7 @@ def test_multiple_constraints_give_one_barrier_each() -> None:
     def two(x: torch.Tensor) -> torch.Tensor:
         return torch.stack((1.0 - x[..., 0], 5.0 + x[..., 0]), dim=-1)
 
-    bs = BackupSet(_brake(0.2), two, _at_rest, dt=DT, steps=6, sample_every=3)
+    bs = BackupSpec(_brake(0.2), two, _at_rest, dt=DT, steps=6, sample_every=3)
     cond = BackupConditions(_di_f, _di_g, bs, 2, 1)
     assert cond.m == 2 * 2 + 1 and cond.names == ("l0@k3", "l1@k3", "l0@k6", "l1@k6", "terminal@k6")
     h, _, _ = cond(np.array([0.0, 0.5]), np.zeros(1))
@@ -269,7 +269,7 @@ def test_non_finite_state_or_rollout_is_marked_infeasible_never_nan() -> None:
     assert not np.isnan(h).any() and not np.isnan(a).any() and not np.isnan(b).any()
     assert np.all(a == -np.inf) and np.all(b == 0) and cond.fallback_reason == "non-finite state"
     # A backup that blows up (log of a negative number) somewhere along the rollout.
-    bs = BackupSet(lambda x: torch.log(x[..., 1:2]), _wall, _at_rest, dt=DT, steps=5)
+    bs = BackupSpec(lambda x: torch.log(x[..., 1:2]), _wall, _at_rest, dt=DT, steps=5)
     bad = BackupConditions(_di_f, _di_g, bs, 2, 1, [-1.0], [1.0])
     h, a, b = bad.batch(np.array([[0.0, -1.0], [0.0, 0.5]]), np.zeros((2, 1)))
     assert not np.isnan(np.r_[h.ravel(), a.ravel(), b.ravel()]).any()
@@ -311,11 +311,11 @@ def test_bad_backup_set_fields_raise_naming_the_field(field: str, value: object)
     }
     kw[field] = value
     with pytest.raises(ValueError, match=field):
-        BackupSet(**kw)  # type: ignore[arg-type]
+        BackupSpec(**kw)  # type: ignore[arg-type]
 
 
 def test_bad_conditions_arguments_raise() -> None:
-    bs = BackupSet(_brake(0.1), _wall, _at_rest, dt=DT, steps=5)
+    bs = BackupSpec(_brake(0.1), _wall, _at_rest, dt=DT, steps=5)
     with pytest.raises(ValueError, match="backup_set"):
         BackupConditions(_di_f, _di_g, "bs", 2, 1)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="nx"):
@@ -327,9 +327,9 @@ def test_bad_conditions_arguments_raise() -> None:
     with pytest.raises(ValueError, match="f must map"):
         BackupConditions(lambda x: x[..., :1], _di_g, bs, 2, 1)
     with pytest.raises(ValueError, match="controller must map"):
-        BackupConditions(_di_f, _di_g, BackupSet(lambda x: x, _wall, _at_rest, dt=DT, steps=5), 2, 1)
+        BackupConditions(_di_f, _di_g, BackupSpec(lambda x: x, _wall, _at_rest, dt=DT, steps=5), 2, 1)
     with pytest.raises(ValueError, match="safety must map"):
-        BackupConditions(_di_f, _di_g, BackupSet(_brake(0.1), lambda x: x[None], _at_rest, dt=DT, steps=5), 2, 1)
+        BackupConditions(_di_f, _di_g, BackupSpec(_brake(0.1), lambda x: x[None], _at_rest, dt=DT, steps=5), 2, 1)
     cond = BackupConditions(_di_f, _di_g, bs, 2, 1)
     with pytest.raises(ValueError, match="x must have shape"):
         cond(np.zeros(3), np.zeros(1))

@@ -19,7 +19,7 @@ def _filter(task: UnicycleTask | QuadrotorRoomTask, **cfg: object) -> SafetyFilt
     """The filter the env's wrapper builds for ``task`` (its backup set, else its barriers)."""
     lo, hi = task.u_low.numpy(), task.u_high.numpy()
     config = SafetyFilterConfig(**cfg)  # type: ignore[arg-type]
-    bs = task.backup_set()
+    bs = task.backup_spec()
     if bs is None:
         return SafetyFilter(task.f, task.g, task.barriers(), lo, hi, config, state_dim=task.nx)
     cond = BackupConditions(task.f, task.g, bs, task.nx, task.nu, lo, hi)

@@ -30,7 +30,7 @@ def _states(task: object, n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def _pair(task: UnicycleTask | QuadrotorRoomTask) -> tuple[BackupConditions, BackupConditions]:
-    bs = task.make_backup_set()
+    bs = task.make_backup_spec()
     lo, hi = task.u_low.numpy(), task.u_high.numpy()
     compiled = BackupConditions(task.f, task.g, bs, task.nx, task.nu, lo, hi)
     eager = BackupConditions(task.f, task.g, bs, task.nx, task.nu, lo, hi, backend="torch")
@@ -168,13 +168,13 @@ def test_wrapper_argument_errors() -> None:
     env = gym.make("SafeNav/Unicycle-v0")
     task = env.unwrapped.task  # type: ignore[attr-defined]
     with pytest.raises(ValueError, match="not both"):
-        CBFSafetyFilter(env, f=task.f, g=task.g, barriers=task.barriers(), backup_set=task.make_backup_set())
+        CBFSafetyFilter(env, f=task.f, g=task.g, barriers=task.barriers(), backup_set=task.make_backup_spec())
     with pytest.raises(ValueError, match="state_dim"):
-        CBFSafetyFilter(env, f=task.f, g=task.g, backup_set=task.make_backup_set())
-    flt = CBFSafetyFilter(env, f=task.f, g=task.g, backup_set=task.make_backup_set(), state_dim=3)
+        CBFSafetyFilter(env, f=task.f, g=task.g, backup_set=task.make_backup_spec())
+    flt = CBFSafetyFilter(env, f=task.f, g=task.g, backup_set=task.make_backup_spec(), state_dim=3)
     assert flt.filter.uses_backup
     with pytest.raises(ValueError, match="backend"):
-        BackupConditions(task.f, task.g, task.make_backup_set(), 3, 1, backend="cuda")  # type: ignore[arg-type]
+        BackupConditions(task.f, task.g, task.make_backup_spec(), 3, 1, backend="cuda")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="verify"):
         SafetyFilterConfig(verify=1)  # type: ignore[arg-type]
 

@@ -116,7 +116,7 @@ def test_double_integrator_relative_degree_two_known_answer(backend: str) -> Non
 
 # --- the backup-set CBF ----------------------------------------------------------------------------------------------
 def _conditions(task: UnicycleTask | QuadrotorRoomTask, backend: str = "auto") -> BackupConditions:
-    bs = task.make_backup_set()
+    bs = task.make_backup_spec()
     return BackupConditions(
         task.f, task.g, bs, task.nx, task.nu, task.u_low.numpy(), task.u_high.numpy(), backend=backend
     )  # type: ignore[arg-type]
@@ -137,9 +137,9 @@ def test_backup_tightening_compiled_equals_torch(task: UnicycleTask | QuadrotorR
         np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(comp.lowest(xs), eager.lowest(xs), rtol=1e-9, atol=1e-9)
     us = np.stack([comp.backup_action(x) for x in xs])
-    bs = comp.backup_set
-    low = comp._kernel.robust_verify(xs, us, bs.dt, bs.steps, bs.margin, dist.matrix, dist.bound)  # type: ignore[union-attr]
-    ref = eager._robust_lowest(eager.next_state(xs, us), compiled=False, init=True)
+    assert comp.rollouts[0].kernel is not None and eager.rollouts[0].kernel is None
+    low = comp.rollouts[0].verify(xs, us, dist)
+    ref = eager.rollouts[0].verify(xs, us, dist)
     np.testing.assert_allclose(low, ref, rtol=1e-9, atol=1e-9)
     np.testing.assert_array_equal(comp.batch_accepts(xs, us), eager.batch_accepts(xs, us))
 
@@ -150,13 +150,17 @@ def test_unicycle_backup_tightening_is_the_exact_drift() -> None:
     d_max = 0.1
     nominal = _conditions(task)
     robust = nominal.with_disturbance(Disturbance(d_max, task.disturbance_matrix().numpy()))
-    bs = task.make_backup_set()
+    bs = task.make_backup_spec()
     ks = np.array([*bs.sample_steps, bs.steps], dtype=float)
     for x in _states(task):
         h0, a0, b0 = nominal(x, np.zeros(1))
         h, a, b = robust(x, np.zeros(1))
         np.testing.assert_allclose(h, h0 - d_max * ks * DT, atol=1e-12)
-        proj = robust._robust_raw(x[None], compiled=True)[3][0]
+        kernel = robust.rollouts[0].kernel
+        assert kernel is not None
+        proj = kernel.robust_conditions(
+            x[None], bs.steps, bs.sample_every, bs.margin, bs.alpha, robust.m, robust.disturbance.matrix, bs.dt
+        )[3][0]
         np.testing.assert_allclose(
             a, a0 - bs.alpha * d_max * ks * DT - d_max * np.linalg.norm(proj, axis=1), atol=1e-12
         )
@@ -164,14 +168,14 @@ def test_unicycle_backup_tightening_is_the_exact_drift() -> None:
         # The certificate and the verification: d_max steps dt lower, and one step more for the next state.
         np.testing.assert_allclose(robust.lowest(x[None]), nominal.lowest(x[None]) - d_max * bs.steps * DT, atol=1e-12)
         u = nominal.backup_action(x)[None]
-        v0 = nominal._kernel.verify(x[None], u, bs.dt, bs.steps, bs.margin)  # type: ignore[union-attr]
-        v = robust._kernel.robust_verify(x[None], u, bs.dt, bs.steps, bs.margin, robust.disturbance.matrix, d_max)  # type: ignore[union-attr]
+        v0 = nominal.rollouts[0].verify(x[None], u, None)
+        v = robust.rollouts[0].verify(x[None], u, robust.disturbance)
         np.testing.assert_allclose(v, v0 - d_max * (bs.steps + 1) * DT, atol=1e-12)
 
 
 def _disturbed_rows(task: QuadrotorRoomTask, x: np.ndarray, kick: tuple[int, int] | None, eps: float) -> np.ndarray:
     """The sampled rows' values along the Euler backup rollout with ``eps`` of ``d`` along ``D e_q`` at step ``i``."""
-    bs = task.make_backup_set()
+    bs = task.make_backup_spec()
     matrix = task.disturbance_matrix()
     y = torch.as_tensor(x)
     rows = []
@@ -191,7 +195,11 @@ def test_quadrotor_backup_drift_and_projections_against_finite_differences() -> 
     task = QuadrotorRoomTask()
     robust = _conditions(task).with_disturbance(Disturbance(1.0, task.disturbance_matrix().numpy()))
     x = _states(task, 1)[0]
-    _, _, _, proj, drift = robust._robust_raw(x[None], compiled=True)
+    kernel, bs = robust.rollouts[0].kernel, robust.backup_set
+    assert kernel is not None
+    _, _, _, proj, drift = kernel.robust_conditions(
+        x[None], bs.steps, bs.sample_every, bs.margin, bs.alpha, robust.m, task.disturbance_matrix().numpy(), bs.dt
+    )
     eps, steps, nd = 1e-6, task.BACKUP_STEPS, 2
     terms = np.zeros((robust.m, steps))
     for i in range(1, steps + 1):
@@ -221,8 +229,12 @@ def test_drift_rows_eager_is_the_reference_of_the_kernel() -> None:
     cond = _conditions(task)
     matrix = task.disturbance_matrix()
     xs = _states(task, 3)
-    values, proj, drift = drift_rows(task.f, task.g, cond.backup_set, torch.as_tensor(xs), matrix, False, False)
-    h, _, _, p, w = cond._kernel.robust_conditions(  # type: ignore[union-attr]
+    rollout = cond.rollouts[0]
+    values, proj, drift = drift_rows(
+        rollout.closed_step, cond.backup_set, rollout.terminal, torch.as_tensor(xs), matrix, False, False
+    )
+    assert rollout.kernel is not None
+    h, _, _, p, w = rollout.kernel.robust_conditions(
         xs, task.BACKUP_STEPS, task.BACKUP_SAMPLE_EVERY, 0.0, 1.0, cond.m, matrix.numpy(), task.dt
     )
     np.testing.assert_allclose(values.numpy(), h, atol=1e-10)
