@@ -28,29 +28,18 @@ torch. Nothing here imports Gymnasium, ``safe_nav_envs`` or ``agents``.
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
 from collections.abc import Callable, Sequence
-from pathlib import Path
 
 import numpy as np
 import sympy as sp
 import torch
 from torch import Tensor
 
+from wrappers.cbf.compiler import NativeUnavailableError, compile_source
 from wrappers.cbf.native_source import C_TEMPLATE
 from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
 
 __all__ = ["NativeUnavailableError", "RolloutKernel", "build_kernel", "compile_source"]
-
-
-class NativeUnavailableError(Exception):
-    """The C kernel cannot be built here (no compiler, a function that cannot be traced, a failed compile)."""
-
-
 
 
 def _trace(fn: Callable[[Tensor], Tensor], xs: Sequence[sp.Symbol], size: int) -> list[sp.Expr]:
@@ -78,39 +67,6 @@ def _body(outputs: Sequence[tuple[str, Sequence[sp.Expr]]], xs: Sequence[sp.Symb
 
 def _jacobian(exprs: Sequence[sp.Expr], xs: Sequence[sp.Symbol]) -> list[sp.Expr]:
     return [sp.diff(e, x) for e in exprs for x in xs]
-
-
-def _compiler() -> str:
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if not cc:
-        raise NativeUnavailableError("no C compiler found (set $CC, or install cc/gcc)")
-    return cc
-
-
-def compile_source(source: str, prefix: str = "backup") -> ctypes.CDLL:
-    """Compile C ``source`` into a shared library ``<prefix>_<hash>.so``, cached by its hash; load it.
-
-    The cache is ``$SAFE_NAV_CACHE`` (default ``<tmp>/safe_nav_kernels``).
-
-    Raises:
-        NativeUnavailableError: no compiler, or the compile failed.
-    """
-    digest = hashlib.sha256(source.encode()).hexdigest()[:20]
-    root = Path(os.environ.get("SAFE_NAV_CACHE", Path(tempfile.gettempdir()) / "safe_nav_kernels"))
-    root.mkdir(parents=True, exist_ok=True)
-    lib = root / f"{prefix}_{digest}.so"
-    if not lib.exists():
-        src = root / f"{prefix}_{digest}.c"
-        src.write_text(source)
-        tmp = root / f"{prefix}_{digest}.{os.getpid()}.so"  # compile aside, then rename: safe under parallel builds
-        cmd = [_compiler(), "-O2", "-shared", "-fPIC", "-o", str(tmp), str(src), "-lm"]
-        try:
-            subprocess.run(cmd, check=True, capture_output=True, timeout=120)
-        except (OSError, subprocess.SubprocessError) as exc:
-            detail = getattr(exc, "stderr", b"") or b""
-            raise NativeUnavailableError(f"C compile failed: {exc} {detail.decode(errors='replace')[:500]}") from exc
-        os.replace(tmp, lib)
-    return ctypes.CDLL(str(lib))
 
 
 _I, _D, _P = ctypes.c_int, ctypes.c_double, ctypes.c_void_p

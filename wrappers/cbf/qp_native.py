@@ -25,7 +25,7 @@ import functools
 
 import numpy as np
 
-from wrappers.cbf.native import NativeUnavailableError, compile_source
+from wrappers.cbf.compiler import NativeUnavailableError, compile_source
 
 __all__ = ["native_project_2d"]
 
