@@ -31,7 +31,12 @@ that sum.
 from __future__ import annotations
 
 import functools
+import getpass
 import math
+import os
+import re
+import tempfile
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -42,6 +47,7 @@ from torch import Tensor
 
 from safe_nav_envs.profiles import TaskProfile, profile_for
 from safe_nav_envs.tasks.base import TaskModel
+from wrappers.cbf.compiler import CacheError, user_cache_dir
 
 __all__ = [
     "PenalisedCost",
@@ -190,6 +196,44 @@ def penalised_cost(
     return running + weight * penalty + task.terminal_cost(X[..., -1, :])
 
 
+def _inductor_default_dir() -> str:
+    """Inductor's default cache, ``<tmp>/torchinductor_<user>``, named as ``torch._inductor`` names it.
+
+    Not imported from there: importing ``torch._inductor`` imports dynamo, which writes this name
+    into ``$TORCHINDUCTOR_CACHE_DIR`` and creates the directory.
+    """
+    try:
+        user = getpass.getuser()
+    except (KeyError, ModuleNotFoundError, OSError):
+        user = f"uid_{os.getuid()}"
+    return os.path.abspath(os.path.join(tempfile.gettempdir(), "torchinductor_" + re.sub(r'[\\/:*?"<>|]', "_", user)))
+
+
+@functools.cache
+def _private_inductor_cache() -> None:
+    """Point inductor's cache at a private per-user directory unless the user chose one.
+
+    Inductor's default, ``<tmp>/torchinductor_<user>``, is a predictable name in a world-writable
+    directory that another user can create first, and inductor loads the code it finds there.
+    Unless ``$TORCHINDUCTOR_CACHE_DIR`` names another directory (that default counts as unset:
+    importing ``torch._dynamo`` writes it there), it becomes ``<user cache>/safe_nav/torchinductor``
+    (``$XDG_CACHE_HOME`` or ``~/.cache``; created 0700, ownership checked:
+    :func:`wrappers.cbf.compiler.user_cache_dir`), or, if that cannot be used, a fresh private
+    ``tempfile.mkdtemp()`` for this process with a ``RuntimeWarning``. Set in the environment, so
+    inductor's compile workers and Ray workers started later use it too. Once per process, before
+    the first ``torch.compile`` (DECISIONS.md#kernel-cache).
+    """
+    chosen = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    if chosen and os.path.abspath(chosen) != _inductor_default_dir():
+        return
+    try:
+        path = str(user_cache_dir("torchinductor"))
+    except CacheError as exc:
+        path = tempfile.mkdtemp(prefix="torchinductor_")
+        warnings.warn(f"torch inductor cache: {exc}; using {path} for this process", RuntimeWarning, stacklevel=3)
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = path
+
+
 def compile_solver(fn: _F) -> _F:
     """``torch.compile`` as both planners use it: static shapes, one graph, inductor's C++ wrapper.
 
@@ -205,7 +249,11 @@ def compile_solver(fn: _F) -> _F:
     that. So the calls that compile (the first one per set of input shapes) run
     with the limit raised to :data:`_RECOMPILE_LIMIT`; the others go straight to
     the compiled code (DECISIONS.md#compile-recompile-limit).
+
+    Inductor's cache is a private per-user directory unless the user chose one
+    (:func:`_private_inductor_cache`).
     """
+    _private_inductor_cache()
     compiled = torch.compile(fn, dynamic=False, fullgraph=True, options={"cpp_wrapper": True})
     seen: set[tuple[tuple[int, ...], ...]] = set()
 

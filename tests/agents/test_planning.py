@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
+from agents import planning
 from agents.planning import PenalisedCost, action_box, default_penalty, rollout, shift_plan, to_state_batch
 from safe_nav_envs.tasks import QuadrotorRoomTask, UnicycleTask
 
@@ -143,3 +148,53 @@ def test_penalty_on_validation(lq_task) -> None:
     for cls in (GMPCConfig, MPPIConfig):
         with pytest.raises(ValueError, match="penalty_on"):
             cls(penalty_on="l")  # type: ignore[arg-type]
+
+
+@pytest.fixture()
+def _no_inductor_dir(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    """``$TORCHINDUCTOR_CACHE_DIR`` unset (restored afterwards), and the once-per-process choice undone."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", "placeholder")  # records the original value to restore
+    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR")
+    planning._private_inductor_cache.cache_clear()
+    yield
+    planning._private_inductor_cache.cache_clear()
+
+
+@pytest.mark.usefixtures("_no_inductor_dir")
+def test_inductor_cache_is_a_private_per_user_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    planning._private_inductor_cache()
+    path = tmp_path / "safe_nav" / "torchinductor"
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(path)
+    assert path.is_dir() and (path.stat().st_mode & 0o777) == 0o700 and path.stat().st_uid == os.geteuid()
+
+
+@pytest.mark.usefixtures("_no_inductor_dir")
+def test_inductor_default_written_by_dynamo_counts_as_unset(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Importing ``torch._dynamo`` writes inductor's ``<tmp>/torchinductor_<user>`` into the environment."""
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", os.path.abspath(default_cache_dir()))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    planning._private_inductor_cache()
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(tmp_path / "safe_nav" / "torchinductor")
+
+
+@pytest.mark.usefixtures("_no_inductor_dir")
+def test_inductor_cache_set_by_the_user_is_kept(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", "/somewhere/chosen")
+    planning._private_inductor_cache()
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == "/somewhere/chosen"
+
+
+@pytest.mark.usefixtures("_no_inductor_dir")
+def test_an_inductor_cache_of_another_user_is_not_used(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    planted = tmp_path / "safe_nav" / "torchinductor"
+    planted.mkdir(parents=True)
+    planted.chmod(0o777)  # world-writable: another user could have put compiled code in it
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    with pytest.warns(RuntimeWarning, match="writable by group or others"):
+        planning._private_inductor_cache()
+    chosen = Path(os.environ["TORCHINDUCTOR_CACHE_DIR"])
+    assert chosen != planted and (chosen.stat().st_mode & 0o777) == 0o700 and chosen.stat().st_uid == os.geteuid()
+    chosen.rmdir()
