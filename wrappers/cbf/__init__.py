@@ -19,7 +19,9 @@ differentiable control-affine system given as torch functions ``f``, ``g`` works
   (implicit) CBF conditions from a rollout of a backup controller, usable as
   ``SafetyFilter(..., conditions=BackupConditions(...))``; :class:`BackupSet` lives in
   :mod:`wrappers.cbf.backup_set`, the C source in :mod:`wrappers.cbf.native_source`, the drift of the
-  disturbed backup trajectory in :mod:`wrappers.cbf.backup_drift`.
+  disturbed backup trajectory in :mod:`wrappers.cbf.backup_drift`;
+- :mod:`wrappers.cbf.compiler`: compiles the C kernels (the backup rollout, the exact QP) into a
+  private per-user cache and loads a cached library only if its recorded sha256 matches.
 """
 
 from wrappers.cbf.backup import BackupConditions, BackupSet

@@ -7,6 +7,7 @@ import hashlib
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 import warnings
 from collections.abc import Iterator
@@ -184,6 +185,26 @@ def test_no_cache_and_no_temporary_directory_raise_native_unavailable(
     monkeypatch.setattr(tempfile, "tempdir", str(blocker / "tmp"))
     with pytest.warns(RuntimeWarning), pytest.raises(NativeUnavailableError, match="build directory"):
         compile_source(_SOURCE, "t")
+
+
+_PARALLEL_BUILD = """
+import importlib.util, sys
+spec = importlib.util.spec_from_file_location("compiler", sys.argv[1])
+compiler = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(compiler)
+assert compiler.compile_source(sys.argv[2], "t").value() == 1
+"""
+
+
+def test_parallel_cold_builds_agree_without_warnings(cache: Path) -> None:
+    """Several processes build the same kernel into an empty cache at once: all load it, none warns."""
+    cmd = [sys.executable, "-W", "error", "-c", _PARALLEL_BUILD, compiler.__file__, _SOURCE]
+    procs = [subprocess.Popen(cmd, stderr=subprocess.PIPE) for _ in range(4)]
+    errors = [p.communicate(timeout=120)[1].decode() for p in procs]
+    assert [p.returncode for p in procs] == [0] * 4, errors
+    lib = _entry(cache)
+    assert sorted(p.name for p in cache.iterdir()) == [lib.name, f"{lib.name}.sha256"]
+    assert Path(f"{lib}.sha256").read_text().strip() == _digest(lib.read_bytes())
 
 
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
