@@ -16,21 +16,25 @@ is loaded (DECISIONS.md#kernel-cache has the design and the speed without a comp
   descriptor (``dir_fd``), so renaming a parent after the check cannot redirect it.
 - **Verified.** An entry is ``<prefix>_<key>.so`` and its record ``<prefix>_<key>.so.sha256``, the
   sha256 of the library written when it was built; ``key`` hashes the source, the compiler
-  command and the machine. Before loading, the library is opened once (no symbolic links; a
-  regular file owned by the user, not group- or other-writable), hashed from that descriptor and
-  compared with the record; on Linux it is then loaded through ``/proc/self/fd/N``, the very file
-  that was hashed, not its name again. A missing record or a different digest: not loaded, a
-  ``RuntimeWarning``, rebuilt over it.
+  command and the machine. Before loading, the library is read through one descriptor (no
+  symbolic link; a regular file owned by the user, not group- or other-writable) and hashed, and
+  the digest is compared with the record. A missing record or a different digest: not loaded, a
+  ``RuntimeWarning``, rebuilt over it. The bytes that were hashed are then written to a new 0700
+  directory of a random name in the cache and loaded from there (on Linux through
+  ``/proc/self/fd/<cache descriptor>/...``), and the copy is removed: what is loaded is what was
+  hashed, and the path is unique, so the dynamic loader (which matches already loaded libraries
+  by name) cannot hand back another library. Within a process the same source is verified and
+  loaded once.
 - **Parallel builds** (pytest-xdist, Ray workers): the compiler writes into a fresh private
   ``tempfile.mkdtemp()``; the record and then the library are written to the cache under unique
   names and renamed into place with ``os.replace``, so readers see a whole old or a whole new file,
-  and a library is never visible without its record (the record goes first). A builder loads the
-  file it wrote, through its own descriptor.
+  and a library is never visible without its record (the record goes first).
 - **Cache errors** (the directory cannot be created or opened, is not private, is read-only, the
   disk is full, an entry cannot be read): a ``RuntimeWarning`` naming the path and the problem,
   then the library is built into a private ``tempfile.mkdtemp()`` and loaded from there, uncached
-  (the build directory is removed once loaded). The kernels stay compiled, at one C compile per
-  process; eager torch would be far slower per call.
+  (the build directory is removed once loaded); a verified entry that cannot be copied inside the
+  cache (read-only) is loaded from a copy in such a directory. The kernels stay compiled, at one C
+  compile per process; eager torch would be far slower per call.
 - **``$CC``** is split with :func:`shlex.split`, so it may carry a launcher and flags
   (``CC="ccache gcc"``, ``CC="gcc -O3"``); ``-O2`` is added unless it has an ``-O`` flag. Without
   ``$CC``: ``cc``, else ``gcc``.
