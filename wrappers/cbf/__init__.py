@@ -23,7 +23,9 @@ differentiable control-affine system given as torch functions ``f``, ``g`` works
   its specification :class:`BackupSpec` (with :class:`ParameterBox`) lives in
   :mod:`wrappers.cbf.backup_spec`, one model's rollout in :mod:`wrappers.cbf.rollout`, the C source
   in :mod:`wrappers.cbf.native_source`, the drift of the disturbed backup trajectory in
-  :mod:`wrappers.cbf.backup_drift`.
+  :mod:`wrappers.cbf.backup_drift`;
+- :mod:`wrappers.cbf.compiler`: compiles the C kernels (the backup rollout, the exact QP) into a
+  private per-user cache and loads a cached library only if its recorded sha256 matches.
 """
 
 from typing import Any
