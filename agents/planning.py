@@ -150,7 +150,7 @@ def check_penalty_on(task: TaskModel | None, penalty_on: object) -> None:
     """Raise ``ValueError`` unless ``penalty_on`` is a known choice that ``task`` (if given) supports."""
     if penalty_on not in _PENALTY_ON:
         raise ValueError(f"penalty_on must be one of {_PENALTY_ON}, got {penalty_on!r}")
-    if penalty_on == "backup" and task is not None and not hasattr(task, "BACKUP_STEPS"):
+    if penalty_on == "backup" and task is not None and not getattr(task, "has_backup", False):
         raise ValueError(f"penalty_on='backup' needs a task with a backup controller; {type(task).__name__} has none")
 
 
