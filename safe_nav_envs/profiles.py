@@ -199,6 +199,10 @@ class TaskProfile:
             in the units of the disturbed state rates, ``TaskModel.disturbance_dims``) of the
             comparison's robust filter (the ``-RCBF`` rows): the ``disturbed`` scenario's
             documented bound (DECISIONS.md#robust-filter).
+        robust_spread: The relative half-width of the robust filter's parameter box: every one of
+            the task's ``MISMATCH_PARAMETERS`` in ``[1 - spread, 1 + spread]`` times the model's
+            (``SafetyFilterConfig.parameter_box``, :attr:`robust_parameters`); ``0``: no box. The
+            default 0.2 covers the ``mismatch`` scenario's factors (DECISIONS.md#parameter-box).
         comparison: Whether the comparison runs the task by default (:func:`comparison_profiles`:
             ``safe-nav compare`` and ``figures`` without ``--envs``, Table I): the paper's two
             tasks. The multi-robot task (``False``) has its own study, the scaling study;
@@ -220,6 +224,7 @@ class TaskProfile:
     title: str = ""
     scenarios: Mapping[str, Scenario] = field(default_factory=dict)
     robust_bound: float = 0.0
+    robust_spread: float = 0.2
     comparison: bool = True
     scaling: ScalingStudy | None = None
 
@@ -247,6 +252,8 @@ class TaskProfile:
             )
         if not (math.isfinite(self.robust_bound) and self.robust_bound >= 0):
             raise ValueError(f"TaskProfile.robust_bound must be finite and >= 0, got {self.robust_bound!r}")
+        if not (math.isfinite(self.robust_spread) and 0 <= self.robust_spread < 1):
+            raise ValueError(f"TaskProfile.robust_spread must be finite and in [0, 1), got {self.robust_spread!r}")
         scenarios = {NOMINAL_SCENARIO: Scenario(description="the env as registered"), **self.scenarios}
         for name, scenario in scenarios.items():
             if not name or not all(c.islower() or c.isdigit() or c == "_" for c in name):
@@ -260,6 +267,14 @@ class TaskProfile:
         object.__setattr__(self, "scenarios", MappingProxyType(scenarios))
         frozen = {str(k): MappingProxyType(dict(v)) for k, v in self.method_overrides.items()}
         object.__setattr__(self, "method_overrides", MappingProxyType(frozen))
+
+    @property
+    def robust_parameters(self) -> tuple[tuple[str, float, float], ...] | None:
+        """The robust filter's parameter box ``((name, 1 - spread, 1 + spread), ...)``; ``None`` without one."""
+        names = self.task_class.MISMATCH_PARAMETERS
+        if not names or self.robust_spread == 0:
+            return None
+        return tuple((name, 1.0 - self.robust_spread, 1.0 + self.robust_spread) for name in sorted(names))
         if not self.title:
             object.__setattr__(self, "title", self.short)
 

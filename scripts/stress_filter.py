@@ -9,7 +9,11 @@ filter certifies, and the task's own, e.g. the unicycle's head-on line), through
 episode core, and reports per case the unsafe episodes, infeasible steps, fallback steps
 by kind, the mean change to the nominal input and the filter's time per call. Optional
 rows for planners and policies (``--agents GMPC-CBF,MPPI-CBF,SAC-CBF,...``) run on fewer
-episodes from the env's starts and the head-on line.
+episodes from the env's starts and the head-on line; optional rows for the perturbation
+scenarios (``--scenarios disturbed,mismatch,noisy``: the random and adversarial controllers
+behind the robust filter under each task's scenario env options) and for envs the project does
+not own (``--user-systems pendulum,pendulum_tight``: Gymnasium's ``Pendulum-v1`` with an angle
+limit and each filter variant of :mod:`agents.harness.user_systems`).
 
 Usage::
 
@@ -19,6 +23,8 @@ Usage::
     python scripts/stress_filter.py --no-nominal --agents GMPC-CBF,MPPI-CBF,SAC-CBF,PPO-CBF --agent-episodes 100
     python scripts/stress_filter.py --episodes 3 --tasks unicycle --out /tmp/stress   # smoke run
     python scripts/stress_filter.py --episodes 1000 --tasks multirobot --env-kwargs '{"n_robots": 8}'
+    python scripts/stress_filter.py --no-nominal --scenarios mismatch --scenario-episodes 1000
+    python scripts/stress_filter.py --no-nominal --user-systems pendulum --user-episodes 1000
 
 Writes, into ``--out``: ``summary.json`` (the config, the command, the machine's load
 average, one summary per case; rewritten as each case finishes), ``summary.md`` (the
@@ -48,14 +54,17 @@ import torch
 import safe_nav_envs
 from agents.harness.config_cli import add_config_arguments, config_from_args
 from agents.harness.stress import (
+    SCENARIO_METHODS,
     StressCase,
     StressSummary,
     agent_cases,
     nominal_cases,
     replay,
     run_case,
+    scenario_cases,
     table_markdown,
 )
+from agents.harness.user_systems import USER_SYSTEMS, UserCase, run_user_case
 from agents.planning import check_count
 
 __all__ = ["StressConfig", "main", "parse_args", "run"]
@@ -79,6 +88,14 @@ class StressConfig:
             policies that are not shipped for a task are skipped; empty: none).
         agent_episodes: Episodes per agent row.
         agent_start_sets: Start sets of the agent rows (those a task lacks are skipped).
+        scenarios: Perturbation scenarios whose cases to run (e.g. ``disturbed,mismatch,noisy``; each
+            task's ``TaskProfile.scenarios`` env options; empty: none).
+        scenario_methods: The methods of the scenario cases (default: the random and adversarial
+            controllers behind the robust filter).
+        scenario_episodes: Episodes per scenario case.
+        user_systems: Envs the project does not own (``agents.harness.user_systems.USER_SYSTEMS``:
+            ``pendulum``, ``pendulum_tight``), each with every filter variant and stress controller.
+        user_episodes: Episodes per user-system case.
         compile: ``torch.compile`` the planners (minutes the first time, ~10x faster steps).
         num_envs: Envs stepped together in the nominal controllers' and planners' cases
             (``gym.make_vec`` behind ``wrappers.VectorCBFSafetyFilter``, run by
@@ -103,6 +120,11 @@ class StressConfig:
     agents: tuple[str, ...] = ()
     agent_episodes: int = 100
     agent_start_sets: tuple[str, ...] = ("env", "head_on")
+    scenarios: tuple[str, ...] = ()
+    scenario_methods: tuple[str, ...] = SCENARIO_METHODS
+    scenario_episodes: int = 1000
+    user_systems: tuple[str, ...] = ()
+    user_episodes: int = 1000
     compile: bool = False
     num_envs: int = 1000
     workers: int = 1
@@ -112,7 +134,7 @@ class StressConfig:
     max_traces: int = 10
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "agent_episodes", "workers", "threads"):
+        for name in ("episodes", "agent_episodes", "scenario_episodes", "user_episodes", "workers", "threads"):
             check_count(name, getattr(self, name), 1)
         check_count("max_traces", self.max_traces, 0)
         check_count("num_envs", self.num_envs, 0)
@@ -133,8 +155,11 @@ class StressConfig:
             unknown = sorted(set(given) - known)
             if unknown:
                 raise ValueError(f"{name}: unknown {unknown}; the selected tasks have {sorted(known)}")
+        unknown_systems = sorted(set(self.user_systems) - set(USER_SYSTEMS))
+        if unknown_systems:
+            raise ValueError(f"user_systems: unknown {unknown_systems}; known: {sorted(USER_SYSTEMS)}")
         if not self.cases():
-            raise ValueError("no case to run: check tasks, nominals, start_sets and agents")
+            raise ValueError("no case to run: check tasks, nominals, start_sets, agents, scenarios and user_systems")
 
     def env_kwargs_dict(self) -> dict[str, Any]:
         """:attr:`env_kwargs` parsed; raises ``ValueError`` unless it is empty or a JSON object."""
@@ -151,9 +176,9 @@ class StressConfig:
     def _shorts(self) -> set[str]:
         return {safe_nav_envs.get_profile(t).short for t in self.tasks}
 
-    def cases(self) -> list[StressCase]:
-        """Every case of this run, in table order: the nominal cases, then the agent rows."""
-        cases = []
+    def cases(self) -> list[StressCase | UserCase]:
+        """Every case of this run in table order: the nominal cases, agent rows, scenarios, user systems."""
+        cases: list[StressCase | UserCase] = []
         if self.nominal:
             cases += nominal_cases(
                 self.episodes,
@@ -174,21 +199,35 @@ class StressConfig:
                 barrier_form=self.barrier_form,
                 env_kwargs=self.env_kwargs_dict(),
             )
+        if self.scenarios:
+            cases += scenario_cases(
+                self.scenario_episodes, self.seed, tasks=self.tasks, scenarios=self.scenarios,
+                methods=self.scenario_methods,
+            )  # fmt: skip
+        for name in self.user_systems:
+            system = USER_SYSTEMS[name]
+            for variant in system.variants:
+                for nominal in system.nominals:
+                    cases.append(UserCase(name, variant, nominal, self.user_episodes, self.seed))
         return cases
 
 
-def _cost(case: StressCase) -> float:
+def _cost(case: StressCase | UserCase) -> float:
     """A rough relative cost, to start the longest cases first: steps x state size, x10 for planners and policies."""
+    if isinstance(case, UserCase):
+        return case.episodes * 200 * 2
     profile = safe_nav_envs.get_profile(case.task)
     nominal = case.method.removesuffix("-CBF") in profile.task_class.NOMINAL_INPUTS
     nx = getattr(profile.task_class, "nx", 1)  # a class attribute, except for tasks whose size is an argument
     return case.episodes * profile.max_episode_steps * nx * (1 if nominal else 10)
 
 
-def _work(job: tuple[int, StressCase, StressConfig]) -> tuple[int, StressSummary, list[dict[str, Any]]]:
-    """Run one case (in a worker process or inline) and replay its first unsafe episodes."""
+def _work(job: tuple[int, StressCase | UserCase, StressConfig]) -> tuple[int, StressSummary, list[dict[str, Any]]]:
+    """Run one case (in a worker process or inline) and replay its first unsafe episodes (SafeNav cases)."""
     index, case, cfg = job
     torch.set_num_threads(cfg.threads)
+    if isinstance(case, UserCase):
+        return index, run_user_case(case), []
     jsonl = Path(cfg.out) / "records" / f"{case.slug}.jsonl" if cfg.records else None
     summary, _ = run_case(case, compile=cfg.compile, jsonl_path=jsonl, num_envs=cfg.num_envs or None)
     traces = [replay(case, i, compile=cfg.compile).to_dict() for i in summary.unsafe[: cfg.max_traces]]

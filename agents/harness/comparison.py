@@ -348,7 +348,9 @@ def _filter_config(method: Method, profile: TaskProfile, overrides: Mapping[str,
 
     if overrides and not method.filtered:
         raise ValueError(f"method {method.name} has no filter to take {sorted(overrides)}")
-    fields: dict[str, Any] = {"disturbance_bound": profile.robust_bound} if method.robust else {}
+    fields: dict[str, Any] = {}
+    if method.robust:
+        fields = {"disturbance_bound": profile.robust_bound, "parameter_box": profile.robust_parameters}
     fields.update(overrides or {})
     unknown = set(fields) - {f.name for f in dataclasses.fields(SafetyFilterConfig)}
     if unknown:

@@ -50,6 +50,7 @@ from safe_nav_envs import TaskModel, comparison_profiles, get_profile, profiles
 
 __all__ = [
     "AGENT_METHODS",
+    "SCENARIO_METHODS",
     "EpisodeTrace",
     "StressCase",
     "StressSummary",
@@ -57,6 +58,7 @@ __all__ = [
     "nominal_cases",
     "replay",
     "run_case",
+    "scenario_cases",
     "start_states",
     "summarize_stress",
     "table_markdown",
@@ -473,6 +475,49 @@ def agent_cases(
         for method in methods_for(profile, methods):
             for start_set in _select(profile.task_class.START_SETS, start_sets):
                 cases.append(StressCase(profile.short, method.name, start_set, episodes, seed, barrier_form, extra))
+    return cases
+
+
+#: The stress controllers of the scenario cases: the nominal controllers behind the robust filter.
+SCENARIO_METHODS: tuple[str, ...] = ("random-RCBF", "adversarial-RCBF")
+
+
+def scenario_cases(
+    episodes: int,
+    seed: int = 0,
+    *,
+    tasks: Sequence[str] = (),
+    scenarios: Sequence[str] = ("disturbed", "mismatch", "noisy"),
+    methods: Sequence[str] = SCENARIO_METHODS,
+    start_sets: Sequence[str] = ("env",),
+) -> list[StressCase]:
+    """The perturbation scenarios' cases: each task's scenario env options (``TaskProfile.scenarios``), every method.
+
+    A scenario a task lacks is skipped, as is a robust method on a task without a robust filter.
+
+    Args:
+        episodes: Episodes per case.
+        seed: Run seed.
+        tasks: Short names or ids to keep (empty: the comparison's tasks).
+        scenarios: Scenario names (``"disturbed"``, ``"mismatch"``, ``"noisy"``, ...).
+        methods: Method names (default: the random and adversarial controllers behind the robust filter).
+        start_sets: Start sets (those a task lacks are skipped).
+    """
+    wanted = {get_profile(t).short for t in tasks}
+    cases = []
+    for profile in profiles() if wanted else comparison_profiles():
+        if wanted and profile.short not in wanted:
+            continue
+        for name in scenarios:
+            scenario = profile.scenarios.get(name)
+            if scenario is None:
+                continue
+            for method in methods:
+                if parse_method(method).robust and profile.robust_bound <= 0:
+                    continue
+                for start_set in _select(profile.task_class.START_SETS, start_sets):
+                    kwargs = dict(scenario.env_kwargs)
+                    cases.append(StressCase(profile.short, method, start_set, episodes, seed, None, kwargs))
     return cases
 
 

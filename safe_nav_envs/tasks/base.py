@@ -303,6 +303,8 @@ class TaskModel(ABC):
     BACKUP_SAMPLE_EVERY: ClassVar[int] = 1
     BACKUP_ALPHA: ClassVar[float] = 5.0
     BACKUP_MARGIN: ClassVar[float] = 0.0
+    #: The rollout length of the robust backup (:meth:`robust_backup_input`); ``None``: ``BACKUP_STEPS``.
+    ROBUST_BACKUP_STEPS: ClassVar[int | None] = None
 
     @property
     def has_backup(self) -> bool:
@@ -362,6 +364,8 @@ class TaskModel(ABC):
         if steps is None:
             raise NotImplementedError(f"{type(self).__name__} has no backup controller")
         box = None if parameter_box is None else self._parameter_box(parameter_box)
+        if box is not None and self.ROBUST_BACKUP_STEPS is not None:
+            steps = self.ROBUST_BACKUP_STEPS
         return BackupSpec(
             self.backup_input if box is None else self.robust_backup_input,
             self.constraints,

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from types import MappingProxyType
 from typing import ClassVar, Literal
 
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 import torch
 from torch import Tensor
 
@@ -270,8 +271,12 @@ class QuadrotorRoomTask(TaskModel):
         the body axis (the angle's branch cut), so the rollout's sensitivity exists.
         """
         kv, kp, kd = self._BACKUP_GAINS
-        theta, vx, vz, omega = x[..., 2], x[..., 3], x[..., 4], x[..., 5]
-        ax, az = -kv * vx, self.gravity - kv * vz
+        vx, vz = x[..., 3], x[..., 4]
+        return self._steer(x, -kv * vx, self.gravity - kv * vz, kp, kd)
+
+    def _steer(self, x: Tensor, ax: Tensor, az: Tensor, kp: float, kd: float) -> Tensor:
+        """The thrust and torque realising the wanted acceleration ``(ax, az)``, ``(..., nu)``: :meth:`backup_input`."""
+        theta, omega = x[..., 2], x[..., 5]
         c, s = torch.cos(theta), torch.sin(theta)
         w = self._THRUST_SMOOTHING
         # Smooth max / min, (a + b +- sqrt((a - b)^2 + w^2)) / 2, kept w / 2 inside the box so they stay in it.
@@ -284,6 +289,74 @@ class QuadrotorRoomTask(TaskModel):
         # J theta_ddot = -M: a positive angular acceleration needs a negative torque.
         torque = m_max * torch.tanh(-self.inertia * (kp * error - kd * omega) / m_max)
         return torch.stack((thrust, torque), -1)
+
+    # --- the robust backup: brake, hover and return to the room's mid-height (a parameter box) -----------------------
+    #: Gains of :meth:`robust_backup_input`: velocity (1/s), altitude (1/s^2), attitude (as the backup's); the
+    #: backup set's level; the rollout length (4 s): DECISIONS.md#parameter-box.
+    _ROBUST_BACKUP_GAINS = (3.5, 4.0, 150.0, 30.0)
+    ROBUST_BACKUP_LEVEL = 1.0
+    ROBUST_BACKUP_STEPS = 80
+
+    def robust_backup_input(self, x: Tensor) -> Tensor:
+        """Brake, hover and return to the room's mid-height ``z_c``: ``(..., nx) -> (..., nu)``, smooth, in the box.
+
+        :meth:`backup_input` with an altitude term, ``a = -k_v v + (0, g - k_z (z - z_c))``. The hover
+        thrust of :meth:`backup_input` is the model's ``m g``: a vehicle of another mass, under it,
+        sinks or climbs for ever. With the altitude term a vehicle of mass ``m'`` settles at rest at
+        ``z* = z_c + g (1 - m' / m) / k_z`` (:meth:`robust_backup_terminal`), inside the room for every
+        mass of the parameter box: the static form of integral action, as the backup is a function
+        of the state only.
+        """
+        kv, kz, kp, kd = self._ROBUST_BACKUP_GAINS
+        mid = (self.room[2] + self.room[3]) / 2
+        vx, vz = x[..., 3], x[..., 4]
+        return self._steer(x, -kv * vx, self.gravity - kv * vz - kz * (x[..., 1] - mid), kp, kd)
+
+    def robust_backup_terminal(self, plant: TaskModel) -> Callable[[Tensor], Tensor]:
+        """The backup set of :meth:`robust_backup_input` on ``plant`` (this task at other mass and inertia).
+
+        Rows ``(..., 5)``: ``level - V(e)`` and every wall distance minus :attr:`BACKUP_DRIFT`, where
+        ``e = (vx, vz, tilt, omega, z - z*)`` is the deviation from the plant's own rest point ``z*``
+        under this (the model's) controller, and ``V(e) = e^T P e`` the Lyapunov function of its
+        Euler linearisation there (``A^T P A - P = -I``).
+
+        Raises:
+            ValueError: ``plant`` has no rest point in the room under this controller, or the
+                controller does not stabilise it.
+        """
+        assert isinstance(plant, QuadrotorRoomTask)
+        controller = self.robust_backup_input
+
+        def climb(z: float) -> float:
+            x = torch.tensor([0.0, z, math.pi / 2, 0.0, 0.0, 0.0], dtype=torch.float64)
+            with torch.no_grad():
+                return float(plant.step(x, controller(x))[4])
+
+        low, high = plant.room[2], plant.room[3]
+        if climb(low) * climb(high) > 0:
+            raise ValueError(f"the robust backup has no rest point in the room for mass {plant.mass}")
+        rest = scipy.optimize.brentq(climb, low, high, xtol=1e-13)
+        hover = torch.tensor([0.0, rest, math.pi / 2, 0.0, 0.0, 0.0], dtype=torch.float64)
+
+        def error(x: Tensor) -> Tensor:
+            return torch.cat((self._hover_error(x), (x[..., 1] - rest).unsqueeze(-1)), -1)
+
+        def e_map(e: Tensor) -> Tensor:
+            x = hover + torch.stack((e[0] * 0, e[4], e[2], e[0], e[1], e[3]))
+            return error(plant.step(x, controller(x)))
+
+        a = torch.autograd.functional.jacobian(e_map, torch.zeros(5, dtype=torch.float64)).numpy()
+        if np.max(np.abs(np.linalg.eigvals(a))) >= 1.0:
+            raise ValueError(f"the robust backup does not stabilise mass {plant.mass}, inertia {plant.inertia}")
+        lyapunov = torch.as_tensor(scipy.linalg.solve_discrete_lyapunov(a.T, np.eye(5)))
+        level, drift = self.ROBUST_BACKUP_LEVEL, self.BACKUP_DRIFT
+
+        def terminal(x: Tensor) -> Tensor:
+            e = error(x)
+            v = (e.unsqueeze(-1) * e.unsqueeze(-2) * lyapunov.to(e)).sum((-2, -1))  # no matmul: SymPy traces it
+            return torch.cat(((level - v).unsqueeze(-1), self.constraints(x) - drift), dim=-1)
+
+        return terminal
 
     def _hover_error(self, x: Tensor) -> Tensor:
         """``z = (vx, vz, theta - pi/2 wrapped, omega) -> (..., 4)``: the deviation from hover at rest."""

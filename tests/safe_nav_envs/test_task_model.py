@@ -140,9 +140,9 @@ def test_safety_is_min_of_constraints() -> None:
     ids=["unicycle", "quadrotor"],
 )
 def test_mismatched_copy_scales_the_dynamics_only(task: TaskModel, factors: dict, reference) -> None:
-    task.backup_margin(torch.zeros(task.nx, dtype=torch.float64))  # builds the cached backup set
+    task.backup_margin(torch.zeros(task.nx, dtype=torch.float64))  # builds the cached certifier
     plant = task.mismatched(factors)
-    assert "_backup" not in vars(plant) and "_backup" in vars(task)
+    assert "_certifiers" not in vars(plant) and "_certifiers" in vars(task)
     for name, factor in factors.items():
         assert getattr(plant, name) == pytest.approx(getattr(type(task)(), name) * factor)
         assert getattr(task, name) == getattr(type(task)(), name)  # the nominal model is untouched

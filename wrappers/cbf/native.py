@@ -24,6 +24,7 @@ functions cannot be traced; the caller falls back to eager torch. Nothing here i
 from __future__ import annotations
 
 import ctypes
+import hashlib
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -92,10 +93,13 @@ class RolloutKernel:
 
     Attributes:
         continuous: The model has ``f, g`` (the continuous-time conditions are available).
+        digest: The sha256 of the generated C source (equal digests: the same kernel).
     """
 
-    def __init__(self, lib: ctypes.CDLL, nx: int, nu: int, nc: int, nt: int, continuous: bool) -> None:
-        self.nx, self.nu, self.nc, self.nt, self.continuous = nx, nu, nc, nt, continuous
+    def __init__(
+        self, lib: ctypes.CDLL, nx: int, nu: int, nc: int, nt: int, continuous: bool, digest: str = ""
+    ) -> None:
+        self.nx, self.nu, self.nc, self.nt, self.continuous, self.digest = nx, nu, nc, nt, continuous, digest
         self._cond, self._grad, self._low = lib.conditions, lib.gradients, lib.lowest
         self._plant, self._backup, self._verify = lib.plant, lib.backup, lib.verify
         self._dcond = lib.discrete_conditions
@@ -292,4 +296,5 @@ def build_kernel(
         )
     except Exception as exc:  # SymPy's printers and differentiation fail in many ways on odd expressions
         raise NativeUnavailableError(f"C generation failed: {type(exc).__name__}: {exc}") from exc
-    return RolloutKernel(compile_source(source), nx, nu, nc, nt, model.continuous)
+    digest = hashlib.sha256(source.encode()).hexdigest()
+    return RolloutKernel(compile_source(source), nx, nu, nc, nt, model.continuous, digest)

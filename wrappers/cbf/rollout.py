@@ -29,6 +29,10 @@ from wrappers.cbf.robust import Disturbance
 
 __all__ = ["BackupRollout", "Gradient", "as_rows"]
 
+#: ``(kernel digest, form, probe states, disturbance)`` that agreed with eager autograd in this process: the same C
+#: source checked at the same states again would agree again, so :meth:`BackupRollout._validate` skips it.
+_AGREED: set[tuple[str, str, bytes, bytes]] = set()
+
 #: How the eager path computes the implicit barriers' gradients: ``"replicate"`` (one backward over
 #: ``m`` copies of the state, summed diagonal) or ``"jacrev"`` (``torch.func.jacrev`` + ``vmap``).
 Gradient = Literal["replicate", "jacrev"]
@@ -207,6 +211,9 @@ class BackupRollout:
         """The compiled rollout against eager autograd at the probe states (raises if it disagrees)."""
         assert self.kernel is not None
         xs, spec = self._probes, self.spec
+        key = (self.kernel.digest, self.form, xs.tobytes(), b"")
+        if self.kernel.digest and key in _AGREED:
+            return
         u = np.random.default_rng(1).uniform(-1.0, 1.0, (xs.shape[0], self.nu))
         h, dh = self.kernel.gradients(xs, spec.steps, spec.sample_every, spec.margin, self.m)
         h_ref, dh_ref = (t.numpy() for t in self.values_and_gradients(torch.as_tensor(xs)))
@@ -220,16 +227,28 @@ class BackupRollout:
             fin = np.isfinite(ref)
             if not np.allclose(got[fin], ref[fin], rtol=1e-8, atol=1e-8) or not np.isfinite(got[fin]).all():
                 raise NativeUnavailableError("the compiled rollout disagrees with autograd at a probe state")
+        _AGREED.add(key)
 
     def validate_robust(self, dist: Disturbance) -> None:
-        """The compiled disturbed rollout against eager autograd at the probe states.
+        """The compiled disturbed rollout against eager autograd at the first two probe states.
+
+        The per-step maps are the nominal path's, checked at every probe state by the constructor;
+        the disturbed entries add fixed C loops (the drift), so two states check their wiring.
 
         Raises:
             ValueError: they disagree.
         """
         if self.kernel is None:
             return
-        xs = self._probes
+        xs = self._probes[:2]
+        key = (
+            self.kernel.digest,
+            self.form,
+            xs.tobytes(),
+            dist.matrix.tobytes() + repr((dist.bound, dist.iss_epsilon)).encode(),
+        )
+        if self.kernel.digest and key in _AGREED:
+            return
         u = np.random.default_rng(1).uniform(-1.0, 1.0, (xs.shape[0], self.nu))
         pairs = list(zip(self.conditions(xs, u, dist), self._eager_conditions(xs, u, dist), strict=True))
         pairs += [(self.lowest(xs, dist), self._eager_lowest(xs, dist))]
@@ -238,6 +257,7 @@ class BackupRollout:
             fin = np.isfinite(ref)
             if not np.allclose(got[fin], ref[fin], rtol=1e-8, atol=1e-8):
                 raise ValueError("the compiled disturbed rollout disagrees with eager autograd at a probe state")
+        _AGREED.add(key)
 
     # --- the evaluations (compiled, else eager) -----------------------------------------------------------------------
     def conditions(
