@@ -93,6 +93,9 @@ class StressConfig:
         scenario_methods: The methods of the scenario cases (default: the random and adversarial
             controllers behind the robust filter).
         scenario_episodes: Episodes per scenario case.
+        scenario_env_kwargs: More scenario cases: a JSON list of ``gym.make`` argument objects, each run
+            with every scenario method on every selected task (e.g. ``[{"model_mismatch": {"mass": 0.8}}]``
+            with ``--tasks quadrotor``: the stress controllers under other mismatches of the box).
         user_systems: Envs the project does not own (``agents.harness.user_systems.USER_SYSTEMS``:
             ``pendulum``, ``pendulum_tight``), each with every filter variant and stress controller.
         user_episodes: Episodes per user-system case.
@@ -123,6 +126,7 @@ class StressConfig:
     scenarios: tuple[str, ...] = ()
     scenario_methods: tuple[str, ...] = SCENARIO_METHODS
     scenario_episodes: int = 1000
+    scenario_env_kwargs: str = ""
     user_systems: tuple[str, ...] = ()
     user_episodes: int = 1000
     compile: bool = False
@@ -139,6 +143,7 @@ class StressConfig:
         check_count("max_traces", self.max_traces, 0)
         check_count("num_envs", self.num_envs, 0)
         self.env_kwargs_dict()  # raises ValueError on a bad JSON object
+        self.scenario_env_kwargs_list()
         for task in self.tasks:
             safe_nav_envs.get_profile(task)  # raises ValueError naming the registered tasks
         selected = [p.task_class for p in safe_nav_envs.profiles() if not self.tasks or p.short in self._shorts()]
@@ -173,6 +178,18 @@ class StressConfig:
             raise ValueError(f"env_kwargs must be a JSON object, got {self.env_kwargs!r}")
         return value
 
+    def scenario_env_kwargs_list(self) -> list[dict[str, Any]]:
+        """:attr:`scenario_env_kwargs` parsed; raises ``ValueError`` unless it is empty or a JSON list of objects."""
+        if not self.scenario_env_kwargs.strip():
+            return []
+        try:
+            value = json.loads(self.scenario_env_kwargs)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"scenario_env_kwargs must be a JSON list of objects: {err}") from err
+        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+            raise ValueError(f"scenario_env_kwargs must be a JSON list of objects, got {self.scenario_env_kwargs!r}")
+        return value
+
     def _shorts(self) -> set[str]:
         return {safe_nav_envs.get_profile(t).short for t in self.tasks}
 
@@ -204,6 +221,12 @@ class StressConfig:
                 self.scenario_episodes, self.seed, tasks=self.tasks, scenarios=self.scenarios,
                 methods=self.scenario_methods,
             )  # fmt: skip
+        for kwargs in self.scenario_env_kwargs_list():
+            for profile in safe_nav_envs.profiles() if self.tasks else safe_nav_envs.comparison_profiles():
+                if self.tasks and profile.short not in self._shorts():
+                    continue
+                n, seed = self.scenario_episodes, self.seed
+                cases += [StressCase(profile.short, m, "env", n, seed, None, kwargs) for m in self.scenario_methods]
         for name in self.user_systems:
             system = USER_SYSTEMS[name]
             for variant in system.variants:
