@@ -294,7 +294,7 @@ class QuadrotorRoomTask(TaskModel):
     #: Gains of :meth:`robust_backup_input`: velocity (1/s), altitude (1/s^2), attitude (as the backup's); the
     #: backup set's level; the rollout length (4 s): DECISIONS.md#parameter-box.
     _ROBUST_BACKUP_GAINS = (3.5, 4.0, 150.0, 30.0)
-    ROBUST_BACKUP_LEVEL = 1.0
+    ROBUST_BACKUP_LEVEL = 0.2
     ROBUST_BACKUP_STEPS = 80
 
     def robust_backup_input(self, x: Tensor) -> Tensor:
@@ -312,17 +312,14 @@ class QuadrotorRoomTask(TaskModel):
         vx, vz = x[..., 3], x[..., 4]
         return self._steer(x, -kv * vx, self.gravity - kv * vz - kz * (x[..., 1] - mid), kp, kd)
 
-    def robust_backup_terminal(self, plant: TaskModel) -> Callable[[Tensor], Tensor]:
-        """The backup set of :meth:`robust_backup_input` on ``plant`` (this task at other mass and inertia).
+    def robust_rest(self, plant: TaskModel) -> tuple[float, Tensor]:
+        """``(z*, P)``: ``plant``'s rest altitude under :meth:`robust_backup_input`, ``P (5, 5)`` of ``V(e) = e^T P e``.
 
-        Rows ``(..., 5)``: ``level - V(e)`` and every wall distance minus :attr:`BACKUP_DRIFT`, where
-        ``e = (vx, vz, tilt, omega, z - z*)`` is the deviation from the plant's own rest point ``z*``
-        under this (the model's) controller, and ``V(e) = e^T P e`` the Lyapunov function of its
-        Euler linearisation there (``A^T P A - P = -I``).
+        ``e = (vx, vz, tilt, omega, z - z*)``; ``A^T P A - P = -I`` for the Euler closed loop's Jacobian ``A``
+        at the rest point (:meth:`robust_backup_terminal`).
 
         Raises:
-            ValueError: ``plant`` has no rest point in the room under this controller, or the
-                controller does not stabilise it.
+            ValueError: no rest point in the room, or the controller does not stabilise it.
         """
         assert isinstance(plant, QuadrotorRoomTask)
         controller = self.robust_backup_input
@@ -335,20 +332,35 @@ class QuadrotorRoomTask(TaskModel):
         low, high = plant.room[2], plant.room[3]
         if climb(low) * climb(high) > 0:
             raise ValueError(f"the robust backup has no rest point in the room for mass {plant.mass}")
-        rest = scipy.optimize.brentq(climb, low, high, xtol=1e-13)
+        rest = float(scipy.optimize.brentq(climb, low, high, xtol=1e-13))
         hover = torch.tensor([0.0, rest, math.pi / 2, 0.0, 0.0, 0.0], dtype=torch.float64)
-
-        def error(x: Tensor) -> Tensor:
-            return torch.cat((self._hover_error(x), (x[..., 1] - rest).unsqueeze(-1)), -1)
 
         def e_map(e: Tensor) -> Tensor:
             x = hover + torch.stack((e[0] * 0, e[4], e[2], e[0], e[1], e[3]))
-            return error(plant.step(x, controller(x)))
+            y = plant.step(x, controller(x))
+            return torch.cat((self._hover_error(y), (y[..., 1] - rest).unsqueeze(-1)), -1)
 
         a = torch.autograd.functional.jacobian(e_map, torch.zeros(5, dtype=torch.float64)).numpy()
         if np.max(np.abs(np.linalg.eigvals(a))) >= 1.0:
             raise ValueError(f"the robust backup does not stabilise mass {plant.mass}, inertia {plant.inertia}")
-        lyapunov = torch.as_tensor(scipy.linalg.solve_discrete_lyapunov(a.T, np.eye(5)))
+        return rest, torch.as_tensor(scipy.linalg.solve_discrete_lyapunov(a.T, np.eye(5)))
+
+    def robust_backup_terminal(self, plant: TaskModel) -> Callable[[Tensor], Tensor]:
+        """The backup set of :meth:`robust_backup_input` on ``plant`` (this task at other mass and inertia).
+
+        Rows ``(..., 5)``: ``level - V(e)`` and every wall distance minus :attr:`BACKUP_DRIFT`, where
+        ``e = (vx, vz, tilt, omega, z - z*)`` is the deviation from the plant's own rest point ``z*``
+        under this (the model's) controller, and ``V(e) = e^T P e`` the Lyapunov function of its
+        Euler linearisation there (``A^T P A - P = -I``).
+
+        Raises:
+            ValueError: as :meth:`robust_rest`.
+        """
+        rest, lyapunov = self.robust_rest(plant)
+
+        def error(x: Tensor) -> Tensor:
+            return torch.cat((self._hover_error(x), (x[..., 1] - rest).unsqueeze(-1)), -1)
+
         level, drift = self.ROBUST_BACKUP_LEVEL, self.BACKUP_DRIFT
 
         def terminal(x: Tensor) -> Tensor:
