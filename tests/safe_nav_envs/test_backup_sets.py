@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from safe_nav_envs.tasks import MultiRobotTask, QuadrotorRoomTask, UnicycleTask
@@ -152,3 +153,76 @@ def test_multirobot_backup_set_is_safe_forever_under_the_brake() -> None:
     # The test can fail: head-on at a pair margin of d (not 2 sqrt(2) d) the braking robots touch.
     closer = _multirobot_edge_states(task, d, np.random.default_rng(5))[:500]
     assert float(_lowest_under_the_brake(task, closer).min()) < 0.0
+
+
+# --- the quadrotor's robust backup (a parameter box: mass and inertia within +-20 %) --------------------------------
+_BOX_POINTS = [(m, j) for m in (0.8, 1.0, 1.2) for j in (0.8, 1.0, 1.2)]
+
+
+def test_quadrotor_robust_backup_rests_where_the_altitude_term_balances_the_weight() -> None:
+    """Known answer: at rest the thrust m (g - k_z (z* - z_c)) holds m' g, so z* = z_c + g (1 - m'/m) / k_z.
+
+    The thrust's smooth clip adds ``w^2 / (4 (F - w/2))`` N (w = 0.5): about 7 mN, i.e. under 2 mm of altitude.
+    """
+    task = QuadrotorRoomTask()
+    kz = task._ROBUST_BACKUP_GAINS[1]
+    mid = (task.room[2] + task.room[3]) / 2
+    for factor in (0.8, 1.0, 1.2):
+        rest, _ = task.robust_rest(task.mismatched({"mass": factor}))
+        assert abs(rest - (mid + task.gravity * (1 - factor) / kz)) < 2e-3
+        assert task.room[2] + 0.4 < rest < task.room[3] - 0.4  # inside the room for every mass of the box
+
+
+def test_robust_backup_inputs_stay_inside_the_box() -> None:
+    task = QuadrotorRoomTask()
+    x = torch.as_tensor(np.random.default_rng(4).uniform(-3, 3, (5000, 6)))
+    u = task.robust_backup_input(x)
+    assert bool((u >= task.u_low).all() and (u <= task.u_high).all())
+
+
+def test_quadrotor_robust_backup_set_is_invariant_at_every_point_of_the_box() -> None:
+    """Inside V_p <= level the model's robust backup on the plant of every (mass, inertia) of the box's grid keeps
+    V_p <= level, comes to rest at z*, and moves the vehicle less than BACKUP_DRIFT sideways (walls: z* is 0.4 m in)."""
+    task = QuadrotorRoomTask()
+    rng = np.random.default_rng(5)
+    level, n = task.ROBUST_BACKUP_LEVEL, 500
+    for mass, inertia in _BOX_POINTS:
+        plant = task.mismatched({"mass": mass, "inertia": inertia})
+        rest, lyapunov = task.robust_rest(plant)
+        terminal = task.robust_backup_terminal(plant)
+        chol = np.linalg.cholesky(np.linalg.inv(lyapunov.numpy()))
+        e = rng.standard_normal((n, 5))
+        e *= (rng.uniform(0, 1, (n, 1)) ** 0.2) / np.linalg.norm(e, axis=1, keepdims=True)
+        e = e @ chol.T * math.sqrt(level)
+        x0 = np.zeros((n, 6))
+        x0[:, 1], x0[:, 2], x0[:, 3], x0[:, 4], x0[:, 5] = rest + e[:, 4], math.pi / 2 + e[:, 2], e[:, 0], e[:, 1], e[:, 3]
+        x = torch.as_tensor(x0)
+        assert bool((terminal(x)[:, 0] >= -1e-12).all())
+        for _ in range(200):  # 10 s
+            x = plant.step(x, task.robust_backup_input(x))
+            assert bool((terminal(x)[:, 0] >= -1e-12).all()), (mass, inertia)
+            assert float(x[:, 0].abs().max()) < task.BACKUP_DRIFT, (mass, inertia)
+        assert float((level - terminal(x)[:, 0]).max()) < 1e-6  # at rest at z*
+
+
+@pytest.mark.parametrize(
+    ("states", "grid"), [(120, 3), pytest.param(400, 5, marks=pytest.mark.slow)], ids=["3x3", "5x5"]
+)
+def test_box_certificate_holds_at_dense_points_of_the_box(states: int, grid: int) -> None:
+    """Every state the +-20 % box certifies (its vertices) is certified for each mass and inertia of a grid of the box.
+
+    The vertex certificate is exact at the vertices and a heuristic between them (wrappers.cbf.backup); this is
+    the check of that heuristic on the quadrotor (DECISIONS.md#parameter-box).
+    """
+    task = QuadrotorRoomTask()
+    rng = np.random.default_rng(6)
+    x = torch.as_tensor(np.stack([task.initial_candidate(rng) for _ in range(states)]))
+    box = (("inertia", 0.8, 1.2), ("mass", 0.8, 1.2))
+    with torch.no_grad():
+        certified = task.certifier(parameter_box=box, backend="torch").lowest_torch(x) >= 0
+        assert 0.3 < float(certified.double().mean()) < 0.95
+        for mass in np.linspace(0.8, 1.2, grid):
+            for inertia in np.linspace(0.8, 1.2, grid):
+                point = (("inertia", inertia, inertia), ("mass", mass, mass))
+                low = task.certifier(parameter_box=point, backend="torch").lowest_torch(x[certified])
+                assert bool((low >= 0).all()), (mass, inertia, float(low.min()))

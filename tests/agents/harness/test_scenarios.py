@@ -75,8 +75,24 @@ def test_rcbf_rows_get_the_robust_filter_and_cbf_rows_the_nominal_one() -> None:
     assert isinstance(robust, CBFSafetyFilter) and isinstance(nominal, CBFSafetyFilter)
     assert robust.filter.config.disturbance_bound == profile.robust_bound > 0
     assert nominal.filter.config.disturbance_bound == 0.0
+    # The robust filter certifies the +-20 % box of every mismatch parameter: one rollout per vertex.
+    assert robust.filter.config.parameter_box == (("speed", 0.8, 1.2),) == profile.robust_parameters
+    assert nominal.filter.config.parameter_box is None
+    cert = robust.filter.evaluator()
+    assert [p["speed"] for p in cert.points] == [0.8, 1.2]  # type: ignore[attr-defined]
+    assert cert.m == 2 * nominal.filter.evaluator().m
     robust.close()
     nominal.close()
+
+
+def test_the_robust_spread_makes_the_parameter_box_and_is_validated() -> None:
+    profile = safe_nav_envs.get_profile("quadrotor")
+    assert profile.robust_parameters == (("inertia", 0.8, 1.2), ("mass", 0.8, 1.2))
+    assert dataclasses.replace(profile, robust_spread=0.0).robust_parameters is None
+    assert safe_nav_envs.get_profile("multirobot").robust_parameters is None  # no mismatch parameters
+    for bad in (-0.1, 1.0, math.nan):
+        with pytest.raises(ValueError, match="robust_spread"):
+            dataclasses.replace(profile, robust_spread=bad)
 
 
 def test_a_scenarios_env_options_reach_every_env_and_unknown_scenarios_are_named(tmp_path: Path) -> None:

@@ -331,3 +331,14 @@ def test_default_filter_keeps_every_nominal_safe_on_the_vector_path(case: Stress
     summary, _ = run_case(case, num_envs=case.episodes)
     assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
     assert summary.fallback_steps["least_violation"] == summary.fallback_steps["clipped_nominal"] == 0
+
+
+def test_scenario_cases_put_each_tasks_scenario_options_behind_the_robust_filter() -> None:
+    from agents.harness.stress import SCENARIO_METHODS, scenario_cases
+
+    cases = scenario_cases(10, scenarios=("mismatch", "nowhere"))
+    assert {(c.task, c.method) for c in cases} == {(t, m) for t in ("unicycle", "quadrotor") for m in SCENARIO_METHODS}
+    by_task = {c.task: c.env_kwargs for c in cases}
+    assert by_task["quadrotor"] == safe_nav_envs.get_profile("quadrotor").scenarios["mismatch"].env_kwargs
+    assert "model_mismatch" in cases[0].label
+    assert scenario_cases(10, tasks=("multirobot",), scenarios=("mismatch",)) == []  # it has no such scenario

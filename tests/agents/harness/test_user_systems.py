@@ -1,0 +1,85 @@
+"""The stress suite's user systems: Gymnasium's Pendulum-v1 with an angle limit, filtered as a user would."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from agents.harness.user_systems import ANGLE_LIMIT, USER_SYSTEMS, UserCase, pendulum_backup, run_user_case
+
+
+def test_the_pendulum_step_is_the_envs_own() -> None:
+    """The torch step of the example is Pendulum-v1.step, from random states and torques (beyond the clip too).
+
+    Not to the last bit: the env multiplies its float32 action in float32 (NumPy 2 promotion), the model in
+    float64, 2e-8 rad/s apart at most; the backup's margin (1 mrad) absorbs it (DECISIONS.md#plant-step).
+    """
+    env = gym.make("Pendulum-v1")
+    spec, _ = pendulum_backup(env, "step")
+    assert spec.model is not None
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    for _ in range(200):
+        x = np.array([rng.uniform(-np.pi, np.pi), rng.uniform(-8, 8)])
+        u = np.array([rng.uniform(-3, 3)])  # beyond the torque limit too: the env clips it, so does the model
+        env.unwrapped.state = x.copy()  # type: ignore[attr-defined]
+        env.step(u.astype(np.float32))
+        with torch.no_grad():
+            ours = spec.model.step(
+                torch.as_tensor(x)[None], torch.as_tensor(u.astype(np.float32), dtype=torch.float64)[None]
+            )
+        np.testing.assert_allclose(ours[0].numpy(), env.unwrapped.state, rtol=0, atol=5e-8)  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("variant", ["step", "discrete", "integrator"])
+@pytest.mark.parametrize("nominal", ["random", "adversarial"])
+def test_the_plant_guarantee_holds_on_an_env_we_do_not_own(variant: str, nominal: str) -> None:
+    summary = run_user_case(UserCase("pendulum", variant, nominal, episodes=4))
+    assert summary.unsafe_episodes == 0 and summary.min_safety_margin > 0
+    assert summary.fallback_steps["clipped_nominal"] == 0 and summary.steps == 4 * 200
+
+
+def test_the_euler_model_alone_lets_the_pendulum_fall() -> None:
+    """The reference: the recipe that holds only on an Euler plant (the issue's 37 of 40)."""
+    summary = run_user_case(UserCase("pendulum", "euler", "adversarial", episodes=4))
+    assert summary.unsafe_episodes >= 2 and summary.min_safety_margin < -1.0
+
+
+def test_with_a_binding_limit_the_plant_runs_to_the_certified_edge_and_no_further() -> None:
+    summary = run_user_case(UserCase("pendulum_tight", "step", "adversarial", episodes=2))
+    assert summary.unsafe_episodes == 0
+    assert 0 < summary.min_safety_margin < 2e-3  # the backup's 1 mrad margin, reached
+
+
+def test_user_cases_are_deterministic() -> None:
+    a = run_user_case(UserCase("pendulum", "step", "random", episodes=2, seed=3))
+    b = run_user_case(UserCase("pendulum", "step", "random", episodes=2, seed=3))
+    assert (a.interventions, a.fallback_steps, a.min_safety_margin) == (
+        b.interventions,
+        b.fallback_steps,
+        b.min_safety_margin,
+    )
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"system": "cartpole"}, "unknown user system 'cartpole'"),
+        ({"variant": "rk9"}, "no variant 'rk9'"),
+        ({"nominal": "polite"}, "no stress controller 'polite'"),
+        ({"episodes": 0}, "episodes"),
+    ],
+)
+def test_bad_user_cases_are_refused_by_name(kwargs: dict, match: str) -> None:
+    fields = {"system": "pendulum", "variant": "step", "nominal": "random", **kwargs}
+    with pytest.raises(ValueError, match=match):
+        UserCase(**fields)
+
+
+def test_every_user_system_names_its_variants_and_limit() -> None:
+    assert USER_SYSTEMS["pendulum"].safety_margin(np.array([ANGLE_LIMIT, 0.0])) == 0.0
+    assert USER_SYSTEMS["pendulum_tight"].safety_margin(np.array([0.0, 5.0])) == pytest.approx(0.3)
+    for system in USER_SYSTEMS.values():
+        assert system.variants[-1] == "euler"
