@@ -195,7 +195,8 @@ def test_quadrotor_robust_backup_set_is_invariant_at_every_point_of_the_box() ->
         e *= (rng.uniform(0, 1, (n, 1)) ** 0.2) / np.linalg.norm(e, axis=1, keepdims=True)
         e = e @ chol.T * math.sqrt(level)
         x0 = np.zeros((n, 6))
-        x0[:, 1], x0[:, 2], x0[:, 3], x0[:, 4], x0[:, 5] = rest + e[:, 4], math.pi / 2 + e[:, 2], e[:, 0], e[:, 1], e[:, 3]
+        x0[:, 1], x0[:, 2] = rest + e[:, 4], math.pi / 2 + e[:, 2]
+        x0[:, 3], x0[:, 4], x0[:, 5] = e[:, 0], e[:, 1], e[:, 3]
         x = torch.as_tensor(x0)
         assert bool((terminal(x)[:, 0] >= -1e-12).all())
         for _ in range(200):  # 10 s
