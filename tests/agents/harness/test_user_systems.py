@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from agents.harness.user_systems import ANGLE_LIMIT, USER_SYSTEMS, UserCase, pendulum_backup, run_user_case
+from wrappers import CBFSafetyFilter
 
 
 def test_the_pendulum_step_is_the_envs_own() -> None:
@@ -83,3 +84,31 @@ def test_every_user_system_names_its_variants_and_limit() -> None:
     assert USER_SYSTEMS["pendulum_tight"].safety_margin(np.array([0.0, 5.0])) == pytest.approx(0.3)
     for system in USER_SYSTEMS.values():
         assert system.variants[-1] == "euler"
+
+
+def test_the_vector_filter_takes_the_single_filters_decisions_on_the_pendulum() -> None:
+    """VectorCBFSafetyFilter on a SyncVectorEnv of Pendulum-v1 with the plant-step spec: every env's applied action
+    and fallback equal a CBFSafetyFilter's on the same env (the batched path of the plant-step model)."""
+    from wrappers import VectorCBFSafetyFilter
+
+    n, rng = 3, np.random.default_rng(7)
+    venv = gym.make_vec("Pendulum-v1", num_envs=n, vectorization_mode="sync")
+    spec, _ = pendulum_backup(venv.envs[0], "step")  # type: ignore[attr-defined]
+    states = lambda obs, info: np.stack([np.asarray(e.unwrapped.state, dtype=np.float64) for e in venv.envs])  # noqa: E731
+    vector = VectorCBFSafetyFilter(venv, backup_set=spec, state_dim=2, state_fn=states)
+    singles = [gym.make("Pendulum-v1") for _ in range(n)]
+    wrapped = [
+        CBFSafetyFilter(e, backup_set=spec, state_dim=2, state_fn=lambda o, i, e=e: np.array(e.unwrapped.state))
+        for e in singles
+    ]
+    options = {"x_init": 0.15, "y_init": 0.15}
+    vector.reset(seed=11, options=options)
+    for i, w in enumerate(wrapped):
+        w.reset(seed=11 + i, options=options)
+    for _ in range(40):
+        actions = rng.uniform(-2, 2, (n, 1))
+        _, _, _, _, vinfo = vector.step(actions)
+        for i, w in enumerate(wrapped):
+            _, _, _, _, info = w.step(actions[i])
+            np.testing.assert_allclose(vinfo["action_filtered"][i], info["action_filtered"], atol=1e-6)
+            assert vinfo["cbf_fallback"][i] == info["cbf_fallback"]
