@@ -32,10 +32,17 @@ __all__ = [
     "Dynamics",
     "affine_condition",
     "affine_conditions",
+    "check_relative_degree",
     "control_affine_rate",
     "disturbance_projections",
+    "input_gains",
     "psi_sequence",
 ]
+
+#: A Lie derivative ``L_g psi (..., nu)`` counts as zero where every entry is within this fraction
+#: of the size of the sum it comes from (``|grad psi| |g|``), plus :data:`_ZERO_ABS`: rounding, not input.
+_ZERO_REL = 1e-9
+_ZERO_ABS = 1e-12
 
 #: An extended class-K function: a positive gain ``a`` (meaning ``a * psi``) or a
 #: callable ``psi -> kappa(psi)`` acting elementwise on a tensor.
@@ -196,6 +203,118 @@ def affine_conditions(
     return torch.stack(hs, -1), torch.stack(as_, -1), torch.stack(bs, -2)
 
 
+def input_gains(barrier: Barrier, f: Dynamics, g: Dynamics, x: Tensor, orders: int) -> tuple[Tensor, Tensor]:
+    """``L_g psi_i(x)`` of the first ``orders`` HOCBF functions, and whether each is zero up to rounding.
+
+    ``psi_i`` as :func:`psi_sequence` (along ``f``, with the barrier's class-K functions), past
+    ``psi_{rho-1}`` continued by the plain Lie derivative ``psi_{i+1} = L_f psi_i`` (which has the
+    same ``L_g`` as any ``psi_{i+1}`` once the lower ones vanish). ``frozen_input`` is ignored.
+
+    Args:
+        barrier: The barrier.
+        f: Drift ``(..., nx) -> (..., nx)``.
+        g: Input matrix ``(..., nx) -> (..., nx, nu)``.
+        x: States ``(P, nx)``.
+        orders: How many ``psi_i`` (``i = 0 .. orders - 1``), ``>= 1``.
+
+    Returns:
+        ``L_g psi_i`` ``(orders, P, nu)`` and ``zero (orders, P)`` bool: every entry within
+        ``1e-9 (|grad psi_i| |g|) + 1e-12`` of 0 (NaN where an entry is not finite), detached.
+    """
+    x = x.detach().requires_grad_(True)
+    gains, zeros = [], []
+    with torch.enable_grad():
+        fx, gx = f(x), g(x)
+        psi = barrier.h(x)
+        for i in range(orders):
+            if psi.requires_grad:
+                (grad,) = torch.autograd.grad(psi.sum(), x, create_graph=i + 1 < orders, allow_unused=True)
+            else:
+                grad = None
+            grad = torch.zeros_like(x) if grad is None else grad
+            terms = grad.unsqueeze(-1) * gx  # (P, nx, nu); elementwise (a batched matmul this small pays for threads)
+            lg, size = terms.sum(-2), terms.abs().sum(-2)
+            gains.append(lg.detach())
+            zeros.append((lg.abs() <= _ZERO_REL * size + _ZERO_ABS).all(-1).detach())
+            if i + 1 < orders:
+                lf = (grad * fx).sum(-1)
+                psi = lf + barrier.kappa(i + 1, psi) if i + 1 < barrier.relative_degree else lf
+    return torch.stack(gains), torch.stack(zeros)
+
+
+def _order_name(i: int) -> str:
+    return "h" if i == 0 else f"psi_{i}"
+
+
+def check_relative_degree(
+    barrier: Barrier, f: Dynamics, g: Dynamics, x: Tensor, u_ref: Tensor | None = None, max_order: int = 6
+) -> None:
+    """Refuse a barrier whose declared relative degree ``rho`` its conditions contradict at the probe states ``x``.
+
+    ``L_g psi_i`` must vanish for ``i < rho - 1`` (the HOCBF construction drops it: an input that
+    already moves ``psi_i`` is not constrained by the condition) and ``L_g psi_{rho-1}`` (the
+    condition's ``b``) must not vanish at every probe state (the input would never appear in the
+    condition, which the QP then cannot satisfy). A lower-order term is a contradiction where it is
+    non-zero at *any* probe state; the condition's term only where it is zero at *all* of them, so a
+    barrier whose ``b`` vanishes on a set of measure zero (the unicycle's eq. 9 barrier on the line
+    where the car heads at the obstacle) is accepted from generic probe states. Probe states where a
+    term is not finite are no evidence either way; with none left the check passes.
+
+    ``frozen_input`` barriers (the paper's eq. 10) take every order along ``f + g u`` with ``u``
+    held constant and linearise the last one in ``u``: the lower orders may depend on the input by
+    construction (eq. 10's thrust is in ``psi_2``), so only the condition's ``b = d psi_rho / du``
+    at ``(x, u_ref)`` is checked, that it is not zero at every probe.
+
+    Args:
+        barrier: The barrier.
+        f: Drift ``(..., nx) -> (..., nx)``.
+        g: Input matrix ``(..., nx) -> (..., nx, nu)``.
+        x: Probe states ``(P, nx)``, from the domain where ``f``, ``g`` and ``h`` are valid.
+        u_ref: Inputs ``(P, nu)``, the linearisation points of a ``frozen_input`` barrier (default zero).
+        max_order: How far past ``rho`` to look for the order where the input appears, for the message.
+
+    Raises:
+        ValueError: naming the barrier, the term found non-zero (or zero everywhere) and the
+            relative degree the probe states show.
+    """
+    rho, name = barrier.relative_degree, barrier.name
+    if barrier.frozen_input:
+        _, b = affine_condition(barrier, f, g, x, u_ref)
+        ok = torch.isfinite(b).all(-1)
+        if ok.any() and bool((b[ok] == 0).all()):
+            raise ValueError(
+                f"Barrier {name!r} (frozen_input): declared relative degree {rho}, but its condition does not "
+                f"depend on the input at any of the {int(ok.sum())} probe states (b = d psi_{rho} / du = 0): the "
+                "input appears at a higher order; raise relative_degree"
+            )
+        return
+    gains, zero = input_gains(barrier, f, g, x, rho)
+    finite = torch.isfinite(gains).all(-1)  # (rho, P)
+    for i in range(rho - 1):
+        bad = finite[i] & ~zero[i]
+        if bool(bad.any()):
+            at = x[int(torch.nonzero(bad)[0, 0])].tolist()
+            raise ValueError(
+                f"Barrier {name!r}: declared relative degree {rho}, but L_g {_order_name(i)} != 0 at "
+                f"{int(bad.sum())} of {int(finite[i].sum())} probe states (e.g. x = {at}): relative degree {i + 1}"
+            )
+    top = finite[rho - 1]
+    if bool(top.any()) and bool(zero[rho - 1][top].all()):
+        found = _found_degree(barrier, f, g, x, rho, max_order)
+        raise ValueError(
+            f"Barrier {name!r}: declared relative degree {rho}, but L_g {_order_name(rho - 1)} = 0 at every one "
+            f"of the {int(top.sum())} probe states (the input never appears in its condition): {found}"
+        )
+
+
+def _found_degree(barrier: Barrier, f: Dynamics, g: Dynamics, x: Tensor, rho: int, max_order: int) -> str:
+    """``"relative degree r"`` for the first order past ``rho`` whose ``L_g`` is non-zero at some probe state."""
+    gains, zero = input_gains(barrier, f, g, x, rho + max_order)
+    finite = torch.isfinite(gains).all(-1)
+    for i in range(rho, rho + max_order):
+        if bool((finite[i] & ~zero[i]).any()):
+            return f"relative degree {i + 1}"
+    return f"the input does not appear up to order {rho + max_order} (relative degree > {rho + max_order})"
 
 
 def disturbance_projections(

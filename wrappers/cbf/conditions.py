@@ -11,6 +11,8 @@ against eager autograd at probe states when it is built. If the functions
 cannot be translated (data-dependent Python control flow, an unsupported
 operator, autograd inside them) or the check fails, it falls back to eager
 torch with a warning and says so in ``backend``.
+Every barrier's declared relative degree is checked at the same probe states, whatever the
+backend (:func:`wrappers.cbf.barrier.check_relative_degree`): a wrong one is refused.
 Eager autograd of the construction costs more per call than the whole filter's
 budget; the compiled code is two to three orders of magnitude cheaper
 (DECISIONS.md#barrier-conditions-speed).
@@ -27,7 +29,7 @@ import sympy as sp
 import torch
 from torch import Tensor
 
-from wrappers.cbf.barrier import Barrier, Dynamics, affine_conditions, disturbance_projections
+from wrappers.cbf.barrier import Barrier, Dynamics, affine_conditions, check_relative_degree, disturbance_projections
 from wrappers.cbf.robust import Disturbance
 from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
 
@@ -140,9 +142,10 @@ class BarrierConditions:
             warning if it cannot be built or validated), ``"torch"`` (eager
             autograd every call) or ``"auto"`` (= ``"compiled"``).
         probe_states: States ``(P, nx)`` at which the compiled code is checked
-            against eager torch; default 16 standard-normal states (seed 0).
-            Pass states from your domain if ``f``, ``g`` or ``h`` is only valid
-            there.
+            against eager torch and each barrier's relative degree against its Lie
+            derivatives; default 16 standard-normal states (seed 0). Pass states from
+            your domain if ``f``, ``g`` or ``h`` is only valid there (a state where they
+            are not finite is skipped by both checks).
         disturbance: Tighten every condition against this additive disturbance
             (:mod:`wrappers.cbf.robust`: ``a - d_max ||grad psi_{rho-1}^T D|| - ||.||^2 / epsilon``, the
             projections derived with the conditions, symbolically or by autograd); ``None``
@@ -153,6 +156,14 @@ class BarrierConditions:
         fallback_reason: Why the compiled path is not in use (``None`` if it is).
         num_ops: Operations of the compiled code after CSE, as ``sympy.count_ops`` counts
             them (``None`` for torch).
+        names: The barriers' names, one per condition.
+
+    Raises:
+        ValueError: no barriers, a non-``Barrier`` entry, an unknown ``backend``, a ``disturbance``
+            of another state dimension, ``probe_states`` not ``(P, nx)``, or a barrier whose
+            declared relative degree is contradicted at the probe states (the message names it,
+            what was found and the relative degree found:
+            :func:`~wrappers.cbf.barrier.check_relative_degree`).
     """
 
     def __init__(
@@ -179,14 +190,19 @@ class BarrierConditions:
         if disturbance is not None and (not isinstance(disturbance, Disturbance) or disturbance.nx != self.nx):
             raise ValueError(f"disturbance must be a Disturbance with a ({self.nx}, nd) matrix, got {disturbance!r}")
         self.disturbance = disturbance
+        self.names = tuple(b.name for b in self.barriers)
         self._backend_arg, self._probe_arg = backend, probe_states
         self.fallback_reason: str | None = None
         self._compiled: _Compiled | None = None
         self.num_ops: int | None = None
+        probe_x, probe_u = self._probes(probe_states)
+        tx, tu = torch.as_tensor(probe_x), torch.as_tensor(probe_u)
+        for barrier in self.barriers:
+            check_relative_degree(barrier, f, g, tx, tu)
         if backend != "torch":
             try:
                 self._compiled = self._build()
-                self._validate(probe_states)
+                self._validate(probe_x, probe_u)
                 self.num_ops = self._compiled.num_ops
             except UnsupportedGraphError as exc:
                 self._compiled = None
@@ -230,13 +246,16 @@ class BarrierConditions:
         except Exception as exc:  # SymPy fails in many ways on odd expressions; each means "use eager torch"
             raise UnsupportedGraphError(f"symbolic compilation failed: {type(exc).__name__}: {exc}") from exc
 
-    def _validate(self, probe_states: np.ndarray | None) -> None:
-        assert self._compiled is not None
+    def _probes(self, probe_states: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The probe states ``(P, nx)`` and inputs ``(P, nu)`` of both build-time checks (seed 0)."""
         rng = np.random.default_rng(0)
         xs = rng.standard_normal((16, self.nx)) if probe_states is None else np.asarray(probe_states, np.float64)
         if xs.ndim != 2 or xs.shape[1] != self.nx:
             raise ValueError(f"probe_states must have shape (P, {self.nx}), got {xs.shape}")
-        us = rng.standard_normal((xs.shape[0], self.nu))
+        return xs, rng.standard_normal((xs.shape[0], self.nu))
+
+    def _validate(self, xs: np.ndarray, us: np.ndarray) -> None:
+        assert self._compiled is not None
         ref = [t.numpy() for t in self._torch_fn(torch.as_tensor(xs), torch.as_tensor(us))]
         for i in range(xs.shape[0]):
             try:

@@ -219,9 +219,10 @@ def test_compiled_handles_generic_operators_and_falls_back_on_branches() -> None
     def g(x: torch.Tensor) -> torch.Tensor:
         return torch.stack((torch.zeros_like(x[..., 0]), 1.0 + 0.5 * torch.sigmoid(x[..., 0])), -1).unsqueeze(-1)
 
-    def h(x: torch.Tensor) -> torch.Tensor:
-        bump = torch.where(x[..., 1] > 0, 0.1 * x[..., 1], -0.2 * x[..., 1])
-        return 2.0 - torch.sqrt(x[..., 0] ** 2 + 1.0) + bump - 0.1 * torch.linalg.vector_norm(x - 0.3, dim=-1)
+    def h(x: torch.Tensor) -> torch.Tensor:  # of x0 alone: g moves x1, so h has relative degree 2 as declared
+        bump = torch.where(x[..., 0] > 0, 0.1 * x[..., 0], -0.2 * x[..., 0])
+        norm = torch.linalg.vector_norm(torch.stack((x[..., 0] - 0.3, 0.5 * x[..., 0] + 1.0), -1), dim=-1)
+        return 2.0 - torch.sqrt(x[..., 0] ** 2 + 1.0) + bump - 0.1 * norm
 
     barrier = Barrier(h, 2, (1.5, lambda p: p + 0.1 * p**3), name="wavy")
     bc = BarrierConditions([barrier], f, g, 2, 1)
@@ -238,7 +239,7 @@ def test_compiled_handles_generic_operators_and_falls_back_on_branches() -> None
         return 1.0 - x[..., 0] ** 2 if bool(x[..., 1].sum() > 0) else 1.0 - x[..., 0] ** 4
 
     with pytest.warns(RuntimeWarning, match="eager torch"):
-        slow = BarrierConditions([Barrier(h_branchy, 1)], f, g, 2, 1)
+        slow = BarrierConditions([Barrier(h_branchy, 2)], f, g, 2, 1)
     assert slow.backend == "torch"
     got = slow(np.array([0.5, 1.0]), np.zeros(1))
     assert np.isfinite(got[1]).all()

@@ -167,8 +167,8 @@ def test_three_inputs_use_osqp_per_state_and_equal_the_single_filter() -> None:
 
 def test_non_finite_conditions_are_flagged_never_nan() -> None:
     """A barrier that is NaN at some states: flagged infeasible with the clipped nominal, as the single filter does."""
-    root = Barrier(lambda x: torch.sqrt(x[..., 0]) - 0.5, 1, 1.0, name="root")
-    flt = SafetyFilter(_di_f, _di_g, [root], [-1.0], [1.0], state_dim=2, probe_states=np.array([[1.0, 0.0]]))
+    root = Barrier(lambda x: torch.sqrt(x[..., 0]) - 0.5, 2, 1.0, name="root")  # relative degree 2 on this system
+    flt = SafetyFilter(_di_f, _di_g, [root], [-1.0], [1.0], state_dim=2, probe_states=np.array([[1.0, 0.5]]))
     xs = np.array([[-1.0, 0.0], [1.0, -3.0], [4.0, 1.0]])
     u, res = BatchSafetyFilter(flt).filter(xs, np.array([[2.0], [0.5], [-0.3]]))
     assert res.status[0] == "nonfinite_condition" and res.fallback[0] == "clipped_nominal" and res.infeasible[0]
