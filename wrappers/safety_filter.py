@@ -199,13 +199,21 @@ class CBFSafetyFilter(gym.ActionWrapper):
       condition; the fallback's action was sent;
     - ``cbf_fallback`` (str): where the sent action came from if not from the QP:
       ``"backup"`` (the backup controller: infeasible, or the QP's action failed the
-      backup verification), ``"least_violation"``, ``"clipped_nominal"``; else ``"none"``;
+      backup verification), ``"least_violation"``, ``"safe_action"`` (the config's declared
+      ``safe_action``, at a state without an answer); else ``"none"``;
     - ``cbf_status`` (str): the solver path (:attr:`~wrappers.cbf.filter.FilterResult.status`);
     - ``cbf_slack`` (float): the largest barrier-condition violation of the
       sent action (0 if none);
     - ``cbf_solve_time`` (float): the filter's wall time in seconds.
 
     The last :class:`~wrappers.cbf.filter.FilterResult` is ``last_result``.
+
+    At a state the filter has no answer for (``f``, ``g`` or a barrier not finite there, every
+    solver failed, or a backup action that is not finite) the nominal action is never sent: the
+    backup action, else what ``SafetyFilterConfig.nonfinite`` says (by default, without a
+    declared ``safe_action``, ``step`` raises :class:`~wrappers.cbf.filter.NonFiniteConditionError`
+    naming the state); the first such state of each episode (from one ``reset`` to the next) is a
+    ``RuntimeWarning``.
 
     Args:
         env: The env to protect; its action space must be a 1-D ``Box``.
@@ -279,6 +287,7 @@ class CBFSafetyFilter(gym.ActionWrapper):
         obs, info = self.env.reset(seed=seed, options=options)
         self._state = self._read_state(obs, info)
         self.last_result = None
+        self.filter.reset_episode()  # a new episode: its first state without an answer warns again
         return obs, info
 
     def _read_state(self, obs: Any, info: dict[str, Any]) -> np.ndarray:

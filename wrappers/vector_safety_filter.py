@@ -28,6 +28,11 @@ missing, as Gymnasium's own vector wrappers assume):
 - ``DISABLED``: every env is filtered; the caller resets finished envs with
   ``reset(options={"reset_mask": ...})``, whose new states are read from the masked rows.
 
+At a state the filter has no answer for (non-finite conditions, every solver failed, a backup
+action that is not finite) the nominal action is never sent (:meth:`~wrappers.cbf.filter.SafetyFilter.decide`);
+the ``RuntimeWarning`` is issued once per episode of each env (its episode ends with its reset:
+``reset``, ``reset_mask``, or an autoreset).
+
 Nothing here imports ``safe_nav_envs`` or ``agents``.
 """
 
@@ -106,6 +111,9 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
       docstring);
     - ``cbf_solve_time`` ``(N,)`` float64: the wall time of this step's one batched filter call
       (all filtered envs together, the same value in every filtered entry), not a per-env time.
+
+    ``cbf_fallback`` may be ``"safe_action"``, as for the single wrapper; ``step`` raises
+    :class:`~wrappers.cbf.filter.NonFiniteConditionError` where the single wrapper would.
 
     The last :class:`BatchFilterResult` (its rows: the filtered envs, in order) is ``last_result``
     and the envs it covers ``last_filtered`` (``(N,)`` bool).
@@ -246,9 +254,11 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
         if mask is None or self._states is None:
             self._update_states(obs, infos, np.ones(self._n, dtype=bool))
             self._autoreset[:] = False
+            self.filter.reset_episode()
         else:
             self._update_states(obs, infos, mask)
             self._autoreset[mask] = False
+            self.filter.reset_episode(np.flatnonzero(mask))
         self.last_result, self.last_filtered = None, np.zeros(self._n, dtype=bool)
         return obs, infos
 
@@ -275,7 +285,7 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
         out = np.clip(u_nom, self.filter.u_low, self.filter.u_high)  # what a resetting env is sent (and ignores)
         result = None
         if run.any():
-            out[run], result = self.filter.filter(self._states[run], u_nom[run])
+            out[run], result = self.filter.filter(self._states[run], u_nom[run], keys=np.flatnonzero(run))
         self.last_result, self.last_filtered, self._nominal = result, run, u_nom
         return out.astype(self._dtype)
 
@@ -285,8 +295,11 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
         infos = dict(infos)
         self._add_filter_info(infos, filtered, np.logical_or(terminations, truncations))
         self._update_states(obs, infos, np.ones(self._n, dtype=bool))  # a stale state would be filtered wrongly
+        done = np.logical_or(terminations, truncations)
         if self._mode == AutoresetMode.NEXT_STEP:  # as SyncVectorEnv: these envs reset at the next step
-            self._autoreset = np.logical_or(terminations, truncations)
+            self._autoreset = done
+        if self._mode != AutoresetMode.DISABLED and done.any():  # their next states start new episodes
+            self.filter.reset_episode(np.flatnonzero(done))
         return obs, rewards, terminations, truncations, infos
 
     def _add_filter_info(self, infos: dict[str, Any], filtered: np.ndarray, done: np.ndarray) -> None:

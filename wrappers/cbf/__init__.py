@@ -43,7 +43,13 @@ from wrappers.cbf.barrier import (
 )
 from wrappers.cbf.batch import BatchFilterResult, BatchSafetyFilter
 from wrappers.cbf.conditions import Backend, BarrierConditions
-from wrappers.cbf.filter import ConditionEvaluator, FilterResult, SafetyFilter, SafetyFilterConfig
+from wrappers.cbf.filter import (
+    ConditionEvaluator,
+    FilterResult,
+    NonFiniteConditionError,
+    SafetyFilter,
+    SafetyFilterConfig,
+)
 from wrappers.cbf.model import StepModel, one_step_error
 from wrappers.cbf.robust import Disturbance
 
@@ -60,6 +66,7 @@ __all__ = [
     "Disturbance",
     "Dynamics",
     "FilterResult",
+    "NonFiniteConditionError",
     "ParameterBox",
     "ParameterCase",
     "SafetyFilter",

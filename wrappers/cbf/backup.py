@@ -456,6 +456,20 @@ class BackupConditions:
             u = np.clip(u, self.u_low, self.u_high)
         return u
 
+    def raw_backup_action(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`batch_backup_action` with non-finite rows kept visible: ``x (B, nx)`` -> ``(B, nu)``, NaN rows
+        where ``pi_b`` is not finite (what the filter checks before applying it), else clipped to the box.
+
+        Raises:
+            ValueError: ``x`` of the wrong shape.
+        """
+        x = self._check_batch(x)
+        u = np.asarray(self._rollouts[0].backup_action(x), dtype=np.float64)
+        finite = np.isfinite(u).all(1, keepdims=True)  # before clipping: an infinite action is not finite
+        if self.u_low is not None and self.u_high is not None:
+            u = np.clip(u, self.u_low, self.u_high)
+        return np.where(finite, u, np.nan)
+
     def describe(self) -> dict[str, Any]:
         """What this certifier checks: the form, the rollouts' points and backends, the tightening's size."""
         tight = self._effective

@@ -17,7 +17,9 @@ One call is three batched passes, each over all ``N`` states:
    for three or more inputs, the least-violation fallback per infeasible state;
 3. with the backup fallback: the verification of every QP input (one C call:
    :meth:`~wrappers.cbf.backup.BackupConditions.batch_accepts`) and the backup action of every
-   state that needs it (:meth:`~wrappers.cbf.backup.BackupConditions.batch_backup_action`).
+   state that needs it (:meth:`~wrappers.cbf.backup.BackupConditions.raw_backup_action`), then the
+   non-finite policy for any state still without an input; 2 and 3 are the single filter's
+   :meth:`~wrappers.cbf.filter.SafetyFilter.decide`.
 
 Conditions objects without the batched methods (a user's own
 :class:`~wrappers.cbf.filter.ConditionEvaluator`) are evaluated state by state, with the same
@@ -27,6 +29,7 @@ results. Measurements: ``results/DECISIONS.md#batch-filter``.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,8 +57,8 @@ class BatchFilterResult:
         barrier_values: ``h_i(x)`` ``(N, m)``.
         condition_values: ``a_i + b_i u - qp_margin`` at the applied inputs ``(N, m)``.
         timings: Where ``solve_time`` went, in seconds: ``"conditions"`` (the batched evaluation),
-            ``"solve"`` (the QPs), ``"verify"`` (verification and backup actions; 0 without the
-            backup fallback) and ``"report"`` (checks, slack and the rest).
+            ``"solve"`` (the QPs), ``"verify"`` (verification, backup actions and the non-finite
+            policy; next to nothing without the backup fallback) and ``"report"`` (checks, slack and the rest).
     """
 
     nominal: np.ndarray
@@ -173,38 +176,46 @@ class BatchSafetyFilter:
             return np.asarray(batch(x, u), dtype=bool)
         return np.array([bool(self._cond.accepts(x[i], u[i])) for i in range(x.shape[0])], dtype=bool)  # type: ignore[attr-defined]
 
-    def _backup(self, x: np.ndarray) -> np.ndarray:
-        batch = getattr(self._cond, "batch_backup_action", None)
-        if callable(batch):
-            return np.asarray(batch(x), dtype=np.float64)
-        return np.stack([np.asarray(self._cond.backup_action(xi), np.float64) for xi in x])  # type: ignore[attr-defined]
-
     # --- filtering ---------------------------------------------------------------------------------------------------
-    def filter(self, x: np.ndarray, u_nom: np.ndarray) -> tuple[np.ndarray, BatchFilterResult]:
+    def reset_episode(self, keys: np.ndarray | Sequence[int] | None = None) -> None:
+        """A new episode for every key (or those of ``keys``): their next state without an answer warns again.
+
+        :meth:`SafetyFilter.reset_episode` of :attr:`single` (the keys are :meth:`filter`'s ``keys``).
+        """
+        self.single.reset_episode(None if keys is None else [int(k) for k in np.asarray(keys).reshape(-1)])
+
+    def filter(
+        self, x: np.ndarray, u_nom: np.ndarray, keys: np.ndarray | Sequence[int] | None = None
+    ) -> tuple[np.ndarray, BatchFilterResult]:
         """Minimally correct every ``u_nom[i]`` at state ``x[i]``, as :meth:`SafetyFilter.filter` does each.
 
         Args:
             x: States ``(N, nx)``, finite.
             u_nom: Nominal inputs ``(N, nu)`` (any finite values; the outputs are in the box).
+            keys: The episode key of each state ``(N,)`` (the vector wrapper: its env indices) for the
+                once-per-episode non-finite warning (:meth:`SafetyFilter.decide`); default ``0 .. N-1``.
 
         Returns:
             The filtered inputs ``(N, nu)`` float64 (a new array) and the :class:`BatchFilterResult`.
 
         Raises:
-            ValueError: ``x`` or ``u_nom`` of the wrong shape or not finite. Solver trouble never
-                raises (see ``BatchFilterResult.status``).
+            ValueError: ``x`` or ``u_nom`` of the wrong shape or not finite, or ``keys`` not ``(N,)`` ints.
+            NonFiniteConditionError: a state without an answer and no input to give it, as
+                :meth:`SafetyFilter.filter` raises. Other solver trouble never raises (see
+                ``BatchFilterResult.status``).
         """
         start = time.perf_counter()
         x = self._check("x (the states)", x, self.nx)
         u_nom = self._check("u_nom", u_nom, self.nu, x.shape[0])
+        if keys is not None:
+            keys = np.asarray(keys)
+            if keys.shape != (x.shape[0],) or not np.issubdtype(keys.dtype, np.integer):
+                raise ValueError(f"keys must be ({x.shape[0]},) ints, got {keys.dtype} {keys.shape}")
         t_cond = time.perf_counter()
         h, a, b = self._conditions(x, u_nom)
         t_solve = time.perf_counter()
-        u, status, infeasible, fallback = self.single.solve_batch(h, a, b, u_nom)
-        t_verify = time.perf_counter()
-        if self.uses_backup:
-            self.single.apply_backup(x, u, status, infeasible, fallback, self._accepts, self._backup)
-        t_report = time.perf_counter()
+        parts: dict[str, float] = {}
+        u, status, infeasible, fallback = self.single.decide(x, h, a, b, u_nom, self._accepts, keys, parts)
         cond, slack, active = self.single.summarise(a, b, u, u_nom)
         end = time.perf_counter()
         result = BatchFilterResult(
@@ -220,9 +231,9 @@ class BatchSafetyFilter:
             condition_values=cond,
             timings={
                 "conditions": t_solve - t_cond,
-                "solve": t_verify - t_solve,
-                "verify": t_report - t_verify,
-                "report": (t_cond - start) + (end - t_report),
+                "solve": parts["solve"],
+                "verify": parts["verify"],
+                "report": (end - start) - (t_solve - t_cond) - parts["solve"] - parts["verify"],
             },
         )
         return u, result

@@ -9,11 +9,13 @@ from typing import Any, Literal
 
 from wrappers.cbf.conditions import Backend
 
-__all__ = ["InfeasibleFallback", "Mode", "SafetyFilterConfig", "SequentialOrder"]
+__all__ = ["InfeasibleFallback", "Mode", "NonFinitePolicy", "SafetyFilterConfig", "SequentialOrder"]
 
 Mode = Literal["joint", "sequential"]
 SequentialOrder = Literal["nearest_last", "nearest_first"]
 InfeasibleFallback = Literal["auto", "least_violation", "backup"]
+#: What a state gets whose conditions no solver can use (``SafetyFilterConfig.nonfinite``).
+NonFinitePolicy = Literal["auto", "raise", "hold", "least_violation"]
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,30 @@ class SafetyFilterConfig:
             epsilon`` (Kolathaya & Ames 2019: safety of a set inflated by ``epsilon ||d||^2 / 4``
             through ``alpha^{-1}``, for any bounded ``d``); ``None`` (default) for none. Smaller is
             more conservative. Combines with ``disturbance_bound``.
+        nonfinite: What a state gets when the filter has no answer for it: a condition ``(a, b)``
+            is inf or NaN there (``f``, ``g`` or a barrier outside its valid range; status
+            ``"nonfinite_condition"``), every solver failed (``"fallback"``), or the backup action
+            is needed and not finite (``"nonfinite_backup"``). The clipped nominal input is never
+            applied then: it is whatever the nominal controller asks, which is how a model
+            outside its range pushed a double integrator through its wall. With a backup (the
+            conditions have a ``backup_action(x)``, as :class:`~wrappers.cbf.backup.BackupConditions`)
+            the backup action comes first, if it is finite; what is left is decided here:
+            ``"raise"`` (:class:`~wrappers.cbf.filter.NonFiniteConditionError`, naming the state
+            and the conditions), ``"hold"`` (apply ``safe_action``, ``cbf_fallback="safe_action"``),
+            ``"least_violation"`` (the filter's QP on the finite conditions only, least-violating
+            if infeasible, ``cbf_fallback="least_violation"``: a best effort, the dropped
+            conditions are not enforced; where no condition is finite or the solver fails, the
+            ``safe_action`` if declared, else raise) or ``"auto"`` (default): ``"hold"`` if a
+            ``safe_action`` is declared, else ``"raise"``. The default is the policy that cannot
+            silently break safety: without a declared safe input the filter knows no input that is
+            safe at such a state, so it stops the caller rather than guess (the least-violating
+            input on the finite rows ignores exactly the conditions that could not be evaluated).
+            Every such state is flagged infeasible, and the first one per episode is a
+            ``RuntimeWarning`` (:meth:`~wrappers.cbf.filter.SafetyFilter.reset_episode`).
+        safe_action: A declared safe input ``(nu,)`` inside the input box (checked when the filter is
+            built), e.g. full braking: what ``"hold"`` applies and ``"least_violation"`` falls back
+            to; ``None`` (default) declares none. Only the user knows one; the filter does not check
+            that it is safe.
     """
 
     mode: Mode = "joint"
@@ -115,6 +141,8 @@ class SafetyFilterConfig:
     disturbance_bound: float = 0.0
     iss_epsilon: float | None = None
     parameter_box: tuple[tuple[str, float, float], ...] | None = None
+    nonfinite: NonFinitePolicy = "auto"
+    safe_action: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("joint", "sequential"):
@@ -155,6 +183,37 @@ class SafetyFilterConfig:
             isinstance(e, bool) or not isinstance(e, int | float) or not (math.isfinite(e) and e > 0)
         ):
             raise ValueError(f"iss_epsilon must be None or a finite number > 0, got {e!r}")
+        if self.nonfinite not in ("auto", "raise", "hold", "least_violation"):
+            raise ValueError(f"nonfinite must be 'auto', 'raise', 'hold' or 'least_violation', got {self.nonfinite!r}")
+        object.__setattr__(self, "safe_action", _safe_action(self.safe_action))
+        if self.nonfinite == "hold" and self.safe_action is None:
+            raise ValueError("nonfinite='hold' needs a safe_action (the input to hold)")
+        if self.nonfinite == "raise" and self.safe_action is not None:
+            raise ValueError("safe_action is never applied with nonfinite='raise'; use 'hold' or 'auto'")
+
+    @property
+    def nonfinite_policy(self) -> Literal["raise", "hold", "least_violation"]:
+        """``nonfinite`` with ``"auto"`` resolved: ``"hold"`` if a ``safe_action`` is declared, else ``"raise"``."""
+        if self.nonfinite == "auto":
+            return "hold" if self.safe_action is not None else "raise"
+        return self.nonfinite
+
+
+def _safe_action(value: object) -> tuple[float, ...] | None:
+    """``safe_action`` as a tuple of finite floats (``None`` stays).
+
+    Raises:
+        ValueError: not a non-empty sequence of finite numbers.
+    """
+    if value is None:
+        return None
+    try:
+        out = tuple(float(v) for v in value)  # type: ignore[attr-defined]
+    except (TypeError, ValueError):
+        raise ValueError(f"safe_action must be a sequence of finite numbers (one per input), got {value!r}") from None
+    if isinstance(value, str | bytes) or not out or not all(math.isfinite(v) for v in out):
+        raise ValueError(f"safe_action must be a sequence of finite numbers (one per input), got {value!r}")
+    return out
 
 
 def _parameter_box(value: object) -> tuple[tuple[str, float, float], ...] | None:

@@ -25,8 +25,15 @@ Solver path, cheapest first (each returns the exact QP solution):
    gives the least-violating input. With ``s`` eliminated it is a piecewise
    quadratic in ``u`` alone, solved exactly by a projected Newton method (OSQP
    needs thousands of iterations on it, DECISIONS.md#least-violation-solver). It
-   is flagged ``infeasible`` and its violation reported; nothing raises and the
-   output is always finite and inside the box.
+   is flagged ``infeasible`` and its violation reported; the output is always finite and
+   inside the box.
+
+A state the filter has no answer for (a condition is inf or NaN there, every solver failed, or
+the backup action it needs is not finite) never gets the nominal input: the backup action if
+there is one and it is finite, else what ``SafetyFilterConfig.nonfinite`` says (raise
+:class:`NonFiniteConditionError`, hold the declared ``safe_action``, or the least-violating input
+of the finite conditions), with a ``RuntimeWarning`` the first time per episode
+(:meth:`SafetyFilter.decide`, :meth:`SafetyFilter.reset_episode`).
 
 The path is written once, for ``N`` states (:meth:`SafetyFilter.solve_batch`, over
 :meth:`wrappers.cbf.qp.BoxQP.solve_rows`): :meth:`SafetyFilter.filter` runs it with ``N = 1``,
@@ -60,7 +67,8 @@ condition is affine in ``u``, as it is for the paper's walls.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -72,14 +80,40 @@ from wrappers.cbf.conditions import BarrierConditions
 from wrappers.cbf.config import SafetyFilterConfig
 from wrappers.cbf.qp import PATHS, BoxQP, rowsum
 
-__all__ = ["ConditionEvaluator", "FilterResult", "SafetyFilter", "SafetyFilterConfig"]
+__all__ = [
+    "UNRESOLVED",
+    "ConditionEvaluator",
+    "FilterResult",
+    "NonFiniteConditionError",
+    "SafetyFilter",
+    "SafetyFilterConfig",
+]
 
 #: What :attr:`FilterResult.fallback` reports: the QP's own input (``"none"``), the penalised-slack
-#: input, the backup controller's input, or the box-clipped nominal input (no conditions to use).
-Fallback = Literal["none", "least_violation", "backup", "clipped_nominal"]
+#: input, the backup controller's input, or the declared ``SafetyFilterConfig.safe_action``.
+Fallback = Literal["none", "least_violation", "backup", "safe_action"]
+#: The ``fallback`` of a row :meth:`SafetyFilter.solve_batch` / :meth:`SafetyFilter.apply_backup` have no
+#: input for (NaN there); :meth:`SafetyFilter.decide` never returns it.
+UNRESOLVED = "unresolved"
 _PATH_NAMES = np.array(PATHS, dtype=object)
-#: Path codes from here on mean that no solver had an answer (the clipped reference was returned).
+#: Path codes from here on mean that no solver had an answer (left to the backup, else unresolved).
 _CLIPPED = PATHS.index("infeasible")
+
+
+class NonFiniteConditionError(RuntimeError):
+    """The filter has no safe input for a state: its conditions are not finite (or no solver answered, or the
+    backup action is not finite), there is no finite backup action and ``SafetyFilterConfig.nonfinite`` is
+    ``"raise"`` (the default without a ``safe_action``), or ``"least_violation"`` found no finite condition.
+
+    Attributes:
+        state: The state ``(nx,)``.
+        conditions: The names of the conditions that were not finite there (empty if all were finite).
+    """
+
+    def __init__(self, message: str, state: np.ndarray, conditions: tuple[str, ...]) -> None:
+        super().__init__(message)
+        self.state = state
+        self.conditions = conditions
 
 
 class ConditionEvaluator(Protocol):
@@ -109,8 +143,9 @@ class FilterResult:
         active: The filter changed the box-clipped nominal input (by more than
             ``active_tol``); ``intervened`` is an alias.
         infeasible: No input in the box satisfies the barrier conditions (in
-            ``sequential`` mode: of some stage); ``filtered`` is then the
-            least-violating input.
+            ``sequential`` mode: of some stage), or they could not be used (a state
+            without an answer, see ``status``); ``filtered`` is then the
+            fallback's input.
         slack: The largest violation ``max_i max(0, qp_margin - a_i - b_i u)`` of the
             applied input over all conditions (0 when every condition holds).
         status: ``"inactive"`` (the clipped nominal input is safe),
@@ -118,12 +153,14 @@ class FilterResult:
             least-violating input of the penalised-slack problem), ``"backup"`` (infeasible, and
             the backup fallback applied the backup action), ``"uncertified"`` (the QP's input
             failed the backup verification: the backup action was applied), ``"fallback"``
-            (every solver failed: the clipped nominal input, or the backup action if there is
-            one) or ``"nonfinite_condition"`` (a barrier condition evaluated to inf/NaN at
-            this state; the clipped nominal input, or the backup action if there is one).
+            (every solver failed), ``"nonfinite_condition"`` (a condition evaluated to inf/NaN at
+            this state) or ``"nonfinite_backup"`` (the backup action was needed and is not
+            finite); in these three ``fallback`` says what was applied (the backup action, the
+            ``safe_action`` or the least-violating input of the finite conditions, as
+            ``SafetyFilterConfig.nonfinite`` says), never the nominal input.
             Sequential mode joins the stages' statuses with ``"+"``.
         fallback: Where the applied input came from when it is not the QP's:
-            ``"least_violation"``, ``"backup"``, ``"clipped_nominal"``; ``"none"`` otherwise.
+            ``"least_violation"``, ``"backup"``, ``"safe_action"``; ``"none"`` otherwise.
         solve_time: Wall time of the whole call in seconds (conditions and QP).
         barrier_values: ``h_i(x)`` of every barrier ``(m,)``.
         condition_values: ``a_i + b_i u - qp_margin`` at the applied input ``(m,)``.
@@ -189,8 +226,11 @@ class SafetyFilter:
     Raises:
         ValueError: empty barrier list, a non-``Barrier`` entry, bounds of the
             wrong shape, non-finite or ``u_low > u_high``, weights of the wrong
-            length, a ``disturbance_matrix`` that is not finite ``(nx, nd)``, a robust config
-            with conditions that cannot be tightened, or ``mode="sequential"`` with backup conditions.
+            length, a ``config.safe_action`` not of length ``nu`` or outside the box, a
+            ``disturbance_matrix`` that is not finite ``(nx, nd)``, a robust config
+            with conditions that cannot be tightened, ``mode="sequential"`` with backup conditions,
+            or (when the barrier conditions are built) a barrier whose declared relative degree
+            its conditions contradict (:class:`~wrappers.cbf.conditions.BarrierConditions`).
     """
 
     def __init__(
@@ -244,6 +284,19 @@ class SafetyFilter:
         if w is not None and len(w) != self.nu:
             raise ValueError(f"config.weights must have {self.nu} entries (one per input), got {len(w)}")
         self._w = np.ones(self.nu) if w is None else np.asarray(w, dtype=np.float64)
+        self._safe: np.ndarray | None = None
+        if self.config.safe_action is not None:
+            safe = np.asarray(self.config.safe_action, dtype=np.float64)
+            if safe.shape != (self.nu,):
+                raise ValueError(f"config.safe_action must have {self.nu} entries (one per input), got {safe.size}")
+            if np.any(safe < self.u_low) or np.any(safe > self.u_high):
+                raise ValueError(
+                    f"config.safe_action {safe.tolist()} must lie inside the input box "
+                    f"[{self.u_low.tolist()}, {self.u_high.tolist()}]"
+                )
+            self._safe = safe
+        #: The episode keys (:meth:`decide`) that have had their non-finite warning.
+        self._warned: set[int] = set()
         self.f, self.g = f, g
         self.barriers = tuple(barriers)
         self.m = len(barriers) if conditions is None else int(conditions.m)
@@ -360,26 +413,24 @@ class SafetyFilter:
             The filtered input ``(nu,)`` (a new array) and the :class:`FilterResult`.
 
         Raises:
-            ValueError: ``x`` or ``u_nom`` of the wrong shape or not finite. Solver
-                trouble never raises (see ``FilterResult.status``).
+            ValueError: ``x`` or ``u_nom`` of the wrong shape or not finite.
+            NonFiniteConditionError: no safe input is known for ``x`` (:meth:`decide`). Other
+                solver trouble never raises (see ``FilterResult.status``).
         """
         start = time.perf_counter()
         x = self._check_state(x)
         u_nom = _as_vector("u_nom", u_nom, self.nu)
         assert self._conditions is not None
         h, a, b = self._conditions(x, u_nom)
-        us, statuses, infeasibles, fallbacks = self.solve_batch(h[None], a[None], b[None], u_nom[None])
-        if self.uses_backup:
-            cond_ = self._conditions
-            self.apply_backup(
-                x[None],
-                us,
-                statuses,
-                infeasibles,
-                fallbacks,
-                lambda xs, u_: np.array([bool(cond_.accepts(xs[0], u_[0]))]),  # type: ignore[attr-defined]
-                lambda xs: np.asarray(cond_.backup_action(xs[0]), dtype=np.float64)[None],  # type: ignore[attr-defined]
-            )
+        cond_ = self._conditions
+        us, statuses, infeasibles, fallbacks = self.decide(
+            x[None],
+            h[None],
+            a[None],
+            b[None],
+            u_nom[None],
+            lambda xs, u_: np.array([bool(cond_.accepts(xs[0], u_[0]))]),  # type: ignore[attr-defined]
+        )
         u, status, infeasible = us[0], str(statuses[0]), bool(infeasibles[0])
         fallback: Fallback = fallbacks[0]
         cond, slack, active = self.summarise(a[None], b[None], u[None], u_nom[None])
@@ -396,6 +447,103 @@ class SafetyFilter:
             fallback=fallback,
         )
 
+    def reset_episode(self, keys: Iterable[int] | None = None) -> None:
+        """Start a new episode: the next state without an answer warns again (every key, or those of ``keys``).
+
+        The non-finite ``RuntimeWarning`` of :meth:`decide` is issued once per episode key (the
+        single filter's one state is key 0, a batch's rows their :meth:`decide` ``keys``); the
+        wrappers call this at every ``reset`` (the vector wrapper with the envs being reset). A
+        filter used without a wrapper warns once until this is called.
+        """
+        if keys is None:
+            self._warned.clear()
+        else:
+            self._warned.difference_update(int(k) for k in keys)
+
+    def decide(
+        self,
+        x: np.ndarray,
+        h: np.ndarray,
+        a: np.ndarray,
+        b: np.ndarray,
+        u_nom: np.ndarray,
+        accepts: Callable[[np.ndarray, np.ndarray], np.ndarray],
+        keys: np.ndarray | Sequence[int] | None = None,
+        timings: dict[str, float] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every decision of the filter at ``N`` states: the one path of :meth:`filter` and
+        :class:`~wrappers.cbf.batch.BatchSafetyFilter`, so both take the same decisions.
+
+        :meth:`solve_batch` (the QPs), then with the backup fallback :meth:`apply_backup` (the
+        backup action where the QP is infeasible or its input uncertified, and at every state
+        without an answer, if the action is finite), then every state still without an input as
+        ``config.nonfinite`` says (:attr:`~SafetyFilterConfig.nonfinite_policy`): ``"hold"`` the
+        ``safe_action``; ``"least_violation"`` the QP of the finite conditions only, least-violating
+        if infeasible (where none is finite or it fails: the ``safe_action`` if declared, else
+        raise); ``"raise"``. The nominal input is never applied at such a state. The first such
+        state of each episode key is a ``RuntimeWarning`` naming the state and the conditions that
+        were not finite (:meth:`reset_episode`).
+
+        Args:
+            x: States ``(N, nx)``.
+            h: Barrier values ``(N, m)``.
+            a: ``(N, m)``.
+            b: ``(N, m, nu)``.
+            u_nom: Finite nominal inputs ``(N, nu)``.
+            accepts: ``(x (K, nx), u (K, nu)) -> (K,)`` bool, the backup verification (called only
+                with the backup fallback and ``verify``).
+            keys: The episode key of each state ``(N,)`` for the once-per-episode warning (the
+                vector wrapper: the env indices); default ``0 .. N-1``.
+            timings: If given, gets ``"solve"`` (the QPs) and ``"verify"`` (the backup fallback and
+                the rest) wall times in seconds.
+
+        Returns:
+            ``u (N, nu)`` finite and in the box, ``status (N,)``, ``infeasible (N,)`` bool and
+            ``fallback (N,)`` (object arrays of :class:`FilterResult` strings).
+
+        Raises:
+            NonFiniteConditionError: a state without an answer and no input to give it (the
+                message names the state, the conditions and what to configure).
+        """
+        start = time.perf_counter()
+        u, status, infeasible, fallback = self.solve_batch(h, a, b, u_nom)
+        solved = time.perf_counter()
+        if self.uses_backup:
+            self.apply_backup(x, u, status, infeasible, fallback, accepts, self.backup_actions)
+        pending = fallback == UNRESOLVED
+        no_answer = pending | (status == "nonfinite_condition")  # with the backup applied at some of them
+        if no_answer.any():
+            if pending.any():
+                self._resolve(np.flatnonzero(pending), x, h, a, b, u, status, fallback, u_nom)
+            self._warn(np.flatnonzero(no_answer), x, a, b, status, fallback, keys)
+        if timings is not None:
+            timings["solve"], timings["verify"] = solved - start, time.perf_counter() - solved
+        return u, status, infeasible, fallback
+
+    def backup_actions(self, x: np.ndarray) -> np.ndarray:
+        """The backup controller's inputs ``(K, nu)`` at ``x (K, nx)``, NaN rows where they are not finite.
+
+        Unlike :meth:`~wrappers.cbf.backup.BackupConditions.backup_action` (which makes a
+        non-finite entry 0 so that it can always be applied), a non-finite action stays visible
+        here, so that :meth:`decide` does not apply it.
+
+        Raises:
+            ValueError: the conditions have no ``backup_action``.
+        """
+        cond = self._conditions
+        raw = getattr(cond, "raw_backup_action", None)
+        batch = getattr(cond, "batch_backup_action", None)
+        if callable(raw):
+            out = np.asarray(raw(x), dtype=np.float64)
+        elif callable(batch):
+            out = np.asarray(batch(x), dtype=np.float64)
+        elif callable(getattr(cond, "backup_action", None)):
+            out = np.stack([np.asarray(cond.backup_action(xi), np.float64).reshape(self.nu) for xi in x])  # type: ignore[union-attr]
+        else:
+            raise ValueError("these conditions have no backup_action(x)")
+        out = out.reshape(x.shape[0], self.nu)
+        return np.where(np.isfinite(out).all(1, keepdims=True), out, np.nan)
+
     def apply_backup(
         self,
         x: np.ndarray,
@@ -408,31 +556,43 @@ class SafetyFilter:
     ) -> None:
         """The backup fallback of ``N`` solved states, in place (the one home of the decision).
 
-        An infeasible state, or (with ``verify``) a QP input whose next state is not certified,
-        gets the backup action, clipped to the box: from a certified state the backup keeps the
-        state on a safe trajectory (:mod:`wrappers.cbf.backup`). :meth:`filter` calls it with one
-        state, :class:`~wrappers.cbf.batch.BatchSafetyFilter` with its batched evaluations.
+        An infeasible state (among them every state :meth:`solve_batch` had no answer for), or
+        (with ``verify``) a QP input whose next state is not certified, gets the backup action,
+        clipped to the box: from a certified state the backup keeps the state on a safe trajectory
+        (:mod:`wrappers.cbf.backup`). A backup action that is not finite is not applied: that row
+        is left :data:`UNRESOLVED` (NaN input, status ``"nonfinite_backup"`` unless its conditions
+        were not finite) for :meth:`decide`. :meth:`decide` calls it for :meth:`filter` and
+        :class:`~wrappers.cbf.batch.BatchSafetyFilter`.
 
         Args:
             x: States ``(N, nx)``.
             u: The QP inputs ``(N, nu)``; rows are replaced.
-            status: ``(N,)`` str, set to ``"backup"`` (infeasible) or ``"uncertified"`` there.
+            status: ``(N,)`` str, set to ``"backup"`` (infeasible) or ``"uncertified"`` there
+                (``"nonfinite_condition"`` stays).
             infeasible: ``(N,)`` bool, from :meth:`solve_batch`.
-            fallback: ``(N,)``, set to ``"backup"`` there.
+            fallback: ``(N,)``, set to ``"backup"`` there (:data:`UNRESOLVED` where the action is not finite).
             accepts: ``(x (K, nx), u (K, nu)) -> (K,)`` bool: the next state is certified.
-            backup_action: ``x (K, nx) -> (K, nu)``: the backup controller's inputs.
+            backup_action: ``x (K, nx) -> (K, nu)``: the backup controller's inputs (a row with a
+                non-finite entry is not applied).
         """
         backup = infeasible.copy()
         check = np.flatnonzero(~infeasible) if self._verify else np.zeros(0, dtype=int)
         if check.size:
             backup[check] = ~np.asarray(accepts(x[check], u[check]), dtype=bool)
         rows = np.flatnonzero(backup)
-        if rows.size:
-            u[rows] = np.clip(
-                np.asarray(backup_action(x[rows]), np.float64).reshape(rows.size, self.nu), self.u_low, self.u_high
-            )
-            status[rows] = np.where(infeasible[rows], "backup", "uncertified")
-            fallback[rows] = "backup"
+        if not rows.size:
+            return
+        act = np.asarray(backup_action(x[rows]), np.float64).reshape(rows.size, self.nu)
+        ok = np.isfinite(act).all(1)
+        nonfinite = status[rows] == "nonfinite_condition"
+        good, bad = rows[ok], rows[~ok]
+        u[good] = np.clip(act[ok], self.u_low, self.u_high)
+        fallback[good] = "backup"
+        status[rows] = np.where(nonfinite, "nonfinite_condition", np.where(infeasible[rows], "backup", "uncertified"))
+        if bad.size:
+            u[bad] = np.nan
+            fallback[bad] = UNRESOLVED
+            status[bad] = np.where(nonfinite[~ok], "nonfinite_condition", "nonfinite_backup")
 
     def summarise(
         self, a: np.ndarray, b: np.ndarray, u: np.ndarray, u_nom: np.ndarray
@@ -465,13 +625,16 @@ class SafetyFilter:
     def solve_batch(
         self, h: np.ndarray, a: np.ndarray, b: np.ndarray, u_nom: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The QPs of :meth:`filter` at ``N`` states at once, before the backup fallback and its verification.
+        """The QPs of :meth:`filter` at ``N`` states at once, before the backup fallback and the non-finite policy.
 
-        :meth:`filter` calls it with ``N = 1`` and :class:`~wrappers.cbf.batch.BatchSafetyFilter` with one
-        state per env, so both take the same decisions: a state whose conditions are not finite
-        gets the clipped nominal input (``"nonfinite_condition"``, infeasible); ``"joint"`` mode
-        solves one QP per state (:meth:`~wrappers.cbf.qp.BoxQP.solve_rows`), ``"sequential"`` one
-        per barrier in the order of ``sequential_order``, each output the next one's reference.
+        :meth:`decide` calls it for :meth:`filter` (``N = 1``) and
+        :class:`~wrappers.cbf.batch.BatchSafetyFilter` (one state per env), so both take the same
+        decisions: ``"joint"`` mode solves one QP per state (:meth:`~wrappers.cbf.qp.BoxQP.solve_rows`),
+        ``"sequential"`` one per barrier in the order of ``sequential_order``, each output the next
+        one's reference. A state it has no answer for (a condition not finite:
+        ``"nonfinite_condition"``; every solver failed: ``"fallback"``; with the backup fallback
+        an infeasible QP, left to the backup) is infeasible with a NaN input and fallback
+        :data:`UNRESOLVED`, for :meth:`decide`.
 
         Args:
             h: Barrier values ``(N, m)`` (the sequential order).
@@ -480,35 +643,42 @@ class SafetyFilter:
             u_nom: Finite nominal inputs ``(N, nu)``.
 
         Returns:
-            ``u (N, nu)`` in the box, ``status (N,)`` (object array of :attr:`FilterResult.status`
-            strings), ``infeasible (N,)`` bool and ``fallback (N,)`` (object array: ``"none"``,
-            ``"least_violation"`` or ``"clipped_nominal"``).
+            ``u (N, nu)`` in the box (NaN rows where unresolved), ``status (N,)`` (object array of
+            :attr:`FilterResult.status` strings), ``infeasible (N,)`` bool and ``fallback (N,)``
+            (object array: ``"none"``, ``"least_violation"`` or :data:`UNRESOLVED`).
         """
+        return self._solve(h, a, b, u_nom, not self.uses_backup)  # with the backup an infeasible QP gets it
+
+    def _solve(
+        self, h: np.ndarray, a: np.ndarray, b: np.ndarray, u_nom: np.ndarray, slack: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`solve_batch` with the least-violation problem solved for an infeasible QP or not (``slack``)."""
         n = a.shape[0]
         finite = np.isfinite(a).all(1) & np.isfinite(b).all((1, 2))
-        slack = not self.uses_backup  # with the backup fallback an infeasible QP gets the backup action
         if finite.all() and self.config.mode == "joint":  # the control loop's case: no gathers, no copies
             u, code, infeasible = self._qp.solve_rows(a, b, u_nom, slack)
             status, clipped = _PATH_NAMES[code], code >= _CLIPPED
         else:
             u = np.minimum(np.maximum(u_nom, self.u_low), self.u_high)
             status = np.full(n, "nonfinite_condition", dtype=object)
-            infeasible, clipped = ~finite, ~finite  # clipped: no solver had an answer (the clipped reference)
+            infeasible, clipped = ~finite, ~finite  # clipped: no solver had an answer
             idx = np.flatnonzero(finite)
             if idx.size and self.config.mode == "joint":
                 u[idx], code, infeasible[idx] = self._qp.solve_rows(a[idx], b[idx], u_nom[idx], slack)
                 status[idx], clipped[idx] = _PATH_NAMES[code], code >= _CLIPPED
             elif idx.size:
-                seq = self._sequential(h[idx], a[idx], b[idx], u_nom[idx])
+                seq = self._sequential(h[idx], a[idx], b[idx], u_nom[idx], slack)
                 u[idx], status[idx], infeasible[idx], clipped[idx] = seq
         fallback = np.full(n, "none", dtype=object)
         if infeasible.any():
-            fallback[infeasible & clipped] = "clipped_nominal"
+            unresolved = infeasible & clipped
+            fallback[unresolved] = UNRESOLVED
             fallback[infeasible & ~clipped] = "least_violation"
+            u[unresolved] = np.nan
         return u, status, infeasible, fallback
 
     def _sequential(
-        self, h: np.ndarray, a: np.ndarray, b: np.ndarray, u_nom: np.ndarray
+        self, h: np.ndarray, a: np.ndarray, b: np.ndarray, u_nom: np.ndarray, slack: bool
     ) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
         """``"sequential"`` mode at ``n`` states: ``u``, the joined statuses, infeasible, clipped (any stage)."""
         n = a.shape[0]
@@ -518,7 +688,113 @@ class SafetyFilter:
         infeasible, clipped = np.zeros(n, bool), np.zeros(n, bool)
         for stage in range(self.m):
             i = order[:, stage]
-            ref, code, inf = self._qp.solve_rows(a[rows, i][:, None], b[rows, i][:, None], ref, not self.uses_backup)
+            ref, code, inf = self._qp.solve_rows(a[rows, i][:, None], b[rows, i][:, None], ref, slack)
             codes.append(code)
             infeasible, clipped = infeasible | inf, clipped | (code >= _CLIPPED)
         return ref, ["+".join(PATHS[c] for c in row) for row in zip(*codes, strict=True)], infeasible, clipped
+
+    # --- states without an answer ------------------------------------------------------------------------------------
+    def _resolve(
+        self,
+        rows: np.ndarray,
+        x: np.ndarray,
+        h: np.ndarray,
+        a: np.ndarray,
+        b: np.ndarray,
+        u: np.ndarray,
+        status: np.ndarray,
+        fallback: np.ndarray,
+        u_nom: np.ndarray,
+    ) -> None:
+        """The states ``rows`` that have no input yet get one as ``config.nonfinite`` says, in place (or it raises)."""
+        policy = self.config.nonfinite_policy
+        left = rows
+        if policy == "least_violation":
+            fin = np.isfinite(a[rows]) & np.isfinite(b[rows]).all(-1)  # (R, m): the conditions that can be used
+            some = rows[fin.any(1)]
+            if some.size:
+                use = fin[fin.any(1)]
+                # A condition that is not finite becomes the vacuous 0 u >= 0 (and is solved first in sequential mode).
+                a2 = np.where(use, a[some], self.config.qp_margin)
+                b2 = np.where(use[..., None], b[some], 0.0)
+                h2 = np.where(use, h[some], np.inf)
+                got, _, _, fb = self._solve(h2, a2, b2, u_nom[some], slack=True)
+                done = fb != UNRESOLVED
+                u[some[done]] = got[done]
+                fallback[some[done]] = "least_violation"
+            left = rows[fallback[rows] == UNRESOLVED]
+            policy = "hold" if self._safe is not None else "raise"
+        if not left.size:
+            return
+        if policy == "hold":
+            assert self._safe is not None  # the config refuses "hold" without a safe_action
+            u[left] = self._safe
+            fallback[left] = "safe_action"
+            return
+        i = int(left[0])
+        names = self._nonfinite_names(a[i], b[i])
+        what = {
+            "nonfinite_condition": f"conditions {_listing(names)} are not finite",
+            "nonfinite_backup": "the backup action is needed and not finite",
+        }.get(str(status[i]), "every solver failed")
+        more = f" (and {left.size - 1} more states)" if left.size > 1 else ""
+        tried = "the finite conditions give no input, " if self.config.nonfinite == "least_violation" else ""
+        raise NonFiniteConditionError(
+            f"SafetyFilter: at state x = {x[i].tolist()}{more} {what} (status {status[i]!r}), {tried}there is no "
+            "finite backup action and no safe input is declared; the filter will not apply the nominal input. "
+            "Declare one (SafetyFilterConfig(safe_action=...), applied by nonfinite='hold'/'auto'), or set "
+            "nonfinite='least_violation' to use the finite conditions, or keep f, g and the barriers finite here",
+            x[i].copy(),
+            names,
+        )
+
+    def _warn(
+        self,
+        rows: np.ndarray,
+        x: np.ndarray,
+        a: np.ndarray,
+        b: np.ndarray,
+        status: np.ndarray,
+        fallback: np.ndarray,
+        keys: np.ndarray | Sequence[int] | None,
+    ) -> None:
+        """The ``RuntimeWarning`` of the states ``rows`` without an answer, once per episode key."""
+        key_of = rows if keys is None else np.asarray(keys, dtype=np.int64)[rows]
+        new = [(int(r), int(k)) for r, k in zip(rows, key_of, strict=True) if int(k) not in self._warned]
+        if not new:
+            return
+        self._warned.update(k for _, k in new)
+        parts = []
+        for r, k in new[:3]:
+            names = self._nonfinite_names(a[r], b[r])
+            cause = f"conditions {_listing(names)} not finite" if names else f"status {status[r]!r}"
+            parts.append(f"state x = {x[r].tolist()} (episode key {k}): {cause}, applied {fallback[r]!r}")
+        more = f"; and {len(new) - 3} more" if len(new) > 3 else ""
+        warnings.warn(
+            "SafetyFilter had no answer at " + "; ".join(parts) + more + " (cbf_fallback says what was applied, "
+            "never the nominal input; warned once per episode)",
+            RuntimeWarning,
+            stacklevel=4,
+        )
+
+    def condition_names(self) -> tuple[str, ...]:
+        """One label per condition: the barriers' names, the conditions' ``names`` if they have them, else ``"#i"``."""
+        if self.barriers:
+            return tuple(bar.name for bar in self.barriers)
+        names = getattr(self._conditions, "names", None)
+        if isinstance(names, tuple | list) and len(names) == self.m:
+            return tuple(str(v) for v in names)
+        return tuple(f"#{i}" for i in range(self.m))
+
+    def _nonfinite_names(self, a: np.ndarray, b: np.ndarray) -> tuple[str, ...]:
+        """The names of one state's conditions that are not finite (``a (m,)``, ``b (m, nu)``)."""
+        bad = ~(np.isfinite(a) & np.isfinite(b).all(-1))
+        names = self.condition_names()
+        return tuple(names[i] for i in np.flatnonzero(bad))
+
+
+def _listing(names: tuple[str, ...], limit: int = 6) -> str:
+    """``names`` for a message: all of them, or the first ``limit`` and how many more."""
+    if len(names) <= limit:
+        return "[" + ", ".join(names) + "]"
+    return "[" + ", ".join(names[:limit]) + f", ... ({len(names)} in all)]"

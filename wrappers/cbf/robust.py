@@ -130,7 +130,8 @@ class Disturbance:
         """What is subtracted from ``a``: ``d_max ||p|| + ||p||^2 / epsilon`` of ``p (..., m, nd)`` -> ``(..., m)``.
 
         Non-finite projections give a non-finite tightening (the filter then treats the state as
-        it treats any non-finite condition: infeasible, backup or clipped nominal, never NaN out).
+        it treats any non-finite condition: infeasible, the backup action or
+        ``SafetyFilterConfig.nonfinite``, never NaN out, never the nominal input).
         """
         sq = np.einsum("...k,...k->...", proj, proj)
         out = self.bound * np.sqrt(sq) if self.bound > 0 else np.zeros_like(sq)

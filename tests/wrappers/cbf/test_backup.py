@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from safe_nav_envs.tasks import UnicycleTask
-from wrappers import BackupConditions, BackupSpec, SafetyFilter, SafetyFilterConfig
+from wrappers import BackupConditions, BackupSpec, NonFiniteConditionError, SafetyFilter, SafetyFilterConfig
 
 torch.set_num_threads(1)
 
@@ -276,9 +276,13 @@ def test_non_finite_state_or_rollout_is_marked_infeasible_never_nan() -> None:
     assert np.all(a[0] == -np.inf) and np.all(np.isfinite(a[1]))
     assert bad.fallback_reason == "non-finite backup rollout or sensitivity"
     assert np.all(np.isfinite(bad.backup_action(np.array([0.0, -1.0]))))
-    flt = SafetyFilter(_di_f, _di_g, [], [-1.0], [1.0], conditions=bad)
-    u, res = flt.filter(np.array([0.0, -1.0]), np.array([0.3]))
-    assert res.infeasible and np.all(np.isfinite(u))
+    # The backup action itself is NaN there: never applied (nor the nominal); the declared safe input, else raise.
+    with pytest.raises(NonFiniteConditionError, match=r"x = \[0\.0, -1\.0\]"):
+        SafetyFilter(_di_f, _di_g, [], [-1.0], [1.0], conditions=bad).filter(np.array([0.0, -1.0]), np.array([0.3]))
+    flt = SafetyFilter(_di_f, _di_g, [], [-1.0], [1.0], SafetyFilterConfig(safe_action=(0.0,)), conditions=bad)
+    with pytest.warns(RuntimeWarning, match="no answer"):
+        u, res = flt.filter(np.array([0.0, -1.0]), np.array([0.3]))
+    assert res.infeasible and u.tolist() == [0.0] and res.fallback == "safe_action"
 
 
 @pytest.mark.parametrize(

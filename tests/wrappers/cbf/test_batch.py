@@ -166,13 +166,16 @@ def test_three_inputs_use_osqp_per_state_and_equal_the_single_filter() -> None:
 
 
 def test_non_finite_conditions_are_flagged_never_nan() -> None:
-    """A barrier that is NaN at some states: flagged infeasible with the clipped nominal, as the single filter does."""
-    root = Barrier(lambda x: torch.sqrt(x[..., 0]) - 0.5, 2, 1.0, name="root")  # relative degree 2 on this system
-    flt = SafetyFilter(_di_f, _di_g, [root], [-1.0], [1.0], state_dim=2, probe_states=np.array([[1.0, 0.5]]))
+    """A barrier that is NaN at some states: flagged infeasible with the declared safe input (never the nominal),
+    as the single filter does."""
+    root = Barrier(lambda x: torch.sqrt(x[..., 0]) - 0.5, 2, 1.0, name="root")
+    cfg = SafetyFilterConfig(safe_action=(-0.25,))
+    flt = SafetyFilter(_di_f, _di_g, [root], [-1.0], [1.0], cfg, state_dim=2, probe_states=np.array([[1.0, 0.5]]))
     xs = np.array([[-1.0, 0.0], [1.0, -3.0], [4.0, 1.0]])
-    u, res = BatchSafetyFilter(flt).filter(xs, np.array([[2.0], [0.5], [-0.3]]))
-    assert res.status[0] == "nonfinite_condition" and res.fallback[0] == "clipped_nominal" and res.infeasible[0]
-    assert u[0, 0] == 1.0 and res.slack[0] == math.inf and np.all(np.isfinite(u))
+    with pytest.warns(RuntimeWarning, match=r"x = \[-1\.0, 0\.0\].*root"):
+        u, res = BatchSafetyFilter(flt).filter(xs, np.array([[2.0], [0.5], [-0.3]]))
+    assert res.status[0] == "nonfinite_condition" and res.fallback[0] == "safe_action" and res.infeasible[0]
+    assert u[0, 0] == -0.25 and res.slack[0] == math.inf and np.all(np.isfinite(u))
     _assert_same(flt, xs, np.array([[2.0], [0.5], [-0.3]]))
 
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from safe_nav_envs.tasks import QuadrotorRoomTask, UnicycleTask
-from wrappers import Barrier, SafetyFilter, SafetyFilterConfig
+from wrappers import Barrier, NonFiniteConditionError, SafetyFilter, SafetyFilterConfig
 
 torch.set_num_threads(1)
 
@@ -186,10 +186,17 @@ def test_infeasible_returns_finite_least_violating_input() -> None:
     )
     u, res = flt1.filter(np.zeros(1), np.array([-1.0]))  # condition (x - 5) + u >= 0 at x = 0: u >= 5
     assert res.infeasible and u.tolist() == [1.0] and res.slack == pytest.approx(4.0)
-    # Non-finite conditions (a barrier that is NaN here) are flagged, the output stays finite.
-    flt_nan = SafetyFilter(_f2, _g2, [Barrier(lambda x: torch.sqrt(x[..., 0]), 1, 1.0)], [-1, -1], [1, 1], state_dim=2)
-    u, res = flt_nan.filter(np.array([-1.0, 0.0]), np.array([0.2, 0.2]))
-    assert res.infeasible and np.all(np.isfinite(u))
+    # Non-finite conditions (a barrier that is NaN here) never pass the nominal through: by default the filter
+    # raises (no safe input is known), with a declared safe input it applies that, flagged infeasible.
+    root = Barrier(lambda x: torch.sqrt(x[..., 0]), 1, 1.0, name="root")
+    flt_nan = SafetyFilter(_f2, _g2, [root], [-1, -1], [1, 1], state_dim=2)
+    with pytest.raises(NonFiniteConditionError, match=r"x = \[-1\.0, 0\.0\].*\[root\]"):
+        flt_nan.filter(np.array([-1.0, 0.0]), np.array([0.2, 0.2]))
+    hold = SafetyFilterConfig(safe_action=(-0.5, 0.0))
+    flt_nan = SafetyFilter(_f2, _g2, [root], [-1, -1], [1, 1], hold, state_dim=2)
+    with pytest.warns(RuntimeWarning, match="root"):
+        u, res = flt_nan.filter(np.array([-1.0, 0.0]), np.array([0.2, 0.2]))
+    assert res.infeasible and u.tolist() == [-0.5, 0.0] and res.fallback == "safe_action"
 
 
 def test_bad_inputs_raise_value_error() -> None:

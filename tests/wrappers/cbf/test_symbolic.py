@@ -11,7 +11,7 @@ import pytest
 import sympy as sp
 import torch
 
-from wrappers import Barrier, SafetyFilter
+from wrappers import Barrier, NonFiniteConditionError, SafetyFilter, SafetyFilterConfig
 from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
 
 
@@ -73,14 +73,18 @@ def test_data_dependent_branch_is_refused() -> None:
 
 
 def test_infinite_intermediate_falls_back_instead_of_raising() -> None:
-    """``cos(exp(800))``: Python's math raises on inf where torch gives NaN; the filter must not raise."""
+    """``cos(exp(800))``: Python's math raises on inf where torch gives NaN; no math error reaches the caller, only
+    the filter's own non-finite policy (by default a NonFiniteConditionError; with a safe input, that input)."""
     f = lambda x: torch.zeros_like(x)  # noqa: E731
     g = lambda x: torch.ones_like(x).unsqueeze(-1)  # noqa: E731
     barrier = Barrier(lambda x: 2.0 + torch.cos(torch.exp(x[..., 0])), 1)
-    flt = SafetyFilter(f, g, [barrier], [-1.0], [1.0], state_dim=1)
+    with pytest.raises(NonFiniteConditionError, match=r"x = \[800\.0\]"):
+        SafetyFilter(f, g, [barrier], [-1.0], [1.0], state_dim=1).filter(np.array([800.0]), np.array([0.5]))
+    flt = SafetyFilter(f, g, [barrier], [-1.0], [1.0], SafetyFilterConfig(safe_action=(0.0,)), state_dim=1)
     assert flt.backend == "compiled"
-    u, result = flt.filter(np.array([800.0]), np.array([0.5]))
-    assert np.all(np.isfinite(u)) and -1.0 <= float(u[0]) <= 1.0
+    with pytest.warns(RuntimeWarning, match="no answer"):
+        u, result = flt.filter(np.array([800.0]), np.array([0.5]))
+    assert u.tolist() == [0.0] and result.fallback == "safe_action"
     assert result.status == "nonfinite_condition"
     u, result = flt.filter(np.array([0.1]), np.array([0.5]))
     assert result.status != "nonfinite_condition" and float(u[0]) == 0.5
