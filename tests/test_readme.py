@@ -25,4 +25,4 @@ def test_readme_section_runs(heading: str) -> None:
     assert blocks, f"no python block under {heading!r}"
     namespace: dict[str, object] = {"__name__": "readme"}
     for block in blocks:
-        exec(compile(block, f"README.md {heading}", "exec"), namespace)  # noqa: S102 - the README's own code
+        exec(compile(block, f"README.md {heading}", "exec"), namespace)  # the README's own code

@@ -63,7 +63,7 @@ class EpisodeRecord:
         interventions: Steps on which the filter changed the action.
         infeasible: Steps on which the filter's QP was infeasible (slack used).
         fallbacks: Steps on which the applied input came from a fallback, by kind
-            (``info["cbf_fallback"]``: ``"backup"``, ``"least_violation"``, ``"clipped_nominal"``;
+            (``info["cbf_fallback"]``: ``"backup"``, ``"least_violation"``, ``"safe_action"``;
             kinds that never occurred are absent).
         action_change: Sum over the filtered steps of ``||action_filtered - action_nominal||``
             (Euclidean, in the input's units); divided by ``len(filter_times)`` it is the mean per step.

@@ -31,7 +31,7 @@ def test_two_workers_run_the_unicycle_cases_and_write_the_table(tmp_path: Path) 
         ("random-CBF", "head_on"),
     ]
     assert all(c["episodes"] == 2 and c["unsafe_episodes"] == 0 for c in cases)
-    assert set(cases[0]["fallback_steps"]) == {"backup", "least_violation", "clipped_nominal"}
+    assert set(cases[0]["fallback_steps"]) == {"backup", "least_violation", "safe_action"}
     table = (tmp_path / "summary.md").read_text()
     assert "| unicycle | random-CBF | backup | head_on | 2 | 0 |" in table
     assert "| unicycle | random-CBF | backup | head_on | 2 | 0 |" in proc.stdout

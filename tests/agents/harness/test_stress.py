@@ -70,9 +70,9 @@ def test_default_filter_keeps_every_nominal_safe_from_every_start_set(case: Stre
     assert summary.min_safety_margin >= margin - 1e-9
     assert summary.episodes == case.episodes and summary.barrier_form == "backup"
     assert summary.filtered_steps == summary.steps == sum(r.length for r in records)
-    assert set(summary.fallback_steps) >= {"backup", "least_violation", "clipped_nominal"}
+    assert set(summary.fallback_steps) >= {"backup", "least_violation", "safe_action"}
     # The backup-set filter falls back to the backup action only, on every infeasible step and more.
-    assert summary.fallback_steps["least_violation"] == summary.fallback_steps["clipped_nominal"] == 0
+    assert summary.fallback_steps["least_violation"] == summary.fallback_steps["safe_action"] == 0
     assert summary.fallback_steps["backup"] >= summary.infeasible_steps
     assert summary.mean_action_change > 0 and summary.filter_time_median_ms > 0
 
@@ -112,7 +112,7 @@ def test_default_filter_keeps_four_swapping_robots_safe(start_set: str) -> None:
     summary, _ = run_case(case, num_envs=100)
     assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
     assert summary.min_safety_margin >= gym.make("SafeNav/MultiRobot-v0").unwrapped.task.BACKUP_MARGIN - 1e-9
-    assert summary.fallback_steps["least_violation"] == summary.fallback_steps["clipped_nominal"] == 0
+    assert summary.fallback_steps["least_violation"] == summary.fallback_steps["safe_action"] == 0
     assert summary.interventions > 0  # the filter acted: the random inputs do run into hazards
 
 
@@ -124,7 +124,7 @@ def test_default_filter_keeps_eight_swapping_robots_safe_over_1000_episodes(nomi
     case = StressCase("multirobot", f"{nominal}-CBF", start_set, episodes=1000, env_kwargs={"n_robots": 8})
     summary, _ = run_case(case, num_envs=1000)
     assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
-    assert summary.fallback_steps["least_violation"] == summary.fallback_steps["clipped_nominal"] == 0
+    assert summary.fallback_steps["least_violation"] == summary.fallback_steps["safe_action"] == 0
 
 
 def test_env_start_set_is_the_envs_own_and_the_others_follow_the_seeding_rule() -> None:
@@ -330,7 +330,7 @@ def test_default_filter_keeps_every_nominal_safe_on_the_vector_path(case: Stress
         case = replace(case, episodes=300)
     summary, _ = run_case(case, num_envs=case.episodes)
     assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
-    assert summary.fallback_steps["least_violation"] == summary.fallback_steps["clipped_nominal"] == 0
+    assert summary.fallback_steps["least_violation"] == summary.fallback_steps["safe_action"] == 0
 
 
 def test_scenario_cases_put_each_tasks_scenario_options_behind_the_robust_filter() -> None:

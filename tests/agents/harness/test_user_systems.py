@@ -39,7 +39,7 @@ def test_the_pendulum_step_is_the_envs_own() -> None:
 def test_the_plant_guarantee_holds_on_an_env_we_do_not_own(variant: str, nominal: str) -> None:
     summary = run_user_case(UserCase("pendulum", variant, nominal, episodes=4))
     assert summary.unsafe_episodes == 0 and summary.min_safety_margin > 0
-    assert summary.fallback_steps["clipped_nominal"] == 0 and summary.steps == 4 * 200
+    assert summary.fallback_steps["safe_action"] == 0 and summary.steps == 4 * 200
 
 
 def test_the_euler_model_alone_lets_the_pendulum_fall() -> None:
