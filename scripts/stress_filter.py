@@ -99,6 +99,9 @@ class StressConfig:
         user_systems: Envs the project does not own (``agents.harness.user_systems.USER_SYSTEMS``:
             ``pendulum``, ``pendulum_tight``), each with every filter variant and stress controller.
         user_episodes: Episodes per user-system case.
+        user_plants: The user systems' cases again with the true plant's parameters scaled: a JSON list
+            of objects ``attribute -> factor`` on ``env.unwrapped`` (e.g. ``[{"m": 1.2, "l": 0.8}]``:
+            the pendulum's mass and length, which its ``box`` variant certifies for +-20 %).
         compile: ``torch.compile`` the planners (minutes the first time, ~10x faster steps).
         num_envs: Envs stepped together in the nominal controllers' and planners' cases
             (``gym.make_vec`` behind ``wrappers.VectorCBFSafetyFilter``, run by
@@ -129,6 +132,7 @@ class StressConfig:
     scenario_env_kwargs: str = ""
     user_systems: tuple[str, ...] = ()
     user_episodes: int = 1000
+    user_plants: str = ""
     compile: bool = False
     num_envs: int = 1000
     workers: int = 1
@@ -144,6 +148,7 @@ class StressConfig:
         check_count("num_envs", self.num_envs, 0)
         self.env_kwargs_dict()  # raises ValueError on a bad JSON object
         self.scenario_env_kwargs_list()
+        self.user_plants_list()
         for task in self.tasks:
             safe_nav_envs.get_profile(task)  # raises ValueError naming the registered tasks
         selected = [p.task_class for p in safe_nav_envs.profiles() if not self.tasks or p.short in self._shorts()]
@@ -190,6 +195,18 @@ class StressConfig:
             raise ValueError(f"scenario_env_kwargs must be a JSON list of objects, got {self.scenario_env_kwargs!r}")
         return value
 
+    def user_plants_list(self) -> list[dict[str, float]]:
+        """:attr:`user_plants` parsed; raises ``ValueError`` unless it is empty or a JSON list of objects."""
+        if not self.user_plants.strip():
+            return []
+        try:
+            value = json.loads(self.user_plants)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"user_plants must be a JSON list of objects: {err}") from err
+        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+            raise ValueError(f"user_plants must be a JSON list of objects, got {self.user_plants!r}")
+        return value
+
     def _shorts(self) -> set[str]:
         return {safe_nav_envs.get_profile(t).short for t in self.tasks}
 
@@ -229,9 +246,10 @@ class StressConfig:
                 cases += [StressCase(profile.short, m, "env", n, seed, None, kwargs) for m in self.scenario_methods]
         for name in self.user_systems:
             system = USER_SYSTEMS[name]
-            for variant in system.variants:
-                for nominal in system.nominals:
-                    cases.append(UserCase(name, variant, nominal, self.user_episodes, self.seed))
+            for plant in [{}, *self.user_plants_list()]:
+                for variant in system.variants:
+                    for nominal in system.nominals:
+                        cases.append(UserCase(name, variant, nominal, self.user_episodes, self.seed, plant=plant))
         return cases
 
 

@@ -13,6 +13,9 @@ angle the torque can hold, ``"pendulum_tight"`` 0.3 rad, where the limit itself 
 - ``"integrator"``: only ``f, g`` and the declared integrator: the Euler model rolled out, with the
   one-step error against the declared semi-implicit step bounded (:func:`~wrappers.one_step_error`)
   and folded into the robust tightening;
+- ``"box"``: the env's step with its mass and length known only to +-20 % (a
+  :class:`~wrappers.ParameterBox`, one rollout per vertex); the cases set the true plant's
+  parameters anywhere in the box (:attr:`UserCase.plant`);
 - ``"euler"``: the Euler model of ``f, g`` and nothing else: the recipe that holds only on an
   Euler plant, kept as the reference that fails (design.md 9).
 
@@ -23,6 +26,7 @@ with ``episode_seed(seed, i)`` and draws the controller's noise from a generator
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -37,7 +41,7 @@ from torch import Tensor
 from agents.harness.records import episode_seed
 from agents.harness.stress import FALLBACK_KINDS, StressSummary
 from agents.planning import check_count
-from wrappers import BackupSpec, CBFSafetyFilter, StepModel, one_step_error
+from wrappers import BackupSpec, CBFSafetyFilter, ParameterBox, ParameterCase, StepModel, one_step_error
 
 __all__ = [
     "ANGLE_LIMIT",
@@ -78,6 +82,11 @@ class _Pendulum:
         e: Any = env.unwrapped
         return cls(float(e.g), float(e.m), float(e.l), float(e.dt), float(e.max_speed), float(e.max_torque))
 
+    def at(self, factors: Mapping[str, float]) -> ParameterCase:
+        """The model with its mass ``m`` and length ``l`` scaled by ``factors`` (a point of :data:`PENDULUM_BOX`)."""
+        scaled = dataclasses.replace(self, mass=self.mass * factors["m"], length=self.length * factors["l"])
+        return ParameterCase(StepModel.from_step(scaled.step, scaled.dt, scaled.f, scaled.g))
+
     def f(self, x: Tensor) -> Tensor:
         """``(theta_dot, 3 g / (2 l) sin theta)``: the drift ``(..., 2)``."""
         return torch.stack((x[..., 1], 3 * self.gravity / (2 * self.length) * torch.sin(x[..., 0])), -1)
@@ -98,6 +107,10 @@ class _Pendulum:
         """A saturated PD law to upright, inside ``[-max_torque, max_torque]``: ``(..., 1)``."""
         kp, kd = PENDULUM_GAINS
         return self.max_torque * torch.tanh((-kp * x[..., 0] - kd * x[..., 1]) / self.max_torque).unsqueeze(-1)
+
+
+#: The ``"box"`` variant's parameters: the pendulum's mass and length as factors on the env's, +-20 %.
+PENDULUM_BOX = ParameterBox({"l": 0.8, "m": 0.8}, {"l": 1.2, "m": 1.2})
 
 
 def _angle_limits(limit: float) -> Callable[[Tensor], Tensor]:
@@ -135,9 +148,13 @@ def pendulum_backup(env: gym.Env, variant: str, limit: float = ANGLE_LIMIT) -> t
         box = ([-limit - 0.1, -p.max_speed], [limit + 0.1, p.max_speed])
         error = one_step_error(model, plant, *box, [-p.max_torque], [p.max_torque])
         return BackupSpec(p.backup, safety, _upright, model=model, step_error=tuple(error), **common), {}
+    if variant == "box":
+        model = StepModel.from_step(p.step, p.dt, p.f, p.g)
+        box = {"parameters": PENDULUM_BOX, "at_parameters": p.at}
+        return BackupSpec(p.backup, safety, _upright, model=model, **box, **common), {}
     if variant == "euler":
         return BackupSpec(p.backup, safety, _upright, **common), {"f": p.f, "g": p.g}
-    raise ValueError(f"unknown pendulum variant {variant!r}; known: step, discrete, integrator, euler")
+    raise ValueError(f"unknown pendulum variant {variant!r}; known: step, discrete, integrator, box, euler")
 
 
 def _pendulum_filter(limit: float) -> Callable[[gym.Env, str], CBFSafetyFilter]:
@@ -193,7 +210,7 @@ def pendulum_system(name: str, limit: float) -> UserSystem:
         name=name,
         env_id="Pendulum-v1",
         make_filter=_pendulum_filter(limit),
-        variants=("step", "discrete", "integrator", "euler"),
+        variants=("step", "discrete", "integrator", "box", "euler"),
         nominals={"random": _pendulum_random, "adversarial": _pendulum_adversarial},
         reset_options={"x_init": PENDULUM_START, "y_init": PENDULUM_START},
         state=lambda env: np.array(env.unwrapped.state, dtype=np.float64),  # type: ignore[attr-defined]
@@ -220,6 +237,8 @@ class UserCase:
         episodes: Number of episodes, ``>= 1``.
         seed: Run seed; episode ``i`` resets with ``episode_seed(seed, i)``.
         env_kwargs: ``gym.make`` arguments of the env (e.g. ``max_episode_steps``).
+        plant: Attributes of the env (``env.unwrapped``) to scale, name -> factor: the true plant's
+            parameters when they are not the model's (the pendulum's ``m``, ``l``); ``{}``: as made.
 
     Raises:
         ValueError: an unknown system, variant or controller, or a bad count.
@@ -231,6 +250,7 @@ class UserCase:
     episodes: int = 100
     seed: int = 0
     env_kwargs: Mapping[str, Any] = field(default_factory=dict, hash=False)
+    plant: Mapping[str, float] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
         if self.system not in USER_SYSTEMS:
@@ -243,11 +263,16 @@ class UserCase:
             raise ValueError(f"{self.system} has no stress controller {self.nominal!r}; it has: {known}")
         check_count("episodes", self.episodes, 1)
         object.__setattr__(self, "env_kwargs", dict(self.env_kwargs))
+        for name, factor in self.plant.items():
+            if isinstance(factor, bool) or not isinstance(factor, int | float) or not (0.1 <= factor <= 10):
+                raise ValueError(f"plant[{name!r}] must be a factor in [0.1, 10], got {factor!r}")
+        object.__setattr__(self, "plant", {str(k): float(v) for k, v in self.plant.items()})
 
     @property
     def label(self) -> str:
-        """``"system variant nominal"``."""
-        return f"{self.system} {self.variant} {self.nominal}"
+        """``"system variant nominal[ plant ...]"``."""
+        plant = "".join(f" {k}x{v}" for k, v in sorted(self.plant.items()))
+        return f"{self.system} {self.variant} {self.nominal}{plant}"
 
 
 def run_user_case(case: UserCase) -> StressSummary:
@@ -258,6 +283,11 @@ def run_user_case(case: UserCase) -> StressSummary:
     start = time.perf_counter()
     system = USER_SYSTEMS[case.system]
     env = system.make_filter(gym.make(system.env_id, **case.env_kwargs), case.variant)
+    inner: Any = env.unwrapped
+    for name, factor in case.plant.items():
+        if not hasattr(inner, name):
+            raise ValueError(f"{system.env_id} has no attribute {name!r} to scale (UserCase.plant)")
+        setattr(inner, name, getattr(inner, name) * factor)  # after the filter is built: the model keeps its own
     controller = system.nominals[case.nominal]
     unsafe: list[int] = []
     steps = interventions = infeasible = 0
@@ -310,5 +340,5 @@ def run_user_case(case: UserCase) -> StressSummary:
         filter_time_p95_ms=float(np.percentile(ms, 95)) if steps else math.nan,
         min_safety_margin=lowest,
         wall_time_s=time.perf_counter() - start,
-        env_kwargs=dict(case.env_kwargs),
+        env_kwargs={**case.env_kwargs, **({"plant": dict(case.plant)} if case.plant else {})},
     )

@@ -112,3 +112,20 @@ def test_the_vector_filter_takes_the_single_filters_decisions_on_the_pendulum() 
             _, _, _, _, info = w.step(actions[i])
             np.testing.assert_allclose(vinfo["action_filtered"][i], info["action_filtered"], atol=1e-6)
             assert vinfo["cbf_fallback"][i] == info["cbf_fallback"]
+
+
+@pytest.mark.parametrize("plant", [{"m": 1.2, "l": 0.8}, {"m": 1.13, "l": 1.17}])
+def test_a_parameter_box_holds_where_the_nominal_model_fails(plant: dict) -> None:
+    """The true pendulum's mass and length inside the +-20 % box: the box variant holds, the nominal model falls."""
+    box = run_user_case(UserCase("pendulum", "box", "adversarial", episodes=3, plant=plant))
+    nominal = run_user_case(UserCase("pendulum", "step", "adversarial", episodes=3, plant=plant))
+    assert box.unsafe_episodes == 0 and box.min_safety_margin > 0
+    assert nominal.unsafe_episodes >= 2
+    assert box.env_kwargs == {"plant": plant}
+
+
+def test_a_plant_attribute_the_env_lacks_is_named() -> None:
+    with pytest.raises(ValueError, match="no attribute 'mass'"):
+        run_user_case(UserCase("pendulum", "step", "random", episodes=1, plant={"mass": 1.1}))
+    with pytest.raises(ValueError, match=r"plant\['m'\] must be a factor"):
+        UserCase("pendulum", "step", "random", plant={"m": 0.0})
