@@ -150,8 +150,9 @@ def pendulum_backup(env: gym.Env, variant: str, limit: float = ANGLE_LIMIT) -> t
         return BackupSpec(p.backup, safety, _upright, model=model, step_error=tuple(error), **common), {}
     if variant == "box":
         model = StepModel.from_step(p.step, p.dt, p.f, p.g)
-        box = {"parameters": PENDULUM_BOX, "at_parameters": p.at}
-        return BackupSpec(p.backup, safety, _upright, model=model, **box, **common), {}
+        return BackupSpec(
+            p.backup, safety, _upright, model=model, parameters=PENDULUM_BOX, at_parameters=p.at, **common
+        ), {}
     if variant == "euler":
         return BackupSpec(p.backup, safety, _upright, **common), {"f": p.f, "g": p.g}
     raise ValueError(f"unknown pendulum variant {variant!r}; known: step, discrete, integrator, box, euler")

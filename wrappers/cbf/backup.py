@@ -81,7 +81,7 @@ from wrappers.cbf.barrier import Dynamics
 from wrappers.cbf.conditions import Backend
 from wrappers.cbf.model import StepModel
 from wrappers.cbf.robust import Disturbance, combine_disturbances, step_error_disturbance
-from wrappers.cbf.rollout import BackupRollout, Gradient, as_rows
+from wrappers.cbf.rollout import BackupRollout, Gradient
 
 __all__ = ["BackupConditions", "BackupSpec", "Gradient", "ParameterBox", "ParameterCase"]
 
@@ -498,23 +498,6 @@ class BackupConditions:
         if arr.shape != (n, self.nu):
             raise ValueError(f"u must have shape ({n}, {self.nu}), got {arr.shape}")
         return arr
-
-
-def trajectory_lowest(f: Dynamics, g: Dynamics, backup_set: BackupSpec, x: Tensor) -> Tensor:
-    """Eager torch: the certificate of states ``x (..., nx)`` on the Euler model of ``f, g`` -> ``(...)``.
-
-    The minimum of every ``l(x_k) - margin`` (``k = 0 .. steps``) and of ``h_S(x_steps) - margin``,
-    differentiable by autograd: :meth:`BackupConditions.lowest_torch` of a spec without a model.
-    """
-    model = StepModel.integrate(f, g, backup_set.dt)
-    spec = backup_set
-    low = as_rows(spec.safety, x).min(-1).values
-    last = x
-    for _ in range(spec.steps):
-        last = model.step(last, spec.controller(last))
-        low = torch.minimum(low, as_rows(spec.safety, last).min(-1).values)
-    low = torch.minimum(low, as_rows(spec.terminal, last).min(-1).values)
-    return low - spec.margin
 
 
 def _shape_of(name: str, fn: Any, x: Tensor, nx: int) -> tuple[int, ...]:
