@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import reprlib
 from abc import abstractmethod
 from collections.abc import Mapping, Sequence
 from typing import Any, SupportsFloat
@@ -12,12 +13,15 @@ import torch
 from gymnasium import spaces
 
 from safe_nav_envs.envs.perturbations import NoiseStreams, Perturbations, StepDraws, first_row
+from safe_nav_envs.ranges import check_flag, check_nonnegative
 from safe_nav_envs.rendering import Renderer
 from safe_nav_envs.tasks.base import TaskModel
 
 __all__ = ["SafeNavEnv"]
 
 _OPTION_KEYS = frozenset({"initial_state", "goal"})
+#: What an action of each refused numpy dtype kind holds, for :meth:`SafeNavEnv._check_action`'s message.
+_ACTION_KINDS = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes", "O": "Python objects"}
 
 
 def _scalars(info: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -59,19 +63,25 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        if not np.isfinite(collision_penalty) or collision_penalty < 0:
-            raise ValueError(f"collision_penalty must be finite and >= 0, got {collision_penalty!r}")
+        self.collision_penalty = check_nonnegative("collision_penalty", collision_penalty)
+        self.terminate_on_collision = check_flag("terminate_on_collision", terminate_on_collision)
         self.task = task
         self.perturbations = Perturbations.validated(
-            task, disturbance, disturbance_bound, gust_steps, model_mismatch, action_noise, observation_noise
+            task,
+            disturbance,
+            disturbance_bound,
+            gust_steps,
+            model_mismatch,
+            action_noise,
+            observation_noise,
+            observation_high=np.asarray(obs_high, dtype=np.float32).tolist(),
         )
         self._plant = self.perturbations.plant(task)  # the true model; task itself without a mismatch
         # Starts from which the disturbance can be survived (TaskModel.start_certified); 0 without one.
         task.start_disturbance_bound = self.perturbations.disturbance_bound
+        self._check_starts_survive_the_disturbance()
         self._disturbance_matrix = task.disturbance_matrix().numpy()
         self._noise = NoiseStreams(self.perturbations, task, 1) if self.perturbations.random else None
-        self.terminate_on_collision = bool(terminate_on_collision)
-        self.collision_penalty = float(collision_penalty)
         self.render_mode = render_mode
         obs_high = obs_high.astype(np.float32)
         self.observation_space: spaces.Box = spaces.Box(-obs_high, obs_high, dtype=np.float32)
@@ -82,6 +92,39 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         self._observed = self._state  # the observation's state: noisy under observation_noise
         self._trajectory: list[np.ndarray] = []
         self._renderer: Renderer | None = None
+
+    #: Candidate starts drawn, in batches of :attr:`START_PROBE_BATCH`, to find one that a disturbance leaves.
+    START_PROBES: int = 1024
+    START_PROBE_BATCH: int = 128
+
+    def _check_starts_survive_the_disturbance(self) -> None:
+        """Refuse a ``disturbance_bound`` at which the start distribution keeps no start.
+
+        With a disturbance the starts are cut to those certified robustly at its bound
+        (``TaskModel.start_certified``); past the largest bound any start survives, the
+        rejection sampler would draw forever at the first reset. Candidates come from a
+        generator of their own (the env's streams are untouched), :attr:`START_PROBES` at
+        most, in batches; the first accepted one ends the check. A task with its own sampler
+        (not the candidate/accept pair) is not checked.
+
+        Raises:
+            ValueError: naming ``disturbance_bound`` when no candidate is accepted.
+        """
+        task = self.task
+        if self.perturbations.disturbance == "none" or not task.batched_starts:
+            return
+        rng = np.random.default_rng(0)
+        batch = self.START_PROBE_BATCH
+        for _ in range(max(1, self.START_PROBES // batch)):
+            candidates = np.stack([task.initial_candidate(rng) for _ in range(batch)])
+            if bool(torch.as_tensor(task.initial_accepted(torch.as_tensor(candidates))).any()):
+                return
+        bound = self.perturbations.disturbance_bound
+        raise ValueError(
+            f"disturbance_bound={bound:g}: none of {self.START_PROBES} candidate starts of {type(task).__name__} "
+            "is certified robustly at this bound (TaskModel.start_certified), so no start can be drawn: "
+            "from none can the filter keep the vehicle safe against so strong a disturbance; choose a smaller bound"
+        )
 
     # --- Gymnasium API ------------------------------------------------------
     def reset(
@@ -143,13 +186,21 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
     # the single env calls them with batch shape (), the vector env with (N,), so both step,
     # reward, flag and start exactly alike (no second copy of the logic).
     def _check_action(self, action: Any, batch: tuple[int, ...] = ()) -> np.ndarray:
-        """``action`` as float64 ``(*batch, nu)``; ``ValueError`` naming a wrong shape (or, unbatched, a NaN/inf).
+        """``action`` as float64 ``(*batch, nu)``: real numbers (ints or floats) of the right shape.
 
         A task with one input also accepts shape ``batch`` (a scalar for the single env).
         The vector env checks finiteness itself, on the envs it steps.
+
+        Raises:
+            ValueError: ``None``, complex numbers (their imaginary part would be dropped),
+                booleans, strings or other objects, each named; a wrong shape; unbatched, a NaN/inf.
         """
-        u = np.asarray(action, dtype=np.float64)
         want = (*batch, self.task.nu)
+        raw = None if action is None else np.asarray(action)
+        if raw is None or raw.dtype.kind not in "iuf":
+            got = "None" if raw is None else f"{_ACTION_KINDS.get(raw.dtype.kind, raw.dtype)}: {reprlib.repr(action)}"
+            raise ValueError(f"action must be real numbers (int or float) of shape {want}, got {got}")
+        u = raw.astype(np.float64, copy=False)
         if u.shape == batch and self.task.nu == 1:
             u = u.reshape(want)
         if u.shape != want:

@@ -27,6 +27,11 @@ constructor options, all off by default:
   wrapped, the noisy state clipped into the observation box. The true state is in
   ``info["true_state"]``.
 
+Ranges (:mod:`safe_nav_envs.ranges`, where each is argued): every mismatch factor in
+``[0.1, 10]``, ``disturbance_bound`` in ``[0, 10]``, ``action_noise`` in ``[0, 1]``, each
+``observation_noise`` std at most the observation box's half-width of its coordinate;
+anything else raises ``ValueError`` naming the option, its range and the value.
+
 Randomness: the draws never come from the env's ``np_random``, so the starts are those of
 the unperturbed env (paired comparisons across scenarios see the same starts), except that
 with a disturbance the start distribution keeps only the starts certified robustly at its
@@ -40,7 +45,6 @@ sequences; each later reset without a seed spawns the next child.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -48,6 +52,7 @@ from typing import Any, Literal, NamedTuple, get_args
 
 import numpy as np
 
+from safe_nav_envs.ranges import ACTION_NOISE_RANGE, DISTURBANCE_BOUND_RANGE, check_in_range, check_nonnegative
 from safe_nav_envs.tasks.base import TaskModel
 
 __all__ = ["DisturbanceKind", "NoiseStreams", "Perturbations", "StepDraws", "first_row"]
@@ -75,18 +80,16 @@ def first_row(draws: StepDraws) -> StepDraws:
     return StepDraws(*(None if v is None else v[0] for v in draws))
 
 
-def _nonnegative(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise ValueError(f"{name} must be a float >= 0, got {value!r}")
-    if not math.isfinite(value) or value < 0:
-        raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
-    return float(value)
+def _observation_std(value: Any, task: TaskModel, high: Sequence[float] | None) -> tuple[float, ...]:
+    """``observation_noise`` as one std per state coordinate; ``()`` when every std is zero (off).
 
-
-def _observation_std(value: Any, task: TaskModel) -> tuple[float, ...]:
-    """``observation_noise`` as one std per state coordinate; ``()`` when every std is zero (off)."""
+    ``high``: the observation box's half-widths ``(nx,)``, each coordinate's largest std
+    (:mod:`safe_nav_envs.ranges`); ``None``: no upper bound.
+    """
     if isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool):
-        stds = (_nonnegative("observation_noise", value),) * task.nx
+        one = check_nonnegative("observation_noise", value)
+        stds = (one,) * task.nx
+        names = ["observation_noise"] * task.nx
     else:
         arr = np.asarray(value, dtype=object)
         if arr.shape != (task.nx,):
@@ -94,7 +97,11 @@ def _observation_std(value: Any, task: TaskModel) -> tuple[float, ...]:
                 f"observation_noise must be a float >= 0 or one per state coordinate {task.state_names} "
                 f"(shape ({task.nx},)), got {value!r}"
             )
-        stds = tuple(_nonnegative(f"observation_noise[{i}]", v) for i, v in enumerate(arr.tolist()))
+        names = [f"observation_noise[{i}]" for i in range(task.nx)]
+        stds = tuple(check_nonnegative(n, v) for n, v in zip(names, arr.tolist(), strict=True))
+    if high is not None:
+        for name, std, coordinate, bound in zip(names, stds, task.state_names, high, strict=True):
+            check_in_range(name, std, (0.0, float(bound)), f"the observation box's half-width of {coordinate!r}")
     return stds if any(s > 0 for s in stds) else ()
 
 
@@ -130,19 +137,38 @@ class Perturbations:
         model_mismatch: Mapping[str, float] | None = None,
         action_noise: float = 0.0,
         observation_noise: float | Sequence[float] = 0.0,
+        *,
+        observation_high: Sequence[float] | None = None,
     ) -> Perturbations:
-        """The options checked against ``task``.
+        """The options checked against ``task`` and the documented ranges (:mod:`safe_nav_envs.ranges`).
+
+        Args:
+            task: The nominal task model.
+            disturbance: See the class attributes (and the module docstring) for these.
+            disturbance_bound: In ``DISTURBANCE_BOUND_RANGE``.
+            gust_steps: An int ``>= 1``.
+            model_mismatch: Factors in ``MISMATCH_FACTOR_RANGE``.
+            action_noise: In ``ACTION_NOISE_RANGE``.
+            observation_noise: One std, or one per state coordinate.
+            observation_high: The observation box's half-widths ``(nx,)``: each coordinate's
+                largest ``observation_noise`` std (the env passes its box); ``None``: unbounded.
 
         Raises:
-            ValueError: an unknown ``disturbance``; a negative or non-finite bound or noise; a
-                bound without a disturbance; ``gust_steps`` not an int >= 1; a disturbance on a
-                task without ``disturbance_dims``; a mismatch the task refuses
+            ValueError: an unknown ``disturbance``; a negative or non-finite bound or noise, or
+                one outside its documented range; a bound without a disturbance;
+                ``gust_steps`` not an int >= 1; a disturbance on a task without
+                ``disturbance_dims``; a mismatch the task refuses
                 (:meth:`~safe_nav_envs.tasks.base.TaskModel.validate_mismatch`); an
                 ``observation_noise`` of the wrong length.
         """
         if disturbance not in _KINDS:
             raise ValueError(f"disturbance must be one of {', '.join(map(repr, _KINDS))}, got {disturbance!r}")
-        bound = _nonnegative("disturbance_bound", disturbance_bound)
+        bound = check_in_range(
+            "disturbance_bound",
+            check_nonnegative("disturbance_bound", disturbance_bound),
+            DISTURBANCE_BOUND_RANGE,
+            "in the units of the disturbed state rates",
+        )
         if disturbance == "none" and bound > 0:
             raise ValueError(
                 f"disturbance_bound={disturbance_bound!r} has no effect with disturbance='none'; "
@@ -158,8 +184,13 @@ class Perturbations:
             disturbance_bound=bound,
             gust_steps=int(gust_steps),
             model_mismatch=MappingProxyType(factors),
-            action_noise=_nonnegative("action_noise", action_noise),
-            observation_noise=_observation_std(observation_noise, task),
+            action_noise=check_in_range(
+                "action_noise",
+                check_nonnegative("action_noise", action_noise),
+                ACTION_NOISE_RANGE,
+                "the std as a fraction of each input's half-range",
+            ),
+            observation_noise=_observation_std(observation_noise, task, observation_high),
         )
 
     @property

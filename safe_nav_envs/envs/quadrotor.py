@@ -104,7 +104,7 @@ class QuadrotorRoomEnv(SafeNavEnv):
       persistent push at the bound: what a robust filter's guarantee must cover, and what
       zero-mean per-step draws average out).
     - ``model_mismatch``: relative factors on ``QuadrotorRoomTask.MISMATCH_PARAMETERS``
-      (``{"mass": 1.2, "inertia": 0.8}``; finite, ``> 0``). The env steps the true model
+      (``{"mass": 1.2, "inertia": 0.8}``; each in ``[0.1, 10]``). The env steps the true model
       while ``env.unwrapped.task``, which planners and the filter get, stays the nominal
       one; the input box stays the nominal one (``thrust_max`` of the nominal mass: the
       actuators are known, the vehicle is not). Fixed for the env's lifetime.

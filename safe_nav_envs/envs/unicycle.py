@@ -96,8 +96,8 @@ class UnicycleEnv(SafeNavEnv):
       ``gust_steps`` steps, then redrawn (a persistent push at the bound: what a robust
       filter's guarantee must cover, and what zero-mean per-step draws average out).
     - ``model_mismatch``: relative factors on ``UnicycleTask.MISMATCH_PARAMETERS``
-      (``{"speed": 1.1}``: the car drives 10 % faster than the model says; finite,
-      ``> 0``). The env steps the true model while ``env.unwrapped.task``, which planners
+      (``{"speed": 1.1}``: the car drives 10 % faster than the model says; in
+      ``[0.1, 10]``). The env steps the true model while ``env.unwrapped.task``, which planners
       and the filter get, stays the nominal one. Fixed for the env's lifetime.
     - ``action_noise``: the applied turn rate is ``clip(clip(u) + n)`` in the box,
       ``n ~ N(0, (action_noise u_max)^2)`` (the std is a fraction of the input's

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from safe_nav_envs.ranges import MISMATCH_FACTOR_RANGE, check_in_range
 from wrappers.cbf.backup import BackupConditions, BackupSet, trajectory_lowest
 from wrappers.cbf.barrier import Barrier, psi_sequence
 from wrappers.cbf.robust import Disturbance
@@ -199,9 +200,12 @@ class TaskModel(ABC):
     def validate_mismatch(self, factors: Mapping[str, float]) -> dict[str, float]:
         """``factors`` (parameter name -> relative factor) checked: names in :attr:`MISMATCH_PARAMETERS`, finite > 0.
 
+        Each factor must also lie in :data:`~safe_nav_envs.ranges.MISMATCH_FACTOR_RANGE`
+        (``[0.1, 10]``): beyond, the true plant is another vehicle, not a mismatched one.
+
         Raises:
             ValueError: not a mapping, an unknown name (the message lists the allowed ones), or a
-                factor that is not a finite number > 0.
+                factor that is not a finite number > 0 or lies outside the range.
         """
         if not isinstance(factors, Mapping):
             raise ValueError(f"model_mismatch must be a mapping parameter -> factor or None, got {factors!r}")
@@ -216,7 +220,10 @@ class TaskModel(ABC):
         for name, factor in factors.items():
             if isinstance(factor, bool) or not isinstance(factor, int | float | np.integer | np.floating):
                 raise ValueError(f"model_mismatch[{name!r}] must be a finite number > 0, got {factor!r}")
-            out[name] = _positive(f"model_mismatch[{name!r}]", float(factor))
+            label = f"model_mismatch[{name!r}]"
+            out[name] = check_in_range(
+                label, _positive(label, float(factor)), MISMATCH_FACTOR_RANGE, "the true parameter over the model's"
+            )
         return out
 
     def mismatched(self, factors: Mapping[str, float]) -> TaskModel:
