@@ -33,12 +33,14 @@ import argparse
 import dataclasses
 import inspect
 import re
+import tempfile
 import types
 import weakref
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
-__all__ = ["add_config_arguments", "config_from_args", "docstring_attributes"]
+__all__ = ["add_config_arguments", "config_from_args", "docstring_attributes", "writable_file", "writable_folder"]
 
 #: The fields each parser got from :func:`add_config_arguments`, by config class: field -> option string
 #: (``None`` for a positional). :func:`config_from_args` uses it to name the option in an error.
@@ -149,9 +151,7 @@ def _converter(name: str, hint: Any) -> tuple[Callable[[str], Any] | None, list[
         base = _tuple_parser(items[0], None if variadic else len(items))
         metavar = f"{items[0].__name__.upper()},..." if variadic else ",".join([items[0].__name__.upper()] * len(items))
     else:
-        raise TypeError(
-            f"field {name!r}: cannot make an option for {hint!r}; exclude it and add a plain argument"
-        )
+        raise TypeError(f"field {name!r}: cannot make an option for {hint!r}; exclude it and add a plain argument")
     if not optional:
         return base, choices, metavar
 
@@ -199,6 +199,7 @@ def add_config_arguments(
     positional: Iterable[str] = (),
     flags: Mapping[str, Sequence[str]] | None = None,
     choices: Mapping[str, Sequence[Any]] | None = None,
+    parsers: Mapping[str, Callable[[str], Any]] | None = None,
 ) -> None:
     """Add one option per init field of the dataclass ``config_cls`` to ``parser``.
 
@@ -218,20 +219,30 @@ def add_config_arguments(
             ``{"env_id": ("--env", "--env-id")}`` (the first is shown in usage).
         choices: Allowed values for some fields beyond what the annotation says
             (e.g. the registered env ids for a ``str`` field).
+        parsers: A parser that replaces the annotation's for some non-``bool`` fields, e.g.
+            ``{"out": writable_folder}`` (it returns the field's value or raises
+            ``argparse.ArgumentTypeError``, which argparse reports under the option's name).
 
     Raises:
         TypeError: ``config_cls`` is not a dataclass, or a field's annotation is not
             supported (exclude it and add a plain option).
-        ValueError: ``exclude``, ``positional``, ``flags`` or ``choices`` name a field
-            that does not exist, or a positional ``bool``.
+        ValueError: ``exclude``, ``positional``, ``flags``, ``choices`` or ``parsers`` name a
+            field that does not exist, or a positional ``bool``.
     """
     if not (isinstance(config_cls, type) and dataclasses.is_dataclass(config_cls)):
         raise TypeError(f"config_cls must be a dataclass type, got {config_cls!r}")
     exclude, positional = set(exclude), set(positional)
-    flags, choices = dict(flags or {}), dict(choices or {})
+    flags, choices, parsers = dict(flags or {}), dict(choices or {}), dict(parsers or {})
     fields = [f for f in dataclasses.fields(config_cls) if f.init]
     names = {f.name for f in fields}
-    for what, given in (("exclude", exclude), ("positional", positional), ("flags", flags), ("choices", choices)):
+    named = (
+        ("exclude", exclude),
+        ("positional", positional),
+        ("flags", flags),
+        ("choices", choices),
+        ("parsers", parsers),
+    )
+    for what, given in named:
         unknown = set(given) - names
         if unknown:
             raise ValueError(f"{what} names unknown {config_cls.__name__} fields {sorted(unknown)}")
@@ -261,6 +272,7 @@ def add_config_arguments(
             registered[f.name] = option_strings[0]
             continue
         kind, allowed, metavar = _converter(f.name, hint)
+        kind = parsers.get(f.name, kind)
         if f.name in choices:
             extra = list(choices[f.name])
             allowed = extra if allowed is None else [v for v in allowed if v in extra]
@@ -335,3 +347,58 @@ def _error_message(message: str, registered: Mapping[str, str | None], names: It
         option = registered[named[0]]
         return f"argument {option if option is not None else named[0]}: {message}"
     return message
+
+
+def writable_folder(text: str) -> str:
+    """An argparse type: ``text`` if it names a folder this process can write (or create) files in.
+
+    The folder need not exist yet; its nearest existing ancestor must be a folder a file
+    can be created in (probed by creating and removing a temporary file, so a read-only
+    folder or file system is caught whoever runs it).
+
+    Raises:
+        argparse.ArgumentTypeError: ``text`` (or an ancestor) is a file, or the folder is not writable.
+    """
+    problem = _folder_problem(Path(text))
+    if problem:
+        raise argparse.ArgumentTypeError(f"{text!r}: {problem}")
+    return text
+
+
+def writable_file(text: str) -> str:
+    """An argparse type: ``text`` if it names a file this process can write (create, or append to).
+
+    Raises:
+        argparse.ArgumentTypeError: ``text`` is a folder, its folder is not writable
+            (as :func:`writable_folder`), or the file exists and cannot be opened for writing.
+    """
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a folder; give a file in it, e.g. {path / 'records.jsonl'}")
+    problem = _folder_problem(path.parent)
+    if problem:
+        raise argparse.ArgumentTypeError(f"{text!r}: {problem}")
+    if path.exists():
+        try:
+            with path.open("r+b"):
+                pass
+        except OSError as err:
+            raise argparse.ArgumentTypeError(f"{text!r}: cannot write it ({err.strerror})") from None
+    return text
+
+
+def _folder_problem(path: Path) -> str | None:
+    """Why no file can be written in the folder ``path`` (created if missing), or ``None``."""
+    if path.exists() and not path.is_dir():
+        return f"{path} is a file, not a folder"
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} is a file, not a folder"
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as err:
+        return f"cannot write in {existing} ({err.strerror})"
+    return None

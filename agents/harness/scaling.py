@@ -44,9 +44,10 @@ import gymnasium as gym
 
 from agents.harness import distributed
 from agents.harness.comparison import SERIAL, Method, build, build_vector, parse_method
-from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.config_cli import add_config_arguments, config_from_args, writable_folder
 from agents.harness.distributed import Execution, add_execution_arguments, execution_from_args
 from agents.harness.episodes import evaluate_vector
+from agents.harness.records import check_seed
 from agents.harness.scaling_report import scaling_figure, scaling_markdown, write_scaling_csv
 from agents.harness.summary import Summary
 from safe_nav_envs import ScalingStudy, TaskProfile, get_profile, profiles
@@ -86,7 +87,7 @@ class ScalingConfig:
         overrides: Planner config fields on top of the profile's, at every value, each
             ``METHOD.field=value`` (the value read as JSON, else as a string), e.g.
             ``GMPC.horizon=40``: how the tuning sweeps run (DECISIONS.md#scaling-tuning).
-        seed: Run seed; episode ``i`` starts from ``episode_seed(seed, i)`` for every method.
+        seed: Run seed, an int >= 0; episode ``i`` starts from ``episode_seed(seed, i)`` for every method.
         num_envs: Episodes stepped at once through a vector env (``evaluate_vector``: one batched
             plan and one batched filter call per step, records in ``METHOD-vector.jsonl``); 0: one
             episode at a time (``evaluate``, the study's default). Its times are amortised over
@@ -121,6 +122,7 @@ class ScalingConfig:
         for name in self.methods:
             if parse_method(name).agent not in ("gmpc", "mppi"):
                 raise ValueError(f"methods: {name!r} is not a planner (GMPC or MPPI, filtered or not)")
+        check_seed(self.seed)  # ValueError naming seed
         if self.episodes < 0 or self.max_samples < 0 or self.num_envs < 0:
             raise ValueError(
                 f"episodes, max_samples and num_envs must be >= 0, got {self.episodes}, {self.max_samples}, "
@@ -394,7 +396,7 @@ def _progress(label: str) -> Callable[[Iterable[int]], Iterable[int]]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The sub-command's options, one per :class:`ScalingConfig` field."""
-    add_config_arguments(parser, ScalingConfig)
+    add_config_arguments(parser, ScalingConfig, parsers={"out": writable_folder})
     add_execution_arguments(parser)
 
 
