@@ -44,6 +44,7 @@ from wrappers.rl import ObservationShaping, denormalize_action
 
 __all__ = [
     "PolicyAgent",
+    "PolicyFileError",
     "PolicySpec",
     "SupportsPredict",
     "is_shielded",
@@ -58,6 +59,14 @@ GoalGetter = Callable[[], Sequence[float] | np.ndarray]
 
 #: Manifest file name inside the policies directory.
 MANIFEST = "manifest.json"
+
+
+class PolicyFileError(ValueError):
+    """A policy file, run directory or policies directory that cannot give the policy asked for.
+
+    The message names the file (or directory) and what is wrong with it: missing, truncated
+    or not a policy file, a policy of another algorithm, a policy for another task.
+    """
 
 
 @runtime_checkable
@@ -239,13 +248,81 @@ class PolicyAgent:
 
 
 # --- loading -----------------------------------------------------------------------
-def _policy_class(algo: str) -> Any:
+def _algorithms() -> dict[str, Any]:
     from stable_baselines3 import PPO, SAC, TD3
 
-    classes: dict[str, Any] = {"sac": SAC, "ppo": PPO, "td3": TD3}
+    return {"sac": SAC, "ppo": PPO, "td3": TD3}
+
+
+def _policy_class(algo: str) -> Any:
+    classes = _algorithms()
     if algo not in classes:
         raise ValueError(f"unknown algo {algo!r}; known: {sorted(classes)}")
     return classes[algo].policy_aliases["MlpPolicy"]
+
+
+def _load_policy(path: Path, algo: str) -> Any:
+    """The SB3 policy in ``path``, loaded as ``algo``'s.
+
+    Raises:
+        PolicyFileError: the file is missing, not a policy file (truncated, garbage), or one of
+            another algorithm (named when another loads it).
+    """
+    cls = _policy_class(algo)
+    if not path.exists():
+        raise PolicyFileError(f"policy file {path} does not exist")
+    if not path.is_file():
+        raise PolicyFileError(f"policy file {path} is a folder, not a policy file")
+    try:
+        return cls.load(str(path), device="cpu")
+    # Unpickling a damaged or foreign file raises whatever the bytes lead to (OSError, EOFError,
+    # RuntimeError from the zip reader, UnpicklingError, TypeError from the policy's constructor, ...).
+    except Exception as err:
+        cause = f"{type(err).__name__}: {err}"
+    others = [name for name in _algorithms() if name != algo and _loads_as(path, name)]
+    if others:
+        raise PolicyFileError(f"policy file {path} is a {others[0].upper()} policy, not {algo.upper()} ({cause})")
+    raise PolicyFileError(
+        f"policy file {path} cannot be loaded as a {algo.upper()} policy: truncated, or not a policy file ({cause})"
+    )
+
+
+def _loads_as(path: Path, algo: str) -> bool:
+    """Whether ``path`` loads as ``algo``'s policy (to name the algorithm of a file loaded as another)."""
+    try:
+        _policy_class(algo).load(str(path), device="cpu")
+    except Exception:  # as in _load_policy: any failure means no
+        return False
+    return True
+
+
+def _check_policy_fits(policy: Any, path: Path, spec: PolicySpec, env: Any | None) -> None:
+    """Refuse a policy whose input or output size is not the task's: a policy for another task.
+
+    The action size is checked against ``spec``; with an ``env``, the observation size against
+    the env's observation as ``spec`` shapes it (at load, not at the first ``act``).
+
+    Raises:
+        PolicyFileError: naming the file, the sizes and, with an env, the env's id.
+    """
+    where = f" (env {getattr(getattr(env, 'spec', None), 'id', None) or type(env).__name__})" if env else ""
+    acts = tuple(getattr(policy.action_space, "shape", ()) or ())
+    nu = len(spec.action_low)
+    if acts != (nu,):
+        raise PolicyFileError(
+            f"policy file {path} acts with shape {acts}, the task's input has shape ({nu},){where}: "
+            "a policy for another task"
+        )
+    if env is None:
+        return
+    raw = int(np.prod(env.unwrapped.observation_space.shape))
+    want = raw if spec.shaping is None else spec.shaping.shaped_size(raw)
+    sees = tuple(getattr(policy.observation_space, "shape", ()) or ())
+    if sees != (want,):
+        raise PolicyFileError(
+            f"policy file {path} observes shape {sees}, the env's shaped observation has shape ({want},){where}: "
+            "a policy for another task"
+        )
 
 
 def load_policy_file(
@@ -270,15 +347,23 @@ def load_policy_file(
 
     Returns:
         The agent.
+
+    Raises:
+        ValueError: an unknown ``algo``.
+        PolicyFileError: the file is missing, truncated or not a policy file, a policy of another
+            algorithm, or one whose input or output sizes are not the task's; an ``env`` whose
+            action box differs from the spec's.
     """
-    policy = _policy_class(algo).load(str(path), device="cpu")
+    path = Path(path)
+    policy = _load_policy(path, algo)
+    _check_policy_fits(policy, path, spec, env)
     policy.set_training_mode(False)
     goal_fn = None
     if env is not None:
         space = env.unwrapped.action_space
         if not (np.allclose(space.low, spec.action_low) and np.allclose(space.high, spec.action_high)):
-            raise ValueError(
-                f"env action box [{space.low}, {space.high}] differs from the policy's "
+            raise PolicyFileError(
+                f"policy file {path}: env action box [{space.low}, {space.high}] differs from the policy's "
                 f"[{spec.action_low}, {spec.action_high}]"
             )
         goal_fn = _env_goal_getter(env)
@@ -289,11 +374,41 @@ def load_run(run_dir: str | Path, *, env: Any | None = None, deterministic: bool
     """Load the policy of a ``scripts/train_rl.py`` run directory (``config.json`` + ``policy.pt``).
 
     **Loading unpickles the file: only load runs you trust.**
+
+    Raises:
+        PolicyFileError: no such directory, a missing or unreadable ``config.json``, or a
+            policy file :func:`load_policy_file` refuses; a run for another task than ``env``'s.
     """
     run = Path(run_dir)
-    config = json.loads((run / "config.json").read_text())
-    spec = PolicySpec.from_dict(config["transform"])
+    if not run.is_dir():
+        raise PolicyFileError(f"run directory {run} does not exist")
+    config = _read_json(run / "config.json", ("algo", "transform"))
+    env_id = getattr(getattr(env, "unwrapped", None), "spec", None)
+    if env is not None and env_id is not None and config.get("env_id") not in (None, env_id.id):
+        raise PolicyFileError(f"run {run} trained a policy for {config['env_id']}, env is {env_id.id}")
+    try:
+        spec = PolicySpec.from_dict(config["transform"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise PolicyFileError(f"{run / 'config.json'}: bad transform ({type(err).__name__}: {err})") from None
     return load_policy_file(run / "policy.pt", config["algo"], spec, env=env, deterministic=deterministic)
+
+
+def _read_json(path: Path, keys: Sequence[str]) -> dict[str, Any]:
+    """The JSON object in ``path``, which must hold ``keys``.
+
+    Raises:
+        PolicyFileError: ``path`` is missing, not JSON, not an object, or lacks a key (naming it).
+    """
+    if not path.is_file():
+        raise PolicyFileError(f"{path} does not exist")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise PolicyFileError(f"{path} is not valid JSON ({err})") from None
+    missing = [k for k in keys if not isinstance(data, dict) or k not in data]
+    if missing:
+        raise PolicyFileError(f"{path} must be a JSON object with {', '.join(keys)}; missing {', '.join(missing)}")
+    return data
 
 
 def _policies_dir(directory: str | Path | None) -> Path:
@@ -312,11 +427,31 @@ def is_shielded(entry: dict[str, Any]) -> bool:
 
 
 def list_policies(directory: str | Path | None = None) -> list[dict[str, Any]]:
-    """The manifest entries of the shipped policies (or of ``directory``'s manifest)."""
-    path = _policies_dir(directory) / MANIFEST
+    """The manifest entries of the shipped policies (or of ``directory``'s manifest).
+
+    Raises:
+        PolicyFileError: ``directory`` does not exist, or its manifest is not JSON or lacks its
+            ``policies`` list, or an entry lacks ``file``, ``algo``, ``env_id`` or ``transform``
+            (each named). A directory without a manifest lists nothing.
+    """
+    root = _policies_dir(directory)
+    path = root / MANIFEST
+    if directory is not None and not root.is_dir():
+        raise PolicyFileError(f"policy directory {root} does not exist")
     if not path.exists():
         return []
-    return list(json.loads(path.read_text())["policies"])
+    entries = _read_json(path, ("policies",))["policies"]
+    if not isinstance(entries, list):
+        raise PolicyFileError(f"{path}: 'policies' must be a list, got {type(entries).__name__}")
+    for i, entry in enumerate(entries):
+        missing = [k for k in _ENTRY_KEYS if not isinstance(entry, dict) or k not in entry]
+        if missing:
+            raise PolicyFileError(f"{path}: policies[{i}] lacks {', '.join(missing)}")
+    return list(entries)
+
+
+#: What every manifest entry must say (:func:`list_policies`).
+_ENTRY_KEYS = ("file", "algo", "env_id", "transform")
 
 
 def load_policy(
@@ -350,14 +485,20 @@ def load_policy(
 
     Raises:
         KeyError: If no such policy is in the manifest (the message lists what is).
+        PolicyFileError: a missing ``directory`` or manifest, a corrupt manifest or policy file
+            (:func:`list_policies`, :func:`load_policy_file`); an ``env`` of another task.
     """
     root = _policies_dir(directory)
-    entries = list_policies(root)
+    entries = list_policies(directory)
     for entry in entries:
         if entry["algo"] == algo and entry["env_id"] == env_id and is_shielded(entry) == bool(shielded):
             if env is not None and getattr(env.unwrapped.spec, "id", env_id) != env_id:
-                raise ValueError(f"policy is for {env_id}, env is {env.unwrapped.spec.id}")
-            spec = PolicySpec.from_dict(entry["transform"])
+                raise PolicyFileError(f"policy {root / entry['file']} is for {env_id}, env is {env.unwrapped.spec.id}")
+            try:
+                spec = PolicySpec.from_dict(entry["transform"])
+            except (KeyError, TypeError, ValueError) as err:
+                raise PolicyFileError(f"{root / MANIFEST}: bad transform of {entry['file']} ({err})") from None
             return load_policy_file(root / entry["file"], algo, spec, env=env, deterministic=deterministic)
     have = [(e["algo"], e["env_id"], is_shielded(e)) for e in entries]
-    raise KeyError(f"no shipped policy ({algo!r}, {env_id!r}, shielded={shielded}); available: {have}")
+    empty = f" ({root} has no {MANIFEST})" if not (root / MANIFEST).exists() else ""
+    raise KeyError(f"no shipped policy ({algo!r}, {env_id!r}, shielded={shielded}); available: {have}{empty}")

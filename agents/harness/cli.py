@@ -69,6 +69,7 @@ from agents.harness.tables import (
     write_csv,
     write_filter_change_csv,
 )
+from agents.policy import PolicyFileError
 from safe_nav_envs import NOMINAL_SCENARIO, TaskProfile, comparison_profiles, get_profile, profiles
 
 __all__ = ["main"]
@@ -371,7 +372,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         factory = functools.partial(build, method, args.env.id)
         built = factory()  # a bad agent name is an argument error, before any run starts
     except (KeyError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {exc.args[0] if isinstance(exc, KeyError) and exc.args else exc}", file=sys.stderr)
         return 2
     episodes = _QUICK_EPISODES if args.quick else args.episodes
     execution = execution_from_args(args)
@@ -573,7 +574,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (RecordsMismatchError, RayMissingError) as exc:
+    except (RecordsMismatchError, RayMissingError, PolicyFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except EpisodeFailedError as exc:
