@@ -3,8 +3,8 @@
 Sub-commands::
 
     safe-nav compare  [--episodes 100] [--seed 0] [--out results] [--methods ...] [--envs ...] [--quick]
-                      [--scenario nominal|disturbed|mismatch|noisy|all ...]
-    safe-nav figures  [--results results] [--quick]
+                      [--scenario nominal|disturbed|mismatch|noisy|all ...] [--from-records [--accept-skipped]]
+    safe-nav figures  [--results results] [--quick] [--accept-skipped]
     safe-nav evaluate --env ID --agent NAME [--cbf | --hocbf] [--shielded] [--episodes N] [--seed S] [--out FILE]
     safe-nav sweep    --env ID --method NAME --param P --values V1,V2,... [--episodes N] [--seed S] [--out DIR]
                       [--scenario NAME]
@@ -13,7 +13,13 @@ Sub-commands::
 
 Every long run shows a progress bar and streams per-episode records to JSON
 Lines as episodes finish, so an interrupted run resumes where it stopped when
-started again with the same output folder.
+started again with the same output folder. Records carry their identity
+(:mod:`agents.harness.records`): a records file without its ``.meta.json`` sidecar,
+or whose sidecar names another run (method, task, settings), is refused (exit status 2,
+naming the file and what differs) unless ``--adopt-records``; a line that is not a valid
+record is named by file, line and field, rerun on resume, and makes ``--from-records``
+and ``figures`` exit with 2 unless ``--accept-skipped``. Seeds are whole numbers ``>= 0``
+and every ``--out`` must be writable, checked before anything runs.
 
 ``safe-nav compare`` writes, under ``--out``: ``table.md`` (Table I's layout,
 then the default filter against the paper's barriers, :func:`filter_change_markdown`,
@@ -49,8 +55,10 @@ from agents.harness.comparison import (
     config_class,
     method_names,
     parse_method,
+    records_identity,
     run_comparison,
 )
+from agents.harness.config_cli import writable_file, writable_folder
 from agents.harness.distributed import (
     EpisodeFailedError,
     RayMissingError,
@@ -58,7 +66,16 @@ from agents.harness.distributed import (
     execution_from_args,
 )
 from agents.harness.episodes import run_episode
-from agents.harness.records import EpisodeRecord, RecordsMismatchError, load_records
+from agents.harness.records import (
+    EpisodeRecord,
+    RecordProblem,
+    RecordsError,
+    RecordsFile,
+    check_identity,
+    check_seed,
+    load_records,
+    scan_records,
+)
 from agents.harness.summary import EvaluationResult, Summary
 from agents.harness.tables import (
     filter_change_markdown,
@@ -97,6 +114,24 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _seed(text: str) -> int:
+    """``--seed``: a whole number >= 0 (:func:`agents.harness.records.check_seed`)."""
+    try:
+        return check_seed(int(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+
+
+def _folder(text: str) -> Path:
+    """An output folder option: one this process can write in (:func:`~agents.harness.config_cli.writable_folder`)."""
+    return Path(writable_folder(text))
+
+
+def _file(text: str) -> Path:
+    """An output file option: one this process can write (:func:`~agents.harness.config_cli.writable_file`)."""
+    return Path(writable_file(text))
+
+
 def _task(text: str) -> TaskProfile:
     try:
         return get_profile(text)
@@ -121,13 +156,13 @@ def _float_list(text: str) -> list[float]:
     return values
 
 
-def _int_list(text: str) -> list[int]:
+def _seed_list(text: str) -> list[int]:
     try:
-        values = [int(v) for v in text.split(",") if v.strip()]
+        values = [check_seed(int(v)) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected comma-separated whole numbers >= 0, got {text!r}") from None
     if not values or len(set(values)) != len(values):
-        raise argparse.ArgumentTypeError(f"expected distinct comma-separated integers, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected distinct comma-separated whole numbers >= 0, got {text!r}")
     return values
 
 
@@ -135,9 +170,28 @@ def _records_dir(results: Path) -> Path:
     return results / "records"
 
 
-def _load_results(results: Path, tasks: Sequence[TaskProfile] | None = None) -> dict[str, dict[str, EvaluationResult]]:
-    """Every ``records/TASK/METHOD.jsonl`` below ``results`` (of ``tasks``, default all), in the default order."""
+def _load_results(
+    results: Path,
+    tasks: Sequence[TaskProfile] | None = None,
+    *,
+    methods: Sequence[Method] | None = None,
+    adopt: bool = False,
+) -> tuple[dict[str, dict[str, EvaluationResult]], list[RecordProblem]]:
+    """Every ``records/TASK/METHOD.jsonl`` below ``results`` (of ``tasks``, default all), in the default order.
+
+    Only the files of ``methods``, if given. Each file's sidecar must name the method and
+    task its path says (a file without one is refused unless ``adopt``). Lines that are not
+    valid records are left out and returned.
+
+    Returns:
+        ``(results[task id][method name], the lines left out)``.
+
+    Raises:
+        RecordsMismatchError: a file without a sidecar, or whose sidecar names another method or task.
+        RecordsError: an unreadable sidecar.
+    """
     out: dict[str, dict[str, EvaluationResult]] = {}
+    problems: list[RecordProblem] = []
     order: dict[str, int] = {}
     for m in [*DEFAULT_METHODS, *SCENARIO_METHODS, *method_names()]:  # the run order, then every other name
         order.setdefault(parse_method(m).slug, len(order))
@@ -146,27 +200,49 @@ def _load_results(results: Path, tasks: Sequence[TaskProfile] | None = None) -> 
         if not folder.is_dir():
             continue
         found = {}
-        for path in folder.glob("*.jsonl"):
-            records = load_records(path)
-            if records:
-                found[path.stem] = [records[i] for i in sorted(records)]
+        for path in sorted(folder.glob("*.jsonl")):
+            method = _method_of(path.stem)
+            if methods is not None and (method is None or method not in methods):
+                continue
+            if method is not None:
+                check_identity(path, records_identity(method, profile), adopt=adopt)
+            scan = scan_records(path)
+            problems += scan.problems
+            if scan.records:
+                found[path.stem] = [scan.records[i] for i in sorted(scan.records)]
         slugs = sorted(found, key=lambda s: order.get(s, len(order)))
         by_method = {_name_of(slug): EvaluationResult(found[slug]) for slug in slugs}
         if by_method:
             out[profile.id] = by_method
-    return out
+    return out, problems
 
 
-def _load_summaries(results: Path) -> dict[str, dict[str, Summary]]:
-    """Summaries of every ``records/TASK/METHOD.jsonl`` below ``results``, in the default method order."""
-    return {e: {n: r.summary for n, r in by.items()} for e, by in _load_results(results).items()}
+def _report_skipped(problems: Sequence[RecordProblem], accept: bool) -> bool:
+    """Print every line left out of the tables; ``True`` if that is an error (not ``accept``-ed)."""
+    for problem in problems:
+        print(f"{'warning' if accept else 'error'}: skipped {problem.kind} line {problem}", file=sys.stderr)
+    if problems and not accept:
+        print(
+            f"error: {len(problems)} line(s) of the records are not valid records of their episode (above); "
+            "the tables would be built from fewer episodes. Rerun the run that wrote them (it reruns exactly "
+            "those episodes), or pass --accept-skipped to build the tables without them",
+            file=sys.stderr,
+        )
+        return True
+    return False
+
+
+def _method_of(slug: str) -> Method | None:
+    """The method whose records file is ``slug.jsonl``; ``None`` for a file of no known method."""
+    for name in method_names():
+        if parse_method(name).slug == slug:
+            return parse_method(name)
+    return None
 
 
 def _name_of(slug: str) -> str:
-    for name in method_names():
-        if parse_method(name).slug == slug:
-            return parse_method(name).name
-    return slug
+    method = _method_of(slug)
+    return slug if method is None else method.name
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
@@ -199,7 +275,8 @@ def _compare_seeds(args: argparse.Namespace) -> int:
         code = _compare(argparse.Namespace(**{**vars(args), "seed": seed}), out, None, DEFAULT_METHODS)
         if code:
             return code
-        per_seed[seed] = {e: {n: r.summary for n, r in by.items()} for e, by in _load_results(out, args.envs).items()}
+        loaded, _ = _load_results(out, args.envs, adopt=True)  # just written by this run
+        per_seed[seed] = {e: {n: r.summary for n, r in by.items()} for e, by in loaded.items()}
     text = (
         f"Across seeds {', '.join(map(str, args.seeds))} (each a whole comparison, OUT/seeds/SEED/table.md): "
         "mean ± sample sd [min, max] over the seeds of each run's cost over safe episodes and safety rate.\n\n"
@@ -219,10 +296,9 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
     """One comparison run into ``out``: Table I's run (``scenario=None``) or one scenario's."""
     episodes: int | str = _QUICK_EPISODES if args.quick else args.episodes
     if args.from_records:
-        results = _load_results(out, args.envs)
-        if args.methods:
-            wanted = {m.name for m in args.methods}
-            results = {e: {n: r for n, r in by.items() if n in wanted} for e, by in results.items()}
+        results, problems = _load_results(out, args.envs, methods=args.methods, adopt=args.adopt_records)
+        if _report_skipped(problems, args.accept_skipped):
+            return 2
         if not any(results.values()):
             print(f"error: no records of these tasks and methods under {_records_dir(out)}", file=sys.stderr)
             return 2
@@ -240,6 +316,7 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
             scenario=scenario or NOMINAL_SCENARIO,
             default_methods=default_methods,
             execution=execution_from_args(args),
+            adopt_records=args.adopt_records,
         )
     summaries = {env_id: {name: r.summary for name, r in by_method.items()} for env_id, by_method in results.items()}
     table = table_markdown(summaries)
@@ -293,12 +370,27 @@ def _timing_note(out: Path, summaries: Mapping[str, Mapping[str, Summary]]) -> s
         for e, by in summaries.items()
         for n in by
     ]
-    found = [json.loads(f.read_text()) for f in sidecars if f.exists()]
+    found = [_read_execution(f) for f in sidecars if f.exists()]
     if not found:
         return " (serial runs)"
     settings = sorted({(d["workers"], d["threads_per_worker"]) for d in found})
     where = ", ".join(f"{w} workers x {t} thread(s)" for w, t in settings)
     return f" (in Ray workers running side by side, {where}, for {len(found)} of {len(sidecars)} rows)"
+
+
+def _read_execution(path: Path) -> dict[str, Any]:
+    """A records file's ``.execution.json`` (where its episodes ran).
+
+    Raises:
+        RecordsError: it is not a JSON object with ``workers`` and ``threads_per_worker`` (naming it).
+    """
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise RecordsError(f"{path} is not valid JSON ({err}); delete it (it says where the episodes ran)") from None
+    if not isinstance(data, dict) or not {"workers", "threads_per_worker"} <= set(data):
+        raise RecordsError(f"{path} must hold a JSON object with workers and threads_per_worker")
+    return data
 
 
 def _scenario_line(profile: TaskProfile, scenario: str) -> str:
@@ -327,7 +419,10 @@ def _challenging_episode(results: Path, profile: TaskProfile) -> int:
 def _cmd_figures(args: argparse.Namespace) -> int:
     from agents.harness.figures import plot_cost_vs_safety, plot_step_times, plot_trajectories, save
 
-    summaries = _load_summaries(args.results)
+    loaded, problems = _load_results(args.results, adopt=args.adopt_records)
+    if _report_skipped(problems, args.accept_skipped):
+        return 2
+    summaries = {e: {n: r.summary for n, r in by.items()} for e, by in loaded.items()}
     if not summaries:
         print(
             f"error: no comparison records under {_records_dir(args.results)}; run `safe-nav compare` first",
@@ -376,12 +471,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         return 2
     episodes = _QUICK_EPISODES if args.quick else args.episodes
     execution = execution_from_args(args)
+    out = None if args.out is None else RecordsFile(args.out, records_identity(method, args.env), args.adopt_records)
     result = distributed.run(
         factory,
         episodes,
         args.seed,
         execution=execution,
-        jsonl_path=args.out,
+        jsonl_path=out,
         progress=_progress(method.name),
         built=built,
     )
@@ -426,8 +522,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             return 2
         path = base / args.env.short / args.method.slug / f"{args.param}={value:g}.jsonl"
         label = f"{args.method.name} {args.param}={value:g}"
+        target = RecordsFile(path, records_identity(args.method, args.env), args.adopt_records)
         run = distributed.run(
-            factory, episodes, args.seed, execution=execution, jsonl_path=path, progress=_progress(label), built=built
+            factory, episodes, args.seed, execution=execution, jsonl_path=target, progress=_progress(label), built=built
         )
         s = run.summary
         rows.append({"param": args.param, "value": value, **vars(s), "step_time": step_time(s)})
@@ -462,20 +559,37 @@ def _sweep_figure(rows: Sequence[dict[str, Any]], args: argparse.Namespace) -> A
     return fig
 
 
+def _add_records_arguments(parser: argparse.ArgumentParser, *, reading: bool) -> None:
+    """``--adopt-records`` (every command with records) and, for those that read records, ``--accept-skipped``."""
+    parser.add_argument(
+        "--adopt-records",
+        action="store_true",
+        help="take records files without their .meta.json sidecar, or whose sidecar names another run, "
+        "as this command's (default: refused, naming the file and what differs)",
+    )
+    if reading:
+        parser.add_argument(
+            "--accept-skipped",
+            action="store_true",
+            help="build the tables even if some records lines are torn, invalid or conflicting duplicates "
+            "(they are reported and left out; default: exit status 2)",
+        )
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="safe-nav", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("compare", help="Table I: every method on both tasks, same starts")
     p.add_argument("--episodes", type=_positive_int, default=100, help="episodes per method and task (default 100)")
-    p.add_argument("--seed", type=int, default=0, help="run seed; episode i starts from episode_seed(seed, i)")
+    p.add_argument("--seed", type=_seed, default=0, help="run seed; episode i starts from episode_seed(seed, i)")
     p.add_argument(
         "--seeds",
-        type=_int_list,
+        type=_seed_list,
         default=None,
         help="several seeds, comma-separated: one comparison each into OUT/seeds/SEED/, their spread in OUT/seeds/",
     )
-    p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
+    p.add_argument("--out", type=_folder, default="results", help="output folder (default results/)")
     p.add_argument(
         "--methods",
         type=_method,
@@ -498,7 +612,8 @@ def _parser() -> argparse.ArgumentParser:
         "--from-records",
         action="store_true",
         help="run nothing: write the tables again from the records already in OUT (every recorded method of "
-        "--envs, or of --methods), as they are (no resume check: records of an older version are read too)",
+        "--envs, or of --methods), as they are (each sidecar's method and task are checked, not the settings: "
+        "records of an older version are read too)",
     )
     p.add_argument(
         "--scenario",
@@ -508,15 +623,15 @@ def _parser() -> argparse.ArgumentParser:
         help="run under these scenarios (TaskProfile.scenarios: nominal, disturbed, mismatch, noisy; or all) "
         f"into OUT/scenarios/NAME/, default rows {' '.join(SCENARIO_METHODS)}; without it: Table I's run",
     )
+    _add_records_arguments(p, reading=True)
     add_execution_arguments(p)
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("figures", help="Fig. 1-2 analogues, cost vs safety, time per step")
-    p.add_argument(
-        "--results", type=Path, default=Path("results"), help="folder of `safe-nav compare` (default results/)"
-    )
-    p.add_argument("--seed", type=int, default=0, help="run seed of the comparison (default 0)")
+    p.add_argument("--results", type=_folder, default="results", help="folder of `safe-nav compare` (default results/)")
+    p.add_argument("--seed", type=_seed, default=0, help="run seed of the comparison (default 0)")
     p.add_argument("--quick", action="store_true", help="trajectories of the planner rows only (no policies)")
+    _add_records_arguments(p, reading=True)
     p.set_defaults(func=_cmd_figures)
 
     p = sub.add_parser("evaluate", help="one method on one task")
@@ -533,9 +648,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--shielded", action="store_true", help="policies: the one trained with the filter in the loop")
     p.add_argument("--episodes", type=_positive_int, default=100)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=None, help="JSON Lines file for per-episode records (resumable)")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--out", type=_file, default=None, help="JSON Lines file for per-episode records (resumable)")
     p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes")
+    _add_records_arguments(p, reading=False)
     add_execution_arguments(p)
     p.set_defaults(func=_cmd_evaluate)
 
@@ -555,9 +671,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--values", type=_float_list, required=True, help="comma-separated values")
     p.add_argument("--episodes", type=_positive_int, default=50)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=Path("results/sweeps"))
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--out", type=_folder, default="results/sweeps")
     p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per value")
+    _add_records_arguments(p, reading=False)
     add_execution_arguments(p)
     p.set_defaults(func=_cmd_sweep)
 
@@ -574,7 +691,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (RecordsMismatchError, RayMissingError, PolicyFileError) as exc:
+    except (RecordsError, RayMissingError, PolicyFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except EpisodeFailedError as exc:

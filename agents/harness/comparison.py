@@ -37,6 +37,7 @@ from agents.base import Agent
 from agents.harness import distributed
 from agents.harness.distributed import Execution
 from agents.harness.episodes import BatchPlanner
+from agents.harness.records import RecordsFile
 from agents.harness.summary import EvaluationResult
 from safe_nav_envs import NOMINAL_SCENARIO, TaskModel, TaskProfile, get_profile, profiles
 
@@ -51,6 +52,7 @@ __all__ = [
     "method_names",
     "methods_for",
     "parse_method",
+    "records_identity",
     "run_comparison",
 ]
 
@@ -396,6 +398,15 @@ def _agent(
     return NominalAgent.from_env(env, _config(config_cls, {"controller": method.agent, **overrides}))
 
 
+def records_identity(method: Method, task: TaskProfile) -> dict[str, str]:
+    """What a records file of ``method`` on ``task`` says it holds: its sidecar's ``method`` and ``task``.
+
+    A resume compares them with the sidecar, and so does reading the records back
+    (``safe-nav compare --from-records``), so records copied under another method's name are refused.
+    """
+    return {"method": method.name, "task": task.id}
+
+
 def config_class(method: Method) -> type | None:
     """The frozen config dataclass of ``method``'s agent (``None`` for a policy, which takes no config)."""
     if method.agent == "gmpc":
@@ -442,6 +453,7 @@ def run_comparison(
     scenario: str = NOMINAL_SCENARIO,
     default_methods: Sequence[str] = DEFAULT_METHODS,
     execution: Execution = SERIAL,
+    adopt_records: bool = False,
 ) -> dict[str, dict[str, EvaluationResult]]:
     """Evaluate every method on every task, streaming records to ``out_dir/SHORT/METHOD.jsonl``.
 
@@ -454,12 +466,16 @@ def run_comparison(
     episodes are read back, not run again. ``compile`` is passed to :func:`build`.
     ``execution``: serial in this process (the default) or on Ray workers
     (:mod:`agents.harness.distributed`; the same records but for their timing fields).
+    Each records file's sidecar names its method and task (a resume checks them);
+    ``adopt_records`` takes files without a sidecar, or with another one, as these runs'
+    (:class:`~agents.harness.records.RecordsFile`).
 
     Returns:
         ``results[profile.id][method.name]``.
 
     Raises:
         ValueError: a task has no scenario ``scenario`` (the message lists its scenarios).
+        RecordsMismatchError: a records file holds another run's episodes, or records without a sidecar.
     """
     for profile in tasks:
         if scenario not in profile.scenarios:
@@ -481,7 +497,9 @@ def run_comparison(
                 n_episodes,
                 seed,
                 execution=execution,
-                jsonl_path=out_dir / profile.short / f"{method.slug}.jsonl",
+                jsonl_path=RecordsFile(
+                    out_dir / profile.short / f"{method.slug}.jsonl", records_identity(method, profile), adopt_records
+                ),
                 record_trajectory=record_trajectory,
                 progress=False if progress is None else progress(label),
             )

@@ -51,7 +51,7 @@ import gymnasium as gym
 from agents.base import Agent
 from agents.harness.config_cli import add_config_arguments, config_from_args
 from agents.harness.episodes import Progress, evaluate, open_run, resolve_goal_radius, run_episode
-from agents.harness.records import EpisodeRecord, append_record
+from agents.harness.records import EpisodeRecord, RecordsFile, append_record
 from agents.harness.summary import EvaluationResult
 
 __all__ = [
@@ -258,7 +258,7 @@ def run(
     execution: Execution = Execution(),
     goal_radius: float | None = None,
     record_trajectory: bool = False,
-    jsonl_path: str | Path | None = None,
+    jsonl_path: str | Path | RecordsFile | None = None,
     progress: Progress = False,
     built: tuple[Agent, gym.Env] | None = None,
 ) -> EvaluationResult:
@@ -271,7 +271,8 @@ def run(
         execution: Serial (``workers=0``, the default) or on Ray (see :class:`Execution`).
         goal_radius: As in :func:`agents.harness.episodes.evaluate`.
         record_trajectory: Keep every episode's visited states.
-        jsonl_path: Records file, resumable, the same for a serial and a parallel run.
+        jsonl_path: Records file, resumable, the same for a serial and a parallel run (a
+            :class:`~agents.harness.records.RecordsFile`: with the run's identity, or adopted).
         progress: True for a tqdm bar, or a callable wrapping the iterable of chunk
             indices (parallel) or episode indices (serial).
         built: ``factory()``'s result if the caller already built it (e.g. to check the
@@ -284,7 +285,9 @@ def run(
         RayMissingError: ``workers > 0`` and Ray is not installed (the message says how to install it).
         EpisodeFailedError: an episode raised in a worker (it and the worker's traceback named;
             every other finished episode written to ``jsonl_path``).
-        RecordsMismatchError: ``jsonl_path`` holds episodes of another run.
+        RecordsMismatchError: ``jsonl_path`` holds episodes of another run, or records without a
+            sidecar (unless adopted).
+        RecordsError: ``jsonl_path``'s sidecar is unreadable (unless adopted).
     """
     agent, env = factory() if built is None else built
     try:

@@ -36,6 +36,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from agents.base import Agent
 from agents.harness.records import (
     EpisodeRecord,
+    RecordsFile,
     append_record,
     describe,
     episode_seed,
@@ -205,7 +206,7 @@ def open_run(
     n_episodes: int,
     seed: int,
     goal_radius: float,
-    jsonl_path: str | Path | None,
+    jsonl_path: str | Path | RecordsFile | None,
     initial_states: InitialStates | None,
 ) -> tuple[Path | None, dict[int, EpisodeRecord]]:
     """Validate a run and read back the episodes a previous run of it already finished.
@@ -220,7 +221,7 @@ def open_run(
         return None, {}
     meta = {"agent": describe(agent), "env": describe(env), "goal_radius": repr(goal_radius)}
     if isinstance(env, VectorEnv):
-        finished = sorted(i for i in load_records(Path(jsonl_path)) if i < n_episodes)
+        finished = sorted(i for i in load_records(RecordsFile.of(jsonl_path).path) if i < n_episodes)
         start_of: Callable[[int], np.ndarray] = _vector_starts(env, finished, seed, initial_states).__getitem__
     else:
 
@@ -246,7 +247,7 @@ def evaluate(
     *,
     goal_radius: float | None = None,
     record_trajectory: bool = False,
-    jsonl_path: str | Path | None = None,
+    jsonl_path: str | Path | RecordsFile | None = None,
     progress: Progress = False,
     initial_states: InitialStates | None = None,
 ) -> EvaluationResult:
@@ -263,7 +264,10 @@ def evaluate(
             env's task profile's.
         record_trajectory: Keep every episode's visited states.
         jsonl_path: If given, every finished episode is appended to this JSON
-            Lines file at once; episodes already in it are not run again.
+            Lines file at once; episodes already in it are not run again (lines that are
+            not valid records are dropped with a ``RecordsWarning`` and run again). A
+            :class:`~agents.harness.records.RecordsFile` adds the run's identity (method,
+            task) to its sidecar, or adopts a file without one.
         progress: True for a tqdm progress bar, or a callable wrapping the
             iterable of episode indices.
         initial_states: ``episode index -> start state (nx,)``; episode ``i`` then
@@ -277,7 +281,9 @@ def evaluate(
 
     Raises:
         ValueError: a bad count or goal radius, an env without a task model.
-        RecordsMismatchError: ``jsonl_path`` holds episodes of another run.
+        RecordsMismatchError: ``jsonl_path`` holds episodes of another run, or records without a
+            sidecar (unless adopted).
+        RecordsError: ``jsonl_path``'s sidecar is unreadable (unless adopted).
     """
     radius = resolve_goal_radius(env, goal_radius)
     path, done = open_run(env, agent, n_episodes, seed, radius, jsonl_path, initial_states)
@@ -310,7 +316,7 @@ def evaluate_batched(
     batch_size: int = 100,
     goal_radius: float | None = None,
     record_trajectory: bool = False,
-    jsonl_path: str | Path | None = None,
+    jsonl_path: str | Path | RecordsFile | None = None,
     progress: Progress = False,
     initial_states: InitialStates | None = None,
 ) -> EvaluationResult:
@@ -381,7 +387,7 @@ def evaluate_vector(
     *,
     goal_radius: float | None = None,
     record_trajectory: bool = False,
-    jsonl_path: str | Path | None = None,
+    jsonl_path: str | Path | RecordsFile | None = None,
     progress: Progress = False,
     initial_states: InitialStates | None = None,
 ) -> EvaluationResult:
