@@ -246,11 +246,14 @@ def scan_records(path: str | Path) -> RecordsScan:
     (``NaN`` cost, a string where a number belongs), or if another line records the same
     episode with other results (timing aside): then every line of that episode is left out,
     since neither can be trusted. Duplicates that agree are one record (the first).
+
+    Raises:
+        RecordsError: ``path`` exists but cannot be read (a folder, no permission).
     """
     path = Path(path)
     if not path.exists():
         return RecordsScan({}, ())
-    text = path.read_text(errors="replace")
+    text = _read(path)
     lines = text.splitlines()
     problems: list[RecordProblem] = []
     seen: dict[int, list[tuple[int, EpisodeRecord]]] = {}
@@ -324,14 +327,14 @@ def read_sidecar(path: str | Path) -> dict[str, str] | None:
     """The identity in the sidecar of the records file ``path``; ``None`` if it has none.
 
     Raises:
-        RecordsError: the sidecar is not a JSON object of strings (the message names it).
+        RecordsError: the sidecar cannot be read or is not a JSON object (the message names it).
     """
     meta_path = sidecar_path(path)
     if not meta_path.exists():
         return None
     try:
-        data = json.loads(meta_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        data = json.loads(_read(meta_path))
+    except json.JSONDecodeError as err:
         raise RecordsError(f"{meta_path} is not valid JSON ({err}); delete it, or adopt its records") from None
     if not isinstance(data, dict) or not all(isinstance(k, str) for k in data):
         raise RecordsError(f"{meta_path} must hold a JSON object, got {reprlib.repr(data)}")
@@ -364,7 +367,19 @@ def check_identity(path: str | Path, expected: Mapping[str, str], *, adopt: bool
 
 
 def _holds_lines(path: Path) -> bool:
-    return path.exists() and any(line.strip() for line in path.read_text(errors="replace").splitlines())
+    return path.exists() and any(line.strip() for line in _read(path).splitlines())
+
+
+def _read(path: Path) -> str:
+    """The text of ``path`` (undecodable bytes replaced: a line of them is then invalid, not the file).
+
+    Raises:
+        RecordsError: ``path`` cannot be read (a folder, no permission), naming it.
+    """
+    try:
+        return path.read_text(errors="replace")
+    except OSError as err:
+        raise RecordsError(f"{path} cannot be read ({err.strerror or err})") from None
 
 
 def _unidentified(path: Path) -> RecordsMismatchError:
@@ -454,7 +469,7 @@ def open_records(
     Raises:
         RecordsMismatchError: the file holds episodes of another run, or holds lines but no
             sidecar (unless adopted).
-        RecordsError: the sidecar is unreadable (unless adopted).
+        RecordsError: the sidecar is unreadable (unless adopted), or the file cannot be read.
     """
     target = RecordsFile.of(path)
     path = target.path

@@ -365,6 +365,18 @@ def test_from_records_names_a_corrupt_sidecar(results: Path, capsys: pytest.Capt
     assert f"{meta} is not valid JSON" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("which", ["records", "sidecar"])
+def test_a_folder_where_a_records_file_belongs_is_named(
+    results: Path, capsys: pytest.CaptureFixture[str], which: str
+) -> None:
+    path = _folder(results) / "random.jsonl"
+    target = path if which == "records" else sidecar_path(path)
+    target.unlink()
+    target.mkdir()
+    assert _from_records(results) == 2
+    assert f"{target} cannot be read" in capsys.readouterr().err
+
+
 def test_a_corrupt_execution_sidecar_is_named(results: Path, capsys: pytest.CaptureFixture[str]) -> None:
     execution = _folder(results) / "random.jsonl.execution.json"
     execution.write_text("{")
