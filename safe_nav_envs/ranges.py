@@ -11,9 +11,9 @@ safe), so it is refused with a ``ValueError`` that names the option, the range a
   disturbed state rates (``task.disturbance_dims``: the unicycle's position rates in m/s,
   ten times its speed; the quadrotor's and the robots' accelerations in m/s^2, about the
   gravity the quadrotor's full thrust can oppose).
-  Within it, the env also refuses a bound at which its start distribution keeps no start
-  (the starts are cut to those certified robustly at the bound: past the task's largest
-  survivable bound there is none, and the first reset would draw forever).
+  Within it, the env also refuses a bound (or a mismatch) under which its start
+  distribution keeps no start (the starts are cut to those certified for the perturbed
+  plant: past what the vehicle survives there is none, and the first reset would draw forever).
 - :data:`ACTION_NOISE_RANGE`: ``action_noise``, ``[0, 1]``: the std as a fraction of each
   input's half-range, so at most the half-range itself (beyond it the clipped input is
   mostly at the box's ends: noise no longer, bang-bang).

@@ -79,7 +79,7 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         self._plant = self.perturbations.plant(task)  # the true model; task itself without a mismatch
         # Starts from which the disturbance can be survived (TaskModel.start_certified); 0 without one.
         task.start_disturbance_bound = self.perturbations.disturbance_bound
-        self._check_starts_survive_the_disturbance()
+        self._check_some_start_survives()
         self._disturbance_matrix = task.disturbance_matrix().numpy()
         self._noise = NoiseStreams(self.perturbations, task, 1) if self.perturbations.random else None
         self.render_mode = render_mode
@@ -93,25 +93,26 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         self._trajectory: list[np.ndarray] = []
         self._renderer: Renderer | None = None
 
-    #: Candidate starts drawn, in batches of :attr:`START_PROBE_BATCH`, to find one that a disturbance leaves.
+    #: Candidate starts drawn, in batches of :attr:`START_PROBE_BATCH`, to find one the perturbed plant leaves.
     START_PROBES: int = 1024
     START_PROBE_BATCH: int = 128
 
-    def _check_starts_survive_the_disturbance(self) -> None:
-        """Refuse a ``disturbance_bound`` at which the start distribution keeps no start.
+    def _check_some_start_survives(self) -> None:
+        """Refuse perturbations of the plant under which the start distribution keeps no start.
 
-        With a disturbance the starts are cut to those certified robustly at its bound
-        (``TaskModel.start_certified``); past the largest bound any start survives, the
-        rejection sampler would draw forever at the first reset. Candidates come from a
-        generator of their own (the env's streams are untouched), :attr:`START_PROBES` at
-        most, in batches; the first accepted one ends the check. A task with its own sampler
-        (not the candidate/accept pair) is not checked.
+        The starts are drawn through ``TaskModel.start_certified``, which a perturbation of the
+        plant cuts (a disturbance: to the starts certified robustly at its bound); past what the
+        vehicle can survive it keeps none, and the rejection sampler would draw forever at the
+        first reset. With a disturbance or a model mismatch, candidates are drawn from a
+        generator of their own (the env's streams are untouched), :attr:`START_PROBES` at most,
+        in batches; the first accepted one ends the check. A task with its own sampler (not the
+        candidate/accept pair) is not checked.
 
         Raises:
-            ValueError: naming ``disturbance_bound`` when no candidate is accepted.
+            ValueError: naming the perturbation options when no candidate is accepted.
         """
-        task = self.task
-        if self.perturbations.disturbance == "none" or not task.batched_starts:
+        task, p = self.task, self.perturbations
+        if (p.disturbance == "none" and not p.model_mismatch) or not task.batched_starts:
             return
         rng = np.random.default_rng(0)
         batch = self.START_PROBE_BATCH
@@ -119,11 +120,12 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
             candidates = np.stack([task.initial_candidate(rng) for _ in range(batch)])
             if bool(torch.as_tensor(task.initial_accepted(torch.as_tensor(candidates))).any()):
                 return
-        bound = self.perturbations.disturbance_bound
+        options = [f"disturbance_bound={p.disturbance_bound:g}"] if p.disturbance != "none" else []
+        options += [f"model_mismatch={dict(p.model_mismatch)}"] if p.model_mismatch else []
         raise ValueError(
-            f"disturbance_bound={bound:g}: none of {self.START_PROBES} candidate starts of {type(task).__name__} "
-            "is certified robustly at this bound (TaskModel.start_certified), so no start can be drawn: "
-            "from none can the filter keep the vehicle safe against so strong a disturbance; choose a smaller bound"
+            f"{', '.join(options)}: none of {self.START_PROBES} candidate starts of {type(task).__name__} is "
+            "certified for the perturbed plant (TaskModel.start_certified), so no start can be drawn: from none "
+            "can the filter keep the vehicle safe under so strong a perturbation; choose a weaker one"
         )
 
     # --- Gymnasium API ------------------------------------------------------
