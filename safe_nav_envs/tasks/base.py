@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from safe_nav_envs.ranges import MISMATCH_FACTOR_RANGE, check_in_range
 from wrappers.cbf.backup import BackupConditions
 from wrappers.cbf.backup_spec import BackupSpec, ParameterBox, ParameterCase
 from wrappers.cbf.barrier import Barrier, psi_sequence
@@ -202,9 +203,12 @@ class TaskModel(ABC):
     def validate_mismatch(self, factors: Mapping[str, float]) -> dict[str, float]:
         """``factors`` (parameter name -> relative factor) checked: names in :attr:`MISMATCH_PARAMETERS`, finite > 0.
 
+        Each factor must also lie in :data:`~safe_nav_envs.ranges.MISMATCH_FACTOR_RANGE`
+        (``[0.1, 10]``): beyond, the true plant is another vehicle, not a mismatched one.
+
         Raises:
             ValueError: not a mapping, an unknown name (the message lists the allowed ones), or a
-                factor that is not a finite number > 0.
+                factor that is not a finite number > 0 or lies outside the range.
         """
         if not isinstance(factors, Mapping):
             raise ValueError(f"model_mismatch must be a mapping parameter -> factor or None, got {factors!r}")
@@ -219,7 +223,10 @@ class TaskModel(ABC):
         for name, factor in factors.items():
             if isinstance(factor, bool) or not isinstance(factor, int | float | np.integer | np.floating):
                 raise ValueError(f"model_mismatch[{name!r}] must be a finite number > 0, got {factor!r}")
-            out[name] = _positive(f"model_mismatch[{name!r}]", float(factor))
+            label = f"model_mismatch[{name!r}]"
+            out[name] = check_in_range(
+                label, _positive(label, float(factor)), MISMATCH_FACTOR_RANGE, "the true parameter over the model's"
+            )
         return out
 
     def mismatched(self, factors: Mapping[str, float]) -> TaskModel:
@@ -483,7 +490,9 @@ class TaskModel(ABC):
         plant, also certified for the plant it steps: robustly at :attr:`start_disturbance_bound`
         (an env with a disturbance sets it to its ``disturbance_bound``: the robust filter's own
         certificate) and, with :attr:`start_mismatch` (an env with a ``model_mismatch`` sets it), for
-        the true plant's parameters with :meth:`robust_backup_input` (a one-point parameter box).
+        the true plant's parameters with :meth:`robust_backup_input` (a one-point parameter box; a
+        plant outside what that backup can hold, such as a quadrotor too light to rest in the room
+        under it, is certified with its own :meth:`backup_input` at its own parameters instead).
         From a start no backup can save on the plant the env steps, no filter can be sure to stay
         safe, as none can from an uncertified state of an unperturbed plant (DECISIONS.md#robust-starts).
         """
@@ -493,6 +502,11 @@ class TaskModel(ABC):
         if bound == 0 and not factors:
             return ok
         box = tuple((name, factors[name], factors[name]) for name in sorted(factors)) if factors else None
+        if box is not None:
+            try:
+                self.make_backup_spec(box)
+            except ValueError:  # outside the robust backup's range (e.g. no rest point): the plant's own backup
+                return ok & self.mismatched(factors).certified(x, bound)
         return ok & self.certified(x, bound, box)
 
     def filter_certifies(self, x: Tensor) -> Tensor:
