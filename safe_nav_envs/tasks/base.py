@@ -503,8 +503,9 @@ class TaskModel(ABC):
             return ok
         box = tuple((name, factors[name], factors[name]) for name in sorted(factors)) if factors else None
         if box is not None:
+            spec = self.make_backup_spec(box)
             try:
-                self.make_backup_spec(box)
+                spec.cases(self.step_model())  # the robust backup's rest point and backup set at the true parameters
             except ValueError:  # outside the robust backup's range (e.g. no rest point): the plant's own backup
                 return ok & self.mismatched(factors).certified(x, bound)
         return ok & self.certified(x, bound, box)
