@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -12,7 +13,7 @@ from gymnasium import spaces
 
 import safe_nav_envs  # noqa: F401 - registers the env ids
 from safe_nav_envs.tasks import QuadrotorRoomTask
-from wrappers import Barrier, CBFSafetyFilter, SafetyFilterConfig
+from wrappers import BackupSpec, Barrier, CBFSafetyFilter, ParameterBox, ParameterCase, SafetyFilterConfig, StepModel
 
 torch.set_num_threads(1)
 INFO_KEYS = ("action_nominal", "action_filtered", "cbf_active", "cbf_infeasible", "cbf_slack", "cbf_solve_time")
@@ -205,3 +206,142 @@ def test_same_seed_same_episode() -> None:
 
     a, b = run(), run()
     assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+# --- an env that steps semi-implicitly (issue 23): the filter on the env's own step ----------------------------------
+HILL_DT, HILL_C, HILL_A = 0.1, 4.0, 3.2  # p_dd = c p + a, |a| <= A: the hill's top (full braking holds) at p = 0.8
+
+
+class HillEnv(gym.Env[np.ndarray, np.ndarray]):
+    """A mass on a hill in front of a wall at ``p = 1``, stepped as Gymnasium's classic-control envs step
+    (semi-implicit Euler: velocity first, then the position with the new velocity); the state is the observation."""
+
+    def __init__(self) -> None:
+        self.observation_space = spaces.Box(-np.inf, np.inf, (2,), np.float64)
+        self.action_space = spaces.Box(-HILL_A, HILL_A, (1,), np.float64)  # the verified input is the applied one
+        self._x = np.zeros(2)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self._x = np.array((options or {})["state"], dtype=np.float64)
+        return self._x.copy(), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -HILL_A, HILL_A))
+        p, v = self._x
+        v = v + HILL_DT * (HILL_C * p + a)
+        self._x = np.array([p + HILL_DT * v, v])
+        return self._x.copy(), 0.0, bool(self._x[0] > 1.0), False, {"hit": bool(self._x[0] > 1.0)}
+
+
+def _hill_step(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """``HillEnv.step`` in torch, batch first: what the user hands the filter."""
+    v = x[..., 1] + HILL_DT * (HILL_C * x[..., 0] + u[..., 0])
+    return torch.stack((x[..., 0] + HILL_DT * v, v), -1)
+
+
+def _hill_f(x: torch.Tensor) -> torch.Tensor:
+    return torch.stack((x[..., 1], HILL_C * x[..., 0]), -1)
+
+
+def _hill_spec(model: StepModel | None) -> BackupSpec:
+    """Full braking; backup set: this side of the top, at rest or moving away; ``h(F(x, u)) >= 0`` (gamma 1)."""
+    return BackupSpec(
+        lambda x: torch.full((*x.shape[:-1], 1), -HILL_A, dtype=x.dtype),
+        lambda x: 1.0 - x[..., 0],
+        lambda x: torch.stack((HILL_A / HILL_C - x[..., 0], -x[..., 1]), -1),
+        dt=HILL_DT, steps=40, model=model, conditions="discrete", gamma=1.0,
+    )  # fmt: skip
+
+
+# Certified starts (by both models) from which the Euler-model filter crosses the wall under full throttle
+# (tests/wrappers/cbf/test_backup.py derives why, in closed form).
+HILL_STARTS = [(-0.55, 0.0), (-0.1, 0.0), (0.35, 0.0), (-0.55, 0.5), (-0.55, 2.0)]
+
+
+def _hill_hits(env: CBFSafetyFilter, steps: int = 60) -> int:
+    hits = 0
+    for start in HILL_STARTS:
+        env.reset(seed=0, options={"state": start})
+        for _ in range(steps):
+            _, _, term, _, info = env.step(np.array([HILL_A]))  # full throttle at the wall
+            if term:
+                hits += 1
+                break
+            assert np.all(np.isfinite(info["action_filtered"]))
+    return hits
+
+
+def test_semi_implicit_env_is_protected_by_its_own_step_and_not_by_the_euler_model() -> None:
+    """``CBFSafetyFilter(env, backup_set=BackupSpec(..., model=StepModel.from_step(env_step, dt)))`` needs no ``f``,
+    ``g`` and never lets the semi-implicit env cross the wall under full throttle; the same spec on the Euler step of
+    the env's ``f, g`` (the filter as it was) lets it cross from these certified starts."""
+    state_fn = lambda obs, info: obs  # noqa: E731
+    own = CBFSafetyFilter(
+        HillEnv(), backup_set=_hill_spec(StepModel.from_step(_hill_step, HILL_DT)), state_dim=2, state_fn=state_fn
+    )
+    assert own.filter.verifies and own.filter.f is None
+    euler = CBFSafetyFilter(
+        HillEnv(), f=_hill_f, g=_wall_g, backup_set=_hill_spec(None), state_dim=2, state_fn=state_fn
+    )
+    starts = np.array(HILL_STARTS)
+    for env in (own, euler):
+        assert env.filter.evaluator().certified(starts).all()  # type: ignore[attr-defined]
+    assert _hill_hits(own) == 0
+    # All 5 here; where it crosses is sensitive to the last bit (the hill's unstable mode), so allow 2 to survive.
+    assert _hill_hits(euler) >= 3
+
+
+def test_wrapper_refuses_combinations_that_cannot_work() -> None:
+    """A config's ``parameter_box`` beside an explicit ``backup_set`` (the spec carries its own ``ParameterBox``),
+    ``mode="sequential"`` with backup conditions, and a bad step, each with a message that names it."""
+    spec = _hill_spec(StepModel.from_step(_hill_step, HILL_DT))
+    state_fn = lambda obs, info: obs  # noqa: E731
+    box = SafetyFilterConfig(parameter_box=(("mass", 0.8, 1.2),))
+    with pytest.raises(ValueError, match=r"config\.parameter_box is for a task model's filter; an explicit backup_set"):
+        CBFSafetyFilter(HillEnv(), backup_set=spec, state_dim=2, state_fn=state_fn, config=box)
+    with pytest.raises(ValueError, match=r"config\.parameter_box is for a task model's filter"):
+        CBFSafetyFilter(WallEnv(), f=_wall_f, g=_wall_g, barriers=[WALL], config=box)
+    with pytest.raises(ValueError, match=r"mode='sequential' cannot be used with backup conditions.*use mode='joint'"):
+        CBFSafetyFilter(
+            HillEnv(), backup_set=spec, state_dim=2, state_fn=state_fn, config=SafetyFilterConfig(mode="sequential")
+        )
+    bad = _hill_spec(StepModel.from_step(lambda x, u: x[..., :1], HILL_DT))
+    with pytest.raises(ValueError, match=r"the model: step must map a batch \(1, 2\) to \(1, 2\)"):
+        CBFSafetyFilter(HillEnv(), backup_set=bad, state_dim=2, state_fn=state_fn)
+    with pytest.raises(ValueError, match="a backup_set needs state_dim"):
+        CBFSafetyFilter(HillEnv(), backup_set=spec, state_fn=state_fn)
+    with pytest.raises(ValueError, match="pass both f and g or neither"):
+        CBFSafetyFilter(HillEnv(), f=_hill_f, backup_set=spec, state_dim=2, state_fn=state_fn)
+    # A spec's own box is fine through the wrapper.
+    boxed = BackupSpec(
+        spec.controller, spec.safety, spec.terminal, dt=HILL_DT, steps=40, model=spec.model, conditions="discrete",
+        parameters=ParameterBox({"k": 1.0}, {"k": 1.0}), at_parameters=lambda p: ParameterCase(spec.model),  # type: ignore[arg-type]
+    )  # fmt: skip
+    assert CBFSafetyFilter(HillEnv(), backup_set=boxed, state_dim=2, state_fn=state_fn).filter.m == 42
+
+
+@pytest.mark.parametrize(
+    ("rows", "match"),
+    [
+        ((("mass", 0.0, 1.2),), r"parameter_box\['mass'\] low must be a finite factor > 0"),
+        ((("mass", -0.8, 1.2),), r"parameter_box\['mass'\] low must be a finite factor > 0"),
+        ((("mass", 0.8, math.inf),), r"parameter_box\['mass'\] high must be a finite factor > 0"),
+        ((("mass", 0.8, math.nan),), r"parameter_box\['mass'\] high must be a finite factor > 0"),
+        ((("mass", 1.2, 0.8),), r"parameter_box\['mass'\] is inverted: low 1.2 > high 0.8"),
+        ((("mass", 0.8, 1.2), ("mass", 0.9, 1.1)), "parameter_box names 'mass' twice"),
+        ((), "parameter_box is empty"),
+        ({}, "parameter_box is empty"),
+        ((("mass", 0.8),), r"parameter_box rows must be \(name, low, high\)"),
+        (((1, 0.8, 1.2),), r"parameter_box rows must be \(name, low, high\)"),
+        ("mass", "parameter_box must be rows"),
+    ],
+)
+def test_config_parameter_box_bad_rows_are_named(rows: object, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        SafetyFilterConfig(parameter_box=rows)  # type: ignore[arg-type]
+
+
+def test_config_parameter_box_is_stored_sorted() -> None:
+    cfg = SafetyFilterConfig(parameter_box={"mass": (0.8, 1.2), "inertia": [0.9, 1.1]})
+    assert cfg.parameter_box == (("inertia", 0.9, 1.1), ("mass", 0.8, 1.2))
