@@ -245,12 +245,14 @@ def _hill_f(x: torch.Tensor) -> torch.Tensor:
 
 
 def _hill_spec(model: StepModel | None) -> BackupSpec:
-    """Full braking; backup set: this side of the top, at rest or moving away; ``h(F(x, u)) >= 0`` (gamma 1)."""
+    """Full braking; backup set: this side of the top, at rest or moving away; ``h(F(x, u)) >= 0`` (gamma 1); a
+    margin of 1e-9 for rounding (the loop converges to the top, an unstable point of the certified set's boundary,
+    tests/wrappers/cbf/test_backup.py)."""
     return BackupSpec(
         lambda x: torch.full((*x.shape[:-1], 1), -HILL_A, dtype=x.dtype),
         lambda x: 1.0 - x[..., 0],
         lambda x: torch.stack((HILL_A / HILL_C - x[..., 0], -x[..., 1]), -1),
-        dt=HILL_DT, steps=40, model=model, conditions="discrete", gamma=1.0,
+        dt=HILL_DT, steps=40, model=model, conditions="discrete", gamma=1.0, margin=1e-9,
     )  # fmt: skip
 
 
@@ -259,7 +261,7 @@ def _hill_spec(model: StepModel | None) -> BackupSpec:
 HILL_STARTS = [(-0.55, 0.0), (-0.1, 0.0), (0.35, 0.0), (-0.55, 0.5), (-0.55, 2.0)]
 
 
-def _hill_hits(env: CBFSafetyFilter, steps: int = 60) -> int:
+def _hill_hits(env: CBFSafetyFilter, steps: int) -> int:
     hits = 0
     for start in HILL_STARTS:
         env.reset(seed=0, options={"state": start})
@@ -287,9 +289,37 @@ def test_semi_implicit_env_is_protected_by_its_own_step_and_not_by_the_euler_mod
     starts = np.array(HILL_STARTS)
     for env in (own, euler):
         assert env.filter.evaluator().certified(starts).all()  # type: ignore[attr-defined]
-    assert _hill_hits(own) == 0
+    assert _hill_hits(own, 300) == 0
     # All 5 here; where it crosses is sensitive to the last bit (the hill's unstable mode), so allow 2 to survive.
-    assert _hill_hits(euler) >= 3
+    assert _hill_hits(euler, 60) >= 3
+
+
+class Float32HillEnv(HillEnv):
+    """``HillEnv`` with Gymnasium's usual ``float32`` action space (``Pendulum-v1`` has one)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.action_space = spaces.Box(-HILL_A, HILL_A, (1,), np.float32)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="library bug: CBFSafetyFilter.action verifies the float64 QP input but sends "
+    "u.astype(action_space.dtype) (wrappers/safety_filter.py:300): the env steps with an input the verification "
+    "never saw; the float32 rounding (~1e-7) moves the next state by ~1e-8, the hill's unstable mode amplifies "
+    "that ~3e3 times along the rollout, past the 1e-9 margin, and at the top the state leaves the certified set "
+    "for good (5 of 5 starts cross within 150 steps)",
+)
+def test_float32_action_space_is_protected_by_its_own_step() -> None:
+    """The same env with a ``float32`` action space: the plant-step filter should still never cross the wall."""
+    own = CBFSafetyFilter(
+        Float32HillEnv(),
+        backup_set=_hill_spec(StepModel.from_step(_hill_step, HILL_DT)),
+        state_dim=2,
+        state_fn=lambda obs, info: obs,
+    )
+    assert _hill_hits(own, 150) == 0
 
 
 def test_wrapper_refuses_combinations_that_cannot_work() -> None:
@@ -343,5 +373,5 @@ def test_config_parameter_box_bad_rows_are_named(rows: object, match: str) -> No
 
 
 def test_config_parameter_box_is_stored_sorted() -> None:
-    cfg = SafetyFilterConfig(parameter_box={"mass": (0.8, 1.2), "inertia": [0.9, 1.1]})
+    cfg = SafetyFilterConfig(parameter_box={"mass": (0.8, 1.2), "inertia": [0.9, 1.1]})  # type: ignore[arg-type]
     assert cfg.parameter_box == (("inertia", 0.9, 1.1), ("mass", 0.8, 1.2))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 import pytest
@@ -392,12 +393,13 @@ def _hill_backup_set(x: torch.Tensor) -> torch.Tensor:
     return torch.stack((HILL_TOP - x[..., 0], -x[..., 1]), -1)
 
 
-def _hill_certifier(model: StepModel, c: float = HILL_C, **kw: object) -> BackupConditions:
+def _hill_certifier(model: StepModel, c: float = HILL_C, margin: float = 0.0, **kw: object) -> BackupConditions:
     """Discrete conditions with ``gamma = 1`` (``h(F(x, u)) >= 0``: nothing but the next state's certificate)."""
     terminal = _hill_backup_set if c > 0 else (lambda x: -x[..., 1])
     spec = BackupSpec(
-        _full_brake, _wall, terminal, dt=HILL_DT, steps=HILL_STEPS, model=model, conditions="discrete", gamma=1.0
-    )
+        _full_brake, _wall, terminal, dt=HILL_DT, steps=HILL_STEPS, model=model, conditions="discrete", gamma=1.0,
+        margin=margin,
+    )  # fmt: skip
     return BackupConditions(None, None, spec, 2, 1, [-HILL_A], [HILL_A], **kw)  # type: ignore[arg-type]
 
 
@@ -476,15 +478,15 @@ def test_euler_model_accepts_a_throttle_step_the_semi_implicit_plant_cannot_reco
     np.testing.assert_allclose(euler.next_state(x0[None], throttle[None])[0], euler_next, rtol=0, atol=1e-15)
     np.testing.assert_allclose(plant.next_state(x0[None], throttle[None])[0], plant_next, rtol=0, atol=1e-15)
     # (a) The Euler model certifies where it believes the throttle leads; the plant's step leads elsewhere.
-    euler_value = _certificate(_euler_brake(*euler_next, c), c)
-    plant_value = _certificate(_semi_brake(*plant_next, c), c)
+    euler_value = _certificate(_euler_brake(float(euler_next[0]), float(euler_next[1]), c), c)
+    plant_value = _certificate(_semi_brake(float(plant_next[0]), float(plant_next[1]), c), c)
     assert euler_value == pytest.approx(0.277785464832, abs=1e-9) and plant_value < -30.0
     np.testing.assert_allclose(euler.lowest(euler_next[None]), [euler_value], rtol=0, atol=1e-9)
     np.testing.assert_allclose(plant.lowest(plant_next[None]), [plant_value], rtol=0, atol=1e-9)
     assert euler.accepts(x0, throttle) and not plant.accepts(x0, throttle)
     assert euler.certified(x0[None])[0] and plant.certified(x0[None])[0]  # the start itself is fine for both
     # The plant's next state is doomed: full braking crosses the wall, at the step the closed form says.
-    p_k, _ = _semi_brake(*plant_next, c)
+    p_k, _ = _semi_brake(float(plant_next[0]), float(plant_next[1]), c)
     crossing = int(np.argmax(p_k > 1.0))
     assert crossing > 0
     x = plant_next.copy()
@@ -533,7 +535,7 @@ def test_on_flat_ground_the_euler_model_is_conservative_by_exactly_dt_v() -> Non
     np.testing.assert_allclose(plant.lowest(p_next) - euler.lowest(e_next), HILL_DT * xs[:, 1], rtol=0, atol=1e-12)
 
 
-def _hill_closed_loop(flt: SafetyFilter, x0: np.ndarray, steps: int = 60) -> np.ndarray:
+def _hill_closed_loop(flt: SafetyFilter, x0: np.ndarray, steps: int) -> np.ndarray:
     """The semi-implicit plant (numpy, written out) under ``flt``, full throttle as the nominal: states ``(T+1, 2)``."""
     xs = [np.asarray(x0, dtype=np.float64)]
     for _ in range(steps):
@@ -553,13 +555,18 @@ def test_closed_loop_euler_model_filter_crosses_the_wall_plant_step_filter_never
     """Closed loop on the semi-implicit hill plant, full throttle at the wall as the nominal, from every start of a
     5 x 5 grid that the Euler model certifies (and so does the plant's step: its certified set is the larger):
 
-    - the filter on the plant's own step never crosses the wall, and every state it visits stays certified (the
-      induction of ``wrappers.cbf.backup`` on the plant), ending at the top ``p* = 0.8``;
-    - the filter on the Euler model of the same ``f, g`` crosses it from most starts (the mechanism of the test
-      above: it accepts a throttle step whose true next state cannot be saved).
+    - the filter on the plant's own step never crosses the wall in 400 steps (40 s), and every state it visits
+      stays certified (the induction of ``wrappers.cbf.backup`` on the plant), ending at the top ``p* = 0.8``;
+    - the filter on the Euler model of the same ``f, g`` crosses it from most starts within 60 steps (the mechanism
+      of the test above: it accepts a throttle step whose true next state cannot be saved).
+
+    Both with ``margin = 1e-9``, for rounding: the loop converges to the top, an unstable equilibrium on the
+    certified set's boundary, where with ``margin = 0`` the last bit of the QP's boundary input is amplified
+    ``~lam^40 = 3e3`` times along the rollout; once a rounding error leaves the state just beyond the top, no input
+    saves it (with ``margin = 0`` here most starts cross after ~300 steps even on the plant's own step).
     """
-    euler = _hill_certifier(StepModel.integrate(_hill_f(HILL_C), _di_g, HILL_DT, "euler"))
-    plant = _hill_certifier(StepModel.from_step(_hill_semi_step(HILL_C), HILL_DT))
+    euler = _hill_certifier(StepModel.integrate(_hill_f(HILL_C), _di_g, HILL_DT, "euler"), margin=1e-9)
+    plant = _hill_certifier(StepModel.from_step(_hill_semi_step(HILL_C), HILL_DT), margin=1e-9)
     bounds = ([-HILL_A], [HILL_A])
     euler_filter = SafetyFilter(None, None, [], *bounds, conditions=euler)
     plant_filter = SafetyFilter(None, None, [], *bounds, conditions=plant)
@@ -569,15 +576,37 @@ def test_closed_loop_euler_model_filter_crosses_the_wall_plant_step_filter_never
     assert certified.sum() >= 15 and plant.certified(starts[certified]).all()
     crossed = near_top = 0
     for x0 in starts[certified]:
-        traj = _hill_closed_loop(plant_filter, x0)
-        assert traj[:, 0].max() <= HILL_TOP + 1e-9, (x0, traj[:, 0].max())
+        traj = _hill_closed_loop(plant_filter, x0, 400)
+        assert traj.shape[0] == 401 and traj[:, 0].max() <= HILL_TOP, (x0, traj[:, 0].max())
         near_top += bool(traj[-1, 0] > HILL_TOP - 1e-3)  # not over-cautious: the throttle takes it to the top
-        # Certified up to rounding: the QP puts h(F(x, u)) exactly on 0 and the unstable mode amplifies the last
-        # bit ~lam^40 = 3e3 times along the rollout (margin = 0; a margin absorbs it, wrappers.cbf.backup).
-        assert plant.lowest(traj).min() >= -1e-9, x0
-        crossed += bool(_hill_closed_loop(euler_filter, x0)[:, 0].max() > 1.0)
+        # lowest >= -margin / 10: certified with the margin up to rounding, so certified without it.
+        assert plant.lowest(traj).min() >= -1e-10, x0
+        crossed += bool(_hill_closed_loop(euler_filter, x0, 60)[:, 0].max() > 1.0)
     assert crossed >= certified.sum() // 2, (crossed, certified.sum())  # 13 of 17 here
     assert near_top >= certified.sum() - 1  # all but the start at the foot (-1, 0), which the hill holds back
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="library defect: with the default margin = 0 the compiled plant-step filter leaves the certified set: "
+    "the C kernel evaluates a SymPy-rearranged form of the user's step (wrappers/cbf/native.py build_kernel: "
+    "_trace(model.step) -> cse -> C), which differs from the step as the plant executes it in the last bit at "
+    "45 % of (x, u), so accepts() certifies a state one ulp away from where the plant goes; at the hill's top "
+    "(an unstable equilibrium on the certified set's boundary) that ulp is never recovered: 15 of 17 starts "
+    "cross the wall within 400 steps; backend='torch' (bit-exact step) 0 of 17, margin=1e-9 0 of 16",
+)
+def test_compiled_plant_step_filter_holds_with_the_default_margin() -> None:
+    """The documented guarantee with the defaults (``margin = 0``, compiled backend): on the plant whose step the
+    filter was given, the closed loop never crosses the wall (400 steps, full throttle, 6 certified starts)."""
+    plant = _hill_certifier(StepModel.from_step(_hill_semi_step(HILL_C), HILL_DT))
+    assert plant.backend == "compiled"
+    flt = SafetyFilter(None, None, [], [-HILL_A], [HILL_A], conditions=plant)
+    starts = np.array(HILL_STARTS)
+    crossed = [
+        x0.tolist() for x0 in starts[plant.certified(starts)][1:7] if _hill_closed_loop(flt, x0, 400)[:, 0].max() > 1
+    ]
+    assert not crossed, crossed
 
 
 # --- a parameter box: the certificate at the box's vertices against dense sampling of the box -------------------------
@@ -683,7 +712,7 @@ def test_parameter_box_errors_name_the_point() -> None:
 
 
 # --- discrete-time conditions -----------------------------------------------------------------------------------------
-def _linear_spec(gamma: float = 0.3, **kw: object) -> tuple[BackupSpec, np.ndarray, np.ndarray, np.ndarray]:
+def _linear_spec(gamma: float = 0.3, **kw: Any) -> tuple[BackupSpec, np.ndarray, np.ndarray, np.ndarray]:
     """A linear plant (RK4 of ``x_dot = A x + B u``: linear in ``(x, u)``), a linear backup ``u = K x``, affine
     constraints and backup set: every implicit barrier ``h_j(x) = l(x_{k_j}) - margin`` is affine in ``x``, so
     ``h_j(F(x, u))`` is affine in ``u``. Returns the spec and ``A``, ``B``, ``K``."""
@@ -717,6 +746,7 @@ def test_discrete_conditions_are_exact_when_h_of_F_is_affine_in_u() -> None:
     spec, _, _, k_mat = _linear_spec(gamma)
     cond = BackupConditions(None, None, spec, 3, 2)
     assert cond.form == "discrete" and cond.names[:2] == ("l0@k3", "l1@k3") and cond.m == 4 * 2 + 1
+    assert spec.model is not None
     with torch.no_grad():
         phi = spec.model.step(torch.eye(3, dtype=torch.float64), torch.zeros(3, 2, dtype=torch.float64)).numpy().T
         gam = spec.model.step(torch.zeros(2, 3, dtype=torch.float64), torch.eye(2, dtype=torch.float64)).numpy().T
@@ -742,7 +772,7 @@ def test_discrete_conditions_are_exact_when_h_of_F_is_affine_in_u() -> None:
         np.testing.assert_allclose(a + np.einsum("bmj,bj->bm", b, u), exact, rtol=0, atol=1e-9)
 
 
-def _pendulum_discrete(backend: str, **kw: object) -> BackupConditions:
+def _pendulum_discrete(backend: str, **kw: Any) -> BackupConditions:
     """Gymnasium's pendulum stepped as it steps (semi-implicit, speed clipped), a saturated PD, an ellipse."""
 
     def step(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -787,7 +817,7 @@ def test_discrete_conditions_compiled_equal_eager(system: str) -> None:
     rng = np.random.default_rng(24)
     if system == "linear":
         spec = _linear_spec()[0]
-        conds = [BackupConditions(None, None, spec, 3, 2, backend=b) for b in ("auto", "torch")]  # type: ignore[arg-type]
+        conds = [BackupConditions(None, None, spec, 3, 2, backend=b) for b in ("auto", "torch")]
         xs, us = rng.standard_normal((24, 3)), rng.standard_normal((24, 2))
     else:
         kw = {"step_error": [2e-3, 1e-3]} if system == "pendulum step_error" else {}
@@ -810,10 +840,18 @@ def _di_step(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     return torch.stack((x[..., 0] + HILL_DT * v, v), -1)
 
 
-def _di_step_spec(step: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], **kw: object) -> BackupSpec:
+def _di_step_spec(step: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], **kw: Any) -> BackupSpec:
     return BackupSpec(
         _brake(0.2), _wall, _at_rest, dt=HILL_DT, steps=20, model=StepModel.from_step(step, HILL_DT), **kw
-    )  # type: ignore[arg-type]
+    )
+
+
+def test_sequential_mode_with_backup_conditions_is_refused_for_a_user_system() -> None:
+    """``mode="sequential"`` prioritises conditions one by one; a backup certificate is one trajectory: refused."""
+    cond = BackupConditions(None, None, _di_step_spec(_di_step), 2, 1, [-1.0], [1.0])
+    with pytest.raises(ValueError, match=r"mode='sequential' cannot be used with backup conditions"):
+        SafetyFilter(None, None, [], [-1.0], [1.0], SafetyFilterConfig(mode="sequential"), conditions=cond)
+    assert SafetyFilter(None, None, [], [-1.0], [1.0], SafetyFilterConfig(mode="joint"), conditions=cond).verifies
 
 
 def test_a_bad_step_is_named_when_the_certifier_is_built() -> None:

@@ -169,7 +169,8 @@ def test_cases_name_the_point_whose_case_is_bad() -> None:
     with pytest.raises(ValueError, match=r"at_parameters\(\{'m': 0.8\}\): the model's dt .* differs from dt 0.1"):
         bad_dt.cases(StepModel.integrate(_f, _g, DT))
     bad_terminal = _spec(
-        parameters=box, at_parameters=lambda p: ParameterCase(StepModel.integrate(_f, _g, DT), terminal=1.0)
+        parameters=box,
+        at_parameters=lambda p: ParameterCase(StepModel.integrate(_f, _g, DT), terminal=1.0),  # type: ignore[arg-type]
     )
     with pytest.raises(ValueError, match="terminal must be callable or None"):
         bad_terminal.cases(StepModel.integrate(_f, _g, DT))

@@ -156,9 +156,9 @@ def test_semi_implicit_pendulum_equals_gymnasiums_pendulum_step() -> None:
     for _ in range(20):
         x = np.array([rng.uniform(-math.pi, math.pi), rng.uniform(-6.0, 6.0)])
         u = rng.uniform(-2.0, 2.0, 1)
-        env.state = x.copy()
+        env.state = x.copy()  # type: ignore[attr-defined]
         env.step(u)
-        np.testing.assert_allclose(_step(model, x[None], u[None])[0], env.state, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(_step(model, x[None], u[None])[0], env.state, rtol=0, atol=1e-12)  # type: ignore[attr-defined]
 
 
 def test_from_step_keeps_the_step_and_the_flags() -> None:
@@ -272,7 +272,7 @@ def test_a_step_of_the_wrong_shape_or_non_finite_at_zero_is_named() -> None:
     with pytest.raises(ValueError, match=r"step must map a batch \(1, 2\) to \(1, 2\), got \(2,\)"):
         StepModel.from_step(lambda x, u: x[0], 0.1).check(2, 1)
     with pytest.raises(ValueError, match=r"step must map .* got None"):
-        StepModel.from_step(lambda x, u: x.numpy(), 0.1).check(2, 1)
+        StepModel.from_step(lambda x, u: x.numpy(), 0.1).check(2, 1)  # type: ignore[arg-type, return-value]
     with pytest.raises(ValueError, match="step returned a non-finite value at the zero state"):
         StepModel.from_step(lambda x, u: x / x.sum(-1, keepdim=True), 0.1).check(2, 1)
     with pytest.raises(ValueError, match="step failed on a state batch of shape"):
