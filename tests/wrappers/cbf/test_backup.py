@@ -871,8 +871,8 @@ def test_a_step_that_is_nan_somewhere_never_puts_nan_into_the_control_loop(backe
     """A plant step that is NaN only in part of the space (a small force ``-0.05 (sqrt(0.5 - p) - sqrt(0.5))``, NaN
     beyond ``p = 0.5``; or the same in ``u - 0.4``, NaN for inputs ``u > 0.9``), finite at the zero state so it is
     accepted: where the backup rollout or the nominal's next state meets the NaN, the certificate is ``-inf`` (not
-    NaN), the conditions are marked infeasible and the filter applies the (finite) backup action, flagged; elsewhere
-    it filters as usual."""
+    NaN), the conditions are marked infeasible and the filter applies the (finite) backup action, flagged
+    (``status="nonfinite_condition"``, a ``RuntimeWarning``); elsewhere it filters as usual."""
 
     def nan_beyond(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         cut = x[..., 0] if where == "state" else u[..., 0] - 0.4
@@ -890,9 +890,10 @@ def test_a_step_that_is_nan_somewhere_never_puts_nan_into_the_control_loop(backe
     else:
         bad, nominal = np.array([-2.0, 0.3]), np.array([1.0])  # certified, but the nominal's next state is NaN
         assert cond.certified(bad[None])[0] and not cond.accepts(bad, nominal)
-    u, res = flt.filter(bad, nominal)
+    with pytest.warns(RuntimeWarning, match=r"no answer at state .* not finite, applied 'backup'"):
+        u, res = flt.filter(bad, nominal)
     assert np.all(np.isfinite(u)) and -1.0 <= u[0] <= 1.0
-    assert res.fallback == "backup" and res.status in ("backup", "uncertified")
+    assert (res.fallback, res.status, res.infeasible) == ("backup", "nonfinite_condition", True)
     assert not np.isnan(res.barrier_values).any()  # -inf: marked infeasible (the report's condition_values are NaN)
     np.testing.assert_allclose(u, cond.backup_action(bad), rtol=0, atol=0)
     good = np.array([-2.0, 0.3])  # away from the NaN the nominal passes untouched
