@@ -154,7 +154,7 @@ def build_filter(
         f, g = conditions.model.f, conditions.model.g
     return SafetyFilter(
         f, g, barriers or [], u_low, u_high, config, state_dim=state_dim, conditions=conditions,
-        disturbance_matrix=matrix,
+        disturbance_matrix=matrix, input_dtype=space.dtype,
     )  # fmt: skip
 
 

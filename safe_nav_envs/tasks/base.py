@@ -507,6 +507,7 @@ class TaskModel(ABC):
             try:
                 spec.cases(self.step_model())  # the robust backup's rest point and backup set at the true parameters
             except ValueError:  # outside the robust backup's range (e.g. no rest point): the plant's own backup
+                assert factors is not None
                 return ok & self.mismatched(factors).certified(x, bound)
         return ok & self.certified(x, bound, box)
 

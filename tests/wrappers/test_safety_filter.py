@@ -302,15 +302,6 @@ class Float32HillEnv(HillEnv):
         self.action_space = spaces.Box(-HILL_A, HILL_A, (1,), np.float32)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="library bug: CBFSafetyFilter.action verifies the float64 QP input but sends "
-    "u.astype(action_space.dtype) (wrappers/safety_filter.py:309): the env steps with an input the "
-    "verification never saw; the float32 rounding (~1e-7) moves the next state by ~1e-8, the hill's unstable "
-    "mode amplifies that ~3e3 times along the rollout, past the 1e-9 margin, and at the top the state leaves "
-    "the certified set for good (5 of 5 starts cross within 150 steps)",
-)
 def test_float32_action_space_is_protected_by_its_own_step() -> None:
     """The same env with a ``float32`` action space: the plant-step filter should still never cross the wall."""
     own = CBFSafetyFilter(

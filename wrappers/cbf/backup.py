@@ -36,8 +36,12 @@ that fails it. By induction, on any plant whose step *is* ``F``: if the backup t
 certified ``x_{t+1}``, or ``pi_b`` is applied and ``x_{t+1}`` continues that safe trajectory (whose
 tail, one step longer, ends in ``S`` because ``S`` is invariant under ``F(., pi_b)``). So every state
 of the closed loop is safe for every nominal input, provided ``S`` is invariant under the model's
-closed loop and inside the safe set, and the plant steps with ``F``. ``margin`` absorbs rounding and
-what the user knows the model misses; it is not needed for the induction.
+closed loop and inside the safe set, and the plant steps with ``F``. In exact arithmetic that is all;
+in floating point the compiled ``F`` and the plant's own code differ in the last bits, and from an
+unstable point on the certified set's edge one ulp is never recovered, so ``margin`` (default
+``1e-9``) absorbs that, and whatever else the user knows the model misses. The wrappers verify the
+input rounded to their action space's dtype, the input the env is given
+(:meth:`~wrappers.cbf.filter.SafetyFilter.as_applied`).
 
 **When the plant is not the model.** Three ways a plant may differ, each folded into the same
 tightening (:mod:`wrappers.cbf.robust`, :mod:`wrappers.cbf.backup_drift`):

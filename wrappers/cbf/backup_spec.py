@@ -143,7 +143,11 @@ class BackupSpec:
             constraint; ``1 <= sample_every <= steps``.
         alpha: Linear class-K gain in 1/s of the continuous conditions ``h_dot >= -alpha h``, ``> 0``.
         margin: Tightening ``h - margin`` of every implicit barrier and of the certificate, in the
-            units of ``l`` and ``h_S``, ``>= 0``.
+            units of ``l`` and ``h_S``, ``>= 0``. The default ``1e-9`` absorbs the last bits by which
+            the compiled step (SymPy rearranges the expressions) and the plant's own arithmetic
+            differ: at an unstable point on the certified set's edge a one-ulp difference is never
+            recovered. Raise it for what else the model misses (a float32 observation: ~1e-7 of the
+            state's scale).
         model: The one-step map the backup is rolled out on and inputs are verified with
             (:class:`~wrappers.cbf.model.StepModel`): the plant's own step makes the guarantee the
             plant's. ``None``: the explicit Euler step of the ``f, g`` given beside the spec
@@ -171,7 +175,7 @@ class BackupSpec:
     steps: int
     sample_every: int = 1
     alpha: float = 5.0
-    margin: float = 0.0
+    margin: float = 1e-9
     model: StepModel | None = None
     conditions: ConditionForm = "auto"
     gamma: float | None = None

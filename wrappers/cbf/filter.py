@@ -218,6 +218,9 @@ class SafetyFilter:
         disturbance_matrix: ``D (nx, nd)`` of the disturbance ``x_dot = f + g u + D d`` that
             ``config.disturbance_bound`` bounds; ``None`` (default) is the identity (every state
             rate disturbed). Validated even for the nominal config.
+        input_dtype: The dtype the plant receives the input in (a wrapper's action space dtype, e.g.
+            ``float32``): every decision is taken on the input rounded to it (:meth:`as_applied`);
+            ``None`` (default) or float64: no rounding.
 
     Attributes:
         disturbance: The :class:`~wrappers.cbf.robust.Disturbance` the conditions are tightened
@@ -245,6 +248,7 @@ class SafetyFilter:
         probe_states: np.ndarray | None = None,
         conditions: ConditionEvaluator | None = None,
         disturbance_matrix: np.ndarray | Sequence[Sequence[float]] | None = None,
+        input_dtype: np.dtype | type | str | None = None,
     ) -> None:
         self.config = SafetyFilterConfig() if config is None else config
         if not isinstance(self.config, SafetyFilterConfig):
@@ -278,6 +282,7 @@ class SafetyFilter:
                 f"u_low must be <= u_high elementwise, got u_low={self.u_low.tolist()}, u_high={self.u_high.tolist()}"
             )
         self.nu = self.u_low.shape[0]
+        self.input_dtype = _input_dtype(input_dtype)
         if self.nu == 0:
             raise ValueError("the input must have at least one dimension")
         w = self.config.weights
@@ -507,6 +512,7 @@ class SafetyFilter:
         """
         start = time.perf_counter()
         u, status, infeasible, fallback = self.solve_batch(h, a, b, u_nom)
+        u = self.as_applied(u)  # verify the input the plant will get
         solved = time.perf_counter()
         if self.uses_backup:
             self.apply_backup(x, u, status, infeasible, fallback, accepts, self.backup_actions)
@@ -516,9 +522,29 @@ class SafetyFilter:
             if pending.any():
                 self._resolve(np.flatnonzero(pending), x, h, a, b, u, status, fallback, u_nom)
             self._warn(np.flatnonzero(no_answer), x, a, b, status, fallback, keys)
+            u[:] = self.as_applied(u)
         if timings is not None:
             timings["solve"], timings["verify"] = solved - start, time.perf_counter() - solved
         return u, status, infeasible, fallback
+
+    def as_applied(self, u: np.ndarray) -> np.ndarray:
+        """``u (N, nu)`` as the plant receives it: rounded to :attr:`input_dtype` (kept in the box), float64.
+
+        Without an ``input_dtype`` (the gym-free filter, or a float64 action space) ``u`` itself. The
+        wrappers set it to their action space's dtype, so that the verification checks the input the
+        env is given, not the float64 one the QP found (a float32 action moves the next state by ~1e-8,
+        which an unstable backup trajectory can amplify past a small margin).
+        """
+        dtype = self.input_dtype
+        if dtype is None:
+            return u
+        with np.errstate(invalid="ignore"):
+            r = u.astype(dtype)
+            low, high = self.u_low.astype(dtype), self.u_high.astype(dtype)
+            # The nearest value of the dtype may lie just outside the float64 box: step it back in.
+            r = np.where(r.astype(np.float64) > self.u_high, np.nextafter(high, np.asarray(-np.inf, dtype)), r)
+            r = np.where(r.astype(np.float64) < self.u_low, np.nextafter(low, np.asarray(np.inf, dtype)), r)
+        return r.astype(np.float64)
 
     def backup_actions(self, x: np.ndarray) -> np.ndarray:
         """The backup controller's inputs ``(K, nu)`` at ``x (K, nx)``, NaN rows where they are not finite.
@@ -586,7 +612,7 @@ class SafetyFilter:
         ok = np.isfinite(act).all(1)
         nonfinite = status[rows] == "nonfinite_condition"
         good, bad = rows[ok], rows[~ok]
-        u[good] = np.clip(act[ok], self.u_low, self.u_high)
+        u[good] = self.as_applied(np.clip(act[ok], self.u_low, self.u_high))
         fallback[good] = "backup"
         status[rows] = np.where(nonfinite, "nonfinite_condition", np.where(infeasible[rows], "backup", "uncertified"))
         if bad.size:
@@ -798,3 +824,20 @@ def _listing(names: tuple[str, ...], limit: int = 6) -> str:
     if len(names) <= limit:
         return "[" + ", ".join(names) + "]"
     return "[" + ", ".join(names[:limit]) + f", ... ({len(names)} in all)]"
+
+
+def _input_dtype(value: object) -> np.dtype | None:
+    """The applied input's dtype: ``None`` (or float64: no rounding) or a floating dtype of lower precision.
+
+    Raises:
+        ValueError: not a floating dtype.
+    """
+    if value is None:
+        return None
+    try:
+        dtype = np.dtype(value)  # type: ignore[call-overload]
+    except TypeError as exc:
+        raise ValueError(f"input_dtype must be a numpy floating dtype, got {value!r}") from exc
+    if dtype.kind != "f":
+        raise ValueError(f"input_dtype must be a numpy floating dtype, got {dtype}")
+    return None if dtype == np.float64 else dtype

@@ -61,7 +61,7 @@ def _di_conditions(
     eps: float = DT, steps: int = 30, every: int = 1, alpha: float = 5.0, controller: Callable | None = None
 ) -> BackupConditions:
     pi_b = _brake(eps) if controller is None else controller
-    bs = BackupSpec(pi_b, _wall, _at_rest, dt=DT, steps=steps, sample_every=every, alpha=alpha)
+    bs = BackupSpec(pi_b, _wall, _at_rest, dt=DT, steps=steps, sample_every=every, alpha=alpha, margin=0.0)
     return BackupConditions(_di_f, _di_g, bs, 2, 1, [-1.0], [1.0])
 
 
@@ -586,20 +586,15 @@ def test_closed_loop_euler_model_filter_crosses_the_wall_plant_step_filter_never
     assert near_top >= certified.sum() - 1  # all but the start at the foot (-1, 0), which the hill holds back
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="library defect: with the default margin = 0 the compiled plant-step filter leaves the certified set: "
-    "the C kernel evaluates a SymPy-rearranged form of the user's step (wrappers/cbf/native.py build_kernel: "
-    "_trace(model.step) -> cse -> C), which differs from the step as the plant executes it in the last bit at "
-    "45 % of (x, u), so accepts() certifies a state one ulp away from where the plant goes; at the hill's top "
-    "(an unstable equilibrium on the certified set's boundary) that ulp is never recovered: 15 of 17 starts "
-    "cross the wall within 400 steps; backend='torch' (bit-exact step) 0 of 17, margin=1e-9 0 of 16",
-)
 def test_compiled_plant_step_filter_holds_with_the_default_margin() -> None:
-    """The documented guarantee with the defaults (``margin = 0``, compiled backend): on the plant whose step the
-    filter was given, the closed loop never crosses the wall (400 steps, full throttle, 6 certified starts)."""
-    plant = _hill_certifier(StepModel.from_step(_hill_semi_step(HILL_C), HILL_DT))
+    """The documented guarantee with the defaults (the spec's default ``margin``, compiled backend): on the plant
+    whose step the filter was given, the closed loop never crosses the wall (400 steps, full throttle, 6 certified
+    starts). With ``margin = 0`` it did: the compiled step (SymPy rearranges it) differs from the plant's in the last
+    bit at 45 % of (x, u), and at the hill's top, an unstable point on the certified set's edge, that ulp is never
+    recovered (15 of 17 starts crossed)."""
+    default = BackupSpec.__dataclass_fields__["margin"].default
+    assert 0 < default <= 1e-6  # type: ignore[operator]
+    plant = _hill_certifier(StepModel.from_step(_hill_semi_step(HILL_C), HILL_DT), margin=default)  # type: ignore[arg-type]
     assert plant.backend == "compiled"
     flt = SafetyFilter(None, None, [], [-HILL_A], [HILL_A], conditions=plant)
     starts = np.array(HILL_STARTS)
