@@ -25,7 +25,7 @@ from wrappers.cbf.backup_spec import BackupSpec
 from wrappers.cbf.barrier import Barrier, Dynamics
 from wrappers.cbf.filter import FilterResult, SafetyFilter, SafetyFilterConfig
 
-__all__ = ["CBFSafetyFilter", "StateFn", "build_filter"]
+__all__ = ["CBFSafetyFilter", "StateFn", "build_filter", "real_action"]
 
 #: ``(observation, info) -> state (nx,)``: how the wrapper reads the current state.
 StateFn = Callable[[Any, dict[str, Any]], np.ndarray]
@@ -39,6 +39,24 @@ def _info_state(obs: Any, info: dict[str, Any]) -> np.ndarray:
             "pass state_fn=lambda obs, info: ... to say where the state is"
         )
     return np.asarray(info["state"], dtype=np.float64)
+
+
+def real_action(value: Any, name: str) -> np.ndarray:
+    """``value`` as a float64 array (a copy), refused by name unless it is real numbers: not ``None``, a bool,
+    complex, a string or an object.
+
+    Raises:
+        ValueError: naming ``name`` and what it was.
+    """
+    if value is None:
+        raise ValueError(f"{name} is None; pass an array of real numbers")
+    detach = getattr(value, "detach", None)
+    if detach is not None:  # a torch tensor, duck-typed
+        value = detach().cpu().numpy()
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "fiu":
+        raise ValueError(f"{name} must hold real numbers, got dtype {arr.dtype} ({value!r})")
+    return np.array(arr, dtype=np.float64, copy=True)
 
 
 def _to_numpy(v: Any) -> np.ndarray:
@@ -298,7 +316,7 @@ class CBFSafetyFilter(gym.ActionWrapper):
         if self._state is None:
             raise gym.error.ResetNeeded("call reset() before step(): the filter needs the current state")
         shape = self._shape
-        u_nom = np.array(action, dtype=np.float64, copy=True)
+        u_nom = real_action(action, "action")
         if u_nom.shape != shape:
             if u_nom.size == int(np.prod(shape)) and u_nom.ndim <= 1:
                 u_nom = u_nom.reshape(shape)

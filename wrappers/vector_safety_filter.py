@@ -51,7 +51,7 @@ from wrappers.cbf.backup_spec import BackupSpec
 from wrappers.cbf.barrier import Barrier, Dynamics
 from wrappers.cbf.batch import BatchFilterResult, BatchSafetyFilter
 from wrappers.cbf.filter import SafetyFilterConfig
-from wrappers.safety_filter import build_filter
+from wrappers.safety_filter import build_filter, real_action
 
 __all__ = ["AUTORESET_STATUS", "VectorCBFSafetyFilter", "VectorStateFn"]
 
@@ -272,7 +272,7 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
         if self._states is None:
             raise gym.error.ResetNeeded("call reset() before step(): the filter needs the current states")
         n, nu = self._n, self._nu
-        u_nom = np.array(actions, dtype=np.float64)  # a copy: the caller's array is never modified
+        u_nom = real_action(actions, "actions")  # a copy: the caller's array is never modified
         if u_nom.shape != (n, nu):
             if nu == 1 and u_nom.shape == (n,):
                 u_nom = u_nom.reshape(n, 1)

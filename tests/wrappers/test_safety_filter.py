@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from typing import Any
 
 import gymnasium as gym
@@ -366,3 +367,28 @@ def test_config_parameter_box_bad_rows_are_named(rows: object, match: str) -> No
 def test_config_parameter_box_is_stored_sorted() -> None:
     cfg = SafetyFilterConfig(parameter_box={"mass": (0.8, 1.2), "inertia": [0.9, 1.1]})  # type: ignore[arg-type]
     assert cfg.parameter_box == (("inertia", 0.9, 1.1), ("mass", 0.8, 1.2))
+
+
+@pytest.mark.parametrize(
+    ("action", "match"),
+    [
+        (None, "action is None"),
+        ([1 + 2j], "real numbers, got dtype complex128"),
+        (["1"], "real numbers, got dtype <U1"),
+        ([True], "real numbers, got dtype bool"),
+        (np.array([object()]), "real numbers, got dtype object"),
+    ],
+)
+def test_actions_that_are_not_real_numbers_are_refused_by_name(action: object, match: str) -> None:
+    env = CBFSafetyFilter(gym.make("SafeNav/Unicycle-v0"))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=re.escape(match)):
+        env.step(action)
+    from wrappers import VectorCBFSafetyFilter
+
+    venv = VectorCBFSafetyFilter(
+        gym.make_vec("SafeNav/Unicycle-v0", num_envs=2, vectorization_mode="vector_entry_point")
+    )
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match="actions"):
+        venv.step(None if action is None else [action, action])
