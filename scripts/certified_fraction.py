@@ -21,6 +21,7 @@ import itertools
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -40,16 +41,23 @@ class CertifiedFractionConfig:
         candidates: Candidate starts drawn.
         grid: Points per parameter of the grid of one-point boxes (2: the vertices; 3 adds the middles).
         seed: Seed of the candidates' generator.
+        robust_gains: Replace the task's robust backup gains (``_ROBUST_BACKUP_GAINS``, the quadrotor's
+            ``k_v, k_z, k_p, k_d``) for this measurement: the tuning sweep of DECISIONS.md#parameter-box;
+            empty: the task's own.
+        robust_steps: Replace its robust rollout length (``ROBUST_BACKUP_STEPS``); 0: the task's own.
     """
 
     task: str = "quadrotor"
     candidates: int = 2000
     grid: int = 3
     seed: int = 0
+    robust_gains: tuple[float, ...] = ()
+    robust_steps: int = 0
 
     def __post_init__(self) -> None:
         check_count("candidates", self.candidates, 1)
         check_count("grid", self.grid, 2)
+        check_count("robust_steps", self.robust_steps, 0)
         if safe_nav_envs.get_profile(self.task).robust_parameters is None:
             raise ValueError(f"task {self.task!r} has no robust parameter box (TaskProfile.robust_parameters)")
 
@@ -57,7 +65,13 @@ class CertifiedFractionConfig:
 def run(cfg: CertifiedFractionConfig) -> list[tuple[str, float, float]]:
     """The rows ``(certificate, share of candidates, share of the nominally certified)``, printed as a table."""
     profile = safe_nav_envs.get_profile(cfg.task)
-    task = profile.task_class()
+    task: Any = profile.task_class()  # a shipped task: every argument has a default
+    if cfg.robust_gains:
+        if len(cfg.robust_gains) != len(getattr(task, "_ROBUST_BACKUP_GAINS", ())):
+            raise ValueError(f"robust_gains: {profile.short} takes {len(getattr(task, '_ROBUST_BACKUP_GAINS', ()))}")
+        task._ROBUST_BACKUP_GAINS = tuple(cfg.robust_gains)  # type: ignore[attr-defined]
+    if cfg.robust_steps:
+        task.ROBUST_BACKUP_STEPS = cfg.robust_steps  # type: ignore[misc]
     box = profile.robust_parameters
     assert box is not None
     rng = np.random.default_rng(cfg.seed)
@@ -72,7 +86,9 @@ def run(cfg: CertifiedFractionConfig) -> list[tuple[str, float, float]]:
         rows.append((label, float(ok.mean()), float(ok[nominal].mean())))
     ok = task.certifier(parameter_box=box).certified(x)
     rows.append(("the box (every vertex: the -RCBF filter)", float(ok.mean()), float(ok[nominal].mean())))
-    print(f"{profile.short}: {cfg.candidates} candidate starts (seed {cfg.seed}), box {box}\n")
+    gains = getattr(task, "_ROBUST_BACKUP_GAINS", None)
+    print(f"{profile.short}: {cfg.candidates} candidate starts (seed {cfg.seed}), box {box}, robust gains {gains}, "
+          f"robust steps {task.ROBUST_BACKUP_STEPS}\n")  # fmt: skip
     print("| certificate | certified % of candidates | % of the nominally certified |")
     print("|---|---|---|")
     for label, share, of_nominal in rows:
