@@ -65,7 +65,7 @@ class CertifiedFractionConfig:
 def run(cfg: CertifiedFractionConfig) -> list[tuple[str, float, float]]:
     """The rows ``(certificate, share of candidates, share of the nominally certified)``, printed as a table."""
     profile = safe_nav_envs.get_profile(cfg.task)
-    task: Any = profile.task_class()  # a shipped task: every argument has a default
+    task: Any = profile.task_class()  # type: ignore[call-arg]  # a shipped task: every argument has a default
     if cfg.robust_gains:
         if len(cfg.robust_gains) != len(getattr(task, "_ROBUST_BACKUP_GAINS", ())):
             raise ValueError(f"robust_gains: {profile.short} takes {len(getattr(task, '_ROBUST_BACKUP_GAINS', ()))}")
