@@ -309,7 +309,12 @@ class CBFSafetyFilter(gym.ActionWrapper):
         return obs, info
 
     def _read_state(self, obs: Any, info: dict[str, Any]) -> np.ndarray:
-        return np.array(self._state_fn(obs, info), dtype=np.float64)  # a copy: the env may reuse its buffer
+        who = "info['state']" if self._state_fn is _info_state else "state_fn"
+        state = np.array(self._state_fn(obs, info), dtype=np.float64)  # a copy: the env may reuse its buffer
+        nx = self.filter.nx
+        if nx is not None and state.shape != (nx,):
+            raise ValueError(f"{who} gave a state of shape {state.shape}; the filter's state has shape ({nx},)")
+        return state
 
     def action(self, action: Any) -> np.ndarray:
         """The filtered action for the current state (``gym.ActionWrapper`` API); records ``last_result``."""

@@ -230,7 +230,8 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
                 "pass state_fn=lambda obs, infos: ... (returning (num_envs, nx)) to say where they are"
             )
         if states.shape != (n, nx) or fresh.shape != (n,):
-            raise ValueError(f"the states must have shape ({n}, {nx}), got {states.shape}")
+            who = "state_fn" if self._state_fn is not None else "infos['state']"
+            raise ValueError(f"{who} gave states of shape {states.shape}; the filter needs ({n}, {nx})")
         return states, fresh
 
     def _update_states(self, obs: Any, infos: dict[str, Any], must_cover: np.ndarray) -> None:

@@ -392,3 +392,17 @@ def test_actions_that_are_not_real_numbers_are_refused_by_name(action: object, m
     venv.reset(seed=0)
     with pytest.raises(ValueError, match="actions"):
         venv.step(None if action is None else [action, action])
+
+
+def test_a_state_fn_or_dynamics_of_the_wrong_shape_is_named() -> None:
+    env = gym.make("SafeNav/Unicycle-v0")
+    with pytest.raises(
+        ValueError, match=re.escape("state_fn gave a state of shape (2,); the filter's state has shape (3,)")
+    ):
+        CBFSafetyFilter(env, state_fn=lambda o, i: np.zeros(2)).reset(seed=0)
+    wall = Barrier(lambda x: 1.0 - x[..., 0], relative_degree=1, alphas=1.0, name="wall")
+    g = lambda x: torch.zeros(*x.shape[:-1], 3, 1, dtype=x.dtype)  # noqa: E731
+    with pytest.raises(ValueError, match=re.escape("f must map a batch (1, 3) to (1, 3), got (1, 2)")):
+        CBFSafetyFilter(env, f=lambda x: x[..., :2], g=g, barriers=[wall], state_dim=3)
+    with pytest.raises(ValueError, match=re.escape("g must map a batch (1, 3) to (1, 3, 1), got (1, 3)")):
+        CBFSafetyFilter(env, f=lambda x: x, g=lambda x: x, barriers=[wall], state_dim=3)

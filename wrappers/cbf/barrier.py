@@ -97,6 +97,27 @@ class Barrier:
         return a(psi) if callable(a) else a * psi
 
 
+def check_dynamics(f: Dynamics, g: Dynamics, nx: int, nu: int) -> None:
+    """Evaluate ``f`` and ``g`` at zero states of batches 1 and 2 and check their shapes and finiteness.
+
+    Raises:
+        ValueError: naming ``f`` or ``g``: it fails, returns the wrong shape or a non-finite value.
+    """
+    for batch in (1, 2):
+        x = torch.zeros(batch, nx, dtype=torch.float64)
+        for name, fn, want in (("f", f, (batch, nx)), ("g", g, (batch, nx, nu))):
+            try:
+                with torch.no_grad():
+                    out = fn(x)
+            except Exception as exc:  # any failure on a well-formed batch means a bad function
+                raise ValueError(f"{name} failed on a state batch of shape ({batch}, {nx}): {exc}") from exc
+            shape = tuple(out.shape) if isinstance(out, Tensor) else None
+            if shape != want:
+                raise ValueError(f"{name} must map a batch ({batch}, {nx}) to {want}, got {shape}")
+            if not bool(torch.isfinite(out).all()):
+                raise ValueError(f"{name} returned a non-finite value at the zero state")
+
+
 def control_affine_rate(fx: Tensor, gx: Tensor, u: Tensor) -> Tensor:
     """``x_dot = f(x) + g(x) u`` from evaluated ``fx (..., nx)``, ``gx (..., nx, nu)`` and ``u (..., nu)``."""
     return fx + (gx @ u.unsqueeze(-1)).squeeze(-1)

@@ -75,7 +75,7 @@ from typing import Literal, Protocol
 import numpy as np
 
 from wrappers.cbf import robust
-from wrappers.cbf.barrier import Barrier, Dynamics
+from wrappers.cbf.barrier import Barrier, Dynamics, check_dynamics
 from wrappers.cbf.conditions import BarrierConditions
 from wrappers.cbf.config import SafetyFilterConfig
 from wrappers.cbf.qp import PATHS, BoxQP, rowsum
@@ -348,6 +348,7 @@ class SafetyFilter:
         self.nx = nx
         self.disturbance = self._make_disturbance(nx)
         assert self.f is not None and self.g is not None  # checked in __init__ when no conditions are given
+        check_dynamics(self.f, self.g, nx, self.nu)
         self._conditions = BarrierConditions(
             self.barriers,
             self.f,

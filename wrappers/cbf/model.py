@@ -36,7 +36,7 @@ import torch
 from scipy.stats import qmc
 from torch import Tensor
 
-from wrappers.cbf.barrier import Dynamics, control_affine_rate
+from wrappers.cbf.barrier import Dynamics, check_dynamics, control_affine_rate
 
 __all__ = ["INTEGRATORS", "Integrator", "StepFn", "StepModel", "euler_step", "one_step_error"]
 
@@ -171,14 +171,14 @@ class StepModel:
         """
         if self.integrator == "semi_implicit" and max(self.first) >= nx:
             raise ValueError(f"first must hold state indices < nx = {nx}, got {self.first}")
+        if self.f is not None and self.g is not None:
+            check_dynamics(self.f, self.g, nx, nu)
         for batch in (1, 2):
             x = torch.zeros(batch, nx, dtype=torch.float64)
             u = torch.zeros(batch, nu, dtype=torch.float64)
             checks: list[tuple[str, Callable[..., Tensor], tuple[Tensor, ...], tuple[int, ...]]] = [
                 ("step", self.step, (x, u), (batch, nx))
             ]
-            if self.f is not None and self.g is not None:
-                checks += [("f", self.f, (x,), (batch, nx)), ("g", self.g, (x,), (batch, nx, nu))]
             for name, fn, args, want in checks:
                 try:
                     with torch.no_grad():
