@@ -185,27 +185,11 @@ class StressConfig:
 
     def scenario_env_kwargs_list(self) -> list[dict[str, Any]]:
         """:attr:`scenario_env_kwargs` parsed; raises ``ValueError`` unless it is empty or a JSON list of objects."""
-        if not self.scenario_env_kwargs.strip():
-            return []
-        try:
-            value = json.loads(self.scenario_env_kwargs)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"scenario_env_kwargs must be a JSON list of objects: {err}") from err
-        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
-            raise ValueError(f"scenario_env_kwargs must be a JSON list of objects, got {self.scenario_env_kwargs!r}")
-        return value
+        return _json_objects("scenario_env_kwargs", self.scenario_env_kwargs)
 
     def user_plants_list(self) -> list[dict[str, float]]:
         """:attr:`user_plants` parsed; raises ``ValueError`` unless it is empty or a JSON list of objects."""
-        if not self.user_plants.strip():
-            return []
-        try:
-            value = json.loads(self.user_plants)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"user_plants must be a JSON list of objects: {err}") from err
-        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
-            raise ValueError(f"user_plants must be a JSON list of objects, got {self.user_plants!r}")
-        return value
+        return _json_objects("user_plants", self.user_plants)
 
     def _shorts(self) -> set[str]:
         return {safe_nav_envs.get_profile(t).short for t in self.tasks}
@@ -251,6 +235,23 @@ class StressConfig:
                     for nominal in system.nominals:
                         cases.append(UserCase(name, variant, nominal, self.user_episodes, self.seed, plant=plant))
         return cases
+
+
+def _json_objects(name: str, text: str) -> list[dict[str, Any]]:
+    """``text`` as a JSON list of objects (``[]`` when empty).
+
+    Raises:
+        ValueError: naming ``name``: not JSON, or not a list of objects.
+    """
+    if not text.strip():
+        return []
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{name} must be a JSON list of objects: {err}") from err
+    if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+        raise ValueError(f"{name} must be a JSON list of objects, got {text!r}")
+    return value
 
 
 def _cost(case: StressCase | UserCase) -> float:

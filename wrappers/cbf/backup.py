@@ -82,6 +82,7 @@ from torch import Tensor
 
 from wrappers.cbf.backup_spec import BackupSpec, ParameterBox, ParameterCase
 from wrappers.cbf.barrier import Dynamics
+from wrappers.cbf.checks import positive_int
 from wrappers.cbf.conditions import Backend
 from wrappers.cbf.model import StepModel
 from wrappers.cbf.robust import Disturbance, combine_disturbances, step_error_disturbance
@@ -114,12 +115,6 @@ def _bounds(name: str, value: Sequence[float] | np.ndarray | None, nu: int) -> n
     if arr.shape != (nu,) or not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite with shape ({nu},), got {arr.tolist()}")
     return arr
-
-
-def _positive_int(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-    return int(value)
 
 
 class BackupConditions:
@@ -184,7 +179,7 @@ class BackupConditions:
     ) -> None:
         if not isinstance(backup_set, BackupSpec):
             raise ValueError(f"backup_set must be a BackupSpec, got {type(backup_set).__name__}")
-        self.nx, self.nu = _positive_int("nx", nx), _positive_int("nu", nu)
+        self.nx, self.nu = positive_int("nx", nx), positive_int("nu", nu)
         if gradient not in ("replicate", "jacrev"):
             raise ValueError(f"gradient must be 'replicate' or 'jacrev', got {gradient!r}")
         if backend not in ("auto", "compiled", "torch"):

@@ -20,6 +20,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 from torch import Tensor
 
+from wrappers.cbf.checks import finite_number, finite_positive, positive_int
 from wrappers.cbf.model import StepModel
 
 __all__ = ["BackupSpec", "ConditionForm", "ParameterBox", "ParameterCase"]
@@ -29,22 +30,6 @@ __all__ = ["BackupSpec", "ConditionForm", "ParameterBox", "ParameterCase"]
 #: ``h(F(x, u)) >= (1 - gamma) h(x)``, linearised in ``u`` at the nominal input (Agrawal and Sreenath,
 #: RSS 2017); ``"auto"``: continuous when the model has ``f, g``, else discrete.
 ConditionForm = Literal["auto", "continuous", "discrete"]
-
-
-def _finite_positive(name: str, value: object, allow_zero: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    v = float(value)
-    ok = math.isfinite(v) and (v >= 0 if allow_zero else v > 0)
-    if not ok:
-        raise ValueError(f"{name} must be finite and {'>= 0' if allow_zero else '> 0'}, got {value!r}")
-    return v
-
-
-def _positive_int(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-    return int(value)
 
 
 @dataclass(frozen=True)
@@ -78,8 +63,8 @@ class ParameterBox:
         if set(self.low) != set(self.high):
             names = (sorted(map(str, self.low)), sorted(map(str, self.high)))
             raise ValueError(f"ParameterBox low and high must name the same parameters, got {names[0]} and {names[1]}")
-        low = {str(k): _number(f"ParameterBox.low[{k!r}]", v) for k, v in self.low.items()}
-        high = {k: _number(f"ParameterBox.high[{k!r}]", self.high[k]) for k in low}
+        low = {str(k): finite_number(f"ParameterBox.low[{k!r}]", v) for k, v in self.low.items()}
+        high = {k: finite_number(f"ParameterBox.high[{k!r}]", self.high[k]) for k in low}
         for k in low:
             if low[k] > high[k]:
                 raise ValueError(f"ParameterBox is inverted for {k!r}: low {low[k]} > high {high[k]}")
@@ -100,15 +85,6 @@ class ParameterBox:
             lo, hi = self.low[name], self.high[name]
             axes.append([lo] if lo == hi else [float(v) for v in np.linspace(lo, hi, self.grid)])
         return [dict(zip(self.names, values, strict=True)) for values in itertools.product(*axes)]
-
-
-def _number(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    v = float(value)
-    if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return v
 
 
 class ParameterCase(NamedTuple):
@@ -187,13 +163,13 @@ class BackupSpec:
         for name in ("controller", "safety", "terminal"):
             if not callable(getattr(self, name)):
                 raise ValueError(f"{name} must be a callable on torch states (..., nx), got {getattr(self, name)!r}")
-        object.__setattr__(self, "dt", _finite_positive("dt", self.dt))
-        object.__setattr__(self, "steps", _positive_int("steps", self.steps))
-        object.__setattr__(self, "sample_every", _positive_int("sample_every", self.sample_every))
+        object.__setattr__(self, "dt", finite_positive("dt", self.dt))
+        object.__setattr__(self, "steps", positive_int("steps", self.steps))
+        object.__setattr__(self, "sample_every", positive_int("sample_every", self.sample_every))
         if self.sample_every > self.steps:
             raise ValueError(f"sample_every must be <= steps ({self.steps}), got {self.sample_every}")
-        object.__setattr__(self, "alpha", _finite_positive("alpha", self.alpha))
-        object.__setattr__(self, "margin", _finite_positive("margin", self.margin, allow_zero=True))
+        object.__setattr__(self, "alpha", finite_positive("alpha", self.alpha))
+        object.__setattr__(self, "margin", finite_positive("margin", self.margin, allow_zero=True))
         if self.model is not None:
             if not isinstance(self.model, StepModel):
                 raise ValueError(f"model must be a StepModel, got {type(self.model).__name__}")
@@ -204,7 +180,7 @@ class BackupSpec:
         if self.conditions == "continuous" and self.model is not None and not self.model.continuous:
             raise ValueError("conditions='continuous' needs a model with f and g (StepModel.from_step(..., f=, g=))")
         if self.gamma is not None:
-            gamma = _finite_positive("gamma", self.gamma)
+            gamma = finite_positive("gamma", self.gamma)
             if gamma > 1:
                 raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
             object.__setattr__(self, "gamma", gamma)

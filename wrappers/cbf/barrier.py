@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from wrappers.cbf.checks import check_on_batches
+
 __all__ = [
     "Barrier",
     "ClassK",
@@ -103,19 +105,8 @@ def check_dynamics(f: Dynamics, g: Dynamics, nx: int, nu: int) -> None:
     Raises:
         ValueError: naming ``f`` or ``g``: it fails, returns the wrong shape or a non-finite value.
     """
-    for batch in (1, 2):
-        x = torch.zeros(batch, nx, dtype=torch.float64)
-        for name, fn, want in (("f", f, (batch, nx)), ("g", g, (batch, nx, nu))):
-            try:
-                with torch.no_grad():
-                    out = fn(x)
-            except Exception as exc:  # any failure on a well-formed batch means a bad function
-                raise ValueError(f"{name} failed on a state batch of shape ({batch}, {nx}): {exc}") from exc
-            shape = tuple(out.shape) if isinstance(out, Tensor) else None
-            if shape != want:
-                raise ValueError(f"{name} must map a batch ({batch}, {nx}) to {want}, got {shape}")
-            if not bool(torch.isfinite(out).all()):
-                raise ValueError(f"{name} returned a non-finite value at the zero state")
+    check_on_batches("f", f, nx, (nx,), lambda batch: (batch, nx))
+    check_on_batches("g", g, nx, (nx,), lambda batch: (batch, nx, nu))
 
 
 def control_affine_rate(fx: Tensor, gx: Tensor, u: Tensor) -> Tensor:

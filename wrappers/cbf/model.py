@@ -37,6 +37,7 @@ from scipy.stats import qmc
 from torch import Tensor
 
 from wrappers.cbf.barrier import Dynamics, check_dynamics, control_affine_rate
+from wrappers.cbf.checks import check_on_batches
 
 __all__ = ["INTEGRATORS", "Integrator", "StepFn", "StepModel", "euler_step", "one_step_error"]
 
@@ -173,23 +174,7 @@ class StepModel:
             raise ValueError(f"first must hold state indices < nx = {nx}, got {self.first}")
         if self.f is not None and self.g is not None:
             check_dynamics(self.f, self.g, nx, nu)
-        for batch in (1, 2):
-            x = torch.zeros(batch, nx, dtype=torch.float64)
-            u = torch.zeros(batch, nu, dtype=torch.float64)
-            checks: list[tuple[str, Callable[..., Tensor], tuple[Tensor, ...], tuple[int, ...]]] = [
-                ("step", self.step, (x, u), (batch, nx))
-            ]
-            for name, fn, args, want in checks:
-                try:
-                    with torch.no_grad():
-                        out = fn(*args)
-                except Exception as exc:  # any failure on a well-formed batch means a bad function
-                    raise ValueError(f"{name} failed on a state batch of shape ({batch}, {nx}): {exc}") from exc
-                shape = tuple(out.shape) if isinstance(out, Tensor) else None
-                if shape != want:
-                    raise ValueError(f"{name} must map a batch ({batch}, {nx}) to {want}, got {shape}")
-                if not bool(torch.isfinite(out).all()):
-                    raise ValueError(f"{name} returned a non-finite value at the zero state")
+        check_on_batches("step", self.step, nx, (nx, nu), lambda batch: (batch, nx))
 
 
 def _integrated(f: Dynamics, g: Dynamics, h: float, n: int, integrator: str, first: tuple[int, ...]) -> StepFn:

@@ -42,6 +42,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from wrappers.cbf.checks import finite_number
+
 __all__ = ["Disturbance", "combine_disturbances", "disturbance_matrix", "make_disturbance", "step_error_disturbance"]
 
 
@@ -89,12 +91,12 @@ class Disturbance:
     iss_epsilon: float | None = None
 
     def __post_init__(self) -> None:
-        bound = _number("disturbance_bound", self.bound)
+        bound = finite_number("disturbance_bound", self.bound)
         if bound < 0:
             raise ValueError(f"disturbance_bound must be finite and >= 0, got {self.bound!r}")
         eps = self.iss_epsilon
         if eps is not None:
-            eps = _number("iss_epsilon", eps)
+            eps = finite_number("iss_epsilon", eps)
             if eps <= 0:
                 raise ValueError(f"iss_epsilon must be finite and > 0 (or None), got {self.iss_epsilon!r}")
         if bound == 0 and eps is None:
@@ -207,12 +209,3 @@ def combine_disturbances(*parts: Disturbance | None) -> Disturbance | None:
     if not scaled:
         return given[0]
     return Disturbance(math.sqrt(len(scaled)), np.hstack(scaled), eps[0] if eps else None)
-
-
-def _number(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    v = float(value)
-    if not math.isfinite(v):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return v
