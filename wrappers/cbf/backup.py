@@ -469,16 +469,6 @@ class BackupConditions:
             u = np.clip(u, self.u_low, self.u_high)
         return np.where(finite, u, np.nan)
 
-    def describe(self) -> dict[str, Any]:
-        """What this certifier checks: the form, the rollouts' points and backends, the tightening's size."""
-        tight = self._effective
-        return {
-            "form": self.form,
-            "points": self.points,
-            "backends": [("compiled" if r.kernel is not None else "torch") for r in self._rollouts],
-            "tightening": None if tight is None else {"bound": tight.bound, "nd": tight.nd},
-        }
-
     @staticmethod
     def _check(name: str, value: object, size: int) -> np.ndarray:
         arr = np.asarray(value, dtype=np.float64)
