@@ -99,6 +99,7 @@ class StressConfig:
         user_systems: Envs the project does not own (``agents.harness.user_systems.USER_SYSTEMS``:
             ``pendulum``, ``pendulum_tight``), each with every filter variant and stress controller.
         user_episodes: Episodes per user-system case.
+        user_variants: The filter variants of the user systems to run (empty: every one).
         user_plants: The user systems' cases again with the true plant's parameters scaled: a JSON list
             of objects ``attribute -> factor`` on ``env.unwrapped`` (e.g. ``[{"m": 1.2, "l": 0.8}]``:
             the pendulum's mass and length, which its ``box`` variant certifies for +-20 %).
@@ -132,6 +133,7 @@ class StressConfig:
     scenario_env_kwargs: str = ""
     user_systems: tuple[str, ...] = ()
     user_episodes: int = 1000
+    user_variants: tuple[str, ...] = ()
     user_plants: str = ""
     compile: bool = False
     num_envs: int = 1000
@@ -165,6 +167,9 @@ class StressConfig:
             unknown = sorted(set(given) - known)
             if unknown:
                 raise ValueError(f"{name}: unknown {unknown}; the selected tasks have {sorted(known)}")
+        known_variants = {v for name in self.user_systems if name in USER_SYSTEMS for v in USER_SYSTEMS[name].variants}
+        if self.user_variants and not set(self.user_variants) <= known_variants:
+            raise ValueError(f"user_variants: unknown {sorted(set(self.user_variants) - known_variants)}")
         unknown_systems = sorted(set(self.user_systems) - set(USER_SYSTEMS))
         if unknown_systems:
             raise ValueError(f"user_systems: unknown {unknown_systems}; known: {sorted(USER_SYSTEMS)}")
@@ -231,7 +236,7 @@ class StressConfig:
         for name in self.user_systems:
             system = USER_SYSTEMS[name]
             for plant in [{}, *self.user_plants_list()]:
-                for variant in system.variants:
+                for variant in (v for v in system.variants if not self.user_variants or v in self.user_variants):
                     for nominal in system.nominals:
                         cases.append(UserCase(name, variant, nominal, self.user_episodes, self.seed, plant=plant))
         return cases
