@@ -539,13 +539,13 @@ class SafetyFilter:
         dtype = self.input_dtype
         if dtype is None:
             return u
-        with np.errstate(invalid="ignore"):
-            r = u.astype(dtype)
-            low, high = self.u_low.astype(dtype), self.u_high.astype(dtype)
-            # The nearest value of the dtype may lie just outside the float64 box: step it back in.
-            r = np.where(r.astype(np.float64) > self.u_high, np.nextafter(high, np.asarray(-np.inf, dtype)), r)
-            r = np.where(r.astype(np.float64) < self.u_low, np.nextafter(low, np.asarray(np.inf, dtype)), r)
-        return r.astype(np.float64)
+        r = u.astype(dtype).astype(np.float64)
+        above, below = r > self.u_high, r < self.u_low
+        if above.any() or below.any():  # the dtype's nearest value lies just outside the box: step it back in
+            inner_high = np.nextafter(self.u_high.astype(dtype), np.asarray(-np.inf, dtype)).astype(np.float64)
+            inner_low = np.nextafter(self.u_low.astype(dtype), np.asarray(np.inf, dtype)).astype(np.float64)
+            r = np.where(above, inner_high, np.where(below, inner_low, r))
+        return r
 
     def backup_actions(self, x: np.ndarray) -> np.ndarray:
         """The backup controller's inputs ``(K, nu)`` at ``x (K, nx)``, NaN rows where they are not finite.
@@ -635,7 +635,8 @@ class SafetyFilter:
         Returns:
             ``a + b u - qp_margin`` ``(N, m)`` (NaN rows where a condition is not finite), the
             largest violation ``(N,)`` (``inf`` there) and whether the input differs from the
-            clipped nominal by more than ``active_tol`` ``(N,)``.
+            clipped nominal (rounded as the applied input is, :meth:`as_applied`) by more than
+            ``active_tol`` ``(N,)``.
         """
         finite = np.isfinite(a).all(1) & np.isfinite(b).all((1, 2))
         if finite.all():
@@ -645,7 +646,8 @@ class SafetyFilter:
             with np.errstate(all="ignore"):
                 cond = np.where(finite[:, None], a + rowsum(b * u[:, None, :]) - self.config.qp_margin, np.nan)
             slack = np.where(finite, np.maximum(0.0, -np.where(finite[:, None], cond, 0.0).min(1)), np.inf)
-        clipped = np.minimum(np.maximum(u_nom, self.u_low), self.u_high)
+        # The clipped nominal input as the plant would receive it: rounding alone is not an intervention.
+        clipped = self.as_applied(np.minimum(np.maximum(u_nom, self.u_low), self.u_high))
         active = np.abs(u - clipped).max(1) > self.config.active_tol
         return cond, slack, active
 
