@@ -171,6 +171,19 @@ def _sum(t: Any, dims: Sequence[int] | int | None = None, keepdim: bool = False,
     return _obj(np.sum(t, axis=axes, keepdims=keepdim, initial=0.0))
 
 
+def _mean(t: Any, dims: Sequence[int] | int | None = None, keepdim: bool = False, **kwargs: Any) -> np.ndarray:
+    """``torch.mean``: :func:`_sum` over ``dims`` divided by the number of elements summed."""
+    t = _obj(t)
+    total = _sum(t, dims, keepdim, **kwargs)
+    if t.ndim == 0:
+        return t
+    if isinstance(dims, int):
+        dims = [dims]
+    axes = range(t.ndim) if not dims else (_dim(d, t.ndim) for d in dims)
+    count = int(np.prod([t.shape[a] for a in axes]))
+    return _obj(total / float(count))
+
+
 def _vector_norm(t: Any, ord: float = 2, dim: Any = None, keepdim: bool = False, **kwargs: Any) -> np.ndarray:
     del kwargs
     t = _obj(t)
@@ -320,6 +333,7 @@ _HANDLERS: dict[str, Callable[..., Any]] = {
     "masked_fill": lambda t, mask, v: _obj(_vec_where(_obj(mask), _obj(v), _obj(t))),
     "masked_fill_": lambda t, mask, v: _copy_into(t, _vec_where(_obj(mask), _obj(v), _obj(t))),
     "sum": _sum,
+    "mean": _mean,
     "linalg_vector_norm": _vector_norm,
     "mm": _matmul,
     "bmm": _matmul,

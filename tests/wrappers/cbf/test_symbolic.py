@@ -88,3 +88,18 @@ def test_infinite_intermediate_falls_back_instead_of_raising() -> None:
     assert result.status == "nonfinite_condition"
     u, result = flt.filter(np.array([0.1]), np.array([0.5]))
     assert result.status != "nonfinite_condition" and float(u[0]) == 0.5
+
+
+def test_mean_over_dims() -> None:
+    """``mean`` is the sum over the reduced dims divided by their size, as torch has it."""
+    xs = sp.symbols("x0:6", real=True)
+
+    def fn(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        m = x.reshape(2, 3)
+        return m.mean(-1), m.mean(0, keepdim=True), m.mean()
+
+    rows, cols, whole = trace_sympy(fn, [torch.zeros(6, dtype=torch.float64)], [list(xs)])
+    values = {x: float(i + 1) for i, x in enumerate(xs)}
+    assert [float(sp.sympify(e).subs(values)) for e in rows.tolist()] == [2.0, 5.0]
+    assert cols.shape == (1, 3) and [float(sp.sympify(e).subs(values)) for e in cols[0].tolist()] == [2.5, 3.5, 4.5]
+    assert float(sp.sympify(whole.item()).subs(values)) == 3.5
