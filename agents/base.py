@@ -6,7 +6,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Agent"]
+__all__ = ["Agent", "ReportsStatus"]
 
 
 @runtime_checkable
@@ -25,4 +25,19 @@ class Agent(Protocol):
 
     def act(self, obs: np.ndarray, info: dict[str, Any] | None = None) -> np.ndarray:
         """Return the action ``(nu,)`` for observation ``obs``."""
+        ...
+
+
+@runtime_checkable
+class ReportsStatus(Protocol):
+    """An agent that says how each of its solves went (the IPOPT agent: its solver status).
+
+    ``last_status`` holds one short string per problem of the latest ``act`` (one) or
+    ``plan`` (one per row of the batch); the episode core counts them per episode into
+    ``EpisodeRecord.solver_status``. Agents without it record nothing there.
+    """
+
+    @property
+    def last_status(self) -> tuple[str, ...]:
+        """The status of each problem of the latest ``act`` / ``plan``."""
         ...

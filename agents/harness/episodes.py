@@ -7,7 +7,8 @@ goal, the minimum safety margin, the length, the agent's wall time per
 ``act``, the wall time per ``env.step`` and, when the env is wrapped in the
 CBF filter, the filter's solve time, interventions, QP infeasibilities,
 fallbacks by kind and the change it made to the nominal action (read from
-``info``).
+``info``), and, for an agent that reports one (:class:`agents.base.ReportsStatus`,
+the IPOPT agent), how often each solver status occurred.
 
 Episode ``i`` of a run with seed ``s`` resets the env and the agent with
 :func:`~agents.harness.records.episode_seed` ``(s, i)``, so every method sees
@@ -33,7 +34,7 @@ import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from agents.base import Agent
+from agents.base import Agent, ReportsStatus
 from agents.harness.records import (
     EpisodeRecord,
     RecordsFile,
@@ -93,12 +94,21 @@ class _Recorder:
         self.interventions = self.infeasible = 0
         self.fallbacks: dict[str, int] = {}
         self.action_change = 0.0
+        self.solver_status: dict[str, int] = {}
         self.terminated = self.done = False
 
     def step(
-        self, agent_time: float, step_time: float, info: dict[str, Any], terminated: bool, truncated: bool
+        self,
+        agent_time: float,
+        step_time: float,
+        info: dict[str, Any],
+        terminated: bool,
+        truncated: bool,
+        status: str | None = None,
     ) -> None:
         self.agent_times.append(agent_time)
+        if status is not None:
+            self.solver_status[status] = self.solver_status.get(status, 0) + 1
         self.step_times.append(step_time)
         # The env charges r(x_k, u_k) dt on the input it applied (filtered, clipped): one home for the cost.
         self.cost += float(info["step_cost"])
@@ -137,7 +147,18 @@ class _Recorder:
             action_change=self.action_change,
             trajectory=[list(map(float, s)) for s in self.states] if self.keep else None,
             start=[float(v) for v in self.states[0]],
+            solver_status=dict(sorted(self.solver_status.items())),
         )
+
+
+def _statuses(agent: object) -> tuple[str, ...]:
+    """What ``agent`` reported of its latest ``act`` / ``plan`` (:class:`~agents.base.ReportsStatus`), else ``()``."""
+    return tuple(agent.last_status) if isinstance(agent, ReportsStatus) else ()
+
+
+def _row(statuses: tuple[str, ...], j: int) -> str | None:
+    """Problem ``j``'s status, or ``None`` when the agent reported none for it."""
+    return statuses[j] if j < len(statuses) else None
 
 
 def _reset(env: gym.Env, reset_seed: int, episode: int, initial_states: InitialStates | None) -> tuple[Any, dict]:
@@ -195,8 +216,9 @@ def run_episode(
         start = time.perf_counter()
         action = agent.act(obs, info)
         elapsed = time.perf_counter() - start
+        status = _row(_statuses(agent), 0)
         step_time, info, terminated, truncated, obs = _timed_step(env, action)
-        rec.step(elapsed, step_time, info, terminated, truncated)
+        rec.step(elapsed, step_time, info, terminated, truncated, status)
     return rec.record()
 
 
@@ -367,11 +389,12 @@ def evaluate_batched(
             start = time.perf_counter()
             actions = planner.plan(x).numpy()
             elapsed = (time.perf_counter() - start) / len(chunk)
+            statuses = _statuses(planner)
             for j, (env, rec) in enumerate(zip(envs, recorders, strict=False)):
                 if rec.done:
                     continue
                 step_time, infos[j], terminated, truncated, _ = _timed_step(env, actions[j])
-                rec.step(elapsed, step_time, infos[j], terminated, truncated)
+                rec.step(elapsed, step_time, infos[j], terminated, truncated, _row(statuses, j))
         for rec in recorders:
             done[rec.episode] = rec.record()
             if path is not None:
@@ -456,6 +479,7 @@ def evaluate_vector(
             start = time.perf_counter()
             actions = planner.plan(x).numpy()
             elapsed = (time.perf_counter() - start) / len(chunk)
+            statuses = _statuses(planner)
             start = time.perf_counter()
             _, _, terminated, truncated, infos = env.step(actions)
             step_time = (time.perf_counter() - start) / len(chunk)
@@ -469,7 +493,7 @@ def evaluate_vector(
                 info = finals[j] if ended and finals is not None else step_infos[j]
                 if "cbf_solve_time" in info:  # the step's one batched call, amortised like the times above
                     info["cbf_solve_time"] = float(info["cbf_solve_time"]) / len(chunk)
-                rec.step(elapsed, step_time, info, bool(terminated[j]), bool(truncated[j]))
+                rec.step(elapsed, step_time, info, bool(terminated[j]), bool(truncated[j]), _row(statuses, j))
         for rec in recorders:
             done[rec.episode] = rec.record()
             if path is not None:

@@ -73,9 +73,9 @@ def _states(name: str, value: Any) -> list[list[float]] | None:
     return rows
 
 
-def _kinds(name: str, value: Any) -> dict[str, int]:
+def _kinds(name: str, value: Any, what: str = "a fallback kind") -> dict[str, int]:
     if not isinstance(value, dict):
-        raise FieldError(name, f"must map a fallback kind to a count, got {reprlib.repr(value)}")
+        raise FieldError(name, f"must map {what} to a count, got {reprlib.repr(value)}")
     return {str(k): _count(f"{name}[{k!r}]", v) for k, v in value.items()}
 
 
@@ -98,6 +98,7 @@ _CHECKS: dict[str, Callable[[str, Any], Any]] = {
     "action_change": functools.partial(_number, nonnegative=True),
     "trajectory": _states,
     "start": _state,
+    "solver_status": functools.partial(_kinds, what="a solver status"),
 }
 
 

@@ -118,6 +118,9 @@ class EpisodeRecord:
         trajectory: The visited states ``(length + 1, nx)`` as lists, if recorded.
         start: The start state ``(nx,)``; a resumed run checks that the env still
             starts the episode there.
+        solver_status: Steps per status the agent reported (``agents.ReportsStatus``, e.g. the
+            IPOPT agent's ``"Solve_Succeeded"`` or ``"Infeasible_Problem_Detected -> shifted_plan"``);
+            empty for agents that report none, and in records written before the field existed.
     """
 
     episode: int
@@ -137,6 +140,7 @@ class EpisodeRecord:
     action_change: float = 0.0
     trajectory: list[list[float]] | None = None
     start: list[float] | None = None
+    solver_status: dict[str, int] = field(default_factory=dict)
 
 
 class RecordsError(ValueError):
