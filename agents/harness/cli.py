@@ -86,6 +86,7 @@ from agents.harness.tables import (
     write_csv,
     write_filter_change_csv,
 )
+from agents.nlp import CasadiMissingError
 from agents.policy import PolicyFileError
 from safe_nav_envs import NOMINAL_SCENARIO, TaskProfile, comparison_profiles, get_profile, profiles
 
@@ -466,7 +467,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         method = parse_method(name)
         factory = functools.partial(build, method, args.env.id)
         built = factory()  # a bad agent name is an argument error, before any run starts
-    except (KeyError, ValueError) as exc:
+    except (KeyError, ValueError, CasadiMissingError) as exc:
         print(f"error: {exc.args[0] if isinstance(exc, KeyError) and exc.args else exc}", file=sys.stderr)
         return 2
     episodes = _QUICK_EPISODES if args.quick else args.episodes
@@ -639,7 +640,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--agent",
         required=True,
-        help="gmpc, mppi, sac, ppo or a nominal controller of the task (random, adversarial, ...)",
+        help="gmpc, mppi, ipopt (needs the nlp extra), sac, ppo or a nominal controller of the task "
+        "(random, adversarial, ...)",
     )
     which = p.add_mutually_exclusive_group()
     which.add_argument("--cbf", action="store_true", help="filter the actions with the env's default CBF filter")
@@ -691,7 +693,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (RecordsError, RayMissingError, PolicyFileError) as exc:
+    except (RecordsError, RayMissingError, PolicyFileError, CasadiMissingError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except EpisodeFailedError as exc:

@@ -67,7 +67,8 @@ class Method:
 
     Attributes:
         name: Display name, e.g. ``"GMPC-CBF"``, ``"SAC-shielded-HOCBF"`` or ``"random-CBF"``.
-        agent: ``"gmpc"``, ``"mppi"``, a shipped policy's algorithm (``"sac"``, ``"ppo"``) or the
+        agent: ``"gmpc"``, ``"mppi"``, ``"ipopt"`` (the NLP MPC anchor, :class:`agents.nlp.NLPMPC`: not a
+            default row, it needs the ``nlp`` extra), a shipped policy's algorithm (``"sac"``, ``"ppo"``) or the
             name of one of the task's nominal controllers (``task.nominal_inputs()``, e.g. ``"random"``).
         filtered: Whether a CBF filter corrects the agent's actions at deployment (``-CBF`` or ``-HOCBF``).
         shielded: For policies: the one trained with the filter in the loop.
@@ -112,7 +113,9 @@ class Method:
         return self.name[: -len(_RCBF)] + _CBF if self.robust else self.name
 
 
-_PLANNERS = ("gmpc", "mppi")
+_PLANNERS = ("gmpc", "mppi", "ipopt")
+#: The planners ``compile=True`` compiles (``torch.compile``); IPOPT's problem is built once by CasADi.
+_COMPILED = ("gmpc", "mppi")
 _POLICIES = ("sac", "ppo")
 #: The agents that are shipped policies (act per env; no batched path).
 POLICY_AGENTS = _POLICIES
@@ -169,7 +172,8 @@ def method_names() -> list[str]:
 
 #: The default ``safe-nav compare`` rows: the paper's four with its barriers (as Table I), the
 #: planners with the default filter, then the RL policies, each ``-HOCBF`` row beside its ``-CBF`` twin.
-#: The ``-HOCBF`` rows exist on the tasks whose profile has a ``hocbf_form``.
+#: The ``-HOCBF`` rows exist on the tasks whose profile has a ``hocbf_form``. The IPOPT anchor
+#: (``IPOPT``, ``IPOPT-CBF``) is not among them: ``--methods`` selects it (DECISIONS.md#ipopt-baseline).
 DEFAULT_METHODS: tuple[str, ...] = (
     "GMPC",
     "MPPI",
@@ -267,8 +271,8 @@ def build(
             ``barrier_form`` here wins over the one a ``-HOCBF`` method sets.
         agent_overrides: Config fields of the agent to replace (e.g. ``penalty_weight``),
             on top of the profile's ``method_overrides`` for this method.
-        compile: Planners: ``torch.compile`` the solver (fast steps after a one-off
-            compile, cached on disk by torch); ignored for the other agents.
+        compile: GMPC and MPPI: ``torch.compile`` the solver (fast steps after a one-off
+            compile, cached on disk by torch); ignored for the other agents (IPOPT included).
         filter_overrides: ``SafetyFilterConfig`` fields of a filtered method's filter to
             replace (e.g. ``disturbance_bound`` of a ``-RCBF`` row, for a sweep).
 
@@ -278,7 +282,9 @@ def build(
     Raises:
         ValueError: an unknown task, config field or nominal controller; overrides for a policy;
             a ``-HOCBF`` method on a task whose profile has no ``hocbf_form``; filter overrides
-            for an unfiltered method or an unknown filter field.
+            for an unfiltered method or an unknown filter field; a bad IPOPT option.
+        agents.nlp.CasadiMissingError: an ``IPOPT`` method without CasADi (an ``ImportError`` naming
+            the ``nlp`` extra).
     """
     from wrappers import CBFSafetyFilter
 
@@ -288,7 +294,7 @@ def build(
         env = CBFSafetyFilter(env, config=_filter_config(method, profile, filter_overrides))
     try:
         return _agent(method, profile, env, agent_overrides, compile), env
-    except ValueError:
+    except (ValueError, ImportError):
         env.close()
         raise
 
@@ -321,7 +327,7 @@ def build_vector(
         env = VectorCBFSafetyFilter(env, config=_filter_config(method, profile, filter_overrides))
     try:
         agent = _agent(method, profile, env, agent_overrides, compile)
-    except ValueError:
+    except (ValueError, ImportError):
         env.close()
         raise
     assert isinstance(agent, BatchPlanner)
@@ -374,7 +380,7 @@ def _agent(
         **tuned.get(method.name, {}),
         **dict(agent_overrides or {}),
     }
-    if compile and method.agent in _PLANNERS:
+    if compile and method.agent in _COMPILED:
         overrides.setdefault("compile", True)
     config_cls = config_class(method)
     if method.agent == "gmpc":
@@ -385,6 +391,10 @@ def _agent(
         from agents.mppi import MPPI
 
         return MPPI.from_env(env, _config(config_cls, overrides))
+    if method.agent == "ipopt":
+        from agents.nlp import NLPMPC
+
+        return NLPMPC.from_env(env, _config(config_cls, overrides))
     if config_cls is None:
         if overrides:
             raise ValueError(f"method {method.name}: policies take no config overrides, got {sorted(overrides)}")
@@ -419,6 +429,10 @@ def config_class(method: Method) -> type | None:
         from agents.mppi import MPPIConfig
 
         return MPPIConfig
+    if method.agent == "ipopt":
+        from agents.nlp import NLPMPCConfig
+
+        return NLPMPCConfig
     if method.agent in _POLICIES:
         return None
     from agents.nominal import NominalConfig

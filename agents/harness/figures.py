@@ -2,8 +2,8 @@
 
 Every figure draws a method in the same way, through :func:`method_style`:
 
-- one hue family per agent: GMPC blues, MPPI orange/red, SAC purples/magentas,
-  PPO teals/browns (green is left to the goal marker the envs draw);
+- one hue family per agent: GMPC blues, MPPI orange/red, the IPOPT anchor olives,
+  SAC purples/magentas, PPO teals/browns (green is left to the goal marker the envs draw);
 - within a family the CBF filter darkens the shade and a shielded-trained
   policy shifts the hue (SAC -> magenta, PPO -> brown), so the default
   methods without ``-HOCBF`` get ten clearly distinct colours;
@@ -85,6 +85,8 @@ _COLORS: dict[tuple[str, bool, bool], str] = {
     ("gmpc", True, False): "#08519c",
     ("mppi", False, False): "#fd8d3c",
     ("mppi", True, False): "#cb181d",
+    ("ipopt", False, False): "#c9c23a",
+    ("ipopt", True, False): "#48570f",
     ("sac", False, False): "#c08bd6",
     ("sac", True, False): "#54278f",
     ("sac", False, True): "#f768a1",
@@ -94,7 +96,7 @@ _COLORS: dict[tuple[str, bool, bool], str] = {
     ("ppo", False, True): "#dfc27d",
     ("ppo", True, True): "#8c510a",
 }
-_MARKERS: dict[str, str] = {"gmpc": "o", "mppi": "s", "sac": "^", "ppo": "D"}
+_MARKERS: dict[str, str] = {"gmpc": "o", "mppi": "s", "ipopt": "v", "sac": "^", "ppo": "D"}
 # The tasks' nominal stress-test controllers (agents.NominalAgent): (unfiltered, filtered) colours.
 _NOMINAL_COLORS: dict[str, tuple[str, str]] = {
     "random": ("#bdbdbd", "#252525"),
@@ -102,7 +104,7 @@ _NOMINAL_COLORS: dict[str, tuple[str, str]] = {
     "hold_random": ("#9ecae1", "#6a51a3"),
     "hold_adversarial": ("#fdae6b", "#7f2704"),
 }
-_PLANNERS = frozenset({"gmpc", "mppi"})
+_PLANNERS = frozenset({"gmpc", "mppi", "ipopt"})
 
 #: Panel key -> panel title of the trajectory figures, in panel order.
 PANEL_TITLES: dict[str, str] = {"planners": "planners", "policies": "RL policies", "other": "other methods"}

@@ -221,7 +221,8 @@ def paired_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
     """The ``(a, b)`` method pairs :func:`paired_markdown` compares, of those among ``names``, in a fixed order.
 
     GMPC against MPPI with the same filter (``GMPC-CBF`` vs ``MPPI-CBF``, ``GMPC`` vs ``MPPI``,
-    ...: the paper's question), then every filtered method against its unfiltered self
+    ...: the paper's question), GMPC against the IPOPT anchor likewise (``GMPC`` vs ``IPOPT``: the
+    optimality gap), then every filtered method against its unfiltered self
     (``X-CBF`` vs ``X``, ``X-HOCBF`` vs ``X``, ``X-RCBF`` vs ``X``: what the filter costs), then
     the filter twins of :func:`filter_change_markdown` (``X-CBF`` vs ``X-HOCBF``, ``X-RCBF`` vs
     ``X-CBF``: its cost changes, here with their intervals).
@@ -231,6 +232,9 @@ def paired_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
     for suffix in ("-CBF", "-HOCBF", "-RCBF", ""):
         if f"GMPC{suffix}" in present and f"MPPI{suffix}" in present:
             pairs.append((f"GMPC{suffix}", f"MPPI{suffix}"))
+    for suffix in ("-CBF", "-HOCBF", "-RCBF", ""):
+        if f"GMPC{suffix}" in present and f"IPOPT{suffix}" in present:
+            pairs.append((f"GMPC{suffix}", f"IPOPT{suffix}"))
     twins: list[tuple[str, str]] = []
     for name in names:
         try:

@@ -83,7 +83,7 @@ def test_every_known_method_gets_its_own_clearly_distinct_colour() -> None:
     names = [
         n
         for n in method_names()
-        if n.split("-")[0] in ("GMPC", "MPPI", "SAC", "PPO") and not n.endswith(("-HOCBF", "-RCBF"))
+        if n.split("-")[0] in ("GMPC", "MPPI", "IPOPT", "SAC", "PPO") and not n.endswith(("-HOCBF", "-RCBF"))
     ]
     labs = {n: _lab(method_color(n)) for n in names}
     closest = min(float(np.linalg.norm(labs[a] - labs[b])) for a, b in itertools.combinations(names, 2))

@@ -50,6 +50,13 @@ def test_paired_pairs_order() -> None:
         ("SAC-CBF", "SAC-HOCBF"),
     ]
     assert paired_pairs(["PPO-CBF", "PPO-RCBF"]) == [("PPO-RCBF", "PPO-CBF")]
+    # The IPOPT anchor, when run: GMPC against it under the same filter (the optimality gap).
+    assert paired_pairs(["GMPC", "GMPC-CBF", "IPOPT", "IPOPT-CBF"]) == [
+        ("GMPC-CBF", "IPOPT-CBF"),
+        ("GMPC", "IPOPT"),
+        ("GMPC-CBF", "GMPC"),
+        ("IPOPT-CBF", "IPOPT"),
+    ]
 
 
 def test_paired_table_known_answer() -> None:
