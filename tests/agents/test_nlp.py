@@ -231,3 +231,16 @@ def test_batched_loop_records_each_rows_status() -> None:
     for a, b in zip(sequential, batched, strict=True):
         assert a.solver_status == b.solver_status and sum(b.solver_status.values()) == b.length
         assert a.cost == pytest.approx(b.cost, abs=1e-7)
+
+
+def test_cli_evaluates_the_ipopt_agent_and_names_the_missing_extra(tmp_path, monkeypatch, capsys) -> None:
+    """``safe-nav evaluate --agent ipopt`` records the status; without CasADi it exits 2 naming the extra."""
+    from agents.harness.cli import main
+
+    out = tmp_path / "ipopt.jsonl"
+    assert main(["evaluate", "--env", "unicycle", "--agent", "ipopt", "--episodes", "1", "--out", str(out)]) == 0
+    (record,) = load_records(out).values()
+    assert sum(record.solver_status.values()) == record.length
+    monkeypatch.setitem(sys.modules, "casadi", None)
+    assert main(["evaluate", "--env", "unicycle", "--agent", "ipopt", "--episodes", "1"]) == 2
+    assert ".[nlp]" in capsys.readouterr().err
