@@ -40,9 +40,13 @@ def check_finite_vector(name: str, value: Sequence[float] | np.ndarray | Tensor,
     """Validate a finite float vector of a given size and return it as float64.
 
     Raises:
-        ValueError: naming ``name`` if the shape is wrong or an entry is NaN/inf.
+        ValueError: naming ``name`` if an entry is not a real number (a string, a complex
+            number, a bool, ``None``), the shape is wrong or an entry is NaN/inf.
     """
-    arr = np.asarray(value.detach().cpu() if isinstance(value, Tensor) else value, dtype=np.float64)
+    raw = np.asarray(value.detach().cpu() if isinstance(value, Tensor) else value)
+    if raw.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must be real numbers, got {value!r} (dtype {raw.dtype})")
+    arr = raw.astype(np.float64)
     if arr.shape != (size,):
         raise ValueError(f"{name} must have shape ({size},), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
@@ -51,6 +55,14 @@ def check_finite_vector(name: str, value: Sequence[float] | np.ndarray | Tensor,
 
 
 def _positive(name: str, value: float) -> float:
+    """``value`` as a float if it is a finite real number ``> 0``.
+
+    Raises:
+        ValueError: naming ``name``: a string, a bool, a complex number, ``None``; NaN,
+            infinity or a number ``<= 0``.
+    """
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{name} must be a real number > 0, got {value!r}")
     if not math.isfinite(value) or value <= 0:
         raise ValueError(f"{name} must be finite and > 0, got {value!r}")
     return float(value)
@@ -225,7 +237,7 @@ class TaskModel(ABC):
                 raise ValueError(f"model_mismatch[{name!r}] must be a finite number > 0, got {factor!r}")
             label = f"model_mismatch[{name!r}]"
             out[name] = check_in_range(
-                label, _positive(label, float(factor)), MISMATCH_FACTOR_RANGE, "the true parameter over the model's"
+                label, _positive(label, factor), MISMATCH_FACTOR_RANGE, "the true parameter over the model's"
             )
         return out
 

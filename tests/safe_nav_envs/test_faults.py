@@ -137,6 +137,14 @@ BAD_CONSTRUCTION = [
     _case("dt-0", _make(UNI, dt=0.0), ValueError, r"dt"),
     _case("u_max-nan", _make(UNI, u_max=math.nan), ValueError, r"u_max"),
     _case("goal-nan", _make(UNI, goal=(math.nan, 0.0)), ValueError, r"goal must be finite"),
+    # Strings, complex numbers and bools where a number belongs (issue 27, item 5).
+    _case("dt-str", _make(UNI, dt="0.05"), ValueError, r"dt must be a real number.*'0\.05'"),
+    _case("dt-bool", _make(UNI, dt=True), ValueError, r"dt must be a real number.*True"),
+    _case("mass-complex", _make(QUAD, mass=1 + 0j), ValueError, r"mass must be a real number"),
+    _case("goal-str", _make(UNI, goal="ab"), ValueError, r"goal must be real numbers.*'ab'"),
+    _case("goal-complex", _make(UNI, goal=[1j, 0.0]), ValueError, r"goal must be real numbers.*complex"),
+    _case("goal-bool", _make(UNI, goal=[True, False]), ValueError, r"goal must be real numbers.*bool"),
+    _case("room-str", _make(QUAD, room=("a", "b", "c", "d")), ValueError, r"room must be real numbers"),
     _case("goal-in-obstacle", _make(UNI, goal=(0.0, 0.0)), ValueError, r"goal.*inside the obstacle"),
     _case("alpha-negative", _make(UNI, barrier_alpha=-1.0), ValueError, r"barrier_alpha\[0\]"),
     _case("form-unknown", _make(UNI, barrier_form="foo"), ValueError, r"barrier_form must be one of"),
@@ -266,11 +274,13 @@ def test_real_actions_of_any_numeric_type_still_step(action: Any) -> None:
     [
         ({"foo": 1}, ValueError, r"unknown reset options \['foo'\]"),
         ({"initial_state": [math.nan, 0.0, 0.0]}, ValueError, r"initial_state must be finite"),
-        ({"initial_state": None}, ValueError, r"initial_state must have shape"),
+        ({"initial_state": None}, ValueError, r"initial_state must be real numbers.*None"),
+        ({"initial_state": np.array([0.5, 0.0, 1j])}, ValueError, r"initial_state must be real numbers.*complex"),
+        ({"initial_state": ["0.5", "0", "0"]}, ValueError, r"initial_state must be real numbers"),
         ({"initial_state": [50.0, 0.0, 0.0]}, ValueError, r"initial_state.*outside the observation space"),
         ({"goal": (0.05, 0.0)}, ValueError, r"goal.*inside the obstacle"),
     ],
-    ids=["unknown", "start-nan", "start-none", "start-outside", "goal-in-obstacle"],
+    ids=["unknown", "start-nan", "start-none", "start-complex", "start-str", "start-outside", "goal-in-obstacle"],
 )
 def test_bad_reset_options_are_refused_by_name(options: dict[str, Any], error: type, names: str) -> None:
     env = gym.make(UNI)
