@@ -166,6 +166,12 @@ class TaskProfile:
         short: A short lower-case name for the CLI, tables and file names (``[a-z0-9_]+``).
         entry_point: ``"module:EnvClass"`` of the single env (or the env class itself,
             for a task defined where no module path reaches it, e.g. in a test).
+        vector_entry_point: ``"module:VectorEnvClass"`` that ``gym.make_vec(id, num_envs=N)``
+            builds (called as ``VectorEnvClass(num_envs=N, **kwargs)``), e.g. a
+            :class:`~safe_nav_envs.envs.vector.SafeNavVectorEnv` subclass that fixes its
+            single env; ``None``: ``SafeNavVectorEnv`` of :attr:`entry_point` as a
+            ``functools.partial``, which ``gym.make_vec`` builds as well but
+            ``gym.spec(id).to_json()`` refuses (it serialises strings only).
         task_class: The task model class the env builds; :func:`profile_for` maps a
             task model instance back to its profile with it.
         max_episode_steps: Episode length in steps (the registration's time limit).
@@ -216,6 +222,7 @@ class TaskProfile:
     entry_point: str | Callable[..., gym.Env]
     task_class: type[TaskModel]
     max_episode_steps: int
+    vector_entry_point: str | None = None
     goal_radius: float = 0.1
     penalty_weight: float = 1.0
     penalty_margin: float = 0.1
@@ -233,6 +240,12 @@ class TaskProfile:
             raise ValueError(f"TaskProfile.short must match [a-z0-9_]+, got {self.short!r}")
         if not (callable(self.entry_point) or (isinstance(self.entry_point, str) and ":" in self.entry_point)):
             raise ValueError(f"TaskProfile.entry_point must be 'module:Class' or a class, got {self.entry_point!r}")
+        if self.vector_entry_point is not None and not (
+            isinstance(self.vector_entry_point, str) and ":" in self.vector_entry_point
+        ):
+            raise ValueError(
+                f"TaskProfile.vector_entry_point must be 'module:Class' or None, got {self.vector_entry_point!r}"
+            )
         if not (isinstance(self.task_class, type) and issubclass(self.task_class, TaskModel)):
             raise ValueError(f"TaskProfile.task_class must be a TaskModel subclass, got {self.task_class!r}")
         steps = self.max_episode_steps
@@ -304,7 +317,8 @@ def register_task(profile: TaskProfile) -> TaskProfile:
             entry_point=profile.entry_point,
             max_episode_steps=profile.max_episode_steps,
             # gym.make_vec(id, num_envs=N): every task's vector form, built from the same env class.
-            vector_entry_point=functools.partial(SafeNavVectorEnv, profile.entry_point),
+            vector_entry_point=profile.vector_entry_point
+            or functools.partial(SafeNavVectorEnv, profile.entry_point),
         )
     _PROFILES[profile.id] = profile
     return profile

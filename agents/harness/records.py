@@ -42,6 +42,7 @@ import numpy as np
 from gymnasium.vector import VectorEnv
 
 from agents.harness.record_fields import FieldError, record_fields
+from safe_nav_envs.envs.vector import SafeNavVectorEnv
 
 __all__ = [
     "EpisodeRecord",
@@ -412,11 +413,17 @@ _VECTOR_KWARGS = frozenset({"num_envs", "vectorization_mode", "vector_kwargs"})
 
 
 def _vector_chain(env: VectorEnv) -> str:
-    """A vector env's wrapper chain by class, outermost first (its ``str`` would name ``num_envs``)."""
+    """A vector env's wrapper chain by class, outermost first (its ``str`` would name ``num_envs``).
+
+    A task's own vector class (``UnicycleVectorEnv``, its registered ``vector_entry_point``) is
+    named ``SafeNavVectorEnv``, the env it is: the id follows in :func:`describe`.
+    """
     names = [type(env).__name__]
     while hasattr(env, "env") and env is not env.unwrapped:
         env = env.env
         names.append(type(env).__name__)
+    if isinstance(env, SafeNavVectorEnv):
+        names[-1] = SafeNavVectorEnv.__name__
     return "vector " + "<".join(names)
 
 

@@ -9,10 +9,11 @@ import numpy as np
 from matplotlib.patches import Circle, Rectangle
 
 from safe_nav_envs.envs.base import SafeNavEnv
+from safe_nav_envs.envs.vector import SafeNavVectorEnv
 from safe_nav_envs.envs.perturbations import DisturbanceKind
 from safe_nav_envs.tasks.multirobot import MultiRobotBarrierForm, MultiRobotTask
 
-__all__ = ["MultiRobotEnv"]
+__all__ = ["MultiRobotEnv", "MultiRobotVectorEnv"]
 
 
 class MultiRobotEnv(SafeNavEnv):
@@ -159,3 +160,14 @@ class MultiRobotEnv(SafeNavEnv):
         colours = [color] * n if isinstance(color, str) else list(color)
         for i, (px, py) in enumerate(state.reshape(n, 4)[:, :2]):
             ax.add_patch(Circle((float(px), float(py)), self.task.robot_radius, color=colours[i], alpha=0.8, zorder=4))
+
+
+class MultiRobotVectorEnv(SafeNavVectorEnv):
+    """``gym.make_vec("SafeNav/MultiRobot-v0", num_envs=N)``: the :class:`~safe_nav_envs.envs.vector.SafeNavVectorEnv` of :class:`MultiRobotEnv`.
+
+    The registration's importable ``vector_entry_point`` (``gym.spec(id).to_json()`` needs a
+    string there); arguments, spaces and info are the vector env's, see its docstring.
+    """
+
+    def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
+        super().__init__(MultiRobotEnv, num_envs, **kwargs)

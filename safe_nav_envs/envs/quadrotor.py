@@ -10,10 +10,11 @@ import numpy as np
 from matplotlib.patches import Rectangle
 
 from safe_nav_envs.envs.base import SafeNavEnv
+from safe_nav_envs.envs.vector import SafeNavVectorEnv
 from safe_nav_envs.envs.perturbations import DisturbanceKind
 from safe_nav_envs.tasks.quadrotor import START_ALPHA, BarrierForm, QuadrotorRoomTask
 
-__all__ = ["QuadrotorRoomEnv"]
+__all__ = ["QuadrotorRoomEnv", "QuadrotorRoomVectorEnv"]
 
 
 class QuadrotorRoomEnv(SafeNavEnv):
@@ -226,3 +227,14 @@ class QuadrotorRoomEnv(SafeNavEnv):
         bx, bz = 0.08 * math.sin(th), -0.08 * math.cos(th)
         ax.plot([x - bx, x + bx], [z - bz, z + bz], "-", color=color, lw=3, zorder=4)
         ax.arrow(x, z, 0.06 * math.cos(th), 0.06 * math.sin(th), width=0.008, color=color, zorder=4)
+
+
+class QuadrotorRoomVectorEnv(SafeNavVectorEnv):
+    """``gym.make_vec("SafeNav/QuadrotorRoom-v0", num_envs=N)``: the :class:`~safe_nav_envs.envs.vector.SafeNavVectorEnv` of :class:`QuadrotorRoomEnv`.
+
+    The registration's importable ``vector_entry_point`` (``gym.spec(id).to_json()`` needs a
+    string there); arguments, spaces and info are the vector env's, see its docstring.
+    """
+
+    def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
+        super().__init__(QuadrotorRoomEnv, num_envs, **kwargs)

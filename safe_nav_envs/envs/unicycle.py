@@ -9,10 +9,11 @@ import numpy as np
 from matplotlib.patches import Circle
 
 from safe_nav_envs.envs.base import SafeNavEnv
+from safe_nav_envs.envs.vector import SafeNavVectorEnv
 from safe_nav_envs.envs.perturbations import DisturbanceKind
 from safe_nav_envs.tasks.unicycle import START_ALPHA, UnicycleBarrierForm, UnicycleTask
 
-__all__ = ["UnicycleEnv"]
+__all__ = ["UnicycleEnv", "UnicycleVectorEnv"]
 
 
 class UnicycleEnv(SafeNavEnv):
@@ -197,3 +198,14 @@ class UnicycleEnv(SafeNavEnv):
     def draw_vehicle(self, ax: Any, state: np.ndarray, color: str) -> None:
         x, y, th = state
         ax.arrow(x, y, 0.08 * np.cos(th), 0.08 * np.sin(th), width=0.012, color=color, zorder=4)
+
+
+class UnicycleVectorEnv(SafeNavVectorEnv):
+    """``gym.make_vec("SafeNav/Unicycle-v0", num_envs=N)``: the :class:`~safe_nav_envs.envs.vector.SafeNavVectorEnv` of :class:`UnicycleEnv`.
+
+    The registration's importable ``vector_entry_point`` (``gym.spec(id).to_json()`` needs a
+    string there); arguments, spaces and info are the vector env's, see its docstring.
+    """
+
+    def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
+        super().__init__(UnicycleEnv, num_envs, **kwargs)

@@ -24,6 +24,28 @@ def test_registered_with_episode_lengths() -> None:
     assert safe_nav_envs.get_profile("quadrotor").max_episode_steps == 60
 
 
+@pytest.mark.parametrize("profile", safe_nav_envs.profiles(), ids=lambda p: p.short)
+def test_every_spec_round_trips_through_json_and_makes_its_vector_env(profile: safe_nav_envs.TaskProfile) -> None:
+    """``gym.spec(id).to_json()`` works for every shipped id: both entry points are strings (issue 24, item 9)."""
+    spec = gym.spec(profile.id)
+    again = gym.envs.registration.EnvSpec.from_json(spec.to_json())
+    assert (again.id, again.entry_point, again.vector_entry_point) == (
+        profile.id,
+        profile.entry_point,
+        profile.vector_entry_point,
+    )
+    vec = gym.make_vec(profile.id, num_envs=2)
+    assert isinstance(vec, safe_nav_envs.SafeNavVectorEnv) and vec.num_envs == 2
+    assert type(vec.unwrapped._env.unwrapped).__name__ == profile.entry_point.rsplit(":", 1)[1]
+    vec.close()
+
+
+def test_a_vector_entry_point_must_be_a_module_path() -> None:
+    unicycle = safe_nav_envs.get_profile("unicycle")
+    with pytest.raises(ValueError, match="vector_entry_point must be 'module:Class' or None"):
+        dataclasses.replace(unicycle, vector_entry_point="NoColon")
+
+
 def test_profiles_are_found_by_id_short_name_env_and_task() -> None:
     for profile in safe_nav_envs.profiles():
         assert safe_nav_envs.get_profile(profile.short.upper()) is profile
