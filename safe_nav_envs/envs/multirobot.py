@@ -9,8 +9,8 @@ import numpy as np
 from matplotlib.patches import Circle, Rectangle
 
 from safe_nav_envs.envs.base import SafeNavEnv
-from safe_nav_envs.envs.vector import SafeNavVectorEnv
 from safe_nav_envs.envs.perturbations import DisturbanceKind
+from safe_nav_envs.envs.vector import SafeNavVectorEnv
 from safe_nav_envs.tasks.multirobot import MultiRobotBarrierForm, MultiRobotTask
 
 __all__ = ["MultiRobotEnv", "MultiRobotVectorEnv"]
@@ -163,10 +163,11 @@ class MultiRobotEnv(SafeNavEnv):
 
 
 class MultiRobotVectorEnv(SafeNavVectorEnv):
-    """``gym.make_vec("SafeNav/MultiRobot-v0", num_envs=N)``: the :class:`~safe_nav_envs.envs.vector.SafeNavVectorEnv` of :class:`MultiRobotEnv`.
+    """``gym.make_vec("SafeNav/MultiRobot-v0", num_envs=N)``: the vector env of :class:`MultiRobotEnv`.
 
-    The registration's importable ``vector_entry_point`` (``gym.spec(id).to_json()`` needs a
-    string there); arguments, spaces and info are the vector env's, see its docstring.
+    A :class:`~safe_nav_envs.envs.vector.SafeNavVectorEnv`, the registration's importable
+    ``vector_entry_point`` (``gym.spec(id).to_json()`` needs a string there); arguments,
+    spaces and info are the vector env's, see its docstring.
     """
 
     def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:

@@ -10,8 +10,8 @@ import numpy as np
 from matplotlib.patches import Rectangle
 
 from safe_nav_envs.envs.base import SafeNavEnv
-from safe_nav_envs.envs.vector import SafeNavVectorEnv
 from safe_nav_envs.envs.perturbations import DisturbanceKind
+from safe_nav_envs.envs.vector import SafeNavVectorEnv
 from safe_nav_envs.tasks.quadrotor import START_ALPHA, BarrierForm, QuadrotorRoomTask
 
 __all__ = ["QuadrotorRoomEnv", "QuadrotorRoomVectorEnv"]
@@ -230,10 +230,11 @@ class QuadrotorRoomEnv(SafeNavEnv):
 
 
 class QuadrotorRoomVectorEnv(SafeNavVectorEnv):
-    """``gym.make_vec("SafeNav/QuadrotorRoom-v0", num_envs=N)``: the :class:`~safe_nav_envs.envs.vector.SafeNavVectorEnv` of :class:`QuadrotorRoomEnv`.
+    """``gym.make_vec("SafeNav/QuadrotorRoom-v0", num_envs=N)``: the vector env of :class:`QuadrotorRoomEnv`.
 
-    The registration's importable ``vector_entry_point`` (``gym.spec(id).to_json()`` needs a
-    string there); arguments, spaces and info are the vector env's, see its docstring.
+    A :class:`~safe_nav_envs.envs.vector.SafeNavVectorEnv`, the registration's importable
+    ``vector_entry_point`` (``gym.spec(id).to_json()`` needs a string there); arguments,
+    spaces and info are the vector env's, see its docstring.
     """
 
     def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:

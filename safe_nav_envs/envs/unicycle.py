@@ -9,8 +9,8 @@ import numpy as np
 from matplotlib.patches import Circle
 
 from safe_nav_envs.envs.base import SafeNavEnv
-from safe_nav_envs.envs.vector import SafeNavVectorEnv
 from safe_nav_envs.envs.perturbations import DisturbanceKind
+from safe_nav_envs.envs.vector import SafeNavVectorEnv
 from safe_nav_envs.tasks.unicycle import START_ALPHA, UnicycleBarrierForm, UnicycleTask
 
 __all__ = ["UnicycleEnv", "UnicycleVectorEnv"]
@@ -201,10 +201,11 @@ class UnicycleEnv(SafeNavEnv):
 
 
 class UnicycleVectorEnv(SafeNavVectorEnv):
-    """``gym.make_vec("SafeNav/Unicycle-v0", num_envs=N)``: the :class:`~safe_nav_envs.envs.vector.SafeNavVectorEnv` of :class:`UnicycleEnv`.
+    """``gym.make_vec("SafeNav/Unicycle-v0", num_envs=N)``: the vector env of :class:`UnicycleEnv`.
 
-    The registration's importable ``vector_entry_point`` (``gym.spec(id).to_json()`` needs a
-    string there); arguments, spaces and info are the vector env's, see its docstring.
+    A :class:`~safe_nav_envs.envs.vector.SafeNavVectorEnv`, the registration's importable
+    ``vector_entry_point`` (``gym.spec(id).to_json()`` needs a string there); arguments,
+    spaces and info are the vector env's, see its docstring.
     """
 
     def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
