@@ -83,6 +83,7 @@ def test_defaults_and_validation() -> None:
         to_state_batch(UnicycleTask(), np.array([0.0, np.nan, 0.0]), torch.float64)
 
 
+@pytest.mark.slow
 def test_many_compiled_planners_in_one_process(lq_task, monkeypatch: pytest.MonkeyPatch) -> None:
     """More compiled planners than dynamo's recompile limit still compile (a sweep builds dozens).
 

@@ -108,6 +108,7 @@ def test_the_new_task_has_a_vector_env_too(registered: TaskProfile) -> None:
             np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_every_registered_task_runs_through_compare_quick(registered: TaskProfile, tmp_path: Path) -> None:
     assert registered in safe_nav_envs.profiles()
     for profile in safe_nav_envs.profiles():

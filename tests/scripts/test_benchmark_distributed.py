@@ -13,6 +13,8 @@ from types import ModuleType
 import pytest
 
 pytest.importorskip("ray")
+# A real local Ray cluster: the slow tier (issue 24, item 8).
+pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "benchmark_distributed.py"

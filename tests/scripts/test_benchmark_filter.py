@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "benchmark_filter.py"
 
@@ -22,6 +24,7 @@ def _run(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
+@pytest.mark.slow
 def test_sweep_prints_one_row_per_value() -> None:
     proc = _run("--sweep", "multirobot n_robots=1,2", "--episodes", "1")
     assert proc.returncode == 0, proc.stderr
@@ -32,6 +35,7 @@ def test_sweep_prints_one_row_per_value() -> None:
     assert all(float(r[2]) > 0 and r[4] == "100.0" for r in rows)  # a time per call; one safe episode each
 
 
+@pytest.mark.slow
 def test_a_bad_sweep_exits_2_naming_the_format() -> None:
     proc = _run("--sweep", "multirobot n_robots=x")  # not JSON (one process: each one imports torch)
     assert proc.returncode == 2, proc.stderr

@@ -8,10 +8,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "benchmark_vector_env.py"
 
 
+@pytest.mark.slow
 def test_tiny_benchmark_runs(tmp_path: Path) -> None:
     out = tmp_path / "bench.json"
     argv = ["--num-envs", "1,4,8", "--sync-max-envs", "4", "--warmup", "2", "--steps", "3", "--repeats", "2"]
@@ -36,6 +39,7 @@ def test_tiny_benchmark_runs(tmp_path: Path) -> None:
         assert ("sync" in row) == (row["num_envs"] <= 4)
 
 
+@pytest.mark.slow
 def test_bad_option_is_an_argparse_error() -> None:
     proc = subprocess.run(
         [sys.executable, str(SCRIPT), "--repeats", "0"],
@@ -48,6 +52,7 @@ def test_bad_option_is_an_argparse_error() -> None:
     assert proc.returncode == 2 and "--repeats" in proc.stderr
 
 
+@pytest.mark.slow
 def test_tiny_filtered_benchmark_times_episodes(tmp_path: Path) -> None:
     out = tmp_path / "bench.json"
     argv = ["--tasks", "unicycle", "--num-envs", "1,4", "--warmup", "2", "--steps", "2", "--repeats", "2"]

@@ -130,6 +130,7 @@ def test_bad_arguments_fail_with_a_clear_message(
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_same_seed_same_policy_bit_for_bit(tmp_path: Path) -> None:
     train_rl = _module("train_rl_under_test", SCRIPT)
     weights = []

@@ -57,6 +57,7 @@ def _same(a: Any, b: Any, path: str) -> None:
         ("SafeNav/QuadrotorRoom-v0", True, 5.0, 2.0),
     ],
 )
+@pytest.mark.slow
 def test_vector_stack_equals_dummy_vec_env_of_make_env(
     env_id: str, shielded: bool, weight: float, bonus: float
 ) -> None:

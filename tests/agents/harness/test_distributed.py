@@ -101,6 +101,7 @@ run(factory, 8, 0, execution=Execution(workers=2, chunk_size=1), jsonl_path=sys.
 """
 
 
+@pytest.mark.slow
 def test_killing_the_driver_loses_nothing(tmp_path: Path) -> None:
     """A parallel run's driver killed mid-run (with its local cluster), then run again, completes.
 
@@ -145,6 +146,7 @@ def cluster() -> Iterator[None]:
     ray.shutdown()
 
 
+@pytest.mark.slow
 def test_parallel_records_equal_serial_whatever_the_chunks(cluster: None, tmp_path: Path) -> None:
     serial = run(_factory(), 8, 0, jsonl_path=tmp_path / "serial.jsonl")
     for chunk in (1, 3):
@@ -155,6 +157,7 @@ def test_parallel_records_equal_serial_whatever_the_chunks(cluster: None, tmp_pa
         assert '"workers": 2' in (tmp_path / f"chunk{chunk}.jsonl.execution.json").read_text()
 
 
+@pytest.mark.slow
 def test_a_parallel_run_resumes_a_serial_one(cluster: None, tmp_path: Path) -> None:
     path = tmp_path / "records.jsonl"
     first = run(_factory(), 3, 0, jsonl_path=path)
@@ -163,6 +166,7 @@ def test_a_parallel_run_resumes_a_serial_one(cluster: None, tmp_path: Path) -> N
     assert _untimed(more.records) == _untimed(run(_factory(), 6, 0).records)
 
 
+@pytest.mark.slow
 def test_an_exception_names_the_episode_and_keeps_the_others(cluster: None, tmp_path: Path) -> None:
     path = tmp_path / "records.jsonl"
     factory = functools.partial(_failing_factory, 3, "raise")
@@ -171,6 +175,7 @@ def test_an_exception_names_the_episode_and_keeps_the_others(cluster: None, tmp_
     assert sorted(load_records(path)) == [0, 1, 2, 4, 5, 6, 7]
 
 
+@pytest.mark.slow
 def test_a_killed_worker_is_restarted_and_its_chunk_run_again(cluster: None, tmp_path: Path) -> None:
     marker = tmp_path / "killed-once"
     factory = functools.partial(_failing_factory, 2, "exit", str(marker))
@@ -198,6 +203,7 @@ def test_execution_rejects_bad_settings() -> None:
     assert Execution(workers=2).chunks(list(range(10))) == [[0, 1], [2, 3], [4, 5], [6, 7], [8, 9]]
 
 
+@pytest.mark.slow
 def test_the_scaling_study_runs_on_workers(cluster: None, tmp_path: Path) -> None:
     """``safe-nav scaling --workers``: the same rows (all but the timing) as the serial study."""
     profile = next(p for p in profiles() if p.scaling is not None)
@@ -213,6 +219,7 @@ def test_the_scaling_study_runs_on_workers(cluster: None, tmp_path: Path) -> Non
         run_scaling(profile, dataclasses.replace(config, num_envs=2), execution=Execution(workers=2))
 
 
+@pytest.mark.slow
 def test_the_table_says_where_its_times_were_measured(cluster: None, tmp_path: Path) -> None:
     """``safe-nav compare --workers 2``: the time column is marked as measured in workers (the records' sidecars)."""
     base = ["compare", "--envs", "unicycle", "--episodes", "2", "--eager", "--out", str(tmp_path)]

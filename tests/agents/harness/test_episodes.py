@@ -274,6 +274,7 @@ def test_batched_equals_sequential_on_known_task(tmp_path: Path) -> None:
         evaluate_batched(_ConstantPlanner(), lambda: _env(0.5), 1, batch_size=0, goal_radius=GOAL)
 
 
+@pytest.mark.slow
 def test_batched_gmpc_equals_sequential() -> None:
     from agents.gmpc import GMPC, GMPCConfig
 

@@ -106,6 +106,7 @@ def test_env_kwargs_reach_the_env_and_name_the_case() -> None:
 
 
 @pytest.mark.parametrize("start_set", ["env", "certified"])
+@pytest.mark.slow
 def test_default_filter_keeps_four_swapping_robots_safe(start_set: str) -> None:
     """The multi-robot task (not in the comparison's cases): 100 episodes of random nominal inputs at N = 4."""
     case = StressCase("multirobot", "random-CBF", start_set, episodes=100, env_kwargs={"n_robots": 4})

@@ -106,6 +106,7 @@ def test_qp_optimality_against_brute_force() -> None:
     np.testing.assert_allclose(u, best, atol=5e-3)
 
 
+@pytest.mark.slow
 def test_joint_equals_sequential_with_one_active_constraint() -> None:
     task = QuadrotorRoomTask(barrier_form="exact")
     lo, hi = task.u_low.numpy(), task.u_high.numpy()
@@ -297,6 +298,7 @@ def test_unicycle_forward_invariance_large(policy: str, mode: str) -> None:
     assert int(unsafe.sum()) == 0
 
 
+@pytest.mark.slow
 def test_quadrotor_filter_helps_but_guarantees_nothing() -> None:
     """The walls' conditions act on the thrust only (paper and exact forms): with an attitude-holding torque
     the filter saves episodes the unfiltered nominal loses, the exact form more of the wall-pushing ones than
