@@ -1,7 +1,7 @@
 """Envs the project does not own, with the safety filter a user would put on them: the stress suite's user systems.
 
 The package's guarantee is meant for anyone's env, so the stress suite also runs envs written
-elsewhere, filtered the way the README's "bring your own env" section tells a user to:
+elsewhere, filtered the way docs/bring-your-own-env.md tells a user to:
 Gymnasium's ``Pendulum-v1`` (its step is semi-implicit Euler with clipping) with an angle limit
 ``|theta| <= limit`` (:func:`pendulum_system`: ``"pendulum"`` the issue's 0.6 rad, beyond the
 angle the torque can hold, ``"pendulum_tight"`` 0.3 rad, where the limit itself binds). A

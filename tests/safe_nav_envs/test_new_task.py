@@ -1,7 +1,7 @@
 """A new task is three places: its task model, its env, one registration; then every tool runs it.
 
 The double integrator below is written exactly as a user would add a task (the
-README's "Extending" section shows the same three pieces), registered through the
+docs/extending.md shows the same three pieces), registered through the
 public :func:`safe_nav_envs.register_task`, and then run through ``safe-nav
 compare --quick``, like every other registered task.
 """
