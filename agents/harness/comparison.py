@@ -26,7 +26,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,13 +36,13 @@ from agents.base import Agent
 from agents.harness import distributed
 from agents.harness.distributed import Execution
 from agents.harness.episodes import BatchPlanner
+from agents.harness.methods import Method, config_class, make_agent, method_names, parse_method
 from agents.harness.records import RecordsFile
 from agents.harness.summary import EvaluationResult
-from safe_nav_envs import NOMINAL_SCENARIO, TaskModel, TaskProfile, get_profile, profiles
+from safe_nav_envs import NOMINAL_SCENARIO, TaskProfile, get_profile
 
 __all__ = [
     "DEFAULT_METHODS",
-    "POLICY_AGENTS",
     "SCENARIO_METHODS",
     "Method",
     "build",
@@ -59,115 +58,6 @@ __all__ = [
 
 #: The default execution: every episode in this process, one after the other.
 SERIAL = Execution()
-
-
-@dataclass(frozen=True)
-class Method:
-    """One row of the comparison.
-
-    Attributes:
-        name: Display name, e.g. ``"GMPC-CBF"``, ``"SAC-shielded-HOCBF"`` or ``"random-CBF"``.
-        agent: ``"gmpc"``, ``"mppi"``, ``"ipopt"`` (the NLP MPC anchor, :class:`agents.nlp.NLPMPC`: not a
-            default row, it needs the ``nlp`` extra), a shipped policy's algorithm (``"sac"``, ``"ppo"``) or the
-            name of one of the task's nominal controllers (``task.nominal_inputs()``, e.g. ``"random"``).
-        filtered: Whether a CBF filter corrects the agent's actions at deployment (``-CBF`` or ``-HOCBF``).
-        shielded: For policies: the one trained with the filter in the loop.
-        paper_barriers: Which filter, when ``filtered``: ``False`` the env's default one
-            (``-CBF``, the backup-set CBF of the shipped tasks), ``True`` the task's
-            explicit paper barriers (``-HOCBF``: the env made with
-            ``barrier_form=TaskProfile.hocbf_form``). Always ``False`` unfiltered.
-        robust: The default filter made robust (``-RCBF``): its conditions tightened for
-            the disturbance bound ``TaskProfile.robust_bound``. Needs ``filtered``, not
-            ``paper_barriers``.
-    """
-
-    name: str
-    agent: str
-    filtered: bool
-    shielded: bool = False
-    paper_barriers: bool = False
-    robust: bool = False
-
-    def __post_init__(self) -> None:
-        if self.paper_barriers and not self.filtered:
-            raise ValueError(f"method {self.name!r}: paper_barriers needs filtered=True")
-        if self.robust and (not self.filtered or self.paper_barriers):
-            raise ValueError(f"method {self.name!r}: robust needs filtered=True and paper_barriers=False")
-
-    @property
-    def slug(self) -> str:
-        """A file-name-safe version of ``name`` (lower case: ``"gmpc-hocbf"``)."""
-        return self.name.lower().replace("(", "").replace(")", "").replace(" ", "-")
-
-    @property
-    def overrides_name(self) -> str:
-        """The first ``method_overrides`` key of this method: a ``-HOCBF`` method's ``-CBF`` twin, else ``name``.
-
-        Both are the same tuned agent under another filter; an entry under the
-        ``-HOCBF`` name itself goes on top (:func:`build`; the unicycle's
-        ``GMPC-HOCBF`` has one: the paper's penalty on ``l(x)``, not GMPC-CBF's
-        filter-aware one).
-        """
-        if self.paper_barriers:
-            return self.name[: -len(_HOCBF)] + _CBF
-        return self.name[: -len(_RCBF)] + _CBF if self.robust else self.name
-
-
-_PLANNERS = ("gmpc", "mppi", "ipopt")
-#: The planners ``compile=True`` compiles (``torch.compile``); IPOPT's problem is built once by CasADi.
-_COMPILED = ("gmpc", "mppi")
-_POLICIES = ("sac", "ppo")
-#: The agents that are shipped policies (act per env; no batched path).
-POLICY_AGENTS = _POLICIES
-_CBF, _HOCBF, _RCBF = "-CBF", "-HOCBF", "-RCBF"
-#: The filter suffixes of a name, in :func:`method_names` order: none, the paper's barriers, the default
-#: filter, the default filter made robust.
-_FILTERS = ("", _HOCBF, _CBF, _RCBF)
-
-
-def _nominal_names() -> list[str]:
-    """The nominal controllers of the registered tasks (``TaskModel.NOMINAL_INPUTS``), the common ones first."""
-    names = dict.fromkeys(TaskModel.NOMINAL_INPUTS)
-    for profile in profiles():
-        names.update(dict.fromkeys(profile.task_class.NOMINAL_INPUTS))
-    return list(names)
-
-
-def parse_method(name: str) -> Method:
-    """Parse ``AGENT[-shielded][-CBF|-HOCBF|-RCBF]`` (case-insensitive), e.g. ``"sac-shielded-hocbf"``.
-
-    ``-CBF``: the env's default filter; ``-HOCBF``: the task's paper barriers
-    (:attr:`Method.paper_barriers`); ``-RCBF``: the default filter made robust
-    (:attr:`Method.robust`).
-
-    Raises:
-        ValueError: an unknown agent, or ``-shielded`` on anything but an RL policy.
-    """
-    parts = name.strip().lower().split("-")
-    paper, robust = parts[-1] == "hocbf", parts[-1] == "rcbf"
-    filtered = paper or robust or parts[-1] == "cbf"
-    parts = parts[:-1] if filtered else parts
-    shielded = len(parts) > 1 and parts[-1] == "shielded"
-    parts = parts[:-1] if shielded else parts
-    if len(parts) != 1 or parts[0] not in (*_PLANNERS, *_POLICIES, *_nominal_names()):
-        raise ValueError(f"unknown method {name!r}; known: {', '.join(method_names())}")
-    agent = parts[0]
-    if shielded and agent not in _POLICIES:
-        raise ValueError(f"method {name!r}: only RL policies come in a shielded-trained variant")
-    display = (agent.upper() if agent in (*_PLANNERS, *_POLICIES) else agent) + ("-shielded" if shielded else "")
-    suffix = (_HOCBF if paper else _RCBF if robust else _CBF) if filtered else ""
-    return Method(display + suffix, agent, filtered, shielded, paper_barriers=paper, robust=robust)
-
-
-def method_names() -> list[str]:
-    """Every method name :func:`parse_method` accepts: planners, policies, the registered tasks' nominal controllers.
-
-    Each agent's variants are together, a ``-HOCBF`` name just before its ``-CBF`` twin, ``-RCBF`` after it.
-    """
-    names = [p.upper() + s for p in _PLANNERS for s in _FILTERS]
-    names += [p.upper() + v + s for p in _POLICIES for v in ("", "-shielded") for s in _FILTERS]
-    names += [n + s for n in _nominal_names() for s in _FILTERS]
-    return names
 
 
 #: The default ``safe-nav compare`` rows: the paper's four with its barriers (as Table I), the
@@ -222,17 +112,15 @@ SCENARIO_METHODS: tuple[str, ...] = (
 def methods_for(profile: TaskProfile, names: Sequence[str] = DEFAULT_METHODS) -> list[Method]:
     """The methods of ``names`` that exist for ``profile``'s task.
 
-    Planners and nominal controllers always, policies if one is shipped for the
-    task, ``-HOCBF`` methods if the profile has a ``hocbf_form``.
+    A kind's methods where its :attr:`~agents.harness.methods.AgentKind.available` says so
+    (a policy where one is shipped for the task; planners and stress controllers everywhere),
+    ``-HOCBF`` methods if the profile has a ``hocbf_form``.
     """
-    from agents.policy import is_shielded, list_policies
-
-    shipped = {(e["algo"], e["env_id"], is_shielded(e)) for e in list_policies()}
     methods = [parse_method(n) for n in names]
     return [
         m
         for m in methods
-        if _has_filter(m, profile) and (m.agent not in _POLICIES or (m.agent, profile.id, m.shielded) in shipped)
+        if _has_filter(m, profile) and (m.kind.available is None or m.kind.available(profile, m))
     ]
 
 
@@ -319,8 +207,11 @@ def build_vector(
     """
     from wrappers import VectorCBFSafetyFilter
 
-    if method.agent in _POLICIES:
-        raise ValueError(f"method {method.name}: policies act per env; run them with build() and evaluate()")
+    if not method.kind.batched:
+        raise ValueError(
+            f"method {method.name}: {method.kind.display} acts per env (no batched plan); "
+            "run it with build() and evaluate()"
+        )
     profile = task if isinstance(task, TaskProfile) else get_profile(task)
     env: VectorEnv = gym.make_vec(profile.id, num_envs=num_envs, **_env_kwargs(method, profile, env_kwargs))
     if method.filtered:
@@ -380,34 +271,7 @@ def _agent(
         **tuned.get(method.name, {}),
         **dict(agent_overrides or {}),
     }
-    if compile and method.agent in _COMPILED:
-        overrides.setdefault("compile", True)
-    config_cls = config_class(method)
-    if method.agent == "gmpc":
-        from agents.gmpc import GMPC
-
-        return GMPC.from_env(env, _config(config_cls, overrides))
-    if method.agent == "mppi":
-        from agents.mppi import MPPI
-
-        return MPPI.from_env(env, _config(config_cls, overrides))
-    if method.agent == "ipopt":
-        from agents.nlp import NLPMPC
-
-        return NLPMPC.from_env(env, _config(config_cls, overrides))
-    if config_cls is None:
-        if overrides:
-            raise ValueError(f"method {method.name}: policies take no config overrides, got {sorted(overrides)}")
-        from agents.policy import load_policy
-
-        return load_policy(method.agent, profile.id, shielded=method.shielded, env=env)
-    from agents.nominal import NominalAgent
-
-    nominals = sorted(env.unwrapped.task.nominal_inputs())  # type: ignore[union-attr]
-    if method.agent not in nominals:
-        agents = ", ".join([*_PLANNERS, *_POLICIES, *nominals])
-        raise ValueError(f"unknown agent {method.agent!r} for {profile.id}; known: {agents}")
-    return NominalAgent.from_env(env, _config(config_cls, {"controller": method.agent, **overrides}))
+    return make_agent(method, profile, env, overrides, compile)
 
 
 def records_identity(method: Method, task: TaskProfile) -> dict[str, str]:
@@ -417,44 +281,6 @@ def records_identity(method: Method, task: TaskProfile) -> dict[str, str]:
     (``safe-nav compare --from-records``), so records copied under another method's name are refused.
     """
     return {"method": method.name, "task": task.id}
-
-
-def config_class(method: Method) -> type | None:
-    """The frozen config dataclass of ``method``'s agent (``None`` for a policy, which takes no config)."""
-    if method.agent == "gmpc":
-        from agents.gmpc import GMPCConfig
-
-        return GMPCConfig
-    if method.agent == "mppi":
-        from agents.mppi import MPPIConfig
-
-        return MPPIConfig
-    if method.agent == "ipopt":
-        from agents.nlp import NLPMPCConfig
-
-        return NLPMPCConfig
-    if method.agent in _POLICIES:
-        return None
-    from agents.nominal import NominalConfig
-
-    return NominalConfig
-
-
-def _config(cls: type | None, overrides: dict[str, Any]) -> Any:
-    assert cls is not None, "only agents with a config class get one"
-    base = cls()
-    unknown = set(overrides) - {f.name for f in dataclasses.fields(base)}
-    if unknown:
-        raise ValueError(f"{cls.__name__} has no field(s) {sorted(unknown)}")
-    return dataclasses.replace(base, **{k: _like(getattr(base, k), v) for k, v in overrides.items()})
-
-
-def _like(default: Any, value: Any) -> Any:
-    # Sweep values arrive as floats; an integral one may set a count (max_iterations=8).
-    is_count = isinstance(default, int) and not isinstance(default, bool)
-    if is_count and isinstance(value, float) and value.is_integer():
-        return int(value)
-    return value
 
 
 def run_comparison(

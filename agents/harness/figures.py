@@ -16,7 +16,8 @@ Every figure draws a method in the same way, through :func:`method_style`:
 - one marker shape per agent (cost vs safety), so methods sitting on the same
   point stay distinguishable.
 
-The style depends only on the method's name, never on its position in a run,
+The colours and markers are each agent kind's :class:`~agents.harness.methods.KindStyle` (its
+registration); the style depends only on the method's name, never on its position in a run,
 so a method looks the same in every figure and every run. Task titles come
 from the caller (a mapping env id -> title), never from this module.
 """
@@ -78,34 +79,6 @@ class MethodStyle:
     filled: bool = True
 
 
-# (agent, filtered, shielded) -> colour. Shades from ColorBrewer's sequential
-# maps, picked for contrast on white and against each other (see module docstring).
-_COLORS: dict[tuple[str, bool, bool], str] = {
-    ("gmpc", False, False): "#6baed6",
-    ("gmpc", True, False): "#08519c",
-    ("mppi", False, False): "#fd8d3c",
-    ("mppi", True, False): "#cb181d",
-    ("ipopt", False, False): "#c9c23a",
-    ("ipopt", True, False): "#48570f",
-    ("sac", False, False): "#c08bd6",
-    ("sac", True, False): "#54278f",
-    ("sac", False, True): "#f768a1",
-    ("sac", True, True): "#ae017e",
-    ("ppo", False, False): "#66c2a4",
-    ("ppo", True, False): "#01665e",
-    ("ppo", False, True): "#dfc27d",
-    ("ppo", True, True): "#8c510a",
-}
-_MARKERS: dict[str, str] = {"gmpc": "o", "mppi": "s", "ipopt": "v", "sac": "^", "ppo": "D"}
-# The tasks' nominal stress-test controllers (agents.NominalAgent): (unfiltered, filtered) colours.
-_NOMINAL_COLORS: dict[str, tuple[str, str]] = {
-    "random": ("#bdbdbd", "#252525"),
-    "adversarial": ("#e6ab02", "#a6761d"),
-    "hold_random": ("#9ecae1", "#6a51a3"),
-    "hold_adversarial": ("#fdae6b", "#7f2704"),
-}
-_PLANNERS = frozenset({"gmpc", "mppi", "ipopt"})
-
 #: Panel key -> panel title of the trajectory figures, in panel order.
 PANEL_TITLES: dict[str, str] = {"planners": "planners", "policies": "RL policies", "other": "other methods"}
 
@@ -123,23 +96,21 @@ def method_style(name: str) -> MethodStyle:
         method = parse_method(name)
     except ValueError:
         method = None
-    key = (method.agent, method.filtered, method.shielded) if method is not None else None
-    paper = method is not None and method.paper_barriers
-    robust = method is not None and method.robust
-    if method is not None and method.agent in _NOMINAL_COLORS:
-        # The stress-test controllers: their own dark/light pair, a plus marker, dash-dot unfiltered.
-        light, dark = _NOMINAL_COLORS[method.agent]
-        if paper or robust:
-            return MethodStyle(dark, "P", "--" if paper else ":", filled=False)
-        return MethodStyle(dark if method.filtered else light, "P", "-" if method.filtered else "-.")
-    if method is None or key not in _COLORS:
+    style = method.kind.style if method is not None else None
+    color = style.colors.get((method.filtered, method.shielded)) if method is not None and style else None
+    if method is None or style is None or color is None:
         level = 0.25 + 0.4 * (zlib.crc32(name.encode()) % 1000) / 1000
         grey = "#" + f"{round(255 * level):02x}" * 3
         return MethodStyle(grey, "X", ":")
-    marker = _MARKERS.get(method.agent, "o")
+    paper, robust = method.paper_barriers, method.robust
+    if method.kind.family == "stress":
+        # The stress controllers: their own dark/light pair, dash-dot unfiltered.
+        if paper or robust:
+            return MethodStyle(color, style.marker, "--" if paper else ":", filled=False)
+        return MethodStyle(color, style.marker, "-" if method.filtered else "-.")
     if paper or robust:
-        return MethodStyle(_COLORS[key], marker, "-." if paper else ":", filled=False)
-    return MethodStyle(_COLORS[key], marker, "-" if method.filtered else "--")
+        return MethodStyle(color, style.marker, "-." if paper else ":", filled=False)
+    return MethodStyle(color, style.marker, "-" if method.filtered else "--")
 
 
 def method_color(name: str) -> str:
@@ -150,12 +121,10 @@ def method_color(name: str) -> str:
 def method_panel(name: str) -> str:
     """The trajectory panel of method ``name``: ``"planners"``, ``"policies"`` or ``"other"``."""
     try:
-        agent = parse_method(name).agent
+        family = parse_method(name).kind.family
     except ValueError:
         return "other"
-    if agent in _NOMINAL_COLORS:
-        return "other"
-    return "planners" if agent in _PLANNERS else "policies"
+    return {"planner": "planners", "policy": "policies"}.get(family, "other")
 
 
 def save(fig: Figure, stem: Path) -> list[Path]:

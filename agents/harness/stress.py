@@ -42,7 +42,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents.harness.comparison import DEFAULT_METHODS, POLICY_AGENTS, build, build_vector, methods_for, parse_method
+from agents.harness.comparison import DEFAULT_METHODS, build, build_vector, methods_for, parse_method
 from agents.harness.episodes import InitialStates, evaluate, evaluate_vector, run_episode
 from agents.harness.records import EpisodeRecord, episode_seed
 from agents.planning import check_count
@@ -286,7 +286,7 @@ def run_case(
     """
     start = time.perf_counter()
     method = parse_method(case.method)
-    if num_envs is not None and method.agent not in POLICY_AGENTS:
+    if num_envs is not None and method.kind.batched:
         check_count("num_envs", num_envs, 1)
         n = min(num_envs, case.episodes)
         planner, venv = build_vector(method, case.task, n, _env_kwargs(case), compile=compile)
