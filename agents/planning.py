@@ -83,7 +83,7 @@ def default_penalty(task: TaskModel) -> tuple[float, float]:
     ``penalty_margin``, tuned per task: DECISIONS.md#penalty-defaults); an
     unregistered task gets the profile defaults ``(1.0, 0.1)``. These are the
     planners' own defaults, tuned without a filter; a comparison method may
-    override them per task (``TaskProfile.method_overrides``).
+    override them per task (``Experiment.method_overrides``, :mod:`agents.harness.experiments`).
     """
     profile = profile_for(task)
     if profile is None:

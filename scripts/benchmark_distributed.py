@@ -50,6 +50,7 @@ from agents.harness import distributed
 from agents.harness.comparison import build, parse_method
 from agents.harness.config_cli import add_config_arguments, config_from_args
 from agents.harness.distributed import Execution
+from agents.harness.experiments import comparison_tasks
 from agents.harness.records import EpisodeRecord
 from agents.planning import check_count
 
@@ -104,7 +105,7 @@ class DistributedBenchConfig:
     def profiles(self) -> list[safe_nav_envs.TaskProfile]:
         """The selected tasks' profiles (default: the comparison's)."""
         if not self.tasks:
-            return list(safe_nav_envs.comparison_profiles())
+            return list(comparison_tasks())
         return [safe_nav_envs.get_profile(t) for t in self.tasks]
 
 

@@ -53,6 +53,7 @@ import torch
 
 import safe_nav_envs
 from agents.harness.episodes import evaluate
+from agents.harness.experiments import comparison_tasks
 from agents.harness.records import episode_seed
 from agents.nominal import NominalAgent, NominalConfig
 from wrappers import CBFSafetyFilter, SafetyFilterConfig
@@ -184,7 +185,7 @@ def main() -> None:
         sweep(env_id, arg, values, args.episodes)
         return
     cases: list[tuple[str, dict[str, Any], SafetyFilterConfig]] = []
-    for profile in safe_nav_envs.comparison_profiles():
+    for profile in comparison_tasks():
         forms: tuple[str | None, ...] = profile.task_class.barrier_forms or (None,)
         for form in forms:
             kwargs = {} if form is None else {"barrier_form": form}
@@ -208,7 +209,7 @@ def main() -> None:
                 f"p95 {r['p95_ms']:.3f} ms  ({args.episodes} episodes)"
             )
     print("Unfiltered reference (same starts and controllers):")
-    for profile in safe_nav_envs.comparison_profiles():
+    for profile in comparison_tasks():
         for controller in _controllers(profile.id):
             r = rollouts(profile.id, controller, args.episodes, None, {})
             print(f"  {profile.id} {controller:16s}: safe {r['safe_pct']:6.2f} %")

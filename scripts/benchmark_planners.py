@@ -43,6 +43,7 @@ import torch
 import safe_nav_envs
 from agents.gmpc import GMPC, GMPCConfig
 from agents.harness.episodes import evaluate, evaluate_batched
+from agents.harness.experiments import comparison_tasks
 from agents.harness.records import episode_seed
 from agents.mppi import MPPI, MPPIConfig
 
@@ -165,7 +166,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     parser.add_argument("--episodes", type=int, default=None, help="timed episodes per planner and task")
     parser.add_argument("--batch", type=int, default=None, help="episodes in the batched throughput run (default 100)")
     shorts = [p.short for p in safe_nav_envs.profiles()]
-    default = [p.short for p in safe_nav_envs.comparison_profiles()]
+    default = [p.short for p in comparison_tasks()]
     parser.add_argument(
         "--tasks", nargs="+", choices=shorts, default=default, help="short task names (default: the comparison's)"
     )

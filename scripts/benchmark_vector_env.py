@@ -49,6 +49,7 @@ import torch
 import safe_nav_envs
 from agents.harness.config_cli import add_config_arguments, config_from_args
 from agents.harness.episodes import evaluate_vector
+from agents.harness.experiments import comparison_tasks
 from agents.nominal import NominalAgent, NominalConfig
 from agents.planning import check_count
 from wrappers import CBFSafetyFilter, VectorCBFSafetyFilter
@@ -108,7 +109,7 @@ class VectorBenchConfig:
         """The selected tasks' profiles, in registration order."""
         chosen = {safe_nav_envs.get_profile(t).id for t in self.tasks}
         if not self.tasks:
-            return list(safe_nav_envs.comparison_profiles())
+            return list(comparison_tasks())
         return [p for p in safe_nav_envs.profiles() if p.id in chosen]
 
 

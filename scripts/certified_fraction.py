@@ -4,7 +4,7 @@
 For one task, draws ``--candidates`` candidate starts (``task.initial_candidate``, before the cut,
 seeded) and reports the share certified by the default filter's backup (the nominal model), by the
 robust backup at every point of a grid over the robust filter's parameter box
-(``TaskProfile.robust_parameters``, each point a one-point box), and by the box itself (every vertex
+(``Experiment.robust_parameters``, each point a one-point box), and by the box itself (every vertex
 at once: what the ``-RCBF`` filter certifies), each also as a share of the nominally certified ones.
 DECISIONS.md#parameter-box quotes it.
 
@@ -27,6 +27,7 @@ import numpy as np
 
 import safe_nav_envs
 from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.experiments import experiment_for
 from agents.planning import check_count
 
 __all__ = ["CertifiedFractionConfig", "main", "run"]
@@ -58,8 +59,8 @@ class CertifiedFractionConfig:
         check_count("candidates", self.candidates, 1)
         check_count("grid", self.grid, 2)
         check_count("robust_steps", self.robust_steps, 0)
-        if safe_nav_envs.get_profile(self.task).robust_parameters is None:
-            raise ValueError(f"task {self.task!r} has no robust parameter box (TaskProfile.robust_parameters)")
+        if experiment_for(self.task).robust_parameters is None:
+            raise ValueError(f"task {self.task!r} has no robust parameter box (Experiment.robust_parameters)")
 
 
 def run(cfg: CertifiedFractionConfig) -> list[tuple[str, float, float]]:
@@ -72,7 +73,7 @@ def run(cfg: CertifiedFractionConfig) -> list[tuple[str, float, float]]:
         task._ROBUST_BACKUP_GAINS = tuple(cfg.robust_gains)  # type: ignore[attr-defined]
     if cfg.robust_steps:
         task.ROBUST_BACKUP_STEPS = cfg.robust_steps  # type: ignore[misc]
-    box = profile.robust_parameters
+    box = experiment_for(profile).robust_parameters
     assert box is not None
     rng = np.random.default_rng(cfg.seed)
     x = np.stack([task.initial_candidate(rng) for _ in range(cfg.candidates)])

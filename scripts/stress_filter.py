@@ -53,6 +53,7 @@ import torch
 
 import safe_nav_envs
 from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.experiments import comparison_tasks
 from agents.harness.stress import (
     SCENARIO_METHODS,
     StressCase,
@@ -89,7 +90,7 @@ class StressConfig:
         agent_episodes: Episodes per agent row.
         agent_start_sets: Start sets of the agent rows (those a task lacks are skipped).
         scenarios: Perturbation scenarios whose cases to run (e.g. ``disturbed,mismatch,noisy``; each
-            task's ``TaskProfile.scenarios`` env options; empty: none).
+            task's ``Experiment.scenarios`` env options; empty: none).
         scenario_methods: The methods of the scenario cases (default: the random and adversarial
             controllers behind the robust filter).
         scenario_episodes: Episodes per scenario case.
@@ -228,7 +229,7 @@ class StressConfig:
                 methods=self.scenario_methods,
             )  # fmt: skip
         for kwargs in self.scenario_env_kwargs_list():
-            for profile in safe_nav_envs.profiles() if self.tasks else safe_nav_envs.comparison_profiles():
+            for profile in safe_nav_envs.profiles() if self.tasks else comparison_tasks():
                 if self.tasks and profile.short not in self._shorts():
                     continue
                 n, seed = self.scenario_episodes, self.seed

@@ -30,7 +30,7 @@ when both ``-CBF`` and ``-HOCBF`` rows ran; the same text it prints),
 ``records/TASK/METHOD.jsonl`` (+ ``.meta.json``) per method. With ``--scenario NAME``
 the same files go to ``OUT/scenarios/NAME/`` (plus ``robust_change.csv``: the robust
 filter ``-RCBF`` against ``-CBF``), every env made with the scenario's env options
-(``TaskProfile.scenarios``) and the default rows ``SCENARIO_METHODS``.
+(``Experiment.scenarios``) and the default rows ``SCENARIO_METHODS``.
 """
 
 from __future__ import annotations
@@ -66,6 +66,7 @@ from agents.harness.distributed import (
     execution_from_args,
 )
 from agents.harness.episodes import run_episode
+from agents.harness.experiments import NOMINAL_SCENARIO, comparison_tasks, experiment_for
 from agents.harness.records import (
     EpisodeRecord,
     RecordProblem,
@@ -88,7 +89,7 @@ from agents.harness.tables import (
 )
 from agents.nlp import CasadiMissingError
 from agents.policy import PolicyFileError
-from safe_nav_envs import NOMINAL_SCENARIO, TaskProfile, comparison_profiles, get_profile, profiles
+from safe_nav_envs import TaskProfile, get_profile, profiles
 
 __all__ = ["main"]
 
@@ -253,7 +254,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         return _compare(args, args.out, None, DEFAULT_METHODS)
     names = _scenario_names(args.envs) if "all" in args.scenario else list(dict.fromkeys(args.scenario))
     for name in names:
-        missing = [p.id for p in args.envs if name not in p.scenarios]
+        missing = [p.id for p in args.envs if name not in experiment_for(p).scenarios]
         if missing:
             known = ", ".join(_scenario_names(args.envs))
             print(f"error: scenario {name!r} is not defined for {', '.join(missing)}; known: {known}", file=sys.stderr)
@@ -290,7 +291,9 @@ def _compare_seeds(args: argparse.Namespace) -> int:
 
 def _scenario_names(tasks: Sequence[TaskProfile]) -> list[str]:
     """The scenarios every task of ``tasks`` has, in the first task's order."""
-    return [n for n in tasks[0].scenarios if all(n in p.scenarios for p in tasks)] if tasks else []
+    if not tasks:
+        return []
+    return [n for n in experiment_for(tasks[0]).scenarios if all(n in experiment_for(p).scenarios for p in tasks)]
 
 
 def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_methods: Sequence[str]) -> int:
@@ -350,7 +353,7 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
         f"{where}Episodes per method: {episodes}, seed {args.seed}. Cost: mean over safe episodes of "
         "sum r dt + phi; [brackets]: 95 % intervals (cost: BCa bootstrap; safe and goal %: Wilson); "
         f"time: median agent + filter wall time per step{_timing_note(out, summaries)}; -CBF: the env's default "
-        "filter, -RCBF: the default filter made robust (TaskProfile.robust_bound), -HOCBF: the "
+        "filter, -RCBF: the default filter made robust (Experiment.robust_bound), -HOCBF: the "
         "task's paper barriers.\n\n"
     )
     (out / "table.md").write_text(header + table)
@@ -396,9 +399,10 @@ def _read_execution(path: Path) -> dict[str, Any]:
 
 def _scenario_line(profile: TaskProfile, scenario: str) -> str:
     """The scenario's description and env options on ``profile``'s task, with the robust filter's bound."""
-    s = profile.scenarios[scenario]
+    experiment = experiment_for(profile)
+    s = experiment.scenarios[scenario]
     options = ", ".join(f"{k}={v!r}" for k, v in s.env_kwargs.items()) or "no env options"
-    return f"{s.description} ({options}; -RCBF d_max = {profile.robust_bound:g})"
+    return f"{s.description} ({options}; -RCBF d_max = {experiment.robust_bound:g})"
 
 
 def _challenging_episode(results: Path, profile: TaskProfile) -> int:
@@ -435,7 +439,7 @@ def _cmd_figures(args: argparse.Namespace) -> int:
     methods = [parse_method(m) for m in DEFAULT_METHODS]
     if args.quick:
         methods = [m for m in methods if m.agent in ("gmpc", "mppi")]
-    for number, profile in enumerate(comparison_profiles(), start=1):
+    for number, profile in enumerate(comparison_tasks(), start=1):
         env_id = profile.id
         if env_id not in summaries:
             continue
@@ -498,11 +502,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     filter_fields = {f.name for f in dataclasses.fields(SafetyFilterConfig)}
     if where == "env" and args.method.filtered and args.param in filter_fields:
         where = "filter"
-    if args.scenario not in args.env.scenarios:
-        known = ", ".join(args.env.scenarios)
+    scenarios = experiment_for(args.env).scenarios
+    if args.scenario not in scenarios:
+        known = ", ".join(scenarios)
         print(f"error: {args.env.id} has no scenario {args.scenario!r}; known: {known}", file=sys.stderr)
         return 2
-    scenario = args.env.scenarios[args.scenario].env_kwargs
+    scenario = scenarios[args.scenario].env_kwargs
     base = args.out if args.scenario == NOMINAL_SCENARIO else args.out / "scenarios" / args.scenario
     execution = execution_from_args(args)
     rows: list[dict[str, Any]] = []
@@ -602,8 +607,8 @@ def _parser() -> argparse.ArgumentParser:
         "--envs",
         type=_task,
         nargs="+",
-        default=list(comparison_profiles()),
-        help="task ids or short names (default: the comparison's tasks, TaskProfile.comparison)",
+        default=list(comparison_tasks()),
+        help="task ids or short names (default: the comparison's tasks, Experiment.comparison)",
     )
     p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per method, eager")
     p.add_argument(
@@ -621,7 +626,7 @@ def _parser() -> argparse.ArgumentParser:
         nargs="+",
         default=None,
         metavar="NAME",
-        help="run under these scenarios (TaskProfile.scenarios: nominal, disturbed, mismatch, noisy; or all) "
+        help="run under these scenarios (Experiment.scenarios: nominal, disturbed, mismatch, noisy; or all) "
         f"into OUT/scenarios/NAME/, default rows {' '.join(SCENARIO_METHODS)}; without it: Table I's run",
     )
     _add_records_arguments(p, reading=True)
@@ -669,7 +674,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--scenario",
         default=NOMINAL_SCENARIO,
-        help="the env options of this scenario (TaskProfile.scenarios); records go to OUT/scenarios/NAME/",
+        help="the env options of this scenario (Experiment.scenarios); records go to OUT/scenarios/NAME/",
     )
     p.add_argument("--values", type=_float_list, required=True, help="comma-separated values")
     p.add_argument("--episodes", type=_positive_int, default=50)
@@ -682,7 +687,7 @@ def _parser() -> argparse.ArgumentParser:
 
     from agents.harness import scaling
 
-    p = sub.add_parser("scaling", help="GMPC vs MPPI as the state dimension grows (TaskProfile.scaling)")
+    p = sub.add_parser("scaling", help="GMPC vs MPPI as the state dimension grows (Experiment.scaling)")
     scaling.add_arguments(p)
     p.set_defaults(func=functools.partial(scaling.main, parser=p))
     return parser

@@ -3,18 +3,19 @@
 A *method* is an agent plus which CBF filter, if any, sits between it and the
 env: none, the env's default filter (``-CBF``: the backup-set CBF of the
 shipped tasks), the same filter made robust to a disturbance bound (``-RCBF``:
-``SafetyFilterConfig(disturbance_bound=profile.robust_bound)``) or the task's
+``SafetyFilterConfig(disturbance_bound=experiment.robust_bound)``) or the task's
 explicit paper barriers (``-HOCBF``: the env made with
-``barrier_form=profile.hocbf_form``). A *scenario* (``TaskProfile.scenarios``:
+``barrier_form=profile.hocbf_form``). A *scenario* (``Experiment.scenarios``:
 ``nominal``, and for the shipped tasks ``disturbed``, ``mismatch``, ``noisy``) is
 the set of env options every method of a run is evaluated under. The rows are the paper's four with
 either filter (GMPC, MPPI, MPPI-HOCBF, GMPC-HOCBF, MPPI-CBF, GMPC-CBF), the
 shipped RL policies with and without each filter, and the tasks' nominal
 stress-test controllers (``random``, ``adversarial``, ...). The tasks are the
 registered profiles (:func:`safe_nav_envs.profiles`); per-task settings of a
-method come from the profile's ``method_overrides`` (a ``-HOCBF`` method takes
-its ``-CBF`` twin's). :func:`agents.harness.tables.filter_change_markdown` sets each ``-CBF`` row
-against its ``-HOCBF`` twin. Every method of a task is evaluated by
+method come from its experiment's ``method_overrides`` (:mod:`agents.harness.experiments`;
+a ``-HOCBF`` method takes its ``-CBF`` twin's).
+:func:`agents.harness.tables.filter_change_markdown` sets each ``-CBF`` row against its ``-HOCBF``
+twin. Every method of a task is evaluated by
 :func:`agents.harness.episodes.evaluate` on the same episode starts, in an env made
 with ``terminate_on_collision=False`` so that unsafe episodes run to the end
 and their cost is comparable (the paper's Table I reads the cost of safe
@@ -36,10 +37,11 @@ from agents.base import Agent
 from agents.harness import distributed
 from agents.harness.distributed import Execution
 from agents.harness.episodes import BatchPlanner
+from agents.harness.experiments import NOMINAL_SCENARIO, Experiment, experiment_for
 from agents.harness.methods import Method, config_class, make_agent, method_names, parse_method
 from agents.harness.records import RecordsFile
 from agents.harness.summary import EvaluationResult
-from safe_nav_envs import NOMINAL_SCENARIO, TaskProfile, get_profile
+from safe_nav_envs import TaskProfile
 
 __all__ = [
     "DEFAULT_METHODS",
@@ -109,34 +111,37 @@ SCENARIO_METHODS: tuple[str, ...] = (
 )
 
 
-def methods_for(profile: TaskProfile, names: Sequence[str] = DEFAULT_METHODS) -> list[Method]:
-    """The methods of ``names`` that exist for ``profile``'s task.
+def methods_for(task: TaskProfile | Experiment, names: Sequence[str] = DEFAULT_METHODS) -> list[Method]:
+    """The methods of ``names`` that exist for ``task`` (a registered task's experiment, or the one given).
 
     A kind's methods where its :attr:`~agents.harness.methods.AgentKind.available` says so
     (a policy where one is shipped for the task; planners and stress controllers everywhere),
-    ``-HOCBF`` methods if the profile has a ``hocbf_form``.
+    ``-HOCBF`` methods if the profile has a ``hocbf_form``, ``-RCBF`` ones if the experiment has
+    a ``robust_bound``.
     """
+    experiment = _experiment(task)
+    profile = experiment.profile
     methods = [parse_method(n) for n in names]
     return [
         m
         for m in methods
-        if _has_filter(m, profile) and (m.kind.available is None or m.kind.available(profile, m))
+        if _has_filter(m, experiment) and (m.kind.available is None or m.kind.available(profile, m))
     ]
 
 
-def _has_filter(method: Method, profile: TaskProfile) -> bool:
-    """Whether ``profile``'s task has ``method``'s filter.
+def _has_filter(method: Method, experiment: Experiment) -> bool:
+    """Whether the experiment's task has ``method``'s filter.
 
     A ``-HOCBF`` method needs a ``hocbf_form``, a ``-RCBF`` one a ``robust_bound > 0``.
     """
     if method.paper_barriers:
-        return profile.hocbf_form is not None
-    return not method.robust or profile.robust_bound > 0
+        return experiment.profile.hocbf_form is not None
+    return not method.robust or experiment.robust_bound > 0
 
 
 def build(
     method: Method,
-    task: str | TaskProfile,
+    task: str | TaskProfile | Experiment,
     env_kwargs: Mapping[str, Any] | None = None,
     agent_overrides: Mapping[str, Any] | None = None,
     compile: bool = False,
@@ -148,17 +153,19 @@ def build(
     ``barrier_form``; a ``-HOCBF`` method (:attr:`Method.paper_barriers`) the
     env made with ``barrier_form=profile.hocbf_form``, so the same wrapper
     enforces the task's explicit paper barriers. The agent's config takes the
-    profile's ``method_overrides`` under :attr:`Method.overrides_name` (a
+    experiment's ``method_overrides`` under :attr:`Method.overrides_name` (a
     ``-HOCBF`` method's ``-CBF`` twin), then those under its own name, then
     ``agent_overrides``.
 
     Args:
         method: The method.
-        task: A registered task's profile, id or short name.
+        task: A registered task's profile, id or short name (its registered experiment's settings,
+            :func:`~agents.harness.experiments.experiment_for`), or an
+            :class:`~agents.harness.experiments.Experiment` whose settings to use instead.
         env_kwargs: Extra ``gym.make`` arguments (e.g. ``barrier_alpha``); a
             ``barrier_form`` here wins over the one a ``-HOCBF`` method sets.
         agent_overrides: Config fields of the agent to replace (e.g. ``penalty_weight``),
-            on top of the profile's ``method_overrides`` for this method.
+            on top of the experiment's ``method_overrides`` for this method.
         compile: GMPC and MPPI: ``torch.compile`` the solver (fast steps after a one-off
             compile, cached on disk by torch); ignored for the other agents (IPOPT included).
         filter_overrides: ``SafetyFilterConfig`` fields of a filtered method's filter to
@@ -176,12 +183,12 @@ def build(
     """
     from wrappers import CBFSafetyFilter
 
-    profile = task if isinstance(task, TaskProfile) else get_profile(task)
-    env: gym.Env = gym.make(profile.id, **_env_kwargs(method, profile, env_kwargs))
+    experiment = _experiment(task)
+    env: gym.Env = gym.make(experiment.task, **_env_kwargs(method, experiment, env_kwargs))
     if method.filtered:
-        env = CBFSafetyFilter(env, config=_filter_config(method, profile, filter_overrides))
+        env = CBFSafetyFilter(env, config=_filter_config(method, experiment, filter_overrides))
     try:
-        return _agent(method, profile, env, agent_overrides, compile), env
+        return _agent(method, experiment, env, agent_overrides, compile), env
     except (ValueError, ImportError):
         env.close()
         raise
@@ -189,7 +196,7 @@ def build(
 
 def build_vector(
     method: Method,
-    task: str | TaskProfile,
+    task: str | TaskProfile | Experiment,
     num_envs: int,
     env_kwargs: Mapping[str, Any] | None = None,
     agent_overrides: Mapping[str, Any] | None = None,
@@ -212,12 +219,12 @@ def build_vector(
             f"method {method.name}: {method.kind.display} acts per env (no batched plan); "
             "run it with build() and evaluate()"
         )
-    profile = task if isinstance(task, TaskProfile) else get_profile(task)
-    env: VectorEnv = gym.make_vec(profile.id, num_envs=num_envs, **_env_kwargs(method, profile, env_kwargs))
+    experiment = _experiment(task)
+    env: VectorEnv = gym.make_vec(experiment.task, num_envs=num_envs, **_env_kwargs(method, experiment, env_kwargs))
     if method.filtered:
-        env = VectorCBFSafetyFilter(env, config=_filter_config(method, profile, filter_overrides))
+        env = VectorCBFSafetyFilter(env, config=_filter_config(method, experiment, filter_overrides))
     try:
-        agent = _agent(method, profile, env, agent_overrides, compile)
+        agent = _agent(method, experiment, env, agent_overrides, compile)
     except (ValueError, ImportError):
         env.close()
         raise
@@ -225,19 +232,25 @@ def build_vector(
     return agent, env
 
 
-def _env_kwargs(method: Method, profile: TaskProfile, env_kwargs: Mapping[str, Any] | None) -> dict[str, Any]:
-    """``gym.make`` arguments of ``method`` on ``profile``'s task (see :func:`build`)."""
+def _experiment(task: str | TaskProfile | Experiment) -> Experiment:
+    """``task`` itself if an :class:`Experiment`, else the registered task's experiment."""
+    return task if isinstance(task, Experiment) else experiment_for(task)
+
+
+def _env_kwargs(method: Method, experiment: Experiment, env_kwargs: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``gym.make`` arguments of ``method`` on the experiment's task (see :func:`build`)."""
+    profile = experiment.profile
     kwargs: dict[str, Any] = {"terminate_on_collision": False}
     if method.paper_barriers:
         if profile.hocbf_form is None:
             raise ValueError(f"method {method.name}: task {profile.id} has no paper barriers (TaskProfile.hocbf_form)")
         kwargs["barrier_form"] = profile.hocbf_form
-    if method.robust and profile.robust_bound <= 0:
-        raise ValueError(f"method {method.name}: task {profile.id} has no robust filter (TaskProfile.robust_bound)")
+    if method.robust and experiment.robust_bound <= 0:
+        raise ValueError(f"method {method.name}: task {profile.id} has no robust filter (Experiment.robust_bound)")
     return {**kwargs, **dict(env_kwargs or {})}
 
 
-def _filter_config(method: Method, profile: TaskProfile, overrides: Mapping[str, Any] | None = None) -> Any:
+def _filter_config(method: Method, experiment: Experiment, overrides: Mapping[str, Any] | None = None) -> Any:
     """The filter config of ``method``: the default one, the robust one (``-RCBF``), then ``overrides``.
 
     Raises:
@@ -249,7 +262,7 @@ def _filter_config(method: Method, profile: TaskProfile, overrides: Mapping[str,
         raise ValueError(f"method {method.name} has no filter to take {sorted(overrides)}")
     fields: dict[str, Any] = {}
     if method.robust:
-        fields = {"disturbance_bound": profile.robust_bound, "parameter_box": profile.robust_parameters}
+        fields = {"disturbance_bound": experiment.robust_bound, "parameter_box": experiment.robust_parameters}
     fields.update(overrides or {})
     unknown = set(fields) - {f.name for f in dataclasses.fields(SafetyFilterConfig)}
     if unknown:
@@ -259,19 +272,19 @@ def _filter_config(method: Method, profile: TaskProfile, overrides: Mapping[str,
 
 def _agent(
     method: Method,
-    profile: TaskProfile,
+    experiment: Experiment,
     env: gym.Env | VectorEnv,
     agent_overrides: Mapping[str, Any] | None,
     compile: bool,
 ) -> Agent:
     """The agent of ``method`` for ``env`` (its task model at ``env.unwrapped.task``; see :func:`build`)."""
-    tuned = profile.method_overrides
+    tuned = experiment.method_overrides
     overrides = {
         **tuned.get(method.overrides_name, {}),
         **tuned.get(method.name, {}),
         **dict(agent_overrides or {}),
     }
-    return make_agent(method, profile, env, overrides, compile)
+    return make_agent(method, experiment.profile, env, overrides, compile)
 
 
 def records_identity(method: Method, task: TaskProfile) -> dict[str, str]:
@@ -302,9 +315,9 @@ def run_comparison(
     ``methods=None`` runs :func:`methods_for` each task with ``default_methods`` (the
     rows of it that exist for the task); of explicit ``methods``, a ``-HOCBF`` one is
     left out on a task without paper barriers (``TaskProfile.hocbf_form``) and a
-    ``-RCBF`` one on a task without a robust filter (``TaskProfile.robust_bound``), as
+    ``-RCBF`` one on a task without a robust filter (``Experiment.robust_bound``), as
     the default rows are. Every env is made with the env options of ``scenario``
-    (``TaskProfile.scenarios``). A rerun with the same ``out_dir`` resumes: finished
+    (``Experiment.scenarios``). A rerun with the same ``out_dir`` resumes: finished
     episodes are read back, not run again. ``compile`` is passed to :func:`build`.
     ``execution``: serial in this process (the default) or on Ray workers
     (:mod:`agents.harness.distributed`; the same records but for their timing fields).
@@ -320,16 +333,17 @@ def run_comparison(
         RecordsMismatchError: a records file holds another run's episodes, or records without a sidecar.
     """
     for profile in tasks:
-        if scenario not in profile.scenarios:
-            raise ValueError(f"task {profile.id} has no scenario {scenario!r}; it has {', '.join(profile.scenarios)}")
+        scenarios = experiment_for(profile).scenarios
+        if scenario not in scenarios:
+            raise ValueError(f"task {profile.id} has no scenario {scenario!r}; it has {', '.join(scenarios)}")
     results: dict[str, dict[str, EvaluationResult]] = {}
     for profile in tasks:
         results[profile.id] = {}
-        env_kwargs = profile.scenarios[scenario].env_kwargs
+        env_kwargs = experiment_for(profile).scenarios[scenario].env_kwargs
         if methods is None:
             rows = methods_for(profile, default_methods)
         else:
-            rows = [m for m in methods if _has_filter(m, profile)]
+            rows = [m for m in methods if _has_filter(m, experiment_for(profile))]
         for method in rows:
             # A picklable factory (the profile by id, plain dicts): a Ray worker builds the same agent and env.
             factory = functools.partial(build, method, profile.id, env_kwargs=dict(env_kwargs), compile=compile)

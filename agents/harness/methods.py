@@ -74,7 +74,7 @@ class Method:
             explicit paper barriers (``-HOCBF``: the env made with
             ``barrier_form=TaskProfile.hocbf_form``). Always ``False`` unfiltered.
         robust: The default filter made robust (``-RCBF``): its conditions tightened for
-            the disturbance bound ``TaskProfile.robust_bound`` and the parameter box. Needs
+            the disturbance bound ``Experiment.robust_bound`` and the parameter box. Needs
             ``filtered``, not ``paper_barriers``.
     """
 

@@ -2,7 +2,7 @@
 
 The paper claims that the cost of sampling-based MPC "scales superlinearly" with the
 state dimension, so that GMPC's advantage grows with it. The study measures that on
-every task whose profile has a :class:`~safe_nav_envs.ScalingStudy` (the shipped one
+every task whose experiment has a :class:`~agents.harness.experiments.ScalingStudy` (the shipped one
 sweeps a robot count, so that ``nx`` grows linearly with the value): for each value of the study's env argument
 it runs GMPC, MPPI with ``K = ScalingStudy.samples`` and their ``-CBF`` twins on the same
 starts (:func:`agents.harness.episodes.evaluate`, episode ``i`` from ``episode_seed(seed,
@@ -12,7 +12,7 @@ mean cost over safe episodes is within ``match_tolerance`` of GMPC's, the value'
 
 Contracts:
 
-- Every planner is built by :func:`agents.harness.comparison.build` with the profile's
+- Every planner is built by :func:`agents.harness.comparison.build` with the experiment's
   ``method_overrides``, then the study's per-value ``overrides`` (its tuning,
   DECISIONS.md#scaling-tuning), then :attr:`ScalingConfig.overrides`; eager (no
   ``torch.compile``) unless :attr:`ScalingConfig.compile`, one intra-op thread each (the
@@ -47,10 +47,11 @@ from agents.harness.comparison import SERIAL, Method, build, build_vector, parse
 from agents.harness.config_cli import add_config_arguments, config_from_args, writable_folder
 from agents.harness.distributed import Execution, add_execution_arguments, execution_from_args
 from agents.harness.episodes import evaluate_vector
+from agents.harness.experiments import Experiment, ScalingStudy, experiment_for
 from agents.harness.records import check_seed
 from agents.harness.scaling_report import scaling_figure, scaling_markdown, write_scaling_csv
 from agents.harness.summary import Summary
-from safe_nav_envs import ScalingStudy, TaskProfile, get_profile, profiles
+from safe_nav_envs import TaskProfile, get_profile, profiles
 
 __all__ = [
     "DEFAULT_METHODS",
@@ -71,20 +72,20 @@ _QUICK_STEPS, _QUICK_SAMPLES, _QUICK_MAX_SAMPLES = 10, 32, 64
 
 @dataclass(frozen=True)
 class ScalingConfig:
-    """Settings of ``safe-nav scaling`` (the study's values and budgets come from the task's profile).
+    """Settings of ``safe-nav scaling`` (the study's values and budgets come from the task's experiment).
 
     Attributes:
-        env: The task (id or short name) whose ``TaskProfile.scaling`` runs; empty: every
+        env: The task (id or short name) whose ``Experiment.scaling`` runs; empty: every
             registered task that has one.
         values: Values of the study's env argument to run (e.g. ``1,2,4``); empty: the
-            profile's. A value outside the profile's needs ``episodes``.
+            experiment's. A value outside the experiment's needs ``episodes``.
         methods: The rows at every value, planners only (``GMPC``, ``MPPI`` and their ``-CBF``
             / ``-HOCBF`` / ``-RCBF`` twins); the ladder needs ``GMPC`` and ``MPPI`` among them.
-        episodes: Episodes per value; 0: the profile's per-value counts (``ScalingStudy.episodes``).
+        episodes: Episodes per value; 0: the experiment's per-value counts (``ScalingStudy.episodes``).
             ``--episodes 100 --methods GMPC-CBF,MPPI-CBF --no-ladder`` is the filter's 100-episode bar.
         ladder: Run MPPI's sample ladder after the rows (needs ``GMPC`` and ``MPPI`` in ``methods``).
-        max_samples: The ladder's largest ``K`` at every value; 0: the profile's per-value ``max_samples``.
-        overrides: Planner config fields on top of the profile's, at every value, each
+        max_samples: The ladder's largest ``K`` at every value; 0: the experiment's per-value ``max_samples``.
+        overrides: Planner config fields on top of the experiment's, at every value, each
             ``METHOD.field=value`` (the value read as JSON, else as a string), e.g.
             ``GMPC.horizon=40``: how the tuning sweeps run (DECISIONS.md#scaling-tuning).
         seed: Run seed, an int >= 0; episode ``i`` starts from ``episode_seed(seed, i)`` for every method.
@@ -197,7 +198,7 @@ class ScalingValue:
 
 @dataclass(frozen=True)
 class _Plan:
-    """What one run does at each value, resolved from the profile and the config."""
+    """What one run does at each value, resolved from the experiment and the config."""
 
     values: tuple[int, ...]
     episodes: tuple[int, ...]
@@ -213,7 +214,7 @@ def _plan(study: ScalingStudy, config: ScalingConfig) -> _Plan:
     tops = dict(zip(study.values, study.max_samples, strict=True))
     missing = [v for v in values if v not in per_value and not (config.episodes or config.quick)]
     if missing:
-        raise ValueError(f"values {missing} are not in the profile's {study.values}: pass episodes")
+        raise ValueError(f"values {missing} are not in the experiment's {study.values}: pass episodes")
     if config.quick:
         return _Plan(
             tuple(values),
@@ -233,7 +234,7 @@ def _slug(method: Method, samples: int | None) -> str:
 
 
 def _run_row(
-    profile: TaskProfile,
+    experiment: Experiment,
     config: ScalingConfig,
     plan: _Plan,
     index: int,
@@ -244,7 +245,7 @@ def _run_row(
     execution: Execution,
 ) -> ScalingRow:
     """Evaluate one (value, method, samples) into its records file and summarise it."""
-    study = profile.scaling
+    profile, study = experiment.profile, experiment.scaling
     assert study is not None
     value = plan.values[index]
     env_kwargs: dict[str, Any] = {study.env_kwarg: value}
@@ -259,15 +260,17 @@ def _run_row(
     bar = False if progress is None else progress(label)
     n = plan.episodes[index]
     if config.num_envs:
-        agent, env = build_vector(method, profile, min(config.num_envs, n), env_kwargs, overrides, config.compile)
+        agent, env = build_vector(method, experiment, min(config.num_envs, n), env_kwargs, overrides, config.compile)
         try:
             result = evaluate_vector(agent, env, n, config.seed, jsonl_path=path, progress=bar)
         finally:
             env.close()
     else:
-        # By id and plain dicts: a picklable factory, so Ray workers build the same planner and env.
+        # The registered experiment by id and plain dicts: a picklable factory, so Ray workers build the same
+        # planner and env (another experiment, e.g. a test's, goes as itself: serial runs only).
+        task = profile.id if experiment == experiment_for(profile) else experiment
         factory = functools.partial(
-            build, method, profile.id, env_kwargs=env_kwargs, agent_overrides=overrides, compile=config.compile
+            build, method, task, env_kwargs=env_kwargs, agent_overrides=overrides, compile=config.compile
         )
         result = distributed.run(factory, n, config.seed, execution=execution, jsonl_path=path, progress=bar)
     nx = _state_dim(profile, env_kwargs, result.records[0].start)
@@ -292,7 +295,7 @@ def _matches(row: ScalingRow, reference: float, tolerance: float) -> bool:
 
 
 def _ladder(
-    profile: TaskProfile,
+    experiment: Experiment,
     config: ScalingConfig,
     plan: _Plan,
     index: int,
@@ -301,7 +304,7 @@ def _ladder(
     execution: Execution,
 ) -> tuple[list[ScalingRow], ScalingValue]:
     """MPPI with ``K * factor^k`` samples from the base row until it matches GMPC or a limit stops it."""
-    study = profile.scaling
+    study = experiment.scaling
     assert study is not None
     value = plan.values[index]
     by_name = {r.method: r for r in rows}
@@ -318,7 +321,7 @@ def _ladder(
             return new, ScalingValue(value, None, k, "max_samples")
         if spent + rung.wall * study.ladder_factor > study.ladder_budget:
             return new, ScalingValue(value, None, k, "budget")
-        rung = _run_row(profile, config, plan, index, parse_method("MPPI"), nxt, True, progress, execution)
+        rung = _run_row(experiment, config, plan, index, parse_method("MPPI"), nxt, True, progress, execution)
         new.append(rung)
         spent += rung.wall
         k = nxt
@@ -326,13 +329,16 @@ def _ladder(
 
 
 def run_scaling(
-    profile: TaskProfile,
+    task: TaskProfile | Experiment,
     config: ScalingConfig,
     progress: Callable[[str], Callable[[Iterable[int]], Iterable[int]]] | None = None,
     log: Callable[[str], None] = print,
     execution: Execution = SERIAL,
 ) -> tuple[list[ScalingRow], list[ScalingValue]]:
-    """Run ``profile``'s scaling study as ``config`` says (see the module docstring for the contracts).
+    """Run the scaling study of ``task`` as ``config`` says (see the module docstring for the contracts).
+
+    ``task``: a registered task (its registered experiment's study) or an
+    :class:`~agents.harness.experiments.Experiment` whose study to run.
 
     ``execution``: the one-episode-at-a-time rows serially (the default) or on Ray workers
     (:mod:`agents.harness.distributed`: the same records but for their timing fields, which
@@ -343,13 +349,14 @@ def run_scaling(
         rungs) and the ladder's outcome per value.
 
     Raises:
-        ValueError: the profile has no scaling study, a value outside it without ``episodes``,
+        ValueError: the experiment has no scaling study, a value outside it without ``episodes``,
             an override the planner's config lacks, or ``num_envs`` with Ray workers.
         RecordsMismatchError: a records file holds another run's episodes.
     """
-    study = profile.scaling
+    experiment = task if isinstance(task, Experiment) else experiment_for(task)
+    study = experiment.scaling
     if study is None:
-        raise ValueError(f"task {profile.id} has no scaling study (TaskProfile.scaling)")
+        raise ValueError(f"task {experiment.task} has no scaling study (Experiment.scaling)")
     if config.num_envs and execution.workers:
         raise ValueError("num_envs (the vector env) and Ray workers cannot be combined: choose one")
     plan = _plan(study, config)
@@ -361,10 +368,10 @@ def run_scaling(
         here = []
         for method in methods:
             samples = plan.samples if method.agent == "mppi" else None
-            here.append(_run_row(profile, config, plan, index, method, samples, False, progress, execution))
+            here.append(_run_row(experiment, config, plan, index, method, samples, False, progress, execution))
             log(_row_line(here[-1]))
         if config.ladder and {"GMPC", "MPPI"} <= names:
-            rungs, outcome = _ladder(profile, config, plan, index, here, progress, execution)
+            rungs, outcome = _ladder(experiment, config, plan, index, here, progress, execution)
             for rung in rungs:
                 log(_row_line(rung))
             here += rungs
@@ -406,14 +413,15 @@ def main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
     config: ScalingConfig = config_from_args(ScalingConfig, args, parser=parser)
     execution = execution_from_args(args)
-    tasks = [get_profile(config.env)] if config.env else [p for p in profiles() if p.scaling is not None]
-    if not tasks or any(p.scaling is None for p in tasks):
+    studied = [p for p in profiles() if experiment_for(p).scaling is not None]
+    tasks = [get_profile(config.env)] if config.env else studied
+    if not tasks or any(experiment_for(p).scaling is None for p in tasks):
         print(
-            f"error: no scaling study (TaskProfile.scaling) for {config.env or 'any registered task'}", file=sys.stderr
+            f"error: no scaling study (Experiment.scaling) for {config.env or 'any registered task'}", file=sys.stderr
         )
         return 2
     for profile in tasks:
-        study = profile.scaling
+        study = experiment_for(profile).scaling
         assert study is not None
         try:
             rows, ladders = run_scaling(profile, config, progress=_progress, execution=execution)

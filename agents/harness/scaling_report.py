@@ -18,8 +18,8 @@ import numpy as np
 from agents.harness.summary import Summary
 
 if TYPE_CHECKING:  # the study module imports this one
+    from agents.harness.experiments import ScalingStudy
     from agents.harness.scaling import ScalingRow, ScalingValue
-    from safe_nav_envs import ScalingStudy
 
 __all__ = ["loglog_slope", "scaling_figure", "scaling_markdown", "write_scaling_csv"]
 

@@ -44,9 +44,10 @@ import numpy as np
 
 from agents.harness.comparison import DEFAULT_METHODS, build, build_vector, methods_for, parse_method
 from agents.harness.episodes import InitialStates, evaluate, evaluate_vector, run_episode
+from agents.harness.experiments import comparison_tasks, experiment_for
 from agents.harness.records import EpisodeRecord, episode_seed
 from agents.planning import check_count
-from safe_nav_envs import TaskModel, comparison_profiles, get_profile, profiles
+from safe_nav_envs import TaskModel, get_profile, profiles
 
 __all__ = [
     "AGENT_METHODS",
@@ -439,7 +440,7 @@ def nominal_cases(
     wanted = {get_profile(t).short for t in tasks}
     extra = dict(env_kwargs or {})
     cases = []
-    for profile in profiles() if wanted else comparison_profiles():
+    for profile in profiles() if wanted else comparison_tasks():
         if wanted and profile.short not in wanted:
             continue
         cls = profile.task_class
@@ -469,7 +470,7 @@ def agent_cases(
     wanted = {get_profile(t).short for t in tasks}
     extra = dict(env_kwargs or {})
     cases = []
-    for profile in profiles() if wanted else comparison_profiles():
+    for profile in profiles() if wanted else comparison_tasks():
         if wanted and profile.short not in wanted:
             continue
         for method in methods_for(profile, methods):
@@ -491,7 +492,7 @@ def scenario_cases(
     methods: Sequence[str] = SCENARIO_METHODS,
     start_sets: Sequence[str] = ("env",),
 ) -> list[StressCase]:
-    """The perturbation scenarios' cases: each task's scenario env options (``TaskProfile.scenarios``), every method.
+    """The perturbation scenarios' cases: each task's scenario env options (``Experiment.scenarios``), every method.
 
     A scenario a task lacks is skipped, as is a robust method on a task without a robust filter.
 
@@ -505,15 +506,15 @@ def scenario_cases(
     """
     wanted = {get_profile(t).short for t in tasks}
     cases = []
-    for profile in profiles() if wanted else comparison_profiles():
+    for profile in profiles() if wanted else comparison_tasks():
         if wanted and profile.short not in wanted:
             continue
         for name in scenarios:
-            scenario = profile.scenarios.get(name)
+            scenario = experiment_for(profile).scenarios.get(name)
             if scenario is None:
                 continue
             for method in methods:
-                if parse_method(method).robust and profile.robust_bound <= 0:
+                if parse_method(method).robust and experiment_for(profile).robust_bound <= 0:
                     continue
                 for start_set in _select(profile.task_class.START_SETS, start_sets):
                     kwargs = dict(scenario.env_kwargs)

@@ -68,8 +68,8 @@ def test_profile_validation_and_clashes() -> None:
         dataclasses.replace(unicycle, task_class=int)
     with pytest.raises(ValueError, match="clashes"):
         safe_nav_envs.register_task(dataclasses.replace(unicycle, id="SafeNav/Other-v0"))
-    with pytest.raises(TypeError):
-        unicycle.method_overrides["GMPC-CBF"]["penalty_weight"] = 3.0  # type: ignore[index]
+    with pytest.raises(TypeError, match="method_overrides"):  # experiments are not the env layer's (issue 24)
+        dataclasses.replace(unicycle, method_overrides={})  # type: ignore[call-arg]
 
 
 def test_make_without_prior_import() -> None:

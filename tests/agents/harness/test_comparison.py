@@ -19,6 +19,7 @@ from agents.harness.comparison import (
     parse_method,
     run_comparison,
 )
+from agents.harness.experiments import experiment_for
 from agents.harness.summary import Summary
 from agents.harness.tables import filter_change_markdown, filter_pairs, write_filter_change_csv
 from wrappers import CBFSafetyFilter
@@ -33,7 +34,7 @@ def _penalty(method: str, env_id: str, **overrides: float) -> tuple[float | None
     return agent.config.penalty_weight, agent.cost.weight  # type: ignore[attr-defined]
 
 
-OVERRIDES = [(p.id, name) for p in safe_nav_envs.profiles() for name in p.method_overrides]
+OVERRIDES = [(p.id, name) for p in safe_nav_envs.profiles() for name in experiment_for(p).method_overrides]
 
 
 def _penalty_on(method: str, env_id: str) -> tuple[str, str]:
@@ -43,7 +44,7 @@ def _penalty_on(method: str, env_id: str) -> tuple[str, str]:
 
 
 def test_tuned_settings_reach_their_method_only() -> None:
-    tuned = safe_nav_envs.get_profile(UNICYCLE).method_overrides["GMPC-CBF"]["penalty_on"]
+    tuned = experiment_for(UNICYCLE).method_overrides["GMPC-CBF"]["penalty_on"]
     assert tuned == "backup"
     assert _penalty_on("GMPC-CBF", UNICYCLE) == (tuned, tuned)
     # The same planner unfiltered, and the other task, keep the default penalty on l(x).
@@ -62,7 +63,7 @@ def test_tuned_entries_name_real_methods_and_fields(key: tuple[str, str]) -> Non
     assert parse_method(name).name == name
     agent, env = build(parse_method(name), env_id)  # raises on an unknown config field
     env.close()
-    for field, value in safe_nav_envs.get_profile(env_id).method_overrides[name].items():
+    for field, value in experiment_for(env_id).method_overrides[name].items():
         assert getattr(agent.config, field) == value  # type: ignore[attr-defined]
 
 
@@ -180,7 +181,7 @@ def test_run_comparison_leaves_explicit_hocbf_rows_out_where_the_task_has_none(t
 
 
 def test_hocbf_rows_take_their_cbf_twins_overrides_then_their_own() -> None:
-    unicycle = safe_nav_envs.get_profile(UNICYCLE)
+    unicycle = experiment_for(UNICYCLE)
     # The shipped unicycle GMPC-HOCBF keeps the paper's penalty on l(x), with its own weight.
     assert _penalty_on("GMPC-HOCBF", UNICYCLE) == ("safety", "safety")
     assert _penalty("GMPC-HOCBF", UNICYCLE) == (0.5, 0.5)

@@ -21,6 +21,7 @@ from agents.harness import distributed
 from agents.harness.cli import main
 from agents.harness.comparison import build, parse_method
 from agents.harness.distributed import EpisodeFailedError, Execution, run
+from agents.harness.experiments import experiment_for
 from agents.harness.records import EpisodeRecord, episode_seed, load_records
 from agents.harness.scaling import ScalingConfig, run_scaling
 from safe_nav_envs import profiles
@@ -206,7 +207,7 @@ def test_execution_rejects_bad_settings() -> None:
 @pytest.mark.slow
 def test_the_scaling_study_runs_on_workers(cluster: None, tmp_path: Path) -> None:
     """``safe-nav scaling --workers``: the same rows (all but the timing) as the serial study."""
-    profile = next(p for p in profiles() if p.scaling is not None)
+    profile = next(p for p in profiles() if experiment_for(p).scaling is not None)
     config = ScalingConfig(methods=("GMPC", "MPPI-CBF"), ladder=False, quick=True, out=str(tmp_path / "serial"))
     serial, _ = run_scaling(profile, config, log=lambda _: None)
     parallel_config = dataclasses.replace(config, out=str(tmp_path / "parallel"))

@@ -11,9 +11,10 @@ from pathlib import Path
 
 import pytest
 
+from agents.harness.experiments import Experiment, ScalingStudy, experiment_for
 from agents.harness.scaling import ScalingConfig, run_scaling
 from agents.harness.scaling_report import loglog_slope
-from safe_nav_envs import ScalingStudy, TaskProfile, profiles
+from safe_nav_envs import profiles
 
 
 def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
@@ -22,8 +23,8 @@ def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     )
 
 
-def _profile() -> TaskProfile:
-    found = [p for p in profiles() if p.scaling is not None]
+def _profile() -> Experiment:
+    found = [experiment_for(p) for p in profiles() if experiment_for(p).scaling is not None]
     assert found, "a shipped task has a scaling study"
     return found[0]
 
@@ -135,13 +136,13 @@ def test_scaling_study_validation(change: dict[str, object], field: str) -> None
 
 
 def test_profile_and_config_validation(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match=r"TaskProfile\.scaling"):
+    with pytest.raises(ValueError, match=r"Experiment\.scaling"):
         dataclasses.replace(_profile(), scaling={"values": (1,)})  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="overrides"):
         ScalingConfig(overrides=("GMPC-horizon=40",))
     with pytest.raises(ValueError, match="not a planner"):
         ScalingConfig(methods=("SAC",))
-    with pytest.raises(ValueError, match="not in the profile"):
+    with pytest.raises(ValueError, match="not in the experiment"):
         run_scaling(_profile(), ScalingConfig(values=(3,), out=str(tmp_path)))
     bad = _run("scaling", "--methods", "GMPC,random", "--out", str(tmp_path), cwd=tmp_path)
     assert bad.returncode == 2 and "--methods" in bad.stderr and "not a planner" in bad.stderr

@@ -14,9 +14,9 @@ import pytest
 
 import safe_nav_envs
 from agents.harness.comparison import SCENARIO_METHODS, build, method_names, methods_for, parse_method, run_comparison
+from agents.harness.experiments import NOMINAL_SCENARIO, Experiment, Scenario, experiment_for
 from agents.harness.summary import Summary
 from agents.harness.tables import filter_change_markdown, filter_pairs, write_filter_change_csv
-from safe_nav_envs import NOMINAL_SCENARIO, Scenario, TaskProfile
 from wrappers import CBFSafetyFilter
 
 UNICYCLE = "SafeNav/Unicycle-v0"
@@ -38,19 +38,24 @@ def test_rcbf_names_parse_round_trip_and_take_their_cbf_twins_settings() -> None
 def test_every_shipped_task_has_the_four_scenarios_and_a_robust_bound() -> None:
     """The comparison tasks have all four (the robustness tables); every registered task the nominal one first."""
     for profile in safe_nav_envs.profiles():
-        assert list(profile.scenarios)[:1] == [NOMINAL_SCENARIO]
-        if profile.comparison:
-            assert {"nominal", "disturbed", "mismatch", "noisy"} <= set(profile.scenarios)
-        assert not profile.scenarios[NOMINAL_SCENARIO].env_kwargs
-        assert profile.robust_bound > 0
-        for scenario in profile.scenarios.values():
+        experiment = experiment_for(profile)
+        assert list(experiment.scenarios)[:1] == [NOMINAL_SCENARIO]
+        if experiment.comparison:
+            assert {"nominal", "disturbed", "mismatch", "noisy"} <= set(experiment.scenarios)
+        assert not experiment.scenarios[NOMINAL_SCENARIO].env_kwargs
+        assert experiment.robust_bound > 0
+        for name, scenario in experiment.scenarios.items():
             assert scenario.description
-            env = gym.make(profile.id, **scenario.env_kwargs)  # every scenario's options are real env arguments
+            env = gym.make(profile.id, **scenario.env_kwargs)  # real env arguments, inside the documented ranges
+            assert env.unwrapped.perturbations.active == bool(scenario.env_kwargs), (profile.id, name)
             env.close()
 
 
-def test_profile_scenarios_are_validated() -> None:
-    base = safe_nav_envs.get_profile(UNICYCLE)
+def test_experiment_scenarios_are_validated() -> None:
+    base = experiment_for(UNICYCLE)
+    with pytest.raises(ValueError, match="unknown task 'Nowhere-v0'"):
+        Experiment("Nowhere-v0")
+    assert Experiment("unicycle").task == UNICYCLE  # a short name is the registered id
     with pytest.raises(ValueError, match="robust_bound must be finite and >= 0"):
         dataclasses.replace(base, robust_bound=-1.0)
     with pytest.raises(ValueError, match=r"a name must match \[a-z0-9_\]\+"):
@@ -61,7 +66,7 @@ def test_profile_scenarios_are_validated() -> None:
         dataclasses.replace(base, scenarios={"nominal": Scenario({"action_noise": 0.1}, "x")})
     bare = dataclasses.replace(base, scenarios={}, robust_bound=0.0)
     assert list(bare.scenarios) == [NOMINAL_SCENARIO]
-    assert isinstance(bare, TaskProfile)
+    assert isinstance(bare, Experiment) and bare.profile is safe_nav_envs.get_profile(UNICYCLE)
     # Without a robust bound the task has no -RCBF rows, and an explicit one is refused.
     assert not [m for m in methods_for(bare, SCENARIO_METHODS) if m.robust]
     with pytest.raises(ValueError, match="has no robust filter"):
@@ -69,9 +74,9 @@ def test_profile_scenarios_are_validated() -> None:
 
 
 def test_rcbf_rows_get_the_robust_filter_and_cbf_rows_the_nominal_one() -> None:
-    profile = safe_nav_envs.get_profile(UNICYCLE)
-    _, robust = build(parse_method("random-RCBF"), profile)
-    _, nominal = build(parse_method("random-CBF"), profile)
+    profile = experiment_for(UNICYCLE)
+    _, robust = build(parse_method("random-RCBF"), UNICYCLE)
+    _, nominal = build(parse_method("random-CBF"), UNICYCLE)
     assert isinstance(robust, CBFSafetyFilter) and isinstance(nominal, CBFSafetyFilter)
     assert robust.filter.config.disturbance_bound == profile.robust_bound > 0
     assert nominal.filter.config.disturbance_bound == 0.0
@@ -86,10 +91,10 @@ def test_rcbf_rows_get_the_robust_filter_and_cbf_rows_the_nominal_one() -> None:
 
 
 def test_the_robust_spread_makes_the_parameter_box_and_is_validated() -> None:
-    profile = safe_nav_envs.get_profile("quadrotor")
+    profile = experiment_for("quadrotor")
     assert profile.robust_parameters == (("inertia", 0.8, 1.2), ("mass", 0.8, 1.2))
     assert dataclasses.replace(profile, robust_spread=0.0).robust_parameters is None
-    assert safe_nav_envs.get_profile("multirobot").robust_parameters is None  # no mismatch parameters
+    assert experiment_for("multirobot").robust_parameters is None  # no mismatch parameters
     for bad in (-0.1, 1.0, math.nan):
         with pytest.raises(ValueError, match="robust_spread"):
             dataclasses.replace(profile, robust_spread=bad)
@@ -100,7 +105,7 @@ def test_a_scenarios_env_options_reach_every_env_and_unknown_scenarios_are_named
     results = run_comparison([profile], [parse_method("random-CBF")], 1, 0, tmp_path, scenario="disturbed")
     assert results[UNICYCLE]["random-CBF"].summary.n_episodes == 1
     meta = (tmp_path / "unicycle" / "random-cbf.jsonl.meta.json").read_text()
-    for key in profile.scenarios["disturbed"].env_kwargs:
+    for key in experiment_for(profile).scenarios["disturbed"].env_kwargs:
         assert key in meta  # the scenario's options identify the run (a resume under another one is refused)
     with pytest.raises(ValueError, match="has no scenario 'windy'"):
         run_comparison([profile], None, 1, 0, tmp_path, scenario="windy")

@@ -14,6 +14,7 @@ import torch
 
 import safe_nav_envs
 from agents.harness.episodes import evaluate
+from agents.harness.experiments import experiment_for
 from agents.harness.records import EpisodeRecord, episode_seed, load_records
 from agents.harness.stress import (
     AGENT_METHODS,
@@ -45,7 +46,7 @@ def test_the_suite_enumerates_every_task_nominal_and_start_set() -> None:
         cls = profile.task_class
         mine = {(c.method, c.start_set) for c in cases if c.task == profile.short}
         expected = {(f"{n}-CBF", s) for n in cls.NOMINAL_INPUTS for s in cls.START_SETS}
-        assert mine == (expected if profile.comparison else set())
+        assert mine == (expected if experiment_for(profile).comparison else set())
         named = {(c.method, c.start_set) for c in nominal_cases(5, tasks=[profile.short])}
         assert named == expected
     assert {c.start_set for c in cases if c.task == "unicycle"} == {"env", "certified", "head_on"}
@@ -340,6 +341,6 @@ def test_scenario_cases_put_each_tasks_scenario_options_behind_the_robust_filter
     cases = scenario_cases(10, scenarios=("mismatch", "nowhere"))
     assert {(c.task, c.method) for c in cases} == {(t, m) for t in ("unicycle", "quadrotor") for m in SCENARIO_METHODS}
     by_task = {c.task: c.env_kwargs for c in cases}
-    assert by_task["quadrotor"] == safe_nav_envs.get_profile("quadrotor").scenarios["mismatch"].env_kwargs
+    assert by_task["quadrotor"] == experiment_for("quadrotor").scenarios["mismatch"].env_kwargs
     assert "model_mismatch" in cases[0].label
     assert scenario_cases(10, tasks=("multirobot",), scenarios=("mismatch",)) == []  # it has no such scenario
