@@ -134,7 +134,7 @@ def _has_filter(method: Method, experiment: Experiment) -> bool:
 
     A ``-HOCBF`` method needs a ``hocbf_form``, a ``-RCBF`` one a ``robust_bound > 0``.
     """
-    if method.paper_barriers:
+    if method.explicit_barriers:
         return experiment.profile.hocbf_form is not None
     return not method.robust or experiment.robust_bound > 0
 
@@ -150,7 +150,7 @@ def build(
     """Make the env (filtered if the method says so) and the agent for ``method``.
 
     A ``-CBF`` method gets ``CBFSafetyFilter`` of the env's default
-    ``barrier_form``; a ``-HOCBF`` method (:attr:`Method.paper_barriers`) the
+    ``barrier_form``; a ``-HOCBF`` method (:attr:`Method.explicit_barriers`) the
     env made with ``barrier_form=profile.hocbf_form``, so the same wrapper
     enforces the task's explicit paper barriers. The agent's config takes the
     experiment's ``method_overrides`` under :attr:`Method.overrides_name` (a
@@ -241,7 +241,7 @@ def _env_kwargs(method: Method, experiment: Experiment, env_kwargs: Mapping[str,
     """``gym.make`` arguments of ``method`` on the experiment's task (see :func:`build`)."""
     profile = experiment.profile
     kwargs: dict[str, Any] = {"terminate_on_collision": False}
-    if method.paper_barriers:
+    if method.explicit_barriers:
         if profile.hocbf_form is None:
             raise ValueError(f"method {method.name}: task {profile.id} has no paper barriers (TaskProfile.hocbf_form)")
         kwargs["barrier_form"] = profile.hocbf_form

@@ -102,7 +102,7 @@ def method_style(name: str) -> MethodStyle:
         level = 0.25 + 0.4 * (zlib.crc32(name.encode()) % 1000) / 1000
         grey = "#" + f"{round(255 * level):02x}" * 3
         return MethodStyle(grey, "X", ":")
-    paper, robust = method.paper_barriers, method.robust
+    paper, robust = method.explicit_barriers, method.robust
     if method.kind.family == "stress":
         # The stress controllers: their own dark/light pair, dash-dot unfiltered.
         if paper or robust:

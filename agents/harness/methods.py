@@ -24,6 +24,7 @@ a kind meant for distributed runs is registered in an importable module.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
@@ -69,27 +70,35 @@ class Method:
             ``"sac"``, ``"ppo"``, a stress controller's name (``"random"``) or a registered kind's.
         filtered: Whether a CBF filter corrects the agent's actions at deployment (``-CBF``, ``-HOCBF``, ``-RCBF``).
         shielded: For policies: the one trained with the filter in the loop.
-        paper_barriers: Which filter, when ``filtered``: ``False`` the env's default one
+        explicit_barriers: Which filter, when ``filtered``: ``False`` the env's default one
             (``-CBF``, the backup-set CBF of the shipped tasks), ``True`` the task's
             explicit paper barriers (``-HOCBF``: the env made with
             ``barrier_form=TaskProfile.hocbf_form``). Always ``False`` unfiltered.
         robust: The default filter made robust (``-RCBF``): its conditions tightened for
             the disturbance bound ``Experiment.robust_bound`` and the parameter box. Needs
-            ``filtered``, not ``paper_barriers``.
+            ``filtered``, not ``explicit_barriers``.
     """
 
     name: str
     agent: str
     filtered: bool
     shielded: bool = False
-    paper_barriers: bool = False
+    explicit_barriers: bool = False
     robust: bool = False
 
     def __post_init__(self) -> None:
-        if self.paper_barriers and not self.filtered:
-            raise ValueError(f"method {self.name!r}: paper_barriers needs filtered=True")
-        if self.robust and (not self.filtered or self.paper_barriers):
-            raise ValueError(f"method {self.name!r}: robust needs filtered=True and paper_barriers=False")
+        if self.explicit_barriers and not self.filtered:
+            raise ValueError(f"method {self.name!r}: explicit_barriers needs filtered=True")
+        if self.robust and (not self.filtered or self.explicit_barriers):
+            raise ValueError(f"method {self.name!r}: robust needs filtered=True and explicit_barriers=False")
+
+    @property
+    def paper_barriers(self) -> bool:
+        """Deprecated alias of :attr:`explicit_barriers` (one release; ``DeprecationWarning``)."""
+        warnings.warn(
+            "Method.paper_barriers is deprecated; use Method.explicit_barriers", DeprecationWarning, stacklevel=2
+        )
+        return self.explicit_barriers
 
     @property
     def slug(self) -> str:
@@ -104,7 +113,7 @@ class Method:
         own name goes on top (the unicycle's ``GMPC-HOCBF`` has one: the paper's penalty
         on ``l(x)``, not GMPC-CBF's filter-aware one).
         """
-        if self.paper_barriers:
+        if self.explicit_barriers:
             return self.name[: -len(_HOCBF)] + _CBF
         return self.name[: -len(_RCBF)] + _CBF if self.robust else self.name
 
@@ -238,7 +247,7 @@ def parse_method(name: str) -> Method:
     """Parse ``AGENT[-shielded][-CBF|-HOCBF|-RCBF]`` (case-insensitive), e.g. ``"sac-shielded-hocbf"``.
 
     ``-CBF``: the env's default filter; ``-HOCBF``: the task's paper barriers
-    (:attr:`Method.paper_barriers`); ``-RCBF``: the default filter made robust
+    (:attr:`Method.explicit_barriers`); ``-RCBF``: the default filter made robust
     (:attr:`Method.robust`).
 
     Raises:
@@ -260,7 +269,7 @@ def parse_method(name: str) -> Method:
         raise ValueError(f"method {name!r}: only RL policies come in a shielded-trained variant")
     suffix = (_HOCBF if paper else _RCBF if robust else _CBF) if filtered else ""
     display = kind.display + ("-shielded" if shielded else "") + suffix
-    return Method(display, kind.key, filtered, shielded, paper_barriers=paper, robust=robust)
+    return Method(display, kind.key, filtered, shielded, explicit_barriers=paper, robust=robust)
 
 
 def method_names() -> list[str]:

@@ -114,7 +114,7 @@ def filter_pairs(summaries: Mapping[str, Mapping[str, Summary]], twin: str = "HO
                 continue
             if not (method.overrides_name in by_method and method.name != method.overrides_name):
                 continue
-            if twin == "HOCBF" and method.paper_barriers:
+            if twin == "HOCBF" and method.explicit_barriers:
                 pairs[(method.name, method.overrides_name)] = None
             elif twin == "RCBF" and method.robust:
                 pairs[(method.overrides_name, method.name)] = None
@@ -246,7 +246,7 @@ def paired_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
             pairs.append((name, base))
         twin = method.overrides_name  # the filter twins, as filter_change_markdown sets them: variant vs base
         if twin != name and twin in present:
-            twins.append((twin, name) if method.paper_barriers else (name, twin))
+            twins.append((twin, name) if method.explicit_barriers else (name, twin))
     pairs += twins
     return pairs
 

@@ -24,7 +24,7 @@ def test_parse_method() -> None:
     m = parse_method("sac-shielded-cbf")
     assert (m.name, m.agent, m.filtered, m.shielded) == ("SAC-shielded-CBF", "sac", True, True)
     assert parse_method("GMPC-CBF").filtered and not parse_method("MPPI").filtered
-    assert parse_method("gmpc-hocbf").paper_barriers and not parse_method("GMPC-CBF").paper_barriers
+    assert parse_method("gmpc-hocbf").explicit_barriers and not parse_method("GMPC-CBF").explicit_barriers
     for bad in ("gmpc-shielded", "foo", "cbf", "gmpc-cbf-cbf", "hocbf", "gmpc-hocbf-cbf"):
         with pytest.raises(ValueError, match="method"):
             parse_method(bad)

@@ -106,7 +106,7 @@ def test_methods_for_keeps_planners_and_shipped_policies() -> None:
 
 def test_hocbf_names_parse_and_round_trip_through_their_slug() -> None:
     m = parse_method("sac-shielded-hocbf")
-    assert (m.name, m.agent, m.filtered, m.shielded, m.paper_barriers) == (
+    assert (m.name, m.agent, m.filtered, m.shielded, m.explicit_barriers) == (
         "SAC-shielded-HOCBF",
         "sac",
         True,
@@ -114,9 +114,9 @@ def test_hocbf_names_parse_and_round_trip_through_their_slug() -> None:
         True,
     )
     assert m.slug == "sac-shielded-hocbf" and m.overrides_name == "SAC-shielded-CBF"
-    assert parse_method("random-HOCBF") == Method("random-HOCBF", "random", True, paper_barriers=True)
+    assert parse_method("random-HOCBF") == Method("random-HOCBF", "random", True, explicit_barriers=True)
     cbf = parse_method("GMPC-CBF")
-    assert not cbf.paper_barriers and cbf.overrides_name == "GMPC-CBF"
+    assert not cbf.explicit_barriers and cbf.overrides_name == "GMPC-CBF"
     names = method_names()
     assert {"GMPC-HOCBF", "MPPI-HOCBF", "PPO-shielded-HOCBF", "hold_random-HOCBF"} <= set(names)
     for name in names:
@@ -127,8 +127,8 @@ def test_hocbf_names_parse_and_round_trip_through_their_slug() -> None:
     for i, name in enumerate(names):
         if name.endswith("-HOCBF"):
             assert names[i + 1] == parse_method(name).overrides_name
-    with pytest.raises(ValueError, match="paper_barriers needs filtered"):
-        Method("GMPC-HOCBF", "gmpc", False, paper_barriers=True)
+    with pytest.raises(ValueError, match="explicit_barriers needs filtered"):
+        Method("GMPC-HOCBF", "gmpc", False, explicit_barriers=True)
     for bad in ("gmpc-hocbf-cbf", "gmpc-cbf-hocbf", "hocbf", "gmpc-shielded-hocbf"):
         with pytest.raises(ValueError, match="method"):
             parse_method(bad)
@@ -145,7 +145,7 @@ def test_default_rows_pair_each_hocbf_row_with_its_cbf_twin() -> None:
 
 
 @pytest.mark.parametrize("profile", safe_nav_envs.profiles(), ids=lambda p: p.short)
-def test_hocbf_rows_get_the_profiles_paper_barriers_and_cbf_rows_the_default_filter(
+def test_hocbf_rows_get_the_profiles_explicit_barriers_and_cbf_rows_the_default_filter(
     profile: safe_nav_envs.TaskProfile,
 ) -> None:
     assert profile.hocbf_form is not None

@@ -79,11 +79,16 @@ def test_the_shipped_names_parse_as_before() -> None:
     }
     for name, fields in known.items():
         m = parse_method(name)
-        assert (m.name, m.agent, m.filtered, m.shielded, m.paper_barriers, m.robust) == fields
+        assert (m.name, m.agent, m.filtered, m.shielded, m.explicit_barriers, m.robust) == fields
     assert method_names()[:4] == ["GMPC", "GMPC-HOCBF", "GMPC-CBF", "GMPC-RCBF"]
     assert {"SAC-shielded-CBF", "PPO-RCBF", "adversarial-CBF", "hold_random"} <= set(method_names())
     assert config_class(parse_method("sac")) is None and config_class(parse_method("gmpc")).__name__ == "GMPCConfig"
     assert not agent_kind("ppo").batched and agent_kind("mppi").batched and agent_kind("random").family == "stress"
+
+
+def test_the_old_name_of_explicit_barriers_still_reads_with_a_warning() -> None:
+    with pytest.warns(DeprecationWarning, match="explicit_barriers"):
+        assert parse_method("GMPC-HOCBF").paper_barriers
 
 
 @pytest.mark.parametrize(

@@ -24,7 +24,7 @@ UNICYCLE = "SafeNav/Unicycle-v0"
 
 def test_rcbf_names_parse_round_trip_and_take_their_cbf_twins_settings() -> None:
     m = parse_method("gmpc-rcbf")
-    assert (m.name, m.agent, m.filtered, m.robust, m.paper_barriers) == ("GMPC-RCBF", "gmpc", True, True, False)
+    assert (m.name, m.agent, m.filtered, m.robust, m.explicit_barriers) == ("GMPC-RCBF", "gmpc", True, True, False)
     assert m.overrides_name == "GMPC-CBF" and m.slug == "gmpc-rcbf"
     assert parse_method("SAC-shielded-RCBF").shielded
     names = method_names()
@@ -32,7 +32,7 @@ def test_rcbf_names_parse_round_trip_and_take_their_cbf_twins_settings() -> None
     for name in SCENARIO_METHODS:
         assert parse_method(name).name == name
     with pytest.raises(ValueError, match="robust needs filtered=True"):
-        dataclasses.replace(m, filtered=False, paper_barriers=False)
+        dataclasses.replace(m, filtered=False, explicit_barriers=False)
 
 
 def test_every_shipped_task_has_the_four_scenarios_and_a_robust_bound() -> None:
