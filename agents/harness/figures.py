@@ -281,7 +281,7 @@ def _first_violation(base: gym.Env, traj: np.ndarray) -> int | None:
 
 
 def _spread(points: Sequence[tuple[float, float]], reach: float, step: float) -> list[float]:
-    """Sideways display offsets (in points) that keep markers of nearby points from covering each other.
+    """Display offsets (in points) that keep markers of nearby points from covering each other.
 
     Points are in axes fractions; two points closer than ``reach`` in both
     coordinates belong to one cluster (transitively). A cluster of ``n`` points
@@ -324,8 +324,8 @@ def plot_cost_vs_safety(
     Methods are told apart by :func:`method_style` colour and marker, named in
     one legend below the panels (one column per agent) instead of annotations.
     Markers that would cover each other (several methods often sit at 100 %
-    and a similar cost) are drawn side by side, centred on their common value;
-    the figure says so. A method with no safe episode has no point (its cost
+    and a similar cost) are lifted apart vertically, each tied by a leader line to
+    a dot at its exact value, so no point leaves its safety rate; the figure says so. A method with no safe episode has no point (its cost
     is undefined) and says so in the legend.
 
     Args:
@@ -344,18 +344,25 @@ def plot_cost_vs_safety(
             costs = [by_method[n].cost_safe for n in names]
             x0, x1 = _limits(rates, 0.12, 1.0)
             y0, y1 = _limits(costs, 0.1, 0.05)
-            ax.set_xlim(x0, x1)  # the pad leaves room for markers spread sideways at 100 %
+            ax.set_xlim(x0, x1)  # the pad keeps a marker at 100 % inside the panel
             ax.set_ylim(y0, y1)
             frac = [((r - x0) / (x1 - x0), (c - y0) / (y1 - y0)) for r, c in zip(rates, costs, strict=True)]
-            # A marker (s=70) is about 9 pt wide, 3-4 % of a panel: closer points would overlap.
-            for name, r, c, dx in zip(names, rates, costs, _spread(frac, 0.04, 10.0), strict=True):
+            # A marker (s=70) is about 9 pt wide, 3-4 % of a panel: closer points would overlap. Those are
+            # lifted apart vertically, each tied by a leader line to a dot at its exact (rate, cost).
+            for name, r, c, dy in zip(names, rates, costs, _spread(frac, 0.04, 10.0), strict=True):
                 style = method_style(name)
                 # White edges keep filled markers that still touch apart; hollow ones are edge only.
                 face, edge = (style.color, "white") if style.filled else ("white", style.color)
+                if dy:
+                    ax.annotate(
+                        "", xy=(r, c), xytext=(0.0, dy), textcoords="offset points", zorder=2,
+                        arrowprops={"arrowstyle": "-", "lw": 0.6, "color": "0.45", "shrinkA": 0, "shrinkB": 0},
+                    )  # fmt: skip
+                    ax.plot(r, c, marker=".", color="0.2", markersize=3, zorder=4)
                 ax.scatter(
                     r, c, facecolors=face, marker=style.marker, s=70, edgecolors=edge,
                     linewidths=0.8 if style.filled else 1.6, zorder=3, label=name,
-                    transform=offset_copy(ax.transData, fig=fig, x=dx, units="points"),
+                    transform=offset_copy(ax.transData, fig=fig, y=dy, units="points"),
                 )  # fmt: skip
         ax.xaxis.set_major_locator(MaxNLocator(6, steps=[1, 2, 2.5, 5, 10]))
         # No tick past 100 %: the pad is room for markers, not a reachable rate.
@@ -368,7 +375,7 @@ def plot_cost_vs_safety(
     labels = {n: n + " (no safe episode)" for n in no_safe}
     _method_legend(
         fig, names, labels, line=False, loc="outside lower center",
-        title="markers that would overlap are drawn side by side around their value", title_fontsize=7,
+        title="markers that would overlap are lifted apart; a dot marks each one's exact value", title_fontsize=7,
     )  # fmt: skip
     return fig
 

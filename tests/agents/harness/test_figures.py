@@ -192,8 +192,8 @@ def test_cost_vs_safety_colours_match_the_trajectories_whatever_the_order(env: g
             assert same_color(drawn, trajectory_colours[name]), name
             if not method_style(name).filled:
                 assert same_color(coll.get_facecolor()[0], "white"), name
-    # One legend for the figure, no annotations.
-    assert not [t for ax in fig.axes for t in ax.texts]
+    # One legend for the figure, no text annotations (leader lines are text-free).
+    assert not [t for ax in fig.axes for t in ax.texts if t.get_text()]
     (legend,) = fig.legends
     shown = {t.get_text(): h for t, h in zip(legend.get_texts(), legend.legend_handles, strict=True) if t.get_text()}
     assert set(shown) == set(names)
@@ -203,7 +203,8 @@ def test_cost_vs_safety_colours_match_the_trajectories_whatever_the_order(env: g
         assert same_color(handle.get_markerfacecolor(), face), name
 
 
-def test_coincident_points_are_drawn_side_by_side_around_their_value() -> None:
+def test_coincident_points_keep_their_safety_rate_and_mark_their_exact_value() -> None:
+    """Issue 24, item 10: overlapping markers are lifted apart vertically, never moved off their rate."""
     same = _summary(100.0, 0.5)
     fig = plot_cost_vs_safety({UNICYCLE: {"GMPC-CBF": same, "MPPI-CBF": same, "SAC": _summary(90.0, 1.0)}})
     FigureCanvasAgg(fig).draw()
@@ -212,9 +213,15 @@ def test_coincident_points_are_drawn_side_by_side_around_their_value() -> None:
     true_x, true_y = ax.transData.transform((100.0, 0.5))
     px = fig.dpi / 72  # display pixels per point
     drawn = {n: tuple(c.get_offset_transform().transform(c.get_offsets())[0]) for n, c in panel.items()}
-    assert drawn["GMPC-CBF"] == pytest.approx((true_x - 5 * px, true_y))  # canonical order: GMPC first
-    assert drawn["MPPI-CBF"] == pytest.approx((true_x + 5 * px, true_y))
+    assert drawn["GMPC-CBF"] == pytest.approx((true_x, true_y - 5 * px))  # canonical order: GMPC first
+    assert drawn["MPPI-CBF"] == pytest.approx((true_x, true_y + 5 * px))
     assert drawn["SAC"] == pytest.approx(tuple(ax.transData.transform((90.0, 1.0))))  # a lone point stays put
+    assert ax.get_xlim()[1] > 100.0 and max(ax.get_xticks()) <= 100.0  # inside the panel, no tick past 100 %
+    # A dot at the exact value of each lifted marker, tied to it by a leader line (an annotation without text).
+    dots = [line.get_xydata()[0].tolist() for line in ax.lines if line.get_marker() == "."]
+    assert dots == [[100.0, 0.5], [100.0, 0.5]]
+    leaders = [t for t in ax.texts if not t.get_text()]
+    assert len(leaders) == 2 and all(t.xy == (100.0, 0.5) for t in leaders)
 
 
 def test_a_method_with_no_safe_episode_says_so_in_the_legend() -> None:
