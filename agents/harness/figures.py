@@ -325,8 +325,9 @@ def plot_cost_vs_safety(
     one legend below the panels (one column per agent) instead of annotations.
     Markers that would cover each other (several methods often sit at 100 %
     and a similar cost) are lifted apart vertically, each tied by a leader line to
-    a dot at its exact value, so no point leaves its safety rate; the figure says so. A method with no safe episode has no point (its cost
-    is undefined) and says so in the legend.
+    a dot at its exact value, so no point leaves its safety rate; the figure says
+    so. A method with no safe episode has no point (its cost is undefined) and
+    says so in the legend.
 
     Args:
         summaries: Env id -> method name -> summary.
