@@ -115,6 +115,7 @@ def ship(run_dir: Path, dest: Path, episodes: int, command: str, final: bool = F
         "progress_weight": config.get("progress_weight", 0.0),
         "goal_bonus": config.get("goal_bonus", 0.0),
         "hparams": config["hparams"],
+        "train_envs": config.get("train_envs", config["hparams"].get("n_envs", 1)),
         "transform": config["transform"],
         "evaluation": evaluation,
         "bytes": size,

@@ -448,6 +448,11 @@ def _transform_spec(env_id: str) -> dict[str, Any]:
     finally:
         env.close()
 
+def _used_envs(cfg: TrainConfig) -> dict[str, Any]:
+    """``{"n_envs": cfg.n_envs}`` for an algorithm whose hyperparameters name ``n_envs`` (PPO): what was used."""
+    return {"n_envs": cfg.n_envs} if "n_envs" in DEFAULT_HPARAMS[cfg.algo] else {}
+
+
 def _vector_hparams(cfg: TrainConfig) -> dict[str, Any]:
     """PPO's ``n_envs`` is ``num_envs`` on the vector path."""
     return {"n_envs": cfg.num_envs} if cfg.num_envs is not None and "n_envs" in DEFAULT_HPARAMS[cfg.algo] else {}
@@ -496,7 +501,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
 
     config = {
         **asdict(cfg),
-        "hparams": {**DEFAULT_HPARAMS[cfg.algo], **cfg.hparams, **_vector_hparams(cfg)},
+        # The settings used: n_envs is the number of training envs (not DEFAULT_HPARAMS' 8, issue 24 item 11).
+        "hparams": {**DEFAULT_HPARAMS[cfg.algo], **cfg.hparams, **_vector_hparams(cfg), **_used_envs(cfg)},
         "trained_action": "nominal" if cfg.shielded else "executed",
         "train_envs": cfg.n_envs,
         "env_stack": _env_stack(cfg, vector=False),

@@ -177,6 +177,12 @@ def test_the_manifest_ships_sac_and_ppo_on_both_tasks_with_and_without_shielding
         for key in ("timesteps", "seed", "train_wall_time_s", "evaluation", "reproduce", "file", "sha256"):
             assert key in entry, (entry["file"], key)
         assert entry["reproduce"][0].startswith("python scripts/train_rl.py")
+        # The training settings are the ones the run used (issue 24, item 11): PPO's n_envs its env count.
+        assert entry["train_envs"] >= 1, entry["file"]
+        if "n_envs" in entry["hparams"]:
+            assert entry["hparams"]["n_envs"] == entry["train_envs"], entry["file"]
+        if "--num-envs" not in entry["reproduce"][0] and "n_envs" not in entry["reproduce"][0]:
+            assert entry["train_envs"] == 1, entry["file"]  # without either, train_rl.py trains from one env
 
 
 @pytest.mark.parametrize("entry", SHIPPED, ids=[e["file"] for e in SHIPPED])

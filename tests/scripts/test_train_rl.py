@@ -105,6 +105,21 @@ def test_ppo_shielded_run_on_the_quadrotor(tmp_path: Path) -> None:
     assert not list((out / "checkpoints").glob("*replay_buffer*"))  # on-policy: no buffer
 
 
+@pytest.mark.slow
+def test_a_ppo_run_records_the_env_count_it_trained_with(tmp_path: Path) -> None:
+    """Issue 24, item 11: without n_envs PPO trains from one env, and config.json says 1, not the default's 8."""
+    out = tmp_path / "ppo"
+    hp = json.dumps({"n_steps": 64, "batch_size": 64, "n_epochs": 1})
+    done = _run(
+        "--env", "SafeNav/Unicycle-v0", "--algo", "ppo", "--timesteps", "64", "--seed", "0", "--out", str(out),
+        "--eval-freq", "64", "--eval-episodes", "1", "--checkpoint-freq", "64", "--no-progress", "--hparams", hp,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    config = json.loads((out / "config.json").read_text())
+    assert config["train_envs"] == config["hparams"]["n_envs"] == 1
+    assert (out / "train_0.monitor.csv").exists() and not (out / "train_1.monitor.csv").exists()
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
