@@ -31,7 +31,7 @@ def _closest_approach(method: str, x0: tuple[float, float, float], steps: int = 
     return low, near
 
 
-@pytest.mark.parametrize("method", ["GMPC-CBF", "MPPI-CBF", "adversarial-CBF"])
+@pytest.mark.parametrize("method", [pytest.param("GMPC-CBF", marks=pytest.mark.slow), "MPPI-CBF", "adversarial-CBF"])
 def test_head_on_starts_stay_out_of_the_obstacle(method: str) -> None:
     for x0 in HEAD_ON:
         low, _ = _closest_approach(method, x0)

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch
 
 from safe_nav_envs import MultiRobotTask
 
 
+@pytest.mark.slow
 def test_starts_are_safe_and_in_barrier_safe_set(env_id: str) -> None:
     env = gym.make(env_id)
     task = env.unwrapped.task

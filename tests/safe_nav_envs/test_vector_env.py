@@ -212,6 +212,7 @@ def test_every_perturbation_at_once_in_every_autoreset_mode(
     _assert_equals_sync_vector_env(env_id, mode, **SMALL.get(env_id, {}), **perturbations["all"])
 
 
+@pytest.mark.slow
 def test_perturbations_across_blocks_of_draws(env_id: str, perturbations: dict) -> None:
     """Episodes longer than a block of draws (NoiseStreams.BLOCK steps), uniform and gust."""
     for name in ("uniform", "all"):

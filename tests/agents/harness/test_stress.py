@@ -325,6 +325,7 @@ def test_the_vector_path_gives_the_one_env_records(case: StressCase) -> None:
     assert [_strip(r) for r in vec] == [_strip(r) for r in one]
 
 
+@pytest.mark.slow  # the 10,000-episode cases cover it; the default tier keeps the per-start-set cases
 @pytest.mark.parametrize("case", nominal_cases(1000), ids=lambda c: c.slug)
 def test_default_filter_keeps_every_nominal_safe_on_the_vector_path(case: StressCase) -> None:
     """Forward invariance on 1,000 episodes per case (300 for the quadrotor), every nominal and start set, batched."""

@@ -86,7 +86,7 @@ def _di_g(x: torch.Tensor) -> torch.Tensor:
     return torch.stack((zero, zero + 1.0), dim=-1).unsqueeze(-1)
 
 
-@pytest.mark.parametrize("backend", ["compiled", "torch"])
+@pytest.mark.parametrize("backend", ["compiled", pytest.param("torch", marks=pytest.mark.slow)])
 def test_double_integrator_relative_degree_two_known_answer(backend: str) -> None:
     """psi_1 = -v + a1 (1 - p); grad psi_1^T D = -1 for D = e_v: the last order loses exactly d_max."""
     a1, a2, d_max = 3.0, 4.0, 0.5
