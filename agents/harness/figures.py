@@ -280,13 +280,14 @@ def _first_violation(base: gym.Env, traj: np.ndarray) -> int | None:
     return int(bad[0]) if bad.size else None
 
 
-def _spread(points: Sequence[tuple[float, float]], reach: float, step: float) -> list[float]:
-    """Display offsets (in points) that keep markers of nearby points from covering each other.
+def _spread(points: Sequence[tuple[float, float]], reach: float, step: float, height: float) -> list[float]:
+    """Vertical display offsets (in points) that keep markers of nearby points from covering each other.
 
-    Points are in axes fractions; two points closer than ``reach`` in both
-    coordinates belong to one cluster (transitively). A cluster of ``n`` points
-    gets offsets ``step * (i - (n - 1) / 2)`` in the given order, centred on the
-    true position; lone points get 0.
+    Points are in axes fractions, ``height`` the panel's height in points. Two points closer than
+    ``reach`` in x and than one marker (``step`` points) in y overlap; overlapping points form
+    clusters (transitively). Within a cluster the markers are stacked in the order of their values
+    with the least displacement that keeps them ``step`` apart, centred on the cluster (the mean
+    offset is zero); lone points get 0. A displaced marker never moves off its x (its safety rate).
     """
     parent = list(range(len(points)))
 
@@ -295,18 +296,27 @@ def _spread(points: Sequence[tuple[float, float]], reach: float, step: float) ->
             i = parent[i]
         return i
 
+    near_y = step / max(height, 1.0)
     for i, (xi, yi) in enumerate(points):
         for j in range(i):
             xj, yj = points[j]
-            if abs(xi - xj) < reach and abs(yi - yj) < reach:
+            if abs(xi - xj) < reach and abs(yi - yj) < near_y:
                 parent[root(i)] = root(j)
     clusters: dict[int, list[int]] = {}
     for i in range(len(points)):
         clusters.setdefault(root(i), []).append(i)
     offsets = [0.0] * len(points)
     for members in clusters.values():
-        for rank, i in enumerate(members):
-            offsets[i] = step * (rank - (len(members) - 1) / 2)
+        if len(members) < 2:
+            continue
+        order = sorted(members, key=lambda i: points[i][1])  # stable: equal values keep the given order
+        want = [points[i][1] * height for i in order]
+        placed = [want[0]]
+        for y in want[1:]:
+            placed.append(max(y, placed[-1] + step))
+        shift = sum(w - q for w, q in zip(want, placed, strict=True)) / len(order)
+        for i, w, q in zip(order, want, placed, strict=True):
+            offsets[i] = q + shift - w
     return offsets
 
 
@@ -350,7 +360,8 @@ def plot_cost_vs_safety(
             frac = [((r - x0) / (x1 - x0), (c - y0) / (y1 - y0)) for r, c in zip(rates, costs, strict=True)]
             # A marker (s=70) is about 9 pt wide, 3-4 % of a panel: closer points would overlap. Those are
             # lifted apart vertically, each tied by a leader line to a dot at its exact (rate, cost).
-            for name, r, c, dy in zip(names, rates, costs, _spread(frac, 0.04, 10.0), strict=True):
+            height = 0.75 * fig.get_figheight() * 72.0  # the panel's height in points, about
+            for name, r, c, dy in zip(names, rates, costs, _spread(frac, 0.04, 10.0, height), strict=True):
                 style = method_style(name)
                 # White edges keep filled markers that still touch apart; hollow ones are edge only.
                 face, edge = (style.color, "white") if style.filled else ("white", style.color)
