@@ -24,6 +24,8 @@ a kind meant for distributed runs is registered in an importable module.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import importlib
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -333,40 +335,19 @@ def _like(default: Any, value: Any) -> Any:
 # --- the shipped kinds -----------------------------------------------------------------------------------------------
 
 
-def _gmpc_config() -> type:
-    from agents.gmpc import GMPCConfig
-
-    return GMPCConfig
-
-
-def _make_gmpc(env: Any, config: Any, method: Method, profile: TaskProfile) -> Agent:
-    from agents.gmpc import GMPC
-
-    return GMPC.from_env(env, config)
+def _imported(path: str) -> Any:
+    """``"module:name"``, imported when first used: an optional extra (``nlp``) only when its kind is."""
+    module, name = path.split(":")
+    return getattr(importlib.import_module(module), name)
 
 
-def _mppi_config() -> type:
-    from agents.mppi import MPPIConfig
+def _from_env(path: str) -> AgentFactory:
+    """The factory of a planner class at ``path``: ``Class.from_env(env, config)``."""
 
-    return MPPIConfig
+    def make(env: Any, config: Any, method: Method, profile: TaskProfile) -> Agent:
+        return _imported(path).from_env(env, config)  # type: ignore[no-any-return]
 
-
-def _make_mppi(env: Any, config: Any, method: Method, profile: TaskProfile) -> Agent:
-    from agents.mppi import MPPI
-
-    return MPPI.from_env(env, config)
-
-
-def _ipopt_config() -> type:
-    from agents.nlp import NLPMPCConfig
-
-    return NLPMPCConfig
-
-
-def _make_ipopt(env: Any, config: Any, method: Method, profile: TaskProfile) -> Agent:
-    from agents.nlp import NLPMPC
-
-    return NLPMPC.from_env(env, config)
+    return make
 
 
 def _make_policy(env: Any, config: Any, method: Method, profile: TaskProfile) -> Agent:
@@ -380,12 +361,6 @@ def _policy_shipped(profile: TaskProfile, method: Method) -> bool:
 
     shipped = {(e["algo"], e["env_id"], is_shielded(e)) for e in list_policies()}
     return (method.agent, profile.id, method.shielded) in shipped
-
-
-def _stress_config() -> type:
-    from agents.nominal import NominalConfig
-
-    return NominalConfig
 
 
 def _make_stress(env: Any, config: Any, method: Method, profile: TaskProfile) -> Agent:
@@ -414,7 +389,7 @@ def _stress_kind(name: str) -> AgentKind:
         display=name,
         family="stress",
         make=_make_stress,
-        config=_stress_config,
+        config=functools.partial(_imported, "agents.nominal:NominalConfig"),
         style=_STRESS_STYLES.get(name),
     )
 
@@ -424,8 +399,8 @@ for _kind in (
         "gmpc",
         "GMPC",
         "planner",
-        _make_gmpc,
-        _gmpc_config,
+        _from_env("agents.gmpc:GMPC"),
+        functools.partial(_imported, "agents.gmpc:GMPCConfig"),
         compiled=True,
         style=KindStyle("o", {(False, False): "#6baed6", (True, False): "#08519c"}),
     ),
@@ -433,8 +408,8 @@ for _kind in (
         "mppi",
         "MPPI",
         "planner",
-        _make_mppi,
-        _mppi_config,
+        _from_env("agents.mppi:MPPI"),
+        functools.partial(_imported, "agents.mppi:MPPIConfig"),
         compiled=True,
         style=KindStyle("s", {(False, False): "#fd8d3c", (True, False): "#cb181d"}),
     ),
@@ -443,8 +418,8 @@ for _kind in (
         "ipopt",
         "IPOPT",
         "planner",
-        _make_ipopt,
-        _ipopt_config,
+        _from_env("agents.nlp:NLPMPC"),
+        functools.partial(_imported, "agents.nlp:NLPMPCConfig"),
         style=KindStyle("v", {(False, False): "#c9c23a", (True, False): "#48570f"}),
     ),
     AgentKind(
