@@ -345,7 +345,7 @@ def _from_env(path: str) -> AgentFactory:
     """The factory of a planner class at ``path``: ``Class.from_env(env, config)``."""
 
     def make(env: Any, config: Any, method: Method, profile: TaskProfile) -> Agent:
-        return _imported(path).from_env(env, config)  # type: ignore[no-any-return]
+        return _imported(path).from_env(env, config)
 
     return make
 
