@@ -186,7 +186,7 @@ class MPPI:
         One ``int`` reseeds the single generator every batch draws from. A sequence
         of seeds gives problem ``b`` of the next batches its own generator seeded
         with ``seed[b]``, so that a problem's noise (and so its result) does not
-        depend on the batch it is planned in (``evaluate_batched`` passes the
+        depend on the batch it is planned in (``evaluate`` on a batch passes the
         episode seeds); problem ``b`` then draws exactly what a single problem
         reset with ``seed[b]`` draws. With ``seed=None`` the generators continue
         their streams.

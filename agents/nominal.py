@@ -6,7 +6,7 @@ nominal actions nobody designed to be safe. Each is a named
 (``task.nominal_inputs()``: ``"random"`` and ``"adversarial"`` for every task,
 plus the task's own), run here behind the :class:`~agents.Agent` protocol and,
 for many episodes at once, as a batch planner of
-:func:`agents.harness.episodes.evaluate_batched`. The noise ``w`` a controller
+:func:`agents.harness.episodes.evaluate` (vector env or env factory). The noise ``w`` a controller
 may use comes from one generator per episode, seeded by ``reset``, so that
 episode ``i`` draws the same actions alone or in any batch.
 """

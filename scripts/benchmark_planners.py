@@ -42,7 +42,7 @@ import torch
 
 import safe_nav_envs
 from agents.gmpc import GMPC, GMPCConfig
-from agents.harness.episodes import evaluate, evaluate_batched
+from agents.harness.episodes import evaluate
 from agents.harness.experiments import comparison_tasks
 from agents.harness.records import episode_seed
 from agents.mppi import MPPI, MPPIConfig
@@ -130,7 +130,7 @@ def batched_episodes(
         )
 
     t0 = time.perf_counter()
-    result = evaluate_batched(planner, make_env, n, seed=0, batch_size=n)
+    result = evaluate(planner, make_env, n, seed=0, batch_size=n)
     wall = time.perf_counter() - t0
     s = result.summary
     return wall, s.safety_rate / 100.0, s.cost_all

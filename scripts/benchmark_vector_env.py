@@ -16,7 +16,7 @@ batched call per step), each of ``SyncVectorEnv``'s envs in ``wrappers.CBFSafety
 ``SyncVectorEnv`` is timed up to ``sync_max_envs`` envs only (at ``N = 8192`` one of its
 steps takes seconds, a reset minutes). ``--episodes 10000`` also times that many filtered
 random-action episodes per task through the episode core on the vector env
-(``agents.harness.episodes.evaluate_vector``, ``episode_envs`` at a time).
+(``agents.harness.episodes.evaluate`` on a vector env, ``episode_envs`` at a time).
 
 Usage::
 
@@ -48,7 +48,7 @@ import torch
 
 import safe_nav_envs
 from agents.harness.config_cli import add_config_arguments, config_from_args
-from agents.harness.episodes import evaluate_vector
+from agents.harness.episodes import evaluate
 from agents.harness.experiments import comparison_tasks
 from agents.nominal import NominalAgent, NominalConfig
 from agents.planning import check_count
@@ -73,7 +73,7 @@ class VectorBenchConfig:
         seed: Reset seed (env ``i`` gets ``seed + i``) and seed of the random actions.
         filter: Run both behind the default CBF filter (see the module docstring).
         episodes: Also time this many filtered random-action episodes per task on the vector
-            env through ``evaluate_vector`` (0: do not).
+            env through ``evaluate`` (0: do not).
         episode_envs: ``num_envs`` of that run.
         threads: Torch threads.
         json: Also write the results to this file (empty: do not).
@@ -160,7 +160,7 @@ def time_episodes(env_id: str, cfg: VectorBenchConfig) -> dict[str, Any]:
     )
     agent = NominalAgent.from_env(env, NominalConfig("random"))
     t0 = time.perf_counter()
-    records = evaluate_vector(agent, env, cfg.episodes, seed=cfg.seed).records
+    records = evaluate(agent, env, cfg.episodes, seed=cfg.seed).records
     wall = time.perf_counter() - t0
     env.close()
     return {"episodes": cfg.episodes, "wall_s": wall, "unsafe": sum(not r.safe for r in records)}

@@ -107,7 +107,7 @@ class StressConfig:
         compile: ``torch.compile`` the planners (minutes the first time, ~10x faster steps).
         num_envs: Envs stepped together in the nominal controllers' and planners' cases
             (``gym.make_vec`` behind ``wrappers.VectorCBFSafetyFilter``, run by
-            ``agents.harness.episodes.evaluate_vector``: the records of the one-env loop, 10-50x
+            ``agents.harness.episodes.evaluate`` on a vector env: the records of the one-env loop, 10-50x
             faster); 0: one env after the other (policies always are). Records written one
             way do not resume the other (another env description).
         workers: Cases run at a time, each in its own process.

@@ -207,7 +207,7 @@ def build_vector(
 
     The filter is ``wrappers.VectorCBFSafetyFilter`` (the single filter's decisions, one batched
     call per step); the agent is built as by :func:`build` and must plan batches (GMPC, MPPI, a
-    nominal controller), for :func:`agents.harness.episodes.evaluate_vector`.
+    nominal controller), for :func:`agents.harness.episodes.evaluate` on a vector env.
 
     Raises:
         ValueError: as :func:`build`; a policy method (policies act per env).

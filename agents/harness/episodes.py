@@ -13,19 +13,21 @@ the IPOPT agent), how often each solver status occurred.
 Episode ``i`` of a run with seed ``s`` resets the env and the agent with
 :func:`~agents.harness.records.episode_seed` ``(s, i)``, so every method sees
 the same starts (or, with ``initial_states``, from the states it gives, after
-the same seeded reset); :func:`evaluate` steps one episode at a time,
-:func:`evaluate_batched` many in lockstep with one batched ``plan`` call,
-seeding the planner per episode so that its records do not depend on the batch
-size, and :func:`evaluate_vector` the same on a ``gymnasium.vector.VectorEnv``
-(``gym.make_vec``), one vector step per control step for the whole batch.
-Records stream to a JSON Lines file (:mod:`agents.harness.records`).
+the same seeded reset). :func:`evaluate` is the one loop: on a single env it steps one
+episode at a time through ``agent.act``; on a ``gymnasium.vector.VectorEnv``
+(``gym.make_vec``) or an env factory it steps a chunk of episodes in lockstep and plans
+them in one batched ``plan`` call, seeding the planner per episode so that its records do
+not depend on the chunk size. Its options are one :class:`RunOptions`. Records stream to a
+JSON Lines file (:mod:`agents.harness.records`).
 """
 
 from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -52,6 +54,8 @@ from wrappers.vector_info import FINAL_KEYS, info_rows
 __all__ = [
     "BatchPlanner",
     "InitialStates",
+    "Progress",
+    "RunOptions",
     "evaluate",
     "evaluate_batched",
     "evaluate_vector",
@@ -77,7 +81,7 @@ def _true_state(info: Mapping[str, Any], row: int | None = None) -> np.ndarray:
 
 
 class _Recorder:
-    """Accumulates one episode's measurements; shared by the sequential and batched loops."""
+    """Accumulates one episode's measurements, one :meth:`step` per control step."""
 
     def __init__(
         self, task: Any, episode: int, seed: int, info: dict[str, Any], goal_radius: float, keep: bool
@@ -169,12 +173,6 @@ def _reset(env: gym.Env, reset_seed: int, episode: int, initial_states: InitialS
     return env.reset(seed=reset_seed, options={"initial_state": start})
 
 
-def _timed_step(env: gym.Env, action: Any) -> tuple[float, dict[str, Any], bool, bool, Any]:
-    start = time.perf_counter()
-    obs, _, terminated, truncated, info = env.step(action)
-    return time.perf_counter() - start, info, bool(terminated), bool(truncated), obs
-
-
 def resolve_goal_radius(env: gym.Env, goal_radius: float | None) -> float:
     """``goal_radius`` if given, else the env's task profile's.
 
@@ -191,6 +189,174 @@ def resolve_goal_radius(env: gym.Env, goal_radius: float | None) -> float:
     return float(goal_radius)
 
 
+@dataclass(frozen=True)
+class RunOptions:
+    """How :func:`evaluate` runs and records episodes; every field has the default of a plain run.
+
+    Attributes:
+        goal_radius: Distance to the goal that counts as reached, in m; ``None``: the env's
+            task profile's.
+        record_trajectory: Keep every episode's visited states in its record.
+        jsonl_path: If given, every finished episode is appended to this JSON Lines file at
+            once; episodes already in it are not run again (lines that are not valid records
+            are dropped with a ``RecordsWarning`` and run again). A
+            :class:`~agents.harness.records.RecordsFile` adds the run's identity (method, task)
+            to its sidecar, or adopts a file without one.
+        progress: True for a tqdm progress bar over the run's chunks of episodes (one episode
+            each on a single env), or a callable wrapping the iterable of chunk indices.
+        initial_states: ``episode index -> start state (nx,)``; episode ``i`` then starts from
+            ``reset(seed=episode_seed(seed, i), options={"initial_state": initial_states(i)})``
+            (the env validates it), everything else as without it (the same agent seed; the
+            record's ``start`` is that state). ``None``: the env's own start distribution.
+        batch_size: Episodes per chunk when ``env`` is an env factory (``>= 1``); a single env
+            runs one episode at a time, a vector env ``num_envs``.
+    """
+
+    goal_radius: float | None = None
+    record_trajectory: bool = False
+    jsonl_path: str | Path | RecordsFile | None = None
+    progress: Progress = False
+    initial_states: InitialStates | None = None
+    batch_size: int = 100
+
+
+@runtime_checkable
+class BatchPlanner(Protocol):
+    """A planner that solves independent problems for a batch of states at once (GMPC, MPPI, stress controllers)."""
+
+    def reset(self, seed: int | Sequence[int] | None = None) -> None:
+        """Forget warm starts; a sequence of seeds gives problem ``b`` of the next batch its own generator."""
+        ...
+
+    def plan(self, x: torch.Tensor) -> torch.Tensor:
+        """First inputs ``(B, nu)`` for states ``(B, nx)``, warm-started from the previous call."""
+        ...
+
+
+#: What one row of a chunk returned from its step: (step time in s, info, terminated, truncated).
+_Step = tuple[float, dict[str, Any], bool, bool]
+
+
+class _Envs:
+    """The rows of a run on single envs: one env per episode of a chunk (one env: a sequential run)."""
+
+    def __init__(self, envs: list[gym.Env]) -> None:
+        self.envs = envs
+        self.width = len(envs)
+        self.obs: list[Any] = []
+        self.infos: list[dict[str, Any]] = []
+
+    def reset(self, chunk: list[int], seeds: list[int], initial_states: InitialStates | None) -> list[int]:
+        """Reset env ``j`` for episode ``chunk[j]``; the seeds the planner is reset with."""
+        pairs = [_reset(env, s, i, initial_states) for env, i, s in zip(self.envs, chunk, seeds, strict=False)]
+        self.obs, self.infos = [p[0] for p in pairs], [p[1] for p in pairs]
+        return seeds
+
+    def states(self) -> torch.Tensor:
+        return torch.as_tensor(np.stack([info["state"] for info in self.infos]))
+
+    def step(self, actions: Any, live: list[bool]) -> list[_Step | None]:
+        """Step the live rows (an ended row keeps its last state in the batch; its input is ignored)."""
+        out: list[_Step | None] = []
+        for j, alive in enumerate(live):
+            if not alive:
+                out.append(None)
+                continue
+            start = time.perf_counter()
+            self.obs[j], _, terminated, truncated, self.infos[j] = self.envs[j].step(actions[j])
+            out.append((time.perf_counter() - start, self.infos[j], bool(terminated), bool(truncated)))
+        return out
+
+
+class _Vector:
+    """The rows of a run on a vector env: ``num_envs`` episodes per chunk, one ``env.step`` per control step."""
+
+    def __init__(self, env: VectorEnv) -> None:
+        mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
+        if mode == AutoresetMode.DISABLED:
+            raise ValueError(
+                "evaluate steps a vector env's ended envs on to the chunk's end, which autoreset_mode DISABLED "
+                "refuses: make the env with autoreset_mode NEXT_STEP or SAME_STEP"
+            )
+        self.env = env
+        self.width = env.num_envs
+        self.infos: dict[str, Any] = {}
+        self.live = 1
+
+    def reset(self, chunk: list[int], seeds: list[int], initial_states: InitialStates | None) -> list[int]:
+        """Reset every env, the chunk padded to ``num_envs`` with its last episode (rows stepped, not recorded)."""
+        rows = chunk + [chunk[-1]] * (self.width - len(chunk))
+        padded = seeds + [seeds[-1]] * (self.width - len(chunk))
+        _, self.infos = _vector_reset(self.env, rows, padded, initial_states)
+        self.live = len(chunk)
+        return padded
+
+    def first_infos(self) -> list[dict[str, Any]]:
+        return info_rows(self.infos, self.width, skip=FINAL_KEYS)
+
+    def states(self) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(self.infos["state"], dtype=np.float64))
+
+    def step(self, actions: Any, live: list[bool]) -> list[_Step | None]:
+        """One vector step; an ended episode's env autoresets and its later rows are ignored."""
+        start = time.perf_counter()
+        _, _, terminated, truncated, self.infos = self.env.step(actions)
+        step_time = (time.perf_counter() - start) / self.live
+        rows = info_rows(self.infos, self.width, skip=FINAL_KEYS)
+        # SAME_STEP: an env that ended this step reports its last step in final_info.
+        finals = info_rows(self.infos["final_info"], self.width) if "final_info" in self.infos else None
+        out: list[_Step | None] = []
+        for j, alive in enumerate(live):
+            if not alive:
+                out.append(None)
+                continue
+            ended = finals is not None and bool(self.infos["_final_info"][j])
+            info = finals[j] if ended and finals is not None else rows[j]
+            if "cbf_solve_time" in info:  # the step's one batched call, amortised like the step time
+                info["cbf_solve_time"] = float(info["cbf_solve_time"]) / self.live
+            out.append((step_time, info, bool(terminated[j]), bool(truncated[j])))
+        return out
+
+
+def _run_chunk(
+    agent: Any, rows: _Envs | _Vector, chunk: list[int], seed: int, radius: float, options: RunOptions, act: bool
+) -> list[EpisodeRecord]:
+    """Run the episodes ``chunk`` in lockstep on ``rows`` and return their records.
+
+    ``act``: one episode on one env, decided by ``agent.act(obs, info)``; otherwise every row by
+    one ``agent.plan(states)`` (the wall time divided by the chunk's episodes).
+    """
+    seeds = [episode_seed(seed, i) for i in chunk]
+    planner_seeds = rows.reset(chunk, seeds, options.initial_states)
+    agent.reset(seed=seeds[0] if act else planner_seeds)
+    first = rows.infos if isinstance(rows, _Envs) else rows.first_infos()
+    task = _task(rows)
+    recorders = [
+        _Recorder(task, i, s, info, radius, options.record_trajectory)
+        for i, s, info in zip(chunk, seeds, first, strict=False)
+    ]
+    while not all(r.done for r in recorders):
+        start = time.perf_counter()
+        if act:
+            assert isinstance(rows, _Envs)
+            actions: Any = [agent.act(rows.obs[0], rows.infos[0])]
+        else:
+            actions = agent.plan(rows.states()).numpy()
+        elapsed = (time.perf_counter() - start) / len(chunk)
+        statuses = _statuses(agent)
+        steps = rows.step(actions, [not r.done for r in recorders] + [False] * (rows.width - len(chunk)))
+        for j, rec in enumerate(recorders):
+            step = steps[j]
+            if step is not None:
+                rec.step(elapsed, step[0], step[1], step[2], step[3], _row(statuses, j))
+    return [rec.record() for rec in recorders]
+
+
+def _task(rows: _Envs | _Vector) -> Any:
+    env: Any = rows.envs[0] if isinstance(rows, _Envs) else rows.env
+    return env.unwrapped.task
+
+
 def run_episode(
     agent: Agent,
     env: gym.Env,
@@ -200,26 +366,15 @@ def run_episode(
     record_trajectory: bool = False,
     initial_states: InitialStates | None = None,
 ) -> EpisodeRecord:
-    """Run one episode from :func:`episode_seed` ``(seed, episode)`` and measure it.
+    """Run one episode from :func:`episode_seed` ``(seed, episode)`` and measure it (:func:`evaluate`'s step).
 
     The env must expose its task model as ``env.unwrapped.task`` (for the terminal
     cost) and put ``state``, ``safety_margin``, ``distance_to_goal`` and
     ``step_cost`` in ``info``. ``goal_radius`` defaults to the env's task profile's;
-    ``initial_states`` as in :func:`evaluate`.
+    ``initial_states`` as in :class:`RunOptions`.
     """
-    goal_radius = resolve_goal_radius(env, goal_radius)
-    reset_seed = episode_seed(seed, episode)
-    obs, info = _reset(env, reset_seed, episode, initial_states)
-    agent.reset(seed=reset_seed)
-    rec = _Recorder(env.unwrapped.task, episode, reset_seed, info, goal_radius, record_trajectory)  # type: ignore[attr-defined]
-    while not rec.done:
-        start = time.perf_counter()
-        action = agent.act(obs, info)
-        elapsed = time.perf_counter() - start
-        status = _row(_statuses(agent), 0)
-        step_time, info, terminated, truncated, obs = _timed_step(env, action)
-        rec.step(elapsed, step_time, info, terminated, truncated, status)
-    return rec.record()
+    options = RunOptions(goal_radius, record_trajectory, initial_states=initial_states)
+    return _run_chunk(agent, _Envs([env]), [episode], seed, resolve_goal_radius(env, goal_radius), options, True)[0]
 
 
 def open_run(
@@ -262,243 +417,109 @@ def _progress(todo: list[int], progress: Progress) -> Iterable[int]:
 
 
 def evaluate(
-    agent: Agent,
-    env: gym.Env,
+    agent: Agent | BatchPlanner,
+    env: gym.Env | VectorEnv | Callable[[], gym.Env],
     n_episodes: int,
     seed: int = 0,
-    *,
-    goal_radius: float | None = None,
-    record_trajectory: bool = False,
-    jsonl_path: str | Path | RecordsFile | None = None,
-    progress: Progress = False,
-    initial_states: InitialStates | None = None,
+    options: RunOptions | None = None,
+    **fields: Any,
 ) -> EvaluationResult:
-    """Evaluate ``agent`` on ``env`` for ``n_episodes`` episodes, one after the other.
+    """Evaluate ``agent`` on ``env`` for ``n_episodes`` episodes: the one episode loop.
+
+    Three ways to step the same episodes, with the same records (to the batched solvers'
+    rounding), whatever the chunk size:
+
+    * ``env`` a single env: one episode after the other, each input from
+      ``agent.act(obs, info)`` (any :class:`~agents.Agent`: planners, policies, humans).
+    * ``env`` a ``gymnasium.vector.VectorEnv`` (``gym.make_vec``): ``num_envs`` episodes per
+      chunk, one vector step per control step, the inputs of all from one
+      ``agent.plan(states)`` (a :class:`BatchPlanner`; the last chunk is padded with copies of
+      its last episode, stepped but not recorded). Chunk episodes that end before the others
+      are no longer recorded (their env autoresets). ``NEXT_STEP`` or ``SAME_STEP``
+      autoreset mode.
+    * ``env`` an env factory (a callable returning one env): up to ``options.batch_size``
+      episodes per chunk, each on its own env, planned in one ``plan`` call; an episode that
+      ends early keeps its last state in the batch (its input ignored), so every warm start
+      keeps its shape.
+
+    A planner is reset with one seed per row of the chunk (``episode_seed(seed, i)``), so a
+    sampling planner draws episode ``i``'s noise from episode ``i``'s own generator; chunked
+    ``agent_times``, ``step_times`` and ``filter_times`` are the batched calls' wall times
+    divided by the chunk's episodes (the amortised cost per episode step).
 
     Args:
-        agent: Any :class:`~agents.Agent`.
-        env: A SafeNav env (or any env with ``unwrapped.task`` and SafeNav's info
-            keys), filtered or not. For the paper's metrics make it with
-            ``terminate_on_collision=False`` so unsafe episodes run to the end.
+        agent: An :class:`~agents.Agent` (single env) or a :class:`BatchPlanner` (vector env,
+            env factory).
+        env: A SafeNav env (or any env with ``unwrapped.task`` and SafeNav's info keys:
+            ``state``, ``safety_margin``, ``distance_to_goal``, ``step_cost``), filtered or
+            not, a vector env of them, or an env factory. For the paper's metrics make it
+            with ``terminate_on_collision=False`` so unsafe episodes run to the end.
         n_episodes: Number of episodes, ``>= 1``.
         seed: Run seed; episode ``i`` starts from :func:`episode_seed` ``(seed, i)``.
-        goal_radius: Distance to the goal that counts as reached, in m; default the
-            env's task profile's.
-        record_trajectory: Keep every episode's visited states.
-        jsonl_path: If given, every finished episode is appended to this JSON
-            Lines file at once; episodes already in it are not run again (lines that are
-            not valid records are dropped with a ``RecordsWarning`` and run again). A
-            :class:`~agents.harness.records.RecordsFile` adds the run's identity (method,
-            task) to its sidecar, or adopts a file without one.
-        progress: True for a tqdm progress bar, or a callable wrapping the
-            iterable of episode indices.
-        initial_states: ``episode index -> start state (nx,)``; episode ``i`` then
-            starts from ``reset(seed=episode_seed(seed, i), options={"initial_state":
-            initial_states(i)})`` (the env validates it), everything else as without it
-            (the same agent seed; the record's ``start`` is that state). ``None``: the
-            env's own start distribution.
+        options: A :class:`RunOptions`; default ``RunOptions()``.
+        **fields: :class:`RunOptions` fields replacing those of ``options``
+            (``evaluate(agent, env, 3, jsonl_path="run.jsonl")``).
 
     Returns:
         The records of episodes ``0 .. n_episodes - 1`` in order.
 
     Raises:
-        ValueError: a bad count or goal radius, an env without a task model.
+        TypeError: a keyword that is not a :class:`RunOptions` field; an agent without
+            ``plan`` for a vector env or an env factory.
+        ValueError: a bad count or goal radius, an env without a task model, a vector env
+            in the ``DISABLED`` autoreset mode.
         RecordsMismatchError: ``jsonl_path`` holds episodes of another run, or records without a
             sidecar (unless adopted).
         RecordsError: ``jsonl_path``'s sidecar is unreadable (unless adopted).
     """
-    radius = resolve_goal_radius(env, goal_radius)
-    path, done = open_run(env, agent, n_episodes, seed, radius, jsonl_path, initial_states)
-    for i in _progress([i for i in range(n_episodes) if i not in done], progress):
-        done[i] = run_episode(agent, env, i, seed, radius, record_trajectory, initial_states)
-        if path is not None:
-            append_record(path, done[i])
+    options = replace(options or RunOptions(), **fields)
+    act = isinstance(env, gym.Env)
+    if not act and not isinstance(agent, BatchPlanner):
+        raise TypeError(
+            f"evaluate on a vector env or an env factory plans every row at once: {type(agent).__name__} "
+            "has no plan(x) / reset(seed=[...]) (a BatchPlanner); run it on a single env"
+        )
+    if isinstance(env, VectorEnv):
+        check_count("n_episodes", n_episodes, 1)
+        if getattr(env.unwrapped, "task", None) is None:
+            raise ValueError("evaluate needs a vector env whose unwrapped env exposes its task model as .task")
+        rows: _Envs | _Vector = _Vector(env)
+        first: gym.Env | VectorEnv = env
+    elif act:
+        rows = _Envs([env])  # type: ignore[list-item]
+        first = env  # type: ignore[assignment]
+    else:
+        check_count("batch_size", options.batch_size, 1)
+        first = env()  # type: ignore[operator]
+        rows = _Envs([first])  # type: ignore[list-item]
+    radius = resolve_goal_radius(first, options.goal_radius)  # type: ignore[arg-type]
+    path, done = open_run(first, agent, n_episodes, seed, radius, options.jsonl_path, options.initial_states)
+    todo = [i for i in range(n_episodes) if i not in done]
+    if isinstance(rows, _Envs) and not act:
+        rows = _Envs(rows.envs + [env() for _ in range(min(options.batch_size, len(todo)) - 1)])  # type: ignore[operator]
+    chunks = [todo[k : k + rows.width] for k in range(0, len(todo), rows.width)]
+    for k in _progress(list(range(len(chunks))), options.progress):
+        for record in _run_chunk(agent, rows, chunks[k], seed, radius, options, act):
+            done[record.episode] = record
+            if path is not None:
+                append_record(path, record)
     return EvaluationResult([done[i] for i in range(n_episodes)])
-
-
-@runtime_checkable
-class BatchPlanner(Protocol):
-    """A planner that solves independent problems for a batch of states at once (GMPC, MPPI, nominal agents)."""
-
-    def reset(self, seed: int | Sequence[int] | None = None) -> None:
-        """Forget warm starts; a sequence of seeds gives problem ``b`` of the next batch its own generator."""
-        ...
-
-    def plan(self, x: torch.Tensor) -> torch.Tensor:
-        """First inputs ``(B, nu)`` for states ``(B, nx)``, warm-started from the previous call."""
-        ...
 
 
 def evaluate_batched(
-    planner: BatchPlanner,
-    make_env: Callable[[], gym.Env],
-    n_episodes: int,
-    seed: int = 0,
-    *,
-    batch_size: int = 100,
-    goal_radius: float | None = None,
-    record_trajectory: bool = False,
-    jsonl_path: str | Path | RecordsFile | None = None,
-    progress: Progress = False,
-    initial_states: InitialStates | None = None,
+    planner: BatchPlanner, make_env: Callable[[], gym.Env], n_episodes: int, seed: int = 0, **fields: Any
 ) -> EvaluationResult:
-    """:func:`evaluate` with up to ``batch_size`` episodes stepped in lockstep and planned in one call.
-
-    Each episode gets its own env from ``make_env`` (filtered or not) and the
-    same start as in :func:`evaluate`; the planner is reset with one seed per
-    episode of the batch (``episode_seed(seed, i)``, so a sampling planner draws
-    episode ``i``'s noise from episode ``i``'s own generator) and solves all of
-    them in one batched ``plan``. An episode that ends early keeps its last
-    state in the batch (its input is ignored), so the batch, and with it every
-    warm start, keeps its shape. ``agent_times`` hold the batched solve's wall
-    time divided by the batch size (the amortised cost per episode step). The
-    records equal those of :func:`evaluate` to solver rounding, whatever
-    ``batch_size``.
-
-    Args:
-        planner: A :class:`BatchPlanner`.
-        make_env: Builds one env; called ``min(batch_size, episodes to run)`` times.
-        n_episodes: Number of episodes, ``>= 1``.
-        seed: Run seed, as in :func:`evaluate`.
-        batch_size: Episodes per batch, ``>= 1``.
-        goal_radius: As in :func:`evaluate`.
-        record_trajectory: Keep every episode's visited states.
-        jsonl_path: JSON Lines file, as in :func:`evaluate` (resumable).
-        progress: True for a tqdm bar over batches, or a callable wrapping the batch start indices.
-        initial_states: Per-episode starts, as in :func:`evaluate`.
-    """
-    check_count("batch_size", batch_size, 1)
-    first = make_env()
-    radius = resolve_goal_radius(first, goal_radius)
-    path, done = open_run(first, planner, n_episodes, seed, radius, jsonl_path, initial_states)
-    todo = [i for i in range(n_episodes) if i not in done]
-    envs = [first] + [make_env() for _ in range(min(batch_size, len(todo)) - 1)]
-    chunks = [todo[k : k + batch_size] for k in range(0, len(todo), batch_size)]
-    for k in _progress(list(range(len(chunks))), progress):
-        chunk = chunks[k]
-        seeds = [episode_seed(seed, i) for i in chunk]
-        planner.reset(seed=seeds)
-        recorders, infos = [], []
-        for env, i, reset_seed in zip(envs, chunk, seeds, strict=False):
-            _, info = _reset(env, reset_seed, i, initial_states)
-            infos.append(info)
-            task = env.unwrapped.task  # type: ignore[attr-defined]
-            recorders.append(_Recorder(task, i, reset_seed, info, radius, record_trajectory))
-        while not all(r.done for r in recorders):
-            x = torch.as_tensor(np.stack([info["state"] for info in infos]))
-            start = time.perf_counter()
-            actions = planner.plan(x).numpy()
-            elapsed = (time.perf_counter() - start) / len(chunk)
-            statuses = _statuses(planner)
-            for j, (env, rec) in enumerate(zip(envs, recorders, strict=False)):
-                if rec.done:
-                    continue
-                step_time, infos[j], terminated, truncated, _ = _timed_step(env, actions[j])
-                rec.step(elapsed, step_time, infos[j], terminated, truncated, _row(statuses, j))
-        for rec in recorders:
-            done[rec.episode] = rec.record()
-            if path is not None:
-                append_record(path, done[rec.episode])
-    return EvaluationResult([done[i] for i in range(n_episodes)])
+    """Deprecated: :func:`evaluate` with the env factory ``make_env`` (kept one release)."""
+    warnings.warn("evaluate_batched is deprecated: call evaluate(planner, make_env, ...)", DeprecationWarning, 2)
+    return evaluate(planner, make_env, n_episodes, seed, **fields)
 
 
 def evaluate_vector(
-    planner: BatchPlanner,
-    env: VectorEnv,
-    n_episodes: int,
-    seed: int = 0,
-    *,
-    goal_radius: float | None = None,
-    record_trajectory: bool = False,
-    jsonl_path: str | Path | RecordsFile | None = None,
-    progress: Progress = False,
-    initial_states: InitialStates | None = None,
+    planner: BatchPlanner, env: VectorEnv, n_episodes: int, seed: int = 0, **fields: Any
 ) -> EvaluationResult:
-    """:func:`evaluate_batched` on a vector env: ``env.num_envs`` episodes per chunk, one ``env.step`` each step.
-
-    Chunk ``c`` resets the vector env with one seed per env, ``episode_seed(seed, i)`` of
-    its episodes ``i`` (a SafeNav vector env seeded so starts env ``j`` exactly where a
-    single env seeded alike starts), with ``options={"initial_state": (N, nx)}`` when
-    ``initial_states`` is given, resets the planner with the same seeds and plans all
-    ``N`` states in one call; the last chunk is padded with copies of its last episode,
-    whose rows are stepped but not recorded. An episode that ends before the others is
-    no longer recorded (its env autoresets; its later rows are ignored), so each record
-    is that of :func:`evaluate` (to the batched filter's rounding), whatever ``num_envs``.
-    ``agent_times``, ``step_times`` and ``filter_times`` hold the batched calls' wall
-    times (the plan, the vector step, the filter's ``info["cbf_solve_time"]``) divided by
-    the chunk's episodes: the amortised cost per episode step.
-
-    Args:
-        planner: A :class:`BatchPlanner` (GMPC, MPPI, a nominal controller).
-        env: A vector env whose unwrapped env exposes ``.task`` and puts SafeNav's info
-            keys (``state``, ``safety_margin``, ``distance_to_goal``, ``step_cost``) in its
-            info arrays, filtered or not (``wrappers.VectorCBFSafetyFilter``), in the
-            ``NEXT_STEP`` or ``SAME_STEP`` autoreset mode. Make it with
-            ``terminate_on_collision=False`` for the paper's metrics.
-        n_episodes: Number of episodes, ``>= 1``.
-        seed: Run seed, as in :func:`evaluate`.
-        goal_radius: As in :func:`evaluate`; default the task profile's.
-        record_trajectory: Keep every episode's visited states.
-        jsonl_path: JSON Lines file, as in :func:`evaluate` (resumable; a file written by
-            the single-env loops is another run: its ``env`` description differs).
-        progress: True for a tqdm bar over chunks, or a callable wrapping the chunk indices.
-        initial_states: Per-episode starts, as in :func:`evaluate`.
-
-    Raises:
-        ValueError: a bad count or goal radius, an env without a task model, the
-            ``DISABLED`` autoreset mode.
-        RecordsMismatchError: ``jsonl_path`` holds episodes of another run.
-    """
-    check_count("n_episodes", n_episodes, 1)
-    task = getattr(env.unwrapped, "task", None)
-    if task is None:
-        raise ValueError("evaluate_vector needs a vector env whose unwrapped env exposes its task model as .task")
-    mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
-    if mode == AutoresetMode.DISABLED:
-        raise ValueError(
-            "evaluate_vector steps ended envs on to the chunk's end, which autoreset_mode DISABLED refuses: "
-            "make the env with autoreset_mode NEXT_STEP or SAME_STEP"
-        )
-    radius = resolve_goal_radius(env, goal_radius)  # type: ignore[arg-type]
-    n = env.num_envs
-    path, done = open_run(env, planner, n_episodes, seed, radius, jsonl_path, initial_states)
-    todo = [i for i in range(n_episodes) if i not in done]
-    chunks = [todo[k : k + n] for k in range(0, len(todo), n)]
-    for k in _progress(list(range(len(chunks))), progress):
-        chunk = chunks[k]
-        rows = chunk + [chunk[-1]] * (n - len(chunk))
-        seeds = [episode_seed(seed, i) for i in rows]
-        _, infos = _vector_reset(env, rows, seeds, initial_states)
-        planner.reset(seed=seeds)
-        recorders = [
-            _Recorder(task, i, s, row, radius, record_trajectory)
-            for i, s, row in zip(chunk, seeds, info_rows(infos, n, skip=FINAL_KEYS), strict=False)
-        ]
-        while not all(r.done for r in recorders):
-            x = torch.as_tensor(np.asarray(infos["state"], dtype=np.float64))
-            start = time.perf_counter()
-            actions = planner.plan(x).numpy()
-            elapsed = (time.perf_counter() - start) / len(chunk)
-            statuses = _statuses(planner)
-            start = time.perf_counter()
-            _, _, terminated, truncated, infos = env.step(actions)
-            step_time = (time.perf_counter() - start) / len(chunk)
-            step_infos = info_rows(infos, n, skip=FINAL_KEYS)
-            # SAME_STEP: an env that ended this step reports its last step in final_info.
-            finals = info_rows(infos["final_info"], n) if "final_info" in infos else None
-            for j, rec in enumerate(recorders):
-                if rec.done:
-                    continue
-                ended = finals is not None and bool(infos["_final_info"][j])
-                info = finals[j] if ended and finals is not None else step_infos[j]
-                if "cbf_solve_time" in info:  # the step's one batched call, amortised like the times above
-                    info["cbf_solve_time"] = float(info["cbf_solve_time"]) / len(chunk)
-                rec.step(elapsed, step_time, info, bool(terminated[j]), bool(truncated[j]), _row(statuses, j))
-        for rec in recorders:
-            done[rec.episode] = rec.record()
-            if path is not None:
-                append_record(path, done[rec.episode])
-    return EvaluationResult([done[i] for i in range(n_episodes)])
+    """Deprecated: :func:`evaluate` on the vector env ``env`` (kept one release)."""
+    warnings.warn("evaluate_vector is deprecated: call evaluate(planner, vector_env, ...)", DeprecationWarning, 2)
+    return evaluate(planner, env, n_episodes, seed, **fields)
 
 
 def _vector_reset(

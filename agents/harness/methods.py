@@ -158,7 +158,7 @@ class AgentKind:
             lazily: an optional extra is imported only when its kind is used), or ``None``: the
             kind takes no config and no overrides.
         batched: Whether its agents plan batches (``plan(x (B, nx)) -> (B, nu)``,
-            ``reset(seed=[...])``): the vector path (``build_vector``, ``evaluate_vector``) runs them.
+            ``reset(seed=[...])``): the vector path (``build_vector``, ``evaluate`` on a vector env) runs them.
         compiled: Whether ``compile=True`` (``safe-nav compare`` without ``--eager``) sets the
             config's ``compile`` field.
         shieldable: Whether ``-shielded`` variants exist (policies trained with the filter in the loop).

@@ -46,7 +46,7 @@ from agents.harness import distributed
 from agents.harness.comparison import SERIAL, Method, build, build_vector, parse_method
 from agents.harness.config_cli import add_config_arguments, config_from_args, writable_folder
 from agents.harness.distributed import Execution, add_execution_arguments, execution_from_args
-from agents.harness.episodes import evaluate_vector
+from agents.harness.episodes import evaluate
 from agents.harness.experiments import Experiment, ScalingStudy, experiment_for
 from agents.harness.records import check_seed
 from agents.harness.scaling_report import scaling_figure, scaling_markdown, write_scaling_csv
@@ -89,7 +89,7 @@ class ScalingConfig:
             ``METHOD.field=value`` (the value read as JSON, else as a string), e.g.
             ``GMPC.horizon=40``: how the tuning sweeps run (DECISIONS.md#scaling-tuning).
         seed: Run seed, an int >= 0; episode ``i`` starts from ``episode_seed(seed, i)`` for every method.
-        num_envs: Episodes stepped at once through a vector env (``evaluate_vector``: one batched
+        num_envs: Episodes stepped at once through a vector env (``evaluate`` on a vector env: one batched
             plan and one batched filter call per step, records in ``METHOD-vector.jsonl``); 0: one
             episode at a time (``evaluate``, the study's default). Its times are amortised over
             the batch, not one problem's: for many episodes of cheap rows (the 100-episode bar).
@@ -262,7 +262,7 @@ def _run_row(
     if config.num_envs:
         agent, env = build_vector(method, experiment, min(config.num_envs, n), env_kwargs, overrides, config.compile)
         try:
-            result = evaluate_vector(agent, env, n, config.seed, jsonl_path=path, progress=bar)
+            result = evaluate(agent, env, n, config.seed, jsonl_path=path, progress=bar)
         finally:
             env.close()
     else:

@@ -43,7 +43,7 @@ import gymnasium as gym
 import numpy as np
 
 from agents.harness.comparison import DEFAULT_METHODS, build, build_vector, methods_for, parse_method
-from agents.harness.episodes import InitialStates, evaluate, evaluate_vector, run_episode
+from agents.harness.episodes import InitialStates, RunOptions, evaluate, run_episode
 from agents.harness.experiments import comparison_tasks, experiment_for
 from agents.harness.records import EpisodeRecord, episode_seed
 from agents.planning import check_count
@@ -278,7 +278,7 @@ def run_case(
         progress: As in :func:`agents.harness.episodes.evaluate`.
         num_envs: Run a nominal controller's or planner's case on ``gym.make_vec`` with this
             many envs behind ``wrappers.VectorCBFSafetyFilter``
-            (:func:`agents.harness.episodes.evaluate_vector`: the same records to the batched
+            (:func:`agents.harness.episodes.evaluate` on a vector env: the same records to the batched
             filter's rounding, many times faster); ``None``, or a policy's case: one env
             after the other (:func:`~agents.harness.episodes.evaluate`).
 
@@ -294,15 +294,8 @@ def run_case(
         try:
             task = venv.unwrapped.task  # type: ignore[attr-defined]
             initial = start_states(task, case.start_set, case.seed)
-            result = evaluate_vector(
-                planner,
-                venv,
-                case.episodes,
-                case.seed,
-                jsonl_path=jsonl_path,
-                progress=progress,
-                initial_states=initial,
-            )
+            options = RunOptions(jsonl_path=jsonl_path, progress=progress, initial_states=initial)
+            result = evaluate(planner, venv, case.episodes, case.seed, options)
         finally:
             venv.close()
     else:

@@ -216,10 +216,10 @@ def test_records_without_the_status_field_still_load(tmp_path) -> None:
 
 
 def test_batched_loop_records_each_rows_status() -> None:
-    """``evaluate_batched`` plans the episodes as one batch; each record counts its own row's statuses."""
+    """``evaluate`` on an env factory plans the episodes as one batch; each record counts its own row's statuses."""
     import gymnasium as gym
 
-    from agents.harness.episodes import evaluate, evaluate_batched
+    from agents.harness.episodes import evaluate
 
     def make_env() -> gym.Env:
         return gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False)
@@ -227,7 +227,7 @@ def test_batched_loop_records_each_rows_status() -> None:
     env = make_env()
     agent = NLPMPC.from_env(env, NLPMPCConfig(horizon=10))
     sequential = evaluate(agent, env, 2, seed=3).records
-    batched = evaluate_batched(agent, make_env, 2, seed=3, batch_size=2).records
+    batched = evaluate(agent, make_env, 2, seed=3, batch_size=2).records
     for a, b in zip(sequential, batched, strict=True):
         assert a.solver_status == b.solver_status and sum(b.solver_status.values()) == b.length
         assert a.cost == pytest.approx(b.cost, abs=1e-7)

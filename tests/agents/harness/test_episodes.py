@@ -14,7 +14,7 @@ import torch
 from gymnasium.wrappers import TimeLimit
 
 from agents import Agent
-from agents.harness.episodes import evaluate, evaluate_batched, resolve_goal_radius
+from agents.harness.episodes import RunOptions, evaluate, resolve_goal_radius
 from agents.harness.records import EpisodeRecord, episode_seed
 from agents.harness.summary import summarize
 from safe_nav_envs import SafeNavEnv, TaskModel
@@ -257,21 +257,21 @@ class _ConstantPlanner:
 
 def test_batched_equals_sequential_on_known_task(tmp_path: Path) -> None:
     seq = evaluate(_Constant(), _env(-0.45), n_episodes=7, seed=2, goal_radius=GOAL)
-    bat = evaluate_batched(
+    bat = evaluate(
         _ConstantPlanner(), lambda: _env(-0.45), n_episodes=7, seed=2, batch_size=3, goal_radius=GOAL
     )
     assert [_strip_times(r) for r in bat.records] == [_strip_times(r) for r in seq.records]
     path = tmp_path / "b.jsonl"
-    evaluate_batched(
+    evaluate(
         _ConstantPlanner(), lambda: _env(-0.45), n_episodes=4, seed=2, batch_size=3, jsonl_path=path, goal_radius=GOAL
     )
-    resumed = evaluate_batched(
+    resumed = evaluate(
         _ConstantPlanner(), lambda: _env(-0.45), 7, seed=2, batch_size=3, jsonl_path=path, goal_radius=GOAL
     )
     assert [_strip_times(r) for r in resumed.records] == [_strip_times(r) for r in seq.records]
     assert [json.loads(line)["episode"] for line in path.read_text().splitlines()] == list(range(7))
     with pytest.raises(ValueError, match="batch_size"):
-        evaluate_batched(_ConstantPlanner(), lambda: _env(0.5), 1, batch_size=0, goal_radius=GOAL)
+        evaluate(_ConstantPlanner(), lambda: _env(0.5), 1, batch_size=0, goal_radius=GOAL)
 
 
 @pytest.mark.slow
@@ -283,7 +283,7 @@ def test_batched_gmpc_equals_sequential() -> None:
 
     config = GMPCConfig(max_iterations=5)
     seq = evaluate(GMPC.from_env(make(), config), make(), n_episodes=3, seed=4, goal_radius=GOAL)
-    bat = evaluate_batched(GMPC.from_env(make(), config), make, n_episodes=3, seed=4, batch_size=3, goal_radius=GOAL)
+    bat = evaluate(GMPC.from_env(make(), config), make, n_episodes=3, seed=4, batch_size=3, goal_radius=GOAL)
     for a, b in zip(seq.records, bat.records, strict=True):
         assert a.safe == b.safe and a.length == b.length
         assert a.cost == pytest.approx(b.cost, rel=1e-9)
@@ -309,7 +309,7 @@ def test_batched_mppi_records_do_not_depend_on_the_batch_size(batch_size: int) -
 
     config = MPPIConfig(samples=32)
     seq = evaluate(MPPI.from_env(make(), config), make(), n_episodes=3, seed=4)
-    bat = evaluate_batched(MPPI.from_env(make(), config), make, n_episodes=3, seed=4, batch_size=batch_size)
+    bat = evaluate(MPPI.from_env(make(), config), make, n_episodes=3, seed=4, batch_size=batch_size)
     for a, b in zip(seq.records, bat.records, strict=True):
         assert a.start == b.start and a.safe == b.safe and a.length == b.length
         assert a.cost == pytest.approx(b.cost, rel=1e-12)
@@ -325,7 +325,7 @@ def test_batched_nominal_agent_equals_sequential() -> None:
         return gym.make("SafeNav/QuadrotorRoom-v0", terminate_on_collision=False, max_episode_steps=10)
 
     seq = evaluate(NominalAgent.from_env(make(), NominalConfig("random")), make(), n_episodes=4, seed=1)
-    bat = evaluate_batched(NominalAgent.from_env(make(), NominalConfig("random")), make, 4, seed=1, batch_size=3)
+    bat = evaluate(NominalAgent.from_env(make(), NominalConfig("random")), make, 4, seed=1, batch_size=3)
     assert [_strip_times(r) for r in bat.records] == [_strip_times(r) for r in seq.records]
 
 
@@ -345,3 +345,30 @@ def test_records_keep_the_true_state_when_the_env_reports_a_noisy_one(tmp_path: 
     again = evaluate(agent, env, 1, 0, record_trajectory=True, jsonl_path=path).records[0]
     assert again == record
     env.close()
+
+
+def test_one_options_object_and_its_keywords_are_the_same_run() -> None:
+    """``RunOptions`` and its fields as keywords give the same records; a keyword replaces the object's field."""
+    options = RunOptions(goal_radius=GOAL, record_trajectory=True)
+    by_object = evaluate(_Constant(), _env(-0.45), 3, seed=2, options=options)
+    by_keywords = evaluate(_Constant(), _env(-0.45), 3, seed=2, goal_radius=GOAL, record_trajectory=True)
+    assert [_strip_times(r) for r in by_object.records] == [_strip_times(r) for r in by_keywords.records]
+    assert all(r.trajectory is not None for r in by_object.records)
+    replaced = evaluate(_Constant(), _env(-0.45), 3, seed=2, options=options, record_trajectory=False)
+    assert all(r.trajectory is None for r in replaced.records)
+
+
+def test_bad_options_are_named() -> None:
+    with pytest.raises(TypeError, match="goal_radiu"):
+        evaluate(_Constant(), _env(0.5), 1, goal_radiu=0.1)
+    with pytest.raises(TypeError, match=r"_Constant.*plan"):
+        evaluate(_Constant(), lambda: _env(0.5), 1, goal_radius=GOAL)  # type: ignore[arg-type]
+
+
+def test_the_loops_before_the_one_loop_are_deprecated_aliases() -> None:
+    from agents.harness.episodes import evaluate_batched
+
+    seq = evaluate(_Constant(), _env(-0.45), n_episodes=2, seed=2, goal_radius=GOAL)
+    with pytest.warns(DeprecationWarning, match="evaluate_batched"):
+        bat = evaluate_batched(_ConstantPlanner(), lambda: _env(-0.45), 2, seed=2, batch_size=2, goal_radius=GOAL)
+    assert [_strip_times(r) for r in bat.records] == [_strip_times(r) for r in seq.records]

@@ -280,7 +280,7 @@ def test_evaluate_with_initial_states_keeps_the_seeding_and_records_the_start(tm
 
 
 def test_batched_loop_takes_the_same_initial_states() -> None:
-    from agents.harness.episodes import evaluate_batched
+    from agents.harness.episodes import evaluate
 
     def make() -> gym.Env:
         return gym.make("SafeNav/QuadrotorRoom-v0", terminate_on_collision=False, max_episode_steps=6)
@@ -289,7 +289,7 @@ def test_batched_loop_takes_the_same_initial_states() -> None:
     starts = start_states(task, "certified", 1)
     assert starts is not None
     seq = evaluate(NominalAgent(task, NominalConfig("random")), make(), 4, seed=1, initial_states=starts)
-    bat = evaluate_batched(
+    bat = evaluate(
         NominalAgent(task, NominalConfig("random")), make, 4, seed=1, batch_size=3, initial_states=starts
     )
     assert [_strip(r) for r in bat.records] == [_strip(r) for r in seq.records]
@@ -319,7 +319,7 @@ def test_the_issue_head_on_starts_stay_safe(controller: str) -> None:
     ids=lambda c: c.slug,
 )
 def test_the_vector_path_gives_the_one_env_records(case: StressCase) -> None:
-    """``num_envs``: gym.make_vec + VectorCBFSafetyFilter + evaluate_vector, the same episodes (3 envs, padded)."""
+    """``num_envs``: gym.make_vec + VectorCBFSafetyFilter + evaluate, the same episodes (3 envs, padded)."""
     _, one = run_case(case)
     _, vec = run_case(case, num_envs=3)
     assert [_strip(r) for r in vec] == [_strip(r) for r in one]

@@ -1,4 +1,4 @@
-"""``evaluate_vector``: the episode core on a vector env gives :func:`evaluate`'s records, whatever ``num_envs``."""
+"""``evaluate`` on a vector env gives the one-env records, whatever ``num_envs``."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import torch
 from gymnasium.vector import AutoresetMode
 
 import safe_nav_envs  # noqa: F401  (registers the tasks)
-from agents.harness.episodes import evaluate, evaluate_vector
+from agents.harness.episodes import evaluate
 from agents.harness.records import EpisodeRecord
 from agents.nominal import NominalAgent, NominalConfig
 
@@ -39,7 +39,7 @@ def test_vector_records_equal_sequential_ones(task: str, mode: AutoresetMode) ->
     seq = evaluate(_random(single), single, n_episodes=7, seed=3)
     assert len({r.length for r in seq.records}) > 1  # early ends are exercised
     venv = gym.make_vec(task, num_envs=3, terminate_on_collision=True, autoreset_mode=mode)
-    vec = evaluate_vector(_random(single), venv, n_episodes=7, seed=3)
+    vec = evaluate(_random(single), venv, n_episodes=7, seed=3)
     assert [_strip_times(r) for r in vec.records] == [_strip_times(r) for r in seq.records]
     assert all(len(r.agent_times) == r.length == len(r.step_times) for r in vec.records)
 
@@ -55,9 +55,9 @@ def test_initial_states_and_resume_across_num_envs(tmp_path: Path) -> None:
     seq = evaluate(_random(single), single, n_episodes=5, seed=1, initial_states=initial)
     path = tmp_path / "run.jsonl"
     first = gym.make_vec("SafeNav/Unicycle-v0", num_envs=3, terminate_on_collision=False)
-    evaluate_vector(_random(single), first, n_episodes=2, seed=1, initial_states=initial, jsonl_path=path)
+    evaluate(_random(single), first, n_episodes=2, seed=1, initial_states=initial, jsonl_path=path)
     second = gym.make_vec("SafeNav/Unicycle-v0", num_envs=2, terminate_on_collision=False)
-    resumed = evaluate_vector(_random(single), second, n_episodes=5, seed=1, initial_states=initial, jsonl_path=path)
+    resumed = evaluate(_random(single), second, n_episodes=5, seed=1, initial_states=initial, jsonl_path=path)
     assert [_strip_times(r) for r in resumed.records] == [_strip_times(r) for r in seq.records]
     assert [r.start for r in resumed.records] == [initial(i).tolist() for i in range(5)]
     assert [json.loads(line)["episode"] for line in path.read_text().splitlines()] == list(range(5))
@@ -70,7 +70,7 @@ def test_batched_gmpc_on_the_vector_env_equals_sequential() -> None:
     config = GMPCConfig(max_iterations=5)
     seq = evaluate(GMPC.from_env(single, config), single, n_episodes=3, seed=4)
     venv = gym.make_vec("SafeNav/Unicycle-v0", num_envs=3, terminate_on_collision=False)
-    vec = evaluate_vector(GMPC.from_env(single, config), venv, n_episodes=3, seed=4)
+    vec = evaluate(GMPC.from_env(single, config), venv, n_episodes=3, seed=4)
     for a, b in zip(seq.records, vec.records, strict=True):
         assert (a.safe, a.length, a.goal_reached) == (b.safe, b.length, b.goal_reached)
         assert a.cost == pytest.approx(b.cost, rel=1e-9)
@@ -80,9 +80,9 @@ def test_bad_vector_envs() -> None:
     single = gym.make("SafeNav/Unicycle-v0")
     disabled = gym.make_vec("SafeNav/Unicycle-v0", num_envs=2, autoreset_mode=AutoresetMode.DISABLED)
     with pytest.raises(ValueError, match="DISABLED"):
-        evaluate_vector(_random(single), disabled, n_episodes=2)
+        evaluate(_random(single), disabled, n_episodes=2)
     with pytest.raises(ValueError, match="n_episodes"):
-        evaluate_vector(_random(single), gym.make_vec("SafeNav/Unicycle-v0", num_envs=2), n_episodes=0)
+        evaluate(_random(single), gym.make_vec("SafeNav/Unicycle-v0", num_envs=2), n_episodes=0)
     cartpole = gym.make_vec("CartPole-v1", num_envs=2, vectorization_mode="sync")
     with pytest.raises(ValueError, match="task"):
-        evaluate_vector(_random(single), cartpole, n_episodes=1)
+        evaluate(_random(single), cartpole, n_episodes=1)
