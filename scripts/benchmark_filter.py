@@ -55,7 +55,7 @@ import safe_nav_envs
 from agents.harness.episodes import evaluate
 from agents.harness.experiments import comparison_tasks
 from agents.harness.records import episode_seed
-from agents.nominal import NominalAgent, NominalConfig
+from agents.stress_agent import StressAgent, StressAgentConfig
 from wrappers import CBFSafetyFilter, SafetyFilterConfig
 
 
@@ -74,14 +74,14 @@ def rollouts(
     seed: int = 0,
     env: gym.Env | None = None,
 ) -> dict[str, float]:
-    """Closed-loop episodes of one nominal controller through the episode core (on ``env`` if given, closed after).
+    """Closed-loop episodes of one stress controller through the episode core (on ``env`` if given, closed after).
 
     Returns:
         safety rate %, intervention and infeasibility rates % of steps, filter
         time per call (median, p95) in ms.
     """
     env = _env(env_id, env_kwargs, config) if env is None else env
-    agent = NominalAgent.from_env(env, NominalConfig(controller))
+    agent = StressAgent.from_env(env, StressAgentConfig(controller))
     records = evaluate(agent, env, episodes, seed).records
     env.close()
     steps = max(sum(r.length for r in records), 1)
@@ -109,7 +109,7 @@ def time_calls(
     task = env.unwrapped.task  # type: ignore[attr-defined]
     xs = [env.reset(seed=episode_seed(1, i))[1]["state"] for i in range(n)]
     env.close()
-    random = NominalAgent(task, NominalConfig("random", seed=1))
+    random = StressAgent(task, StressAgentConfig("random", seed=1))
     us = random.plan(torch.as_tensor(np.stack(xs))).numpy()
     per_repeat = []
     for _ in range(repeats):
@@ -129,7 +129,7 @@ def time_calls(
     episodes = max(1, n // 40)
     for name, cfg in (("env.step (nominal only)", None), ("CBFSafetyFilter env.step", config)):
         e = _env(env_id, env_kwargs, cfg)
-        records = evaluate(NominalAgent.from_env(e, NominalConfig("random", seed=1)), e, episodes, seed=1).records
+        records = evaluate(StressAgent.from_env(e, StressAgentConfig("random", seed=1)), e, episodes, seed=1).records
         e.close()
         t = np.asarray([s for r in records for s in r.step_times]) * 1e3
         print(f"  {name}: median {np.median(t):.3f} ms, p95 {np.percentile(t, 95):.3f} ms")
@@ -217,7 +217,7 @@ def main() -> None:
 
 def _controllers(env_id: str) -> list[str]:
     env = gym.make(env_id)
-    names = list(env.unwrapped.task.nominal_inputs())  # type: ignore[attr-defined]
+    names = list(env.unwrapped.task.stress_controllers())  # type: ignore[attr-defined]
     env.close()
     return names
 

@@ -50,8 +50,8 @@ import safe_nav_envs
 from agents.harness.config_cli import add_config_arguments, config_from_args
 from agents.harness.episodes import evaluate
 from agents.harness.experiments import comparison_tasks
-from agents.nominal import NominalAgent, NominalConfig
 from agents.planning import check_count
+from agents.stress_agent import StressAgent, StressAgentConfig
 from wrappers import CBFSafetyFilter, VectorCBFSafetyFilter
 
 __all__ = ["VectorBenchConfig", "main", "measure", "parse_args", "run", "time_episodes"]
@@ -158,7 +158,7 @@ def time_episodes(env_id: str, cfg: VectorBenchConfig) -> dict[str, Any]:
     env = VectorCBFSafetyFilter(
         gym.make_vec(env_id, num_envs=min(cfg.episode_envs, cfg.episodes), terminate_on_collision=False)
     )
-    agent = NominalAgent.from_env(env, NominalConfig("random"))
+    agent = StressAgent.from_env(env, StressAgentConfig("random"))
     t0 = time.perf_counter()
     records = evaluate(agent, env, cfg.episodes, seed=cfg.seed).records
     wall = time.perf_counter() - t0

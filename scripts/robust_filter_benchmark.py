@@ -3,7 +3,7 @@
 The plant is the task model's Euler step plus ``dt D d`` (``D = task.disturbance_matrix()``), stepped
 here directly in a batch of episodes (the env's own disturbance option is separate work). Starts are
 the env's (``env.reset(seed=episode_seed(seed, i))``), the nominal inputs the task's stress-test
-controllers (``task.nominal_inputs()``), the filters ``CBFSafetyFilter(env,
+controllers (``task.stress_controllers()``), the filters ``CBFSafetyFilter(env,
 config=SafetyFilterConfig(disturbance_bound=b))`` (the default backup-set filter) batched with
 ``BatchSafetyFilter``. Disturbances, magnitude at the bound ``d_true``:
 
@@ -43,7 +43,7 @@ class BenchmarkConfig:
     Attributes:
         env: ``"unicycle"`` or ``"quadrotor"``.
         bounds: True disturbance bounds ``d_true`` (units of ``d``: m/s, m/s^2) to run.
-        nominals: Names of ``task.nominal_inputs()`` to run.
+        nominals: Names of ``task.stress_controllers()`` to run.
         kinds: Disturbance kinds, ``"gust"`` and/or ``"ball"``.
         episodes: Episodes per cell.
         hold: Steps a gust direction is held.
@@ -95,7 +95,7 @@ def run_cell(
     steps = int(env.spec.max_episode_steps) if env.spec and env.spec.max_episode_steps else 50
     x = _starts(env, cfg.episodes, cfg.seed)
     rng = np.random.default_rng(cfg.seed + 1)
-    controller = task.nominal_inputs()[nominal]
+    controller = task.stress_controllers()[nominal]
     unsafe = task.constraints(torch.as_tensor(x)).min(-1).values.numpy() <= 0
     # The starts this filter certifies (the robust one: robustly); its guarantee is from those only.
     certified = np.asarray(batch.single.evaluator().certified(x), dtype=bool)  # type: ignore[attr-defined]

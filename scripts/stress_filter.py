@@ -1,8 +1,8 @@
 #!/usr/bin/env python
-"""The safety filter's stress suite: every (task, nominal controller, start set) behind the default filter.
+"""The safety filter's stress suite: every (task, stress controller, start set) behind the default filter.
 
-Runs :mod:`agents.harness.stress` over every registered task, each of its nominal
-stress controllers (``task.nominal_inputs()``: uniformly random, adversarial, and the
+Runs :mod:`agents.harness.stress` over every registered task, each of its stress
+stress controllers (``task.stress_controllers()``: uniformly random, adversarial, and the
 task's own, e.g. the quadrotor's attitude-holding ones) and each of its start sets
 (``task.start_sets()``: the env's start distribution, states uniform in the set the
 filter certifies, and the task's own, e.g. the unicycle's head-on line), through the
@@ -20,11 +20,12 @@ Usage::
     python scripts/stress_filter.py                          # the benchmark: 10,000 episodes per case
     python scripts/stress_filter.py --episodes 1000 --workers 2 --out results/stress/n1000
     python scripts/stress_filter.py --episodes 1000 --barrier-form paper --tasks unicycle
-    python scripts/stress_filter.py --no-nominal --agents GMPC-CBF,MPPI-CBF,SAC-CBF,PPO-CBF --agent-episodes 100
+    python scripts/stress_filter.py --no-controller-cases --agents GMPC-CBF,MPPI-CBF,SAC-CBF,PPO-CBF \
+        --agent-episodes 100
     python scripts/stress_filter.py --episodes 3 --tasks unicycle --out /tmp/stress   # smoke run
     python scripts/stress_filter.py --episodes 1000 --tasks multirobot --env-kwargs '{"n_robots": 8}'
-    python scripts/stress_filter.py --no-nominal --scenarios mismatch --scenario-episodes 1000
-    python scripts/stress_filter.py --no-nominal --user-systems pendulum --user-episodes 1000
+    python scripts/stress_filter.py --no-controller-cases --scenarios mismatch --scenario-episodes 1000
+    python scripts/stress_filter.py --no-controller-cases --user-systems pendulum --user-episodes 1000
 
 Writes, into ``--out``: ``summary.json`` (the config, the command, the machine's load
 average, one summary per case; rewritten as each case finishes), ``summary.md`` (the
@@ -59,7 +60,7 @@ from agents.harness.stress import (
     StressCase,
     StressSummary,
     agent_cases,
-    nominal_cases,
+    controller_cases,
     replay,
     run_case,
     scenario_cases,
@@ -76,12 +77,13 @@ class StressConfig:
     """One run of the stress suite.
 
     Attributes:
-        episodes: Episodes per (task, nominal controller, start set); the issue's bar is 10,000.
+        episodes: Episodes per (task, stress controller, start set); the issue's bar is 10,000.
         seed: Run seed; episode ``i`` of every case uses ``episode_seed(seed, i)``.
         tasks: Task short names or ids to run (empty: every registered task).
-        nominal: Run the nominal controllers' cases.
-        nominals: Nominal controllers to run (empty: each task's every one).
-        start_sets: Start sets of the nominal cases (empty: each task's every one).
+        controller_cases: Run the stress controllers' cases (``--no-nominal`` before the rename).
+        controllers: Stress controllers to run (empty: each task's every one; ``--nominals``
+            before the rename).
+        start_sets: Start sets of the stress controllers' cases (empty: each task's every one).
         barrier_form: The filter's ``barrier_form`` for every case (none: each task's default).
         env_kwargs: Further ``gym.make`` arguments of every case's env, a JSON object (e.g.
             ``{"n_robots": 8}``; empty: the registered envs).
@@ -105,7 +107,7 @@ class StressConfig:
             of objects ``attribute -> factor`` on ``env.unwrapped`` (e.g. ``[{"m": 1.2, "l": 0.8}]``:
             the pendulum's mass and length, which its ``box`` variant certifies for +-20 %).
         compile: ``torch.compile`` the planners (minutes the first time, ~10x faster steps).
-        num_envs: Envs stepped together in the nominal controllers' and planners' cases
+        num_envs: Envs stepped together in the stress controllers' and planners' cases
             (``gym.make_vec`` behind ``wrappers.VectorCBFSafetyFilter``, run by
             ``agents.harness.episodes.evaluate`` on a vector env: the records of the one-env loop, 10-50x
             faster); 0: one env after the other (policies always are). Records written one
@@ -120,8 +122,8 @@ class StressConfig:
     episodes: int = 10_000
     seed: int = 0
     tasks: tuple[str, ...] = ()
-    nominal: bool = True
-    nominals: tuple[str, ...] = ()
+    controller_cases: bool = True
+    controllers: tuple[str, ...] = ()
     start_sets: tuple[str, ...] = ()
     barrier_form: str | None = None
     env_kwargs: str = ""
@@ -156,7 +158,7 @@ class StressConfig:
             safe_nav_envs.get_profile(task)  # raises ValueError naming the registered tasks
         selected = [p.task_class for p in safe_nav_envs.profiles() if not self.tasks or p.short in self._shorts()]
         for name, given, known in (
-            ("nominals", self.nominals, {n for c in selected for n in c.NOMINAL_INPUTS}),
+            ("controllers", self.controllers, {n for c in selected for n in c.STRESS_CONTROLLERS}),
             ("start_sets", self.start_sets, {n for c in selected for n in c.START_SETS}),
             # Agent rows skip the start sets a task lacks: only a name no registered task has is an error.
             (
@@ -175,7 +177,7 @@ class StressConfig:
         if unknown_systems:
             raise ValueError(f"user_systems: unknown {unknown_systems}; known: {sorted(USER_SYSTEMS)}")
         if not self.cases():
-            raise ValueError("no case to run: check tasks, nominals, start_sets, agents, scenarios and user_systems")
+            raise ValueError("no case to run: check tasks, controllers, start_sets, agents, scenarios and user_systems")
 
     def env_kwargs_dict(self) -> dict[str, Any]:
         """:attr:`env_kwargs` parsed; raises ``ValueError`` unless it is empty or a JSON object."""
@@ -201,14 +203,14 @@ class StressConfig:
         return {safe_nav_envs.get_profile(t).short for t in self.tasks}
 
     def cases(self) -> list[StressCase | UserCase]:
-        """Every case of this run in table order: the nominal cases, agent rows, scenarios, user systems."""
+        """Every case of this run in table order: the stress controllers' cases, agent rows, scenarios, user systems."""
         cases: list[StressCase | UserCase] = []
-        if self.nominal:
-            cases += nominal_cases(
+        if self.controller_cases:
+            cases += controller_cases(
                 self.episodes,
                 self.seed,
                 tasks=self.tasks,
-                nominals=self.nominals,
+                controllers=self.controllers,
                 start_sets=self.start_sets,
                 barrier_form=self.barrier_form,
                 env_kwargs=self.env_kwargs_dict(),
@@ -238,8 +240,8 @@ class StressConfig:
             system = USER_SYSTEMS[name]
             for plant in [{}, *self.user_plants_list()]:
                 for variant in (v for v in system.variants if not self.user_variants or v in self.user_variants):
-                    for nominal in system.nominals:
-                        cases.append(UserCase(name, variant, nominal, self.user_episodes, self.seed, plant=plant))
+                    for controller in system.nominals:
+                        cases.append(UserCase(name, variant, controller, self.user_episodes, self.seed, plant=plant))
         return cases
 
 
@@ -265,9 +267,9 @@ def _cost(case: StressCase | UserCase) -> float:
     if isinstance(case, UserCase):
         return case.episodes * 200 * 2
     profile = safe_nav_envs.get_profile(case.task)
-    nominal = case.method.removesuffix("-CBF") in profile.task_class.NOMINAL_INPUTS
+    controller = case.method.removesuffix("-CBF") in profile.task_class.STRESS_CONTROLLERS
     nx = getattr(profile.task_class, "nx", 1)  # a class attribute, except for tasks whose size is an argument
-    return case.episodes * profile.max_episode_steps * nx * (1 if nominal else 10)
+    return case.episodes * profile.max_episode_steps * nx * (1 if controller else 10)
 
 
 def _work(job: tuple[int, StressCase | UserCase, StressConfig]) -> tuple[int, StressSummary, list[dict[str, Any]]]:
@@ -346,8 +348,28 @@ def parse_args(argv: Sequence[str] | None = None) -> StressConfig:
         description=(__doc__ or "").split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     add_config_arguments(parser, StressConfig)
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_renamed_flags(list(sys.argv[1:] if argv is None else argv)))
     return config_from_args(StressConfig, args, parser=parser)
+
+
+#: Flags of the options renamed with the glossary ("nominal" names the unfiltered action only), kept one release.
+_RENAMED_FLAGS = {
+    "--nominals": "--controllers",
+    "--nominal": "--controller-cases",
+    "--no-nominal": "--no-controller-cases",
+}
+
+
+def _renamed_flags(argv: list[str]) -> list[str]:
+    """``argv`` with each renamed flag replaced by its new name (a warning on stderr names both)."""
+    out = []
+    for arg in argv:
+        flag, eq, value = arg.partition("=")
+        if flag in _RENAMED_FLAGS:
+            print(f"warning: {flag} is deprecated: use {_RENAMED_FLAGS[flag]}", file=sys.stderr)
+            arg = _RENAMED_FLAGS[flag] + eq + value
+        out.append(arg)
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -645,7 +645,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--agent",
         required=True,
-        help="gmpc, mppi, ipopt (needs the nlp extra), sac, ppo or a nominal controller of the task "
+        help="gmpc, mppi, ipopt (needs the nlp extra), sac, ppo or a stress controller of the task "
         "(random, adversarial, ...)",
     )
     which = p.add_mutually_exclusive_group()

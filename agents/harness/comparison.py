@@ -88,7 +88,7 @@ DEFAULT_METHODS: tuple[str, ...] = (
 
 #: The default rows of ``safe-nav compare --scenario NAME``: the unfiltered planners, then every
 #: filtered method with the default filter (``-CBF``) and the robust one (``-RCBF``) side by side,
-#: the uniformly random and adversarial nominal controllers first (the filter's stress tests).
+#: the uniformly random and adversarial stress controllers first (the filter's stress tests).
 SCENARIO_METHODS: tuple[str, ...] = (
     "GMPC",
     "MPPI",
@@ -175,7 +175,7 @@ def build(
         ``(agent, env)``; the env is made with ``terminate_on_collision=False``.
 
     Raises:
-        ValueError: an unknown task, config field or nominal controller; overrides for a policy;
+        ValueError: an unknown task, config field or stress controller; overrides for a policy;
             a ``-HOCBF`` method on a task whose profile has no ``hocbf_form``; filter overrides
             for an unfiltered method or an unknown filter field; a bad IPOPT option.
         agents.nlp.CasadiMissingError: an ``IPOPT`` method without CasADi (an ``ImportError`` naming
@@ -207,7 +207,7 @@ def build_vector(
 
     The filter is ``wrappers.VectorCBFSafetyFilter`` (the single filter's decisions, one batched
     call per step); the agent is built as by :func:`build` and must plan batches (GMPC, MPPI, a
-    nominal controller), for :func:`agents.harness.episodes.evaluate` on a vector env.
+    stress controller), for :func:`agents.harness.episodes.evaluate` on a vector env.
 
     Raises:
         ValueError: as :func:`build`; a policy method (policies act per env).

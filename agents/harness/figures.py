@@ -67,7 +67,7 @@ class MethodStyle:
         color: A hex colour ``"#rrggbb"``.
         marker: A matplotlib marker (one shape per agent).
         linestyle: ``"--"`` unfiltered, ``"-"`` filtered (default filter), ``"-."``
-            paper barriers (``-HOCBF``) and unfiltered nominal controllers (``"--"``
+            paper barriers (``-HOCBF``) and unfiltered stress controllers (``"--"``
             for their ``-HOCBF``), ``":"`` unknown methods.
         filled: Whether the marker is filled; hollow (white face, edge in ``color``)
             for ``-HOCBF`` methods.

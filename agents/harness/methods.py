@@ -13,7 +13,7 @@ suite, the vector path) finds it:
 
 The shipped kinds are the planners ``GMPC``, ``MPPI`` and ``IPOPT`` (the NLP anchor, the
 ``nlp`` extra), the shipped RL policies ``SAC`` and ``PPO`` (with their ``-shielded``
-variants), and the tasks' *stress controllers* (``TaskModel.NOMINAL_INPUTS``: ``random``,
+variants), and the tasks' *stress controllers* (``TaskModel.STRESS_CONTROLLERS``: ``random``,
 ``adversarial``, ...), one kind per name a registered task declares, made on demand.
 
 A kind registered in a test or a notebook exists in that process only: a Ray worker
@@ -218,10 +218,10 @@ def unregister_agent_kind(key: str) -> AgentKind:
 
 
 def _stress_names() -> list[str]:
-    """The stress controllers of the registered tasks (``TaskModel.NOMINAL_INPUTS``), the common ones first."""
-    names = dict.fromkeys(TaskModel.NOMINAL_INPUTS)
+    """The stress controllers of the registered tasks (``TaskModel.STRESS_CONTROLLERS``), the common ones first."""
+    names = dict.fromkeys(TaskModel.STRESS_CONTROLLERS)
     for profile in profiles():
-        names.update(dict.fromkeys(profile.task_class.NOMINAL_INPUTS))
+        names.update(dict.fromkeys(profile.task_class.STRESS_CONTROLLERS))
     return list(names)
 
 
@@ -364,13 +364,13 @@ def _policy_shipped(profile: TaskProfile, method: Method) -> bool:
 
 
 def _make_stress(env: Any, config: Any, method: Method, profile: TaskProfile) -> Agent:
-    from agents.nominal import NominalAgent
+    from agents.stress_agent import StressAgent
 
-    nominals = sorted(env.unwrapped.task.nominal_inputs())
+    nominals = sorted(env.unwrapped.task.stress_controllers())
     if method.agent not in nominals:
         known = ", ".join([k.key for k in _KINDS.values()] + nominals)
         raise ValueError(f"unknown agent {method.agent!r} for {profile.id}; known: {known}")
-    return NominalAgent.from_env(env, dataclasses.replace(config, controller=method.agent))
+    return StressAgent.from_env(env, dataclasses.replace(config, controller=method.agent))
 
 
 # ColorBrewer shades, picked for contrast on white and against each other (agents/harness/figures.py).
@@ -383,13 +383,13 @@ _STRESS_STYLES: dict[str, KindStyle] = {
 
 
 def _stress_kind(name: str) -> AgentKind:
-    """The kind of the stress controller ``name`` (``TaskModel.nominal_inputs``), made on demand."""
+    """The kind of the stress controller ``name`` (``TaskModel.stress_controllers``), made on demand."""
     return AgentKind(
         key=name,
         display=name,
         family="stress",
         make=_make_stress,
-        config=functools.partial(_imported, "agents.nominal:NominalConfig"),
+        config=functools.partial(_imported, "agents.stress_agent:StressAgentConfig"),
         style=_STRESS_STYLES.get(name),
     )
 

@@ -1,10 +1,10 @@
-"""The safety filter's stress suite: nominal controllers and agents over named start sets (issue 12).
+"""The safety filter's stress suite: stress controllers and agents over named start sets (issue 12).
 
 A :class:`StressCase` is one (task, method, start set) run for some episodes:
 
 - ``method`` is a comparison method name (:func:`agents.harness.comparison.parse_method`):
-  ``"random-CBF"`` or ``"adversarial-CBF"`` (a task's nominal stress controller,
-  ``task.nominal_inputs()``, behind the env's own filter ``CBFSafetyFilter(env)``), or a
+  ``"random-CBF"`` or ``"adversarial-CBF"`` (a task's stress controller,
+  ``task.stress_controllers()``, behind the env's own filter ``CBFSafetyFilter(env)``), or a
   planner or shipped policy (``"GMPC-CBF"``, ``"SAC-shielded-CBF"``, ...); without
   ``-CBF`` the same agent runs unfiltered (a reference);
 - ``start_set`` is one of the task model's ``START_SETS`` (``task.start_sets()``): ``"env"``
@@ -34,6 +34,7 @@ import dataclasses
 import math
 import re
 import time
+import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +57,7 @@ __all__ = [
     "StressCase",
     "StressSummary",
     "agent_cases",
+    "controller_cases",
     "nominal_cases",
     "replay",
     "run_case",
@@ -276,7 +278,7 @@ def run_case(
         compile: Planners: ``torch.compile`` the solver (see :func:`agents.harness.comparison.build`).
         jsonl_path: Stream the episodes to this JSON Lines file (resumable, as in ``evaluate``).
         progress: As in :func:`agents.harness.episodes.evaluate`.
-        num_envs: Run a nominal controller's or planner's case on ``gym.make_vec`` with this
+        num_envs: Run a stress controller's or planner's case on ``gym.make_vec`` with this
             many envs behind ``wrappers.VectorCBFSafetyFilter``
             (:func:`agents.harness.episodes.evaluate` on a vector env: the same records to the batched
             filter's rounding, many times faster); ``None``, or a policy's case: one env
@@ -409,23 +411,23 @@ def _select(names: Iterable[str], wanted: Sequence[str]) -> list[str]:
     return [n for n in names if not wanted or n in wanted]
 
 
-def nominal_cases(
+def controller_cases(
     episodes: int,
     seed: int = 0,
     *,
     tasks: Sequence[str] = (),
-    nominals: Sequence[str] = (),
+    controllers: Sequence[str] = (),
     start_sets: Sequence[str] = (),
     barrier_form: str | None = None,
     env_kwargs: Mapping[str, Any] | None = None,
 ) -> list[StressCase]:
-    """Every (task, nominal controller, start set) behind the filter, from the task models' own lists.
+    """Every (task, stress controller, start set) behind the filter, from the task models' own lists.
 
     Args:
         episodes: Episodes per case.
         seed: Run seed.
         tasks: Short names or ids to keep (empty: every registered task).
-        nominals: Nominal controllers to keep (empty: each task's ``NOMINAL_INPUTS``).
+        controllers: Stress controllers to keep (empty: each task's ``STRESS_CONTROLLERS``).
         start_sets: Start sets to keep (empty: each task's ``START_SETS``).
         barrier_form: The filter's form for every case (``None``: each task's default).
         env_kwargs: Further ``gym.make`` arguments for every case (:attr:`StressCase.env_kwargs`).
@@ -437,12 +439,18 @@ def nominal_cases(
         if wanted and profile.short not in wanted:
             continue
         cls = profile.task_class
-        for nominal in _select(cls.NOMINAL_INPUTS, nominals):
+        for controller in _select(cls.STRESS_CONTROLLERS, controllers):
             for start_set in _select(cls.START_SETS, start_sets):
                 cases.append(
-                    StressCase(profile.short, f"{nominal}-CBF", start_set, episodes, seed, barrier_form, extra)
+                    StressCase(profile.short, f"{controller}-CBF", start_set, episodes, seed, barrier_form, extra)
                 )
     return cases
+
+
+def nominal_cases(episodes: int, seed: int = 0, *, nominals: Sequence[str] = (), **kwargs: Any) -> list[StressCase]:
+    """Deprecated: :func:`controller_cases` (``nominals`` is its ``controllers``), kept one release."""
+    warnings.warn("nominal_cases is deprecated: use controller_cases(controllers=...)", DeprecationWarning, 2)
+    return controller_cases(episodes, seed, controllers=nominals, **kwargs)
 
 
 def agent_cases(
@@ -458,7 +466,7 @@ def agent_cases(
     """The planner and policy rows: every method that exists for a task (policies if shipped) on its start sets.
 
     Start sets a task does not have are skipped (``"head_on"`` is the unicycle's); ``env_kwargs``
-    as in :func:`nominal_cases`.
+    as in :func:`controller_cases`.
     """
     wanted = {get_profile(t).short for t in tasks}
     extra = dict(env_kwargs or {})
@@ -472,7 +480,7 @@ def agent_cases(
     return cases
 
 
-#: The stress controllers of the scenario cases: the nominal controllers behind the robust filter.
+#: The stress controllers of the scenario cases: the stress controllers behind the robust filter.
 SCENARIO_METHODS: tuple[str, ...] = ("random-RCBF", "adversarial-RCBF")
 
 

@@ -15,7 +15,7 @@ import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from types import MappingProxyType
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import torch
@@ -29,11 +29,34 @@ from wrappers.cbf.config import SafetyFilterConfig
 from wrappers.cbf.model import StepModel, euler_step
 from wrappers.cbf.robust import Disturbance
 
-__all__ = ["NominalInput", "TaskModel", "check_finite_vector"]
+__all__ = ["StressController", "TaskModel", "check_finite_vector"]
 
-#: ``(x (..., nx), w (..., nu)) -> u (..., nu)``: a nominal controller for stress tests; ``w`` is
+
+def __getattr__(name: str) -> Any:
+    """``NominalInput``: the old name of :data:`StressController`, kept one release (``DeprecationWarning``)."""
+    if name == "NominalInput":
+        warnings.warn("NominalInput is deprecated: use StressController", DeprecationWarning, stacklevel=2)
+        return StressController
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+class _RenamedClassVar:
+    """A class attribute's old name, read through to the new one with a ``DeprecationWarning``."""
+
+    def __init__(self, new: str) -> None:
+        self.new = new
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.old = name
+
+    def __get__(self, obj: object, owner: type) -> Any:
+        warnings.warn(f"{self.old} is deprecated: use {self.new}", DeprecationWarning, stacklevel=2)
+        return getattr(owner, self.new)
+
+
+#: ``(x (..., nx), w (..., nu)) -> u (..., nu)``: a stress controller; ``w`` is
 #: uniform noise in ``[0, 1)`` drawn by the caller's generator (ignored by deterministic ones).
-NominalInput = Callable[[Tensor, Tensor], Tensor]
+StressController = Callable[[Tensor, Tensor], Tensor]
 
 
 def check_finite_vector(name: str, value: Sequence[float] | np.ndarray | Tensor, size: int) -> np.ndarray:
@@ -109,11 +132,13 @@ class TaskModel(ABC):
     nu: int
     #: Indices of the state coordinates that are angles (wrapped by ``wrap_angles``).
     angle_indices: tuple[int, ...] = ()
-    #: The nominal stress-test controllers, name -> method ``(x (..., nx), w (..., nu)) -> u (..., nu)``:
+    #: The stress controllers, name -> method ``(x (..., nx), w (..., nu)) -> u (..., nu)``:
     #: uniformly random in the box and full input at the nearest constraint; tasks add their own.
-    NOMINAL_INPUTS: ClassVar[Mapping[str, str]] = MappingProxyType(
+    STRESS_CONTROLLERS: ClassVar[Mapping[str, str]] = MappingProxyType(
         {"random": "uniform_input", "adversarial": "adversarial_input"}
     )
+    #: Deprecated: the old name of :attr:`STRESS_CONTROLLERS` (a subclass that sets it still works, with a warning).
+    NOMINAL_INPUTS: ClassVar[Any] = _RenamedClassVar("STRESS_CONTROLLERS")
     #: The named start sets of the stress suite, name -> method ``(rng) -> (nx,)`` (:meth:`start_sets`): the
     #: env's start distribution and states uniform in the set the filter certifies; tasks add their own.
     START_SETS: ClassVar[Mapping[str, str]] = MappingProxyType(
@@ -553,13 +578,30 @@ class TaskModel(ABC):
                     ok &= psi.detach() >= 0
         return ok
 
-    # --- nominal controllers for stress tests -------------------------------
-    def nominal_inputs(self) -> dict[str, NominalInput]:
-        """The nominal controllers a safety filter must survive, by name (:attr:`NOMINAL_INPUTS`).
+    # --- stress controllers -------------------------------
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """A subclass written against the old name ``NOMINAL_INPUTS`` keeps working, with a ``DeprecationWarning``."""
+        super().__init_subclass__(**kwargs)
+        old = cls.__dict__.get("NOMINAL_INPUTS")
+        if old is not None and not isinstance(old, _RenamedClassVar):
+            warnings.warn(
+                f"{cls.__name__}.NOMINAL_INPUTS is deprecated: name it STRESS_CONTROLLERS", DeprecationWarning, 2
+            )
+            if "STRESS_CONTROLLERS" not in cls.__dict__:
+                cls.STRESS_CONTROLLERS = old
+            cls.NOMINAL_INPUTS = _RenamedClassVar("STRESS_CONTROLLERS")
 
-        ``agents.NominalAgent`` runs any of them in the evaluation loop.
+    def nominal_inputs(self) -> dict[str, StressController]:
+        """Deprecated: :meth:`stress_controllers` (kept one release)."""
+        warnings.warn("nominal_inputs() is deprecated: use stress_controllers()", DeprecationWarning, stacklevel=2)
+        return self.stress_controllers()
+
+    def stress_controllers(self) -> dict[str, StressController]:
+        """The stress controllers a safety filter must survive, by name (:attr:`STRESS_CONTROLLERS`).
+
+        ``agents.StressAgent`` runs any of them in the evaluation loop.
         """
-        return {name: getattr(self, method) for name, method in self.NOMINAL_INPUTS.items()}
+        return {name: getattr(self, method) for name, method in self.STRESS_CONTROLLERS.items()}
 
     def uniform_input(self, x: Tensor, w: Tensor) -> Tensor:
         """``u_low + w (u_high - u_low)``: uniform in the box for ``w (..., nu)`` uniform in ``[0, 1)``."""

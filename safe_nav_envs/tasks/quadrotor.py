@@ -147,8 +147,12 @@ class QuadrotorRoomTask(TaskModel):
     MISMATCH_PARAMETERS: ClassVar[tuple[str, ...]] = ("mass", "inertia")
     barrier_forms = ("backup", "exact", "paper", "torque_aware")
     #: The base controllers plus two that hold the attitude (the walls' conditions act on the thrust only).
-    NOMINAL_INPUTS: ClassVar[Mapping[str, str]] = MappingProxyType(
-        {**TaskModel.NOMINAL_INPUTS, "hold_random": "hold_random_input", "hold_adversarial": "hold_adversarial_input"}
+    STRESS_CONTROLLERS: ClassVar[Mapping[str, str]] = MappingProxyType(
+        {
+            **TaskModel.STRESS_CONTROLLERS,
+            "hold_random": "hold_random_input",
+            "hold_adversarial": "hold_adversarial_input",
+        }
     )
     state_names = ("x", "z", "theta", "x_dot", "z_dot", "theta_dot")
     constraint_names = ("ceiling", "floor", "right", "left")

@@ -114,7 +114,7 @@ def test_every_registered_task_runs_through_compare_quick(registered: TaskProfil
     for profile in safe_nav_envs.profiles():
         out = tmp_path / profile.short
         # The built-in tasks run every default method in the CLI's own tests; here one planner, filtered,
-        # and a nominal controller show that each registered task goes through the whole tool chain.
+        # and a stress controller show that each registered task goes through the whole tool chain.
         methods = None if profile is registered else ["GMPC-CBF", "random-CBF"]
         argv = ["compare", "--quick", "--envs", profile.short, "--out", str(out)]
         assert main(argv + (["--methods", *methods] if methods else [])) == 0

@@ -19,7 +19,7 @@ def _run(*args: str) -> subprocess.CompletedProcess[str]:
 
 def test_two_workers_run_the_unicycle_cases_and_write_the_table(tmp_path: Path) -> None:
     proc = _run(
-        "--episodes", "2", "--tasks", "unicycle", "--nominals", "random", "--workers", "2", "--out", str(tmp_path)
+        "--episodes", "2", "--tasks", "unicycle", "--controllers", "random", "--workers", "2", "--out", str(tmp_path)
     )
     assert proc.returncode == 0, proc.stderr
     data = json.loads((tmp_path / "summary.json").read_text())
@@ -41,7 +41,7 @@ def test_two_workers_run_the_unicycle_cases_and_write_the_table(tmp_path: Path) 
 def test_unsafe_episodes_are_replayed_and_saved(tmp_path: Path) -> None:
     """An unfiltered agent row (the adversarial controller from the head-on line) fails; its episodes are kept."""
     proc = _run(
-        "--no-nominal",
+        "--no-controller-cases",
         "--agents",
         "adversarial",
         "--agent-episodes",
@@ -70,8 +70,12 @@ def test_unsafe_episodes_are_replayed_and_saved(tmp_path: Path) -> None:
 def test_bad_options_exit_2_naming_them(tmp_path: Path) -> None:
     proc = _run("--episodes", "0", "--out", str(tmp_path))
     assert proc.returncode == 2 and "--episodes" in proc.stderr
+    proc = _run("--controllers", "randon", "--out", str(tmp_path))
+    assert proc.returncode == 2 and "randon" in proc.stderr
+    # The flag's name before the glossary's rename still parses, with a warning naming the new one.
     proc = _run("--nominals", "randon", "--out", str(tmp_path))
     assert proc.returncode == 2 and "randon" in proc.stderr
+    assert "--nominals is deprecated: use --controllers" in proc.stderr
     proc = _run("--tasks", "boat", "--out", str(tmp_path))
     assert proc.returncode == 2 and "boat" in proc.stderr
     proc = _run("--tasks", "multirobot", "--env-kwargs", "n_robots=8", "--out", str(tmp_path))

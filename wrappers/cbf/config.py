@@ -101,7 +101,7 @@ class SafetyFilterConfig:
             is inf or NaN there (``f``, ``g`` or a barrier outside its valid range; status
             ``"nonfinite_condition"``), every solver failed (``"fallback"``), or the backup action
             is needed and not finite (``"nonfinite_backup"``). The clipped nominal input is never
-            applied then: it is whatever the nominal controller asks, which is how a model
+            applied then: it is whatever the agent asks (the nominal action), which is how a model
             outside its range pushed a double integrator through its wall. With a backup (the
             conditions have a ``backup_action(x)``, as :class:`~wrappers.cbf.backup.BackupConditions`)
             the backup action comes first, if it is finite; what is left is decided here:

@@ -319,21 +319,21 @@ def test_batched_mppi_records_do_not_depend_on_the_batch_size(batch_size: int) -
 
 
 def test_batched_nominal_agent_equals_sequential() -> None:
-    from agents.nominal import NominalAgent, NominalConfig
+    from agents.stress_agent import StressAgent, StressAgentConfig
 
     def make() -> gym.Env:
         return gym.make("SafeNav/QuadrotorRoom-v0", terminate_on_collision=False, max_episode_steps=10)
 
-    seq = evaluate(NominalAgent.from_env(make(), NominalConfig("random")), make(), n_episodes=4, seed=1)
-    bat = evaluate(NominalAgent.from_env(make(), NominalConfig("random")), make, 4, seed=1, batch_size=3)
+    seq = evaluate(StressAgent.from_env(make(), StressAgentConfig("random")), make(), n_episodes=4, seed=1)
+    bat = evaluate(StressAgent.from_env(make(), StressAgentConfig("random")), make, 4, seed=1, batch_size=3)
     assert [_strip_times(r) for r in bat.records] == [_strip_times(r) for r in seq.records]
 
 
 def test_records_keep_the_true_state_when_the_env_reports_a_noisy_one(tmp_path: Path) -> None:
-    from agents.nominal import NominalAgent, NominalConfig
+    from agents.stress_agent import StressAgent, StressAgentConfig
 
     env = gym.make("SafeNav/Unicycle-v0", observation_noise=0.05, terminate_on_collision=False)
-    agent = NominalAgent.from_env(env, NominalConfig("random"))
+    agent = StressAgent.from_env(env, StressAgentConfig("random"))
     path = tmp_path / "noisy.jsonl"
     record = evaluate(agent, env, 1, 0, record_trajectory=True, jsonl_path=path).records[0]
     _, info = env.reset(seed=episode_seed(0, 0))

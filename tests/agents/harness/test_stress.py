@@ -1,4 +1,4 @@
-"""The stress suite: every (task, nominal controller, start set) behind the default filter stays safe."""
+"""The stress suite: every (task, stress controller, start set) behind the default filter stays safe."""
 
 from __future__ import annotations
 
@@ -20,14 +20,14 @@ from agents.harness.stress import (
     AGENT_METHODS,
     StressCase,
     agent_cases,
-    nominal_cases,
+    controller_cases,
     replay,
     run_case,
     start_states,
     summarize_stress,
     table_markdown,
 )
-from agents.nominal import NominalAgent, NominalConfig
+from agents.stress_agent import StressAgent, StressAgentConfig
 
 torch.set_num_threads(1)  # small tensors: extra threads only contend on a shared machine
 
@@ -41,13 +41,13 @@ def _strip(record: EpisodeRecord) -> dict[str, object]:
 
 def test_the_suite_enumerates_every_task_nominal_and_start_set() -> None:
     """Without ``tasks``, the comparison tasks (the suite's table); a task named, also one that is not one of them."""
-    cases = nominal_cases(5)
+    cases = controller_cases(5)
     for profile in safe_nav_envs.profiles():
         cls = profile.task_class
         mine = {(c.method, c.start_set) for c in cases if c.task == profile.short}
-        expected = {(f"{n}-CBF", s) for n in cls.NOMINAL_INPUTS for s in cls.START_SETS}
+        expected = {(f"{n}-CBF", s) for n in cls.STRESS_CONTROLLERS for s in cls.START_SETS}
         assert mine == (expected if experiment_for(profile).comparison else set())
-        named = {(c.method, c.start_set) for c in nominal_cases(5, tasks=[profile.short])}
+        named = {(c.method, c.start_set) for c in controller_cases(5, tasks=[profile.short])}
         assert named == expected
     assert {c.start_set for c in cases if c.task == "unicycle"} == {"env", "certified", "head_on"}
     assert {c.method for c in cases if c.task == "quadrotor"} == {
@@ -56,11 +56,11 @@ def test_the_suite_enumerates_every_task_nominal_and_start_set() -> None:
         "hold_random-CBF",
         "hold_adversarial-CBF",
     }
-    only = nominal_cases(5, tasks=["SafeNav/Unicycle-v0"], nominals=["random"], start_sets=["head_on"])
+    only = controller_cases(5, tasks=["SafeNav/Unicycle-v0"], controllers=["random"], start_sets=["head_on"])
     assert [c.label for c in only] == ["unicycle random-CBF head_on"]
 
 
-@pytest.mark.parametrize("case", nominal_cases(1), ids=lambda c: c.slug)
+@pytest.mark.parametrize("case", controller_cases(1), ids=lambda c: c.slug)
 def test_default_filter_keeps_every_nominal_safe_from_every_start_set(case: StressCase) -> None:
     """The quality bar of issue 12 on a few episodes per case (the slow test and the script run thousands)."""
     case = replace(case, episodes=EPISODES[case.task])
@@ -79,7 +79,7 @@ def test_default_filter_keeps_every_nominal_safe_from_every_start_set(case: Stre
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("case", nominal_cases(10_000), ids=lambda c: c.slug)
+@pytest.mark.parametrize("case", controller_cases(10_000), ids=lambda c: c.slug)
 def test_default_filter_keeps_every_nominal_safe_over_10000_episodes(case: StressCase) -> None:
     """The issue's bar, through the vector path (about 1-2 min per quadrotor case on 2 cores)."""
     summary, _ = run_case(case, num_envs=1000)
@@ -91,8 +91,8 @@ def test_env_kwargs_reach_the_env_and_name_the_case() -> None:
     case = StressCase("multirobot", "random-CBF", "certified", episodes=2, env_kwargs={"n_robots": 2})
     assert case.label == "multirobot random-CBF certified n_robots=2"
     assert case.slug == "multirobot_random_cbf_certified_n_robots=2"
-    assert nominal_cases(
-        2, tasks=["multirobot"], nominals=["random"], start_sets=["certified"], env_kwargs={"n_robots": 2}
+    assert controller_cases(
+        2, tasks=["multirobot"], controllers=["random"], start_sets=["certified"], env_kwargs={"n_robots": 2}
     ) == [case]
     for num_envs in (None, 2):
         summary, records = run_case(case, num_envs=num_envs)
@@ -174,7 +174,7 @@ def test_replay_repeats_the_episode_and_explains_the_records() -> None:
         change = np.linalg.norm(np.subtract(trace.actions_filtered, trace.actions_nominal), axis=-1).sum()
         assert change == pytest.approx(record.action_change, rel=1e-12)
         # The nominal is the controller's own action: full turn at the obstacle, untouched by the filter.
-        agent = NominalAgent(gym.make("SafeNav/Unicycle-v0").unwrapped.task, NominalConfig("adversarial"))
+        agent = StressAgent(gym.make("SafeNav/Unicycle-v0").unwrapped.task, StressAgentConfig("adversarial"))
         expected = [agent.act(np.asarray(s), None).tolist() for s in trace.states[:-1]]
         np.testing.assert_allclose(trace.actions_nominal, expected)
     with pytest.raises(ValueError, match="episode must lie"):
@@ -256,7 +256,7 @@ def test_evaluate_with_initial_states_keeps_the_seeding_and_records_the_start(tm
     env = gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False, max_episode_steps=5)
     task = env.unwrapped.task
     starts = [task.head_on_state(d) for d in (1.0, 0.8, 0.6)]
-    agent = NominalAgent(task, NominalConfig("random"))
+    agent = StressAgent(task, StressAgentConfig("random"))
     given = evaluate(agent, env, 3, seed=4, initial_states=lambda i: starts[i])
     assert [r.start for r in given.records] == [s.tolist() for s in starts]
     assert [r.seed for r in given.records] == [episode_seed(4, i) for i in range(3)]
@@ -288,9 +288,9 @@ def test_batched_loop_takes_the_same_initial_states() -> None:
     task = make().unwrapped.task
     starts = start_states(task, "certified", 1)
     assert starts is not None
-    seq = evaluate(NominalAgent(task, NominalConfig("random")), make(), 4, seed=1, initial_states=starts)
+    seq = evaluate(StressAgent(task, StressAgentConfig("random")), make(), 4, seed=1, initial_states=starts)
     bat = evaluate(
-        NominalAgent(task, NominalConfig("random")), make, 4, seed=1, batch_size=3, initial_states=starts
+        StressAgent(task, StressAgentConfig("random")), make, 4, seed=1, batch_size=3, initial_states=starts
     )
     assert [_strip(r) for r in bat.records] == [_strip(r) for r in seq.records]
 
@@ -304,7 +304,7 @@ def test_the_issue_head_on_starts_stay_safe(controller: str) -> None:
     task = env.unwrapped.task
     starts = [task.head_on_state(d) for d in (1.0, 0.8, 0.6, 0.5, 0.45)]
     assert bool(task.filter_certifies(torch.as_tensor(np.stack(starts))).all())
-    agent = NominalAgent(task, NominalConfig(controller))
+    agent = StressAgent(task, StressAgentConfig(controller))
     records = evaluate(agent, env, len(starts), seed=0, initial_states=lambda i: starts[i]).records
     assert all(r.safe for r in records), [r.min_safety_margin for r in records]
     assert min(r.min_safety_margin for r in records) >= task.BACKUP_MARGIN - 1e-9
@@ -326,7 +326,7 @@ def test_the_vector_path_gives_the_one_env_records(case: StressCase) -> None:
 
 
 @pytest.mark.slow  # the 10,000-episode cases cover it; the default tier keeps the per-start-set cases
-@pytest.mark.parametrize("case", nominal_cases(1000), ids=lambda c: c.slug)
+@pytest.mark.parametrize("case", controller_cases(1000), ids=lambda c: c.slug)
 def test_default_filter_keeps_every_nominal_safe_on_the_vector_path(case: StressCase) -> None:
     """Forward invariance on 1,000 episodes per case (300 for the quadrotor), every nominal and start set, batched."""
     if case.task == "quadrotor":

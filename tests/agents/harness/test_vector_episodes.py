@@ -16,7 +16,7 @@ from gymnasium.vector import AutoresetMode
 import safe_nav_envs  # noqa: F401  (registers the tasks)
 from agents.harness.episodes import evaluate
 from agents.harness.records import EpisodeRecord
-from agents.nominal import NominalAgent, NominalConfig
+from agents.stress_agent import StressAgent, StressAgentConfig
 
 torch.set_num_threads(1)
 
@@ -27,8 +27,8 @@ def _strip_times(record: EpisodeRecord) -> dict[str, Any]:
     return asdict(replace(record, agent_times=[], step_times=[], filter_times=[]))
 
 
-def _random(env: Any) -> NominalAgent:
-    return NominalAgent.from_env(env, NominalConfig("random"))
+def _random(env: Any) -> StressAgent:
+    return StressAgent.from_env(env, StressAgentConfig("random"))
 
 
 @pytest.mark.parametrize("task", TASKS)

@@ -240,8 +240,8 @@ def test_bad_inputs_raise_value_error() -> None:
 
 
 # --- forward invariance ---------------------------------------------------------------------------------------------
-# The nominal actions are the task models' own stress-test controllers (``task.nominal_inputs()``), the same
-# ones ``agents.NominalAgent`` and the filter benchmark run; the dynamics are batched through the task model.
+# The nominal actions are the task models' own stress-test controllers (``task.stress_controllers()``), the same
+# ones ``agents.StressAgent`` and the filter benchmark run; the dynamics are batched through the task model.
 def _rollouts(
     task: UnicycleTask | QuadrotorRoomTask,
     n: int,
@@ -255,7 +255,7 @@ def _rollouts(
     flt = SafetyFilter(
         task.f, task.g, task.barriers(), task.u_low.numpy(), task.u_high.numpy(), config, state_dim=task.nx
     )
-    nominal = task.nominal_inputs()[controller or "random"]
+    nominal = task.stress_controllers()[controller or "random"]
     rng = np.random.default_rng(seed)
     x = np.stack([task.sample_initial_state(rng) for _ in range(n)])
     assert bool(task.in_barrier_safe_set(torch.as_tensor(x)).all())
