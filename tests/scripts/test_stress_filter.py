@@ -1,4 +1,4 @@
-"""Smoke tests of scripts/stress_filter.py (tiny budgets, run as a subprocess)."""
+"""Smoke tests of scripts/stress_filter.py as a subprocess (tiny budgets); its options: test_stress_suite.py."""
 
 from __future__ import annotations
 
@@ -65,18 +65,3 @@ def test_unsafe_episodes_are_replayed_and_saved(tmp_path: Path) -> None:
     assert trace["episode"] == 1 and not trace["safe"] and min(trace["safety_margin"]) <= 0
     assert trace["start"][1:] == [0.0, 0.0] and len(trace["actions_nominal"]) == len(trace["states"]) - 1
     assert len((tmp_path / "records" / "unicycle_adversarial_head_on.jsonl").read_text().splitlines()) == 2
-
-
-def test_bad_options_exit_2_naming_them(tmp_path: Path) -> None:
-    proc = _run("--episodes", "0", "--out", str(tmp_path))
-    assert proc.returncode == 2 and "--episodes" in proc.stderr
-    proc = _run("--controllers", "randon", "--out", str(tmp_path))
-    assert proc.returncode == 2 and "randon" in proc.stderr
-    # The flag's name before the glossary's rename still parses, with a warning naming the new one.
-    proc = _run("--nominals", "randon", "--out", str(tmp_path))
-    assert proc.returncode == 2 and "randon" in proc.stderr
-    assert "--nominals is deprecated: use --controllers" in proc.stderr
-    proc = _run("--tasks", "boat", "--out", str(tmp_path))
-    assert proc.returncode == 2 and "boat" in proc.stderr
-    proc = _run("--tasks", "multirobot", "--env-kwargs", "n_robots=8", "--out", str(tmp_path))
-    assert proc.returncode == 2 and "env_kwargs must be a JSON object" in proc.stderr

@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
-from types import ModuleType
 
 import gymnasium as gym
 import numpy as np
@@ -17,19 +15,13 @@ import torch
 
 import safe_nav_envs  # noqa: F401 - registers the envs
 from agents import load_policy, load_run
+from agents.harness import shipping, training
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "train_rl.py"
 TINY_SAC = ["--hparams", json.dumps({"learning_starts": 100, "batch_size": 32})]
 
 
-def _module(name: str, path: Path) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(name, path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses resolve string annotations through sys.modules
-    spec.loader.exec_module(module)
-    return module
 
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
@@ -65,7 +57,7 @@ def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path) -> None:
 
     # A second run into the same directory without --resume is refused (checked in-process: cheaper).
     with pytest.raises(FileExistsError, match="--resume"):
-        train_rl = _module("train_rl_refuse", SCRIPT)
+        train_rl = training
         train_rl.train(train_rl.parse_args(common)[0])
 
     # Simulate an interruption after the 400-step checkpoint, then resume.
@@ -133,7 +125,7 @@ def test_a_ppo_run_records_the_env_count_it_trained_with(tmp_path: Path) -> None
 def test_bad_arguments_fail_with_a_clear_message(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], message: str
 ) -> None:
-    train_rl = _module("train_rl_args", SCRIPT)
+    train_rl = training
     base = {"--env": "SafeNav/Unicycle-v0", "--algo": "sac", "--timesteps": "100", "--out": str(tmp_path / "x")}
     for key, value in zip(args[::2], args[1::2], strict=True):
         base[key] = value
@@ -147,7 +139,7 @@ def test_bad_arguments_fail_with_a_clear_message(
 
 @pytest.mark.slow
 def test_same_seed_same_policy_bit_for_bit(tmp_path: Path) -> None:
-    train_rl = _module("train_rl_under_test", SCRIPT)
+    train_rl = training
     weights = []
     for name in ("a", "b"):
         argv = ["--env", "SafeNav/Unicycle-v0", "--algo", "sac", "--timesteps", "300", "--seed", "7"]
@@ -162,8 +154,8 @@ def test_same_seed_same_policy_bit_for_bit(tmp_path: Path) -> None:
 
 
 def test_ship_policy_writes_a_manifest_that_load_policy_reads(tmp_path: Path) -> None:
-    train_rl = _module("train_rl_for_ship", SCRIPT)
-    ship_policy = _module("ship_policy_under_test", ROOT / "scripts" / "ship_policy.py")
+    train_rl = training
+    ship_policy = shipping
     run = tmp_path / "run"
     argv = ["--env", "SafeNav/Unicycle-v0", "--algo", "sac", "--timesteps", "200", "--out", str(run)]
     argv += ["--eval-freq", "200", "--eval-episodes", "1", "--no-progress", *TINY_SAC]
@@ -191,7 +183,7 @@ def test_ship_policy_writes_a_manifest_that_load_policy_reads(tmp_path: Path) ->
 def test_the_cli_takes_its_defaults_from_train_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import dataclasses
 
-    train_rl = _module("train_rl_defaults", SCRIPT)
+    train_rl = training
     base = ["--env", "SafeNav/Unicycle-v0", "--algo", "ppo", "--timesteps", "10"]
     cfg, resume = train_rl.parse_args(base)
     defaults = train_rl.TrainConfig("SafeNav/Unicycle-v0", "ppo", 10)

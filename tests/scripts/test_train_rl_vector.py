@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -17,6 +15,7 @@ import torch
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import safe_nav_envs  # noqa: F401 - registers the envs
+from agents.harness import training
 from agents.harness.rl_envs import make_env, make_vector_env
 
 torch.set_num_threads(1)
@@ -26,13 +25,6 @@ SCRIPT = ROOT / "scripts" / "train_rl.py"
 TINY_PPO = {"n_steps": 64, "batch_size": 64, "n_epochs": 2}
 
 
-def _module(name: str) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(name, SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses resolve string annotations through sys.modules
-    spec.loader.exec_module(module)
-    return module
 
 
 def _same(a: Any, b: Any, path: str) -> None:
@@ -89,7 +81,7 @@ def test_vector_stack_equals_dummy_vec_env_of_make_env(
 
 @pytest.mark.parametrize("shielded", [False, True])
 def test_num_envs_trains_the_same_ppo_policy_as_n_envs(tmp_path: Path, shielded: bool) -> None:
-    train_rl = _module("train_rl_vector_same")
+    train_rl = training
     weights = []
     for name, extra in (("dummy", {"n_envs": 2}), ("vector", {})):
         argv = ["--env", "SafeNav/QuadrotorRoom-v0", "--algo", "ppo", "--timesteps", "256", "--seed", "1"]
@@ -145,7 +137,7 @@ def test_num_envs_run_writes_its_config_and_resumes(tmp_path: Path) -> None:
 def test_bad_num_envs_fail_with_a_clear_message(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], message: str
 ) -> None:
-    train_rl = _module("train_rl_vector_args")
+    train_rl = training
     argv = ["--env", "SafeNav/Unicycle-v0", "--algo", "ppo", "--timesteps", "100", "--out", str(tmp_path / "x"), *args]
     try:
         code = train_rl.main(argv)

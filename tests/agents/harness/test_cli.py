@@ -113,11 +113,23 @@ def test_evaluate_and_sweep(tmp_path: Path) -> None:
         (["figures", "--results", "nowhere"], "run `safe-nav compare` first"),
     ],
 )
-def test_bad_arguments_fail_cleanly(tmp_path: Path, args: list[str], message: str) -> None:
-    done = _run(*args, cwd=tmp_path)
+def test_bad_arguments_fail_cleanly(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], args: list[str], message: str
+) -> None:
+    """Exit status 2 and a message naming the problem (in-process: an uncaught exception fails the test)."""
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = main(args)
+    except SystemExit as exit_:  # argparse's own errors
+        code = exit_.code
+    assert code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_a_bad_argument_exits_the_process_with_2_and_no_traceback(tmp_path: Path) -> None:
+    done = _run("evaluate", "--env", "Cart-v9", "--agent", "gmpc", cwd=tmp_path)
     assert done.returncode == 2
-    assert message in done.stderr
-    assert "Traceback" not in done.stderr
+    assert "unknown task" in done.stderr and "Traceback" not in done.stderr
 
 
 def test_compare_is_deterministic(tmp_path: Path) -> None:
