@@ -10,25 +10,41 @@ scenarios, the robust filter's bounds, the scaling study) are not the env layer'
 are registered in :mod:`agents.harness.experiments`.
 """
 
-from safe_nav_envs.envs import MultiRobotEnv, QuadrotorRoomEnv, SafeNavEnv, SafeNavVectorEnv, UnicycleEnv
+from safe_nav_envs.envs import (
+    PERTURBATION_OPTIONS,
+    MultiRobotEnv,
+    Perturbations,
+    QuadrotorRoomEnv,
+    SafeNavEnv,
+    SafeNavVectorEnv,
+    TaskEnv,
+    UnicycleEnv,
+    nested_perturbations,
+    with_env_option,
+)
 from safe_nav_envs.profiles import TaskProfile, get_profile, profile_for, profiles, register_task
 from safe_nav_envs.tasks import MultiRobotTask, QuadrotorRoomTask, TaskModel, UnicycleTask
 
 __all__ = [
+    "PERTURBATION_OPTIONS",
     "MultiRobotEnv",
     "MultiRobotTask",
+    "Perturbations",
     "QuadrotorRoomEnv",
     "QuadrotorRoomTask",
     "SafeNavEnv",
     "SafeNavVectorEnv",
+    "TaskEnv",
     "TaskModel",
     "TaskProfile",
     "UnicycleEnv",
     "UnicycleTask",
     "get_profile",
+    "nested_perturbations",
     "profile_for",
     "profiles",
     "register_task",
+    "with_env_option",
 ]
 
 

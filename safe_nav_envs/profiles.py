@@ -33,6 +33,7 @@ __all__ = [
     "register_task",
 ]
 
+
 @dataclass(frozen=True)
 class TaskProfile:
     """One registered task: what its Gymnasium registration and any user of its env need.
@@ -143,8 +144,7 @@ def register_task(profile: TaskProfile) -> TaskProfile:
             entry_point=profile.entry_point,
             max_episode_steps=profile.max_episode_steps,
             # gym.make_vec(id, num_envs=N): every task's vector form, built from the same env class.
-            vector_entry_point=profile.vector_entry_point
-            or functools.partial(SafeNavVectorEnv, profile.entry_point),
+            vector_entry_point=profile.vector_entry_point or functools.partial(SafeNavVectorEnv, profile.entry_point),
         )
     _PROFILES[profile.id] = profile
     return profile

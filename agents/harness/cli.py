@@ -89,7 +89,7 @@ from agents.harness.tables import (
 )
 from agents.nlp import CasadiMissingError
 from agents.policy import PolicyFileError
-from safe_nav_envs import TaskProfile, get_profile, profiles
+from safe_nav_envs import TaskProfile, get_profile, profiles, with_env_option
 
 __all__ = ["main"]
 
@@ -517,7 +517,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             build,
             args.method,
             args.env.id,
-            env_kwargs={**scenario, **kwargs} if where == "env" else dict(scenario),
+            env_kwargs=with_env_option(scenario, args.param, value) if where == "env" else dict(scenario),
             agent_overrides=kwargs if where == "agent" else None,
             filter_overrides=kwargs if where == "filter" else None,
         )

@@ -45,8 +45,8 @@ class Scenario:
     """A documented set of env options under which ``safe-nav compare --scenario NAME`` runs.
 
     Attributes:
-        env_kwargs: ``gym.make`` arguments of the scenario: the env's perturbation options
-            (``disturbance``, ``disturbance_bound``, ``model_mismatch``, ``action_noise``,
+        env_kwargs: ``gym.make`` arguments of the scenario: its ``perturbations`` (a mapping of
+            ``disturbance``, ``disturbance_bound``, ``model_mismatch``, ``action_noise``,
             ``observation_noise``; the env docstrings' Arguments section).
         description: One line for the scenario's table header and the README.
     """
@@ -286,7 +286,6 @@ def _tuned(gmpc: dict[str, Any], mppi: dict[str, Any]) -> dict[str, dict[str, An
     return {"GMPC": gmpc, "GMPC-CBF": gmpc, "MPPI": mppi, "MPPI-CBF": mppi}
 
 
-
 register_experiment(
     Experiment(
         task="SafeNav/Unicycle-v0",
@@ -302,12 +301,14 @@ register_experiment(
         # episodes, the robust one on none), the speed 10 % faster than modelled, sensor and actuator noise.
         scenarios={
             "disturbed": Scenario(
-                {"disturbance": "gust", "disturbance_bound": 0.1},
+                {"perturbations": {"disturbance": "gust", "disturbance_bound": 0.1}},
                 "gusts of 0.1 m/s on the position rates, a random direction held 10 steps",
             ),
-            "mismatch": Scenario({"model_mismatch": {"speed": 1.1}}, "the true speed 10 % above the model's"),
+            "mismatch": Scenario(
+                {"perturbations": {"model_mismatch": {"speed": 1.1}}}, "the true speed 10 % above the model's"
+            ),
             "noisy": Scenario(
-                {"observation_noise": (0.01, 0.01, 0.02), "action_noise": 0.05},
+                {"perturbations": {"observation_noise": (0.01, 0.01, 0.02), "action_noise": 0.05}},
                 "state noise 1 cm / 0.02 rad, input noise 5 % of the half-range (std)",
             ),
         },
@@ -321,15 +322,15 @@ register_experiment(
         # modelled (+-20 %), sensor and actuator noise.
         scenarios={
             "disturbed": Scenario(
-                {"disturbance": "gust", "disturbance_bound": 0.25},
+                {"perturbations": {"disturbance": "gust", "disturbance_bound": 0.25}},
                 "wind gusts of 0.25 m/s^2 on the translational accelerations, a random direction held 10 steps",
             ),
             "mismatch": Scenario(
-                {"model_mismatch": {"mass": 1.2, "inertia": 0.8}},
+                {"perturbations": {"model_mismatch": {"mass": 1.2, "inertia": 0.8}}},
                 "the true mass 20 % above, the inertia 20 % below the model's",
             ),
             "noisy": Scenario(
-                {"observation_noise": (0.01, 0.01, 0.02, 0.05, 0.05, 0.1), "action_noise": 0.05},
+                {"perturbations": {"observation_noise": (0.01, 0.01, 0.02, 0.05, 0.05, 0.1), "action_noise": 0.05}},
                 "state noise 1 cm / 0.02 rad / 5 cm/s / 0.1 rad/s, input noise 5 % of the half-range (std)",
             ),
         },
@@ -342,7 +343,7 @@ register_experiment(
         # Gusts on every robot's acceleration (DECISIONS.md#scenarios).
         scenarios={
             "disturbed": Scenario(
-                {"disturbance": "gust", "disturbance_bound": 0.1},
+                {"perturbations": {"disturbance": "gust", "disturbance_bound": 0.1}},
                 "gusts of 0.1 m/s^2 on every robot's acceleration, a random direction held 10 steps",
             ),
         },

@@ -98,9 +98,10 @@ class StressSuiteConfig:
         scenario_methods: The methods of the scenario cases (default: the random and adversarial
             controllers behind the robust filter).
         scenario_episodes: Episodes per scenario case.
-        scenario_env_kwargs: More scenario cases: a JSON list of ``gym.make`` argument objects, each run
-            with every scenario method on every selected task (e.g. ``[{"model_mismatch": {"mass": 0.8}}]``
-            with ``--tasks quadrotor``: the stress controllers under other mismatches of the box).
+        scenario_env_kwargs: More scenario cases: a JSON list of ``gym.make`` argument objects, each
+            run with every scenario method on every selected task (e.g.
+            ``[{"perturbations": {"model_mismatch": {"mass": 0.8}}}]`` with ``--tasks quadrotor``:
+            the stress controllers under other mismatches of the box).
         user_systems: Envs the project does not own (``agents.harness.user_systems.USER_SYSTEMS``:
             ``pendulum``, ``pendulum_tight``), each with every filter variant and stress controller.
         user_episodes: Episodes per user-system case.

@@ -4,20 +4,27 @@ from __future__ import annotations
 
 import reprlib
 from abc import abstractmethod
-from collections.abc import Mapping, Sequence
-from typing import Any, SupportsFloat
+from typing import Any, ClassVar, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
 
-from safe_nav_envs.envs.perturbations import NoiseStreams, Perturbations, StepDraws, first_row
+from safe_nav_envs.envs.perturbations import (
+    PERTURBATION_OPTIONS,
+    NoiseStreams,
+    Perturbations,
+    PerturbationsArg,
+    StepDraws,
+    first_row,
+    merge_renamed_perturbations,
+)
 from safe_nav_envs.ranges import check_flag, check_nonnegative
 from safe_nav_envs.rendering import Renderer
 from safe_nav_envs.tasks.base import TaskModel
 
-__all__ = ["SafeNavEnv"]
+__all__ = ["SafeNavEnv", "TaskEnv"]
 
 _OPTION_KEYS = frozenset({"initial_state", "goal"})
 #: What an action of each refused numpy dtype kind holds, for :meth:`SafeNavEnv._check_action`'s message.
@@ -33,7 +40,7 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
     """One task model stepped one state at a time, numpy at the boundary.
 
     Subclasses build ``self.task`` and the observation bounds and draw the
-    scene, and forward the perturbation options; everything else (validation,
+    scene, and pass on the one ``perturbations`` argument; everything else (validation,
     Euler step, perturbations, reward, info, rendering loop) lives here so both
     envs behave the same.
 
@@ -54,26 +61,17 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
         collision_penalty: float,
         render_mode: str | None,
         *,
-        disturbance: str = "none",
-        disturbance_bound: float = 0.0,
-        gust_steps: int = 10,
-        model_mismatch: Mapping[str, float] | None = None,
-        action_noise: float = 0.0,
-        observation_noise: float | Sequence[float] = 0.0,
+        perturbations: PerturbationsArg = None,
+        **renamed: Any,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         self.collision_penalty = check_nonnegative("collision_penalty", collision_penalty)
         self.terminate_on_collision = check_flag("terminate_on_collision", terminate_on_collision)
         self.task = task
-        self.perturbations = Perturbations.validated(
+        self.perturbations = Perturbations.of(
             task,
-            disturbance,
-            disturbance_bound,
-            gust_steps,
-            model_mismatch,
-            action_noise,
-            observation_noise,
+            merge_renamed_perturbations(perturbations, renamed),
             observation_high=np.asarray(obs_high, dtype=np.float32).tolist(),
         )
         self._plant = self.perturbations.plant(task)  # the true model; task itself without a mismatch
@@ -330,3 +328,49 @@ class SafeNavEnv(gym.Env[np.ndarray, np.ndarray]):
     @abstractmethod
     def draw_vehicle(self, ax: Any, state: np.ndarray, color: str) -> None:
         """Draw the vehicle at ``state (nx,)`` on ``ax``."""
+
+
+class TaskEnv(SafeNavEnv):
+    """A SafeNav env made from its task class's own keyword arguments: every registered task's env.
+
+    ``TaskEnv`` subclasses name their task class and observation box and draw the scene; the
+    constructor takes the task's arguments once, as the task takes them (``gym.make(id, **kwargs)``
+    passes them on), and the env's own: ``terminate_on_collision``, ``collision_penalty``,
+    ``render_mode`` and the one ``perturbations`` argument
+    (:meth:`~safe_nav_envs.envs.perturbations.Perturbations.of`). The six perturbation options
+    given as separate keywords (the env arguments before ``perturbations``) still work one release,
+    with a ``DeprecationWarning``.
+
+    Raises:
+        TypeError: a keyword that is neither the env's nor the task's (the task class names it).
+        ValueError: a bad value (the task, the env or the perturbations name it).
+    """
+
+    #: The task model class the env is built on; its constructor's keyword arguments are the env's.
+    task_class: ClassVar[type[TaskModel]]
+
+    def __init__(
+        self,
+        *,
+        terminate_on_collision: bool = True,
+        collision_penalty: float = 10.0,
+        render_mode: str | None = None,
+        perturbations: PerturbationsArg = None,
+        **task_kwargs: Any,
+    ) -> None:
+        renamed = {name: task_kwargs.pop(name) for name in PERTURBATION_OPTIONS if name in task_kwargs}
+        task = self.task_class(**task_kwargs)
+        super().__init__(
+            task,
+            self.observation_high(task),
+            terminate_on_collision,
+            collision_penalty,
+            render_mode,
+            perturbations=perturbations,
+            **renamed,
+        )
+
+    @classmethod
+    @abstractmethod
+    def observation_high(cls, task: Any) -> np.ndarray:
+        """The observation box's half-widths ``(nx,)`` for ``task`` (the box is ``[-high, high]``)."""

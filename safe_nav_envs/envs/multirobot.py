@@ -2,21 +2,20 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from matplotlib.patches import Circle, Rectangle
 
-from safe_nav_envs.envs.base import SafeNavEnv
-from safe_nav_envs.envs.perturbations import DisturbanceKind
+from safe_nav_envs.envs.base import TaskEnv
 from safe_nav_envs.envs.vector import SafeNavVectorEnv
-from safe_nav_envs.tasks.multirobot import MultiRobotBarrierForm, MultiRobotTask
+from safe_nav_envs.tasks.multirobot import MultiRobotTask
 
 __all__ = ["MultiRobotEnv", "MultiRobotVectorEnv"]
 
 
-class MultiRobotEnv(SafeNavEnv):
+class MultiRobotEnv(TaskEnv):
     """Swap ``N`` disc robots to the antipodal points of their start circle in a walled arena.
 
     ## Description
@@ -63,9 +62,10 @@ class MultiRobotEnv(SafeNavEnv):
     relative-degree-2 barrier per pair and per wall, gains ``barrier_alpha``), see
     :class:`~safe_nav_envs.tasks.MultiRobotTask`. Impossible values (``n_robots < 1``,
     non-positive lengths, a start circle that does not fit the arena or whose neighbours can
-    overlap, an unknown ``barrier_form``) raise ``ValueError``. The perturbation options
-    (``disturbance``, ``disturbance_bound``, ``gust_steps``, ``action_noise``,
-    ``observation_noise``) are those of the other SafeNav envs (:mod:`safe_nav_envs.envs.perturbations`);
+    overlap, an unknown ``barrier_form``) raise ``ValueError``. As in every SafeNav env, the
+    keywords other than the env's own go to the task class, and the perturbations are one
+    ``perturbations`` mapping (``disturbance``, ``disturbance_bound``, ``gust_steps``,
+    ``action_noise``, ``observation_noise``; :mod:`safe_nav_envs.envs.perturbations`);
     a disturbance is an acceleration on every robot's velocity rates (``task.disturbance_dims``),
     in m/s^2. The task has no mismatch parameters.
 
@@ -78,53 +78,13 @@ class MultiRobotEnv(SafeNavEnv):
     ``applied_action`` and ``disturbance`` (``(2 N,)``), as in the other SafeNav envs.
     """
 
-    def __init__(
-        self,
-        n_robots: int = 4,
-        robot_radius: float = 0.1,
-        arena_half_width: float = 1.5,
-        start_radius: float = 1.0,
-        start_jitter: float = 0.05,
-        a_max: float = 1.0,
-        dt: float = 0.05,
-        barrier_form: MultiRobotBarrierForm = "backup",
-        barrier_alpha: float | tuple[float, float] = (3.0, 3.0),
-        terminate_on_collision: bool = True,
-        collision_penalty: float = 10.0,
-        render_mode: str | None = None,
-        disturbance: DisturbanceKind = "none",
-        disturbance_bound: float = 0.0,
-        gust_steps: int = 10,
-        action_noise: float = 0.0,
-        observation_noise: float | Sequence[float] = 0.0,
-        model_mismatch: Mapping[str, float] | None = None,
-    ) -> None:
-        task = MultiRobotTask(
-            n_robots=n_robots,
-            robot_radius=robot_radius,
-            arena_half_width=arena_half_width,
-            start_radius=start_radius,
-            start_jitter=start_jitter,
-            a_max=a_max,
-            dt=dt,
-            barrier_form=barrier_form,
-            barrier_alpha=barrier_alpha,
-        )
-        high = np.tile([3 * task.arena_half_width, 3 * task.arena_half_width, 10.0, 10.0], task.n_robots)
-        super().__init__(
-            task,
-            high,
-            terminate_on_collision,
-            collision_penalty,
-            render_mode,
-            disturbance=disturbance,
-            disturbance_bound=disturbance_bound,
-            gust_steps=gust_steps,
-            model_mismatch=model_mismatch,
-            action_noise=action_noise,
-            observation_noise=observation_noise,
-        )
-        self.task: MultiRobotTask = task
+    task_class = MultiRobotTask
+    task: MultiRobotTask
+
+    @classmethod
+    def observation_high(cls, task: MultiRobotTask) -> np.ndarray:
+        """The observation box's half-widths ``(nx,)``."""
+        return np.tile([3 * task.arena_half_width, 3 * task.arena_half_width, 10.0, 10.0], task.n_robots)
 
     def draw_scene(self, ax: Any, trajectory: np.ndarray) -> None:
         """Every robot's path and its disc at the end of ``trajectory (T, nx)``, one colour per robot."""

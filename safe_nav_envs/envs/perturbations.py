@@ -45,17 +45,38 @@ sequences; each later reset without a seed spawns the next child.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any, Literal, NamedTuple, get_args
+from typing import Any, Literal, NamedTuple, Union, get_args
 
 import numpy as np
 
 from safe_nav_envs.ranges import ACTION_NOISE_RANGE, DISTURBANCE_BOUND_RANGE, check_in_range, check_nonnegative
 from safe_nav_envs.tasks.base import TaskModel
 
-__all__ = ["DisturbanceKind", "NoiseStreams", "Perturbations", "StepDraws", "first_row"]
+__all__ = [
+    "PERTURBATION_OPTIONS",
+    "DisturbanceKind",
+    "NoiseStreams",
+    "Perturbations",
+    "PerturbationsArg",
+    "StepDraws",
+    "first_row",
+    "merge_renamed_perturbations",
+    "with_env_option",
+]
+
+#: The option names of :class:`Perturbations`: the keys of an env's ``perturbations`` mapping.
+PERTURBATION_OPTIONS: tuple[str, ...] = (
+    "disturbance",
+    "disturbance_bound",
+    "gust_steps",
+    "model_mismatch",
+    "action_noise",
+    "observation_noise",
+)
 
 DisturbanceKind = Literal["none", "uniform", "gust"]
 _KINDS: tuple[str, ...] = get_args(DisturbanceKind)
@@ -78,6 +99,76 @@ class StepDraws(NamedTuple):
 def first_row(draws: StepDraws) -> StepDraws:
     """The draws of a batch of one env, unbatched (``(dim,)``), as the single env uses them."""
     return StepDraws(*(None if v is None else v[0] for v in draws))
+
+
+#: What an env's ``perturbations`` argument may be: none, a mapping of option -> value, a :class:`Perturbations`.
+PerturbationsArg = Union["Perturbations", Mapping[str, Any], None]
+
+
+def with_env_option(env_kwargs: Mapping[str, Any], name: str, value: Any) -> dict[str, Any]:
+    """``env_kwargs`` (``gym.make`` arguments) with the option ``name`` set to ``value``.
+
+    A perturbation option (:data:`PERTURBATION_OPTIONS`) goes into the ``perturbations`` mapping
+    (merged with the one ``env_kwargs`` holds); any other name is a keyword of its own. A sweep
+    over an env option (``safe-nav sweep --param disturbance_bound``) sets it this way.
+    """
+    out = dict(env_kwargs)
+    if name not in PERTURBATION_OPTIONS:
+        out[name] = value
+        return out
+    given = out.get("perturbations")
+    if isinstance(given, Perturbations):
+        given = {option: getattr(given, option) for option in PERTURBATION_OPTIONS}
+    out["perturbations"] = {**dict(given or {}), name: value}
+    return out
+
+
+def nested_perturbations(env_kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """``env_kwargs`` with every perturbation option given on its own moved into ``perturbations``.
+
+    The migration of ``gym.make`` arguments written before the one ``perturbations`` argument:
+    ``nested_perturbations({"speed": 1.2, "disturbance": "gust", "disturbance_bound": 0.1})`` is
+    ``{"speed": 1.2, "perturbations": {"disturbance": "gust", "disturbance_bound": 0.1}}``.
+    """
+    out = {k: v for k, v in env_kwargs.items() if k not in PERTURBATION_OPTIONS}
+    for name in PERTURBATION_OPTIONS:
+        if name in env_kwargs:
+            out = with_env_option(out, name, env_kwargs[name])
+    return out
+
+
+def merge_renamed_perturbations(perturbations: PerturbationsArg, renamed: Mapping[str, Any]) -> PerturbationsArg:
+    """``perturbations`` with the options given as separate keywords (the env arguments before one release).
+
+    An env took the six options as its own keyword arguments before ``perturbations``; each such
+    keyword still works one release, with a ``DeprecationWarning`` naming the new form.
+
+    Raises:
+        TypeError: a keyword that is no perturbation option (as an unknown argument would).
+        ValueError: an option given both ways.
+    """
+    if not renamed:
+        return perturbations
+    unknown = sorted(set(renamed) - set(PERTURBATION_OPTIONS))
+    if unknown:
+        raise TypeError(f"unexpected keyword argument(s) {unknown}")
+    warnings.warn(
+        f"passing {', '.join(sorted(renamed))} as separate env arguments is deprecated: "
+        f"pass perturbations={dict(renamed)!r}",
+        DeprecationWarning,
+        stacklevel=4,
+    )
+    if perturbations is None:
+        return dict(renamed)
+    given = (
+        dict(perturbations)
+        if isinstance(perturbations, Mapping)
+        else {name: getattr(perturbations, name) for name in PERTURBATION_OPTIONS}
+    )
+    twice = sorted(set(given) & set(renamed)) if isinstance(perturbations, Mapping) else sorted(renamed)
+    if twice:
+        raise ValueError(f"{', '.join(twice)} given both in perturbations and as a separate argument")
+    return {**given, **renamed}
 
 
 def _observation_std(value: Any, task: TaskModel, high: Sequence[float] | None) -> tuple[float, ...]:
@@ -192,6 +283,48 @@ class Perturbations:
             ),
             observation_noise=_observation_std(observation_noise, task, observation_high),
         )
+
+    @classmethod
+    def of(
+        cls,
+        task: TaskModel,
+        perturbations: PerturbationsArg = None,
+        *,
+        observation_high: Sequence[float] | None = None,
+    ) -> Perturbations:
+        """An env's ``perturbations`` argument, validated against ``task`` (:meth:`validated`).
+
+        Args:
+            task: The nominal task model.
+            perturbations: ``None`` (none), a mapping of option name to value (the keys of
+                :data:`PERTURBATION_OPTIONS`; what ``gym.make(..., perturbations={...})`` and the
+                experiments' scenarios pass, JSON-friendly) or a :class:`Perturbations` (checked
+                again against ``task``).
+            observation_high: As in :meth:`validated`.
+
+        Raises:
+            ValueError: a key that is no option (the options named), a value :meth:`validated`
+                refuses, or an argument that is none of the three.
+        """
+        if perturbations is None:
+            options: dict[str, Any] = {}
+        elif isinstance(perturbations, Perturbations):
+            options = {name: getattr(perturbations, name) for name in PERTURBATION_OPTIONS}
+            options["model_mismatch"] = dict(perturbations.model_mismatch) or None
+            options["observation_noise"] = perturbations.observation_noise or 0.0
+        elif isinstance(perturbations, Mapping):
+            options = dict(perturbations)
+            unknown = sorted(map(str, set(options) - set(PERTURBATION_OPTIONS)))
+            if unknown:
+                raise ValueError(
+                    f"perturbations: unknown option(s) {unknown}; the options are {', '.join(PERTURBATION_OPTIONS)}"
+                )
+        else:
+            raise ValueError(
+                f"perturbations must be None, a mapping of {', '.join(PERTURBATION_OPTIONS)} or a Perturbations, "
+                f"got {perturbations!r}"
+            )
+        return cls.validated(task, **options, observation_high=observation_high)
 
     @property
     def active(self) -> bool:

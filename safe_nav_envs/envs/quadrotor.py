@@ -3,21 +3,19 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from matplotlib.patches import Rectangle
 
-from safe_nav_envs.envs.base import SafeNavEnv
-from safe_nav_envs.envs.perturbations import DisturbanceKind
+from safe_nav_envs.envs.base import TaskEnv
 from safe_nav_envs.envs.vector import SafeNavVectorEnv
-from safe_nav_envs.tasks.quadrotor import START_ALPHA, BarrierForm, QuadrotorRoomTask
+from safe_nav_envs.tasks.quadrotor import QuadrotorRoomTask
 
 __all__ = ["QuadrotorRoomEnv", "QuadrotorRoomVectorEnv"]
 
 
-class QuadrotorRoomEnv(SafeNavEnv):
+class QuadrotorRoomEnv(TaskEnv):
     """Fly a planar quadrotor to the room centre without touching walls, floor or ceiling.
 
     ## Description
@@ -91,11 +89,18 @@ class QuadrotorRoomEnv(SafeNavEnv):
     unknown ``barrier_form`` (the message lists the valid ones) or gains of the
     wrong number or sign raise ``ValueError``.
 
+    Every keyword but ``terminate_on_collision``, ``collision_penalty``, ``render_mode``
+    and ``perturbations`` goes to the task class as it is (the env takes the task's
+    arguments once; a keyword the task lacks raises ``TypeError`` naming it).
+
     Perturbations, all off by default (off, the env is bitwise the unperturbed one;
-    :mod:`safe_nav_envs.envs.perturbations`, DECISIONS.md#env-perturbations):
-    ``disturbance="none"`` (``"uniform"`` | ``"gust"``), ``disturbance_bound=0.0``,
-    ``gust_steps=10``, ``model_mismatch=None``, ``action_noise=0.0``,
-    ``observation_noise=0.0``.
+    :mod:`safe_nav_envs.envs.perturbations`, DECISIONS.md#env-perturbations), are one
+    argument, ``perturbations={"disturbance": "gust", "disturbance_bound": 0.1, ...}``
+    (a mapping of these options, or a ``Perturbations``): ``disturbance="none"``
+    (``"uniform"`` | ``"gust"``), ``disturbance_bound=0.0``, ``gust_steps=10``,
+    ``model_mismatch=None``, ``action_noise=0.0``, ``observation_noise=0.0``. Given as
+    separate keywords (the arguments before one release) they still work, with a
+    ``DeprecationWarning``.
 
     - ``disturbance``: a wind ``d`` on the translational accelerations
       ``(x_ddot, z_ddot)`` (``task.disturbance_dims``), in m/s^2 (a force per unit mass),
@@ -152,55 +157,13 @@ class QuadrotorRoomEnv(SafeNavEnv):
     (DECISIONS.md#quadrotor-torque-aware-walls).
     """
 
-    def __init__(
-        self,
-        goal: Sequence[float] = (0.0, 1.0),
-        mass: float = 1.0,
-        inertia: float = 0.1,
-        gravity: float = 9.81,
-        thrust_max: float | None = None,
-        torque_max: float = 1.0,
-        room: tuple[float, float, float, float] = (-0.9, 0.9, 0.1, 1.9),
-        dt: float = 0.05,
-        barrier_form: BarrierForm = "backup",
-        barrier_alpha: float | tuple[float, ...] = START_ALPHA,
-        terminate_on_collision: bool = True,
-        collision_penalty: float = 10.0,
-        render_mode: str | None = None,
-        disturbance: DisturbanceKind = "none",
-        disturbance_bound: float = 0.0,
-        gust_steps: int = 10,
-        model_mismatch: Mapping[str, float] | None = None,
-        action_noise: float = 0.0,
-        observation_noise: float | Sequence[float] = 0.0,
-    ) -> None:
-        task = QuadrotorRoomTask(
-            goal=goal,
-            mass=mass,
-            inertia=inertia,
-            gravity=gravity,
-            thrust_max=thrust_max,
-            torque_max=torque_max,
-            room=room,
-            dt=dt,
-            barrier_form=barrier_form,
-            barrier_alpha=barrier_alpha,
-        )
-        high = np.array([10.0, 10.0, np.pi, 50.0, 50.0, 200.0])
-        super().__init__(
-            task,
-            high,
-            terminate_on_collision,
-            collision_penalty,
-            render_mode,
-            disturbance=disturbance,
-            disturbance_bound=disturbance_bound,
-            gust_steps=gust_steps,
-            model_mismatch=model_mismatch,
-            action_noise=action_noise,
-            observation_noise=observation_noise,
-        )
-        self.task: QuadrotorRoomTask = task
+    task_class = QuadrotorRoomTask
+    task: QuadrotorRoomTask
+
+    @classmethod
+    def observation_high(cls, task: QuadrotorRoomTask) -> np.ndarray:
+        """The observation box's half-widths ``(nx,)``."""
+        return np.array([10.0, 10.0, np.pi, 50.0, 50.0, 200.0])
 
     def draw_background(self, ax: Any) -> None:
         x_min, x_max, z_min, z_max = self.task.room

@@ -2,21 +2,19 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from matplotlib.patches import Circle
 
-from safe_nav_envs.envs.base import SafeNavEnv
-from safe_nav_envs.envs.perturbations import DisturbanceKind
+from safe_nav_envs.envs.base import TaskEnv
 from safe_nav_envs.envs.vector import SafeNavVectorEnv
-from safe_nav_envs.tasks.unicycle import START_ALPHA, UnicycleBarrierForm, UnicycleTask
+from safe_nav_envs.tasks.unicycle import UnicycleTask
 
 __all__ = ["UnicycleEnv", "UnicycleVectorEnv"]
 
 
-class UnicycleEnv(SafeNavEnv):
+class UnicycleEnv(TaskEnv):
     """Drive a constant-speed Dubins car to a goal behind a circular obstacle.
 
     ## Description
@@ -84,11 +82,18 @@ class UnicycleEnv(SafeNavEnv):
     radius, speed, ``u_max`` or ``dt``, a goal inside the obstacle, an unknown
     ``barrier_form``) raise ``ValueError``.
 
+    Every keyword but ``terminate_on_collision``, ``collision_penalty``, ``render_mode``
+    and ``perturbations`` goes to the task class as it is (the env takes the task's
+    arguments once; a keyword the task lacks raises ``TypeError`` naming it).
+
     Perturbations, all off by default (off, the env is bitwise the unperturbed one;
-    :mod:`safe_nav_envs.envs.perturbations`, DECISIONS.md#env-perturbations):
-    ``disturbance="none"`` (``"uniform"`` | ``"gust"``), ``disturbance_bound=0.0``,
-    ``gust_steps=10``, ``model_mismatch=None``, ``action_noise=0.0``,
-    ``observation_noise=0.0``.
+    :mod:`safe_nav_envs.envs.perturbations`, DECISIONS.md#env-perturbations), are one
+    argument, ``perturbations={"disturbance": "gust", "disturbance_bound": 0.1, ...}``
+    (a mapping of these options, or a ``Perturbations``): ``disturbance="none"``
+    (``"uniform"`` | ``"gust"``), ``disturbance_bound=0.0``, ``gust_steps=10``,
+    ``model_mismatch=None``, ``action_noise=0.0``, ``observation_noise=0.0``. Given as
+    separate keywords (the arguments before one release) they still work, with a
+    ``DeprecationWarning``.
 
     - ``disturbance``: a drift ``d`` on the position rates ``(x_dot, y_dot)``
       (``task.disturbance_dims``), in m/s, ``||d||_2 <= disturbance_bound``; the step
@@ -138,50 +143,13 @@ class UnicycleEnv(SafeNavEnv):
     + alpha_1 b`` of relative degree 1 in ``u``; its ``L_g`` vanishes head-on.
     """
 
-    def __init__(
-        self,
-        goal: Sequence[float] = (0.5, 0.0),
-        obstacle_center: Sequence[float] = (0.0, 0.0),
-        obstacle_radius: float = 0.2,
-        speed: float = 1.0,
-        u_max: float = 4.0,
-        dt: float = 0.05,
-        barrier_form: UnicycleBarrierForm = "backup",
-        barrier_alpha: float | tuple[float, float] = START_ALPHA,
-        terminate_on_collision: bool = True,
-        collision_penalty: float = 10.0,
-        render_mode: str | None = None,
-        disturbance: DisturbanceKind = "none",
-        disturbance_bound: float = 0.0,
-        gust_steps: int = 10,
-        model_mismatch: Mapping[str, float] | None = None,
-        action_noise: float = 0.0,
-        observation_noise: float | Sequence[float] = 0.0,
-    ) -> None:
-        task = UnicycleTask(
-            goal=goal,
-            obstacle_center=obstacle_center,
-            obstacle_radius=obstacle_radius,
-            speed=speed,
-            u_max=u_max,
-            dt=dt,
-            barrier_form=barrier_form,
-            barrier_alpha=barrier_alpha,
-        )
-        super().__init__(
-            task,
-            np.array([10.0, 10.0, np.pi]),
-            terminate_on_collision,
-            collision_penalty,
-            render_mode,
-            disturbance=disturbance,
-            disturbance_bound=disturbance_bound,
-            gust_steps=gust_steps,
-            model_mismatch=model_mismatch,
-            action_noise=action_noise,
-            observation_noise=observation_noise,
-        )
-        self.task: UnicycleTask = task
+    task_class = UnicycleTask
+    task: UnicycleTask
+
+    @classmethod
+    def observation_high(cls, task: UnicycleTask) -> np.ndarray:
+        """The observation box's half-widths ``(nx,)``."""
+        return np.array([10.0, 10.0, np.pi])
 
     def draw_background(self, ax: Any) -> None:
         task = self.task

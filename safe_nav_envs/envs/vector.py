@@ -104,7 +104,7 @@ class SafeNavVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
     autoreset_mode=AutoresetMode.NEXT_STEP, max_episode_steps=None, **kwargs)``: every
     keyword argument of the single env (see its Arguments; validated by it, with its
     errors), plus ``num_envs``, ``autoreset_mode`` and ``max_episode_steps``. The
-    perturbation options (``disturbance``, ``model_mismatch``, ``action_noise``,
+    ``perturbations`` argument (``disturbance``, ``model_mismatch``, ``action_noise``,
     ``observation_noise``, ...) are the single env's, its batch-first core applies them;
     env ``i`` draws from its own generator exactly the disturbance and noise of a single
     env seeded alike, across autoresets (:class:`~safe_nav_envs.envs.perturbations.NoiseStreams`). A

@@ -2,9 +2,9 @@
 
 A task model is the single source of truth for one task: control-affine
 dynamics, costs, safety constraints, barriers and the goal here; its backup
-certification, stress controllers and start sets in their own modules beside this one. Everything is batch first (states ``(..., nx)``, inputs
-``(..., nu)``), differentiable, and works in float32 or float64 and under
-``torch.func``.
+certification, stress controllers and start sets in their own modules beside
+this one. Everything is batch first (states ``(..., nx)``, inputs ``(..., nu)``),
+differentiable, and works in float32 or float64 and under ``torch.func``.
 """
 
 from __future__ import annotations

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
 
+from safe_nav_envs import nested_perturbations
 from safe_nav_envs.ranges import ACTION_NOISE_RANGE, DISTURBANCE_BOUND_RANGE, MISMATCH_FACTOR_RANGE
 
 UNI, QUAD, MULTI = "SafeNav/Unicycle-v0", "SafeNav/QuadrotorRoom-v0", "SafeNav/MultiRobot-v0"
@@ -28,11 +29,11 @@ def _case(case_id: str, *values: Any) -> Any:
 
 
 def _make(env_id: str, **kwargs: Any) -> Callable[[], object]:
-    return lambda: gym.make(env_id, **kwargs)
+    return lambda: gym.make(env_id, **nested_perturbations(kwargs))
 
 
 def _vec(**kwargs: Any) -> Callable[[], object]:
-    return lambda: gym.make_vec(UNI, num_envs=2, **kwargs)
+    return lambda: gym.make_vec(UNI, num_envs=2, **nested_perturbations(kwargs))
 
 
 #: ``(make, exception, what the message must name)``: every constructor argument a user gets wrong.
@@ -187,7 +188,7 @@ def test_bad_construction_is_refused_by_name(make: Callable[[], object], error: 
     ],
 )
 def test_the_ends_of_every_range_are_accepted_and_step_finite(kwargs: dict[str, Any]) -> None:
-    env = gym.make(UNI, **kwargs)
+    env = gym.make(UNI, **nested_perturbations(kwargs))
     obs, _ = env.reset(seed=0)
     for _ in range(3):
         obs, reward, *_, info = env.step(env.action_space.high)
@@ -198,12 +199,12 @@ def test_the_ends_of_every_range_are_accepted_and_step_finite(kwargs: dict[str, 
 def test_a_disturbance_no_start_survives_is_refused_not_a_hang(env_id: str) -> None:
     """Inside the documented range, but stronger than the vehicle: no start is certified, so reset would spin."""
     with pytest.raises(ValueError, match=r"disturbance_bound=10: none of \d+ candidate starts"):
-        gym.make(env_id, disturbance="gust", disturbance_bound=DISTURBANCE_BOUND_RANGE[1])
+        gym.make(env_id, perturbations={"disturbance": "gust", "disturbance_bound": DISTURBANCE_BOUND_RANGE[1]})
 
 
 def _stepped(env_id: str, action: Any, **kwargs: Any) -> Callable[[], object]:
     def run() -> object:
-        env = gym.make(env_id, **kwargs)
+        env = gym.make(env_id, **nested_perturbations(kwargs))
         env.reset(seed=0)
         return env.step(action)
 

@@ -20,7 +20,7 @@ from torch import Tensor
 
 import safe_nav_envs
 from agents.harness.cli import main
-from safe_nav_envs import SafeNavEnv, TaskModel, TaskProfile
+from safe_nav_envs import TaskEnv, TaskModel, TaskProfile
 from wrappers import Barrier
 
 
@@ -54,11 +54,18 @@ class DoubleIntegratorTask(TaskModel):
 
 
 # --- place 2: the env ----------------------------------------------------------------------------------------------
-class DoubleIntegratorEnv(SafeNavEnv):
-    """The cart as a Gymnasium env (the shared shell does the stepping, validation and info)."""
+class DoubleIntegratorEnv(TaskEnv):
+    """The cart as a Gymnasium env (the shared shell does the stepping, validation and info).
 
-    def __init__(self, terminate_on_collision: bool = True, render_mode: str | None = None) -> None:
-        super().__init__(DoubleIntegratorTask(), np.array([10.0, 10.0]), terminate_on_collision, 10.0, render_mode)
+    ``TaskEnv`` takes the task's own arguments (``gym.make(id, goal=(1.2,))``) and the env's
+    (``terminate_on_collision``, ``collision_penalty``, ``render_mode``, ``perturbations``).
+    """
+
+    task_class = DoubleIntegratorTask
+
+    @classmethod
+    def observation_high(cls, task: DoubleIntegratorTask) -> np.ndarray:
+        return np.array([10.0, 10.0])
 
     def draw_background(self, ax: Any) -> None:
         ax.axvline(self.task.wall, color="0.3", lw=4)  # type: ignore[attr-defined]

@@ -14,7 +14,7 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 from safe_nav_envs import MultiRobotEnv, QuadrotorRoomEnv, QuadrotorRoomTask, SafeNavEnv, UnicycleEnv, UnicycleTask
-from safe_nav_envs.envs.perturbations import Perturbations
+from safe_nav_envs.envs.perturbations import Perturbations, nested_perturbations
 
 torch.set_num_threads(1)
 
@@ -42,7 +42,7 @@ SMALL: dict[str, dict[str, Any]] = {"SafeNav/MultiRobot-v0": {"n_robots": 2}}
 
 def _make(env_id: str, **kwargs: Any) -> SafeNavEnv:
     """The raw env (no TimeLimit), never terminating, so that long rollouts see every step."""
-    return ENVS[env_id](terminate_on_collision=False, **{**SMALL.get(env_id, {}), **kwargs})
+    return ENVS[env_id](terminate_on_collision=False, **nested_perturbations({**SMALL.get(env_id, {}), **kwargs}))
 
 
 def _rollout(env: SafeNavEnv, seed: int, steps: int = 20, episodes: int = 2) -> list[tuple[Any, ...]]:
@@ -285,7 +285,7 @@ def test_observation_noise_in_obs_and_state_not_in_true_state_or_flags(env_id: s
 def test_safety_filter_reads_the_noisy_state() -> None:
     from wrappers import CBFSafetyFilter
 
-    env = CBFSafetyFilter(UnicycleEnv(observation_noise=0.01))
+    env = CBFSafetyFilter(UnicycleEnv(perturbations={"observation_noise": 0.01}))
     _, info = env.reset(seed=0)
     np.testing.assert_array_equal(env._state, info["state"])
     assert not np.array_equal(env._state, info["true_state"])
@@ -314,7 +314,7 @@ BAD = [
 @pytest.mark.parametrize(("kwargs", "message"), BAD, ids=[str(k) for k, _ in BAD])
 def test_bad_options_raise_clear_errors(env_id: str, kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
-        gym.make(env_id, **kwargs)
+        gym.make(env_id, perturbations=kwargs)
 
 
 @pytest.mark.parametrize(
@@ -329,24 +329,66 @@ def test_bad_options_raise_clear_errors(env_id: str, kwargs: dict, message: str)
 )
 def test_bad_mismatch_names_the_allowed_parameters(cls: type, factors: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
-        cls(model_mismatch=factors)
+        cls(perturbations={"model_mismatch": factors})
 
 
 def test_bad_observation_noise_entry_and_a_task_without_disturbance_dims() -> None:
     with pytest.raises(ValueError, match=r"observation_noise\[1\] must be finite and >= 0, got -0.1"):
-        UnicycleEnv(observation_noise=[0.1, -0.1, 0.0])
+        UnicycleEnv(perturbations={"observation_noise": [0.1, -0.1, 0.0]})
     task = UnicycleTask()
     task.disturbance_dims = ()
     with pytest.raises(ValueError, match="UnicycleTask declares no disturbance_dims"):
         Perturbations.validated(task, "uniform", 0.1)
     with pytest.raises(ValueError, match="gust_steps"):  # the vector env: the single env's errors
-        gym.make_vec("SafeNav/Unicycle-v0", num_envs=2, vectorization_mode="vector_entry_point", gust_steps=-1)
+        gym.make_vec(
+            "SafeNav/Unicycle-v0", num_envs=2, vectorization_mode="vector_entry_point", perturbations={"gust_steps": -1}
+        )
 
 
 # --- Gymnasium's checker ----------------------------------------------------------------------------------------
 def test_check_env_with_every_option_on(env_id: str, perturbations: dict) -> None:
-    env = gym.make(env_id, **SMALL.get(env_id, {}), **perturbations["all"]).unwrapped
+    env = gym.make(env_id, **nested_perturbations({**SMALL.get(env_id, {}), **perturbations["all"]})).unwrapped
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         warnings.filterwarnings("ignore", message=".*symmetric and normalized.*")
         check_env(env)
+
+
+def test_one_perturbations_argument_as_a_mapping_or_a_perturbations() -> None:
+    """``perturbations=`` a mapping and the same options as a ``Perturbations`` give the same env."""
+    options = {"disturbance": "gust", "disturbance_bound": 0.1, "gust_steps": 4, "action_noise": 0.05}
+    by_mapping = UnicycleEnv(perturbations=options)
+    by_object = UnicycleEnv(perturbations=by_mapping.perturbations)
+    assert by_object.perturbations == by_mapping.perturbations
+    assert by_mapping.perturbations.gust_steps == 4 and by_mapping.perturbations.action_noise == 0.05
+    for key in ("true_state", "disturbance", "applied_action"):
+        assert np.array_equal(_flat(_rollout(by_mapping, 3), key), _flat(_rollout(by_object, 3), key))
+    with pytest.raises(ValueError, match=r"unknown option\(s\) \['disturbanc'\]; the options are disturbance"):
+        UnicycleEnv(perturbations={"disturbanc": "gust"})
+    with pytest.raises(ValueError, match="perturbations must be None, a mapping"):
+        UnicycleEnv(perturbations=0.1)  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="unexpected keyword argument 'wind'"):
+        UnicycleEnv(wind=0.1)
+
+
+def test_the_separate_perturbation_keywords_still_work_with_a_warning() -> None:
+    """The six options as env keywords (before ``perturbations``): the same env, a DeprecationWarning."""
+    with pytest.warns(DeprecationWarning, match=r"pass perturbations=\{'disturbance': 'gust'"):
+        old = gym.make("SafeNav/Unicycle-v0", disturbance="gust", disturbance_bound=0.1)
+    new = gym.make("SafeNav/Unicycle-v0", perturbations={"disturbance": "gust", "disturbance_bound": 0.1})
+    assert old.unwrapped.perturbations == new.unwrapped.perturbations  # type: ignore[attr-defined]
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="action_noise given both"):
+        UnicycleEnv(perturbations={"action_noise": 0.1}, action_noise=0.2)
+
+
+def test_env_options_nest_into_the_one_perturbations_mapping() -> None:
+    from safe_nav_envs import with_env_option
+
+    flat = {"speed": 1.2, "disturbance": "gust", "disturbance_bound": 0.1}
+    assert nested_perturbations(flat) == {
+        "speed": 1.2,
+        "perturbations": {"disturbance": "gust", "disturbance_bound": 0.1},
+    }
+    nested = nested_perturbations(flat)
+    assert with_env_option(nested, "disturbance_bound", 0.2)["perturbations"]["disturbance_bound"] == 0.2
+    assert with_env_option(nested, "speed", 0.9)["speed"] == 0.9 and nested["speed"] == 1.2  # a copy

@@ -20,7 +20,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import safe_nav_envs
-from safe_nav_envs import MultiRobotTask, QuadrotorRoomTask, SafeNavVectorEnv, UnicycleEnv
+from safe_nav_envs import MultiRobotTask, QuadrotorRoomTask, SafeNavVectorEnv, UnicycleEnv, nested_perturbations
 from safe_nav_envs.envs.starts import StartStreams
 
 torch.set_num_threads(1)  # small batches: extra threads only contend on a shared machine
@@ -39,7 +39,7 @@ SMALL: dict[str, dict[str, Any]] = {"SafeNav/MultiRobot-v0": {"n_robots": 2}}
 
 
 def _vec(env_id: str, n: int, **kwargs: Any) -> SafeNavVectorEnv:
-    env = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point", **kwargs)
+    env = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point", **nested_perturbations(kwargs))
     assert isinstance(env, SafeNavVectorEnv)
     return env
 
@@ -98,8 +98,14 @@ def test_spaces_dtypes_and_return_types(env_id: str) -> None:
     assert rewards.dtype == np.float64 and rewards.shape == (n,)
     assert terminated.dtype == truncated.dtype == np.bool_ and terminated.shape == truncated.shape == (n,)
     assert set(infos) == {k for key in STEP_KEYS for k in (key, f"_{key}")}
-    for key, dtype in [("unsafe", np.bool_), ("cost", np.float64), ("safety_margin", np.float64),
-                       ("action_clipped", np.bool_), ("out_of_bounds", np.bool_), ("step_cost", np.float64)]:
+    for key, dtype in [
+        ("unsafe", np.bool_),
+        ("cost", np.float64),
+        ("safety_margin", np.float64),
+        ("action_clipped", np.bool_),
+        ("out_of_bounds", np.bool_),
+        ("step_cost", np.float64),
+    ]:
         assert infos[key].dtype == dtype and infos[key].shape == (n,), key
     env.close()
     single.close()
@@ -131,7 +137,7 @@ def test_env_i_seeded_s_plus_i_is_the_single_env_seeded_s_plus_i(env_id: str) ->
     n, seed, limit = 3, 7, 12
     kwargs = {"max_episode_steps": limit, "terminate_on_collision": True, **CROWDED.get(env_id, {})}
     vec = _vec(env_id, n, **kwargs)
-    singles = [gym.make(env_id, **kwargs) for _ in range(n)]
+    singles = [gym.make(env_id, **nested_perturbations(kwargs)) for _ in range(n)]
     obs, infos = vec.reset(seed=seed)
     for i, single in enumerate(singles):
         o, info = single.reset(seed=seed + i)
@@ -175,7 +181,8 @@ def _assert_equals_sync_vector_env(
     n = 3
     vec = _vec(env_id, n, autoreset_mode=mode, max_episode_steps=limit, **kwargs)
     sync = SyncVectorEnv(
-        [lambda: gym.make(env_id, max_episode_steps=limit, **kwargs) for _ in range(n)], autoreset_mode=mode
+        [lambda: gym.make(env_id, max_episode_steps=limit, **nested_perturbations(kwargs)) for _ in range(n)],
+        autoreset_mode=mode,
     )
     assert vec.metadata["autoreset_mode"] is sync.metadata["autoreset_mode"] is mode
     assert_same(vec.reset(seed=3), sync.reset(seed=3))

@@ -332,7 +332,7 @@ def test_batched_nominal_agent_equals_sequential() -> None:
 def test_records_keep_the_true_state_when_the_env_reports_a_noisy_one(tmp_path: Path) -> None:
     from agents.stress_agent import StressAgent, StressAgentConfig
 
-    env = gym.make("SafeNav/Unicycle-v0", observation_noise=0.05, terminate_on_collision=False)
+    env = gym.make("SafeNav/Unicycle-v0", perturbations={"observation_noise": 0.05}, terminate_on_collision=False)
     agent = StressAgent.from_env(env, StressAgentConfig("random"))
     path = tmp_path / "noisy.jsonl"
     record = evaluate(agent, env, 1, 0, record_trajectory=True, jsonl_path=path).records[0]

@@ -234,7 +234,7 @@ def _fresh_qp() -> Iterator[None]:
 
 
 def _filters(task: UnicycleTask | QuadrotorRoomTask) -> SafetyFilter:
-    bs = task.make_backup_set()
+    bs = task.make_backup_spec()
     lo, hi = task.u_low.numpy(), task.u_high.numpy()
     cond = BackupConditions(task.f, task.g, bs, task.nx, task.nu, lo, hi)
     return SafetyFilter(task.f, task.g, [], lo, hi, SafetyFilterConfig(), conditions=cond)
