@@ -149,7 +149,9 @@ def _ensure_ray(execution: Execution) -> Any:
     ray = _ray()
     if not ray.is_initialized():
         if execution.address is None:
-            ray.init(num_cpus=execution.workers, include_dashboard=False, log_to_driver=False)
+            # "local": a new instance of this process's own, never one another process started
+            # (Ray would otherwise join a RAY_ADDRESS or a cluster found on the machine).
+            ray.init(address="local", num_cpus=execution.workers, include_dashboard=False, log_to_driver=False)
         else:
             ray.init(address=execution.address, log_to_driver=False)
         _STARTED = True

@@ -8,6 +8,7 @@ compare --quick``, like every other registered task.
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 from typing import Any
 
@@ -125,14 +126,14 @@ def test_every_registered_task_runs_through_compare_quick(registered: TaskProfil
         methods = None if profile is registered else ["GMPC-CBF", "random-CBF"]
         argv = ["compare", "--quick", "--envs", profile.short, "--out", str(out)]
         assert main(argv + (["--methods", *methods] if methods else [])) == 0
-        table = (out / "table.md").read_text()
-        assert f"{profile.short} cost" in table
+        rows = list(csv.DictReader((out / "table.csv").open()))
         expected = ["GMPC", "MPPI", "MPPI-CBF", "GMPC-CBF"] if methods is None else methods
+        assert sorted((r["task"], r["method"]) for r in rows) == sorted((profile.short, m) for m in expected)
         for name in expected:
-            assert f"| {name} |" in table
             assert (out / "records" / profile.short / f"{name.lower()}.jsonl").exists()
     # No policy is shipped for the new task: compare leaves the policy rows out instead of failing; its profile
     # has no paper barriers (hocbf_form None), so no -HOCBF rows either, and no filter-change table.
     assert registered.hocbf_form is None
-    table = (tmp_path / registered.short / "table.md").read_text()
-    assert "| SAC" not in table and "HOCBF |" not in table and "against the paper's barriers" not in table
+    rows = list(csv.DictReader((tmp_path / registered.short / "table.csv").open()))
+    assert not any(r["method"].startswith("SAC") or r["method"].endswith("HOCBF") for r in rows)
+    assert list(csv.DictReader((tmp_path / registered.short / "filter_change.csv").open())) == []

@@ -102,42 +102,6 @@ run(factory, 8, 0, execution=Execution(workers=2, chunk_size=1), jsonl_path=sys.
 """
 
 
-@pytest.mark.slow
-def test_killing_the_driver_loses_nothing(tmp_path: Path) -> None:
-    """A parallel run's driver killed mid-run (with its local cluster), then run again, completes.
-
-    First in the module: its subprocesses start their own local Ray instances before this process starts one.
-    Episodes 4-7 wait while a hold file exists, so the kill lands when exactly episodes 0-3 are
-    finished, whatever the machine's speed. The finished records survive, the rerun runs only the
-    rest, and the records equal a serial run's.
-    """
-    path, hold, script = tmp_path / "records.jsonl", tmp_path / "hold", tmp_path / "driver.py"
-    script.write_text(_HELD_DRIVER)
-    hold.touch()
-    cmd = [sys.executable, str(script), str(path), str(hold)]
-    proc = subprocess.Popen(
-        cmd, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-    )
-    deadline = time.monotonic() + 240
-    while time.monotonic() < deadline and proc.poll() is None:
-        if path.exists() and len(path.read_text().splitlines()) >= 4:
-            break
-        time.sleep(0.2)
-    assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    kept = load_records(path)
-    assert sorted(kept) == [0, 1, 2, 3]
-    hold.unlink()
-    again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
-    assert again.returncode == 0, again.stderr
-    final = load_records(path)
-    assert sorted(final) == list(range(8))
-    assert all(dataclasses.asdict(final[i]) == dataclasses.asdict(kept[i]) for i in kept)  # not run again
-    serial = run(_factory(), 8, 0).records
-    assert _untimed([final[i] for i in range(8)]) == _untimed(serial)
-
-
 @pytest.fixture(scope="module")
 def cluster() -> Iterator[None]:
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
@@ -231,3 +195,40 @@ def test_the_table_says_where_its_times_were_measured(cluster: None, tmp_path: P
     assert note in (tmp_path / "table.md").read_text()  # random-CBF's two episodes were already serial
     assert main([*base, "--methods", "random-CBF", "adversarial-CBF", "--from-records"]) == 0
     assert note in (tmp_path / "table.md").read_text()
+
+
+@pytest.mark.slow
+def test_killing_the_driver_loses_nothing(tmp_path: Path) -> None:
+    """A parallel run's driver killed mid-run (with its local cluster), then run again, completes.
+
+    Last in the module, after this process started its own Ray instance (the ``cluster`` fixture):
+    the driver subprocesses start theirs beside it (``ray.init(address="local")``), whatever the order.
+    Episodes 4-7 wait while a hold file exists, so the kill lands when exactly episodes 0-3 are
+    finished, whatever the machine's speed. The finished records survive, the rerun runs only the
+    rest, and the records equal a serial run's.
+    """
+    path, hold, script = tmp_path / "records.jsonl", tmp_path / "hold", tmp_path / "driver.py"
+    script.write_text(_HELD_DRIVER)
+    hold.touch()
+    cmd = [sys.executable, str(script), str(path), str(hold)]
+    proc = subprocess.Popen(
+        cmd, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and proc.poll() is None:
+        if path.exists() and len(path.read_text().splitlines()) >= 4:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    kept = load_records(path)
+    assert sorted(kept) == [0, 1, 2, 3]
+    hold.unlink()
+    again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    final = load_records(path)
+    assert sorted(final) == list(range(8))
+    assert all(dataclasses.asdict(final[i]) == dataclasses.asdict(kept[i]) for i in kept)  # not run again
+    serial = run(_factory(), 8, 0).records
+    assert _untimed([final[i] for i in range(8)]) == _untimed(serial)
