@@ -19,7 +19,7 @@ fields, whatever the worker count or chunk size (tested).
 
 Chunk size: ``ceil(episodes to run / (4 workers))`` by default, so every worker gets about
 four chunks (an even finish when episodes differ in length) while a chunk stays long
-against the scheduling cost (~1 ms per task here; an episode is 40-100 steps of >= 0.4 ms).
+against the scheduling cost per task (DECISIONS.md#ray-speed-up).
 
 Failures: an exception in an episode ends that chunk; its finished episodes and every other
 chunk's are kept, then :class:`EpisodeFailedError` names the episode and carries the worker's

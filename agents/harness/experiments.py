@@ -354,7 +354,7 @@ register_experiment(
         scaling=ScalingStudy(
             env_kwarg="n_robots",
             values=(1, 2, 4, 8, 16),
-            # Two episodes per value, one at 16 robots: the default study fits 20 min (DECISIONS.md#scaling-study).
+            # Two episodes per value, one at 16 robots: the budget of the default study (DECISIONS.md#scaling-study).
             episodes=(2, 2, 2, 2, 1),
             samples=1024,
             max_samples=(16384,) * 5,

@@ -109,7 +109,8 @@ class StressSuiteConfig:
         user_plants: The user systems' cases again with the true plant's parameters scaled: a JSON list
             of objects ``attribute -> factor`` on ``env.unwrapped`` (e.g. ``[{"m": 1.2, "l": 0.8}]``:
             the pendulum's mass and length, which its ``box`` variant certifies for +-20 %).
-        compile: ``torch.compile`` the planners (minutes the first time, ~10x faster steps).
+        compile: ``torch.compile`` the planners (a one-off build per machine, then faster steps;
+            DECISIONS.md#planner-compile-time).
         num_envs: Envs stepped together in the stress controllers' and planners' cases
             (``gym.make_vec`` behind ``wrappers.VectorCBFSafetyFilter``, run by
             ``agents.harness.episodes.evaluate`` on a vector env: the records of the one-env loop, 10-50x

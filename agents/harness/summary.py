@@ -111,8 +111,8 @@ def summarize(records: Sequence[EpisodeRecord]) -> Summary:
 class EvaluationResult:
     """Per-episode records of one run, in episode order, and their summary.
 
-    ``summary`` is computed on first access and kept (its bootstrap takes ~10 ms per 100
-    episodes): the records are the run's, not to be changed afterwards.
+    ``summary`` is computed on first access and kept (its bootstrap is not free): the
+    records are the run's, not to be changed afterwards.
     """
 
     records: list[EpisodeRecord]

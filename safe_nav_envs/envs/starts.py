@@ -17,8 +17,8 @@ keeps up to :attr:`StartStreams.depth` further starts ready, drawn from a copy o
 generator, each with the generator state before and after it: a start is used only if
 the env's generator is still in the state it was drawn from, and using it moves the
 generator to the state after it. The batched test costs about the same for a few
-candidates as for thousands (the quadrotor's eager backup rollout: ~20 ms for 1 to
-~500), so starts drawn ahead turn one test per reset into one per many resets. A task
+candidates as for hundreds (DECISIONS.md#vector-env), so starts drawn ahead turn one test
+per reset into one per many resets. A task
 with its own ``sample_initial_state`` is drawn one start at a time.
 
 This assumes what holds for the shipped tasks: the start distribution does not

@@ -87,10 +87,8 @@ class QuadrotorRoomTask(TaskModel):
     ``"exact"`` is safe on its own: both conditions act on ``F`` only, so they
     cannot undo a torque that tips the vehicle, nor stop a horizontal drift at
     the hover attitude, where ``cos(theta) = 0``. ``"torque_aware"`` fixes
-    most of that (random nominal actions: about 99 % of episodes safe instead
-    of 0.5-22 %; wall-seeking ones: 42-58 %), with eight conditions per QP
-    instead of four and still without a guarantee
-    (DECISIONS.md#quadrotor-torque-aware-walls). The paper's MPC nominal,
+    most of that, with eight conditions per QP instead of four and still without
+    a guarantee (the safety rates: DECISIONS.md#quadrotor-torque-aware-walls). The paper's MPC nominal,
     which plans the attitude, is what its 100 % relies on; the default
     ``"backup"`` holds for every nominal input (DECISIONS.md#backup-cbf-defaults).
 
@@ -114,8 +112,8 @@ class QuadrotorRoomTask(TaskModel):
     (:meth:`sample_certified_state`: uniform in :meth:`certified_box`, position anywhere
     in the room, any attitude ``theta in [-pi, pi)``, ``vx, vz`` in
     ``[-CERTIFIED_SPEED, CERTIFIED_SPEED]`` m/s and ``omega`` in
-    ``[-CERTIFIED_OMEGA, CERTIFIED_OMEGA]`` rad/s, both 2; the backup form certifies about
-    10 % of that box, 20 % of its part with ``|theta - pi/2| <= pi/2``). It reaches what
+    ``[-CERTIFIED_OMEGA, CERTIFIED_OMEGA]`` rad/s, both 2; how much of that box the backup
+    form certifies: DECISIONS.md#stress-suite). It reaches what
     the env's starts do not: tilted and inverted attitudes, spin, and every state near a
     wall from which the brake-and-hover backup still recovers.
 
@@ -411,7 +409,7 @@ class QuadrotorRoomTask(TaskModel):
         """The room, every attitude, ``|vx|, |vz| <= CERTIFIED_SPEED``, ``|omega| <= CERTIFIED_OMEGA``: ``(low, high)``.
 
         The attitude spans the whole circle, so the draws are uniform in the certified set itself within
-        those rate bounds; the certified tilts reach about 1.8 rad from hover (90 % of them within 0.94 rad).
+        those rate bounds (how far the certified tilts reach: DECISIONS.md#stress-suite).
         """
         x_min, x_max, z_min, z_max = self.room
         v, w = self.CERTIFIED_SPEED, self.CERTIFIED_OMEGA

@@ -71,8 +71,8 @@ class UnicycleTask(TaskModel):
     cut to the set the filter of ``barrier_form`` certifies (:meth:`filter_certifies`):
     ``"env"`` (the distribution above); ``"certified"`` (:meth:`sample_certified_state`:
     uniform in :attr:`CERTIFIED_BOX` about the obstacle centre, position
-    ``[-1.2, 1.0] x [-1.0, 1.0]`` m and any heading; with the backup form 85 % of the box
-    is certified); ``"head_on"`` (:meth:`sample_head_on_state`: the car on the line left
+    ``[-1.2, 1.0] x [-1.0, 1.0]`` m and any heading; the part the backup form certifies:
+    DECISIONS.md#stress-suite); ``"head_on"`` (:meth:`sample_head_on_state`: the car on the line left
     of the obstacle, heading straight at its centre, centre distance uniform in
     ``(r_obs, HEAD_ON_MAX_DISTANCE]``; the backup form certifies it from 0.4122 m out, so
     the head-on starts (-1, 0, 0), (-0.8, 0, 0), (-0.6, 0, 0), (-0.5, 0, 0) and (-0.45, 0, 0)

@@ -9,7 +9,7 @@ their relative degrees and an input box, :class:`SafetyFilter` returns::
 
 where ``a_i + b_i . u >= 0`` is the higher-order CBF condition of barrier ``i``
 (:func:`wrappers.cbf.barrier.affine_condition`; evaluated by the compiled
-:class:`wrappers.cbf.barrier.BarrierConditions`). It needs no Gymnasium.
+:class:`wrappers.cbf.conditions.BarrierConditions`). It needs no Gymnasium.
 
 Solver path, cheapest first (each returns the exact QP solution):
 

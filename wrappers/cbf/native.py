@@ -3,8 +3,8 @@
 :class:`~wrappers.cbf.backup.BackupConditions` needs, per filter call, a rollout of the closed loop
 ``x_{k+1} = F(x_k, pi_b(x_k))`` of its model's one-step map ``F`` (a
 :class:`~wrappers.cbf.model.StepModel`: the plant's own step, or an integrator of ``f, g``) over
-tens of steps together with its sensitivity ``d x_k / d x_0``; eager torch autograd is ~100x slower
-and ``torch.compile`` takes minutes to build (DECISIONS.md#backup-cbf-speed). Here the per-step maps
+tens of steps together with its sensitivity ``d x_k / d x_0``; eager torch autograd is far slower
+and ``torch.compile`` slow to build (the measurements: DECISIONS.md#backup-cbf-speed). Here the per-step maps
 are traced once into SymPy (:func:`wrappers.cbf.symbolic.trace_sympy`, the translation the barrier
 conditions use): the model's step ``F(x, u)`` with symbolic state and input, from which SymPy forms
 the closed loop ``F(x, pi_b(x))`` and its Jacobian, the step's input Jacobian ``dF/du`` (the

@@ -62,7 +62,7 @@ class BoxQP:
         self.k, self.nu, self.w, self.lo, self.hi = k, nu, w, lo, hi
         self.margin, self.infeasible_tol, self.closed_form = cfg.qp_margin, cfg.infeasible_tol, cfg.closed_form
         # Enumeration is exact and, with the rows the box satisfies dropped, cheaper than
-        # OSQP's setup-free update + solve + polish (~250 us with 37 rows, DECISIONS.md#backup-cbf-speed).
+        # OSQP's setup-free update + solve + polish (its cost: DECISIONS.md#backup-cbf-speed).
         self.exact = nu <= 2 and cfg.closed_form
         self.rho = cfg.slack_penalty
         settings = {

@@ -2,11 +2,10 @@
 
 The filter's QP with ``nu <= 2`` inputs is solved exactly by enumerating candidate active sets
 (:func:`~wrappers.cbf.qp.project_2d_batch`). In numpy that is some sixty array operations per
-call whatever the number of problems, about 0.3 ms for one quadrotor state with its 37
-backup-CBF rows: most of the single filter's time in the closed loop
+call whatever the number of problems: most of the single filter's time in the closed loop
 (DECISIONS.md#backup-cbf-speed). This module is the same algorithm, step for step, as a fixed C
 loop over the problems (compiled once with the system C compiler, cached like the backup
-kernels of :mod:`wrappers.cbf.native`), ~10 us per problem. ``project_2d_batch`` calls it when it
+kernels of :mod:`wrappers.cbf.native`), a small fraction of that per problem. ``project_2d_batch`` calls it when it
 can be built and keeps the numpy code as the fallback without a compiler and as the test
 oracle (``tests/wrappers/cbf/test_qp_native.py``: both agree to rounding on random problems).
 
