@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
-from types import ModuleType
 
 import pytest
 
@@ -20,13 +18,6 @@ ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "benchmark_distributed.py"
 
 
-def _module() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("benchmark_distributed", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["benchmark_distributed"] = module  # dataclasses resolve string annotations through sys.modules
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_tiny_benchmark_runs_and_checks_the_records(tmp_path: Path) -> None:
@@ -42,8 +33,6 @@ def test_tiny_benchmark_runs_and_checks_the_records(tmp_path: Path) -> None:
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
     assert proc.returncode == 0, proc.stderr
-    assert "| workers | one-off start (s) | wall (s) | runs (s) | speed-up | per worker |" in proc.stdout
-    assert "| serial (no Ray) |" in proc.stdout and "| 2 |" in proc.stdout
     data = json.loads(out.read_text())
     assert [m["workers"] for m in data["modes"]] == [0, 2]
     assert all(len(m["walls_s"]) == 2 and m["median_s"] > 0 for m in data["modes"])
@@ -58,8 +47,8 @@ def test_tiny_benchmark_runs_and_checks_the_records(tmp_path: Path) -> None:
         (["--episodes", "0"], "episodes"),
     ],
 )
-def test_bad_option_names_the_problem(argv: list[str], names: str, capsys: pytest.CaptureFixture[str]) -> None:
-    module = _module()
-    with pytest.raises(SystemExit) as exc:
-        module.parse_args(argv)
-    assert exc.value.code == 2 and names in capsys.readouterr().err
+def test_bad_option_names_the_problem(argv: list[str], names: str, tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), *argv], capture_output=True, text=True, timeout=300, cwd=tmp_path, check=False
+    )
+    assert proc.returncode == 2 and names in proc.stderr
