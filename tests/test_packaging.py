@@ -10,6 +10,7 @@ tier: a build and a short comparison.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import venv
@@ -22,7 +23,9 @@ pytestmark = pytest.mark.slow
 
 
 def _run(args: list[str], cwd: Path, timeout: float = 900) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=timeout, check=False)
+    # Without PYTHONPATH: a checkout on it would shadow the installed wheel the test is about.
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=timeout, check=False, env=env)
 
 
 def test_the_wheel_runs_compare_quick_outside_the_checkout(tmp_path: Path) -> None:

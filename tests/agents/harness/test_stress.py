@@ -121,9 +121,14 @@ def test_default_filter_keeps_four_swapping_robots_safe(start_set: str) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("nominal", ["random", "adversarial"])
 @pytest.mark.parametrize("start_set", ["env", "certified"])
-def test_default_filter_keeps_eight_swapping_robots_safe_over_1000_episodes(nominal: str, start_set: str) -> None:
-    """Issue 15's bar at N = 8 (results/stress/multirobot_n8/summary.md; minutes per case on 2 cores)."""
-    case = StressCase("multirobot", f"{nominal}-CBF", start_set, episodes=1000, env_kwargs={"n_robots": 8})
+def test_default_filter_keeps_eight_swapping_robots_safe(nominal: str, start_set: str) -> None:
+    """Issue 15's case at N = 8, 200 episodes each (0 unsafe at 1,000 each: results/stress/multirobot_n8).
+
+    The 1,000-episode bar is the committed result and its command; 1,000 episodes per case took
+    over an hour of one core (the adversarial controller from the env's starts alone 48 min), so
+    the tier CI runs repeats a fifth of it (DECISIONS.md#test-tiers).
+    """
+    case = StressCase("multirobot", f"{nominal}-CBF", start_set, episodes=200, env_kwargs={"n_robots": 8})
     summary, _ = run_case(case, num_envs=1000)
     assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
     assert summary.fallback_steps["least_violation"] == summary.fallback_steps["safe_action"] == 0
