@@ -86,6 +86,7 @@ from agents.harness.tables import (
     table_markdown,
     write_csv,
     write_filter_change_csv,
+    write_paired_csv,
 )
 from agents.nlp import CasadiMissingError
 from agents.policy import PolicyFileError
@@ -336,7 +337,8 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
             "\nRobust filter (-RCBF) against the default filter (-CBF): cost change in % of the "
             "-CBF cost (mean over safe episodes; positive: the price of robustness), safety rates.\n\n" + robust
         )
-    paired = paired_markdown({e: {n: r.records for n, r in by.items()} for e, by in results.items()})
+    paired_records = {e: {n: r.records for n, r in by.items()} for e, by in results.items()}
+    paired = paired_markdown(paired_records)
     if paired:
         table += (
             "\nPaired on the same starts: a's cost change against b in % of b's (mean over the episodes "
@@ -359,10 +361,11 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
     (out / "table.md").write_text(header + table)
     write_csv(out / "table.csv", summaries)
     write_filter_change_csv(out / "filter_change.csv", summaries)
+    write_paired_csv(out / "paired.csv", paired_records)
     if robust:
         write_filter_change_csv(out / "robust_change.csv", summaries, twin="RCBF")
     print(header + table)
-    written = ", ".join(str(out / f) for f in ("table.md", "table.csv", "filter_change.csv"))
+    written = ", ".join(str(out / f) for f in ("table.md", "table.csv", "filter_change.csv", "paired.csv"))
     print(f"wrote {written} and records in {_records_dir(out)}")
     return 0
 

@@ -15,18 +15,21 @@ import csv
 import dataclasses
 import math
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from agents.harness.comparison import parse_method
 from agents.harness.records import EpisodeRecord
-from agents.harness.statistics import format_interval, paired_difference, paired_relative_difference
+from agents.harness.statistics import Interval, format_interval, paired_difference, paired_relative_difference
 from agents.harness.summary import Summary
 from safe_nav_envs import get_profile
 
 __all__ = [
     "TWINS",
+    "PairedComparison",
     "filter_change_markdown",
     "filter_pairs",
+    "paired_comparisons",
     "paired_markdown",
     "paired_pairs",
     "seeds_markdown",
@@ -34,6 +37,7 @@ __all__ = [
     "table_markdown",
     "write_csv",
     "write_filter_change_csv",
+    "write_paired_csv",
 ]
 
 
@@ -251,20 +255,63 @@ def paired_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
     return pairs
 
 
-def _paired_cells(a: Sequence[EpisodeRecord], b: Sequence[EpisodeRecord]) -> list[str]:
-    """Cost change of ``a`` against ``b`` (episodes both kept safe), its n, and the safety difference."""
-    by_episode = {r.episode: r for r in b}
-    both = [(r, by_episode[r.episode]) for r in a if r.episode in by_episode]
+@dataclass(frozen=True)
+class PairedComparison:
+    """Method ``a`` against method ``b`` on one task, over the same starts (:func:`paired_comparisons`).
+
+    Attributes:
+        task: The task's short name.
+        a: The first method's name.
+        b: The second method's name.
+        cost_change: ``100 (mean(a) / mean(b) - 1)`` in % over the episodes both kept safe, with
+            its paired bootstrap 95 % interval; ``None`` when no such episode (or a zero cost) exists.
+        both_safe: The number of those episodes.
+        safety_difference: The difference of the safety rates over every common episode, as a
+            fraction (``0.02``: two points), with its interval; ``None`` without a common episode.
+    """
+
+    task: str
+    a: str
+    b: str
+    cost_change: Interval | None
+    both_safe: int
+    safety_difference: Interval | None
+
+
+def _compare(task: str, a: str, b: str, ra: Sequence[EpisodeRecord], rb: Sequence[EpisodeRecord]) -> PairedComparison:
+    by_episode = {r.episode: r for r in rb}
+    both = [(r, by_episode[r.episode]) for r in ra if r.episode in by_episode]
     safe = [(x.cost, y.cost) for x, y in both if x.safe and y.safe]
+    change = None
     if len(safe) >= 1 and sum(y for _, y in safe) != 0:
         change = paired_relative_difference([x for x, _ in safe], [y for _, y in safe])
-        cost = change.format(1)
-        cost = cost if cost.startswith("-") else "+" + cost
-    else:
-        cost = "n/a"
     gap = paired_difference([float(x.safe) for x, _ in both], [float(y.safe) for _, y in both]) if both else None
-    safety = "n/a" if gap is None else gap.format(0, 100.0)
-    return [cost, str(len(safe)), safety]
+    return PairedComparison(task, a, b, change, len(safe), gap)
+
+
+def paired_comparisons(records: Mapping[str, Mapping[str, Sequence[EpisodeRecord]]]) -> list[PairedComparison]:
+    """Every pair of :func:`paired_pairs` on every task that ran both, pair by pair, the tasks in order.
+
+    Args:
+        records: ``env id -> method name -> that run's episode records``.
+    """
+    out = []
+    for a, b in paired_pairs(_names(records.values())):
+        for env_id, by_method in records.items():
+            ra, rb = by_method.get(a), by_method.get(b)
+            if ra is not None and rb is not None:
+                out.append(_compare(get_profile(env_id).short, a, b, ra, rb))
+    return out
+
+
+def _paired_cells(row: PairedComparison | None) -> list[str]:
+    """Cost change (signed), its n, and the safety difference, formatted; three empty cells for no row."""
+    if row is None:
+        return ["", "", ""]
+    cost = "n/a" if row.cost_change is None else row.cost_change.format(1)
+    cost = cost if cost.startswith("-") or cost == "n/a" else "+" + cost
+    safety = "n/a" if row.safety_difference is None else row.safety_difference.format(0, 100.0)
+    return [cost, str(row.both_safe), safety]
 
 
 def paired_markdown(records: Mapping[str, Mapping[str, Sequence[EpisodeRecord]]]) -> str:
@@ -275,6 +322,7 @@ def paired_markdown(records: Mapping[str, Mapping[str, Sequence[EpisodeRecord]]]
     starts; negative: the first is cheaper) with its paired bootstrap 95 % interval, the
     number of those episodes, and the difference of their safety rates in percentage points
     (paired over every common episode) with its interval. An empty string if no pair exists.
+    The same values, unformatted: :func:`paired_comparisons`, :func:`write_paired_csv`.
 
     Args:
         records: ``env id -> method name -> that run's episode records``.
@@ -283,15 +331,50 @@ def paired_markdown(records: Mapping[str, Mapping[str, Sequence[EpisodeRecord]]]
     if not pairs:
         return ""
     env_ids = list(records)
+    rows_of = {(r.task, r.a, r.b): r for r in paired_comparisons(records)}
     columns = (f"{get_profile(e).short} cost change % | both safe | safe diff pp" for e in env_ids)
     rows = ["| a vs b | " + " | ".join(columns) + " |", "|---|" + "---|---|---|" * len(env_ids)]
     for a, b in pairs:
         cells = []
         for e in env_ids:
-            ra, rb = records[e].get(a), records[e].get(b)
-            cells += ["", "", ""] if ra is None or rb is None else _paired_cells(ra, rb)
+            cells += _paired_cells(rows_of.get((get_profile(e).short, a, b)))
         rows.append(f"| {a} vs {b} | " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
+
+
+_PAIRED_COLUMNS = (
+    "task",
+    "a",
+    "b",
+    "cost_change_pct",
+    "cost_change_low",
+    "cost_change_high",
+    "both_safe",
+    "safety_diff_pp",
+    "safety_diff_low",
+    "safety_diff_high",
+)
+
+
+def write_paired_csv(path: Path, records: Mapping[str, Mapping[str, Sequence[EpisodeRecord]]]) -> None:
+    """:func:`paired_comparisons` as CSV, one row per (pair, task): values in % and percentage points, ``nan`` if none.
+
+    Columns: ``task, a, b, cost_change_pct, cost_change_low, cost_change_high, both_safe,
+    safety_diff_pp, safety_diff_low, safety_diff_high``.
+    """
+    nan = float("nan")
+    with path.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(_PAIRED_COLUMNS)
+        for r in paired_comparisons(records):
+            cost = (
+                (nan, nan, nan)
+                if r.cost_change is None
+                else (r.cost_change.estimate, r.cost_change.low, r.cost_change.high)
+            )
+            gap = r.safety_difference
+            safety = (nan, nan, nan) if gap is None else (100 * gap.estimate, 100 * gap.low, 100 * gap.high)
+            writer.writerow([r.task, r.a, r.b, *cost, r.both_safe, *safety])
 
 
 def seeds_markdown(per_seed: Mapping[int, Mapping[str, Mapping[str, Summary]]]) -> str:

@@ -52,9 +52,10 @@ def test_compare_figures_and_resume(tmp_path: Path) -> None:
         assert [json.loads(line)["episode"] for line in lines] == [0, 1]
         assert all(json.loads(line)["safe"] for line in lines)
     # Paired comparisons on the same starts, each with its interval.
-    paired = table.split("Paired on the same starts")[1]
-    assert "| GMPC-CBF vs MPPI-CBF |" in paired and "| GMPC-CBF vs GMPC |" in paired
-    assert "| SAC-CBF vs SAC-HOCBF |" in paired and "| SAC-CBF vs SAC |" not in paired  # no unfiltered SAC ran
+    paired = {(r["task"], r["a"], r["b"]) for r in csv.DictReader((out / "paired.csv").open())}
+    for task in ("unicycle", "quadrotor"):
+        assert {(task, "GMPC-CBF", "MPPI-CBF"), (task, "GMPC-CBF", "GMPC"), (task, "SAC-CBF", "SAC-HOCBF")} <= paired
+        assert (task, "SAC-CBF", "SAC") not in paired  # no unfiltered SAC ran
     # A second run finds every episode done and rewrites the same table.
     again = _run("compare", "--quick", "--out", str(out), "--methods", *methods, cwd=tmp_path)
     assert again.returncode == 0, again.stderr

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import csv
+from pathlib import Path
+
 import pytest
 
 from agents.harness.records import EpisodeRecord
@@ -90,3 +93,24 @@ def test_seeds_table_known_answer() -> None:
     text = seeds_markdown({0: {UNICYCLE: {"GMPC": one}}, 1: {UNICYCLE: {"GMPC": other}}})
     assert text.splitlines()[2] == "| GMPC | 1.100 ± 0.141 [1.000, 1.200] | 95 ± 7 [90, 100] |"
     assert seeds_markdown({0: {UNICYCLE: {"GMPC": one}}}).splitlines()[2] == "| GMPC | 1.000 | 100 |"
+
+
+def test_paired_csv_holds_the_tables_values_unformatted(tmp_path: Path) -> None:
+    """The known answer above as ``paired.csv``: -10 % with a point interval, 19 both safe, +5 pp."""
+    from agents.harness.tables import paired_comparisons, write_paired_csv
+
+    base = [1.0 + 0.1 * i for i in range(20)]
+    records = {
+        UNICYCLE: {
+            "GMPC-CBF": _records([0.9 * c for c in base]),
+            "MPPI-CBF": _records(base, [i != 3 for i in range(20)]),
+        }
+    }
+    path = tmp_path / "paired.csv"
+    write_paired_csv(path, records)
+    (row,) = list(csv.DictReader(path.open()))
+    assert (row["task"], row["a"], row["b"], int(row["both_safe"])) == ("unicycle", "GMPC-CBF", "MPPI-CBF", 19)
+    for key in ("cost_change_pct", "cost_change_low", "cost_change_high"):
+        assert float(row[key]) == pytest.approx(-10.0)
+    assert float(row["safety_diff_pp"]) == pytest.approx(5.0)
+    assert paired_comparisons({UNICYCLE: {"GMPC-CBF": _records(base)}}) == []
