@@ -89,18 +89,11 @@ class QuadrotorRoomEnv(TaskEnv):
     unknown ``barrier_form`` (the message lists the valid ones) or gains of the
     wrong number or sign raise ``ValueError``.
 
-    Every keyword but ``terminate_on_collision``, ``collision_penalty``, ``render_mode``
-    and ``perturbations`` goes to the task class as it is (the env takes the task's
-    arguments once; a keyword the task lacks raises ``TypeError`` naming it).
-
-    Perturbations, all off by default (off, the env is bitwise the unperturbed one;
-    :mod:`safe_nav_envs.envs.perturbations`, DECISIONS.md#env-perturbations), are one
-    argument, ``perturbations={"disturbance": "gust", "disturbance_bound": 0.1, ...}``
-    (a mapping of these options, or a ``Perturbations``): ``disturbance="none"``
-    (``"uniform"`` | ``"gust"``), ``disturbance_bound=0.0``, ``gust_steps=10``,
-    ``model_mismatch=None``, ``action_noise=0.0``, ``observation_noise=0.0``. Given as
-    separate keywords (the arguments before one release) they still work, with a
-    ``DeprecationWarning``.
+    The keywords other than the env's own go to the task class, and the perturbations
+    (all off by default; off, the env is bitwise the unperturbed one) are one
+    ``perturbations`` mapping, as in every :class:`~safe_nav_envs.envs.base.TaskEnv`
+    (the options and their defaults: :class:`~safe_nav_envs.envs.unicycle.UnicycleEnv`,
+    :mod:`safe_nav_envs.envs.perturbations`). Here:
 
     - ``disturbance``: a wind ``d`` on the translational accelerations
       ``(x_ddot, z_ddot)`` (``task.disturbance_dims``), in m/s^2 (a force per unit mass),
