@@ -479,24 +479,26 @@ def evaluate(
             f"evaluate on a vector env or an env factory plans every row at once: {type(agent).__name__} "
             "has no plan(x) / reset(seed=[...]) (a BatchPlanner); run it on a single env"
         )
-    if isinstance(env, VectorEnv):
+    vector = _Vector(env) if isinstance(env, VectorEnv) else None  # refuses the DISABLED mode up front
+    if vector is not None:
         check_count("n_episodes", n_episodes, 1)
-        if getattr(env.unwrapped, "task", None) is None:
+        if getattr(vector.env.unwrapped, "task", None) is None:
             raise ValueError("evaluate needs a vector env whose unwrapped env exposes its task model as .task")
-        rows: _Envs | _Vector = _Vector(env)
-        first: gym.Env | VectorEnv = env
+        first: Any = env
     elif act:
-        rows = _Envs([env])  # type: ignore[list-item]
-        first = env  # type: ignore[assignment]
+        first = env
     else:
         check_count("batch_size", options.batch_size, 1)
         first = env()  # type: ignore[operator]
-        rows = _Envs([first])  # type: ignore[list-item]
-    radius = resolve_goal_radius(first, options.goal_radius)  # type: ignore[arg-type]
+    radius = resolve_goal_radius(first, options.goal_radius)
     path, done = open_run(first, agent, n_episodes, seed, radius, options.jsonl_path, options.initial_states)
     todo = [i for i in range(n_episodes) if i not in done]
-    if isinstance(rows, _Envs) and not act:
-        rows = _Envs(rows.envs + [env() for _ in range(min(options.batch_size, len(todo)) - 1)])  # type: ignore[operator]
+    if vector is not None:
+        rows: _Envs | _Vector = vector
+    elif act:
+        rows = _Envs([first])
+    else:  # one env per episode of a chunk: the first, and the rest the chunks need
+        rows = _Envs([first] + [env() for _ in range(min(options.batch_size, len(todo)) - 1)])  # type: ignore[operator]
     chunks = [todo[k : k + rows.width] for k in range(0, len(todo), rows.width)]
     for k in _progress(list(range(len(chunks))), options.progress):
         for record in _run_chunk(agent, rows, chunks[k], seed, radius, options, act):
