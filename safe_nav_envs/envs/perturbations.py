@@ -118,7 +118,7 @@ def with_env_option(env_kwargs: Mapping[str, Any], name: str, value: Any) -> dic
         return out
     given = out.get("perturbations")
     if isinstance(given, Perturbations):
-        given = {option: getattr(given, option) for option in PERTURBATION_OPTIONS}
+        given = given.options()
     out["perturbations"] = {**dict(given or {}), name: value}
     return out
 
@@ -160,12 +160,8 @@ def merge_renamed_perturbations(perturbations: PerturbationsArg, renamed: Mappin
     )
     if perturbations is None:
         return dict(renamed)
-    given = (
-        dict(perturbations)
-        if isinstance(perturbations, Mapping)
-        else {name: getattr(perturbations, name) for name in PERTURBATION_OPTIONS}
-    )
-    twice = sorted(set(given) & set(renamed)) if isinstance(perturbations, Mapping) else sorted(renamed)
+    given = dict(perturbations) if isinstance(perturbations, Mapping) else perturbations.options()
+    twice = sorted(set(given) & set(renamed))
     if twice:
         raise ValueError(f"{', '.join(twice)} given both in perturbations and as a separate argument")
     return {**given, **renamed}
@@ -309,9 +305,7 @@ class Perturbations:
         if perturbations is None:
             options: dict[str, Any] = {}
         elif isinstance(perturbations, Perturbations):
-            options = {name: getattr(perturbations, name) for name in PERTURBATION_OPTIONS}
-            options["model_mismatch"] = dict(perturbations.model_mismatch) or None
-            options["observation_noise"] = perturbations.observation_noise or 0.0
+            options = perturbations.options()
         elif isinstance(perturbations, Mapping):
             options = dict(perturbations)
             unknown = sorted(map(str, set(options) - set(PERTURBATION_OPTIONS)))
@@ -325,6 +319,13 @@ class Perturbations:
                 f"got {perturbations!r}"
             )
         return cls.validated(task, **options, observation_high=observation_high)
+
+    def options(self) -> dict[str, Any]:
+        """These options as the mapping :meth:`of` takes (every option; JSON-friendly values)."""
+        out = {name: getattr(self, name) for name in PERTURBATION_OPTIONS}
+        out["model_mismatch"] = dict(self.model_mismatch) or None
+        out["observation_noise"] = self.observation_noise or 0.0
+        return out
 
     @property
     def active(self) -> bool:
