@@ -80,6 +80,7 @@ from agents.harness.records import (
 from agents.harness.summary import EvaluationResult, Summary
 from agents.harness.tables import (
     filter_change_markdown,
+    paired_comparisons,
     paired_markdown,
     seeds_markdown,
     step_time,
@@ -338,7 +339,8 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
             "-CBF cost (mean over safe episodes; positive: the price of robustness), safety rates.\n\n" + robust
         )
     paired_records = {e: {n: r.records for n, r in by.items()} for e, by in results.items()}
-    paired = paired_markdown(paired_records)
+    comparisons = paired_comparisons(paired_records)  # one bootstrap per pair, for the table and paired.csv
+    paired = paired_markdown(paired_records, comparisons)
     if paired:
         table += (
             "\nPaired on the same starts: a's cost change against b in % of b's (mean over the episodes "
@@ -361,7 +363,7 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
     (out / "table.md").write_text(header + table)
     write_csv(out / "table.csv", summaries)
     write_filter_change_csv(out / "filter_change.csv", summaries)
-    write_paired_csv(out / "paired.csv", paired_records)
+    write_paired_csv(out / "paired.csv", comparisons)
     if robust:
         write_filter_change_csv(out / "robust_change.csv", summaries, twin="RCBF")
     print(header + table)

@@ -314,7 +314,10 @@ def _paired_cells(row: PairedComparison | None) -> list[str]:
     return [cost, str(row.both_safe), safety]
 
 
-def paired_markdown(records: Mapping[str, Mapping[str, Sequence[EpisodeRecord]]]) -> str:
+def paired_markdown(
+    records: Mapping[str, Mapping[str, Sequence[EpisodeRecord]]],
+    comparisons: Sequence[PairedComparison] | None = None,
+) -> str:
     """Paired comparisons on the same starts, one row per pair of :func:`paired_pairs`, each task side by side.
 
     Per task: the cost change of the first method against the second in % of the second's
@@ -326,12 +329,14 @@ def paired_markdown(records: Mapping[str, Mapping[str, Sequence[EpisodeRecord]]]
 
     Args:
         records: ``env id -> method name -> that run's episode records``.
+        comparisons: :func:`paired_comparisons` of ``records`` if already computed (their
+            bootstrap is the costly part), else computed here.
     """
     pairs = paired_pairs(_names(records.values()))
     if not pairs:
         return ""
     env_ids = list(records)
-    rows_of = {(r.task, r.a, r.b): r for r in paired_comparisons(records)}
+    rows_of = {(r.task, r.a, r.b): r for r in (paired_comparisons(records) if comparisons is None else comparisons)}
     columns = (f"{get_profile(e).short} cost change % | both safe | safe diff pp" for e in env_ids)
     rows = ["| a vs b | " + " | ".join(columns) + " |", "|---|" + "---|---|---|" * len(env_ids)]
     for a, b in pairs:
@@ -356,8 +361,8 @@ _PAIRED_COLUMNS = (
 )
 
 
-def write_paired_csv(path: Path, records: Mapping[str, Mapping[str, Sequence[EpisodeRecord]]]) -> None:
-    """:func:`paired_comparisons` as CSV, one row per (pair, task): values in % and percentage points, ``nan`` if none.
+def write_paired_csv(path: Path, comparisons: Sequence[PairedComparison]) -> None:
+    """:func:`paired_comparisons` as CSV, one row per (pair, task): % and percentage points, ``nan`` if none.
 
     Columns: ``task, a, b, cost_change_pct, cost_change_low, cost_change_high, both_safe,
     safety_diff_pp, safety_diff_low, safety_diff_high``.
@@ -366,7 +371,7 @@ def write_paired_csv(path: Path, records: Mapping[str, Mapping[str, Sequence[Epi
     with path.open("w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(_PAIRED_COLUMNS)
-        for r in paired_comparisons(records):
+        for r in comparisons:
             cost = (
                 (nan, nan, nan)
                 if r.cost_change is None

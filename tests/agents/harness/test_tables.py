@@ -107,7 +107,7 @@ def test_paired_csv_holds_the_tables_values_unformatted(tmp_path: Path) -> None:
         }
     }
     path = tmp_path / "paired.csv"
-    write_paired_csv(path, records)
+    write_paired_csv(path, paired_comparisons(records))
     (row,) = list(csv.DictReader(path.open()))
     assert (row["task"], row["a"], row["b"], int(row["both_safe"])) == ("unicycle", "GMPC-CBF", "MPPI-CBF", 19)
     for key in ("cost_change_pct", "cost_change_low", "cost_change_high"):
