@@ -2,18 +2,20 @@
 
 It works on any env with a ``Box`` action space whose model is known as torch functions: by
 default it takes it from a public task model at ``env.unwrapped.task`` (duck-typed: ``f``, ``g``,
-``u_low``, ``u_high``, ``nx`` and either ``backup_spec()`` returning a
-:class:`~wrappers.cbf.backup_spec.BackupSpec` (the backup-set CBF, used when it is not ``None``;
-``backup_spec(parameter_box=...)`` when the config asks for a parameter box) or ``barriers()``;
-the SafeNav envs provide one), otherwise from the explicit arguments: ``f``, ``g`` and
-``barriers`` (explicit barriers), or a ``backup_set`` spec, which carries its own model (the
-plant's one-step map, :class:`~wrappers.cbf.model.StepModel`) or takes the Euler step of the
-given ``f``, ``g``; and ``state_fn``. It imports neither ``safe_nav_envs`` nor ``agents``.
+``u_low``, ``u_high``, ``nx`` and either ``backup_specs()`` returning name ->
+:class:`~wrappers.cbf.backup_spec.BackupSpec` or ``backup_spec()`` returning one (the backup-set
+CBF, used when it is not ``None``; ``(parameter_box=...)`` when the config asks for a parameter
+box) or ``barriers()``; the SafeNav envs provide one), otherwise from the explicit arguments:
+``f``, ``g`` and ``barriers`` (explicit barriers), or a ``backup_set``: one spec or several (a
+sequence or a mapping name -> spec: certified by any, :mod:`wrappers.cbf.backup_choice`), each
+carrying its own model (the plant's one-step map, :class:`~wrappers.cbf.model.StepModel`) or
+taking the Euler step of the given ``f``, ``g``; and ``state_fn``. It imports neither
+``safe_nav_envs`` nor ``agents``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -21,11 +23,16 @@ import numpy as np
 from gymnasium import spaces
 
 from wrappers.cbf.backup import BackupConditions
+from wrappers.cbf.backup_choice import DEFAULT_HYSTERESIS, MultiBackupConditions
 from wrappers.cbf.backup_spec import BackupSpec
 from wrappers.cbf.barrier import Barrier, Dynamics
 from wrappers.cbf.filter import FilterResult, SafetyFilter, SafetyFilterConfig
 
-__all__ = ["CBFSafetyFilter", "StateFn", "build_filter", "real_action"]
+__all__ = ["BackupSets", "CBFSafetyFilter", "StateFn", "build_filter", "real_action"]
+
+#: A wrapper's ``backup_set``: one :class:`~wrappers.cbf.backup_spec.BackupSpec`, or several (a sequence,
+#: named ``backup0``, ``backup1``, ..., or a mapping name -> spec), the first the primary.
+BackupSets = BackupSpec | Sequence[BackupSpec] | Mapping[str, BackupSpec]
 
 #: ``(observation, info) -> state (nx,)``: how the wrapper reads the current state.
 StateFn = Callable[[Any, dict[str, Any]], np.ndarray]
@@ -75,7 +82,7 @@ def build_filter(
     f: Dynamics | None,
     g: Dynamics | None,
     barriers: Sequence[Barrier] | None,
-    backup_set: BackupSpec | None,
+    backup_set: BackupSets | None,
     u_low: Sequence[float] | np.ndarray | None,
     u_high: Sequence[float] | np.ndarray | None,
     config: SafetyFilterConfig | None,
@@ -120,11 +127,10 @@ def build_filter(
         raise ValueError(f"{who} needs a 1-D Box action space, got shape {space.shape}")
     if barriers is not None and backup_set is not None:
         raise ValueError("pass barriers or backup_set, not both")
-    if backup_set is not None and not isinstance(backup_set, BackupSpec):
-        raise ValueError(f"backup_set must be a BackupSpec, got {type(backup_set).__name__}")
+    specs = None if backup_set is None else named_backup_specs(backup_set, "backup_set")
     box = None if config is None else getattr(config, "parameter_box", None)
-    own_model = backup_set is not None and backup_set.model is not None
-    spec = barriers if backup_set is None else backup_set
+    own_model = specs is not None and all(s.model is not None for s in specs.values())
+    spec = barriers if specs is None else specs
     given = [v is not None for v in (f, g, spec)]
     if own_model:
         if (f is None) != (g is None):
@@ -148,8 +154,8 @@ def build_filter(
                 "pass f, g, barriers or backup_set (and state_fn) explicitly"
             )
         f, g = task.f, task.g
-        backup_set = _task_backup(task, box, where)
-        barriers = task.barriers() if backup_set is None else None
+        specs = _task_backup(task, box, where)
+        barriers = task.barriers() if specs is None else None
         if state_dim is None and hasattr(task, "nx"):
             state_dim = int(task.nx)
     if u_low is None:
@@ -164,11 +170,18 @@ def build_filter(
         )
     # The task's disturbance channel (TaskModel.disturbance_matrix), when it has one: the robust config's D.
     matrix = _task_disturbance(task) if disturbance_matrix is None else disturbance_matrix
-    conditions = None
-    if backup_set is not None:
+    conditions: BackupConditions | MultiBackupConditions | None = None
+    if specs is not None:
         if state_dim is None:
             raise ValueError("a backup_set needs state_dim (the state dimension nx)")
-        conditions = BackupConditions(f, g, backup_set, state_dim, int(space.shape[0]), u_low, u_high)
+        members = [BackupConditions(f, g, s, state_dim, int(space.shape[0]), u_low, u_high) for s in specs.values()]
+        if len(members) == 1:
+            conditions = members[0]
+        else:
+            hysteresis = None if config is None else config.backup_hysteresis
+            if hysteresis is None:
+                hysteresis = float(getattr(task, "BACKUP_HYSTERESIS", DEFAULT_HYSTERESIS))
+            conditions = MultiBackupConditions(members, list(specs), hysteresis)
         f, g = conditions.model.f, conditions.model.g
     return SafetyFilter(
         f, g, barriers or [], u_low, u_high, config, state_dim=state_dim, conditions=conditions,
@@ -176,19 +189,50 @@ def build_filter(
     )  # fmt: skip
 
 
-def _task_backup(task: Any, box: Any, where: str) -> BackupSpec | None:
-    """The task model's backup spec (``None``: its explicit barriers), for ``config.parameter_box`` if given."""
-    fn = getattr(task, "backup_spec", None)
+def named_backup_specs(value: Any, name: str) -> dict[str, BackupSpec]:
+    """``value`` (:data:`BackupSets`) as name -> :class:`~wrappers.cbf.backup_spec.BackupSpec`, the primary first.
+
+    Raises:
+        ValueError: naming ``name``: not a spec, a sequence or a mapping of specs, or none at all.
+    """
+    if isinstance(value, BackupSpec):
+        return {"backup": value}
+    if isinstance(value, Mapping):
+        out = {str(k): v for k, v in value.items()}
+    elif isinstance(value, Sequence) and not isinstance(value, str | bytes):
+        out = {f"backup{i}": v for i, v in enumerate(value)}
+    else:
+        raise ValueError(f"{name} must be a BackupSpec or a sequence / mapping of them, got {type(value).__name__}")
+    if not out:
+        raise ValueError(f"{name} holds no BackupSpec")
+    for key, spec in out.items():
+        if not isinstance(spec, BackupSpec):
+            raise ValueError(f"{name}[{key!r}] must be a BackupSpec, got {type(spec).__name__}")
+    return out
+
+
+def _task_backup(task: Any, box: Any, where: str) -> dict[str, BackupSpec] | None:
+    """The task model's backup specs (``None``: its explicit barriers), for ``config.parameter_box`` if given.
+
+    ``backup_specs()`` (name -> spec) where the task has it, else ``backup_spec()`` (one).
+    """
+    many = getattr(task, "backup_specs", None)
+    fn = many if callable(many) else getattr(task, "backup_spec", None)
+    label = "backup_specs" if callable(many) else "backup_spec"
     if not callable(fn):
         if box is not None:
             raise ValueError(f"config.parameter_box needs {where}.task.backup_spec(parameter_box=...)")
         return None
     spec = fn() if box is None else fn(parameter_box=box)
-    if spec is not None and not isinstance(spec, BackupSpec):
-        raise ValueError(f"{where}.task.backup_spec() must return a BackupSpec or None, got {type(spec).__name__}")
-    if spec is None and box is not None:
-        raise ValueError(f"config.parameter_box needs a backup-set filter; {where}.task has explicit barriers")
-    return spec
+    if spec is None:
+        if box is not None:
+            raise ValueError(f"config.parameter_box needs a backup-set filter; {where}.task has explicit barriers")
+        return None
+    if not isinstance(spec, BackupSpec | Mapping):
+        raise ValueError(
+            f"{where}.task.{label}() must return a BackupSpec, a mapping of them or None, got {type(spec).__name__}"
+        )
+    return named_backup_specs(spec, f"{where}.task.{label}()")
 
 
 def _task_disturbance(task: Any) -> np.ndarray | None:
@@ -222,7 +266,9 @@ class CBFSafetyFilter(gym.ActionWrapper):
     - ``cbf_status`` (str): the solver path (:attr:`~wrappers.cbf.filter.FilterResult.status`);
     - ``cbf_slack`` (float): the largest barrier-condition violation of the
       sent action (0 if none);
-    - ``cbf_solve_time`` (float): the filter's wall time in seconds.
+    - ``cbf_solve_time`` (float): the filter's wall time in seconds;
+    - ``cbf_backup`` (str or ``None``): with several backups, the one whose conditions were
+      imposed and whose action is the fallback (:attr:`~wrappers.cbf.filter.FilterResult.backup`).
 
     The last :class:`~wrappers.cbf.filter.FilterResult` is ``last_result``.
 
@@ -244,7 +290,9 @@ class CBFSafetyFilter(gym.ActionWrapper):
             one-step map: the guarantee is then the plant's; ``f``, ``g`` not needed), or without
             one, rolled out on the Euler step of ``f``, ``g``
             (:class:`~wrappers.cbf.backup.BackupConditions`; the backup action is the fallback,
-            see ``SafetyFilterConfig.infeasible_fallback``).
+            see ``SafetyFilterConfig.infeasible_fallback``); or several (:data:`BackupSets`: a
+            sequence or a mapping name -> spec), certified by any, the chosen one's conditions
+            imposed (:mod:`wrappers.cbf.backup_choice`).
         u_low: Input lower bound ``(nu,)``; default the task model's, else the
             action space's.
         u_high: Input upper bound ``(nu,)``; default as ``u_low``.
@@ -275,7 +323,7 @@ class CBFSafetyFilter(gym.ActionWrapper):
         state_fn: StateFn | None = None,
         config: SafetyFilterConfig | None = None,
         state_dim: int | None = None,
-        backup_set: BackupSpec | None = None,
+        backup_set: BackupSets | None = None,
         disturbance_matrix: np.ndarray | None = None,
     ) -> None:
         super().__init__(env)
@@ -345,5 +393,6 @@ class CBFSafetyFilter(gym.ActionWrapper):
         info["cbf_status"] = result.status
         info["cbf_slack"] = result.slack
         info["cbf_solve_time"] = result.solve_time
+        info["cbf_backup"] = result.backup
         self._state = self._read_state(obs, info)
         return obs, reward, terminated, truncated, info

@@ -47,11 +47,10 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorActionWrapper, VectorEnv
 
-from wrappers.cbf.backup_spec import BackupSpec
 from wrappers.cbf.barrier import Barrier, Dynamics
 from wrappers.cbf.batch import BatchFilterResult, BatchSafetyFilter
 from wrappers.cbf.filter import SafetyFilterConfig
-from wrappers.safety_filter import build_filter, real_action
+from wrappers.safety_filter import BackupSets, build_filter, real_action
 
 __all__ = ["AUTORESET_STATUS", "VectorCBFSafetyFilter", "VectorStateFn"]
 
@@ -69,6 +68,7 @@ _KEYS = (
     "cbf_status",
     "cbf_slack",
     "cbf_solve_time",
+    "cbf_backup",
 )
 
 
@@ -110,7 +110,8 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
       under SAME_STEP an env that finished this step has all of them in ``final_info`` (module
       docstring);
     - ``cbf_solve_time`` ``(N,)`` float64: the wall time of this step's one batched filter call
-      (all filtered envs together, the same value in every filtered entry), not a per-env time.
+      (all filtered envs together, the same value in every filtered entry), not a per-env time;
+    - ``cbf_backup`` ``(N,)`` object array: the chosen backup's name with several backups, else ``None``.
 
     ``cbf_fallback`` may be ``"safe_action"``, as for the single wrapper; ``step`` raises
     :class:`~wrappers.cbf.filter.NonFiniteConditionError` where the single wrapper would.
@@ -152,7 +153,7 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
         state_fn: VectorStateFn | None = None,
         config: SafetyFilterConfig | None = None,
         state_dim: int | None = None,
-        backup_set: BackupSpec | None = None,
+        backup_set: BackupSets | None = None,
         disturbance_matrix: np.ndarray | None = None,
     ) -> None:
         if not isinstance(env, VectorEnv):
@@ -320,6 +321,7 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
             "cbf_status": np.full(n, AUTORESET_STATUS, dtype=object),
             "cbf_slack": np.zeros(n),
             "cbf_solve_time": np.zeros(n),
+            "cbf_backup": np.full(n, None, dtype=object),
         }
         if res is not None:
             values["action_nominal"][run] = self._nominal[run]
@@ -330,6 +332,8 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
             values["cbf_status"][run] = res.status
             values["cbf_slack"][run] = res.slack
             values["cbf_solve_time"][run] = res.solve_time
+            if res.backup is not None:
+                values["cbf_backup"][run] = res.backup
         top, status_top = run.copy(), np.ones(n, dtype=bool)
         if self._mode == AutoresetMode.SAME_STEP and done.any():
             final = dict(infos.get("final_info", {}))

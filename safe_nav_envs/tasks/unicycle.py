@@ -12,6 +12,7 @@ import torch
 from torch import Tensor
 
 from safe_nav_envs.tasks.base import TaskModel, _positive, _two_gains, check_finite_vector
+from safe_nav_envs.tasks.certification import NamedBackup
 from wrappers.cbf.barrier import Barrier
 
 __all__ = ["START_ALPHA", "UnicycleBarrierForm", "UnicycleTask"]
@@ -176,8 +177,30 @@ class UnicycleTask(TaskModel):
     BACKUP_MARGIN = 0.01
 
     def backup_input(self, x: Tensor) -> Tensor:
-        """The backup controller, the constant full left turn ``+u_max``: ``(..., nx) -> (..., nu)``."""
+        """The primary backup controller, the constant full left turn ``+u_max``: ``(..., nx) -> (..., nu)``."""
         return self.u_high.to(x).expand(*x.shape[:-1], self.nu)
+
+    def right_backup_input(self, x: Tensor) -> Tensor:
+        """The constant full right turn ``-u_max`` (the left turn's mirror image): ``(..., nx) -> (..., nu)``."""
+        return self.u_low.to(x).expand(*x.shape[:-1], self.nu)
+
+    def straight_backup_input(self, x: Tensor) -> Tensor:
+        """Driving straight on, ``u = 0``: ``(..., nx) -> (..., nu)``."""
+        return torch.zeros(*x.shape[:-1], self.nu, dtype=x.dtype)
+
+    def backups(self) -> tuple[NamedBackup, ...]:
+        """The left turn (primary), the right turn and the straight line, each with its backup set.
+
+        Left and right are mirror images: each certifies the states the other cannot on the far
+        side of the head-on line (the left turn alone keeps cars off the obstacle's near side
+        when the goal lies behind it). Straight on certifies a car that already heads away from
+        the obstacle, close to it, where either turning circle would touch it. DECISIONS.md#multiple-backups.
+        """
+        return (
+            NamedBackup("left", self.backup_input, self.backup_terminal),
+            NamedBackup("right", self.right_backup_input, self.right_backup_terminal),
+            NamedBackup("straight", self.straight_backup_input, self.straight_backup_terminal),
+        )
 
     def turning_radius(self) -> float:
         """``rho = v dt / (2 sin(u_max dt / 2))`` in m: the circle of the Euler polygon the backup drives."""
@@ -189,10 +212,33 @@ class UnicycleTask(TaskModel):
 
         ``c(x)`` is exactly invariant under one Euler step of the backup, so ``h_S`` is too.
         """
+        return self._circle_clearance(x, 1.0)
+
+    def right_backup_terminal(self, x: Tensor) -> Tensor:
+        """The right turn's backup set, ``||c_R(x) - c_obs|| - rho - r_obs -> (...)`` in m (the left one mirrored).
+
+        ``c_R(x) = p + rho (sin(theta + u_max dt / 2), -cos(theta + u_max dt / 2))``, exactly invariant
+        under one Euler step of the right turn.
+        """
+        return self._circle_clearance(x, -1.0)
+
+    def _circle_clearance(self, x: Tensor, side: float) -> Tensor:
+        """``||c(x) - c_obs|| - rho - r_obs`` of the turning circle on ``side`` (``+1`` left, ``-1`` right)."""
         rho = self.turning_radius()
-        heading = x[..., 2] - float(self.u_high[0]) * self.dt / 2
-        centre = x[..., :2] + rho * torch.stack((-torch.sin(heading), torch.cos(heading)), dim=-1)
+        heading = x[..., 2] - side * float(self.u_high[0]) * self.dt / 2
+        centre = x[..., :2] + side * rho * torch.stack((-torch.sin(heading), torch.cos(heading)), dim=-1)
         return torch.linalg.vector_norm(centre - self.obstacle_center.to(x), dim=-1) - (rho + self.obstacle_radius)
+
+    def straight_backup_terminal(self, x: Tensor) -> Tensor:
+        """The straight line's backup set, ``(p - c_obs) . e(theta) -> (...)`` in m: heading away from the obstacle.
+
+        One Euler step straight on adds ``v dt`` to it and does not shrink the distance to the
+        obstacle, so with the rollout's own check of ``l`` at its last step the set ``{h_S >= 0,
+        l >= 0}`` is invariant under the backup and safe (the induction of :mod:`wrappers.cbf.backup`
+        needs no more).
+        """
+        rel = x[..., :2] - self.obstacle_center.to(x)
+        return rel[..., 0] * torch.cos(x[..., 2]) + rel[..., 1] * torch.sin(x[..., 2])
 
     #: The stress suite's start sets: the base class's and the head-on line.
     START_SETS: ClassVar[Mapping[str, str]] = MappingProxyType(

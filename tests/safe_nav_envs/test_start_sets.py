@@ -61,12 +61,16 @@ def test_certified_draws_lie_in_the_box_and_cover_it(env_id: str) -> None:
     assert len({tuple(c) for c in cells}) == 16
 
 
-@pytest.mark.parametrize(("env_id", "fraction"), [("SafeNav/Unicycle-v0", 0.85), ("SafeNav/QuadrotorRoom-v0", 0.10)])
-def test_certified_fraction_of_the_box_is_as_documented(env_id: str, fraction: float) -> None:
+@pytest.mark.parametrize(
+    ("env_id", "fraction", "primary"), [("SafeNav/Unicycle-v0", 0.95, 0.85), ("SafeNav/QuadrotorRoom-v0", 0.10, 0.10)]
+)
+def test_certified_fraction_of_the_box_is_as_documented(env_id: str, fraction: float, primary: float) -> None:
+    """DECISIONS.md#stress-suite and #multiple-backups: the union of the backups, and the primary alone."""
     task = _task(env_id)
     low, high = task.certified_box()
     x = torch.as_tensor(np.random.default_rng(1).uniform(low, high, size=(4000, task.nx)))
     assert float(task.filter_certifies(x).double().mean()) == pytest.approx(fraction, abs=0.02)
+    assert float(task.certified(x, backups="primary").double().mean()) == pytest.approx(primary, abs=0.02)
 
 
 def test_unicycle_head_on_line_holds_the_issue_starts() -> None:

@@ -24,6 +24,8 @@ differentiable control-affine system given as torch functions ``f``, ``g`` works
   :mod:`wrappers.cbf.backup_spec`, one model's rollout in :mod:`wrappers.cbf.rollout`, the C source
   in :mod:`wrappers.cbf.native_source`, the drift of the disturbed backup trajectory in
   :mod:`wrappers.cbf.backup_drift`;
+- :mod:`wrappers.cbf.backup_choice`: :class:`MultiBackupConditions`, several backups as one
+  certifier (the union of their certified sets; the chosen backup's conditions, with hysteresis);
 - :mod:`wrappers.cbf.compiler`: compiles the C kernels (the backup rollout, the exact QP) into a
   private per-user cache and loads a cached library only if its recorded sha256 matches.
 """
@@ -31,6 +33,7 @@ differentiable control-affine system given as torch functions ``f``, ``g`` works
 from typing import Any
 
 from wrappers.cbf.backup import BackupConditions, deprecated_alias
+from wrappers.cbf.backup_choice import MultiBackupConditions
 from wrappers.cbf.backup_spec import BackupSpec, ParameterBox, ParameterCase
 from wrappers.cbf.barrier import (
     Barrier,
@@ -66,6 +69,7 @@ __all__ = [
     "Disturbance",
     "Dynamics",
     "FilterResult",
+    "MultiBackupConditions",
     "NonFiniteConditionError",
     "ParameterBox",
     "ParameterCase",

@@ -59,6 +59,8 @@ class BatchFilterResult:
         timings: Where ``solve_time`` went, in seconds: ``"conditions"`` (the batched evaluation),
             ``"solve"`` (the QPs), ``"verify"`` (verification, backup actions and the non-finite
             policy; next to nothing without the backup fallback) and ``"report"`` (checks, slack and the rest).
+        backup: ``(N,)`` object array of the chosen backups' names with several backups
+            (:attr:`FilterResult.backup`), else ``None``.
     """
 
     nominal: np.ndarray
@@ -72,6 +74,7 @@ class BatchFilterResult:
     barrier_values: np.ndarray = field(repr=False)
     condition_values: np.ndarray = field(repr=False)
     timings: dict[str, float] = field(default_factory=dict, repr=False)
+    backup: np.ndarray | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return int(self.filtered.shape[0])
@@ -89,6 +92,7 @@ class BatchFilterResult:
             barrier_values=self.barrier_values[i].copy(),
             condition_values=self.condition_values[i].copy(),
             fallback=self.fallback[i],
+            backup=None if self.backup is None else self.backup[i],
         )
 
 
@@ -161,10 +165,13 @@ class BatchSafetyFilter:
         u = np.zeros((x.shape[0], self.nu)) if u_ref is None else self._check("u_ref", u_ref, self.nu, x.shape[0])
         return self._conditions(x, u)
 
-    def _conditions(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _conditions(
+        self, x: np.ndarray, u: np.ndarray, keys: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         batch = getattr(self._cond, "batch", None)
         if callable(batch):
-            h, a, b = batch(x, u)
+            # Several backups remember their choice per episode key (MultiBackupConditions.keyed).
+            h, a, b = batch(x, u, keys=keys) if getattr(self._cond, "keyed", False) else batch(x, u)
             return np.asarray(h, np.float64), np.asarray(a, np.float64), np.asarray(b, np.float64)
         rows = [self._cond(x[i], u[i]) for i in range(x.shape[0])]  # a user's evaluator without a batch method
         h, a, b = (np.stack([np.asarray(r[j], np.float64) for r in rows]) for j in range(3))
@@ -212,7 +219,7 @@ class BatchSafetyFilter:
             if keys.shape != (x.shape[0],) or not np.issubdtype(keys.dtype, np.integer):
                 raise ValueError(f"keys must be ({x.shape[0]},) ints, got {keys.dtype} {keys.shape}")
         t_cond = time.perf_counter()
-        h, a, b = self._conditions(x, u_nom)
+        h, a, b = self._conditions(x, u_nom, keys)
         t_solve = time.perf_counter()
         parts: dict[str, float] = {}
         u, status, infeasible, fallback = self.single.decide(x, h, a, b, u_nom, self._accepts, keys, parts)
@@ -229,6 +236,7 @@ class BatchSafetyFilter:
             solve_time=end - start,
             barrier_values=h,
             condition_values=cond,
+            backup=self._chosen(x.shape[0], keys),
             timings={
                 "conditions": t_solve - t_cond,
                 "solve": parts["solve"],
@@ -237,6 +245,12 @@ class BatchSafetyFilter:
             },
         )
         return u, result
+
+    def _chosen(self, n: int, keys: np.ndarray | None) -> np.ndarray | None:
+        """The chosen backups' names ``(N,)`` (several backups), else ``None``."""
+        if not getattr(self._cond, "keyed", False):
+            return None
+        return np.array(self.single.chosen_backups(np.arange(n) if keys is None else keys), dtype=object)
 
     @staticmethod
     def _check(name: str, value: object, cols: int, rows: int | None = None) -> np.ndarray:

@@ -121,6 +121,11 @@ class SafetyFilterConfig:
             built), e.g. full braking: what ``"hold"`` applies and ``"least_violation"`` falls back
             to; ``None`` (default) declares none. Only the user knows one; the filter does not check
             that it is safe.
+        backup_hysteresis: With several backups (:class:`~wrappers.cbf.backup_choice.MultiBackupConditions`):
+            how much larger, in the certificate's units (m for a distance), another backup's
+            certificate must be before the filter leaves the chosen one, ``>= 0``; ``None``
+            (default): the task model's ``BACKUP_HYSTERESIS``, else
+            :data:`~wrappers.cbf.backup_choice.DEFAULT_HYSTERESIS`. Ignored with one backup.
     """
 
     mode: Mode = "joint"
@@ -143,6 +148,7 @@ class SafetyFilterConfig:
     parameter_box: tuple[tuple[str, float, float], ...] | None = None
     nonfinite: NonFinitePolicy = "auto"
     safe_action: tuple[float, ...] | None = None
+    backup_hysteresis: float | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("joint", "sequential"):
@@ -190,6 +196,11 @@ class SafetyFilterConfig:
             raise ValueError("nonfinite='hold' needs a safe_action (the input to hold)")
         if self.nonfinite == "raise" and self.safe_action is not None:
             raise ValueError("safe_action is never applied with nonfinite='raise'; use 'hold' or 'auto'")
+        hy = self.backup_hysteresis
+        if hy is not None and (
+            isinstance(hy, bool) or not isinstance(hy, int | float) or not (math.isfinite(hy) and hy >= 0)
+        ):
+            raise ValueError(f"backup_hysteresis must be None or a finite number >= 0, got {hy!r}")
 
     @property
     def nonfinite_policy(self) -> Literal["raise", "hold", "least_violation"]:

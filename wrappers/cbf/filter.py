@@ -164,6 +164,9 @@ class FilterResult:
         solve_time: Wall time of the whole call in seconds (conditions and QP).
         barrier_values: ``h_i(x)`` of every barrier ``(m,)``.
         condition_values: ``a_i + b_i u - qp_margin`` at the applied input ``(m,)``.
+        backup: The name of the backup whose conditions were imposed (and whose action is the
+            fallback) with several backups (:class:`~wrappers.cbf.backup_choice.MultiBackupConditions`);
+            ``None`` otherwise.
     """
 
     nominal: np.ndarray
@@ -176,6 +179,7 @@ class FilterResult:
     barrier_values: np.ndarray = field(repr=False)
     condition_values: np.ndarray = field(repr=False)
     fallback: Fallback = "none"
+    backup: str | None = None
 
     @property
     def intervened(self) -> bool:
@@ -451,20 +455,31 @@ class SafetyFilter:
             barrier_values=h,
             condition_values=cond[0],
             fallback=fallback,
+            backup=self.chosen_backups(np.zeros(1, dtype=int))[0],
         )
 
     def reset_episode(self, keys: Iterable[int] | None = None) -> None:
-        """Start a new episode: the next state without an answer warns again (every key, or those of ``keys``).
+        """Start a new episode: the next state without an answer warns again (every key, or those of ``keys``),
+        and with several backups the backup is chosen afresh.
 
         The non-finite ``RuntimeWarning`` of :meth:`decide` is issued once per episode key (the
         single filter's one state is key 0, a batch's rows their :meth:`decide` ``keys``); the
         wrappers call this at every ``reset`` (the vector wrapper with the envs being reset). A
         filter used without a wrapper warns once until this is called.
         """
+        keys = None if keys is None else [int(k) for k in keys]
         if keys is None:
             self._warned.clear()
         else:
-            self._warned.difference_update(int(k) for k in keys)
+            self._warned.difference_update(keys)
+        reset_choice = getattr(self._conditions, "reset_choice", None)
+        if callable(reset_choice):  # several backups: a new episode chooses its backup afresh
+            reset_choice(keys)
+
+    def chosen_backups(self, keys: np.ndarray) -> list[str | None]:
+        """The backup chosen at each episode key ``keys (N,)``'s last evaluation (several backups), else ``None``s."""
+        chosen = getattr(self._conditions, "chosen", None)
+        return [chosen(int(k)) if callable(chosen) else None for k in keys]
 
     def decide(
         self,

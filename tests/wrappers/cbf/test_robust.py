@@ -272,9 +272,10 @@ def test_single_filter_equals_batched_filter_with_the_tightening(env_id: str, bo
     us = rng.uniform(task.u_low.numpy(), task.u_high.numpy(), size=(40, task.nu))
     ub, res = BatchSafetyFilter(flt).filter(xs, us)
     for i in range(40):
+        flt.reset_episode()  # 40 unrelated states, as the batch's 40 episodes (several backups remember their choice)
         u, r = flt.filter(xs[i], us[i])
         np.testing.assert_allclose(u, ub[i], atol=1e-9)
-        assert r.status == res.status[i] and r.fallback == res.fallback[i]
+        assert r.status == res.status[i] and r.fallback == res.fallback[i] and r.backup == res.item(i).backup
         np.testing.assert_allclose(r.condition_values, res.condition_values[i], atol=1e-9)
 
 

@@ -1,0 +1,367 @@
+"""Several backup controllers: certified by any, steered by the chosen one (:class:`MultiBackupConditions`).
+
+With backups ``pi_1 .. pi_n``, each with its backup set ``S_i`` and its certified set ``C_I(pi_i)``
+(:mod:`wrappers.cbf.backup`), the union ``C = C_I(pi_1) u .. u C_I(pi_n)`` is controlled invariant
+(design.md 9; Chen, Jankovic, Santillo, Ames, CDC 2021, for one backup): from a state certified by
+``pi_i``, applying ``pi_i`` keeps the state on ``pi_i``'s safe trajectory, so certified by ``pi_i``.
+The filter therefore
+
+- *chooses* one backup per state (:meth:`MultiBackupConditions.select`): the one with the largest
+  certificate (:meth:`~wrappers.cbf.backup.BackupConditions.lowest`), except that the backup chosen
+  at the previous step of the same episode is kept while it still certifies the state and no other
+  exceeds its certificate by more than ``hysteresis`` (so the choice does not chatter where two
+  backups certify about equally, e.g. the unicycle's left and right turns on a head-on approach);
+- imposes the chosen backup's conditions in the QP (they only steer);
+- *accepts* an input when the next state is certified by **any** backup (the verification, the
+  guarantee: :meth:`accepts`), and otherwise applies the chosen backup's action, which certifies the
+  state whenever any backup does.
+
+So the induction of :mod:`wrappers.cbf.backup` holds for the union: every state of the closed loop
+is certified by some backup, on a plant whose step is the backups' model. Where no backup certifies
+a state (a start outside ``C``), the one with the largest certificate is chosen and nothing is
+guaranteed, as with one backup.
+
+The choice is remembered per *episode key* (the single filter's one state is key 0, a vector
+wrapper's rows their env indices); :meth:`MultiBackupConditions.reset_choice` forgets it (the
+filter calls it at every ``reset``). Each member keeps its own compiled kernels and tightening.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from wrappers.cbf.backup import BackupConditions
+from wrappers.cbf.checks import finite_positive
+from wrappers.cbf.robust import Disturbance
+
+__all__ = ["DEFAULT_HYSTERESIS", "MultiBackupConditions"]
+
+#: Default ``hysteresis`` in the certificate's units (m for a distance constraint): another backup
+#: must certify by this much more than the chosen one before the choice switches
+#: (DECISIONS.md#multiple-backups).
+DEFAULT_HYSTERESIS = 0.01
+
+
+class MultiBackupConditions:
+    """Several backup-set CBFs as one: the :class:`~wrappers.cbf.backup.BackupConditions` contract, over the union.
+
+    Args:
+        members: The backups, one :class:`~wrappers.cbf.backup.BackupConditions` each, ``>= 1``;
+            the same ``nx``, ``nu``, input box and number of conditions ``m`` (the QP has ``m``
+            rows whichever is chosen), stepped by the same plant. The first is the *primary*
+            backup (chosen on a tie).
+        names: One name per backup (reported as the chosen backup); default ``"backup0"``, ...
+        hysteresis: How much larger (in the certificate's units, ``>= 0``) another backup's
+            certificate must be before the choice leaves a backup that still certifies the state.
+
+    Attributes:
+        members: The backups' conditions, in order.
+        backup_names: Their names.
+        nx: State dimension.
+        nu: Input dimension.
+        m: Conditions per state (the chosen backup's).
+        names: The condition labels (the primary's; every member has as many).
+        hysteresis: As given.
+        last_choice: The index of the backup chosen at the last evaluation of each episode key.
+
+    Raises:
+        ValueError: no member, a member that is not a ``BackupConditions``, members of different
+            ``nx``, ``nu``, ``m``, input box or ``dt``, names of the wrong number or repeated, or a
+            bad ``hysteresis``.
+    """
+
+    #: The filter passes episode keys to :meth:`batch` and :meth:`reset_choice` (the choice is remembered per key).
+    keyed = True
+
+    def __init__(
+        self,
+        members: Sequence[BackupConditions],
+        names: Sequence[str] | None = None,
+        hysteresis: float = DEFAULT_HYSTERESIS,
+    ) -> None:
+        members = tuple(members)
+        if not members:
+            raise ValueError("MultiBackupConditions needs at least one backup")
+        for i, member in enumerate(members):
+            if not isinstance(member, BackupConditions):
+                raise ValueError(f"backup {i} must be a BackupConditions, got {type(member).__name__}")
+        first = members[0]
+        for i, member in enumerate(members[1:], 1):
+            for attr in ("nx", "nu", "m"):
+                if getattr(member, attr) != getattr(first, attr):
+                    raise ValueError(
+                        f"every backup must have the same {attr}: backup 0 has {getattr(first, attr)}, "
+                        f"backup {i} has {getattr(member, attr)} (pad the rollout settings to match)"
+                    )
+            if not _same_box(first, member):
+                raise ValueError(f"every backup must have the same input box; backup {i}'s differs from backup 0's")
+            if not math.isclose(member.model.dt, first.model.dt, rel_tol=0, abs_tol=1e-12):
+                raise ValueError(f"every backup must step the same plant: backup {i}'s dt differs from backup 0's")
+        labels = tuple(f"backup{i}" for i in range(len(members))) if names is None else tuple(map(str, names))
+        if len(labels) != len(members) or len(set(labels)) != len(labels):
+            raise ValueError(f"names must be {len(members)} distinct names, one per backup, got {list(labels)}")
+        self.members = members
+        self.backup_names = labels
+        self.hysteresis = finite_positive("hysteresis", hysteresis, allow_zero=True)
+        self.nx, self.nu, self.m = first.nx, first.nu, first.m
+        self.names = first.names
+        self.u_low, self.u_high = first.u_low, first.u_high
+        #: ``"compiled"`` if every backup's kernels are compiled, else ``"torch"``.
+        self.backend = "compiled" if all(m.backend == "compiled" for m in members) else "torch"
+        self.last_choice: dict[int, int] = {}
+        self._recent: dict[bytes, int] = {}  # state bytes -> choice, of the last evaluation (the fallback's choice)
+        self.fallback_reason: str | None = next((m.fallback_reason for m in members if m.fallback_reason), None)
+
+    # --- what the filter and the wrappers read -----------------------------------------------------------------------
+    @property
+    def model(self) -> Any:
+        """The plant's step model (the primary's; every backup steps the same plant)."""
+        return self.members[0].model
+
+    @property
+    def form(self) -> str:
+        """The primary's condition form (``"continuous"`` or ``"discrete"``)."""
+        return self.members[0].form
+
+    @property
+    def disturbance(self) -> Disturbance | None:
+        """The configured disturbance (every member has the same)."""
+        return self.members[0].disturbance
+
+    @property
+    def tightening(self) -> Disturbance | None:
+        """The primary's tightening (:attr:`~wrappers.cbf.backup.BackupConditions.tightening`)."""
+        return self.members[0].tightening
+
+    def with_disturbance(self, disturbance: Disturbance | None) -> MultiBackupConditions:
+        """A copy with every member tightened against ``disturbance`` (their kernels shared); no choice remembered.
+
+        Raises:
+            ValueError: as :meth:`~wrappers.cbf.backup.BackupConditions.with_disturbance`.
+        """
+        members = [m.with_disturbance(disturbance) for m in self.members]
+        return MultiBackupConditions(members, self.backup_names, self.hysteresis)
+
+    # --- the choice --------------------------------------------------------------------------------------------------
+    def certificates(self, x: np.ndarray) -> np.ndarray:
+        """Every backup's certificate of states ``x (B, nx)`` -> ``(B, n)``: ``>= 0`` where that backup certifies.
+
+        Raises:
+            ValueError: ``x`` of the wrong shape.
+        """
+        x = self._check_batch(x)
+        return np.stack([m.lowest(x) for m in self.members], axis=1)
+
+    def select(
+        self, x: np.ndarray, keys: Sequence[int] | np.ndarray | None = None, remember: bool = True
+    ) -> np.ndarray:
+        """The backup chosen at each state ``x (B, nx)`` -> ``(B,)`` int indices into :attr:`members`.
+
+        The largest certificate (the first on a tie); but the previous choice of the state's
+        episode key is kept while its certificate is ``>= 0`` and no other exceeds it by more
+        than :attr:`hysteresis`. ``remember`` stores the choices as the keys' previous ones.
+
+        Args:
+            x: States ``(B, nx)``.
+            keys: Each state's episode key ``(B,)``; default ``0 .. B-1``.
+            remember: Store the choices for the next call (and for the backup action at these states).
+
+        Raises:
+            ValueError: ``x`` or ``keys`` of the wrong shape.
+        """
+        x = self._check_batch(x)
+        keys = self._keys(keys, x.shape[0])
+        cert = self.certificates(x)
+        finite = np.where(np.isfinite(cert), cert, -math.inf)
+        best = np.argmax(finite, axis=1)
+        choice = best.copy()
+        for row, key in enumerate(keys):
+            prev = self.last_choice.get(int(key))
+            if prev is None or prev == best[row]:
+                continue
+            kept = finite[row, prev]
+            if kept >= 0.0 and finite[row, best[row]] <= kept + self.hysteresis:
+                choice[row] = prev
+        if remember:
+            for row, key in enumerate(keys):
+                self.last_choice[int(key)] = int(choice[row])
+            self._recent = {x[row].tobytes(): int(choice[row]) for row in range(x.shape[0])}
+        return choice
+
+    def reset_choice(self, keys: Iterable[int] | None = None) -> None:
+        """Forget the previous choice of every episode key (or of ``keys``): a new episode chooses afresh."""
+        if keys is None:
+            self.last_choice.clear()
+        else:
+            for key in keys:
+                self.last_choice.pop(int(key), None)
+        self._recent = {}
+
+    def chosen(self, key: int = 0) -> str | None:
+        """The name of the backup chosen at episode key ``key``'s last evaluation (``None`` before any)."""
+        index = self.last_choice.get(int(key))
+        return None if index is None else self.backup_names[index]
+
+    def _choice_of(self, x: np.ndarray) -> np.ndarray:
+        """The choice at each state of ``x (B, nx)``: the last evaluation's where it saw the state, else fresh."""
+        known = [self._recent.get(row.tobytes()) for row in x]
+        if all(k is not None for k in known):
+            return np.array(known, dtype=int)
+        fresh = self.select(x, remember=False)
+        return np.array([f if k is None else k for k, f in zip(known, fresh, strict=True)], dtype=int)
+
+    # --- the BarrierConditions contract ------------------------------------------------------------------------------
+    def __call__(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The chosen backup's conditions at one state (episode key 0): ``h (m,)``, ``a (m,)``, ``b (m, nu)``.
+
+        Raises:
+            ValueError: ``x`` or ``u_ref`` of the wrong shape.
+        """
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape != (self.nx,):
+            raise ValueError(f"x must have shape ({self.nx},), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            return self.members[0](x, u_ref)  # marked infeasible by the member (h = a = -inf), with its reason
+        member = self.members[int(self.select(x[None], (0,))[0])]
+        out = member(x, u_ref)
+        self.fallback_reason = member.fallback_reason
+        return out
+
+    def batch(
+        self, x: np.ndarray, u_ref: np.ndarray, keys: Sequence[int] | np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The chosen backups' conditions at ``x (B, nx)``: ``h (B, m)``, ``a (B, m)``, ``b (B, m, nu)``.
+
+        Args:
+            x: States ``(B, nx)``.
+            u_ref: Nominal inputs ``(B, nu)``.
+            keys: Episode keys ``(B,)`` (default ``0 .. B-1``) the choice is remembered under.
+
+        Raises:
+            ValueError: wrong shapes.
+        """
+        x = self._check_batch(x)
+        u = np.ascontiguousarray(u_ref, dtype=np.float64)
+        if u.shape != (x.shape[0], self.nu):
+            raise ValueError(f"u_ref must have shape ({x.shape[0]}, {self.nu}), got {u.shape}")
+        finite = np.all(np.isfinite(x), axis=1)
+        choice = np.zeros(x.shape[0], dtype=int)
+        if finite.any():
+            keys_ = self._keys(keys, x.shape[0])
+            choice[finite] = self.select(x[finite], keys_[finite])
+        h = np.empty((x.shape[0], self.m))
+        a = np.empty((x.shape[0], self.m))
+        b = np.empty((x.shape[0], self.m, self.nu))
+        self.fallback_reason = None
+        for index in np.unique(choice):
+            rows = np.flatnonzero(choice == index)
+            member = self.members[int(index)]
+            h[rows], a[rows], b[rows] = member.batch(x[rows], u[rows])
+            self.fallback_reason = self.fallback_reason or member.fallback_reason
+        return h, a, b
+
+    # --- certification and verification ------------------------------------------------------------------------------
+    def lowest(self, x: np.ndarray) -> np.ndarray:
+        """The union's certificate of states ``x (B, nx)`` -> ``(B,)``: the largest backup's (``-inf``: none finite)."""
+        cert = self.certificates(x)
+        return np.max(np.where(np.isfinite(cert), cert, -math.inf), axis=1)
+
+    def certified(self, x: np.ndarray) -> np.ndarray:
+        """Whether some backup certifies each state ``x (B, nx)``: ``(B,)`` bool."""
+        return self.lowest(x) >= 0.0
+
+    def lowest_torch(self, x: Tensor) -> Tensor:
+        """:meth:`lowest` in eager torch, differentiable (the largest member's): ``x (..., nx)`` -> ``(...)``."""
+        values = [m.lowest_torch(x) for m in self.members]
+        return values[0] if len(values) == 1 else torch.stack(values, 0).max(0).values
+
+    def accepts(self, x: np.ndarray, u: np.ndarray) -> bool:
+        """Whether ``u (nu,)`` at ``x (nx,)`` leads to a state some backup certifies (the verification)."""
+        return any(m.accepts(x, u) for m in self.members)
+
+    def batch_accepts(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:meth:`accepts` of ``B`` states and inputs: ``x (B, nx)``, ``u (B, nu)`` -> ``(B,)`` bool.
+
+        Each backup is asked only about the rows no earlier backup accepted.
+
+        Raises:
+            ValueError: ``x`` or ``u`` of the wrong shape.
+        """
+        x = self._check_batch(x)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        if u.shape != (x.shape[0], self.nu):
+            raise ValueError(f"u must have shape ({x.shape[0]}, {self.nu}), got {u.shape}")
+        ok = np.zeros(x.shape[0], dtype=bool)
+        for member in self.members:
+            rows = np.flatnonzero(~ok)
+            if not rows.size:
+                break
+            ok[rows] = member.batch_accepts(x[rows], u[rows])
+        return ok
+
+    def next_state(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The plant model's step ``F(x, u)`` of ``x (B, nx)`` under ``u (B, nu)`` -> ``(B, nx)``."""
+        return self.members[0].next_state(x, u)
+
+    def rollout(self, x: np.ndarray | Tensor) -> np.ndarray:
+        """The backup trajectory ``(steps + 1, nx)`` of the backup :meth:`select` would choose at ``x (nx,)`` afresh."""
+        xv = self._check_batch(np.asarray(x, dtype=np.float64).reshape(1, self.nx))
+        return self.members[int(self.select(xv, remember=False)[0])].rollout(xv[0])
+
+    # --- the backup action -------------------------------------------------------------------------------------------
+    def backup_action(self, x: np.ndarray) -> np.ndarray:
+        """The chosen backup's input ``(nu,)`` at ``x (nx,)``, clipped to the box, never NaN."""
+        return self.batch_backup_action(np.asarray(x, dtype=np.float64).reshape(1, self.nx))[0]
+
+    def batch_backup_action(self, x: np.ndarray) -> np.ndarray:
+        """The chosen backup's input at each state ``x (B, nx)`` -> ``(B, nu)``, never NaN.
+
+        The choice of the last evaluation at that state (:meth:`batch`, ``__call__``), else a
+        fresh :meth:`select`: the backup action certifies the state whenever any backup does.
+        """
+        return self._per_choice(self._check_batch(x), "batch_backup_action")
+
+    def raw_backup_action(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`batch_backup_action`, NaN rows where the chosen backup's input is not finite (the filter's check)."""
+        return self._per_choice(self._check_batch(x), "raw_backup_action")
+
+    def _per_choice(self, x: np.ndarray, method: str) -> np.ndarray:
+        out = np.empty((x.shape[0], self.nu))
+        finite = np.all(np.isfinite(x), axis=1)
+        choice = np.zeros(x.shape[0], dtype=int)
+        if finite.any():
+            choice[finite] = self._choice_of(x[finite])
+        for index in np.unique(choice):
+            rows = np.flatnonzero(choice == index)
+            out[rows] = getattr(self.members[int(index)], method)(x[rows])
+        return out
+
+    # --- checks ------------------------------------------------------------------------------------------------------
+    def _check_batch(self, x: object) -> np.ndarray:
+        arr = np.ascontiguousarray(x, dtype=np.float64)
+        if arr.ndim != 2 or arr.shape[1] != self.nx:
+            raise ValueError(f"x must have shape (B, {self.nx}), got {arr.shape}")
+        return arr
+
+    @staticmethod
+    def _keys(keys: Sequence[int] | np.ndarray | None, n: int) -> np.ndarray:
+        if keys is None:
+            return np.arange(n)
+        arr = np.asarray(keys)
+        if arr.shape != (n,) or not np.issubdtype(arr.dtype, np.integer):
+            raise ValueError(f"keys must be ({n},) ints, got {arr.dtype} {arr.shape}")
+        return arr
+
+
+def _same_box(a: BackupConditions, b: BackupConditions) -> bool:
+    if (a.u_low is None) != (b.u_low is None):
+        return False
+    if a.u_low is None or b.u_low is None or a.u_high is None or b.u_high is None:
+        return True
+    return bool(np.array_equal(a.u_low, b.u_low) and np.array_equal(a.u_high, b.u_high))
