@@ -347,12 +347,29 @@ class CBFSafetyFilter(gym.ActionWrapper):
         self._shape: tuple[int, ...] = tuple(space.shape)
         self._state_fn: StateFn = _info_state if state_fn is None else state_fn
         self._state: np.ndarray | None = None
+        self._plan: np.ndarray | None = None
         self.last_result: FilterResult | None = None
+
+    def offer_plan(self, plan: Any) -> None:
+        """Offer the planner's inputs ``plan (H, nu)`` for the next ``step`` (its first input is the action).
+
+        The next step's filter call checks it gatekeeper-style (:meth:`SafetyFilter.filter`: the
+        plan then the backup from its end, safe and ending certified, lets the action through
+        unchanged); it is used once. The evaluation loop offers every planner's plan
+        (``agent.last_plan``) to a wrapped env that has this method.
+
+        Raises:
+            ValueError: ``plan`` not real numbers of shape ``(H, nu)``.
+        """
+        p = real_action(plan, "plan")
+        if p.ndim != 2 or p.shape[1] != int(np.prod(self._shape)) or p.shape[0] < 1:
+            raise ValueError(f"plan must have shape (H, {int(np.prod(self._shape))}), got {p.shape}")
+        self._plan = p
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         self._state = self._read_state(obs, info)
-        self.last_result = None
+        self.last_result, self._plan = None, None
         self.filter.reset_episode()  # a new episode: its first state without an answer warns again
         return obs, info
 
@@ -375,7 +392,8 @@ class CBFSafetyFilter(gym.ActionWrapper):
                 u_nom = u_nom.reshape(shape)
             else:
                 raise ValueError(f"action must have shape {shape}, got {u_nom.shape}")
-        u, result = self.filter.filter(self._state, u_nom)
+        plan, self._plan = self._plan, None
+        u, result = self.filter.filter(self._state, u_nom, plan)
         self.last_result = result
         return u.astype(self.action_space.dtype)
 

@@ -208,6 +208,10 @@ class RunOptions:
             ``reset(seed=episode_seed(seed, i), options={"initial_state": initial_states(i)})``
             (the env validates it), everything else as without it (the same agent seed; the
             record's ``start`` is that state). ``None``: the env's own start distribution.
+        offer_plans: Offer a planner's plan (``agent.last_plan``, ``(B, H, nu)``) to each env's safety
+            filter before every step (``CBFSafetyFilter.offer_plan``: gatekeeper-style, the plan
+            then the backup lets the action through unchanged); ``False``: the single-step filter
+            only. Vector envs are not offered plans.
         batch_size: Episodes per chunk when ``env`` is an env factory (``>= 1``); a single env
             runs one episode at a time, a vector env ``num_envs``.
     """
@@ -218,6 +222,7 @@ class RunOptions:
     progress: Progress = False
     initial_states: InitialStates | None = None
     batch_size: int = 100
+    offer_plans: bool = True
 
 
 @runtime_checkable
@@ -343,6 +348,8 @@ def _run_chunk(
         else:
             actions = agent.plan(rows.states()).numpy()
         elapsed = (time.perf_counter() - start) / len(chunk)
+        if options.offer_plans and isinstance(rows, _Envs):
+            _offer_plans(agent, rows.envs)
         statuses = _statuses(agent)
         steps = rows.step(actions, [not r.done for r in recorders] + [False] * (rows.width - len(chunk)))
         for j, rec in enumerate(recorders):
@@ -350,6 +357,22 @@ def _run_chunk(
             if step is not None:
                 rec.step(elapsed, step[0], step[1], step[2], step[3], _row(statuses, j))
     return [rec.record() for rec in recorders]
+
+
+def _offer_plans(agent: Any, envs: Sequence[gym.Env]) -> None:
+    """Hand row ``j`` of the agent's latest plan to env ``j``'s safety filter, where both exist."""
+    plan = getattr(agent, "last_plan", None)
+    if plan is None:
+        return
+    plans = plan.detach().cpu().numpy() if isinstance(plan, torch.Tensor) else np.asarray(plan)
+    if plans.ndim != 3:
+        return
+    for j, env in enumerate(envs[: plans.shape[0]]):
+        try:
+            offer = env.get_wrapper_attr("offer_plan")
+        except AttributeError:
+            return  # no filter that takes plans (the same for every env of the run)
+        offer(plans[j])
 
 
 def _task(rows: _Envs | _Vector) -> Any:

@@ -422,6 +422,27 @@ class BackupConditions:
             return bool(one.kernel.verify(x[None], u[None], spec.dt, spec.steps, spec.margin)[0] >= 0.0)
         return bool(self._accepts(x[None], u[None])[0])
 
+    @property
+    def checks_plans(self) -> bool:
+        """Whether :meth:`plan_accepts` can vouch for a plan: no tightening, no parameter box (the nominal model)."""
+        return self._effective is None and len(self._rollouts) == 1
+
+    def plan_accepts(self, x: np.ndarray, plan: np.ndarray) -> bool:
+        """Whether a planner's inputs ``plan (H, nu)`` from ``x (nx,)``, then the backup, are safe (gatekeeper).
+
+        The plan is rolled out on the model (``x_{k+1} = F(x_k, u_k)``, the inputs as given: round
+        them as the plant will receive them first); it is accepted when every predicted state
+        ``x_1 .. x_H`` has ``l - margin >= 0`` and ``x_H`` is :meth:`certified`: then the plan
+        followed by the backup from its end is a safe trajectory that ends in the backup set
+        (Agrawal and Panagou, "gatekeeper", IEEE T-RO 2024), and its first input may be applied.
+        Needs :attr:`checks_plans` (else ``False``: the tightened or boxed certificate is the
+        single-step filter's).
+
+        Raises:
+            ValueError: ``x`` or ``plan`` of the wrong shape.
+        """
+        return plan_accepts(self, x, plan)
+
     def _accepts(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         low = np.min([r.verify(x, u, self._effective) for r in self._rollouts], axis=0)
         return np.asarray(low >= 0.0)
@@ -487,6 +508,38 @@ class BackupConditions:
         if arr.shape != (n, self.nu):
             raise ValueError(f"u must have shape ({n}, {self.nu}), got {arr.shape}")
         return arr
+
+
+def plan_accepts(cert: Any, x: np.ndarray, plan: np.ndarray) -> bool:
+    """:meth:`BackupConditions.plan_accepts` for ``cert`` (a ``BackupConditions`` or several backups' union).
+
+    ``cert`` needs ``nx``, ``nu``, ``checks_plans``, ``next_state``, ``certified`` and ``spec`` (the
+    safety constraints and the margin).
+
+    Raises:
+        ValueError: ``x`` or ``plan`` of the wrong shape.
+    """
+    xv = np.asarray(x, dtype=np.float64)
+    u = np.asarray(plan, dtype=np.float64)
+    if xv.shape != (cert.nx,):
+        raise ValueError(f"x must have shape ({cert.nx},), got {xv.shape}")
+    if u.ndim != 2 or u.shape[1] != cert.nu or u.shape[0] < 1:
+        raise ValueError(f"plan must have shape (H, {cert.nu}) with H >= 1, got {u.shape}")
+    if not cert.checks_plans or not (np.all(np.isfinite(xv)) and np.all(np.isfinite(u))):
+        return False
+    if cert.u_low is not None and (np.any(u < cert.u_low) or np.any(u > cert.u_high)):
+        return False
+    states = np.empty((u.shape[0], cert.nx))
+    state = xv[None]
+    for k in range(u.shape[0]):
+        state = cert.next_state(state, u[k : k + 1])
+        states[k] = state[0]
+    if not np.all(np.isfinite(states)):
+        return False
+    spec = cert.spec
+    with torch.no_grad():
+        low = spec.safety(torch.as_tensor(states)).reshape(u.shape[0], -1).min(-1).values.numpy()
+    return bool(np.all(low - spec.margin >= 0.0) and cert.certified(states[-1:])[0])
 
 
 def _shape_of(name: str, fn: Any, x: Tensor, nx: int) -> tuple[int, ...]:

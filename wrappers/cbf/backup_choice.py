@@ -36,7 +36,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from wrappers.cbf.backup import BackupConditions
+from wrappers.cbf.backup import BackupConditions, plan_accepts
+from wrappers.cbf.backup_spec import BackupSpec
 from wrappers.cbf.checks import finite_positive
 from wrappers.cbf.robust import Disturbance
 
@@ -68,7 +69,8 @@ class MultiBackupConditions:
         m: Conditions per state (the chosen backup's).
         names: The condition labels (the primary's; every member has as many).
         hysteresis: As given.
-        last_choice: The index of the backup chosen at the last evaluation of each episode key.
+        last_choice: The index of the backup chosen at the last evaluation of each episode key
+            (keys are ints ``>= 0``: the single filter's 0, a vector env's env indices).
 
     Raises:
         ValueError: no member, a member that is not a ``BackupConditions``, members of different
@@ -114,8 +116,11 @@ class MultiBackupConditions:
         self.u_low, self.u_high = first.u_low, first.u_high
         #: ``"compiled"`` if every backup's kernels are compiled, else ``"torch"``.
         self.backend = "compiled" if all(m.backend == "compiled" for m in members) else "torch"
-        self.last_choice: dict[int, int] = {}
-        self._recent: dict[bytes, int] = {}  # state bytes -> choice, of the last evaluation (the fallback's choice)
+        self._memory = np.full(16, -1, dtype=int)  # episode key (>= 0) -> previous choice, -1: none
+        # The last evaluation's states and choices (the fallback's choice), and their lookup built on demand.
+        self._last_x: np.ndarray | None = None
+        self._last_choice: np.ndarray | None = None
+        self._recent: dict[bytes, int] | None = None
         self.fallback_reason: str | None = next((m.fallback_reason for m in members if m.fallback_reason), None)
 
     # --- what the filter and the wrappers read -----------------------------------------------------------------------
@@ -179,38 +184,60 @@ class MultiBackupConditions:
         keys = self._keys(keys, x.shape[0])
         cert = self.certificates(x)
         finite = np.where(np.isfinite(cert), cert, -math.inf)
+        rows = np.arange(x.shape[0])
         best = np.argmax(finite, axis=1)
-        choice = best.copy()
-        for row, key in enumerate(keys):
-            prev = self.last_choice.get(int(key))
-            if prev is None or prev == best[row]:
-                continue
-            kept = finite[row, prev]
-            if kept >= 0.0 and finite[row, best[row]] <= kept + self.hysteresis:
-                choice[row] = prev
+        prev = self._previous(keys)
+        known = prev >= 0
+        kept = np.where(known, finite[rows, np.maximum(prev, 0)], -math.inf)
+        keep = known & (kept >= 0.0) & (finite[rows, best] <= kept + self.hysteresis)
+        choice = np.where(keep, prev, best)
         if remember:
-            for row, key in enumerate(keys):
-                self.last_choice[int(key)] = int(choice[row])
-            self._recent = {x[row].tobytes(): int(choice[row]) for row in range(x.shape[0])}
+            self._remember(keys, choice)
+            self._last_x, self._last_choice, self._recent = x.copy(), choice.copy(), None
         return choice
+
+    def _previous(self, keys: np.ndarray) -> np.ndarray:
+        """The previous choice of each key ``(B,)``, ``-1`` where none."""
+        out = np.full(keys.shape[0], -1, dtype=int)
+        memory = self._memory
+        inside = (keys >= 0) & (keys < memory.shape[0])
+        out[inside] = memory[keys[inside]]
+        return out
+
+    def _remember(self, keys: np.ndarray, choice: np.ndarray) -> None:
+        if keys.size and int(keys.max()) >= self._memory.shape[0]:
+            grown = np.full(max(int(keys.max()) + 1, 2 * self._memory.shape[0]), -1, dtype=int)
+            grown[: self._memory.shape[0]] = self._memory
+            self._memory = grown
+        self._memory[keys] = choice
+
+    @property
+    def last_choice(self) -> dict[int, int]:
+        """The index of the backup chosen at the last evaluation of each episode key that has one."""
+        return {int(k): int(c) for k, c in enumerate(self._memory) if c >= 0}
 
     def reset_choice(self, keys: Iterable[int] | None = None) -> None:
         """Forget the previous choice of every episode key (or of ``keys``): a new episode chooses afresh."""
         if keys is None:
-            self.last_choice.clear()
+            self._memory[:] = -1
         else:
-            for key in keys:
-                self.last_choice.pop(int(key), None)
-        self._recent = {}
+            ks = np.array([int(k) for k in keys], dtype=int)
+            ks = ks[(ks >= 0) & (ks < self._memory.shape[0])]
+            self._memory[ks] = -1
+        self._last_x, self._last_choice, self._recent = None, None, None
 
     def chosen(self, key: int = 0) -> str | None:
         """The name of the backup chosen at episode key ``key``'s last evaluation (``None`` before any)."""
-        index = self.last_choice.get(int(key))
-        return None if index is None else self.backup_names[index]
+        key = int(key)
+        index = int(self._memory[key]) if 0 <= key < self._memory.shape[0] else -1
+        return None if index < 0 else self.backup_names[index]
 
     def _choice_of(self, x: np.ndarray) -> np.ndarray:
         """The choice at each state of ``x (B, nx)``: the last evaluation's where it saw the state, else fresh."""
-        known = [self._recent.get(row.tobytes()) for row in x]
+        if self._recent is None and self._last_x is not None and self._last_choice is not None:
+            self._recent = {row.tobytes(): int(c) for row, c in zip(self._last_x, self._last_choice, strict=True)}
+        recent = self._recent or {}
+        known = [recent.get(row.tobytes()) for row in x]
         if all(k is not None for k in known):
             return np.array(known, dtype=int)
         fresh = self.select(x, remember=False)
@@ -305,6 +332,20 @@ class MultiBackupConditions:
             ok[rows] = member.batch_accepts(x[rows], u[rows])
         return ok
 
+    @property
+    def spec(self) -> BackupSpec:
+        """The primary's :class:`~wrappers.cbf.backup_spec.BackupSpec` (the constraints and margin are shared)."""
+        return self.members[0].spec
+
+    @property
+    def checks_plans(self) -> bool:
+        """Every backup can vouch for a plan (:attr:`~wrappers.cbf.backup.BackupConditions.checks_plans`)."""
+        return all(m.checks_plans for m in self.members)
+
+    def plan_accepts(self, x: np.ndarray, plan: np.ndarray) -> bool:
+        """:meth:`~wrappers.cbf.backup.BackupConditions.plan_accepts`, the plan's end certified by any backup."""
+        return plan_accepts(self, x, plan)
+
     def next_state(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The plant model's step ``F(x, u)`` of ``x (B, nx)`` under ``u (B, nu)`` -> ``(B, nx)``."""
         return self.members[0].next_state(x, u)
@@ -354,9 +395,9 @@ class MultiBackupConditions:
         if keys is None:
             return np.arange(n)
         arr = np.asarray(keys)
-        if arr.shape != (n,) or not np.issubdtype(arr.dtype, np.integer):
-            raise ValueError(f"keys must be ({n},) ints, got {arr.dtype} {arr.shape}")
-        return arr
+        if arr.shape != (n,) or not np.issubdtype(arr.dtype, np.integer) or (arr.size and arr.min() < 0):
+            raise ValueError(f"keys must be ({n},) ints >= 0, got {arr.dtype} {arr.shape}")
+        return arr.astype(int)
 
 
 def _same_box(a: BackupConditions, b: BackupConditions) -> bool:

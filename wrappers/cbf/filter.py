@@ -90,8 +90,9 @@ __all__ = [
 ]
 
 #: What :attr:`FilterResult.fallback` reports: the QP's own input (``"none"``), the penalised-slack
-#: input, the backup controller's input, or the declared ``SafetyFilterConfig.safe_action``.
-Fallback = Literal["none", "least_violation", "backup", "safe_action"]
+#: input, the backup controller's input, the declared ``SafetyFilterConfig.safe_action``, or the next input of
+#: the planner's plan the filter committed to (:meth:`SafetyFilter.filter`'s ``plan``).
+Fallback = Literal["none", "least_violation", "backup", "safe_action", "plan"]
 #: The ``fallback`` of a row :meth:`SafetyFilter.solve_batch` / :meth:`SafetyFilter.apply_backup` have no
 #: input for (NaN there); :meth:`SafetyFilter.decide` never returns it.
 UNRESOLVED = "unresolved"
@@ -158,9 +159,12 @@ class FilterResult:
             finite); in these three ``fallback`` says what was applied (the backup action, the
             ``safe_action`` or the least-violating input of the finite conditions, as
             ``SafetyFilterConfig.nonfinite`` says), never the nominal input.
-            Sequential mode joins the stages' statuses with ``"+"``.
+            Sequential mode joins the stages' statuses with ``"+"``. With a planner's plan
+            (:meth:`SafetyFilter.filter`): ``"plan"`` (the plan was accepted: the nominal input,
+            unchanged) or ``"committed_plan"`` (the committed plan's next input).
         fallback: Where the applied input came from when it is not the QP's:
-            ``"least_violation"``, ``"backup"``, ``"safe_action"``; ``"none"`` otherwise.
+            ``"least_violation"``, ``"backup"``, ``"safe_action"``, ``"plan"`` (the committed
+            plan's); ``"none"`` otherwise.
         solve_time: Wall time of the whole call in seconds (conditions and QP).
         barrier_values: ``h_i(x)`` of every barrier ``(m,)``.
         condition_values: ``a_i + b_i u - qp_margin`` at the applied input ``(m,)``.
@@ -306,6 +310,8 @@ class SafetyFilter:
             self._safe = safe
         #: The episode keys (:meth:`decide`) that have had their non-finite warning.
         self._warned: set[int] = set()
+        #: The rest of the last accepted plan (inputs as applied, ``(K, nu)``), then the backup: the committed plan.
+        self._committed: np.ndarray | None = None
         self.f, self.g = f, g
         self.barriers = tuple(barriers)
         self.m = len(barriers) if conditions is None else int(conditions.m)
@@ -412,18 +418,33 @@ class SafetyFilter:
         return arr
 
     # --- filtering -------------------------------------------------------------------------------------------------
-    def filter(self, x: np.ndarray, u_nom: np.ndarray) -> tuple[np.ndarray, FilterResult]:
+    def filter(
+        self, x: np.ndarray, u_nom: np.ndarray, plan: np.ndarray | None = None
+    ) -> tuple[np.ndarray, FilterResult]:
         """Minimally correct ``u_nom`` at state ``x``.
+
+        **A planner's plan** (gatekeeper, Agrawal and Panagou, IEEE T-RO 2024): with backup
+        conditions that can check plans (``plan_accepts``; the untightened backup-set CBF), a
+        plan ``(H, nu)`` whose first input is ``u_nom`` is rolled out on the model and accepted
+        when every predicted state is safe and its last is certified: the plan followed by the
+        backup from its end is then a safe trajectory, and ``u_nom`` is applied unchanged
+        (status ``"plan"``). The rest of the plan is *committed*: at a later state that no backup
+        certifies (the plan's own states need not be), without a new accepted plan, the
+        committed plan's next input is applied (status ``"committed_plan"``, fallback
+        ``"plan"``), so every state stays on a safe trajectory that ends certified; at a
+        certified state the single-step filter below decides as without a plan.
+        :meth:`reset_episode` forgets the committed plan.
 
         Args:
             x: State ``(nx,)``.
             u_nom: Nominal input ``(nu,)`` (any finite values; the output is in the box).
+            plan: The planner's inputs ``(H, nu)``, ``plan[0]`` the nominal one, or ``None``.
 
         Returns:
             The filtered input ``(nu,)`` (a new array) and the :class:`FilterResult`.
 
         Raises:
-            ValueError: ``x`` or ``u_nom`` of the wrong shape or not finite.
+            ValueError: ``x``, ``u_nom`` or ``plan`` of the wrong shape or not finite.
             NonFiniteConditionError: no safe input is known for ``x`` (:meth:`decide`). Other
                 solver trouble never raises (see ``FilterResult.status``).
         """
@@ -433,6 +454,23 @@ class SafetyFilter:
         assert self._conditions is not None
         h, a, b = self._conditions(x, u_nom)
         cond_ = self._conditions
+        planned = self._plan_input(x, u_nom, plan)
+        if planned is not None:
+            u, status = planned
+            cond, slack, active = self.summarise(a[None], b[None], u[None], u_nom[None])
+            return u.copy(), FilterResult(
+                nominal=u_nom.copy(),
+                filtered=u.copy(),
+                active=bool(active[0]),
+                infeasible=False,
+                slack=float(slack[0]),
+                status=status,
+                solve_time=time.perf_counter() - start,
+                barrier_values=h,
+                condition_values=cond[0],
+                fallback="none" if status == "plan" else "plan",
+                backup=self.chosen_backups(np.zeros(1, dtype=int))[0],
+            )
         us, statuses, infeasibles, fallbacks = self.decide(
             x[None],
             h[None],
@@ -458,9 +496,31 @@ class SafetyFilter:
             backup=self.chosen_backups(np.zeros(1, dtype=int))[0],
         )
 
+    def _plan_input(self, x: np.ndarray, u_nom: np.ndarray, plan: np.ndarray | None) -> tuple[np.ndarray, str] | None:
+        """The input and status of the plan path of :meth:`filter`, or ``None`` for the single-step filter."""
+        cond = self._conditions
+        if not (self.uses_backup and getattr(cond, "checks_plans", False)):
+            self._committed = None
+            return None
+        if plan is not None:
+            p = np.asarray(plan, dtype=np.float64)
+            if p.ndim != 2 or p.shape[1] != self.nu or p.shape[0] < 1 or not np.all(np.isfinite(p)):
+                raise ValueError(f"plan must be finite with shape (H, {self.nu}), H >= 1, got shape {p.shape}")
+            applied = self.as_applied(np.clip(p, self.u_low, self.u_high))
+            first = self.as_applied(np.clip(u_nom, self.u_low, self.u_high)[None])[0]
+            if np.array_equal(applied[0], first) and cond.plan_accepts(x, applied):  # type: ignore[union-attr]
+                self._committed = applied[1:]
+                return first, "plan"
+        rest = self._committed
+        if rest is not None and rest.shape[0] and not bool(cond.certified(x[None])[0]):  # type: ignore[union-attr]
+            self._committed = rest[1:]
+            return rest[0], "committed_plan"
+        self._committed = None
+        return None
+
     def reset_episode(self, keys: Iterable[int] | None = None) -> None:
         """Start a new episode: the next state without an answer warns again (every key, or those of ``keys``),
-        and with several backups the backup is chosen afresh.
+        with several backups the backup is chosen afresh, and (key 0) no plan is committed.
 
         The non-finite ``RuntimeWarning`` of :meth:`decide` is issued once per episode key (the
         single filter's one state is key 0, a batch's rows their :meth:`decide` ``keys``); the
@@ -468,6 +528,8 @@ class SafetyFilter:
         filter used without a wrapper warns once until this is called.
         """
         keys = None if keys is None else [int(k) for k in keys]
+        if keys is None or 0 in keys:
+            self._committed = None
         if keys is None:
             self._warned.clear()
         else:

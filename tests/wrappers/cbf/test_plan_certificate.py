@@ -1,0 +1,111 @@
+"""A planner's plan as the certificate (gatekeeper): SafetyFilter.filter(..., plan), CBFSafetyFilter.offer_plan."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import safe_nav_envs  # noqa: F401  (registers the envs)
+from safe_nav_envs.tasks.unicycle import UnicycleTask
+from wrappers import CBFSafetyFilter, SafetyFilterConfig
+from wrappers.cbf.filter import SafetyFilter
+
+
+def _filter(primary_only: bool = False, config: SafetyFilterConfig | None = None) -> tuple[SafetyFilter, UnicycleTask]:
+    task = UnicycleTask()
+    env = gym.make("SafeNav/Unicycle-v0")
+    spec = task.make_backup_spec() if primary_only else None
+    return CBFSafetyFilter(env, backup_set=spec, state_dim=3 if spec else None, config=config).filter, task
+
+
+def _step(task: UnicycleTask, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    return task.step(torch.as_tensor(x)[None], torch.as_tensor(u, dtype=torch.float64)[None])[0].numpy()
+
+
+def test_a_plan_that_stays_safe_and_ends_certified_passes_unchanged() -> None:
+    """(-0.5, 0, 0) head-on: straight on for one step, then the left turn (certified from 0.4122 m out)."""
+    flt, _task = _filter()
+    x = np.array([-0.5, 0.0, 0.0])
+    plan = np.array([[0.0]] + [[4.0]] * 19)
+    u, res = flt.filter(x, np.array([0.0]), plan)
+    assert res.status == "plan" and not res.active and res.fallback == "none"
+    assert u.tolist() == [0.0]
+    # Without the plan the single-step filter changes the same nominal input at the same state.
+    flt.reset_episode()
+    u_single, single = flt.filter(x, np.array([0.0]))
+    assert single.active and u_single[0] > 0
+
+
+def test_a_plan_that_ends_uncertified_or_unsafe_is_not_taken() -> None:
+    flt, task = _filter()
+    x = np.array([-0.5, 0.0, 0.0])
+    straight = np.zeros((20, 1))  # 1 m straight on: through the obstacle
+    _u, res = flt.filter(x, np.array([0.0]), straight)
+    assert res.status != "plan" and res.active
+    short = np.zeros((2, 1))  # ends at -0.4 m head-on: safe, but no backup certifies it
+    assert not bool(task.certified(torch.tensor([[-0.4, 0.0, 0.0]]))[0])
+    flt.reset_episode()
+    _, res = flt.filter(x, np.array([0.0]), short)
+    assert res.status != "plan"
+    # A plan whose first input is not the nominal one is not the nominal's plan: ignored.
+    flt.reset_episode()
+    _, res = flt.filter(x, np.array([-4.0]), np.array([[0.0]] + [[4.0]] * 19))
+    assert res.status != "plan"
+
+
+def test_a_committed_plan_carries_the_state_through_where_no_backup_certifies() -> None:
+    """With the left turn alone: straight past the obstacle's right side, 10 cm clear, is safe but uncertified.
+
+    The plan is accepted while offered; then a nominal that turns into the obstacle, with a plan that
+    hits it, gets the committed plan's input wherever the state is not certified, and every state is safe.
+    """
+    flt, task = _filter(primary_only=True)
+    x = np.array([-0.8, -0.3, 0.0])
+    plan = np.zeros((30, 1))
+    statuses: list[str] = []
+    states = [x]
+    for _ in range(40):
+        certified = bool(task.certified(torch.as_tensor(x)[None], backups="primary")[0])
+        if x[0] < -0.25:  # the plan, offered every step while the car is before the obstacle
+            u, res = flt.filter(x, np.array([0.0]), plan)
+            assert res.status == "plan" and u.tolist() == [0.0]
+        else:  # turn left towards the obstacle, with the plan of turning on (uncertified: the turn hits it)
+            u, res = flt.filter(x, np.array([4.0]), np.full((30, 1), 4.0))
+            if not certified:
+                assert res.status == "committed_plan" and res.fallback == "plan" and u.tolist() == [0.0]
+            else:
+                assert res.status != "committed_plan"
+        statuses.append(res.status)
+        x = _step(task, x, u)
+        states.append(x)
+    assert "committed_plan" in statuses
+    assert statuses[-1] != "committed_plan"  # certified again: the single-step filter decides
+    assert (task.constraints(torch.as_tensor(np.array(states))).numpy() >= 0).all()
+
+
+def test_plans_are_not_taken_by_a_tightened_filter_and_bad_plans_are_refused() -> None:
+    flt, _ = _filter(config=SafetyFilterConfig(disturbance_bound=0.1))
+    x = np.array([-0.5, 0.0, 0.0])
+    _, res = flt.filter(x, np.array([0.0]), np.array([[0.0]] + [[4.0]] * 19))
+    assert res.status != "plan"  # the plan's rollout is nominal: the robust filter decides alone
+    flt, _ = _filter()
+    with pytest.raises(ValueError, match="plan must be finite"):
+        flt.filter(x, np.array([0.0]), np.array([[np.nan]]))
+    with pytest.raises(ValueError, match=r"plan must be finite with shape \(H, 1\)"):
+        flt.filter(x, np.array([0.0]), np.zeros((3, 2)))
+    env = CBFSafetyFilter(gym.make("SafeNav/Unicycle-v0"))
+    with pytest.raises(ValueError, match=r"plan must have shape \(H, 1\)"):
+        env.offer_plan(np.zeros(3))
+
+
+def test_the_wrapper_takes_an_offered_plan_once() -> None:
+    env = CBFSafetyFilter(gym.make("SafeNav/Unicycle-v0"))
+    env.reset(seed=0, options={"initial_state": np.array([-0.5, 0.0, 0.0])})
+    env.offer_plan(np.array([[0.0]] + [[4.0]] * 19))
+    _, _, _, _, info = env.step(np.array([0.0], dtype=np.float32))
+    assert info["cbf_status"] == "plan" and not info["cbf_active"]
+    _, _, _, _, info = env.step(np.array([0.0], dtype=np.float32))  # no plan offered: the single-step filter
+    assert info["cbf_status"] != "plan"
+    env.close()
