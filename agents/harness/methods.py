@@ -120,6 +120,19 @@ class Method:
         return self.name[: -len(_RCBF)] + _CBF if self.robust else self.name
 
     @property
+    def without_filter(self) -> Method:
+        """The same agent (and ``-shielded`` variant) unfiltered: ``SAC-shielded-CBF`` -> ``SAC-shielded``.
+
+        The one definition of a filtered method's *unfiltered counterpart*, the reference of the
+        price of safety (:mod:`agents.harness.price_of_safety`) and of the paired comparisons;
+        an unfiltered method is its own.
+        """
+        if not self.filtered:
+            return self
+        name = self.kind.display + ("-shielded" if self.shielded else "")
+        return Method(name, self.agent, filtered=False, shielded=self.shielded)
+
+    @property
     def kind(self) -> AgentKind:
         """The registered :class:`AgentKind` of :attr:`agent`."""
         return agent_kind(self.agent)

@@ -245,8 +245,8 @@ def paired_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
             method = parse_method(name)
         except ValueError:
             continue
-        base = name[: name.rindex("-")] if method.filtered else None
-        if base is not None and base in present:
+        base = method.without_filter.name
+        if method.filtered and base in present:
             pairs.append((name, base))
         twin = method.overrides_name  # the filter twins, as filter_change_markdown sets them: variant vs base
         if twin != name and twin in present:

@@ -86,6 +86,20 @@ def test_the_shipped_names_parse_as_before() -> None:
     assert not agent_kind("ppo").batched and agent_kind("mppi").batched and agent_kind("random").family == "stress"
 
 
+def test_the_unfiltered_counterpart_is_the_same_agent_without_its_filter() -> None:
+    known = {
+        "GMPC-CBF": "GMPC",
+        "MPPI-HOCBF": "MPPI",
+        "PPO-RCBF": "PPO",
+        "SAC-shielded-CBF": "SAC-shielded",
+        "random-HOCBF": "random",
+        "SAC-shielded": "SAC-shielded",
+    }
+    for name, base in known.items():
+        unfiltered = parse_method(name).without_filter
+        assert unfiltered == parse_method(base) and not unfiltered.filtered
+
+
 def test_the_old_name_of_explicit_barriers_still_reads_with_a_warning() -> None:
     with pytest.warns(DeprecationWarning, match="explicit_barriers"):
         assert parse_method("GMPC-HOCBF").paper_barriers
