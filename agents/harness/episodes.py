@@ -6,8 +6,8 @@ terminal cost), whether the trajectory stayed safe, whether it reached the
 goal, the minimum safety margin, the length, the agent's wall time per
 ``act``, the wall time per ``env.step`` and, when the env is wrapped in the
 CBF filter, the filter's solve time, interventions, QP infeasibilities,
-fallbacks by kind and the change it made to the nominal action (read from
-``info``), and, for an agent that reports one (:class:`agents.base.ReportsStatus`,
+fallbacks by kind and the change it made to the nominal action (its sum and largest
+step, read from ``info``), and, for an agent that reports one (:class:`agents.base.ReportsStatus`,
 the IPOPT agent), how often each solver status occurred.
 
 Episode ``i`` of a run with seed ``s`` resets the env and the agent with
@@ -97,7 +97,7 @@ class _Recorder:
         self.filter_times: list[float] = []
         self.interventions = self.infeasible = 0
         self.fallbacks: dict[str, int] = {}
-        self.action_change = 0.0
+        self.action_change = self.correction_max = 0.0
         self.solver_status: dict[str, int] = {}
         self.terminated = self.done = False
 
@@ -125,7 +125,9 @@ class _Recorder:
                 self.fallbacks[fallback] = self.fallbacks.get(fallback, 0) + 1
             if "action_nominal" in info and "action_filtered" in info:
                 applied, nominal = (np.asarray(info[k], np.float64) for k in ("action_filtered", "action_nominal"))
-                self.action_change += float(np.linalg.norm(applied - nominal))
+                correction = float(np.linalg.norm(applied - nominal))
+                self.action_change += correction
+                self.correction_max = max(self.correction_max, correction)
         self.states.append(_true_state(info))
         self.margins.append(float(info["safety_margin"]))
         self.reached = self.reached or float(info["distance_to_goal"]) <= self.goal_radius
@@ -152,6 +154,7 @@ class _Recorder:
             trajectory=[list(map(float, s)) for s in self.states] if self.keep else None,
             start=[float(v) for v in self.states[0]],
             solver_status=dict(sorted(self.solver_status.items())),
+            correction_max=self.correction_max,
         )
 
 

@@ -48,6 +48,11 @@ def _number(name: str, value: Any, *, nonnegative: bool = False, infinite: bool 
     return float(value)
 
 
+def _optional_number(name: str, value: Any) -> float | None:
+    """A finite number ``>= 0``, or ``None`` (a field written as unknown, e.g. by a version before it existed)."""
+    return None if value is None else _number(name, value, nonnegative=True)
+
+
 def _numbers(name: str, value: Any, *, nonnegative: bool = False) -> list[float]:
     if not isinstance(value, list):
         raise FieldError(name, f"must be a list of numbers, got {reprlib.repr(value)}")
@@ -99,6 +104,7 @@ _CHECKS: dict[str, Callable[[str, Any], Any]] = {
     "trajectory": _states,
     "start": _state,
     "solver_status": functools.partial(_kinds, what="a solver status"),
+    "correction_max": _optional_number,
 }
 
 

@@ -114,14 +114,17 @@ class EpisodeRecord:
         fallbacks: Steps on which the applied input came from a fallback, by kind
             (``info["cbf_fallback"]``: ``"backup"``, ``"least_violation"``, ``"safe_action"``;
             kinds that never occurred are absent).
-        action_change: Sum over the filtered steps of ``||action_filtered - action_nominal||``
-            (Euclidean, in the input's units); divided by ``len(filter_times)`` it is the mean per step.
+        action_change: Sum over the filtered steps of the *correction* ``||action_filtered -
+            action_nominal||`` (Euclidean, in the input's units; ``action_nominal`` as the agent
+            proposed it); :attr:`correction_mean` is its mean per step.
         trajectory: The visited states ``(length + 1, nx)`` as lists, if recorded.
         start: The start state ``(nx,)``; a resumed run checks that the env still
             starts the episode there.
         solver_status: Steps per status the agent reported (``agents.ReportsStatus``, e.g. the
             IPOPT agent's ``"Solve_Succeeded"`` or ``"Infeasible_Problem_Detected -> shifted_plan"``);
             empty for agents that report none, and in records written before the field existed.
+        correction_max: The largest correction of any step, in the input's units (``0.0`` unfiltered
+            or if the filter changed nothing); ``None`` in records written before the field existed.
     """
 
     episode: int
@@ -142,6 +145,21 @@ class EpisodeRecord:
     trajectory: list[list[float]] | None = None
     start: list[float] | None = None
     solver_status: dict[str, int] = field(default_factory=dict)
+    correction_max: float | None = None
+
+    @property
+    def intervention_share(self) -> float:
+        """``interventions / length``: the share of the episode's steps the filter changed, in ``[0, 1]``."""
+        return self.interventions / self.length if self.length else 0.0
+
+    @property
+    def correction_mean(self) -> float:
+        """``action_change / length``: the mean correction per step, in the input's units (0 unfiltered or for no step).
+
+        Every step of a filtered episode is filtered (``len(filter_times) == length``), so this is
+        the mean over the filtered steps.
+        """
+        return self.action_change / self.length if self.length else 0.0
 
 
 class RecordsError(ValueError):

@@ -133,6 +133,8 @@ POISONS = [
     pytest.param(_set("start", [0.1, "x", 0.0]), "start[1]", id="start-string"),
     pytest.param(_set("trajectory", [[0.0, 0.0, 0.0], [0.0]]), "trajectory", id="trajectory-ragged"),
     pytest.param(_set("action_change", -0.5), "action_change", id="action-change-negative"),
+    pytest.param(_set("correction_max", -0.5), "correction_max", id="correction-max-negative"),
+    pytest.param(_set("correction_max", "big"), "correction_max", id="correction-max-string"),
     pytest.param(_set("surprise", 1), "surprise", id="unknown-field"),
 ]
 

@@ -178,6 +178,8 @@ def test_replay_repeats_the_episode_and_explains_the_records() -> None:
         assert counts == record.fallbacks
         change = np.linalg.norm(np.subtract(trace.actions_filtered, trace.actions_nominal), axis=-1).sum()
         assert change == pytest.approx(record.action_change, rel=1e-12)
+        largest = np.linalg.norm(np.subtract(trace.actions_filtered, trace.actions_nominal), axis=-1).max()
+        assert largest == pytest.approx(record.correction_max, rel=1e-12)
         # The nominal is the controller's own action: full turn at the obstacle, untouched by the filter.
         agent = StressAgent(gym.make("SafeNav/Unicycle-v0").unwrapped.task, StressAgentConfig("adversarial"))
         expected = [agent.act(np.asarray(s), None).tolist() for s in trace.states[:-1]]
