@@ -1,4 +1,4 @@
-"""The comparison's tables: Table I's layout, one filter against another, paired comparisons, their CSV files.
+"""The comparison's tables: Table I's layout, one filter against another, paired comparisons, the price of safety.
 
 :func:`table_markdown` lays out the summaries of :func:`agents.harness.comparison.run_comparison`
 as the paper's Table I (one row per method, the tasks side by side); :func:`filter_change_markdown`
@@ -6,7 +6,9 @@ sets each filtered method's rows under two filters side by side: the default fil
 against the paper's barriers (``-HOCBF``), or the robust filter (``-RCBF``) against the default one;
 :func:`paired_markdown` sets methods against each other on the same starts (GMPC against MPPI under
 each filter, each filtered method against its unfiltered self), with the paired differences' 95 %
-intervals (:mod:`agents.harness.statistics`).
+intervals (:mod:`agents.harness.statistics`); :func:`price_of_safety_markdown` and
+:func:`write_price_of_safety_csv` render :func:`agents.harness.price_of_safety.price_of_safety`. Each
+table has its CSV file with the same values unrounded.
 """
 
 from __future__ import annotations
@@ -19,12 +21,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agents.harness.comparison import parse_method
+from agents.harness.price_of_safety import PriceOfSafety
 from agents.harness.records import EpisodeRecord
 from agents.harness.statistics import Interval, format_interval, paired_difference, paired_relative_difference
 from agents.harness.summary import Summary
 from safe_nav_envs import get_profile
 
 __all__ = [
+    "PRICE_OF_SAFETY_COLUMNS",
     "TWINS",
     "PairedComparison",
     "filter_change_markdown",
@@ -32,12 +36,14 @@ __all__ = [
     "paired_comparisons",
     "paired_markdown",
     "paired_pairs",
+    "price_of_safety_markdown",
     "seeds_markdown",
     "step_time",
     "table_markdown",
     "write_csv",
     "write_filter_change_csv",
     "write_paired_csv",
+    "write_price_of_safety_csv",
 ]
 
 
@@ -304,12 +310,17 @@ def paired_comparisons(records: Mapping[str, Mapping[str, Sequence[EpisodeRecord
     return out
 
 
+def _signed(value: Interval | None, digits: int, scale: float = 1.0) -> str:
+    """``"+2.8 [2.3, 3.5]"``: the estimate with its sign and interval (times ``scale``); ``n/a`` for none."""
+    text = "n/a" if value is None else value.format(digits, scale)
+    return text if text.startswith("-") or text == "n/a" else "+" + text
+
+
 def _paired_cells(row: PairedComparison | None) -> list[str]:
     """Cost change (signed), its n, and the safety difference, formatted; three empty cells for no row."""
     if row is None:
         return ["", "", ""]
-    cost = "n/a" if row.cost_change is None else row.cost_change.format(1)
-    cost = cost if cost.startswith("-") or cost == "n/a" else "+" + cost
+    cost = _signed(row.cost_change, 1)
     safety = "n/a" if row.safety_difference is None else row.safety_difference.format(0, 100.0)
     return [cost, str(row.both_safe), safety]
 
@@ -380,6 +391,111 @@ def write_paired_csv(path: Path, comparisons: Sequence[PairedComparison]) -> Non
             gap = r.safety_difference
             safety = (nan, nan, nan) if gap is None else (100 * gap.estimate, 100 * gap.low, 100 * gap.high)
             writer.writerow([r.task, r.a, r.b, *cost, r.both_safe, *safety])
+
+
+def price_of_safety_markdown(rows: Sequence[PriceOfSafety], unpriced: Sequence[tuple[str, str]] = ()) -> str:
+    """The price of safety as Markdown, one row per :class:`~agents.harness.price_of_safety.PriceOfSafety`.
+
+    Columns: the unfiltered counterpart, the paired episodes and those both kept safe; over those:
+    the cost change in % of the unfiltered cost and the goal-rate change in percentage points;
+    over every paired episode: the safety-rate change in percentage points, the intervention share
+    in % and the mean correction per step (input units), each with its 95 % interval; the largest
+    correction of any step. ``unpriced`` (:func:`~agents.harness.price_of_safety.unpriced`) is
+    listed below the table. An empty string if there is neither.
+    """
+    if not rows and not unpriced:
+        return ""
+    head = (
+        "| task | method | unfiltered | episodes | both safe | cost change % | goal change pp | "
+        "safety change pp | intervention share % | mean correction | max correction |"
+    )
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        digits = _rate_digits(r.episodes)
+        cells = [
+            r.task,
+            r.method,
+            r.unfiltered,
+            str(r.episodes),
+            str(r.both_safe),
+            _signed(r.cost_change, 1),
+            _signed(r.goal_change, digits, 100.0),
+            _signed(r.safety_change, digits, 100.0),
+            r.interventions.share.format(1, 100.0),
+            r.interventions.correction.format(3),
+            _fmt(r.interventions.correction_max, 3),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    text = "\n".join(lines) + "\n" if rows else ""
+    if unpriced:
+        missing = ", ".join(f"{task} {name}" for task, name in unpriced)
+        text += ("\n" if rows else "") + f"No unfiltered run to price against: {missing}.\n"
+    return text
+
+
+#: The columns of :func:`write_price_of_safety_csv`, in order.
+PRICE_OF_SAFETY_COLUMNS = (
+    "task",
+    "method",
+    "unfiltered",
+    "episodes",
+    "both_safe",
+    "cost_change_pct",
+    "cost_change_low",
+    "cost_change_high",
+    "goal_change_pp",
+    "goal_change_low",
+    "goal_change_high",
+    "safety_change_pp",
+    "safety_change_low",
+    "safety_change_high",
+    "intervention_share_pct",
+    "intervention_share_low",
+    "intervention_share_high",
+    "correction_mean",
+    "correction_mean_low",
+    "correction_mean_high",
+    "correction_max",
+)
+
+
+def _ends(value: Interval | None, scale: float = 1.0) -> tuple[float, float, float]:
+    """``(estimate, low, high)`` times ``scale``; three NaNs for no value."""
+    if value is None:
+        return (math.nan, math.nan, math.nan)
+    return (scale * value.estimate, scale * value.low, scale * value.high)
+
+
+def write_price_of_safety_csv(path: Path, rows: Sequence[PriceOfSafety]) -> None:
+    """:func:`~agents.harness.price_of_safety.price_of_safety` as CSV, one row per (task, filtered method), unrounded.
+
+    Columns (:data:`PRICE_OF_SAFETY_COLUMNS`): ``task, method, unfiltered, episodes, both_safe``,
+    then estimate, low and high end of the 95 % interval of: ``cost_change_pct`` (% of the
+    unfiltered cost, over the episodes both kept safe), ``goal_change_pp`` (percentage points,
+    the same episodes), ``safety_change_pp`` (percentage points, every paired episode),
+    ``intervention_share_pct`` (%) and ``correction_mean`` (the input's units); then
+    ``correction_max`` (the input's units). ``nan`` where a value does not exist (no episode
+    both kept safe; a record from before ``correction_max``). A header only if there is no row.
+    """
+    with path.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(PRICE_OF_SAFETY_COLUMNS)
+        for r in rows:
+            writer.writerow(
+                [
+                    r.task,
+                    r.method,
+                    r.unfiltered,
+                    r.episodes,
+                    r.both_safe,
+                    *_ends(r.cost_change),
+                    *_ends(r.goal_change, 100.0),
+                    *_ends(r.safety_change, 100.0),
+                    *_ends(r.interventions.share, 100.0),
+                    *_ends(r.interventions.correction),
+                    r.interventions.correction_max,
+                ]
+            )
 
 
 def seeds_markdown(per_seed: Mapping[int, Mapping[str, Mapping[str, Summary]]]) -> str:
