@@ -26,7 +26,10 @@ then the default filter against the paper's barriers, :func:`filter_change_markd
 when both ``-CBF`` and ``-HOCBF`` rows ran; the same text it prints),
 ``table.csv`` (every :class:`Summary` field per task and method),
 ``filter_change.csv`` (the second table's numbers unrounded, one row per task and
-``-CBF``/``-HOCBF`` pair; a header only if there is none) and
+``-CBF``/``-HOCBF`` pair; a header only if there is none), ``paired.csv`` (the paired
+comparisons), ``price_of_safety.md`` and ``price_of_safety.csv`` (every filtered method against
+its unfiltered counterpart on the same starts, :mod:`agents.harness.price_of_safety`; the CSV
+unrounded, a header only if no pair ran) and
 ``records/TASK/METHOD.jsonl`` (+ ``.meta.json``) per method. With ``--scenario NAME``
 the same files go to ``OUT/scenarios/NAME/`` (plus ``robust_change.csv``: the robust
 filter ``-RCBF`` against ``-CBF``), every env made with the scenario's env options
@@ -67,6 +70,7 @@ from agents.harness.distributed import (
 )
 from agents.harness.episodes import run_episode
 from agents.harness.experiments import NOMINAL_SCENARIO, comparison_tasks, experiment_for
+from agents.harness.price_of_safety import price_of_safety, unpriced
 from agents.harness.records import (
     EpisodeRecord,
     RecordProblem,
@@ -82,12 +86,14 @@ from agents.harness.tables import (
     filter_change_markdown,
     paired_comparisons,
     paired_markdown,
+    price_of_safety_markdown,
     seeds_markdown,
     step_time,
     table_markdown,
     write_csv,
     write_filter_change_csv,
     write_paired_csv,
+    write_price_of_safety_csv,
 )
 from agents.nlp import CasadiMissingError
 from agents.policy import PolicyFileError
@@ -366,10 +372,31 @@ def _compare(args: argparse.Namespace, out: Path, scenario: str | None, default_
     write_paired_csv(out / "paired.csv", comparisons)
     if robust:
         write_filter_change_csv(out / "robust_change.csv", summaries, twin="RCBF")
+    price = _price_of_safety(out, paired_records, f"{where}Episodes per method: {episodes}, seed {args.seed}. ")
     print(header + table)
-    written = ", ".join(str(out / f) for f in ("table.md", "table.csv", "filter_change.csv", "paired.csv"))
-    print(f"wrote {written} and records in {_records_dir(out)}")
+    if price:
+        print(price)
+    files = ("table.md", "table.csv", "filter_change.csv", "paired.csv", "price_of_safety.md", "price_of_safety.csv")
+    print(f"wrote {', '.join(str(out / f) for f in files)} and records in {_records_dir(out)}")
     return 0
+
+
+def _price_of_safety(out: Path, records: Mapping[str, Mapping[str, Sequence[EpisodeRecord]]], run: str) -> str:
+    """Write ``price_of_safety.md`` and ``.csv`` into ``out``; the Markdown, or ``""`` if no filtered method ran."""
+    rows = price_of_safety(records)
+    write_price_of_safety_csv(out / "price_of_safety.csv", rows)
+    table = price_of_safety_markdown(rows, unpriced(records))
+    intro = (
+        f"The price of safety. {run}Every filtered method against the same method unfiltered, paired on the "
+        "same starts. Over the episodes both kept safe: the cost change in % of the unfiltered cost "
+        "(negative: the filtered run is cheaper) and the goal-rate change in percentage points; over every "
+        "paired episode: the safety-rate change in percentage points, the intervention share (the mean over "
+        "episodes of the share of steps the filter changed the action) in %, the mean correction "
+        "||action_filtered - action_nominal|| per step and its largest value, in the input's units; "
+        "[brackets]: 95 % bootstrap intervals over episodes.\n\n"
+    )
+    (out / "price_of_safety.md").write_text(intro + (table or "No filtered method ran.\n"))
+    return intro + table if table else ""
 
 
 def _timing_note(out: Path, summaries: Mapping[str, Mapping[str, Summary]]) -> str:

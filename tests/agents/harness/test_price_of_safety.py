@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from agents.harness.cli import main
+from agents.harness.methods import parse_method
 from agents.harness.price_of_safety import intervention_stats, price_of_safety, unpriced
 from agents.harness.records import EpisodeRecord
 from agents.harness.tables import PRICE_OF_SAFETY_COLUMNS, paired_comparisons, write_price_of_safety_csv
@@ -121,3 +123,23 @@ def test_the_csv_holds_the_values_unrounded(tmp_path: Path) -> None:
     write_price_of_safety_csv(path, [])
     assert path.read_text().splitlines() == [",".join(PRICE_OF_SAFETY_COLUMNS)]
 
+
+def test_compare_quick_prices_every_filtered_method_with_its_unfiltered_run(tmp_path: Path) -> None:
+    methods = ["random", "random-CBF", "random-HOCBF", "adversarial-CBF"]
+    assert main(["compare", "--quick", "--envs", "unicycle", "--methods", *methods, "--out", str(tmp_path)]) == 0
+    with (tmp_path / "price_of_safety.csv").open() as fh:
+        reader = csv.DictReader(fh)
+        assert tuple(reader.fieldnames or ()) == PRICE_OF_SAFETY_COLUMNS
+        rows = list(reader)
+    names = {parse_method(m).name for m in methods}
+    expected = {
+        ("unicycle", m.name, m.without_filter.name)
+        for m in map(parse_method, methods)
+        if m.filtered and m.without_filter.name in names
+    }
+    assert {(r["task"], r["method"], r["unfiltered"]) for r in rows} == expected
+    assert len(expected) == 2  # random-CBF and random-HOCBF; adversarial-CBF has no unfiltered run
+    for r in rows:
+        assert int(r["episodes"]) == 2 and 0.0 <= float(r["intervention_share_pct"]) <= 100.0
+        assert float(r["correction_max"]) >= float(r["correction_mean"]) >= 0.0
+    assert (tmp_path / "price_of_safety.md").stat().st_size > 0
