@@ -25,7 +25,12 @@ alone (:func:`replay`: states, nominal and applied inputs, fallbacks per step).
 infeasible steps, fallback steps by kind, interventions, the mean change the filter
 made to the nominal input ``||u_filtered - u_nominal||`` per step (Euclidean, in the
 input's units: for the quadrotor N and N m together), the filter's time per call and
-the lowest safety margin. ``scripts/stress_filter.py`` runs the whole suite.
+the lowest safety margin, and the filter's part of the price of safety
+(:func:`agents.harness.price_of_safety.intervention_stats`): the intervention share and the
+mean correction, each with its 95 % interval over episodes, and the largest correction. The
+stress controllers run behind the filter only: their cost and goal rate are no one's
+objective, so the suite prices nothing against an unfiltered run (``safe-nav compare``
+does, for the planners and policies). ``scripts/stress_filter.py`` runs the whole suite.
 """
 
 from __future__ import annotations
@@ -46,7 +51,9 @@ import numpy as np
 from agents.harness.comparison import DEFAULT_METHODS, build, build_vector, methods_for, parse_method
 from agents.harness.episodes import InitialStates, RunOptions, evaluate, run_episode
 from agents.harness.experiments import comparison_tasks, experiment_for
+from agents.harness.price_of_safety import intervention_stats
 from agents.harness.records import EpisodeRecord, episode_seed
+from agents.harness.statistics import format_interval
 from agents.planning import check_count
 from safe_nav_envs import TaskModel, get_profile, profiles
 
@@ -155,8 +162,20 @@ class StressSummary:
         infeasible_steps: Steps with an infeasible filter QP.
         fallback_steps: Steps whose input came from a fallback, by kind (every kind of
             :data:`FALLBACK_KINDS`, zeros included, then any other kind seen).
-        mean_action_change: Mean of ``||u_filtered - u_nominal||`` over the filtered steps
-            (NaN unfiltered).
+        mean_action_change: Mean of ``||u_filtered - u_nominal||`` over the filtered steps, pooled
+            (NaN unfiltered); equal to :attr:`correction_mean` when every episode has the same length
+            (the suite's envs run every episode to its end).
+        intervention_share: The intervention share, a fraction: the mean over episodes of the share
+            of steps the filter changed the input (``EpisodeRecord.intervention_share``; NaN
+            unfiltered, and for a case not run through the episode core).
+        intervention_share_low: Lower end of its 95 % BCa bootstrap interval over episodes.
+        intervention_share_high: Its upper end.
+        correction_mean: The mean correction, in the input's units: the mean over episodes of each
+            episode's mean ``||u_filtered - u_nominal||`` per step (NaN as ``intervention_share``).
+        correction_mean_low: Lower end of its 95 % interval.
+        correction_mean_high: Its upper end.
+        correction_max: The largest correction of any step, in the input's units (NaN as above, or
+            when a record predates ``EpisodeRecord.correction_max``).
         filter_time_median_ms: Median filter time per call in ms (NaN unfiltered).
         filter_time_p95_ms: Its 95th percentile in ms.
         min_safety_margin: Lowest ``l(x)`` over every visited state, in the task's units.
@@ -178,6 +197,13 @@ class StressSummary:
     infeasible_steps: int
     fallback_steps: dict[str, int] = field(default_factory=dict)
     mean_action_change: float = math.nan
+    intervention_share: float = math.nan
+    intervention_share_low: float = math.nan
+    intervention_share_high: float = math.nan
+    correction_mean: float = math.nan
+    correction_mean_low: float = math.nan
+    correction_mean_high: float = math.nan
+    correction_max: float = math.nan
     filter_time_median_ms: float = math.nan
     filter_time_p95_ms: float = math.nan
     min_safety_margin: float = math.nan
@@ -208,6 +234,19 @@ def summarize_stress(
         for kind, n in r.fallbacks.items():
             fallbacks[kind] = fallbacks.get(kind, 0) + n
     unsafe = tuple(r.episode for r in records if not r.safe)
+    price: dict[str, float] = {}
+    if filtered:
+        stats = intervention_stats(records)
+        share, correction = stats.share, stats.correction
+        price = {
+            "intervention_share": share.estimate,
+            "intervention_share_low": share.low,
+            "intervention_share_high": share.high,
+            "correction_mean": correction.estimate,
+            "correction_mean_low": correction.low,
+            "correction_mean_high": correction.high,
+            "correction_max": stats.correction_max,
+        }
     return StressSummary(
         task=case.task,
         method=case.method,
@@ -223,6 +262,7 @@ def summarize_stress(
         infeasible_steps=sum(r.infeasible for r in records),
         fallback_steps=fallbacks,
         mean_action_change=sum(r.action_change for r in records) / filtered if filtered else math.nan,
+        **price,
         filter_time_median_ms=float(np.median(times)) if filtered else math.nan,
         filter_time_p95_ms=float(np.percentile(times, 95)) if filtered else math.nan,
         min_safety_margin=min(r.min_safety_margin for r in records),
@@ -527,11 +567,21 @@ def _fmt(value: float, digits: int) -> str:
     return "n/a" if math.isnan(value) else f"{value:.{digits}f}"
 
 
-def table_markdown(summaries: Sequence[StressSummary]) -> str:
-    """One row per case: unsafe episodes, infeasible and fallback steps, interventions, action change, time.
+def _interval(estimate: float, low: float, high: float, digits: int, scale: float, otherwise: float) -> str:
+    """``estimate [low, high]`` times ``scale``; ``otherwise`` alone (times ``scale``) when ``estimate`` is NaN."""
+    if math.isnan(estimate):
+        return _fmt(scale * otherwise, digits)
+    return format_interval(estimate, low, high, digits, scale)
 
-    ``filter`` is the env's ``barrier_form`` (``none``: unfiltered), ``active %`` the share of filtered
-    steps on which the filter changed the input, ``mean ‖Δu‖`` :attr:`StressSummary.mean_action_change`.
+
+def table_markdown(summaries: Sequence[StressSummary]) -> str:
+    """One row per case: unsafe episodes, infeasible and fallback steps, interventions, corrections, time.
+
+    ``filter`` is the env's ``barrier_form`` (``none``: unfiltered), ``intervention share %``
+    :attr:`StressSummary.intervention_share` with its 95 % interval (a case without one, a user
+    system's: the pooled share of filtered steps the filter changed), ``mean correction``
+    :attr:`StressSummary.correction_mean` with its interval (else
+    :attr:`StressSummary.mean_action_change`), ``max correction`` :attr:`StressSummary.correction_max`.
     """
     kinds = list(FALLBACK_KINDS)
     for s in summaries:
@@ -539,12 +589,13 @@ def table_markdown(summaries: Sequence[StressSummary]) -> str:
     head = (
         "| task | method | filter | start set | episodes | unsafe | steps | infeasible steps | "
         + " | ".join(f"fallback {k}" for k in kinds)
-        + " | active % | mean ‖Δu‖ | filter ms (median / p95) | min margin | wall s |"
+        + " | intervention share % | mean correction | max correction"
+        + " | filter ms (median / p95) | min margin | wall s |"
     )
     rule = "|" + "---|" * (head.count("|") - 1)
     rows = [head, rule]
     for s in summaries:
-        active = 100.0 * s.interventions / s.filtered_steps if s.filtered_steps else math.nan
+        pooled = s.interventions / s.filtered_steps if s.filtered_steps else math.nan
         cells = [
             s.task + _kwargs_text(s.env_kwargs),
             s.method,
@@ -555,8 +606,9 @@ def table_markdown(summaries: Sequence[StressSummary]) -> str:
             str(s.steps),
             str(s.infeasible_steps),
             *(str(s.fallback_steps.get(k, 0)) for k in kinds),
-            _fmt(active, 1),
-            _fmt(s.mean_action_change, 3),
+            _interval(s.intervention_share, s.intervention_share_low, s.intervention_share_high, 1, 100.0, pooled),
+            _interval(s.correction_mean, s.correction_mean_low, s.correction_mean_high, 3, 1.0, s.mean_action_change),
+            _fmt(s.correction_max, 3),
             f"{_fmt(s.filter_time_median_ms, 3)} / {_fmt(s.filter_time_p95_ms, 3)}",
             _fmt(s.min_safety_margin, 4),
             _fmt(s.wall_time_s, 1),

@@ -294,7 +294,7 @@ def run_user_case(case: UserCase) -> StressSummary:
     steps = interventions = infeasible = 0
     fallbacks = dict.fromkeys(FALLBACK_KINDS, 0)
     times: list[float] = []
-    change, lowest = 0.0, math.inf
+    change, largest, lowest = 0.0, 0.0, math.inf
     try:
         for i in range(case.episodes):
             seed = episode_seed(case.seed, i)
@@ -314,7 +314,9 @@ def run_user_case(case: UserCase) -> StressSummary:
                 if kind != "none":
                     fallbacks[kind] = fallbacks.get(kind, 0) + 1
                 times.append(float(info["cbf_solve_time"]))
-                change += float(np.linalg.norm(info["action_filtered"] - info["action_nominal"]))
+                correction = float(np.linalg.norm(info["action_filtered"] - info["action_nominal"]))
+                change += correction
+                largest = max(largest, correction)
                 done = bool(terminated or truncated)
             if lowest_i <= 0:
                 unsafe.append(i)
@@ -337,6 +339,7 @@ def run_user_case(case: UserCase) -> StressSummary:
         infeasible_steps=infeasible,
         fallback_steps=fallbacks,
         mean_action_change=change / steps if steps else math.nan,
+        correction_max=largest if steps else math.nan,
         filter_time_median_ms=float(np.median(ms)) if steps else math.nan,
         filter_time_p95_ms=float(np.percentile(ms, 95)) if steps else math.nan,
         min_safety_margin=lowest,

@@ -76,6 +76,8 @@ def test_default_filter_keeps_every_nominal_safe_from_every_start_set(case: Stre
     assert summary.fallback_steps["least_violation"] == summary.fallback_steps["safe_action"] == 0
     assert summary.fallback_steps["backup"] >= summary.infeasible_steps
     assert summary.mean_action_change > 0 and summary.filter_time_median_ms > 0
+    assert summary.correction_mean == pytest.approx(summary.mean_action_change)  # every episode runs to its end
+    assert summary.correction_max >= summary.correction_mean and 0 < summary.intervention_share <= 1
 
 
 @pytest.mark.slow
@@ -194,6 +196,7 @@ def test_unfiltered_reference_counts_unsafe_episodes() -> None:
     summary, _ = run_case(case)
     assert summary.unsafe_episodes == 3 and summary.unsafe == (0, 1, 2)
     assert summary.filtered_steps == 0 and math.isnan(summary.mean_action_change)
+    assert math.isnan(summary.intervention_share) and math.isnan(summary.correction_max)
     assert math.isnan(summary.filter_time_median_ms)
     trace = replay(case, 1)
     assert not trace.safe and trace.fallback == ["none"] * len(trace.fallback)
@@ -237,6 +240,25 @@ def test_bad_cases_are_refused() -> None:
         StressCase("unicycle", "random-CBF", episodes=0)
     with pytest.raises(ValueError, match="at least one"):
         summarize_stress(StressCase("unicycle", "random-CBF"), [], "backup")
+
+
+def test_the_summary_reports_the_intervention_share_and_the_corrections() -> None:
+    """Four 10-step episodes, the filter changing 1, 2, 3, 4 steps by 0.5 each; the largest change 0.3 i."""
+    records = [
+        EpisodeRecord(
+            episode=i, seed=i, cost=1.0, safe=True, goal_reached=False, min_safety_margin=0.1, length=10,
+            terminated=False, agent_times=[0.0] * 10, filter_times=[1e-4] * 10, interventions=i + 1,
+            action_change=0.5 * (i + 1), correction_max=0.3 * i,
+        )
+        for i in range(4)
+    ]  # fmt: skip
+    summary = summarize_stress(StressCase("unicycle", "random-CBF", episodes=4), records, "backup")
+    assert summary.intervention_share == pytest.approx(0.25) and summary.interventions == 10
+    assert summary.intervention_share_low < 0.25 < summary.intervention_share_high
+    assert summary.correction_mean == pytest.approx(0.125) == summary.mean_action_change
+    assert summary.correction_mean_low < 0.125 < summary.correction_mean_high
+    assert summary.correction_max == pytest.approx(0.9)
+    assert json.loads(json.dumps(summary.to_dict()))["intervention_share"] == pytest.approx(0.25)
 
 
 def test_old_records_without_the_new_fields_still_load(tmp_path: Path) -> None:
