@@ -19,6 +19,8 @@ so the same records give the same row):
   action_nominal||_2`` per step, in the input's units), each with its bootstrap interval over
   episodes, and the largest correction of any step.
 
+Why these episodes and these intervals: ``results/DECISIONS.md#price-of-safety``.
+
 :func:`intervention_stats` is the filter's part alone (the stress suite reports it per case,
 :mod:`agents.harness.stress`); :func:`unpriced` names the filtered methods without a counterpart
 in the run. Rendering: :func:`agents.harness.tables.price_of_safety_markdown` and
