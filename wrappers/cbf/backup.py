@@ -385,8 +385,20 @@ class BackupConditions:
         tightening every value is lowered by ``d_max`` times its drift (module docstring).
         """
         x = self._check_batch(x)
-        low = np.min([r.lowest(x, self._effective) for r in self._rollouts], axis=0)
+        one = self._single
+        if one is not None and one.kernel is not None and self._effective is None:  # the control loop's path
+            low = one.kernel.lowest(x, self.spec.steps, self.spec.margin)
+        else:
+            low = np.min([r.lowest(x, self._effective) for r in self._rollouts], axis=0)
         return np.where(np.isfinite(low), low, -math.inf)
+
+    def lowest_of_one(self, x: np.ndarray) -> float:
+        """:meth:`lowest` of one well-formed state ``x (1, nx)`` float64, as a float (the control loop's fast path)."""
+        one = self._single
+        if one is not None and one.kernel is not None and self._effective is None:
+            low = float(one.kernel.lowest(x, self.spec.steps, self.spec.margin)[0])
+            return low if math.isfinite(low) else -math.inf
+        return float(self.lowest(x)[0])
 
     def certified(self, x: np.ndarray) -> np.ndarray:
         """Whether every backup trajectory of each ``x (B, nx)`` is safe and ends in its backup set: ``(B,)`` bool."""
@@ -421,6 +433,11 @@ class BackupConditions:
             spec = self.spec  # C never warns, NaN compares False: no isfinite
             return bool(one.kernel.verify(x[None], u[None], spec.dt, spec.steps, spec.margin)[0] >= 0.0)
         return bool(self._accepts(x[None], u[None])[0])
+
+    @property
+    def plan_kernel(self) -> Any:
+        """The compiled kernel that rolls a plan out in one call (:meth:`plan_accepts`), ``None`` on the eager path."""
+        return self._rollouts[0].kernel
 
     @property
     def checks_plans(self) -> bool:
@@ -513,8 +530,8 @@ class BackupConditions:
 def plan_accepts(cert: Any, x: np.ndarray, plan: np.ndarray) -> bool:
     """:meth:`BackupConditions.plan_accepts` for ``cert`` (a ``BackupConditions`` or several backups' union).
 
-    ``cert`` needs ``nx``, ``nu``, ``checks_plans``, ``next_state``, ``certified`` and ``spec`` (the
-    safety constraints and the margin).
+    ``cert`` needs ``nx``, ``nu``, ``checks_plans``, ``next_state``, ``certified``, ``spec`` (the
+    safety constraints and the margin) and ``plan_kernel`` (the compiled rollout, or ``None``: eager).
 
     Raises:
         ValueError: ``x`` or ``plan`` of the wrong shape.
@@ -529,6 +546,11 @@ def plan_accepts(cert: Any, x: np.ndarray, plan: np.ndarray) -> bool:
         return False
     if cert.u_low is not None and (np.any(u < cert.u_low) or np.any(u > cert.u_high)):
         return False
+    spec = cert.spec
+    kernel = cert.plan_kernel
+    if kernel is not None:  # one C call for the whole plan
+        last, low = kernel.plan(xv, u, spec.dt, spec.margin)
+        return bool(low >= 0.0 and np.all(np.isfinite(last)) and cert.certified(last[None])[0])
     states = np.empty((u.shape[0], cert.nx))
     state = xv[None]
     for k in range(u.shape[0]):
@@ -536,10 +558,9 @@ def plan_accepts(cert: Any, x: np.ndarray, plan: np.ndarray) -> bool:
         states[k] = state[0]
     if not np.all(np.isfinite(states)):
         return False
-    spec = cert.spec
     with torch.no_grad():
-        low = spec.safety(torch.as_tensor(states)).reshape(u.shape[0], -1).min(-1).values.numpy()
-    return bool(np.all(low - spec.margin >= 0.0) and cert.certified(states[-1:])[0])
+        low_k = spec.safety(torch.as_tensor(states)).reshape(u.shape[0], -1).min(-1).values.numpy()
+    return bool(np.all(low_k - spec.margin >= 0.0) and cert.certified(states[-1:])[0])
 
 
 def _shape_of(name: str, fn: Any, x: Tensor, nx: int) -> tuple[int, ...]:

@@ -182,6 +182,8 @@ class MultiBackupConditions:
         """
         x = self._check_batch(x)
         keys = self._keys(keys, x.shape[0])
+        if x.shape[0] == 1:  # the single filter's path, in scalars
+            return np.array([self._select_one(x, int(keys[0]), remember)])
         cert = self.certificates(x)
         finite = np.where(np.isfinite(cert), cert, -math.inf)
         rows = np.arange(x.shape[0])
@@ -194,6 +196,22 @@ class MultiBackupConditions:
         if remember:
             self._remember(keys, choice)
             self._last_x, self._last_choice, self._recent = x.copy(), choice.copy(), None
+        return choice
+
+    def _select_one(self, x: np.ndarray, key: int, remember: bool) -> int:
+        """:meth:`select` of one state ``x (1, nx)`` at episode key ``key``."""
+        values = [m.lowest_of_one(x) for m in self.members]  # -inf where not finite
+        best = max(range(len(values)), key=values.__getitem__)  # the first on a tie
+        prev = int(self._memory[key]) if key < self._memory.shape[0] else -1
+        choice = best
+        if prev >= 0 and prev != best and values[prev] >= 0.0 and values[best] <= values[prev] + self.hysteresis:
+            choice = prev
+        if remember:
+            if key >= self._memory.shape[0]:
+                self._remember(np.array([key]), np.array([choice]))
+            else:
+                self._memory[key] = choice
+            self._last_x, self._last_choice, self._recent = x.copy(), np.array([choice]), None
         return choice
 
     def _previous(self, keys: np.ndarray) -> np.ndarray:
@@ -336,6 +354,11 @@ class MultiBackupConditions:
     def spec(self) -> BackupSpec:
         """The primary's :class:`~wrappers.cbf.backup_spec.BackupSpec` (the constraints and margin are shared)."""
         return self.members[0].spec
+
+    @property
+    def plan_kernel(self) -> Any:
+        """The primary's compiled plan rollout (every backup steps the same model), ``None`` on the eager path."""
+        return self.members[0].plan_kernel
 
     @property
     def checks_plans(self) -> bool:

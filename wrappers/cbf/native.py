@@ -102,7 +102,9 @@ class RolloutKernel:
         self.nx, self.nu, self.nc, self.nt, self.continuous, self.digest = nx, nu, nc, nt, continuous, digest
         self._cond, self._grad, self._low = lib.conditions, lib.gradients, lib.lowest
         self._plant, self._backup, self._verify = lib.plant, lib.backup, lib.verify
-        self._dcond = lib.discrete_conditions
+        self._dcond, self._plan = lib.discrete_conditions, lib.plan
+        self._plan.argtypes = [_P, _P, _I, _D, _D, _P, _P]
+        self._plan.restype = None
         self._cond.argtypes = [_I, _P, _I, _I, _D, _D, _I, _P, _P, _P, _P]
         self._grad.argtypes = [_I, _P, _I, _I, _D, _I, _P, _P]
         self._low.argtypes = [_I, _P, _I, _D, _P]
@@ -176,6 +178,14 @@ class RolloutKernel:
         y = np.empty_like(x)
         self._plant(x.shape[0], x.ctypes.data, u.ctypes.data, dt, y.ctypes.data)
         return y
+
+    def plan(self, x: np.ndarray, u: np.ndarray, dt: float, margin: float) -> tuple[np.ndarray, float]:
+        """A plan ``u (H, nu)`` from ``x (nx,)``: its last state ``(nx,)``, the lowest ``l(x_k) - margin`` (k = 1..H)."""
+        x, u = _arr(x), _arr(u)
+        y = np.empty(self.nx)
+        low = np.empty(1)
+        self._plan(x.ctypes.data, u.ctypes.data, u.shape[0], dt, margin, y.ctypes.data, low.ctypes.data)
+        return y, float(low[0])
 
     def verify(self, x: np.ndarray, u: np.ndarray, dt: float, steps: int, margin: float) -> np.ndarray:
         """``x (B, nx)``, ``u (B, nu)`` -> :meth:`lowest` of :meth:`step`'s states ``(B,)``, in one call."""

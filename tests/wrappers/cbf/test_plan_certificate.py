@@ -109,3 +109,33 @@ def test_the_wrapper_takes_an_offered_plan_once() -> None:
     _, _, _, _, info = env.step(np.array([0.0], dtype=np.float32))  # no plan offered: the single-step filter
     assert info["cbf_status"] != "plan"
     env.close()
+
+
+@pytest.mark.parametrize("task_name", ["unicycle", "quadrotor"])
+def test_the_compiled_plan_check_agrees_with_the_eager_one(task_name: str) -> None:
+    """One C call per plan (BackupConditions.plan_kernel) against the step-by-step eager rollout, on random plans."""
+    from safe_nav_envs.tasks.quadrotor import QuadrotorRoomTask
+
+    task = UnicycleTask() if task_name == "unicycle" else QuadrotorRoomTask()
+    compiled, eager = task.certifier(), task.certifier(backend="torch")
+    assert compiled.plan_kernel is not None and eager.plan_kernel is None
+    rng = np.random.default_rng(4)
+    low, high = task.certified_box()
+    xs = rng.uniform(low, high, size=(4000, task.nx))
+    xs = xs[task.certified(torch.as_tensor(xs), backups="primary").numpy()][:40]  # the primary's plan follows
+    answers = []
+    for i, x in enumerate(xs):
+        # The backup's own inputs along its rollout (accepted), pushed off it for every other state.
+        state, plan = torch.as_tensor(x)[None], []
+        for _ in range(15):
+            with torch.no_grad():
+                u = task.backup_input(state)
+            if i % 2:
+                u = u + torch.as_tensor(rng.normal(0, 1.0, size=(1, task.nu))) * (task.u_high - task.u_low)
+            u = torch.clamp(u, task.u_low, task.u_high)
+            plan.append(u[0].numpy())
+            state = task.step(state, u)
+        answers.append(compiled.plan_accepts(x, np.array(plan)))
+        assert answers[-1] == eager.plan_accepts(x, np.array(plan))
+    assert all(answers[0::2])  # the primary backup's own plan from a state it certifies
+    assert not all(answers[1::2])

@@ -1,0 +1,103 @@
+"""Benchmark several backups against one: the default filter's time per call beside the primary backup alone.
+
+For each task with a backup-set filter, the same start states (``episode_seed(1, i)``) and the same
+random inputs go through, interleaved per repeat so that both see the same machine load:
+
+- ``primary``: the filter of the task's primary backup alone (today's filter before several
+  backups: ``CBFSafetyFilter(env, backup_set=task.make_backup_spec())``);
+- ``backups``: the env's default filter (every backup of ``task.backups()``, certified by any);
+- ``plan``: the default filter given a 20-step plan (the random input held, then the primary
+  backup's input): the gatekeeper check (``SafetyFilter.filter(x, u, plan)``).
+
+Prints medians and p95 in ms per call, and with ``--json`` the same values as JSON. The project's
+per-call targets: <= 0.3 ms (unicycle), <= 0.5 ms (quadrotor). Measurements: results/DECISIONS.md#multiple-backups.
+
+Usage::
+
+    python scripts/benchmark_backups.py                       # ~1 min
+    python scripts/benchmark_backups.py --states 20 --repeats 1 --json   # smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import safe_nav_envs  # noqa: F401  (registers the envs)
+from agents.harness.experiments import comparison_tasks
+from agents.harness.records import episode_seed
+from agents.stress_agent import StressAgent, StressAgentConfig
+from wrappers import CBFSafetyFilter
+from wrappers.cbf.filter import SafetyFilter
+
+
+def _filters(env_id: str) -> tuple[dict[str, SafetyFilter], Any]:
+    """The primary-alone and the default filter of ``env_id``, and its task model."""
+    env = gym.make(env_id)
+    task = env.unwrapped.task  # type: ignore[attr-defined]
+    filters = {
+        "primary": CBFSafetyFilter(env, backup_set=task.make_backup_spec(), state_dim=task.nx).filter,
+        "backups": CBFSafetyFilter(env).filter,
+    }
+    return filters, task
+
+
+def time_task(env_id: str, n: int, repeats: int) -> dict[str, dict[str, float]]:
+    """Per-call times in ms (median, p95) of each filter at ``n`` start states, ``repeats`` interleaved repeats."""
+    filters, task = _filters(env_id)
+    env = gym.make(env_id)
+    xs = np.stack([env.reset(seed=episode_seed(1, i))[1]["state"] for i in range(n)])
+    env.close()
+    us = StressAgent(task, StressAgentConfig("random", seed=1)).plan(torch.as_tensor(xs)).numpy()
+    with torch.no_grad():
+        tail = task.backup_input(torch.as_tensor(xs)).numpy()
+    plans = np.concatenate([np.repeat(us[:, None], 10, 1), np.repeat(tail[:, None], 10, 1)], 1)
+    times: dict[str, list[float]] = {"primary": [], "backups": [], "plan": []}
+    for _ in range(repeats):
+        for i in range(n):
+            for name in ("primary", "backups", "plan"):
+                flt = filters["backups" if name == "plan" else name]
+                flt.reset_episode()
+                t0 = time.perf_counter()
+                flt.filter(xs[i], us[i], plans[i] if name == "plan" else None)
+                times[name].append(time.perf_counter() - t0)
+    return {
+        name: {"median_ms": float(np.median(t) * 1e3), "p95_ms": float(np.percentile(t, 95) * 1e3)}
+        for name, t in times.items()
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--states", type=int, default=200, help="start states per task")
+    parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats")
+    parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    args = parser.parse_args(argv)
+    if args.states < 1 or args.repeats < 1:
+        parser.error("--states and --repeats must be >= 1")
+    torch.set_num_threads(1)
+    out: dict[str, Any] = {}
+    for profile in comparison_tasks():
+        task = gym.make(profile.id).unwrapped.task  # type: ignore[attr-defined]
+        if task.backup_spec() is None:
+            continue
+        names = [b.name for b in task.backups()]
+        out[profile.short] = {"backup_names": names, **time_task(profile.id, args.states, args.repeats)}
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return
+    print("| task | backups | primary alone ms (median / p95) | every backup ms | with a plan ms |")
+    print("|---|---|---|---|---|")
+    for short, row in out.items():
+        cells = [f"{row[k]['median_ms']:.3f} / {row[k]['p95_ms']:.3f}" for k in ("primary", "backups", "plan")]
+        print(f"| {short} | {', '.join(row['backup_names'])} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
