@@ -118,6 +118,10 @@ class PenalisedCost:
         if not math.isfinite(self.penalty_margin):
             raise ValueError(f"penalty_margin delta must be finite, got {self.penalty_margin!r}")
         check_penalty_on(self.task, self.penalty_on)
+        if self.penalty_on == "backup":
+            # Build the eager certifier now, outside any torch.compile trace of the cost (a certifier built
+            # inside one would be traced through its numpy set-up checks).
+            self.task.certifier(backend="torch")
 
     @classmethod
     def for_task(

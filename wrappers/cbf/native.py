@@ -180,7 +180,7 @@ class RolloutKernel:
         return y
 
     def plan(self, x: np.ndarray, u: np.ndarray, dt: float, margin: float) -> tuple[np.ndarray, float]:
-        """A plan ``u (H, nu)`` from ``x (nx,)``: its last state ``(nx,)``, the lowest ``l(x_k) - margin`` (k = 1..H)."""
+        """A plan ``u (H, nu)`` from ``x (nx,)``: its last state ``(nx,)``, the lowest ``l(x_k) - margin``, k >= 1."""
         x, u = _arr(x), _arr(u)
         y = np.empty(self.nx)
         low = np.empty(1)
