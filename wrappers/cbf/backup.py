@@ -436,29 +436,29 @@ class BackupConditions:
 
     @property
     def plan_kernel(self) -> Any:
-        """The compiled kernel that rolls a plan out in one call (:meth:`plan_accepts`), ``None`` on the eager path."""
+        """The compiled kernel that rolls a plan out in one call (:meth:`plan_steps`), ``None`` on the eager path."""
         return self._rollouts[0].kernel
 
     @property
     def checks_plans(self) -> bool:
-        """Whether :meth:`plan_accepts` can vouch for a plan: no tightening, no parameter box (the nominal model)."""
+        """Whether :meth:`plan_steps` can vouch for a plan: no tightening, no parameter box (the nominal model)."""
         return self._effective is None and len(self._rollouts) == 1
 
-    def plan_accepts(self, x: np.ndarray, plan: np.ndarray) -> bool:
-        """Whether a planner's inputs ``plan (H, nu)`` from ``x (nx,)``, then the backup, are safe (gatekeeper).
+    def plan_steps(self, x: np.ndarray, plan: np.ndarray) -> int:
+        """After how many steps of a planner's inputs ``plan (H, nu)`` from ``x (nx,)`` the backup can take over.
 
         The plan is rolled out on the model (``x_{k+1} = F(x_k, u_k)``, the inputs as given: round
-        them as the plant will receive them first); it is accepted when every predicted state
-        ``x_1 .. x_H`` has ``l - margin >= 0`` and ``x_H`` is :meth:`certified`: then the plan
-        followed by the backup from its end is a safe trajectory that ends in the backup set
-        (Agrawal and Panagou, "gatekeeper", IEEE T-RO 2024), and its first input may be applied.
-        Needs :attr:`checks_plans` (else ``False``: the tightened or boxed certificate is the
-        single-step filter's).
+        them as the plant will receive them first). Returns the largest ``j`` (``1 <= j <= H``)
+        such that ``x_1 .. x_j`` have ``l - margin >= 0`` and ``x_j`` is :meth:`certified`, else
+        ``0``: then the plan's first ``j`` inputs followed by the backup from ``x_j`` are a safe
+        trajectory that ends in the backup set (Agrawal and Panagou, "gatekeeper", IEEE T-RO
+        2024), and the plan's first input may be applied. ``0`` without :attr:`checks_plans`
+        (the tightened or boxed certificate is the single-step filter's).
 
         Raises:
             ValueError: ``x`` or ``plan`` of the wrong shape.
         """
-        return plan_accepts(self, x, plan)
+        return plan_steps(self, x, plan)
 
     def _accepts(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         low = np.min([r.verify(x, u, self._effective) for r in self._rollouts], axis=0)
@@ -527,11 +527,12 @@ class BackupConditions:
         return arr
 
 
-def plan_accepts(cert: Any, x: np.ndarray, plan: np.ndarray) -> bool:
-    """:meth:`BackupConditions.plan_accepts` for ``cert`` (a ``BackupConditions`` or several backups' union).
+def plan_steps(cert: Any, x: np.ndarray, plan: np.ndarray) -> int:
+    """:meth:`BackupConditions.plan_steps` for ``cert`` (a ``BackupConditions`` or several backups' union).
 
-    ``cert`` needs ``nx``, ``nu``, ``checks_plans``, ``next_state``, ``certified``, ``spec`` (the
-    safety constraints and the margin) and ``plan_kernel`` (the compiled rollout, or ``None``: eager).
+    ``cert`` needs ``nx``, ``nu``, ``u_low``, ``u_high``, ``checks_plans``, ``next_state``, ``lowest``,
+    ``spec`` (the safety constraints and the margin) and ``plan_kernel`` (the compiled rollout, or
+    ``None``: the eager reference).
 
     Raises:
         ValueError: ``x`` or ``plan`` of the wrong shape.
@@ -543,24 +544,29 @@ def plan_accepts(cert: Any, x: np.ndarray, plan: np.ndarray) -> bool:
     if u.ndim != 2 or u.shape[1] != cert.nu or u.shape[0] < 1:
         raise ValueError(f"plan must have shape (H, {cert.nu}) with H >= 1, got {u.shape}")
     if not cert.checks_plans or not (np.all(np.isfinite(xv)) and np.all(np.isfinite(u))):
-        return False
+        return 0
     if cert.u_low is not None and (np.any(u < cert.u_low) or np.any(u > cert.u_high)):
-        return False
+        return 0
     spec = cert.spec
     kernel = cert.plan_kernel
     if kernel is not None:  # one C call for the whole plan
-        last, low = kernel.plan(xv, u, spec.dt, spec.margin)
-        return bool(low >= 0.0 and np.all(np.isfinite(last)) and cert.certified(last[None])[0])
-    states = np.empty((u.shape[0], cert.nx))
-    state = xv[None]
-    for k in range(u.shape[0]):
-        state = cert.next_state(state, u[k : k + 1])
-        states[k] = state[0]
-    if not np.all(np.isfinite(states)):
-        return False
-    with torch.no_grad():
-        low_k = spec.safety(torch.as_tensor(states)).reshape(u.shape[0], -1).min(-1).values.numpy()
-    return bool(np.all(low_k - spec.margin >= 0.0) and cert.certified(states[-1:])[0])
+        states, low = kernel.plan(xv, u, spec.dt, spec.margin)
+    else:
+        states = np.empty((u.shape[0], cert.nx))
+        state = xv[None]
+        for k in range(u.shape[0]):
+            state = cert.next_state(state, u[k : k + 1])
+            states[k] = state[0]
+        with torch.no_grad():
+            values = spec.safety(torch.as_tensor(states)).reshape(u.shape[0], -1).min(-1).values.numpy()
+        low = values - spec.margin
+    safe = np.cumprod(np.nan_to_num(low, nan=-1.0) >= 0.0).astype(bool)  # x_1 .. x_k all safe
+    if not safe[0]:
+        return 0
+    prefix = int(np.count_nonzero(safe))
+    certified = cert.lowest(np.ascontiguousarray(states[:prefix])) >= 0.0
+    ends = np.flatnonzero(certified)
+    return 0 if ends.size == 0 else int(ends[-1]) + 1
 
 
 def _shape_of(name: str, fn: Any, x: Tensor, nx: int) -> tuple[int, ...]:

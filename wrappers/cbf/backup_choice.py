@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from wrappers.cbf.backup import BackupConditions, plan_accepts
+from wrappers.cbf.backup import BackupConditions, plan_steps
 from wrappers.cbf.backup_spec import BackupSpec
 from wrappers.cbf.checks import finite_positive
 from wrappers.cbf.robust import Disturbance
@@ -365,9 +365,9 @@ class MultiBackupConditions:
         """Every backup can vouch for a plan (:attr:`~wrappers.cbf.backup.BackupConditions.checks_plans`)."""
         return all(m.checks_plans for m in self.members)
 
-    def plan_accepts(self, x: np.ndarray, plan: np.ndarray) -> bool:
-        """:meth:`~wrappers.cbf.backup.BackupConditions.plan_accepts`, the plan's end certified by any backup."""
-        return plan_accepts(self, x, plan)
+    def plan_steps(self, x: np.ndarray, plan: np.ndarray) -> int:
+        """:meth:`~wrappers.cbf.backup.BackupConditions.plan_steps`, the hand-over state certified by any backup."""
+        return plan_steps(self, x, plan)
 
     def next_state(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The plant model's step ``F(x, u)`` of ``x (B, nx)`` under ``u (B, nu)`` -> ``(B, nx)``."""

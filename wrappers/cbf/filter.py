@@ -424,11 +424,12 @@ class SafetyFilter:
         """Minimally correct ``u_nom`` at state ``x``.
 
         **A planner's plan** (gatekeeper, Agrawal and Panagou, IEEE T-RO 2024): with backup
-        conditions that can check plans (``plan_accepts``; the untightened backup-set CBF), a
+        conditions that can check plans (``plan_steps``; the untightened backup-set CBF), a
         plan ``(H, nu)`` whose first input is ``u_nom`` is rolled out on the model and accepted
-        when every predicted state is safe and its last is certified: the plan followed by the
-        backup from its end is then a safe trajectory, and ``u_nom`` is applied unchanged
-        (status ``"plan"``). The rest of the plan is *committed*: at a later state that no backup
+        when its predicted states are safe up to one that is certified, ``x_j`` (the largest
+        such ``j``): the plan's first ``j`` inputs followed by the backup from ``x_j`` are then a
+        safe trajectory, and ``u_nom`` is applied unchanged (status ``"plan"``). The plan's
+        inputs up to ``x_j`` are *committed*: at a later state that no backup
         certifies (the plan's own states need not be), without a new accepted plan, the
         committed plan's next input is applied (status ``"committed_plan"``, fallback
         ``"plan"``), so every state stays on a safe trajectory that ends certified; at a
@@ -508,8 +509,9 @@ class SafetyFilter:
                 raise ValueError(f"plan must be finite with shape (H, {self.nu}), H >= 1, got shape {p.shape}")
             applied = self.as_applied(np.clip(p, self.u_low, self.u_high))
             first = self.as_applied(np.clip(u_nom, self.u_low, self.u_high)[None])[0]
-            if np.array_equal(applied[0], first) and cond.plan_accepts(x, applied):  # type: ignore[union-attr]
-                self._committed = applied[1:]
+            steps = cond.plan_steps(x, applied) if np.array_equal(applied[0], first) else 0  # type: ignore[union-attr]
+            if steps:
+                self._committed = applied[1:steps]  # then the backup, from a certified state
                 return first, "plan"
         rest = self._committed
         if rest is not None and rest.shape[0] and not bool(cond.certified(x[None])[0]):  # type: ignore[union-attr]

@@ -179,13 +179,13 @@ class RolloutKernel:
         self._plant(x.shape[0], x.ctypes.data, u.ctypes.data, dt, y.ctypes.data)
         return y
 
-    def plan(self, x: np.ndarray, u: np.ndarray, dt: float, margin: float) -> tuple[np.ndarray, float]:
-        """A plan ``u (H, nu)`` from ``x (nx,)``: its last state ``(nx,)``, the lowest ``l(x_k) - margin``, k >= 1."""
+    def plan(self, x: np.ndarray, u: np.ndarray, dt: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
+        """A plan ``u (H, nu)`` from ``x (nx,)``: the predicted states ``(H, nx)``, their ``l - margin`` ``(H,)``."""
         x, u = _arr(x), _arr(u)
-        y = np.empty(self.nx)
-        low = np.empty(1)
+        y = np.empty((u.shape[0], self.nx))
+        low = np.empty(u.shape[0])
         self._plan(x.ctypes.data, u.ctypes.data, u.shape[0], dt, margin, y.ctypes.data, low.ctypes.data)
-        return y, float(low[0])
+        return y, low
 
     def verify(self, x: np.ndarray, u: np.ndarray, dt: float, steps: int, margin: float) -> np.ndarray:
         """``x (B, nx)``, ``u (B, nu)`` -> :meth:`lowest` of :meth:`step`'s states ``(B,)``, in one call."""

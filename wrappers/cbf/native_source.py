@@ -306,24 +306,23 @@ void verify(int B, const double* X, const double* U, double dt, int steps, doubl
     }}
 }}
 
-/* A planner's inputs U (H, NU) from x0 on the model: the lowest safety value l(x_k) - margin over k = 1..H
-   (*low) and the last state (Y, NX); the gatekeeper's check of a plan, its end certified by lowest_one. */
-void plan(const double* x0, const double* U, int H, double dt, double margin, double* Y, double* low) {{
-    double x[NX], y[NX], l[NC];
-    double lo = INFINITY;
+/* A planner's inputs U (H, NU) from x0 on the model: every predicted state x_1..x_H (Y, H x NX) and each one's
+   lowest safety value l(x_k) - margin (L, H); the gatekeeper's check of a plan (its states certified by lowest). */
+void plan(const double* x0, const double* U, int H, double dt, double margin, double* Y, double* L) {{
+    double x[NX], l[NC];
     int i, k;
     for (i = 0; i < NX; i++) x[i] = x0[i];
     for (k = 0; k < H; k++) {{
-        plant_step(x, U + k * NU, dt, y);
-        safety_value(y, l);
+        double lo = INFINITY;
+        plant_step(x, U + k * NU, dt, Y + k * NX);
+        safety_value(Y + k * NX, l);
         for (i = 0; i < NC; i++) {{
             double v = l[i] - margin;
             if (!(v >= lo)) lo = v; /* NaN propagates as the lowest */
         }}
-        for (i = 0; i < NX; i++) x[i] = y[i];
+        L[k] = lo;
+        for (i = 0; i < NX; i++) x[i] = Y[k * NX + i];
     }}
-    for (i = 0; i < NX; i++) Y[i] = x[i];
-    *low = lo;
 }}
 
 /* lowest_one with every value lowered by dmax times its drift (init: the start itself is off, see drift()). */

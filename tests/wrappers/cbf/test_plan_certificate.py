@@ -38,21 +38,33 @@ def test_a_plan_that_stays_safe_and_ends_certified_passes_unchanged() -> None:
     assert single.active and u_single[0] > 0
 
 
-def test_a_plan_that_ends_uncertified_or_unsafe_is_not_taken() -> None:
+def test_a_plan_that_reaches_no_certified_state_is_not_taken() -> None:
+    """(-0.43, 0, 0) head-on, 2 cm outside where the turns stop certifying (0.4122 m): straight on, every
+    predicted state is uncertified (and the obstacle is hit after 5 steps), so no prefix can hand over."""
     flt, task = _filter()
-    x = np.array([-0.5, 0.0, 0.0])
-    straight = np.zeros((20, 1))  # 1 m straight on: through the obstacle
-    _u, res = flt.filter(x, np.array([0.0]), straight)
-    assert res.status != "plan" and res.active
-    short = np.zeros((2, 1))  # ends at -0.4 m head-on: safe, but no backup certifies it
-    assert not bool(task.certified(torch.tensor([[-0.4, 0.0, 0.0]]))[0])
-    flt.reset_episode()
-    _, res = flt.filter(x, np.array([0.0]), short)
-    assert res.status != "plan"
+    x = np.array([-0.43, 0.0, 0.0])
+    straight = np.zeros((20, 1))
+    cert = task.certifier()
+    assert cert.plan_steps(x, straight) == 0
+    u, res = flt.filter(x, np.array([0.0]), straight)
+    assert res.status != "plan" and res.active and u[0] != 0.0
+    # From 0.5 m the same plan's first step still ends certified (0.45 m): it hands over after one step.
+    assert cert.plan_steps(np.array([-0.5, 0.0, 0.0]), straight) == 1
     # A plan whose first input is not the nominal one is not the nominal's plan: ignored.
     flt.reset_episode()
-    _, res = flt.filter(x, np.array([-4.0]), np.array([[0.0]] + [[4.0]] * 19))
+    _, res = flt.filter(np.array([-0.5, 0.0, 0.0]), np.array([-4.0]), np.array([[0.0]] + [[4.0]] * 19))
     assert res.status != "plan"
+
+
+def test_the_hand_over_is_the_last_certified_state_of_the_safe_prefix() -> None:
+    """Straight on for 1 step then the left turn from (-0.5, 0, 0): every state certified, so j = H."""
+    _, task = _filter()
+    cert = task.certifier()
+    plan = np.array([[0.0]] + [[4.0]] * 19)
+    assert cert.plan_steps(np.array([-0.5, 0.0, 0.0]), plan) == 20
+    # Straight on for 3 steps (to 0.35 m, uncertified), then the turn: only x_1 is certified.
+    late = np.array([[0.0]] * 3 + [[4.0]] * 17)
+    assert cert.plan_steps(np.array([-0.5, 0.0, 0.0]), late) == 1
 
 
 def test_a_committed_plan_carries_the_state_through_where_no_backup_certifies() -> None:
@@ -135,7 +147,7 @@ def test_the_compiled_plan_check_agrees_with_the_eager_one(task_name: str) -> No
             u = torch.clamp(u, task.u_low, task.u_high)
             plan.append(u[0].numpy())
             state = task.step(state, u)
-        answers.append(compiled.plan_accepts(x, np.array(plan)))
-        assert answers[-1] == eager.plan_accepts(x, np.array(plan))
-    assert all(answers[0::2])  # the primary backup's own plan from a state it certifies
-    assert not all(answers[1::2])
+        answers.append(compiled.plan_steps(x, np.array(plan)))
+        assert answers[-1] == eager.plan_steps(x, np.array(plan))
+    assert all(a == 15 for a in answers[0::2])  # the primary backup's own plan from a state it certifies
+    assert not all(a == 15 for a in answers[1::2])
