@@ -30,7 +30,9 @@ when both ``-CBF`` and ``-HOCBF`` rows ran; the same text it prints),
 ``records/TASK/METHOD.jsonl`` (+ ``.meta.json``) per method. With ``--scenario NAME``
 the same files go to ``OUT/scenarios/NAME/`` (plus ``robust_change.csv``: the robust
 filter ``-RCBF`` against ``-CBF``), every env made with the scenario's env options
-(``Experiment.scenarios``) and the default rows ``SCENARIO_METHODS``.
+(``Experiment.scenarios``) and the default rows ``SCENARIO_METHODS``. With ``--seeds A,B,...``
+one such run per seed goes to ``OUT/seeds/SEED/``, and the spread across them to
+``OUT/seeds/table.md`` and ``OUT/seeds/seeds.csv`` (the same values unformatted).
 """
 
 from __future__ import annotations
@@ -88,6 +90,7 @@ from agents.harness.tables import (
     write_csv,
     write_filter_change_csv,
     write_paired_csv,
+    write_seeds_csv,
 )
 from agents.nlp import CasadiMissingError
 from agents.policy import PolicyFileError
@@ -268,7 +271,11 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _compare_seeds(args: argparse.Namespace) -> int:
-    """``--seeds a,b,c``: one comparison per seed into ``OUT/seeds/SEED/``, then their spread in ``OUT/seeds/``."""
+    """``--seeds a,b,c``: one comparison per seed into ``OUT/seeds/SEED/``, then their spread in ``OUT/seeds/``.
+
+    The spread: ``OUT/seeds/table.md`` (what is printed) and ``OUT/seeds/seeds.csv`` (its values
+    unformatted, :func:`~agents.harness.tables.write_seeds_csv`).
+    """
     if args.scenario:
         print("error: --seeds runs Table I's comparison; run one --scenario per seed with --seed", file=sys.stderr)
         return 2
@@ -287,7 +294,9 @@ def _compare_seeds(args: argparse.Namespace) -> int:
         + seeds_markdown(per_seed)
     )
     (args.out / "seeds" / "table.md").write_text(text)
+    write_seeds_csv(args.out / "seeds" / "seeds.csv", per_seed)
     print(text)
+    print(f"wrote {args.out / 'seeds' / 'table.md'}, {args.out / 'seeds' / 'seeds.csv'}")
     return 0
 
 

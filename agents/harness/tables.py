@@ -38,6 +38,7 @@ __all__ = [
     "write_csv",
     "write_filter_change_csv",
     "write_paired_csv",
+    "write_seeds_csv",
 ]
 
 
@@ -387,7 +388,8 @@ def seeds_markdown(per_seed: Mapping[int, Mapping[str, Mapping[str, Summary]]]) 
 
     Per cell ``mean ± sd [min, max]`` over the seeds of each run's cost over safe episodes
     (seeds without a safe episode left out) and of its safety rate, in % (``sd``: the sample
-    standard deviation, ``ddof = 1``; one seed: the value alone).
+    standard deviation, ``ddof = 1``; one seed: the value alone). The same values, unformatted:
+    :func:`write_seeds_csv`.
 
     Args:
         per_seed: ``seed -> env id -> method name -> that run's summary``.
@@ -406,12 +408,59 @@ def seeds_markdown(per_seed: Mapping[int, Mapping[str, Mapping[str, Summary]]]) 
     return "\n".join(rows) + "\n"
 
 
+_SEEDS_COLUMNS = (
+    "task",
+    "method",
+    "seeds",
+    "cost_seeds",
+    "cost_mean",
+    "cost_sd",
+    "cost_min",
+    "cost_max",
+    "safety_mean",
+    "safety_sd",
+    "safety_min",
+    "safety_max",
+)
+
+
+def write_seeds_csv(path: Path, per_seed: Mapping[int, Mapping[str, Mapping[str, Summary]]]) -> None:
+    """:func:`seeds_markdown`'s values unformatted, one row per (task, method); ``nan`` where the table has none.
+
+    Columns: ``task, method, seeds`` (runs of the method on the task), ``cost_seeds`` (those with
+    a safe episode, over which the cost's spread is taken), then ``mean, sd, min, max`` of each
+    run's cost over safe episodes (``cost_*``) and of its safety rate in % (``safety_*``);
+    ``sd`` is the sample standard deviation, ``nan`` for fewer than two values.
+    """
+    env_ids = _names(per_seed.values())
+    methods = _names(by_method for by_env in per_seed.values() for by_method in by_env.values())
+    with path.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(_SEEDS_COLUMNS)
+        for e in env_ids:
+            for m in methods:
+                runs = [by_env[e][m] for by_env in per_seed.values() if m in by_env.get(e, {})]
+                if not runs:
+                    continue
+                costs = [r.cost_safe for r in runs if not math.isnan(r.cost_safe)]
+                cost, safety = _spread_values(costs), _spread_values([r.safety_rate for r in runs])
+                writer.writerow([get_profile(e).short, m, len(runs), len(costs), *cost, *safety])
+
+
+def _spread_values(values: Sequence[float]) -> tuple[float, float, float, float]:
+    """``(mean, sample sd, min, max)`` of ``values``: ``sd`` ``nan`` for fewer than two, all ``nan`` for none."""
+    if not values:
+        return (math.nan,) * 4
+    mean = sum(values) / len(values)
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1)) if len(values) > 1 else math.nan
+    return mean, sd, min(values), max(values)
+
+
 def _spread(values: Sequence[float], digits: int) -> str:
     """``"0.927 ± 0.004 [0.921, 0.931]"`` over ``values`` (the value alone for one, ``n/a`` for none)."""
     if not values:
         return "n/a"
-    mean = sum(values) / len(values)
+    mean, sd, low, high = _spread_values(values)
     if len(values) == 1:
         return f"{mean:.{digits}f}"
-    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
-    return f"{mean:.{digits}f} ± {sd:.{digits}f} [{min(values):.{digits}f}, {max(values):.{digits}f}]"
+    return f"{mean:.{digits}f} ± {sd:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -163,13 +164,22 @@ def test_resume_into_records_of_another_method_fails_cleanly(tmp_path: Path) -> 
 
 
 def test_compare_over_several_seeds(tmp_path: Path) -> None:
-    """--seeds: one comparison per seed, then the spread across them."""
+    """--seeds: one comparison per seed, then the spread across them (``seeds.csv``: the values, unformatted)."""
     args = ["compare", "--quick", "--seeds", "0,1", "--methods", "random-CBF", "--envs", "unicycle"]
     assert main([*args, "--out", str(tmp_path)]) == 0
+    runs = []
     for seed in (0, 1):
-        assert "| random-CBF |" in (tmp_path / "seeds" / str(seed) / "table.md").read_text()
-    spread = (tmp_path / "seeds" / "table.md").read_text()
-    assert "Across seeds 0, 1" in spread and "| random-CBF | " in spread and " ± " in spread
+        (row,) = csv.DictReader((tmp_path / "seeds" / str(seed) / "table.csv").open())
+        assert (row["task"], row["method"], row["n_episodes"]) == ("unicycle", "random-CBF", "2")
+        runs.append(row)
+    assert runs[0]["cost_safe"] != runs[1]["cost_safe"]  # other starts: a spread to take
+    (spread,) = csv.DictReader((tmp_path / "seeds" / "seeds.csv").open())
+    assert (spread["task"], spread["method"]) == ("unicycle", "random-CBF")
+    assert (spread["seeds"], spread["cost_seeds"]) == ("2", "2")  # both seeds' runs had safe episodes
+    for key, column in (("cost", "cost_safe"), ("safety", "safety_rate")):
+        values = [float(r[column]) for r in runs]
+        assert float(spread[f"{key}_mean"]) == pytest.approx(sum(values) / 2, rel=1e-12)
+        assert float(spread[f"{key}_sd"]) == pytest.approx(abs(values[0] - values[1]) / math.sqrt(2), rel=1e-12)
+        assert (float(spread[f"{key}_min"]), float(spread[f"{key}_max"])) == (min(values), max(values))
     with pytest.raises(SystemExit):
         main(["compare", "--seeds", "1,1"])
-

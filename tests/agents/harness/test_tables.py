@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 import pytest
@@ -93,6 +94,27 @@ def test_seeds_table_known_answer() -> None:
     text = seeds_markdown({0: {UNICYCLE: {"GMPC": one}}, 1: {UNICYCLE: {"GMPC": other}}})
     assert text.splitlines()[2] == "| GMPC | 1.100 ± 0.141 [1.000, 1.200] | 95 ± 7 [90, 100] |"
     assert seeds_markdown({0: {UNICYCLE: {"GMPC": one}}}).splitlines()[2] == "| GMPC | 1.000 | 100 |"
+
+
+def test_seeds_csv_holds_the_tables_values_unformatted(tmp_path: Path) -> None:
+    """The known answer above as ``seeds.csv``; a method without a safe episode: no cost spread (``nan``)."""
+    from agents.harness.tables import write_seeds_csv
+
+    one = summarize(_records([1.0] * 10))
+    other = summarize(_records([1.2] * 9 + [5.0], [True] * 9 + [False]))
+    unsafe = summarize(_records([2.0] * 4, [False] * 4))
+    path = tmp_path / "seeds.csv"
+    write_seeds_csv(path, {0: {UNICYCLE: {"GMPC": one, "MPPI": unsafe}}, 1: {UNICYCLE: {"GMPC": other}}})
+    gmpc, mppi = csv.DictReader(path.open())
+    assert (gmpc["task"], gmpc["method"], gmpc["seeds"], gmpc["cost_seeds"]) == ("unicycle", "GMPC", "2", "2")
+    expected = {"cost_mean": 1.1, "cost_sd": 0.2 / 2**0.5, "cost_min": 1.0, "cost_max": 1.2}
+    expected |= {"safety_mean": 95.0, "safety_sd": 10 / 2**0.5, "safety_min": 90.0, "safety_max": 100.0}
+    for key, value in expected.items():
+        assert float(gmpc[key]) == pytest.approx(value, rel=1e-12), key
+    assert (mppi["method"], mppi["seeds"], mppi["cost_seeds"]) == ("MPPI", "1", "0")
+    assert all(math.isnan(float(mppi[f"cost_{k}"])) for k in ("mean", "sd", "min", "max"))
+    assert (float(mppi["safety_mean"]), float(mppi["safety_min"])) == (0.0, 0.0)
+    assert math.isnan(float(mppi["safety_sd"]))  # one seed: no spread
 
 
 def test_paired_csv_holds_the_tables_values_unformatted(tmp_path: Path) -> None:
