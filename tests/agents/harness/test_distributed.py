@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import functools
+import json
 import os
 import signal
 import subprocess
@@ -149,9 +151,8 @@ def test_a_killed_worker_is_restarted_and_its_chunk_run_again(cluster: None, tmp
     assert _untimed(done.records) == _untimed(run(_factory(), 6, 0).records)
 
 
-def test_without_ray_workers_says_how_to_install(
-    cluster: None, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
-) -> None:
+def test_without_ray_workers_says_how_to_install(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """No cluster: ``import ray`` fails before any is needed (the default tier starts none)."""
     monkeypatch.setattr(distributed, "_POOL", None)
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
     args = ["evaluate", "--env", "unicycle", "--agent", "random", "--cbf", "--episodes", "1", "--workers", "2"]
@@ -185,16 +186,22 @@ def test_the_scaling_study_runs_on_workers(cluster: None, tmp_path: Path) -> Non
 
 
 @pytest.mark.slow
-def test_the_table_says_where_its_times_were_measured(cluster: None, tmp_path: Path) -> None:
-    """``safe-nav compare --workers 2``: the time column is marked as measured in workers (the records' sidecars)."""
+def test_the_records_say_where_their_times_were_measured(cluster: None, tmp_path: Path) -> None:
+    """``safe-nav compare --workers 2``: the rows run in workers say so in their records' sidecars, serial ones not.
+
+    The table's time column reads them (``test_cli.py::test_the_time_column_says_where_it_was_measured``).
+    """
     base = ["compare", "--envs", "unicycle", "--episodes", "2", "--eager", "--out", str(tmp_path)]
+    records = tmp_path / "records" / "unicycle"
     assert main([*base, "--methods", "random-CBF"]) == 0
-    assert "time: median agent + filter wall time per step (serial runs);" in (tmp_path / "table.md").read_text()
+    assert not list(records.glob("*.execution.json"))
     assert main([*base, "--methods", "random-CBF", "adversarial-CBF", "--workers", "2"]) == 0
-    note = "(in Ray workers running side by side, 2 workers x 1 thread(s), for 1 of 2 rows)"
-    assert note in (tmp_path / "table.md").read_text()  # random-CBF's two episodes were already serial
-    assert main([*base, "--methods", "random-CBF", "adversarial-CBF", "--from-records"]) == 0
-    assert note in (tmp_path / "table.md").read_text()
+    # random-CBF's two episodes were already serial: only adversarial-CBF's ran in the workers.
+    assert [p.name for p in records.glob("*.execution.json")] == ["adversarial-cbf.jsonl.execution.json"]
+    where = json.loads((records / "adversarial-cbf.jsonl.execution.json").read_text())
+    assert (where["workers"], where["threads_per_worker"]) == (2, 1)
+    rows = {r["method"]: r for r in csv.DictReader((tmp_path / "table.csv").open())}
+    assert set(rows) == {"random-CBF", "adversarial-CBF"} and all(r["n_episodes"] == "2" for r in rows.values())
 
 
 @pytest.mark.slow

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import math
-import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import pytest
 
 import safe_nav_envs
+from agents.harness.cli import main
 from agents.harness.comparison import SCENARIO_METHODS, build, method_names, methods_for, parse_method, run_comparison
 from agents.harness.experiments import NOMINAL_SCENARIO, Experiment, Scenario, experiment_for
 from agents.harness.summary import Summary
@@ -140,25 +142,33 @@ def test_robust_change_table_known_answer(tmp_path: Path) -> None:
         filter_pairs(summaries, "XCBF")
 
 
-def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "agents", *args], cwd=cwd, capture_output=True, text=True, timeout=600, check=False
-    )
+#: ``python -m agents``: the ``safe-nav`` console script's module.
+AGENTS = (sys.executable, "-m", "agents")
 
 
-def test_compare_and_sweep_under_scenarios_from_the_command_line(tmp_path: Path) -> None:
+def test_compare_and_sweep_under_scenarios_from_the_command_line(tmp_path: Path, entry_point: Any) -> None:
     methods = ("--methods", "random-CBF", "random-RCBF", "--envs", "unicycle")
-    done = _cli("compare", "--scenario", "disturbed", "noisy", "--quick", "--out", "out", *methods, cwd=tmp_path)
+    args = ("compare", "--scenario", "disturbed", "noisy", "--quick", "--out", "out", *methods)
+    done = entry_point(AGENTS, main, *args, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
+    scenarios = experiment_for(UNICYCLE).scenarios
     for name in ("disturbed", "noisy"):
-        table = (tmp_path / "out" / "scenarios" / name / "table.md").read_text()
-        assert f"Scenario {name!r}" in table and "| random-RCBF |" in table
-        assert (tmp_path / "out" / "scenarios" / name / "robust_change.csv").exists()
+        folder = tmp_path / "out" / "scenarios" / name
+        rows = list(csv.DictReader((folder / "table.csv").open()))
+        assert [(r["task"], r["method"], r["n_episodes"]) for r in rows] == [
+            ("unicycle", "random-CBF", "2"),
+            ("unicycle", "random-RCBF", "2"),
+        ]
+        (robust,) = csv.DictReader((folder / "robust_change.csv").open())
+        assert (robust["task"], robust["rcbf_method"]) == ("unicycle", "random-RCBF")
+        for slug in ("random-cbf", "random-rcbf"):  # every row's env made with the scenario's options
+            meta = json.loads((folder / "records" / "unicycle" / f"{slug}.jsonl.meta.json").read_text())
+            assert all(key in json.dumps(meta) for key in scenarios[name].env_kwargs), (name, slug, meta)
     assert not (tmp_path / "out" / "table.md").exists()  # Table I's run is not touched
-    bad = _cli("compare", "--scenario", "windy", "--quick", "--out", "out", *methods, cwd=tmp_path)
+    bad = entry_point(AGENTS, main, "compare", "--scenario", "windy", "--quick", "--out", "out", *methods, cwd=tmp_path)
     assert bad.returncode == 2 and "scenario 'windy' is not defined" in bad.stderr and "disturbed" in bad.stderr
-    sweep = _cli(
-        "sweep", "--env", "unicycle", "--method", "random-RCBF", "--param", "disturbance_bound",
+    sweep = entry_point(
+        AGENTS, main, "sweep", "--env", "unicycle", "--method", "random-RCBF", "--param", "disturbance_bound",
         "--values", "0,0.1", "--scenario", "mismatch", "--quick", "--out", "sw", cwd=tmp_path,
     )  # fmt: skip
     assert sweep.returncode == 0, sweep.stderr
