@@ -25,6 +25,7 @@ Usage::
     python scripts/benchmark_filter.py --episodes 1000 # bigger safety run
     python scripts/benchmark_filter.py --episodes 2 --states 5 --repeats 1   # smoke run
     python scripts/benchmark_filter.py --sweep "multirobot n_robots=1,2,4,8,16" --episodes 20   # per task size
+    python scripts/benchmark_filter.py --json bench.json   # also write the numbers to a JSON file
 
 ``--sweep "TASK ARG=V1,V2,..."`` times instead one task's default filter over the values of one env
 argument (random nominal actions from the env's starts, ``--episodes`` per value): the build time
@@ -45,6 +46,8 @@ import argparse
 import json
 import math
 import time
+from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -102,8 +105,12 @@ def time_calls(
     config: SafetyFilterConfig,
     n: int,
     repeats: int,
-) -> None:
-    """Filter time per call at ``n`` start states (``episode_seed(1, i)``) with random inputs, beside env.step."""
+) -> dict[str, Any]:
+    """Filter time per call at ``n`` start states (``episode_seed(1, i)``) with random inputs, beside env.step.
+
+    Prints them and returns them: ``median_ms``, ``p95_ms``, ``repeat_medians_ms``, ``backend`` and, per
+    step loop (the plain env, the filtered env), its ``median_ms`` and ``p95_ms`` per ``env.step``.
+    """
     wrapped = CBFSafetyFilter(gym.make(env_id, **env_kwargs), config=config)  # the env's own filter (its barrier_form)
     env, flt = wrapped.env, wrapped.filter
     task = env.unwrapped.task  # type: ignore[attr-defined]
@@ -125,6 +132,13 @@ def time_calls(
         f"({n} start states x {repeats} repeats; repeat medians "
         f"{', '.join(f'{np.median(r):.3f}' for r in per_repeat)}) [backend {flt.backend}]"
     )
+    out: dict[str, Any] = {
+        "median_ms": float(np.median(all_t)),
+        "p95_ms": float(np.percentile(all_t, 95)),
+        "repeat_medians_ms": [float(np.median(r)) for r in per_repeat],
+        "backend": flt.backend,
+        "steps": {},
+    }
     # The same random controller through the plain and the filtered env (the episode core times env.step).
     episodes = max(1, n // 40)
     for name, cfg in (("env.step (nominal only)", None), ("CBFSafetyFilter env.step", config)):
@@ -133,6 +147,8 @@ def time_calls(
         e.close()
         t = np.asarray([s for r in records for s in r.step_times]) * 1e3
         print(f"  {name}: median {np.median(t):.3f} ms, p95 {np.percentile(t, 95):.3f} ms")
+        out["steps"][name] = {"median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95))}
+    return out
 
 
 def parse_sweep(text: str) -> tuple[str, str, list[Any]]:
@@ -169,21 +185,32 @@ def sweep(env_id: str, arg: str, values: list[Any], episodes: int) -> list[dict[
     return rows
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """Run the benchmark ``argv`` asks for; print it, write it to ``--json`` if given, and return its numbers.
+
+    The JSON file: ``{"config": {...}, "sweep": {"task", "arg", "episodes", "rows": [{"value", "build_s",
+    "safe_pct", "active_pct", "infeasible_pct", "median_ms", "p95_ms"}, ...]}}`` with ``--sweep``, else
+    ``{"config": {...}, "cases": [{"task", "env_kwargs", "mode", "sequential_order", "calls": time per call,
+    "rollouts": {controller: rates and times}}, ...], "unfiltered": {task: {controller: rates}}}``.
+    """
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=200, help="closed-loop episodes per configuration")
     parser.add_argument("--states", type=int, default=500, help="random states per timing repeat")
     parser.add_argument("--repeats", type=int, default=3, help="timing repeats")
     parser.add_argument("--sweep", default="", help='only time one task over one env argument: "TASK ARG=V1,V2,..."')
-    args = parser.parse_args()
+    parser.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    results: dict[str, Any] = {"config": {"episodes": args.episodes, "states": args.states, "repeats": args.repeats}}
     if args.sweep:
         try:
             env_id, arg, values = parse_sweep(args.sweep)
         except ValueError as err:
             parser.error(str(err))
-        sweep(env_id, arg, values, args.episodes)
-        return
+        rows = sweep(env_id, arg, values, args.episodes)
+        results["sweep"] = {"task": env_id, "arg": arg, "episodes": args.episodes, "rows": rows}
+        _write(args.json, results)
+        return results
     cases: list[tuple[str, dict[str, Any], SafetyFilterConfig]] = []
     for profile in comparison_tasks():
         forms: tuple[str | None, ...] = profile.task_class.barrier_forms or (None,)
@@ -195,14 +222,19 @@ def main() -> None:
             if form == "paper":
                 order = SafetyFilterConfig(mode="sequential", sequential_order="nearest_first")
                 cases.append((profile.id, kwargs, order))
+    results["cases"], results["unfiltered"] = [], {}
     for env_id, kwargs, cfg in cases:
         label = f"{env_id} {kwargs or ''} mode={cfg.mode}" + (
             f" order={cfg.sequential_order}" if cfg.mode == "sequential" else ""
         )
         print(label)
-        time_calls(env_id, kwargs, cfg, args.states, args.repeats)
+        case: dict[str, Any] = {"task": env_id, "env_kwargs": kwargs, "mode": cfg.mode, "rollouts": {}}
+        case["sequential_order"] = cfg.sequential_order if cfg.mode == "sequential" else None
+        case["calls"] = time_calls(env_id, kwargs, cfg, args.states, args.repeats)
+        results["cases"].append(case)
         for controller in _controllers(env_id):
             r = rollouts(env_id, controller, args.episodes, cfg, kwargs)
+            case["rollouts"][controller] = r
             print(
                 f"  {controller:16s} filtered: safe {r['safe_pct']:6.2f} %  active {r['active_pct']:5.1f} % of steps  "
                 f"infeasible {r['infeasible_pct']:5.2f} % of steps  time/call median {r['median_ms']:.3f} ms "
@@ -212,7 +244,15 @@ def main() -> None:
     for profile in comparison_tasks():
         for controller in _controllers(profile.id):
             r = rollouts(profile.id, controller, args.episodes, None, {})
+            results["unfiltered"].setdefault(profile.id, {})[controller] = r
             print(f"  {profile.id} {controller:16s}: safe {r['safe_pct']:6.2f} %")
+    _write(args.json, results)
+    return results
+
+
+def _write(path: Path | None, results: dict[str, Any]) -> None:
+    if path is not None:
+        path.write_text(json.dumps(results, indent=1, allow_nan=True) + "\n")
 
 
 def _controllers(env_id: str) -> list[str]:

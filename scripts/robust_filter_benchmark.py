@@ -16,6 +16,9 @@ starts and over the starts the cell's filter certifies (``certified_pct`` of the
 certifies robustly, a smaller set: its guarantee holds from those). Usage::
 
     python scripts/robust_filter_benchmark.py --env unicycle --bounds 0.05,0.1,0.2 --episodes 300
+
+Each line printed is JSON (the config first, then one row per cell); ``--json PATH`` also writes them
+to one file, ``{"config": {...}, "rows": [...]}``.
 """
 
 from __future__ import annotations
@@ -23,7 +26,9 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -129,7 +134,7 @@ def run_cell(
     }
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--env", choices=sorted(ENV_IDS), required=True)
     parser.add_argument("--bounds", required=True, help="comma-separated true disturbance bounds")
@@ -140,7 +145,8 @@ def main() -> None:
     parser.add_argument("--hold", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--skip-nominal-filter", action="store_true", help="only the robust filter's cells")
-    args = parser.parse_args()
+    parser.add_argument("--json", type=Path, default=None, help="also write the config and the rows to this JSON file")
+    args = parser.parse_args(argv)
     split = lambda s: tuple(v for v in s.split(",") if v)  # noqa: E731
     cfg = BenchmarkConfig(
         env=args.env,
@@ -155,6 +161,7 @@ def main() -> None:
     torch.set_num_threads(1)
     env_id = ENV_IDS[cfg.env]
     print(json.dumps({"config": asdict(cfg)}), flush=True)
+    rows: list[dict[str, object]] = []
     fbs = cfg.filter_bounds or (None,)
     for d_true in cfg.bounds:
         for nominal in cfg.nominals:
@@ -166,6 +173,9 @@ def main() -> None:
                     b = d_true if fb is None else fb
                     row[f"robust_{b:g}"] = run_cell(env_id, b, d_true, nominal, kind, cfg)
                 print(json.dumps(row), flush=True)
+                rows.append(row)
+    if args.json is not None:
+        args.json.write_text(json.dumps({"config": asdict(cfg), "rows": rows}, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -26,7 +26,6 @@ def test_quick_benchmark_runs(tmp_path: Path) -> None:
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
     assert proc.returncode == 0, proc.stderr
-    assert "| unicycle | compiled |" in proc.stdout
     data = json.loads(out.read_text())
     for case in ("unicycle", "quadrotor exact"):
         for name in ("compiled", "torch"):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -25,14 +26,18 @@ def _run(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.mark.slow
-def test_sweep_prints_one_row_per_value() -> None:
-    proc = _run("--sweep", "multirobot n_robots=1,2", "--episodes", "1")
+def test_sweep_gives_one_row_per_value(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    proc = _run("--sweep", "multirobot n_robots=1,2", "--episodes", "1", "--json", str(out))
     assert proc.returncode == 0, proc.stderr
-    lines = proc.stdout.splitlines()
-    assert lines[0].startswith("| n_robots | build s | filter call median ms |")
-    rows = [line.split(" | ") for line in lines[2:]]
-    assert [r[0] for r in rows] == ["| 1", "| 2"]
-    assert all(float(r[2]) > 0 and r[4] == "100.0" for r in rows)  # a time per call; one safe episode each
+    data = json.loads(out.read_text())
+    assert data["config"]["episodes"] == 1
+    sweep = data["sweep"]
+    assert (sweep["task"], sweep["arg"], sweep["episodes"]) == ("SafeNav/MultiRobot-v0", "n_robots", 1)
+    assert [r["value"] for r in sweep["rows"]] == [1, 2]
+    for row in sweep["rows"]:  # a build time and a time per call; one safe episode each
+        assert row["build_s"] > 0 and row["median_ms"] > 0 and row["p95_ms"] >= row["median_ms"]
+        assert row["safe_pct"] == 100.0 and 0 <= row["active_pct"] <= 100 and row["infeasible_pct"] >= 0
 
 
 @pytest.mark.slow

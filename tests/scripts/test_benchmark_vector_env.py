@@ -27,16 +27,14 @@ def test_tiny_benchmark_runs(tmp_path: Path) -> None:
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
     assert proc.returncode == 0, proc.stderr
-    assert "| task | N | vector env | SyncVectorEnv | speed-up |" in proc.stdout
-    assert "not timed above N = 4" in proc.stdout
     data = json.loads(out.read_text())
+    assert data["config"]["sync_max_envs"] == 4 and data["config"]["num_envs"] == [1, 4, 8]
     tasks = [r["task"] for r in data["results"]][::3]  # every registered task (the subprocess's: the shipped ones)
     assert len(tasks) >= 2 and len(set(tasks)) == len(tasks)
     assert [(r["task"], r["num_envs"]) for r in data["results"]] == [(t, n) for t in tasks for n in (1, 4, 8)]
     for row in data["results"]:
-        assert f"| {row['task']} | {row['num_envs']} |" in proc.stdout
         assert row["vector_entry_point"]["steps_per_s"] > 0
-        assert ("sync" in row) == (row["num_envs"] <= 4)
+        assert ("sync" in row) == (row["num_envs"] <= 4)  # SyncVectorEnv not timed above N = 4
 
 
 @pytest.mark.slow
@@ -65,7 +63,7 @@ def test_tiny_filtered_benchmark_times_episodes(tmp_path: Path) -> None:
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
     assert proc.returncode == 0, proc.stderr
-    assert "the default CBF filter" in proc.stdout
     data = json.loads(out.read_text())
+    assert data["config"]["filter"] is True  # every env behind the default CBF filter
     assert data["episodes"]["unicycle"]["episodes"] == 6 and data["episodes"]["unicycle"]["unsafe"] == 0
     assert all(row["sync"]["steps_per_s"] > 0 for row in data["results"])
