@@ -3,27 +3,34 @@
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from pathlib import Path
+from typing import Any
+
+import pytest
+
+from agents.harness.stress_suite import main
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "stress_filter.py"
+COMMAND = (sys.executable, str(SCRIPT))
 
 
-def _run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, str(SCRIPT), *args], cwd=ROOT, capture_output=True, text=True, timeout=300, check=False
-    )
-
-
-def test_two_workers_run_the_unicycle_cases_and_write_the_table(tmp_path: Path) -> None:
-    proc = _run(
-        "--episodes", "2", "--tasks", "unicycle", "--controllers", "random", "--workers", "2", "--out", str(tmp_path)
-    )
+@pytest.mark.parametrize(
+    ("process", "workers"),
+    [pytest.param(False, 1, id="in_process"), pytest.param(True, 2, id="subprocess", marks=pytest.mark.slow)],
+)
+def test_workers_run_the_unicycle_cases_and_write_the_table(
+    tmp_path: Path, process: bool, workers: int, request: pytest.FixtureRequest
+) -> None:
+    """The slow tier's: the script as a process, its cases in 2 worker processes (each imports torch: ~10 s of CPU)."""
+    run = request.getfixturevalue("real_process" if process else "in_process")
+    argv = ["--episodes", "2", "--tasks", "unicycle", "--controllers", "random", "--workers", str(workers)]
+    proc = run(COMMAND, main, *argv, "--out", str(tmp_path), cwd=ROOT, timeout=300)
     assert proc.returncode == 0, proc.stderr
     data = json.loads((tmp_path / "summary.json").read_text())
-    assert data["config"]["episodes"] == 2 and "--workers 2" in data["command"]
+    assert data["config"]["episodes"] == 2 and data["config"]["workers"] == workers
+    assert f"--workers {workers}" in data["command"]
     cases = data["cases"]
     assert [(c["method"], c["start_set"]) for c in cases] == [
         ("random-CBF", "env"),
@@ -36,9 +43,11 @@ def test_two_workers_run_the_unicycle_cases_and_write_the_table(tmp_path: Path) 
     assert not (tmp_path / "unsafe").exists()
 
 
-def test_unsafe_episodes_are_replayed_and_saved(tmp_path: Path) -> None:
+def test_unsafe_episodes_are_replayed_and_saved(tmp_path: Path, entry_point: Any) -> None:
     """An unfiltered agent row (the adversarial controller from the head-on line) fails; its episodes are kept."""
-    proc = _run(
+    proc = entry_point(
+        COMMAND,
+        main,
         "--no-controller-cases",
         "--agents",
         "adversarial",
@@ -51,6 +60,8 @@ def test_unsafe_episodes_are_replayed_and_saved(tmp_path: Path) -> None:
         "--records",
         "--out",
         str(tmp_path),
+        cwd=ROOT,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stderr
     assert "UNSAFE episodes [0, 1]" in proc.stdout

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -19,15 +19,9 @@ from agents.harness import shipping, training
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "train_rl.py"
+#: The script as a process (the slow tier's runs; the default tier calls ``training.main`` in-process).
+COMMAND = (sys.executable, str(SCRIPT))
 TINY_SAC = ["--hparams", json.dumps({"learning_starts": 100, "batch_size": 32})]
-
-
-
-
-def _run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, str(SCRIPT), *args], cwd=ROOT, capture_output=True, text=True, timeout=300, check=False
-    )
 
 
 def _curve_steps(out: Path) -> list[int]:
@@ -35,11 +29,11 @@ def _curve_steps(out: Path) -> list[int]:
         return [int(row["timesteps"]) for row in csv.DictReader(fh)]
 
 
-def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path) -> None:
+def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path, entry_point: Any) -> None:
     out = tmp_path / "run"
     common = ["--env", "SafeNav/Unicycle-v0", "--algo", "sac", "--timesteps", "600", "--seed", "3", "--out", str(out)]
     common += ["--eval-freq", "300", "--eval-episodes", "2", "--checkpoint-freq", "200", "--no-progress", *TINY_SAC]
-    done = _run(*common)
+    done = entry_point(COMMAND, training.main, *common, cwd=ROOT, timeout=300)
     assert done.returncode == 0, done.stderr
 
     config = json.loads((out / "config.json").read_text())
@@ -63,7 +57,7 @@ def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path) -> None:
     # Simulate an interruption after the 400-step checkpoint, then resume.
     for p in [out / "model.zip", out / "result.json", *ckpt.glob("*_600_steps.*")]:
         p.unlink()
-    resumed = _run(*common, "--resume")
+    resumed = entry_point(COMMAND, training.main, *common, "--resume", cwd=ROOT, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     assert "resuming from" in resumed.stdout and "at 400 timesteps (replay buffer: True)" in resumed.stdout
     result = json.loads((out / "result.json").read_text())
@@ -79,13 +73,14 @@ def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path) -> None:
     assert env.action_space.contains(agent.act(obs))
 
 
-def test_ppo_shielded_run_on_the_quadrotor(tmp_path: Path) -> None:
+def test_ppo_shielded_run_on_the_quadrotor(tmp_path: Path, entry_point: Any) -> None:
     out = tmp_path / "ppo"
     hp = json.dumps({"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 1})
-    done = _run(
+    done = entry_point(
+        COMMAND, training.main,
         "--env", "SafeNav/QuadrotorRoom-v0", "--algo", "ppo", "--timesteps", "256", "--seed", "0", "--shielded",
         "--out", str(out), "--eval-freq", "128", "--eval-episodes", "1", "--checkpoint-freq", "128",
-        "--progress-weight", "2", "--no-progress", "--hparams", hp,
+        "--progress-weight", "2", "--no-progress", "--hparams", hp, cwd=ROOT, timeout=300,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     config = json.loads((out / "config.json").read_text())
@@ -98,13 +93,15 @@ def test_ppo_shielded_run_on_the_quadrotor(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_a_ppo_run_records_the_env_count_it_trained_with(tmp_path: Path) -> None:
+def test_a_ppo_run_records_the_env_count_it_trained_with(tmp_path: Path, real_process: Any) -> None:
     """Issue 24, item 11: without n_envs PPO trains from one env, and config.json says 1, not the default's 8."""
     out = tmp_path / "ppo"
     hp = json.dumps({"n_steps": 64, "batch_size": 64, "n_epochs": 1})
-    done = _run(
+    done = real_process(
+        COMMAND, training.main,
         "--env", "SafeNav/Unicycle-v0", "--algo", "ppo", "--timesteps", "64", "--seed", "0", "--out", str(out),
         "--eval-freq", "64", "--eval-episodes", "1", "--checkpoint-freq", "64", "--no-progress", "--hparams", hp,
+        cwd=ROOT, timeout=300,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     config = json.loads((out / "config.json").read_text())

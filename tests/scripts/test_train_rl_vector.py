@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
 import sys
 from pathlib import Path
 from typing import Any
@@ -96,14 +95,15 @@ def test_num_envs_trains_the_same_ppo_policy_as_n_envs(tmp_path: Path, shielded:
         assert torch.equal(weights[0][key], weights[1][key]), key
 
 
-def test_num_envs_run_writes_its_config_and_resumes(tmp_path: Path) -> None:
+def test_num_envs_run_writes_its_config_and_resumes(tmp_path: Path, entry_point: Any) -> None:
+    """The script's run (the slow tier's: as a process; the default tier's: ``training.main`` in-process)."""
     out = tmp_path / "run"
-    args = [sys.executable, str(SCRIPT), "--env", "SafeNav/Unicycle-v0", "--algo", "ppo", "--timesteps", "256"]
+    args = ["--env", "SafeNav/Unicycle-v0", "--algo", "ppo", "--timesteps", "256"]
     args += ["--num-envs", "2", "--out", str(out), "--eval-freq", "128", "--eval-episodes", "1"]
     args += ["--checkpoint-freq", "128", "--progress-weight", "2", "--no-progress", "--hparams", json.dumps(TINY_PPO)]
 
-    def run(*extra: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([*args, *extra], cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
+    def run(*extra: str) -> Any:
+        return entry_point((sys.executable, str(SCRIPT)), training.main, *args, *extra, cwd=ROOT, timeout=300)
 
     done = run()
     assert done.returncode == 0, done.stderr
