@@ -77,7 +77,10 @@ def test_two_robots_head_on_are_kept_apart(half_gap: float, speed: float) -> Non
     env.close()
 
 
-@pytest.mark.parametrize("n_robots", [8, pytest.param(16, marks=pytest.mark.slow)])  # 16: ~1 min to build
+# The default tier at the registered N = 4; N = 8 (~10 s to build and run) and 16 (~1 min to build) in the slow one.
+@pytest.mark.parametrize(
+    "n_robots", [4, pytest.param(8, marks=pytest.mark.slow), pytest.param(16, marks=pytest.mark.slow)]
+)
 def test_many_robots_never_nan(n_robots: int) -> None:
     """Env starts, the states of an adversarial filtered episode (the certified set's edge) and near-collision
     states (not certified); random, adversarial and huge nominal inputs: the input is finite and in the box."""
@@ -103,8 +106,9 @@ def test_many_robots_never_nan(n_robots: int) -> None:
 
 
 @pytest.mark.parametrize(
-    ("n_robots", "nominal"), [(4, "random"), (4, "adversarial"), (4, "to_goal"), (8, "to_goal")]
-)  # N = 8 the straight crossing only: seconds per episode
+    ("n_robots", "nominal"),
+    [(4, "random"), (4, "adversarial"), (4, "to_goal"), pytest.param(8, "to_goal", marks=pytest.mark.slow)],
+)  # N = 8 the straight crossing only (seconds per episode), in the slow tier
 def test_exact_symmetric_swap_stays_safe(n_robots: int, nominal: str) -> None:
     """``start_jitter = 0``: every straight path crosses the centre at the same time; the filter resolves it."""
     env = _filtered(n_robots=n_robots, start_jitter=0.0)

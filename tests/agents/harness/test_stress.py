@@ -31,8 +31,10 @@ from agents.stress_agent import StressAgent, StressAgentConfig
 
 torch.set_num_threads(1)  # small tensors: extra threads only contend on a shared machine
 
-#: Episodes per case in the default suite (14 cases; the quadrotor's cost ~3x the unicycle's per episode).
-EPISODES = {"unicycle": 30, "quadrotor": 15}
+#: Episodes per case of the one-env suite (14 cases; the quadrotor's cost ~3x the unicycle's per episode): the
+#: default tier's few, the slow tier's three times as many (and the vector path's 1,000 and 10,000 below).
+EPISODES = {"unicycle": 10, "quadrotor": 5}
+MORE_EPISODES = {"unicycle": 30, "quadrotor": 15}
 
 
 def _strip(record: EpisodeRecord) -> dict[str, object]:
@@ -60,10 +62,13 @@ def test_the_suite_enumerates_every_task_nominal_and_start_set() -> None:
     assert [c.label for c in only] == ["unicycle random-CBF head_on"]
 
 
+@pytest.mark.parametrize(
+    "episodes", [pytest.param(EPISODES, id="few"), pytest.param(MORE_EPISODES, id="more", marks=pytest.mark.slow)]
+)
 @pytest.mark.parametrize("case", controller_cases(1), ids=lambda c: c.slug)
-def test_default_filter_keeps_every_nominal_safe_from_every_start_set(case: StressCase) -> None:
-    """The quality bar of issue 12 on a few episodes per case (the slow test and the script run thousands)."""
-    case = replace(case, episodes=EPISODES[case.task])
+def test_default_filter_keeps_every_nominal_safe_from_every_start_set(case: StressCase, episodes: dict) -> None:
+    """The quality bar of issue 12 on a few episodes per case (the slow tests and the script run thousands)."""
+    case = replace(case, episodes=episodes[case.task])
     summary, records = run_case(case)
     assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
     # Every visited state lies on a verified backup trajectory, so it keeps the backup's tightening.

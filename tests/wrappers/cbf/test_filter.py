@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -65,16 +66,44 @@ def test_qp_margin_tightens_every_condition_by_its_value() -> None:
     assert res.active and not res.infeasible and res.slack == 0.0
 
 
+def _task(name: str) -> UnicycleTask | QuadrotorRoomTask:
+    return UnicycleTask() if name == "unicycle" else QuadrotorRoomTask(barrier_form=name[len("quad_") :])
+
+
+@functools.cache
+def _starts(name: str, n: int, seed: int) -> np.ndarray:
+    """The first ``n`` starts ``sample_initial_state`` draws from ``default_rng(seed)``, one after another.
+
+    Drawn as the vector env draws them (``safe_nav_envs.envs.starts``): the candidates in the
+    order the rejection loop draws them, tested in one batched ``initial_accepted`` call, the
+    accepted ones in order (the quadrotor's one-at-a-time loop takes seconds for 150 starts).
+    """
+    task = _task(name)
+    rng = np.random.default_rng(seed)
+    if not task.batched_starts:
+        return np.stack([task.sample_initial_state(rng) for _ in range(n)])
+    starts: list[np.ndarray] = []
+    while len(starts) < n:
+        candidates = np.stack([task.initial_candidate(rng) for _ in range(4 * n)])
+        starts += list(candidates[task.initial_accepted(torch.as_tensor(candidates)).numpy()])
+    return np.stack(starts[:n])
+
+
+def test_batched_starts_are_the_samplers_own() -> None:
+    for name in ("unicycle", "quad_exact"):
+        rng = np.random.default_rng(1)
+        np.testing.assert_array_equal(_starts(name, 5, 1), [_task(name).sample_initial_state(rng) for _ in range(5)])
+
+
 @pytest.mark.parametrize("task_name", ["unicycle", "quad_paper", "quad_exact", "quad_torque_aware"])
 @pytest.mark.parametrize("mode", ["joint", "sequential"])
 def test_filtered_input_satisfies_conditions_and_box(task_name: str, mode: str) -> None:
-    task = UnicycleTask() if task_name == "unicycle" else QuadrotorRoomTask(barrier_form=task_name[len("quad_") :])
+    task = _task(task_name)
     lo, hi = task.u_low.numpy(), task.u_high.numpy()
     flt = SafetyFilter(task.f, task.g, task.barriers(), lo, hi, SafetyFilterConfig(mode=mode), state_dim=task.nx)
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng(2)
     n_feasible = 0
-    for _ in range(150):
-        x = task.sample_initial_state(rng)
+    for x in _starts(task_name, 150, 1):
         u_nom = rng.uniform(lo - 1, hi + 1)  # also outside the box
         u, res = flt.filter(x, u_nom)
         assert np.all(np.isfinite(u)) and np.all(u >= lo) and np.all(u <= hi)
@@ -276,11 +305,15 @@ def _rollouts(
     return unsafe, infeasible, calls
 
 
+@pytest.mark.parametrize("episodes", [200, pytest.param(1000, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("policy", ["random", "adversarial"])
-def test_forward_invariance(policy: str) -> None:
-    """1,000 unicycle episodes (40 steps each) from the start distribution never enter the obstacle."""
-    unsafe, infeasible, calls = _rollouts(UnicycleTask(), 1000, policy, seed=10, steps=40)
-    print(f"unicycle {policy}: unsafe {int(unsafe.sum())}/1000, infeasible steps {infeasible}/{calls}")
+def test_forward_invariance(policy: str, episodes: int) -> None:
+    """Unicycle episodes (40 steps each) from the start distribution never enter the obstacle.
+
+    200 episodes in the default tier, 1,000 in the slow one (and 5,000 per filter mode below).
+    """
+    unsafe, infeasible, calls = _rollouts(UnicycleTask(), episodes, policy, seed=10, steps=40)
+    print(f"unicycle {policy}: unsafe {int(unsafe.sum())}/{episodes}, infeasible steps {infeasible}/{calls}")
     assert int(unsafe.sum()) == 0
 
 
