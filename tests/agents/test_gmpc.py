@@ -41,11 +41,15 @@ def test_bounds_hold_when_the_optimum_is_outside(lq_task) -> None:
     assert u.abs().max() <= 0.5
 
 
-def test_unicycle_closed_loop_reaches_goal_inside_bounds(closed_loop: Callable[..., Any]) -> None:
+@pytest.mark.parametrize("seeds", [(0,), pytest.param((0, 1), id="two", marks=pytest.mark.slow)])
+def test_unicycle_closed_loop_reaches_goal_inside_bounds(
+    closed_loop: Callable[..., Any], seeds: tuple[int, ...]
+) -> None:
+    """One episode in the default tier; two in the slow one (the same agent, reset between them)."""
     env_id = "SafeNav/Unicycle-v0"
     agent = GMPC.from_env(gym.make(env_id))
     assert isinstance(agent, Agent)
-    for seed in (0, 1):
+    for seed in seeds:
         states, actions, margins = closed_loop(env_id, agent, seed)
         task = UnicycleTask()
         dist = task.distance_to_goal(torch.as_tensor(states))

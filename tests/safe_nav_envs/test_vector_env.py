@@ -206,7 +206,15 @@ def _assert_equals_sync_vector_env(
         assert v.bit_generator.state == s.bit_generator.state
 
 
-@pytest.mark.parametrize("name", ["uniform", "gust", "mismatch", "action_noise", "observation_noise"])
+# The default tier runs "uniform" alone (the one source not in "all"); the others run together in every
+# autoreset mode below, and one at a time in the slow tier (which source differs, when one does).
+@pytest.mark.parametrize(
+    "name",
+    [
+        "uniform",
+        *(pytest.param(n, marks=pytest.mark.slow) for n in ("gust", "mismatch", "action_noise", "observation_noise")),
+    ],
+)
 def test_each_perturbation_env_i_is_the_single_env_seeded_s_plus_i(env_id: str, perturbations: dict, name: str) -> None:
     """The same disturbance and noise sequences per env, across autoresets (next-step mode)."""
     _assert_equals_sync_vector_env(env_id, AutoresetMode.NEXT_STEP, **SMALL.get(env_id, {}), **perturbations[name])

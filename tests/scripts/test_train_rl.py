@@ -30,9 +30,17 @@ def _curve_steps(out: Path) -> list[int]:
 
 
 def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path, entry_point: Any) -> None:
+    """A run's artefacts, then a resume from its last checkpoint before the end (an interruption).
+
+    The slow tier's run, as a process: 600 steps (evaluations every 300, checkpoints every 200); the
+    default tier's, in-process: half of each.
+    """
+    total = 600 if entry_point.real_process else 300
+    every, last = total // 3, 2 * total // 3  # checkpoints; the last one before the end
     out = tmp_path / "run"
-    common = ["--env", "SafeNav/Unicycle-v0", "--algo", "sac", "--timesteps", "600", "--seed", "3", "--out", str(out)]
-    common += ["--eval-freq", "300", "--eval-episodes", "2", "--checkpoint-freq", "200", "--no-progress", *TINY_SAC]
+    common = ["--env", "SafeNav/Unicycle-v0", "--algo", "sac", "--timesteps", str(total), "--seed", "3"]
+    common += ["--out", str(out), "--eval-freq", str(total // 2), "--eval-episodes", "2"]
+    common += ["--checkpoint-freq", str(every), "--no-progress", *TINY_SAC]
     done = entry_point(COMMAND, training.main, *common, cwd=ROOT, timeout=300)
     assert done.returncode == 0, done.stderr
 
@@ -42,11 +50,11 @@ def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path, entry_point: A
     assert config["hparams"]["batch_size"] == 32
     for name in ("model.zip", "policy.pt", "best_policy.pt", "best.json", "result.json", "evaluations.npz"):
         assert (out / name).exists(), name
-    assert _curve_steps(out) == [300, 600]
+    assert _curve_steps(out) == [total // 2, total]
     ckpt = out / "checkpoints"
-    assert (ckpt / "rl_model_400_steps.zip").exists()
-    assert (ckpt / "rl_model_replay_buffer_400_steps.pkl").exists()
-    assert json.loads((ckpt / "rl_model_state_400_steps.json").read_text())["num_timesteps"] == 400
+    assert (ckpt / f"rl_model_{last}_steps.zip").exists()
+    assert (ckpt / f"rl_model_replay_buffer_{last}_steps.pkl").exists()
+    assert json.loads((ckpt / f"rl_model_state_{last}_steps.json").read_text())["num_timesteps"] == last
     assert (out / "policy.pt").stat().st_size < 2_000_000
 
     # A second run into the same directory without --resume is refused (checked in-process: cheaper).
@@ -54,15 +62,15 @@ def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path, entry_point: A
         train_rl = training
         train_rl.train(train_rl.parse_args(common)[0])
 
-    # Simulate an interruption after the 400-step checkpoint, then resume.
-    for p in [out / "model.zip", out / "result.json", *ckpt.glob("*_600_steps.*")]:
+    # Simulate an interruption after the last checkpoint before the end, then resume.
+    for p in [out / "model.zip", out / "result.json", *ckpt.glob(f"*_{total}_steps.*")]:
         p.unlink()
     resumed = entry_point(COMMAND, training.main, *common, "--resume", cwd=ROOT, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
-    assert "resuming from" in resumed.stdout and "at 400 timesteps (replay buffer: True)" in resumed.stdout
+    assert "resuming from" in resumed.stdout and f"at {last} timesteps (replay buffer: True)" in resumed.stdout
     result = json.loads((out / "result.json").read_text())
-    assert result["num_timesteps"] == 600
-    assert _curve_steps(out) == [300, 600]  # the row past the checkpoint was replaced, not duplicated
+    assert result["num_timesteps"] == total
+    assert _curve_steps(out) == [total // 2, total]  # the row past the checkpoint was replaced, not duplicated
     config = json.loads((out / "config.json").read_text())
     assert len(config["resumed_commands"]) == 1 and config["command"].startswith("python scripts/train_rl.py")
 

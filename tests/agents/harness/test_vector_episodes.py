@@ -63,13 +63,16 @@ def test_initial_states_and_resume_across_num_envs(tmp_path: Path) -> None:
     assert [json.loads(line)["episode"] for line in path.read_text().splitlines()] == list(range(5))
 
 
-def test_batched_gmpc_on_the_vector_env_equals_sequential() -> None:
+@pytest.mark.parametrize("steps", [15, pytest.param(None, id="full", marks=pytest.mark.slow)])
+def test_batched_gmpc_on_the_vector_env_equals_sequential(steps: int | None) -> None:
+    """The default tier's episodes end at 15 steps, the slow tier's run the env's 40."""
     from agents.gmpc import GMPC, GMPCConfig
 
-    single = gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False)
+    length = {} if steps is None else {"max_episode_steps": steps}
+    single = gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False, **length)
     config = GMPCConfig(max_iterations=5)
     seq = evaluate(GMPC.from_env(single, config), single, n_episodes=3, seed=4)
-    venv = gym.make_vec("SafeNav/Unicycle-v0", num_envs=3, terminate_on_collision=False)
+    venv = gym.make_vec("SafeNav/Unicycle-v0", num_envs=3, terminate_on_collision=False, **length)
     vec = evaluate(GMPC.from_env(single, config), venv, n_episodes=3, seed=4)
     for a, b in zip(seq.records, vec.records, strict=True):
         assert (a.safe, a.length, a.goal_reached) == (b.safe, b.length, b.goal_reached)
