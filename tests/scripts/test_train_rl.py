@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -19,15 +19,9 @@ from agents.harness import shipping, training
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "train_rl.py"
+#: The script as a process (the slow tier's runs; the default tier calls ``training.main`` in-process).
+COMMAND = (sys.executable, str(SCRIPT))
 TINY_SAC = ["--hparams", json.dumps({"learning_starts": 100, "batch_size": 32})]
-
-
-
-
-def _run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, str(SCRIPT), *args], cwd=ROOT, capture_output=True, text=True, timeout=300, check=False
-    )
 
 
 def _curve_steps(out: Path) -> list[int]:
@@ -35,11 +29,19 @@ def _curve_steps(out: Path) -> list[int]:
         return [int(row["timesteps"]) for row in csv.DictReader(fh)]
 
 
-def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path) -> None:
+def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path, entry_point: Any) -> None:
+    """A run's artefacts, then a resume from its last checkpoint before the end (an interruption).
+
+    The slow tier's run, as a process: 600 steps (evaluations every 300, checkpoints every 200); the
+    default tier's, in-process: half of each.
+    """
+    total = 600 if entry_point.real_process else 300
+    every, last = total // 3, 2 * total // 3  # checkpoints; the last one before the end
     out = tmp_path / "run"
-    common = ["--env", "SafeNav/Unicycle-v0", "--algo", "sac", "--timesteps", "600", "--seed", "3", "--out", str(out)]
-    common += ["--eval-freq", "300", "--eval-episodes", "2", "--checkpoint-freq", "200", "--no-progress", *TINY_SAC]
-    done = _run(*common)
+    common = ["--env", "SafeNav/Unicycle-v0", "--algo", "sac", "--timesteps", str(total), "--seed", "3"]
+    common += ["--out", str(out), "--eval-freq", str(total // 2), "--eval-episodes", "2"]
+    common += ["--checkpoint-freq", str(every), "--no-progress", *TINY_SAC]
+    done = entry_point(COMMAND, training.main, *common, cwd=ROOT, timeout=300)
     assert done.returncode == 0, done.stderr
 
     config = json.loads((out / "config.json").read_text())
@@ -48,11 +50,11 @@ def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path) -> None:
     assert config["hparams"]["batch_size"] == 32
     for name in ("model.zip", "policy.pt", "best_policy.pt", "best.json", "result.json", "evaluations.npz"):
         assert (out / name).exists(), name
-    assert _curve_steps(out) == [300, 600]
+    assert _curve_steps(out) == [total // 2, total]
     ckpt = out / "checkpoints"
-    assert (ckpt / "rl_model_400_steps.zip").exists()
-    assert (ckpt / "rl_model_replay_buffer_400_steps.pkl").exists()
-    assert json.loads((ckpt / "rl_model_state_400_steps.json").read_text())["num_timesteps"] == 400
+    assert (ckpt / f"rl_model_{last}_steps.zip").exists()
+    assert (ckpt / f"rl_model_replay_buffer_{last}_steps.pkl").exists()
+    assert json.loads((ckpt / f"rl_model_state_{last}_steps.json").read_text())["num_timesteps"] == last
     assert (out / "policy.pt").stat().st_size < 2_000_000
 
     # A second run into the same directory without --resume is refused (checked in-process: cheaper).
@@ -60,15 +62,15 @@ def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path) -> None:
         train_rl = training
         train_rl.train(train_rl.parse_args(common)[0])
 
-    # Simulate an interruption after the 400-step checkpoint, then resume.
-    for p in [out / "model.zip", out / "result.json", *ckpt.glob("*_600_steps.*")]:
+    # Simulate an interruption after the last checkpoint before the end, then resume.
+    for p in [out / "model.zip", out / "result.json", *ckpt.glob(f"*_{total}_steps.*")]:
         p.unlink()
-    resumed = _run(*common, "--resume")
+    resumed = entry_point(COMMAND, training.main, *common, "--resume", cwd=ROOT, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
-    assert "resuming from" in resumed.stdout and "at 400 timesteps (replay buffer: True)" in resumed.stdout
+    assert "resuming from" in resumed.stdout and f"at {last} timesteps (replay buffer: True)" in resumed.stdout
     result = json.loads((out / "result.json").read_text())
-    assert result["num_timesteps"] == 600
-    assert _curve_steps(out) == [300, 600]  # the row past the checkpoint was replaced, not duplicated
+    assert result["num_timesteps"] == total
+    assert _curve_steps(out) == [total // 2, total]  # the row past the checkpoint was replaced, not duplicated
     config = json.loads((out / "config.json").read_text())
     assert len(config["resumed_commands"]) == 1 and config["command"].startswith("python scripts/train_rl.py")
 
@@ -79,13 +81,14 @@ def test_sac_run_writes_its_artefacts_and_resumes(tmp_path: Path) -> None:
     assert env.action_space.contains(agent.act(obs))
 
 
-def test_ppo_shielded_run_on_the_quadrotor(tmp_path: Path) -> None:
+def test_ppo_shielded_run_on_the_quadrotor(tmp_path: Path, entry_point: Any) -> None:
     out = tmp_path / "ppo"
     hp = json.dumps({"n_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 1})
-    done = _run(
+    done = entry_point(
+        COMMAND, training.main,
         "--env", "SafeNav/QuadrotorRoom-v0", "--algo", "ppo", "--timesteps", "256", "--seed", "0", "--shielded",
         "--out", str(out), "--eval-freq", "128", "--eval-episodes", "1", "--checkpoint-freq", "128",
-        "--progress-weight", "2", "--no-progress", "--hparams", hp,
+        "--progress-weight", "2", "--no-progress", "--hparams", hp, cwd=ROOT, timeout=300,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     config = json.loads((out / "config.json").read_text())
@@ -98,13 +101,15 @@ def test_ppo_shielded_run_on_the_quadrotor(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_a_ppo_run_records_the_env_count_it_trained_with(tmp_path: Path) -> None:
+def test_a_ppo_run_records_the_env_count_it_trained_with(tmp_path: Path, real_process: Any) -> None:
     """Issue 24, item 11: without n_envs PPO trains from one env, and config.json says 1, not the default's 8."""
     out = tmp_path / "ppo"
     hp = json.dumps({"n_steps": 64, "batch_size": 64, "n_epochs": 1})
-    done = _run(
+    done = real_process(
+        COMMAND, training.main,
         "--env", "SafeNav/Unicycle-v0", "--algo", "ppo", "--timesteps", "64", "--seed", "0", "--out", str(out),
         "--eval-freq", "64", "--eval-episodes", "1", "--checkpoint-freq", "64", "--no-progress", "--hparams", hp,
+        cwd=ROOT, timeout=300,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     config = json.loads((out / "config.json").read_text())
