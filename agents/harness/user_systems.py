@@ -59,11 +59,11 @@ ANGLE_LIMIT = 0.6
 #: The pendulum's starts: ``theta`` and ``theta_dot`` uniform in ``[-START, START]`` (``reset(options=...)``).
 PENDULUM_START = 0.15
 #: The backup: a saturated PD law to upright, its gains (1/s^2 per rad, per rad/s), and its backup set
-#: ``theta^2 + 0.1 theta_dot^2 <= PENDULUM_LEVEL``; the rollout (2 s), sampling and gain; the margin in rad
+#: ``theta^2 + 0.1 theta_dot^2 <= PENDULUM_LEVEL``; the rollout (2 s), sampling and gain; the tightening in rad
 #: absorbs the float32 rounding of the env's action (DECISIONS.md#plant-step).
 PENDULUM_GAINS = (20.0, 5.0)
 PENDULUM_LEVEL = 0.005
-PENDULUM_STEPS, PENDULUM_SAMPLE_EVERY, PENDULUM_ALPHA, PENDULUM_MARGIN = 40, 1, 10.0, 1e-3
+PENDULUM_STEPS, PENDULUM_SAMPLE_EVERY, PENDULUM_ALPHA, PENDULUM_TIGHTENING = 40, 1, 10.0, 1e-3
 
 
 @dataclass(frozen=True)
@@ -135,7 +135,7 @@ def pendulum_backup(env: gym.Env, variant: str, limit: float = ANGLE_LIMIT) -> t
         "steps": PENDULUM_STEPS,
         "sample_every": PENDULUM_SAMPLE_EVERY,
         "alpha": PENDULUM_ALPHA,
-        "margin": PENDULUM_MARGIN,
+        "tightening": PENDULUM_TIGHTENING,
     }
     if variant == "step":
         model = StepModel.from_step(p.step, p.dt, p.f, p.g)

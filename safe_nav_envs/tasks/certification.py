@@ -14,11 +14,12 @@ import warnings
 from abc import abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from types import MappingProxyType
-from typing import TYPE_CHECKING, ClassVar, Literal, NamedTuple, cast
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, NamedTuple, cast
 
 import torch
 from torch import Tensor
 
+from safe_nav_envs.tasks.renames import RenamedClassVar, adopt_renamed
 from wrappers.cbf.backup import BackupConditions
 from wrappers.cbf.backup_choice import DEFAULT_HYSTERESIS, MultiBackupConditions
 from wrappers.cbf.backup_spec import BackupSpec, ParameterBox, ParameterCase
@@ -95,9 +96,16 @@ class BackupCertification:
     BACKUP_STEPS: ClassVar[int | None] = None
     BACKUP_SAMPLE_EVERY: ClassVar[int] = 1
     BACKUP_ALPHA: ClassVar[float] = 5.0
-    BACKUP_MARGIN: ClassVar[float] = 0.0
+    BACKUP_TIGHTENING: ClassVar[float] = 0.0
+    #: Deprecated: the old name of :attr:`BACKUP_TIGHTENING` (a subclass that sets it still works, with a warning).
+    BACKUP_MARGIN: ClassVar[Any] = RenamedClassVar("BACKUP_TIGHTENING")
     #: The rollout length of the robust backup (:meth:`robust_backup_input`); ``None``: ``BACKUP_STEPS``.
     ROBUST_BACKUP_STEPS: ClassVar[int | None] = None
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """A subclass written against the old name ``BACKUP_MARGIN`` keeps working, with a ``DeprecationWarning``."""
+        super().__init_subclass__(**kwargs)
+        adopt_renamed(cls, "BACKUP_MARGIN", "BACKUP_TIGHTENING")
 
     @property
     def has_backup(self) -> bool:
@@ -190,7 +198,7 @@ class BackupCertification:
             steps=steps,
             sample_every=self.BACKUP_SAMPLE_EVERY,
             alpha=self.BACKUP_ALPHA,
-            margin=self.BACKUP_MARGIN,
+            tightening=self.BACKUP_TIGHTENING,
             model=self.step_model(),
             parameters=box,
             at_parameters=None if box is None else self._at_parameters,
@@ -299,8 +307,8 @@ class BackupCertification:
     def backup_margin(self, x: Tensor) -> Tensor:
         """The backup certificate of states ``x (..., nx)``: ``(...)``, ``>= 0`` where :meth:`certified`.
 
-        The lowest tightened value (``l - BACKUP_MARGIN`` at every step of the backup trajectory,
-        ``h_S - BACKUP_MARGIN`` at its end), the largest over :meth:`backups` (the union): the
+        The lowest tightened value (``l - BACKUP_TIGHTENING`` at every step of the backup trajectory,
+        ``h_S - BACKUP_TIGHTENING`` at its end), the largest over :meth:`backups` (the union): the
         eager backend of :meth:`certifier`, differentiable by autograd: the planners' filter-aware
         penalty (``penalty_on="backup"``) is a soft penalty on it. Whatever ``barrier_form`` is.
 

@@ -92,7 +92,7 @@ class MultiRobotTask(TaskModel):
     BACKUP_STEPS = 30
     BACKUP_SAMPLE_EVERY = 5
     BACKUP_ALPHA = 10.0
-    BACKUP_MARGIN = 0.01
+    BACKUP_TIGHTENING = 0.01
     #: Velocity bound per axis of :meth:`certified_box`, m/s.
     CERTIFIED_SPEED = 1.0
 

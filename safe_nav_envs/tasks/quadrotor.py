@@ -255,7 +255,7 @@ class QuadrotorRoomTask(TaskModel):
     BACKUP_STEPS = 40
     BACKUP_SAMPLE_EVERY = 5
     BACKUP_ALPHA = 10.0
-    BACKUP_MARGIN = 0.01
+    BACKUP_TIGHTENING = 0.01
     BACKUP_LEVEL = 0.2
     BACKUP_DRIFT = 0.08
     #: Gains of the backup: velocity (1/s), attitude (rad/s^2 per rad, per rad/s); smoothing of the thrust clip (N).

@@ -18,25 +18,13 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import torch
 from torch import Tensor
 
+from safe_nav_envs.tasks.renames import RenamedClassVar, adopt_renamed
+
 __all__ = ["StressController", "StressControllers"]
 
 #: ``(x (..., nx), w (..., nu)) -> u (..., nu)``: a stress controller; ``w`` is
 #: uniform noise in ``[0, 1)`` drawn by the caller's generator (ignored by deterministic ones).
 StressController = Callable[[Tensor, Tensor], Tensor]
-
-
-class _RenamedClassVar:
-    """A class attribute's old name, read through to the new one with a ``DeprecationWarning``."""
-
-    def __init__(self, new: str) -> None:
-        self.new = new
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.old = name
-
-    def __get__(self, obj: object, owner: type) -> Any:
-        warnings.warn(f"{self.old} is deprecated: use {self.new}", DeprecationWarning, stacklevel=2)
-        return getattr(owner, self.new)
 
 
 class StressControllers:
@@ -48,7 +36,7 @@ class StressControllers:
         {"random": "uniform_input", "adversarial": "adversarial_input"}
     )
     #: Deprecated: the old name of :attr:`STRESS_CONTROLLERS` (a subclass that sets it still works, with a warning).
-    NOMINAL_INPUTS: ClassVar[Any] = _RenamedClassVar("STRESS_CONTROLLERS")
+    NOMINAL_INPUTS: ClassVar[Any] = RenamedClassVar("STRESS_CONTROLLERS")
 
     if TYPE_CHECKING:  # what the controllers need of the task model
         nx: int
@@ -65,14 +53,7 @@ class StressControllers:
     def __init_subclass__(cls, **kwargs: Any) -> None:
         """A subclass written against the old name ``NOMINAL_INPUTS`` keeps working, with a ``DeprecationWarning``."""
         super().__init_subclass__(**kwargs)
-        old = cls.__dict__.get("NOMINAL_INPUTS")
-        if old is not None and not isinstance(old, _RenamedClassVar):
-            warnings.warn(
-                f"{cls.__name__}.NOMINAL_INPUTS is deprecated: name it STRESS_CONTROLLERS", DeprecationWarning, 2
-            )
-            if "STRESS_CONTROLLERS" not in cls.__dict__:
-                cls.STRESS_CONTROLLERS = old
-            cls.NOMINAL_INPUTS = _RenamedClassVar("STRESS_CONTROLLERS")
+        adopt_renamed(cls, "NOMINAL_INPUTS", "STRESS_CONTROLLERS")
 
     def nominal_inputs(self) -> dict[str, StressController]:
         """Deprecated: :meth:`stress_controllers` (kept one release)."""

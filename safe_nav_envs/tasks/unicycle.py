@@ -48,7 +48,7 @@ class UnicycleTask(TaskModel):
       obstacle, so it is invariant under the backup and every vertex on it is safe
       (:meth:`backup_terminal`). Rollout :attr:`BACKUP_STEPS`, sampled every
       :attr:`BACKUP_SAMPLE_EVERY`, gain :attr:`BACKUP_ALPHA`, tightening
-      :attr:`BACKUP_MARGIN` m (DECISIONS.md#backup-cbf-defaults).
+      :attr:`BACKUP_TIGHTENING` m (DECISIONS.md#backup-cbf-defaults).
     - ``"paper"``: eq. 9, ``b = ||p - c||^2 - r_obs^2`` of relative degree 2, so
       ``psi_1 = b_dot + alpha_1 b = 2 (px - cx) v cos(theta) + 2 (py - cy) v sin(theta)
       + alpha_1 b``, which has relative degree 1 in ``u``; the filter enforces
@@ -174,7 +174,7 @@ class UnicycleTask(TaskModel):
     BACKUP_STEPS = 8
     BACKUP_SAMPLE_EVERY = 4
     BACKUP_ALPHA = 10.0
-    BACKUP_MARGIN = 0.01
+    BACKUP_TIGHTENING = 0.01
 
     def backup_input(self, x: Tensor) -> Tensor:
         """The primary backup controller, the constant full left turn ``+u_max``: ``(..., nx) -> (..., nu)``."""

@@ -104,3 +104,4 @@ def test_a_task_written_against_the_old_class_attribute_keeps_its_controllers() 
 
     assert set(OldTask().stress_controllers()) == {"random", "spin"}
     assert set(OldTask.STRESS_CONTROLLERS) == {"random", "spin"}
+

@@ -26,13 +26,13 @@ def test_unicycle_backup_set_is_exactly_invariant_and_safe() -> None:
     rng = np.random.default_rng(1)
     x = torch.as_tensor(np.c_[rng.uniform(-1.5, 1.5, (2000, 2)), rng.uniform(-math.pi, math.pi, 2000)])
     h0 = task.backup_terminal(x)
-    inside = h0 >= task.BACKUP_MARGIN
+    inside = h0 >= task.BACKUP_TIGHTENING
     assert 0.2 < float(inside.double().mean()) < 0.99
     lap = math.ceil(2 * math.pi / (float(task.u_high[0]) * task.dt)) + 1
     for _ in range(lap):
         x = task.step(x, task.backup_input(x))
         np.testing.assert_allclose(task.backup_terminal(x).numpy(), h0.numpy(), atol=1e-12)
-        assert bool((task.constraints(x)[inside, 0] >= task.BACKUP_MARGIN - 1e-12).all())
+        assert bool((task.constraints(x)[inside, 0] >= task.BACKUP_TIGHTENING - 1e-12).all())
 
 
 def test_unicycle_turning_radius_known_answer() -> None:

@@ -155,3 +155,21 @@ def test_mismatched_copy_scales_the_dynamics_only(task: TaskModel, factors: dict
         np.testing.assert_array_equal(plant.constraints(torch.as_tensor(xi)), task.constraints(torch.as_tensor(xi)))
     with pytest.raises(ValueError, match=r"allowed: \["):
         task.mismatched({"dt": 2.0})
+
+
+def test_a_task_written_against_backup_margin_keeps_its_tightening() -> None:
+    """``BACKUP_MARGIN``, the old name of ``BACKUP_TIGHTENING``: read through and adopted from a subclass, warning."""
+    from safe_nav_envs.tasks.unicycle import UnicycleTask
+
+    with pytest.warns(DeprecationWarning, match="use BACKUP_TIGHTENING"):
+        assert UnicycleTask.BACKUP_MARGIN == UnicycleTask.BACKUP_TIGHTENING == 0.01
+    with pytest.warns(DeprecationWarning, match="OldTask.BACKUP_MARGIN is deprecated"):
+
+        class OldTask(UnicycleTask):
+            BACKUP_MARGIN = 0.05
+
+    assert OldTask.BACKUP_TIGHTENING == 0.05
+    spec = OldTask().backup_spec()
+    assert spec is not None and spec.tightening == 0.05
+    with pytest.warns(DeprecationWarning, match="use BACKUP_TIGHTENING"):
+        assert OldTask().BACKUP_MARGIN == 0.05

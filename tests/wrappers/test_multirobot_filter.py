@@ -69,7 +69,7 @@ def test_two_robots_head_on_are_kept_apart(half_gap: float, speed: float) -> Non
     infos = _episode(env, lambda x, rng: np.array([1.0, 0.0, -1.0, 0.0]), start, 0, 100)
     states = np.stack([i["state"] for i in infos])
     margins = np.array([i["safety_margin"] for i in infos])
-    assert margins.min() >= task.BACKUP_MARGIN - 1e-9
+    assert margins.min() >= task.BACKUP_TIGHTENING - 1e-9
     assert np.all(states[:, [1, 3, 5, 7]] == 0.0)  # no sideways motion
     np.testing.assert_allclose(states[:, 4], -states[:, 0], rtol=0, atol=1e-9)  # mirror images
     assert np.abs(states[-1, [2, 6]]).max() < 1e-3  # at rest at the end
@@ -88,7 +88,7 @@ def test_many_robots_never_nan(n_robots: int) -> None:
     task = env.unwrapped.task
     nominals = _nominals(task)
     episode = _episode(env, nominals["adversarial"], None, 1, 30)
-    assert min(i["safety_margin"] for i in episode) >= task.BACKUP_MARGIN - 1e-9
+    assert min(i["safety_margin"] for i in episode) >= task.BACKUP_TIGHTENING - 1e-9
     rng = np.random.default_rng(0)
     states = [env.reset(seed=k)[1]["state"] for k in range(3)] + [i["state"] for i in episode[5::5]]
     for base in list(states):
@@ -115,7 +115,7 @@ def test_exact_symmetric_swap_stays_safe(n_robots: int, nominal: str) -> None:
     task = env.unwrapped.task
     infos = _episode(env, _nominals(task)[nominal], None, 0, 100)
     np.testing.assert_array_equal(infos[0]["state"].reshape(n_robots, 4)[:, :2], task.start_positions)
-    assert min(i["safety_margin"] for i in infos) >= task.BACKUP_MARGIN - 1e-9
+    assert min(i["safety_margin"] for i in infos) >= task.BACKUP_TIGHTENING - 1e-9
     assert {i["cbf_fallback"] for i in infos[1:]} <= {"none", "backup"}
 
 

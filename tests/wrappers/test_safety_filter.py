@@ -253,7 +253,7 @@ def _hill_spec(model: StepModel | None) -> BackupSpec:
         lambda x: torch.full((*x.shape[:-1], 1), -HILL_A, dtype=x.dtype),
         lambda x: 1.0 - x[..., 0],
         lambda x: torch.stack((HILL_A / HILL_C - x[..., 0], -x[..., 1]), -1),
-        dt=HILL_DT, steps=40, model=model, conditions="discrete", gamma=1.0, margin=1e-9,
+        dt=HILL_DT, steps=40, model=model, conditions="discrete", gamma=1.0, tightening=1e-9,
     )  # fmt: skip
 
 

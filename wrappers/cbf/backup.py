@@ -38,7 +38,7 @@ tail, one step longer, ends in ``S`` because ``S`` is invariant under ``F(., pi_
 of the closed loop is safe for every nominal input, provided ``S`` is invariant under the model's
 closed loop and inside the safe set, and the plant steps with ``F``. In exact arithmetic that is all;
 in floating point the compiled ``F`` and the plant's own code differ in the last bits, and from an
-unstable point on the certified set's edge one ulp is never recovered, so ``margin`` (default
+unstable point on the certified set's edge one ulp is never recovered, so ``tightening`` (default
 ``1e-9``) absorbs that, and whatever else the user knows the model misses. The wrappers verify the
 input rounded to their action space's dtype, the input the env is given
 (:meth:`~wrappers.cbf.filter.SafetyFilter.as_applied`).
@@ -361,7 +361,7 @@ class BackupConditions:
         one = self._single
         if one is not None and one.kernel is not None and self._effective is None and self.form == "continuous":
             spec = self.spec  # the control loop's path: one C call, one check
-            h, a, b = one.kernel.conditions(x[None], spec.steps, spec.sample_every, spec.margin, spec.alpha, self.m)
+            h, a, b = one.kernel.conditions(x[None], spec.steps, spec.sample_every, spec.tightening, spec.alpha, self.m)
             if np.isfinite(a).all() and np.isfinite(b).all() and np.isfinite(h).all():
                 self.fallback_reason = None
                 return h[0], a[0], b[0]
@@ -380,14 +380,14 @@ class BackupConditions:
     def lowest(self, x: np.ndarray) -> np.ndarray:
         """The certificate of each state ``x (B, nx)`` -> ``(B,)``: ``>= 0`` where certified, ``-inf`` where not finite.
 
-        The minimum over every ``l(x_k) - margin`` for ``k = 0 .. steps`` (every step, not only the
-        sampled ones) and ``h_S(x_steps) - margin``, over every parameter point's rollout; with a
+        The minimum over every ``l(x_k) - tightening`` for ``k = 0 .. steps`` (every step, not only the
+        sampled ones) and ``h_S(x_steps) - tightening``, over every parameter point's rollout; with a
         tightening every value is lowered by ``d_max`` times its drift (module docstring).
         """
         x = self._check_batch(x)
         one = self._single
         if one is not None and one.kernel is not None and self._effective is None:  # the control loop's path
-            low = one.kernel.lowest(x, self.spec.steps, self.spec.margin)
+            low = one.kernel.lowest(x, self.spec.steps, self.spec.tightening)
         else:
             low = np.min([r.lowest(x, self._effective) for r in self._rollouts], axis=0)
         return np.where(np.isfinite(low), low, -math.inf)
@@ -396,7 +396,7 @@ class BackupConditions:
         """:meth:`lowest` of one well-formed state ``x (1, nx)`` float64, as a float (the control loop's fast path)."""
         one = self._single
         if one is not None and one.kernel is not None and self._effective is None:
-            low = float(one.kernel.lowest(x, self.spec.steps, self.spec.margin)[0])
+            low = float(one.kernel.lowest(x, self.spec.steps, self.spec.tightening)[0])
             return low if math.isfinite(low) else -math.inf
         return float(self.lowest(x)[0])
 
@@ -431,7 +431,7 @@ class BackupConditions:
         one = self._single
         if one is not None and one.kernel is not None and self._effective is None:
             spec = self.spec  # C never warns, NaN compares False: no isfinite
-            return bool(one.kernel.verify(x[None], u[None], spec.dt, spec.steps, spec.margin)[0] >= 0.0)
+            return bool(one.kernel.verify(x[None], u[None], spec.dt, spec.steps, spec.tightening)[0] >= 0.0)
         return bool(self._accepts(x[None], u[None])[0])
 
     @property
@@ -449,7 +449,7 @@ class BackupConditions:
 
         The plan is rolled out on the model (``x_{k+1} = F(x_k, u_k)``, the inputs as given: round
         them as the plant will receive them first). Returns the largest ``j`` (``1 <= j <= H``)
-        such that ``x_1 .. x_j`` have ``l - margin >= 0`` and ``x_j`` is :meth:`certified`, else
+        such that ``x_1 .. x_j`` have ``l - tightening >= 0`` and ``x_j`` is :meth:`certified`, else
         ``0``: then the plan's first ``j`` inputs followed by the backup from ``x_j`` are a safe
         trajectory that ends in the backup set (Agrawal and Panagou, "gatekeeper", IEEE T-RO
         2024), and the plan's first input may be applied. ``0`` without :attr:`checks_plans`
@@ -531,7 +531,7 @@ def plan_steps(cert: Any, x: np.ndarray, plan: np.ndarray) -> int:
     """:meth:`BackupConditions.plan_steps` for ``cert`` (a ``BackupConditions`` or several backups' union).
 
     ``cert`` needs ``nx``, ``nu``, ``u_low``, ``u_high``, ``checks_plans``, ``next_state``, ``lowest``,
-    ``spec`` (the safety constraints and the margin) and ``plan_kernel`` (the compiled rollout, or
+    ``spec`` (the safety constraints and the tightening) and ``plan_kernel`` (the compiled rollout, or
     ``None``: the eager reference).
 
     Raises:
@@ -550,7 +550,7 @@ def plan_steps(cert: Any, x: np.ndarray, plan: np.ndarray) -> int:
     spec = cert.spec
     kernel = cert.plan_kernel
     if kernel is not None:  # one C call for the whole plan
-        states, low = kernel.plan(xv, u, spec.dt, spec.margin)
+        states, low = kernel.plan(xv, u, spec.dt, spec.tightening)
     else:
         states = np.empty((u.shape[0], cert.nx))
         state = xv[None]
@@ -559,7 +559,7 @@ def plan_steps(cert: Any, x: np.ndarray, plan: np.ndarray) -> int:
             states[k] = state[0]
         with torch.no_grad():
             values = spec.safety(torch.as_tensor(states)).reshape(u.shape[0], -1).min(-1).values.numpy()
-        low = values - spec.margin
+        low = values - spec.tightening
     safe = np.cumprod(np.nan_to_num(low, nan=-1.0) >= 0.0).astype(bool)  # x_1 .. x_k all safe
     if not safe[0]:
         return 0

@@ -352,7 +352,7 @@ class MultiBackupConditions:
 
     @property
     def spec(self) -> BackupSpec:
-        """The primary's :class:`~wrappers.cbf.backup_spec.BackupSpec` (the constraints and margin are shared)."""
+        """The primary's :class:`~wrappers.cbf.backup_spec.BackupSpec` (constraints and tightening shared)."""
         return self.members[0].spec
 
     @property

@@ -11,11 +11,13 @@ construction and its guarantees are in :mod:`wrappers.cbf.backup`).
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
+import warnings
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
-from typing import Literal, NamedTuple
+from dataclasses import dataclass, field, fields
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from torch import Tensor
@@ -100,6 +102,10 @@ class ParameterCase(NamedTuple):
     terminal: Callable[[Tensor], Tensor] | None = None
 
 
+#: :attr:`BackupSpec.tightening`'s default, in the units of ``l`` (why this value: its docstring).
+_DEFAULT_TIGHTENING = 1e-9
+
+
 @dataclass(frozen=True)
 class BackupSpec:
     """A backup controller, its backup set, the safety constraints, the model, the horizon and the margins.
@@ -118,9 +124,9 @@ class BackupSpec:
         sample_every: Every ``sample_every``-th rollout step ``k`` gives one implicit barrier per
             constraint; ``1 <= sample_every <= steps``.
         alpha: Linear class-K gain in 1/s of the continuous conditions ``h_dot >= -alpha h``, ``> 0``.
-        margin: Tightening ``h - margin`` of every implicit barrier and of the certificate, in the
-            units of ``l`` and ``h_S``, ``>= 0``. The default ``1e-9`` absorbs the last bits by which
-            the compiled step (SymPy rearranges the expressions) and the plant's own arithmetic
+        tightening: The backup tightening ``h - tightening`` of every implicit barrier and of the
+            certificate, in the units of ``l`` and ``h_S``, ``>= 0``. The default ``1e-9`` absorbs the last
+            bits by which the compiled step (SymPy rearranges the expressions) and the plant's own arithmetic
             differ: at an unstable point on the certified set's edge a one-ulp difference is never
             recovered. Raise it for what else the model misses (a float32 observation: ~1e-7 of the
             state's scale).
@@ -136,6 +142,8 @@ class BackupSpec:
             disturbance of every step (:mod:`wrappers.cbf.robust`). ``None``: the model is the plant.
         parameters: A :class:`ParameterBox` the certificate must hold for; needs ``at_parameters``.
         at_parameters: ``point -> ParameterCase``: the model (and backup set) at a point of the box.
+        margin: Deprecated keyword for ``tightening`` (kept one release, with a ``DeprecationWarning``;
+            reading ``spec.margin`` warns too).
 
     Raises:
         ValueError: a non-callable function, a bad number, ``sample_every > steps``, ``dt`` different
@@ -151,7 +159,7 @@ class BackupSpec:
     steps: int
     sample_every: int = 1
     alpha: float = 5.0
-    margin: float = 1e-9
+    tightening: float = _DEFAULT_TIGHTENING
     model: StepModel | None = None
     conditions: ConditionForm = "auto"
     gamma: float | None = None
@@ -169,7 +177,7 @@ class BackupSpec:
         if self.sample_every > self.steps:
             raise ValueError(f"sample_every must be <= steps ({self.steps}), got {self.sample_every}")
         object.__setattr__(self, "alpha", finite_positive("alpha", self.alpha))
-        object.__setattr__(self, "margin", finite_positive("margin", self.margin, allow_zero=True))
+        object.__setattr__(self, "tightening", finite_positive("tightening", self.tightening, allow_zero=True))
         if self.model is not None:
             if not isinstance(self.model, StepModel):
                 raise ValueError(f"model must be a StepModel, got {type(self.model).__name__}")
@@ -195,6 +203,12 @@ class BackupSpec:
             raise ValueError(f"parameters must be a ParameterBox, got {type(self.parameters).__name__}")
         if self.at_parameters is not None and not callable(self.at_parameters):
             raise ValueError(f"at_parameters must be a callable point -> ParameterCase, got {self.at_parameters!r}")
+
+    @property
+    def margin(self) -> float:
+        """Deprecated: the old name of :attr:`tightening` (read with a ``DeprecationWarning``)."""
+        warnings.warn("BackupSpec.margin is deprecated: read tightening", DeprecationWarning, stacklevel=2)
+        return self.tightening
 
     @property
     def horizon(self) -> float:
@@ -243,3 +257,22 @@ class BackupSpec:
                 raise ValueError(f"at_parameters({point}): terminal must be callable or None, got {case.terminal!r}")
             out.append((point, case))
         return out
+
+
+_dataclass_init = BackupSpec.__init__
+
+
+@functools.wraps(_dataclass_init)
+def _init_with_old_names(self: BackupSpec, *args: Any, margin: float | None = None, **kwargs: Any) -> None:
+    """The dataclass's ``__init__``, also taking ``margin`` (the old name of ``tightening``) with a warning."""
+    if margin is not None:
+        warnings.warn("BackupSpec(margin=...) is deprecated: pass tightening=", DeprecationWarning, stacklevel=2)
+        if "tightening" in kwargs or len(args) > _TIGHTENING_POSITION:
+            raise ValueError("pass tightening, not also its deprecated name margin")
+        kwargs["tightening"] = margin
+    _dataclass_init(self, *args, **kwargs)
+
+
+#: ``tightening``'s position among ``BackupSpec``'s positional arguments.
+_TIGHTENING_POSITION = [f.name for f in fields(BackupSpec)].index("tightening")
+BackupSpec.__init__ = _init_with_old_names  # type: ignore[method-assign]

@@ -2,7 +2,7 @@
 
 :class:`BackupRollout` is the backup-set CBF of *one* :class:`~wrappers.cbf.model.StepModel` (one
 point of a parameter box): the rollout ``x_{k+1} = F(x_k, pi_b(x_k))`` of the model's one-step map
-``F``, the sampled barriers ``h_j(x) = l(x_{k_j}) - margin`` and ``h_S(x_K) - margin``, their
+``F``, the sampled barriers ``h_j(x) = l(x_{k_j}) - tightening`` and ``h_S(x_K) - tightening``, their
 conditions in the continuous or the discrete form, the certificate (every step's lowest value) and
 the verification of an input (the certificate of ``F(x, u)``), each with a disturbance's tightening
 (:mod:`wrappers.cbf.robust`, :mod:`wrappers.cbf.backup_drift`). It runs the generated C of
@@ -48,7 +48,7 @@ class BackupRollout:
     """The backup rollout, conditions and certificate of one model (module docstring).
 
     Args:
-        spec: The :class:`~wrappers.cbf.backup_spec.BackupSpec` (controller, safety, steps, gains, margin).
+        spec: The :class:`~wrappers.cbf.backup_spec.BackupSpec` (controller, safety, steps, gains, tightening).
         model: The model of this rollout (``spec.model`` or one parameter point's).
         terminal: The backup set ``h_S`` of this rollout.
         nx: State dimension.
@@ -114,7 +114,7 @@ class BackupRollout:
             yield x
 
     def barriers(self, x0: Tensor) -> Tensor:
-        """All implicit barriers ``(..., m)`` (tightened by ``margin``) of states ``(..., nx)``: one eager rollout."""
+        """All implicit barriers ``(..., m)``, tightened, of states ``(..., nx)``: one eager rollout."""
         spec = self.spec
         samples = set(spec.sample_steps)
         out: list[Tensor] = []
@@ -123,12 +123,12 @@ class BackupRollout:
             if k in samples:
                 out.append(as_rows(spec.safety, x))
         out.append(as_rows(self.terminal, x))
-        return torch.cat(out, dim=-1) - spec.margin
+        return torch.cat(out, dim=-1) - spec.tightening
 
     def lowest_torch(self, x: Tensor) -> Tensor:
         """The certificate of ``x (..., nx)``: the lowest tightened value on its backup trajectory, ``(...)``.
 
-        The minimum of every ``l(x_k) - margin`` (``k = 0 .. steps``, every step) and ``h_S(x_steps) - margin``,
+        The minimum of every ``l(x_k) - tightening`` (``k = 0 .. steps``, every step) and ``h_S(x_steps) - tightening``,
         eager and differentiable by autograd (call it under ``torch.no_grad()`` where no gradient is wanted).
         """
         spec = self.spec
@@ -137,7 +137,7 @@ class BackupRollout:
         for last in self.states(x):
             low = torch.minimum(low, as_rows(spec.safety, last).min(-1).values)
         low = torch.minimum(low, as_rows(self.terminal, last).min(-1).values)
-        return low - spec.margin
+        return low - spec.tightening
 
     def values_and_gradients(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``h (B, m)`` and ``dh/dx (B, m, nx)`` at states ``(B, nx)`` by eager autograd."""
@@ -205,7 +205,7 @@ class BackupRollout:
             if dist is None:
                 return self.lowest_torch(xt).numpy()
         values, _, drift = self._drift(xt, dist, every_step=True, init=init)
-        return (values - self.spec.margin - dist.bound * drift).min(-1).values.numpy()
+        return (values - self.spec.tightening - dist.bound * drift).min(-1).values.numpy()
 
     def _validate(self) -> None:
         """The compiled rollout against eager autograd at the probe states (raises if it disagrees)."""
@@ -215,7 +215,7 @@ class BackupRollout:
         if self.kernel.digest and key in _AGREED:
             return
         u = np.random.default_rng(1).uniform(-1.0, 1.0, (xs.shape[0], self.nu))
-        h, dh = self.kernel.gradients(xs, spec.steps, spec.sample_every, spec.margin, self.m)
+        h, dh = self.kernel.gradients(xs, spec.steps, spec.sample_every, spec.tightening, self.m)
         h_ref, dh_ref = (t.numpy() for t in self.values_and_gradients(torch.as_tensor(xs)))
         with torch.no_grad():
             step_ref = self.model.step(torch.as_tensor(xs), torch.as_tensor(u)).numpy()
@@ -274,12 +274,12 @@ class BackupRollout:
                 raise ValueError("iss_epsilon needs the continuous conditions (conditions='continuous')")
             mat, bound = (None, 0.0) if dist is None else (dist.matrix, dist.bound)
             return k.discrete_conditions(
-                x, u_ref, spec.steps, spec.sample_every, spec.margin, self.gamma, self.m, mat, spec.dt, bound
+                x, u_ref, spec.steps, spec.sample_every, spec.tightening, self.gamma, self.m, mat, spec.dt, bound
             )
         if dist is None:
-            return k.conditions(x, spec.steps, spec.sample_every, spec.margin, spec.alpha, self.m)
+            return k.conditions(x, spec.steps, spec.sample_every, spec.tightening, spec.alpha, self.m)
         hr, ar, br, proj, drift = k.robust_conditions(
-            x, spec.steps, spec.sample_every, spec.margin, spec.alpha, self.m, dist.matrix, spec.dt
+            x, spec.steps, spec.sample_every, spec.tightening, spec.alpha, self.m, dist.matrix, spec.dt
         )
         lowered = dist.bound * drift  # the drifted values (wrappers.cbf.backup, "Robustness")
         return hr - lowered, dist.tighten(ar - spec.alpha * lowered, proj), br
@@ -291,8 +291,8 @@ class BackupRollout:
             if k is None:
                 return self._eager_lowest(x, dist)
             if dist is None:
-                return k.lowest(x, spec.steps, spec.margin)
-            return k.robust_lowest(x, spec.steps, spec.margin, dist.matrix, spec.dt, dist.bound)
+                return k.lowest(x, spec.steps, spec.tightening)
+            return k.robust_lowest(x, spec.steps, spec.tightening, dist.matrix, spec.dt, dist.bound)
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The model's step ``F(x, u)`` of ``x (B, nx)`` under ``u (B, nu)`` -> ``(B, nx)``."""
@@ -312,8 +312,8 @@ class BackupRollout:
             return self._eager_verify(x, u, dist)
         with np.errstate(all="ignore"):
             if dist is None:
-                return k.verify(x, u, spec.dt, spec.steps, spec.margin)
-            return k.robust_verify(x, u, spec.dt, spec.steps, spec.margin, dist.matrix, dist.bound)
+                return k.verify(x, u, spec.dt, spec.steps, spec.tightening)
+            return k.robust_verify(x, u, spec.dt, spec.steps, spec.tightening, dist.matrix, dist.bound)
 
     def _eager_verify(self, x: np.ndarray, u: np.ndarray, dist: Disturbance | None) -> np.ndarray:
         with torch.no_grad():
@@ -325,7 +325,7 @@ class BackupRollout:
         """The implicit barriers ``h (B, m)`` and their gradients ``(B, m, nx)`` at ``x (B, nx)``."""
         spec = self.spec
         if self.kernel is not None:
-            return self.kernel.gradients(x, spec.steps, spec.sample_every, spec.margin, self.m)
+            return self.kernel.gradients(x, spec.steps, spec.sample_every, spec.tightening, self.m)
         h, dh = self.values_and_gradients(torch.as_tensor(x))
         return h.numpy(), dh.numpy()
 

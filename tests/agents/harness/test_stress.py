@@ -72,7 +72,7 @@ def test_default_filter_keeps_every_nominal_safe_from_every_start_set(case: Stre
     summary, records = run_case(case)
     assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
     # Every visited state lies on a verified backup trajectory, so it keeps the backup's tightening.
-    margin = gym.make(safe_nav_envs.get_profile(case.task).id).unwrapped.task.make_backup_spec().margin
+    margin = gym.make(safe_nav_envs.get_profile(case.task).id).unwrapped.task.make_backup_spec().tightening
     assert summary.min_safety_margin >= margin - 1e-9
     assert summary.episodes == case.episodes and summary.barrier_form == "backup"
     assert summary.filtered_steps == summary.steps == sum(r.length for r in records)
@@ -120,7 +120,7 @@ def test_default_filter_keeps_four_swapping_robots_safe(start_set: str) -> None:
     case = StressCase("multirobot", "random-CBF", start_set, episodes=100, env_kwargs={"n_robots": 4})
     summary, _ = run_case(case, num_envs=100)
     assert summary.unsafe_episodes == 0, f"unsafe episodes {summary.unsafe} of {case.label}"
-    assert summary.min_safety_margin >= gym.make("SafeNav/MultiRobot-v0").unwrapped.task.BACKUP_MARGIN - 1e-9
+    assert summary.min_safety_margin >= gym.make("SafeNav/MultiRobot-v0").unwrapped.task.BACKUP_TIGHTENING - 1e-9
     assert summary.fallback_steps["least_violation"] == summary.fallback_steps["safe_action"] == 0
     assert summary.interventions > 0  # the filter acted: the random inputs do run into hazards
 
@@ -341,7 +341,7 @@ def test_the_issue_head_on_starts_stay_safe(controller: str) -> None:
     agent = StressAgent(task, StressAgentConfig(controller))
     records = evaluate(agent, env, len(starts), seed=0, initial_states=lambda i: starts[i]).records
     assert all(r.safe for r in records), [r.min_safety_margin for r in records]
-    assert min(r.min_safety_margin for r in records) >= task.BACKUP_MARGIN - 1e-9
+    assert min(r.min_safety_margin for r in records) >= task.BACKUP_TIGHTENING - 1e-9
 
 
 @pytest.mark.parametrize(

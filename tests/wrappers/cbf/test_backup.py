@@ -61,7 +61,7 @@ def _di_conditions(
     eps: float = DT, steps: int = 30, every: int = 1, alpha: float = 5.0, controller: Callable | None = None
 ) -> BackupConditions:
     pi_b = _brake(eps) if controller is None else controller
-    bs = BackupSpec(pi_b, _wall, _at_rest, dt=DT, steps=steps, sample_every=every, alpha=alpha, margin=0.0)
+    bs = BackupSpec(pi_b, _wall, _at_rest, dt=DT, steps=steps, sample_every=every, alpha=alpha, tightening=0.0)
     return BackupConditions(_di_f, _di_g, bs, 2, 1, [-1.0], [1.0])
 
 
@@ -306,8 +306,8 @@ def test_non_finite_state_or_rollout_is_marked_infeasible_never_nan() -> None:
         ("sample_every", 0),
         ("sample_every", 31),
         ("alpha", -1.0),
-        ("margin", -0.1),
-        ("margin", math.nan),
+        ("tightening", -0.1),
+        ("tightening", math.nan),
         ("controller", None),
         ("safety", 3.0),
         ("terminal", "h"),
@@ -322,7 +322,7 @@ def test_bad_backup_set_fields_raise_naming_the_field(field: str, value: object)
         "steps": 30,
         "sample_every": 1,
         "alpha": 5.0,
-        "margin": 0.0,
+        "tightening": 0.0,
     }
     kw[field] = value
     with pytest.raises(ValueError, match=field):
@@ -393,12 +393,12 @@ def _hill_backup_set(x: torch.Tensor) -> torch.Tensor:
     return torch.stack((HILL_TOP - x[..., 0], -x[..., 1]), -1)
 
 
-def _hill_certifier(model: StepModel, c: float = HILL_C, margin: float = 0.0, **kw: object) -> BackupConditions:
+def _hill_certifier(model: StepModel, c: float = HILL_C, tightening: float = 0.0, **kw: object) -> BackupConditions:
     """Discrete conditions with ``gamma = 1`` (``h(F(x, u)) >= 0``: nothing but the next state's certificate)."""
     terminal = _hill_backup_set if c > 0 else (lambda x: -x[..., 1])
     spec = BackupSpec(
         _full_brake, _wall, terminal, dt=HILL_DT, steps=HILL_STEPS, model=model, conditions="discrete", gamma=1.0,
-        margin=margin,
+        tightening=tightening,
     )  # fmt: skip
     return BackupConditions(None, None, spec, 2, 1, [-HILL_A], [HILL_A], **kw)  # type: ignore[arg-type]
 
@@ -429,7 +429,7 @@ def _semi_brake(p: float, v: float, c: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _certificate(traj: tuple[np.ndarray, np.ndarray], c: float) -> float:
-    """``min(min_k (1 - p_k), backup set rows at K)``: what ``BackupConditions.lowest`` computes (margin 0)."""
+    """``min(min_k (1 - p_k), backup set rows at K)``: what ``BackupConditions.lowest`` computes (tightening 0)."""
     p, v = traj
     rows = [float((1.0 - p).min()), float(-v[-1])]
     if c > 0:
@@ -560,13 +560,13 @@ def test_closed_loop_euler_model_filter_crosses_the_wall_plant_step_filter_never
     - the filter on the Euler model of the same ``f, g`` crosses it from most starts within 60 steps (the mechanism
       of the test above: it accepts a throttle step whose true next state cannot be saved).
 
-    Both with ``margin = 1e-9``, for rounding: the loop converges to the top, an unstable equilibrium on the
-    certified set's boundary, where with ``margin = 0`` the last bit of the QP's boundary input is amplified
+    Both with ``tightening = 1e-9``, for rounding: the loop converges to the top, an unstable equilibrium on the
+    certified set's boundary, where with ``tightening = 0`` the last bit of the QP's boundary input is amplified
     ``~lam^40 = 3e3`` times along the rollout; once a rounding error leaves the state just beyond the top, no input
-    saves it (with ``margin = 0`` here most starts cross after ~300 steps even on the plant's own step).
+    saves it (with ``tightening = 0`` here most starts cross after ~300 steps even on the plant's own step).
     """
-    euler = _hill_certifier(StepModel.integrate(_hill_f(HILL_C), _di_g, HILL_DT, "euler"), margin=1e-9)
-    plant = _hill_certifier(StepModel.from_step(_hill_semi_step(HILL_C), HILL_DT), margin=1e-9)
+    euler = _hill_certifier(StepModel.integrate(_hill_f(HILL_C), _di_g, HILL_DT, "euler"), tightening=1e-9)
+    plant = _hill_certifier(StepModel.from_step(_hill_semi_step(HILL_C), HILL_DT), tightening=1e-9)
     bounds = ([-HILL_A], [HILL_A])
     euler_filter = SafetyFilter(None, None, [], *bounds, conditions=euler)
     plant_filter = SafetyFilter(None, None, [], *bounds, conditions=plant)
@@ -579,22 +579,22 @@ def test_closed_loop_euler_model_filter_crosses_the_wall_plant_step_filter_never
         traj = _hill_closed_loop(plant_filter, x0, 400)
         assert traj.shape[0] == 401 and traj[:, 0].max() <= HILL_TOP, (x0, traj[:, 0].max())
         near_top += bool(traj[-1, 0] > HILL_TOP - 1e-3)  # not over-cautious: the throttle takes it to the top
-        # lowest >= -margin / 10: certified with the margin up to rounding, so certified without it.
+        # lowest >= -tightening / 10: certified with the tightening up to rounding, so certified without it.
         assert plant.lowest(traj).min() >= -1e-10, x0
         crossed += bool(_hill_closed_loop(euler_filter, x0, 60)[:, 0].max() > 1.0)
     assert crossed >= certified.sum() // 2, (crossed, certified.sum())  # 13 of 17 here
     assert near_top >= certified.sum() - 1  # all but the start at the foot (-1, 0), which the hill holds back
 
 
-def test_compiled_plant_step_filter_holds_with_the_default_margin() -> None:
-    """The documented guarantee with the defaults (the spec's default ``margin``, compiled backend): on the plant
+def test_compiled_plant_step_filter_holds_with_the_default_tightening() -> None:
+    """The documented guarantee with the defaults (the spec's default ``tightening``, compiled backend): on the plant
     whose step the filter was given, the closed loop never crosses the wall (400 steps, full throttle, 6 certified
-    starts). With ``margin = 0`` it did: the compiled step (SymPy rearranges it) differs from the plant's in the last
-    bit at 45 % of (x, u), and at the hill's top, an unstable point on the certified set's edge, that ulp is never
+    starts). With ``tightening = 0`` it did: the compiled step (SymPy rearranges it) differs from the plant's in the
+    last bit at 45 % of (x, u), and at the hill's top, an unstable point on the certified set's edge, that ulp is never
     recovered (15 of 17 starts crossed)."""
-    default = BackupSpec.__dataclass_fields__["margin"].default
+    default = BackupSpec.__dataclass_fields__["tightening"].default
     assert 0 < default <= 1e-6  # type: ignore[operator]
-    plant = _hill_certifier(StepModel.from_step(_hill_semi_step(HILL_C), HILL_DT), margin=default)  # type: ignore[arg-type]
+    plant = _hill_certifier(StepModel.from_step(_hill_semi_step(HILL_C), HILL_DT), tightening=default)  # type: ignore[arg-type]
     assert plant.backend == "compiled"
     flt = SafetyFilter(None, None, [], [-HILL_A], [HILL_A], conditions=plant)
     starts = np.array(HILL_STARTS)
@@ -709,7 +709,7 @@ def test_parameter_box_errors_name_the_point() -> None:
 # --- discrete-time conditions -----------------------------------------------------------------------------------------
 def _linear_spec(gamma: float = 0.3, **kw: Any) -> tuple[BackupSpec, np.ndarray, np.ndarray, np.ndarray]:
     """A linear plant (RK4 of ``x_dot = A x + B u``: linear in ``(x, u)``), a linear backup ``u = K x``, affine
-    constraints and backup set: every implicit barrier ``h_j(x) = l(x_{k_j}) - margin`` is affine in ``x``, so
+    constraints and backup set: every implicit barrier ``h_j(x) = l(x_{k_j}) - tightening`` is affine in ``x``, so
     ``h_j(F(x, u))`` is affine in ``u``. Returns the spec and ``A``, ``B``, ``K``."""
     rng = np.random.default_rng(21)
     a_mat = 0.5 * rng.standard_normal((3, 3))
@@ -727,7 +727,7 @@ def _linear_spec(gamma: float = 0.3, **kw: Any) -> tuple[BackupSpec, np.ndarray,
         times(kt),
         lambda x: torch.stack((1.0 - (x * c1).sum(-1), 2.0 + (x * c2).sum(-1)), -1),
         lambda x: 0.5 - x[..., 0] - 0.1 * x[..., 2],
-        dt=0.1, steps=12, sample_every=3, margin=0.05, model=model, conditions="discrete", gamma=gamma, **kw,
+        dt=0.1, steps=12, sample_every=3, tightening=0.05, model=model, conditions="discrete", gamma=gamma, **kw,
     )  # fmt: skip
     return spec, a_mat, b_mat, k_mat
 
@@ -755,7 +755,7 @@ def test_discrete_conditions_are_exact_when_h_of_F_is_affine_in_u() -> None:
             if k % spec.sample_every == 0:
                 out += [1.0 - xk @ c1, 2.0 + xk @ c2]
         out.append(0.5 - xk[:, 0] - 0.1 * xk[:, 2])
-        return np.stack(out, -1) - spec.margin
+        return np.stack(out, -1) - spec.tightening
 
     rng = np.random.default_rng(22)
     xs, u_ref = rng.standard_normal((32, 3)), rng.standard_normal((32, 2))

@@ -29,7 +29,7 @@ def _circle_certificates(task: UnicycleTask, x: np.ndarray) -> tuple[np.ndarray,
     px, py, th = x[:, 0], x[:, 1], x[:, 2]
     left = np.stack((px - rho * np.sin(th - half), py + rho * np.cos(th - half)), 1)
     right = np.stack((px + rho * np.sin(th + half), py - rho * np.cos(th + half)), 1)
-    r, margin = task.obstacle_radius, task.BACKUP_MARGIN
+    r, margin = task.obstacle_radius, task.BACKUP_TIGHTENING
     clear = [np.linalg.norm(c, axis=1) - rho - r - margin for c in (left, right)]
     return clear[0], clear[1]
 
@@ -81,7 +81,7 @@ def test_each_turns_certificate_is_its_circles_clearance_on_random_states() -> N
     away = rel[:, 0] * np.cos(x[:, 2]) + rel[:, 1] * np.sin(x[:, 2])
     heading_away = away > 0
     travelled = task.speed * task.dt * task.BACKUP_STEPS
-    expected = np.minimum(np.linalg.norm(rel, axis=1) - task.obstacle_radius, away + travelled) - task.BACKUP_MARGIN
+    expected = np.minimum(np.linalg.norm(rel, axis=1) - task.obstacle_radius, away + travelled) - task.BACKUP_TIGHTENING
     np.testing.assert_allclose(values[heading_away, 2], expected[heading_away], atol=1e-9)
 
 
@@ -90,7 +90,7 @@ def test_the_straight_backup_certifies_a_car_leaving_the_obstacle_close_by() -> 
     task = _task()
     values = task.certifier().certificates(np.array([[0.25, 0.0, 0.0]]))[0]
     assert values[0] < 0 and values[1] < 0
-    assert values[2] == pytest.approx(0.05 - task.BACKUP_MARGIN, abs=1e-9)
+    assert values[2] == pytest.approx(0.05 - task.BACKUP_TIGHTENING, abs=1e-9)
 
 
 def test_the_choice_keeps_its_backup_within_the_hysteresis_and_switches_beyond_it() -> None:

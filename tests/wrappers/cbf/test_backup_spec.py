@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 
@@ -174,3 +175,21 @@ def test_cases_name_the_point_whose_case_is_bad() -> None:
     )
     with pytest.raises(ValueError, match="terminal must be callable or None"):
         bad_terminal.cases(StepModel.integrate(_f, _g, DT))
+
+
+def test_margin_is_a_deprecated_alias_of_tightening() -> None:
+    """``BackupSpec(margin=...)`` and ``spec.margin`` still work for one release, warning; both names at once fail."""
+    kw: dict[str, object] = {"dt": 0.1, "steps": 5}
+    funcs = (lambda x: x[..., :1] * 0, lambda x: x[..., 0], lambda x: x[..., 0])
+    new = BackupSpec(*funcs, tightening=0.02, **kw)  # type: ignore[arg-type]
+    with pytest.warns(DeprecationWarning, match="pass tightening="):
+        old = BackupSpec(*funcs, margin=0.02, **kw)  # type: ignore[arg-type]
+    assert old.tightening == new.tightening == 0.02
+    with pytest.warns(DeprecationWarning, match="read tightening"):
+        assert old.margin == 0.02
+    assert "margin" not in {f.name for f in dataclasses.fields(BackupSpec)}
+    assert dataclasses.replace(old, alpha=3.0).tightening == 0.02  # replace keeps the value, warns nothing
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="not also its deprecated name margin"):
+        BackupSpec(*funcs, tightening=0.03, margin=0.02, **kw)  # type: ignore[arg-type]
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="tightening"):
+        BackupSpec(*funcs, margin=-1.0, **kw)  # type: ignore[arg-type]

@@ -61,7 +61,7 @@ def test_lowest_is_the_minimum_over_the_whole_rollout() -> None:
     x = np.array([0.3, 0.6, 1.4, 1.2, -0.8, 0.5])
     traj = torch.as_tensor(eager.rollout(x))
     expected = (
-        min(float(task.constraints(traj).min()), float(task.backup_terminal(traj[-1]).min())) - task.BACKUP_MARGIN
+        min(float(task.constraints(traj).min()), float(task.backup_terminal(traj[-1]).min())) - task.BACKUP_TIGHTENING
     )
     assert compiled.lowest(x[None])[0] == pytest.approx(expected, abs=1e-12)
     assert bool(compiled.certified(x[None])[0]) == (expected >= 0)

@@ -159,7 +159,7 @@ def test_unicycle_backup_tightening_is_the_exact_drift() -> None:
         kernel = robust.rollouts[0].kernel
         assert kernel is not None
         proj = kernel.robust_conditions(
-            x[None], bs.steps, bs.sample_every, bs.margin, bs.alpha, robust.m, robust.disturbance.matrix, bs.dt
+            x[None], bs.steps, bs.sample_every, bs.tightening, bs.alpha, robust.m, robust.disturbance.matrix, bs.dt
         )[3][0]
         np.testing.assert_allclose(
             a, a0 - bs.alpha * d_max * ks * DT - d_max * np.linalg.norm(proj, axis=1), atol=1e-12
@@ -198,7 +198,7 @@ def test_quadrotor_backup_drift_and_projections_against_finite_differences() -> 
     kernel, bs = robust.rollouts[0].kernel, robust.backup_set
     assert kernel is not None
     _, _, _, proj, drift = kernel.robust_conditions(
-        x[None], bs.steps, bs.sample_every, bs.margin, bs.alpha, robust.m, task.disturbance_matrix().numpy(), bs.dt
+        x[None], bs.steps, bs.sample_every, bs.tightening, bs.alpha, robust.m, task.disturbance_matrix().numpy(), bs.dt
     )
     eps, steps, nd = 1e-6, task.BACKUP_STEPS, 2
     terms = np.zeros((robust.m, steps))
