@@ -8,13 +8,12 @@ Writes a GIF (``agents.harness.animation.animate_episode``; the README's front-p
 
 from __future__ import annotations
 
-import argparse
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 from agents.harness.animation import animate_episode
-from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.config_cli import parse_config
 from agents.harness.methods import parse_method
 from agents.planning import check_count
 
@@ -50,9 +49,7 @@ class AnimateConfig:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
-    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
-    add_config_arguments(parser, AnimateConfig)
-    cfg: AnimateConfig = config_from_args(AnimateConfig, parser.parse_args(argv), parser=parser)
+    cfg = parse_config(AnimateConfig, argv, doc=__doc__)
     path = animate_episode(cfg.method, cfg.task, cfg.out, seed=cfg.seed, episode=cfg.episode, fps=cfg.fps)
     print(path)
     return 0

@@ -39,6 +39,7 @@ import argparse
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -211,42 +212,44 @@ def filter_calls(env_id: str, form: str | None, sizes: list[int], repeats: int, 
     return rows
 
 
+def _median_us(call: Callable[[Any], object], make_input: Callable[[], Any], calls: int) -> float:
+    """Median wall time in microseconds of ``call(make_input())`` over ``calls`` calls (the input drawn untimed)."""
+    times = []
+    for _ in range(calls):
+        arg = make_input()
+        t = time.perf_counter()
+        call(arg)
+        times.append(time.perf_counter() - t)
+    return float(np.median(times)) * 1e6
+
+
 def vector_step(env_id: str, sync_envs: int, n_envs: int, repeats: int, steps: int) -> dict:
     """Part 2: a SyncVectorEnv of single filtered envs against the batched loop's step, per env-step."""
     envs = gym.vector.SyncVectorEnv([lambda: CBFSafetyFilter(gym.make(env_id)) for _ in range(sync_envs)])
     envs.reset(seed=0)
     rng = np.random.default_rng(0)
     lo, hi = envs.single_action_space.low, envs.single_action_space.high
-    times = []
-    for _ in range(max(repeats, steps)):
-        a = rng.uniform(lo, hi, (sync_envs, lo.shape[0])).astype(np.float32)
-        t = time.perf_counter()
-        envs.step(a)
-        times.append(time.perf_counter() - t)
+    calls = max(repeats, steps)
+    sync_us = _median_us(envs.step, lambda: rng.uniform(lo, hi, (sync_envs, lo.shape[0])).astype(np.float32), calls)
     envs.close()
-    sync_us = float(np.median(times)) / sync_envs * 1e6
+    sync_us /= sync_envs
     env = CBFSafetyFilter(gym.make(env_id))
     task, batch = env.unwrapped.task, BatchSafetyFilter(env.filter)  # type: ignore[attr-defined]
     x = certified_starts(task, rng, n_envs)
     lo64, hi64 = task.u_low.numpy(), task.u_high.numpy()
-    times = []
-    for _ in range(max(repeats, steps)):
-        t = time.perf_counter()
-        u, _ = batch.filter(x, rng.uniform(lo64, hi64, (n_envs, task.nu)))
+
+    def batched_step(u_nom: np.ndarray) -> None:
+        nonlocal x
+        u, _ = batch.filter(x, u_nom)
         x, _ = _step(task, x, u)
-        times.append(time.perf_counter() - t)
-    batch_us = float(np.median(times)) / n_envs * 1e6
+
+    batch_us = _median_us(batched_step, lambda: rng.uniform(lo64, hi64, (n_envs, task.nu)), calls) / n_envs
     # The same through the wrapper on a minimal batched vector env: the wrapper's own cost included.
     length = next(v[1] for v in TASKS.values() if v[0] == env_id)
     venv = VectorCBFSafetyFilter(ModelVectorEnv(env_id, n_envs, length))
     venv.reset(seed=0)
-    times = []
-    for _ in range(max(repeats, steps)):
-        a = rng.uniform(lo, hi, (n_envs, lo.shape[0])).astype(np.float32)
-        t = time.perf_counter()
-        venv.step(a)
-        times.append(time.perf_counter() - t)
-    wrapped_us = float(np.median(times)) / n_envs * 1e6
+    wrapped_us = _median_us(venv.step, lambda: rng.uniform(lo, hi, (n_envs, lo.shape[0])).astype(np.float32), calls)
+    wrapped_us /= n_envs
     return {
         "sync_us_per_env_step": sync_us,
         "batched_us_per_env_step": batch_us,

@@ -29,12 +29,10 @@ The numbers depend on the machine's load, printed with them.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
 import os
-import shlex
 import statistics
 import sys
 import time
@@ -48,13 +46,13 @@ import torch
 import safe_nav_envs
 from agents.harness import distributed
 from agents.harness.comparison import build, parse_method
-from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.config_cli import parse_config, script_command
 from agents.harness.distributed import Execution
 from agents.harness.experiments import comparison_tasks
 from agents.harness.records import EpisodeRecord
 from agents.planning import check_count
 
-__all__ = ["DistributedBenchConfig", "main", "parse_args", "run", "table"]
+__all__ = ["DistributedBenchConfig", "main", "run", "table"]
 
 _TIMING = frozenset({"agent_times", "step_times", "filter_times"})
 
@@ -192,24 +190,10 @@ def table(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def parse_args(argv: Sequence[str] | None = None) -> DistributedBenchConfig:
-    """Parse the command line into a :class:`DistributedBenchConfig` (options generated from its fields).
-
-    Raises:
-        SystemExit: Status 2 on a bad argument, naming it.
-    """
-    parser = argparse.ArgumentParser(
-        description=(__doc__ or "").split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    add_config_arguments(parser, DistributedBenchConfig)
-    return config_from_args(DistributedBenchConfig, parser.parse_args(argv), parser=parser)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the process exit code."""
-    cfg = parse_args(argv)
-    argv_list = list(sys.argv[1:] if argv is None else argv)
-    run(cfg, shlex.join(["python", "scripts/benchmark_distributed.py", *argv_list]))
+    """Entry point; returns the process exit code (2, naming the option, on a bad argument)."""
+    cfg = parse_config(DistributedBenchConfig, argv, doc=__doc__)
+    run(cfg, script_command("scripts/benchmark_distributed.py", argv))
     return 0
 
 

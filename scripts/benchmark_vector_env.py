@@ -30,10 +30,8 @@ One torch thread (``--threads``); the numbers depend on the machine's load, prin
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import shlex
 import sys
 import time
 import warnings
@@ -47,14 +45,14 @@ import numpy as np
 import torch
 
 import safe_nav_envs
-from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.config_cli import parse_config, script_command
 from agents.harness.episodes import evaluate
 from agents.harness.experiments import comparison_tasks
 from agents.planning import check_count
 from agents.stress_agent import StressAgent, StressAgentConfig
 from wrappers import CBFSafetyFilter, VectorCBFSafetyFilter
 
-__all__ = ["VectorBenchConfig", "main", "measure", "parse_args", "run", "time_episodes"]
+__all__ = ["VectorBenchConfig", "main", "measure", "run", "time_episodes"]
 
 MODES = ("vector_entry_point", "sync")
 
@@ -238,24 +236,10 @@ def run(cfg: VectorBenchConfig, command: str = "") -> list[dict[str, Any]]:
     return results
 
 
-def parse_args(argv: Sequence[str] | None = None) -> VectorBenchConfig:
-    """Parse the command line into a :class:`VectorBenchConfig` (options generated from its fields).
-
-    Raises:
-        SystemExit: Status 2 on a bad argument, naming it.
-    """
-    parser = argparse.ArgumentParser(
-        description=(__doc__ or "").split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    add_config_arguments(parser, VectorBenchConfig)
-    return config_from_args(VectorBenchConfig, parser.parse_args(argv), parser=parser)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the process exit code."""
-    cfg = parse_args(argv)
-    argv_list = list(sys.argv[1:] if argv is None else argv)
-    run(cfg, shlex.join(["python", "scripts/benchmark_vector_env.py", *argv_list]))
+    """Entry point; returns the process exit code (2, naming the option, on a bad argument)."""
+    cfg = parse_config(VectorBenchConfig, argv, doc=__doc__)
+    run(cfg, script_command("scripts/benchmark_vector_env.py", argv))
     return 0
 
 

@@ -16,7 +16,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import sys
 from collections.abc import Sequence
@@ -26,7 +25,7 @@ from typing import Any
 import numpy as np
 
 import safe_nav_envs
-from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.config_cli import parse_config
 from agents.harness.experiments import experiment_for
 from agents.planning import check_count
 
@@ -99,9 +98,7 @@ def run(cfg: CertifiedFractionConfig) -> list[tuple[str, float, float]]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
-    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
-    add_config_arguments(parser, CertifiedFractionConfig)
-    run(config_from_args(CertifiedFractionConfig, parser.parse_args(argv), parser=parser))
+    run(parse_config(CertifiedFractionConfig, argv, doc=__doc__))
     return 0
 
 

@@ -249,6 +249,15 @@ class ObservationShaping:
     def _extra(self) -> int:
         return 2 if self.body_frame_angle is not None else 0
 
+    def check_goal_source(self, goal_fn: object) -> None:
+        """A wrapper's check of its goal getter: one is needed when there is a goal-relative block.
+
+        Raises:
+            ValueError: ``goal_fn`` is ``None`` while :attr:`position_indices` is non-empty.
+        """
+        if self.position_indices and goal_fn is None:
+            raise ValueError("goal_fn is required when shaping.position_indices is non-empty")
+
     def shaped_size(self, raw_size: int) -> int:
         """Length of the shaped vector for a raw observation of length ``raw_size``."""
         self._check_size(raw_size)
@@ -343,8 +352,7 @@ class ShapedObservation(gym.ObservationWrapper[np.ndarray, Any, np.ndarray]):
 
     def __init__(self, env: gym.Env[np.ndarray, Any], shaping: ObservationShaping, goal_fn: GoalGetter | None = None):
         super().__init__(env)
-        if shaping.position_indices and goal_fn is None:
-            raise ValueError("goal_fn is required when shaping.position_indices is non-empty")
+        shaping.check_goal_source(goal_fn)
         self.shaping = shaping
         self.goal_fn = goal_fn
         self.observation_space = shaping.shaped_space(env.observation_space)

@@ -326,8 +326,7 @@ class VectorShapedObservation(VectorWrapper[Any, Any, Any, Any, Any]):
         self, env: VectorEnv[Any, Any, Any], shaping: ObservationShaping, goal_fn: VectorGoalGetter | None = None
     ) -> None:
         super().__init__(env)
-        if shaping.position_indices and goal_fn is None:
-            raise ValueError("goal_fn is required when shaping.position_indices is non-empty")
+        shaping.check_goal_source(goal_fn)
         self.shaping = shaping
         self.goal_fn = goal_fn
         self.single_observation_space = shaping.shaped_space(env.single_observation_space)

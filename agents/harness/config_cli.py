@@ -33,14 +33,24 @@ import argparse
 import dataclasses
 import inspect
 import re
+import shlex
+import sys
 import tempfile
 import types
 import weakref
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
-__all__ = ["add_config_arguments", "config_from_args", "docstring_attributes", "writable_file", "writable_folder"]
+__all__ = [
+    "add_config_arguments",
+    "config_from_args",
+    "docstring_attributes",
+    "parse_config",
+    "script_command",
+    "writable_file",
+    "writable_folder",
+]
 
 #: The fields each parser got from :func:`add_config_arguments`, by config class: field -> option string
 #: (``None`` for a positional). :func:`config_from_args` uses it to name the option in an error.
@@ -49,6 +59,7 @@ _REGISTERED: weakref.WeakKeyDictionary[argparse.ArgumentParser, dict[type, dict[
 )
 
 _SCALARS: tuple[type, ...] = (int, float, str)
+_Config = TypeVar("_Config")
 _NONE_WORD = "none"
 
 
@@ -338,6 +349,45 @@ def config_from_args(
         if parser is None:
             raise
         parser.error(_error_message(str(err), _REGISTERED.get(parser, {}).get(config_cls, {}), names))
+
+
+def parse_config(
+    config_cls: type[_Config],
+    argv: Sequence[str] | None,
+    *,
+    doc: str | None,
+    parsers: Mapping[str, Callable[[str], Any]] | None = None,
+) -> _Config:
+    """A script's whole command line: one option per field of ``config_cls``, parsed from ``argv``.
+
+    Args:
+        config_cls: The script's frozen config dataclass.
+        argv: The arguments (``None``: ``sys.argv[1:]``).
+        doc: The script's module docstring; its first paragraph is the ``--help`` description.
+        parsers: Per-field converters, as for :func:`add_config_arguments`.
+
+    Returns:
+        The config instance.
+
+    Raises:
+        SystemExit: Status 2 on a bad argument or a value ``__post_init__`` refuses, naming the option.
+    """
+    parser = argparse.ArgumentParser(
+        description=(doc or "").split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_config_arguments(parser, config_cls, parsers=parsers)
+    config: _Config = config_from_args(config_cls, parser.parse_args(argv), parser=parser)
+    return config
+
+
+def script_command(script: str, argv: Sequence[str] | None) -> str:
+    """The shell command that reruns ``script`` with ``argv`` (``None``: ``sys.argv[1:]``), for a run's record.
+
+    Args:
+        script: The script's path as a user types it, e.g. ``"scripts/benchmark_vector_env.py"``.
+        argv: The arguments it was given.
+    """
+    return shlex.join(["python", script, *(sys.argv[1:] if argv is None else argv)])
 
 
 def _error_message(message: str, registered: Mapping[str, str | None], names: Iterable[str]) -> str:

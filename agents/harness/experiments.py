@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
+from agents.harness.registry import register_unique
 from safe_nav_envs import TaskProfile, get_profile, profiles
 
 __all__ = [
@@ -254,11 +255,7 @@ def register_experiment(experiment: Experiment, *, replace: bool = False) -> Exp
     Raises:
         ValueError: the task already has another experiment (``replace=True`` replaces it).
     """
-    other = _EXPERIMENTS.get(experiment.task)
-    if other is not None and other != experiment and not replace:
-        raise ValueError(f"task {experiment.task!r} already has an experiment; pass replace=True")
-    _EXPERIMENTS[experiment.task] = experiment
-    return experiment
+    return register_unique(_EXPERIMENTS, experiment.task, experiment, "the experiment of task", replace=replace)
 
 
 def experiment_for(task: str | TaskProfile) -> Experiment:

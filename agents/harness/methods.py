@@ -31,6 +31,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 
+from agents.harness.registry import register_unique
 from safe_nav_envs import TaskModel, TaskProfile, profiles
 
 if TYPE_CHECKING:
@@ -212,11 +213,7 @@ def register_agent_kind(kind: AgentKind, *, replace: bool = False) -> AgentKind:
     Raises:
         ValueError: another kind already holds the key (``replace=True`` replaces it).
     """
-    other = _KINDS.get(kind.key)
-    if other is not None and other != kind and not replace:
-        raise ValueError(f"agent kind {kind.key!r} is already registered ({other.display}); pass replace=True")
-    _KINDS[kind.key] = kind
-    return kind
+    return register_unique(_KINDS, kind.key, kind, "agent kind", replace=replace)
 
 
 def unregister_agent_kind(key: str) -> AgentKind:

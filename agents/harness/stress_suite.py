@@ -40,7 +40,6 @@ processes (one torch thread each, ``--threads``); the results do not depend on i
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing
 import os
@@ -55,7 +54,7 @@ from typing import Any
 import torch
 
 import safe_nav_envs
-from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.config_cli import parse_config
 from agents.harness.experiments import comparison_tasks
 from agents.harness.stress import (
     SCENARIO_METHODS,
@@ -349,12 +348,7 @@ def parse_args(argv: Sequence[str] | None = None) -> StressSuiteConfig:
     Raises:
         SystemExit: Status 2 on a bad argument, naming it.
     """
-    parser = argparse.ArgumentParser(
-        description=(__doc__ or "").split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    add_config_arguments(parser, StressSuiteConfig)
-    args = parser.parse_args(_renamed_flags(list(sys.argv[1:] if argv is None else argv)))
-    return config_from_args(StressSuiteConfig, args, parser=parser)
+    return parse_config(StressSuiteConfig, _renamed_flags(list(sys.argv[1:] if argv is None else argv)), doc=__doc__)
 
 
 #: Flags of the options renamed with the glossary ("nominal" names the unfiltered action only), kept one release.

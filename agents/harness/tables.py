@@ -68,6 +68,23 @@ def step_time(summary: Summary) -> float:
     return summary.step_time_median + filt
 
 
+def _task_grid(
+    label: str, env_ids: Sequence[str], columns: Sequence[str], rows: Iterable[tuple[str, list[str]]]
+) -> str:
+    """A Markdown table: a ``label`` column, then ``columns`` per task (the first prefixed with its short name).
+
+    Args:
+        label: The first column's header.
+        env_ids: The tasks, in column order.
+        columns: One task's column headers.
+        rows: ``(first cell, cells)``, ``len(cells) == len(columns) * len(env_ids)``.
+    """
+    heads = (f"{get_profile(e).short} " + " | ".join(columns) for e in env_ids)
+    lines = [f"| {label} | " + " | ".join(heads) + " |", "|---|" + "---|" * (len(columns) * len(env_ids))]
+    lines += [f"| {name} | " + " | ".join(cells) + " |" for name, cells in rows]
+    return "\n".join(lines) + "\n"
+
+
 def table_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
     """Table I's layout: one row per method, cost / safety % / time per step for each task side by side.
 
@@ -77,10 +94,7 @@ def table_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
     """
     env_ids = list(summaries)
     methods = _names(summaries.values())
-    columns = (f"{get_profile(e).short} cost | safe % | goal % | time/step ms" for e in env_ids)
-    head = "| method | " + " | ".join(columns) + " |"
-    rule = "|---|" + "---|---|---|---|" * len(env_ids)
-    rows = [head, rule]
+    rows: list[tuple[str, list[str]]] = []
     for m in methods:
         cells = []
         for e in env_ids:
@@ -95,8 +109,8 @@ def table_markdown(summaries: Mapping[str, Mapping[str, Summary]]) -> str:
                     format_interval(s.goal_rate, s.goal_low, s.goal_high, rate_digits),
                     _fmt(1e3 * step_time(s), 2),
                 ]
-        rows.append(f"| {m} | " + " | ".join(cells) + " |")
-    return "\n".join(rows) + "\n"
+        rows.append((m, cells))
+    return _task_grid("method", env_ids, ("cost", "safe %", "goal %", "time/step ms"), rows)
 
 
 #: The filter comparisons of :func:`filter_change_markdown`, by the twin suffix: ``"HOCBF"`` sets the
@@ -159,8 +173,7 @@ def filter_change_markdown(summaries: Mapping[str, Mapping[str, Summary]], twin:
         return ""
     env_ids = list(summaries)
     base_s, variant_s = _suffix(pairs[0][0]), _suffix(pairs[0][1])
-    columns = (f"{get_profile(e).short} cost change % | {base_s} safe % | {variant_s} safe %" for e in env_ids)
-    rows = ["| filtered method | " + " | ".join(columns) + " |", "|---|" + "---|---|---|" * len(env_ids)]
+    rows: list[tuple[str, list[str]]] = []
     for base_name, variant_name in pairs:
         cells = []
         for e in env_ids:
@@ -174,8 +187,8 @@ def filter_change_markdown(summaries: Mapping[str, Mapping[str, Summary]], twin:
                     _fmt(base.safety_rate, 0),
                     _fmt(variant.safety_rate, 0),
                 ]
-        rows.append(f"| {variant_name[: -len(variant_s) - 1]} | " + " | ".join(cells) + " |")
-    return "\n".join(rows) + "\n"
+        rows.append((variant_name[: -len(variant_s) - 1], cells))
+    return _task_grid("filtered method", env_ids, ("cost change %", f"{base_s} safe %", f"{variant_s} safe %"), rows)
 
 
 def write_filter_change_csv(path: Path, summaries: Mapping[str, Mapping[str, Summary]], twin: str = "HOCBF") -> None:
@@ -349,14 +362,13 @@ def paired_markdown(
         return ""
     env_ids = list(records)
     rows_of = {(r.task, r.a, r.b): r for r in (paired_comparisons(records) if comparisons is None else comparisons)}
-    columns = (f"{get_profile(e).short} cost change % | both safe | safe diff pp" for e in env_ids)
-    rows = ["| a vs b | " + " | ".join(columns) + " |", "|---|" + "---|---|---|" * len(env_ids)]
+    rows: list[tuple[str, list[str]]] = []
     for a, b in pairs:
         cells = []
         for e in env_ids:
             cells += _paired_cells(rows_of.get((get_profile(e).short, a, b)))
-        rows.append(f"| {a} vs {b} | " + " | ".join(cells) + " |")
-    return "\n".join(rows) + "\n"
+        rows.append((f"{a} vs {b}", cells))
+    return _task_grid("a vs b", env_ids, ("cost change %", "both safe", "safe diff pp"), rows)
 
 
 _PAIRED_COLUMNS = (
@@ -512,16 +524,15 @@ def seeds_markdown(per_seed: Mapping[int, Mapping[str, Mapping[str, Summary]]]) 
     """
     env_ids = _names(per_seed.values())
     methods = _names(by_method for by_env in per_seed.values() for by_method in by_env.values())
-    columns = (f"{get_profile(e).short} cost | safe %" for e in env_ids)
-    rows = ["| method | " + " | ".join(columns) + " |", "|---|" + "---|---|" * len(env_ids)]
+    rows: list[tuple[str, list[str]]] = []
     for m in methods:
         cells = []
         for e in env_ids:
             runs = [by_env[e][m] for by_env in per_seed.values() if m in by_env.get(e, {})]
             costs = [r.cost_safe for r in runs if not math.isnan(r.cost_safe)]
             cells += [_spread(costs, 3), _spread([r.safety_rate for r in runs], 0)] if runs else ["", ""]
-        rows.append(f"| {m} | " + " | ".join(cells) + " |")
-    return "\n".join(rows) + "\n"
+        rows.append((m, cells))
+    return _task_grid("method", env_ids, ("cost", "safe %"), rows)
 
 
 _SEEDS_COLUMNS = (

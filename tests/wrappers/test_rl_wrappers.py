@@ -244,3 +244,13 @@ def test_goal_bonus_is_paid_once_on_entering_the_region() -> None:
     assert sorted(bonuses)[-1] == pytest.approx(2.0) and sum(bonuses) == pytest.approx(2.0)
     with pytest.raises(ValueError, match="threshold"):
         GoalProgressReward(base, weight=0.0, gamma=1.0, bonus=1.0)
+
+
+def test_shaped_observation_needs_a_goal_getter_only_for_a_goal_block() -> None:
+    """Single and vector wrappers share :meth:`ObservationShaping.check_goal_source`."""
+    with pytest.raises(ValueError, match=r"goal_fn is required when shaping\.position_indices is non-empty"):
+        ObservationShaping(position_indices=(0, 1)).check_goal_source(None)
+    ObservationShaping(position_indices=()).check_goal_source(None)
+    ObservationShaping(position_indices=(0, 1)).check_goal_source(lambda: np.zeros(2))
+    with pytest.raises(ValueError, match="goal_fn is required"):
+        ShapedObservation(gym.make("SafeNav/Unicycle-v0"), ObservationShaping(angle_indices=(2,)))

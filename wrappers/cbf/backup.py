@@ -82,7 +82,7 @@ from torch import Tensor
 
 from wrappers.cbf.backup_spec import BackupSpec, ParameterBox, ParameterCase
 from wrappers.cbf.barrier import Dynamics
-from wrappers.cbf.checks import positive_int
+from wrappers.cbf.checks import positive_int, state_batch
 from wrappers.cbf.conditions import Backend
 from wrappers.cbf.model import StepModel
 from wrappers.cbf.robust import Disturbance, combine_disturbances, step_error_disturbance
@@ -515,10 +515,7 @@ class BackupConditions:
         return arr
 
     def _check_batch(self, x: object) -> np.ndarray:
-        arr = np.ascontiguousarray(x, dtype=np.float64)
-        if arr.ndim != 2 or arr.shape[1] != self.nx:
-            raise ValueError(f"x must have shape (B, {self.nx}), got {arr.shape}")
-        return arr
+        return state_batch(x, self.nx)
 
     def _check_inputs(self, u: object, n: int) -> np.ndarray:
         arr = np.ascontiguousarray(u, dtype=np.float64)

@@ -38,7 +38,7 @@ from torch import Tensor
 
 from wrappers.cbf.backup import BackupConditions, plan_steps
 from wrappers.cbf.backup_spec import BackupSpec
-from wrappers.cbf.checks import finite_positive
+from wrappers.cbf.checks import finite_positive, state_batch
 from wrappers.cbf.robust import Disturbance
 
 __all__ = ["DEFAULT_HYSTERESIS", "MultiBackupConditions"]
@@ -408,10 +408,7 @@ class MultiBackupConditions:
 
     # --- checks ------------------------------------------------------------------------------------------------------
     def _check_batch(self, x: object) -> np.ndarray:
-        arr = np.ascontiguousarray(x, dtype=np.float64)
-        if arr.ndim != 2 or arr.shape[1] != self.nx:
-            raise ValueError(f"x must have shape (B, {self.nx}), got {arr.shape}")
-        return arr
+        return state_batch(x, self.nx)
 
     @staticmethod
     def _keys(keys: Sequence[int] | np.ndarray | None, n: int) -> np.ndarray:

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["check_on_batches", "finite_number", "finite_positive", "positive_int"]
+__all__ = ["check_on_batches", "finite_number", "finite_positive", "positive_int", "state_batch"]
 
 
 def finite_number(name: str, value: object) -> float:
@@ -49,6 +49,18 @@ def positive_int(name: str, value: object) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
         raise ValueError(f"{name} must be an int >= 1, got {value!r}")
     return int(value)
+
+
+def state_batch(x: object, nx: int) -> np.ndarray:
+    """``x`` as a C-contiguous float64 state batch ``(B, nx)``.
+
+    Raises:
+        ValueError: ``x`` is not of shape ``(B, nx)``, naming the shape it has.
+    """
+    arr = np.ascontiguousarray(x, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != nx:
+        raise ValueError(f"x must have shape (B, {nx}), got {arr.shape}")
+    return arr
 
 
 def check_on_batches(

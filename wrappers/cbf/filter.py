@@ -458,32 +458,20 @@ class SafetyFilter:
         planned = self._plan_input(x, u_nom, plan)
         if planned is not None:
             u, status = planned
-            cond, slack, active = self.summarise(a[None], b[None], u[None], u_nom[None])
-            return u.copy(), FilterResult(
-                nominal=u_nom.copy(),
-                filtered=u.copy(),
-                active=bool(active[0]),
-                infeasible=False,
-                slack=float(slack[0]),
-                status=status,
-                solve_time=time.perf_counter() - start,
-                barrier_values=h,
-                condition_values=cond[0],
-                fallback="none" if status == "plan" else "plan",
-                backup=self.chosen_backups(np.zeros(1, dtype=int))[0],
+            infeasible = False
+            fallback: Fallback = "none" if status == "plan" else "plan"
+        else:
+            us, statuses, infeasibles, fallbacks = self.decide(
+                x[None],
+                h[None],
+                a[None],
+                b[None],
+                u_nom[None],
+                lambda xs, u_: np.array([bool(cond_.accepts(xs[0], u_[0]))]),  # type: ignore[attr-defined]
             )
-        us, statuses, infeasibles, fallbacks = self.decide(
-            x[None],
-            h[None],
-            a[None],
-            b[None],
-            u_nom[None],
-            lambda xs, u_: np.array([bool(cond_.accepts(xs[0], u_[0]))]),  # type: ignore[attr-defined]
-        )
-        u, status, infeasible = us[0], str(statuses[0]), bool(infeasibles[0])
-        fallback: Fallback = fallbacks[0]
+            u, status, infeasible, fallback = us[0], str(statuses[0]), bool(infeasibles[0]), fallbacks[0]
         cond, slack, active = self.summarise(a[None], b[None], u[None], u_nom[None])
-        return u, FilterResult(
+        return u.copy(), FilterResult(
             nominal=u_nom.copy(),
             filtered=u.copy(),
             active=bool(active[0]),

@@ -101,16 +101,33 @@ static double drift(const double* G, int k, const double* DFs, const double* Dm,
     return dt * s;
 }}
 
+/* Rows row .. row + count - 1 of rows_one at rollout step k: the values v (count) less the tightening in h, their
+   gradients dv (count, NX) along the nv columns of V (NX, nv) in S, and, when W is not NULL, each one's drift. */
+static void put_rows(const double* v, const double* dv, int count, int k, const double* V, int nv, double tightening,
+                     const double* DFs, int nd, const double* Dm, double dt, int init, int row,
+                     double* h, double* S, double* W) {{
+    int c, j, r;
+    for (c = 0; c < count; c++, row++) {{
+        h[row] = v[c] - tightening;
+        for (j = 0; j < nv; j++) {{
+            double acc = 0.0;
+            for (r = 0; r < NX; r++) acc += dv[c * NX + r] * V[r * nv + j];
+            S[row * nv + j] = acc;
+        }}
+        if (W) W[row] = drift(dv + c * NX, k, DFs, Dm, nd, dt, init);
+    }}
+}}
+
 /* The core: the sampled rows of the backup rollout from x0 (k = every, 2 every, ... <= steps: every constraint;
-   then the backup set at k = steps), m of them. h (m): the values less margin; S (m, nv): dh/dx0 V0, the rows'
+   then the backup set at k = steps), m of them. h (m): the values less tightening; S (m, nv): dh/dx0 V0, the rows'
    sensitivities along the nv columns of V0 (NX, nv), by forward propagation V_(k+1) = DF(x_k) V_k; W (m), when
    not NULL: each row's drift per unit d (drift(), init as there), which keeps every DF in DFs (steps NX NX).
    V, Vn: NX nv scratch each. */
-static void rows_one(const double* x0, const double* V0, int nv, int steps, int every, double margin,
+static void rows_one(const double* x0, const double* V0, int nv, int steps, int every, double tightening,
                      double* DFs, int nd, const double* Dm, double dt, int init,
                      double* V, double* Vn, double* h, double* S, double* W) {{
     double x[NX], y[NX], Dk[NX * NX], l[NC], dl[NC * NX], t[NT], dtm[NT * NX];
-    int i, j, r, c, k, row = 0;
+    int i, j, r, k, row = 0;
     for (i = 0; i < NX; i++) {{
         x[i] = x0[i];
         for (j = 0; j < nv; j++) V[i * nv + j] = V0[i * nv + j];
@@ -127,27 +144,12 @@ static void rows_one(const double* x0, const double* V0, int nv, int steps, int 
         for (i = 0; i < NX; i++) x[i] = y[i];
         if (k % every == 0) {{
             safety(x, l, dl);
-            for (c = 0; c < NC; c++, row++) {{
-                h[row] = l[c] - margin;
-                for (j = 0; j < nv; j++) {{
-                    double acc = 0.0;
-                    for (r = 0; r < NX; r++) acc += dl[c * NX + r] * V[r * nv + j];
-                    S[row * nv + j] = acc;
-                }}
-                if (W) W[row] = drift(dl + c * NX, k, DFs, Dm, nd, dt, init);
-            }}
+            put_rows(l, dl, NC, k, V, nv, tightening, DFs, nd, Dm, dt, init, row, h, S, W);
+            row += NC;
         }}
     }}
     terminal(x, t, dtm);
-    for (c = 0; c < NT; c++, row++) {{
-        h[row] = t[c] - margin;
-        for (j = 0; j < nv; j++) {{
-            double acc = 0.0;
-            for (r = 0; r < NX; r++) acc += dtm[c * NX + r] * V[r * nv + j];
-            S[row * nv + j] = acc;
-        }}
-        if (W) W[row] = drift(dtm + c * NX, steps, DFs, Dm, nd, dt, init);
-    }}
+    put_rows(t, dtm, NT, steps, V, nv, tightening, DFs, nd, Dm, dt, init, row, h, S, W);
 }}
 
 /* Scratch of rows_one for nv columns and m rows: V, Vn (NX nv each), S (m nv), V0 (NX nv), DFs (steps NX NX). */
@@ -167,7 +169,7 @@ static void scratch_free(Scratch* s) {{ free(s->V); free(s->DFs); }}
 #define ND (1 + NU)
 /* The continuous conditions a + b u >= 0 of B states (h_dot >= -alpha h along f + g u): h (B, m), a (B, m),
    b (B, m, NU); a = dh/dx0 . f(x0) + alpha h, b = dh/dx0 . g(x0). work: unused (kept for the ABI). */
-void conditions(int B, const double* X, int steps, int every, double margin, double alpha, int m,
+void conditions(int B, const double* X, int steps, int every, double tightening, double alpha, int m,
                 double* H, double* A, double* Bm, double* work) {{
     double f[NX], g[NX * NU];
     Scratch s;
@@ -182,7 +184,7 @@ void conditions(int B, const double* X, int steps, int every, double margin, dou
             s.V0[i * ND] = f[i];
             for (q = 0; q < NU; q++) s.V0[i * ND + 1 + q] = g[i * NU + q];
         }}
-        rows_one(x0, s.V0, ND, steps, every, margin, NULL, 0, NULL, 0.0, 0, s.V, s.Vn, h, s.S, NULL);
+        rows_one(x0, s.V0, ND, steps, every, tightening, NULL, 0, NULL, 0.0, 0, s.V, s.Vn, h, s.S, NULL);
         for (row = 0; row < m; row++) {{
             a[row] = s.S[row * ND] + alpha * h[row];
             for (q = 0; q < NU; q++) b[row * NU + q] = s.S[row * ND + 1 + q];
@@ -193,7 +195,7 @@ void conditions(int B, const double* X, int steps, int every, double margin, dou
 
 /* The continuous conditions' nominal h, a, b of B states plus, per row, the projections P (m, nd) of dh/dx0 on
    D (extra start columns: V0 = [f g D]) and the drift W (m) of the row's value per unit d (init = 0). */
-void robust_conditions(int B, const double* X, int steps, int every, double margin, double alpha, int m, int nd,
+void robust_conditions(int B, const double* X, int steps, int every, double tightening, double alpha, int m, int nd,
                        const double* Dm, double dt, double* H, double* A, double* Bm, double* P, double* W) {{
     double f[NX], g[NX * NU];
     Scratch s;
@@ -208,7 +210,7 @@ void robust_conditions(int B, const double* X, int steps, int every, double marg
             for (q = 0; q < NU; q++) s.V0[i * nv + 1 + q] = g[i * NU + q];
             for (q = 0; q < nd; q++) s.V0[i * nv + 1 + NU + q] = Dm[i * nd + q];
         }}
-        rows_one(x0, s.V0, nv, steps, every, margin, s.DFs, nd, Dm, dt, 0, s.V, s.Vn, h, s.S, W + n * m);
+        rows_one(x0, s.V0, nv, steps, every, tightening, s.DFs, nd, Dm, dt, 0, s.V, s.Vn, h, s.S, W + n * m);
         for (row = 0; row < m; row++) {{
             a[row] = s.S[row * nv] + alpha * h[row];
             for (q = 0; q < NU; q++) b[row * NU + q] = s.S[row * nv + 1 + q];
@@ -222,7 +224,7 @@ void robust_conditions(int B, const double* X, int steps, int every, double marg
    with x1 = F(x0, u_ref) and Bu = dF/du there, a = h(x1) - dh/dx1 Bu u_ref - (1 - gamma) h(x0), b = dh/dx1 Bu.
    With dmax > 0 every value is lowered by dmax times its drift along D (Dm (NX, nd)): h(x0)'s from its own
    rollout, h(x1)'s from the plant step x0 -> x1 on (init). H (B, m): h(x0) (lowered), A (B, m), Bm (B, m, NU). */
-void discrete_conditions(int B, const double* X, const double* U, int steps, int every, double margin,
+void discrete_conditions(int B, const double* X, const double* U, int steps, int every, double tightening,
                          double gamma, int m, int nd, const double* Dm, double dt, double dmax,
                          double* H, double* A, double* Bm) {{
     double x1[NX], Bu[NX * NU];
@@ -239,9 +241,9 @@ void discrete_conditions(int B, const double* X, const double* U, int steps, int
         const double *x0 = X + n * NX, *u = U + n * NU;
         double *h0 = H + n * m, *a = A + n * m, *b = Bm + n * m * NU, *h1 = s.S + m * NU;
         double *W = robust ? w0 : NULL, *W1 = robust ? w0 + m : NULL;
-        rows_one(x0, s.V0, 0, steps, every, margin, s.DFs, nd, Dm, dt, 0, s.V, s.Vn, h0, s.S, W);
+        rows_one(x0, s.V0, 0, steps, every, tightening, s.DFs, nd, Dm, dt, 0, s.V, s.Vn, h0, s.S, W);
         plant_input(x0, u, x1, Bu);
-        rows_one(x1, Bu, NU, steps, every, margin, s.DFs, nd, Dm, dt, 1, s.V, s.Vn, h1, s.S, W1);
+        rows_one(x1, Bu, NU, steps, every, tightening, s.DFs, nd, Dm, dt, 1, s.V, s.Vn, h1, s.S, W1);
         for (row = 0; row < m; row++) {{
             double lin = 0.0;
             if (robust) {{ h0[row] -= dmax * W[row]; h1[row] -= dmax * W1[row]; }}
@@ -257,19 +259,19 @@ void discrete_conditions(int B, const double* X, const double* U, int steps, int
 }}
 
 /* Barrier values and gradients of B states (for inspection and tests): H (B, m), DH (B, m, NX). */
-void gradients(int B, const double* X, int steps, int every, double margin, int m, double* H, double* DH) {{
+void gradients(int B, const double* X, int steps, int every, double tightening, int m, double* H, double* DH) {{
     Scratch s;
     int n, i, j;
     if (!scratch_new(&s, NX, m, steps, 0)) {{ for (n = 0; n < B * m; n++) H[n] = NAN; return; }}
     for (i = 0; i < NX; i++) for (j = 0; j < NX; j++) s.V0[i * NX + j] = (i == j);
     for (n = 0; n < B; n++)
-        rows_one(X + n * NX, s.V0, NX, steps, every, margin, NULL, 0, NULL, 0.0, 0, s.V, s.Vn, H + n * m,
+        rows_one(X + n * NX, s.V0, NX, steps, every, tightening, NULL, 0, NULL, 0.0, 0, s.V, s.Vn, H + n * m,
                  DH + n * m * NX, NULL);
     scratch_free(&s);
 }}
 
-/* Lowest of every l(x_k) - margin, k = 0..steps, and of h_S(x_steps) - margin, on the rollout from x0. */
-static double lowest_one(const double* x0, int steps, double margin) {{
+/* Lowest of every l(x_k) - tightening, k = 0..steps, and of h_S(x_steps) - tightening, on the rollout from x0. */
+static double lowest_one(const double* x0, int steps, double tightening) {{
     double x[NX], y[NX], l[NC], t[NT];
     double low = INFINITY;
     int i, k;
@@ -277,17 +279,17 @@ static double lowest_one(const double* x0, int steps, double margin) {{
     for (k = 0; k <= steps; k++) {{
         if (k > 0) {{ step_value(x, y); for (i = 0; i < NX; i++) x[i] = y[i]; }}
         safety_value(x, l);
-        for (i = 0; i < NC; i++) low = (l[i] - margin < low || isnan(l[i])) ? l[i] - margin : low;
+        for (i = 0; i < NC; i++) low = (l[i] - tightening < low || isnan(l[i])) ? l[i] - tightening : low;
     }}
     terminal_value(x, t);
-    for (i = 0; i < NT; i++) low = (t[i] - margin < low || isnan(t[i])) ? t[i] - margin : low;
+    for (i = 0; i < NT; i++) low = (t[i] - tightening < low || isnan(t[i])) ? t[i] - tightening : low;
     return low;
 }}
 
 /* lowest_one of B states: out (B,). */
-void lowest(int B, const double* X, int steps, double margin, double* out) {{
+void lowest(int B, const double* X, int steps, double tightening, double* out) {{
     int n;
-    for (n = 0; n < B; n++) out[n] = lowest_one(X + n * NX, steps, margin);
+    for (n = 0; n < B; n++) out[n] = lowest_one(X + n * NX, steps, tightening);
 }}
 
 /* The model's step of B states under inputs U (B, NU): Y (B, NX). */
@@ -297,18 +299,18 @@ void plant(int B, const double* X, const double* U, double dt, double* Y) {{
 }}
 
 /* The verification of B inputs: lowest_one of the state each input U (B, NU) leads to, out (B,). */
-void verify(int B, const double* X, const double* U, double dt, int steps, double margin, double* out) {{
+void verify(int B, const double* X, const double* U, double dt, int steps, double tightening, double* out) {{
     double y[NX];
     int n;
     for (n = 0; n < B; n++) {{
         plant_step(X + n * NX, U + n * NU, dt, y);
-        out[n] = lowest_one(y, steps, margin);
+        out[n] = lowest_one(y, steps, tightening);
     }}
 }}
 
 /* A planner's inputs U (H, NU) from x0 on the model: every predicted state x_1..x_H (Y, H x NX) and each one's
-   lowest safety value l(x_k) - margin (L, H); the gatekeeper's check of a plan (its states certified by lowest). */
-void plan(const double* x0, const double* U, int H, double dt, double margin, double* Y, double* L) {{
+   lowest safety value l(x_k) - tightening (L, H); the gatekeeper's check of a plan (its states certified by lowest). */
+void plan(const double* x0, const double* U, int H, double dt, double tightening, double* Y, double* L) {{
     double x[NX], l[NC];
     int i, k;
     for (i = 0; i < NX; i++) x[i] = x0[i];
@@ -317,7 +319,7 @@ void plan(const double* x0, const double* U, int H, double dt, double margin, do
         plant_step(x, U + k * NU, dt, Y + k * NX);
         safety_value(Y + k * NX, l);
         for (i = 0; i < NC; i++) {{
-            double v = l[i] - margin;
+            double v = l[i] - tightening;
             if (!(v >= lo)) lo = v; /* NaN propagates as the lowest */
         }}
         L[k] = lo;
@@ -326,7 +328,7 @@ void plan(const double* x0, const double* U, int H, double dt, double margin, do
 }}
 
 /* lowest_one with every value lowered by dmax times its drift (init: the start itself is off, see drift()). */
-static double robust_lowest_one(const double* x0, int steps, double margin, int nd, const double* Dm, double dt,
+static double robust_lowest_one(const double* x0, int steps, double tightening, int nd, const double* Dm, double dt,
                                 double dmax, int init, double* DFs) {{
     double x[NX], y[NX], l[NC], dl[NC * NX], t[NT], dtm[NT * NX], v;
     double low = INFINITY;
@@ -336,30 +338,30 @@ static double robust_lowest_one(const double* x0, int steps, double margin, int 
         if (k > 0) {{ step_map(x, y, DFs + (k - 1) * NX * NX); for (i = 0; i < NX; i++) x[i] = y[i]; }}
         safety(x, l, dl);
         for (i = 0; i < NC; i++) {{
-            v = l[i] - margin - dmax * drift(dl + i * NX, k, DFs, Dm, nd, dt, init);
+            v = l[i] - tightening - dmax * drift(dl + i * NX, k, DFs, Dm, nd, dt, init);
             low = (v < low || isnan(v)) ? v : low;
         }}
     }}
     terminal(x, t, dtm);
     for (i = 0; i < NT; i++) {{
-        v = t[i] - margin - dmax * drift(dtm + i * NX, steps, DFs, Dm, nd, dt, init);
+        v = t[i] - tightening - dmax * drift(dtm + i * NX, steps, DFs, Dm, nd, dt, init);
         low = (v < low || isnan(v)) ? v : low;
     }}
     return low;
 }}
 
 /* robust_lowest_one of B states (init = 0): out (B,). */
-void robust_lowest(int B, const double* X, int steps, double margin, int nd, const double* Dm, double dt, double dmax,
-                   double* out) {{
+void robust_lowest(int B, const double* X, int steps, double tightening, int nd, const double* Dm, double dt,
+                   double dmax, double* out) {{
     int n;
     double* DFs = (double*)malloc(sizeof(double) * (size_t)(steps > 0 ? steps : 1) * NX * NX);
     if (!DFs) {{ for (n = 0; n < B; n++) out[n] = NAN; return; }}
-    for (n = 0; n < B; n++) out[n] = robust_lowest_one(X + n * NX, steps, margin, nd, Dm, dt, dmax, 0, DFs);
+    for (n = 0; n < B; n++) out[n] = robust_lowest_one(X + n * NX, steps, tightening, nd, Dm, dt, dmax, 0, DFs);
     free(DFs);
 }}
 
 /* The robust verification: robust_lowest_one (init = 1) of the model's next state under each input: out (B,). */
-void robust_verify(int B, const double* X, const double* U, double dt, int steps, double margin, int nd,
+void robust_verify(int B, const double* X, const double* U, double dt, int steps, double tightening, int nd,
                    const double* Dm, double dmax, double* out) {{
     double y[NX];
     int n;
@@ -367,7 +369,7 @@ void robust_verify(int B, const double* X, const double* U, double dt, int steps
     if (!DFs) {{ for (n = 0; n < B; n++) out[n] = NAN; return; }}
     for (n = 0; n < B; n++) {{
         plant_step(X + n * NX, U + n * NU, dt, y);
-        out[n] = robust_lowest_one(y, steps, margin, nd, Dm, dt, dmax, 1, DFs);
+        out[n] = robust_lowest_one(y, steps, tightening, nd, Dm, dt, dmax, 1, DFs);
     }}
     free(DFs);
 }}

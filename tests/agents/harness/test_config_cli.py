@@ -9,7 +9,13 @@ from typing import Any, Literal
 
 import pytest
 
-from agents.harness.config_cli import add_config_arguments, config_from_args, docstring_attributes
+from agents.harness.config_cli import (
+    add_config_arguments,
+    config_from_args,
+    docstring_attributes,
+    parse_config,
+    script_command,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,3 +174,41 @@ def test_unsupported_fields_and_unknown_names_are_refused() -> None:
         add_config_arguments(argparse.ArgumentParser(), _Config, exclude=("extra",), positional=("verbose",))
     with pytest.raises(TypeError, match="dataclass"):
         add_config_arguments(argparse.ArgumentParser(), dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class _ScriptConfig:
+    """A script's config.
+
+    Attributes:
+        steps: How many steps, >= 1.
+        name: A name.
+    """
+
+    steps: int = 3
+    name: str = "run"
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ValueError(f"steps must be >= 1, got {self.steps!r}")
+
+
+def test_parse_config_is_a_whole_command_line(capsys: pytest.CaptureFixture[str]) -> None:
+    """One call: the doc's first paragraph is ``--help``'s description, fields are options, errors exit 2."""
+    doc = "Run the thing.\n\nMore detail that --help leaves out."
+    assert parse_config(_ScriptConfig, ["--steps", "5"], doc=doc) == _ScriptConfig(steps=5)
+    assert parse_config(_ScriptConfig, [], doc=None) == _ScriptConfig()
+    with pytest.raises(SystemExit) as exit_:
+        parse_config(_ScriptConfig, ["--help"], doc=doc)
+    assert exit_.value.code == 0
+    shown = capsys.readouterr().out
+    assert "Run the thing." in shown and "More detail" not in shown and "--steps" in shown
+    with pytest.raises(SystemExit) as exit_:
+        parse_config(_ScriptConfig, ["--steps", "0"], doc=doc)
+    assert exit_.value.code == 2
+    assert "argument --steps: steps must be >= 1" in capsys.readouterr().err
+
+
+def test_script_command_reruns_the_script_quoted() -> None:
+    assert script_command("scripts/x.py", ["--out", "a b", "--n", "3"]) == "python scripts/x.py --out 'a b' --n 3"
+    assert script_command("scripts/x.py", []) == "python scripts/x.py"
