@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from types import MappingProxyType
-from typing import ClassVar, Literal
+from typing import ClassVar, Literal, NamedTuple
 
 import numpy as np
 import scipy.linalg
@@ -14,14 +14,40 @@ import torch
 from torch import Tensor
 
 from safe_nav_envs.tasks.base import TaskModel, _positive, check_finite_vector
+from safe_nav_envs.tasks.certification import NamedBackup
 from wrappers.cbf.barrier import Barrier
 
-__all__ = ["START_ALPHA", "BarrierForm", "QuadrotorRoomTask"]
+__all__ = ["START_ALPHA", "BackupProfiles", "BarrierForm", "BrakeProfile", "QuadrotorRoomTask"]
 
 #: Default class-K gain of the wall barriers; the start distribution is cut to their safe set.
 START_ALPHA: float = 3.0
 
 BarrierForm = Literal["backup", "exact", "paper", "torque_aware"]
+
+
+class BrakeProfile(NamedTuple):
+    """One brake-and-hover backup of :class:`QuadrotorRoomTask` (:attr:`QuadrotorRoomTask.BACKUP_PROFILES`).
+
+    Attributes:
+        name: The backup's name (:meth:`QuadrotorRoomTask.backups`, the filter's ``info["cbf_backup"]``).
+        horizontal_gain: ``k_x`` in 1/s: the wanted acceleration is ``(-k_x vx, g - k_z vz)``.
+        vertical_gain: ``k_z`` in 1/s.
+        level: The backup set's level ``eps > 0`` of the profile's own hover Lyapunov function,
+            ``V_p(z) <= eps`` (:meth:`QuadrotorRoomTask.profile_lyapunov`).
+        drift: The bound in m on the drift to rest from inside ``V_p <= eps``: the set keeps every
+            wall distance ``>= drift``.
+    """
+
+    name: str
+    horizontal_gain: float
+    vertical_gain: float
+    level: float
+    drift: float
+
+
+#: What ``QuadrotorRoomTask(backup_profiles=...)`` takes: ``"primary"``, ``"all"`` (of
+#: :attr:`QuadrotorRoomTask.BACKUP_PROFILES`), or profiles (or their names), the primary first.
+BackupProfiles = Literal["primary", "all"] | Sequence[str | BrakeProfile]
 
 
 class QuadrotorRoomTask(TaskModel):
@@ -134,6 +160,17 @@ class QuadrotorRoomTask(TaskModel):
             order (``"torque_aware"``: four, see above).
         start_margin: Distance from the walls within which no start is drawn.
         max_start_speed: Largest initial speed in m/s.
+        backup_profiles: The brake-and-hover backups of :meth:`backups`: ``"primary"`` (default:
+            :meth:`backup_input` alone, the filter of DECISIONS.md#backup-cbf-defaults), ``"all"``
+            (every one of :attr:`BACKUP_PROFILES`: an opt-in, DECISIONS.md#quadrotor-backups), or a
+            sequence of profiles or names of :attr:`BACKUP_PROFILES` whose first is the primary
+            (the env's start cut and the robust backup use the primary alone).
+
+    Raises:
+        ValueError: a bad argument, naming it; for ``backup_profiles``: an unknown name, a first
+            profile other than the primary, repeated names, a gain, level or drift that is not finite
+            and ``> 0`` (drift ``>= 0``), a drift that leaves no room, or gains whose closed loop
+            does not stabilise hover.
     """
 
     nx = 6
@@ -169,6 +206,7 @@ class QuadrotorRoomTask(TaskModel):
         barrier_alpha: float | tuple[float, ...] = START_ALPHA,
         start_margin: float = 0.25,
         max_start_speed: float = 2.0,
+        backup_profiles: BackupProfiles = "primary",
     ) -> None:
         self.mass = _positive("mass", mass)
         self.inertia = _positive("inertia", inertia)
@@ -194,7 +232,14 @@ class QuadrotorRoomTask(TaskModel):
         if not (self.max_start_speed >= 0.5 and math.isfinite(self.max_start_speed)):
             raise ValueError(f"max_start_speed must be finite and >= 0.5, got {max_start_speed}")
         self.check_goal(self.goal)
+        self.backup_profiles: tuple[BrakeProfile, ...] = self._select_profiles(backup_profiles)
         self._lyapunov = self._hover_lyapunov()
+        self._lyapunovs = {self.backup_profiles[0].name: self._lyapunov}
+        for profile in self.backup_profiles[1:]:
+            try:
+                self._lyapunovs[profile.name] = self._hover_lyapunov(self._profile_input(profile))
+            except ValueError as err:
+                raise ValueError(f"backup_profiles: profile {profile.name!r}: {err}") from None
 
     def check_goal(self, goal: Tensor) -> None:
         x_min, x_max, z_min, z_max = self.room
@@ -251,7 +296,7 @@ class QuadrotorRoomTask(TaskModel):
 
     # --- the backup-set CBF: brake and hover -------------------------------------------------------------------------
     #: Backup rollout length (2 s), sampling of the walls, the conditions' gain in 1/s, the
-    #: tightening in m, the backup set's level ``eps`` and drift bound in m (DECISIONS.md#backup-cbf-defaults).
+    #: tightening in m, the primary backup set's level ``eps`` and drift bound in m (DECISIONS.md#backup-cbf-defaults).
     BACKUP_STEPS = 40
     BACKUP_SAMPLE_EVERY = 5
     BACKUP_ALPHA = 10.0
@@ -261,6 +306,15 @@ class QuadrotorRoomTask(TaskModel):
     #: Gains of the backup: velocity (1/s), attitude (rad/s^2 per rad, per rad/s); smoothing of the thrust clip (N).
     _BACKUP_GAINS = (4.0, 150.0, 30.0)
     _THRUST_SMOOTHING = 0.5
+    #: The brake-and-hover backups that ``backup_profiles="all"`` selects, the primary first (:meth:`backup_input`,
+    #: :attr:`BACKUP_LEVEL`, :attr:`BACKUP_DRIFT`), then a brake firmer vertically (and gentler horizontally)
+    #: and a gentler one, each with the level and drift bound measured for its own closed loop
+    #: (DECISIONS.md#quadrotor-backups).
+    BACKUP_PROFILES: ClassVar[tuple[BrakeProfile, ...]] = (
+        BrakeProfile("brake", _BACKUP_GAINS[0], _BACKUP_GAINS[0], BACKUP_LEVEL, BACKUP_DRIFT),
+        BrakeProfile("firm_vertical", 3.0, 8.0, 0.4, BACKUP_DRIFT),
+        BrakeProfile("gentle", 2.5, 2.5, 0.1, BACKUP_DRIFT),
+    )
 
     def backup_input(self, x: Tensor) -> Tensor:
         """Brake to rest and hover: a smooth controller inside the input box, ``(..., nx) -> (..., nu)``.
@@ -270,11 +324,112 @@ class QuadrotorRoomTask(TaskModel):
         into ``[0, F_max]`` (no thrust while the body points away from ``a``), and the torque
         turns the body axis to ``a`` by a PD law on the angle between them, through
         ``M_max tanh(. / M_max)``. Smooth everywhere except where ``a`` points exactly opposite
-        the body axis (the angle's branch cut), so the rollout's sensitivity exists.
+        the body axis (the angle's branch cut), so the rollout's sensitivity exists. The primary
+        of :meth:`backups` (``k_v`` the first of :attr:`_BACKUP_GAINS`).
         """
-        kv, kp, kd = self._BACKUP_GAINS
+        kv = self._BACKUP_GAINS[0]
+        return self._brake_input(x, kv, kv)
+
+    def _brake_input(self, x: Tensor, kx: float, kz: float) -> Tensor:
+        """:meth:`backup_input` with the velocity gains ``kx`` (horizontal), ``kz`` (vertical) in 1/s: ``(..., nu)``."""
+        _, kp, kd = self._BACKUP_GAINS
         vx, vz = x[..., 3], x[..., 4]
-        return self._steer(x, -kv * vx, self.gravity - kv * vz, kp, kd)
+        return self._steer(x, -kx * vx, self.gravity - kz * vz, kp, kd)
+
+    def backups(self) -> tuple[NamedBackup, ...]:
+        """Brake and hover under each of :attr:`backup_profiles`, the primary (:meth:`backup_input`) first.
+
+        The primary's controller and set are :meth:`backup_input` and :meth:`backup_terminal`
+        themselves. Each other profile's backup set is the sublevel set ``V_p <= level`` of its own
+        closed loop's hover Lyapunov function (:meth:`profile_lyapunov`), its row scaled by
+        ``BACKUP_LEVEL / level`` (so every profile's row is ``BACKUP_LEVEL`` at hover and the filter's
+        choice compares like with like), with every wall distance ``>= drift``: invariant under its
+        own controller (DECISIONS.md#quadrotor-backups).
+        """
+        return tuple(NamedBackup(p.name, *self._profile_backup(p)) for p in self.backup_profiles)
+
+    def profile_lyapunov(self, name: str) -> Tensor:
+        """``P (4, 4)`` of the hover Lyapunov function ``V_p(z) = z^T P z`` of the selected profile ``name``.
+
+        Raises:
+            ValueError: ``name`` is not one of :attr:`backup_profiles`.
+        """
+        if name not in self._lyapunovs:
+            raise ValueError(f"unknown backup profile {name!r}; this task has {list(self._lyapunovs)}")
+        return self._lyapunovs[name]
+
+    def _select_profiles(self, selection: BackupProfiles) -> tuple[BrakeProfile, ...]:
+        """The profiles of ``backup_profiles`` (see the class docstring), checked.
+
+        Raises:
+            ValueError: as the class docstring's ``backup_profiles``.
+        """
+        shipped = {p.name: p for p in self.BACKUP_PROFILES}
+        if isinstance(selection, str):
+            if selection not in ("primary", "all"):
+                raise ValueError(
+                    f"backup_profiles must be 'primary', 'all' or a sequence of profiles, got {selection!r}"
+                )
+            return self.BACKUP_PROFILES[:1] if selection == "primary" else self.BACKUP_PROFILES
+        profiles: list[BrakeProfile] = []
+        for item in selection:
+            if isinstance(item, str):
+                if item not in shipped:
+                    raise ValueError(f"backup_profiles: unknown profile {item!r}; the shipped ones are {list(shipped)}")
+                item = shipped[item]
+            if not isinstance(item, BrakeProfile):
+                raise ValueError(f"backup_profiles: expected a BrakeProfile or a name, got {item!r}")
+            profiles.append(self._check_profile(item))
+        if not profiles or profiles[0] != self.BACKUP_PROFILES[0]:
+            raise ValueError(
+                f"backup_profiles must start with the primary {self.BACKUP_PROFILES[0].name!r} (the start cut and "
+                f"the robust backup use it), got {[p.name for p in profiles]}"
+            )
+        names = [p.name for p in profiles]
+        if len(set(names)) != len(names):
+            raise ValueError(f"backup_profiles: repeated names in {names}")
+        return tuple(profiles)
+
+    def _check_profile(self, profile: BrakeProfile) -> BrakeProfile:
+        """``profile`` with float fields if its name, gains, level and drift are valid (the gains' loop: later)."""
+        if not (isinstance(profile.name, str) and profile.name):
+            raise ValueError(f"backup_profiles: a profile's name must be a non-empty string, got {profile.name!r}")
+        where = f"backup_profiles: profile {profile.name!r}"
+        kx = _positive(f"{where}: horizontal_gain", profile.horizontal_gain)
+        kz = _positive(f"{where}: vertical_gain", profile.vertical_gain)
+        level = _positive(f"{where}: level", profile.level)
+        drift = profile.drift
+        if isinstance(drift, bool | np.bool_) or not isinstance(drift, int | float | np.integer | np.floating):
+            raise ValueError(f"{where}: drift must be a real number >= 0, got {drift!r}")
+        if not (math.isfinite(drift) and drift >= 0):
+            raise ValueError(f"{where}: drift must be finite and >= 0, got {drift!r}")
+        x_min, x_max, z_min, z_max = self.room
+        if drift >= min(x_max - x_min, z_max - z_min) / 2:
+            raise ValueError(f"{where}: drift {drift} m leaves no room for the backup set in the room {self.room}")
+        return BrakeProfile(profile.name, kx, kz, level, float(drift))
+
+    def _profile_input(self, profile: BrakeProfile) -> Callable[[Tensor], Tensor]:
+        """The controller ``(..., nx) -> (..., nu)`` of one profile (the primary's: :meth:`backup_input`)."""
+        if profile == self.BACKUP_PROFILES[0]:
+            return self.backup_input
+        kx, kz = profile.horizontal_gain, profile.vertical_gain
+
+        def controller(x: Tensor) -> Tensor:
+            return self._brake_input(x, kx, kz)
+
+        return controller
+
+    def _profile_backup(self, profile: BrakeProfile) -> tuple[Callable[[Tensor], Tensor], Callable[[Tensor], Tensor]]:
+        """The controller and backup set ``(..., nx) -> (..., nu)``, ``(..., 5)`` of one profile."""
+        if profile == self.BACKUP_PROFILES[0]:
+            return self.backup_input, self.backup_terminal
+        lyapunov, level, drift = self._lyapunovs[profile.name], profile.level, profile.drift
+        scale = self.BACKUP_LEVEL / level
+
+        def terminal(x: Tensor) -> Tensor:
+            return self._hover_terminal(x, lyapunov, level, drift, scale)
+
+        return self._profile_input(profile), terminal
 
     def _steer(self, x: Tensor, ax: Tensor, az: Tensor, kp: float, kd: float) -> Tensor:
         """The thrust and torque realising the wanted acceleration ``(ax, az)``, ``(..., nu)``: :meth:`backup_input`."""
@@ -377,13 +532,21 @@ class QuadrotorRoomTask(TaskModel):
         tilt = torch.atan2(-torch.cos(x[..., 2]), torch.sin(x[..., 2]))
         return torch.stack((x[..., 3], x[..., 4], tilt, x[..., 5]), -1)
 
-    def _hover_lyapunov(self) -> Tensor:
-        """``P (4, 4)``, ``A^T P A - P = -I`` for ``A = dz_{k+1} / dz_k`` of the backup's Euler loop at hover."""
+    def _hover_lyapunov(self, controller: Callable[[Tensor], Tensor] | None = None) -> Tensor:
+        """``P (4, 4)``, ``A^T P A - P = -I`` for ``A = dz_{k+1} / dz_k`` of ``controller``'s Euler loop at hover.
+
+        Args:
+            controller: A backup ``(..., nx) -> (..., nu)``; default :meth:`backup_input`.
+
+        Raises:
+            ValueError: ``controller`` does not stabilise hover (``A`` has an eigenvalue of modulus ``>= 1``).
+        """
+        controller = self.backup_input if controller is None else controller
         hover = torch.tensor([0.0, 1.0, math.pi / 2, 0.0, 0.0, 0.0], dtype=torch.float64)
 
         def z_map(z: Tensor) -> Tensor:
             x = hover + torch.stack((z[0] * 0, z[0] * 0, z[2], z[0], z[1], z[3]))
-            return self._hover_error(self.step(x, self.backup_input(x)))
+            return self._hover_error(self.step(x, controller(x)))
 
         a = torch.autograd.functional.jacobian(z_map, torch.zeros(4, dtype=torch.float64)).numpy()
         if np.max(np.abs(np.linalg.eigvals(a))) >= 1.0:
@@ -396,10 +559,13 @@ class QuadrotorRoomTask(TaskModel):
         ``V(z) = z^T P z`` (:meth:`_hover_lyapunov`) decreases along the linearised Euler closed
         loop; inside ``V <= eps`` the measured drift to rest stays below :attr:`BACKUP_DRIFT`.
         """
+        return self._hover_terminal(x, self._lyapunov, self.BACKUP_LEVEL, self.BACKUP_DRIFT)
+
+    def _hover_terminal(self, x: Tensor, lyapunov: Tensor, level: float, drift: float, scale: float = 1.0) -> Tensor:
+        """``(..., 5)``: ``scale (level - z^T P z)`` (``P = lyapunov``) and every wall distance minus ``drift`` (m)."""
         z = self._hover_error(x)
-        v = (z.unsqueeze(-1) * z.unsqueeze(-2) * self._lyapunov.to(z)).sum((-2, -1))  # no matmul: SymPy traces it
-        walls = self.constraints(x) - self.BACKUP_DRIFT
-        return torch.cat(((self.BACKUP_LEVEL - v).unsqueeze(-1), walls), dim=-1)
+        v = (z.unsqueeze(-1) * z.unsqueeze(-2) * lyapunov.to(z)).sum((-2, -1))  # no matmul: SymPy traces it
+        return torch.cat((scale * (level - v).unsqueeze(-1), self.constraints(x) - drift), dim=-1)
 
     #: Velocity and angular-rate bounds of :meth:`certified_box`, in m/s and rad/s.
     CERTIFIED_SPEED: ClassVar[float] = 2.0
