@@ -79,7 +79,10 @@ class QuadrotorRoomTask(TaskModel):
       :attr:`BACKUP_DRIFT` m, plus every wall distance ``>= BACKUP_DRIFT``
       (DECISIONS.md#backup-cbf-defaults). Unlike the barriers below it acts on
       both inputs, holds for every nominal input from a certified state, and
-      :meth:`barriers` returns the ``"exact"`` walls for it.
+      :meth:`barriers` returns the ``"exact"`` walls for it. With ``backup_profiles="all"``
+      (an opt-in) the filter certifies by any of several brake-and-hover profiles
+      (:attr:`BACKUP_PROFILES`: other velocity gains, each with its own backup set; :meth:`backups`),
+      the primary first (DECISIONS.md#quadrotor-backups).
 
     The explicit barriers, on each wall distance ``b_w``:
 
@@ -565,7 +568,8 @@ class QuadrotorRoomTask(TaskModel):
         """``(..., 5)``: ``scale (level - z^T P z)`` (``P = lyapunov``) and every wall distance minus ``drift`` (m)."""
         z = self._hover_error(x)
         v = (z.unsqueeze(-1) * z.unsqueeze(-2) * lyapunov.to(z)).sum((-2, -1))  # no matmul: SymPy traces it
-        return torch.cat((scale * (level - v).unsqueeze(-1), self.constraints(x) - drift), dim=-1)
+        row = level - v if scale == 1.0 else scale * (level - v)  # the primary's as it was (its kernel's source too)
+        return torch.cat((row.unsqueeze(-1), self.constraints(x) - drift), dim=-1)
 
     #: Velocity and angular-rate bounds of :meth:`certified_box`, in m/s and rad/s.
     CERTIFIED_SPEED: ClassVar[float] = 2.0
