@@ -104,7 +104,6 @@ def set_check(
 
 def run(cfg: ProfilesConfig) -> dict[str, dict[str, float]]:
     """Per profile (and ``"primary"`` / ``"all"`` for the certificate): the measured numbers, printed as tables."""
-    torch.set_num_threads(1)
     task = QuadrotorRoomTask(backup_profiles="all")
     rng = np.random.default_rng(cfg.seed)
     out: dict[str, dict[str, float]] = {}
@@ -141,7 +140,8 @@ def run(cfg: ProfilesConfig) -> dict[str, dict[str, float]]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the process exit code."""
+    """Entry point (one torch thread, as measured); returns the process exit code."""
+    torch.set_num_threads(1)
     parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     add_config_arguments(parser, ProfilesConfig)
     run(config_from_args(ProfilesConfig, parser.parse_args(argv), parser=parser))
