@@ -374,6 +374,8 @@ class QuadrotorRoomTask(TaskModel):
                     f"backup_profiles must be 'primary', 'all' or a sequence of profiles, got {selection!r}"
                 )
             return self.BACKUP_PROFILES[:1] if selection == "primary" else self.BACKUP_PROFILES
+        if not isinstance(selection, Sequence):
+            raise ValueError(f"backup_profiles must be 'primary', 'all' or a sequence of profiles, got {selection!r}")
         profiles: list[BrakeProfile] = []
         for item in selection:
             if isinstance(item, str):

@@ -127,6 +127,7 @@ def test_the_env_passes_backup_profiles_to_its_task() -> None:
     ("selection", "message"),
     [
         ("most", "must be 'primary', 'all' or a sequence"),
+        (3, "must be 'primary', 'all' or a sequence"),
         (["brake", "firmest"], "unknown profile 'firmest'"),
         (["gentle", "brake"], "must start with the primary 'brake'"),
         ([], "must start with the primary"),
