@@ -299,7 +299,7 @@ class QuadrotorRoomTask(TaskModel):
 
     # --- the backup-set CBF: brake and hover -------------------------------------------------------------------------
     #: Backup rollout length (2 s), sampling of the walls, the conditions' gain in 1/s, the
-    #: tightening in m, the primary backup set's level ``eps`` and drift bound in m (DECISIONS.md#backup-cbf-defaults).
+    #: tightening in m, the backup set's level ``eps`` and drift bound in m (DECISIONS.md#backup-cbf-defaults).
     BACKUP_STEPS = 40
     BACKUP_SAMPLE_EVERY = 5
     BACKUP_ALPHA = 10.0

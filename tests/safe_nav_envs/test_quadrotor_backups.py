@@ -93,7 +93,7 @@ def test_known_answer_a_fast_climb_at_the_ceiling_only_the_firm_vertical_brake_s
     with torch.no_grad():
         members = zip(certifier.backup_names, certifier.members, strict=True)
         lowest = {n: float(m.lowest_torch(x)[0]) for n, m in members}
-    tightened = task.BACKUP_DRIFT + task.BACKUP_MARGIN
+    tightened = task.BACKUP_DRIFT + 0.01  # the drift bound and the 0.01 m tightening (DECISIONS.md#backup-cbf-defaults)
     assert lowest["brake"] == pytest.approx(0.45 - 0.5 - tightened, abs=3e-3)  # rises 0.501 m
     assert lowest["firm_vertical"] == pytest.approx(0.45 - 0.305 - tightened, abs=3e-3)
     assert lowest["gentle"] < -0.3
