@@ -396,7 +396,13 @@ class QuadrotorRoomTask(TaskModel):
         return tuple(profiles)
 
     def _check_profile(self, profile: BrakeProfile) -> BrakeProfile:
-        """``profile`` with float fields if its name, gains, level and drift are valid (the gains' loop: later)."""
+        """``profile`` with float fields if its name, gains, level and drift are valid.
+
+        Whether its gains stabilise hover is :meth:`_hover_lyapunov`'s check, in the constructor.
+
+        Raises:
+            ValueError: naming the profile and the field.
+        """
         if not (isinstance(profile.name, str) and profile.name):
             raise ValueError(f"backup_profiles: a profile's name must be a non-empty string, got {profile.name!r}")
         where = f"backup_profiles: profile {profile.name!r}"
