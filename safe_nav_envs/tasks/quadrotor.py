@@ -17,7 +17,7 @@ from safe_nav_envs.tasks.base import TaskModel, _positive, check_finite_vector
 from safe_nav_envs.tasks.certification import NamedBackup
 from wrappers.cbf.barrier import Barrier
 
-__all__ = ["START_ALPHA", "BackupProfiles", "BarrierForm", "BrakeProfile", "QuadrotorRoomTask"]
+__all__ = ["START_ALPHA", "BarrierForm", "BrakeBackup", "BrakeSelection", "QuadrotorRoomTask"]
 
 #: Default class-K gain of the wall barriers; the start distribution is cut to their safe set.
 START_ALPHA: float = 3.0
@@ -25,15 +25,15 @@ START_ALPHA: float = 3.0
 BarrierForm = Literal["backup", "exact", "paper", "torque_aware"]
 
 
-class BrakeProfile(NamedTuple):
-    """One brake-and-hover backup of :class:`QuadrotorRoomTask` (:attr:`QuadrotorRoomTask.BACKUP_PROFILES`).
+class BrakeBackup(NamedTuple):
+    """One brake-and-hover backup of :class:`QuadrotorRoomTask` (:attr:`QuadrotorRoomTask.BRAKE_BACKUPS`).
 
     Attributes:
         name: The backup's name (:meth:`QuadrotorRoomTask.backups`, the filter's ``info["cbf_backup"]``).
         horizontal_gain: ``k_x`` in 1/s: the wanted acceleration is ``(-k_x vx, g - k_z vz)``.
         vertical_gain: ``k_z`` in 1/s.
         level: The backup set's level ``eps > 0`` of the profile's own hover Lyapunov function,
-            ``V_p(z) <= eps`` (:meth:`QuadrotorRoomTask.profile_lyapunov`).
+            ``V_p(z) <= eps`` (:meth:`QuadrotorRoomTask.brake_lyapunov`).
         drift: The bound in m on the drift to rest from inside ``V_p <= eps``: the set keeps every
             wall distance ``>= drift``.
     """
@@ -45,9 +45,9 @@ class BrakeProfile(NamedTuple):
     drift: float
 
 
-#: What ``QuadrotorRoomTask(backup_profiles=...)`` takes: ``"primary"``, ``"all"`` (of
-#: :attr:`QuadrotorRoomTask.BACKUP_PROFILES`), or profiles (or their names), the primary first.
-BackupProfiles = Literal["primary", "all"] | Sequence[str | BrakeProfile]
+#: What ``QuadrotorRoomTask(brake_backups=...)`` takes: ``"primary"``, ``"all"`` (of
+#: :attr:`QuadrotorRoomTask.BRAKE_BACKUPS`), or profiles (or their names), the primary first.
+BrakeSelection = Literal["primary", "all"] | Sequence[str | BrakeBackup]
 
 
 class QuadrotorRoomTask(TaskModel):
@@ -79,9 +79,9 @@ class QuadrotorRoomTask(TaskModel):
       :attr:`BACKUP_DRIFT` m, plus every wall distance ``>= BACKUP_DRIFT``
       (DECISIONS.md#backup-cbf-defaults). Unlike the barriers below it acts on
       both inputs, holds for every nominal input from a certified state, and
-      :meth:`barriers` returns the ``"exact"`` walls for it. With ``backup_profiles="all"``
+      :meth:`barriers` returns the ``"exact"`` walls for it. With ``brake_backups="all"``
       (an opt-in) the filter certifies by any of several brake-and-hover profiles
-      (:attr:`BACKUP_PROFILES`: other velocity gains, each with its own backup set; :meth:`backups`),
+      (:attr:`BRAKE_BACKUPS`: other velocity gains, each with its own backup set; :meth:`backups`),
       the primary first (DECISIONS.md#quadrotor-backups).
 
     The explicit barriers, on each wall distance ``b_w``:
@@ -93,7 +93,7 @@ class QuadrotorRoomTask(TaskModel):
       minus, and the left-wall row has a sign slip too); the autograd
       construction has neither, and the tests check it against the corrected
       closed form.
-    - ``"exact"``: the exact HOCBF of relative degree 2 in ``F`` (the profile's
+    - ``"exact"``: the exact HOCBF of relative degree 2 in ``F`` (the task profile's
       ``hocbf_form``, the comparison's ``-HOCBF`` rows); it
       loses authority when ``cos`` (side walls) or ``sin`` (floor, ceiling) of
       ``theta`` vanishes.
@@ -163,14 +163,14 @@ class QuadrotorRoomTask(TaskModel):
             order (``"torque_aware"``: four, see above).
         start_margin: Distance from the walls within which no start is drawn.
         max_start_speed: Largest initial speed in m/s.
-        backup_profiles: The brake-and-hover backups of :meth:`backups`: ``"primary"`` (default:
+        brake_backups: The brake-and-hover backups of :meth:`backups`: ``"primary"`` (default:
             :meth:`backup_input` alone, the filter of DECISIONS.md#backup-cbf-defaults), ``"all"``
-            (every one of :attr:`BACKUP_PROFILES`: an opt-in, DECISIONS.md#quadrotor-backups), or a
-            sequence of profiles or names of :attr:`BACKUP_PROFILES` whose first is the primary
+            (every one of :attr:`BRAKE_BACKUPS`: an opt-in, DECISIONS.md#quadrotor-backups), or a
+            sequence of profiles or names of :attr:`BRAKE_BACKUPS` whose first is the primary
             (the env's start cut and the robust backup use the primary alone).
 
     Raises:
-        ValueError: a bad argument, naming it; for ``backup_profiles``: an unknown name, a first
+        ValueError: a bad argument, naming it; for ``brake_backups``: an unknown name, a first
             profile other than the primary, repeated names, a gain, level or drift that is not finite
             and ``> 0`` (drift ``>= 0``), a drift that leaves no room, or gains whose closed loop
             does not stabilise hover.
@@ -209,7 +209,7 @@ class QuadrotorRoomTask(TaskModel):
         barrier_alpha: float | tuple[float, ...] = START_ALPHA,
         start_margin: float = 0.25,
         max_start_speed: float = 2.0,
-        backup_profiles: BackupProfiles = "primary",
+        brake_backups: BrakeSelection = "primary",
     ) -> None:
         self.mass = _positive("mass", mass)
         self.inertia = _positive("inertia", inertia)
@@ -235,14 +235,14 @@ class QuadrotorRoomTask(TaskModel):
         if not (self.max_start_speed >= 0.5 and math.isfinite(self.max_start_speed)):
             raise ValueError(f"max_start_speed must be finite and >= 0.5, got {max_start_speed}")
         self.check_goal(self.goal)
-        self.backup_profiles: tuple[BrakeProfile, ...] = self._select_profiles(backup_profiles)
+        self.brake_backups: tuple[BrakeBackup, ...] = self._select_brakes(brake_backups)
         self._lyapunov = self._hover_lyapunov()
-        self._lyapunovs = {self.backup_profiles[0].name: self._lyapunov}
-        for profile in self.backup_profiles[1:]:
+        self._lyapunovs = {self.brake_backups[0].name: self._lyapunov}
+        for profile in self.brake_backups[1:]:
             try:
-                self._lyapunovs[profile.name] = self._hover_lyapunov(self._profile_input(profile))
+                self._lyapunovs[profile.name] = self._hover_lyapunov(self._brake_backup_input(profile))
             except ValueError as err:
-                raise ValueError(f"backup_profiles: profile {profile.name!r}: {err}") from None
+                raise ValueError(f"brake_backups: profile {profile.name!r}: {err}") from None
 
     def check_goal(self, goal: Tensor) -> None:
         x_min, x_max, z_min, z_max = self.room
@@ -309,14 +309,14 @@ class QuadrotorRoomTask(TaskModel):
     #: Gains of the backup: velocity (1/s), attitude (rad/s^2 per rad, per rad/s); smoothing of the thrust clip (N).
     _BACKUP_GAINS = (4.0, 150.0, 30.0)
     _THRUST_SMOOTHING = 0.5
-    #: The brake-and-hover backups that ``backup_profiles="all"`` selects, the primary first (:meth:`backup_input`,
+    #: The brake-and-hover backups that ``brake_backups="all"`` selects, the primary first (:meth:`backup_input`,
     #: :attr:`BACKUP_LEVEL`, :attr:`BACKUP_DRIFT`), then a brake firmer vertically (and gentler horizontally)
     #: and a gentler one, each with the level and drift bound measured for its own closed loop
     #: (DECISIONS.md#quadrotor-backups).
-    BACKUP_PROFILES: ClassVar[tuple[BrakeProfile, ...]] = (
-        BrakeProfile("brake", _BACKUP_GAINS[0], _BACKUP_GAINS[0], BACKUP_LEVEL, BACKUP_DRIFT),
-        BrakeProfile("firm_vertical", 3.0, 8.0, 0.4, BACKUP_DRIFT),
-        BrakeProfile("gentle", 2.5, 2.5, 0.1, BACKUP_DRIFT),
+    BRAKE_BACKUPS: ClassVar[tuple[BrakeBackup, ...]] = (
+        BrakeBackup("brake", _BACKUP_GAINS[0], _BACKUP_GAINS[0], BACKUP_LEVEL, BACKUP_DRIFT),
+        BrakeBackup("firm_vertical", 3.0, 8.0, 0.4, BACKUP_DRIFT),
+        BrakeBackup("gentle", 2.5, 2.5, 0.1, BACKUP_DRIFT),
     )
 
     def backup_input(self, x: Tensor) -> Tensor:
@@ -340,62 +340,62 @@ class QuadrotorRoomTask(TaskModel):
         return self._steer(x, -kx * vx, self.gravity - kz * vz, kp, kd)
 
     def backups(self) -> tuple[NamedBackup, ...]:
-        """Brake and hover under each of :attr:`backup_profiles`, the primary (:meth:`backup_input`) first.
+        """Brake and hover under each of :attr:`brake_backups`, the primary (:meth:`backup_input`) first.
 
         The primary's controller and set are :meth:`backup_input` and :meth:`backup_terminal`
         themselves. Each other profile's backup set is the sublevel set ``V_p <= level`` of its own
-        closed loop's hover Lyapunov function (:meth:`profile_lyapunov`), its row scaled by
+        closed loop's hover Lyapunov function (:meth:`brake_lyapunov`), its row scaled by
         ``BACKUP_LEVEL / level`` (so every profile's row is ``BACKUP_LEVEL`` at hover and the filter's
         choice compares like with like), with every wall distance ``>= drift``: invariant under its
         own controller (DECISIONS.md#quadrotor-backups).
         """
-        return tuple(NamedBackup(p.name, *self._profile_backup(p)) for p in self.backup_profiles)
+        return tuple(NamedBackup(p.name, *self._brake_backup(p)) for p in self.brake_backups)
 
-    def profile_lyapunov(self, name: str) -> Tensor:
+    def brake_lyapunov(self, name: str) -> Tensor:
         """``P (4, 4)`` of the hover Lyapunov function ``V_p(z) = z^T P z`` of the selected profile ``name``.
 
         Raises:
-            ValueError: ``name`` is not one of :attr:`backup_profiles`.
+            ValueError: ``name`` is not one of :attr:`brake_backups`.
         """
         if name not in self._lyapunovs:
             raise ValueError(f"unknown backup profile {name!r}; this task has {list(self._lyapunovs)}")
         return self._lyapunovs[name]
 
-    def _select_profiles(self, selection: BackupProfiles) -> tuple[BrakeProfile, ...]:
-        """The profiles of ``backup_profiles`` (see the class docstring), checked.
+    def _select_brakes(self, selection: BrakeSelection) -> tuple[BrakeBackup, ...]:
+        """The profiles of ``brake_backups`` (see the class docstring), checked.
 
         Raises:
-            ValueError: as the class docstring's ``backup_profiles``.
+            ValueError: as the class docstring's ``brake_backups``.
         """
-        shipped = {p.name: p for p in self.BACKUP_PROFILES}
+        shipped = {p.name: p for p in self.BRAKE_BACKUPS}
         if isinstance(selection, str):
             if selection not in ("primary", "all"):
                 raise ValueError(
-                    f"backup_profiles must be 'primary', 'all' or a sequence of profiles, got {selection!r}"
+                    f"brake_backups must be 'primary', 'all' or a sequence of profiles, got {selection!r}"
                 )
-            return self.BACKUP_PROFILES[:1] if selection == "primary" else self.BACKUP_PROFILES
+            return self.BRAKE_BACKUPS[:1] if selection == "primary" else self.BRAKE_BACKUPS
         if not isinstance(selection, Sequence):
-            raise ValueError(f"backup_profiles must be 'primary', 'all' or a sequence of profiles, got {selection!r}")
-        profiles: list[BrakeProfile] = []
+            raise ValueError(f"brake_backups must be 'primary', 'all' or a sequence of profiles, got {selection!r}")
+        profiles: list[BrakeBackup] = []
         for item in selection:
             if isinstance(item, str):
                 if item not in shipped:
-                    raise ValueError(f"backup_profiles: unknown profile {item!r}; the shipped ones are {list(shipped)}")
+                    raise ValueError(f"brake_backups: unknown profile {item!r}; the shipped ones are {list(shipped)}")
                 item = shipped[item]
-            if not isinstance(item, BrakeProfile):
-                raise ValueError(f"backup_profiles: expected a BrakeProfile or a name, got {item!r}")
-            profiles.append(self._check_profile(item))
-        if not profiles or profiles[0] != self.BACKUP_PROFILES[0]:
+            if not isinstance(item, BrakeBackup):
+                raise ValueError(f"brake_backups: expected a BrakeBackup or a name, got {item!r}")
+            profiles.append(self._check_brake(item))
+        if not profiles or profiles[0] != self.BRAKE_BACKUPS[0]:
             raise ValueError(
-                f"backup_profiles must start with the primary {self.BACKUP_PROFILES[0].name!r} (the start cut and "
+                f"brake_backups must start with the primary {self.BRAKE_BACKUPS[0].name!r} (the start cut and "
                 f"the robust backup use it), got {[p.name for p in profiles]}"
             )
         names = [p.name for p in profiles]
         if len(set(names)) != len(names):
-            raise ValueError(f"backup_profiles: repeated names in {names}")
+            raise ValueError(f"brake_backups: repeated names in {names}")
         return tuple(profiles)
 
-    def _check_profile(self, profile: BrakeProfile) -> BrakeProfile:
+    def _check_brake(self, profile: BrakeBackup) -> BrakeBackup:
         """``profile`` with float fields if its name, gains, level and drift are valid.
 
         Whether its gains stabilise hover is :meth:`_hover_lyapunov`'s check, in the constructor.
@@ -404,8 +404,8 @@ class QuadrotorRoomTask(TaskModel):
             ValueError: naming the profile and the field.
         """
         if not (isinstance(profile.name, str) and profile.name):
-            raise ValueError(f"backup_profiles: a profile's name must be a non-empty string, got {profile.name!r}")
-        where = f"backup_profiles: profile {profile.name!r}"
+            raise ValueError(f"brake_backups: a profile's name must be a non-empty string, got {profile.name!r}")
+        where = f"brake_backups: profile {profile.name!r}"
         kx = _positive(f"{where}: horizontal_gain", profile.horizontal_gain)
         kz = _positive(f"{where}: vertical_gain", profile.vertical_gain)
         level = _positive(f"{where}: level", profile.level)
@@ -417,11 +417,11 @@ class QuadrotorRoomTask(TaskModel):
         x_min, x_max, z_min, z_max = self.room
         if drift >= min(x_max - x_min, z_max - z_min) / 2:
             raise ValueError(f"{where}: drift {drift} m leaves no room for the backup set in the room {self.room}")
-        return BrakeProfile(profile.name, kx, kz, level, float(drift))
+        return BrakeBackup(profile.name, kx, kz, level, float(drift))
 
-    def _profile_input(self, profile: BrakeProfile) -> Callable[[Tensor], Tensor]:
+    def _brake_backup_input(self, profile: BrakeBackup) -> Callable[[Tensor], Tensor]:
         """The controller ``(..., nx) -> (..., nu)`` of one profile (the primary's: :meth:`backup_input`)."""
-        if profile == self.BACKUP_PROFILES[0]:
+        if profile == self.BRAKE_BACKUPS[0]:
             return self.backup_input
         kx, kz = profile.horizontal_gain, profile.vertical_gain
 
@@ -430,9 +430,9 @@ class QuadrotorRoomTask(TaskModel):
 
         return controller
 
-    def _profile_backup(self, profile: BrakeProfile) -> tuple[Callable[[Tensor], Tensor], Callable[[Tensor], Tensor]]:
+    def _brake_backup(self, profile: BrakeBackup) -> tuple[Callable[[Tensor], Tensor], Callable[[Tensor], Tensor]]:
         """The controller and backup set ``(..., nx) -> (..., nu)``, ``(..., 5)`` of one profile."""
-        if profile == self.BACKUP_PROFILES[0]:
+        if profile == self.BRAKE_BACKUPS[0]:
             return self.backup_input, self.backup_terminal
         lyapunov, level, drift = self._lyapunovs[profile.name], profile.level, profile.drift
         scale = self.BACKUP_LEVEL / level
@@ -440,7 +440,7 @@ class QuadrotorRoomTask(TaskModel):
         def terminal(x: Tensor) -> Tensor:
             return self._hover_terminal(x, lyapunov, level, drift, scale)
 
-        return self._profile_input(profile), terminal
+        return self._brake_backup_input(profile), terminal
 
     def _steer(self, x: Tensor, ax: Tensor, az: Tensor, kp: float, kd: float) -> Tensor:
         """The thrust and torque realising the wanted acceleration ``(ax, az)``, ``(..., nu)``: :meth:`backup_input`."""

@@ -1,46 +1,36 @@
-#!/usr/bin/env python
-"""The quadrotor's brake-and-hover profiles: each backup set's invariance and drift, and what each certifies.
+"""The quadrotor's brake backups: each backup set's invariance and drift, and what each certifies.
 
-For every one of ``QuadrotorRoomTask.BACKUP_PROFILES``:
+For every one of ``QuadrotorRoomTask.BRAKE_BACKUPS``:
 
-- *the set*: ``--set-states`` states uniform in its ellipsoid ``V_p(z) <= level`` (at rest
-  position, seeded), rolled ``--set-steps`` steps of the Euler closed loop under its own
+- *the set*: ``set_states`` states uniform in its ellipsoid ``V_p(z) <= level`` (at rest
+  position, seeded), rolled ``set_steps`` steps of the Euler closed loop under its own
   controller: the largest rise of ``V_p`` from one step to the next, the largest ``V_p`` met
   (``<= level``: the sublevel set is invariant) and the largest drift from the start position
   (``< drift``: a wall distance ``>= drift`` stays ``> 0``);
-- *the certificate*: the share of ``--states`` states uniform in ``task.certified_box()`` and of
-  ``--states`` candidate env starts (``task.initial_candidate``, before the cut) that the profile
+- *the certificate*: the share of ``states`` states uniform in ``task.certified_box()`` and of
+  ``states`` candidate env starts (``task.initial_candidate``, before the cut) that the brake
   alone certifies (eager torch certifier, as ``task.certified(..., backend="torch")``), and the
-  union of all profiles against the primary alone.
+  union of all against the primary alone.
 
-DECISIONS.md#quadrotor-backups quotes it.
-
-Usage::
-
-    python scripts/quadrotor_profiles.py
-    python scripts/quadrotor_profiles.py --set-states 2000 --states 1000
+``scripts/quadrotor_brakes.py`` is its command line; DECISIONS.md#quadrotor-backups quotes it.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
-import sys
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from agents.harness.config_cli import add_config_arguments, config_from_args
 from agents.planning import check_count
-from safe_nav_envs.tasks.quadrotor import BrakeProfile, QuadrotorRoomTask
+from safe_nav_envs.tasks.quadrotor import BrakeBackup, QuadrotorRoomTask
 
-__all__ = ["ProfilesConfig", "ellipsoid_states", "main", "run", "set_check"]
+__all__ = ["BrakeStudyConfig", "ellipsoid_states", "run", "set_check"]
 
 
 @dataclass(frozen=True)
-class ProfilesConfig:
+class BrakeStudyConfig:
     """One measurement.
 
     Attributes:
@@ -62,13 +52,13 @@ class ProfilesConfig:
 
 
 def ellipsoid_states(
-    task: QuadrotorRoomTask, profile: BrakeProfile, n: int, rng: np.random.Generator, level: float | None = None
+    task: QuadrotorRoomTask, profile: BrakeBackup, n: int, rng: np.random.Generator, level: float | None = None
 ) -> torch.Tensor:
     """``(n, 6)`` states at ``(0, 1)`` with ``z = (vx, vz, tilt, omega)`` uniform in ``V_p(z) <= level``.
 
-    ``level`` defaults to the profile's own; ``profile`` must be one of ``task.backup_profiles``.
+    ``level`` defaults to the profile's own; ``profile`` must be one of ``task.brake_backups``.
     """
-    p = task.profile_lyapunov(profile.name).numpy()
+    p = task.brake_lyapunov(profile.name).numpy()
     chol = np.linalg.cholesky(np.linalg.inv(p))
     z = rng.standard_normal((n, 4))
     z *= (rng.uniform(0, 1, (n, 1)) ** 0.25) / np.linalg.norm(z, axis=1, keepdims=True)
@@ -80,10 +70,10 @@ def ellipsoid_states(
 
 
 def set_check(
-    task: QuadrotorRoomTask, profile: BrakeProfile, x0: torch.Tensor, steps: int
+    task: QuadrotorRoomTask, profile: BrakeBackup, x0: torch.Tensor, steps: int
 ) -> tuple[float, float, float]:
     """``(largest one-step rise of V_p, largest V_p, largest drift in m)`` of ``x0 (n, 6)`` under the profile."""
-    p = task.profile_lyapunov(profile.name)
+    p = task.brake_lyapunov(profile.name)
     controller = dict((b.name, b.controller) for b in task.backups())[profile.name]
 
     def lyapunov(x: torch.Tensor) -> torch.Tensor:
@@ -102,15 +92,15 @@ def set_check(
     return rise, top, drift
 
 
-def run(cfg: ProfilesConfig) -> dict[str, dict[str, float]]:
+def run(cfg: BrakeStudyConfig) -> dict[str, dict[str, float]]:
     """Per profile (and ``"primary"`` / ``"all"`` for the certificate): the measured numbers, printed as tables."""
-    task = QuadrotorRoomTask(backup_profiles="all")
+    task = QuadrotorRoomTask(brake_backups="all")
     rng = np.random.default_rng(cfg.seed)
     out: dict[str, dict[str, float]] = {}
     print(f"backup sets: {cfg.set_states} states uniform in each ellipsoid, {cfg.set_steps} steps (seed {cfg.seed})\n")
     print("| profile | k_x, k_z (1/s) | level | drift bound (m) | max V rise per step | max V | max drift (m) |")
     print("|---|---|---|---|---|---|---|")
-    for profile in task.backup_profiles:
+    for profile in task.brake_backups:
         rise, top, drift = set_check(task, profile, ellipsoid_states(task, profile, cfg.set_states, rng), cfg.set_steps)
         out[profile.name] = {"rise": rise, "max_v": top, "drift": drift}
         print(f"| {profile.name} | {profile.horizontal_gain:g}, {profile.vertical_gain:g} | {profile.level:g} | "
@@ -129,7 +119,7 @@ def run(cfg: ProfilesConfig) -> dict[str, dict[str, float]]:
     for x in samples.values():
         with torch.no_grad():
             ok = torch.stack([m.lowest_torch(x) >= 0 for m in members]).numpy()
-        for i, profile in enumerate(task.backup_profiles):
+        for i, profile in enumerate(task.brake_backups):
             shares.setdefault(f"{profile.name} alone", []).append(float(ok[i].mean()))
         shares.setdefault("all (the union)", []).append(float(ok.any(0).mean()))
         shares.setdefault("states only a non-primary profile certifies", []).append(float((ok.any(0) & ~ok[0]).mean()))
@@ -137,16 +127,3 @@ def run(cfg: ProfilesConfig) -> dict[str, dict[str, float]]:
         out[row] = dict(zip(samples, values, strict=True))
         print(f"| {row} | " + " | ".join(f"{100 * v:.2f} %" for v in values) + " |")
     return out
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point (one torch thread, as measured); returns the process exit code."""
-    torch.set_num_threads(1)
-    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
-    add_config_arguments(parser, ProfilesConfig)
-    run(config_from_args(ProfilesConfig, parser.parse_args(argv), parser=parser))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
