@@ -10,6 +10,16 @@ the previous ``Z`` shifted by one step (last input repeated, ``|Z|`` clamped to
 ``warm_start_clamp``); a failed solve (non-finite cost or gradient) falls back
 to the unclamped shifted plan and is counted in ``stats.fallbacks``.
 
+Multi-start (``GMPCConfig.initial_plans``, ``perturbed_starts``): each state's
+problem is solved from ``K`` initial plans at once, the shifted previous plan
+(the single start), the box centre, the backup controller's rollout and
+deterministic perturbed copies of the shifted plan; a batch of ``B`` states is
+one L-BFGS call on ``B * K`` independent rows, and per state the candidate of
+the lowest penalised cost (the objective L-BFGS minimises) is kept: its plan is
+the solution, the next step's warm start, ``last_plan`` and ``last_cost``. With
+``"shifted"`` among the starts the result is never dearer than the single start
+from the same warm start (DECISIONS.md#gmpc-multi-start).
+
 Two optimisers:
 
 - ``"batched"`` (default): :mod:`agents.lbfgs`, per-problem curvature and step
@@ -37,6 +47,7 @@ from agents.planning import (
     PenalisedCost,
     PenaltyOn,
     action_box,
+    backup_plan,
     check_count,
     check_penalty_on,
     compile_solver,
@@ -46,7 +57,11 @@ from agents.planning import (
 )
 from safe_nav_envs.tasks.base import TaskModel
 
-__all__ = ["GMPC", "GMPCConfig", "GMPCStats"]
+__all__ = ["GMPC", "INITIAL_PLANS", "GMPCConfig", "GMPCStats"]
+
+#: The named initial plans of :attr:`GMPCConfig.initial_plans`: the shifted previous plan (the
+#: single start: the box centre on a cold start), the box centre, the backup controller's rollout.
+INITIAL_PLANS: tuple[str, ...] = ("shifted", "centre", "backup")
 
 
 @dataclass(frozen=True)
@@ -105,7 +120,21 @@ class GMPCConfig:
             each solve); ``None`` leaves torch's setting. Default 1: the tensors
             are tiny, so more threads only add synchronisation, and on a shared
             machine they contend (DECISIONS.md#planner-threads).
-        dtype: Floating dtype of the optimisation.
+        initial_plans: The named initial plans each state's problem is solved from, all in
+            the same batched L-BFGS call; the lowest penalised cost per state wins (ties: the
+            earliest in this tuple, then the perturbed copies). ``"shifted"``: the single
+            start (the previous plan shifted and clamped, or the box centre on a cold start
+            or with ``warm_start=False``); ``"centre"``: the box centre (``Z = 0``);
+            ``"backup"``: the task's backup controller rolled out from the state
+            (:func:`agents.planning.backup_plan`, clamped as a warm start; needs a task with a
+            backup controller). Non-empty, no repeats. Default ``("shifted",)``, the single
+            start (DECISIONS.md#gmpc-multi-start).
+        perturbed_starts: How many more starts, each the shifted plan plus its own fixed
+            pattern ``perturbation_scale * n_j`` in the tanh variables, ``n_j ~ N(0, I)`` drawn
+            once from a generator seeded with ``j`` (the same for every state and batch),
+            clamped to ``warm_start_clamp``. Default 0.
+        perturbation_scale: The perturbations' standard deviation in the tanh variables
+            (``Z``; ``> 0``). Default 0.5.
     """
 
     horizon: int = 20
@@ -126,8 +155,24 @@ class GMPCConfig:
     unroll: int = 1
     num_threads: int | None = 1
     dtype: torch.dtype = torch.float64
+    initial_plans: tuple[str, ...] = ("shifted",)
+    perturbed_starts: int = 0
+    perturbation_scale: float = 0.5
 
     def __post_init__(self) -> None:
+        plans = self.initial_plans
+        if (
+            not isinstance(plans, tuple)
+            or not plans
+            or any(p not in INITIAL_PLANS for p in plans)
+            or len(set(plans)) != len(plans)
+        ):
+            raise ValueError(
+                f"initial_plans must be a non-empty tuple of distinct names from {INITIAL_PLANS}, got {plans!r}"
+            )
+        check_count("perturbed_starts", self.perturbed_starts, 0)
+        if not (math.isfinite(self.perturbation_scale) and self.perturbation_scale > 0):
+            raise ValueError(f"perturbation_scale must be finite and > 0, got {self.perturbation_scale!r}")
         check_penalty_on(None, self.penalty_on)
         check_count("horizon", self.horizon, 1)
         check_count("max_iterations", self.max_iterations, 0)
@@ -154,11 +199,17 @@ class GMPCStats:
         evaluations: Value-and-gradient calls, summed over solves (one call
             evaluates a whole batch and, for the batched optimiser, all line
             search trials).
-        iterations: L-BFGS iterations summed over solves (the max over the batch).
-        fallbacks: Problems whose solve failed (non-finite cost or gradient) and
-            fell back to the shifted previous plan.
+        iterations: L-BFGS iterations summed over solves (the max over the batch
+            of the chosen candidates).
+        fallbacks: Problems whose solve failed (non-finite cost or gradient from
+            every start) and fell back to the shifted previous plan.
         last_evaluations: Evaluations of the latest solve.
-        last_iterations: Per-problem iterations of the latest solve, ``(B,)``.
+        last_iterations: Per-problem iterations of the latest solve's chosen
+            candidates, ``(B,)``.
+        last_starts: Per problem, the index in :attr:`GMPC.start_names` of the
+            chosen start in the latest solve, ``(B,)``.
+        start_wins: Per start of :attr:`GMPC.start_names`, how many problems it
+            won, summed over solves (a fallback counts for none).
     """
 
     solves: int = 0
@@ -167,6 +218,14 @@ class GMPCStats:
     fallbacks: int = 0
     last_evaluations: int = 0
     last_iterations: list[int] = field(default_factory=list)
+    last_starts: list[int] = field(default_factory=list)
+    start_wins: list[int] = field(default_factory=list)
+
+
+def _perturbations(count: int, n: int, scale: float, dtype: torch.dtype) -> Tensor:
+    """``(count, n)``: row ``j`` is ``scale * N(0, I)`` from a generator seeded with ``j`` (float64, then ``dtype``)."""
+    rows = [torch.randn(n, generator=torch.Generator().manual_seed(j), dtype=torch.float64) for j in range(count)]
+    return (scale * torch.stack(rows)).to(dtype) if rows else torch.zeros(0, n, dtype=dtype)
 
 
 class GMPC:
@@ -180,7 +239,13 @@ class GMPC:
         task: The task model.
         config: The settings.
         cost: The shared penalised cost (``lambda``, ``delta`` resolved).
+        start_names: The ``K`` starts per state: ``config.initial_plans``, then
+            ``"perturbed0"``, ``"perturbed1"``, ...
         stats: Counters, reset by :meth:`reset`.
+
+    Raises:
+        ValueError: ``"backup"`` in ``config.initial_plans`` for a task without a
+            backup controller.
     """
 
     def __init__(self, task: TaskModel, config: GMPCConfig | None = None) -> None:
@@ -193,6 +258,15 @@ class GMPC:
         self._mid = (high + low) / 2
         self._half = (high - low) / 2
         self._steps = torch.tensor(cfg.line_search_steps, dtype=cfg.dtype)
+        if "backup" in cfg.initial_plans and not getattr(task, "has_backup", False):
+            name = type(task).__name__
+            raise ValueError(f"initial_plans 'backup' needs a task with a backup controller; {name} has none")
+        self.start_names: tuple[str, ...] = (
+            *cfg.initial_plans,
+            *(f"perturbed{j}" for j in range(cfg.perturbed_starts)),
+        )
+        n = cfg.horizon * task.nu
+        self._perturbations = _perturbations(cfg.perturbed_starts, n, cfg.perturbation_scale, cfg.dtype)
         self._fg = torch.func.grad_and_value(self._objective, has_aux=True)
         self._iteration: Callable[..., LBFGSState] = functools.partial(
             lbfgs_iteration, self._value_and_grad, c1=cfg.armijo_c1, tol_grad=cfg.tol_grad, tol_change=cfg.tol_change
@@ -207,10 +281,13 @@ class GMPC:
         if cfg.compile:
             self._start = compile_solver(self._start)
             self._chunk = compile_solver(self._chunk)
-        self.stats = GMPCStats()
+        self.stats = self._fresh_stats()
         self._z_prev: Tensor | None = None
         self._last_x: Tensor | None = None
         self._last_cost: Tensor | None = None
+
+    def _fresh_stats(self) -> GMPCStats:
+        return GMPCStats(start_wins=[0] * len(self.start_names))
 
     @classmethod
     def from_env(cls, env: Any, config: GMPCConfig | None = None) -> GMPC:
@@ -258,7 +335,7 @@ class GMPC:
         self._z_prev = None
         self._last_x = None
         self._last_cost = None
-        self.stats = GMPCStats()
+        self.stats = self._fresh_stats()
 
     def act(self, obs: np.ndarray, info: dict[str, Any] | None = None) -> np.ndarray:
         """First input of the plan from ``info["state"]`` (or ``obs``), float64 ``(nu,)`` in the box."""
@@ -269,9 +346,9 @@ class GMPC:
     def plan(self, x: Tensor | np.ndarray) -> Tensor:
         """Solve from states ``x (B, nx)`` (or ``(nx,)``), warm-started; returns first inputs ``(B, nu)``.
 
-        Keeps the solution as the next warm start; ``last_plan`` and
-        ``last_trajectory`` show it. A batch of a different size than the
-        previous one starts cold.
+        Keeps the solution (per state, the best of its starts) as the next
+        warm start; ``last_plan`` and ``last_trajectory`` show it. A batch of a
+        different size than the previous one starts cold.
         """
         xb, _ = to_state_batch(self.task, x, self.config.dtype)
         B = xb.shape[0]
@@ -284,7 +361,7 @@ class GMPC:
         else:
             fallback = z0 = cold
         with num_threads(self.config.num_threads):
-            z, cost, evaluations, iterations = self._solve(xb, z0)
+            z, cost, evaluations, iterations, chosen = self._solve_starts(xb, z0)
         failed = ~torch.isfinite(cost) | ~torch.isfinite(z).all(-1)
         if bool(failed.any()):
             z = torch.where(failed.unsqueeze(-1), fallback, z)
@@ -298,6 +375,9 @@ class GMPC:
         st.iterations += int(iterations.max()) if iterations.numel() else 0
         st.last_evaluations = evaluations
         st.last_iterations = iterations.tolist()
+        st.last_starts = chosen.tolist()
+        wins = torch.bincount(chosen[~failed], minlength=len(self.start_names)).tolist()
+        st.start_wins = [a + b for a, b in zip(st.start_wins, wins, strict=True)]
         u0 = self._to_plan(z)[:, 0, :]
         return torch.minimum(torch.maximum(u0, self._low), self._high)
 
@@ -306,10 +386,13 @@ class GMPC:
 
         Args:
             x: States ``(B, nx)``.
-            U0: Initial plans ``(B, H, nu)`` inside the box; ``None`` is the box centre.
+            U0: Initial plans ``(B, H, nu)`` inside the box, clamped as a warm start: the
+                ``"shifted"`` start (and the centre of the perturbed ones); ``None`` is the
+                box centre.
 
         Returns:
-            ``(U (B, H, nu), cost (B,))``.
+            ``(U (B, H, nu), cost (B,))``: per state the best of the
+            :attr:`start_names` starts.
         """
         xb, _ = to_state_batch(self.task, x, self.config.dtype)
         if U0 is None:
@@ -317,8 +400,55 @@ class GMPC:
         else:
             z0 = self._to_latent(U0.to(self.config.dtype))
         with num_threads(self.config.num_threads):
-            z, cost, _, _ = self._solve(xb, z0)
+            z, cost, _, _, _ = self._solve_starts(xb, z0)
         return self._to_plan(z), cost
+
+    def _starts(self, x: Tensor, z0: Tensor) -> Tensor:
+        """The ``K`` initial points ``(B, K, H*nu)`` of :attr:`start_names`.
+
+        From the states ``x (B, nx)`` and the single start ``z0 (B, H*nu)`` (used as it is:
+        the single start's own point). A non-finite entry of the backup's rollout becomes the
+        box centre's 0.
+        """
+        c = self.config.warm_start_clamp
+        named: dict[str, Callable[[], Tensor]] = {
+            "shifted": lambda: z0,
+            "centre": lambda: torch.zeros_like(z0),
+            "backup": lambda: self._backup_start(x),
+        }
+        starts = [named[p]() for p in self.config.initial_plans]
+        starts += [(z0 + p).clamp(-c, c) for p in self._perturbations]
+        return torch.stack(starts, dim=1)
+
+    def _backup_start(self, x: Tensor) -> Tensor:
+        """The backup controller's plan from ``x (B, nx)`` in tanh variables ``(B, H*nu)``, clamped; NaN -> 0."""
+        z = self._to_latent(backup_plan(self.task, x, self.config.horizon, self._low, self._high))
+        return torch.where(torch.isfinite(z), z, torch.zeros_like(z))
+
+    def _solve_starts(self, x: Tensor, z0: Tensor) -> tuple[Tensor, Tensor, int, Tensor, Tensor]:
+        """Solve from every start of every state in one batch; keep the cheapest per state.
+
+        ``x (B, nx)``, ``z0 (B, H*nu)`` the single start; the ``B * K`` problems are rows
+        ``b * K + k`` (independent rows: a state's result does not depend on the others).
+
+        Returns:
+            ``(z (B, H*nu), cost (B,), evaluations, iterations (B,), chosen (B,))``: the chosen
+            start's solution, penalised cost (NaN if every start failed), iterations, and its
+            index in :attr:`start_names` (0 if every start failed).
+        """
+        B, K = x.shape[0], len(self.start_names)
+        if K == 1:  # the single start (the default): the solve as it was, nothing stacked or copied
+            z, cost, evaluations, iterations = self._solve(x, z0)
+            return z, cost, evaluations, iterations, torch.zeros(B, dtype=torch.long)
+        with torch.no_grad():
+            starts = self._starts(x, z0).reshape(B * K, -1)
+        z, cost, evaluations, iterations = self._solve(x.repeat_interleave(K, dim=0), starts)
+        cost = cost.view(B, K)
+        usable = torch.isfinite(cost) & torch.isfinite(z).all(-1).view(B, K)
+        score = torch.where(usable, cost, torch.full_like(cost, float("inf")))
+        chosen = score.argmin(-1)  # the first of equal minima: the earliest start
+        rows = torch.arange(B) * K + chosen
+        return z[rows], cost[torch.arange(B), chosen], evaluations, iterations[rows], chosen
 
     def _solve(self, x: Tensor, z0: Tensor) -> tuple[Tensor, Tensor, int, Tensor]:
         """Minimise from ``z0 (B, H*nu)``; returns ``(z, cost (B,), evaluations, iterations (B,))``."""

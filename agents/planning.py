@@ -53,6 +53,7 @@ __all__ = [
     "PenalisedCost",
     "PenaltyOn",
     "action_box",
+    "backup_plan",
     "check_count",
     "check_penalty_on",
     "compile_solver",
@@ -75,6 +76,7 @@ _PENALTY_ON = ("safety", "backup")
 
 #: Compiled variants allowed per code object while a planner compiles (dynamo's default: 8).
 _RECOMPILE_LIMIT = 1024
+
 
 def default_penalty(task: TaskModel) -> tuple[float, float]:
     """The default ``(lambda, delta)`` of the soft safety penalty for ``task``.
@@ -277,6 +279,32 @@ def compile_solver(fn: _F) -> _F:
 def shift_plan(U: Tensor) -> Tensor:
     """Drop the applied first input and repeat the last: ``(..., H, nu) -> (..., H, nu)``."""
     return torch.cat((U[..., 1:, :], U[..., -1:, :]), dim=-2)
+
+
+def backup_plan(task: TaskModel, x0: Tensor, horizon: int, low: Tensor, high: Tensor) -> Tensor:
+    """The task's backup controller rolled out from ``x0`` for ``horizon`` Euler steps, as a plan.
+
+    ``u_k = clip(backup_input(x_k), low, high)``, ``x_{k+1} = step(x_k, u_k)``.
+
+    Args:
+        task: A task with a backup controller (``task.has_backup``).
+        x0: Start states ``(..., nx)``.
+        horizon: ``H``, the plan's length.
+        low: The input box's lower bounds ``(nu,)`` (e.g. :func:`action_box`).
+        high: Its upper bounds ``(nu,)``.
+
+    Returns:
+        The inputs ``(..., H, nu)`` (non-finite wherever the backup or the model is).
+
+    Raises:
+        NotImplementedError: the task has no backup controller.
+    """
+    x, inputs = x0, []
+    for _ in range(horizon):
+        u = torch.minimum(torch.maximum(task.backup_input(x), low), high)
+        inputs.append(u)
+        x = task.step(x, u)
+    return torch.stack(inputs, dim=-2)
 
 
 def action_box(task: TaskModel, dtype: torch.dtype = torch.float64) -> tuple[Tensor, Tensor]:
