@@ -120,6 +120,7 @@ class GMPCConfig:
             each solve); ``None`` leaves torch's setting. Default 1: the tensors
             are tiny, so more threads only add synchronisation, and on a shared
             machine they contend (DECISIONS.md#planner-threads).
+        dtype: Floating dtype of the optimisation.
         initial_plans: The named initial plans each state's problem is solved from, all in
             the same batched L-BFGS call; the lowest penalised cost per state wins (ties: the
             earliest in this tuple, then the perturbed copies). ``"shifted"``: the single
@@ -171,7 +172,8 @@ class GMPCConfig:
                 f"initial_plans must be a non-empty tuple of distinct names from {INITIAL_PLANS}, got {plans!r}"
             )
         check_count("perturbed_starts", self.perturbed_starts, 0)
-        if not (math.isfinite(self.perturbation_scale) and self.perturbation_scale > 0):
+        scale = self.perturbation_scale
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale > 0):
             raise ValueError(f"perturbation_scale must be finite and > 0, got {self.perturbation_scale!r}")
         check_penalty_on(None, self.penalty_on)
         check_count("horizon", self.horizon, 1)

@@ -133,6 +133,9 @@ class GapRun:
         safe: Per episode, whether it stayed safe.
         agent_ms: Per step of every episode, the agent's wall time in ms.
         start_wins: GMPC: per start name, the problems it won over all episodes; else empty.
+        evaluations_per_step: GMPC: mean value-and-gradient calls per step (each one batched
+            call over every start and line-search step); else NaN (and in files written before
+            this field).
     """
 
     task: str
@@ -143,6 +146,7 @@ class GapRun:
     safe: list[bool]
     agent_ms: list[float]
     start_wins: dict[str, int]
+    evaluations_per_step: float = float("nan")
 
     @property
     def mean_safe_cost(self) -> float:
@@ -168,6 +172,7 @@ def run_method(
     agent, env = build(parse_method(method), task, agent_overrides=dict(overrides), compile=compile)
     try:
         wins: dict[str, int] = {}
+        evaluations = solves = 0
         cost: list[float] = []
         safe: list[bool] = []
         times: list[float] = []
@@ -179,10 +184,13 @@ def run_method(
             if isinstance(agent, GMPC):
                 for name, n in zip(agent.start_names, agent.stats.start_wins, strict=True):
                     wins[name] = wins.get(name, 0) + n
+                evaluations += agent.stats.evaluations
+                solves += agent.stats.solves
     finally:
         env.close()
     plain = {k: list(v) if isinstance(v, tuple) else v for k, v in overrides.items()}
-    return GapRun(task, method, variant, plain, cost, safe, times, wins)
+    per_step = evaluations / solves if solves else float("nan")
+    return GapRun(task, method, variant, plain, cost, safe, times, wins, per_step)
 
 
 def _cached(path: Path, make: Callable[[], GapRun]) -> GapRun:
@@ -252,8 +260,8 @@ def gap_report(runs: Mapping[str, list[GapRun]]) -> str:
     starts all three kept safe (in %; NaN where the single start is not dearer than the reference).
     """
     lines = [
-        "| task | method | variant | cost (safe) | safe | median ms | p95 ms | start wins |",
-        "|---|---|---|---|---|---|---|---|",
+        "| task | method | variant | cost (safe) | safe | median ms | p95 ms | evaluations/step | start wins |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for task, (ref, *variants) in runs.items():
         for run in (ref, *variants):
@@ -261,7 +269,8 @@ def gap_report(runs: Mapping[str, list[GapRun]]) -> str:
             wins = ", ".join(f"{k} {v}" for k, v in run.start_wins.items()) if len(run.start_wins) > 1 else ""
             lines.append(
                 f"| {task} | {run.method} | {run.variant or '-'} | {run.mean_safe_cost:.4f} | "
-                f"{sum(run.safe)}/{len(run.safe)} | {np.median(t):.1f} | {np.percentile(t, 95):.1f} | {wins} |"
+                f"{sum(run.safe)}/{len(run.safe)} | {np.median(t):.1f} | {np.percentile(t, 95):.1f} | "
+                f"{run.evaluations_per_step:.1f} | {wins} |"
             )
     lines += [
         "",

@@ -172,6 +172,7 @@ def test_perturbations_are_fixed_patterns() -> None:
         ({"perturbed_starts": 2.0}, "perturbed_starts"),
         ({"perturbation_scale": 0.0}, "perturbation_scale"),
         ({"perturbation_scale": float("nan")}, "perturbation_scale"),
+        ({"perturbation_scale": "0.5"}, "perturbation_scale"),
     ],
 )
 def test_bad_multi_start_config_is_a_clear_error(fields: dict[str, object], match: str) -> None:
@@ -186,12 +187,18 @@ def test_backup_start_needs_a_backup_controller(lq_task) -> None:
 
 @pytest.mark.slow
 def test_compiled_multi_start_equals_eager() -> None:
-    env, x = _states("SafeNav/QuadrotorRoom-v0", 2)
+    """The compiled ``B * K`` solve picks the same starts, costs and inputs as the eager one (unicycle).
+
+    Not on the quadrotor: there compiled and eager rounding grows over the 20-iteration budget into
+    different plans by the third step, for the single start as well (DECISIONS.md#gmpc-multi-start).
+    """
+    env, x = _states(ENVS[0], 2)
     task = env.unwrapped.task
     eager = GMPC(task, MULTI)
     compiled = GMPC(task, dataclasses.replace(MULTI, compile=True))
     for _ in range(3):
         ue, uc = eager.plan(x), compiled.plan(x)
-        torch.testing.assert_close(ue, uc, atol=1e-6, rtol=0)
         assert eager.stats.last_starts == compiled.stats.last_starts
+        torch.testing.assert_close(eager.last_cost, compiled.last_cost, atol=0, rtol=1e-9)
+        torch.testing.assert_close(ue, uc, atol=1e-6, rtol=0)
         x = task.step(x, ue)

@@ -67,3 +67,4 @@ def test_run_method_counts_the_start_wins_over_episodes() -> None:
     run = run_method("unicycle", "GMPC", {"initial_plans": ("shifted", "centre"), "max_iterations": 2}, 1, 0)
     assert set(run.start_wins) == {"shifted", "centre"}
     assert len(run.cost) == 1 and sum(run.start_wins.values()) == len(run.agent_ms) > 0
+    assert 1 <= run.evaluations_per_step <= 3  # the first evaluation and at most 2 iterations
