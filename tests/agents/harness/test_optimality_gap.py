@@ -12,7 +12,7 @@ from agents.harness.optimality_gap import GapConfig, GapRun, _cached, gap_report
 
 
 def _run(method: str, variant: str, cost: list[float], safe: list[bool]) -> GapRun:
-    return GapRun("unicycle", method, variant, {}, cost, safe, [1.0, 2.0, 3.0], {})
+    return GapRun("unicycle", method, variant, {}, cost, safe, [1.0, 2.0, 3.0], {}, 0.0)
 
 
 @pytest.mark.parametrize(
@@ -47,7 +47,7 @@ def test_report_pairs_on_the_safe_starts_and_states_the_gap_closed() -> None:
     report = gap_report({"unicycle": [ref, single, multi]})
     assert "| unicycle | centre | +5.00 [+5.00, +5.00] (2 both safe, 2 b cheaper) |" in report
     assert "-4.55 [-4.55, -4.55] (2 both safe, 0 b cheaper) | 50 (2) |" in report
-    assert "| unicycle | GMPC | single | 1.1000 | 2/3 | 2.0 |" in report
+    assert "| unicycle | GMPC | single | 1.1000 | 2/3 | 2.0 | 2.9 | 0.0 |" in report
 
 
 def test_a_cached_run_is_read_not_rerun(tmp_path: Path) -> None:

@@ -1,0 +1,30 @@
+"""scripts/gmpc_multistart_gap.py: its options are GapConfig's, and a bad one is an argparse error naming it."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = ROOT / "scripts" / "gmpc_multistart_gap.py"
+
+
+def _run(*argv: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+
+
+def test_the_options_are_the_config_fields_and_a_bad_variant_names_its_option() -> None:
+    bad = _run("--variants", "single,nope")
+    assert bad.returncode == 2 and "--variants" in bad.stderr and "nope" in bad.stderr
+    usage = bad.stderr.split("error:")[0]  # argparse prints the usage line first
+    for option in ("--tasks", "--episodes", "--variants", "--gmpc-overrides", "--reference", "--out"):
+        assert option in usage
