@@ -14,11 +14,10 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import sys
 from collections.abc import Sequence
 
-from agents.harness.config_cli import add_config_arguments, config_from_args
+from agents.harness.config_cli import parse_config
 from agents.harness.optimality_gap import GapConfig, gap_report, run_gap
 
 __all__ = ["main"]
@@ -26,9 +25,7 @@ __all__ = ["main"]
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
-    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
-    add_config_arguments(parser, GapConfig)
-    cfg = config_from_args(GapConfig, parser.parse_args(argv), parser=parser)
+    cfg = parse_config(GapConfig, argv, doc=__doc__)
     runs = run_gap(cfg, progress=lambda line: print(line, flush=True))
     print()
     print(gap_report(runs))

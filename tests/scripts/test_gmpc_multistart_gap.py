@@ -7,6 +7,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+from agents.harness.config_cli import parse_config
+from agents.harness.optimality_gap import GapConfig
+
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "gmpc_multistart_gap.py"
 
@@ -22,6 +27,16 @@ def _run(*argv: str) -> subprocess.CompletedProcess[str]:
     )
 
 
+def test_a_bad_variant_is_an_argparse_error_naming_its_option(capsys: pytest.CaptureFixture[str]) -> None:
+    """In process: the script's command line is GapConfig's (``parse_config``)."""
+    with pytest.raises(SystemExit) as exit_:
+        parse_config(GapConfig, ["--variants", "single,nope"], doc="gap")
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "--variants" in err and "nope" in err
+
+
+@pytest.mark.slow
 def test_the_options_are_the_config_fields_and_a_bad_variant_names_its_option() -> None:
     bad = _run("--variants", "single,nope")
     assert bad.returncode == 2 and "--variants" in bad.stderr and "nope" in bad.stderr
