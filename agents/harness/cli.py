@@ -552,8 +552,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     base = args.out if args.scenario == NOMINAL_SCENARIO else args.out / "scenarios" / args.scenario
     execution = execution_from_args(args)
     rows: list[dict[str, Any]] = []
+    flag = where == "filter" and isinstance(getattr(SafetyFilterConfig(), args.param), bool)
     for value in args.values:
-        kwargs = {args.param: value}
+        # A switch of the filter (certified_nominal, verify, ...) is swept as 0 and 1.
+        kwargs = {args.param: bool(value) if flag and value in (0.0, 1.0) else value}
         factory = functools.partial(
             build,
             args.method,
@@ -717,7 +719,12 @@ def _parser() -> argparse.ArgumentParser:
         default=NOMINAL_SCENARIO,
         help="the env options of this scenario (Experiment.scenarios); records go to OUT/scenarios/NAME/",
     )
-    p.add_argument("--values", type=_float_list, required=True, help="comma-separated values")
+    p.add_argument(
+        "--values",
+        type=_float_list,
+        required=True,
+        help="comma-separated values (a filter switch such as certified_nominal: 0,1)",
+    )
     p.add_argument("--episodes", type=_positive_int, default=50)
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", type=_folder, default="results/sweeps")

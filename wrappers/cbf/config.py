@@ -126,6 +126,13 @@ class SafetyFilterConfig:
             certificate must be before the filter leaves the chosen one, ``>= 0``; ``None``
             (default): the task model's ``BACKUP_HYSTERESIS``, else
             :data:`~wrappers.cbf.backup_choice.DEFAULT_HYSTERESIS`. Ignored with one backup.
+        certified_nominal: With the backup fallback and ``verify``: where the QP would change the
+            (box-clipped) nominal input but the nominal input's next state is certified (by any
+            backup), apply the nominal input unchanged (status ``"certified_nominal"``): the
+            one-step gatekeeper, the nominal for one step and then the backup. The guarantee is
+            the verification's, as for the QP's input; the QP's conditions only steer. Never at a
+            state whose conditions are not finite. ``False``: the QP's input wherever its
+            conditions bind (DECISIONS.md#certified-nominal).
     """
 
     mode: Mode = "joint"
@@ -149,6 +156,7 @@ class SafetyFilterConfig:
     nonfinite: NonFinitePolicy = "auto"
     safe_action: tuple[float, ...] | None = None
     backup_hysteresis: float | None = None
+    certified_nominal: bool = True
 
     def __post_init__(self) -> None:
         if self.mode not in ("joint", "sequential"):
@@ -180,6 +188,8 @@ class SafetyFilterConfig:
             )
         if not isinstance(self.verify, bool):
             raise ValueError(f"verify must be a bool, got {self.verify!r}")
+        if not isinstance(self.certified_nominal, bool):
+            raise ValueError(f"certified_nominal must be a bool, got {self.certified_nominal!r}")
         d = self.disturbance_bound
         if isinstance(d, bool) or not isinstance(d, int | float) or not (math.isfinite(d) and d >= 0):
             raise ValueError(f"disturbance_bound must be a finite number >= 0, got {d!r}")

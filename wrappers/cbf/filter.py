@@ -153,7 +153,9 @@ class FilterResult:
             ``"closed_form"``, ``"solved"`` (OSQP), ``"slack"`` (infeasible,
             least-violating input of the penalised-slack problem), ``"backup"`` (infeasible, and
             the backup fallback applied the backup action), ``"uncertified"`` (the QP's input
-            failed the backup verification: the backup action was applied), ``"fallback"``
+            failed the backup verification: the backup action was applied), ``"certified_nominal"``
+            (the QP would have changed the nominal input, whose next state is certified: the
+            nominal input, unchanged; ``SafetyFilterConfig.certified_nominal``), ``"fallback"``
             (every solver failed), ``"nonfinite_condition"`` (a condition evaluated to inf/NaN at
             this state) or ``"nonfinite_backup"`` (the backup action was needed and is not
             finite); in these three ``fallback`` says what was applied (the backup action, the
@@ -583,7 +585,8 @@ class SafetyFilter:
         u = self.as_applied(u)  # verify the input the plant will get
         solved = time.perf_counter()
         if self.uses_backup:
-            self.apply_backup(x, u, status, infeasible, fallback, accepts, self.backup_actions)
+            verified = self._certified_nominal(x, u, status, infeasible, fallback, u_nom, accepts)
+            self.apply_backup(x, u, status, infeasible, fallback, accepts, self.backup_actions, verified)
         pending = fallback == UNRESOLVED
         no_answer = pending | (status == "nonfinite_condition")  # with the backup applied at some of them
         if no_answer.any():
@@ -638,6 +641,33 @@ class SafetyFilter:
         out = out.reshape(x.shape[0], self.nu)
         return np.where(np.isfinite(out).all(1, keepdims=True), out, np.nan)
 
+    def _certified_nominal(
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        status: np.ndarray,
+        infeasible: np.ndarray,
+        fallback: np.ndarray,
+        u_nom: np.ndarray,
+        accepts: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    ) -> np.ndarray:
+        """``config.certified_nominal`` at ``N`` solved states, in place: the rows it applied the nominal at.
+
+        Where the QP changed the box-clipped nominal input (or had no input) and the conditions are
+        finite, the nominal input is applied unchanged, status ``"certified_nominal"``, if its next
+        state is certified (``accepts``); the returned mask ``(N,)`` marks those rows as verified.
+        """
+        verified = np.zeros(len(u), dtype=bool)
+        if not (self._verify and self.config.certified_nominal):
+            return verified
+        nominal = self.as_applied(np.clip(u_nom, self.u_low, self.u_high))
+        rows = np.flatnonzero((status != "nonfinite_condition") & ~np.all(u == nominal, axis=1))
+        if rows.size:
+            rows = rows[np.asarray(accepts(x[rows], nominal[rows]), dtype=bool)]
+            u[rows], status[rows], infeasible[rows], fallback[rows] = nominal[rows], "certified_nominal", False, "none"
+            verified[rows] = True
+        return verified
+
     def apply_backup(
         self,
         x: np.ndarray,
@@ -647,6 +677,7 @@ class SafetyFilter:
         fallback: np.ndarray,
         accepts: Callable[[np.ndarray, np.ndarray], np.ndarray],
         backup_action: Callable[[np.ndarray], np.ndarray],
+        verified: np.ndarray | None = None,
     ) -> None:
         """The backup fallback of ``N`` solved states, in place (the one home of the decision).
 
@@ -668,9 +699,12 @@ class SafetyFilter:
             accepts: ``(x (K, nx), u (K, nu)) -> (K,)`` bool: the next state is certified.
             backup_action: ``x (K, nx) -> (K, nu)``: the backup controller's inputs (a row with a
                 non-finite entry is not applied).
+            verified: ``(N,)`` bool, rows whose input ``accepts`` already certified (not checked
+                again); default none.
         """
         backup = infeasible.copy()
-        check = np.flatnonzero(~infeasible) if self._verify else np.zeros(0, dtype=int)
+        unchecked = ~infeasible if verified is None else ~infeasible & ~verified
+        check = np.flatnonzero(unchecked) if self._verify else np.zeros(0, dtype=int)
         if check.size:
             backup[check] = ~np.asarray(accepts(x[check], u[check]), dtype=bool)
         rows = np.flatnonzero(backup)

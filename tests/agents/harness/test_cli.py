@@ -128,6 +128,12 @@ def test_evaluate_and_sweep(tmp_path: Path, process: bool, agent: str, request: 
     rows = list(csv.DictReader((folder / "sweep_barrier_alpha.csv").open()))
     assert [float(r["value"]) for r in rows] == [2.0, 4.0]
     assert (folder / "sweep_barrier_alpha.png").exists()
+    switch = cli(AGENTS, main, "sweep", *args, "--param", "certified_nominal", "--values", "0,1", cwd=tmp_path)
+    assert switch.returncode == 0, switch.stderr  # a filter switch, swept as 0 and 1
+    rows = list(csv.DictReader((folder / "sweep_certified_nominal.csv").open()))
+    assert [float(r["value"]) for r in rows] == [0.0, 1.0]
+    bad = cli(AGENTS, main, "sweep", *args, "--param", "certified_nominal", "--values", "2", cwd=tmp_path)
+    assert bad.returncode == 2 and "certified_nominal must be a bool" in bad.stderr
 
 
 @pytest.mark.parametrize(

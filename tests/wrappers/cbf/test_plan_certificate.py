@@ -32,10 +32,14 @@ def test_a_plan_that_stays_safe_and_ends_certified_passes_unchanged() -> None:
     u, res = flt.filter(x, np.array([0.0]), plan)
     assert res.status == "plan" and not res.active and res.fallback == "none"
     assert u.tolist() == [0.0]
-    # Without the plan the single-step filter changes the same nominal input at the same state.
+    # Without the plan the next state (0.45 m out) is still certified: the one-step gatekeeper passes it too.
     flt.reset_episode()
     u_single, single = flt.filter(x, np.array([0.0]))
-    assert single.active and u_single[0] > 0
+    assert single.status == "certified_nominal" and not single.active and u_single.tolist() == [0.0]
+    # Without either, the QP of the chosen backup's conditions changes the same nominal input at the same state.
+    qp_only, _ = _filter(config=SafetyFilterConfig(certified_nominal=False))
+    u_qp, qp = qp_only.filter(x, np.array([0.0]))
+    assert qp.active and u_qp[0] > 0
 
 
 def test_a_plan_that_reaches_no_certified_state_is_not_taken() -> None:
