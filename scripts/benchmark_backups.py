@@ -20,9 +20,10 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -30,11 +31,15 @@ import numpy as np
 import torch
 
 import safe_nav_envs  # noqa: F401  (registers the envs)
+from agents.harness.config_cli import parse_config
 from agents.harness.experiments import comparison_tasks
 from agents.harness.records import episode_seed
+from agents.planning import check_count
 from agents.stress_agent import StressAgent, StressAgentConfig
 from wrappers import CBFSafetyFilter
 from wrappers.cbf.filter import SafetyFilter
+
+__all__ = ["BackupsBenchConfig", "main"]
 
 
 def _filters(env_id: str) -> tuple[dict[str, SafetyFilter], Any]:
@@ -73,14 +78,28 @@ def time_task(env_id: str, n: int, repeats: int) -> dict[str, dict[str, float]]:
     }
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--states", type=int, default=200, help="start states per task")
-    parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats")
-    parser.add_argument("--json", action="store_true", help="print the results as JSON")
-    args = parser.parse_args(argv)
-    if args.states < 1 or args.repeats < 1:
-        parser.error("--states and --repeats must be >= 1")
+@dataclass(frozen=True)
+class BackupsBenchConfig:
+    """One benchmark run.
+
+    Attributes:
+        states: Start states per task, ``>= 1``.
+        repeats: Interleaved repeats over them, ``>= 1``.
+        json: Print the results as JSON instead of the Markdown table.
+    """
+
+    states: int = 200
+    repeats: int = 5
+    json: bool = False
+
+    def __post_init__(self) -> None:
+        check_count("states", self.states, 1)
+        check_count("repeats", self.repeats, 1)
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """Run the benchmark ``argv`` asks for (options from :class:`BackupsBenchConfig`); print and return its numbers."""
+    args = parse_config(BackupsBenchConfig, argv, doc=__doc__)
     torch.set_num_threads(1)
     out: dict[str, Any] = {}
     for profile in comparison_tasks():
@@ -91,12 +110,13 @@ def main(argv: list[str] | None = None) -> None:
         out[profile.short] = {"backup_names": names, **time_task(profile.id, args.states, args.repeats)}
     if args.json:
         print(json.dumps(out, indent=2))
-        return
+        return out
     print("| task | backups | primary alone ms (median / p95) | every backup ms | with a plan ms |")
     print("|---|---|---|---|---|")
     for short, row in out.items():
         cells = [f"{row[k]['median_ms']:.3f} / {row[k]['p95_ms']:.3f}" for k in ("primary", "backups", "plan")]
         print(f"| {short} | {', '.join(row['backup_names'])} | " + " | ".join(cells) + " |")
+    return out
 
 
 if __name__ == "__main__":
