@@ -5,21 +5,41 @@ Usage: ``python scripts/demo.py [--out DIR] [--seed S]``.
 
 from __future__ import annotations
 
-import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
 from matplotlib.image import imsave
 
 import safe_nav_envs
+from agents.harness.config_cli import parse_config
+from agents.planning import check_count
+
+__all__ = ["DemoConfig", "main"]
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("results/demo"), help="output folder")
-    parser.add_argument("--seed", type=int, default=0, help="episode seed")
-    args = parser.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
+@dataclass(frozen=True)
+class DemoConfig:
+    """One demo run.
+
+    Attributes:
+        out: Output folder of the frames (created).
+        seed: Episode seed, ``>= 0``.
+    """
+
+    out: str = "results/demo"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_count("seed", self.seed, 0)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """One episode of random actions per registered env; a rendered frame of each in ``--out``."""
+    args = parse_config(DemoConfig, argv, doc=__doc__)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     for profile in safe_nav_envs.profiles():
         env = gym.make(profile.id, render_mode="rgb_array")
         env.reset(seed=args.seed)
@@ -28,7 +48,7 @@ def main(argv: list[str] | None = None) -> None:
         while not (terminated or truncated):
             _, _, terminated, truncated, info = env.step(env.action_space.sample())
             steps += 1
-        path = args.out / f"{profile.short}.png"
+        path = out / f"{profile.short}.png"
         imsave(path, env.render())
         outcome = "collided" if terminated else "survived"
         print(f"{profile.id}: {outcome} after {steps} steps, safety_margin {info['safety_margin']:.3f} m, saved {path}")
