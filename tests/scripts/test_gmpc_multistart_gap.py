@@ -2,29 +2,15 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
-import sys
-from pathlib import Path
+from collections.abc import Callable
 
 import pytest
 
 from agents.harness.config_cli import parse_config
 from agents.harness.optimality_gap import GapConfig
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "scripts" / "gmpc_multistart_gap.py"
-
-
-def _run(*argv: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, str(SCRIPT), *argv],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-    )
+ScriptRunner = Callable[..., subprocess.CompletedProcess[str]]
 
 
 def test_a_bad_variant_is_an_argparse_error_naming_its_option(capsys: pytest.CaptureFixture[str]) -> None:
@@ -37,8 +23,8 @@ def test_a_bad_variant_is_an_argparse_error_naming_its_option(capsys: pytest.Cap
 
 
 @pytest.mark.slow
-def test_the_options_are_the_config_fields_and_a_bad_variant_names_its_option() -> None:
-    bad = _run("--variants", "single,nope")
+def test_the_options_are_the_config_fields_and_a_bad_variant_names_its_option(run_script: ScriptRunner) -> None:
+    bad = run_script("gmpc_multistart_gap.py", "--variants", "single,nope")
     assert bad.returncode == 2 and "--variants" in bad.stderr and "nope" in bad.stderr
     usage = bad.stderr.split("error:")[0]  # argparse prints the usage line first
     for option in ("--tasks", "--episodes", "--variants", "--gmpc-overrides", "--reference", "--out"):
