@@ -8,8 +8,6 @@ from pathlib import Path
 
 import pytest
 
-import safe_nav_envs
-
 ScriptRunner = Callable[..., subprocess.CompletedProcess[str]]
 
 
@@ -17,6 +15,9 @@ ScriptRunner = Callable[..., subprocess.CompletedProcess[str]]
 def test_one_frame_per_registered_env(tmp_path: Path, run_script: ScriptRunner) -> None:
     done = run_script("demo.py", "--out", str(tmp_path), "--seed", "1")
     assert done.returncode == 0, done.stderr
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f"{p.short}.png" for p in safe_nav_envs.profiles())
+    # The subprocess registers the shipped tasks only (this process may hold tasks other tests registered).
+    saved = sorted(Path(line.rsplit("saved ", 1)[1]).name for line in done.stdout.splitlines())
+    assert sorted(p.name for p in tmp_path.iterdir()) == saved
+    assert {"unicycle.png", "quadrotor.png", "multirobot.png"} <= set(saved)
     bad = run_script("demo.py", "--seed", "-1")
     assert bad.returncode == 2 and "--seed" in bad.stderr
