@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from types import MappingProxyType
-from typing import ClassVar, Literal, NamedTuple
+from typing import ClassVar, Literal
 
 import numpy as np
 import scipy.linalg
@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from safe_nav_envs.tasks.base import TaskModel, _positive, check_finite_vector
+from safe_nav_envs.tasks.brake_backups import BrakeBackup, BrakeSelection, select_brakes
 from safe_nav_envs.tasks.certification import NamedBackup
 from wrappers.cbf.barrier import Barrier
 
@@ -23,31 +24,6 @@ __all__ = ["START_ALPHA", "BarrierForm", "BrakeBackup", "BrakeSelection", "Quadr
 START_ALPHA: float = 3.0
 
 BarrierForm = Literal["backup", "exact", "paper", "torque_aware"]
-
-
-class BrakeBackup(NamedTuple):
-    """One brake-and-hover backup of :class:`QuadrotorRoomTask` (:attr:`QuadrotorRoomTask.BRAKE_BACKUPS`).
-
-    Attributes:
-        name: The backup's name (:meth:`QuadrotorRoomTask.backups`, the filter's ``info["cbf_backup"]``).
-        horizontal_gain: ``k_x`` in 1/s: the wanted acceleration is ``(-k_x vx, g - k_z vz)``.
-        vertical_gain: ``k_z`` in 1/s.
-        level: The backup set's level ``eps > 0`` of the profile's own hover Lyapunov function,
-            ``V_p(z) <= eps`` (:meth:`QuadrotorRoomTask.brake_lyapunov`).
-        drift: The bound in m on the drift to rest from inside ``V_p <= eps``: the set keeps every
-            wall distance ``>= drift``.
-    """
-
-    name: str
-    horizontal_gain: float
-    vertical_gain: float
-    level: float
-    drift: float
-
-
-#: What ``QuadrotorRoomTask(brake_backups=...)`` takes: ``"primary"``, ``"all"`` (of
-#: :attr:`QuadrotorRoomTask.BRAKE_BACKUPS`), or profiles (or their names), the primary first.
-BrakeSelection = Literal["primary", "all"] | Sequence[str | BrakeBackup]
 
 
 class QuadrotorRoomTask(TaskModel):
@@ -235,7 +211,7 @@ class QuadrotorRoomTask(TaskModel):
         if not (self.max_start_speed >= 0.5 and math.isfinite(self.max_start_speed)):
             raise ValueError(f"max_start_speed must be finite and >= 0.5, got {max_start_speed}")
         self.check_goal(self.goal)
-        self.brake_backups: tuple[BrakeBackup, ...] = self._select_brakes(brake_backups)
+        self.brake_backups: tuple[BrakeBackup, ...] = select_brakes(brake_backups, self.BRAKE_BACKUPS, self.room)
         self._lyapunov = self._hover_lyapunov()
         self._lyapunovs = {self.brake_backups[0].name: self._lyapunov}
         for profile in self.brake_backups[1:]:
@@ -360,64 +336,6 @@ class QuadrotorRoomTask(TaskModel):
         if name not in self._lyapunovs:
             raise ValueError(f"unknown backup profile {name!r}; this task has {list(self._lyapunovs)}")
         return self._lyapunovs[name]
-
-    def _select_brakes(self, selection: BrakeSelection) -> tuple[BrakeBackup, ...]:
-        """The profiles of ``brake_backups`` (see the class docstring), checked.
-
-        Raises:
-            ValueError: as the class docstring's ``brake_backups``.
-        """
-        shipped = {p.name: p for p in self.BRAKE_BACKUPS}
-        if isinstance(selection, str):
-            if selection not in ("primary", "all"):
-                raise ValueError(
-                    f"brake_backups must be 'primary', 'all' or a sequence of profiles, got {selection!r}"
-                )
-            return self.BRAKE_BACKUPS[:1] if selection == "primary" else self.BRAKE_BACKUPS
-        if not isinstance(selection, Sequence):
-            raise ValueError(f"brake_backups must be 'primary', 'all' or a sequence of profiles, got {selection!r}")
-        profiles: list[BrakeBackup] = []
-        for item in selection:
-            if isinstance(item, str):
-                if item not in shipped:
-                    raise ValueError(f"brake_backups: unknown profile {item!r}; the shipped ones are {list(shipped)}")
-                item = shipped[item]
-            if not isinstance(item, BrakeBackup):
-                raise ValueError(f"brake_backups: expected a BrakeBackup or a name, got {item!r}")
-            profiles.append(self._check_brake(item))
-        if not profiles or profiles[0] != self.BRAKE_BACKUPS[0]:
-            raise ValueError(
-                f"brake_backups must start with the primary {self.BRAKE_BACKUPS[0].name!r} (the start cut and "
-                f"the robust backup use it), got {[p.name for p in profiles]}"
-            )
-        names = [p.name for p in profiles]
-        if len(set(names)) != len(names):
-            raise ValueError(f"brake_backups: repeated names in {names}")
-        return tuple(profiles)
-
-    def _check_brake(self, profile: BrakeBackup) -> BrakeBackup:
-        """``profile`` with float fields if its name, gains, level and drift are valid.
-
-        Whether its gains stabilise hover is :meth:`_hover_lyapunov`'s check, in the constructor.
-
-        Raises:
-            ValueError: naming the profile and the field.
-        """
-        if not (isinstance(profile.name, str) and profile.name):
-            raise ValueError(f"brake_backups: a profile's name must be a non-empty string, got {profile.name!r}")
-        where = f"brake_backups: profile {profile.name!r}"
-        kx = _positive(f"{where}: horizontal_gain", profile.horizontal_gain)
-        kz = _positive(f"{where}: vertical_gain", profile.vertical_gain)
-        level = _positive(f"{where}: level", profile.level)
-        drift = profile.drift
-        if isinstance(drift, bool | np.bool_) or not isinstance(drift, int | float | np.integer | np.floating):
-            raise ValueError(f"{where}: drift must be a real number >= 0, got {drift!r}")
-        if not (math.isfinite(drift) and drift >= 0):
-            raise ValueError(f"{where}: drift must be finite and >= 0, got {drift!r}")
-        x_min, x_max, z_min, z_max = self.room
-        if drift >= min(x_max - x_min, z_max - z_min) / 2:
-            raise ValueError(f"{where}: drift {drift} m leaves no room for the backup set in the room {self.room}")
-        return BrakeBackup(profile.name, kx, kz, level, float(drift))
 
     def _brake_backup_input(self, profile: BrakeBackup) -> Callable[[Tensor], Tensor]:
         """The controller ``(..., nx) -> (..., nu)`` of one profile (the primary's: :meth:`backup_input`)."""
