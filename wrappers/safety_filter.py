@@ -15,6 +15,7 @@ taking the Euler step of the given ``f``, ``g``; and ``state_fn``. It imports ne
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, SupportsFloat
 
@@ -174,6 +175,7 @@ def build_filter(
     if specs is not None:
         if state_dim is None:
             raise ValueError("a backup_set needs state_dim (the state dimension nx)")
+        specs = _retuned(specs, config)
         members = [BackupConditions(f, g, s, state_dim, int(space.shape[0]), u_low, u_high) for s in specs.values()]
         if len(members) == 1:
             conditions = members[0]
@@ -187,6 +189,21 @@ def build_filter(
         f, g, barriers or [], u_low, u_high, config, state_dim=state_dim, conditions=conditions,
         disturbance_matrix=matrix, input_dtype=space.dtype,
     )  # fmt: skip
+
+
+def _retuned(specs: dict[str, BackupSpec], config: SafetyFilterConfig | None) -> dict[str, BackupSpec]:
+    """``specs`` with ``config.backup_alpha`` / ``backup_tightening`` in place of each spec's own, where set."""
+    if config is None or (config.backup_alpha is None and config.backup_tightening is None):
+        return specs
+    alpha, tightening = config.backup_alpha, config.backup_tightening
+    return {
+        key: dataclasses.replace(
+            spec,
+            alpha=spec.alpha if alpha is None else alpha,
+            tightening=spec.tightening if tightening is None else tightening,
+        )
+        for key, spec in specs.items()
+    }
 
 
 def named_backup_specs(value: Any, name: str) -> dict[str, BackupSpec]:

@@ -195,6 +195,7 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
         self.last_result: BatchFilterResult | None = None
         self.last_filtered = np.zeros(n, dtype=bool)
         self._nominal = np.zeros((n, self._nu))
+        self._plans: np.ndarray | None = None
 
     @staticmethod
     def _autoreset_mode(env: VectorEnv) -> AutoresetMode:
@@ -261,8 +262,30 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
             self._update_states(obs, infos, mask)
             self._autoreset[mask] = False
             self.filter.reset_episode(np.flatnonzero(mask))
-        self.last_result, self.last_filtered = None, np.zeros(self._n, dtype=bool)
+        self.last_result, self.last_filtered, self._plans = None, np.zeros(self._n, dtype=bool), None
         return obs, infos
+
+    def offer_plans(self, plans: Any) -> None:
+        """Offer every env's planner inputs ``plans (N, H, nu)`` for the next ``step`` (row ``i``: env ``i``'s).
+
+        Row ``i``'s first input is env ``i``'s action.
+
+        The next step's batched filter call checks each filtered env's plan as
+        :meth:`~wrappers.safety_filter.CBFSafetyFilter.offer_plan` does one env's (gatekeeper: the plan
+        then the backup from its end, safe and ending certified, lets the action through unchanged,
+        ``cbf_status="plan"``); the plans are used once. The evaluation loop offers a batched planner's
+        plans (``agent.last_plan``) to a vector env that has this method.
+
+        Raises:
+            ValueError: ``plans`` not real numbers of shape ``(N, H, nu)``, ``H >= 1``.
+        """
+        p = real_action(plans, "plans")
+        if p.ndim != 3 or p.shape[0] != self._n or p.shape[2] != self._nu or p.shape[1] < 1:
+            raise ValueError(f"plans must have shape ({self._n}, H, {self._nu}) with H >= 1, got {p.shape}")
+        if not np.all(np.isfinite(p)):
+            bad = np.flatnonzero(~np.isfinite(p).all(axis=(1, 2)))
+            raise ValueError(f"plans must be finite; envs {bad[:10].tolist()} are not")
+        self._plans = p
 
     def actions(self, actions: Any) -> np.ndarray:
         """The filtered actions ``(N, nu)`` for the current states (``VectorActionWrapper`` API), recorded.
@@ -286,8 +309,11 @@ class VectorCBFSafetyFilter(VectorActionWrapper):
         run = ~self._autoreset if self._mode == AutoresetMode.NEXT_STEP else np.ones(n, dtype=bool)
         out = np.clip(u_nom, self.filter.u_low, self.filter.u_high)  # what a resetting env is sent (and ignores)
         result = None
+        plans, self._plans = self._plans, None
         if run.any():
-            out[run], result = self.filter.filter(self._states[run], u_nom[run], keys=np.flatnonzero(run))
+            out[run], result = self.filter.filter(
+                self._states[run], u_nom[run], keys=np.flatnonzero(run), plans=None if plans is None else plans[run]
+            )
         self.last_result, self.last_filtered, self._nominal = result, run, u_nom
         return out.astype(self._dtype)
 

@@ -213,8 +213,9 @@ class RunOptions:
             record's ``start`` is that state). ``None``: the env's own start distribution.
         offer_plans: Offer a planner's plan (``agent.last_plan``, ``(B, H, nu)``) to each env's safety
             filter before every step (``CBFSafetyFilter.offer_plan``: gatekeeper-style, the plan
-            then the backup lets the action through unchanged); ``False``: the single-step filter
-            only. Vector envs are not offered plans.
+            then the backup lets the action through unchanged; a vector env's
+            ``VectorCBFSafetyFilter.offer_plans``, every row at once); ``False``: the single-step
+            filter only.
         batch_size: Episodes per chunk when ``env`` is an env factory (``>= 1``); a single env
             runs one episode at a time, a vector env ``num_envs``.
     """
@@ -351,8 +352,8 @@ def _run_chunk(
         else:
             actions = agent.plan(rows.states()).numpy()
         elapsed = (time.perf_counter() - start) / len(chunk)
-        if options.offer_plans and isinstance(rows, _Envs):
-            _offer_plans(agent, rows.envs)
+        if options.offer_plans:
+            _offer_plans(agent, rows.envs if isinstance(rows, _Envs) else rows.env)
         statuses = _statuses(agent)
         steps = rows.step(actions, [not r.done for r in recorders] + [False] * (rows.width - len(chunk)))
         for j, rec in enumerate(recorders):
@@ -362,13 +363,23 @@ def _run_chunk(
     return [rec.record() for rec in recorders]
 
 
-def _offer_plans(agent: Any, envs: Sequence[gym.Env]) -> None:
-    """Hand row ``j`` of the agent's latest plan to env ``j``'s safety filter, where both exist."""
+def _offer_plans(agent: Any, envs: Sequence[gym.Env] | VectorEnv) -> None:
+    """Hand the agent's latest plans ``(B, H, nu)`` to the safety filters that take plans, where both exist.
+
+    Single envs: row ``j`` to env ``j``'s ``offer_plan``; a vector env: all rows to its ``offer_plans``.
+    """
     plan = getattr(agent, "last_plan", None)
     if plan is None:
         return
     plans = plan.detach().cpu().numpy() if isinstance(plan, torch.Tensor) else np.asarray(plan)
     if plans.ndim != 3:
+        return
+    if isinstance(envs, VectorEnv):
+        layer: Any = envs
+        while layer is not None and not callable(getattr(type(layer), "offer_plans", None)):
+            layer = getattr(layer, "env", None)  # vector wrappers keep the wrapped env in .env
+        if layer is not None and plans.shape[0] == envs.num_envs:
+            layer.offer_plans(plans)
         return
     for j, env in enumerate(envs[: plans.shape[0]]):
         try:

@@ -192,7 +192,11 @@ class BatchSafetyFilter:
         self.single.reset_episode(None if keys is None else [int(k) for k in np.asarray(keys).reshape(-1)])
 
     def filter(
-        self, x: np.ndarray, u_nom: np.ndarray, keys: np.ndarray | Sequence[int] | None = None
+        self,
+        x: np.ndarray,
+        u_nom: np.ndarray,
+        keys: np.ndarray | Sequence[int] | None = None,
+        plans: np.ndarray | Sequence[np.ndarray | None] | None = None,
     ) -> tuple[np.ndarray, BatchFilterResult]:
         """Minimally correct every ``u_nom[i]`` at state ``x[i]``, as :meth:`SafetyFilter.filter` does each.
 
@@ -200,13 +204,20 @@ class BatchSafetyFilter:
             x: States ``(N, nx)``, finite.
             u_nom: Nominal inputs ``(N, nu)`` (any finite values; the outputs are in the box).
             keys: The episode key of each state ``(N,)`` (the vector wrapper: its env indices) for the
-                once-per-episode non-finite warning (:meth:`SafetyFilter.decide`); default ``0 .. N-1``.
+                once-per-episode non-finite warning (:meth:`SafetyFilter.decide`), each key's committed
+                plan and, with several backups, its chosen backup; default ``0 .. N-1``.
+            plans: The planners' plans, ``(N, H, nu)`` or one ``(H, nu)`` array (or ``None``) per state:
+                row ``i`` is checked as :meth:`SafetyFilter.filter` checks its ``plan`` (gatekeeper:
+                accepted, the nominal input passes with status ``"plan"``; a key's committed plan is
+                followed at an uncertified state, ``"committed_plan"``). ``None``: no plans (a key's
+                committed plan is still followed).
 
         Returns:
             The filtered inputs ``(N, nu)`` float64 (a new array) and the :class:`BatchFilterResult`.
 
         Raises:
-            ValueError: ``x`` or ``u_nom`` of the wrong shape or not finite, or ``keys`` not ``(N,)`` ints.
+            ValueError: ``x`` or ``u_nom`` of the wrong shape or not finite, ``keys`` not ``(N,)`` ints, or
+                ``plans`` not ``N`` finite ``(H, nu)`` plans.
             NonFiniteConditionError: a state without an answer and no input to give it, as
                 :meth:`SafetyFilter.filter` raises. Other solver trouble never raises (see
                 ``BatchFilterResult.status``).
@@ -218,11 +229,17 @@ class BatchSafetyFilter:
             keys = np.asarray(keys)
             if keys.shape != (x.shape[0],) or not np.issubdtype(keys.dtype, np.integer):
                 raise ValueError(f"keys must be ({x.shape[0]},) ints, got {keys.dtype} {keys.shape}")
+        rows_plans = self._plans(plans, x.shape[0])
         t_cond = time.perf_counter()
         h, a, b = self._conditions(x, u_nom, keys)
         t_solve = time.perf_counter()
         parts: dict[str, float] = {}
-        u, status, infeasible, fallback = self.single.decide(x, h, a, b, u_nom, self._accepts, keys, parts)
+        key_of = np.arange(x.shape[0]) if keys is None else keys
+        planned = self._planned(x, u_nom, rows_plans, key_of)
+        if planned:
+            u, status, infeasible, fallback = self._decide_rest(x, h, a, b, u_nom, keys, planned, parts)
+        else:
+            u, status, infeasible, fallback = self.single.decide(x, h, a, b, u_nom, self._accepts, keys, parts)
         cond, slack, active = self.single.summarise(a, b, u, u_nom)
         end = time.perf_counter()
         result = BatchFilterResult(
@@ -245,6 +262,77 @@ class BatchSafetyFilter:
             },
         )
         return u, result
+
+    def _plans(self, plans: object, n: int) -> list[np.ndarray | None] | None:
+        """``plans`` as ``n`` rows of ``(H, nu)`` float64 arrays or ``None``; ``None`` for no plans at all.
+
+        Raises:
+            ValueError: not ``n`` rows, or a row not a finite ``(H, nu)`` array.
+        """
+        if plans is None:
+            return None
+        rows = list(np.asarray(plans, dtype=np.float64)) if isinstance(plans, np.ndarray) else list(plans)  # type: ignore[call-overload]
+        if len(rows) != n:
+            raise ValueError(f"plans must have one plan (or None) per state: {n}, got {len(rows)}")
+        out: list[np.ndarray | None] = []
+        for i, p in enumerate(rows):
+            if p is None:
+                out.append(None)
+                continue
+            arr = np.asarray(p, dtype=np.float64)
+            if arr.ndim != 2 or arr.shape[1] != self.nu or arr.shape[0] < 1 or not np.all(np.isfinite(arr)):
+                raise ValueError(f"plans[{i}] must be finite with shape (H, {self.nu}), H >= 1, got shape {arr.shape}")
+            out.append(arr)
+        return out
+
+    def _planned(
+        self, x: np.ndarray, u_nom: np.ndarray, plans: list[np.ndarray | None] | None, keys: np.ndarray
+    ) -> dict[int, tuple[np.ndarray, str]]:
+        """Row -> (input, status) of the rows the plan path decides (:meth:`SafetyFilter._plan_input`, per row).
+
+        Only rows with a plan or whose key has a committed plan are looked at; the others go to the
+        single-step filter, as the single filter's do.
+        """
+        single = self.single
+        out: dict[int, tuple[np.ndarray, str]] = {}
+        for i in range(x.shape[0]):
+            plan = None if plans is None else plans[i]
+            key = int(keys[i])
+            if plan is None and not single.has_committed_plan(key):
+                continue
+            decided = single._plan_input(x[i], u_nom[i], plan, key)
+            if decided is not None:
+                out[i] = decided
+        return out
+
+    def _decide_rest(
+        self,
+        x: np.ndarray,
+        h: np.ndarray,
+        a: np.ndarray,
+        b: np.ndarray,
+        u_nom: np.ndarray,
+        keys: np.ndarray | None,
+        planned: dict[int, tuple[np.ndarray, str]],
+        parts: dict[str, float],
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`SafetyFilter.decide` on the rows the plan path left, the planned rows' inputs put in place."""
+        n = x.shape[0]
+        u = np.empty((n, self.nu))
+        status = np.empty(n, dtype=object)
+        infeasible = np.zeros(n, dtype=bool)
+        fallback = np.empty(n, dtype=object)
+        for i, (ui, st) in planned.items():
+            u[i], status[i], fallback[i] = ui, st, "none" if st == "plan" else "plan"
+        rest = np.array([i for i in range(n) if i not in planned], dtype=int)
+        parts["solve"] = parts["verify"] = 0.0
+        if rest.size:
+            sub_keys = rest if keys is None else keys[rest]
+            ur, sr, ir, fr = self.single.decide(
+                x[rest], h[rest], a[rest], b[rest], u_nom[rest], self._accepts, sub_keys, parts
+            )
+            u[rest], status[rest], infeasible[rest], fallback[rest] = ur, sr, ir, fr
+        return u, status, infeasible, fallback
 
     def _chosen(self, n: int, keys: np.ndarray | None) -> np.ndarray | None:
         """The chosen backups' names ``(N,)`` (several backups), else ``None``."""

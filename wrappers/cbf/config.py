@@ -157,6 +157,8 @@ class SafetyFilterConfig:
     safe_action: tuple[float, ...] | None = None
     backup_hysteresis: float | None = None
     certified_nominal: bool = True
+    backup_alpha: float | None = None
+    backup_tightening: float | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("joint", "sequential"):
@@ -211,6 +213,8 @@ class SafetyFilterConfig:
             isinstance(hy, bool) or not isinstance(hy, int | float) or not (math.isfinite(hy) and hy >= 0)
         ):
             raise ValueError(f"backup_hysteresis must be None or a finite number >= 0, got {hy!r}")
+        _check_optional("backup_alpha", self.backup_alpha, allow_zero=False)
+        _check_optional("backup_tightening", self.backup_tightening, allow_zero=True)
 
     @property
     def nonfinite_policy(self) -> Literal["raise", "hold", "least_violation"]:
@@ -218,6 +222,21 @@ class SafetyFilterConfig:
         if self.nonfinite == "auto":
             return "hold" if self.safe_action is not None else "raise"
         return self.nonfinite
+
+
+def _check_optional(name: str, value: object, allow_zero: bool) -> None:
+    """``value`` is ``None`` or a finite real number ``> 0`` (``>= 0`` with ``allow_zero``).
+
+    Raises:
+        ValueError: naming ``name`` and the value.
+    """
+    if value is None:
+        return
+    bound = ">= 0" if allow_zero else "> 0"
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{name} must be None or a finite number {bound}, got {value!r}")
+    if value < 0 or (value == 0 and not allow_zero):
+        raise ValueError(f"{name} must be None or a finite number {bound}, got {value!r}")
 
 
 def _safe_action(value: object) -> tuple[float, ...] | None:

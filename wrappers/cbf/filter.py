@@ -312,8 +312,9 @@ class SafetyFilter:
             self._safe = safe
         #: The episode keys (:meth:`decide`) that have had their non-finite warning.
         self._warned: set[int] = set()
-        #: The rest of the last accepted plan (inputs as applied, ``(K, nu)``), then the backup: the committed plan.
-        self._committed: np.ndarray | None = None
+        #: Per episode key (the single filter: 0), the rest of its last accepted plan (inputs as applied,
+        #: ``(K, nu)``), then the backup: the committed plan.
+        self._committed: dict[int, np.ndarray] = {}
         self.f, self.g = f, g
         self.barriers = tuple(barriers)
         self.m = len(barriers) if conditions is None else int(conditions.m)
@@ -487,11 +488,15 @@ class SafetyFilter:
             backup=self.chosen_backups(np.zeros(1, dtype=int))[0],
         )
 
-    def _plan_input(self, x: np.ndarray, u_nom: np.ndarray, plan: np.ndarray | None) -> tuple[np.ndarray, str] | None:
-        """The input and status of the plan path of :meth:`filter`, or ``None`` for the single-step filter."""
+    def _plan_input(
+        self, x: np.ndarray, u_nom: np.ndarray, plan: np.ndarray | None, key: int = 0
+    ) -> tuple[np.ndarray, str] | None:
+        """The input and status of the plan path of :meth:`filter` at episode key ``key``, or ``None`` for the
+        single-step filter (:class:`~wrappers.cbf.batch.BatchSafetyFilter` calls it per row with a plan or a
+        committed plan)."""
         cond = self._conditions
         if not (self.uses_backup and getattr(cond, "checks_plans", False)):
-            self._committed = None
+            self._committed.pop(key, None)
             return None
         if plan is not None:
             p = np.asarray(plan, dtype=np.float64)
@@ -501,18 +506,21 @@ class SafetyFilter:
             first = self.as_applied(np.clip(u_nom, self.u_low, self.u_high)[None])[0]
             steps = cond.plan_steps(x, applied) if np.array_equal(applied[0], first) else 0  # type: ignore[union-attr]
             if steps:
-                self._committed = applied[1:steps]  # then the backup, from a certified state
+                self._committed[key] = applied[1:steps]  # then the backup, from a certified state
                 return first, "plan"
-        rest = self._committed
+        rest = self._committed.pop(key, None)
         if rest is not None and rest.shape[0] and not bool(cond.certified(x[None])[0]):  # type: ignore[union-attr]
-            self._committed = rest[1:]
+            self._committed[key] = rest[1:]
             return rest[0], "committed_plan"
-        self._committed = None
         return None
+
+    def has_committed_plan(self, key: int = 0) -> bool:
+        """Whether episode key ``key`` has a committed plan (:meth:`filter`) that a later state may follow."""
+        return key in self._committed
 
     def reset_episode(self, keys: Iterable[int] | None = None) -> None:
         """Start a new episode: the next state without an answer warns again (every key, or those of ``keys``),
-        with several backups the backup is chosen afresh, and (key 0) no plan is committed.
+        with several backups the backup is chosen afresh, and no plan is committed.
 
         The non-finite ``RuntimeWarning`` of :meth:`decide` is issued once per episode key (the
         single filter's one state is key 0, a batch's rows their :meth:`decide` ``keys``); the
@@ -520,11 +528,12 @@ class SafetyFilter:
         filter used without a wrapper warns once until this is called.
         """
         keys = None if keys is None else [int(k) for k in keys]
-        if keys is None or 0 in keys:
-            self._committed = None
         if keys is None:
+            self._committed.clear()
             self._warned.clear()
         else:
+            for k in keys:
+                self._committed.pop(k, None)
             self._warned.difference_update(keys)
         reset_choice = getattr(self._conditions, "reset_choice", None)
         if callable(reset_choice):  # several backups: a new episode chooses its backup afresh

@@ -79,6 +79,25 @@ def test_batched_gmpc_on_the_vector_env_equals_sequential(steps: int | None) -> 
         assert a.cost == pytest.approx(b.cost, rel=1e-9)
 
 
+@pytest.mark.parametrize("task", ["unicycle", "quadrotor"])
+def test_filtered_gmpc_offers_its_plans_on_the_vector_env_as_on_single_envs(task: str) -> None:
+    """GMPC-CBF (plans offered to the filter, the batched filter's plan path) gives the single envs' records."""
+    from agents.harness.comparison import build, build_vector
+    from agents.harness.methods import parse_method
+
+    method, kwargs, agent_fields = parse_method("GMPC-CBF"), {"max_episode_steps": 12}, {"max_iterations": 5}
+    agent, env = build(method, task, env_kwargs=kwargs, agent_overrides=agent_fields)
+    seq = evaluate(agent, env, n_episodes=3, seed=5)
+    planner, venv = build_vector(method, task, 3, env_kwargs=kwargs, agent_overrides=agent_fields)
+    vec = evaluate(planner, venv, n_episodes=3, seed=5)
+    for a, b in zip(seq.records, vec.records, strict=True):
+        same = (a.safe, a.length, a.goal_reached, a.interventions)
+        assert same == (b.safe, b.length, b.goal_reached, b.interventions)
+        assert a.cost == pytest.approx(b.cost, rel=1e-9)
+    venv.close()
+    env.close()
+
+
 def test_bad_vector_envs() -> None:
     single = gym.make("SafeNav/Unicycle-v0")
     disabled = gym.make_vec("SafeNav/Unicycle-v0", num_envs=2, autoreset_mode=AutoresetMode.DISABLED)

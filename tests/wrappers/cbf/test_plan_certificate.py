@@ -155,3 +155,66 @@ def test_the_compiled_plan_check_agrees_with_the_eager_one(task_name: str) -> No
         assert answers[-1] == eager.plan_steps(x, np.array(plan))
     assert all(a == 15 for a in answers[0::2])  # the primary backup's own plan from a state it certifies
     assert not all(a == 15 for a in answers[1::2])
+
+
+def _scenario(x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """The committed-plan test's nominal and plan at ``x``: straight on with a straight plan before the
+    obstacle, then a left turn with a plan that turns on (it hits the obstacle); far left rows get no plan."""
+    if x[1] > 0.2:
+        return np.array([-4.0]), None
+    if x[0] < -0.25:
+        return np.array([0.0]), np.zeros((30, 1))
+    return np.array([4.0]), np.full((30, 1), 4.0)
+
+
+def test_the_batched_filter_takes_the_single_filters_plan_decisions_row_by_row() -> None:
+    """BatchSafetyFilter.filter(..., plans=...) against SafetyFilter.filter(..., plan) per episode: the same
+    inputs and statuses at every step, each key with its own committed plan (rows without a plan mixed in)."""
+    from wrappers.cbf.batch import BatchSafetyFilter
+
+    single, task = _filter(primary_only=True)
+    batch = BatchSafetyFilter(_filter(primary_only=True)[0])
+    starts = np.array([[-0.8, y, 0.0] for y in (-0.34, -0.32, -0.3, -0.28)] + [[-0.5, 0.0, 0.0], [-0.6, 0.3, 0.0]])
+    n, steps = starts.shape[0], 40
+    want_u = np.zeros((n, steps, 1))
+    want_status = np.empty((n, steps), dtype=object)
+    for i, x in enumerate(starts):  # one episode per row, the single filter reset between them
+        single.reset_episode()
+        for k in range(steps):
+            u_nom, plan = _scenario(x)
+            u, res = single.filter(x, u_nom, plan)
+            want_u[i, k], want_status[i, k] = u, res.status
+            x = _step(task, x, u)
+    x = starts.copy()
+    for k in range(steps):
+        pairs = [_scenario(row) for row in x]
+        u, res = batch.filter(x, np.stack([p[0] for p in pairs]), plans=[p[1] for p in pairs])
+        np.testing.assert_array_equal(u, want_u[:, k])
+        assert res.status.tolist() == want_status[:, k].tolist()
+        assert all((f == "plan") == (s == "committed_plan") for f, s in zip(res.fallback, res.status, strict=True))
+        x = np.stack([_step(task, x[i], u[i]) for i in range(n)])
+    seen = set(want_status.ravel().tolist())
+    assert {"plan", "committed_plan"} <= seen
+    batch.reset_episode([0])
+    assert not batch.single.has_committed_plan(0)
+
+
+def test_the_vector_wrapper_takes_offered_plans_once_and_refuses_bad_ones() -> None:
+    from wrappers import VectorCBFSafetyFilter
+
+    venv = VectorCBFSafetyFilter(gym.make_vec("SafeNav/Unicycle-v0", num_envs=2))
+    start = np.array([-0.5, 0.0, 0.0])
+    venv.reset(seed=0, options={"initial_state": np.stack([start, start])})
+    plan = np.array([[0.0]] + [[4.0]] * 19)
+    venv.offer_plans(np.stack([plan, plan]))
+    _, _, _, _, info = venv.step(np.zeros((2, 1), dtype=np.float32))
+    assert info["cbf_status"].tolist() == ["plan", "plan"] and not info["cbf_active"].any()
+    _, _, _, _, info = venv.step(np.zeros((2, 1), dtype=np.float32))  # not offered again: the single-step filter
+    assert "plan" not in info["cbf_status"].tolist()
+    with pytest.raises(ValueError, match=r"plans must have shape \(2, H, 1\)"):
+        venv.offer_plans(np.zeros((3, 5, 1)))
+    with pytest.raises(ValueError, match="plans must be finite; envs \\[1\\]"):
+        bad = np.zeros((2, 5, 1))
+        bad[1, 2, 0] = np.nan
+        venv.offer_plans(bad)
+    venv.close()
