@@ -194,6 +194,54 @@ def _vector_norm(t: Any, ord: float = 2, dim: Any = None, keepdim: bool = False,
     raise UnsupportedGraphError(f"vector norm of order {ord}")
 
 
+class _NoIndex:
+    """Stands for an element of the indices of a traced ``min``/``max`` reduction: any use fails the trace."""
+
+    def __repr__(self) -> str:
+        return "<the index of a traced min/max>"
+
+
+def _reduce_extreme(t: Any, op: str, dims: Sequence[int] | int | None, keepdim: bool) -> np.ndarray:
+    """``Min``/``Max`` (``op``: ``"minimum"``/``"maximum"``) of ``t`` over ``dims`` (all when empty or ``None``)."""
+    t = _obj(t)
+    if t.ndim == 0:
+        return t
+    if isinstance(dims, int):
+        dims = [dims]
+    axes = tuple(range(t.ndim)) if not dims else tuple(_dim(d, t.ndim) for d in dims)
+    out = t
+    for axis in sorted(axes, reverse=True):
+        if out.shape[axis] == 0:
+            raise UnsupportedGraphError("a min/max over an empty dimension")
+        parts = [out[_index(out.ndim, axis, i)] for i in range(out.shape[axis])]
+        acc = parts[0]
+        for part in parts[1:]:
+            acc = _obj(_vec_binary[op](acc, part))
+        out = np.expand_dims(acc, axis) if keepdim else acc
+    return _obj(out)
+
+
+def _extreme(op: str) -> Callable[..., Any]:
+    """``aten.min``/``aten.max``: all elements, ``(values, indices)`` along a dim, or elementwise against a tensor.
+
+    The indices of the ``dim`` form are :class:`_NoIndex` elements: a function that uses them
+    (argmin as data) fails the trace (:class:`UnsupportedGraphError`), one that keeps the values traces.
+    """
+
+    def run(t: Any, dim: Any = None, keepdim: bool = False) -> Any:
+        if isinstance(dim, np.ndarray):  # min.other / max.other
+            return _obj(_vec_binary[op](_obj(t), dim))
+        if dim is None:
+            return _reduce_extreme(t, op, None, False)
+        values = _reduce_extreme(t, op, [dim], keepdim)
+        indices = np.empty(values.shape, dtype=object)
+        for i in np.ndindex(values.shape):
+            indices[i] = _NoIndex()
+        return values, indices
+
+    return run
+
+
 def _copy_into(dst: np.ndarray, src: Any) -> np.ndarray:
     dst[...] = np.broadcast_to(_obj(src), dst.shape)
     return dst
@@ -333,6 +381,10 @@ _HANDLERS: dict[str, Callable[..., Any]] = {
     "masked_fill": lambda t, mask, v: _obj(_vec_where(_obj(mask), _obj(v), _obj(t))),
     "masked_fill_": lambda t, mask, v: _copy_into(t, _vec_where(_obj(mask), _obj(v), _obj(t))),
     "sum": _sum,
+    "min": _extreme("minimum"),
+    "max": _extreme("maximum"),
+    "amin": lambda t, dim=(), keepdim=False: _reduce_extreme(t, "minimum", dim, keepdim),
+    "amax": lambda t, dim=(), keepdim=False: _reduce_extreme(t, "maximum", dim, keepdim),
     "mean": _mean,
     "linalg_vector_norm": _vector_norm,
     "mm": _matmul,

@@ -1,0 +1,351 @@
+"""Problem 4's cost, its adjoint gradient and GMPC's batched L-BFGS as generated C, called through ``ctypes``.
+
+The eager planners spend their time in torch dispatch (one GMPC step: 20 L-BFGS iterations,
+each a batched rollout and its autograd, tens of milliseconds), ``torch.compile`` builds for
+minutes. Here the task's own torch functions are traced once per stage to SymPy
+(:func:`wrappers.cbf.symbolic.trace_sympy`, the translation the filter's kernels and
+:mod:`agents.nlp` use): the step ``F(x, u)``, the running cost ``r(x, u)``, the terminal cost
+``phi(x)`` and the penalised function ``l(x)`` (``task.safety``); SymPy differentiates them (``dF/dx``,
+``dF/du``, ``dr/dx``, ``dr/du``, ``dl/dx``, ``dphi/dx``), prints them as C with common
+subexpressions shared, and the fixed C loop of :mod:`agents.native_planner_source` does the rest:
+the rollout and penalised cost of a batch of plans (:meth:`PlannerKernel.values`, MPPI's
+samples), the adjoint gradient w.r.t. the reparametrised plan (:meth:`PlannerKernel.value_gradient`)
+and the whole batched L-BFGS of :mod:`agents.lbfgs` (:meth:`PlannerKernel.solve`): one GMPC
+control step is one ``ctypes`` call. Nothing model-specific is written by hand; the torch code
+(:mod:`agents.planning`, :mod:`agents.lbfgs`) stays the reference the kernel is tested against
+(``tests/agents/test_native_planner.py``).
+
+The library is compiled with the system C compiler into the private, verified per-user cache of
+:func:`wrappers.cbf.compiler.compile_source`; a second build of the same task in a process (or a
+later process) reuses it, so a build costs the trace and the SymPy work (about a second) after
+the first compile. Every generated map is compared with its torch function (values and
+autograd derivatives) at a few random points when the kernel is built.
+
+Not (yet) generated: ``penalty_on="backup"`` (the backup certificate is a rollout of the backup
+controller with a minimum over it; :func:`build_planner_kernel` raises
+:class:`~wrappers.cbf.compiler.NativeUnavailableError` and the planners fall back to torch).
+Measurements: DECISIONS.md#gmpc-native.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import sympy as sp
+import torch
+from torch import Tensor
+
+from agents.native_planner_source import PLANNER_TEMPLATE
+from agents.planning import PenalisedCost, action_box
+from safe_nav_envs.tasks.base import TaskModel
+from wrappers.cbf.compiler import NativeUnavailableError, compile_source
+from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
+
+__all__ = ["REPARAMS", "NativeUnavailableError", "PlannerKernel", "build_planner_kernel"]
+
+#: The plan variables the kernel takes: ``U = mid + half tanh(Z)``, ``mid + half sin(Z)``, or ``U`` itself.
+REPARAMS: dict[str, int] = {"tanh": 0, "sin": 1, "identity": 2}
+
+#: Random points at which the generated maps are compared with torch when a kernel is built.
+_CHECK_POINTS = 4
+#: Relative (and absolute) tolerance of that check.
+_CHECK_TOL = 1e-9
+
+_I, _D, _P = ctypes.c_int, ctypes.c_double, ctypes.c_void_p
+
+
+def _trace(fn: Callable[..., Tensor], symbols: Sequence[Sequence[sp.Symbol]], examples: Sequence[Tensor],
+           size: int, what: str) -> list[sp.Expr]:  # fmt: skip
+    """``fn`` traced on symbolic arguments, flattened to ``size`` SymPy expressions.
+
+    Raises:
+        NativeUnavailableError: the tracer cannot translate ``fn`` or it gives another number of values.
+    """
+    try:
+        (out,) = trace_sympy(fn, examples, [np.array(s, dtype=object) for s in symbols])
+        flat = [sp.sympify(v) for v in np.asarray(out, dtype=object).reshape(-1).tolist()]
+    except (UnsupportedGraphError, sp.SympifyError, ValueError) as exc:
+        raise NativeUnavailableError(f"the planner kernel cannot translate {what}: {exc}") from exc
+    if len(flat) != size:
+        raise NativeUnavailableError(f"{what} gave {len(flat)} values, the planner kernel needs {size}")
+    return flat
+
+
+def _c_ready(expr: sp.Expr) -> sp.Expr:
+    """``expr`` with the derivative of a min/max (``Heaviside``) as a C-printable ``Piecewise`` (1/2 at a tie)."""
+    if not expr.has(sp.Heaviside):
+        return expr
+    return expr.replace(sp.Heaviside, lambda a, *_: sp.Piecewise((0.0, a < 0), (1.0, a > 0), (0.5, True)))
+
+
+def _c_body(outputs: Sequence[tuple[str, Sequence[sp.Expr]]], inputs: Sequence[tuple[str, Sequence[sp.Symbol]]]) -> str:
+    """C statements ``name[i] = expr_i`` for every output (common subexpressions shared) of the named input arrays."""
+    flat = [_c_ready(sp.sympify(e)) for _, exprs in outputs for e in exprs]
+    replacements, reduced = sp.cse(flat, symbols=sp.numbered_symbols("t_"))
+    subs = {s: sp.Symbol(f"{name}[{i}]") for name, syms in inputs for i, s in enumerate(syms)}
+    lines = [f"    const double {sym} = {sp.ccode(expr.xreplace(subs))};" for sym, expr in replacements]
+    it = iter(reduced)
+    for name, exprs in outputs:
+        for i in range(len(exprs)):
+            lines.append(f"    {name}[{i}] = {sp.ccode(sp.sympify(next(it)).xreplace(subs))};")
+    unused = [f"    (void){name};" for name, _ in inputs if not any(f"{name}[" in line for line in lines)]
+    return "\n".join(unused + lines)
+
+
+def _jacobian(exprs: Sequence[sp.Expr], syms: Sequence[sp.Symbol]) -> list[sp.Expr]:
+    """Row-major ``d exprs_i / d syms_j``."""
+    return [sp.diff(e, s) for e in exprs for s in syms]
+
+
+def _arr(x: np.ndarray | Tensor) -> np.ndarray:
+    if isinstance(x, Tensor):
+        x = x.detach().numpy()
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
+class PlannerKernel:
+    """The compiled planner of one task and penalised cost (see the module docstring).
+
+    Methods take float64 arrays (numpy, or CPU tensors) and return C-contiguous numpy arrays.
+
+    Attributes:
+        nx: State dimension.
+        nu: Input dimension.
+        weight: ``lambda`` of the penalty.
+        penalty_margin: ``delta`` of the penalty.
+        mid: The input box's centre ``(nu,)``.
+        half: Its half-widths ``(nu,)``.
+        digest: The sha256 of the generated C source (equal digests: the same kernel).
+    """
+
+    def __init__(
+        self, lib: ctypes.CDLL, nx: int, nu: int, weight: float, penalty_margin: float,
+        mid: np.ndarray, half: np.ndarray, digest: str,
+    ) -> None:  # fmt: skip
+        self.nx, self.nu, self.weight, self.penalty_margin, self.digest = nx, nu, weight, penalty_margin, digest
+        self.mid, self.half = _arr(mid), _arr(half)
+        self._values, self._vg, self._solve, self._stage = lib.values, lib.value_gradient, lib.solve, lib.stage
+        self._values.argtypes = [_I, _P, _I, _P, _I, _I, _D, _D, _P, _P, _P]
+        self._values.restype = None
+        self._vg.argtypes = [_I, _P, _P, _I, _I, _D, _D, _P, _P, _P, _P]
+        self._vg.restype = _I
+        self._solve.argtypes = [_I, _P, _P, _I, _I, _D, _D, _P, _P, _I, _I, _I, _P, _D, _D, _D, _P, _P, _P, _P, _P]
+        self._solve.restype = _I
+        self._stage.argtypes = [_P] * 16
+        self._stage.restype = None
+
+    def _reparam(self, reparam: str) -> int:
+        try:
+            return REPARAMS[reparam]
+        except KeyError:
+            raise ValueError(f"reparam must be one of {tuple(REPARAMS)}, got {reparam!r}") from None
+
+    def values(self, x0: np.ndarray | Tensor, U: np.ndarray | Tensor) -> np.ndarray:
+        """Problem 4's cost of plans: ``x0 (B, nx)``, ``U (B, K, H, nu)`` (inputs, not clipped) -> ``(B, K)``."""
+        x, u = _arr(x0), _arr(U)
+        B, K, H = u.shape[0], u.shape[1], u.shape[2]
+        if x.shape != (B, self.nx) or u.shape[3:] != (self.nu,):
+            raise ValueError(f"values needs x0 (B, {self.nx}) and U (B, K, H, {self.nu}), got {x.shape}, {u.shape}")
+        out = np.empty((B, K))
+        self._values(B, x.ctypes.data, K, u.ctypes.data, H, 2, self.weight, self.penalty_margin,
+                     self.mid.ctypes.data, self.half.ctypes.data, out.ctypes.data)  # fmt: skip
+        return out
+
+    def value_gradient(
+        self, x0: np.ndarray | Tensor, z: np.ndarray | Tensor, horizon: int, reparam: str = "tanh"
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Cost and adjoint gradient: ``x0 (B, nx)``, ``z (B, H*nu)`` -> ``(f (B,), df/dz (B, H*nu))``.
+
+        ``z`` are the ``reparam`` variables (``"identity"``: the inputs themselves).
+
+        Raises:
+            MemoryError: the kernel's scratch could not be allocated.
+        """
+        x, zz = _arr(x0), _arr(z)
+        B = x.shape[0]
+        f, g = np.empty(B), np.empty((B, horizon * self.nu))
+        if zz.shape != g.shape:
+            raise ValueError(f"z must have shape {g.shape}, got {zz.shape}")
+        rc = self._vg(
+            B, x.ctypes.data, zz.ctypes.data, horizon, self._reparam(reparam), self.weight, self.penalty_margin,
+            self.mid.ctypes.data, self.half.ctypes.data, f.ctypes.data, g.ctypes.data,
+        )  # fmt: skip
+        if rc != 0:
+            raise MemoryError("the planner kernel could not allocate its scratch")
+        return f, g
+
+    def solve(
+        self,
+        x0: np.ndarray | Tensor,
+        z0: np.ndarray | Tensor,
+        horizon: int,
+        reparam: str,
+        budget: int,
+        history: int,
+        steps: Sequence[float],
+        c1: float,
+        tol_grad: float,
+        tol_change: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The batched L-BFGS of :mod:`agents.lbfgs` from ``z0 (B, H*nu)`` at states ``x0 (B, nx)``.
+
+        Args:
+            x0: States ``(B, nx)``.
+            z0: Starts ``(B, H*nu)`` in the ``reparam`` variables.
+            horizon: ``H``.
+            reparam: ``"tanh"``, ``"sin"`` or ``"identity"``.
+            budget: Iterations at most.
+            history: L-BFGS memory ``m``.
+            steps: The line search's trial step sizes.
+            c1: Armijo constant.
+            tol_grad: Gradient max-norm stopping test.
+            tol_change: Relative value-change stopping test.
+
+        Returns:
+            ``(z (B, H*nu), f (B,), iterations (B,), loops (B,), failed (B,) bool)``: ``iterations``
+            the accepted iterations per row, ``loops`` the iteration in which the row became done
+            (the torch reference runs ``max(loops)`` iterations), ``failed`` a start whose value or
+            gradient was not finite (``f`` is then that value, not NaN-masked).
+
+        Raises:
+            MemoryError: the kernel's scratch could not be allocated.
+        """
+        x, z_start = _arr(x0), _arr(z0)
+        B, n = z_start.shape
+        st = _arr(np.asarray(steps, dtype=np.float64))
+        z, f = np.empty((B, n)), np.empty(B)
+        iters, loops, failed = np.empty(B, np.int64), np.empty(B, np.int64), np.empty(B, np.int64)
+        rc = self._solve(
+            B, x.ctypes.data, z_start.ctypes.data, horizon, self._reparam(reparam), self.weight, self.penalty_margin,
+            self.mid.ctypes.data, self.half.ctypes.data, budget, history, st.shape[0], st.ctypes.data, c1, tol_grad,
+            tol_change, z.ctypes.data, f.ctypes.data, iters.ctypes.data, loops.ctypes.data, failed.ctypes.data,
+        )  # fmt: skip
+        if rc != 0:
+            raise MemoryError("the planner kernel could not allocate its scratch")
+        return z, f, iters, loops, failed.astype(bool)
+
+    def stage(self, x: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray]:
+        """Every generated map at one point ``x (nx,)``, ``u (nu,)`` (the build's check against torch).
+
+        Returns:
+            ``{"step", "step_x" (nx, nx), "step_u" (nx, nu), "running", "running_x", "running_u",
+            "penalised", "penalised_x", "terminal", "terminal_x"}`` and the values-only twins
+            ``"step_value"``, ``"running_value"``, ``"penalised_value"``, ``"terminal_value"``.
+        """
+        nx, nu = self.nx, self.nu
+        xa, ua = _arr(x), _arr(u)
+        shapes = {
+            "step": (nx,), "step_x": (nx, nx), "step_u": (nx, nu), "step_value": (nx,),
+            "running": (1,), "running_x": (nx,), "running_u": (nu,), "running_value": (1,),
+            "penalised": (1,), "penalised_x": (nx,), "penalised_value": (1,),
+            "terminal": (1,), "terminal_x": (nx,), "terminal_value": (1,),
+        }  # fmt: skip
+        out = {k: np.empty(s) for k, s in shapes.items()}
+        self._stage(xa.ctypes.data, ua.ctypes.data, *(a.ctypes.data for a in out.values()))
+        return out
+
+
+def _torch_stage(
+    task: TaskModel, penalised: Callable[[Tensor], Tensor], x: np.ndarray, u: np.ndarray
+) -> dict[str, np.ndarray]:
+    """The torch twins of :meth:`PlannerKernel.stage`'s maps (autograd derivatives)."""
+    xt, ut = torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(u, dtype=torch.float64)
+    jac = torch.autograd.functional.jacobian
+    out = {
+        "step": task.step(xt, ut),
+        "step_x": jac(lambda a: task.step(a, ut), xt),
+        "step_u": jac(lambda b: task.step(xt, b), ut),
+        "running": task.running_cost(xt, ut).reshape(1),
+        "running_x": jac(lambda a: task.running_cost(a, ut), xt),
+        "running_u": jac(lambda b: task.running_cost(xt, b), ut),
+        "penalised": penalised(xt).reshape(1),
+        "penalised_x": jac(penalised, xt),
+        "terminal": task.terminal_cost(xt).reshape(1),
+        "terminal_x": jac(task.terminal_cost, xt),
+    }
+    return {k: v.detach().numpy().reshape(-1) for k, v in out.items()}
+
+
+def _check(kernel: PlannerKernel, task: TaskModel, penalised: Callable[[Tensor], Tensor]) -> None:
+    """Compare every generated map with torch at random states and in-box inputs.
+
+    Raises:
+        NativeUnavailableError: a map differs by more than ``1e-9`` (relative), naming it.
+    """
+    rng = np.random.default_rng(0)
+    low, high = task.u_low.numpy(), task.u_high.numpy()
+    for _ in range(_CHECK_POINTS):
+        x = rng.normal(size=task.nx)
+        u = low + rng.uniform(size=task.nu) * (high - low)
+        got = kernel.stage(x, u)
+        for name, want in _torch_stage(task, penalised, x, u).items():
+            for key in (name, f"{name}_value") if f"{name}_value" in got else (name,):
+                have = got[key].reshape(-1)
+                if have.shape != want.shape or not np.allclose(have, want, rtol=_CHECK_TOL, atol=_CHECK_TOL,
+                                                              equal_nan=True):  # fmt: skip
+                    raise NativeUnavailableError(
+                        f"the planner kernel's {key} differs from torch at x={x.tolist()}, u={u.tolist()}: "
+                        f"{have.tolist()} against {want.tolist()}"
+                    )
+
+
+def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64) -> PlannerKernel:
+    """Trace, differentiate, print, compile and check the planner kernel of ``cost``'s task.
+
+    Args:
+        cost: The penalised cost: its task's ``step``, ``running_cost``, ``terminal_cost`` and
+            ``safety``, its ``lambda`` and ``delta``.
+        dtype: The planner's dtype; the kernel computes in float64 only.
+
+    Returns:
+        The kernel (the input box is :func:`agents.planning.action_box`'s).
+
+    Raises:
+        NativeUnavailableError: ``penalty_on="backup"`` (not generated yet), a dtype other than
+            float64, a function the tracer cannot take, a translation that differs from torch, no C
+            compiler or a failed compile.
+    """
+    if cost.penalty_on != "safety":
+        raise NativeUnavailableError(f"the planner kernel does not generate penalty_on={cost.penalty_on!r} yet")
+    if dtype != torch.float64:
+        raise NativeUnavailableError(f"the planner kernel computes in float64, the planner asks for {dtype}")
+    task = cost.task
+    nx, nu = task.nx, task.nu
+    xs = list(sp.symbols(f"x0:{nx}", real=True))
+    us = list(sp.symbols(f"u0:{nu}", real=True))
+    x_ex = torch.zeros(nx, dtype=torch.float64)
+    u_ex = ((task.u_low + task.u_high) / 2).to(torch.float64)
+    penalised = task.safety
+    step = _trace(task.step, [xs, us], [x_ex, u_ex], nx, "task.step")
+    running = _trace(task.running_cost, [xs, us], [x_ex, u_ex], 1, "task.running_cost")
+    terminal = _trace(task.terminal_cost, [xs], [x_ex], 1, "task.terminal_cost")
+    safety = _trace(penalised, [xs], [x_ex], 1, "task.safety")
+    xu: list[tuple[str, Sequence[sp.Symbol]]] = [("x", xs), ("u", us)]
+    xo: list[tuple[str, Sequence[sp.Symbol]]] = [("x", xs)]
+    try:
+        source = PLANNER_TEMPLATE.format(
+            nx=nx,
+            nu=nu,
+            step_value=_c_body([("y", step)], xu),
+            step_jacobian=_c_body([("y", step), ("A", _jacobian(step, xs)), ("Bu", _jacobian(step, us))], xu),
+            running_value=_c_body([("r", running)], xu),
+            running_gradient=_c_body(
+                [("r", running), ("rx", _jacobian(running, xs)), ("ru", _jacobian(running, us))], xu
+            ),
+            penalised_value=_c_body([("l", safety)], xo),
+            penalised_gradient=_c_body([("l", safety), ("lx", _jacobian(safety, xs))], xo),
+            terminal_value=_c_body([("t", terminal)], xo),
+            terminal_gradient=_c_body([("t", terminal), ("tx", _jacobian(terminal, xs))], xo),
+        )
+    except Exception as exc:  # SymPy's printers and differentiation fail in many ways on odd expressions
+        raise NativeUnavailableError(f"the planner kernel cannot print the task's functions as C: {exc}") from exc
+    lib = compile_source(source, prefix="planner")
+    low, high = action_box(task, torch.float64)
+    mid, half = ((high + low) / 2).numpy(), ((high - low) / 2).numpy()
+    digest = hashlib.sha256(source.encode()).hexdigest()
+    kernel = PlannerKernel(lib, nx, nu, float(cost.weight), float(cost.penalty_margin), mid, half, digest)
+    _check(kernel, task, penalised)
+    return kernel

@@ -1,0 +1,324 @@
+"""The C source of the generated planner kernel (:mod:`agents.native_planner` fills it in and compiles it).
+
+A ``str.format`` template: ``{nx}``, ``{nu}`` and the bodies of the per-stage maps that
+:func:`agents.native_planner.build_planner_kernel` prints from SymPy (literal braces are doubled):
+
+- ``{step_value}``, ``{step_jacobian}``: the task's step ``y = F(x, u)``, and with its Jacobians
+  ``A = dF/dx (NX, NX)``, ``Bu = dF/du (NX, NU)``;
+- ``{running_value}``, ``{running_gradient}``: the stage cost ``r(x, u)``, and with ``dr/dx``, ``dr/du``;
+- ``{penalised_value}``, ``{penalised_gradient}``: the penalised function ``l(x)`` and ``dl/dx``;
+- ``{terminal_value}``, ``{terminal_gradient}``: the terminal cost ``phi(x)`` and ``dphi/dx``.
+
+Nothing model-specific is written here by hand. The fixed part is Problem 4's cost
+(:func:`agents.planning.penalised_cost`, the same indexing and summation order)::
+
+    C(x_0, U) = sum_{k<H} r(x_k, u_k) + lambda * sum_{k=1..H} max(0, delta - l(x_k)) + phi(x_H)
+
+of a plan in the reparametrised variables ``U = mid + half * squash(Z)`` (``squash`` is
+``tanh``, ``sin`` or the identity), its reverse-mode (adjoint) gradient w.r.t. ``Z``, and the
+batched L-BFGS of :mod:`agents.lbfgs` step for step: the two-loop direction with the
+steepest-descent fallback, the trial steps ``z + s_j d``, the Armijo test, the lowest accepted
+trial (the first of equal values), the curvature pair stored only when ``s'y > 1e-10``, and the
+stopping tests. The trials' values come first and the gradient only at the chosen trial (the
+next lowest accepted trial if that gradient is not finite): the same choice as the torch
+reference, which evaluates every trial's gradient. Every entry loops over a batch of rows in C.
+"""
+
+from __future__ import annotations
+
+__all__ = ["PLANNER_TEMPLATE"]
+
+PLANNER_TEMPLATE = r"""
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+#define NX {nx}
+#define NU {nu}
+
+static void step_value(const double* x, const double* u, double* y) {{
+{step_value}
+}}
+static void step_jacobian(const double* x, const double* u, double* y, double* A, double* Bu) {{
+{step_jacobian}
+}}
+static void running_value(const double* x, const double* u, double* r) {{
+{running_value}
+}}
+static void running_gradient(const double* x, const double* u, double* r, double* rx, double* ru) {{
+{running_gradient}
+}}
+static void penalised_value(const double* x, double* l) {{
+{penalised_value}
+}}
+static void penalised_gradient(const double* x, double* l, double* lx) {{
+{penalised_gradient}
+}}
+static void terminal_value(const double* x, double* t) {{
+{terminal_value}
+}}
+static void terminal_gradient(const double* x, double* t, double* tx) {{
+{terminal_gradient}
+}}
+
+/* The problem's constants: horizon, penalty, box and reparametrisation (0 tanh, 1 sin, 2 identity). */
+typedef struct {{
+    int H, reparam;
+    double weight, delta;
+    const double* mid;
+    const double* half;
+}} problem_t;
+
+/* u = mid + half squash(z) for one stage; du = d u / d z (the torch backward's own formula). */
+static void to_input(const problem_t* p, const double* z, double* u, double* du) {{
+    int q;
+    for (q = 0; q < NU; q++) {{
+        if (p->reparam == 0) {{
+            double y = tanh(z[q]);
+            u[q] = p->mid[q] + p->half[q] * y;
+            if (du) du[q] = p->half[q] * (1.0 - y * y);
+        }} else if (p->reparam == 1) {{
+            u[q] = p->mid[q] + p->half[q] * sin(z[q]);
+            if (du) du[q] = p->half[q] * cos(z[q]);
+        }} else {{
+            u[q] = z[q];
+            if (du) du[q] = 1.0;
+        }}
+    }}
+}}
+
+/* Problem 4's cost of one plan z (H NU) from x0 (NX): values only. */
+static double plan_value(const problem_t* p, const double* x0, const double* z) {{
+    double x[NX], y[NX], u[NU], r, l, t, running = 0.0, penalty = 0.0;
+    int k, i;
+    for (i = 0; i < NX; i++) x[i] = x0[i];
+    for (k = 0; k < p->H; k++) {{
+        to_input(p, z + k * NU, u, NULL);
+        running_value(x, u, &r);
+        running += r;
+        step_value(x, u, y);
+        for (i = 0; i < NX; i++) x[i] = y[i];
+        penalised_value(x, &l);
+        if (p->delta - l > 0.0) penalty += p->delta - l;
+        else if (!(p->delta - l <= 0.0)) penalty += p->delta - l;  /* NaN propagates as in torch.relu */
+    }}
+    terminal_value(x, &t);
+    return running + p->weight * penalty + t;
+}}
+
+/* The cost of one plan and its gradient g (H NU) w.r.t. z by the adjoint recursion. work: plan_work(H) doubles. */
+#define PLAN_WORK(H) ((H) * (NX * NX + NX * NU + 3 * NX + 2 * NU) + NX)
+static double plan_gradient(const problem_t* p, const double* x0, const double* z, double* g, double* work) {{
+    const int H = p->H;
+    double* X = work;                   /* (H + 1) NX */
+    double* A = X + (H + 1) * NX;       /* H NX NX */
+    double* B = A + H * NX * NX;        /* H NX NU */
+    double* RX = B + H * NX * NU;       /* H NX */
+    double* RU = RX + H * NX;           /* H NU */
+    double* DU = RU + H * NU;           /* H NU */
+    double* LX = DU + H * NU;           /* H NX: the penalty's gradient at x_1 .. x_H (zero where inactive) */
+    double lam[NX], nlam[NX], u[NU], r, l, t, tx[NX], running = 0.0, penalty = 0.0;
+    int k, i, j, q;
+    for (i = 0; i < NX; i++) X[i] = x0[i];
+    for (k = 0; k < H; k++) {{
+        double* x = X + k * NX;
+        to_input(p, z + k * NU, u, DU + k * NU);
+        running_gradient(x, u, &r, RX + k * NX, RU + k * NU);
+        running += r;
+        step_jacobian(x, u, X + (k + 1) * NX, A + k * NX * NX, B + k * NX * NU);
+        penalised_gradient(X + (k + 1) * NX, &l, LX + k * NX);
+        if (p->delta - l > 0.0) {{
+            penalty += p->delta - l;
+            for (i = 0; i < NX; i++) LX[k * NX + i] *= -p->weight;
+        }} else {{
+            if (!(p->delta - l <= 0.0)) penalty += p->delta - l;
+            for (i = 0; i < NX; i++) LX[k * NX + i] = 0.0;
+        }}
+    }}
+    terminal_gradient(X + H * NX, &t, tx);
+    for (i = 0; i < NX; i++) lam[i] = tx[i] + LX[(H - 1) * NX + i];
+    for (k = H - 1; k >= 0; k--) {{
+        const double* Ak = A + k * NX * NX;
+        const double* Bk = B + k * NX * NU;
+        for (q = 0; q < NU; q++) {{
+            double acc = RU[k * NU + q];
+            for (i = 0; i < NX; i++) acc += Bk[i * NU + q] * lam[i];
+            g[k * NU + q] = acc * DU[k * NU + q];
+        }}
+        for (j = 0; j < NX; j++) {{
+            double acc = RX[k * NX + j];
+            for (i = 0; i < NX; i++) acc += Ak[i * NX + j] * lam[i];
+            if (k > 0) acc += LX[(k - 1) * NX + j];
+            nlam[j] = acc;
+        }}
+        for (j = 0; j < NX; j++) lam[j] = nlam[j];
+    }}
+    return running + p->weight * penalty + t;
+}}
+
+/* Values of m plans per row: x0 (n, NX), U (n, m, H NU) in the problem's variables -> out (n, m). */
+void values(int n, const double* x0, int m, const double* U, int H, int reparam, double weight, double delta,
+            const double* mid, const double* half, double* out) {{
+    problem_t p = {{H, reparam, weight, delta, mid, half}};
+    int b, j;
+    for (b = 0; b < n; b++)
+        for (j = 0; j < m; j++) out[b * m + j] = plan_value(&p, x0 + b * NX, U + ((size_t)b * m + j) * H * NU);
+}}
+
+/* Value and gradient of one plan per row: x0 (n, NX), z (n, H NU) -> f (n), g (n, H NU). 0, or -1 (no memory). */
+int value_gradient(int n, const double* x0, const double* z, int H, int reparam, double weight, double delta,
+                   const double* mid, const double* half, double* f, double* g) {{
+    problem_t p = {{H, reparam, weight, delta, mid, half}};
+    double* work = malloc(sizeof(double) * PLAN_WORK(H));
+    int b;
+    if (!work) return -1;
+    for (b = 0; b < n; b++) f[b] = plan_gradient(&p, x0 + b * NX, z + (size_t)b * H * NU, g + (size_t)b * H * NU, work);
+    free(work);
+    return 0;
+}}
+
+/* Every generated map at one point (the build's check against torch). */
+void stage(const double* x, const double* u, double* y, double* A, double* Bu, double* yv, double* r, double* rx,
+           double* ru, double* rv, double* l, double* lx, double* lv, double* t, double* tx, double* tv) {{
+    step_jacobian(x, u, y, A, Bu);
+    step_value(x, u, yv);
+    running_gradient(x, u, r, rx, ru);
+    running_value(x, u, rv);
+    penalised_gradient(x, l, lx);
+    penalised_value(x, lv);
+    terminal_gradient(x, t, tx);
+    terminal_value(x, tv);
+}}
+
+static int finite_all(const double* v, int n) {{
+    int i;
+    for (i = 0; i < n; i++) if (!isfinite(v[i])) return 0;
+    return 1;
+}}
+static double dot(const double* a, const double* b, int n) {{
+    double s = 0.0;
+    int i;
+    for (i = 0; i < n; i++) s += a[i] * b[i];
+    return s;
+}}
+static double max_abs(const double* a, int n) {{
+    double s = 0.0;
+    int i;
+    for (i = 0; i < n; i++) if (fabs(a[i]) > s) s = fabs(a[i]);
+    return s;  /* only of finite vectors here */
+}}
+
+/* The batched L-BFGS of agents/lbfgs.py on each row (rows independent; a done row stops).
+
+   x0 (n, NX), z0 (n, H NU) the starts; budget iterations at most; memory m; steps (ns) the trial step sizes.
+   Out: z (n, H NU), f (n), iterations (n) (accepted iterations), loops (n) (the iteration in which the row
+   became done, 0 if at the start: the torch loop runs max(loops) iterations), failed (n) (the start's value or
+   gradient was not finite). Returns 0, or -1 (no memory). */
+int solve(int n, const double* x0, const double* z0, int H, int reparam, double weight, double delta,
+          const double* mid, const double* half, int budget, int m, int ns, const double* steps, double c1,
+          double tol_grad, double tol_change, double* zout, double* fout, long long* iterations, long long* loops,
+          long long* failed) {{
+    problem_t p = {{H, reparam, weight, delta, mid, half}};
+    const int N = H * NU;
+    size_t scratch = (size_t)PLAN_WORK(H) + (size_t)N * (2 * m + 6 + ns) + 3 * (size_t)m + 2 * (size_t)ns;
+    double* mem = malloc(sizeof(double) * scratch);
+    int b;
+    if (!mem) return -1;
+    for (b = 0; b < n; b++) {{
+        double* work = mem;
+        double* S = work + PLAN_WORK(H);  /* m N, newest last */
+        double* Y = S + (size_t)m * N;
+        double* g = Y + (size_t)m * N;
+        double* q = g + N;
+        double* d = q + N;
+        double* gn = d + N;
+        double* zn = gn + N;
+        double* sv = zn + N;              /* N: s, then y */
+        double* trials = sv + N;          /* ns N */
+        double* rho = trials + (size_t)ns * N;
+        double* alpha = rho + m;
+        double* ft = alpha + m;           /* ns */
+        double* ok = ft + ns;             /* ns: 1 Armijo and usable */
+        double* z = zout + (size_t)b * N;
+        const double* x = x0 + b * NX;
+        double f, gamma = 1.0;
+        int done, it, i, j, s;
+        memcpy(z, z0 + (size_t)b * N, sizeof(double) * N);
+        memset(S, 0, sizeof(double) * 2 * (size_t)m * N);
+        for (i = 0; i < m; i++) rho[i] = 0.0;
+        f = plan_gradient(&p, x, z, g, work);
+        failed[b] = !isfinite(f) || !finite_all(g, N);
+        done = failed[b] || max_abs(g, N) <= tol_grad;
+        iterations[b] = 0;
+        loops[b] = 0;
+        for (it = 0; it < budget && !done; it++) {{
+            double gnorm, gamma_sd, gd, fnew = 0.0, sy, yy, scale;
+            int best = -1, accepted;
+            loops[b] = it + 1;
+            /* the two-loop recursion, every slot (unused ones are zero), newest last */
+            memcpy(q, g, sizeof(double) * N);
+            for (i = m - 1; i >= 0; i--) {{
+                double a = rho[i] * dot(S + (size_t)i * N, q, N);
+                for (j = 0; j < N; j++) q[j] = q[j] - a * Y[(size_t)i * N + j];
+                alpha[i] = a;
+            }}
+            gnorm = sqrt(dot(g, g, N));
+            gamma_sd = 1.0 / (gnorm > 1.0 ? gnorm : 1.0);
+            scale = rho[m - 1] > 0.0 ? gamma : gamma_sd;
+            for (j = 0; j < N; j++) q[j] = scale * q[j];
+            for (i = 0; i < m; i++) {{
+                double bb = rho[i] * dot(Y + (size_t)i * N, q, N);
+                for (j = 0; j < N; j++) q[j] = q[j] + S[(size_t)i * N + j] * (alpha[i] - bb);
+            }}
+            for (j = 0; j < N; j++) d[j] = -q[j];
+            gd = dot(g, d, N);
+            if (!(gd < 0.0)) {{
+                for (j = 0; j < N; j++) d[j] = -gamma_sd * g[j];
+                gd = -gamma_sd * gnorm * gnorm;
+            }}
+            /* the trials' values, then the gradient of the lowest accepted one */
+            for (s = 0; s < ns; s++) {{
+                double* zt = trials + (size_t)s * N;
+                for (j = 0; j < N; j++) zt[j] = z[j] + steps[s] * d[j];
+                ft[s] = plan_value(&p, x, zt);
+                ok[s] = isfinite(ft[s]) && ft[s] <= f + c1 * steps[s] * gd;
+            }}
+            for (;;) {{
+                best = -1;
+                for (s = 0; s < ns; s++) if (ok[s] != 0.0 && (best < 0 || ft[s] < ft[best])) best = s;
+                if (best < 0) break;
+                memcpy(zn, trials + (size_t)best * N, sizeof(double) * N);
+                (void)plan_gradient(&p, x, zn, gn, work);
+                if (finite_all(gn, N)) break;
+                ok[best] = 0.0;
+            }}
+            accepted = best >= 0;
+            if (!accepted) {{
+                done = 1;
+                break;
+            }}
+            fnew = ft[best];
+            for (j = 0; j < N; j++) sv[j] = zn[j] - z[j];
+            for (j = 0; j < N; j++) q[j] = gn[j] - g[j];  /* y */
+            sy = dot(sv, q, N);
+            yy = dot(q, q, N);
+            if (sy > 1e-10) {{
+                memmove(S, S + N, sizeof(double) * (size_t)(m - 1) * N);
+                memmove(Y, Y + N, sizeof(double) * (size_t)(m - 1) * N);
+                memmove(rho, rho + 1, sizeof(double) * (size_t)(m - 1));
+                memcpy(S + (size_t)(m - 1) * N, sv, sizeof(double) * N);
+                memcpy(Y + (size_t)(m - 1) * N, q, sizeof(double) * N);
+                rho[m - 1] = 1.0 / (sy > 1e-30 ? sy : 1e-30);
+                gamma = sy / (yy > 1e-30 ? yy : 1e-30);
+            }}
+            done = fabs(f - fnew) <= tol_change * (1.0 + fabs(f)) || max_abs(gn, N) <= tol_grad;
+            memcpy(z, zn, sizeof(double) * N);
+            memcpy(g, gn, sizeof(double) * N);
+            f = fnew;
+            iterations[b] += 1;
+        }}
+        fout[b] = f;
+    }}
+    free(mem);
+    return 0;
+}}
+"""
