@@ -20,6 +20,15 @@ the solution, the next step's warm start, ``last_plan`` and ``last_cost``. With
 ``"shifted"`` among the starts the result is never dearer than the single start
 from the same warm start (DECISIONS.md#gmpc-multi-start).
 
+Two backends (``GMPCConfig.backend``): ``"torch"`` (default) is the above;
+``"native"`` runs the same batched L-BFGS, the rollout and the adjoint gradient as
+generated C (:mod:`agents.native_planner`: the task's torch functions traced to SymPy and
+compiled once, cached on disk), one ``ctypes`` call per solve, equal to the torch path to
+rounding (the same iterations; plans to ~1e-8) and tens of times faster per step
+(DECISIONS.md#gmpc-native). Where the kernel cannot be built (no C compiler, a function the
+tracer cannot take, ``penalty_on="backup"`` not generated yet) the planner falls back to the
+torch backend with a ``RuntimeWarning`` and says why in :attr:`GMPC.native_error`.
+
 Two optimisers:
 
 - ``"batched"`` (default): :mod:`agents.lbfgs`, per-problem curvature and step
@@ -34,6 +43,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -43,6 +53,7 @@ import torch
 from torch import Tensor
 
 from agents.lbfgs import LBFGSState, lbfgs_init, lbfgs_iteration
+from agents.native_planner import NativeUnavailableError, PlannerKernel, build_planner_kernel
 from agents.planning import (
     PenalisedCost,
     PenaltyOn,
@@ -57,7 +68,10 @@ from agents.planning import (
 )
 from safe_nav_envs.tasks.base import TaskModel
 
-__all__ = ["GMPC", "INITIAL_PLANS", "GMPCConfig", "GMPCStats"]
+__all__ = ["BACKENDS", "GMPC", "INITIAL_PLANS", "GMPCConfig", "GMPCStats"]
+
+#: The choices of :attr:`GMPCConfig.backend`.
+BACKENDS: tuple[str, ...] = ("torch", "native")
 
 #: The named initial plans of :attr:`GMPCConfig.initial_plans`: the shifted previous plan (the
 #: single start: the box centre on a cold start), the box centre, the backup controller's rollout.
@@ -136,6 +150,16 @@ class GMPCConfig:
             clamped to ``warm_start_clamp``. Default 0.
         perturbation_scale: The perturbations' standard deviation in the tanh variables
             (``Z``; ``> 0``). Default 0.5.
+        backend: Where the batched L-BFGS runs: ``"torch"`` (:mod:`agents.lbfgs` on autograd
+            gradients, the reference) or ``"native"`` (the same algorithm, rollout and adjoint
+            gradient as generated C, :mod:`agents.native_planner`: one ``ctypes`` call per solve,
+            equal to torch to rounding, a step well under a millisecond; the kernel is built when the
+            planner is, about a second, DECISIONS.md#gmpc-native). ``"native"`` needs
+            ``optimizer="batched"``, ``compile=False`` and ``dtype=torch.float64`` (else
+            ``ValueError``); multi-start works with both. Where the kernel cannot be built (no C
+            compiler, an untraceable task function, ``penalty_on="backup"``, not generated yet) the
+            planner uses ``"torch"`` with a ``RuntimeWarning`` (:attr:`GMPC.backend`,
+            :attr:`GMPC.native_error`). Default ``"torch"``.
     """
 
     horizon: int = 20
@@ -159,8 +183,20 @@ class GMPCConfig:
     initial_plans: tuple[str, ...] = ("shifted",)
     perturbed_starts: int = 0
     perturbation_scale: float = 0.5
+    backend: Literal["torch", "native"] = "torch"
 
     def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.backend == "native":
+            if self.optimizer != "batched":
+                raise ValueError("backend='native' runs the batched L-BFGS: it needs optimizer='batched'")
+            if self.compile:
+                raise ValueError("backend='native' is already compiled C: it needs compile=False")
+            if self.dtype != torch.float64:
+                raise ValueError(
+                    f"backend='native' computes in float64: it needs dtype=torch.float64, got {self.dtype}"
+                )
         plans = self.initial_plans
         if (
             not isinstance(plans, tuple)
@@ -244,6 +280,9 @@ class GMPC:
         start_names: The ``K`` starts per state: ``config.initial_plans``, then
             ``"perturbed0"``, ``"perturbed1"``, ...
         stats: Counters, reset by :meth:`reset`.
+        backend: The backend in use: ``config.backend``, or ``"torch"`` where the native kernel
+            could not be built.
+        native_error: Why the native kernel could not be built (``None``: it was, or not asked for).
 
     Raises:
         ValueError: ``"backup"`` in ``config.initial_plans`` for a task without a
@@ -284,6 +323,16 @@ class GMPC:
             self._start = compile_solver(self._start)
             self._chunk = compile_solver(self._chunk)
         self.stats = self._fresh_stats()
+        self.backend: str = "torch"
+        self.native_error: str | None = None
+        self._kernel: PlannerKernel | None = None
+        if cfg.backend == "native":
+            try:
+                self._kernel = build_planner_kernel(self.cost, cfg.dtype)
+                self.backend = "native"
+            except NativeUnavailableError as exc:
+                self.native_error = str(exc)
+                warnings.warn(f"GMPC backend 'native' unavailable ({exc}); using 'torch'", RuntimeWarning, stacklevel=2)
         self._z_prev: Tensor | None = None
         self._last_x: Tensor | None = None
         self._last_cost: Tensor | None = None
@@ -342,6 +391,8 @@ class GMPC:
     def act(self, obs: np.ndarray, info: dict[str, Any] | None = None) -> np.ndarray:
         """First input of the plan from ``info["state"]`` (or ``obs``), float64 ``(nu,)`` in the box."""
         state = info["state"] if info is not None and "state" in info else obs
+        if self._kernel is not None and len(self.start_names) == 1:
+            return self._plan_native(self._kernel, state)[0]
         return self.plan(torch.as_tensor(np.asarray(state, dtype=np.float64)))[0].numpy()
 
     # --- planning -----------------------------------------------------------
@@ -352,6 +403,8 @@ class GMPC:
         warm start; ``last_plan`` and ``last_trajectory`` show it. A batch of a
         different size than the previous one starts cold.
         """
+        if self._kernel is not None and len(self.start_names) == 1:
+            return torch.from_numpy(self._plan_native(self._kernel, x))
         xb, _ = to_state_batch(self.task, x, self.config.dtype)
         B = xb.shape[0]
         H, nu = self.config.horizon, self.task.nu
@@ -456,6 +509,8 @@ class GMPC:
         """Minimise from ``z0 (B, H*nu)``; returns ``(z, cost (B,), evaluations, iterations (B,))``."""
         if self.config.optimizer == "torch":
             return self._solve_torch(x, z0)
+        if self._kernel is not None:
+            return self._solve_native(self._kernel, x, z0)
         cfg = self.config
         budget = -(-cfg.max_iterations // cfg.unroll) * cfg.unroll  # rounded up to whole chunks
         with torch.no_grad():
@@ -478,6 +533,68 @@ class GMPC:
                     evaluations += 1
         cost = torch.where(state.failed, torch.full_like(state.f, float("nan")), state.f)
         return state.z, cost, evaluations, state.iterations
+
+    def _plan_native(self, kernel: PlannerKernel, x: Tensor | np.ndarray | object) -> np.ndarray:
+        """:meth:`plan` of the single start on the native kernel in numpy: first inputs ``(B, nu)``.
+
+        The same warm start, clamp, fallback and bookkeeping as :meth:`plan` (which is the
+        reference); only the torch dispatch around the solve is left out. Raises ``ValueError``
+        on a wrong shape or a non-finite state, as :func:`agents.planning.to_state_batch`.
+        """
+        cfg = self.config
+        xa = np.asarray(x.detach() if isinstance(x, Tensor) else x, dtype=np.float64)
+        if xa.ndim == 1:
+            xa = xa[None]
+        if xa.ndim != 2 or xa.shape[-1] != self.task.nx:
+            raise ValueError(f"state must have shape ({self.task.nx},) or (B, {self.task.nx}), got {tuple(xa.shape)}")
+        if not np.isfinite(xa).all():
+            raise ValueError(f"state must be finite, got {xa.tolist()}")
+        xa = np.ascontiguousarray(xa)
+        B, H, nu = xa.shape[0], cfg.horizon, self.task.nu
+        if self._z_prev is not None and self._z_prev.shape[0] == B:
+            prev = self._z_prev.numpy().reshape(B, H, nu)
+            fallback = np.concatenate((prev[:, 1:], prev[:, -1:]), axis=1).reshape(B, H * nu)
+            c = cfg.warm_start_clamp
+            z0 = np.clip(fallback, -c, c) if cfg.warm_start else np.zeros((B, H * nu))
+        else:
+            fallback = z0 = np.zeros((B, H * nu))
+        budget = -(-cfg.max_iterations // cfg.unroll) * cfg.unroll
+        z, cost, iterations, loops, failed = kernel.solve(
+            xa, z0, H, cfg.reparam, budget, cfg.history, cfg.line_search_steps, cfg.armijo_c1, cfg.tol_grad,
+            cfg.tol_change,
+        )  # fmt: skip
+        cost[failed] = np.nan
+        bad = ~np.isfinite(cost) | ~np.isfinite(z).all(-1)
+        if bad.any():
+            z = np.where(bad[:, None], fallback, z)
+            self.stats.fallbacks += int(bad.sum())
+        self._z_prev = torch.from_numpy(z)
+        self._last_x = torch.from_numpy(xa)
+        self._last_cost = torch.from_numpy(cost)
+        st = self.stats
+        evaluations = 1 + int(loops.max())
+        st.solves += 1
+        st.evaluations += evaluations
+        st.iterations += int(iterations.max())
+        st.last_evaluations = evaluations
+        st.last_iterations = iterations.tolist()
+        st.last_starts = [0] * B
+        st.start_wins[0] += B - int(bad.sum())
+        first = z[:, :nu]
+        squash = np.sin(first) if cfg.reparam == "sin" else np.tanh(first)
+        return np.clip(kernel.mid + kernel.half * squash, self._low.numpy(), self._high.numpy())
+
+    def _solve_native(self, kernel: PlannerKernel, x: Tensor, z0: Tensor) -> tuple[Tensor, Tensor, int, Tensor]:
+        """:meth:`_solve` in the generated C kernel: the same budget, iterations, evaluations, result (to rounding)."""
+        cfg = self.config
+        budget = -(-cfg.max_iterations // cfg.unroll) * cfg.unroll
+        z, f, iterations, loops, failed = kernel.solve(
+            x, z0, cfg.horizon, cfg.reparam, budget, cfg.history, cfg.line_search_steps, cfg.armijo_c1,
+            cfg.tol_grad, cfg.tol_change,
+        )  # fmt: skip
+        f[failed] = np.nan
+        evaluations = 1 + (int(loops.max()) if loops.size else 0)
+        return torch.from_numpy(z), torch.from_numpy(f), evaluations, torch.from_numpy(iterations)
 
     def _start_chunk(self, z0: Tensor, x: Tensor, steps: Tensor, iterations: int) -> LBFGSState:
         """Evaluate ``z0 (B, H*nu)``, initialise L-BFGS and run ``iterations`` iterations."""
