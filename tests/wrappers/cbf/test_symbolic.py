@@ -103,3 +103,25 @@ def test_mean_over_dims() -> None:
     assert [float(sp.sympify(e).subs(values)) for e in rows.tolist()] == [2.0, 5.0]
     assert cols.shape == (1, 3) and [float(sp.sympify(e).subs(values)) for e in cols[0].tolist()] == [2.5, 3.5, 4.5]
     assert float(sp.sympify(whole.item()).subs(values)) == 3.5
+
+
+def test_min_and_max_reductions_trace_their_values_not_their_indices() -> None:
+    """``min``/``max`` along a dim (values), ``amin``/``amax``, whole and elementwise; an index used as data fails."""
+    xs = sp.symbols("x0:6", real=True)
+
+    def fn(x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        m = x.reshape(2, 3)
+        return m.min(dim=-1).values, m.max(0, keepdim=True).values, m.amin(), m.amax(-1), torch.min(m[0], m[1])
+
+    outs = trace_sympy(fn, [torch.zeros(6, dtype=torch.float64)], [list(xs)])
+    point = torch.tensor([3.0, -1.0, 2.0, 0.5, 4.0, -2.0], dtype=torch.float64)
+    values = {x: float(v) for x, v in zip(xs, point.tolist(), strict=True)}
+    for got, want in zip(outs, fn(point), strict=True):
+        assert got.shape == tuple(want.shape)
+        assert [float(sp.sympify(e).subs(values)) for e in got.reshape(-1).tolist()] == want.reshape(-1).tolist()
+
+    def uses_index(x: torch.Tensor) -> torch.Tensor:
+        return x.min(dim=-1).indices.to(x.dtype) * x[0]
+
+    with pytest.raises(UnsupportedGraphError):
+        trace_sympy(uses_index, [torch.zeros(3, dtype=torch.float64)], [list(xs[:3])])
