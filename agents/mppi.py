@@ -14,19 +14,28 @@ The next step starts from the result shifted by one step. The noise comes from
 the agent's own ``torch.Generator`` (seeded by ``reset(seed)``), never from the
 global RNG; one state or a batch ``(B, nx)`` of independent problems are planned
 at once.
+
+With ``MPPIConfig.backend="native"`` the ``K`` samples' rollouts and penalised costs run in
+the generated C kernel of :mod:`agents.native_planner` (:meth:`PlannerKernel.values`, the
+task's torch functions traced and compiled once); the noise, the clipping and the weighted
+average stay torch, so the records stay seed-deterministic and equal the torch backend's to
+rounding (DECISIONS.md#gmpc-native). Where the kernel cannot be built the planner falls back to
+torch with a ``RuntimeWarning`` (:attr:`MPPI.native_error`).
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from agents.native_planner import NativeUnavailableError, PlannerKernel, build_planner_kernel
 from agents.planning import (
     PenalisedCost,
     PenaltyOn,
@@ -82,6 +91,13 @@ class MPPIConfig:
         num_threads: Intra-op threads while planning (set and restored); ``None`` leaves torch's.
             Default 1, as for GMPC (DECISIONS.md#planner-threads).
         dtype: Floating dtype of the rollouts.
+        backend: Where the samples' rollouts and costs run: ``"torch"`` (:class:`PenalisedCost`,
+            the reference) or ``"native"`` (the generated C kernel of :mod:`agents.native_planner`,
+            equal to rounding; needs ``compile=False`` and ``dtype=torch.float64``, else
+            ``ValueError``). Where the kernel cannot be built (no C compiler, an untraceable task
+            function, ``penalty_on="backup"``, not generated yet) the planner uses ``"torch"`` with a
+            ``RuntimeWarning`` (:attr:`MPPI.backend`, :attr:`MPPI.native_error`). Default ``"torch"``
+            (DECISIONS.md#gmpc-native).
     """
 
     horizon: int = 20
@@ -99,8 +115,15 @@ class MPPIConfig:
     compile: bool = False
     num_threads: int | None = 1
     dtype: torch.dtype = torch.float64
+    backend: Literal["torch", "native"] = "torch"
 
     def __post_init__(self) -> None:
+        if self.backend not in ("torch", "native"):
+            raise ValueError(f"backend must be one of ('torch', 'native'), got {self.backend!r}")
+        if self.backend == "native" and self.compile:
+            raise ValueError("backend='native' is already compiled C: it needs compile=False")
+        if self.backend == "native" and self.dtype != torch.float64:
+            raise ValueError(f"backend='native' computes in float64: it needs dtype=torch.float64, got {self.dtype}")
         check_penalty_on(None, self.penalty_on)
         check_count("horizon", self.horizon, 1)
         check_count("samples", self.samples, 1)
@@ -149,6 +172,9 @@ class MPPI:
         config: The settings.
         cost: The shared penalised cost.
         stats: Counters, reset by :meth:`reset`.
+        backend: The backend in use: ``config.backend``, or ``"torch"`` where the native kernel
+            could not be built.
+        native_error: Why the native kernel could not be built (``None``: it was, or not asked for).
     """
 
     def __init__(self, task: TaskModel, config: MPPIConfig | None = None) -> None:
@@ -171,6 +197,16 @@ class MPPI:
         if cfg.compile:
             self._step = compile_solver(self._weighted_update)
         self.stats = MPPIStats()
+        self.backend: str = "torch"
+        self.native_error: str | None = None
+        self._kernel: PlannerKernel | None = None
+        if cfg.backend == "native":
+            try:
+                self._kernel = build_planner_kernel(self.cost, cfg.dtype)
+                self.backend = "native"
+            except NativeUnavailableError as exc:
+                self.native_error = str(exc)
+                warnings.warn(f"MPPI backend 'native' unavailable ({exc}); using 'torch'", RuntimeWarning, stacklevel=2)
         self._V: Tensor | None = None
         self._last_x: Tensor | None = None
 
@@ -277,7 +313,10 @@ class MPPI:
         cfg = self.config
         B = V.shape[0]
         U = torch.minimum(torch.maximum(V.unsqueeze(1) + noise, self._low), self._high)  # (B, K, H, nu)
-        costs, _ = self.cost(x.unsqueeze(1), U)  # (B, K)
+        if self._kernel is not None:
+            costs = torch.from_numpy(self._kernel.values(x, U))  # (B, K), in C
+        else:
+            costs, _ = self.cost(x.unsqueeze(1), U)  # (B, K)
         if cfg.control_cost:
             E = U - V.unsqueeze(1)
             costs = costs + cfg.temperature * (V.unsqueeze(1) * E / self._sigma**2).sum((-1, -2))
