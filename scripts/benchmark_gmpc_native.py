@@ -1,0 +1,198 @@
+"""GMPC and MPPI on the generated C kernel (``backend="native"``) against the eager torch backend, in one run.
+
+Per task (default: the unicycle and the quadrotor), the same episodes (``episode_seed(0, i)``)
+through the episode core (:func:`agents.harness.episodes.evaluate`), both backends:
+
+- the per-step wall time of ``act`` (median, p99; the first step of the run excluded) and its
+  CPU time (``time.thread_time``: what the planner computes, without the preemption by other jobs
+  on a shared machine);
+- the closed-loop cost (the env's own, mean over the episodes), the safety and goal rates, and the
+  episodes whose actions differ between the backends by more than ``1e-6``;
+- the first use: building the native planner (trace, SymPy, C compile) with an empty kernel cache
+  (a fresh ``$SAFE_NAV_CACHE``) and again from the cache;
+- the kernel against torch autograd on random states and plans: the largest absolute and relative
+  difference of the cost and of its gradient w.r.t. the tanh variables.
+
+Usage::
+
+    python scripts/benchmark_gmpc_native.py                      # 20 episodes per task and backend
+    python scripts/benchmark_gmpc_native.py --episodes 2 --quick # smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import safe_nav_envs
+from agents.gmpc import GMPC, GMPCConfig
+from agents.harness.episodes import evaluate
+from agents.mppi import MPPI, MPPIConfig
+from agents.native_planner import build_planner_kernel
+
+__all__ = ["main"]
+
+
+class _Timed:
+    """Passes ``reset``/``act`` through; keeps every ``act``'s CPU time (``time.thread_time``) and action."""
+
+    def __init__(self, planner: GMPC | MPPI) -> None:
+        self.planner = planner
+        self.cpu: list[float] = []
+        self.actions: list[np.ndarray] = []
+
+    def reset(self, seed: int | None = None) -> None:
+        self.planner.reset(seed)
+
+    def act(self, obs: np.ndarray, info: dict[str, Any] | None = None) -> np.ndarray:
+        t0 = time.thread_time()
+        action = self.planner.act(obs, info)
+        self.cpu.append(time.thread_time() - t0)
+        self.actions.append(np.asarray(action))
+        return action
+
+
+def _run(env_id: str, make: Callable[[gym.Env], GMPC | MPPI], episodes: int) -> dict[str, Any]:
+    env = gym.make(env_id)
+    agent = _Timed(make(env))
+    result = evaluate(agent, env, episodes, seed=0)
+    env.close()
+    wall = np.asarray([t for r in result.records for t in r.agent_times][1:]) * 1e3
+    cpu = np.asarray(agent.cpu[1:]) * 1e3
+    s = result.summary
+    lengths = [r.length for r in result.records]
+    return {
+        "median_ms": float(np.median(wall)),
+        "p99_ms": float(np.percentile(wall, 99)),
+        "cpu_median_ms": float(np.median(cpu)),
+        "cpu_p99_ms": float(np.percentile(cpu, 99)),
+        "steps": int(wall.size),
+        "cost_mean": float(np.mean([r.cost for r in result.records])),
+        "safety_rate": s.safety_rate,
+        "goal_rate": s.goal_rate,
+        "_costs": [r.cost for r in result.records],
+        "_actions": np.split(np.asarray(agent.actions), np.cumsum(lengths)[:-1]),
+    }
+
+
+def _first_use(task: Any) -> dict[str, float]:
+    """Seconds to build a native GMPC with an empty kernel cache, then with the cache filled."""
+    saved = os.environ.get("SAFE_NAV_CACHE")
+    with tempfile.TemporaryDirectory() as cache:
+        os.environ["SAFE_NAV_CACHE"] = str(Path(cache) / "kernels")
+        try:
+            from wrappers.cbf import compiler
+
+            compiler._LOADED.clear()  # this process's loaded libraries: the cold build must not find them
+            t0 = time.perf_counter()
+            GMPC(task, GMPCConfig(backend="native"))
+            cold = time.perf_counter() - t0
+            compiler._LOADED.clear()
+            t0 = time.perf_counter()
+            GMPC(task, GMPCConfig(backend="native"))
+            warm = time.perf_counter() - t0
+        finally:
+            if saved is None:
+                os.environ.pop("SAFE_NAV_CACHE", None)
+            else:
+                os.environ["SAFE_NAV_CACHE"] = saved
+    return {"cold_s": cold, "cached_s": warm}
+
+
+def _equality(task: Any, n: int = 64) -> dict[str, float]:
+    """The kernel's cost and tanh-variable gradient against torch autograd on ``n`` random states and plans."""
+    agent = GMPC(task)
+    kernel = build_planner_kernel(agent.cost)
+    rng = np.random.default_rng(0)
+    x = torch.as_tensor(np.stack([task.sample_initial_state(rng) for _ in range(n)]))
+    z = 1.5 * torch.randn(n, 20 * task.nu, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    f_ref, g_ref = agent._value_and_grad(z, x)
+    f, g = kernel.value_gradient(x, z, 20, "tanh")
+    fa, ga = np.abs(f - f_ref.numpy()), np.abs(g - g_ref.numpy())
+    return {
+        "value_abs": float(fa.max()),
+        "value_rel": float((fa / np.abs(f_ref.numpy())).max()),
+        "grad_abs": float(ga.max()),
+        "grad_rel": float(ga.max() / np.abs(g_ref.numpy()).max()),
+    }
+
+
+def _line(name: str, r: dict[str, Any]) -> str:
+    return (
+        f"  {name:<16} median {r['median_ms']:7.3f} ms  p99 {r['p99_ms']:7.3f} ms  (cpu {r['cpu_median_ms']:.3f} / "
+        f"{r['cpu_p99_ms']:.3f} ms)  cost {r['cost_mean']:.4f}  safe {r['safety_rate']:.0f} %  "
+        f"goal {r['goal_rate']:.0f} %  n={r['steps']}"
+    )
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the comparison and print it; returns the numbers (also written to ``--json``)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=20, help="episodes per task and backend (default 20)")
+    parser.add_argument("--tasks", nargs="+", default=["unicycle", "quadrotor"], help="short task names")
+    parser.add_argument("--quick", action="store_true", help="no MPPI, no cold build")
+    parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
+    args = parser.parse_args(argv)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, load average {os.getloadavg()}")
+    out: dict[str, Any] = {"episodes": args.episodes}
+    for name in args.tasks:
+        env_id = safe_nav_envs.get_profile(name).id
+        task = gym.make(env_id).unwrapped.task
+        print(f"{name} ({env_id})")
+        res: dict[str, Any] = {"equality": _equality(task)}
+        print("  kernel vs autograd: " + ", ".join(f"{k} {v:.1e}" for k, v in res["equality"].items()))
+        if not args.quick:
+            res["first_use"] = _first_use(task)
+            print(f"  first use: {res['first_use']['cold_s']:.2f} s cold, {res['first_use']['cached_s']:.2f} s cached")
+        runs = {
+            "gmpc_torch": lambda e: GMPC.from_env(e),
+            "gmpc_native": lambda e: GMPC.from_env(e, GMPCConfig(backend="native")),
+        }
+        if not args.quick:
+            runs["mppi_torch"] = lambda e: MPPI.from_env(e)
+            runs["mppi_native"] = lambda e: MPPI.from_env(e, MPPIConfig(backend="native"))
+        for key, make in runs.items():
+            res[key] = _run(env_id, make, args.episodes)
+            print(_line(key, res[key]))
+        for planner in ("gmpc", "mppi") if not args.quick else ("gmpc",):
+            a, b = res[f"{planner}_torch"], res[f"{planner}_native"]
+            differ = sum(
+                x.shape != y.shape or float(np.abs(x - y).max()) > 1e-6
+                for x, y in zip(a["_actions"], b["_actions"], strict=True)
+            )
+            paired = np.asarray(b["_costs"]) - np.asarray(a["_costs"])
+            res[f"{planner}_paired"] = {
+                "episodes_differing": differ,
+                "cost_diff_mean": float(paired.mean()),
+                "cost_diff_rel_pct": float(100 * paired.mean() / np.mean(a["_costs"])),
+                "speedup_median": a["median_ms"] / b["median_ms"],
+            }
+            p = res[f"{planner}_paired"]
+            print(
+                f"  {planner}: native - torch cost {p['cost_diff_mean']:+.4f} ({p['cost_diff_rel_pct']:+.2f} %), "
+                f"{differ}/{args.episodes} episodes with actions differing > 1e-6, speed-up {p['speedup_median']:.0f}x"
+            )
+        for r in res.values():
+            if isinstance(r, dict):
+                r.pop("_costs", None)
+                r.pop("_actions", None)
+        out[name] = res
+    out["load_average_end"] = os.getloadavg()
+    print(f"load average at the end {out['load_average_end']}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(out, indent=2))
+    return out
+
+
+if __name__ == "__main__":
+    main()
