@@ -26,8 +26,9 @@ generated C (:mod:`agents.native_planner`: the task's torch functions traced to 
 compiled once, cached on disk), one ``ctypes`` call per solve, equal to the torch path to
 rounding (the same iterations; plans to ~1e-8) and tens of times faster per step
 (DECISIONS.md#gmpc-native). Where the kernel cannot be built (no C compiler, a function the
-tracer cannot take, ``penalty_on="backup"`` not generated yet) the planner falls back to the
-torch backend with a ``RuntimeWarning`` and says why in :attr:`GMPC.native_error`.
+tracer cannot take) the planner falls back to the torch backend with a ``RuntimeWarning`` and
+says why in :attr:`GMPC.native_error`. The filter-aware penalty (``penalty_on="backup"``, GMPC-CBF
+on the unicycle) is generated too.
 
 Two optimisers:
 
@@ -154,10 +155,10 @@ class GMPCConfig:
             gradients, the reference) or ``"native"`` (the same algorithm, rollout and adjoint
             gradient as generated C, :mod:`agents.native_planner`: one ``ctypes`` call per solve,
             equal to torch to rounding, a step well under a millisecond; the kernel is built when the
-            planner is, about a second, DECISIONS.md#gmpc-native). ``"native"`` needs
+            planner is, one to a few seconds, DECISIONS.md#gmpc-native). ``"native"`` needs
             ``optimizer="batched"``, ``compile=False`` and ``dtype=torch.float64`` (else
             ``ValueError``); multi-start works with both. Where the kernel cannot be built (no C
-            compiler, an untraceable task function, ``penalty_on="backup"``, not generated yet) the
+            compiler, an untraceable task function, a backup certificate with a parameter box) the
             planner uses ``"torch"`` with a ``RuntimeWarning`` (:attr:`GMPC.backend`,
             :attr:`GMPC.native_error`). Default ``"torch"``.
     """

@@ -95,7 +95,7 @@ class MPPIConfig:
             the reference) or ``"native"`` (the generated C kernel of :mod:`agents.native_planner`,
             equal to rounding; needs ``compile=False`` and ``dtype=torch.float64``, else
             ``ValueError``). Where the kernel cannot be built (no C compiler, an untraceable task
-            function, ``penalty_on="backup"``, not generated yet) the planner uses ``"torch"`` with a
+            function) the planner uses ``"torch"`` with a
             ``RuntimeWarning`` (:attr:`MPPI.backend`, :attr:`MPPI.native_error`). Default ``"torch"``
             (DECISIONS.md#gmpc-native).
     """

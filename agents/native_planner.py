@@ -5,9 +5,9 @@ each a batched rollout and its autograd, tens of milliseconds), ``torch.compile`
 minutes. Here the task's own torch functions are traced once per stage to SymPy
 (:func:`wrappers.cbf.symbolic.trace_sympy`, the translation the filter's kernels and
 :mod:`agents.nlp` use): the step ``F(x, u)``, the running cost ``r(x, u)``, the terminal cost
-``phi(x)`` and the penalised function ``l(x)`` (``task.safety``); SymPy differentiates them (``dF/dx``,
-``dF/du``, ``dr/dx``, ``dr/du``, ``dl/dx``, ``dphi/dx``), prints them as C with common
-subexpressions shared, and the fixed C loop of :mod:`agents.native_planner_source` does the rest:
+``phi(x)`` and the penalised function ``l(x)`` (``task.safety``, or the backup certificate: below);
+SymPy differentiates them (``dF/dx``, ``dF/du``, ``dr/dx``, ``dr/du``, ``dl/dx``, ``dphi/dx``), prints them as C with
+common subexpressions shared, and the fixed C loop of :mod:`agents.native_planner_source` does the rest:
 the rollout and penalised cost of a batch of plans (:meth:`PlannerKernel.values`, MPPI's
 samples), the adjoint gradient w.r.t. the reparametrised plan (:meth:`PlannerKernel.value_gradient`)
 and the whole batched L-BFGS of :mod:`agents.lbfgs` (:meth:`PlannerKernel.solve`): one GMPC
@@ -21,9 +21,13 @@ later process) reuses it, so a build costs the trace and the SymPy work (about a
 the first compile. Every generated map is compared with its torch function (values and
 autograd derivatives) at a few random points when the kernel is built.
 
-Not (yet) generated: ``penalty_on="backup"`` (the backup certificate is a rollout of the backup
-controller with a minimum over it; :func:`build_planner_kernel` raises
-:class:`~wrappers.cbf.compiler.NativeUnavailableError` and the planners fall back to torch).
+With ``penalty_on="backup"`` (the filter-aware penalty of GMPC-CBF) the penalised function is the
+task's backup certificate ``task.backup_margin``: per backup of ``task.make_backup_specs()`` its
+closed-loop step ``F(x, pi_b(x))`` and Jacobian, its constraints and its backup set are generated,
+and a fixed C loop rolls each backup out, keeps the lowest value and its gradient (forward
+``d x_k / d x_0``), and takes the largest over the backups, as autograd does through the eager
+certificate's min/max (:data:`agents.native_planner_source.CERTIFICATE_TEMPLATE`). A parameter box
+is not generated (:class:`~wrappers.cbf.compiler.NativeUnavailableError`).
 Measurements: DECISIONS.md#gmpc-native.
 """
 
@@ -32,13 +36,14 @@ from __future__ import annotations
 import ctypes
 import hashlib
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 import sympy as sp
 import torch
 from torch import Tensor
 
-from agents.native_planner_source import PLANNER_TEMPLATE
+from agents.native_planner_source import CERTIFICATE_TEMPLATE, PLANNER_TEMPLATE
 from agents.planning import PenalisedCost, action_box
 from safe_nav_envs.tasks.base import TaskModel
 from wrappers.cbf.compiler import NativeUnavailableError, compile_source
@@ -292,6 +297,58 @@ def _check(kernel: PlannerKernel, task: TaskModel, penalised: Callable[[Tensor],
                     )
 
 
+def _certificate(task: TaskModel, xs: Sequence[sp.Symbol], x_ex: Tensor) -> str:
+    """The ``{prelude}`` of the backup certificate (:data:`CERTIFICATE_TEMPLATE`) of ``task``'s backups.
+
+    The backups are those of ``task.certifier(backend="torch")``, whose ``lowest_torch`` is
+    ``task.backup_margin``: ``task.make_backup_specs()`` (no parameter box), each spec's model,
+    controller, constraints, backup set, steps and tightening.
+
+    Raises:
+        NativeUnavailableError: a spec with a parameter box, or a function the tracer cannot take.
+    """
+    specs = list(task.make_backup_specs().values())
+    xo: list[tuple[str, Sequence[sp.Symbol]]] = [("x", xs)]
+    parts, table, maxrows = [], [], 1
+    for i, spec in enumerate(specs):
+        if spec.model is None:
+            raise NativeUnavailableError("the planner kernel's backup certificate needs each spec's model")
+        cases = spec.cases(spec.model)
+        if len(cases) != 1:
+            raise NativeUnavailableError("the planner kernel's backup certificate takes no parameter box")
+        model = cases[0][1].model
+        terminal = spec.terminal if cases[0][1].terminal is None else cases[0][1].terminal
+        controller = spec.controller
+
+        def closed(x: Tensor, model: Any = model, controller: Any = controller) -> Tensor:
+            return model.step(x, controller(x))
+
+        nx = len(xs)
+        step = _trace(closed, [xs], [x_ex], nx, f"backup {i}'s closed loop")
+        rows_out = trace_sympy(spec.safety, [x_ex], [np.array(xs, dtype=object)])[0]
+        set_out = trace_sympy(terminal, [x_ex], [np.array(xs, dtype=object)])[0]
+        rows = [sp.sympify(v) for v in np.asarray(rows_out, dtype=object).reshape(-1).tolist()]
+        sets = [sp.sympify(v) for v in np.asarray(set_out, dtype=object).reshape(-1).tolist()]
+        maxrows = max(maxrows, len(rows), len(sets))
+        parts += [
+            f"static void closed_value_{i}(const double* x, double* y) {{\n{_c_body([('y', step)], xo)}\n}}",
+            f"static void closed_jacobian_{i}(const double* x, double* y, double* D) {{\n"
+            f"{_c_body([('y', step), ('D', _jacobian(step, xs))], xo)}\n}}",
+            f"static void rows_value_{i}(const double* x, double* v) {{\n{_c_body([('v', rows)], xo)}\n}}",
+            f"static void rows_gradient_{i}(const double* x, double* v, double* dv) {{\n"
+            f"{_c_body([('v', rows), ('dv', _jacobian(rows, xs))], xo)}\n}}",
+            f"static void set_value_{i}(const double* x, double* v) {{\n{_c_body([('v', sets)], xo)}\n}}",
+            f"static void set_gradient_{i}(const double* x, double* v, double* dv) {{\n"
+            f"{_c_body([('v', sets), ('dv', _jacobian(sets, xs))], xo)}\n}}",
+        ]
+        table.append(
+            f"    {{closed_value_{i}, closed_jacobian_{i}, rows_value_{i}, rows_gradient_{i}, set_value_{i}, "
+            f"set_gradient_{i}, {len(rows)}, {len(sets)}, {int(spec.steps)}, {float(spec.tightening)!r}}},"
+        )
+    backups = "\n".join(parts) + "\nstatic const backup_t BACKUPS[NB] = {\n" + "\n".join(table) + "\n};"
+    return CERTIFICATE_TEMPLATE.format(nb=len(specs), maxrows=maxrows, backups=backups)
+
+
 def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64) -> PlannerKernel:
     """Trace, differentiate, print, compile and check the planner kernel of ``cost``'s task.
 
@@ -304,12 +361,10 @@ def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64
         The kernel (the input box is :func:`agents.planning.action_box`'s).
 
     Raises:
-        NativeUnavailableError: ``penalty_on="backup"`` (not generated yet), a dtype other than
-            float64, a function the tracer cannot take, a translation that differs from torch, no C
+        NativeUnavailableError: a dtype other than float64, a function the tracer cannot take (or a
+            backup certificate with a parameter box), a translation that differs from torch, no C
             compiler or a failed compile.
     """
-    if cost.penalty_on != "safety":
-        raise NativeUnavailableError(f"the planner kernel does not generate penalty_on={cost.penalty_on!r} yet")
     if dtype != torch.float64:
         raise NativeUnavailableError(f"the planner kernel computes in float64, the planner asks for {dtype}")
     task = cost.task
@@ -318,25 +373,37 @@ def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64
     us = list(sp.symbols(f"u0:{nu}", real=True))
     x_ex = torch.zeros(nx, dtype=torch.float64)
     u_ex = ((task.u_low + task.u_high) / 2).to(torch.float64)
-    penalised = task.safety
     step = _trace(task.step, [xs, us], [x_ex, u_ex], nx, "task.step")
     running = _trace(task.running_cost, [xs, us], [x_ex, u_ex], 1, "task.running_cost")
     terminal = _trace(task.terminal_cost, [xs], [x_ex], 1, "task.terminal_cost")
-    safety = _trace(penalised, [xs], [x_ex], 1, "task.safety")
     xu: list[tuple[str, Sequence[sp.Symbol]]] = [("x", xs), ("u", us)]
     xo: list[tuple[str, Sequence[sp.Symbol]]] = [("x", xs)]
+    prelude = ""
+    penalised: Callable[[Tensor], Tensor] = task.safety
+    if cost.penalty_on == "backup":
+        penalised = task.backup_margin
+        try:
+            prelude = _certificate(task, xs, x_ex)
+        except (UnsupportedGraphError, sp.SympifyError, ValueError) as exc:
+            raise NativeUnavailableError(f"the planner kernel cannot translate the backup certificate: {exc}") from exc
+        penalised_value, penalised_gradient = "    cert_value(x, l);", "    cert_gradient(x, l, lx);"
+    else:
+        safety = _trace(penalised, [xs], [x_ex], 1, "task.safety")
+        penalised_value = _c_body([("l", safety)], xo)
+        penalised_gradient = _c_body([("l", safety), ("lx", _jacobian(safety, xs))], xo)
     try:
         source = PLANNER_TEMPLATE.format(
             nx=nx,
             nu=nu,
+            prelude=prelude,
             step_value=_c_body([("y", step)], xu),
             step_jacobian=_c_body([("y", step), ("A", _jacobian(step, xs)), ("Bu", _jacobian(step, us))], xu),
             running_value=_c_body([("r", running)], xu),
             running_gradient=_c_body(
                 [("r", running), ("rx", _jacobian(running, xs)), ("ru", _jacobian(running, us))], xu
             ),
-            penalised_value=_c_body([("l", safety)], xo),
-            penalised_gradient=_c_body([("l", safety), ("lx", _jacobian(safety, xs))], xo),
+            penalised_value=penalised_value,
+            penalised_gradient=penalised_gradient,
             terminal_value=_c_body([("t", terminal)], xo),
             terminal_gradient=_c_body([("t", terminal), ("tx", _jacobian(terminal, xs))], xo),
         )

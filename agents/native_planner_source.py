@@ -26,7 +26,109 @@ reference, which evaluates every trial's gradient. Every entry loops over a batc
 
 from __future__ import annotations
 
-__all__ = ["PLANNER_TEMPLATE"]
+__all__ = ["CERTIFICATE_TEMPLATE", "PLANNER_TEMPLATE"]
+
+#: The ``{prelude}`` of the filter-aware penalty (``penalty_on="backup"``): the task's backup certificate
+#: ``max_b min(min_r l_r(x_0), ..., min_r l_r(x_steps), min_r h_S,r(x_steps)) - tightening_b`` over its backups
+#: ``b`` (``x_{{k+1}} = F(x_k, pi_b(x_k))``, as ``TaskModel.backup_margin``), its value and its gradient by forward
+#: propagation of ``d x_k / d x_0``, the gradient of the selected (lowest, then largest) term, as autograd's
+#: through a min/max. ``{backups}`` holds, per backup ``i``, the generated ``closed_value_i``,
+#: ``closed_jacobian_i``, ``rows_value_i`` / ``rows_gradient_i`` (the constraints) and ``set_value_i`` /
+#: ``set_gradient_i`` (the backup set), then the table ``BACKUPS``. NaN propagates as in torch.
+CERTIFICATE_TEMPLATE = r"""
+#define NB {nb}
+#define MAXROWS {maxrows}
+typedef struct {{
+    void (*closed_value)(const double*, double*);
+    void (*closed_jacobian)(const double*, double*, double*);
+    void (*rows_value)(const double*, double*);
+    void (*rows_gradient)(const double*, double*, double*);
+    void (*set_value)(const double*, double*);
+    void (*set_gradient)(const double*, double*, double*);
+    int nc, nt, steps;
+    double tightening;
+}} backup_t;
+{backups}
+/* torch.minimum / torch.maximum of values: NaN wins. */
+static int lower(double v, double low) {{ return isnan(v) ? !isnan(low) : (!isnan(low) && v < low); }}
+static int higher(double v, double best) {{ return isnan(v) ? !isnan(best) : (!isnan(best) && v > best); }}
+
+static void cert_value(const double* x0, double* out) {{
+    double x[NX], y[NX], v[MAXROWS], best = -INFINITY;
+    int b, k, r, i;
+    for (b = 0; b < NB; b++) {{
+        const backup_t* s = &BACKUPS[b];
+        double low;
+        for (i = 0; i < NX; i++) x[i] = x0[i];
+        s->rows_value(x, v);
+        low = v[0];
+        for (r = 1; r < s->nc; r++) if (lower(v[r], low)) low = v[r];
+        for (k = 0; k < s->steps; k++) {{
+            s->closed_value(x, y);
+            for (i = 0; i < NX; i++) x[i] = y[i];
+            s->rows_value(x, v);
+            for (r = 0; r < s->nc; r++) if (lower(v[r], low)) low = v[r];
+        }}
+        s->set_value(x, v);
+        for (r = 0; r < s->nt; r++) if (lower(v[r], low)) low = v[r];
+        low -= s->tightening;
+        if (b == 0 || higher(low, best)) best = low;
+    }}
+    out[0] = best;
+}}
+
+static void cert_gradient(const double* x0, double* out, double* grad) {{
+    double x[NX], y[NX], D[NX * NX], P[NX * NX], Q[NX * NX], v[MAXROWS], dv[MAXROWS * NX], g[NX];
+    double best = -INFINITY;
+    int b, k, r, i, j, c;
+    for (b = 0; b < NB; b++) {{
+        const backup_t* s = &BACKUPS[b];
+        double low;
+        int sel = 0;
+        for (i = 0; i < NX; i++) x[i] = x0[i];
+        for (i = 0; i < NX * NX; i++) P[i] = 0.0;
+        for (i = 0; i < NX; i++) P[i * NX + i] = 1.0;
+        s->rows_gradient(x, v, dv);
+        low = v[0];
+        for (r = 1; r < s->nc; r++) if (lower(v[r], low)) {{ low = v[r]; sel = r; }}
+        for (j = 0; j < NX; j++) g[j] = dv[sel * NX + j];
+        for (k = 0; k < s->steps; k++) {{
+            s->closed_jacobian(x, y, D);
+            for (i = 0; i < NX; i++) x[i] = y[i];
+            for (i = 0; i < NX; i++) for (j = 0; j < NX; j++) {{
+                double acc = 0.0;
+                for (c = 0; c < NX; c++) acc += D[i * NX + c] * P[c * NX + j];
+                Q[i * NX + j] = acc;
+            }}
+            for (i = 0; i < NX * NX; i++) P[i] = Q[i];
+            s->rows_gradient(x, v, dv);
+            for (r = 0; r < s->nc; r++) if (lower(v[r], low)) {{
+                low = v[r];
+                for (j = 0; j < NX; j++) {{
+                    double acc = 0.0;
+                    for (c = 0; c < NX; c++) acc += dv[r * NX + c] * P[c * NX + j];
+                    g[j] = acc;
+                }}
+            }}
+        }}
+        s->set_gradient(x, v, dv);
+        for (r = 0; r < s->nt; r++) if (lower(v[r], low)) {{
+            low = v[r];
+            for (j = 0; j < NX; j++) {{
+                double acc = 0.0;
+                for (c = 0; c < NX; c++) acc += dv[r * NX + c] * P[c * NX + j];
+                g[j] = acc;
+            }}
+        }}
+        low -= s->tightening;
+        if (b == 0 || higher(low, best)) {{
+            best = low;
+            for (j = 0; j < NX; j++) grad[j] = g[j];
+        }}
+    }}
+    out[0] = best;
+}}
+"""
 
 PLANNER_TEMPLATE = r"""
 #include <math.h>
@@ -34,6 +136,7 @@ PLANNER_TEMPLATE = r"""
 #include <string.h>
 #define NX {nx}
 #define NU {nu}
+{prelude}
 
 static void step_value(const double* x, const double* u, double* y) {{
 {step_value}

@@ -136,10 +136,27 @@ def test_no_compiler_falls_back_to_torch_with_a_warning(monkeypatch: pytest.Monk
     np.testing.assert_array_equal(agent.act(x), GMPC(task, GMPCConfig(max_iterations=5)).act(x))
 
 
-def test_penalty_on_backup_falls_back_to_torch_with_a_warning() -> None:
-    with pytest.warns(RuntimeWarning, match="penalty_on='backup'"):
-        agent = GMPC(UnicycleTask(), GMPCConfig(backend="native", penalty_on="backup", max_iterations=2))
-    assert agent.backend == "torch"
+@pytest.mark.parametrize("name", ["unicycle", pytest.param("quadrotor", marks=pytest.mark.slow)])
+def test_the_filter_aware_penalty_equals_torch(name: str) -> None:
+    """``penalty_on="backup"``: the generated backup certificate's cost and gradient, and the solve, equal torch's."""
+    task = TASKS[name]()
+    cfg = GMPCConfig(penalty_on="backup", max_iterations=10)
+    ref, native = GMPC(task, cfg), GMPC(task, GMPCConfig(**{**cfg.__dict__, "backend": "native"}))
+    assert native.backend == "native", native.native_error
+    kernel = native._kernel
+    assert kernel is not None
+    x = _states(task, 6, seed=8)
+    z = 1.5 * torch.randn(6, 20 * task.nu, dtype=torch.float64, generator=torch.Generator().manual_seed(9))
+    f_ref, g_ref = ref._value_and_grad(z, x)
+    f, g = kernel.value_gradient(x, z, 20, "tanh")
+    assert _relative(f, f_ref.numpy()) < 1e-10
+    assert _relative(g, g_ref.numpy()) < 1e-10
+    with torch.no_grad():
+        z_ref, c_ref, ev_ref, it_ref = ref._solve(x, torch.zeros_like(z))
+    z_n, c_n, ev, it = native._solve(x, torch.zeros_like(z))
+    assert ev == ev_ref and it.tolist() == it_ref.tolist()
+    assert _relative(c_n.numpy(), c_ref.numpy()) < 1e-9
+    torch.testing.assert_close(native._to_plan(z_n), ref._to_plan(z_ref), atol=1e-6, rtol=0)
 
 
 @pytest.mark.parametrize(
