@@ -53,9 +53,12 @@ typedef struct {{
 static int lower(double v, double low) {{ return isnan(v) ? !isnan(low) : (!isnan(low) && v < low); }}
 static int higher(double v, double best) {{ return isnan(v) ? !isnan(best) : (!isnan(best) && v > best); }}
 
-static void cert_value(const double* x0, double* out) {{
+/* The certificate (stop >= 0: where the penalty max(0, delta - value) needs it). A backup whose running minimum
+   falls to the best of the earlier ones cannot win and is left (ties go to the earlier, as torch's max); with
+   stop, a backup whose value reaches delta ends the search: the penalty is zero whatever the others give. */
+static void cert_value_bounded(const double* x0, double delta, int stop, double* out) {{
     double x[NX], y[NX], v[MAXROWS], best = -INFINITY;
-    int b, k, r, i;
+    int b, k, r, i, left;
     for (b = 0; b < NB; b++) {{
         const backup_t* s = &BACKUPS[b];
         double low;
@@ -63,24 +66,29 @@ static void cert_value(const double* x0, double* out) {{
         s->rows_value(x, v);
         low = v[0];
         for (r = 1; r < s->nc; r++) if (lower(v[r], low)) low = v[r];
-        for (k = 0; k < s->steps; k++) {{
+        left = stop && b > 0 && low - s->tightening <= best;
+        for (k = 0; k < s->steps && !left; k++) {{
             s->closed_value(x, y);
             for (i = 0; i < NX; i++) x[i] = y[i];
             s->rows_value(x, v);
             for (r = 0; r < s->nc; r++) if (lower(v[r], low)) low = v[r];
+            left = stop && b > 0 && low - s->tightening <= best;
         }}
+        if (left) continue;
         s->set_value(x, v);
         for (r = 0; r < s->nt; r++) if (lower(v[r], low)) low = v[r];
         low -= s->tightening;
         if (b == 0 || higher(low, best)) best = low;
+        if (stop && best >= delta) break;
     }}
     out[0] = best;
 }}
+static void cert_value(const double* x0, double* out) {{ cert_value_bounded(x0, 0.0, 0, out); }}
 
-static void cert_gradient(const double* x0, double* out, double* grad) {{
+static void cert_gradient_bounded(const double* x0, double delta, int stop, double* out, double* grad) {{
     double x[NX], y[NX], D[NX * NX], P[NX * NX], Q[NX * NX], v[MAXROWS], dv[MAXROWS * NX], g[NX];
     double best = -INFINITY;
-    int b, k, r, i, j, c;
+    int b, k, r, i, j, c, left;
     for (b = 0; b < NB; b++) {{
         const backup_t* s = &BACKUPS[b];
         double low;
@@ -92,7 +100,8 @@ static void cert_gradient(const double* x0, double* out, double* grad) {{
         low = v[0];
         for (r = 1; r < s->nc; r++) if (lower(v[r], low)) {{ low = v[r]; sel = r; }}
         for (j = 0; j < NX; j++) g[j] = dv[sel * NX + j];
-        for (k = 0; k < s->steps; k++) {{
+        left = stop && b > 0 && low - s->tightening <= best;
+        for (k = 0; k < s->steps && !left; k++) {{
             s->closed_jacobian(x, y, D);
             for (i = 0; i < NX; i++) x[i] = y[i];
             for (i = 0; i < NX; i++) for (j = 0; j < NX; j++) {{
@@ -110,7 +119,9 @@ static void cert_gradient(const double* x0, double* out, double* grad) {{
                     g[j] = acc;
                 }}
             }}
+            left = stop && b > 0 && low - s->tightening <= best;
         }}
+        if (left) continue;
         s->set_gradient(x, v, dv);
         for (r = 0; r < s->nt; r++) if (lower(v[r], low)) {{
             low = v[r];
@@ -125,9 +136,15 @@ static void cert_gradient(const double* x0, double* out, double* grad) {{
             best = low;
             for (j = 0; j < NX; j++) grad[j] = g[j];
         }}
+        if (stop && best >= delta) break;
     }}
     out[0] = best;
 }}
+static void cert_gradient(const double* x0, double* out, double* grad) {{
+    cert_gradient_bounded(x0, 0.0, 0, out, grad);
+}}
+#define PENALTY_VALUE(x, delta, l) cert_value_bounded(x, delta, 1, l)
+#define PENALTY_GRADIENT(x, delta, l, lx) cert_gradient_bounded(x, delta, 1, l, lx)
 """
 
 PLANNER_TEMPLATE = r"""
@@ -162,6 +179,11 @@ static void terminal_value(const double* x, double* t) {{
 static void terminal_gradient(const double* x, double* t, double* tx) {{
 {terminal_gradient}
 }}
+/* The penalised function where the penalty needs it: exact below delta, else any value >= delta. */
+#ifndef PENALTY_VALUE
+#define PENALTY_VALUE(x, delta, l) penalised_value(x, l)
+#define PENALTY_GRADIENT(x, delta, l, lx) penalised_gradient(x, l, lx)
+#endif
 
 /* The problem's constants: horizon, penalty, box and reparametrisation (0 tanh, 1 sin, 2 identity). */
 typedef struct {{
@@ -200,7 +222,7 @@ static double plan_value(const problem_t* p, const double* x0, const double* z) 
         running += r;
         step_value(x, u, y);
         for (i = 0; i < NX; i++) x[i] = y[i];
-        penalised_value(x, &l);
+        PENALTY_VALUE(x, p->delta, &l);
         if (p->delta - l > 0.0) penalty += p->delta - l;
         else if (!(p->delta - l <= 0.0)) penalty += p->delta - l;  /* NaN propagates as in torch.relu */
     }}
@@ -228,7 +250,7 @@ static double plan_gradient(const problem_t* p, const double* x0, const double* 
         running_gradient(x, u, &r, RX + k * NX, RU + k * NU);
         running += r;
         step_jacobian(x, u, X + (k + 1) * NX, A + k * NX * NX, B + k * NX * NU);
-        penalised_gradient(X + (k + 1) * NX, &l, LX + k * NX);
+        PENALTY_GRADIENT(X + (k + 1) * NX, p->delta, &l, LX + k * NX);
         if (p->delta - l > 0.0) {{
             penalty += p->delta - l;
             for (i = 0; i < NX; i++) LX[k * NX + i] *= -p->weight;

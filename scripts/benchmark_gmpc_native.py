@@ -11,7 +11,10 @@ through the episode core (:func:`agents.harness.episodes.evaluate`), both backen
 - the first use: building the native planner (trace, SymPy, C compile) with an empty kernel cache
   (a fresh ``$SAFE_NAV_CACHE``) and again from the cache;
 - the kernel against torch autograd on random states and plans: the largest absolute and relative
-  difference of the cost and of its gradient w.r.t. the tanh variables.
+  difference of the cost and of its gradient w.r.t. the tanh variables;
+- with ``--filtered``: the library's ``GMPC-CBF`` (``build(parse_method("GMPC-CBF"), task)``: the
+  filter-aware penalty on the unicycle, the backup-set filter) with ``agent_overrides={"backend": ...}``,
+  the planner's ``act`` time (the filter's is apart) and the closed-loop cost of both backends.
 
 Usage::
 
@@ -36,7 +39,9 @@ import torch
 
 import safe_nav_envs
 from agents.gmpc import GMPC, GMPCConfig
+from agents.harness.comparison import build
 from agents.harness.episodes import evaluate
+from agents.harness.methods import parse_method
 from agents.mppi import MPPI, MPPIConfig
 from agents.native_planner import build_planner_kernel
 
@@ -62,9 +67,11 @@ class _Timed:
         return action
 
 
-def _run(env_id: str, make: Callable[[gym.Env], GMPC | MPPI], episodes: int) -> dict[str, Any]:
-    env = gym.make(env_id)
-    agent = _Timed(make(env))
+def _run(
+    env_id: str, make: Callable[[gym.Env], GMPC | MPPI], episodes: int, built: tuple[Any, gym.Env] | None = None
+) -> dict[str, Any]:
+    env = gym.make(env_id) if built is None else built[1]
+    agent = _Timed(make(env) if built is None else built[0])
     result = evaluate(agent, env, episodes, seed=0)
     env.close()
     wall = np.asarray([t for r in result.records for t in r.agent_times][1:]) * 1e3
@@ -141,6 +148,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--episodes", type=int, default=20, help="episodes per task and backend (default 20)")
     parser.add_argument("--tasks", nargs="+", default=["unicycle", "quadrotor"], help="short task names")
     parser.add_argument("--quick", action="store_true", help="no MPPI, no cold build")
+    parser.add_argument("--filtered", action="store_true", help="also GMPC-CBF (planner + filter), both backends")
     parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
     args = parser.parse_args(argv)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, load average {os.getloadavg()}")
@@ -164,7 +172,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for key, make in runs.items():
             res[key] = _run(env_id, make, args.episodes)
             print(_line(key, res[key]))
-        for planner in ("gmpc", "mppi") if not args.quick else ("gmpc",):
+        if args.filtered:
+            for backend in ("torch", "native"):
+                built = build(parse_method("GMPC-CBF"), env_id, agent_overrides={"backend": backend})
+                res[f"gmpc-cbf_{backend}"] = _run(env_id, lambda e: e, args.episodes, built)
+                print(_line(f"gmpc-cbf_{backend}", res[f"gmpc-cbf_{backend}"]))
+        planners = ["gmpc"] + ([] if args.quick else ["mppi"]) + (["gmpc-cbf"] if args.filtered else [])
+        for planner in planners:
             a, b = res[f"{planner}_torch"], res[f"{planner}_native"]
             differ = sum(
                 x.shape != y.shape or float(np.abs(x - y).max()) > 1e-6
