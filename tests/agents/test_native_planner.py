@@ -112,6 +112,12 @@ def test_native_plan_keeps_the_torch_bookkeeping(name: str) -> None:
     torch.testing.assert_close(native.plan(xb), ref.plan(xb), atol=1e-6, rtol=0)
     torch.testing.assert_close(native.plan(xb), ref.plan(xb), atol=1e-4, rtol=0)
     assert native.stats.solves == ref.stats.solves == 3
+    # the stateless solve from given plans
+    U0 = ref.last_plan
+    U_n, c_n = native.solve(xb, U0)
+    U_r, c_r = ref.solve(xb, U0)
+    torch.testing.assert_close(U_n, U_r, atol=1e-6, rtol=0)
+    assert _relative(c_n.numpy(), c_r.numpy()) < 1e-9
 
 
 def test_multi_start_runs_on_the_native_kernel() -> None:
