@@ -244,3 +244,17 @@ def test_the_kernel_refuses_what_it_cannot_trace() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         GMPC(UnicycleTask(), GMPCConfig(backend="native"))  # no warning where the kernel builds
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_a_states_native_plan_does_not_depend_on_its_batch(name: str) -> None:
+    """Rows are independent in C: a state's plan alone equals, bit for bit, its plan in a batch (cold and warm)."""
+    task = TASKS[name]()
+    x = _states(task, 4, seed=10)
+    batched = GMPC(task, GMPCConfig(backend="native"))
+    singles = [GMPC(task, GMPCConfig(backend="native")) for _ in range(4)]
+    for _ in range(2):
+        ub = batched.plan(x)
+        us = torch.cat([a.plan(x[i : i + 1]) for i, a in enumerate(singles)])
+        assert torch.equal(ub, us)
+        x = task.step(x, ub)
