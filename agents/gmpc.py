@@ -20,15 +20,15 @@ the solution, the next step's warm start, ``last_plan`` and ``last_cost``. With
 ``"shifted"`` among the starts the result is never dearer than the single start
 from the same warm start (DECISIONS.md#gmpc-multi-start).
 
-Two backends (``GMPCConfig.backend``): ``"torch"`` (default) is the above;
+Two backends (``GMPCConfig.backend``): ``"torch"`` is the above (the reference);
 ``"native"`` runs the same batched L-BFGS, the rollout and the adjoint gradient as
 generated C (:mod:`agents.native_planner`: the task's torch functions traced to SymPy and
 compiled once, cached on disk), one ``ctypes`` call per solve, equal to the torch path to
 rounding (the same iterations; plans to ~1e-8) and tens of times faster per step
-(DECISIONS.md#gmpc-native). Where the kernel cannot be built (no C compiler, a function the
-tracer cannot take) the planner falls back to the torch backend with a ``RuntimeWarning`` and
-says why in :attr:`GMPC.native_error`. The filter-aware penalty (``penalty_on="backup"``, GMPC-CBF
-on the unicycle) is generated too.
+(DECISIONS.md#gmpc-native). The default, ``"auto"``, is ``"native"`` wherever the config allows
+it. Where the kernel cannot be built (no C compiler, a function the tracer cannot take) the
+planner falls back to the torch backend with a ``RuntimeWarning`` and says why in
+:attr:`GMPC.native_error`. The filter-aware penalty (``penalty_on="backup"``) is generated too.
 
 Two optimisers:
 
@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import functools
 import math
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -54,7 +53,7 @@ import torch
 from torch import Tensor
 
 from agents.lbfgs import LBFGSState, lbfgs_init, lbfgs_iteration
-from agents.native_planner import NativeUnavailableError, PlannerKernel, build_planner_kernel
+from agents.native_planner import BACKENDS, PlannerKernel, native_requested, planner_kernel_or_none
 from agents.planning import (
     PenalisedCost,
     PenaltyOn,
@@ -71,8 +70,6 @@ from safe_nav_envs.tasks.base import TaskModel
 
 __all__ = ["BACKENDS", "GMPC", "INITIAL_PLANS", "GMPCConfig", "GMPCStats"]
 
-#: The choices of :attr:`GMPCConfig.backend`.
-BACKENDS: tuple[str, ...] = ("torch", "native")
 
 #: The named initial plans of :attr:`GMPCConfig.initial_plans`: the shifted previous plan (the
 #: single start: the box centre on a cold start), the box centre, the backup controller's rollout.
@@ -152,15 +149,16 @@ class GMPCConfig:
         perturbation_scale: The perturbations' standard deviation in the tanh variables
             (``Z``; ``> 0``). Default 0.5.
         backend: Where the batched L-BFGS runs: ``"torch"`` (:mod:`agents.lbfgs` on autograd
-            gradients, the reference) or ``"native"`` (the same algorithm, rollout and adjoint
+            gradients, the reference), ``"native"`` (the same algorithm, rollout and adjoint
             gradient as generated C, :mod:`agents.native_planner`: one ``ctypes`` call per solve,
             equal to torch to rounding, a step well under a millisecond; the kernel is built when the
-            planner is, one to a few seconds, DECISIONS.md#gmpc-native). ``"native"`` needs
-            ``optimizer="batched"``, ``compile=False`` and ``dtype=torch.float64`` (else
-            ``ValueError``); multi-start works with both. Where the kernel cannot be built (no C
-            compiler, an untraceable task function, a backup certificate with a parameter box) the
-            planner uses ``"torch"`` with a ``RuntimeWarning`` (:attr:`GMPC.backend`,
-            :attr:`GMPC.native_error`). Default ``"torch"``.
+            planner is, one to a few seconds the first time, DECISIONS.md#gmpc-native) or ``"auto"``
+            (default): ``"native"`` unless the config asks for ``optimizer="torch"``,
+            ``compile=True`` or another ``dtype`` than float64, then ``"torch"``. ``"native"`` with
+            any of those is a ``ValueError``; multi-start works with both. Where the kernel cannot be
+            built (no C compiler, an untraceable task function, a backup certificate with a parameter
+            box) ``"auto"`` and ``"native"`` run ``"torch"`` with a ``RuntimeWarning``
+            (:attr:`GMPC.backend`, :attr:`GMPC.native_error`).
     """
 
     horizon: int = 20
@@ -184,20 +182,10 @@ class GMPCConfig:
     initial_plans: tuple[str, ...] = ("shifted",)
     perturbed_starts: int = 0
     perturbation_scale: float = 0.5
-    backend: Literal["torch", "native"] = "torch"
+    backend: Literal["auto", "torch", "native"] = "auto"
 
     def __post_init__(self) -> None:
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        if self.backend == "native":
-            if self.optimizer != "batched":
-                raise ValueError("backend='native' runs the batched L-BFGS: it needs optimizer='batched'")
-            if self.compile:
-                raise ValueError("backend='native' is already compiled C: it needs compile=False")
-            if self.dtype != torch.float64:
-                raise ValueError(
-                    f"backend='native' computes in float64: it needs dtype=torch.float64, got {self.dtype}"
-                )
+        native_requested(self.backend, self.compile, self.dtype, batched=self.optimizer == "batched")
         plans = self.initial_plans
         if (
             not isinstance(plans, tuple)
@@ -327,13 +315,9 @@ class GMPC:
         self.backend: str = "torch"
         self.native_error: str | None = None
         self._kernel: PlannerKernel | None = None
-        if cfg.backend == "native":
-            try:
-                self._kernel = build_planner_kernel(self.cost, cfg.dtype)
-                self.backend = "native"
-            except NativeUnavailableError as exc:
-                self.native_error = str(exc)
-                warnings.warn(f"GMPC backend 'native' unavailable ({exc}); using 'torch'", RuntimeWarning, stacklevel=2)
+        if native_requested(cfg.backend, cfg.compile, cfg.dtype, batched=cfg.optimizer == "batched"):
+            self._kernel, self.native_error = planner_kernel_or_none(self.cost, "GMPC")
+            self.backend = "torch" if self._kernel is None else "native"
         self._z_prev: Tensor | None = None
         self._last_x: Tensor | None = None
         self._last_cost: Tensor | None = None

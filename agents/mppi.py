@@ -15,7 +15,7 @@ the agent's own ``torch.Generator`` (seeded by ``reset(seed)``), never from the
 global RNG; one state or a batch ``(B, nx)`` of independent problems are planned
 at once.
 
-With ``MPPIConfig.backend="native"`` the ``K`` samples' rollouts and penalised costs run in
+With ``MPPIConfig.backend="native"`` (and ``"auto"``, the default, wherever the config allows it) the ``K`` samples' rollouts and penalised costs run in
 the generated C kernel of :mod:`agents.native_planner` (:meth:`PlannerKernel.values`, the
 task's torch functions traced and compiled once); the noise, the clipping and the weighted
 average stay torch, so the records stay seed-deterministic and equal the torch backend's to
@@ -26,7 +26,6 @@ torch with a ``RuntimeWarning`` (:attr:`MPPI.native_error`).
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -35,7 +34,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from agents.native_planner import NativeUnavailableError, PlannerKernel, build_planner_kernel
+from agents.native_planner import PlannerKernel, native_requested, planner_kernel_or_none
 from agents.planning import (
     PenalisedCost,
     PenaltyOn,
@@ -92,12 +91,13 @@ class MPPIConfig:
             Default 1, as for GMPC (DECISIONS.md#planner-threads).
         dtype: Floating dtype of the rollouts.
         backend: Where the samples' rollouts and costs run: ``"torch"`` (:class:`PenalisedCost`,
-            the reference) or ``"native"`` (the generated C kernel of :mod:`agents.native_planner`,
+            the reference), ``"native"`` (the generated C kernel of :mod:`agents.native_planner`,
             equal to rounding; needs ``compile=False`` and ``dtype=torch.float64``, else
-            ``ValueError``). Where the kernel cannot be built (no C compiler, an untraceable task
-            function) the planner uses ``"torch"`` with a
-            ``RuntimeWarning`` (:attr:`MPPI.backend`, :attr:`MPPI.native_error`). Default ``"torch"``
-            (DECISIONS.md#gmpc-native).
+            ``ValueError``) or ``"auto"`` (default): ``"native"`` unless the config asks for
+            ``compile=True`` or another dtype. Where the kernel cannot be built (no C compiler, an
+            untraceable task function) ``"auto"`` and ``"native"`` run ``"torch"`` with a
+            ``RuntimeWarning`` (:attr:`MPPI.backend`, :attr:`MPPI.native_error`;
+            DECISIONS.md#gmpc-native).
     """
 
     horizon: int = 20
@@ -115,15 +115,10 @@ class MPPIConfig:
     compile: bool = False
     num_threads: int | None = 1
     dtype: torch.dtype = torch.float64
-    backend: Literal["torch", "native"] = "torch"
+    backend: Literal["auto", "torch", "native"] = "auto"
 
     def __post_init__(self) -> None:
-        if self.backend not in ("torch", "native"):
-            raise ValueError(f"backend must be one of ('torch', 'native'), got {self.backend!r}")
-        if self.backend == "native" and self.compile:
-            raise ValueError("backend='native' is already compiled C: it needs compile=False")
-        if self.backend == "native" and self.dtype != torch.float64:
-            raise ValueError(f"backend='native' computes in float64: it needs dtype=torch.float64, got {self.dtype}")
+        native_requested(self.backend, self.compile, self.dtype)
         check_penalty_on(None, self.penalty_on)
         check_count("horizon", self.horizon, 1)
         check_count("samples", self.samples, 1)
@@ -200,13 +195,9 @@ class MPPI:
         self.backend: str = "torch"
         self.native_error: str | None = None
         self._kernel: PlannerKernel | None = None
-        if cfg.backend == "native":
-            try:
-                self._kernel = build_planner_kernel(self.cost, cfg.dtype)
-                self.backend = "native"
-            except NativeUnavailableError as exc:
-                self.native_error = str(exc)
-                warnings.warn(f"MPPI backend 'native' unavailable ({exc}); using 'torch'", RuntimeWarning, stacklevel=2)
+        if native_requested(cfg.backend, cfg.compile, cfg.dtype):
+            self._kernel, self.native_error = planner_kernel_or_none(self.cost, "MPPI")
+            self.backend = "torch" if self._kernel is None else "native"
         self._V: Tensor | None = None
         self._last_x: Tensor | None = None
 

@@ -33,9 +33,12 @@ Measurements: DECISIONS.md#gmpc-native.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
-from collections.abc import Callable, Sequence
+import threading
+import warnings
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -49,7 +52,19 @@ from safe_nav_envs.tasks.base import TaskModel
 from wrappers.cbf.compiler import NativeUnavailableError, compile_source
 from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
 
-__all__ = ["REPARAMS", "NativeUnavailableError", "PlannerKernel", "build_planner_kernel"]
+__all__ = [
+    "BACKENDS",
+    "REPARAMS",
+    "NativeUnavailableError",
+    "PlannerKernel",
+    "build_planner_kernel",
+    "native_requested",
+    "planner_kernel_or_none",
+]
+
+#: The planners' backends (``GMPCConfig.backend``, ``MPPIConfig.backend``): ``"auto"`` (the default)
+#: is ``"native"`` where the config allows it and the kernel builds, else ``"torch"``.
+BACKENDS: tuple[str, ...] = ("auto", "torch", "native")
 
 #: The plan variables the kernel takes: ``U = mid + half tanh(Z)``, ``mid + half sin(Z)``, or ``U`` itself.
 REPARAMS: dict[str, int] = {"tanh": 0, "sin": 1, "identity": 2}
@@ -100,6 +115,31 @@ def _c_body(outputs: Sequence[tuple[str, Sequence[sp.Expr]]], inputs: Sequence[t
     return "\n".join(unused + lines)
 
 
+#: The goal the costs read (the prelude of every planner kernel): set by ``set_goal`` before each call.
+_GOAL_SOURCE = """
+static double GOAL[{ng}];
+void set_goal(int n, const double* g) {{ for (int i = 0; i < n; ++i) GOAL[i] = g[i]; }}
+"""
+
+#: One lock per loaded library: its GOAL is process-wide and ctypes releases the GIL during a call.
+_GOAL_LOCKS: dict[int, threading.Lock] = {}
+
+
+def _with_goal(task: TaskModel, fn: Callable[..., Tensor]) -> Callable[..., Tensor]:
+    """``fn(*args, goal)``: ``fn(*args)`` with ``task.goal`` set to ``goal`` while it runs (restored after)."""
+
+    def run(*args: Tensor) -> Tensor:
+        *rest, goal = args
+        saved = task.goal
+        task.goal = goal
+        try:
+            return fn(*rest)
+        finally:
+            task.goal = saved
+
+    return run
+
+
 def _jacobian(exprs: Sequence[sp.Expr], syms: Sequence[sp.Symbol]) -> list[sp.Expr]:
     """Row-major ``d exprs_i / d syms_j``."""
     return [sp.diff(e, s) for e in exprs for s in syms]
@@ -124,14 +164,21 @@ class PlannerKernel:
         mid: The input box's centre ``(nu,)``.
         half: Its half-widths ``(nu,)``.
         digest: The sha256 of the generated C source (equal digests: the same kernel).
+        task: The task model whose current ``goal`` every call uses (the goal moves at reset; the
+            kernel reads it at each call, everything else is fixed when the kernel is built).
     """
 
     def __init__(
         self, lib: ctypes.CDLL, nx: int, nu: int, weight: float, penalty_margin: float,
-        mid: np.ndarray, half: np.ndarray, digest: str,
+        mid: np.ndarray, half: np.ndarray, digest: str, task: TaskModel,
     ) -> None:  # fmt: skip
         self.nx, self.nu, self.weight, self.penalty_margin, self.digest = nx, nu, weight, penalty_margin, digest
         self.mid, self.half = _arr(mid), _arr(half)
+        self.task = task
+        self._set_goal_c = lib.set_goal
+        self._set_goal_c.argtypes = [_I, _P]
+        self._set_goal_c.restype = None
+        self._lock = _GOAL_LOCKS.setdefault(ctypes.cast(lib.set_goal, ctypes.c_void_p).value or 0, threading.Lock())
         self._values, self._vg, self._solve, self._stage = lib.values, lib.value_gradient, lib.solve, lib.stage
         self._values.argtypes = [_I, _P, _I, _P, _I, _I, _D, _D, _P, _P, _P]
         self._values.restype = None
@@ -141,6 +188,14 @@ class PlannerKernel:
         self._solve.restype = _I
         self._stage.argtypes = [_P] * 16
         self._stage.restype = None
+
+    @contextlib.contextmanager
+    def _current_goal(self) -> Iterator[None]:
+        """Hold the library's lock with its ``GOAL`` set to the task's current goal."""
+        goal = _arr(self.task.goal.reshape(-1))
+        with self._lock:
+            self._set_goal_c(goal.shape[0], goal.ctypes.data)
+            yield
 
     def _reparam(self, reparam: str) -> int:
         try:
@@ -155,8 +210,9 @@ class PlannerKernel:
         if x.shape != (B, self.nx) or u.shape[3:] != (self.nu,):
             raise ValueError(f"values needs x0 (B, {self.nx}) and U (B, K, H, {self.nu}), got {x.shape}, {u.shape}")
         out = np.empty((B, K))
-        self._values(B, x.ctypes.data, K, u.ctypes.data, H, 2, self.weight, self.penalty_margin,
-                     self.mid.ctypes.data, self.half.ctypes.data, out.ctypes.data)  # fmt: skip
+        with self._current_goal():
+            self._values(B, x.ctypes.data, K, u.ctypes.data, H, 2, self.weight, self.penalty_margin,
+                         self.mid.ctypes.data, self.half.ctypes.data, out.ctypes.data)  # fmt: skip
         return out
 
     def value_gradient(
@@ -174,10 +230,11 @@ class PlannerKernel:
         f, g = np.empty(B), np.empty((B, horizon * self.nu))
         if zz.shape != g.shape:
             raise ValueError(f"z must have shape {g.shape}, got {zz.shape}")
-        rc = self._vg(
-            B, x.ctypes.data, zz.ctypes.data, horizon, self._reparam(reparam), self.weight, self.penalty_margin,
-            self.mid.ctypes.data, self.half.ctypes.data, f.ctypes.data, g.ctypes.data,
-        )  # fmt: skip
+        with self._current_goal():
+            rc = self._vg(
+                B, x.ctypes.data, zz.ctypes.data, horizon, self._reparam(reparam), self.weight, self.penalty_margin,
+                self.mid.ctypes.data, self.half.ctypes.data, f.ctypes.data, g.ctypes.data,
+            )  # fmt: skip
         if rc != 0:
             raise MemoryError("the planner kernel could not allocate its scratch")
         return f, g
@@ -223,11 +280,14 @@ class PlannerKernel:
         st = _arr(np.asarray(steps, dtype=np.float64))
         z, f = np.empty((B, n)), np.empty(B)
         iters, loops, failed = np.empty(B, np.int64), np.empty(B, np.int64), np.empty(B, np.int64)
-        rc = self._solve(
-            B, x.ctypes.data, z_start.ctypes.data, horizon, self._reparam(reparam), self.weight, self.penalty_margin,
-            self.mid.ctypes.data, self.half.ctypes.data, budget, history, st.shape[0], st.ctypes.data, c1, tol_grad,
-            tol_change, z.ctypes.data, f.ctypes.data, iters.ctypes.data, loops.ctypes.data, failed.ctypes.data,
-        )  # fmt: skip
+        reparam_code = self._reparam(reparam)
+        with self._current_goal():
+            rc = self._solve(
+                B, x.ctypes.data, z_start.ctypes.data, horizon, reparam_code, self.weight, self.penalty_margin,
+                self.mid.ctypes.data, self.half.ctypes.data, budget, history, st.shape[0], st.ctypes.data, c1,
+                tol_grad, tol_change, z.ctypes.data, f.ctypes.data, iters.ctypes.data, loops.ctypes.data,
+                failed.ctypes.data,
+            )  # fmt: skip
         if rc != 0:
             raise MemoryError("the planner kernel could not allocate its scratch")
         return z, f, iters, loops, failed.astype(bool)
@@ -249,7 +309,8 @@ class PlannerKernel:
             "terminal": (1,), "terminal_x": (nx,), "terminal_value": (1,),
         }  # fmt: skip
         out = {k: np.empty(s) for k, s in shapes.items()}
-        self._stage(xa.ctypes.data, ua.ctypes.data, *(a.ctypes.data for a in out.values()))
+        with self._current_goal():
+            self._stage(xa.ctypes.data, ua.ctypes.data, *(a.ctypes.data for a in out.values()))
         return out
 
 
@@ -349,6 +410,46 @@ def _certificate(task: TaskModel, xs: Sequence[sp.Symbol], x_ex: Tensor) -> str:
     return CERTIFICATE_TEMPLATE.format(nb=len(specs), maxrows=maxrows, backups=backups)
 
 
+def native_requested(backend: str, compile: bool, dtype: torch.dtype, batched: bool = True) -> bool:
+    """Whether a planner config asks for the generated kernel: ``"native"``, or ``"auto"`` where it can run.
+
+    The kernel computes in float64 and is itself compiled C: ``"auto"`` is native unless the config asks
+    for ``torch.compile`` (``compile``), another ``dtype`` or a solver the kernel does not run
+    (``batched=False``: GMPC's ``optimizer="torch"``); ``"torch"`` never is.
+
+    Raises:
+        ValueError: an unknown ``backend``; ``"native"`` together with any of those three.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    clashes = [
+        why
+        for why, bad in (
+            ("it runs the batched L-BFGS: it needs optimizer='batched'", not batched),
+            ("it is already compiled C: it needs compile=False", compile),
+            (f"it computes in float64: it needs dtype=torch.float64, got {dtype}", dtype != torch.float64),
+        )
+        if bad
+    ]
+    if backend == "native" and clashes:
+        raise ValueError(f"backend='native': {clashes[0]}")
+    return backend == "native" or (backend == "auto" and not clashes)
+
+
+def planner_kernel_or_none(cost: PenalisedCost, planner: str) -> tuple[PlannerKernel | None, str | None]:
+    """:func:`build_planner_kernel` for a planner that falls back to torch: ``(kernel, None)`` or ``(None, why)``.
+
+    Where the kernel cannot be built (no C compiler, a task function the tracer cannot take) a
+    ``RuntimeWarning`` names ``planner`` and why, and the planner runs its torch backend.
+    """
+    try:
+        return build_planner_kernel(cost, torch.float64), None
+    except NativeUnavailableError as exc:
+        message = f"{planner}: the native backend is unavailable ({exc}); using 'torch'"
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+        return None, str(exc)
+
+
 def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64) -> PlannerKernel:
     """Trace, differentiate, print, compile and check the planner kernel of ``cost``'s task.
 
@@ -373,17 +474,24 @@ def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64
     us = list(sp.symbols(f"u0:{nu}", real=True))
     x_ex = torch.zeros(nx, dtype=torch.float64)
     u_ex = ((task.u_low + task.u_high) / 2).to(torch.float64)
+    ng = int(task.goal.numel())
+    gs = list(sp.symbols(f"g0:{ng}", real=True))
+    g_ex = task.goal.detach().to(torch.float64).clone()
     step = _trace(task.step, [xs, us], [x_ex, u_ex], nx, "task.step")
-    running = _trace(task.running_cost, [xs, us], [x_ex, u_ex], 1, "task.running_cost")
-    terminal = _trace(task.terminal_cost, [xs], [x_ex], 1, "task.terminal_cost")
+    running = _trace(_with_goal(task, task.running_cost), [xs, us, gs], [x_ex, u_ex, g_ex], 1, "task.running_cost")
+    terminal = _trace(_with_goal(task, task.terminal_cost), [xs, gs], [x_ex, g_ex], 1, "task.terminal_cost")
     xu: list[tuple[str, Sequence[sp.Symbol]]] = [("x", xs), ("u", us)]
     xo: list[tuple[str, Sequence[sp.Symbol]]] = [("x", xs)]
-    prelude = ""
+    # The goal moves at reset (TaskModel.set_goal): the costs read it from the library's GOAL array, set before
+    # every call (PlannerKernel._set_goal), not as constants of the source.
+    xug: list[tuple[str, Sequence[sp.Symbol]]] = [*xu, ("GOAL", gs)]
+    xog: list[tuple[str, Sequence[sp.Symbol]]] = [*xo, ("GOAL", gs)]
+    prelude = _GOAL_SOURCE.format(ng=max(ng, 1))
     penalised: Callable[[Tensor], Tensor] = task.safety
     if cost.penalty_on == "backup":
         penalised = task.backup_margin
         try:
-            prelude = _certificate(task, xs, x_ex)
+            prelude += _certificate(task, xs, x_ex)
         except (UnsupportedGraphError, sp.SympifyError, ValueError) as exc:
             raise NativeUnavailableError(f"the planner kernel cannot translate the backup certificate: {exc}") from exc
         penalised_value, penalised_gradient = "    cert_value(x, l);", "    cert_gradient(x, l, lx);"
@@ -398,14 +506,14 @@ def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64
             prelude=prelude,
             step_value=_c_body([("y", step)], xu),
             step_jacobian=_c_body([("y", step), ("A", _jacobian(step, xs)), ("Bu", _jacobian(step, us))], xu),
-            running_value=_c_body([("r", running)], xu),
+            running_value=_c_body([("r", running)], xug),
             running_gradient=_c_body(
-                [("r", running), ("rx", _jacobian(running, xs)), ("ru", _jacobian(running, us))], xu
+                [("r", running), ("rx", _jacobian(running, xs)), ("ru", _jacobian(running, us))], xug
             ),
             penalised_value=penalised_value,
             penalised_gradient=penalised_gradient,
-            terminal_value=_c_body([("t", terminal)], xo),
-            terminal_gradient=_c_body([("t", terminal), ("tx", _jacobian(terminal, xs))], xo),
+            terminal_value=_c_body([("t", terminal)], xog),
+            terminal_gradient=_c_body([("t", terminal), ("tx", _jacobian(terminal, xs))], xog),
         )
     except Exception as exc:  # SymPy's printers and differentiation fail in many ways on odd expressions
         raise NativeUnavailableError(f"the planner kernel cannot print the task's functions as C: {exc}") from exc
@@ -413,6 +521,6 @@ def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64
     low, high = action_box(task, torch.float64)
     mid, half = ((high + low) / 2).numpy(), ((high - low) / 2).numpy()
     digest = hashlib.sha256(source.encode()).hexdigest()
-    kernel = PlannerKernel(lib, nx, nu, float(cost.weight), float(cost.penalty_margin), mid, half, digest)
+    kernel = PlannerKernel(lib, nx, nu, float(cost.weight), float(cost.penalty_margin), mid, half, digest, task)
     _check(kernel, task, penalised)
     return kernel

@@ -655,7 +655,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--quick", action="store_true", help=f"smoke run: {_QUICK_EPISODES} episodes per method, eager")
     p.add_argument(
-        "--eager", action="store_true", help="no torch.compile of the planners (slower steps, no compile wait)"
+        "--eager", action="store_true",
+        help="no torch.compile of a planner on the torch backend (the default backend, the generated C kernel, "
+        "is compiled on its own)",
     )
     p.add_argument(
         "--from-records",

@@ -166,8 +166,10 @@ def build(
             ``barrier_form`` here wins over the one a ``-HOCBF`` method sets.
         agent_overrides: Config fields of the agent to replace (e.g. ``penalty_weight``),
             on top of the experiment's ``method_overrides`` for this method.
-        compile: GMPC and MPPI: ``torch.compile`` the solver (fast steps after a one-off
-            compile, cached on disk by torch); ignored for the other agents (IPOPT included).
+        compile: GMPC and MPPI on the torch backend (``agent_overrides={"backend": "torch"}``):
+            ``torch.compile`` the solver (fast steps after a one-off compile, cached on disk by
+            torch); ignored otherwise (their default backend is the generated C kernel, compiled
+            already, DECISIONS.md#gmpc-native; IPOPT and the policies have nothing to compile).
         filter_overrides: ``SafetyFilterConfig`` fields of a filtered method's filter to
             replace (e.g. ``disturbance_bound`` of a ``-RCBF`` row, for a sweep).
 

@@ -174,7 +174,8 @@ class AgentKind:
         batched: Whether its agents plan batches (``plan(x (B, nx)) -> (B, nu)``,
             ``reset(seed=[...])``): the vector path (``build_vector``, ``evaluate`` on a vector env) runs them.
         compiled: Whether ``compile=True`` (``safe-nav compare`` without ``--eager``) sets the
-            config's ``compile`` field.
+            config's ``compile`` field where the overrides choose ``backend="torch"`` (the
+            planners' default backend, ``"auto"``, runs the generated C kernel: compiled already).
         shieldable: Whether ``-shielded`` variants exist (policies trained with the filter in the loop).
         available: ``(profile, method) -> bool``: whether the kind exists on a task (e.g. a
             shipped policy for it); ``None``: on every task. The default rows leave out the
@@ -317,7 +318,8 @@ def make_agent(
     """
     kind = method.kind
     fields = dict(overrides)
-    if compile and kind.compiled:
+    if compile and kind.compiled and fields.get("backend") == "torch":
+        # torch.compile is the torch backend's; the default backend (auto: the native C kernel) is compiled already.
         fields.setdefault("compile", True)
     if kind.config is None:
         if fields:

@@ -112,7 +112,7 @@ def test_deterministic_bit_for_bit(closed_loop: Callable[..., Any]) -> None:
 
 
 def test_nan_cost_falls_back_to_the_shifted_plan(lq_task) -> None:
-    agent = GMPC(lq_task, GMPCConfig(horizon=10))
+    agent = GMPC(lq_task, GMPCConfig(horizon=10, backend="torch"))  # the flag flips the torch cost: the torch path
     x = np.array([1.0, 0.0])
     agent.act(x)
     expected = shift_plan(agent.last_plan)

@@ -85,7 +85,7 @@ def test_warm_start_is_the_shifted_plan() -> None:
 
 
 def test_nan_cost_falls_back(lq_task) -> None:
-    agent = MPPI(lq_task, MPPIConfig(horizon=10, samples=32))
+    agent = MPPI(lq_task, MPPIConfig(horizon=10, samples=32, backend="torch"))  # the flag flips the torch cost
     x = np.array([1.0, 0.0])
     agent.act(x)
     expected = shift_plan(agent.last_plan)

@@ -48,7 +48,7 @@ def test_native_mppi_without_a_compiler_falls_back(monkeypatch: pytest.MonkeyPat
     assert agent.backend == "torch" and "no C compiler" in (agent.native_error or "")
     x = np.array([-0.7, 0.1, 0.05])
     agent.reset(1)
-    ref = MPPI(UnicycleTask(), MPPIConfig(samples=16))
+    ref = MPPI(UnicycleTask(), MPPIConfig(samples=16, backend="torch"))
     ref.reset(1)
     np.testing.assert_array_equal(agent.act(x), ref.act(x))
 

@@ -139,7 +139,7 @@ def test_no_compiler_falls_back_to_torch_with_a_warning(monkeypatch: pytest.Monk
         agent = GMPC(task, GMPCConfig(backend="native", max_iterations=5))
     assert agent.backend == "torch" and "no C compiler" in (agent.native_error or "")
     x = _states(task, 1, seed=7)[0].numpy()
-    np.testing.assert_array_equal(agent.act(x), GMPC(task, GMPCConfig(max_iterations=5)).act(x))
+    np.testing.assert_array_equal(agent.act(x), GMPC(task, GMPCConfig(max_iterations=5, backend="torch")).act(x))
 
 
 @pytest.mark.parametrize("name", ["unicycle", pytest.param("quadrotor", marks=pytest.mark.slow)])
@@ -258,3 +258,30 @@ def test_a_states_native_plan_does_not_depend_on_its_batch(name: str) -> None:
         us = torch.cat([a.plan(x[i : i + 1]) for i, a in enumerate(singles)])
         assert torch.equal(ub, us)
         x = task.step(x, ub)
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_the_kernel_follows_a_goal_moved_after_it_was_built(name: str) -> None:
+    """The goal moves at reset (``reset(options={"goal": ...})``, ``TaskModel.set_goal``): the kernel's costs
+    read the task's current goal at every call, as the torch cost does, never the goal it was built with."""
+    from agents.mppi import MPPI, MPPIConfig
+
+    task = TASKS[name]()
+    native = GMPC(task, GMPCConfig(backend="native", max_iterations=8))
+    mppi = MPPI(task, MPPIConfig(backend="native", samples=64))
+    kernel = build_planner_kernel(PenalisedCost.for_task(task, None, None))
+    x = _states(task, 3, seed=5)
+    z = torch.as_tensor(np.random.default_rng(1).uniform(-1, 1, size=(3, 20 * task.nu)))
+    new_goal = task.goal + torch.tensor([0.2, -0.3][: task.goal_dim], dtype=torch.float64)
+    task.set_goal(new_goal.numpy())
+    reference = GMPC(task, GMPCConfig(backend="torch", max_iterations=8))
+    cost = PenalisedCost.for_task(task, None, None)
+    want_f = cost(x, cost_plan := native._to_plan(z))[0].numpy()
+    got_f, _ = kernel.value_gradient(x, z, 20)
+    np.testing.assert_allclose(got_f, want_f, rtol=1e-10)
+    np.testing.assert_allclose(kernel.values(x, cost_plan[:, None]), want_f[:, None], rtol=1e-10)
+    np.testing.assert_allclose(native.plan(x).numpy(), reference.plan(x).numpy(), atol=1e-6)
+    torch_mppi = MPPI(task, MPPIConfig(backend="torch", samples=64))
+    mppi.reset(seed=3)
+    torch_mppi.reset(seed=3)
+    np.testing.assert_allclose(mppi.plan(x).numpy(), torch_mppi.plan(x).numpy(), atol=1e-8)
