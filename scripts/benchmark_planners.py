@@ -105,7 +105,7 @@ class PlannerBenchConfig:
         json: Write every number as JSON to this file (``none``: only the printed tables).
     """
 
-    episodes: int = 5
+    episodes: int = 30
     tasks: tuple[str, ...] = ()
     planners: tuple[str, ...] = PLANNERS
     compile: bool = False
