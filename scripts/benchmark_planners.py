@@ -26,9 +26,9 @@ tests read that file). Measurements: results/DECISIONS.md#planner-benchmark.
 
 Usage::
 
-    python scripts/benchmark_planners.py                        # full run, eager, ~15 min on 2 cores
-    python scripts/benchmark_planners.py --compile              # plus the compiled rows (minutes of compile cold)
-    python scripts/benchmark_planners.py --quick --json b.json  # smoke run, seconds
+    python scripts/benchmark_planners.py                        # full run, eager, 30 starts per task
+    python scripts/benchmark_planners.py --compile              # plus the compiled rows: 22 min at load 4-5
+    python scripts/benchmark_planners.py --quick --json b.json  # smoke run, ~15 s
 """
 
 from __future__ import annotations
