@@ -15,10 +15,11 @@ the agent's own ``torch.Generator`` (seeded by ``reset(seed)``), never from the
 global RNG; one state or a batch ``(B, nx)`` of independent problems are planned
 at once.
 
-With ``MPPIConfig.backend="native"`` (and ``"auto"``, the default, wherever the config allows it) the ``K`` samples' rollouts and penalised costs run in
-the generated C kernel of :mod:`agents.native_planner` (:meth:`PlannerKernel.values`, the
-task's torch functions traced and compiled once); the noise, the clipping and the weighted
-average stay torch, so the records stay seed-deterministic and equal the torch backend's to
+With ``MPPIConfig.backend="native"`` (and ``"auto"``, the default, wherever the config allows
+it) the ``K`` samples' rollouts and penalised costs run in the generated C kernel of
+:mod:`agents.native_planner` (:meth:`PlannerKernel.values`, the task's torch functions traced
+and compiled once); the noise, the clipping and the weighted average stay torch, so the records
+stay seed-deterministic and equal the torch backend's to
 rounding (DECISIONS.md#gmpc-native). Where the kernel cannot be built the planner falls back to
 torch with a ``RuntimeWarning`` (:attr:`MPPI.native_error`).
 """

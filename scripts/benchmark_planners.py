@@ -10,8 +10,10 @@ median to pytorch_mppi's and to IPOPT's (``reference median / planner median``: 
 - ``gmpc``, ``gmpc_cbf``, ``mppi``, ``ipopt``: the comparison's methods ``GMPC``, ``GMPC-CBF``,
   ``MPPI``, ``IPOPT``, built as ``safe-nav compare`` builds them
   (:func:`agents.harness.comparison.build`: the experiment's method overrides; ``GMPC-CBF`` runs
-  behind the task's default CBF filter, whose time per step is reported beside ``act``'s);
-  eager, and with ``--compile`` also ``torch.compile``'d GMPC, GMPC-CBF and MPPI rows;
+  behind the task's default CBF filter, whose time per step is reported beside ``act``'s); the
+  planners on their default backend (the generated C kernel, DECISIONS.md#gmpc-native), with
+  their torch-backend twins eager (``*_torch``, ``--no-torch`` leaves them out) and, with
+  ``--compile``, ``torch.compile``'d (``*_compiled``);
 - ``pytorch_mppi``: the public ``pytorch_mppi`` package on the same task model, cost, samples,
   horizon, temperature and noise as the ``mppi`` row
   (:class:`agents.harness.pytorch_mppi_baseline.PytorchMPPI`); skipped with a message when the
@@ -26,8 +28,8 @@ tests read that file). Measurements: results/DECISIONS.md#planner-benchmark.
 
 Usage::
 
-    python scripts/benchmark_planners.py                        # full run, eager, 30 starts per task
-    python scripts/benchmark_planners.py --compile              # plus the compiled rows: 22 min at load 4-5
+    python scripts/benchmark_planners.py                        # full run, 30 starts per task
+    python scripts/benchmark_planners.py --compile              # plus the torch.compile rows: 22 min at load 4-5
     python scripts/benchmark_planners.py --quick --json b.json  # smoke run, ~15 s
 """
 
@@ -67,7 +69,8 @@ BASELINE = GMPCConfig(
     optimizer="torch", warm_start=False, max_iterations=20, history=100, tol_grad=1e-7, tol_change=1e-9
 )
 
-#: The rows a run can have, in table order; ``*_compiled`` rows exist only with ``--compile``.
+#: The rows a run can have, in table order; ``*_torch`` rows exist with ``--torch`` (default), ``*_compiled``
+#: rows only with ``--compile``.
 PLANNERS: tuple[str, ...] = ("gmpc", "gmpc_cbf", "mppi", "ipopt", "pytorch_mppi")
 
 #: Row name -> the comparison's method it is built as (``pytorch_mppi``: the ``MPPI`` row's settings).
@@ -78,7 +81,7 @@ _METHODS: dict[str, str] = {
     "ipopt": "IPOPT",
     "pytorch_mppi": "MPPI",
 }
-#: The rows ``--compile`` adds a compiled twin of.
+#: The rows ``--torch`` and ``--compile`` add torch-backend twins of.
 _COMPILABLE: tuple[str, ...] = ("gmpc", "gmpc_cbf", "mppi")
 #: ``--quick``: MPPI's (and so pytorch_mppi's) samples.
 _QUICK_SAMPLES = 64
@@ -94,7 +97,10 @@ class PlannerBenchConfig:
         tasks: Short names of the tasks to run (empty: the comparison's tasks, unicycle and quadrotor).
         planners: The rows to run, a subset of ``gmpc, gmpc_cbf, mppi, ipopt, pytorch_mppi``; the
             speed ratios need the ``pytorch_mppi`` and ``ipopt`` rows.
-        compile: Also run ``torch.compile``'d twins of the GMPC, GMPC-CBF and MPPI rows
+        torch: Also run the torch-backend twins of the GMPC, GMPC-CBF and MPPI rows, eager
+            (``gmpc_torch``, ...; the rows themselves are built as ``safe-nav compare`` builds them:
+            the default backend, the generated C kernel, DECISIONS.md#gmpc-native).
+        compile: Also run ``torch.compile``'d torch-backend twins of the GMPC, GMPC-CBF and MPPI rows
             (``gmpc_compiled``, ...); the first solve of each pays the compile (minutes cold).
         max_steps: Cap on every episode's steps (``none``: the task's episode length).
         baseline_steps: Steps of the paper-style baseline (eager ``torch.optim.LBFGS``, cold start, 20
@@ -108,6 +114,7 @@ class PlannerBenchConfig:
     episodes: int = 30
     tasks: tuple[str, ...] = ()
     planners: tuple[str, ...] = PLANNERS
+    torch: bool = True
     compile: bool = False
     max_steps: int | None = None
     baseline_steps: int = 20
@@ -130,7 +137,7 @@ class PlannerBenchConfig:
             raise ValueError(f"planners must be distinct names of {', '.join(PLANNERS)}, got {self.planners!r}")
 
     def effective(self) -> PlannerBenchConfig:
-        """The settings a run uses: ``quick``'s caps applied (``compile`` off), else ``self``."""
+        """The settings a run uses: ``quick``'s caps applied (``torch`` and ``compile`` off), else ``self``."""
         if not self.quick:
             return self
         return replace(
@@ -139,6 +146,7 @@ class PlannerBenchConfig:
             max_steps=min(self.max_steps or 4, 4),
             baseline_steps=min(self.baseline_steps, 2),
             batch=min(self.batch, 4),
+            torch=False,
             compile=False,
         )
 
@@ -148,10 +156,11 @@ class PlannerRow:
     """One planner on one task: its per-step times and closed-loop outcome.
 
     Attributes:
-        name: The row name (``"gmpc"``, ``"gmpc_cbf_compiled"``, ``"pytorch_mppi"``, ...).
+        name: The row name (``"gmpc"``, ``"gmpc_torch"``, ``"gmpc_cbf_compiled"``, ``"pytorch_mppi"``, ...).
         method: The comparison method it is built as (``"GMPC-CBF"``; ``pytorch_mppi``: ``"MPPI"``, whose
             settings it copies).
         compiled: Whether its solver is ``torch.compile``'d.
+        backend: The planner's backend in use (``"native"``, ``"torch"``; ``None`` for IPOPT and pytorch_mppi).
         median_ms: Median wall time of ``act`` per step in ms, the first call left out.
         p99_ms: 99th percentile of the same, in ms.
         first_ms: Wall time of the first ``act`` call (compile, caches), in ms.
@@ -187,6 +196,7 @@ class PlannerRow:
     interventions: int
     ratio_to_pytorch_mppi: float | None = None
     ratio_to_ipopt: float | None = None
+    backend: str | None = None
 
 
 def time_planner(
@@ -203,7 +213,9 @@ def time_planner(
     timed = times[1:] if times.size > 1 else times
     filters = np.asarray([t for r in records for t in r.filter_times]) * 1e3
     s = summarize(records)
+    backend = getattr(agent, "backend", None)
     return PlannerRow(
+        backend=backend if isinstance(backend, str) else None,
         name=name,
         method=method,
         compiled=compiled,
@@ -238,12 +250,19 @@ def _with_ratios(rows: Mapping[str, PlannerRow]) -> dict[str, PlannerRow]:
 
 
 def _build_row(
-    row: str, task: str, cfg: PlannerBenchConfig, compiled: bool
+    row: str, task: str, cfg: PlannerBenchConfig, variant: str
 ) -> tuple[str, Callable[[], tuple[Agent, gym.Env]]]:
-    """The method of ``row`` and a maker of its agent and env on ``task`` (the comparison's build)."""
+    """The method of ``row`` and a maker of its agent and env on ``task`` (the comparison's build).
+
+    ``variant``: ``""`` (as the comparison builds it), ``"torch"`` (the torch backend, eager) or
+    ``"compiled"`` (the torch backend, ``torch.compile``'d).
+    """
     method = parse_method(_METHODS[row])
     env_kwargs = {} if cfg.max_steps is None else {"max_episode_steps": cfg.max_steps}
-    overrides = {"samples": _QUICK_SAMPLES} if cfg.quick and method.agent == "mppi" else {}
+    overrides: dict[str, Any] = {"samples": _QUICK_SAMPLES} if cfg.quick and method.agent == "mppi" else {}
+    if variant:
+        overrides["backend"] = "torch"
+    compiled = variant == "compiled"
 
     def make() -> tuple[Agent, gym.Env]:
         agent, env = build(method, task, env_kwargs=env_kwargs, agent_overrides=overrides, compile=compiled)
@@ -271,19 +290,20 @@ def _task_rows(task: str, cfg: PlannerBenchConfig) -> tuple[dict[str, PlannerRow
     """Every requested row of ``task``: ``(rows by name, skipped row -> reason)``."""
     rows: dict[str, PlannerRow] = {}
     skipped: dict[str, str] = {}
-    wanted = [(p, False) for p in cfg.planners]
-    if cfg.compile:
-        wanted += [(p, True) for p in cfg.planners if p in _COMPILABLE]
-    for row, compiled in wanted:
-        name = row + ("_compiled" if compiled else "")
+    wanted = [(p, "") for p in cfg.planners]
+    for flag, variant in ((cfg.torch, "torch"), (cfg.compile, "compiled")):
+        if flag:
+            wanted += [(p, variant) for p in cfg.planners if p in _COMPILABLE]
+    for row, variant in wanted:
+        name = row + (f"_{variant}" if variant else "")
         reason = _skip_reason(row)
         if reason is not None:
             skipped[name] = reason
             print(f"  {name}: skipped, {reason}", flush=True)
             continue
-        method, make = _build_row(row, task, cfg, compiled)
+        method, make = _build_row(row, task, cfg, variant)
         agent, env = make()
-        rows[name] = time_planner(name, method, agent, env, cfg.episodes, compiled)
+        rows[name] = time_planner(name, method, agent, env, cfg.episodes, variant == "compiled")
         print(f"  {name}: {rows[name].median_ms:.2f} ms median, cost {rows[name].cost_all:.4f}", flush=True)
     return _with_ratios(rows), skipped
 
@@ -342,13 +362,14 @@ def _table(task: str, rows: Mapping[str, PlannerRow], skipped: Mapping[str, str]
     lines = [
         f"### {task}",
         "",
-        "| planner | act median ms | act p99 ms | filter median ms | cost (all) | cost (safe) | safe % | goal % "
-        "| speed vs pytorch_mppi | speed vs IPOPT | steps |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| planner | backend | act median ms | act p99 ms | filter median ms | cost (all) | cost (safe) | safe % "
+        "| goal % | speed vs pytorch_mppi | speed vs IPOPT | steps |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows.values():
         cells = [
             r.name,
+            (r.backend or "-") + (", compiled" if r.compiled else ""),
             _fmt(r.median_ms, ".2f"),
             _fmt(r.p99_ms, ".2f"),
             _fmt(r.filter_median_ms, ".2f"),
@@ -361,7 +382,7 @@ def _table(task: str, rows: Mapping[str, PlannerRow], skipped: Mapping[str, str]
             str(r.steps),
         ]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += [f"| {name} | skipped: {reason} |" + " |" * 9 for name, reason in skipped.items()]
+    lines += [f"| {name} | skipped: {reason} |" + " |" * 10 for name, reason in skipped.items()]
     return "\n".join(lines)
 
 
