@@ -50,7 +50,7 @@ from agents.native_planner_source import CERTIFICATE_TEMPLATE, PLANNER_TEMPLATE
 from agents.planning import PenalisedCost, action_box
 from safe_nav_envs.tasks.base import TaskModel
 from wrappers.cbf.compiler import NativeUnavailableError, compile_source
-from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
+from wrappers.cbf.symbolic import UnsupportedGraphError, c_printable, trace_sympy
 
 __all__ = [
     "BACKENDS",
@@ -94,16 +94,9 @@ def _trace(fn: Callable[..., Tensor], symbols: Sequence[Sequence[sp.Symbol]], ex
     return flat
 
 
-def _c_ready(expr: sp.Expr) -> sp.Expr:
-    """``expr`` with the derivative of a min/max (``Heaviside``) as a C-printable ``Piecewise`` (1/2 at a tie)."""
-    if not expr.has(sp.Heaviside):
-        return expr
-    return expr.replace(sp.Heaviside, lambda a, *_: sp.Piecewise((0.0, a < 0), (1.0, a > 0), (0.5, True)))
-
-
 def _c_body(outputs: Sequence[tuple[str, Sequence[sp.Expr]]], inputs: Sequence[tuple[str, Sequence[sp.Symbol]]]) -> str:
     """C statements ``name[i] = expr_i`` for every output (common subexpressions shared) of the named input arrays."""
-    flat = [_c_ready(sp.sympify(e)) for _, exprs in outputs for e in exprs]
+    flat = [c_printable(sp.sympify(e)) for _, exprs in outputs for e in exprs]
     replacements, reduced = sp.cse(flat, symbols=sp.numbered_symbols("t_"))
     subs = {s: sp.Symbol(f"{name}[{i}]") for name, syms in inputs for i, s in enumerate(syms)}
     lines = [f"    const double {sym} = {sp.ccode(expr.xreplace(subs))};" for sym, expr in replacements]

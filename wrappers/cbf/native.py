@@ -35,7 +35,7 @@ from torch import Tensor
 from wrappers.cbf.compiler import NativeUnavailableError, compile_source
 from wrappers.cbf.model import StepModel
 from wrappers.cbf.native_source import C_TEMPLATE, EULER_PLANT
-from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
+from wrappers.cbf.symbolic import UnsupportedGraphError, c_printable, trace_sympy
 
 __all__ = ["NativeUnavailableError", "RolloutKernel", "build_kernel", "compile_source"]
 
@@ -50,17 +50,10 @@ def _trace(fn: Callable[..., Tensor], symbols: Sequence[Sequence[sp.Symbol]], si
     return flat
 
 
-def _c_ready(expr: sp.Expr) -> sp.Expr:
-    """``expr`` with the derivative of a clip (``Heaviside``, from ``Min`` / ``Max``) as a C-printable ``Piecewise``."""
-    if not expr.has(sp.Heaviside):
-        return expr
-    return expr.replace(sp.Heaviside, lambda a, *_: sp.Piecewise((0.0, a < 0), (1.0, a > 0), (0.5, True)))
-
-
 def _body(outputs: Sequence[tuple[str, Sequence[sp.Expr]]], xs: Sequence[sp.Symbol],
           us: Sequence[sp.Symbol] = ()) -> str:  # fmt: skip
     """C statements assigning every ``name[i] = expr_i`` (common subexpressions shared) of ``x[i]`` and ``u[q]``."""
-    flat = [_c_ready(sp.sympify(e)) for _, exprs in outputs for e in exprs]
+    flat = [c_printable(sp.sympify(e)) for _, exprs in outputs for e in exprs]
     replacements, reduced = sp.cse(flat, symbols=sp.numbered_symbols("t_"))
     subs = {x: sp.Symbol(f"x[{i}]") for i, x in enumerate(xs)}
     subs.update({u: sp.Symbol(f"u[{q}]") for q, u in enumerate(us)})

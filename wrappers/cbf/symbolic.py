@@ -39,7 +39,7 @@ try:  # a semi-private module of torch
 except ImportError:  # pragma: no cover - depends on the torch build
     TorchDispatchMode = object  # type: ignore[assignment,misc]
 
-__all__ = ["UnsupportedGraphError", "trace_sympy"]
+__all__ = ["UnsupportedGraphError", "c_printable", "trace_sympy"]
 
 # One trace at a time per process: the dispatch-mode stack is shared by the threads of a process.
 _TRACE_LOCK = threading.RLock()
@@ -165,10 +165,14 @@ def _sum(t: Any, dims: Sequence[int] | int | None = None, keepdim: bool = False,
     t = _obj(t)
     if t.ndim == 0:
         return t
+    return _obj(np.sum(t, axis=_axes(t, dims), keepdims=keepdim, initial=0.0))
+
+
+def _axes(t: np.ndarray, dims: Sequence[int] | int | None) -> tuple[int, ...]:
+    """The reduction axes of ``dims`` over ``t`` (every axis when ``None`` or empty), non-negative."""
     if isinstance(dims, int):
         dims = [dims]
-    axes = tuple(range(t.ndim)) if not dims else tuple(_dim(d, t.ndim) for d in dims)
-    return _obj(np.sum(t, axis=axes, keepdims=keepdim, initial=0.0))
+    return tuple(range(t.ndim)) if not dims else tuple(_dim(d, t.ndim) for d in dims)
 
 
 def _mean(t: Any, dims: Sequence[int] | int | None = None, keepdim: bool = False, **kwargs: Any) -> np.ndarray:
@@ -206,9 +210,7 @@ def _reduce_extreme(t: Any, op: str, dims: Sequence[int] | int | None, keepdim: 
     t = _obj(t)
     if t.ndim == 0:
         return t
-    if isinstance(dims, int):
-        dims = [dims]
-    axes = tuple(range(t.ndim)) if not dims else tuple(_dim(d, t.ndim) for d in dims)
+    axes = _axes(t, dims)
     out = t
     for axis in sorted(axes, reverse=True):
         if out.shape[axis] == 0:
@@ -477,3 +479,11 @@ def trace_sympy(fn: Callable[..., Any], example_inputs: Sequence[Tensor], symbol
         raise
     except Exception as exc:  # tracing can fail in many ways; every one means "use eager torch"
         raise UnsupportedGraphError(f"tracing failed: {type(exc).__name__}: {exc}") from exc
+
+
+def c_printable(expr: Any) -> Any:
+    """``expr`` with the derivative of a clip or a min/max (``Heaviside``, from ``Min`` / ``Max``) as a
+    C-printable ``Piecewise`` (``1/2`` at a tie): what the generated kernels print with ``sympy.ccode``."""
+    if not expr.has(sp.Heaviside):
+        return expr
+    return expr.replace(sp.Heaviside, lambda a, *_: sp.Piecewise((0.0, a < 0), (1.0, a > 0), (0.5, True)))
