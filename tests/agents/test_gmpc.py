@@ -164,8 +164,9 @@ def test_config_validation() -> None:
 def test_compiled_equals_eager(penalty_on: str) -> None:
     task = UnicycleTask()
     x = torch.tensor([[-0.8, 0.05, 0.1], [-0.7, -0.1, 0.0]], dtype=torch.float64)
-    eager = GMPC(task, GMPCConfig(penalty_on=penalty_on))  # type: ignore[arg-type]
+    eager = GMPC(task, GMPCConfig(penalty_on=penalty_on, backend="torch"))  # type: ignore[arg-type]
     compiled = GMPC(task, GMPCConfig(compile=True, penalty_on=penalty_on))  # type: ignore[arg-type]
+    assert (eager.backend, compiled.backend) == ("torch", "torch")  # compile=True: auto resolves to torch
     for _ in range(3):
         ue, uc = eager.plan(x), compiled.plan(x)
         torch.testing.assert_close(ue, uc, atol=1e-6, rtol=0)

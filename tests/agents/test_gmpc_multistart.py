@@ -194,7 +194,7 @@ def test_compiled_multi_start_equals_eager() -> None:
     """
     env, x = _states(ENVS[0], 2)
     task = env.unwrapped.task
-    eager = GMPC(task, MULTI)
+    eager = GMPC(task, dataclasses.replace(MULTI, backend="torch"))
     compiled = GMPC(task, dataclasses.replace(MULTI, compile=True))
     for _ in range(3):
         ue, uc = eager.plan(x), compiled.plan(x)
