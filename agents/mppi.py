@@ -91,6 +91,12 @@ class MPPIConfig:
         num_threads: Intra-op threads while planning (set and restored); ``None`` leaves torch's.
             Default 1, as for GMPC (DECISIONS.md#planner-threads).
         dtype: Floating dtype of the rollouts.
+        noise_dtype: The dtype the standard normal draws of the perturbations are made in,
+            ``"float32"`` (default) or ``"float64"``; they are then cast to ``dtype`` and scaled. A
+            float32 draw is about 6x cheaper than a float64 one (the largest part of a native MPPI
+            step after the rollouts) and its rounding (1e-7 relative) is far below what sampling
+            cares about; the draws are seeded as before, so runs repeat, but they are other numbers
+            than float64 draws (DECISIONS.md#mppi-noise-dtype).
         backend: Where the samples' rollouts and costs run: ``"torch"`` (:class:`PenalisedCost`,
             the reference), ``"native"`` (the generated C kernel of :mod:`agents.native_planner`,
             equal to rounding; needs ``compile=False`` and ``dtype=torch.float64``, else
@@ -116,10 +122,13 @@ class MPPIConfig:
     compile: bool = False
     num_threads: int | None = 1
     dtype: torch.dtype = torch.float64
+    noise_dtype: Literal["float32", "float64"] = "float32"
     backend: Literal["auto", "torch", "native"] = "auto"
 
     def __post_init__(self) -> None:
         native_requested(self.backend, self.compile, self.dtype)
+        if self.noise_dtype not in ("float32", "float64"):
+            raise ValueError(f"noise_dtype must be 'float32' or 'float64', got {self.noise_dtype!r}")
         check_penalty_on(None, self.penalty_on)
         check_count("horizon", self.horizon, 1)
         check_count("samples", self.samples, 1)
@@ -271,13 +280,14 @@ class MPPI:
         cfg = self.config
         shape = (cfg.samples, cfg.horizon, self.task.nu)
         gens = self._generators
+        draw = torch.float32 if cfg.noise_dtype == "float32" else torch.float64
         if len(gens) == 1:
-            noise = torch.randn((batch, *shape), generator=gens[0], dtype=cfg.dtype)
+            noise = torch.randn((batch, *shape), generator=gens[0], dtype=draw)
         elif len(gens) == batch:
-            noise = torch.stack([torch.randn(shape, generator=g, dtype=cfg.dtype) for g in gens])
+            noise = torch.stack([torch.randn(shape, generator=g, dtype=draw) for g in gens])
         else:
             raise ValueError(f"reset gave {len(gens)} per-problem seeds, but the batch has {batch} problems")
-        noise = noise * self._sigma
+        noise = noise.to(cfg.dtype) * self._sigma
         if cfg.include_nominal:
             noise[:, 0] = 0.0
         return noise
@@ -317,6 +327,8 @@ class MPPI:
         failed = ~torch.isfinite(best.squeeze(-1))
         weights = torch.softmax(-(costs - torch.where(failed.unsqueeze(-1), 0.0, best)) / cfg.temperature, dim=-1)
         V_new = (weights.view(B, -1, 1, 1) * U).sum(1)
+        # A convex combination of in-box inputs, but its rounding can step an ulp outside: clip it back.
+        V_new = torch.minimum(torch.maximum(V_new, self._low), self._high)
         return V_new, failed, 1.0 / (weights * weights).sum(-1)
 
     # --- inspection ---------------------------------------------------------

@@ -106,3 +106,18 @@ def test_config_validation() -> None:
             MPPIConfig(**{field: 4.0})
     with pytest.raises(ValueError, match="noise_sigma"):
         MPPI(UnicycleTask(), MPPIConfig(noise_sigma=(1.0, 2.0)))
+
+
+def test_noise_dtype_draws_standard_normals_in_that_dtype_seeded() -> None:
+    """float32 draws (the default) are float64 draws' cheaper twins: seeded the same way, cast, scaled."""
+    task = QuadrotorRoomTask()
+    for noise_dtype, draw in (("float32", torch.float32), ("float64", torch.float64)):
+        agent = MPPI(task, MPPIConfig(samples=8, horizon=4, noise_dtype=noise_dtype, include_nominal=False))
+        agent.reset(seed=7)
+        noise = agent.sample_noise(1)
+        gen = torch.Generator().manual_seed(7)
+        want = torch.randn((1, 8, 4, task.nu), generator=gen, dtype=draw).to(torch.float64) * agent._sigma
+        assert noise.dtype == torch.float64
+        torch.testing.assert_close(noise, want, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="noise_dtype"):
+        MPPIConfig(noise_dtype="float16")  # type: ignore[arg-type]
