@@ -497,7 +497,7 @@ class GMPC:
         if self._kernel is not None:
             return self._solve_native(self._kernel, x, z0)
         cfg = self.config
-        budget = -(-cfg.max_iterations // cfg.unroll) * cfg.unroll  # rounded up to whole chunks
+        budget = self._budget
         with torch.no_grad():
             if cfg.compile:
                 # Chunks of `unroll` iterations per compiled call; rows that are done stay frozen,
@@ -543,12 +543,7 @@ class GMPC:
             z0 = np.clip(fallback, -c, c) if cfg.warm_start else np.zeros((B, H * nu))
         else:
             fallback = z0 = np.zeros((B, H * nu))
-        budget = -(-cfg.max_iterations // cfg.unroll) * cfg.unroll
-        z, cost, iterations, loops, failed = kernel.solve(
-            xa, z0, H, cfg.reparam, budget, cfg.history, cfg.line_search_steps, cfg.armijo_c1, cfg.tol_grad,
-            cfg.tol_change,
-        )  # fmt: skip
-        cost[failed] = np.nan
+        z, cost, iterations, evaluations = self._kernel_solve(kernel, xa, z0)
         bad = ~np.isfinite(cost) | ~np.isfinite(z).all(-1)
         if bad.any():
             z = np.where(bad[:, None], fallback, z)
@@ -557,7 +552,6 @@ class GMPC:
         self._last_x = torch.from_numpy(xa)
         self._last_cost = torch.from_numpy(cost)
         st = self.stats
-        evaluations = 1 + int(loops.max())
         st.solves += 1
         st.evaluations += evaluations
         st.iterations += int(iterations.max())
@@ -571,15 +565,29 @@ class GMPC:
 
     def _solve_native(self, kernel: PlannerKernel, x: Tensor, z0: Tensor) -> tuple[Tensor, Tensor, int, Tensor]:
         """:meth:`_solve` in the generated C kernel: the same budget, iterations, evaluations, result (to rounding)."""
+        z, f, iterations, evaluations = self._kernel_solve(kernel, x, z0)
+        return torch.from_numpy(z), torch.from_numpy(f), evaluations, torch.from_numpy(iterations)
+
+    def _kernel_solve(
+        self, kernel: PlannerKernel, x: Tensor | np.ndarray, z0: Tensor | np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """The kernel's L-BFGS from ``z0 (B, H*nu)`` at ``x (B, nx)`` with this config's settings.
+
+        Returns ``(z, cost (NaN where the start failed), iterations (B,), evaluations)``, as :meth:`_solve`.
+        """
         cfg = self.config
-        budget = -(-cfg.max_iterations // cfg.unroll) * cfg.unroll
         z, f, iterations, loops, failed = kernel.solve(
-            x, z0, cfg.horizon, cfg.reparam, budget, cfg.history, cfg.line_search_steps, cfg.armijo_c1,
+            x, z0, cfg.horizon, cfg.reparam, self._budget, cfg.history, cfg.line_search_steps, cfg.armijo_c1,
             cfg.tol_grad, cfg.tol_change,
         )  # fmt: skip
         f[failed] = np.nan
-        evaluations = 1 + (int(loops.max()) if loops.size else 0)
-        return torch.from_numpy(z), torch.from_numpy(f), evaluations, torch.from_numpy(iterations)
+        return z, f, iterations, 1 + (int(loops.max()) if loops.size else 0)
+
+    @property
+    def _budget(self) -> int:
+        """The iteration budget, ``max_iterations`` rounded up to whole chunks of ``unroll``."""
+        cfg = self.config
+        return -(-cfg.max_iterations // cfg.unroll) * cfg.unroll
 
     def _start_chunk(self, z0: Tensor, x: Tensor, steps: Tensor, iterations: int) -> LBFGSState:
         """Evaluate ``z0 (B, H*nu)``, initialise L-BFGS and run ``iterations`` iterations."""
