@@ -21,7 +21,12 @@ steepest-descent fallback, the trial steps ``z + s_j d``, the Armijo test, the l
 trial (the first of equal values), the curvature pair stored only when ``s'y > 1e-10``, and the
 stopping tests. The trials' values come first and the gradient only at the chosen trial (the
 next lowest accepted trial if that gradient is not finite): the same choice as the torch
-reference, which evaluates every trial's gradient. Every entry loops over a batch of rows in C.
+reference, which evaluates every trial's gradient. A trial's value is left as soon as it can no
+longer be chosen (the penalty's terms, all ``>= 0``, are added last, so a partial value above the
+trial's Armijo threshold or above the lowest accepted value so far bounds the full one from below;
+the step chosen last is tried first), and the backup certificate tries the backup that won the
+last certificate first: both only skip work, the plans are bit for bit those of evaluating
+everything (DECISIONS.md#gmpc-native-trials). Every entry loops over a batch of rows in C.
 """
 
 from __future__ import annotations
@@ -49,38 +54,58 @@ typedef struct {{
     double tightening;
 }} backup_t;
 {backups}
-/* torch.minimum / torch.maximum of values: NaN wins. */
+/* torch.minimum of values: NaN wins. */
 static int lower(double v, double low) {{ return isnan(v) ? !isnan(low) : (!isnan(low) && v < low); }}
-static int higher(double v, double best) {{ return isnan(v) ? !isnan(best) : (!isnan(best) && v > best); }}
+/* Backup b's value v beats the best so far (backup bb's value best; bb < 0: none yet): the larger, NaN first, ties
+   to the lower index: torch.max over the backups, whatever order they are evaluated in. */
+static int beats(double v, int b, double best, int bb) {{
+    if (bb < 0) return 1;
+    if (isnan(best)) return isnan(v) && b < bb;
+    if (isnan(v)) return 1;
+    return v > best || (v == best && b < bb);
+}}
+/* Backup b whose running minimum (less its tightening) is low can no longer beat it (the minimum only falls). */
+static int beaten(double low, int b, double best, int bb) {{
+    return bb >= 0 && !isnan(low) && !isnan(best) && (low < best || (low == best && b > bb));
+}}
+/* The backup that won this thread's last certificate goes first: the next predicted state is near the last one,
+   so it most often reaches delta at once (ending the search) or bounds the others early. Only the order. */
+static _Thread_local int cert_hint = 0;
 
-/* The certificate (stop >= 0: where the penalty max(0, delta - value) needs it). A backup whose running minimum
-   falls to the best of the earlier ones cannot win and is left (ties go to the earlier, as torch's max); with
-   stop, a backup whose value reaches delta ends the search: the penalty is zero whatever the others give. */
+/* The certificate (stop != 0: only where the penalty max(0, delta - value) needs it). A backup whose running
+   minimum falls to the best so far cannot win and is left; with stop, a best value reaching delta ends the search:
+   the penalty is zero whatever the others give. */
 static void cert_value_bounded(const double* x0, double delta, int stop, double* out) {{
     double x[NX], y[NX], v[MAXROWS], best = -INFINITY;
-    int b, k, r, i, left;
-    for (b = 0; b < NB; b++) {{
-        const backup_t* s = &BACKUPS[b];
+    int o, b, bb = -1, k, r, i, left;
+    for (o = 0; o < NB; o++) {{
+        const backup_t* s;
         double low;
+        b = (cert_hint + o) % NB;
+        s = &BACKUPS[b];
         for (i = 0; i < NX; i++) x[i] = x0[i];
         s->rows_value(x, v);
         low = v[0];
         for (r = 1; r < s->nc; r++) if (lower(v[r], low)) low = v[r];
-        left = stop && b > 0 && low - s->tightening <= best;
+        left = stop && beaten(low - s->tightening, b, best, bb);
         for (k = 0; k < s->steps && !left; k++) {{
             s->closed_value(x, y);
             for (i = 0; i < NX; i++) x[i] = y[i];
             s->rows_value(x, v);
             for (r = 0; r < s->nc; r++) if (lower(v[r], low)) low = v[r];
-            left = stop && b > 0 && low - s->tightening <= best;
+            left = stop && beaten(low - s->tightening, b, best, bb);
         }}
         if (left) continue;
         s->set_value(x, v);
         for (r = 0; r < s->nt; r++) if (lower(v[r], low)) low = v[r];
         low -= s->tightening;
-        if (b == 0 || higher(low, best)) best = low;
+        if (beats(low, b, best, bb)) {{
+            best = low;
+            bb = b;
+        }}
         if (stop && best >= delta) break;
     }}
+    cert_hint = bb;
     out[0] = best;
 }}
 static void cert_value(const double* x0, double* out) {{ cert_value_bounded(x0, 0.0, 0, out); }}
@@ -88,11 +113,13 @@ static void cert_value(const double* x0, double* out) {{ cert_value_bounded(x0, 
 static void cert_gradient_bounded(const double* x0, double delta, int stop, double* out, double* grad) {{
     double x[NX], y[NX], D[NX * NX], P[NX * NX], Q[NX * NX], v[MAXROWS], dv[MAXROWS * NX], g[NX];
     double best = -INFINITY;
-    int b, k, r, i, j, c, left;
-    for (b = 0; b < NB; b++) {{
-        const backup_t* s = &BACKUPS[b];
+    int o, b, bb = -1, k, r, i, j, c, left;
+    for (o = 0; o < NB; o++) {{
+        const backup_t* s;
         double low;
         int sel = 0;
+        b = (cert_hint + o) % NB;
+        s = &BACKUPS[b];
         for (i = 0; i < NX; i++) x[i] = x0[i];
         for (i = 0; i < NX * NX; i++) P[i] = 0.0;
         for (i = 0; i < NX; i++) P[i * NX + i] = 1.0;
@@ -100,7 +127,7 @@ static void cert_gradient_bounded(const double* x0, double delta, int stop, doub
         low = v[0];
         for (r = 1; r < s->nc; r++) if (lower(v[r], low)) {{ low = v[r]; sel = r; }}
         for (j = 0; j < NX; j++) g[j] = dv[sel * NX + j];
-        left = stop && b > 0 && low - s->tightening <= best;
+        left = stop && beaten(low - s->tightening, b, best, bb);
         for (k = 0; k < s->steps && !left; k++) {{
             s->closed_jacobian(x, y, D);
             for (i = 0; i < NX; i++) x[i] = y[i];
@@ -119,7 +146,7 @@ static void cert_gradient_bounded(const double* x0, double delta, int stop, doub
                     g[j] = acc;
                 }}
             }}
-            left = stop && b > 0 && low - s->tightening <= best;
+            left = stop && beaten(low - s->tightening, b, best, bb);
         }}
         if (left) continue;
         s->set_gradient(x, v, dv);
@@ -132,12 +159,14 @@ static void cert_gradient_bounded(const double* x0, double delta, int stop, doub
             }}
         }}
         low -= s->tightening;
-        if (b == 0 || higher(low, best)) {{
+        if (beats(low, b, best, bb)) {{
             best = low;
+            bb = b;
             for (j = 0; j < NX; j++) grad[j] = g[j];
         }}
         if (stop && best >= delta) break;
     }}
+    cert_hint = bb;
     out[0] = best;
 }}
 static void cert_gradient(const double* x0, double* out, double* grad) {{
@@ -211,22 +240,35 @@ static void to_input(const problem_t* p, const double* z, double* u, double* du)
     }}
 }}
 
-/* Problem 4's cost of one plan z (H NU) from x0 (NX): values only. */
-static double plan_value(const problem_t* p, const double* x0, const double* z) {{
-    double x[NX], y[NX], u[NU], r, l, t, running = 0.0, penalty = 0.0;
+/* Problem 4's cost of one plan z (H NU) from x0 (NX): values only. X: (H + 1) NX doubles of scratch.
+
+   The penalty's terms are >= 0 and are added last, in the order of plan_gradient's sum, so the partial value
+   running + weight * penalty_k + t (rounding is monotone) never exceeds the full one: once it is above bound the
+   plan is left, *exact = 0 and the partial value (> bound) is returned; else *exact = 1 and the value is bit for
+   bit the full one. bound = INFINITY evaluates every plan. */
+static double plan_value(const problem_t* p, const double* x0, const double* z, double bound, double* X,
+                         int* exact) {{
+    double u[NU], r, l, t, running = 0.0, penalty = 0.0, value;
     int k, i;
-    for (i = 0; i < NX; i++) x[i] = x0[i];
+    for (i = 0; i < NX; i++) X[i] = x0[i];
     for (k = 0; k < p->H; k++) {{
         to_input(p, z + k * NU, u, NULL);
-        running_value(x, u, &r);
+        running_value(X + k * NX, u, &r);
         running += r;
-        step_value(x, u, y);
-        for (i = 0; i < NX; i++) x[i] = y[i];
-        PENALTY_VALUE(x, p->delta, &l);
+        step_value(X + k * NX, u, X + (k + 1) * NX);
+    }}
+    terminal_value(X + p->H * NX, &t);
+    *exact = 1;
+    for (k = 0; k < p->H; k++) {{
+        PENALTY_VALUE(X + (k + 1) * NX, p->delta, &l);
         if (p->delta - l > 0.0) penalty += p->delta - l;
         else if (!(p->delta - l <= 0.0)) penalty += p->delta - l;  /* NaN propagates as in torch.relu */
+        value = running + p->weight * penalty + t;
+        if (value > bound && k + 1 < p->H) {{
+            *exact = 0;
+            return value;
+        }}
     }}
-    terminal_value(x, &t);
     return running + p->weight * penalty + t;
 }}
 
@@ -281,12 +323,17 @@ static double plan_gradient(const problem_t* p, const double* x0, const double* 
 }}
 
 /* Values of m plans per row: x0 (n, NX), U (n, m, H NU) in the problem's variables -> out (n, m). */
-void values(int n, const double* x0, int m, const double* U, int H, int reparam, double weight, double delta,
+int values(int n, const double* x0, int m, const double* U, int H, int reparam, double weight, double delta,
             const double* mid, const double* half, double* out) {{
     problem_t p = {{H, reparam, weight, delta, mid, half}};
-    int b, j;
+    double* X = malloc(sizeof(double) * (size_t)(H + 1) * NX);
+    int b, j, exact;
+    if (!X) return -1;
     for (b = 0; b < n; b++)
-        for (j = 0; j < m; j++) out[b * m + j] = plan_value(&p, x0 + b * NX, U + ((size_t)b * m + j) * H * NU);
+        for (j = 0; j < m; j++)
+            out[b * m + j] = plan_value(&p, x0 + b * NX, U + ((size_t)b * m + j) * H * NU, INFINITY, X, &exact);
+    free(X);
+    return 0;
 }}
 
 /* Value and gradient of one plan per row: x0 (n, NX), z (n, H NU) -> f (n), g (n, H NU). 0, or -1 (no memory). */
@@ -344,7 +391,7 @@ int solve(int n, const double* x0, const double* z0, int H, int reparam, double 
           long long* failed) {{
     problem_t p = {{H, reparam, weight, delta, mid, half}};
     const int N = H * NU;
-    size_t scratch = (size_t)PLAN_WORK(H) + (size_t)N * (2 * m + 6 + ns) + 3 * (size_t)m + 2 * (size_t)ns;
+    size_t scratch = (size_t)PLAN_WORK(H) + (size_t)N * (2 * m + 6 + ns) + 3 * (size_t)m + 3 * (size_t)ns;
     double* mem = malloc(sizeof(double) * scratch);
     int b;
     if (!mem) return -1;
@@ -365,8 +412,9 @@ int solve(int n, const double* x0, const double* z0, int H, int reparam, double 
         double* ok = ft + ns;             /* ns: 1 Armijo and usable */
         double* z = zout + (size_t)b * N;
         const double* x = x0 + b * NX;
+        double* pending = ok + ns;        /* ns: 1 left early, possibly accepted; ft holds a lower bound */
         double f, gamma = 1.0;
-        int done, it, i, j, s;
+        int done, it, i, j, s, first = 0;
         memcpy(z, z0 + (size_t)b * N, sizeof(double) * N);
         memset(S, 0, sizeof(double) * 2 * (size_t)m * N);
         for (i = 0; i < m; i++) rho[i] = 0.0;
@@ -376,8 +424,8 @@ int solve(int n, const double* x0, const double* z0, int H, int reparam, double 
         iterations[b] = 0;
         loops[b] = 0;
         for (it = 0; it < budget && !done; it++) {{
-            double gnorm, gamma_sd, gd, fnew = 0.0, sy, yy, scale;
-            int best = -1, accepted;
+            double gnorm, gamma_sd, gd, fnew = 0.0, sy, yy, scale, low;
+            int best = -1, accepted, o;
             loops[b] = it + 1;
             /* the two-loop recursion, every slot (unused ones are zero), newest last */
             memcpy(q, g, sizeof(double) * N);
@@ -400,16 +448,37 @@ int solve(int n, const double* x0, const double* z0, int H, int reparam, double 
                 for (j = 0; j < N; j++) d[j] = -gamma_sd * g[j];
                 gd = -gamma_sd * gnorm * gnorm;
             }}
-            /* the trials' values, then the gradient of the lowest accepted one */
-            for (s = 0; s < ns; s++) {{
-                double* zt = trials + (size_t)s * N;
+            /* The trials' values, then the gradient of the lowest accepted one. The step chosen last goes first:
+               a trial is left as soon as its partial value is above its Armijo threshold (not accepted) or above
+               the lowest accepted value so far (not chosen; kept pending, with that partial value as its lower
+               bound, in case the chosen one's gradient is not finite). The choice is the one of evaluating every
+               trial in full. */
+            low = INFINITY;
+            for (o = 0; o < ns; o++) {{
+                double* zt;
+                double threshold;
+                int exact;
+                s = o == 0 ? first : (o <= first ? o - 1 : o);
+                zt = trials + (size_t)s * N;
+                threshold = f + c1 * steps[s] * gd;
                 for (j = 0; j < N; j++) zt[j] = z[j] + steps[s] * d[j];
-                ft[s] = plan_value(&p, x, zt);
-                ok[s] = isfinite(ft[s]) && ft[s] <= f + c1 * steps[s] * gd;
+                ft[s] = plan_value(&p, x, zt, threshold < low ? threshold : low, work, &exact);
+                ok[s] = exact && isfinite(ft[s]) && ft[s] <= threshold;
+                pending[s] = !exact && ft[s] <= threshold;
+                if (ok[s] != 0.0 && ft[s] < low) low = ft[s];
             }}
             for (;;) {{
+                int pick = -1;
                 best = -1;
                 for (s = 0; s < ns; s++) if (ok[s] != 0.0 && (best < 0 || ft[s] < ft[best])) best = s;
+                for (s = 0; s < ns && pick < 0; s++) if (pending[s] != 0.0 && (best < 0 || ft[s] <= ft[best])) pick = s;
+                if (pick >= 0) {{  /* a pending trial could come first now: its full value, then choose again */
+                    int exact;
+                    ft[pick] = plan_value(&p, x, trials + (size_t)pick * N, INFINITY, work, &exact);
+                    ok[pick] = isfinite(ft[pick]) && ft[pick] <= f + c1 * steps[pick] * gd;
+                    pending[pick] = 0.0;
+                    continue;
+                }}
                 if (best < 0) break;
                 memcpy(zn, trials + (size_t)best * N, sizeof(double) * N);
                 (void)plan_gradient(&p, x, zn, gn, work);
@@ -421,6 +490,7 @@ int solve(int n, const double* x0, const double* z0, int H, int reparam, double 
                 done = 1;
                 break;
             }}
+            first = best;
             fnew = ft[best];
             for (j = 0; j < N; j++) sv[j] = zn[j] - z[j];
             for (j = 0; j < N; j++) q[j] = gn[j] - g[j];  /* y */

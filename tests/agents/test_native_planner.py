@@ -165,6 +165,35 @@ def test_the_filter_aware_penalty_equals_torch(name: str) -> None:
     torch.testing.assert_close(native._to_plan(z_n), ref._to_plan(z_ref), atol=1e-6, rtol=0)
 
 
+def test_the_certificate_does_not_depend_on_the_order_it_is_evaluated_in() -> None:
+    """The backup tried first is the last winner (DECISIONS.md#gmpc-native-trials): only an order.
+
+    States around the unicycle's obstacle, where the backups disagree and the penalty is active, are
+    evaluated forwards and backwards (each call starts from another last winner): the same bits, and
+    the values and gradients of torch autograd.
+    """
+    task = UnicycleTask()
+    cfg = GMPCConfig(penalty_on="backup", backend="native")
+    native, ref = GMPC(task, cfg), GMPC(task, GMPCConfig(penalty_on="backup", backend="torch"))
+    kernel = native._kernel
+    assert kernel is not None, native.native_error
+    rng = np.random.default_rng(11)
+    n = 24
+    angle = rng.uniform(0.0, 2 * np.pi, n)
+    radius = rng.uniform(0.22, 0.5, n)
+    x = np.stack([radius * np.cos(angle), radius * np.sin(angle), rng.uniform(-np.pi, np.pi, n)], axis=1)
+    z = rng.normal(0.0, 1.0, (n, 20))
+    forward = [kernel.value_gradient(x[i : i + 1], z[i : i + 1], 20, "tanh") for i in range(n)]
+    backward = [kernel.value_gradient(x[i : i + 1], z[i : i + 1], 20, "tanh") for i in reversed(range(n))][::-1]
+    for (f1, g1), (f2, g2) in zip(forward, backward, strict=True):
+        np.testing.assert_array_equal(f1, f2)
+        np.testing.assert_array_equal(g1, g2)
+    f, g = kernel.value_gradient(x, z, 20, "tanh")
+    f_ref, g_ref = ref._value_and_grad(torch.as_tensor(z), torch.as_tensor(x))
+    assert _relative(f, f_ref.numpy()) < 1e-10
+    assert _relative(g, g_ref.numpy()) < 1e-10
+
+
 @pytest.mark.parametrize(
     ("fields", "match"),
     [
