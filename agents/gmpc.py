@@ -93,6 +93,13 @@ class GMPCConfig:
             the unicycle's GMPC-CBF uses it, DECISIONS.md#filter-aware-penalty). ``"backup"``
             needs a task with a backup controller and costs a backup rollout per
             predicted state.
+        cost_smoothing: ``eps >= 0``: the planner minimises the running and terminal cost with
+            every square root and absolute value smoothed by ``eps``, ``sqrt(. + eps^2)``
+            (:mod:`agents.smoothing`; the IPOPT agent's ``cost_smoothing``, the same transform), in
+            the costs' units (m for the SafeNav distance cost); the records keep the env's exact
+            cost. The distance cost has no derivative where a plan meets the goal, and L-BFGS's line
+            search stalls there (a hovering quadrotor's plans): the quadrotor's comparison rows use
+            1e-2 (DECISIONS.md#gmpc-cost-smoothing). Default 0: Problem 4's exact cost.
         max_iterations: L-BFGS iteration budget per control step.
         history: L-BFGS memory (number of curvature pairs).
         tol_grad: A problem is converged when its gradient max norm (w.r.t.
@@ -165,6 +172,7 @@ class GMPCConfig:
     penalty_weight: float | None = None
     penalty_margin: float | None = None
     penalty_on: PenaltyOn = "safety"
+    cost_smoothing: float = 0.0
     max_iterations: int = 20
     history: int = 8
     tol_grad: float = 1e-4
@@ -197,6 +205,9 @@ class GMPCConfig:
                 f"initial_plans must be a non-empty tuple of distinct names from {INITIAL_PLANS}, got {plans!r}"
             )
         check_count("perturbed_starts", self.perturbed_starts, 0)
+        eps = self.cost_smoothing
+        if not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps >= 0):
+            raise ValueError(f"cost_smoothing must be finite and >= 0, got {eps!r}")
         scale = self.perturbation_scale
         if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale > 0):
             raise ValueError(f"perturbation_scale must be finite and > 0, got {self.perturbation_scale!r}")
@@ -282,7 +293,9 @@ class GMPC:
         self.task = task
         self.config = GMPCConfig() if config is None else config
         cfg = self.config
-        self.cost = PenalisedCost.for_task(task, cfg.penalty_weight, cfg.penalty_margin, cfg.penalty_on)
+        self.cost = PenalisedCost.for_task(
+            task, cfg.penalty_weight, cfg.penalty_margin, cfg.penalty_on, cfg.cost_smoothing
+        )
         low, high = action_box(task, cfg.dtype)
         self._low, self._high = low, high
         self._mid = (high + low) / 2

@@ -48,6 +48,7 @@ from torch import Tensor
 
 from agents.native_planner_source import CERTIFICATE_TEMPLATE, PLANNER_TEMPLATE
 from agents.planning import PenalisedCost, action_box
+from agents.smoothing import SmoothedCosts, with_goal
 from safe_nav_envs.tasks.base import TaskModel
 from wrappers.cbf.compiler import NativeUnavailableError, compile_source
 from wrappers.cbf.symbolic import UnsupportedGraphError, c_printable, trace_sympy
@@ -118,21 +119,6 @@ void set_goal(int n, const double* g) {{ for (int i = 0; i < n; ++i) GOAL[i] = g
 _GOAL_LOCKS: dict[int, threading.Lock] = {}
 
 
-def _with_goal(task: TaskModel, fn: Callable[..., Tensor]) -> Callable[..., Tensor]:
-    """``fn(*args, goal)``: ``fn(*args)`` with ``task.goal`` set to ``goal`` while it runs (restored after)."""
-
-    def run(*args: Tensor) -> Tensor:
-        *rest, goal = args
-        saved = task.goal
-        task.goal = goal
-        try:
-            return fn(*rest)
-        finally:
-            task.goal = saved
-
-    return run
-
-
 def _jacobian(exprs: Sequence[sp.Expr], syms: Sequence[sp.Symbol]) -> list[sp.Expr]:
     """Row-major ``d exprs_i / d syms_j``."""
     return [sp.diff(e, s) for e in exprs for s in syms]
@@ -174,7 +160,7 @@ class PlannerKernel:
         self._lock = _GOAL_LOCKS.setdefault(ctypes.cast(lib.set_goal, ctypes.c_void_p).value or 0, threading.Lock())
         self._values, self._vg, self._solve, self._stage = lib.values, lib.value_gradient, lib.solve, lib.stage
         self._values.argtypes = [_I, _P, _I, _P, _I, _I, _D, _D, _P, _P, _P]
-        self._values.restype = None
+        self._values.restype = _I
         self._vg.argtypes = [_I, _P, _P, _I, _I, _D, _D, _P, _P, _P, _P]
         self._vg.restype = _I
         self._solve.argtypes = [_I, _P, _P, _I, _I, _D, _D, _P, _P, _I, _I, _I, _P, _D, _D, _D, _P, _P, _P, _P, _P]
@@ -197,15 +183,22 @@ class PlannerKernel:
             raise ValueError(f"reparam must be one of {tuple(REPARAMS)}, got {reparam!r}") from None
 
     def values(self, x0: np.ndarray | Tensor, U: np.ndarray | Tensor) -> np.ndarray:
-        """Problem 4's cost of plans: ``x0 (B, nx)``, ``U (B, K, H, nu)`` (inputs, not clipped) -> ``(B, K)``."""
+        """Problem 4's cost of plans: ``x0 (B, nx)``, ``U (B, K, H, nu)`` (inputs, not clipped) -> ``(B, K)``.
+
+        Raises:
+            ValueError: ``x0`` or ``U`` of another shape.
+            MemoryError: the kernel's scratch could not be allocated.
+        """
         x, u = _arr(x0), _arr(U)
         B, K, H = u.shape[0], u.shape[1], u.shape[2]
         if x.shape != (B, self.nx) or u.shape[3:] != (self.nu,):
             raise ValueError(f"values needs x0 (B, {self.nx}) and U (B, K, H, {self.nu}), got {x.shape}, {u.shape}")
         out = np.empty((B, K))
         with self._current_goal():
-            self._values(B, x.ctypes.data, K, u.ctypes.data, H, 2, self.weight, self.penalty_margin,
-                         self.mid.ctypes.data, self.half.ctypes.data, out.ctypes.data)  # fmt: skip
+            rc = self._values(B, x.ctypes.data, K, u.ctypes.data, H, 2, self.weight, self.penalty_margin,
+                              self.mid.ctypes.data, self.half.ctypes.data, out.ctypes.data)  # fmt: skip
+        if rc != 0:
+            raise MemoryError("the planner kernel could not allocate its scratch")
         return out
 
     def value_gradient(
@@ -308,27 +301,32 @@ class PlannerKernel:
 
 
 def _torch_stage(
-    task: TaskModel, penalised: Callable[[Tensor], Tensor], x: np.ndarray, u: np.ndarray
-) -> dict[str, np.ndarray]:
-    """The torch twins of :meth:`PlannerKernel.stage`'s maps (autograd derivatives)."""
+    task: TaskModel, penalised: Callable[[Tensor], Tensor], x: np.ndarray, u: np.ndarray,
+    costs: TaskModel | SmoothedCosts | None = None,
+) -> dict[str, np.ndarray]:  # fmt: skip
+    """The torch twins of :meth:`PlannerKernel.stage`'s maps (autograd derivatives; ``costs``: the cost functions)."""
     xt, ut = torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(u, dtype=torch.float64)
     jac = torch.autograd.functional.jacobian
+    c = task if costs is None else costs
     out = {
         "step": task.step(xt, ut),
         "step_x": jac(lambda a: task.step(a, ut), xt),
         "step_u": jac(lambda b: task.step(xt, b), ut),
-        "running": task.running_cost(xt, ut).reshape(1),
-        "running_x": jac(lambda a: task.running_cost(a, ut), xt),
-        "running_u": jac(lambda b: task.running_cost(xt, b), ut),
+        "running": c.running_cost(xt, ut).reshape(1),
+        "running_x": jac(lambda a: c.running_cost(a, ut), xt),
+        "running_u": jac(lambda b: c.running_cost(xt, b), ut),
         "penalised": penalised(xt).reshape(1),
         "penalised_x": jac(penalised, xt),
-        "terminal": task.terminal_cost(xt).reshape(1),
-        "terminal_x": jac(task.terminal_cost, xt),
+        "terminal": c.terminal_cost(xt).reshape(1),
+        "terminal_x": jac(c.terminal_cost, xt),
     }
     return {k: v.detach().numpy().reshape(-1) for k, v in out.items()}
 
 
-def _check(kernel: PlannerKernel, task: TaskModel, penalised: Callable[[Tensor], Tensor]) -> None:
+def _check(
+    kernel: PlannerKernel, task: TaskModel, penalised: Callable[[Tensor], Tensor],
+    costs: TaskModel | SmoothedCosts | None = None,
+) -> None:  # fmt: skip
     """Compare every generated map with torch at random states and in-box inputs.
 
     Raises:
@@ -340,7 +338,7 @@ def _check(kernel: PlannerKernel, task: TaskModel, penalised: Callable[[Tensor],
         x = rng.normal(size=task.nx)
         u = low + rng.uniform(size=task.nu) * (high - low)
         got = kernel.stage(x, u)
-        for name, want in _torch_stage(task, penalised, x, u).items():
+        for name, want in _torch_stage(task, penalised, x, u, costs).items():
             for key in (name, f"{name}_value") if f"{name}_value" in got else (name,):
                 have = got[key].reshape(-1)
                 if have.shape != want.shape or not np.allclose(have, want, rtol=_CHECK_TOL, atol=_CHECK_TOL,
@@ -471,8 +469,13 @@ def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64
     gs = list(sp.symbols(f"g0:{ng}", real=True))
     g_ex = task.goal.detach().to(torch.float64).clone()
     step = _trace(task.step, [xs, us], [x_ex, u_ex], nx, "task.step")
-    running = _trace(_with_goal(task, task.running_cost), [xs, us, gs], [x_ex, u_ex, g_ex], 1, "task.running_cost")
-    terminal = _trace(_with_goal(task, task.terminal_cost), [xs, gs], [x_ex, g_ex], 1, "task.terminal_cost")
+    costs = cost.costs
+    if isinstance(costs, SmoothedCosts):  # the smoothed expressions themselves, on this kernel's symbols
+        names = dict(zip([*costs.xs, *costs.us, *costs.gs], [*xs, *us, *gs], strict=True))
+        running, terminal = [costs.running.xreplace(names)], [costs.terminal.xreplace(names)]
+    else:
+        running = _trace(with_goal(task, task.running_cost), [xs, us, gs], [x_ex, u_ex, g_ex], 1, "task.running_cost")
+        terminal = _trace(with_goal(task, task.terminal_cost), [xs, gs], [x_ex, g_ex], 1, "task.terminal_cost")
     xu: list[tuple[str, Sequence[sp.Symbol]]] = [("x", xs), ("u", us)]
     xo: list[tuple[str, Sequence[sp.Symbol]]] = [("x", xs)]
     # The goal moves at reset (TaskModel.set_goal): the costs read it from the library's GOAL array, set before
@@ -515,5 +518,5 @@ def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64
     mid, half = ((high + low) / 2).numpy(), ((high - low) / 2).numpy()
     digest = hashlib.sha256(source.encode()).hexdigest()
     kernel = PlannerKernel(lib, nx, nu, float(cost.weight), float(cost.penalty_margin), mid, half, digest, task)
-    _check(kernel, task, penalised)
+    _check(kernel, task, penalised, costs)
     return kernel

@@ -29,6 +29,9 @@ a hovering quadrotor sits, and IPOPT's Newton steps need one. Every square root 
 value) in the traced *costs* gets ``cost_smoothing^2`` under it, ``sqrt(d^2 + eps^2)``, which
 moves a stage's cost by at most ``eps`` (by ``eps^2 / (2 d)`` at distance ``d``); the dynamics
 and constraints are not touched, and the cost an episode reports is always the env's own.
+(The same transform as GMPC's ``cost_smoothing``: :func:`agents.smoothing.smoothed`.) The costs
+take the goal as an argument and every solve the task's current goal as a parameter, so a goal
+moved at reset (``TaskModel.set_goal``) is the one IPOPT plans to.
 
 **Warm start and fallback.** Each step starts IPOPT from the previous solution shifted by one
 step (the last input repeated, its state stepped); the first step of an episode from the task's
@@ -64,6 +67,7 @@ import torch
 from torch import Tensor
 
 from agents.planning import action_box, check_count, to_state_batch
+from agents.smoothing import smoothed, with_goal
 from safe_nav_envs.tasks.base import TaskModel
 from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
 
@@ -272,16 +276,6 @@ def _casadi_ready(expr: Any) -> sp.Expr:
     return expr
 
 
-def _smoothed(expr: sp.Expr, eps: float) -> sp.Expr:
-    """``expr`` with every ``sqrt(a)`` / ``1/sqrt(a)`` as ``sqrt(a + eps^2)`` and ``|a|`` as ``sqrt(a^2 + eps^2)``."""
-    if eps == 0:
-        return expr
-    e2 = sp.Float(eps * eps)
-    half = (sp.S.Half, -sp.S.Half)
-    expr = expr.replace(lambda a: a.is_Pow and a.exp in half, lambda a: sp.Pow(a.base + e2, a.exp))
-    return expr.replace(lambda a: isinstance(a, sp.Abs), lambda a: sp.sqrt(a.args[0] ** 2 + e2))
-
-
 def _namespace(casadi: Any) -> dict[str, Any]:
     """The names ``lambdify``'s Python printer emits, as CasADi functions."""
     return {
@@ -361,8 +355,9 @@ def casadi_functions(task: TaskModel, cost_smoothing: float = 0.0) -> dict[str, 
         cost_smoothing: ``eps`` of the smoothed costs (module docstring); ``0``: exact.
 
     Returns:
-        ``{"step": (x (nx,), u (nu,)) -> (nx,), "running": (x, u) -> (1,), "terminal": x -> (1,),
-        "constraints": x -> (nc,)}``.
+        ``{"step": (x (nx,), u (nu,)) -> (nx,), "running": (x, u, goal) -> (1,), "terminal": (x, goal)
+        -> (1,), "constraints": x -> (nc,)}``; ``goal`` is the task's goal, flattened (it moves at
+        reset, so the costs take it as an argument).
 
     Raises:
         CasadiMissingError: CasADi is missing.
@@ -379,10 +374,14 @@ def _translate(casadi: Any, task: TaskModel, eps: float) -> _Model:
     us = list(sp.symbols(f"u0:{nu}", real=True))
     x_ex = torch.zeros(nx, dtype=torch.float64)
     u_ex = ((task.u_low + task.u_high) / 2).to(torch.float64)
-    X, U = casadi.SX.sym("x", nx), casadi.SX.sym("u", nu)
+    ng = int(task.goal.numel())
+    gs = list(sp.symbols(f"g0:{ng}", real=True))
+    g_ex = task.goal.detach().to(torch.float64).reshape(-1).clone()
+    X, U, G = casadi.SX.sym("x", nx), casadi.SX.sym("u", nu), casadi.SX.sym("goal", ng)
     step = _trace(task.step, [xs, us], [x_ex, u_ex], "task.step")
-    running = _trace(task.running_cost, [xs, us], [x_ex, u_ex], "task.running_cost")
-    terminal = _trace(task.terminal_cost, [xs], [x_ex], "task.terminal_cost")
+    # The goal moves at reset (TaskModel.set_goal): the costs take it as an argument, the solver as a parameter.
+    running = _trace(with_goal(task, task.running_cost), [xs, us, gs], [x_ex, u_ex, g_ex], "task.running_cost")
+    terminal = _trace(with_goal(task, task.terminal_cost), [xs, gs], [x_ex, g_ex], "task.terminal_cost")
     cons = _trace(task.constraints, [xs], [x_ex], "task.constraints")
     if len(step) != nx or len(running) != 1 or len(terminal) != 1:
         raise ValueError(
@@ -390,19 +389,22 @@ def _translate(casadi: Any, task: TaskModel, eps: float) -> _Model:
             f"{len(running)}, {len(terminal)} values"
         )
 
-    def fn(name: str, exprs: Sequence[sp.Expr], with_u: bool) -> Any:
+    def fn(name: str, exprs: Sequence[sp.Expr], with_u: bool, with_goal: bool = False) -> Any:
         syms, args = ([xs, us], [X, U]) if with_u else ([xs], [X])
+        if with_goal:
+            syms, args = [*syms, gs], [*args, G]
         return casadi.Function(name, args, [_to_casadi(casadi, exprs, syms, args, f"task.{name}")])
 
     model = _Model(
         step=fn("step", step, True),
-        running=fn("running_cost", [_smoothed(e, eps) for e in running], True),
-        terminal=fn("terminal_cost", [_smoothed(e, eps) for e in terminal], False),
+        running=fn("running_cost", [smoothed(e, eps) for e in running], True, True),
+        terminal=fn("terminal_cost", [smoothed(e, eps) for e in terminal], False, True),
         constraints=fn("constraints", cons, False),
         nc=len(cons),
     )
     if eps > 0:  # the check compares the exact costs: the smoothed ones differ from torch's by design
-        exact_running, exact_terminal = fn("running_cost", running, True), fn("terminal_cost", terminal, False)
+        exact_running = fn("running_cost", running, True, True)
+        exact_terminal = fn("terminal_cost", terminal, False, True)
         _check(task, _Model(model.step, exact_running, exact_terminal, model.constraints, model.nc))
     else:
         _check(task, model)
@@ -421,11 +423,12 @@ def _check(task: TaskModel, model: _Model) -> None:
         x = rng.normal(size=task.nx)
         u = low + rng.uniform(size=task.nu) * (high - low)
         xt, ut = torch.as_tensor(x), torch.as_tensor(u)
+        goal = task.goal.detach().to(torch.float64).reshape(-1).numpy()
         with torch.no_grad():
             pairs = (
                 ("step", model.step(x, u), task.step(xt, ut)),
-                ("running_cost", model.running(x, u), task.running_cost(xt, ut)),
-                ("terminal_cost", model.terminal(x), task.terminal_cost(xt)),
+                ("running_cost", model.running(x, u, goal), task.running_cost(xt, ut)),
+                ("terminal_cost", model.terminal(x, goal), task.terminal_cost(xt)),
                 ("constraints", model.constraints(x), task.constraints(xt)),
             )
         for name, got, ref in pairs:
@@ -489,19 +492,20 @@ class NLPMPC:
         """The IPOPT solver of the multiple-shooting problem; its bounds in ``self._lbw`` ... ``self._ubg``."""
         ca, m, cfg = self._casadi, self._model, self.config
         H, nx, nu = cfg.horizon, self.task.nx, self.task.nu
-        p = ca.SX.sym("x0", nx)
+        x0, goal = ca.SX.sym("x0", nx), ca.SX.sym("goal", int(self.task.goal.numel()))
+        p = ca.vertcat(x0, goal)  # the parameters of every solve: the state and the task's current goal
         w, eqs, ineqs = [], [], []
         cost: Any = 0
-        x = p
+        x = x0
         for k in range(H):
             u, x_next = ca.SX.sym(f"u{k}", nu), ca.SX.sym(f"x{k + 1}", nx)
             w += [u, x_next]
-            cost += m.running(x, u)
+            cost += m.running(x, u, goal)
             eqs.append(x_next - m.step(x, u))
             if cfg.constraint:
                 ineqs.append(m.constraints(x_next) - cfg.constraint_margin)
             x = x_next
-        cost += m.terminal(x)
+        cost += m.terminal(x, goal)
         n_in = H * m.nc if cfg.constraint else 0
         self._lbg = np.zeros(H * nx + n_in)
         self._ubg = np.concatenate((np.zeros(H * nx), np.full(n_in, np.inf)))
@@ -645,7 +649,10 @@ class NLPMPC:
         """IPOPT from ``guess``: ``(plan or None if not accepted, status, iterations, objective)``."""
         w0 = np.concatenate((guess.U, guess.X), axis=1).reshape(-1)
         try:
-            out = self._solver(x0=w0, p=x0, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
+            goal = self.task.goal.detach().to(torch.float64).reshape(-1).numpy()
+            out = self._solver(
+                x0=w0, p=np.concatenate((x0, goal)), lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg
+            )
             stats = self._solver.stats()
             status, iterations = str(stats.get("return_status", "unknown")), int(stats.get("iter_count", 0))
             w = np.asarray(out["x"], dtype=np.float64).reshape(self.config.horizon, -1)

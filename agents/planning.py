@@ -39,12 +39,13 @@ import tempfile
 import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, TypeVar, cast
 
 import torch
 from torch import Tensor
 
+from agents.smoothing import SmoothedCosts
 from safe_nav_envs.profiles import TaskProfile, profile_for
 from safe_nav_envs.tasks.base import TaskModel
 from wrappers.cbf.compiler import CacheError, user_cache_dir
@@ -103,16 +104,24 @@ class PenalisedCost:
         penalty_margin: ``delta``, the value of the penalised function below which the penalty starts.
         penalty_on: The penalised function: ``"safety"``, ``l(x)`` (Problem 4), or ``"backup"``,
             the task's backup certificate ``backup_margin(x)`` (the filter-aware penalty).
+        cost_smoothing: ``eps >= 0``: the running and terminal cost with every square root and
+            absolute value smoothed by ``eps`` (:class:`agents.smoothing.SmoothedCosts`); ``0``
+            (default): the task's own costs.
+        costs: What the running and terminal cost are read from: the task itself, or its
+            :class:`~agents.smoothing.SmoothedCosts` (set from ``cost_smoothing``).
 
     Raises:
         ValueError: a negative or non-finite ``weight``, a non-finite ``penalty_margin``, an
-            unknown ``penalty_on``, or ``"backup"`` for a task without a backup controller.
+            unknown ``penalty_on``, ``"backup"`` for a task without a backup controller, a
+            negative or non-finite ``cost_smoothing``, or costs that cannot be smoothed.
     """
 
     task: TaskModel
     weight: float
     penalty_margin: float
     penalty_on: PenaltyOn = "safety"
+    cost_smoothing: float = 0.0
+    costs: TaskModel | SmoothedCosts = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.weight) and self.weight >= 0):
@@ -120,6 +129,10 @@ class PenalisedCost:
         if not math.isfinite(self.penalty_margin):
             raise ValueError(f"penalty_margin delta must be finite, got {self.penalty_margin!r}")
         check_penalty_on(self.task, self.penalty_on)
+        eps = self.cost_smoothing
+        if not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps >= 0):
+            raise ValueError(f"cost_smoothing must be finite and >= 0, got {eps!r}")
+        object.__setattr__(self, "costs", SmoothedCosts(self.task, float(eps)) if eps > 0 else self.task)
         if self.penalty_on == "backup":
             # Build the eager certifier now, outside any torch.compile trace of the cost (a certifier built
             # inside one would be traced through its numpy set-up checks).
@@ -132,11 +145,12 @@ class PenalisedCost:
         weight: float | None = None,
         penalty_margin: float | None = None,
         penalty_on: PenaltyOn = "safety",
+        cost_smoothing: float = 0.0,
     ) -> PenalisedCost:
         """Build the cost with ``default_penalty(task)`` filling any ``None``."""
         w0, m0 = default_penalty(task)
         delta = m0 if penalty_margin is None else float(penalty_margin)
-        return cls(task, w0 if weight is None else float(weight), delta, penalty_on)
+        return cls(task, w0 if weight is None else float(weight), delta, penalty_on, cost_smoothing)
 
     def __call__(self, x0: Tensor, U: Tensor) -> tuple[Tensor, Tensor]:
         """Cost and predicted trajectory of plans ``U``.
@@ -149,7 +163,7 @@ class PenalisedCost:
             ``(cost (...), X (..., H+1, nx))``.
         """
         X = rollout(self.task, x0, U)
-        return penalised_cost(self.task, X, U, self.weight, self.penalty_margin, self.penalty_on), X
+        return penalised_cost(self.task, X, U, self.weight, self.penalty_margin, self.penalty_on, self.costs), X
 
 
 def check_penalty_on(task: TaskModel | None, penalty_on: object) -> None:
@@ -180,7 +194,13 @@ def rollout(task: TaskModel, x0: Tensor, U: Tensor) -> Tensor:
 
 
 def penalised_cost(
-    task: TaskModel, X: Tensor, U: Tensor, weight: float, penalty_margin: float, penalty_on: PenaltyOn = "safety"
+    task: TaskModel,
+    X: Tensor,
+    U: Tensor,
+    weight: float,
+    penalty_margin: float,
+    penalty_on: PenaltyOn = "safety",
+    costs: TaskModel | SmoothedCosts | None = None,
 ) -> Tensor:
     """Problem 4's cost of a rolled-out plan (indexing in the module docstring).
 
@@ -191,15 +211,18 @@ def penalised_cost(
         weight: ``lambda``.
         penalty_margin: ``delta``.
         penalty_on: ``"safety"`` (``l``) or ``"backup"`` (``task.backup_margin``).
+        costs: Where the running and terminal cost come from (``None``: ``task``; a
+            :class:`~agents.smoothing.SmoothedCosts`: the smoothed ones).
 
     Returns:
         Cost ``(...)``.
     """
-    running = task.running_cost(X[..., :-1, :], U).sum(-1)
+    costs = task if costs is None else costs
+    running = costs.running_cost(X[..., :-1, :], U).sum(-1)
     predicted = X[..., 1:, :]
     value = task.backup_margin(predicted) if penalty_on == "backup" else task.safety(predicted)
     penalty = torch.relu(penalty_margin - value).sum(-1)
-    return running + weight * penalty + task.terminal_cost(X[..., -1, :])
+    return running + weight * penalty + costs.terminal_cost(X[..., -1, :])
 
 
 def _inductor_default_dir() -> str:

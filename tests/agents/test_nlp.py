@@ -12,6 +12,7 @@ import pytest
 import torch
 
 import agents.nlp
+import agents.planning
 from agents.harness.records import load_records
 from agents.nlp import ACCEPTED_STATUSES, NLPMPC, NLPMPCConfig, casadi_functions
 from safe_nav_envs import QuadrotorRoomTask, UnicycleTask
@@ -63,10 +64,11 @@ def test_translation_equals_torch_and_smoothing_is_bounded() -> None:
         assert np.asarray(exact["step"](x, u)).ravel() == pytest.approx(task.step(xt, ut).numpy(), abs=1e-12)
         assert np.asarray(exact["constraints"](x)).ravel() == pytest.approx(task.constraints(xt).numpy(), abs=1e-12)
         true = float(task.running_cost(xt, ut))
-        assert float(exact["running"](x, u)) == pytest.approx(true, abs=1e-12)
-        assert 0 < float(smooth["running"](x, u)) - true <= 0.01
+        g = task.goal.numpy()
+        assert float(exact["running"](x, u, g)) == pytest.approx(true, abs=1e-12)
+        assert 0 < float(smooth["running"](x, u, g)) - true <= 0.01
     goal = np.array([0.0, 1.0, math.pi / 2, 0.0, 0.0, 0.0])  # at the goal: sqrt(eps^2) = eps, differentiable
-    assert float(smooth["running"](goal, np.zeros(2))) == pytest.approx(0.01)
+    assert float(smooth["running"](goal, np.zeros(2), task.goal.numpy())) == pytest.approx(0.01)
 
 
 def test_untranslatable_task_is_refused(lq_task) -> None:
@@ -173,6 +175,34 @@ def test_batch_rows_equal_single_solves() -> None:
     assert len(batch.last_status) == 2 and batch.stats.solves == 6
     batch.plan(xs[:1])  # another batch size: cold, one row
     assert len(batch.last_status) == 1
+
+
+@pytest.mark.parametrize("task_cls", [UnicycleTask, QuadrotorRoomTask])
+def test_the_agent_follows_a_goal_moved_after_it_was_built(task_cls: type) -> None:
+    """The goal moves at reset (``TaskModel.set_goal``): IPOPT's costs read it at every solve, never the build's.
+
+    An agent built before the goal moved plans exactly as one built after it; its objective is
+    the cost of its plan to the new goal.
+    """
+    task = task_cls()
+    early = NLPMPC(task)
+    x = torch.as_tensor(task.sample_initial_state(np.random.default_rng(3)))[None]
+    early.plan(x)
+    assert early.last_status[0] in ACCEPTED_STATUSES
+    before = early._plans[0].U.copy()
+    early.reset()
+    task.set_goal((task.goal + torch.tensor([0.2, -0.3][: task.goal_dim], dtype=torch.float64)).numpy())
+    late = NLPMPC(task)
+    moved = early.plan(x).numpy()
+    assert early.last_status[0] in ACCEPTED_STATUSES
+    np.testing.assert_allclose(moved, late.plan(x).numpy(), atol=1e-9)
+    assert np.abs(early._plans[0].U - before).max() > 1e-3  # the plan did change with the goal
+    U = torch.as_tensor(early._plans[0].U)[None]
+    X = agents.planning.rollout(task, x, U)
+    exact = float(task.running_cost(X[:, :-1], U).sum() + task.terminal_cost(X[:, -1]).sum())
+    # IPOPT's objective is the smoothed cost: each of the H stages within cost_smoothing above the exact one
+    eps, H = early.config.cost_smoothing, early.config.horizon
+    assert exact - 1e-6 <= float(early.last_cost[0]) <= exact + H * eps
 
 
 @pytest.mark.parametrize("name", ["IPOPT", "IPOPT-CBF"])

@@ -1,0 +1,137 @@
+"""Smoothed costs: the task's running and terminal cost with every kink of a square root rounded off.
+
+The SafeNav running cost ``||p - goal||`` has no derivative where the position meets the goal,
+and a hovering quadrotor's plan sits there for many steps: gradient methods stall at that cone
+point (GMPC's line search finds no decrease and stops, DECISIONS.md#gmpc-cost-smoothing) and
+IPOPT's Newton steps need a derivative (DECISIONS.md#ipopt-baseline). Smoothing by ``eps``
+replaces every ``sqrt(a)`` (and ``1/sqrt(a)``) of the *traced* costs by ``sqrt(a + eps^2)`` and
+every ``|a|`` by ``sqrt(a^2 + eps^2)``: a stage's cost moves by at most ``eps`` (by
+``eps^2 / (2 d)`` at distance ``d``). The dynamics, the constraints and the cost an episode
+reports are never smoothed.
+
+One mechanism for every planner: :func:`smoothed` rewrites a SymPy expression (the IPOPT agent
+lambdifies the result onto CasADi, :mod:`agents.nlp`); :class:`SmoothedCosts` traces a task's
+costs once (:func:`wrappers.cbf.symbolic.trace_sympy`, the goal as an input), smooths them and
+lambdifies them onto torch, the reference the planners' torch backend evaluates and the
+generated C kernel (:mod:`agents.native_planner`, which prints the same expressions) is checked
+against.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import sympy as sp
+import torch
+from torch import Tensor
+
+from safe_nav_envs.tasks.base import TaskModel
+from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
+
+__all__ = ["SmoothedCosts", "smoothed", "with_goal"]
+
+
+def smoothed(expr: sp.Expr, eps: float) -> sp.Expr:
+    """``expr`` with every ``sqrt(a)`` / ``1/sqrt(a)`` as ``sqrt(a + eps^2)`` and ``|a|`` as ``sqrt(a^2 + eps^2)``.
+
+    ``eps == 0`` returns ``expr`` unchanged.
+    """
+    if eps == 0:
+        return expr
+    e2 = sp.Float(eps * eps)
+    half = (sp.S.Half, -sp.S.Half)
+    expr = expr.replace(lambda a: a.is_Pow and a.exp in half, lambda a: sp.Pow(a.base + e2, a.exp))
+    return expr.replace(lambda a: isinstance(a, sp.Abs), lambda a: sp.sqrt(a.args[0] ** 2 + e2))
+
+
+def with_goal(task: TaskModel, fn: Callable[..., Tensor]) -> Callable[..., Tensor]:
+    """``fn(*args, goal)``: ``fn(*args)`` with ``task.goal`` set to ``goal`` while it runs (restored after).
+
+    The goal moves at reset (``TaskModel.set_goal``), so a traced cost takes it as an input
+    instead of baking the goal of the moment into its expressions.
+    """
+
+    def run(*args: Tensor) -> Tensor:
+        *rest, goal = args
+        saved = task.goal
+        task.goal = goal
+        try:
+            return fn(*rest)
+        finally:
+            task.goal = saved
+
+    return run
+
+
+class SmoothedCosts:
+    """A task's running and terminal cost, traced, smoothed by ``eps`` and evaluated in torch.
+
+    Args:
+        task: The task model; its ``running_cost`` and ``terminal_cost`` are traced once (the
+            goal as an input: :meth:`running_cost` reads ``task.goal`` at every call).
+        eps: ``> 0``, in the costs' units (m for the SafeNav distance cost).
+
+    Attributes:
+        eps: The smoothing.
+        xs, us, gs: The SymPy symbols of the state, the input and the goal.
+        running, terminal: The smoothed SymPy expressions (one each) of ``r(x, u; goal)`` and
+            ``phi(x; goal)``.
+
+    Raises:
+        ValueError: ``eps`` not finite and ``> 0``, or a cost the tracer cannot translate (or
+            that does not give one value), naming it.
+    """
+
+    def __init__(self, task: TaskModel, eps: float) -> None:
+        if not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps > 0):
+            raise ValueError(f"cost smoothing eps must be finite and > 0, got {eps!r}")
+        self.task, self.eps = task, float(eps)
+        nx, nu, ng = task.nx, task.nu, int(task.goal.numel())
+        self.xs = list(sp.symbols(f"x0:{nx}", real=True))
+        self.us = list(sp.symbols(f"u0:{nu}", real=True))
+        self.gs = list(sp.symbols(f"g0:{ng}", real=True))
+        x_ex = torch.zeros(nx, dtype=torch.float64)
+        u_ex = ((task.u_low + task.u_high) / 2).to(torch.float64)
+        g_ex = task.goal.detach().to(torch.float64).reshape(-1).clone()
+        running = _trace_one(
+            with_goal(task, task.running_cost), [self.xs, self.us, self.gs], [x_ex, u_ex, g_ex], "task.running_cost"
+        )
+        terminal = _trace_one(
+            with_goal(task, task.terminal_cost), [self.xs, self.gs], [x_ex, g_ex], "task.terminal_cost"
+        )
+        self.running, self.terminal = smoothed(running, self.eps), smoothed(terminal, self.eps)
+        self._running = sp.lambdify([*self.xs, *self.us, *self.gs], self.running, modules="torch")
+        self._terminal = sp.lambdify([*self.xs, *self.gs], self.terminal, modules="torch")
+
+    def running_cost(self, x: Tensor, u: Tensor) -> Tensor:
+        """Smoothed ``r(x, u)``: ``x (..., nx)``, ``u (..., nu)`` (broadcast) -> ``(...)``."""
+        batch = torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        x, u = x.expand(*batch, x.shape[-1]), u.expand(*batch, u.shape[-1])
+        goal = self.task.goal.to(x).reshape(-1)
+        return _as_batch(self._running(*x.unbind(-1), *u.unbind(-1), *goal.unbind(-1)), batch, x)
+
+    def terminal_cost(self, x: Tensor) -> Tensor:
+        """Smoothed ``phi(x)``: ``x (..., nx)`` -> ``(...)``."""
+        goal = self.task.goal.to(x).reshape(-1)
+        return _as_batch(self._terminal(*x.unbind(-1), *goal.unbind(-1)), x.shape[:-1], x)
+
+
+def _trace_one(fn: Callable[..., Tensor], symbols: Sequence[Sequence[sp.Symbol]], examples: Sequence[Tensor],
+               what: str) -> sp.Expr:  # fmt: skip
+    """``fn`` traced on symbolic arguments: its one SymPy expression (ValueError naming ``what`` otherwise)."""
+    try:
+        (out,) = trace_sympy(fn, examples, [np.array(s, dtype=object) for s in symbols])
+        flat = [sp.sympify(v) for v in np.asarray(out, dtype=object).reshape(-1).tolist()]
+    except (UnsupportedGraphError, sp.SympifyError, ValueError) as exc:
+        raise ValueError(f"cost smoothing cannot translate {what}: {exc}") from exc
+    if len(flat) != 1:
+        raise ValueError(f"cost smoothing needs {what} to give one value per state, got {len(flat)}")
+    return flat[0]
+
+
+def _as_batch(value: Tensor | float, batch: torch.Size | tuple[int, ...], like: Tensor) -> Tensor:
+    """A lambdified value (a tensor, or a Python number for a constant expression) as a ``batch`` tensor."""
+    out = torch.as_tensor(value, dtype=like.dtype, device=like.device)
+    return out.expand(batch) if out.shape != batch else out
