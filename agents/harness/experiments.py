@@ -315,6 +315,9 @@ register_experiment(
 register_experiment(
     Experiment(
         task="SafeNav/QuadrotorRoom-v0",
+        # DECISIONS.md#gmpc-cost-smoothing: the hovering plans meet the distance cost's kink at the goal, where
+        # L-BFGS's line search stalls; smoothed by 1 cm, GMPC's gap to IPOPT halves at the same budget.
+        method_overrides={"GMPC": {"cost_smoothing": 1e-2}, "GMPC-CBF": {"cost_smoothing": 1e-2}},
         # DECISIONS.md#scenarios: wind gusts of 0.25 m/s^2, a heavier vehicle with less inertia than
         # modelled (+-20 %), sensor and actuator noise.
         scenarios={
