@@ -24,12 +24,12 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -40,12 +40,40 @@ import torch
 import safe_nav_envs
 from agents.gmpc import GMPC, GMPCConfig
 from agents.harness.comparison import build
+from agents.harness.config_cli import parse_config, writable_file
 from agents.harness.episodes import evaluate
 from agents.harness.methods import parse_method
 from agents.mppi import MPPI, MPPIConfig
 from agents.native_planner import build_planner_kernel
+from agents.planning import check_count
 
-__all__ = ["main"]
+__all__ = ["NativeBenchConfig", "main"]
+
+
+@dataclass(frozen=True)
+class NativeBenchConfig:
+    """One run.
+
+    Attributes:
+        episodes: Episodes per task and backend, from the starts ``episode_seed(0, i)``; ``>= 1``.
+        tasks: Short names of the tasks (registered profiles).
+        quick: Leave MPPI and the cold build out (a smoke run).
+        filtered: Also the library's GMPC-CBF (planner and filter), both backends.
+        json: Write every number as JSON to this file (``none``: only the printed lines).
+    """
+
+    episodes: int = 20
+    tasks: tuple[str, ...] = ("unicycle", "quadrotor")
+    quick: bool = False
+    filtered: bool = False
+    json: str | None = None
+
+    def __post_init__(self) -> None:
+        check_count("episodes", self.episodes, 1)
+        shorts = [p.short for p in safe_nav_envs.profiles()]
+        unknown = [t for t in self.tasks if t not in shorts]
+        if unknown or not self.tasks:
+            raise ValueError(f"tasks must be short names of {shorts}, got {self.tasks!r}")
 
 
 class _Timed:
@@ -79,6 +107,7 @@ def _run(
     s = result.summary
     lengths = [r.length for r in result.records]
     return {
+        "backend": str(getattr(agent.planner, "backend", "?")),
         "median_ms": float(np.median(wall)),
         "p99_ms": float(np.percentile(wall, 99)),
         "cpu_median_ms": float(np.median(cpu)),
@@ -142,15 +171,9 @@ def _line(name: str, r: dict[str, Any]) -> str:
     )
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Run the comparison and print it; returns the numbers (also written to ``--json``)."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=20, help="episodes per task and backend (default 20)")
-    parser.add_argument("--tasks", nargs="+", default=["unicycle", "quadrotor"], help="short task names")
-    parser.add_argument("--quick", action="store_true", help="no MPPI, no cold build")
-    parser.add_argument("--filtered", action="store_true", help="also GMPC-CBF (planner + filter), both backends")
-    parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
-    args = parser.parse_args(argv)
+    args = parse_config(NativeBenchConfig, argv, doc=__doc__, parsers={"json": writable_file})
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, load average {os.getloadavg()}")
     out: dict[str, Any] = {"episodes": args.episodes}
     for name in args.tasks:
@@ -163,11 +186,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             res["first_use"] = _first_use(task)
             print(f"  first use: {res['first_use']['cold_s']:.2f} s cold, {res['first_use']['cached_s']:.2f} s cached")
         runs = {
-            "gmpc_torch": lambda e: GMPC.from_env(e),
+            "gmpc_torch": lambda e: GMPC.from_env(e, GMPCConfig(backend="torch")),
             "gmpc_native": lambda e: GMPC.from_env(e, GMPCConfig(backend="native")),
         }
         if not args.quick:
-            runs["mppi_torch"] = lambda e: MPPI.from_env(e)
+            runs["mppi_torch"] = lambda e: MPPI.from_env(e, MPPIConfig(backend="torch"))
             runs["mppi_native"] = lambda e: MPPI.from_env(e, MPPIConfig(backend="native"))
         for key, make in runs.items():
             res[key] = _run(env_id, make, args.episodes)
@@ -204,7 +227,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out["load_average_end"] = os.getloadavg()
     print(f"load average at the end {out['load_average_end']}")
     if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=2))
+        Path(args.json).write_text(json.dumps(out, indent=2))
     return out
 
 
