@@ -81,7 +81,8 @@ class MPPIConfig:
             (default), or ``"backup"``, the task's backup certificate
             ``TaskModel.backup_margin`` (the filter-aware penalty: plans stay where the
             default backup-set filter certifies the state, so the filter rarely bends them;
-            the unicycle's GMPC-CBF uses it, DECISIONS.md#filter-aware-penalty). ``"backup"``
+            DECISIONS.md#filter-aware-penalty; the comparison's rows no longer use it,
+            DECISIONS.md#gmpc-cbf-plain-penalty). ``"backup"``
             needs a task with a backup controller and costs a backup rollout per
             predicted state.
         seed: Seed of the noise generator until ``reset`` is given one.

@@ -286,12 +286,12 @@ def _tuned(gmpc: dict[str, Any], mppi: dict[str, Any]) -> dict[str, dict[str, An
 register_experiment(
     Experiment(
         task="SafeNav/Unicycle-v0",
-        # DECISIONS.md#filter-aware-penalty: under the backup-set filter GMPC penalises the filter's
-        # own certificate (it then reaches the goal from exact head-on starts). GMPC-HOCBF keeps the
-        # paper's penalty on l(x), weak under the filter (DECISIONS.md#gmpc-cbf-unicycle-penalty); its
-        # own entry goes on top of the GMPC-CBF one (a -HOCBF row starts from its -CBF twin's).
+        # DECISIONS.md#gmpc-cbf-plain-penalty: GMPC-CBF plans with GMPC's own penalty on l(x) (the filter's
+        # several backups, the plan certificate and the certified nominal leave its plans alone; the
+        # filter-aware penalty, DECISIONS.md#filter-aware-penalty, cost 6 points of goal rate at 1,000
+        # episodes). GMPC-HOCBF's weaker penalty (DECISIONS.md#gmpc-cbf-unicycle-penalty) goes on top of
+        # its -CBF twin's entry.
         method_overrides={
-            "GMPC-CBF": {"penalty_on": "backup"},
             "GMPC-HOCBF": {"penalty_on": "safety", "penalty_weight": 0.5},
         },
         # DECISIONS.md#scenarios: gusts of 0.1 m/s (the nominal filter fails on 15 % of random-input

@@ -113,8 +113,8 @@ class Method:
         """The first ``method_overrides`` key: a ``-HOCBF`` or ``-RCBF`` method's ``-CBF`` twin, else ``name``.
 
         Both are the same tuned agent under another filter; an entry under the method's
-        own name goes on top (the unicycle's ``GMPC-HOCBF`` has one: the paper's penalty
-        on ``l(x)``, not GMPC-CBF's filter-aware one).
+        own name goes on top (the unicycle's ``GMPC-HOCBF`` has one: a weaker penalty on
+        ``l(x)`` than GMPC-CBF's).
         """
         if self.explicit_barriers:
             return self.name[: -len(_HOCBF)] + _CBF

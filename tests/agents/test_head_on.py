@@ -41,9 +41,9 @@ def test_head_on_starts_stay_out_of_the_obstacle(method: str) -> None:
 def test_gmpc_cbf_reaches_the_goal_from_exactly_head_on() -> None:
     """Issue 12's bar: from (-0.8, 0, 0) GMPC-CBF (the comparison's settings) still reaches the goal region.
 
-    Its filter-aware penalty (``penalty_on="backup"``) plans the pass the backup's left turn
-    allows; with the paper's penalty on ``l`` the filter bends the plan and the closest approach
-    was 0.11-0.13 m (DECISIONS.md#filter-aware-penalty).
+    With the single left-turn backup the filter bent GMPC's plan there (closest approach
+    0.11-0.13 m, DECISIONS.md#filter-aware-penalty); with the several backups and the plan
+    certificate GMPC's own penalty passes (0.022 m, DECISIONS.md#gmpc-cbf-plain-penalty).
     """
     low, near = _closest_approach("GMPC-CBF", (-0.8, 0.0, 0.0))
     assert low > 0.0

@@ -43,13 +43,22 @@ def _penalty_on(method: str, env_id: str) -> tuple[str, str]:
     return agent.config.penalty_on, agent.cost.penalty_on  # type: ignore[attr-defined]
 
 
+def _smoothing(method: str, env_id: str) -> tuple[float, float]:
+    agent, env = build(parse_method(method), env_id)
+    env.close()
+    return agent.config.cost_smoothing, agent.cost.cost_smoothing  # type: ignore[attr-defined]
+
+
 def test_tuned_settings_reach_their_method_only() -> None:
-    tuned = experiment_for(UNICYCLE).method_overrides["GMPC-CBF"]["penalty_on"]
-    assert tuned == "backup"
-    assert _penalty_on("GMPC-CBF", UNICYCLE) == (tuned, tuned)
-    # The same planner unfiltered, and the other task, keep the default penalty on l(x).
-    assert _penalty_on("GMPC", UNICYCLE) == ("safety", "safety")
-    assert _penalty_on("GMPC-CBF", QUADROTOR) == ("safety", "safety")
+    tuned = experiment_for(QUADROTOR).method_overrides["GMPC-CBF"]["cost_smoothing"]
+    assert tuned == 1e-2
+    for method in ("GMPC", "GMPC-CBF", "GMPC-HOCBF"):  # a -HOCBF row starts from its -CBF twin's entry
+        assert _smoothing(method, QUADROTOR) == (tuned, tuned)
+    # The other task keeps the exact cost; the unicycle's GMPC-HOCBF has its own weaker penalty, GMPC-CBF not.
+    assert _smoothing("GMPC-CBF", UNICYCLE) == (0.0, 0.0)
+    hocbf = experiment_for(UNICYCLE).method_overrides["GMPC-HOCBF"]["penalty_weight"]
+    assert _penalty("GMPC-HOCBF", UNICYCLE) == (hocbf, hocbf)
+    assert _penalty("GMPC-CBF", UNICYCLE)[0] is None
     assert _penalty("GMPC-CBF", QUADROTOR)[0] is None
 
 
