@@ -2,26 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "benchmark_gmpc_native.py"
-
 
 @pytest.fixture(scope="module")
-def bench() -> ModuleType:
+def bench(load_script: Callable[[str], ModuleType]) -> ModuleType:
     """The script as a module (its ``main`` runs in this process)."""
-    spec = importlib.util.spec_from_file_location("benchmark_gmpc_native", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve the module's annotations through sys.modules
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmark_gmpc_native.py")
 
 
 def test_a_quick_run_writes_both_backends_and_their_pairing(bench: ModuleType, tmp_path: Path) -> None:

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
-import sys
 from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
@@ -15,19 +13,13 @@ import pytest
 
 ScriptRunner = Callable[..., subprocess.CompletedProcess[str]]
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "benchmark_planners.py"
 ROWS = ("gmpc", "gmpc_cbf", "mppi", "ipopt", "pytorch_mppi")
 
 
 @pytest.fixture(scope="module")
-def bench() -> ModuleType:
+def bench(load_script: Callable[[str], ModuleType]) -> ModuleType:
     """The script as a module (its ``main`` runs in this process)."""
-    spec = importlib.util.spec_from_file_location("benchmark_planners", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve the module's annotations through sys.modules
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmark_planners.py")
 
 
 @pytest.fixture(scope="module")
