@@ -476,7 +476,12 @@ class GMPC:
 
     def _backup_start(self, x: Tensor) -> Tensor:
         """The backup controller's plan from ``x (B, nx)`` in tanh variables ``(B, H*nu)``, clamped; NaN -> 0."""
-        z = self._to_latent(backup_plan(self.task, x, self.config.horizon, self._low, self._high))
+        kernel = self._kernel
+        if kernel is not None and kernel.has_backup_plan:  # the same rollout in C (an eager one costs milliseconds)
+            U = torch.from_numpy(kernel.backup_plan(x, self.config.horizon, self._low, self._high)).to(x.dtype)
+        else:
+            U = backup_plan(self.task, x, self.config.horizon, self._low, self._high)
+        z = self._to_latent(U)
         return torch.where(torch.isfinite(z), z, torch.zeros_like(z))
 
     def _solve_starts(self, x: Tensor, z0: Tensor) -> tuple[Tensor, Tensor, int, Tensor, Tensor]:

@@ -167,6 +167,11 @@ class PlannerKernel:
         self._solve.restype = _I
         self._stage.argtypes = [_P] * 16
         self._stage.restype = None
+        self._backup_plan = lib.backup_plan
+        self._backup_plan.argtypes = [_I, _P, _I, _P, _P, _P]
+        self._backup_plan.restype = None
+        #: Whether :meth:`backup_plan` rolls the task's backup controller out (set by the build).
+        self.has_backup_plan = False
 
     @contextlib.contextmanager
     def _current_goal(self) -> Iterator[None]:
@@ -277,6 +282,23 @@ class PlannerKernel:
         if rc != 0:
             raise MemoryError("the planner kernel could not allocate its scratch")
         return z, f, iters, loops, failed.astype(bool)
+
+    def backup_plan(self, x0: np.ndarray | Tensor, horizon: int, low: np.ndarray | Tensor,
+                    high: np.ndarray | Tensor) -> np.ndarray:  # fmt: skip
+        """:func:`agents.planning.backup_plan` in C: ``x0 (B, nx)`` -> the backup's inputs ``(B, H, nu)``.
+
+        Raises:
+            ValueError: a kernel without the task's backup controller (:attr:`has_backup_plan`), or
+                ``x0`` / the bounds of another shape.
+        """
+        if not self.has_backup_plan:
+            raise ValueError("this planner kernel has no backup controller (the task has none, or it is not traceable)")
+        x, lo, hi = _arr(x0), _arr(low), _arr(high)
+        if x.ndim != 2 or x.shape[1] != self.nx or lo.shape != (self.nu,) or hi.shape != (self.nu,):
+            raise ValueError(f"backup_plan needs x0 (B, {self.nx}) and bounds ({self.nu},), got {x.shape}, {lo.shape}")
+        out = np.empty((x.shape[0], horizon, self.nu))
+        self._backup_plan(x.shape[0], x.ctypes.data, horizon, lo.ctypes.data, hi.ctypes.data, out.ctypes.data)
+        return out
 
     def stage(self, x: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray]:
         """Every generated map at one point ``x (nx,)``, ``u (nu,)`` (the build's check against torch).
@@ -495,6 +517,13 @@ def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64
         safety = _trace(penalised, [xs], [x_ex], 1, "task.safety")
         penalised_value = _c_body([("l", safety)], xo)
         penalised_gradient = _c_body([("l", safety), ("lx", _jacobian(safety, xs))], xo)
+    backup_input, has_backup = "    for (int q = 0; q < NU; ++q) u[q] = NAN;\n    (void)x;", False
+    if getattr(task, "has_backup", False):
+        try:  # the multi-start's backup plan (GMPCConfig.initial_plans); without it that start stays torch's
+            pi = _trace(task.backup_input, [xs], [x_ex], nu, "task.backup_input")
+            backup_input, has_backup = _c_body([("u", pi)], xo), True
+        except NativeUnavailableError:
+            pass
     try:
         source = PLANNER_TEMPLATE.format(
             nx=nx,
@@ -510,6 +539,7 @@ def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64
             penalised_gradient=penalised_gradient,
             terminal_value=_c_body([("t", terminal)], xog),
             terminal_gradient=_c_body([("t", terminal), ("tx", _jacobian(terminal, xs))], xog),
+            backup_input=backup_input,
         )
     except Exception as exc:  # SymPy's printers and differentiation fail in many ways on odd expressions
         raise NativeUnavailableError(f"the planner kernel cannot print the task's functions as C: {exc}") from exc
@@ -518,5 +548,6 @@ def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64
     mid, half = ((high + low) / 2).numpy(), ((high - low) / 2).numpy()
     digest = hashlib.sha256(source.encode()).hexdigest()
     kernel = PlannerKernel(lib, nx, nu, float(cost.weight), float(cost.penalty_margin), mid, half, digest, task)
+    kernel.has_backup_plan = has_backup
     _check(kernel, task, penalised, costs)
     return kernel

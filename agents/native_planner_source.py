@@ -8,6 +8,7 @@ A ``str.format`` template: ``{nx}``, ``{nu}`` and the bodies of the per-stage ma
 - ``{running_value}``, ``{running_gradient}``: the stage cost ``r(x, u)``, and with ``dr/dx``, ``dr/du``;
 - ``{penalised_value}``, ``{penalised_gradient}``: the penalised function ``l(x)`` and ``dl/dx``;
 - ``{terminal_value}``, ``{terminal_gradient}``: the terminal cost ``phi(x)`` and ``dphi/dx``.
+- ``{backup_input}``: the task's backup controller ``u = pi(x)`` (NaN for a task without one).
 
 Nothing model-specific is written here by hand. The fixed part is Problem 4's cost
 (:func:`agents.planning.penalised_cost`, the same indexing and summation order)::
@@ -208,6 +209,9 @@ static void terminal_value(const double* x, double* t) {{
 static void terminal_gradient(const double* x, double* t, double* tx) {{
 {terminal_gradient}
 }}
+static void backup_input_value(const double* x, double* u) {{
+{backup_input}
+}}
 /* The penalised function where the penalty needs it: exact below delta, else any value >= delta. */
 #ifndef PENALTY_VALUE
 #define PENALTY_VALUE(x, delta, l) penalised_value(x, l)
@@ -346,6 +350,31 @@ int value_gradient(int n, const double* x0, const double* z, int H, int reparam,
     for (b = 0; b < n; b++) f[b] = plan_gradient(&p, x0 + b * NX, z + (size_t)b * H * NU, g + (size_t)b * H * NU, work);
     free(work);
     return 0;
+}}
+
+/* The task's backup controller rolled out from each x0 (n, NX) for H Euler steps -> U (n, H NU), each input
+   clipped into [low, high] as torch.minimum(torch.maximum(u, low), high) (NaN stays NaN): agents.planning.backup_plan.
+   A kernel without a backup controller gives NaN. */
+void backup_plan(int n, const double* x0, int H, const double* low, const double* high, double* U) {{
+    double x[NX], y[NX], u[NU];
+    int b, k, i, q;
+    for (b = 0; b < n; b++) {{
+        for (i = 0; i < NX; i++) x[i] = x0[(size_t)b * NX + i];
+        for (k = 0; k < H; k++) {{
+            double* out = U + ((size_t)b * H + k) * NU;
+            backup_input_value(x, u);
+            for (q = 0; q < NU; q++) {{
+                double v = u[q];
+                if (!isnan(v)) {{
+                    if (v < low[q]) v = low[q];
+                    if (v > high[q]) v = high[q];
+                }}
+                out[q] = v;
+            }}
+            step_value(x, out, y);
+            for (i = 0; i < NX; i++) x[i] = y[i];
+        }}
+    }}
 }}
 
 /* Every generated map at one point (the build's check against torch). */

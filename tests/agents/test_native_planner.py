@@ -129,6 +129,34 @@ def test_multi_start_runs_on_the_native_kernel() -> None:
     assert native.stats.last_starts == ref.stats.last_starts
 
 
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_the_kernels_backup_plan_is_the_torch_rollout(name: str) -> None:
+    """The multi-start's ``"backup"`` start in C equals :func:`agents.planning.backup_plan` (NaN rows too)."""
+    from agents.planning import backup_plan
+
+    task = TASKS[name]()
+    cfg = GMPCConfig(initial_plans=("shifted", "centre", "backup"))
+    native, ref = GMPC(task, cfg), GMPC(task, GMPCConfig(**{**cfg.__dict__, "backend": "torch"}))
+    kernel = native._kernel
+    assert kernel is not None and kernel.has_backup_plan, native.native_error
+    x = torch.cat((_states(task, 12, seed=4), torch.full((1, task.nx), float("nan"), dtype=torch.float64)))
+    got = kernel.backup_plan(x, 20, native._low, native._high)
+    want = backup_plan(task, x, 20, native._low, native._high).numpy()
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got[:-1], want[:-1], rtol=0, atol=1e-12)
+    torch.testing.assert_close(native._backup_start(x), ref._backup_start(x), rtol=0, atol=1e-10)
+    xs = x[:3]
+    torch.testing.assert_close(native.plan(xs), ref.plan(xs), atol=1e-6, rtol=0)
+    assert native.stats.last_starts == ref.stats.last_starts
+
+
+def test_a_kernel_without_a_backup_controller_refuses_a_backup_plan(lq_task: Any) -> None:
+    kernel = build_planner_kernel(PenalisedCost.for_task(lq_task, None, None))
+    assert not kernel.has_backup_plan
+    with pytest.raises(ValueError, match="no backup controller"):
+        kernel.backup_plan(np.zeros((1, lq_task.nx)), 5, np.zeros(lq_task.nu), np.ones(lq_task.nu))
+
+
 def test_no_compiler_falls_back_to_torch_with_a_warning(monkeypatch: pytest.MonkeyPatch) -> None:
     def no_compiler() -> list[str]:
         raise NativeUnavailableError("no C compiler found (set $CC, or install cc/gcc)")
