@@ -66,6 +66,7 @@ from agents.planning import (
     shift_plan,
     to_state_batch,
 )
+from agents.smoothing import check_cost_smoothing
 from safe_nav_envs.tasks.base import TaskModel
 
 __all__ = ["BACKENDS", "GMPC", "INITIAL_PLANS", "GMPCConfig", "GMPCStats"]
@@ -206,9 +207,7 @@ class GMPCConfig:
                 f"initial_plans must be a non-empty tuple of distinct names from {INITIAL_PLANS}, got {plans!r}"
             )
         check_count("perturbed_starts", self.perturbed_starts, 0)
-        eps = self.cost_smoothing
-        if not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps >= 0):
-            raise ValueError(f"cost_smoothing must be finite and >= 0, got {eps!r}")
+        check_cost_smoothing(self.cost_smoothing)
         scale = self.perturbation_scale
         if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale > 0):
             raise ValueError(f"perturbation_scale must be finite and > 0, got {self.perturbation_scale!r}")

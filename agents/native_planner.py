@@ -492,9 +492,8 @@ def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64
     g_ex = task.goal.detach().to(torch.float64).clone()
     step = _trace(task.step, [xs, us], [x_ex, u_ex], nx, "task.step")
     costs = cost.costs
-    if isinstance(costs, SmoothedCosts):  # the smoothed expressions themselves, on this kernel's symbols
-        names = dict(zip([*costs.xs, *costs.us, *costs.gs], [*xs, *us, *gs], strict=True))
-        running, terminal = [costs.running.xreplace(names)], [costs.terminal.xreplace(names)]
+    if isinstance(costs, SmoothedCosts):  # its smoothed expressions, on the same symbols (x0.., u0.., g0.., real)
+        running, terminal = [costs.running], [costs.terminal]
     else:
         running = _trace(with_goal(task, task.running_cost), [xs, us, gs], [x_ex, u_ex, g_ex], 1, "task.running_cost")
         terminal = _trace(with_goal(task, task.terminal_cost), [xs, gs], [x_ex, g_ex], 1, "task.terminal_cost")

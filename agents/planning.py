@@ -45,7 +45,7 @@ from typing import Any, Literal, TypeVar, cast
 import torch
 from torch import Tensor
 
-from agents.smoothing import SmoothedCosts
+from agents.smoothing import SmoothedCosts, check_cost_smoothing
 from safe_nav_envs.profiles import TaskProfile, profile_for
 from safe_nav_envs.tasks.base import TaskModel
 from wrappers.cbf.compiler import CacheError, user_cache_dir
@@ -129,10 +129,8 @@ class PenalisedCost:
         if not math.isfinite(self.penalty_margin):
             raise ValueError(f"penalty_margin delta must be finite, got {self.penalty_margin!r}")
         check_penalty_on(self.task, self.penalty_on)
-        eps = self.cost_smoothing
-        if not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps >= 0):
-            raise ValueError(f"cost_smoothing must be finite and >= 0, got {eps!r}")
-        object.__setattr__(self, "costs", SmoothedCosts(self.task, float(eps)) if eps > 0 else self.task)
+        eps = check_cost_smoothing(self.cost_smoothing)
+        object.__setattr__(self, "costs", SmoothedCosts(self.task, eps) if eps > 0 else self.task)
         if self.penalty_on == "backup":
             # Build the eager certifier now, outside any torch.compile trace of the cost (a certifier built
             # inside one would be traced through its numpy set-up checks).

@@ -30,7 +30,18 @@ from torch import Tensor
 from safe_nav_envs.tasks.base import TaskModel
 from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
 
-__all__ = ["SmoothedCosts", "smoothed", "with_goal"]
+__all__ = ["SmoothedCosts", "check_cost_smoothing", "smoothed", "with_goal"]
+
+
+def check_cost_smoothing(eps: object) -> float:
+    """``eps`` as a float if it is a finite number ``>= 0`` (a planner's ``cost_smoothing``).
+
+    Raises:
+        ValueError: anything else, naming the value.
+    """
+    if isinstance(eps, bool) or not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps >= 0):
+        raise ValueError(f"cost_smoothing must be finite and >= 0, got {eps!r}")
+    return float(eps)
 
 
 def smoothed(expr: sp.Expr, eps: float) -> sp.Expr:
