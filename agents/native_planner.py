@@ -48,10 +48,11 @@ from torch import Tensor
 
 from agents.native_planner_source import CERTIFICATE_TEMPLATE, PLANNER_TEMPLATE
 from agents.planning import PenalisedCost, action_box
-from agents.smoothing import SmoothedCosts, with_goal
+from agents.smoothing import SmoothedCosts
+from agents.tracing import TaskSymbols
 from safe_nav_envs.tasks.base import TaskModel
 from wrappers.cbf.compiler import NativeUnavailableError, compile_source
-from wrappers.cbf.symbolic import UnsupportedGraphError, c_printable, trace_sympy
+from wrappers.cbf.symbolic import UnsupportedGraphError, c_printable
 
 __all__ = [
     "BACKENDS",
@@ -76,23 +77,6 @@ _CHECK_POINTS = 4
 _CHECK_TOL = 1e-9
 
 _I, _D, _P = ctypes.c_int, ctypes.c_double, ctypes.c_void_p
-
-
-def _trace(fn: Callable[..., Tensor], symbols: Sequence[Sequence[sp.Symbol]], examples: Sequence[Tensor],
-           size: int, what: str) -> list[sp.Expr]:  # fmt: skip
-    """``fn`` traced on symbolic arguments, flattened to ``size`` SymPy expressions.
-
-    Raises:
-        NativeUnavailableError: the tracer cannot translate ``fn`` or it gives another number of values.
-    """
-    try:
-        (out,) = trace_sympy(fn, examples, [np.array(s, dtype=object) for s in symbols])
-        flat = [sp.sympify(v) for v in np.asarray(out, dtype=object).reshape(-1).tolist()]
-    except (UnsupportedGraphError, sp.SympifyError, ValueError) as exc:
-        raise NativeUnavailableError(f"the planner kernel cannot translate {what}: {exc}") from exc
-    if len(flat) != size:
-        raise NativeUnavailableError(f"{what} gave {len(flat)} values, the planner kernel needs {size}")
-    return flat
 
 
 def _c_body(outputs: Sequence[tuple[str, Sequence[sp.Expr]]], inputs: Sequence[tuple[str, Sequence[sp.Symbol]]]) -> str:
@@ -371,16 +355,18 @@ def _check(
                     )
 
 
-def _certificate(task: TaskModel, xs: Sequence[sp.Symbol], x_ex: Tensor) -> str:
-    """The ``{prelude}`` of the backup certificate (:data:`CERTIFICATE_TEMPLATE`) of ``task``'s backups.
+def _certificate(syms: TaskSymbols) -> str:
+    """The ``{prelude}`` of the backup certificate (:data:`CERTIFICATE_TEMPLATE`) of ``syms.task``'s backups.
 
     The backups are those of ``task.certifier(backend="torch")``, whose ``lowest_torch`` is
     ``task.backup_margin``: ``task.make_backup_specs()`` (no parameter box), each spec's model,
     controller, constraints, backup set, steps and tightening.
 
     Raises:
-        NativeUnavailableError: a spec with a parameter box, or a function the tracer cannot take.
+        NativeUnavailableError: a spec without a model or with a parameter box.
+        UnsupportedGraphError: a function the tracer cannot take.
     """
+    task, xs = syms.task, list(syms.xs)
     specs = list(task.make_backup_specs().values())
     xo: list[tuple[str, Sequence[sp.Symbol]]] = [("x", xs)]
     parts, table, maxrows = [], [], 1
@@ -397,12 +383,9 @@ def _certificate(task: TaskModel, xs: Sequence[sp.Symbol], x_ex: Tensor) -> str:
         def closed(x: Tensor, model: Any = model, controller: Any = controller) -> Tensor:
             return model.step(x, controller(x))
 
-        nx = len(xs)
-        step = _trace(closed, [xs], [x_ex], nx, f"backup {i}'s closed loop")
-        rows_out = trace_sympy(spec.safety, [x_ex], [np.array(xs, dtype=object)])[0]
-        set_out = trace_sympy(terminal, [x_ex], [np.array(xs, dtype=object)])[0]
-        rows = [sp.sympify(v) for v in np.asarray(rows_out, dtype=object).reshape(-1).tolist()]
-        sets = [sp.sympify(v) for v in np.asarray(set_out, dtype=object).reshape(-1).tolist()]
+        step = syms.trace(closed, "x", len(xs), f"backup {i}'s closed loop")
+        rows = syms.trace(spec.safety, "x", None, f"backup {i}'s constraints")
+        sets = syms.trace(terminal, "x", None, f"backup {i}'s backup set")
         maxrows = max(maxrows, len(rows), len(sets))
         parts += [
             f"static void closed_value_{i}(const double* x, double* y) {{\n{_c_body([('y', step)], xo)}\n}}",
@@ -483,20 +466,18 @@ def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64
         raise NativeUnavailableError(f"the planner kernel computes in float64, the planner asks for {dtype}")
     task = cost.task
     nx, nu = task.nx, task.nu
-    xs = list(sp.symbols(f"x0:{nx}", real=True))
-    us = list(sp.symbols(f"u0:{nu}", real=True))
-    x_ex = torch.zeros(nx, dtype=torch.float64)
-    u_ex = ((task.u_low + task.u_high) / 2).to(torch.float64)
-    ng = int(task.goal.numel())
-    gs = list(sp.symbols(f"g0:{ng}", real=True))
-    g_ex = task.goal.detach().to(torch.float64).clone()
-    step = _trace(task.step, [xs, us], [x_ex, u_ex], nx, "task.step")
+    syms = TaskSymbols.of(task)
+    xs, us, gs = list(syms.xs), list(syms.us), list(syms.gs)
+    ng = len(gs)
     costs = cost.costs
-    if isinstance(costs, SmoothedCosts):  # its smoothed expressions, on the same symbols (x0.., u0.., g0.., real)
-        running, terminal = [costs.running], [costs.terminal]
-    else:
-        running = _trace(with_goal(task, task.running_cost), [xs, us, gs], [x_ex, u_ex, g_ex], 1, "task.running_cost")
-        terminal = _trace(with_goal(task, task.terminal_cost), [xs, gs], [x_ex, g_ex], 1, "task.terminal_cost")
+    try:
+        step = syms.trace(task.step, "xu", nx, "task.step")
+        # Smoothed: its expressions, on the same symbols (x0.., u0.., g0.., real); else the exact costs.
+        r, t = (costs.running, costs.terminal) if isinstance(costs, SmoothedCosts) else syms.costs()
+        safety = [] if cost.penalty_on == "backup" else syms.trace(task.safety, "x", 1, "task.safety")
+    except UnsupportedGraphError as exc:
+        raise NativeUnavailableError(f"the planner kernel: {exc}") from exc
+    running, terminal = [r], [t]
     xu: list[tuple[str, Sequence[sp.Symbol]]] = [("x", xs), ("u", us)]
     xo: list[tuple[str, Sequence[sp.Symbol]]] = [("x", xs)]
     # The goal moves at reset (TaskModel.set_goal): the costs read it from the library's GOAL array, set before
@@ -508,20 +489,19 @@ def build_planner_kernel(cost: PenalisedCost, dtype: torch.dtype = torch.float64
     if cost.penalty_on == "backup":
         penalised = task.backup_margin
         try:
-            prelude += _certificate(task, xs, x_ex)
+            prelude += _certificate(syms)
         except (UnsupportedGraphError, sp.SympifyError, ValueError) as exc:
             raise NativeUnavailableError(f"the planner kernel cannot translate the backup certificate: {exc}") from exc
         penalised_value, penalised_gradient = "    cert_value(x, l);", "    cert_gradient(x, l, lx);"
     else:
-        safety = _trace(penalised, [xs], [x_ex], 1, "task.safety")
         penalised_value = _c_body([("l", safety)], xo)
         penalised_gradient = _c_body([("l", safety), ("lx", _jacobian(safety, xs))], xo)
     backup_input, has_backup = "    for (int q = 0; q < NU; ++q) u[q] = NAN;\n    (void)x;", False
     if getattr(task, "has_backup", False):
         try:  # the multi-start's backup plan (GMPCConfig.initial_plans); without it that start stays torch's
-            pi = _trace(task.backup_input, [xs], [x_ex], nu, "task.backup_input")
+            pi = syms.trace(task.backup_input, "x", nu, "task.backup_input")
             backup_input, has_backup = _c_body([("u", pi)], xo), True
-        except NativeUnavailableError:
+        except UnsupportedGraphError:
             pass
     try:
         source = PLANNER_TEMPLATE.format(

@@ -57,7 +57,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -67,9 +67,10 @@ import torch
 from torch import Tensor
 
 from agents.planning import action_box, check_count, to_state_batch
-from agents.smoothing import smoothed, with_goal
+from agents.smoothing import smoothed
+from agents.tracing import TaskSymbols
 from safe_nav_envs.tasks.base import TaskModel
-from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
+from wrappers.cbf.symbolic import UnsupportedGraphError
 
 __all__ = [
     "ACCEPTED_STATUSES",
@@ -302,20 +303,6 @@ def _namespace(casadi: Any) -> dict[str, Any]:
     }
 
 
-def _trace(fn: Callable[..., Tensor], symbols: Sequence[Sequence[sp.Symbol]], examples: Sequence[Tensor],
-           what: str) -> list[sp.Expr]:  # fmt: skip
-    """``fn`` traced on symbolic arguments: its output's elements, flattened, as SymPy expressions.
-
-    Raises:
-        ValueError: the tracer cannot translate ``fn`` (``what`` names it).
-    """
-    try:
-        (out,) = trace_sympy(fn, examples, [np.array(s, dtype=object) for s in symbols])
-    except (UnsupportedGraphError, ValueError) as exc:
-        raise ValueError(f"the IPOPT agent cannot translate {what} to CasADi: {exc}") from exc
-    return [sp.sympify(v) for v in np.asarray(out, dtype=object).reshape(-1).tolist()]
-
-
 def _to_casadi(casadi: Any, exprs: Sequence[sp.Expr], symbols: Sequence[Sequence[sp.Symbol]], args: Sequence[Any],
                what: str) -> Any:  # fmt: skip
     """The CasADi column of ``exprs`` with ``symbols[i]`` replaced by the elements of the CasADi vector ``args[i]``.
@@ -347,7 +334,7 @@ class _Model:
 def casadi_functions(task: TaskModel, cost_smoothing: float = 0.0) -> dict[str, Any]:
     """The task's step, costs and constraints as CasADi ``Function``s, translated from its torch functions.
 
-    Each is traced once (:func:`wrappers.cbf.symbolic.trace_sympy`) and lambdified onto CasADi
+    Each is traced once (:class:`agents.tracing.TaskSymbols`) and lambdified onto CasADi
     ``SX`` symbols, then compared with the torch function at random points.
 
     Args:
@@ -370,24 +357,17 @@ def casadi_functions(task: TaskModel, cost_smoothing: float = 0.0) -> dict[str, 
 def _translate(casadi: Any, task: TaskModel, eps: float) -> _Model:
     """The CasADi functions of ``task`` (costs smoothed by ``eps``), each checked against torch."""
     nx, nu = task.nx, task.nu
-    xs = list(sp.symbols(f"x0:{nx}", real=True))
-    us = list(sp.symbols(f"u0:{nu}", real=True))
-    x_ex = torch.zeros(nx, dtype=torch.float64)
-    u_ex = ((task.u_low + task.u_high) / 2).to(torch.float64)
-    ng = int(task.goal.numel())
-    gs = list(sp.symbols(f"g0:{ng}", real=True))
-    g_ex = task.goal.detach().to(torch.float64).reshape(-1).clone()
-    X, U, G = casadi.SX.sym("x", nx), casadi.SX.sym("u", nu), casadi.SX.sym("goal", ng)
-    step = _trace(task.step, [xs, us], [x_ex, u_ex], "task.step")
-    # The goal moves at reset (TaskModel.set_goal): the costs take it as an argument, the solver as a parameter.
-    running = _trace(with_goal(task, task.running_cost), [xs, us, gs], [x_ex, u_ex, g_ex], "task.running_cost")
-    terminal = _trace(with_goal(task, task.terminal_cost), [xs, gs], [x_ex, g_ex], "task.terminal_cost")
-    cons = _trace(task.constraints, [xs], [x_ex], "task.constraints")
-    if len(step) != nx or len(running) != 1 or len(terminal) != 1:
-        raise ValueError(
-            f"the IPOPT agent needs step -> ({nx},), running_cost and terminal_cost -> (); got {len(step)}, "
-            f"{len(running)}, {len(terminal)} values"
-        )
+    syms = TaskSymbols.of(task)
+    xs, us, gs = list(syms.xs), list(syms.us), list(syms.gs)
+    X, U, G = casadi.SX.sym("x", nx), casadi.SX.sym("u", nu), casadi.SX.sym("goal", len(gs))
+    try:
+        step = syms.trace(task.step, "xu", nx, "task.step")
+        # The goal moves at reset (TaskModel.set_goal): the costs take it as an argument, the solver as a parameter.
+        r, t = syms.costs()
+        cons = syms.trace(task.constraints, "x", None, "task.constraints")
+    except UnsupportedGraphError as exc:
+        raise ValueError(f"the IPOPT agent cannot translate the task to CasADi: {exc}") from exc
+    running, terminal = [r], [t]
 
     def fn(name: str, exprs: Sequence[sp.Expr], with_u: bool, with_goal: bool = False) -> Any:
         syms, args = ([xs, us], [X, U]) if with_u else ([xs], [X])

@@ -11,7 +11,7 @@ reports are never smoothed.
 
 One mechanism for every planner: :func:`smoothed` rewrites a SymPy expression (the IPOPT agent
 lambdifies the result onto CasADi, :mod:`agents.nlp`); :class:`SmoothedCosts` traces a task's
-costs once (:func:`wrappers.cbf.symbolic.trace_sympy`, the goal as an input), smooths them and
+costs once (:class:`agents.tracing.TaskSymbols`, the goal as an input), smooths them and
 lambdifies them onto torch, the reference the planners' torch backend evaluates and the
 generated C kernel (:mod:`agents.native_planner`, which prints the same expressions) is checked
 against.
@@ -20,17 +20,16 @@ against.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
 
-import numpy as np
 import sympy as sp
 import torch
 from torch import Tensor
 
+from agents.tracing import TaskSymbols
 from safe_nav_envs.tasks.base import TaskModel
-from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
+from wrappers.cbf.symbolic import UnsupportedGraphError
 
-__all__ = ["SmoothedCosts", "check_cost_smoothing", "smoothed", "with_goal"]
+__all__ = ["SmoothedCosts", "check_cost_smoothing", "smoothed"]
 
 
 def check_cost_smoothing(eps: object) -> float:
@@ -57,25 +56,6 @@ def smoothed(expr: sp.Expr, eps: float) -> sp.Expr:
     return expr.replace(lambda a: isinstance(a, sp.Abs), lambda a: sp.sqrt(a.args[0] ** 2 + e2))
 
 
-def with_goal(task: TaskModel, fn: Callable[..., Tensor]) -> Callable[..., Tensor]:
-    """``fn(*args, goal)``: ``fn(*args)`` with ``task.goal`` set to ``goal`` while it runs (restored after).
-
-    The goal moves at reset (``TaskModel.set_goal``), so a traced cost takes it as an input
-    instead of baking the goal of the moment into its expressions.
-    """
-
-    def run(*args: Tensor) -> Tensor:
-        *rest, goal = args
-        saved = task.goal
-        task.goal = goal
-        try:
-            return fn(*rest)
-        finally:
-            task.goal = saved
-
-    return run
-
-
 class SmoothedCosts:
     """A task's running and terminal cost, traced, smoothed by ``eps`` and evaluated in torch.
 
@@ -99,19 +79,12 @@ class SmoothedCosts:
         if not (isinstance(eps, (int, float)) and math.isfinite(eps) and eps > 0):
             raise ValueError(f"cost smoothing eps must be finite and > 0, got {eps!r}")
         self.task, self.eps = task, float(eps)
-        nx, nu, ng = task.nx, task.nu, int(task.goal.numel())
-        self.xs = list(sp.symbols(f"x0:{nx}", real=True))
-        self.us = list(sp.symbols(f"u0:{nu}", real=True))
-        self.gs = list(sp.symbols(f"g0:{ng}", real=True))
-        x_ex = torch.zeros(nx, dtype=torch.float64)
-        u_ex = ((task.u_low + task.u_high) / 2).to(torch.float64)
-        g_ex = task.goal.detach().to(torch.float64).reshape(-1).clone()
-        running = _trace_one(
-            with_goal(task, task.running_cost), [self.xs, self.us, self.gs], [x_ex, u_ex, g_ex], "task.running_cost"
-        )
-        terminal = _trace_one(
-            with_goal(task, task.terminal_cost), [self.xs, self.gs], [x_ex, g_ex], "task.terminal_cost"
-        )
+        symbols = TaskSymbols.of(task)
+        self.xs, self.us, self.gs = list(symbols.xs), list(symbols.us), list(symbols.gs)
+        try:
+            running, terminal = symbols.costs()
+        except UnsupportedGraphError as exc:
+            raise ValueError(f"cost smoothing: {exc}") from exc
         self.running, self.terminal = smoothed(running, self.eps), smoothed(terminal, self.eps)
         self._running = sp.lambdify([*self.xs, *self.us, *self.gs], self.running, modules="torch")
         self._terminal = sp.lambdify([*self.xs, *self.gs], self.terminal, modules="torch")
@@ -127,19 +100,6 @@ class SmoothedCosts:
         """Smoothed ``phi(x)``: ``x (..., nx)`` -> ``(...)``."""
         goal = self.task.goal.to(x).reshape(-1)
         return _as_batch(self._terminal(*x.unbind(-1), *goal.unbind(-1)), x.shape[:-1], x)
-
-
-def _trace_one(fn: Callable[..., Tensor], symbols: Sequence[Sequence[sp.Symbol]], examples: Sequence[Tensor],
-               what: str) -> sp.Expr:  # fmt: skip
-    """``fn`` traced on symbolic arguments: its one SymPy expression (ValueError naming ``what`` otherwise)."""
-    try:
-        (out,) = trace_sympy(fn, examples, [np.array(s, dtype=object) for s in symbols])
-        flat = [sp.sympify(v) for v in np.asarray(out, dtype=object).reshape(-1).tolist()]
-    except (UnsupportedGraphError, sp.SympifyError, ValueError) as exc:
-        raise ValueError(f"cost smoothing cannot translate {what}: {exc}") from exc
-    if len(flat) != 1:
-        raise ValueError(f"cost smoothing needs {what} to give one value per state, got {len(flat)}")
-    return flat[0]
 
 
 def _as_batch(value: Tensor | float, batch: torch.Size | tuple[int, ...], like: Tensor) -> Tensor:

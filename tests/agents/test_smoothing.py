@@ -68,7 +68,7 @@ def test_a_cost_the_tracer_cannot_take_is_a_clear_error() -> None:
                 return x[..., 0]
             return x[..., 1]
 
-    with pytest.raises(ValueError, match=r"cost smoothing cannot translate task\.running_cost"):
+    with pytest.raises(ValueError, match=r"cost smoothing: cannot trace task\.running_cost"):
         SmoothedCosts(Branching(), 1e-2)
 
 

@@ -35,19 +35,19 @@ from torch import Tensor
 from wrappers.cbf.compiler import NativeUnavailableError, compile_source
 from wrappers.cbf.model import StepModel
 from wrappers.cbf.native_source import C_TEMPLATE, EULER_PLANT
-from wrappers.cbf.symbolic import UnsupportedGraphError, c_printable, trace_sympy
+from wrappers.cbf.symbolic import UnsupportedGraphError, c_printable, trace_flat
 
 __all__ = ["NativeUnavailableError", "RolloutKernel", "build_kernel", "compile_source"]
 
 
 def _trace(fn: Callable[..., Tensor], symbols: Sequence[Sequence[sp.Symbol]], size: int) -> list[sp.Expr]:
-    """``fn`` on symbolic arguments (one list of symbols per argument) as a flat list of ``size`` SymPy expressions."""
+    """``fn`` on symbolic arguments (one list of symbols per argument) as a flat list of ``size`` SymPy expressions.
+
+    Raises:
+        UnsupportedGraphError: the tracer cannot take ``fn``, or it gives another number of values.
+    """
     examples = [torch.zeros(len(syms), dtype=torch.float64) for syms in symbols]
-    (out,) = trace_sympy(fn, examples, [np.array(syms, dtype=object) for syms in symbols])
-    flat = [sp.sympify(v) for v in np.asarray(out, dtype=object).reshape(-1).tolist()]
-    if len(flat) != size:
-        raise NativeUnavailableError(f"a traced function gave {len(flat)} values, expected {size}")
-    return flat
+    return trace_flat(fn, examples, [np.array(syms, dtype=object) for syms in symbols], size)
 
 
 def _body(outputs: Sequence[tuple[str, Sequence[sp.Expr]]], xs: Sequence[sp.Symbol],

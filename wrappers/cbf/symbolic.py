@@ -39,7 +39,7 @@ try:  # a semi-private module of torch
 except ImportError:  # pragma: no cover - depends on the torch build
     TorchDispatchMode = object  # type: ignore[assignment,misc]
 
-__all__ = ["UnsupportedGraphError", "c_printable", "trace_sympy"]
+__all__ = ["UnsupportedGraphError", "c_printable", "trace_flat", "trace_sympy"]
 
 # One trace at a time per process: the dispatch-mode stack is shared by the threads of a process.
 _TRACE_LOCK = threading.RLock()
@@ -479,6 +479,32 @@ def trace_sympy(fn: Callable[..., Any], example_inputs: Sequence[Tensor], symbol
         raise
     except Exception as exc:  # tracing can fail in many ways; every one means "use eager torch"
         raise UnsupportedGraphError(f"tracing failed: {type(exc).__name__}: {exc}") from exc
+
+
+def trace_flat(fn: Callable[..., Any], example_inputs: Sequence[Tensor], symbols: Sequence[Any],
+               size: int | None = None, what: str = "a traced function") -> list[sp.Expr]:  # fmt: skip
+    """:func:`trace_sympy` of a one-output ``fn``: its elements, flattened (C order), as SymPy expressions.
+
+    Args:
+        fn, example_inputs, symbols: As :func:`trace_sympy`.
+        size: The number of values ``fn`` must give; ``None``: any.
+        what: How the errors name ``fn`` (e.g. ``"task.step"``).
+
+    Raises:
+        UnsupportedGraphError: the trace fails, ``fn`` has another number of outputs than one, an
+            element is no SymPy expression, or ``size`` values were asked for and others came;
+            the message names ``what``.
+    """
+    try:
+        outs = trace_sympy(fn, example_inputs, symbols)
+        if len(outs) != 1:
+            raise UnsupportedGraphError(f"{len(outs)} outputs, expected one")
+        flat = [sp.sympify(v) for v in np.asarray(outs[0], dtype=object).reshape(-1).tolist()]
+    except (UnsupportedGraphError, sp.SympifyError) as exc:
+        raise UnsupportedGraphError(f"cannot trace {what}: {exc}") from exc
+    if size is not None and len(flat) != size:
+        raise UnsupportedGraphError(f"{what} gave {len(flat)} values, expected {size}")
+    return flat
 
 
 def c_printable(expr: Any) -> Any:

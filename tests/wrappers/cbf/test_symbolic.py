@@ -12,7 +12,7 @@ import sympy as sp
 import torch
 
 from wrappers import Barrier, NonFiniteConditionError, SafetyFilter, SafetyFilterConfig
-from wrappers.cbf.symbolic import UnsupportedGraphError, trace_sympy
+from wrappers.cbf.symbolic import UnsupportedGraphError, trace_flat, trace_sympy
 
 
 def test_concurrent_traces_do_not_mix() -> None:
@@ -125,3 +125,15 @@ def test_min_and_max_reductions_trace_their_values_not_their_indices() -> None:
 
     with pytest.raises(UnsupportedGraphError):
         trace_sympy(uses_index, [torch.zeros(3, dtype=torch.float64)], [list(xs[:3])])
+
+
+def test_trace_flat_flattens_one_output_and_names_what_it_refuses() -> None:
+    a, b = sp.symbols("a b", real=True)
+    out = trace_flat(lambda x: torch.stack([x[0] * x[1], x.sum()]).reshape(2, 1), [torch.zeros(2)], [[a, b]], 2)
+    assert out == [a * b, a + b]
+    with pytest.raises(UnsupportedGraphError, match=r"task\.thing gave 2 values, expected 3"):
+        trace_flat(lambda x: x * 2, [torch.zeros(2)], [[a, b]], 3, "task.thing")
+    with pytest.raises(UnsupportedGraphError, match=r"cannot trace task\.pair: 2 outputs"):
+        trace_flat(lambda x: (x, x), [torch.zeros(2)], [[a, b]], None, "task.pair")
+    with pytest.raises(UnsupportedGraphError, match=r"cannot trace task\.branch"):
+        trace_flat(lambda x: x if float(x[0]) > 0 else -x, [torch.zeros(2)], [[a, b]], None, "task.branch")
