@@ -136,6 +136,8 @@ class GapRun:
         evaluations_per_step: GMPC: mean value-and-gradient calls per step (each one batched
             call over every start and line-search step); else NaN (and in files written before
             this field).
+        goal: Per episode, whether it came within the task's goal radius at some step (empty in
+            files written before this field).
     """
 
     task: str
@@ -147,6 +149,7 @@ class GapRun:
     agent_ms: list[float]
     start_wins: dict[str, int]
     evaluations_per_step: float = float("nan")
+    goal: list[bool] = dataclasses.field(default_factory=list)
 
     @property
     def mean_safe_cost(self) -> float:
@@ -175,11 +178,13 @@ def run_method(
         evaluations = solves = 0
         cost: list[float] = []
         safe: list[bool] = []
+        goal: list[bool] = []
         times: list[float] = []
         for i in range(episodes):
             record = run_episode(agent, env, i, seed)
             cost.append(float(record.cost))
             safe.append(bool(record.safe))
+            goal.append(bool(record.goal_reached))
             times.extend(1e3 * t for t in record.agent_times)
             if isinstance(agent, GMPC):
                 for name, n in zip(agent.start_names, agent.stats.start_wins, strict=True):
@@ -190,7 +195,7 @@ def run_method(
         env.close()
     plain = {k: list(v) if isinstance(v, tuple) else v for k, v in overrides.items()}
     per_step = evaluations / solves if solves else float("nan")
-    return GapRun(task, method, variant, plain, cost, safe, times, wins, per_step)
+    return GapRun(task, method, variant, plain, cost, safe, times, wins, per_step, goal)
 
 
 def _cached(path: Path, make: Callable[[], GapRun]) -> GapRun:
@@ -238,9 +243,10 @@ def run_gap(cfg: GapConfig, progress: Callable[[str], None] | None = None) -> di
 def _summary(run: GapRun) -> str:
     safe = np.asarray(run.safe, dtype=bool)
     t = np.asarray(run.agent_ms)
+    goal = f", goal {sum(run.goal)}/{len(run.goal)}" if run.goal else ""
     return (
-        f"cost {run.mean_safe_cost:.4f}, safe {int(safe.sum())}/{safe.size}, "
-        f"median {np.median(t):.1f} ms, p95 {np.percentile(t, 95):.1f} ms per step"
+        f"cost {run.mean_safe_cost:.4f}, safe {int(safe.sum())}/{safe.size}{goal}, "
+        f"median {np.median(t):.2f} ms, p95 {np.percentile(t, 95):.2f} ms, p99 {np.percentile(t, 99):.2f} ms per step"
     )
 
 
@@ -260,17 +266,19 @@ def gap_report(runs: Mapping[str, list[GapRun]]) -> str:
     starts all three kept safe (in %; NaN where the single start is not dearer than the reference).
     """
     lines = [
-        "| task | method | variant | cost (safe) | safe | median ms | p95 ms | evaluations/step | start wins |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| task | method | variant | cost (safe) | safe | goal | median ms | p95 ms | p99 ms | evaluations/step "
+        "| start wins |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task, (ref, *variants) in runs.items():
         for run in (ref, *variants):
             t = np.asarray(run.agent_ms)
             wins = ", ".join(f"{k} {v}" for k, v in run.start_wins.items()) if len(run.start_wins) > 1 else ""
+            goal = f"{sum(run.goal)}/{len(run.goal)}" if run.goal else "-"
             lines.append(
                 f"| {task} | {run.method} | {run.variant or '-'} | {run.mean_safe_cost:.4f} | "
-                f"{sum(run.safe)}/{len(run.safe)} | {np.median(t):.1f} | {np.percentile(t, 95):.1f} | "
-                f"{run.evaluations_per_step:.1f} | {wins} |"
+                f"{sum(run.safe)}/{len(run.safe)} | {goal} | {np.median(t):.2f} | {np.percentile(t, 95):.2f} | "
+                f"{np.percentile(t, 99):.2f} | {run.evaluations_per_step:.1f} | {wins} |"
             )
     lines += [
         "",

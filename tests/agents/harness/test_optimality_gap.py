@@ -47,7 +47,10 @@ def test_report_pairs_on_the_safe_starts_and_states_the_gap_closed() -> None:
     report = gap_report({"unicycle": [ref, single, multi]})
     assert "| unicycle | centre | +5.00 [+5.00, +5.00] (2 both safe, 2 b cheaper) |" in report
     assert "-4.55 [-4.55, -4.55] (2 both safe, 0 b cheaper) | 50 (2) |" in report
-    assert "| unicycle | GMPC | single | 1.1000 | 2/3 | 2.0 | 2.9 | 0.0 |" in report
+    # median / p95 / p99 of the per-step times 1, 2, 3 ms; no goal column in a run without one (older files)
+    assert "| unicycle | GMPC | single | 1.1000 | 2/3 | - | 2.00 | 2.90 | 2.98 | 0.0 |" in report
+    with_goal = dataclasses.replace(single, goal=[True, False, True])
+    assert "| unicycle | GMPC | single | 1.1000 | 2/3 | 2/3 | 2.00 |" in gap_report({"unicycle": [ref, with_goal]})
 
 
 def test_a_cached_run_is_read_not_rerun(tmp_path: Path) -> None:
@@ -68,3 +71,4 @@ def test_run_method_counts_the_start_wins_over_episodes() -> None:
     assert set(run.start_wins) == {"shifted", "centre"}
     assert len(run.cost) == 1 and sum(run.start_wins.values()) == len(run.agent_ms) > 0
     assert 1 <= run.evaluations_per_step <= 3  # the first evaluation and at most 2 iterations
+    assert len(run.goal) == 1 and isinstance(run.goal[0], bool)
