@@ -535,6 +535,11 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         model = _build_model(cfg, venv)
         for stale in ("learning_curve.csv", "best.json", "best_policy.pt"):
             (out / stale).unlink(missing_ok=True)
+    from stable_baselines3.common.logger import Logger
+
+    # verbose=0 writes no SB3 log, but learn() would still make an empty tempdir/SB3-<time> folder per run for
+    # its default logger; a logger without outputs, set before learn(), makes none.
+    model.set_logger(Logger(folder=None, output_formats=[]))
     remaining = cfg.timesteps - model.num_timesteps
     t_start = time.perf_counter()
     interrupted = False

@@ -145,3 +145,19 @@ def test_bad_num_envs_fail_with_a_clear_message(
         code = exit_.code
     assert code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_a_training_run_leaves_no_sb3_folder_in_the_temp_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """SB3's default logger makes an empty ``tempdir/SB3-<time>`` folder per ``learn()``; training sets its own."""
+    import tempfile
+
+    temp = tmp_path / "temp"
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
+    argv = ["--env", "SafeNav/Unicycle-v0", "--algo", "ppo", "--timesteps", "64", "--seed", "0", "--no-progress"]
+    argv += ["--out", str(tmp_path / "run"), "--eval-freq", "64", "--eval-episodes", "1"]
+    argv += ["--hparams", json.dumps({**TINY_PPO, "n_steps": 32, "batch_size": 32, "n_envs": 2})]
+    cfg, resume = training.parse_args(argv)
+    training.train(cfg, resume=resume)
+    assert (tmp_path / "run" / "policy.pt").exists()
+    assert not list(temp.glob("SB3-*"))
