@@ -112,7 +112,7 @@ class EpisodeRecord:
         interventions: Steps on which the filter changed the action.
         infeasible: Steps on which the filter's QP was infeasible (slack used).
         fallbacks: Steps on which the applied input came from a fallback, by kind
-            (``info["cbf_fallback"]``: ``"backup"``, ``"least_violation"``, ``"safe_action"``;
+            (``info["cbf_fallback"]``: ``"backup"``, ``"blend"``, ``"least_violation"``, ``"safe_action"``;
             kinds that never occurred are absent).
         action_change: Sum over the filtered steps of the *correction* ``||action_filtered -
             action_nominal||`` (Euclidean, in the input's units; ``action_nominal`` as the agent

@@ -77,7 +77,7 @@ __all__ = [
 #: The planner and policy rows of the suite: the comparison's filtered methods.
 AGENT_METHODS: tuple[str, ...] = tuple(m for m in DEFAULT_METHODS if m.endswith("-CBF"))
 #: The kinds of ``info["cbf_fallback"]`` other than ``"none"``, in table order.
-FALLBACK_KINDS: tuple[str, ...] = ("backup", "least_violation", "safe_action")
+FALLBACK_KINDS: tuple[str, ...] = ("backup", "blend", "least_violation", "safe_action")
 
 
 def _kwargs_text(env_kwargs: Mapping[str, Any]) -> str:

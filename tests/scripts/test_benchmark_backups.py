@@ -19,7 +19,10 @@ def test_a_smoke_run_times_every_path_of_both_tasks(run_script: ScriptRunner) ->
     assert set(out) == {"unicycle", "quadrotor"}
     assert out["unicycle"]["backup_names"] == ["left", "right", "straight"]
     for row in out.values():
-        for path in ("primary", "backups", "plan"):
+        for path in ("primary", "backups", "plan", "no_blend"):
             assert 0 < row[path]["median_ms"] <= row[path]["p95_ms"]
+        assert row["fallback_states"]["count"] >= 0  # the adversarial loops' fallback states, timed where found
+        if row["fallback_states"]["count"]:
+            assert 0 < row["backups_at_fallback"]["median_ms"] <= row["backups_at_fallback"]["p95_ms"]
     bad = run_script("benchmark_backups.py", "--states", "0")
     assert bad.returncode == 2 and "--states" in bad.stderr and "states must be" in bad.stderr

@@ -116,7 +116,7 @@ def test_exact_symmetric_swap_stays_safe(n_robots: int, nominal: str) -> None:
     infos = _episode(env, _nominals(task)[nominal], None, 0, 100)
     np.testing.assert_array_equal(infos[0]["state"].reshape(n_robots, 4)[:, :2], task.start_positions)
     assert min(i["safety_margin"] for i in infos) >= task.BACKUP_TIGHTENING - 1e-9
-    assert {i["cbf_fallback"] for i in infos[1:]} <= {"none", "backup"}
+    assert {i["cbf_fallback"] for i in infos[1:]} <= {"none", "backup", "blend"}
 
 
 def test_pairwise_form_builds_and_filters_at_four_robots() -> None:

@@ -284,8 +284,14 @@ def test_semi_implicit_env_is_protected_by_its_own_step_and_not_by_the_euler_mod
         HillEnv(), backup_set=_hill_spec(StepModel.from_step(_hill_step, HILL_DT)), state_dim=2, state_fn=state_fn
     )
     assert own.filter.verifies and own.filter.f is None
-    euler = CBFSafetyFilter(
-        HillEnv(), f=_hill_f, g=_wall_g, backup_set=_hill_spec(None), state_dim=2, state_fn=state_fn
+    euler = CBFSafetyFilter(  # without blends: with them these starts happen not to cross (test_backup.py says why)
+        HillEnv(),
+        f=_hill_f,
+        g=_wall_g,
+        backup_set=_hill_spec(None),
+        state_dim=2,
+        state_fn=state_fn,
+        config=SafetyFilterConfig(backup_blend=()),
     )
     starts = np.array(HILL_STARTS)
     for env in (own, euler):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -133,6 +134,15 @@ class SafetyFilterConfig:
             the verification's, as for the QP's input; the QP's conditions only steer. Never at a
             state whose conditions are not finite. ``False``: the QP's input wherever its
             conditions bind (DECISIONS.md#certified-nominal).
+        backup_blend: With the backup fallback and ``verify``: where the backup action ``u_b`` is
+            about to replace a finite QP input ``u_qp`` (infeasible, or uncertified), the blends
+            ``u_b + t (u_qp - u_b)`` for each ``t`` of this tuple, in its order, and the first
+            whose next state is certified is applied instead (``cbf_fallback="blend"``): the
+            backup's correction, only as large as the certificate needs. Every blend applied is
+            verified as the QP's input is, so the guarantee is unchanged; each ``t`` tried costs
+            one more verification of the rows still left. Strictly decreasing, each in ``(0, 1)``;
+            ``()`` applies the backup action itself (the filter before,
+            DECISIONS.md#backup-blend).
     """
 
     mode: Mode = "joint"
@@ -157,6 +167,7 @@ class SafetyFilterConfig:
     safe_action: tuple[float, ...] | None = None
     backup_hysteresis: float | None = None
     certified_nominal: bool = True
+    backup_blend: tuple[float, ...] = (0.5, 0.25)
     backup_alpha: float | None = None
     backup_tightening: float | None = None
 
@@ -192,6 +203,7 @@ class SafetyFilterConfig:
             raise ValueError(f"verify must be a bool, got {self.verify!r}")
         if not isinstance(self.certified_nominal, bool):
             raise ValueError(f"certified_nominal must be a bool, got {self.certified_nominal!r}")
+        object.__setattr__(self, "backup_blend", _backup_blend(self.backup_blend))
         d = self.disturbance_bound
         if isinstance(d, bool) or not isinstance(d, int | float) or not (math.isfinite(d) and d >= 0):
             raise ValueError(f"disturbance_bound must be a finite number >= 0, got {d!r}")
@@ -287,3 +299,14 @@ def _parameter_box(value: object) -> tuple[tuple[str, float, float], ...] | None
     if not out:
         raise ValueError("parameter_box is empty; use None for no box")
     return tuple((k, *out[k]) for k in sorted(out))
+
+
+def _backup_blend(blend: object) -> tuple[float, ...]:
+    """``backup_blend`` as a tuple of floats, strictly decreasing, each in ``(0, 1)`` (a ValueError naming it)."""
+    values = tuple(blend) if isinstance(blend, tuple | list) else None
+    if values is None or any(isinstance(t, bool) or not isinstance(t, int | float) for t in values):
+        raise ValueError(f"backup_blend must be a tuple of numbers in (0, 1), got {blend!r}")
+    out = tuple(float(t) for t in values)
+    if not all(0.0 < t < 1.0 for t in out) or any(a <= b for a, b in itertools.pairwise(out)):
+        raise ValueError(f"backup_blend must be strictly decreasing numbers in (0, 1), got {blend!r}")
+    return out

@@ -92,7 +92,7 @@ __all__ = [
 #: What :attr:`FilterResult.fallback` reports: the QP's own input (``"none"``), the penalised-slack
 #: input, the backup controller's input, the declared ``SafetyFilterConfig.safe_action``, or the next input of
 #: the planner's plan the filter committed to (:meth:`SafetyFilter.filter`'s ``plan``).
-Fallback = Literal["none", "least_violation", "backup", "safe_action", "plan"]
+Fallback = Literal["none", "least_violation", "backup", "blend", "safe_action", "plan"]
 #: The ``fallback`` of a row :meth:`SafetyFilter.solve_batch` / :meth:`SafetyFilter.apply_backup` have no
 #: input for (NaN there); :meth:`SafetyFilter.decide` never returns it.
 UNRESOLVED = "unresolved"
@@ -152,8 +152,8 @@ class FilterResult:
         status: ``"inactive"`` (the clipped nominal input is safe),
             ``"closed_form"``, ``"solved"`` (OSQP), ``"slack"`` (infeasible,
             least-violating input of the penalised-slack problem), ``"backup"`` (infeasible, and
-            the backup fallback applied the backup action), ``"uncertified"`` (the QP's input
-            failed the backup verification: the backup action was applied), ``"certified_nominal"``
+            the backup fallback applied the backup action or a blend), ``"uncertified"`` (the QP's
+            input failed the backup verification: the backup action or a blend was applied), ``"certified_nominal"``
             (the QP would have changed the nominal input, whose next state is certified: the
             nominal input, unchanged; ``SafetyFilterConfig.certified_nominal``), ``"fallback"``
             (every solver failed), ``"nonfinite_condition"`` (a condition evaluated to inf/NaN at
@@ -165,8 +165,9 @@ class FilterResult:
             (:meth:`SafetyFilter.filter`): ``"plan"`` (the plan was accepted: the nominal input,
             unchanged) or ``"committed_plan"`` (the committed plan's next input).
         fallback: Where the applied input came from when it is not the QP's:
-            ``"least_violation"``, ``"backup"``, ``"safe_action"``, ``"plan"`` (the committed
-            plan's); ``"none"`` otherwise.
+            ``"least_violation"``, ``"backup"``, ``"blend"`` (a blend of the backup action and
+            the QP's input, ``SafetyFilterConfig.backup_blend``), ``"safe_action"``, ``"plan"``
+            (the committed plan's); ``"none"`` otherwise.
         solve_time: Wall time of the whole call in seconds (conditions and QP).
         barrier_values: ``h_i(x)`` of every barrier ``(m,)``.
         condition_values: ``a_i + b_i u - qp_margin`` at the applied input ``(m,)``.
@@ -693,10 +694,11 @@ class SafetyFilter:
         An infeasible state (among them every state :meth:`solve_batch` had no answer for), or
         (with ``verify``) a QP input whose next state is not certified, gets the backup action,
         clipped to the box: from a certified state the backup keeps the state on a safe trajectory
-        (:mod:`wrappers.cbf.backup`). A backup action that is not finite is not applied: that row
-        is left :data:`UNRESOLVED` (NaN input, status ``"nonfinite_backup"`` unless its conditions
-        were not finite) for :meth:`decide`. :meth:`decide` calls it for :meth:`filter` and
-        :class:`~wrappers.cbf.batch.BatchSafetyFilter`.
+        (:mod:`wrappers.cbf.backup`); with ``verify`` and ``config.backup_blend``, rather the first
+        certified blend of it and the finite QP input (:meth:`_blend`). A backup action that is not
+        finite is not applied: that row is left :data:`UNRESOLVED` (NaN input, status
+        ``"nonfinite_backup"`` unless its conditions were not finite) for :meth:`decide`.
+        :meth:`decide` calls it for :meth:`filter` and :class:`~wrappers.cbf.batch.BatchSafetyFilter`.
 
         Args:
             x: States ``(N, nx)``.
@@ -704,7 +706,8 @@ class SafetyFilter:
             status: ``(N,)`` str, set to ``"backup"`` (infeasible) or ``"uncertified"`` there
                 (``"nonfinite_condition"`` stays).
             infeasible: ``(N,)`` bool, from :meth:`solve_batch`.
-            fallback: ``(N,)``, set to ``"backup"`` there (:data:`UNRESOLVED` where the action is not finite).
+            fallback: ``(N,)``, set to ``"backup"`` or ``"blend"`` there (:data:`UNRESOLVED` where the action
+                is not finite).
             accepts: ``(x (K, nx), u (K, nu)) -> (K,)`` bool: the next state is certified.
             backup_action: ``x (K, nx) -> (K, nu)``: the backup controller's inputs (a row with a
                 non-finite entry is not applied).
@@ -723,13 +726,47 @@ class SafetyFilter:
         ok = np.isfinite(act).all(1)
         nonfinite = status[rows] == "nonfinite_condition"
         good, bad = rows[ok], rows[~ok]
+        wanted = u[good].copy()
         u[good] = self.as_applied(np.clip(act[ok], self.u_low, self.u_high))
         fallback[good] = "backup"
+        if self._verify and self.config.backup_blend:
+            self._blend(x, u, fallback, good[~nonfinite[ok] & np.isfinite(wanted).all(1)], wanted, good, accepts)
         status[rows] = np.where(nonfinite, "nonfinite_condition", np.where(infeasible[rows], "backup", "uncertified"))
         if bad.size:
             u[bad] = np.nan
             fallback[bad] = UNRESOLVED
             status[bad] = np.where(nonfinite[~ok], "nonfinite_condition", "nonfinite_backup")
+
+    def _blend(
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        fallback: np.ndarray,
+        rows: np.ndarray,
+        wanted: np.ndarray,
+        order: np.ndarray,
+        accepts: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    ) -> None:
+        """``config.backup_blend`` at ``rows``, whose backup action ``u[rows]`` replaced a finite QP input, in place.
+
+        ``wanted (len(order), nu)`` holds the replaced inputs of the rows ``order`` (a superset of
+        ``rows``). Per ``t``, largest first, the blend ``u_b + t (u_qp - u_b)`` (box-clipped and
+        rounded as applied) of every row still left is verified in one ``accepts`` call; a row
+        takes its first certified blend, ``fallback="blend"``.
+        """
+        if not rows.size:
+            return
+        index = {int(r): i for i, r in enumerate(order)}
+        left = rows
+        u_b, u_qp = u[rows].copy(), wanted[[index[int(r)] for r in rows]]
+        for t in self.config.backup_blend:
+            candidate = self.as_applied(np.clip(u_b + t * (u_qp - u_b), self.u_low, self.u_high))
+            fine = np.asarray(accepts(x[left], candidate), dtype=bool)
+            taken = left[fine]
+            u[taken], fallback[taken] = candidate[fine], "blend"
+            left, u_b, u_qp = left[~fine], u_b[~fine], u_qp[~fine]
+            if not left.size:
+                return
 
     def summarise(
         self, a: np.ndarray, b: np.ndarray, u: np.ndarray, u_nom: np.ndarray

@@ -568,7 +568,9 @@ def test_closed_loop_euler_model_filter_crosses_the_wall_plant_step_filter_never
     euler = _hill_certifier(StepModel.integrate(_hill_f(HILL_C), _di_g, HILL_DT, "euler"), tightening=1e-9)
     plant = _hill_certifier(StepModel.from_step(_hill_semi_step(HILL_C), HILL_DT), tightening=1e-9)
     bounds = ([-HILL_A], [HILL_A])
-    euler_filter = SafetyFilter(None, None, [], *bounds, conditions=euler)
+    # The Euler model's filter without blends (the backup action itself): with SafetyFilterConfig.backup_blend its
+    # smoother inputs happen not to cross from these starts, but only the plant's own step certifies the plant.
+    euler_filter = SafetyFilter(None, None, [], *bounds, conditions=euler, config=SafetyFilterConfig(backup_blend=()))
     plant_filter = SafetyFilter(None, None, [], *bounds, conditions=plant)
     assert euler_filter.verifies and plant_filter.verifies
     starts = np.array(HILL_STARTS)

@@ -155,7 +155,7 @@ def test_wrapper_builds_the_default_backup_filter_and_reports_its_fallbacks(env_
     seen: set[str] = set()
     for _ in range(40):
         _, _, _, trunc, info = env.step(rng.uniform(env.action_space.low, env.action_space.high))
-        assert info["cbf_fallback"] in ("none", "backup") and isinstance(info["cbf_status"], str)
+        assert info["cbf_fallback"] in ("none", "backup", "blend") and isinstance(info["cbf_status"], str)
         assert not info["unsafe"]
         seen.add(info["cbf_fallback"])
         if trunc:
