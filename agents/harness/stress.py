@@ -80,9 +80,34 @@ AGENT_METHODS: tuple[str, ...] = tuple(m for m in DEFAULT_METHODS if m.endswith(
 FALLBACK_KINDS: tuple[str, ...] = ("backup", "blend", "least_violation", "safe_action")
 
 
-def _kwargs_text(env_kwargs: Mapping[str, Any]) -> str:
-    """``" key=value ..."``, sorted by key: a case's env arguments in its label and table row."""
-    return "".join(f" {k}={v}" for k, v in sorted(env_kwargs.items()))
+def _kwargs_text(env_kwargs: Mapping[str, Any], prefix: str = "") -> str:
+    """``" key=value ..."``, sorted by key: a case's env arguments (or, ``prefix="filter."``, filter
+    overrides) in its label and table row."""
+    return "".join(f" {prefix}{k}={v}" for k, v in sorted(env_kwargs.items()))
+
+
+def _filter_overrides(method: str, overrides: object) -> dict[str, Any]:
+    """``overrides`` checked as ``SafetyFilterConfig`` fields of ``method``'s filter, lists as tuples.
+
+    Raises:
+        ValueError: not a mapping, an unknown field, a value the config refuses, or overrides on an
+            unfiltered method (naming it).
+    """
+    from wrappers import SafetyFilterConfig
+
+    if not isinstance(overrides, Mapping):
+        raise ValueError(f"filter_overrides must be a mapping of SafetyFilterConfig fields, got {overrides!r}")
+    if not overrides:
+        return {}
+    if not parse_method(method).filtered:
+        raise ValueError(f"filter_overrides need a filtered method, {method!r} has no filter")
+    known = {f.name for f in dataclasses.fields(SafetyFilterConfig)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ValueError(f"filter_overrides: {unknown} are no SafetyFilterConfig fields")
+    out: dict[str, Any] = {str(k): tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+    SafetyFilterConfig(**out)  # a bad value: its own ValueError, naming the field
+    return out
 
 
 @dataclass(frozen=True)
@@ -98,10 +123,14 @@ class StressCase:
         barrier_form: The env's ``barrier_form`` (``None``: the task's default).
         env_kwargs: Further ``gym.make`` arguments of the env (``{}``: the registered env); the
             env checks them when a case is run.
+        filter_overrides: ``SafetyFilterConfig`` fields of a filtered method's filter to replace
+            (e.g. ``{"backup_blend": ()}``: the filter without backup blends); ``{}``: the
+            experiment's filter (tuples given as lists are stored as tuples).
 
     Raises:
-        ValueError: an unknown task, method, start set or barrier form, a bad count, or
-            ``env_kwargs`` not a mapping with string keys or holding ``barrier_form``.
+        ValueError: an unknown task, method, start set or barrier form, a bad count,
+            ``env_kwargs`` not a mapping with string keys or holding ``barrier_form``, or filter
+            overrides that are no ``SafetyFilterConfig`` fields, bad values, or on an unfiltered method.
     """
 
     task: str
@@ -111,9 +140,11 @@ class StressCase:
     seed: int = 0
     barrier_form: str | None = None
     env_kwargs: Mapping[str, Any] = field(default_factory=dict, hash=False)
+    filter_overrides: Mapping[str, Any] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
         profile = get_profile(self.task)
+        object.__setattr__(self, "filter_overrides", _filter_overrides(self.method, self.filter_overrides))
         if not isinstance(self.env_kwargs, Mapping) or not all(isinstance(k, str) for k in self.env_kwargs):
             raise ValueError(f"env_kwargs must be a mapping with str keys, got {self.env_kwargs!r}")
         if "barrier_form" in self.env_kwargs:
@@ -135,7 +166,8 @@ class StressCase:
     def label(self) -> str:
         """``"task method start_set[ barrier_form][ key=value ...]"`` (the env kwargs sorted by key)."""
         form = "" if self.barrier_form is None else f" {self.barrier_form}"
-        return f"{self.task} {self.method} {self.start_set}{form}{_kwargs_text(self.env_kwargs)}"
+        label = f"{self.task} {self.method} {self.start_set}{form}{_kwargs_text(self.env_kwargs)}"
+        return label + _kwargs_text(self.filter_overrides, "filter.")
 
     @property
     def slug(self) -> str:
@@ -181,6 +213,7 @@ class StressSummary:
         min_safety_margin: Lowest ``l(x)`` over every visited state, in the task's units.
         wall_time_s: Wall time of the whole case in s (env and filter build included).
         env_kwargs: The case's further ``gym.make`` arguments (:attr:`StressCase.env_kwargs`).
+        filter_overrides: The case's filter overrides (:attr:`StressCase.filter_overrides`).
     """
 
     task: str
@@ -209,6 +242,7 @@ class StressSummary:
     min_safety_margin: float = math.nan
     wall_time_s: float = math.nan
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    filter_overrides: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """The fields as JSON-ready values (NaN stays a float; ``json.dumps`` writes it as ``NaN``)."""
@@ -268,6 +302,7 @@ def summarize_stress(
         min_safety_margin=min(r.min_safety_margin for r in records),
         wall_time_s=wall_time_s,
         env_kwargs=dict(case.env_kwargs),
+        filter_overrides=dict(case.filter_overrides),
     )
 
 
@@ -300,7 +335,10 @@ def _env_kwargs(case: StressCase) -> dict[str, Any]:
 
 
 def _build(case: StressCase, compile: bool) -> tuple[Any, gym.Env]:
-    return build(parse_method(case.method), case.task, env_kwargs=_env_kwargs(case), compile=compile)
+    overrides = dict(case.filter_overrides) or None
+    return build(
+        parse_method(case.method), case.task, env_kwargs=_env_kwargs(case), compile=compile, filter_overrides=overrides
+    )
 
 
 def run_case(
@@ -332,7 +370,10 @@ def run_case(
     if num_envs is not None and method.kind.batched:
         check_count("num_envs", num_envs, 1)
         n = min(num_envs, case.episodes)
-        planner, venv = build_vector(method, case.task, n, _env_kwargs(case), compile=compile)
+        overrides = dict(case.filter_overrides) or None
+        planner, venv = build_vector(
+            method, case.task, n, _env_kwargs(case), compile=compile, filter_overrides=overrides
+        )
         try:
             task = venv.unwrapped.task  # type: ignore[attr-defined]
             initial = start_states(task, case.start_set, case.seed)
@@ -599,7 +640,7 @@ def table_markdown(summaries: Sequence[StressSummary]) -> str:
         cells = [
             s.task + _kwargs_text(s.env_kwargs),
             s.method,
-            (s.barrier_form or "default") if s.filtered_steps else "none",
+            ((s.barrier_form or "default") + _kwargs_text(s.filter_overrides)) if s.filtered_steps else "none",
             s.start_set,
             str(s.episodes),
             f"**{s.unsafe_episodes}**" if s.unsafe_episodes else "0",

@@ -47,7 +47,7 @@ import shlex
 import sys
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +56,7 @@ import torch
 import safe_nav_envs
 from agents.harness.config_cli import parse_config
 from agents.harness.experiments import comparison_tasks
+from agents.harness.methods import parse_method
 from agents.harness.stress import (
     SCENARIO_METHODS,
     StressCase,
@@ -101,6 +102,10 @@ class StressSuiteConfig:
             run with every scenario method on every selected task (e.g.
             ``[{"perturbations": {"model_mismatch": {"mass": 0.8}}}]`` with ``--tasks quadrotor``:
             the stress controllers under other mismatches of the box).
+        filter_overrides: ``SafetyFilterConfig`` fields to replace in every filtered SafeNav case's filter,
+            a JSON object (e.g. ``{"backup_blend": []}``: the filter without backup blends); the case
+            labels and the table's filter column carry them; empty: the experiments' filters. The user
+            systems' filters are their variants' own.
         user_systems: Envs the project does not own (``agents.harness.user_systems.USER_SYSTEMS``:
             ``pendulum``, ``pendulum_tight``), each with every filter variant and stress controller.
         user_episodes: Episodes per user-system case.
@@ -137,6 +142,7 @@ class StressSuiteConfig:
     scenario_methods: tuple[str, ...] = SCENARIO_METHODS
     scenario_episodes: int = 1000
     scenario_env_kwargs: str = ""
+    filter_overrides: str = ""
     user_systems: tuple[str, ...] = ()
     user_episodes: int = 1000
     user_variants: tuple[str, ...] = ()
@@ -155,6 +161,7 @@ class StressSuiteConfig:
         check_count("max_traces", self.max_traces, 0)
         check_count("num_envs", self.num_envs, 0)
         self.env_kwargs_dict()  # raises ValueError on a bad JSON object
+        self.filter_overrides_dict()
         self.scenario_env_kwargs_list()
         self.user_plants_list()
         for task in self.tasks:
@@ -192,6 +199,18 @@ class StressSuiteConfig:
             raise ValueError(f"env_kwargs must be a JSON object, got {self.env_kwargs!r}: {err}") from err
         if not isinstance(value, dict):
             raise ValueError(f"env_kwargs must be a JSON object, got {self.env_kwargs!r}")
+        return value
+
+    def filter_overrides_dict(self) -> dict[str, Any]:
+        """:attr:`filter_overrides` parsed; raises ``ValueError`` unless it is empty or a JSON object."""
+        if not self.filter_overrides.strip():
+            return {}
+        try:
+            value = json.loads(self.filter_overrides)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"filter_overrides must be a JSON object, got {self.filter_overrides!r}: {err}") from err
+        if not isinstance(value, dict):
+            raise ValueError(f"filter_overrides must be a JSON object, got {self.filter_overrides!r}")
         return value
 
     def scenario_env_kwargs_list(self) -> list[dict[str, Any]]:
@@ -239,6 +258,14 @@ class StressSuiteConfig:
                     continue
                 n, seed = self.scenario_episodes, self.seed
                 cases += [StressCase(profile.short, m, "env", n, seed, None, kwargs) for m in self.scenario_methods]
+        overrides = self.filter_overrides_dict()
+        if overrides:
+            cases = [
+                replace(c, filter_overrides=overrides)
+                if isinstance(c, StressCase) and parse_method(c.method).filtered
+                else c
+                for c in cases
+            ]
         for name in self.user_systems:
             system = USER_SYSTEMS[name]
             for plant in [{}, *self.user_plants_list()]:

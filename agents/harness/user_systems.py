@@ -16,8 +16,11 @@ angle the torque can hold, ``"pendulum_tight"`` 0.3 rad, where the limit itself 
 - ``"box"``: the env's step with its mass and length known only to +-20 % (a
   :class:`~wrappers.ParameterBox`, one rollout per vertex); the cases set the true plant's
   parameters anywhere in the box (:attr:`UserCase.plant`);
-- ``"euler"``: the Euler model of ``f, g`` and nothing else: the recipe that holds only on an
-  Euler plant, kept as the reference that fails (design.md 9).
+- ``"euler"``: the Euler model of ``f, g`` and nothing else, the backup action applied whole
+  (``SafetyFilterConfig(backup_blend=())``): the recipe that holds only on an Euler plant, kept as
+  the reference that fails (design.md 9);
+- ``"euler_blend"``: the same wrong model behind the default backup blends, which happens not to
+  fail on these cases (DECISIONS.md#backup-blend): a side effect, not a guarantee.
 
 :func:`run_user_case` runs one (system, variant, stress controller) for some episodes and reports a
 :class:`~agents.harness.stress.StressSummary`, as the SafeNav cases do. Episode ``i`` resets the env
@@ -41,7 +44,15 @@ from torch import Tensor
 from agents.harness.records import episode_seed
 from agents.harness.stress import FALLBACK_KINDS, StressSummary
 from agents.planning import check_count
-from wrappers import BackupSpec, CBFSafetyFilter, ParameterBox, ParameterCase, StepModel, one_step_error
+from wrappers import (
+    BackupSpec,
+    CBFSafetyFilter,
+    ParameterBox,
+    ParameterCase,
+    SafetyFilterConfig,
+    StepModel,
+    one_step_error,
+)
 
 __all__ = [
     "ANGLE_LIMIT",
@@ -153,9 +164,14 @@ def pendulum_backup(env: gym.Env, variant: str, limit: float = ANGLE_LIMIT) -> t
         return BackupSpec(
             p.backup, safety, _upright, model=model, parameters=PENDULUM_BOX, at_parameters=p.at, **common
         ), {}
-    if variant == "euler":
-        return BackupSpec(p.backup, safety, _upright, **common), {"f": p.f, "g": p.g}
-    raise ValueError(f"unknown pendulum variant {variant!r}; known: step, discrete, integrator, box, euler")
+    if variant in ("euler", "euler_blend"):
+        extra: dict[str, Any] = {"f": p.f, "g": p.g}
+        if variant == "euler":
+            extra["config"] = SafetyFilterConfig(backup_blend=())
+        return BackupSpec(p.backup, safety, _upright, **common), extra
+    raise ValueError(
+        f"unknown pendulum variant {variant!r}; known: step, discrete, integrator, box, euler_blend, euler"
+    )
 
 
 def _pendulum_filter(limit: float) -> Callable[[gym.Env, str], CBFSafetyFilter]:
@@ -211,7 +227,7 @@ def pendulum_system(name: str, limit: float) -> UserSystem:
         name=name,
         env_id="Pendulum-v1",
         make_filter=_pendulum_filter(limit),
-        variants=("step", "discrete", "integrator", "box", "euler"),
+        variants=("step", "discrete", "integrator", "box", "euler_blend", "euler"),
         nominals={"random": _pendulum_random, "adversarial": _pendulum_adversarial},
         reset_options={"x_init": PENDULUM_START, "y_init": PENDULUM_START},
         state=lambda env: np.array(env.unwrapped.state, dtype=np.float64),  # type: ignore[attr-defined]

@@ -38,7 +38,7 @@ def test_workers_run_the_unicycle_cases_and_write_the_table(
         ("random-CBF", "head_on"),
     ]
     assert all(c["episodes"] == 2 and c["unsafe_episodes"] == 0 for c in cases)
-    assert set(cases[0]["fallback_steps"]) == {"backup", "least_violation", "safe_action"}
+    assert set(cases[0]["fallback_steps"]) == {"backup", "blend", "least_violation", "safe_action"}
     assert (tmp_path / "summary.md").read_text().splitlines()[-1] in proc.stdout  # the table, printed as written
     assert not (tmp_path / "unsafe").exists()
 

@@ -113,6 +113,27 @@ def test_env_kwargs_reach_the_env_and_name_the_case() -> None:
         StressCase("multirobot", "random-CBF", env_kwargs=[("n_robots", 2)])  # type: ignore[arg-type]
 
 
+def test_filter_overrides_reach_the_filter_and_name_the_case() -> None:
+    """``filter_overrides`` build the case's filter (both paths), label it and reach its summary and table row;
+    here without blends, so every fallback is the backup action itself."""
+    case = StressCase("unicycle", "adversarial-CBF", "env", episodes=3, filter_overrides={"backup_blend": []})
+    assert case.filter_overrides == {"backup_blend": ()}
+    assert case.label == "unicycle adversarial-CBF env filter.backup_blend=()"
+    with_blends = run_case(replace(case, filter_overrides={}))[0]
+    for num_envs in (None, 3):
+        summary, _ = run_case(case, num_envs=num_envs)
+        assert summary.filter_overrides == {"backup_blend": ()} and summary.fallback_steps["blend"] == 0
+        assert summary.fallback_steps["backup"] > 0 and summary.unsafe_episodes == 0
+    assert with_blends.fallback_steps["blend"] > 0
+    assert "| unicycle | adversarial-CBF | backup backup_blend=() | env | 3 |" in table_markdown([summary])
+    with pytest.raises(ValueError, match=r"\['nope'\] are no SafetyFilterConfig fields"):
+        StressCase("unicycle", "random-CBF", filter_overrides={"nope": 1})
+    with pytest.raises(ValueError, match="need a filtered method"):
+        StressCase("unicycle", "random", filter_overrides={"backup_blend": ()})
+    with pytest.raises(ValueError, match="backup_blend must be"):
+        StressCase("unicycle", "random-CBF", filter_overrides={"backup_blend": [2.0]})
+
+
 @pytest.mark.parametrize("start_set", ["env", "certified"])
 @pytest.mark.slow
 def test_default_filter_keeps_four_swapping_robots_safe(start_set: str) -> None:

@@ -46,3 +46,17 @@ def test_the_cases_of_a_run_in_table_order(tmp_path: Path) -> None:
         ("random-CBF", "certified", 3),
         ("random-CBF", "head_on", 3),
     ]
+
+
+def test_filter_overrides_go_to_every_filtered_case_and_only_those(tmp_path: Path) -> None:
+    cfg = StressSuiteConfig(
+        episodes=2, tasks=("unicycle",), controllers=("random",), start_sets=("env",), scenarios=("mismatch",),
+        scenario_methods=("random-CBF", "random"), scenario_episodes=2, filter_overrides='{"backup_blend": [0.5]}',
+        out=str(tmp_path),
+    )  # fmt: skip
+    overrides = {c.method: c.filter_overrides for c in cfg.cases()}  # type: ignore[union-attr]
+    assert overrides == {"random-CBF": {"backup_blend": (0.5,)}, "random": {}}
+    for bad, match in (("[1]", "must be a JSON object"), ('{"backup_blend": [2]}', "backup_blend must be")):
+        with pytest.raises(ValueError, match=match):
+            StressSuiteConfig(episodes=2, tasks=("unicycle",), filter_overrides=bad, out=str(tmp_path))
+

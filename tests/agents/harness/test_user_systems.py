@@ -48,6 +48,15 @@ def test_the_euler_model_alone_lets_the_pendulum_fall() -> None:
     assert summary.unsafe_episodes >= 2 and summary.min_safety_margin < -1.0
 
 
+def test_the_same_wrong_model_behind_the_blends_differs_only_in_its_fallbacks() -> None:
+    """``euler_blend``: the Euler model with the default blends (the side effect of DECISIONS.md#backup-blend,
+    0 of 40 unsafe there against 37): the same spec; here its uncertified steps get blends, the reference none."""
+    blend = run_user_case(UserCase("pendulum", "euler_blend", "adversarial", episodes=4))
+    whole = run_user_case(UserCase("pendulum", "euler", "adversarial", episodes=4))
+    assert blend.fallback_steps["blend"] > 0 and whole.fallback_steps["blend"] == 0
+    assert blend.unsafe_episodes < whole.unsafe_episodes
+
+
 def test_with_a_binding_limit_the_plant_runs_to_the_certified_edge_and_no_further() -> None:
     summary = run_user_case(UserCase("pendulum_tight", "step", "adversarial", episodes=2))
     assert summary.unsafe_episodes == 0
@@ -114,9 +123,12 @@ def test_the_vector_filter_takes_the_single_filters_decisions_on_the_pendulum() 
             assert vinfo["cbf_fallback"][i] == info["cbf_fallback"]
 
 
-@pytest.mark.parametrize("plant", [{"m": 1.2, "l": 0.8}, {"m": 1.13, "l": 1.17}])
+@pytest.mark.parametrize("plant", [{"m": 1.2, "l": 1.2}, {"m": 1.13, "l": 1.17}])
 def test_a_parameter_box_holds_where_the_nominal_model_fails(plant: dict) -> None:
-    """The true pendulum's mass and length inside the +-20 % box: the box variant holds, the nominal model falls."""
+    """The true pendulum's mass and length inside the +-20 % box: the box variant holds, the nominal model falls.
+
+    (At ``m x 1.2, l x 0.8`` the nominal model behind the default backup blends happens to hold, 20 of 20
+    episodes: a side effect of the smaller corrections, not a guarantee; DECISIONS.md#backup-blend.)"""
     box = run_user_case(UserCase("pendulum", "box", "adversarial", episodes=3, plant=plant))
     nominal = run_user_case(UserCase("pendulum", "step", "adversarial", episodes=3, plant=plant))
     assert box.unsafe_episodes == 0 and box.min_safety_margin > 0
