@@ -730,7 +730,8 @@ class SafetyFilter:
         u[good] = self.as_applied(np.clip(act[ok], self.u_low, self.u_high))
         fallback[good] = "backup"
         if self._verify and self.config.backup_blend:
-            self._blend(x, u, fallback, good[~nonfinite[ok] & np.isfinite(wanted).all(1)], wanted, good, accepts)
+            keep = ~nonfinite[ok] & np.isfinite(wanted).all(1)  # a finite QP input at finite conditions
+            self._blend(x, u, fallback, good[keep], wanted[keep], accepts)
         status[rows] = np.where(nonfinite, "nonfinite_condition", np.where(infeasible[rows], "backup", "uncertified"))
         if bad.size:
             u[bad] = np.nan
@@ -743,30 +744,32 @@ class SafetyFilter:
         u: np.ndarray,
         fallback: np.ndarray,
         rows: np.ndarray,
-        wanted: np.ndarray,
-        order: np.ndarray,
+        u_qp: np.ndarray,
         accepts: Callable[[np.ndarray, np.ndarray], np.ndarray],
     ) -> None:
-        """``config.backup_blend`` at ``rows``, whose backup action ``u[rows]`` replaced a finite QP input, in place.
+        """``config.backup_blend`` at ``rows``, whose backup action ``u[rows]`` replaced the finite QP input ``u_qp``.
 
-        ``wanted (len(order), nu)`` holds the replaced inputs of the rows ``order`` (a superset of
-        ``rows``). Per ``t``, largest first, the blend ``u_b + t (u_qp - u_b)`` (box-clipped and
+        In place. Per ``t``, largest first, the blend ``u_b + t (u_qp - u_b)`` (box-clipped and
         rounded as applied) of every row still left is verified in one ``accepts`` call; a row
-        takes its first certified blend, ``fallback="blend"``.
+        takes its first certified blend, ``fallback="blend"``; the others keep the backup action.
+
+        Args:
+            x: States ``(N, nx)``.
+            u: Inputs ``(N, nu)``, the backup action at ``rows``.
+            fallback: ``(N,)``.
+            rows: ``(K,)`` indices into ``x``.
+            u_qp: ``(K, nu)`` the QP inputs the backup action replaced there.
+            accepts: As :meth:`apply_backup`'s.
         """
-        if not rows.size:
-            return
-        index = {int(r): i for i, r in enumerate(order)}
-        left = rows
-        u_b, u_qp = u[rows].copy(), wanted[[index[int(r)] for r in rows]]
+        left, u_b = rows, u[rows].copy()
         for t in self.config.backup_blend:
+            if not left.size:
+                return
             candidate = self.as_applied(np.clip(u_b + t * (u_qp - u_b), self.u_low, self.u_high))
             fine = np.asarray(accepts(x[left], candidate), dtype=bool)
             taken = left[fine]
             u[taken], fallback[taken] = candidate[fine], "blend"
             left, u_b, u_qp = left[~fine], u_b[~fine], u_qp[~fine]
-            if not left.size:
-                return
 
     def summarise(
         self, a: np.ndarray, b: np.ndarray, u: np.ndarray, u_nom: np.ndarray
