@@ -191,27 +191,11 @@ class StressSuiteConfig:
 
     def env_kwargs_dict(self) -> dict[str, Any]:
         """:attr:`env_kwargs` parsed; raises ``ValueError`` unless it is empty or a JSON object."""
-        if not self.env_kwargs.strip():
-            return {}
-        try:
-            value = json.loads(self.env_kwargs)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"env_kwargs must be a JSON object, got {self.env_kwargs!r}: {err}") from err
-        if not isinstance(value, dict):
-            raise ValueError(f"env_kwargs must be a JSON object, got {self.env_kwargs!r}")
-        return value
+        return _json_object("env_kwargs", self.env_kwargs)
 
     def filter_overrides_dict(self) -> dict[str, Any]:
         """:attr:`filter_overrides` parsed; raises ``ValueError`` unless it is empty or a JSON object."""
-        if not self.filter_overrides.strip():
-            return {}
-        try:
-            value = json.loads(self.filter_overrides)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"filter_overrides must be a JSON object, got {self.filter_overrides!r}: {err}") from err
-        if not isinstance(value, dict):
-            raise ValueError(f"filter_overrides must be a JSON object, got {self.filter_overrides!r}")
-        return value
+        return _json_object("filter_overrides", self.filter_overrides)
 
     def scenario_env_kwargs_list(self) -> list[dict[str, Any]]:
         """:attr:`scenario_env_kwargs` parsed; raises ``ValueError`` unless it is empty or a JSON list of objects."""
@@ -273,6 +257,23 @@ class StressSuiteConfig:
                     for controller in system.nominals:
                         cases.append(UserCase(name, variant, controller, self.user_episodes, self.seed, plant=plant))
         return cases
+
+
+def _json_object(name: str, text: str) -> dict[str, Any]:
+    """``text`` as a JSON object (``{}`` when empty).
+
+    Raises:
+        ValueError: naming ``name``: not JSON, or not an object.
+    """
+    if not text.strip():
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{name} must be a JSON object, got {text!r}: {err}") from err
+    if not isinstance(value, dict):
+        raise ValueError(f"{name} must be a JSON object, got {text!r}")
+    return value
 
 
 def _json_objects(name: str, text: str) -> list[dict[str, Any]]:
