@@ -312,16 +312,12 @@ register_experiment(
         robust_bound=0.1,
     )
 )
-#: The quadrotor's GMPC settings (``GMPC`` and ``GMPC-CBF``, so also ``-HOCBF`` and ``-RCBF``).
-_QUADROTOR_GMPC: dict[str, Any] = {"cost_smoothing": 1e-2, "max_iterations": 70, "tol_change": 1e-9, "tol_grad": 1e-7}
 register_experiment(
     Experiment(
         task="SafeNav/QuadrotorRoom-v0",
         # DECISIONS.md#gmpc-cost-smoothing: the hovering plans meet the distance cost's kink at the goal, where
         # L-BFGS's line search stalls; smoothed by 1 cm, GMPC's gap to IPOPT halves at the same budget.
-        # DECISIONS.md#gmpc-quadrotor-budget: 70 iterations to tighter tolerances take the gap to IPOPT from
-        # 1.7-2.7 % to 0.4-0.6 % at a p99 under 1.5 ms.
-        method_overrides={"GMPC": _QUADROTOR_GMPC, "GMPC-CBF": _QUADROTOR_GMPC},
+        method_overrides={"GMPC": {"cost_smoothing": 1e-2}, "GMPC-CBF": {"cost_smoothing": 1e-2}},
         # DECISIONS.md#scenarios: wind gusts of 0.25 m/s^2, a heavier vehicle with less inertia than
         # modelled (+-20 %), sensor and actuator noise.
         scenarios={
