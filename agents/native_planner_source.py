@@ -352,7 +352,7 @@ int value_gradient(int n, const double* x0, const double* z, int H, int reparam,
     return 0;
 }}
 
-/* The task's backup controller rolled out from each x0 (n, NX) for H Euler steps -> U (n, H NU), each input
+/* The task's backup controller rolled out from each x0 (n, NX) for H task steps -> U (n, H NU), each input
    clipped into [low, high] as torch.minimum(torch.maximum(u, low), high) (NaN stays NaN): agents.planning.backup_plan.
    A kernel without a backup controller gives NaN. */
 void backup_plan(int n, const double* x0, int H, const double* low, const double* high, double* U) {{

@@ -49,6 +49,7 @@ __all__ = [
     "Method",
     "build",
     "build_vector",
+    "check_filter_overrides",
     "config_class",
     "method_names",
     "methods_for",
@@ -252,23 +253,46 @@ def _env_kwargs(method: Method, experiment: Experiment, env_kwargs: Mapping[str,
     return {**kwargs, **dict(env_kwargs or {})}
 
 
+def check_filter_overrides(method: Method, overrides: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``overrides`` as ``SafetyFilterConfig`` fields of ``method``'s filter, lists stored as tuples.
+
+    The one check of a filter override (:func:`build`'s ``filter_overrides``, the stress suite's
+    cases); ``None`` or empty gives ``{}``.
+
+    Raises:
+        ValueError: not a mapping, overrides for an unfiltered method, a field ``SafetyFilterConfig``
+            lacks, or a value it refuses (naming it).
+    """
+    from wrappers import SafetyFilterConfig
+
+    if overrides is None:
+        return {}
+    if not isinstance(overrides, Mapping):
+        raise ValueError(f"filter_overrides must be a mapping of SafetyFilterConfig fields, got {overrides!r}")
+    if not overrides:
+        return {}
+    if not method.filtered:
+        raise ValueError(f"method {method.name} has no filter to take {sorted(overrides)}: need a filtered method")
+    unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(SafetyFilterConfig)})
+    if unknown:
+        raise ValueError(f"filter overrides {unknown} are no SafetyFilterConfig fields")
+    out: dict[str, Any] = {str(k): tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+    SafetyFilterConfig(**out)  # a bad value: its own ValueError, naming the field
+    return out
+
+
 def _filter_config(method: Method, experiment: Experiment, overrides: Mapping[str, Any] | None = None) -> Any:
     """The filter config of ``method``: the default one, the robust one (``-RCBF``), then ``overrides``.
 
     Raises:
-        ValueError: overrides for an unfiltered method, or a field ``SafetyFilterConfig`` lacks.
+        ValueError: as :func:`check_filter_overrides`.
     """
     from wrappers import SafetyFilterConfig
 
-    if overrides and not method.filtered:
-        raise ValueError(f"method {method.name} has no filter to take {sorted(overrides)}")
     fields: dict[str, Any] = {}
     if method.robust:
         fields = {"disturbance_bound": experiment.robust_bound, "parameter_box": experiment.robust_parameters}
-    fields.update(overrides or {})
-    unknown = set(fields) - {f.name for f in dataclasses.fields(SafetyFilterConfig)}
-    if unknown:
-        raise ValueError(f"SafetyFilterConfig has no field(s) {sorted(unknown)}")
+    fields.update(check_filter_overrides(method, overrides))
     return SafetyFilterConfig(**fields)
 
 

@@ -48,7 +48,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents.harness.comparison import DEFAULT_METHODS, build, build_vector, methods_for, parse_method
+from agents.harness.comparison import (
+    DEFAULT_METHODS,
+    build,
+    build_vector,
+    check_filter_overrides,
+    methods_for,
+    parse_method,
+)
 from agents.harness.episodes import InitialStates, RunOptions, evaluate, run_episode
 from agents.harness.experiments import comparison_tasks, experiment_for
 from agents.harness.price_of_safety import intervention_stats
@@ -86,30 +93,6 @@ def _kwargs_text(env_kwargs: Mapping[str, Any], prefix: str = "") -> str:
     return "".join(f" {prefix}{k}={v}" for k, v in sorted(env_kwargs.items()))
 
 
-def _filter_overrides(method: str, overrides: object) -> dict[str, Any]:
-    """``overrides`` checked as ``SafetyFilterConfig`` fields of ``method``'s filter, lists as tuples.
-
-    Raises:
-        ValueError: not a mapping, an unknown field, a value the config refuses, or overrides on an
-            unfiltered method (naming it).
-    """
-    from wrappers import SafetyFilterConfig
-
-    if not isinstance(overrides, Mapping):
-        raise ValueError(f"filter_overrides must be a mapping of SafetyFilterConfig fields, got {overrides!r}")
-    if not overrides:
-        return {}
-    if not parse_method(method).filtered:
-        raise ValueError(f"filter_overrides need a filtered method, {method!r} has no filter")
-    known = {f.name for f in dataclasses.fields(SafetyFilterConfig)}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ValueError(f"filter_overrides: {unknown} are no SafetyFilterConfig fields")
-    out: dict[str, Any] = {str(k): tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
-    SafetyFilterConfig(**out)  # a bad value: its own ValueError, naming the field
-    return out
-
-
 @dataclass(frozen=True)
 class StressCase:
     """One (task, method, start set) of the stress suite.
@@ -144,7 +127,8 @@ class StressCase:
 
     def __post_init__(self) -> None:
         profile = get_profile(self.task)
-        object.__setattr__(self, "filter_overrides", _filter_overrides(self.method, self.filter_overrides))
+        overrides = check_filter_overrides(parse_method(self.method), self.filter_overrides)
+        object.__setattr__(self, "filter_overrides", overrides)
         if not isinstance(self.env_kwargs, Mapping) or not all(isinstance(k, str) for k in self.env_kwargs):
             raise ValueError(f"env_kwargs must be a mapping with str keys, got {self.env_kwargs!r}")
         if "barrier_form" in self.env_kwargs:

@@ -726,10 +726,11 @@ class SafetyFilter:
         ok = np.isfinite(act).all(1)
         nonfinite = status[rows] == "nonfinite_condition"
         good, bad = rows[ok], rows[~ok]
-        wanted = u[good].copy()
+        blend = self._verify and bool(self.config.backup_blend)
+        wanted = u[good].copy() if blend else u[:0]
         u[good] = self.as_applied(np.clip(act[ok], self.u_low, self.u_high))
         fallback[good] = "backup"
-        if self._verify and self.config.backup_blend:
+        if blend:
             keep = ~nonfinite[ok] & np.isfinite(wanted).all(1)  # a finite QP input at finite conditions
             self._blend(x, u, fallback, good[keep], wanted[keep], accepts)
         status[rows] = np.where(nonfinite, "nonfinite_condition", np.where(infeasible[rows], "backup", "uncertified"))
