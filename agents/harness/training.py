@@ -89,7 +89,17 @@ import safe_nav_envs
 from agents.harness.config_cli import add_config_arguments, config_from_args
 from agents.harness.rl_envs import make_env, make_vector_env, observation_shaping
 
-__all__ = ["ALGOS", "DEFAULT_HPARAMS", "TrainConfig", "main", "make_env", "make_vector_env", "parse_args", "train"]
+__all__ = [
+    "ALGOS",
+    "DEFAULT_HPARAMS",
+    "TrainConfig",
+    "main",
+    "make_env",
+    "make_vector_env",
+    "parse_args",
+    "set_silent_logger",
+    "train",
+]
 
 Algo = Literal["sac", "ppo", "td3"]
 ALGOS: tuple[str, ...] = get_args(Algo)
@@ -470,6 +480,18 @@ def _env_stack(cfg: TrainConfig, vector: bool) -> list[str]:
     return [*stack, "SB3VecEnv"] if vector else stack
 
 
+
+def set_silent_logger(model: Any) -> None:
+    """Give an SB3 ``model`` a logger without outputs, before its ``learn()``.
+
+    ``verbose=0`` writes no SB3 log, but ``learn()`` would still make an empty
+    ``<tempdir>/SB3-<time>`` folder per call for its default logger; a logger
+    without outputs makes none.
+    """
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
+
 def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     """Run (or resume) one training run and write its artefacts to ``cfg.out``.
 
@@ -535,11 +557,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         model = _build_model(cfg, venv)
         for stale in ("learning_curve.csv", "best.json", "best_policy.pt"):
             (out / stale).unlink(missing_ok=True)
-    from stable_baselines3.common.logger import Logger
-
-    # verbose=0 writes no SB3 log, but learn() would still make an empty tempdir/SB3-<time> folder per run for
-    # its default logger; a logger without outputs, set before learn(), makes none.
-    model.set_logger(Logger(folder=None, output_formats=[]))
+    set_silent_logger(model)
     remaining = cfg.timesteps - model.num_timesteps
     t_start = time.perf_counter()
     interrupted = False

@@ -15,6 +15,7 @@ import torch
 import safe_nav_envs  # noqa: F401 - registers the envs
 from agents import Agent, PolicyAgent, PolicySpec, list_policies, load_policy
 from agents.harness.episodes import evaluate
+from agents.harness.training import set_silent_logger
 from agents.policy import MANIFEST, _policies_dir
 from wrappers import NormalizeAction, ObservationShaping, ShapedObservation, denormalize_action
 
@@ -39,6 +40,7 @@ def tiny_model(request: pytest.FixtureRequest) -> tuple[str, Any]:
     torch.set_num_threads(1)
     env_id = request.param
     model = PPO("MlpPolicy", _training_env(env_id), n_steps=128, batch_size=64, n_epochs=2, seed=0, device="cpu")
+    set_silent_logger(model)  # no empty <tempdir>/SB3-<time> folder
     model.learn(256)
     return env_id, model
 
