@@ -177,12 +177,36 @@ def _tuple_parser(kind: type, length: int | None) -> Callable[[str], tuple[Any, 
 
     def parse(text: str) -> tuple[Any, ...]:
         # An empty string is the empty tuple (a trailing comma would be a typo, so it is not skipped).
-        values = () if not text.strip() else tuple(item(part) for part in text.split(","))
+        values = () if not text.strip() else tuple(item(part) for part in _split_top_level(text))
         if length is not None and len(values) != length:
             raise argparse.ArgumentTypeError(f"expected {length} comma-separated values, got {len(values)}: {text!r}")
         return values
 
     return parse
+
+
+def _split_top_level(text: str) -> list[str]:
+    """``text`` split at the commas outside brackets: ``"a=(1, 2),b=3"`` -> ``["a=(1, 2)", "b=3"]``.
+
+    Raises:
+        argparse.ArgumentTypeError: unbalanced brackets.
+    """
+    parts, start = [], 0
+    pairs = {")": "(", "]": "[", "}": "{"}
+    stack: list[str] = []
+    for i, ch in enumerate(text):
+        if ch in "([{":
+            stack.append(ch)
+        elif ch in pairs:
+            if not stack or stack.pop() != pairs[ch]:
+                raise argparse.ArgumentTypeError(f"unbalanced {ch!r} in {text!r}")
+        elif ch == "," and not stack:
+            parts.append(text[start:i])
+            start = i + 1
+    if stack:
+        raise argparse.ArgumentTypeError(f"unclosed {stack[-1]!r} in {text!r}")
+    parts.append(text[start:])
+    return parts
 
 
 def _show(value: Any) -> str:

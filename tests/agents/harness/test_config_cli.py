@@ -35,6 +35,7 @@ class _Config:
         level (int): Literal ints with a typed entry.
         limit: An optional float.
         extra: Not an option type (a dict).
+        tags: Strings, e.g. ``FIELD=VALUE`` pairs whose values may hold commas in brackets.
 
     Raises:
         ValueError: rate <= 0.
@@ -51,6 +52,7 @@ class _Config:
     level: Literal[1, 2, 3] = 2
     limit: float | None = 3.0
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
+    tags: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.rate > 0:
@@ -96,9 +98,18 @@ def test_bool_fields_are_flag_pairs() -> None:
     assert _parse(["--steps", "1", "--no-verbose", "--quiet"]) == _Config(1)
 
 
+def test_tuples_split_at_the_commas_outside_brackets() -> None:
+    cfg = _parse(["--steps", "1", "--tags", "steps=(1.0, 0.5),mode='a,b',x=[1, {2: 3}],n=4"])
+    assert cfg.tags == ("steps=(1.0, 0.5)", "mode='a", "b'", "x=[1, {2: 3}]", "n=4")  # quotes are not brackets
+    assert _parse(["--steps", "1", "--weights", "1,2"]).weights == (1.0, 2.0)
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
+        (["--tags", "a=(1,2"], "argument --tags: unclosed '(' in 'a=(1,2'"),
+        (["--tags", "a=1,2)"], "argument --tags: unbalanced ')' in 'a=1,2)'"),
+        (["--tags", "a=(1,2]"], "argument --tags: unbalanced ']' in 'a=(1,2]'"),
         (["--mode", "medium"], "argument --mode: invalid choice: 'medium'"),
         (["--level", "4"], "argument --level: invalid choice: 4"),
         (["--steps", "1.5"], "argument --steps: invalid int value: '1.5'"),
