@@ -112,6 +112,12 @@ class GMPCConfig:
             Default 1e-5, the compromise of a sweep (DECISIONS.md#gmpc-tol-change).
         line_search_steps: Trial step sizes along the L-BFGS direction, all
             evaluated in one batched call ("batched" optimiser only).
+        line_search: Which accepted trial (Armijo) an iteration takes: ``"lowest"`` (the
+            lowest value, default) or ``"first"`` (the first in the order of
+            ``line_search_steps``: backtracking). The torch backend evaluates every trial
+            either way; the native kernel stops at the first accepted trial under
+            ``"first"``, so its iteration costs one or two plan values instead of about
+            ``len(line_search_steps)`` (DECISIONS.md#gmpc-backtracking).
         armijo_c1: Sufficient-decrease constant of the line search.
         warm_start: Start each solve from the previous plan shifted by one step
             (else from the box centre every time, the cold start).
@@ -180,6 +186,7 @@ class GMPCConfig:
     tol_grad: float = 1e-4
     tol_change: float = 1e-5
     line_search_steps: tuple[float, ...] = (4.0, 2.0, 1.0, 0.5, 0.25, 0.1, 0.03, 0.01)
+    line_search: Literal["lowest", "first"] = "lowest"
     armijo_c1: float = 1e-4
     warm_start: bool = True
     warm_start_clamp: float = 1.5
@@ -220,6 +227,8 @@ class GMPCConfig:
             check_count("num_threads", self.num_threads, 1)
         if not self.line_search_steps or any(not (s > 0 and math.isfinite(s)) for s in self.line_search_steps):
             raise ValueError(f"line_search_steps must be non-empty and positive, got {self.line_search_steps}")
+        if self.line_search not in ("lowest", "first"):
+            raise ValueError(f"line_search must be 'lowest' or 'first', got {self.line_search!r}")
         if self.optimizer not in ("batched", "torch"):
             raise ValueError(f"optimizer must be 'batched' or 'torch', got {self.optimizer!r}")
         if self.compile and self.optimizer != "batched":
@@ -312,7 +321,12 @@ class GMPC:
         self._perturbations = _perturbations(cfg.perturbed_starts, n, cfg.perturbation_scale, cfg.dtype)
         self._fg = torch.func.grad_and_value(self._objective, has_aux=True)
         self._iteration: Callable[..., LBFGSState] = functools.partial(
-            lbfgs_iteration, self._value_and_grad, c1=cfg.armijo_c1, tol_grad=cfg.tol_grad, tol_change=cfg.tol_change
+            lbfgs_iteration,
+            self._value_and_grad,
+            c1=cfg.armijo_c1,
+            tol_grad=cfg.tol_grad,
+            tol_change=cfg.tol_change,
+            first=cfg.line_search == "first",
         )
         self._first_chunk = min(cfg.unroll, cfg.max_iterations)
         self._start: Callable[[Tensor, Tensor, Tensor], LBFGSState] = functools.partial(
@@ -596,7 +610,7 @@ class GMPC:
         cfg = self.config
         z, f, iterations, loops, failed = kernel.solve(
             x, z0, cfg.horizon, cfg.reparam, self._budget, cfg.history, cfg.line_search_steps, cfg.armijo_c1,
-            cfg.tol_grad, cfg.tol_change,
+            cfg.tol_grad, cfg.tol_change, cfg.line_search == "first",
         )  # fmt: skip
         f[failed] = np.nan
         return z, f, iterations, 1 + (int(loops.max()) if loops.size else 0)

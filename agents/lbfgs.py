@@ -8,7 +8,9 @@ a row that has converged is frozen while the others go on.
 One iteration costs exactly one call of the value-and-gradient function: the
 line search evaluates ``S`` trial step sizes of the L-BFGS direction *in one
 batched call* (shape ``(B, S, n)``), then takes, per row, the trial with the
-lowest value among those that satisfy the Armijo condition. For dispatch-bound
+lowest value among those that satisfy the Armijo condition (``first=False``), or
+the first of them in the order of the steps (``first=True``: backtracking, whose
+sequential form, the native kernel's, stops at that trial). For dispatch-bound
 small problems a call on ``S`` rows costs about as much as a call on one, so
 this replaces the sequential backtracking / strong-Wolfe search of
 ``torch.optim.LBFGS`` (several calls per iteration) by one call, and it is a
@@ -113,6 +115,7 @@ def lbfgs_iteration(
     c1: float,
     tol_grad: float,
     tol_change: float,
+    first: bool = False,
 ) -> LBFGSState:
     """One batched L-BFGS iteration with a one-call parallel Armijo line search.
 
@@ -125,6 +128,8 @@ def lbfgs_iteration(
         tol_grad: A row is done when its gradient max norm drops to this.
         tol_change: A row is done when its value changes by at most
             ``tol_change * (1 + |f|)`` in one iteration.
+        first: Take the first accepted trial in the order of ``steps`` (backtracking)
+            instead of the lowest accepted one.
 
     Returns:
         The next state; done rows are returned unchanged.
@@ -136,7 +141,7 @@ def lbfgs_iteration(
     finite = torch.isfinite(ft) & torch.isfinite(gt).all(-1)
     armijo = finite & (ft <= f.unsqueeze(-1) + c1 * steps * gd.unsqueeze(-1))
     score = torch.where(armijo, ft, torch.full_like(ft, float("inf")))
-    best = score.argmin(-1)  # (B,)
+    best = armijo.to(torch.int8).argmax(-1) if first else score.argmin(-1)  # (B,); argmax: the first True
     accepted = armijo.any(-1) & ~state.done
     idx = best.view(-1, 1, 1).expand(-1, 1, z.shape[-1])
     z_new = trials.gather(1, idx).squeeze(1)

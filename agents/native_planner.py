@@ -147,7 +147,7 @@ class PlannerKernel:
         self._values.restype = _I
         self._vg.argtypes = [_I, _P, _P, _I, _I, _D, _D, _P, _P, _P, _P]
         self._vg.restype = _I
-        self._solve.argtypes = [_I, _P, _P, _I, _I, _D, _D, _P, _P, _I, _I, _I, _P, _D, _D, _D, _P, _P, _P, _P, _P]
+        self._solve.argtypes = [_I, _P, _P, _I, _I, _D, _D, _P, _P, _I, _I, _I, _P, _I, _D, _D, _D, _P, _P, _P, _P, _P]
         self._solve.restype = _I
         self._stage.argtypes = [_P] * 16
         self._stage.restype = None
@@ -226,6 +226,7 @@ class PlannerKernel:
         c1: float,
         tol_grad: float,
         tol_change: float,
+        first: bool = False,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The batched L-BFGS of :mod:`agents.lbfgs` from ``z0 (B, H*nu)`` at states ``x0 (B, nx)``.
 
@@ -240,6 +241,8 @@ class PlannerKernel:
             c1: Armijo constant.
             tol_grad: Gradient max-norm stopping test.
             tol_change: Relative value-change stopping test.
+            first: The line search takes the first accepted trial in the order of ``steps``
+                (backtracking; the later trials are not evaluated) instead of the lowest one.
 
         Returns:
             ``(z (B, H*nu), f (B,), iterations (B,), loops (B,), failed (B,) bool)``: ``iterations``
@@ -259,8 +262,8 @@ class PlannerKernel:
         with self._current_goal():
             rc = self._solve(
                 B, x.ctypes.data, z_start.ctypes.data, horizon, reparam_code, self.weight, self.penalty_margin,
-                self.mid.ctypes.data, self.half.ctypes.data, budget, history, st.shape[0], st.ctypes.data, c1,
-                tol_grad, tol_change, z.ctypes.data, f.ctypes.data, iters.ctypes.data, loops.ctypes.data,
+                self.mid.ctypes.data, self.half.ctypes.data, budget, history, st.shape[0], st.ctypes.data, int(first),
+                c1, tol_grad, tol_change, z.ctypes.data, f.ctypes.data, iters.ctypes.data, loops.ctypes.data,
                 failed.ctypes.data,
             )  # fmt: skip
         if rc != 0:

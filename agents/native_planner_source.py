@@ -19,7 +19,8 @@ of a plan in the reparametrised variables ``U = mid + half * squash(Z)`` (``squa
 ``tanh``, ``sin`` or the identity), its reverse-mode (adjoint) gradient w.r.t. ``Z``, and the
 batched L-BFGS of :mod:`agents.lbfgs` step for step: the two-loop direction with the
 steepest-descent fallback, the trial steps ``z + s_j d``, the Armijo test, the lowest accepted
-trial (the first of equal values), the curvature pair stored only when ``s'y > 1e-10``, and the
+trial (the first of equal values) or, backtracking, the first accepted one in the steps' order
+(the later trials are not evaluated), the curvature pair stored only when ``s'y > 1e-10``, and the
 stopping tests. The trials' values come first and the gradient only at the chosen trial (the
 next lowest accepted trial if that gradient is not finite): the same choice as the torch
 reference, which evaluates every trial's gradient. A trial's value is left as soon as it can no
@@ -410,14 +411,16 @@ static double max_abs(const double* a, int n) {{
 
 /* The batched L-BFGS of agents/lbfgs.py on each row (rows independent; a done row stops).
 
-   x0 (n, NX), z0 (n, H NU) the starts; budget iterations at most; memory m; steps (ns) the trial step sizes.
+   x0 (n, NX), z0 (n, H NU) the starts; budget iterations at most; memory m; steps (ns) the trial step sizes;
+   take_first: 0 the lowest accepted trial, 1 the first accepted one in the order of steps (backtracking: the trials
+   after it are not evaluated).
    Out: z (n, H NU), f (n), iterations (n) (accepted iterations), loops (n) (the iteration in which the row
    became done, 0 if at the start: the torch loop runs max(loops) iterations), failed (n) (the start's value or
    gradient was not finite). Returns 0, or -1 (no memory). */
 int solve(int n, const double* x0, const double* z0, int H, int reparam, double weight, double delta,
-          const double* mid, const double* half, int budget, int m, int ns, const double* steps, double c1,
-          double tol_grad, double tol_change, double* zout, double* fout, long long* iterations, long long* loops,
-          long long* failed) {{
+          const double* mid, const double* half, int budget, int m, int ns, const double* steps, int take_first,
+          double c1, double tol_grad, double tol_change, double* zout, double* fout, long long* iterations,
+          long long* loops, long long* failed) {{
     problem_t p = {{H, reparam, weight, delta, mid, half}};
     const int N = H * NU;
     size_t scratch = (size_t)PLAN_WORK(H) + (size_t)N * (2 * m + 6 + ns) + 3 * (size_t)m + 3 * (size_t)ns;
@@ -477,42 +480,68 @@ int solve(int n, const double* x0, const double* z0, int H, int reparam, double 
                 for (j = 0; j < N; j++) d[j] = -gamma_sd * g[j];
                 gd = -gamma_sd * gnorm * gnorm;
             }}
-            /* The trials' values, then the gradient of the lowest accepted one. The step chosen last goes first:
-               a trial is left as soon as its partial value is above its Armijo threshold (not accepted) or above
-               the lowest accepted value so far (not chosen; kept pending, with that partial value as its lower
-               bound, in case the chosen one's gradient is not finite). The choice is the one of evaluating every
-               trial in full. */
-            low = INFINITY;
-            for (o = 0; o < ns; o++) {{
-                double* zt;
-                double threshold;
-                int exact;
-                s = o == 0 ? first : (o <= first ? o - 1 : o);
-                zt = trials + (size_t)s * N;
-                threshold = f + c1 * steps[s] * gd;
-                for (j = 0; j < N; j++) zt[j] = z[j] + steps[s] * d[j];
-                ft[s] = plan_value(&p, x, zt, threshold < low ? threshold : low, work, &exact);
-                ok[s] = exact && isfinite(ft[s]) && ft[s] <= threshold;
-                pending[s] = !exact && ft[s] <= threshold;
-                if (ok[s] != 0.0 && ft[s] < low) low = ft[s];
-            }}
-            for (;;) {{
-                int pick = -1;
-                best = -1;
-                for (s = 0; s < ns; s++) if (ok[s] != 0.0 && (best < 0 || ft[s] < ft[best])) best = s;
-                for (s = 0; s < ns && pick < 0; s++) if (pending[s] != 0.0 && (best < 0 || ft[s] <= ft[best])) pick = s;
-                if (pick >= 0) {{  /* a pending trial could come first now: its full value, then choose again */
+            if (take_first) {{
+                /* Backtracking: the trials in their order, each left at its Armijo threshold; the first accepted one
+                   whose gradient is finite is taken, the ones after it are never evaluated. The first trial, most
+                   often the one taken, gets its value and gradient in one pass. */
+                for (s = 0; s < ns && best < 0; s++) {{
+                    double threshold = f + c1 * steps[s] * gd;
                     int exact;
-                    ft[pick] = plan_value(&p, x, trials + (size_t)pick * N, INFINITY, work, &exact);
-                    ok[pick] = isfinite(ft[pick]) && ft[pick] <= f + c1 * steps[pick] * gd;
-                    pending[pick] = 0.0;
-                    continue;
+                    double* zt = trials + (size_t)s * N;
+                    for (j = 0; j < N; j++) zt[j] = z[j] + steps[s] * d[j];
+                    if (s == 0) {{
+                        ft[s] = plan_gradient(&p, x, zt, gn, work);
+                        if (isfinite(ft[s]) && ft[s] <= threshold && finite_all(gn, N)) {{
+                            memcpy(zn, zt, sizeof(double) * N);
+                            best = s;
+                        }}
+                        continue;
+                    }}
+                    ft[s] = plan_value(&p, x, zt, threshold, work, &exact);
+                    if (!(exact && isfinite(ft[s]) && ft[s] <= threshold)) continue;
+                    memcpy(zn, zt, sizeof(double) * N);
+                    (void)plan_gradient(&p, x, zn, gn, work);
+                    if (finite_all(gn, N)) best = s;
                 }}
-                if (best < 0) break;
-                memcpy(zn, trials + (size_t)best * N, sizeof(double) * N);
-                (void)plan_gradient(&p, x, zn, gn, work);
-                if (finite_all(gn, N)) break;
-                ok[best] = 0.0;
+            }} else {{
+                /* The trials' values, then the gradient of the lowest accepted one. The step chosen last goes
+                   first: a trial is left as soon as its partial value is above its Armijo threshold (not accepted)
+                   or above the lowest accepted value so far (not chosen; kept pending, with that partial value as
+                   its lower bound, in case the chosen one's gradient is not finite). The choice is the one of
+                   evaluating every trial in full. */
+                low = INFINITY;
+                for (o = 0; o < ns; o++) {{
+                    double* zt;
+                    double threshold;
+                    int exact;
+                    s = o == 0 ? first : (o <= first ? o - 1 : o);
+                    zt = trials + (size_t)s * N;
+                    threshold = f + c1 * steps[s] * gd;
+                    for (j = 0; j < N; j++) zt[j] = z[j] + steps[s] * d[j];
+                    ft[s] = plan_value(&p, x, zt, threshold < low ? threshold : low, work, &exact);
+                    ok[s] = exact && isfinite(ft[s]) && ft[s] <= threshold;
+                    pending[s] = !exact && ft[s] <= threshold;
+                    if (ok[s] != 0.0 && ft[s] < low) low = ft[s];
+                }}
+                for (;;) {{
+                    int pick = -1;
+                    best = -1;
+                    for (s = 0; s < ns; s++) if (ok[s] != 0.0 && (best < 0 || ft[s] < ft[best])) best = s;
+                    for (s = 0; s < ns && pick < 0; s++)
+                        if (pending[s] != 0.0 && (best < 0 || ft[s] <= ft[best])) pick = s;
+                    if (pick >= 0) {{  /* a pending trial could come first now: its full value, then choose again */
+                        int exact;
+                        ft[pick] = plan_value(&p, x, trials + (size_t)pick * N, INFINITY, work, &exact);
+                        ok[pick] = isfinite(ft[pick]) && ft[pick] <= f + c1 * steps[pick] * gd;
+                        pending[pick] = 0.0;
+                        continue;
+                    }}
+                    if (best < 0) break;
+                    memcpy(zn, trials + (size_t)best * N, sizeof(double) * N);
+                    (void)plan_gradient(&p, x, zn, gn, work);
+                    if (finite_all(gn, N)) break;
+                    ok[best] = 0.0;
+                }}
             }}
             accepted = best >= 0;
             if (!accepted) {{

@@ -312,12 +312,22 @@ register_experiment(
         robust_bound=0.1,
     )
 )
+# DECISIONS.md#gmpc-cost-smoothing: the hovering plans meet the distance cost's kink at the goal, where L-BFGS's line
+# search stalls; smoothed by 1 cm. DECISIONS.md#gmpc-backtracking: the backtracking line search (the first accepted
+# step, down to 3e-4; one value-and-gradient pass where the unit step is taken) makes an iteration cheap enough for
+# 100 iterations to tight tolerances in the 0.5 ms step: the gap to IPOPT 1.69 -> 0.35 % on the comparison's starts.
+_QUADROTOR_GMPC: dict[str, Any] = {
+    "cost_smoothing": 1e-2,
+    "max_iterations": 100,
+    "tol_change": 1e-9,
+    "tol_grad": 1e-7,
+    "line_search": "first",
+    "line_search_steps": (1.0, 0.5, 0.25, 0.1, 0.05, 0.02, 0.01, 0.003, 0.001, 0.0003),
+}
 register_experiment(
     Experiment(
         task="SafeNav/QuadrotorRoom-v0",
-        # DECISIONS.md#gmpc-cost-smoothing: the hovering plans meet the distance cost's kink at the goal, where
-        # L-BFGS's line search stalls; smoothed by 1 cm, GMPC's gap to IPOPT halves at the same budget.
-        method_overrides={"GMPC": {"cost_smoothing": 1e-2}, "GMPC-CBF": {"cost_smoothing": 1e-2}},
+        method_overrides={"GMPC": _QUADROTOR_GMPC, "GMPC-CBF": _QUADROTOR_GMPC},
         # DECISIONS.md#scenarios: wind gusts of 0.25 m/s^2, a heavier vehicle with less inertia than
         # modelled (+-20 %), sensor and actuator noise.
         scenarios={

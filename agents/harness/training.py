@@ -156,6 +156,7 @@ _SHAPING_GAMMA = 1.0
 _CURVE_FIELDS = ("timesteps", "wall_time_s", "mean_return", "std_return", "mean_length", "goal_rate", "safety_rate")
 _CKPT_PREFIX = "rl_model"
 
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything that defines one training run (written to ``config.json``).
@@ -241,6 +242,7 @@ class TrainConfig:
             return self.num_envs
         return int(self.hparams.get("n_envs", 1))
 
+
 # --- environment -----------------------------------------------------------------
 def _vec_env(cfg: TrainConfig, seed: int, monitor_prefix: str | None, n_envs: int, training: bool) -> Any:
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -258,6 +260,7 @@ def _vec_env(cfg: TrainConfig, seed: int, monitor_prefix: str | None, n_envs: in
         venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     venv.seed(seed)
     return venv
+
 
 # --- model -----------------------------------------------------------------------
 def _build_model(cfg: TrainConfig, venv: Any) -> Any:
@@ -285,10 +288,12 @@ def _build_model(cfg: TrainConfig, venv: Any) -> Any:
     policy_kwargs = {"net_arch": {"pi": net_arch, "vf": net_arch}}
     return PPO("MlpPolicy", venv, policy_kwargs=policy_kwargs, **hp, **common)
 
+
 def _algo_class(algo: str) -> Any:
     from stable_baselines3 import PPO, SAC, TD3
 
     return {"sac": SAC, "ppo": PPO, "td3": TD3}[algo]
+
 
 # --- callbacks -------------------------------------------------------------------
 def _callbacks(cfg: TrainConfig, out: Path, eval_env: Any, wall_offset: float, t_start: float) -> list[Any]:
@@ -395,8 +400,10 @@ def _callbacks(cfg: TrainConfig, out: Path, eval_env: Any, wall_offset: float, t
     )
     return [evaluator, checkpoint, LogWall()]
 
+
 def _ckpt_state(num_timesteps: int, wall_time_s: float) -> dict[str, Any]:
     return {"num_timesteps": int(num_timesteps), "wall_time_s": round(float(wall_time_s), 3)}
+
 
 def _append_curve(path: Path, row: dict[str, Any]) -> None:
     new = not path.exists()
@@ -405,6 +412,7 @@ def _append_curve(path: Path, row: dict[str, Any]) -> None:
         if new:
             writer.writeheader()
         writer.writerow(row)
+
 
 def _truncate_curve(path: Path, max_timesteps: int) -> None:
     """Drop learning-curve rows past the checkpoint a resumed run restarts from (no duplicates)."""
@@ -417,10 +425,12 @@ def _truncate_curve(path: Path, max_timesteps: int) -> None:
         writer.writeheader()
         writer.writerows(rows)
 
+
 def _write_json(path: str | Path, data: dict[str, Any]) -> None:
     tmp = Path(str(path) + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
     tmp.replace(path)  # atomic: an interrupted write never leaves half a file
+
 
 def latest_checkpoint(out: Path) -> tuple[int, Path] | None:
     """The newest ``checkpoints/rl_model_<steps>_steps.zip`` in ``out`` as ``(steps, path)``, or None."""
@@ -431,6 +441,7 @@ def latest_checkpoint(out: Path) -> tuple[int, Path] | None:
             best = (int(m.group(1)), p)
     return best
 
+
 def _save_checkpoint(model: Any, out: Path, wall_time_s: float) -> None:
     ckpt = out / "checkpoints"
     ckpt.mkdir(parents=True, exist_ok=True)
@@ -439,6 +450,7 @@ def _save_checkpoint(model: Any, out: Path, wall_time_s: float) -> None:
     if hasattr(model, "replay_buffer") and model.replay_buffer is not None:
         model.save_replay_buffer(ckpt / f"{_CKPT_PREFIX}_replay_buffer_{n}_steps.pkl")
     _write_json(ckpt / f"{_CKPT_PREFIX}_state_{n}_steps.json", _ckpt_state(n, wall_time_s))
+
 
 # --- training --------------------------------------------------------------------
 def _transform_spec(env_id: str) -> dict[str, Any]:
@@ -458,6 +470,7 @@ def _transform_spec(env_id: str) -> dict[str, Any]:
         }
     finally:
         env.close()
+
 
 def _used_envs(cfg: TrainConfig) -> dict[str, Any]:
     """``{"n_envs": cfg.n_envs}`` for an algorithm whose hyperparameters name ``n_envs`` (PPO): what was used."""
@@ -480,7 +493,6 @@ def _env_stack(cfg: TrainConfig, vector: bool) -> list[str]:
     return [*stack, "SB3VecEnv"] if vector else stack
 
 
-
 def set_silent_logger(model: Any) -> None:
     """Give an SB3 ``model`` a logger without outputs, before its ``learn()``.
 
@@ -491,6 +503,7 @@ def set_silent_logger(model: Any) -> None:
     from stable_baselines3.common.logger import Logger
 
     model.set_logger(Logger(folder=None, output_formats=[]))
+
 
 def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     """Run (or resume) one training run and write its artefacts to ``cfg.out``.
@@ -594,12 +607,14 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     eval_env.close()
     return result
 
+
 def _last_curve_row(path: Path) -> dict[str, float] | None:
     if not path.exists():
         return None
     with path.open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     return {k: float(v) for k, v in rows[-1].items()} if rows else None
+
 
 def _versions() -> dict[str, str]:
     import stable_baselines3
@@ -611,6 +626,7 @@ def _versions() -> dict[str, str]:
         "stable_baselines3": stable_baselines3.__version__,
         "numpy": np.__version__,
     }
+
 
 # --- command line ----------------------------------------------------------------
 def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, bool]:

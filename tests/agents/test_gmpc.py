@@ -20,9 +20,11 @@ from safe_nav_envs.tasks import UnicycleTask
 TIGHT = GMPCConfig(horizon=10, max_iterations=200, tol_grad=1e-9, tol_change=1e-14, warm_start=False)
 
 
-@pytest.mark.parametrize("optimizer", ["batched", "torch"])
-def test_finds_the_linear_quadratic_optimum(lq_task, optimizer: str) -> None:
-    agent = GMPC(lq_task, dataclasses.replace(TIGHT, optimizer=optimizer))
+@pytest.mark.parametrize(
+    ("optimizer", "line_search"), [("batched", "lowest"), ("batched", "first"), ("torch", "lowest")]
+)
+def test_finds_the_linear_quadratic_optimum(lq_task, optimizer: str, line_search: str) -> None:
+    agent = GMPC(lq_task, dataclasses.replace(TIGHT, optimizer=optimizer, line_search=line_search))
     x0 = np.array([1.0, -0.5])
     U_star, value = lq_task.optimum(x0, 10)
     U, cost = agent.solve(torch.as_tensor(x0)[None])
@@ -151,6 +153,8 @@ def test_config_validation() -> None:
         GMPCConfig(optimizer="torch", compile=True)
     with pytest.raises(ValueError, match="line_search_steps"):
         GMPCConfig(line_search_steps=(1.0, -0.5))
+    with pytest.raises(ValueError, match="line_search must be 'lowest' or 'first', got 'wolfe'"):
+        GMPCConfig(line_search="wolfe")  # type: ignore[arg-type]
     # Counts must be ints: a float would fail later inside range() or a tensor shape.
     for field in ("max_iterations", "history", "unroll", "num_threads"):
         with pytest.raises(ValueError, match=f"{field} must be an int"):

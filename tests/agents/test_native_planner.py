@@ -64,10 +64,13 @@ def test_values_and_gradients_equal_torch_autograd(name: str) -> None:
     assert _relative(kernel.values(x, plans), want.numpy()) < 1e-10
 
 
+@pytest.mark.parametrize("line_search", ["lowest", "first"])
 @pytest.mark.parametrize("name", sorted(TASKS))
-def test_native_solve_equals_the_torch_batched_solve(name: str) -> None:
+def test_native_solve_equals_the_torch_batched_solve(name: str, line_search: str) -> None:
+    """Both line-search rules; under ``"first"`` the kernel evaluates only the trials up to the accepted one."""
     task = TASKS[name]()
-    ref, native = GMPC(task), GMPC(task, GMPCConfig(backend="native"))
+    cfg = GMPCConfig(line_search=line_search)  # type: ignore[arg-type]
+    ref, native = GMPC(task, cfg), GMPC(task, GMPCConfig(**{**cfg.__dict__, "backend": "native"}))
     assert native.backend == "native" and native.native_error is None
     x = _states(task, 8, seed=2)
     z0 = 0.5 * torch.randn(8, 20 * task.nu, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
@@ -170,11 +173,12 @@ def test_no_compiler_falls_back_to_torch_with_a_warning(monkeypatch: pytest.Monk
     np.testing.assert_array_equal(agent.act(x), GMPC(task, GMPCConfig(max_iterations=5, backend="torch")).act(x))
 
 
+@pytest.mark.parametrize("line_search", ["lowest", "first"])
 @pytest.mark.parametrize("name", ["unicycle", pytest.param("quadrotor", marks=pytest.mark.slow)])
-def test_the_filter_aware_penalty_equals_torch(name: str) -> None:
+def test_the_filter_aware_penalty_equals_torch(name: str, line_search: str) -> None:
     """``penalty_on="backup"``: the generated backup certificate's cost and gradient, and the solve, equal torch's."""
     task = TASKS[name]()
-    cfg = GMPCConfig(penalty_on="backup", max_iterations=10)
+    cfg = GMPCConfig(penalty_on="backup", max_iterations=10, line_search=line_search)  # type: ignore[arg-type]
     ref, native = GMPC(task, cfg), GMPC(task, GMPCConfig(**{**cfg.__dict__, "backend": "native"}))
     assert native.backend == "native", native.native_error
     kernel = native._kernel

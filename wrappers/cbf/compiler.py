@@ -36,9 +36,10 @@ is loaded (DECISIONS.md#kernel-cache has the design and the speed without a comp
   cache (read-only) is loaded from a copy in such a directory. The kernels stay compiled, at one C
   compile per process; eager torch would be far slower per call.
 - **``$CC``** is split with :func:`shlex.split`, so it may carry a launcher and flags
-  (``CC="ccache gcc"``, ``CC="gcc -O3"``); ``-O2`` is added unless it has an ``-O`` flag, and
-  ``-ffp-contract=off`` always (no fused multiply-add: the same bits on every CPU). Without
-  ``$CC``: ``cc``, else ``gcc``.
+  (``CC="ccache gcc"``, ``CC="gcc -O2"``); ``-O3`` is added unless it has an ``-O`` flag, and
+  ``-ffp-contract=off`` always (no fused multiply-add: the same bits on every CPU; without
+  ``-ffast-math`` no optimisation level reorders floating-point arithmetic, so ``-O3`` and ``-O2``
+  give the same bits, DECISIONS.md#kernel-optimisation-level). Without ``$CC``: ``cc``, else ``gcc``.
 
 Without a compiler, or when the compile fails (``CC=false``), :class:`NativeUnavailableError`: the
 callers fall back to eager torch or numpy. POSIX only (ownership by uid, ``cc``, ``.so``).
@@ -417,7 +418,7 @@ def compile_source(source: str, prefix: str = "backup") -> ctypes.CDLL:
             temporary build directory, or the built library does not load.
     """
     compiler = _compiler()
-    level = () if any(a.startswith("-O") for a in compiler[1:]) else ("-O2",)
+    level = () if any(a.startswith("-O") for a in compiler[1:]) else ("-O3",)
     # No fused multiply-add contraction: the same source gives the same bits on every CPU (GCC contracts by
     # default where the target has FMA, e.g. aarch64), so records do not depend on the machine.
     command = [*compiler, *level, "-ffp-contract=off", "-shared", "-fPIC"]
