@@ -315,7 +315,8 @@ register_experiment(
 # DECISIONS.md#gmpc-cost-smoothing: the hovering plans meet the distance cost's kink at the goal, where L-BFGS's line
 # search stalls; smoothed by 1 cm. DECISIONS.md#gmpc-backtracking: the backtracking line search (the first accepted
 # step, down to 3e-4; one value-and-gradient pass where the unit step is taken) makes an iteration cheap enough for
-# 100 iterations to tight tolerances in the 0.5 ms step: the gap to IPOPT 1.69 -> 0.35 % on the comparison's starts.
+# 100 iterations to tight tolerances at 0.27-0.53 ms a step (the machine's phase): the gap to IPOPT 1.69 -> 0.35 % on
+# the comparison's starts.
 _QUADROTOR_GMPC: dict[str, Any] = {
     "cost_smoothing": 1e-2,
     "max_iterations": 100,
