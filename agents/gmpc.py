@@ -307,6 +307,7 @@ class GMPC:
         )
         low, high = action_box(task, cfg.dtype)
         self._low, self._high = low, high
+        self._low_np, self._high_np = low.numpy(), high.numpy()  # float64 views for the native path
         self._mid = (high + low) / 2
         self._half = (high - low) / 2
         self._steps = torch.tensor(cfg.line_search_steps, dtype=cfg.dtype)
@@ -572,7 +573,7 @@ class GMPC:
             prev = self._z_prev.numpy().reshape(B, H, nu)
             fallback = np.concatenate((prev[:, 1:], prev[:, -1:]), axis=1).reshape(B, H * nu)
             c = cfg.warm_start_clamp
-            z0 = np.clip(fallback, -c, c) if cfg.warm_start else np.zeros((B, H * nu))
+            z0 = np.minimum(np.maximum(fallback, -c), c) if cfg.warm_start else np.zeros((B, H * nu))
         else:
             fallback = z0 = np.zeros((B, H * nu))
         z, cost, iterations, evaluations = self._kernel_solve(kernel, xa, z0)
@@ -593,7 +594,7 @@ class GMPC:
         st.start_wins[0] += B - int(bad.sum())
         first = z[:, :nu]
         squash = np.sin(first) if cfg.reparam == "sin" else np.tanh(first)
-        return np.clip(kernel.mid + kernel.half * squash, self._low.numpy(), self._high.numpy())
+        return np.minimum(np.maximum(kernel.mid + kernel.half * squash, self._low_np), self._high_np)
 
     def _solve_native(self, kernel: PlannerKernel, x: Tensor, z0: Tensor) -> tuple[Tensor, Tensor, int, Tensor]:
         """:meth:`_solve` in the generated C kernel: the same budget, iterations, evaluations, result (to rounding)."""

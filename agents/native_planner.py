@@ -137,6 +137,9 @@ class PlannerKernel:
     ) -> None:  # fmt: skip
         self.nx, self.nu, self.weight, self.penalty_margin, self.digest = nx, nu, weight, penalty_margin, digest
         self.mid, self.half = _arr(mid), _arr(half)
+        # Addresses fixed for the kernel's life (numpy's .ctypes.data costs about 1 us a call).
+        self._mid_p, self._half_p = self.mid.ctypes.data, self.half.ctypes.data
+        self._steps: dict[tuple[float, ...], tuple[np.ndarray, int]] = {}
         self.task = task
         self._set_goal_c = lib.set_goal
         self._set_goal_c.argtypes = [_I, _P]
@@ -160,9 +163,11 @@ class PlannerKernel:
     @contextlib.contextmanager
     def _current_goal(self) -> Iterator[None]:
         """Hold the library's lock with its ``GOAL`` set to the task's current goal."""
-        goal = _arr(self.task.goal.reshape(-1))
+        goal = self.task.goal
+        if not (goal.dtype == torch.float64 and goal.device.type == "cpu" and goal.is_contiguous()):
+            goal = torch.from_numpy(_arr(goal.reshape(-1)))
         with self._lock:
-            self._set_goal_c(goal.shape[0], goal.ctypes.data)
+            self._set_goal_c(goal.numel(), goal.data_ptr())  # goal stays referenced until the call returns
             yield
 
     def _reparam(self, reparam: str) -> int:
@@ -185,7 +190,7 @@ class PlannerKernel:
         out = np.empty((B, K))
         with self._current_goal():
             rc = self._values(B, x.ctypes.data, K, u.ctypes.data, H, 2, self.weight, self.penalty_margin,
-                              self.mid.ctypes.data, self.half.ctypes.data, out.ctypes.data)  # fmt: skip
+                              self._mid_p, self._half_p, out.ctypes.data)  # fmt: skip
         if rc != 0:
             raise MemoryError("the planner kernel could not allocate its scratch")
         return out
@@ -208,7 +213,7 @@ class PlannerKernel:
         with self._current_goal():
             rc = self._vg(
                 B, x.ctypes.data, zz.ctypes.data, horizon, self._reparam(reparam), self.weight, self.penalty_margin,
-                self.mid.ctypes.data, self.half.ctypes.data, f.ctypes.data, g.ctypes.data,
+                self._mid_p, self._half_p, f.ctypes.data, g.ctypes.data,
             )  # fmt: skip
         if rc != 0:
             raise MemoryError("the planner kernel could not allocate its scratch")
@@ -255,20 +260,25 @@ class PlannerKernel:
         """
         x, z_start = _arr(x0), _arr(z0)
         B, n = z_start.shape
-        st = _arr(np.asarray(steps, dtype=np.float64))
-        z, f = np.empty((B, n)), np.empty(B)
-        iters, loops, failed = np.empty(B, np.int64), np.empty(B, np.int64), np.empty(B, np.int64)
+        key = tuple(steps)
+        if key not in self._steps:
+            st = _arr(np.asarray(steps, dtype=np.float64))
+            self._steps[key] = (st, st.ctypes.data)
+        st, st_p = self._steps[key]
+        # The outputs in two blocks (one address each): z and f, then iterations, loops and failed.
+        real, ints = np.empty(B * (n + 1)), np.empty(3 * B, np.int64)
+        real_p, ints_p = real.ctypes.data, ints.ctypes.data
         reparam_code = self._reparam(reparam)
         with self._current_goal():
             rc = self._solve(
                 B, x.ctypes.data, z_start.ctypes.data, horizon, reparam_code, self.weight, self.penalty_margin,
-                self.mid.ctypes.data, self.half.ctypes.data, budget, history, st.shape[0], st.ctypes.data, int(first),
-                c1, tol_grad, tol_change, z.ctypes.data, f.ctypes.data, iters.ctypes.data, loops.ctypes.data,
-                failed.ctypes.data,
+                self._mid_p, self._half_p, budget, history, st.shape[0], st_p, int(first), c1, tol_grad, tol_change,
+                real_p, real_p + 8 * B * n, ints_p, ints_p + 8 * B, ints_p + 16 * B,
             )  # fmt: skip
         if rc != 0:
             raise MemoryError("the planner kernel could not allocate its scratch")
-        return z, f, iters, loops, failed.astype(bool)
+        iters, loops, failed = ints[:B], ints[B : 2 * B], ints[2 * B :]
+        return real[: B * n].reshape(B, n), real[B * n :], iters, loops, failed.astype(bool)
 
     def backup_plan(self, x0: np.ndarray | Tensor, horizon: int, low: np.ndarray | Tensor,
                     high: np.ndarray | Tensor) -> np.ndarray:  # fmt: skip
