@@ -112,9 +112,9 @@ class GMPCConfig:
             Default 1e-5, the compromise of a sweep (DECISIONS.md#gmpc-tol-change).
         line_search_steps: Trial step sizes along the L-BFGS direction, all
             evaluated in one batched call ("batched" optimiser only).
-        line_search: Which accepted trial (Armijo) an iteration takes: ``"lowest"`` (the
-            lowest value, default) or ``"first"`` (the first in the order of
-            ``line_search_steps``: backtracking). The torch backend evaluates every trial
+        line_search: Which accepted trial (Armijo) an iteration takes ("batched" optimiser
+            only): ``"lowest"`` (the lowest value, default) or ``"first"`` (the first in the order
+            of ``line_search_steps``: backtracking). The torch backend evaluates every trial
             either way; the native kernel stops at the first accepted trial under
             ``"first"``, so its iteration costs one or two plan values instead of about
             ``len(line_search_steps)`` (DECISIONS.md#gmpc-backtracking).
