@@ -319,9 +319,12 @@ def _env_kwargs(case: StressCase) -> dict[str, Any]:
 
 
 def _build(case: StressCase, compile: bool) -> tuple[Any, gym.Env]:
-    overrides = dict(case.filter_overrides) or None
     return build(
-        parse_method(case.method), case.task, env_kwargs=_env_kwargs(case), compile=compile, filter_overrides=overrides
+        parse_method(case.method),
+        case.task,
+        env_kwargs=_env_kwargs(case),
+        compile=compile,
+        filter_overrides=case.filter_overrides,
     )
 
 
@@ -354,9 +357,8 @@ def run_case(
     if num_envs is not None and method.kind.batched:
         check_count("num_envs", num_envs, 1)
         n = min(num_envs, case.episodes)
-        overrides = dict(case.filter_overrides) or None
         planner, venv = build_vector(
-            method, case.task, n, _env_kwargs(case), compile=compile, filter_overrides=overrides
+            method, case.task, n, _env_kwargs(case), compile=compile, filter_overrides=case.filter_overrides
         )
         try:
             task = venv.unwrapped.task  # type: ignore[attr-defined]
