@@ -228,7 +228,9 @@ def vector_step(env_id: str, sync_envs: int, n_envs: int, repeats: int, steps: i
     envs = gym.vector.SyncVectorEnv([lambda: CBFSafetyFilter(gym.make(env_id)) for _ in range(sync_envs)])
     envs.reset(seed=0)
     rng = np.random.default_rng(0)
-    lo, hi = envs.single_action_space.low, envs.single_action_space.high
+    space = envs.single_action_space
+    assert isinstance(space, gym.spaces.Box), f"{env_id}: a Box action space is needed, got {space}"
+    lo, hi = space.low, space.high
     calls = max(repeats, steps)
     sync_us = _median_us(envs.step, lambda: rng.uniform(lo, hi, (sync_envs, lo.shape[0])).astype(np.float32), calls)
     envs.close()

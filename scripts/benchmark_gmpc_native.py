@@ -96,10 +96,17 @@ class _Timed:
 
 
 def _run(
-    env_id: str, make: Callable[[gym.Env], GMPC | MPPI], episodes: int, built: tuple[Any, gym.Env] | None = None
+    env_id: str,
+    make: Callable[[gym.Env], GMPC | MPPI] | None,
+    episodes: int,
+    built: tuple[Any, gym.Env] | None = None,
 ) -> dict[str, Any]:
     env = gym.make(env_id) if built is None else built[1]
-    agent = _Timed(make(env) if built is None else built[0])
+    if built is None:
+        assert make is not None, "_run needs make or built"
+        agent = _Timed(make(env))
+    else:
+        agent = _Timed(built[0])
     result = evaluate(agent, env, episodes, seed=0)
     env.close()
     wall = np.asarray([t for r in result.records for t in r.agent_times][1:]) * 1e3
@@ -178,14 +185,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"episodes": args.episodes}
     for name in args.tasks:
         env_id = safe_nav_envs.get_profile(name).id
-        task = gym.make(env_id).unwrapped.task
+        task = gym.make(env_id).unwrapped.task  # type: ignore[attr-defined]
         print(f"{name} ({env_id})")
         res: dict[str, Any] = {"equality": _equality(task)}
         print("  kernel vs autograd: " + ", ".join(f"{k} {v:.1e}" for k, v in res["equality"].items()))
         if not args.quick:
             res["first_use"] = _first_use(task)
             print(f"  first use: {res['first_use']['cold_s']:.2f} s cold, {res['first_use']['cached_s']:.2f} s cached")
-        runs = {
+        runs: dict[str, Callable[[gym.Env], GMPC | MPPI]] = {
             "gmpc_torch": lambda e: GMPC.from_env(e, GMPCConfig(backend="torch")),
             "gmpc_native": lambda e: GMPC.from_env(e, GMPCConfig(backend="native")),
         }
@@ -198,7 +205,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         if args.filtered:
             for backend in ("torch", "native"):
                 built = build(parse_method("GMPC-CBF"), env_id, agent_overrides={"backend": backend})
-                res[f"gmpc-cbf_{backend}"] = _run(env_id, lambda e: e, args.episodes, built)
+                res[f"gmpc-cbf_{backend}"] = _run(env_id, None, args.episodes, built)
                 print(_line(f"gmpc-cbf_{backend}", res[f"gmpc-cbf_{backend}"]))
         planners = ["gmpc"] + ([] if args.quick else ["mppi"]) + (["gmpc-cbf"] if args.filtered else [])
         for planner in planners:

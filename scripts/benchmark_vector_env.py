@@ -123,6 +123,7 @@ def measure(env_id: str, num_envs: int, mode: str, cfg: VectorBenchConfig) -> di
         else:
             env = VectorCBFSafetyFilter(gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode))
         space = env.single_action_space
+        assert isinstance(space, gym.spaces.Box), f"{env_id}: a Box action space is needed, got {space}"
         rng = np.random.default_rng(cfg.seed)
         total = cfg.warmup + cfg.steps * cfg.repeats
         actions = rng.uniform(space.low, space.high, size=(total, num_envs, *space.shape)).astype(np.float32)

@@ -8,8 +8,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from matplotlib.image import imsave
 
 import safe_nav_envs
@@ -44,12 +46,15 @@ def main(argv: Sequence[str] | None = None) -> None:
         env = gym.make(profile.id, render_mode="rgb_array")
         env.reset(seed=args.seed)
         env.action_space.seed(args.seed)
-        steps, terminated, truncated, info = 0, False, False, {}
+        steps, terminated, truncated = 0, False, False
+        info: dict[str, Any] = {}
         while not (terminated or truncated):
             _, _, terminated, truncated, info = env.step(env.action_space.sample())
             steps += 1
         path = out / f"{profile.short}.png"
-        imsave(path, env.render())
+        frame = env.render()
+        assert isinstance(frame, np.ndarray), f"{profile.id} rendered {type(frame).__name__}, not an rgb array"
+        imsave(path, frame)
         outcome = "collided" if terminated else "survived"
         print(f"{profile.id}: {outcome} after {steps} steps, safety_margin {info['safety_margin']:.3f} m, saved {path}")
         env.close()

@@ -103,7 +103,7 @@ def run_cell(
     controller = task.stress_controllers()[nominal]
     unsafe = task.constraints(torch.as_tensor(x)).min(-1).values.numpy() <= 0
     # The starts this filter certifies (the robust one: robustly); its guarantee is from those only.
-    certified = np.asarray(batch.single.evaluator().certified(x), dtype=bool)  # type: ignore[attr-defined]
+    certified = np.asarray(batch.single.evaluator().certified(x)).astype(bool)  # type: ignore[attr-defined]
     backup_steps, start = 0, time.perf_counter()
     direction = np.zeros((cfg.episodes, matrix.shape[1]))
     for k in range(steps):
