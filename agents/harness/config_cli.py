@@ -186,16 +186,30 @@ def _tuple_parser(kind: type, length: int | None) -> Callable[[str], tuple[Any, 
 
 
 def _split_top_level(text: str) -> list[str]:
-    """``text`` split at the commas outside brackets: ``"a=(1, 2),b=3"`` -> ``["a=(1, 2)", "b=3"]``.
+    """``text`` split at the commas outside brackets and quotes: ``"a=(1, 2),b='x,y'"`` -> ``["a=(1, 2)", "b='x,y'"]``.
+
+    Inside a quoted string (``'...'`` or ``"..."``, a backslash escaping the next character)
+    brackets and commas are text.
 
     Raises:
-        argparse.ArgumentTypeError: unbalanced brackets.
+        argparse.ArgumentTypeError: unbalanced brackets or an unclosed quote.
     """
     parts, start = [], 0
     pairs = {")": "(", "]": "[", "}": "{"}
     stack: list[str] = []
+    quote = ""
+    escaped = False
     for i, ch in enumerate(text):
-        if ch in "([{":
+        if quote:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == quote:
+                quote = ""
+        elif ch in "'\"":
+            quote = ch
+        elif ch in "([{":
             stack.append(ch)
         elif ch in pairs:
             if not stack or stack.pop() != pairs[ch]:
@@ -203,6 +217,8 @@ def _split_top_level(text: str) -> list[str]:
         elif ch == "," and not stack:
             parts.append(text[start:i])
             start = i + 1
+    if quote:
+        raise argparse.ArgumentTypeError(f"unclosed quote {quote} in {text!r}")
     if stack:
         raise argparse.ArgumentTypeError(f"unclosed {stack[-1]!r} in {text!r}")
     parts.append(text[start:])

@@ -98,9 +98,12 @@ def test_bool_fields_are_flag_pairs() -> None:
     assert _parse(["--steps", "1", "--no-verbose", "--quiet"]) == _Config(1)
 
 
-def test_tuples_split_at_the_commas_outside_brackets() -> None:
+def test_tuples_split_at_the_commas_outside_brackets_and_quotes() -> None:
     cfg = _parse(["--steps", "1", "--tags", "steps=(1.0, 0.5),mode='a,b',x=[1, {2: 3}],n=4"])
-    assert cfg.tags == ("steps=(1.0, 0.5)", "mode='a", "b'", "x=[1, {2: 3}]", "n=4")  # quotes are not brackets
+    assert cfg.tags == ("steps=(1.0, 0.5)", "mode='a,b'", "x=[1, {2: 3}]", "n=4")
+    # Inside quotes a bracket is text, and a backslash escapes the quote.
+    cfg = _parse(["--steps", "1", "--tags", "a=\"(,\",b='it\\'s, ok',c=1"])
+    assert cfg.tags == ("a=\"(,\"", "b='it\\'s, ok'", "c=1")
     assert _parse(["--steps", "1", "--weights", "1,2"]).weights == (1.0, 2.0)
 
 
@@ -110,6 +113,7 @@ def test_tuples_split_at_the_commas_outside_brackets() -> None:
         (["--tags", "a=(1,2"], "argument --tags: unclosed '(' in 'a=(1,2'"),
         (["--tags", "a=1,2)"], "argument --tags: unbalanced ')' in 'a=1,2)'"),
         (["--tags", "a=(1,2]"], "argument --tags: unbalanced ']' in 'a=(1,2]'"),
+        (["--tags", "a='1,2"], "argument --tags: unclosed quote ' in"),
         (["--mode", "medium"], "argument --mode: invalid choice: 'medium'"),
         (["--level", "4"], "argument --level: invalid choice: 4"),
         (["--steps", "1.5"], "argument --steps: invalid int value: '1.5'"),
