@@ -1,12 +1,13 @@
 """Gradient-based MPC (paper Problem 4, Algorithm 1 without the filter) solved with L-BFGS.
 
-The plan ``U (B, H, nu)`` is reparametrised as ``U = mid + half * tanh(Z)``
-(``mid``/``half`` the centre and half-width of the input box), so every plan
-the optimiser can produce is inside the box (``reparam="sin"`` is the
-alternative); L-BFGS runs on ``Z`` with autograd gradients of the shared
+The plan ``U (B, H, nu)`` is reparametrised as ``U = mid + half * tanh(s * Z)``
+(``mid``/``half`` the centre and half-width of the input box, ``s`` the slope per
+input, ``reparam_slope``, 1 by default), so every plan the optimiser can produce
+is inside the box (``reparam="sin"`` is the alternative); L-BFGS runs on ``Z``
+with autograd gradients of the shared
 penalised cost (:mod:`agents.planning`): ``torch.autograd.grad`` eagerly,
 ``torch.func.grad_and_value`` when compiled. Each control step warm-starts from
-the previous ``Z`` shifted by one step (last input repeated, ``|Z|`` clamped to
+the previous ``Z`` shifted by one step (last input repeated, ``|s Z|`` clamped to
 ``warm_start_clamp``); a failed solve (non-finite cost or gradient) falls back
 to the unclamped shifted plan and is counted in ``stats.fallbacks``.
 
@@ -121,16 +122,22 @@ class GMPCConfig:
         armijo_c1: Sufficient-decrease constant of the line search.
         warm_start: Start each solve from the previous plan shifted by one step
             (else from the box centre every time, the cold start).
-        warm_start_clamp: Bound on ``|Z|`` of the shifted warm start (and of a
-            given initial plan), so that a saturated input (``tanh`` near +-1)
-            keeps a usable gradient (``1 - tanh(1.5)^2 = 0.18``). The fallback
-            plan is the unclamped shift. A plan stuck at a saturated torque spins
-            the quadrotor up; a lower clamp frees it but costs bang-bang
-            optimality. Default 1.5 (chosen by a sweep,
-            DECISIONS.md#gmpc-warm-start-clamp).
+        warm_start_clamp: Bound on ``|s Z|`` (the squash's argument, ``s`` of
+            ``reparam_slope``) of the shifted warm start (and of a given initial
+            plan), so that a saturated input (``tanh`` near +-1) keeps a usable
+            gradient (``1 - tanh(1.5)^2 = 0.18``). The fallback plan is the
+            unclamped shift. A plan stuck at a saturated torque spins the
+            quadrotor up; a lower clamp frees it but costs bang-bang optimality.
+            Default 1.5 (chosen by a sweep, DECISIONS.md#gmpc-warm-start-clamp).
         reparam: Box reparametrisation, ``"tanh"`` (``U = mid + half tanh(Z)``)
             or ``"sin"`` (``U = mid + half sin(Z)``, no saturation plateau;
             no better in closed loop, DECISIONS.md#gmpc-reparam). Default ``"tanh"``.
+        reparam_slope: The reparametrisation's slope per input channel, ``s`` in
+            ``U = mid + half * squash(s * Z)``: ``nu`` finite numbers ``> 0``, or ``()`` (the
+            default) for 1 on every channel. The same plans in rescaled variables: it changes
+            only how L-BFGS, whose initial inverse Hessian is a multiple of the identity in
+            ``Z``, sees the problem's conditioning. The quadrotor's comparison rows use
+            ``(1, 3)`` (the torque's variable steeper, DECISIONS.md#gmpc-reparam-slope).
         optimizer: ``"batched"`` (:mod:`agents.lbfgs`) or ``"torch"``
             (``torch.optim.LBFGS``, strong Wolfe, one problem at a time).
         compile: Compile the L-BFGS iterations with ``torch.compile`` ("batched"
@@ -192,6 +199,7 @@ class GMPCConfig:
     warm_start_clamp: float = 1.5
     optimizer: Literal["batched", "torch"] = "batched"
     reparam: Literal["tanh", "sin"] = "tanh"
+    reparam_slope: tuple[float, ...] = ()
     compile: bool = False
     unroll: int = 1
     num_threads: int | None = 1
@@ -235,6 +243,11 @@ class GMPCConfig:
             raise ValueError("compile=True needs optimizer='batched'")
         if not self.warm_start_clamp > 0:
             raise ValueError(f"warm_start_clamp must be > 0, got {self.warm_start_clamp}")
+        slope = self.reparam_slope
+        if not isinstance(slope, tuple) or any(
+            isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0) for v in slope
+        ):
+            raise ValueError(f"reparam_slope must be a tuple of finite numbers > 0 (or ()), got {slope!r}")
 
 
 @dataclass
@@ -310,6 +323,18 @@ class GMPC:
         self._low_np, self._high_np = low.numpy(), high.numpy()  # float64 views for the native path
         self._mid = (high + low) / 2
         self._half = (high - low) / 2
+        if len(cfg.reparam_slope) not in (0, task.nu):
+            raise ValueError(
+                f"reparam_slope needs one slope per input ({task.nu} for {type(task).__name__}), "
+                f"got {cfg.reparam_slope!r}"
+            )
+        #: ``s`` of ``U = mid + half squash(s Z)`` ``(nu,)``, or None (1: the plain reparametrisation).
+        self._slope = torch.tensor(cfg.reparam_slope, dtype=cfg.dtype) if cfg.reparam_slope else None
+        self._slope_np = None if self._slope is None else np.ascontiguousarray(self._slope.numpy(), dtype=np.float64)
+        # The warm-start clamp on Z (H*nu,): |s Z| <= warm_start_clamp.
+        bound = cfg.warm_start_clamp / (torch.ones(task.nu, dtype=cfg.dtype) if self._slope is None else self._slope)
+        self._z_bound = bound.repeat(cfg.horizon)
+        self._z_bound_np = self._z_bound.numpy().astype(np.float64)
         self._steps = torch.tensor(cfg.line_search_steps, dtype=cfg.dtype)
         if "backup" in cfg.initial_plans and not getattr(task, "has_backup", False):
             name = type(task).__name__
@@ -362,16 +387,27 @@ class GMPC:
     def _to_plan(self, z: Tensor) -> Tensor:
         """``Z (..., H*nu)`` -> ``U (..., H, nu)`` inside the box."""
         z = z.reshape((*z.shape[:-1], self.config.horizon, self.task.nu))
+        if self._slope is not None:
+            z = z * self._slope
         squash = torch.sin(z) if self.config.reparam == "sin" else torch.tanh(z)
         return self._mid + self._half * squash
 
     def _to_latent(self, U: Tensor) -> Tensor:
-        """``U (..., H, nu)`` -> ``Z (..., H*nu)``, ``|Z|`` clamped to ``warm_start_clamp``."""
+        """``U (..., H, nu)`` -> ``Z (..., H*nu)``, ``|s Z|`` clamped to ``warm_start_clamp``."""
         ratio = ((U - self._mid) / self._half).clamp(-1.0, 1.0)
         c = self.config.warm_start_clamp
         if self.config.reparam == "sin":
-            return torch.asin(ratio.clamp(-math.sin(min(c, math.pi / 2)), math.sin(min(c, math.pi / 2)))).flatten(-2)
-        return torch.atanh(ratio.clamp(-math.tanh(c), math.tanh(c))).flatten(-2)
+            z = torch.asin(ratio.clamp(-math.sin(min(c, math.pi / 2)), math.sin(min(c, math.pi / 2))))
+        else:
+            z = torch.atanh(ratio.clamp(-math.tanh(c), math.tanh(c)))
+        return (z if self._slope is None else z / self._slope).flatten(-2)
+
+    def _clamp_latent(self, z: Tensor) -> Tensor:
+        """``z (..., H*nu)`` with ``|s Z|`` clamped to ``warm_start_clamp``."""
+        if self._slope is None:
+            c = self.config.warm_start_clamp
+            return z.clamp(-c, c)
+        return torch.minimum(torch.maximum(z, -self._z_bound), self._z_bound)
 
     def _objective(self, z: Tensor, x0: Tensor) -> tuple[Tensor, Tensor]:
         cost, _ = self.cost(x0, self._to_plan(z))
@@ -424,8 +460,7 @@ class GMPC:
         cold = xb.new_zeros(B, H * nu)
         if self._z_prev is not None and self._z_prev.shape[0] == B:
             fallback = shift_plan(self._z_prev.view(B, H, nu)).reshape(B, H * nu)
-            c = self.config.warm_start_clamp
-            z0 = fallback.clamp(-c, c) if self.config.warm_start else cold
+            z0 = self._clamp_latent(fallback) if self.config.warm_start else cold
         else:
             fallback = z0 = cold
         with num_threads(self.config.num_threads):
@@ -478,14 +513,13 @@ class GMPC:
         the single start's own point). A non-finite entry of the backup's rollout becomes the
         box centre's 0.
         """
-        c = self.config.warm_start_clamp
         named: dict[str, Callable[[], Tensor]] = {
             "shifted": lambda: z0,
             "centre": lambda: torch.zeros_like(z0),
             "backup": lambda: self._backup_start(x),
         }
         starts = [named[p]() for p in self.config.initial_plans]
-        starts += [(z0 + p).clamp(-c, c) for p in self._perturbations]
+        starts += [self._clamp_latent(z0 + p) for p in self._perturbations]
         return torch.stack(starts, dim=1)
 
     def _backup_start(self, x: Tensor) -> Tensor:
@@ -572,8 +606,8 @@ class GMPC:
         if self._z_prev is not None and self._z_prev.shape[0] == B:
             prev = self._z_prev.numpy().reshape(B, H, nu)
             fallback = np.concatenate((prev[:, 1:], prev[:, -1:]), axis=1).reshape(B, H * nu)
-            c = cfg.warm_start_clamp
-            z0 = np.minimum(np.maximum(fallback, -c), c) if cfg.warm_start else np.zeros((B, H * nu))
+            bound = self._z_bound_np
+            z0 = np.minimum(np.maximum(fallback, -bound), bound) if cfg.warm_start else np.zeros((B, H * nu))
         else:
             fallback = z0 = np.zeros((B, H * nu))
         z, cost, iterations, evaluations = self._kernel_solve(kernel, xa, z0)
@@ -592,7 +626,7 @@ class GMPC:
         st.last_iterations = iterations.tolist()
         st.last_starts = [0] * B
         st.start_wins[0] += B - int(bad.sum())
-        first = z[:, :nu]
+        first = z[:, :nu] if self._slope_np is None else z[:, :nu] * self._slope_np
         squash = np.sin(first) if cfg.reparam == "sin" else np.tanh(first)
         return np.minimum(np.maximum(kernel.mid + kernel.half * squash, self._low_np), self._high_np)
 
@@ -611,7 +645,7 @@ class GMPC:
         cfg = self.config
         z, f, iterations, loops, failed = kernel.solve(
             x, z0, cfg.horizon, cfg.reparam, self._budget, cfg.history, cfg.line_search_steps, cfg.armijo_c1,
-            cfg.tol_grad, cfg.tol_change, cfg.line_search == "first",
+            cfg.tol_grad, cfg.tol_change, cfg.line_search == "first", self._slope_np,
         )  # fmt: skip
         f[failed] = np.nan
         return z, f, iterations, 1 + (int(loops.max()) if loops.size else 0)

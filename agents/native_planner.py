@@ -148,9 +148,9 @@ class PlannerKernel:
         self._values, self._vg, self._solve, self._stage = lib.values, lib.value_gradient, lib.solve, lib.stage
         self._values.argtypes = [_I, _P, _I, _P, _I, _I, _D, _D, _P, _P, _P]
         self._values.restype = _I
-        self._vg.argtypes = [_I, _P, _P, _I, _I, _D, _D, _P, _P, _P, _P]
+        self._vg.argtypes = [_I, _P, _P, _I, _I, _D, _D, _P, _P, _P, _P, _P]
         self._vg.restype = _I
-        self._solve.argtypes = [_I, _P, _P, _I, _I, _D, _D, _P, _P, _I, _I, _I, _P, _I, _D, _D, _D, _P, _P, _P, _P, _P]
+        self._solve.argtypes = [_I, _P, _P, _I, _I, _D, _D, _P, _P, _P, _I, _I, _I, _P, _I, _D, _D, _D, *[_P] * 5]
         self._solve.restype = _I
         self._stage.argtypes = [_P] * 16
         self._stage.restype = None
@@ -169,6 +169,20 @@ class PlannerKernel:
         with self._lock:
             self._set_goal_c(goal.numel(), goal.data_ptr())  # goal stays referenced until the call returns
             yield
+
+    def _slope_address(self, slope: np.ndarray | None) -> int | None:
+        """The address of a slope array ``(nu,)`` (C-contiguous float64), or ``None`` (NULL: 1)."""
+        if slope is None:
+            return None
+        if not (
+            isinstance(slope, np.ndarray)
+            and slope.shape == (self.nu,)
+            and slope.dtype == np.float64
+            and slope.flags.c_contiguous
+        ):
+            shape = getattr(slope, "shape", None)
+            raise ValueError(f"slope must be a C-contiguous float64 array of shape ({self.nu},), got {shape}")
+        return int(slope.ctypes.data)
 
     def _reparam(self, reparam: str) -> int:
         try:
@@ -196,15 +210,24 @@ class PlannerKernel:
         return out
 
     def value_gradient(
-        self, x0: np.ndarray | Tensor, z: np.ndarray | Tensor, horizon: int, reparam: str = "tanh"
+        self,
+        x0: np.ndarray | Tensor,
+        z: np.ndarray | Tensor,
+        horizon: int,
+        reparam: str = "tanh",
+        slope: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Cost and adjoint gradient: ``x0 (B, nx)``, ``z (B, H*nu)`` -> ``(f (B,), df/dz (B, H*nu))``.
 
-        ``z`` are the ``reparam`` variables (``"identity"``: the inputs themselves).
+        ``z`` are the ``reparam`` variables (``"identity"``: the inputs themselves); ``slope`` the
+        reparametrisation's slope per input ``(nu,)`` (``U = mid + half * squash(slope * z)``;
+        ``None``: 1, not used by ``"identity"``).
 
         Raises:
+            ValueError: ``z`` or ``slope`` of another shape.
             MemoryError: the kernel's scratch could not be allocated.
         """
+        slope_p = self._slope_address(slope)
         x, zz = _arr(x0), _arr(z)
         B = x.shape[0]
         f, g = np.empty(B), np.empty((B, horizon * self.nu))
@@ -213,7 +236,7 @@ class PlannerKernel:
         with self._current_goal():
             rc = self._vg(
                 B, x.ctypes.data, zz.ctypes.data, horizon, self._reparam(reparam), self.weight, self.penalty_margin,
-                self._mid_p, self._half_p, f.ctypes.data, g.ctypes.data,
+                self._mid_p, self._half_p, slope_p, f.ctypes.data, g.ctypes.data,
             )  # fmt: skip
         if rc != 0:
             raise MemoryError("the planner kernel could not allocate its scratch")
@@ -232,6 +255,7 @@ class PlannerKernel:
         tol_grad: float,
         tol_change: float,
         first: bool = False,
+        slope: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The batched L-BFGS of :mod:`agents.lbfgs` from ``z0 (B, H*nu)`` at states ``x0 (B, nx)``.
 
@@ -248,6 +272,8 @@ class PlannerKernel:
             tol_change: Relative value-change stopping test.
             first: The line search takes the first accepted trial in the order of ``steps``
                 (backtracking; the later trials are not evaluated) instead of the lowest one.
+            slope: The reparametrisation's slope per input ``(nu,)``, C-contiguous float64 (its
+                address is passed, so keep one array per caller), or ``None`` (1).
 
         Returns:
             ``(z (B, H*nu), f (B,), iterations (B,), loops (B,), failed (B,) bool)``: ``iterations``
@@ -256,8 +282,10 @@ class PlannerKernel:
             gradient was not finite (``f`` is then that value, not NaN-masked).
 
         Raises:
+            ValueError: ``slope`` of another shape.
             MemoryError: the kernel's scratch could not be allocated.
         """
+        slope_p = self._slope_address(slope)
         x, z_start = _arr(x0), _arr(z0)
         B, n = z_start.shape
         key = tuple(steps)
@@ -272,7 +300,8 @@ class PlannerKernel:
         with self._current_goal():
             rc = self._solve(
                 B, x.ctypes.data, z_start.ctypes.data, horizon, reparam_code, self.weight, self.penalty_margin,
-                self._mid_p, self._half_p, budget, history, st.shape[0], st_p, int(first), c1, tol_grad, tol_change,
+                self._mid_p, self._half_p, slope_p, budget, history, st.shape[0], st_p, int(first), c1, tol_grad,
+                tol_change,
                 real_p, real_p + 8 * B * n, ints_p, ints_p + 8 * B, ints_p + 16 * B,
             )  # fmt: skip
         if rc != 0:

@@ -219,25 +219,28 @@ static void backup_input_value(const double* x, double* u) {{
 #define PENALTY_GRADIENT(x, delta, l, lx) penalised_gradient(x, l, lx)
 #endif
 
-/* The problem's constants: horizon, penalty, box and reparametrisation (0 tanh, 1 sin, 2 identity). */
+/* The problem's constants: horizon, penalty, box and reparametrisation (0 tanh, 1 sin, 2 identity), and the
+   reparametrisation's slope per input (NULL: 1 for every input). */
 typedef struct {{
     int H, reparam;
     double weight, delta;
     const double* mid;
     const double* half;
+    const double* slope;
 }} problem_t;
 
-/* u = mid + half squash(z) for one stage; du = d u / d z (the torch backward's own formula). */
+/* u = mid + half squash(slope z) for one stage; du = d u / d z (the torch backward's own formula). */
 static void to_input(const problem_t* p, const double* z, double* u, double* du) {{
     int q;
     for (q = 0; q < NU; q++) {{
         if (p->reparam == 0) {{
-            double y = tanh(z[q]);
+            double y = tanh(p->slope ? p->slope[q] * z[q] : z[q]);
             u[q] = p->mid[q] + p->half[q] * y;
-            if (du) du[q] = p->half[q] * (1.0 - y * y);
+            if (du) du[q] = p->slope ? p->half[q] * (1.0 - y * y) * p->slope[q] : p->half[q] * (1.0 - y * y);
         }} else if (p->reparam == 1) {{
-            u[q] = p->mid[q] + p->half[q] * sin(z[q]);
-            if (du) du[q] = p->half[q] * cos(z[q]);
+            double a = p->slope ? p->slope[q] * z[q] : z[q];
+            u[q] = p->mid[q] + p->half[q] * sin(a);
+            if (du) du[q] = p->slope ? p->half[q] * cos(a) * p->slope[q] : p->half[q] * cos(a);
         }} else {{
             u[q] = z[q];
             if (du) du[q] = 1.0;
@@ -330,7 +333,7 @@ static double plan_gradient(const problem_t* p, const double* x0, const double* 
 /* Values of m plans per row: x0 (n, NX), U (n, m, H NU) in the problem's variables -> out (n, m). */
 int values(int n, const double* x0, int m, const double* U, int H, int reparam, double weight, double delta,
             const double* mid, const double* half, double* out) {{
-    problem_t p = {{H, reparam, weight, delta, mid, half}};
+    problem_t p = {{H, reparam, weight, delta, mid, half, NULL}};
     double* X = malloc(sizeof(double) * (size_t)(H + 1) * NX);
     int b, j, exact;
     if (!X) return -1;
@@ -343,8 +346,8 @@ int values(int n, const double* x0, int m, const double* U, int H, int reparam, 
 
 /* Value and gradient of one plan per row: x0 (n, NX), z (n, H NU) -> f (n), g (n, H NU). 0, or -1 (no memory). */
 int value_gradient(int n, const double* x0, const double* z, int H, int reparam, double weight, double delta,
-                   const double* mid, const double* half, double* f, double* g) {{
-    problem_t p = {{H, reparam, weight, delta, mid, half}};
+                   const double* mid, const double* half, const double* slope, double* f, double* g) {{
+    problem_t p = {{H, reparam, weight, delta, mid, half, slope}};
     double* work = malloc(sizeof(double) * PLAN_WORK(H));
     int b;
     if (!work) return -1;
@@ -413,15 +416,15 @@ static double max_abs(const double* a, int n) {{
 
    x0 (n, NX), z0 (n, H NU) the starts; budget iterations at most; memory m; steps (ns) the trial step sizes;
    take_first: 0 the lowest accepted trial, 1 the first accepted one in the order of steps (backtracking: the trials
-   after it are not evaluated).
+   after it are not evaluated); slope (NU) the reparametrisation's slope per input, or NULL (1).
    Out: z (n, H NU), f (n), iterations (n) (accepted iterations), loops (n) (the iteration in which the row
    became done, 0 if at the start: the torch loop runs max(loops) iterations), failed (n) (the start's value or
    gradient was not finite). Returns 0, or -1 (no memory). */
 int solve(int n, const double* x0, const double* z0, int H, int reparam, double weight, double delta,
-          const double* mid, const double* half, int budget, int m, int ns, const double* steps, int take_first,
-          double c1, double tol_grad, double tol_change, double* zout, double* fout, long long* iterations,
-          long long* loops, long long* failed) {{
-    problem_t p = {{H, reparam, weight, delta, mid, half}};
+          const double* mid, const double* half, const double* slope, int budget, int m, int ns, const double* steps,
+          int take_first, double c1, double tol_grad, double tol_change, double* zout, double* fout,
+          long long* iterations, long long* loops, long long* failed) {{
+    problem_t p = {{H, reparam, weight, delta, mid, half, slope}};
     const int N = H * NU;
     size_t scratch = (size_t)PLAN_WORK(H) + (size_t)N * (2 * m + 6 + ns) + 3 * (size_t)m + 3 * (size_t)ns;
     double* mem = malloc(sizeof(double) * scratch);

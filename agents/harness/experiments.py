@@ -316,8 +316,10 @@ register_experiment(
 # search stalls; smoothed by 1 cm. DECISIONS.md#gmpc-backtracking: the backtracking line search (the first accepted
 # step, down to 3e-4; one value-and-gradient pass where the unit step is taken) makes an iteration cheap enough for
 # 100 iterations to tight tolerances at 0.27-0.53 ms a step (the machine's phase): the gap to IPOPT 1.69 -> 0.35 % on
-# the comparison's starts.
+# the comparison's starts. DECISIONS.md#gmpc-reparam-slope: the torque's variable 3x steeper than the thrust's
+# conditions the problem for L-BFGS: 0.68 -> 0.30 % on the tuning starts, 0.35 -> 0.29 % on the comparison's.
 _QUADROTOR_GMPC: dict[str, Any] = {
+    "reparam_slope": (1.0, 3.0),
     "cost_smoothing": 1e-2,
     "max_iterations": 100,
     "tol_change": 1e-9,

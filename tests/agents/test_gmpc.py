@@ -21,10 +21,13 @@ TIGHT = GMPCConfig(horizon=10, max_iterations=200, tol_grad=1e-9, tol_change=1e-
 
 
 @pytest.mark.parametrize(
-    ("optimizer", "line_search"), [("batched", "lowest"), ("batched", "first"), ("torch", "lowest")]
+    ("optimizer", "line_search", "slope"),
+    [("batched", "lowest", ()), ("batched", "first", ()), ("torch", "lowest", ()), ("batched", "first", (0.2,))],
 )
-def test_finds_the_linear_quadratic_optimum(lq_task, optimizer: str, line_search: str) -> None:
-    agent = GMPC(lq_task, dataclasses.replace(TIGHT, optimizer=optimizer, line_search=line_search))
+def test_finds_the_linear_quadratic_optimum(lq_task, optimizer: str, line_search: str, slope: tuple) -> None:
+    """The Riccati optimum; a reparametrisation slope changes the variables, not the optimum."""
+    cfg = dataclasses.replace(TIGHT, optimizer=optimizer, line_search=line_search, reparam_slope=slope)
+    agent = GMPC(lq_task, cfg)
     x0 = np.array([1.0, -0.5])
     U_star, value = lq_task.optimum(x0, 10)
     U, cost = agent.solve(torch.as_tensor(x0)[None])
@@ -144,6 +147,38 @@ def test_act_prefers_info_state_and_exposes_plan() -> None:
         agent.act(np.array([np.nan, 0.0, 0.0]))
 
 
+@pytest.mark.parametrize("reparam", ["tanh", "sin"])
+def test_reparam_slope_maps_the_same_plans(reparam: str) -> None:
+    """``U = mid + half squash(s Z)``: known values, the inverse, the clamp on ``|s Z|``."""
+    task = UnicycleTask()  # nu = 1, the box [-omega_max, omega_max]
+    s = 4.0
+    agent = GMPC(task, GMPCConfig(horizon=3, reparam=reparam, reparam_slope=(s,)))  # type: ignore[arg-type]
+    plain = GMPC(task, GMPCConfig(horizon=3, reparam=reparam))  # type: ignore[arg-type]
+    z = torch.tensor([[0.1, -0.3, 0.2]], dtype=torch.float64)
+    squash = torch.sin if reparam == "sin" else torch.tanh
+    high = float(task.u_high[0])
+    torch.testing.assert_close(agent._to_plan(z)[0, :, 0], high * squash(s * z[0]), rtol=0, atol=1e-15)
+    torch.testing.assert_close(agent._to_plan(z), plain._to_plan(s * z), rtol=0, atol=0)
+    U = agent._to_plan(z)
+    torch.testing.assert_close(agent._to_latent(U), z, rtol=0, atol=1e-12)
+    c = agent.config.warm_start_clamp
+    far = agent._to_latent(torch.full((1, 3, 1), high, dtype=torch.float64))  # a saturated plan
+    torch.testing.assert_close(s * far, torch.full_like(far, c), rtol=0, atol=1e-12)
+    torch.testing.assert_close(agent._clamp_latent(torch.full((1, 3), 10.0, dtype=torch.float64)),
+                               torch.full((1, 3), c / s, dtype=torch.float64), rtol=0, atol=0)  # fmt: skip
+
+
+@pytest.mark.parametrize("backend", ["torch", "native"])
+def test_unit_reparam_slope_is_the_default_bit_for_bit(backend: str, closed_loop: Callable[..., Any]) -> None:
+    env_id = safe_nav_envs.get_profile("quadrotor").id
+    env = gym.make(env_id)
+    cfg = GMPCConfig(backend=backend, max_iterations=10)  # type: ignore[arg-type]
+    s_ref, a_ref, _ = closed_loop(env_id, GMPC.from_env(env, cfg), 3)
+    s, a, _ = closed_loop(env_id, GMPC.from_env(env, dataclasses.replace(cfg, reparam_slope=(1.0, 1.0))), 3)
+    np.testing.assert_array_equal(a, a_ref)
+    np.testing.assert_array_equal(s, s_ref)
+
+
 def test_config_validation() -> None:
     with pytest.raises(ValueError, match="horizon"):
         GMPCConfig(horizon=0)
@@ -161,6 +196,11 @@ def test_config_validation() -> None:
             GMPCConfig(**{field: 8.0})
     with pytest.raises(ValueError, match="max_iterations must be an int >= 0"):
         GMPCConfig(max_iterations=True)
+    for slope in ((1.0, 0.0), (float("nan"),), (True,), [1.0]):
+        with pytest.raises(ValueError, match="reparam_slope must be a tuple of finite numbers > 0"):
+            GMPCConfig(reparam_slope=slope)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"needs one slope per input \(1 for UnicycleTask\), got \(1.0, 2.0\)"):
+        GMPC(UnicycleTask(), GMPCConfig(reparam_slope=(1.0, 2.0)))
 
 
 @pytest.mark.slow

@@ -58,18 +58,32 @@ def test_values_and_gradients_equal_torch_autograd(name: str) -> None:
     f_u, g_u = kernel.value_gradient(x, U.detach().reshape(6, -1), 20, "identity")
     assert _relative(f_u, cost.detach().numpy()) < 1e-10
     assert _relative(g_u, dU.reshape(6, -1).numpy()) < 1e-10
+    # with a reparametrisation slope per input, for both squashes
+    slope = np.linspace(0.5, 3.0, task.nu)
+    for reparam in ("tanh", "sin"):
+        sloped = GMPC(task, GMPCConfig(reparam=reparam, reparam_slope=tuple(slope)))  # type: ignore[arg-type]
+        f_ref, g_ref = sloped._value_and_grad(z, x)
+        f, g = kernel.value_gradient(x, z, 20, reparam, slope)
+        assert _relative(f, f_ref.numpy()) < 1e-10
+        assert _relative(g, g_ref.numpy()) < 1e-10
+    with pytest.raises(ValueError, match=rf"slope must be a C-contiguous float64 array of shape \({task.nu},\)"):
+        kernel.value_gradient(x, z, 20, "tanh", np.ones(task.nu + 1))
     plans = U.detach().unsqueeze(0).expand(6, 6, 20, task.nu).contiguous()  # every plan from every state
     with torch.no_grad():
         want = agent.cost(x.unsqueeze(1), plans)[0]
     assert _relative(kernel.values(x, plans), want.numpy()) < 1e-10
 
 
-@pytest.mark.parametrize("line_search", ["lowest", "first"])
+@pytest.mark.parametrize(("line_search", "sloped"), [("lowest", False), ("first", False), ("first", True)])
 @pytest.mark.parametrize("name", sorted(TASKS))
-def test_native_solve_equals_the_torch_batched_solve(name: str, line_search: str) -> None:
-    """Both line-search rules; under ``"first"`` the kernel evaluates only the trials up to the accepted one."""
+def test_native_solve_equals_the_torch_batched_solve(name: str, line_search: str, sloped: bool) -> None:
+    """Both line-search rules; under ``"first"`` the kernel evaluates only the trials up to the accepted one.
+
+    ``sloped``: a reparametrisation slope per input (``GMPCConfig.reparam_slope``) on both backends.
+    """
     task = TASKS[name]()
-    cfg = GMPCConfig(line_search=line_search)  # type: ignore[arg-type]
+    slope = tuple(float(v) for v in np.linspace(0.5, 3.0, task.nu)) if sloped else ()
+    cfg = GMPCConfig(line_search=line_search, reparam_slope=slope)  # type: ignore[arg-type]
     ref, native = GMPC(task, cfg), GMPC(task, GMPCConfig(**{**cfg.__dict__, "backend": "native"}))
     assert native.backend == "native" and native.native_error is None
     x = _states(task, 8, seed=2)
@@ -123,13 +137,21 @@ def test_native_plan_keeps_the_torch_bookkeeping(name: str) -> None:
     assert _relative(c_n.numpy(), c_r.numpy()) < 1e-9
 
 
-def test_multi_start_runs_on_the_native_kernel() -> None:
-    task = UnicycleTask()
-    cfg = GMPCConfig(initial_plans=("shifted", "centre"), perturbed_starts=2)
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_multi_start_runs_on_the_native_kernel(name: str) -> None:
+    """With a reparametrisation slope where the task has more than one input (the clamp is on ``|s Z|``)."""
+    task = TASKS[name]()
+    slope = (1.0, 3.0) if task.nu == 2 else ()
+    cfg = GMPCConfig(initial_plans=("shifted", "centre"), perturbed_starts=2, reparam_slope=slope)
     ref, native = GMPC(task, cfg), GMPC(task, GMPCConfig(**{**cfg.__dict__, "backend": "native"}))
     x = _states(task, 2, seed=6)
     torch.testing.assert_close(native.plan(x), ref.plan(x), atol=1e-6, rtol=0)
     assert native.stats.last_starts == ref.stats.last_starts
+    # the second solve starts from the shifted plans, clamped on both backends alike
+    torch.testing.assert_close(native.plan(x), ref.plan(x), atol=1e-5, rtol=0)
+    if slope:
+        z0 = ref._clamp_latent(torch.full((1, 20 * task.nu), 10.0, dtype=torch.float64))
+        torch.testing.assert_close(z0.view(20, task.nu)[0], cfg.warm_start_clamp / torch.tensor(slope).double())
 
 
 @pytest.mark.parametrize("name", sorted(TASKS))
