@@ -129,8 +129,8 @@ class GMPCConfig:
             unclamped shift. A plan stuck at a saturated torque spins the
             quadrotor up; a lower clamp frees it but costs bang-bang optimality.
             Default 1.5 (chosen by a sweep, DECISIONS.md#gmpc-warm-start-clamp).
-        reparam: Box reparametrisation, ``"tanh"`` (``U = mid + half tanh(Z)``)
-            or ``"sin"`` (``U = mid + half sin(Z)``, no saturation plateau;
+        reparam: Box reparametrisation, ``"tanh"`` (``U = mid + half tanh(s Z)``, ``s`` of
+            ``reparam_slope``) or ``"sin"`` (``U = mid + half sin(s Z)``, no saturation plateau;
             no better in closed loop, DECISIONS.md#gmpc-reparam). Default ``"tanh"``.
         reparam_slope: The reparametrisation's slope per input channel, ``s`` in
             ``U = mid + half * squash(s * Z)``: ``nu`` finite numbers ``> 0``, or ``()`` (the

@@ -68,7 +68,8 @@ __all__ = [
 #: is ``"native"`` where the config allows it and the kernel builds, else ``"torch"``.
 BACKENDS: tuple[str, ...] = ("auto", "torch", "native")
 
-#: The plan variables the kernel takes: ``U = mid + half tanh(Z)``, ``mid + half sin(Z)``, or ``U`` itself.
+#: The plan variables the kernel takes: ``U = mid + half tanh(s Z)``, ``mid + half sin(s Z)`` (``s`` a slope per
+#: input, 1 without one), or ``U`` itself.
 REPARAMS: dict[str, int] = {"tanh": 0, "sin": 1, "identity": 2}
 
 #: Random points at which the generated maps are compared with torch when a kernel is built.
