@@ -328,13 +328,12 @@ class GMPC:
                 f"reparam_slope needs one slope per input ({task.nu} for {type(task).__name__}), "
                 f"got {cfg.reparam_slope!r}"
             )
-        #: ``s`` of ``U = mid + half squash(s Z)`` ``(nu,)``, or None (1: the plain reparametrisation).
-        self._slope = torch.tensor(cfg.reparam_slope, dtype=cfg.dtype) if cfg.reparam_slope else None
-        self._slope_np = None if self._slope is None else np.ascontiguousarray(self._slope.numpy(), dtype=np.float64)
-        # The warm-start clamp on Z (H*nu,): |s Z| <= warm_start_clamp.
-        bound = cfg.warm_start_clamp / (torch.ones(task.nu, dtype=cfg.dtype) if self._slope is None else self._slope)
-        self._z_bound = bound.repeat(cfg.horizon)
-        self._z_bound_np = self._z_bound.numpy().astype(np.float64)
+        # s of U = mid + half squash(s Z) (nu,), ones for () (a product with 1 is exact: the plain
+        # reparametrisation bit for bit), and the warm-start clamp on Z (H*nu,): |s Z| <= warm_start_clamp.
+        self._slope = torch.tensor(cfg.reparam_slope or (1.0,) * task.nu, dtype=cfg.dtype)
+        self._z_bound = (cfg.warm_start_clamp / self._slope).repeat(cfg.horizon)
+        self._slope_np = np.ascontiguousarray(self._slope.numpy(), dtype=np.float64)  # the native path's
+        self._z_bound_np = np.ascontiguousarray(self._z_bound.numpy(), dtype=np.float64)
         self._steps = torch.tensor(cfg.line_search_steps, dtype=cfg.dtype)
         if "backup" in cfg.initial_plans and not getattr(task, "has_backup", False):
             name = type(task).__name__
@@ -386,9 +385,7 @@ class GMPC:
     # --- the objective in tanh variables ------------------------------------
     def _to_plan(self, z: Tensor) -> Tensor:
         """``Z (..., H*nu)`` -> ``U (..., H, nu)`` inside the box."""
-        z = z.reshape((*z.shape[:-1], self.config.horizon, self.task.nu))
-        if self._slope is not None:
-            z = z * self._slope
+        z = z.reshape((*z.shape[:-1], self.config.horizon, self.task.nu)) * self._slope
         squash = torch.sin(z) if self.config.reparam == "sin" else torch.tanh(z)
         return self._mid + self._half * squash
 
@@ -400,13 +397,10 @@ class GMPC:
             z = torch.asin(ratio.clamp(-math.sin(min(c, math.pi / 2)), math.sin(min(c, math.pi / 2))))
         else:
             z = torch.atanh(ratio.clamp(-math.tanh(c), math.tanh(c)))
-        return (z if self._slope is None else z / self._slope).flatten(-2)
+        return (z / self._slope).flatten(-2)
 
     def _clamp_latent(self, z: Tensor) -> Tensor:
         """``z (..., H*nu)`` with ``|s Z|`` clamped to ``warm_start_clamp``."""
-        if self._slope is None:
-            c = self.config.warm_start_clamp
-            return z.clamp(-c, c)
         return torch.minimum(torch.maximum(z, -self._z_bound), self._z_bound)
 
     def _objective(self, z: Tensor, x0: Tensor) -> tuple[Tensor, Tensor]:
@@ -626,7 +620,7 @@ class GMPC:
         st.last_iterations = iterations.tolist()
         st.last_starts = [0] * B
         st.start_wins[0] += B - int(bad.sum())
-        first = z[:, :nu] if self._slope_np is None else z[:, :nu] * self._slope_np
+        first = z[:, :nu] * self._slope_np
         squash = np.sin(first) if cfg.reparam == "sin" else np.tanh(first)
         return np.minimum(np.maximum(kernel.mid + kernel.half * squash, self._low_np), self._high_np)
 
