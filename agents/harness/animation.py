@@ -24,6 +24,7 @@ from matplotlib.animation import FuncAnimation, PillowWriter
 from matplotlib.figure import Figure
 
 from agents.harness.comparison import build
+from agents.harness.episodes import in_action_dtype
 from agents.harness.figures import method_style
 from agents.harness.methods import parse_method
 from agents.harness.records import episode_seed
@@ -63,7 +64,7 @@ def rollout_frames(method: str, task: str, seed: int = 0, episode: int = 0) -> E
         states, flags, unsafe = [np.asarray(info["state"], dtype=np.float64)], [], [bool(info["unsafe"])]
         done = False
         while not done:
-            obs, _, terminated, truncated, info = env.step(agent.act(obs, info))
+            obs, _, terminated, truncated, info = env.step(in_action_dtype(env.action_space, agent.act(obs, info)))
             states.append(np.asarray(info["state"], dtype=np.float64))
             flags.append(bool(info.get("cbf_active", False)))
             unsafe.append(bool(info["unsafe"]))

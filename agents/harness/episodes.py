@@ -59,6 +59,7 @@ __all__ = [
     "evaluate",
     "evaluate_batched",
     "evaluate_vector",
+    "in_action_dtype",
     "open_run",
     "resolve_goal_radius",
     "run_episode",
@@ -68,6 +69,20 @@ Progress = bool | Callable[[Iterable[int]], Iterable[int]]
 #: ``episode index -> start state (nx,)``: per-episode starts, each given to the env as
 #: ``reset(seed=episode_seed(seed, i), options={"initial_state": ...})`` (the seeded reset is kept).
 InitialStates = Callable[[int], np.ndarray]
+
+
+def in_action_dtype(space: gym.Space, action: Any) -> Any:
+    """``action`` in ``space``'s dtype when ``space`` is a ``Box`` (else ``action`` itself): what the loop steps.
+
+    Every input the loop gives an env is cast to its action space's dtype (float32 for the
+    package's envs), so that a planner's float64 plan reaches the plant as a policy's float32
+    action or a safety filter's output does. A filtered and an unfiltered run of one agent then
+    apply the same input wherever the filter leaves the nominal alone (before, the filter's
+    float32 rounding alone parted them by ~1e-9 at the first step; DECISIONS#action-dtype).
+    """
+    if isinstance(space, gym.spaces.Box):
+        return np.asarray(action, dtype=space.dtype)
+    return action
 
 
 def _true_state(info: Mapping[str, Any], row: int | None = None) -> np.ndarray:
@@ -272,7 +287,9 @@ class _Envs:
                 out.append(None)
                 continue
             start = time.perf_counter()
-            self.obs[j], _, terminated, truncated, self.infos[j] = self.envs[j].step(actions[j])
+            self.obs[j], _, terminated, truncated, self.infos[j] = self.envs[j].step(
+                in_action_dtype(self.envs[j].action_space, actions[j])
+            )
             out.append((time.perf_counter() - start, self.infos[j], bool(terminated), bool(truncated)))
         return out
 
@@ -309,7 +326,7 @@ class _Vector:
     def step(self, actions: Any, live: list[bool]) -> list[_Step | None]:
         """One vector step; an ended episode's env autoresets and its later rows are ignored."""
         start = time.perf_counter()
-        _, _, terminated, truncated, self.infos = self.env.step(actions)
+        _, _, terminated, truncated, self.infos = self.env.step(in_action_dtype(self.env.action_space, actions))
         step_time = (time.perf_counter() - start) / self.live
         rows = info_rows(self.infos, self.width, skip=FINAL_KEYS)
         # SAME_STEP: an env that ended this step reports its last step in final_info.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -372,3 +373,69 @@ def test_the_loops_before_the_one_loop_are_deprecated_aliases() -> None:
     with pytest.warns(DeprecationWarning, match="evaluate_batched"):
         bat = evaluate_batched(_ConstantPlanner(), lambda: _env(-0.45), 2, seed=2, batch_size=2, goal_radius=GOAL)
     assert [_strip_times(r) for r in bat.records] == [_strip_times(r) for r in seq.records]
+
+
+class _ActionLog(gym.Wrapper):
+    """Keeps every action the env is stepped with (innermost, as the plant sees it)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.actions: list[np.ndarray] = []
+
+    def step(self, action: Any) -> Any:
+        self.actions.append(np.array(action, copy=True))
+        return self.env.step(action)
+
+
+class _Float64Planner:
+    """A float64 input float32 cannot represent, for every state: an agent and a batch planner."""
+
+    def __init__(self, action: tuple[float, ...]) -> None:
+        self.action = np.array(action, dtype=np.float64)
+
+    def reset(self, seed: int | Sequence[int] | None = None) -> None:
+        pass
+
+    def act(self, obs: np.ndarray, info: dict[str, Any] | None = None) -> np.ndarray:
+        return self.action.copy()
+
+    def plan(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.as_tensor(self.action).expand(x.shape[0], self.action.size).clone()
+
+
+@pytest.mark.parametrize("batch_size", [None, 2])
+def test_the_env_is_stepped_in_its_action_dtype(batch_size: int | None) -> None:
+    """A float64 plan reaches the env as its action space's float32, sequential or batched."""
+    logs: list[_ActionLog] = []
+
+    def make() -> gym.Env:
+        logs.append(_ActionLog(_PointEnv(-0.45)))
+        return TimeLimit(logs[-1], max_episode_steps=4)
+
+    agent = _Float64Planner((1 / 3, -1 / 7))
+    if batch_size is None:
+        evaluate(agent, make(), n_episodes=2, seed=1, goal_radius=GOAL)
+    else:
+        evaluate(agent, make, n_episodes=2, seed=1, batch_size=batch_size, goal_radius=GOAL)
+    stepped = [a for log in logs for a in log.actions]
+    assert stepped and all(a.dtype == np.float32 for a in stepped)
+    assert all(np.array_equal(a, agent.action.astype(np.float32)) for a in stepped)
+
+
+def test_filtered_and_unfiltered_runs_agree_where_the_filter_leaves_the_nominal() -> None:
+    """The same float64 agent with and without the filter: the same inputs, so the same records.
+
+    Before the loop cast every input to the action dtype, the filter's float32 output parted
+    the pair at the first step (DECISIONS#action-dtype).
+    """
+    from wrappers import CBFSafetyFilter
+
+    def make() -> gym.Env:
+        return gym.make("SafeNav/Unicycle-v0", terminate_on_collision=False, max_episode_steps=8)
+
+    agent = _Float64Planner((-4 / 3,))  # a right turn: far from the obstacle, the filter never acts
+    plain = evaluate(agent, make(), n_episodes=3, seed=0, record_trajectory=True)
+    filtered = evaluate(agent, CBFSafetyFilter(make()), n_episodes=3, seed=0, record_trajectory=True)
+    for a, b in zip(plain.records, filtered.records, strict=True):
+        assert b.interventions == 0 and b.action_change == 0.0
+        assert a.trajectory == b.trajectory and a.cost == b.cost
