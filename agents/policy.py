@@ -30,6 +30,7 @@ the ones shipped with this package or produced by your own training runs.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -213,6 +214,18 @@ class PolicyAgent:
         """Action dimension."""
         return self._low.size
 
+    @property
+    def fingerprint(self) -> str:
+        """What identifies this agent beyond its type and spec: its weights and its action mode.
+
+        ``weights=sha256:<hex>`` of the model's ``state_dict`` (each tensor's name, dtype, shape and
+        bytes; an SB3 algorithm's ``policy``), ``weights=unknown`` for a model without one, then
+        ``deterministic=<bool>``. :func:`agents.harness.records.describe` includes it, so a resume
+        refuses the records of another policy (a retrained or re-shipped one) instead of taking them.
+        It is computed on each call (the weights may have been trained further).
+        """
+        return f"weights={_weights_digest(self.model)} deterministic={self.deterministic}"
+
     def reset(self, seed: int | None = None) -> None:
         """Start an episode. The policies are memoryless; a stochastic agent reseeds torch."""
         if not self.deterministic and seed is not None:
@@ -245,6 +258,20 @@ class PolicyAgent:
             u = np.clip(action, self._low, self._high)
         # Casting to the box dtype could round a value just outside a float32 bound; clip again in that dtype.
         return np.clip(u.astype(self._dtype), self._low.astype(self._dtype), self._high.astype(self._dtype))
+
+
+def _weights_digest(model: object) -> str:
+    """``sha256:<hex>`` of ``model``'s (or its ``policy``'s) ``state_dict``, or ``unknown`` without one."""
+    module = model if callable(getattr(model, "state_dict", None)) else getattr(model, "policy", None)
+    state_dict = getattr(module, "state_dict", None)
+    if not callable(state_dict):
+        return "unknown"
+    digest = hashlib.sha256()
+    for name, value in state_dict().items():
+        tensor = torch.as_tensor(value).detach().cpu().contiguous()
+        digest.update(f"{name}|{tensor.dtype}|{tuple(tensor.shape)}|".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return "sha256:" + digest.hexdigest()
 
 
 # --- loading -----------------------------------------------------------------------

@@ -448,6 +448,10 @@ def _vector_chain(env: VectorEnv) -> str:
 def describe(obj: object) -> str:
     """What identifies an agent or env for resuming: its type (wrapper chain), arguments and config.
 
+    An agent's ``spec`` and, where it has one, its ``fingerprint`` string (what its type, spec and
+    config do not say, e.g. :attr:`agents.policy.PolicyAgent.fingerprint`: the policy's weights) are
+    part of it.
+
     A vector env is described without its ``num_envs``: its episodes do not depend on it.
     """
     if isinstance(obj, (gym.Env, VectorEnv)):
@@ -467,6 +471,9 @@ def describe(obj: object) -> str:
         text = type(obj).__qualname__
         spec = getattr(obj, "spec", None)
         text += f" spec={spec!r}" if spec is not None else ""
+        # What a type, spec and config do not say (a policy's weights: agents.policy.PolicyAgent.fingerprint).
+        fingerprint = getattr(obj, "fingerprint", None)
+        text += f" {fingerprint}" if isinstance(fingerprint, str) else ""
     config = getattr(obj, "config", None)
     return text + (f" config={config!r}" if config is not None else "")
 

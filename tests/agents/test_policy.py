@@ -234,3 +234,38 @@ def test_a_format_1_manifest_with_cbf_trained_still_loads(tmp_path: Path) -> Non
     assert isinstance(agent, PolicyAgent)
     with pytest.raises(KeyError, match="shielded=False"):
         load_policy("sac", ENV_IDS[0], shielded=False, directory=tmp_path)
+
+
+class _Net(torch.nn.Module):
+    """A torch policy with SB3's predict: its weights are what its fingerprint hashes."""
+
+    def __init__(self, nu: int) -> None:
+        super().__init__()
+        self.layer = torch.nn.Linear(1, nu)
+
+    def predict(self, observation: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, None]:
+        return np.zeros(self.layer.out_features, dtype=np.float32), None
+
+
+def test_the_fingerprint_names_the_weights_and_the_action_mode(tmp_path: Path) -> None:
+    """Equal weights, equal fingerprints; one changed weight or the mode, another; resume refuses it."""
+    from agents.harness.records import RecordsMismatchError
+
+    env = gym.make("SafeNav/Unicycle-v0", max_episode_steps=3)
+    torch.manual_seed(0)
+    net = _Net(1)
+    same = _Net(1)
+    same.load_state_dict(net.state_dict())
+    a, b = PolicyAgent.for_env(net, env), PolicyAgent.for_env(same, env)
+    assert a.fingerprint == b.fingerprint and a.fingerprint.startswith("weights=sha256:")
+    assert a.fingerprint != PolicyAgent.for_env(net, env, deterministic=False).fingerprint
+    with torch.no_grad():
+        same.layer.bias[0] += 1e-7
+    assert a.fingerprint != b.fingerprint
+    assert "weights=unknown" in PolicyAgent.for_env(_Constant(np.zeros(1)), env).fingerprint
+    # The records of one policy are not taken for another's.
+    path = tmp_path / "policy.jsonl"
+    evaluate(a, env, n_episodes=1, seed=0, jsonl_path=path)
+    with pytest.raises(RecordsMismatchError, match="agent"):
+        evaluate(b, env, n_episodes=2, seed=0, jsonl_path=path)
+    assert len(evaluate(a, env, n_episodes=2, seed=0, jsonl_path=path).records) == 2
