@@ -79,6 +79,10 @@ def in_action_dtype(space: gym.Space, action: Any) -> Any:
     action or a safety filter's output does. A filtered and an unfiltered run of one agent then
     apply the same input wherever the filter leaves the nominal alone (before, the filter's
     float32 rounding alone parted them by ~1e-9 at the first step; DECISIONS#action-dtype).
+    The one exception is an input on a bound the dtype cannot hold (the quadrotor's thrust limit
+    ``2 m g = 19.62`` N): unfiltered, the env clips ``float32(19.62)`` back to the bound; the filter
+    sends the float32 value just inside it, the input it certified whatever the plant does with one
+    outside its box, one float32 step (2e-6 N) lower.
     """
     if isinstance(space, gym.spaces.Box):
         return np.asarray(action, dtype=space.dtype)

@@ -439,3 +439,16 @@ def test_filtered_and_unfiltered_runs_agree_where_the_filter_leaves_the_nominal(
     for a, b in zip(plain.records, filtered.records, strict=True):
         assert b.interventions == 0 and b.action_change == 0.0
         assert a.trajectory == b.trajectory and a.cost == b.cost
+
+
+def test_in_action_dtype_known_answers() -> None:
+    """A ``Box`` casts to its dtype (float32 or float64, lists too); other spaces pass the action through."""
+    from agents.harness.episodes import in_action_dtype
+
+    f32 = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    f64 = gym.spaces.Box(-1.0, 1.0, (2,), np.float64)
+    got = in_action_dtype(f32, [1 / 3, -1.0])
+    assert got.dtype == np.float32 and np.array_equal(got, np.array([1 / 3, -1.0], np.float32))
+    x = np.array([1 / 3, 0.25])
+    assert in_action_dtype(f64, x).dtype == np.float64 and np.array_equal(in_action_dtype(f64, x), x)
+    assert in_action_dtype(gym.spaces.Discrete(3), 2) == 2
