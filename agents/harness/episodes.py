@@ -83,10 +83,24 @@ def in_action_dtype(space: gym.Space, action: Any) -> Any:
     ``2 m g = 19.62`` N): unfiltered, the env clips ``float32(19.62)`` back to the bound; the filter
     sends the float32 value just inside it, the input it certified whatever the plant does with one
     outside its box, one float32 step (2e-6 N) lower.
+
+    Only real numbers (ints, floats) are cast: anything else (``None``, booleans, complex
+    numbers, strings, ragged lists) reaches the env as the agent gave it, so that the env's own
+    check names it instead of a cast turning it into a number (``None`` into NaN, ``True`` into 1);
+    and only into a floating dtype (an integer ``Box`` gets the input as given, not truncated). A
+    finite input beyond the dtype's range (``1e39`` for float32) is kept as given too, for the env
+    to clip, never made ``inf``.
     """
-    if isinstance(space, gym.spaces.Box):
-        return np.asarray(action, dtype=space.dtype)
-    return action
+    if not isinstance(space, gym.spaces.Box) or action is None or not np.issubdtype(space.dtype, np.floating):
+        return action
+    try:
+        raw = np.asarray(action)
+    except (TypeError, ValueError):
+        return action
+    if raw.dtype.kind not in "iuf":
+        return action
+    cast = raw.astype(space.dtype)
+    return cast if np.array_equal(np.isfinite(cast), np.isfinite(raw)) else action
 
 
 def _true_state(info: Mapping[str, Any], row: int | None = None) -> np.ndarray:

@@ -452,3 +452,42 @@ def test_in_action_dtype_known_answers() -> None:
     x = np.array([1 / 3, 0.25])
     assert in_action_dtype(f64, x).dtype == np.float64 and np.array_equal(in_action_dtype(f64, x), x)
     assert in_action_dtype(gym.spaces.Discrete(3), 2) == 2
+    ints = gym.spaces.Box(0, 5, (1,), np.int64)
+    assert np.array_equal(in_action_dtype(ints, np.array([2.7])), [2.7])  # not truncated to 2
+    huge = np.array([1e39, 0.5])  # finite, beyond float32: kept for the env to clip, never inf
+    assert in_action_dtype(f32, huge) is huge
+    nan = np.array([np.nan, 0.5])
+    assert np.isnan(in_action_dtype(f32, nan)[0])  # non-finite stays non-finite: the env names it
+    # What is not a real number is passed as it is, for the env's own check to name.
+    for bad in (None, [True], [1 + 2j], ["a"], "1", {"u": 1.0}, [1.0, [2.0]]):
+        assert in_action_dtype(f32, bad) is bad
+
+
+class _Returns:
+    """An agent whose every action is ``action``."""
+
+    def __init__(self, action: Any) -> None:
+        self.action = action
+
+    def reset(self, seed: int | None = None) -> None:
+        pass
+
+    def act(self, obs: np.ndarray, info: dict[str, Any] | None = None) -> Any:
+        return self.action
+
+
+@pytest.mark.parametrize(
+    ("action", "match"),
+    [
+        (None, r"action must be real.*got None"),
+        ([True], r"action must be real.*booleans"),
+        ([1 + 2j], r"action must be real.*complex"),
+        (["a"], r"action must be real.*strings"),
+        ([float("nan")], r"finite|NaN"),
+    ],
+)
+def test_a_bad_action_is_named_by_the_env_through_the_loop(action: Any, match: str) -> None:
+    """The loop's cast never turns a bad action into a number: the env's own error reaches the caller."""
+    env = gym.make("SafeNav/Unicycle-v0", max_episode_steps=3)
+    with pytest.raises(ValueError, match=match):
+        evaluate(_Returns(action), env, n_episodes=1, seed=0)
