@@ -7,13 +7,15 @@ panel, the task's scene, both paths growing step by step in the figures' styles
 (:func:`~agents.harness.figures.method_style`), each step on which the filter changed the
 action marked on the filtered path, and the first unsafe state of either marked with an ``x``.
 
-This is a picture, not an evaluation: the two episodes are stepped here, one step at a time,
-recording only the states and the filter's ``info["cbf_active"]`` flags (no records, no
-timing); the tables come from :mod:`agents.harness.episodes`.
+The episodes are those of the evaluation: each is run by the one episode loop
+(:func:`~agents.harness.episodes.run_episode`, a planner's plans offered to the filter as in the
+comparison), the states taken from its record's trajectory and the filter's per-step
+``info["cbf_active"]`` and ``info["unsafe"]`` flags kept by its ``observer``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,10 +26,9 @@ from matplotlib.animation import FuncAnimation, PillowWriter
 from matplotlib.figure import Figure
 
 from agents.harness.comparison import build
-from agents.harness.episodes import in_action_dtype
+from agents.harness.episodes import run_episode
 from agents.harness.figures import method_style
 from agents.harness.methods import parse_method
-from agents.harness.records import episode_seed
 from safe_nav_envs import get_profile
 
 __all__ = ["EpisodeFrames", "animate_episode", "rollout_frames"]
@@ -57,21 +58,21 @@ def rollout_frames(method: str, task: str, seed: int = 0, episode: int = 0) -> E
         ValueError: an unknown method or task (as :func:`~agents.harness.comparison.build`).
     """
     agent, env = build(parse_method(method), task)
-    try:
-        s = episode_seed(seed, episode)
-        agent.reset(seed=s)
-        obs, info = env.reset(seed=s)
-        states, flags, unsafe = [np.asarray(info["state"], dtype=np.float64)], [], [bool(info["unsafe"])]
-        done = False
-        while not done:
-            obs, _, terminated, truncated, info = env.step(in_action_dtype(env.action_space, agent.act(obs, info)))
-            states.append(np.asarray(info["state"], dtype=np.float64))
+    flags: list[bool] = []
+    unsafe: list[bool] = []
+
+    def observe(_episode: int, info: Mapping[str, Any]) -> None:
+        if unsafe:  # a step's info (the first call is the reset's)
             flags.append(bool(info.get("cbf_active", False)))
-            unsafe.append(bool(info["unsafe"]))
-            done = terminated or truncated
-        return EpisodeFrames(parse_method(method).name, np.stack(states), np.array(flags), np.array(unsafe))
+        unsafe.append(bool(info["unsafe"]))
+
+    try:
+        record = run_episode(agent, env, episode, seed, record_trajectory=True, observer=observe)
     finally:
         env.close()
+    assert record.trajectory is not None
+    states = np.asarray(record.trajectory, dtype=np.float64)
+    return EpisodeFrames(parse_method(method).name, states, np.array(flags, dtype=bool), np.array(unsafe, dtype=bool))
 
 
 def animate_episode(method: str, task: str, out: str | Path, seed: int = 0, episode: int = 0, fps: int = 8) -> Path:

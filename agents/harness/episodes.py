@@ -56,6 +56,7 @@ __all__ = [
     "InitialStates",
     "Progress",
     "RunOptions",
+    "StepObserver",
     "evaluate",
     "evaluate_batched",
     "evaluate_vector",
@@ -66,6 +67,8 @@ __all__ = [
 ]
 
 Progress = bool | Callable[[Iterable[int]], Iterable[int]]
+#: ``(episode, info)``: called with an episode's reset info, then with each of its step infos, in order.
+StepObserver = Callable[[int, Mapping[str, Any]], None]
 #: ``episode index -> start state (nx,)``: per-episode starts, each given to the env as
 #: ``reset(seed=episode_seed(seed, i), options={"initial_state": ...})`` (the seeded reset is kept).
 InitialStates = Callable[[int], np.ndarray]
@@ -251,6 +254,11 @@ class RunOptions:
             filter only.
         batch_size: Episodes per chunk when ``env`` is an env factory (``>= 1``); a single env
             runs one episode at a time, a vector env ``num_envs``.
+        observer: A :data:`StepObserver` called with ``(episode, info)`` for each episode's reset
+            info and then each info its steps return (per row on a vector env), in order, on
+            every path; what it keeps is the caller's (the animation's per-step filter flags,
+            :mod:`agents.harness.animation`). Episodes resumed from ``jsonl_path`` are not
+            run, so not observed. ``None``: nothing is called.
     """
 
     goal_radius: float | None = None
@@ -260,6 +268,7 @@ class RunOptions:
     initial_states: InitialStates | None = None
     batch_size: int = 100
     offer_plans: bool = True
+    observer: StepObserver | None = None
 
 
 @runtime_checkable
@@ -379,6 +388,10 @@ def _run_chunk(
         _Recorder(task, i, s, info, radius, options.record_trajectory)
         for i, s, info in zip(chunk, seeds, first, strict=False)
     ]
+    observe = options.observer
+    if observe is not None:
+        for i, info in zip(chunk, first, strict=False):
+            observe(i, info)
     while not all(r.done for r in recorders):
         start = time.perf_counter()
         if act:
@@ -395,6 +408,8 @@ def _run_chunk(
             step = steps[j]
             if step is not None:
                 rec.step(elapsed, step[0], step[1], step[2], step[3], _row(statuses, j))
+                if observe is not None:
+                    observe(rec.episode, step[1])
     return [rec.record() for rec in recorders]
 
 
@@ -437,15 +452,17 @@ def run_episode(
     goal_radius: float | None = None,
     record_trajectory: bool = False,
     initial_states: InitialStates | None = None,
+    observer: StepObserver | None = None,
 ) -> EpisodeRecord:
     """Run one episode from :func:`episode_seed` ``(seed, episode)`` and measure it (:func:`evaluate`'s step).
 
     The env must expose its task model as ``env.unwrapped.task`` (for the terminal
     cost) and put ``state``, ``safety_margin``, ``distance_to_goal`` and
     ``step_cost`` in ``info``. ``goal_radius`` defaults to the env's task profile's;
-    ``initial_states`` as in :class:`RunOptions`.
+    ``initial_states`` and ``observer`` as in :class:`RunOptions`; a planner's plans
+    are offered to the env's filter (``RunOptions.offer_plans``).
     """
-    options = RunOptions(goal_radius, record_trajectory, initial_states=initial_states)
+    options = RunOptions(goal_radius, record_trajectory, initial_states=initial_states, observer=observer)
     return _run_chunk(agent, _Envs([env]), [episode], seed, resolve_goal_radius(env, goal_radius), options, True)[0]
 
 

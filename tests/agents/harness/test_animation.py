@@ -32,3 +32,17 @@ def test_the_gif_has_one_frame_per_state(tmp_path: Path) -> None:
     path = animate_episode("random", "unicycle", tmp_path / "figures" / "episode.gif", episode=3)
     with Image.open(path) as gif:
         assert gif.n_frames == 41 and gif.size[0] > 300
+
+
+def test_the_frames_are_the_evaluations_episode() -> None:
+    """The animation runs the one episode loop: the evaluation's states, interventions and safety, to the bit."""
+    from agents.harness.comparison import build
+    from agents.harness.episodes import run_episode
+    from agents.harness.methods import parse_method
+
+    frames = rollout_frames("random-CBF", "unicycle", seed=0, episode=3)
+    agent, env = build(parse_method("random-CBF"), "unicycle")
+    record = run_episode(agent, env, 3, 0, record_trajectory=True)
+    np.testing.assert_array_equal(frames.states, np.asarray(record.trajectory))
+    assert int(frames.intervened.sum()) == record.interventions > 0
+    assert bool(frames.unsafe.any()) == (not record.safe)

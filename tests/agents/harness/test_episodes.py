@@ -258,9 +258,7 @@ class _ConstantPlanner:
 
 def test_batched_equals_sequential_on_known_task(tmp_path: Path) -> None:
     seq = evaluate(_Constant(), _env(-0.45), n_episodes=7, seed=2, goal_radius=GOAL)
-    bat = evaluate(
-        _ConstantPlanner(), lambda: _env(-0.45), n_episodes=7, seed=2, batch_size=3, goal_radius=GOAL
-    )
+    bat = evaluate(_ConstantPlanner(), lambda: _env(-0.45), n_episodes=7, seed=2, batch_size=3, goal_radius=GOAL)
     assert [_strip_times(r) for r in bat.records] == [_strip_times(r) for r in seq.records]
     path = tmp_path / "b.jsonl"
     evaluate(
@@ -491,3 +489,45 @@ def test_a_bad_action_is_named_by_the_env_through_the_loop(action: Any, match: s
     env = gym.make("SafeNav/Unicycle-v0", max_episode_steps=3)
     with pytest.raises(ValueError, match=match):
         evaluate(_Returns(action), env, n_episodes=1, seed=0)
+
+
+def _observed(run: Any) -> dict[int, list[Any]]:
+    """Run ``run(observer)`` and return what the observer saw: per episode, each info's ``state``."""
+    seen: dict[int, list[Any]] = {}
+
+    def observe(episode: int, info: Any) -> None:
+        seen.setdefault(episode, []).append(np.asarray(info["state"], dtype=np.float64))
+
+    run(observe)
+    return seen
+
+
+class _Turning:
+    """A batch planner for the unicycle: a constant turn rate for every state."""
+
+    def reset(self, seed: int | Sequence[int] | None = None) -> None:
+        pass
+
+    def plan(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.full((x.shape[0], 1), 0.5, dtype=x.dtype)
+
+
+def test_the_observer_sees_every_state_of_every_episode_in_order_on_every_path() -> None:
+    def check(seen: dict[int, list[Any]], records: Sequence[EpisodeRecord]) -> None:
+        assert sorted(seen) == [r.episode for r in records]
+        for r in records:
+            assert r.trajectory is not None and len(seen[r.episode]) == r.length + 1
+            np.testing.assert_allclose(np.stack(seen[r.episode]), np.asarray(r.trajectory), rtol=0, atol=1e-6)
+
+    out: dict[str, Any] = {}
+    common = {"n_episodes": 5, "seed": 2, "goal_radius": GOAL, "record_trajectory": True}
+    seq = _observed(lambda o: out.update(seq=evaluate(_Constant(), _env(-0.45), observer=o, **common)))
+    check(seq, out["seq"].records)
+    bat = _observed(
+        lambda o: out.update(bat=evaluate(_ConstantPlanner(), lambda: _env(-0.45), batch_size=3, observer=o, **common))
+    )
+    check(bat, out["bat"].records)
+    vec_env = gym.make_vec("SafeNav/Unicycle-v0", num_envs=2, terminate_on_collision=False)
+    turn = _Turning()
+    vec = _observed(lambda o: out.update(vec=evaluate(turn, vec_env, observer=o, **{**common, "n_episodes": 3})))
+    check(vec, out["vec"].records)
