@@ -283,6 +283,20 @@ def _tuned(gmpc: dict[str, Any], mppi: dict[str, Any]) -> dict[str, dict[str, An
     return {"GMPC": gmpc, "GMPC-CBF": gmpc, "MPPI": mppi, "MPPI-CBF": mppi}
 
 
+# DECISIONS.md#gmpc-backtracking: the backtracking line search (the first accepted step, down to 3e-4; one
+# value-and-gradient pass where the unit step is taken) makes an iteration cheap enough for 100 iterations to tight
+# tolerances within issue 26's pace: the closed loop at IPOPT's optimum on both tasks.
+_GMPC_AT_THE_OPTIMUM: dict[str, Any] = {
+    "max_iterations": 100,
+    "tol_change": 1e-9,
+    "tol_grad": 1e-7,
+    "line_search": "first",
+    "line_search_steps": (1.0, 0.5, 0.25, 0.1, 0.05, 0.02, 0.01, 0.003, 0.001, 0.0003),
+}
+# DECISIONS.md#gmpc-unicycle-optimum: solved that far, the default penalty (10 on l(x) within 2 cm) lets 4 of 100
+# tuning starts graze the obstacle; 30 keeps all safe, the gap to IPOPT +1.46 -> -0.12 % on the tuning starts.
+# GMPC-CBF plans with GMPC's own penalty on l(x) (DECISIONS.md#gmpc-cbf-plain-penalty).
+_UNICYCLE_GMPC: dict[str, Any] = {**_GMPC_AT_THE_OPTIMUM, "penalty_weight": 30.0}
 register_experiment(
     Experiment(
         task="SafeNav/Unicycle-v0",
@@ -292,6 +306,8 @@ register_experiment(
         # episodes). GMPC-HOCBF's weaker penalty (DECISIONS.md#gmpc-cbf-unicycle-penalty) goes on top of
         # its -CBF twin's entry.
         method_overrides={
+            "GMPC": _UNICYCLE_GMPC,
+            "GMPC-CBF": _UNICYCLE_GMPC,
             "GMPC-HOCBF": {"penalty_on": "safety", "penalty_weight": 0.5},
         },
         # DECISIONS.md#scenarios: gusts of 0.1 m/s (the nominal filter fails on 15 % of random-input
@@ -313,20 +329,11 @@ register_experiment(
     )
 )
 # DECISIONS.md#gmpc-cost-smoothing: the hovering plans meet the distance cost's kink at the goal, where L-BFGS's line
-# search stalls; smoothed by 1 cm. DECISIONS.md#gmpc-backtracking: the backtracking line search (the first accepted
-# step, down to 3e-4; one value-and-gradient pass where the unit step is taken) makes an iteration cheap enough for
-# 100 iterations to tight tolerances at 0.27-0.53 ms a step (the machine's phase): the gap to IPOPT 1.69 -> 0.35 % on
-# the comparison's starts. DECISIONS.md#gmpc-reparam-slope: the torque's variable 3x steeper than the thrust's
-# conditions the problem for L-BFGS: 0.68 -> 0.30 % on the tuning starts, 0.35 -> 0.29 % on the comparison's.
-_QUADROTOR_GMPC: dict[str, Any] = {
-    "reparam_slope": (1.0, 3.0),
-    "cost_smoothing": 1e-2,
-    "max_iterations": 100,
-    "tol_change": 1e-9,
-    "tol_grad": 1e-7,
-    "line_search": "first",
-    "line_search_steps": (1.0, 0.5, 0.25, 0.1, 0.05, 0.02, 0.01, 0.003, 0.001, 0.0003),
-}
+# search stalls; smoothed by 1 cm. DECISIONS.md#gmpc-backtracking: 100 iterations at 0.27-0.53 ms a step (the
+# machine's phase): the gap to IPOPT 1.69 -> 0.35 % on the comparison's starts. DECISIONS.md#gmpc-reparam-slope: the
+# torque's variable 3x steeper than the thrust's conditions the problem for L-BFGS: 0.68 -> 0.30 % on the tuning
+# starts, 0.35 -> 0.29 % on the comparison's.
+_QUADROTOR_GMPC: dict[str, Any] = {**_GMPC_AT_THE_OPTIMUM, "reparam_slope": (1.0, 3.0), "cost_smoothing": 1e-2}
 register_experiment(
     Experiment(
         task="SafeNav/QuadrotorRoom-v0",

@@ -54,12 +54,17 @@ def test_tuned_settings_reach_their_method_only() -> None:
     assert tuned == 1e-2
     for method in ("GMPC", "GMPC-CBF", "GMPC-HOCBF"):  # a -HOCBF row starts from its -CBF twin's entry
         assert _smoothing(method, QUADROTOR) == (tuned, tuned)
-    # The other task keeps the exact cost; the unicycle's GMPC-HOCBF has its own weaker penalty, GMPC-CBF not.
+    # The other task keeps the exact cost; its GMPC rows have a stronger penalty than the profile's, and its
+    # GMPC-HOCBF an entry of its own on top (a weaker one); the quadrotor's GMPC rows keep the profile's.
     assert _smoothing("GMPC-CBF", UNICYCLE) == (0.0, 0.0)
-    hocbf = experiment_for(UNICYCLE).method_overrides["GMPC-HOCBF"]["penalty_weight"]
-    assert _penalty("GMPC-HOCBF", UNICYCLE) == (hocbf, hocbf)
-    assert _penalty("GMPC-CBF", UNICYCLE)[0] is None
+    unicycle = experiment_for(UNICYCLE).method_overrides
+    tuned_weight = unicycle["GMPC-CBF"]["penalty_weight"]
+    assert tuned_weight == unicycle["GMPC"]["penalty_weight"] != safe_nav_envs.get_profile(UNICYCLE).penalty_weight
+    assert _penalty("GMPC", UNICYCLE) == _penalty("GMPC-CBF", UNICYCLE) == (tuned_weight, tuned_weight)
+    hocbf = unicycle["GMPC-HOCBF"]["penalty_weight"]
+    assert hocbf != tuned_weight and _penalty("GMPC-HOCBF", UNICYCLE) == (hocbf, hocbf)
     assert _penalty("GMPC-CBF", QUADROTOR)[0] is None
+    assert _penalty("MPPI-CBF", UNICYCLE)[0] is None  # a tuned GMPC leaves MPPI alone
 
 
 def test_explicit_overrides_win_over_tuned_settings() -> None:
