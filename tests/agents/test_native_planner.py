@@ -329,13 +329,18 @@ def test_the_kernel_refuses_what_it_cannot_trace() -> None:
         GMPC(UnicycleTask(), GMPCConfig(backend="native"))  # no warning where the kernel builds
 
 
+#: The comparison's GMPC settings (``agents.harness.experiments``): backtracking, 100 iterations to tight tolerances.
+_BACKTRACKING = {"line_search": "first", "max_iterations": 100, "tol_change": 1e-9, "tol_grad": 1e-7}
+
+
+@pytest.mark.parametrize("settings", [{}, _BACKTRACKING], ids=["default", "backtracking"])
 @pytest.mark.parametrize("name", sorted(TASKS))
-def test_a_states_native_plan_does_not_depend_on_its_batch(name: str) -> None:
+def test_a_states_native_plan_does_not_depend_on_its_batch(name: str, settings: dict[str, Any]) -> None:
     """Rows are independent in C: a state's plan alone equals, bit for bit, its plan in a batch (cold and warm)."""
     task = TASKS[name]()
     x = _states(task, 4, seed=10)
-    batched = GMPC(task, GMPCConfig(backend="native"))
-    singles = [GMPC(task, GMPCConfig(backend="native")) for _ in range(4)]
+    batched = GMPC(task, GMPCConfig(backend="native", **settings))
+    singles = [GMPC(task, GMPCConfig(backend="native", **settings)) for _ in range(4)]
     for _ in range(2):
         ub = batched.plan(x)
         us = torch.cat([a.plan(x[i : i + 1]) for i, a in enumerate(singles)])
