@@ -286,7 +286,7 @@ def _tuned(gmpc: dict[str, Any], mppi: dict[str, Any]) -> dict[str, dict[str, An
 # DECISIONS.md#gmpc-backtracking: the backtracking line search (the first accepted step, down to 3e-4; one
 # value-and-gradient pass where the unit step is taken) makes an iteration cheap enough for 100 iterations to tight
 # tolerances within issue 26's pace: the closed loop at IPOPT's optimum on both tasks.
-_GMPC_AT_THE_OPTIMUM: dict[str, Any] = {
+_GMPC_BACKTRACKING: dict[str, Any] = {
     "max_iterations": 100,
     "tol_change": 1e-9,
     "tol_grad": 1e-7,
@@ -296,7 +296,7 @@ _GMPC_AT_THE_OPTIMUM: dict[str, Any] = {
 # DECISIONS.md#gmpc-unicycle-optimum: solved that far, the default penalty (10 on l(x) within 2 cm) lets 4 of 100
 # tuning starts graze the obstacle; 30 keeps all safe, the gap to IPOPT +1.46 -> -0.12 % on the tuning starts.
 # GMPC-CBF plans with GMPC's own penalty on l(x) (DECISIONS.md#gmpc-cbf-plain-penalty).
-_UNICYCLE_GMPC: dict[str, Any] = {**_GMPC_AT_THE_OPTIMUM, "penalty_weight": 30.0}
+_UNICYCLE_GMPC: dict[str, Any] = {**_GMPC_BACKTRACKING, "penalty_weight": 30.0}
 register_experiment(
     Experiment(
         task="SafeNav/Unicycle-v0",
@@ -333,7 +333,7 @@ register_experiment(
 # machine's phase): the gap to IPOPT 1.69 -> 0.35 % on the comparison's starts. DECISIONS.md#gmpc-reparam-slope: the
 # torque's variable 3x steeper than the thrust's conditions the problem for L-BFGS: 0.68 -> 0.30 % on the tuning
 # starts, 0.35 -> 0.29 % on the comparison's.
-_QUADROTOR_GMPC: dict[str, Any] = {**_GMPC_AT_THE_OPTIMUM, "reparam_slope": (1.0, 3.0), "cost_smoothing": 1e-2}
+_QUADROTOR_GMPC: dict[str, Any] = {**_GMPC_BACKTRACKING, "reparam_slope": (1.0, 3.0), "cost_smoothing": 1e-2}
 register_experiment(
     Experiment(
         task="SafeNav/QuadrotorRoom-v0",
