@@ -417,8 +417,12 @@ class SafetyFilter(FallbackDecisions):
         inputs up to ``x_j`` are *committed*: at a later state that no backup
         certifies (the plan's own states need not be), without a new accepted plan, the
         committed plan's next input is applied (status ``"committed_plan"``, fallback
-        ``"plan"``), so every state stays on a safe trajectory that ends certified; at a
-        certified state the single-step filter below decides as without a plan.
+        ``"plan"``) if the committed rest, rolled out from that state, is still safe up to a
+        certified state (on the model it always is: the state is the one the plan predicted;
+        where observation noise or a plant that is not the model moved the state, a rest that
+        no longer holds is dropped and the single-step filter decides), so every state stays on
+        a safe trajectory that ends certified; at a certified state the single-step filter
+        below decides as without a plan.
         :meth:`reset_episode` forgets the committed plan.
 
         Args:
@@ -492,8 +496,12 @@ class SafetyFilter(FallbackDecisions):
                 return first, "plan"
         rest = self._committed.pop(key, None)
         if rest is not None and rest.shape[0] and not bool(cond.certified(x[None])[0]):  # type: ignore[union-attr]
-            self._committed[key] = rest[1:]
-            return rest[0], "committed_plan"
+            # The rest is a certificate of the state the plan predicted; checked again from the state observed, it
+            # holds unchanged on the model and is dropped where noise or a plant that is not the model moved it.
+            steps = cond.plan_steps(x, rest)  # type: ignore[union-attr]
+            if steps:
+                self._committed[key] = rest[1:steps]
+                return rest[0], "committed_plan"
         return None
 
     def has_committed_plan(self, key: int = 0) -> bool:

@@ -101,6 +101,24 @@ def test_a_committed_plan_carries_the_state_through_where_no_backup_certifies() 
     assert (task.constraints(torch.as_tensor(np.array(states))).numpy() >= 0).all()
 
 
+def test_a_committed_plan_that_no_longer_holds_from_the_state_observed_is_dropped() -> None:
+    """The committed rest certifies the state the plan predicted; a state moved off it (noise, another plant) is
+    checked again: straight on from (-0.35, -0.05, 0), 5 cm right of the axis, hits the obstacle, and the left
+    turn hits it too (its circle passes 0.153 m from the centre), so the rest is not applied there."""
+    flt, task = _filter(primary_only=True)
+    u, res = flt.filter(np.array([-0.8, -0.3, 0.0]), np.array([0.0]), np.zeros((30, 1)))
+    assert res.status == "plan" and flt.has_committed_plan()
+    moved = np.array([-0.35, -0.05, 0.0])
+    assert not bool(task.certified(torch.as_tensor(moved)[None], backups="primary")[0])
+    assert task.certifier().plan_steps(moved, np.zeros((29, 1))) == 0  # the rest from there: unsafe
+    u, res = flt.filter(moved, np.array([0.0]))
+    assert res.status != "committed_plan" and res.fallback != "plan" and not flt.has_committed_plan()
+    fresh, _ = _filter(primary_only=True)  # the single-step filter's own decision there, without any plan
+    u_fresh, res_fresh = fresh.filter(moved, np.array([0.0]))
+    assert u.tolist() == u_fresh.tolist() and res.status == res_fresh.status
+    # On the states it predicted the rest is followed as before: the test above.
+
+
 def test_plans_are_not_taken_by_a_tightened_filter_and_bad_plans_are_refused() -> None:
     flt, _ = _filter(config=SafetyFilterConfig(disturbance_bound=0.1))
     x = np.array([-0.5, 0.0, 0.0])
