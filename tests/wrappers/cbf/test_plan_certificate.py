@@ -101,6 +101,29 @@ def test_a_committed_plan_carries_the_state_through_where_no_backup_certifies() 
     assert (task.constraints(torch.as_tensor(np.array(states))).numpy() >= 0).all()
 
 
+@pytest.mark.parametrize("heading", [0.0, 0.05, -0.05])
+@pytest.mark.parametrize("lateral", [-0.26, -0.28, -0.3, -0.33, -0.36])
+def test_on_the_model_a_committed_plan_is_kept_at_every_uncertified_state(lateral: float, heading: float) -> None:
+    """The recheck of a committed plan changes nothing on the model: straight past the obstacle's right side from
+    several offsets and headings, the plan offered while the car is before the obstacle, then a nominal that turns
+    into it; the env's torch step moves the state, the filter's rollout checks the rest again."""
+    flt, task = _filter(primary_only=True)
+    x = np.array([-0.8, lateral, heading])
+    committed = 0
+    for _ in range(40):
+        certified = bool(task.certified(torch.as_tensor(x)[None], backups="primary")[0])
+        if x[0] < -0.25:
+            u, res = flt.filter(x, np.array([0.0]), np.zeros((30, 1)))
+        else:
+            u, res = flt.filter(x, np.array([4.0]), np.full((30, 1), 4.0))
+            if not certified and res.status != "plan":
+                assert res.status == "committed_plan", (x, res.status)
+                committed += 1
+        x = _step(task, x, u)
+        assert float(task.constraints(torch.as_tensor(x)[None]).min()) >= 0.0
+    assert committed > 0  # the case is exercised
+
+
 def test_a_committed_plan_that_no_longer_holds_from_the_state_observed_is_dropped() -> None:
     """The committed rest certifies the state the plan predicted; a state moved off it (noise, another plant) is
     checked again: straight on from (-0.35, -0.05, 0), 5 cm right of the axis, hits the obstacle, and the left
