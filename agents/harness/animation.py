@@ -61,8 +61,8 @@ def rollout_frames(method: str, task: str, seed: int = 0, episode: int = 0) -> E
     flags: list[bool] = []
     unsafe: list[bool] = []
 
-    def observe(_episode: int, info: Mapping[str, Any]) -> None:
-        if unsafe:  # a step's info (the first call is the reset's)
+    def observe(_episode: int, info: Mapping[str, Any], action: Any) -> None:
+        if action is not None:  # a step's info (the reset's comes without an input)
             flags.append(bool(info.get("cbf_active", False)))
         unsafe.append(bool(info["unsafe"]))
 

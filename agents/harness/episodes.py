@@ -67,8 +67,9 @@ __all__ = [
 ]
 
 Progress = bool | Callable[[Iterable[int]], Iterable[int]]
-#: ``(episode, info)``: called with an episode's reset info, then with each of its step infos, in order.
-StepObserver = Callable[[int, Mapping[str, Any]], None]
+#: ``(episode, info, action)``: called with an episode's reset info (``action`` ``None``), then with each of its
+#: steps' infos and the input that step gave the env (as :func:`in_action_dtype` made it), in order.
+StepObserver = Callable[[int, Mapping[str, Any], Any], None]
 #: ``episode index -> start state (nx,)``: per-episode starts, each given to the env as
 #: ``reset(seed=episode_seed(seed, i), options={"initial_state": ...})`` (the seeded reset is kept).
 InitialStates = Callable[[int], np.ndarray]
@@ -100,6 +101,8 @@ def in_action_dtype(space: gym.Space, action: Any) -> Any:
         raw = np.asarray(action)
     except (TypeError, ValueError):
         return action
+    if raw.dtype == space.dtype:
+        return raw
     if raw.dtype.kind not in "iuf":
         return action
     cast = raw.astype(space.dtype)
@@ -254,10 +257,12 @@ class RunOptions:
             filter only.
         batch_size: Episodes per chunk when ``env`` is an env factory (``>= 1``); a single env
             runs one episode at a time, a vector env ``num_envs``.
-        observer: A :data:`StepObserver` called with ``(episode, info)`` for each episode's reset
-            info and then each info its steps return (per row on a vector env), in order, on
+        observer: A :data:`StepObserver` called with ``(episode, info, None)`` for each episode's
+            reset info and then ``(episode, info, action)`` for each of its steps (the info the
+            step returned and the input it was given; per row on a vector env), in order, on
             every path; what it keeps is the caller's (the animation's per-step filter flags,
-            :mod:`agents.harness.animation`). Episodes resumed from ``jsonl_path`` are not
+            :mod:`agents.harness.animation`; the stress suite's replay,
+            :func:`agents.harness.stress.replay`). Episodes resumed from ``jsonl_path`` are not
             run, so not observed. ``None``: nothing is called.
     """
 
@@ -284,8 +289,8 @@ class BatchPlanner(Protocol):
         ...
 
 
-#: What one row of a chunk returned from its step: (step time in s, info, terminated, truncated).
-_Step = tuple[float, dict[str, Any], bool, bool]
+#: What one row of a chunk returned from its step: (step time in s, info, terminated, truncated, the input given).
+_Step = tuple[float, dict[str, Any], bool, bool, Any]
 
 
 class _Envs:
@@ -313,11 +318,10 @@ class _Envs:
             if not alive:
                 out.append(None)
                 continue
+            action = in_action_dtype(self.envs[j].action_space, actions[j])
             start = time.perf_counter()
-            self.obs[j], _, terminated, truncated, self.infos[j] = self.envs[j].step(
-                in_action_dtype(self.envs[j].action_space, actions[j])
-            )
-            out.append((time.perf_counter() - start, self.infos[j], bool(terminated), bool(truncated)))
+            self.obs[j], _, terminated, truncated, self.infos[j] = self.envs[j].step(action)
+            out.append((time.perf_counter() - start, self.infos[j], bool(terminated), bool(truncated), action))
         return out
 
 
@@ -352,8 +356,9 @@ class _Vector:
 
     def step(self, actions: Any, live: list[bool]) -> list[_Step | None]:
         """One vector step; an ended episode's env autoresets and its later rows are ignored."""
+        actions = in_action_dtype(self.env.action_space, actions)
         start = time.perf_counter()
-        _, _, terminated, truncated, self.infos = self.env.step(in_action_dtype(self.env.action_space, actions))
+        _, _, terminated, truncated, self.infos = self.env.step(actions)
         step_time = (time.perf_counter() - start) / self.live
         rows = info_rows(self.infos, self.width, skip=FINAL_KEYS)
         # SAME_STEP: an env that ended this step reports its last step in final_info.
@@ -367,7 +372,7 @@ class _Vector:
             info = finals[j] if ended and finals is not None else rows[j]
             if "cbf_solve_time" in info:  # the step's one batched call, amortised like the step time
                 info["cbf_solve_time"] = float(info["cbf_solve_time"]) / self.live
-            out.append((step_time, info, bool(terminated[j]), bool(truncated[j])))
+            out.append((step_time, info, bool(terminated[j]), bool(truncated[j]), actions[j]))
         return out
 
 
@@ -391,7 +396,7 @@ def _run_chunk(
     observe = options.observer
     if observe is not None:
         for i, info in zip(chunk, first, strict=False):
-            observe(i, info)
+            observe(i, info, None)
     while not all(r.done for r in recorders):
         start = time.perf_counter()
         if act:
@@ -409,7 +414,7 @@ def _run_chunk(
             if step is not None:
                 rec.step(elapsed, step[0], step[1], step[2], step[3], _row(statuses, j))
                 if observe is not None:
-                    observe(rec.episode, step[1])
+                    observe(rec.episode, step[1], step[4])
     return [rec.record() for rec in recorders]
 
 

@@ -415,34 +415,6 @@ class EpisodeTrace:
         return dataclasses.asdict(self)
 
 
-class _StepLog(gym.Wrapper):
-    """Keeps every step's inputs and filter outcome (outermost, so it sees the filter's info keys)."""
-
-    def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
-        self.nominal: list[list[float]] = []
-        self.applied: list[list[float]] = []
-        self.fallback: list[str] = []
-        self.status: list[str] = []
-        self.margins: list[float] = []
-
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        obs, info = self.env.reset(**kwargs)
-        self.nominal, self.applied, self.fallback, self.status = [], [], [], []
-        self.margins = [float(info["safety_margin"])]
-        return obs, info
-
-    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        given = np.asarray(action, dtype=np.float64).reshape(-1)
-        self.nominal.append([float(v) for v in info.get("action_nominal", given)])
-        self.applied.append([float(v) for v in info.get("action_filtered", given)])
-        self.fallback.append(str(info.get("cbf_fallback", "none")))
-        self.status.append(str(info.get("cbf_status", "")))
-        self.margins.append(float(info["safety_margin"]))
-        return obs, reward, terminated, truncated, info
-
-
 def replay(case: StressCase, episode: int, *, compile: bool = False) -> EpisodeTrace:
     """Run episode ``episode`` of ``case`` alone, as :func:`run_case` runs it, and keep every step.
 
@@ -452,12 +424,29 @@ def replay(case: StressCase, episode: int, *, compile: bool = False) -> EpisodeT
     if not 0 <= episode < case.episodes:
         raise ValueError(f"episode must lie in 0 .. {case.episodes - 1}, got {episode}")
     agent, env = _build(case, compile)
-    log = _StepLog(env)
+    nominal: list[list[float]] = []
+    applied: list[list[float]] = []
+    fallback: list[str] = []
+    status: list[str] = []
+    margins: list[float] = []
+
+    def observe(_episode: int, info: Mapping[str, Any], action: Any) -> None:
+        margins.append(float(info["safety_margin"]))
+        if action is None:  # the reset's info
+            return
+        given = np.asarray(action, dtype=np.float64).reshape(-1)
+        nominal.append([float(v) for v in info.get("action_nominal", given)])
+        applied.append([float(v) for v in info.get("action_filtered", given)])
+        fallback.append(str(info.get("cbf_fallback", "none")))
+        status.append(str(info.get("cbf_status", "")))
+
     try:
         starts = start_states(env.unwrapped.task, case.start_set, case.seed)  # type: ignore[attr-defined]
-        record = run_episode(agent, log, episode, case.seed, record_trajectory=True, initial_states=starts)
+        record = run_episode(
+            agent, env, episode, case.seed, record_trajectory=True, initial_states=starts, observer=observe
+        )
     finally:
-        log.close()
+        env.close()
     assert record.trajectory is not None and record.start is not None
     return EpisodeTrace(
         case=case,
@@ -465,11 +454,11 @@ def replay(case: StressCase, episode: int, *, compile: bool = False) -> EpisodeT
         reset_seed=record.seed,
         start=record.start,
         states=record.trajectory,
-        actions_nominal=log.nominal,
-        actions_filtered=log.applied,
-        fallback=log.fallback,
-        status=log.status,
-        safety_margin=log.margins,
+        actions_nominal=nominal,
+        actions_filtered=applied,
+        fallback=fallback,
+        status=status,
+        safety_margin=margins,
         safe=record.safe,
     )
 

@@ -495,7 +495,8 @@ def _observed(run: Any) -> dict[int, list[Any]]:
     """Run ``run(observer)`` and return what the observer saw: per episode, each info's ``state``."""
     seen: dict[int, list[Any]] = {}
 
-    def observe(episode: int, info: Any) -> None:
+    def observe(episode: int, info: Any, action: Any) -> None:
+        assert (action is None) == (episode not in seen)  # the reset's info first, without an input
         seen.setdefault(episode, []).append(np.asarray(info["state"], dtype=np.float64))
 
     run(observe)
